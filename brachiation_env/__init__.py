@@ -1,0 +1,57 @@
+"""VSA brachiating robot: physics, hybrid phases and Gymnasium environments.
+
+Importing the package registers two environments by string entry point (cheap: the env
+module is imported only by ``gymnasium.make``):
+
+* ``brachiation_env/VSABrachiator-v0``: the *true* plant (link 1 lighter by 0.15 kg,
+  Table 1's right column; ``mass_change`` overrides it);
+* ``brachiation_env/VSABrachiatorNominal-v0``: the *nominal* model (Table 1, left columns).
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+from .params import (
+    BrachiatorParams,
+    CommandBox,
+    LinkParams,
+    MaccepaParams,
+    RobotParams,
+    ServoParams,
+    nominal_params,
+    true_params,
+)
+
+__all__ = [
+    "ENV_ID",
+    "NOMINAL_ENV_ID",
+    "BrachiatorParams",
+    "CommandBox",
+    "LinkParams",
+    "MaccepaParams",
+    "RobotParams",
+    "ServoParams",
+    "nominal_params",
+    "true_params",
+]
+
+ENV_ID = "brachiation_env/VSABrachiator-v0"
+NOMINAL_ENV_ID = "brachiation_env/VSABrachiatorNominal-v0"
+#: Default episode length in steps: time_limit 10 s / dt 0.01 s.
+MAX_EPISODE_STEPS = 1000
+
+if ENV_ID not in gym.registry:
+    gym.register(
+        id=ENV_ID,
+        entry_point="brachiation_env.env:BrachiationEnv",
+        max_episode_steps=MAX_EPISODE_STEPS,
+        kwargs={"mass_change": -0.15},
+    )
+if NOMINAL_ENV_ID not in gym.registry:
+    gym.register(
+        id=NOMINAL_ENV_ID,
+        entry_point="brachiation_env.env:BrachiationEnv",
+        max_episode_steps=MAX_EPISODE_STEPS,
+        kwargs={"mass_change": 0.0},
+    )

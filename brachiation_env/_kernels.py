@@ -1,0 +1,212 @@
+"""Compiled per-state kernels of the brachiator dynamics (numba).
+
+One implementation serves both the environment (one state per call, RK4) and the planner
+(hundreds of states per call, f, f_x, f_u): the batched entry points loop over the leading
+axis and call the per-state kernels. Equations: paper eqs. (3)-(7), (21)-(22); closed forms
+and derivatives from SPEC §2-§4. Parameters arrive as the packed vector of
+:meth:`brachiation_env.params.BrachiatorParams.packed`.
+
+numba is used because the env takes one small step at a time (per-call overhead dominates
+numpy there) and the planner needs f + f_x + f_u for ~500 states in well under 1 ms.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .params import (
+    P_A1,
+    P_A2,
+    P_B,
+    P_C,
+    P_D1,
+    P_D2,
+    P_G,
+    P_I1,
+    P_I2,
+    P_KAPPA,
+    P_L1,
+    P_LC1,
+    P_LC2,
+    P_M1,
+    P_M2,
+    P_RD,
+)
+
+_JIT = {"cache": True, "nogil": True, "fastmath": False}
+
+
+@njit(**_JIT)
+def maccepa(q2, qm1, qm2, p):  # pragma: no cover - compiled
+    """MACCEPA torque, stiffness, tension and partials (SPEC §3).
+
+    Returns (tau, K, F, dtau_dqm2, dF_dphi, d2F_dphi2), with phi = qm1 - q2.
+    """
+    kappa, b, c, rd = p[P_KAPPA], p[P_B], p[P_C], p[P_RD]
+    phi = qm1 - q2
+    sp, cp = math.sin(phi), math.cos(phi)
+    bc = b * c
+    a = math.sqrt(b * b + c * c - 2.0 * bc * cp)
+    beta = rd * qm2 - (c - b)
+    tau = kappa * bc * sp * (1.0 + beta / a)  # eq. (5): tau = A^T F
+    k = kappa * bc * cp * (1.0 + beta / a) - kappa * (bc * sp) ** 2 * beta / (a * a * a)
+    tension = kappa * (a + beta)
+    dtau_dqm2 = kappa * rd * bc * sp / a
+    df_dphi = kappa * bc * sp / a
+    d2f_dphi2 = kappa * (bc * cp / a - (bc * sp) ** 2 / (a * a * a))
+    return tau, k, tension, dtau_dqm2, df_dphi, d2f_dphi2
+
+
+@njit(**_JIT)
+def eval_state(x, u, p, fout, fx, fu, jac):  # pragma: no cover - compiled
+    """f(x, u) into ``fout`` and, if ``jac``, f_x into ``fx`` and f_u into ``fu``.
+
+    ``fx`` and ``fu`` must be zero outside the entries written here (the caller allocates
+    them with zeros); only structurally non-zero entries are set.
+    """
+    q1, q2, dq1, dq2 = x[0], x[1], x[2], x[3]
+    qm1, qm2, dqm1, dqm2 = x[4], x[5], x[6], x[7]
+    m1, m2, i1, i2 = p[P_M1], p[P_M2], p[P_I1], p[P_I2]
+    l1, lc1, lc2 = p[P_L1], p[P_LC1], p[P_LC2]
+    d1, d2, g = p[P_D1], p[P_D2], p[P_G]
+    a1, a2 = p[P_A1], p[P_A2]
+
+    s1, c1 = math.sin(q1), math.cos(q1)
+    s2, c2 = math.sin(q2), math.cos(q2)
+    s12, c12 = math.sin(q1 + q2), math.cos(q1 + q2)
+
+    # Inertia matrix (SPEC §2, eq. 21)
+    k0 = m2 * l1 * lc2
+    m22 = i2 + m2 * lc2 * lc2
+    m12 = m22 + k0 * c2
+    m11 = i1 + i2 + m1 * lc1 * lc1 + m2 * (l1 * l1 + lc2 * lc2) + 2.0 * k0 * c2
+    det = m11 * m22 - m12 * m12
+    inv11, inv12, inv22 = m22 / det, -m12 / det, m11 / det
+
+    # Coriolis/centrifugal vector c = C dq, gravity, damping, MACCEPA torque
+    h = k0 * s2
+    cc1 = -h * (2.0 * dq1 * dq2 + dq2 * dq2)
+    cc2 = h * dq1 * dq1
+    g2 = m2 * g * lc2 * s12
+    g1 = m1 * g * lc1 * s1 + m2 * g * l1 * s1 + g2
+    tau, stiff, _, dtau_dqm2, _, _ = maccepa(q2, qm1, qm2, p)
+    b1 = -cc1 - g1 - d1 * dq1
+    b2 = -cc2 - g2 - d2 * dq2 + tau
+    ddq1 = inv11 * b1 + inv12 * b2
+    ddq2 = inv12 * b1 + inv22 * b2
+
+    fout[0] = dq1
+    fout[1] = dq2
+    fout[2] = ddq1
+    fout[3] = ddq2
+    fout[4] = dqm1
+    fout[5] = dqm2
+    # Servo dynamics, eq. (4)/(22): ddqm = -alpha^2 (qm - u) - 2 alpha dqm
+    fout[6] = -a1 * a1 * (qm1 - u[0]) - 2.0 * a1 * dqm1
+    fout[7] = -a2 * a2 * (qm2 - u[1]) - 2.0 * a2 * dqm2
+    if not jac:
+        return
+
+    fx[0, 2] = 1.0
+    fx[1, 3] = 1.0
+    fx[4, 6] = 1.0
+    fx[5, 7] = 1.0
+    fx[6, 4] = -a1 * a1
+    fx[6, 6] = -2.0 * a1
+    fx[7, 5] = -a2 * a2
+    fx[7, 7] = -2.0 * a2
+    fu[6, 0] = a1 * a1
+    fu[7, 1] = a2 * a2
+
+    # d(ddq)/dx = M^-1 (db/dx - dM/dx ddq)  (SPEC §4); only q2 enters M.
+    gc12 = m2 * g * lc2 * c12
+    dg1_dq1 = m1 * g * lc1 * c1 + m2 * g * l1 * c1 + gc12
+    hc = k0 * c2
+    # db/dq1
+    db1 = -dg1_dq1
+    db2 = -gc12
+    fx[2, 0] = inv11 * db1 + inv12 * db2
+    fx[3, 0] = inv12 * db1 + inv22 * db2
+    # db/dq2 - dM/dq2 ddq
+    dm11 = -2.0 * h
+    dm12 = -h
+    db1 = hc * (2.0 * dq1 * dq2 + dq2 * dq2) - gc12 - (dm11 * ddq1 + dm12 * ddq2)
+    db2 = -hc * dq1 * dq1 - gc12 - stiff - dm12 * ddq1
+    fx[2, 1] = inv11 * db1 + inv12 * db2
+    fx[3, 1] = inv12 * db1 + inv22 * db2
+    # db/ddq1
+    db1 = 2.0 * h * dq2 - d1
+    db2 = -2.0 * h * dq1
+    fx[2, 2] = inv11 * db1 + inv12 * db2
+    fx[3, 2] = inv12 * db1 + inv22 * db2
+    # db/ddq2
+    db1 = 2.0 * h * (dq1 + dq2)
+    db2 = -d2
+    fx[2, 3] = inv11 * db1 + inv12 * db2
+    fx[3, 3] = inv12 * db1 + inv22 * db2
+    # db/dqm1 = [0, K], db/dqm2 = [0, dtau/dqm2]
+    fx[2, 4] = inv12 * stiff
+    fx[3, 4] = inv22 * stiff
+    fx[2, 5] = inv12 * dtau_dqm2
+    fx[3, 5] = inv22 * dtau_dqm2
+
+
+@njit(**_JIT)
+def f_batch(x, u, p, out):  # pragma: no cover - compiled
+    """f for every row of ``x`` (N, 8) and ``u`` (N, 2) into ``out`` (N, 8)."""
+    dummy_x = np.empty((0, 0))
+    for n in range(x.shape[0]):
+        eval_state(x[n], u[n], p, out[n], dummy_x, dummy_x, False)
+
+
+@njit(**_JIT)
+def linearize_batch(x, u, p, out, fx, fu):  # pragma: no cover - compiled
+    """f, f_x, f_u for every row; ``fx`` (N, 8, 8) and ``fu`` (N, 8, 2) must be zeroed."""
+    for n in range(x.shape[0]):
+        eval_state(x[n], u[n], p, out[n], fx[n], fu[n], True)
+
+
+@njit(**_JIT)
+def rk4_step(x, u, p, dt, substeps, out):  # pragma: no cover - compiled
+    """Classical RK4 over ``dt`` with ``substeps`` equal substeps, zero-order-hold u."""
+    dummy = np.empty((0, 0))
+    h = dt / substeps
+    n = x.shape[0]
+    y = x.copy()
+    k1 = np.empty(n)
+    k2 = np.empty(n)
+    k3 = np.empty(n)
+    k4 = np.empty(n)
+    tmp = np.empty(n)
+    for _ in range(substeps):
+        eval_state(y, u, p, k1, dummy, dummy, False)
+        for i in range(n):
+            tmp[i] = y[i] + 0.5 * h * k1[i]
+        eval_state(tmp, u, p, k2, dummy, dummy, False)
+        for i in range(n):
+            tmp[i] = y[i] + 0.5 * h * k2[i]
+        eval_state(tmp, u, p, k3, dummy, dummy, False)
+        for i in range(n):
+            tmp[i] = y[i] + h * k3[i]
+        eval_state(tmp, u, p, k4, dummy, dummy, False)
+        for i in range(n):
+            y[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+    out[:] = y
+
+
+@njit(**_JIT)
+def euler_step(x, u, p, dt, substeps, out):  # pragma: no cover - compiled
+    """Explicit Euler (eq. 12) over ``dt`` with ``substeps`` equal substeps."""
+    dummy = np.empty((0, 0))
+    h = dt / substeps
+    n = x.shape[0]
+    y = x.copy()
+    k = np.empty(n)
+    for _ in range(substeps):
+        eval_state(y, u, p, k, dummy, dummy, False)
+        for i in range(n):
+            y[i] += h * k[i]
+    out[:] = y

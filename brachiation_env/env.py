@@ -1,0 +1,434 @@
+"""Gymnasium environment of the VSA brachiating robot: swing-up, then brachiation bar to bar.
+
+A thin shell over :mod:`brachiation_env.dynamics` (physics), :mod:`brachiation_env.hybrid`
+(phases and grasp transition) and :mod:`brachiation_env.costs` (the composite cost).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from . import _kernels
+from .costs import CostWeights
+from .dynamics import N_X
+from .hybrid import (
+    DEFAULT_BARS,
+    GRASP_TOLERANCE,
+    PhaseSpec,
+    bar_positions,
+    grasp_posture_state,
+    reseat,
+    task_phases,
+    transition,
+)
+from .integrators import INTEGRATORS
+from .params import DAMPING_MODES, TABLE1_MASS_CHANGE, BrachiatorParams, true_params
+
+__all__ = ["BrachiationEnv", "GRASP_MODES", "OBS_NAMES", "ENV_DEFAULTS"]
+
+GRASP_MODES = ("commanded", "auto")
+#: Entries of the observation vector.
+OBS_NAMES = (
+    "q1",
+    "q2",
+    "dq1",
+    "dq2",
+    "qm1",
+    "qm2",
+    "dqm1",
+    "dqm2",
+    "bar_dx",  # next bar minus free gripper, x [m] (current bar's frame)
+    "bar_dy",  # next bar minus free gripper, y [m]
+    "phase_fraction",  # phase index / max(1, number of phases - 1)
+)
+#: Keyword arguments of :class:`BrachiationEnv` and their defaults (documented in the class).
+ENV_DEFAULTS: dict[str, Any] = {
+    "mass_change": TABLE1_MASS_CHANGE,
+    "bars": DEFAULT_BARS,
+    "dt": 0.01,
+    "integrator": "rk4",
+    "substeps": 2,
+    "grasp": "commanded",
+    "reseat": True,
+    "damping": "per_link",
+    "cost_weights": None,
+    "grasp_tolerance": GRASP_TOLERANCE,
+    "time_limit": 10.0,
+    "render_mode": None,
+}
+#: Reward given once if the state becomes non-finite (the episode then terminates).
+NONFINITE_PENALTY = 1e6
+
+
+class BrachiationEnv(gym.Env):
+    """Two-link underactuated brachiating robot with a MACCEPA variable stiffness actuator.
+
+    ## Description
+    The robot hangs from a bar by one gripper; its only actuator is a MACCEPA at the elbow
+    with two position-controlled servos (equilibrium position ``qm1`` and spring pretension
+    ``qm2``). The task (Radulescu et al., Sect. 4): swing up from the suspended posture and
+    grasp the first bar ``bars[0]`` m ahead, then brachiate to the bars ``bars[1]``,
+    ``bars[2]``, ... m further on. Each grasp swaps the holding link (subsystem 1 <-> 2)
+    through the transition map Δ.
+
+    ## Action Space
+    ``Box(-1, 1, (3,))`` with ``grasp="commanded"``, ``Box(-1, 1, (2,))`` with ``"auto"``.
+
+    | index | meaning | mapping |
+    |---|---|---|
+    | 0 | equilibrium command u1 | −1 ↦ −π/2 rad, +1 ↦ +π/2 rad |
+    | 1 | pretension command u2 | −1 ↦ 0 rad, +1 ↦ π/2 rad |
+    | 2 | grasp (commanded only) | > 0: close the free gripper at the end of the step |
+
+    Entries outside [−1, 1] are clipped; a non-finite action raises ``ValueError`` and
+    leaves the state unchanged.
+
+    ## Observation Space
+    ``Box(-inf, inf, (11,))``: the 8-dim state ``[q1, q2, dq1, dq2, qm1, qm2, dqm1, dqm2]``
+    in the current subsystem's frame (``env.unwrapped.state``), then the next bar relative
+    to the free gripper ``(bar_dx, bar_dy)`` [m] and ``phase_fraction`` (see ``OBS_NAMES``).
+
+    ## Rewards
+    Minus the composite cost of eq. (9), so an episode's return is ``−J``:
+    ``−h(x, u)·dt`` every step (``h = uᵀR1u + R2F²``), ``−ψ_j`` at a successful
+    intermediate grasp, ``−φ`` at the episode's end (last bar grasped, or the time limit)
+    against the current target. Every term is in ``info["cost_terms"]``.
+
+    ## Starting State
+    ``reset(options={"phase": j, "state": x})``: phase ``j`` (default 0) at state ``x``
+    (default: the suspended posture for the swing-up, the ideal grasp posture on the
+    previous bar for a brachiation).
+
+    ## Episode End
+    Terminated when the last bar is grasped, or when the state becomes non-finite (reward
+    ``−1e6``, reason in ``info["termination"]``). Truncated after ``time_limit`` seconds,
+    which the env applies itself so it can add ``−φ``; the registered ``max_episode_steps``
+    (1000) equals the default ``time_limit / dt``. A shorter ``TimeLimit`` wrapper truncates
+    without ``−φ``; ``info["terminal_cost"]`` always holds the φ the env would add.
+
+    ## Grasping
+    A grasp succeeds iff the free gripper is within ``grasp_tolerance`` (ε_T = 0.04 m) of the
+    next bar. Then (``reseat=True``, the paper's footnote 6) the configuration is moved to
+    the ideal grasp posture, Δ is applied and the phase advances. A missed grasp is
+    reported in ``info["grasp"]`` and the robot keeps swinging.
+
+    ## Arguments
+    | name | default | meaning |
+    |---|---|---|
+    | mass_change | −0.15 (``VSABrachiator-v0``), 0.0 (``...Nominal-v0``) | Δm [kg] at the elbow end of link 1 |
+    | bars | (0.40, 0.42, 0.46) | bar intervals [m]: swing-up target, then each brachiation |
+    | dt | 0.01 | control interval [s] (zero-order hold) |
+    | integrator | "rk4" | plant integrator: "rk4" or "euler" |
+    | substeps | 2 | integrator substeps per control interval |
+    | grasp | "commanded" | "commanded" (action[2] > 0) or "auto" (whenever within ε_T) |
+    | reseat | True | re-seat to the ideal posture at a successful grasp (footnote 6) |
+    | damping | "per_link" | joint damping in the flipped model (SPEC §2.2) |
+    | cost_weights | CostWeights() | weights of the composite cost (SPEC §7) |
+    | grasp_tolerance | 0.04 | ε_T [m] |
+    | time_limit | 10.0 | episode length [s] |
+    | render_mode | None | "human" or "rgb_array" (matplotlib) |
+
+    ## Version History
+    * v0: initial version.
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
+
+    def __init__(self, **kwargs: Any) -> None:
+        unknown = sorted(set(kwargs) - set(ENV_DEFAULTS))
+        if unknown:
+            raise TypeError(
+                f"unrecognized keyword(s) {unknown} for BrachiationEnv; allowed: {sorted(ENV_DEFAULTS)}"
+            )
+        cfg = {**ENV_DEFAULTS, **kwargs}
+        self.mass_change = float(cfg["mass_change"])
+        self.params: BrachiatorParams = true_params(self.mass_change)  # subsystem 1, validates Δm
+        bars = cfg["bars"]
+        try:
+            bars = tuple(float(b) for b in bars)
+        except TypeError as e:
+            raise ValueError(f"bars must be a sequence of bar intervals in m, got {bars!r}") from e
+        reach = self.params.robot.link1.length + self.params.robot.link2.length
+        if not bars or not all(math.isfinite(b) and 0.0 < b < reach for b in bars):
+            raise ValueError(f"bars must be non-empty intervals in (0, {reach}) m, got {bars!r}")
+        self.bars = bars
+        self.dt = float(cfg["dt"])
+        if not (math.isfinite(self.dt) and 0.0 < self.dt <= 0.1):
+            raise ValueError(f"dt must be in (0, 0.1] s, got {cfg['dt']!r}")
+        if cfg["integrator"] not in INTEGRATORS:
+            raise ValueError(f"integrator must be one of {INTEGRATORS}, got {cfg['integrator']!r}")
+        self.integrator = cfg["integrator"]
+        substeps = cfg["substeps"]
+        if not (isinstance(substeps, (int, np.integer)) and not isinstance(substeps, bool) and substeps >= 1):
+            raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
+        self.substeps = int(substeps)
+        if cfg["grasp"] not in GRASP_MODES:
+            raise ValueError(f"grasp must be one of {GRASP_MODES}, got {cfg['grasp']!r}")
+        self.grasp_mode = cfg["grasp"]
+        self.reseat = bool(cfg["reseat"])
+        if cfg["damping"] not in DAMPING_MODES:
+            raise ValueError(f"damping must be one of {DAMPING_MODES}, got {cfg['damping']!r}")
+        self.damping = cfg["damping"]
+        weights = cfg["cost_weights"]
+        if weights is None:
+            weights = CostWeights()
+        elif isinstance(weights, dict):
+            weights = CostWeights(**weights)
+        elif not isinstance(weights, CostWeights):
+            raise TypeError(f"cost_weights must be a CostWeights, a dict or None, got {type(weights).__name__}")
+        self.cost_weights = weights
+        self.grasp_tolerance = float(cfg["grasp_tolerance"])
+        if not (math.isfinite(self.grasp_tolerance) and self.grasp_tolerance > 0):
+            raise ValueError(f"grasp_tolerance must be > 0 m, got {cfg['grasp_tolerance']!r}")
+        self.time_limit = float(cfg["time_limit"])
+        if not (math.isfinite(self.time_limit) and self.time_limit >= self.dt):
+            raise ValueError(f"time_limit must be >= dt, got {cfg['time_limit']!r}")
+        self.max_steps = int(round(self.time_limit / self.dt))
+        render_mode = cfg["render_mode"]
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}"
+            )
+        self.render_mode = render_mode
+
+        self.phases: tuple[PhaseSpec, ...] = task_phases(self.bars)
+        self._sub_params = {i: self.params.subsystem(i, self.damping) for i in (1, 2)}
+        self._bar_world = bar_positions(self.bars)
+        self._u_low = self.params.box.low
+        self._u_span = self.params.box.high - self._u_low
+        n_act = 3 if self.grasp_mode == "commanded" else 2
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(n_act,), dtype=np.float32)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(len(OBS_NAMES),), dtype=np.float64)
+
+        self.state = np.zeros(N_X)
+        self.phase = 0
+        self.time = 0.0
+        self.steps = 0
+        self._renderer = None
+
+    # --- helpers --------------------------------------------------------------------------
+
+    @property
+    def phase_spec(self) -> PhaseSpec:
+        """The current phase."""
+        return self.phases[self.phase]
+
+    @property
+    def subsystem_params(self) -> BrachiatorParams:
+        """Parameters of the subsystem the current state is expressed in."""
+        return self._sub_params[self.phase_spec.subsystem]
+
+    @property
+    def held_bar_x(self) -> float:
+        """World x-position [m] of the bar currently held."""
+        return float(self._bar_world[self.phase])
+
+    def action_to_command(self, action: np.ndarray) -> np.ndarray:
+        """Map the first two (clipped) action entries affinely onto the command box."""
+        lo, span = self._u_low, self._u_span
+        a0 = min(1.0, max(-1.0, float(action[0])))
+        a1 = min(1.0, max(-1.0, float(action[1])))
+        return np.array([lo[0] + 0.5 * (a0 + 1.0) * span[0], lo[1] + 0.5 * (a1 + 1.0) * span[1]])
+
+    def command_to_action(self, u: np.ndarray, grasp: bool = False) -> np.ndarray:
+        """Inverse of :meth:`action_to_command` (the command is clipped to the box)."""
+        u = np.clip(np.asarray(u, dtype=np.float64), self._u_low, self._u_low + self._u_span)
+        a = 2.0 * (u - self._u_low) / self._u_span - 1.0
+        if self.grasp_mode == "commanded":
+            a = np.append(a, 1.0 if grasp else -1.0)
+        return a.astype(np.float32)
+
+    def default_start_state(self, phase: int) -> np.ndarray:
+        """Nominal start of ``phase``: suspended posture, or the ideal grasp on the previous bar."""
+        if phase == 0:
+            return np.zeros(N_X)
+        prev = self.phases[phase - 1]
+        return grasp_posture_state(prev.interval, self._sub_params[prev.subsystem].robot)
+
+    def _gripper(self, x: np.ndarray) -> tuple[float, float]:
+        """Free gripper position (scalar fast path of ``dynamics.gripper_position``)."""
+        robot = self.subsystem_params.robot
+        l1, l2 = robot.link1.length, robot.link2.length
+        q1, q12 = x[0], x[0] + x[1]
+        return l1 * math.sin(q1) + l2 * math.sin(q12), -l1 * math.cos(q1) - l2 * math.cos(q12)
+
+    def _target_cost(self, x: np.ndarray, q_diag: tuple[float, ...]) -> dict[str, float]:
+        """Target cost terms against the current phase's bar (fast path of ``target_cost_terms``)."""
+        robot = self.subsystem_params.robot
+        l1, l2 = robot.link1.length, robot.link2.length
+        q1, q12, dq1, w = x[0], x[0] + x[1], x[2], x[2] + x[3]
+        s1, c1, s12, c12 = math.sin(q1), math.cos(q1), math.sin(q12), math.cos(q12)
+        ex = l1 * s1 + l2 * s12 - self.phase_spec.interval
+        ey = -l1 * c1 - l2 * c12
+        vx = l1 * c1 * dq1 + l2 * c12 * w
+        vy = l1 * s1 * dq1 + l2 * s12 * w
+        return {
+            "position": q_diag[0] * ex * ex + q_diag[1] * ey * ey,
+            "velocity": q_diag[2] * vx * vx + q_diag[3] * vy * vy,
+        }
+
+    def _obs(self) -> np.ndarray:
+        rx, ry = self._gripper(self.state)
+        obs = np.empty(len(OBS_NAMES))
+        obs[:N_X] = self.state
+        obs[N_X] = self.phase_spec.interval - rx
+        obs[N_X + 1] = -ry
+        obs[N_X + 2] = self.phase / max(1, len(self.phases) - 1)
+        return obs
+
+    def _info(self, rx: float, ry: float, dist: float) -> dict[str, Any]:
+        return {
+            "phase": self.phase,
+            "subsystem": self.phase_spec.subsystem,
+            "time": self.time,
+            "gripper_position": np.array([rx, ry]),
+            "gripper_world": np.array([self.held_bar_x + rx, ry]),
+            "distance_to_bar": dist,
+            "grasp": "none",
+            "cost_terms": {},
+        }
+
+    # --- Gymnasium API --------------------------------------------------------------------
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start an episode; ``options`` may hold ``"phase"`` (int) and ``"state"`` (8 floats)."""
+        super().reset(seed=seed)
+        options = {} if options is None else options
+        if not isinstance(options, dict):
+            raise ValueError(f"options must be a dict or None, got {options!r}")
+        unknown = sorted(set(options) - {"phase", "state"})
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {unknown}; allowed: ['phase', 'state']")
+        phase = options.get("phase", 0)
+        if isinstance(phase, bool) or not isinstance(phase, (int, np.integer)) or not (
+            0 <= phase < len(self.phases)
+        ):
+            raise ValueError(f"options['phase'] must be an int in [0, {len(self.phases) - 1}], got {phase!r}")
+        if options.get("state") is None:
+            state = self.default_start_state(int(phase))
+        else:
+            state = np.array(options["state"], dtype=np.float64)
+            if state.shape != (N_X,) or not np.all(np.isfinite(state)):
+                raise ValueError(f"options['state'] must be 8 finite floats, got {options['state']!r}")
+        self.phase = int(phase)
+        self.state = state
+        self.time = 0.0
+        self.steps = 0
+        rx, ry = self._gripper(self.state)
+        info = self._info(rx, ry, math.hypot(rx - self.phase_spec.interval, ry))
+        if self.render_mode == "human":
+            self.render()
+        return self._obs(), info
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Advance one control interval; see the class docstring for rewards and grasping."""
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != self.action_space.shape:
+            raise ValueError(f"action must have shape {self.action_space.shape}, got {a.shape}")
+        if not math.isfinite(a.sum()):
+            raise ValueError(f"action must be finite, got {action!r}")
+        u = self.action_to_command(a)
+        params = self.subsystem_params
+        x = self.state
+        w = self.cost_weights
+        tension = _kernels.maccepa(x[1], x[4], x[5], params.packed)[2]
+        effort = (w.effort[0] * u[0] * u[0] + w.effort[1] * u[1] * u[1]) * self.dt
+        tension_cost = w.tension * tension * tension * self.dt
+        cost = {"effort": float(effort), "tension": float(tension_cost)}
+        new = np.empty(N_X)
+        if self.integrator == "rk4":
+            _kernels.rk4_step(x, u, params.packed, self.dt, self.substeps, new)
+        else:
+            _kernels.euler_step(x, u, params.packed, self.dt, self.substeps, new)
+        self.state = new
+        self.time += self.dt
+        self.steps += 1
+
+        terminated = truncated = False
+        if not math.isfinite(new.sum()):
+            rx = ry = dist = float("nan")
+            info = self._info(rx, ry, dist)
+            info["termination"] = "non-finite state"
+            info["cost_terms"] = {**cost, "nonfinite": NONFINITE_PENALTY}
+            return np.nan_to_num(self._obs()), -NONFINITE_PENALTY - effort - tension_cost, True, False, info
+
+        rx, ry = self._gripper(new)
+        dist = math.hypot(rx - self.phase_spec.interval, ry)
+        info = self._info(rx, ry, dist)
+        attempt = a[2] > 0.0 if self.grasp_mode == "commanded" else dist <= self.grasp_tolerance
+        if attempt:
+            if dist <= self.grasp_tolerance:
+                info["grasp"] = "success"
+                info["grasp_distance"] = dist
+                last = self.phase == len(self.phases) - 1
+                if last:
+                    for k, v in self._target_cost(new, w.terminal).items():
+                        cost[f"terminal_{k}"] = v
+                    terminated = True
+                    info["termination"] = "last bar grasped"
+                else:
+                    for k, v in self._target_cost(new, w.via_weights).items():
+                        cost[f"via{self.phase + 1}_{k}"] = v
+                    spec = self.phase_spec
+                    x_pre = reseat(new, spec.interval, params.robot) if self.reseat else new
+                    self.state = transition(x_pre)
+                    self.phase += 1
+                    rx, ry = self._gripper(self.state)
+                    info.update(
+                        phase=self.phase,
+                        subsystem=self.phase_spec.subsystem,
+                        gripper_position=np.array([rx, ry]),
+                        gripper_world=np.array([self.held_bar_x + rx, ry]),
+                        distance_to_bar=math.hypot(rx - self.phase_spec.interval, ry),
+                    )
+            else:
+                info["grasp"] = "missed"
+                info["grasp_distance"] = dist
+        terminal = self._target_cost(self.state, w.terminal)
+        info["terminal_cost"] = sum(terminal.values())
+        if not terminated and self.steps >= self.max_steps:
+            truncated = True
+            for k, v in terminal.items():
+                cost[f"terminal_{k}"] = v
+        info["cost_terms"] = cost
+        reward = -sum(cost.values())
+        if self.render_mode == "human":
+            self.render()
+        return self._obs(), float(reward), terminated, truncated, info
+
+    def render(self) -> np.ndarray | None:
+        """Draw the robot, bars, MACCEPA spring and target bar (matplotlib)."""
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
+            return None
+        from .render import Renderer  # lazy: matplotlib only when rendering
+
+        if self._renderer is None:
+            self._renderer = Renderer(self.bars, human=self.render_mode == "human")
+        frame = self._renderer.draw(
+            self.state,
+            self.subsystem_params,
+            self.held_bar_x,
+            self.phase,
+            self.phase_spec.subsystem,
+            self.time,
+        )
+        return frame if self.render_mode == "rgb_array" else None
+
+    def close(self) -> None:
+        """Release the figure, if any."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_renderer"] = None  # figures do not pickle
+        return state
