@@ -1,0 +1,322 @@
+"""Builds the brachiation optimal-control problems (the only agents module that knows the robot).
+
+Turns the physics of :mod:`brachiation_env` into the generic :class:`agents.ocp.HybridProblem`
+that :mod:`agents.ilqr` solves: swing-up to the first bar, one brachiation to the next bar,
+and the multi-phase movement (swing-up + brachiations, subsystem sequence 1, 2, 1, SPEC §5.1)
+with the composite cost of SPEC §7 (eq. 9).
+
+Shipped defaults (see :class:`TaskSettings` and the README for how they were chosen):
+Δt⁰ = 0.01 s; swing-up N = 300 knots (3.0 s); each brachiation N = 80 knots (0.8 s);
+weights of :class:`brachiation_env.costs.CostWeights`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from brachiation_env import dynamics as dyn
+from brachiation_env.costs import (
+    RUNNING_TERMS,
+    CostWeights,
+    running_cost_derivatives,
+    running_cost_terms,
+    target_cost_derivatives,
+    target_cost_terms,
+    target_vector,
+)
+from brachiation_env.hybrid import (
+    DEFAULT_BARS,
+    GAMMA,
+    PhaseSpec,
+    grasp_posture_state,
+    task_phases,
+    transition,
+)
+from brachiation_env.params import BrachiatorParams, MaccepaParams, RobotParams
+
+from .ocp import HybridProblem, Phase, Switch
+from .types import Array, RunningCostDerivatives
+
+__all__ = [
+    "BrachiatorDynamics",
+    "BrachiationRunningCost",
+    "GripperTargetCost",
+    "GraspTransition",
+    "TaskSettings",
+    "TASKS",
+    "build_problem",
+    "phase_problem",
+    "multi_phase_problem",
+    "initial_controls",
+    "phase_kinds",
+]
+
+TASKS = ("swing-up", "brachiation", "multi")
+
+
+class BrachiatorDynamics:
+    """The analytic brachiator dynamics of one subsystem as a :class:`agents.types.Dynamics`.
+
+    Args:
+        params: Parameters of the subsystem (e.g. ``nominal_params().subsystem(2)``).
+    """
+
+    n_x = dyn.N_X
+    n_u = dyn.N_U
+
+    def __init__(self, params: BrachiatorParams) -> None:
+        self.params = params
+
+    def f(self, x: Array, u: Array) -> Array:
+        """``dx/dt``, eq. (7)."""
+        return dyn.f(x, u, self.params)
+
+    def f_x(self, x: Array, u: Array) -> Array:
+        """``∂f/∂x``."""
+        return dyn.f_x(x, u, self.params)
+
+    def f_u(self, x: Array, u: Array) -> Array:
+        """``∂f/∂u``."""
+        return dyn.f_u(x, u, self.params)
+
+    def linearize(self, x: Array, u: Array) -> tuple[Array, Array, Array]:
+        """``(f, f_x, f_u)`` in one compiled pass."""
+        return dyn.linearize(x, u, self.params)
+
+    def __repr__(self) -> str:
+        return f"BrachiatorDynamics(link1_mass={self.params.robot.link1.mass})"
+
+
+class BrachiationRunningCost:
+    """``h = uᵀR1u + R2F²`` (SPEC §7) as a :class:`agents.types.RunningCost`.
+
+    Args:
+        weights: Cost weights.
+        maccepa: MACCEPA parameters (F is the spring tension).
+        gauss_newton: Drop the ``F F_xx`` term of ``h_xx`` so it stays PSD (default True).
+    """
+
+    def __init__(self, weights: CostWeights, maccepa: MaccepaParams, gauss_newton: bool = True) -> None:
+        self.weights = weights
+        self.maccepa = maccepa
+        self.gauss_newton = gauss_newton
+
+    def h_terms(self, x: Array, u: Array) -> dict[str, Array]:
+        """``{"effort": ..., "tension": ...}``."""
+        return running_cost_terms(x, u, self.weights, self.maccepa)
+
+    def h(self, x: Array, u: Array) -> Array:
+        """Cost density."""
+        terms = self.h_terms(x, u)
+        return sum(terms[k] for k in RUNNING_TERMS)
+
+    def h_derivatives(self, x: Array, u: Array) -> RunningCostDerivatives:
+        """All derivatives (batched)."""
+        return RunningCostDerivatives(
+            *running_cost_derivatives(x, u, self.weights, self.maccepa, self.gauss_newton)
+        )
+
+
+class GripperTargetCost:
+    """``(y − y*)ᵀ Q (y − y*)`` on the free gripper's position and velocity (φ or ψ_j, SPEC §7).
+
+    Args:
+        interval: The target bar's distance ahead of the held bar [m].
+        q_diag: diag(Q) on (r_x, r_y, v_x, v_y).
+        robot: Kinematics of the subsystem the state is expressed in.
+    """
+
+    def __init__(self, interval: float, q_diag: Sequence[float], robot: RobotParams) -> None:
+        self.interval = float(interval)
+        self.y_target = target_vector(self.interval)
+        self.q_diag = tuple(float(q) for q in q_diag)
+        self.robot = robot
+
+    def phi_terms(self, x: Array) -> dict[str, Array]:
+        """``{"position": ..., "velocity": ...}``."""
+        return target_cost_terms(x, self.y_target, self.q_diag, self.robot)
+
+    def phi(self, x: Array) -> Array:
+        """Cost value (float for one state, ``(N,)`` for a batch)."""
+        t = self.phi_terms(x)
+        return t["position"] + t["velocity"]
+
+    def phi_x(self, x: Array) -> Array:
+        """Gradient."""
+        return target_cost_derivatives(x, self.y_target, self.q_diag, self.robot)[0]
+
+    def phi_xx(self, x: Array) -> Array:
+        """Gauss-Newton Hessian ``2 Yᵀ Q Y``."""
+        return target_cost_derivatives(x, self.y_target, self.q_diag, self.robot)[1]
+
+
+class GraspTransition:
+    """The grasp map Δ of SPEC §5.2 and its constant Jacobian Γ (eqs. 2, 13)."""
+
+    def Delta(self, x: Array) -> Array:  # noqa: N802
+        """Post-grasp state in the new bar's frame."""
+        return transition(x)
+
+    def Gamma(self, x: Array) -> Array:  # noqa: N802
+        """Γ (constant)."""
+        x = np.asarray(x)
+        return GAMMA.copy() if x.ndim == 1 else np.broadcast_to(GAMMA, (x.shape[0], 8, 8)).copy()
+
+
+@dataclass(frozen=True)
+class TaskSettings:
+    """Horizons and weights of the brachiation problems.
+
+    Attributes:
+        dt: Nominal step Δt⁰ of every phase [s] (SPEC §9).
+        swing_up_steps: Knots N_0 of the swing-up (3.0 s at Δt⁰ = 0.01 s).
+        brachiation_steps: Knots N_j of each brachiation (0.8 s).
+        weights: Composite-cost weights (SPEC §7).
+        damping: Damping rule of the flipped model (SPEC §2.2).
+    """
+
+    dt: float = 0.01
+    swing_up_steps: int = 300
+    brachiation_steps: int = 80
+    weights: CostWeights = field(default_factory=CostWeights)
+    damping: str = "per_link"
+
+    def steps(self, spec: PhaseSpec) -> int:
+        """Knots of a phase."""
+        return self.swing_up_steps if spec.kind == "swing-up" else self.brachiation_steps
+
+
+def _start_state(phases: tuple[PhaseSpec, ...], j: int, params: BrachiatorParams, damping: str) -> Array:
+    if j == 0:
+        return np.zeros(dyn.N_X)
+    prev = phases[j - 1]
+    return grasp_posture_state(prev.interval, params.subsystem(prev.subsystem, damping).robot)
+
+
+def _phase(spec: PhaseSpec, params: BrachiatorParams, settings: TaskSettings) -> Phase:
+    sub = params.subsystem(spec.subsystem, settings.damping)
+    return Phase(
+        dynamics=BrachiatorDynamics(sub),
+        running_cost=BrachiationRunningCost(settings.weights, sub.maccepa),
+        n_steps=settings.steps(spec),
+        dt=settings.dt,
+        name=f"{spec.kind}{spec.index}" if spec.kind == "brachiation" else "swing-up",
+    )
+
+
+def phase_problem(
+    params: BrachiatorParams,
+    phase: int,
+    bars: Sequence[float] = DEFAULT_BARS,
+    settings: TaskSettings | None = None,
+    x0: Array | None = None,
+    target_offset: Sequence[float] = (0.0, 0.0),
+) -> HybridProblem:
+    """A single-phase problem: phase ``phase`` of the task on its own (SPEC §4.1, Fig. 5).
+
+    Args:
+        params: Subsystem-1 parameters of the model to plan with (nominal or true).
+        phase: 0 = swing-up, j ≥ 1 = brachiation to bar ``j``.
+        bars: Bar intervals [m].
+        settings: Horizons and weights.
+        x0: Start state (default: the phase's nominal start).
+        target_offset: (dx, dy) added to the target bar position [m] (artificial targets
+            of Algorithm 2).
+    """
+    settings = settings or TaskSettings()
+    phases = task_phases(tuple(bars))
+    if not (isinstance(phase, (int, np.integer)) and 0 <= phase < len(phases)):
+        raise ValueError(f"phase must be an int in [0, {len(phases) - 1}], got {phase!r}")
+    spec = phases[phase]
+    sub = params.subsystem(spec.subsystem, settings.damping)
+    terminal = GripperTargetCost(spec.interval, settings.weights.terminal, sub.robot)
+    if any(target_offset):
+        terminal.y_target = terminal.y_target + np.array([*target_offset, 0.0, 0.0])
+    x0 = _start_state(phases, phase, params, settings.damping) if x0 is None else np.asarray(x0, float)
+    return HybridProblem(
+        phases=(_phase(spec, params, settings),),
+        switches=(),
+        terminal_cost=terminal,
+        x0=x0,
+        u_min=params.box.low,
+        u_max=params.box.high,
+    )
+
+
+def multi_phase_problem(
+    params: BrachiatorParams,
+    bars: Sequence[float] = DEFAULT_BARS,
+    settings: TaskSettings | None = None,
+) -> HybridProblem:
+    """Swing-up + brachiations as one hybrid problem (eq. 9): ψ_j at each grasp, φ at the end."""
+    settings = settings or TaskSettings()
+    phases = task_phases(tuple(bars))
+    switches = []
+    for spec in phases[:-1]:
+        sub = params.subsystem(spec.subsystem, settings.damping)
+        via = GripperTargetCost(spec.interval, settings.weights.via_weights, sub.robot)
+        switches.append(Switch(transition=GraspTransition(), via_cost=via, name=f"grasp{spec.index + 1}"))
+    last = phases[-1]
+    terminal = GripperTargetCost(
+        last.interval, settings.weights.terminal, params.subsystem(last.subsystem, settings.damping).robot
+    )
+    return HybridProblem(
+        phases=tuple(_phase(s, params, settings) for s in phases),
+        switches=tuple(switches),
+        terminal_cost=terminal,
+        x0=np.zeros(dyn.N_X),
+        u_min=params.box.low,
+        u_max=params.box.high,
+    )
+
+
+def build_problem(
+    task: str,
+    params: BrachiatorParams,
+    bars: Sequence[float] = DEFAULT_BARS,
+    settings: TaskSettings | None = None,
+    phase: int = 1,
+) -> HybridProblem:
+    """``task`` in :data:`TASKS`: ``"swing-up"`` (phase 0), ``"brachiation"`` (phase ``phase``), ``"multi"``."""
+    if task == "swing-up":
+        return phase_problem(params, 0, bars, settings)
+    if task == "brachiation":
+        if phase < 1:
+            raise ValueError(f"a brachiation phase index must be >= 1, got {phase!r}")
+        return phase_problem(params, phase, bars, settings)
+    if task == "multi":
+        return multi_phase_problem(params, bars, settings)
+    raise ValueError(f"task must be one of {TASKS}, got {task!r}")
+
+
+def _square_wave(n: int, dt: float, freq: float, amp: float) -> Array:
+    t = np.arange(n) * dt
+    return amp * np.sign(np.sin(2 * math.pi * freq * t) + 1e-12)
+
+
+def initial_controls(problem: HybridProblem, kinds: Sequence[str]) -> list[Array]:
+    """Initial commands per phase (SPEC §9): swing-up a square wave in u1 at the hanging
+    pendulum frequency (0.67 Hz) with u2 = π/4; brachiation u = (+π/2, 0) (toward the swing)."""
+    out = []
+    for ph, kind in zip(problem.phases, kinds, strict=True):
+        u = np.zeros((ph.n_steps, 2))
+        if kind == "swing-up":
+            u[:, 0] = _square_wave(ph.n_steps, ph.dt, 0.67, math.pi / 2)
+            u[:, 1] = math.pi / 4
+        else:
+            u[:, 0] = math.pi / 2
+        out.append(problem.clip(u))
+    return out
+
+
+def phase_kinds(task: str, bars: Sequence[float] = DEFAULT_BARS) -> list[str]:
+    """Kinds of the phases of ``task`` (for :func:`initial_controls`)."""
+    if task == "multi":
+        return [p.kind for p in task_phases(tuple(bars))]
+    return ["swing-up" if task == "swing-up" else "brachiation"]
+
+

@@ -1,0 +1,251 @@
+"""Physics checks: Jacobians vs finite differences, energy, M(q), Table 1, MACCEPA."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from conftest import random_commands, random_states
+
+from brachiation_env import dynamics as dyn
+from brachiation_env import integrators
+from brachiation_env.params import (
+    TABLE1_TRUE_LINK1,
+    BrachiatorParams,
+    LinkParams,
+    RobotParams,
+    link1_with_mass_change,
+    nominal_params,
+    true_params,
+)
+
+
+def central_diff(fun, x, eps=1e-6):
+    """Central finite-difference Jacobian of fun: R^n -> R^m at x."""
+    x = np.asarray(x, dtype=np.float64)
+    cols = []
+    for i in range(x.size):
+        e = np.zeros_like(x)
+        e[i] = eps
+        cols.append((np.asarray(fun(x + e)) - np.asarray(fun(x - e))) / (2 * eps))
+    return np.stack(cols, axis=-1)
+
+
+# --- Jacobians -------------------------------------------------------------------------------
+
+
+def test_f_x_f_u_match_finite_differences(any_params, rng):
+    """Analytic f_x, f_u vs central differences (step 1e-6): agreement to 1e-6 relative."""
+    xs, us = random_states(rng, 20), random_commands(rng, 20)
+    _, fx, fu = dyn.linearize(xs, us, any_params)
+    for x, u, ax, au in zip(xs, us, fx, fu, strict=True):
+        nx = central_diff(lambda z, u=u: dyn.f(z, u, any_params), x)
+        nu = central_diff(lambda v, x=x: dyn.f(x, v, any_params), u)
+        scale = max(1.0, np.abs(nx).max())
+        np.testing.assert_allclose(ax, nx, atol=1e-6 * scale, rtol=0)
+        np.testing.assert_allclose(au, nu, atol=1e-6 * scale, rtol=0)
+
+
+def test_batched_equals_single(any_params, rng):
+    xs, us = random_states(rng, 7), random_commands(rng, 7)
+    fb, fxb, fub = dyn.linearize(xs, us, any_params)
+    for i in range(7):
+        f1, fx1, fu1 = dyn.linearize(xs[i], us[i], any_params)
+        assert np.array_equal(f1, fb[i]) and np.array_equal(fx1, fxb[i]) and np.array_equal(fu1, fub[i])
+    np.testing.assert_array_equal(dyn.f(xs, us, any_params), fb)
+    np.testing.assert_array_equal(dyn.f_x(xs, us, any_params), fxb)
+    np.testing.assert_array_equal(dyn.f_u(xs, us, any_params), fub)
+
+
+def test_f_matches_numpy_rigid_body_terms(any_params, rng):
+    """The compiled f equals M⁻¹(−c − g − D dq + [0, τ]) built from the numpy terms (eq. 21)."""
+    xs, us = random_states(rng, 10), random_commands(rng, 10)
+    r = any_params.robot
+    m = dyn.mass_matrix(xs[:, :2], r)
+    b = -dyn.coriolis_vector(xs[:, :2], xs[:, 2:4], r) - dyn.gravity_vector(xs[:, :2], r)
+    b -= xs[:, 2:4] * np.array([r.link1.damping, r.link2.damping])
+    b[:, 1] += dyn.maccepa_torque(xs, any_params.maccepa)
+    ddq = np.linalg.solve(m, b[..., None])[..., 0]
+    np.testing.assert_allclose(dyn.f(xs, us, any_params)[:, 2:4], ddq, rtol=1e-12, atol=1e-10)
+    alpha = np.array(any_params.servo.bandwidth)
+    servo = -(alpha**2) * (xs[:, 4:6] - us) - 2 * alpha * xs[:, 6:8]
+    np.testing.assert_allclose(dyn.f(xs, us, any_params)[:, 6:8], servo, rtol=1e-14)
+
+
+def test_maccepa_derivatives(rng):
+    """K = −∂τ/∂q2, ∂τ/∂qm1 = K, tension gradient/Hessian vs finite differences (SPEC §3)."""
+    mac = nominal_params().maccepa
+    for x in random_states(rng, 10):
+        tau_grad = central_diff(lambda z: dyn.maccepa_torque(z, mac), x)
+        k = dyn.maccepa_stiffness(x, mac)
+        assert tau_grad[1] == pytest.approx(-k, rel=1e-6, abs=1e-8)
+        assert tau_grad[4] == pytest.approx(k, rel=1e-6, abs=1e-8)
+        np.testing.assert_allclose(tau_grad[[0, 2, 3, 6, 7]], 0, atol=1e-9)
+        tension, grad, hess = dyn.spring_tension_derivatives(x, mac)
+        np.testing.assert_allclose(grad, central_diff(lambda z: dyn.spring_tension(z, mac), x), atol=1e-6)
+        num_hess = central_diff(lambda z: dyn.spring_tension_derivatives(z, mac)[1], x, eps=1e-5)
+        np.testing.assert_allclose(hess, num_hess, atol=1e-5)
+
+
+def test_maccepa_magnitudes():
+    """SPEC §3 [DERIVED]: K(φ=0) = κBC r_d qm2/(C−B) ≤ 0.478 N m/rad; F ∈ [0, 38] N; max |τ|."""
+    mac = nominal_params().maccepa
+    x = np.zeros(8)
+    x[5] = np.pi / 2
+    assert dyn.maccepa_stiffness(x, mac) == pytest.approx(0.4778, abs=5e-4)
+    assert dyn.spring_tension(np.zeros(8), mac) == pytest.approx(0.0, abs=1e-12)
+    xs = np.zeros((181, 8))
+    xs[:, 4] = np.linspace(-np.pi / 2, np.pi / 2, 181)
+    for qm2, tau_max in [(0.0, 0.75), (np.pi / 4, 0.93), (np.pi / 2, 1.11)]:
+        xs[:, 5] = qm2
+        assert np.abs(dyn.maccepa_torque(xs, mac)).max() == pytest.approx(tau_max, abs=0.01)
+    xs[:, 5] = np.pi / 2
+    assert dyn.spring_tension(xs, mac).max() == pytest.approx(38.0, abs=0.5)
+
+
+def test_gripper_jacobians(any_params, rng):
+    r = any_params.robot
+    for x in random_states(rng, 10):
+        np.testing.assert_allclose(
+            dyn.gripper_jacobian(x[:2], r), central_diff(lambda q: dyn.gripper_position(q, r), x[:2]), atol=1e-8
+        )
+        np.testing.assert_allclose(
+            dyn.gripper_state_jacobian(x, r), central_diff(lambda z: dyn.gripper_state(z, r), x), atol=1e-7
+        )
+
+
+# --- mass matrix, energy ---------------------------------------------------------------------
+
+
+def test_mass_matrix_spd(any_params):
+    q = np.column_stack([np.zeros(721), np.linspace(-2 * np.pi, 2 * np.pi, 721)])
+    m = dyn.mass_matrix(q, any_params.robot)
+    np.testing.assert_array_equal(m, np.swapaxes(m, 1, 2))
+    assert np.linalg.eigvalsh(m).min() > 1e-3
+
+
+def _undamped(p: BrachiatorParams) -> BrachiatorParams:
+    from dataclasses import replace
+
+    r = p.robot
+    return replace(
+        p, robot=replace(r, link1=replace(r.link1, damping=0.0), link2=replace(r.link2, damping=0.0))
+    )
+
+
+@pytest.mark.parametrize("qm", [(0.0, 0.0), (0.6, 1.2), (-1.2, 0.4)])
+def test_energy_conserved_without_damping(any_params, qm):
+    """Zero damping, motors at rest (u = qm, dqm = 0): energy drift < 1e-6 J over 3 s (RK4, 1 ms)."""
+    p = _undamped(any_params)
+    x = np.array([0.9, -0.7, 1.5, -2.0, qm[0], qm[1], 0.0, 0.0])
+    u = np.array(qm)
+    e0 = dyn.energy(x, p)
+    es = []
+    for _ in range(3000):
+        x = integrators.step(x, u, p, 1e-3, "rk4", 1)
+        es.append(dyn.energy(x, p))
+    assert np.abs(np.array(es) - e0).max() < 1e-6
+    assert np.abs(x[4:6] - qm).max() < 1e-12  # motors stay at rest
+
+
+def test_energy_decreases_with_damping(any_params):
+    """With Table 1 damping and motors at rest, E(t) is non-increasing (to integration noise)."""
+    x = np.array([1.2, 0.5, 0.0, 3.0, 0.3, 0.8, 0.0, 0.0])
+    u = x[4:6].copy()
+    es = [dyn.energy(x, any_params)]
+    for _ in range(2000):
+        x = integrators.step(x, u, any_params, 1e-3, "rk4", 1)
+        es.append(dyn.energy(x, any_params))
+    assert np.diff(es).max() < 1e-9
+    assert es[-1] < es[0] - 0.05  # and it does dissipate
+
+
+# --- parameters (Table 1) --------------------------------------------------------------------
+
+
+def test_table1_true_column_exact():
+    assert true_params().robot.link1 == TABLE1_TRUE_LINK1
+    assert (TABLE1_TRUE_LINK1.mass, TABLE1_TRUE_LINK1.inertia, TABLE1_TRUE_LINK1.com) == (1.240, 0.0278, 0.350)
+    assert true_params().robot.link2 == nominal_params().robot.link2
+
+
+@pytest.mark.parametrize(
+    "dm, mass, com, inertia",
+    [  # SPEC §2.1 [DERIVED] values (3-4 significant digits)
+        (-0.200, 1.190, 0.3455, 0.0275),
+        (+0.300, 1.690, 0.3794, 0.0321),
+    ],
+)
+def test_point_mass_rule(dm, mass, com, inertia):
+    link = link1_with_mass_change(dm)
+    assert link.mass == pytest.approx(mass, abs=1e-9)
+    assert link.com == pytest.approx(com, abs=5e-5)
+    assert link.inertia == pytest.approx(inertia, abs=5e-5)
+
+
+def test_point_mass_rule_near_table_value():
+    """The rule itself gives lc 0.3501 and I 0.0281 at −0.15 kg (SPEC §2.1): 1e-9 away from −0.15."""
+    link = link1_with_mass_change(-0.15 + 1e-9)
+    assert link.com == pytest.approx(0.3501, abs=1e-4)
+    assert link.inertia == pytest.approx(0.0281, abs=1e-4)
+
+
+def test_flipped_model_values():
+    """SPEC §2.2: subsystem 2 has m' = [0.527, 1.390], lc' = [0.227, 0.098], I' = [0.0104, 0.0297]."""
+    r = nominal_params().subsystem(2).robot
+    assert (r.link1.mass, r.link2.mass) == (0.527, 1.390)
+    assert r.link1.com == pytest.approx(0.227) and r.link2.com == pytest.approx(0.098)
+    assert (r.link1.inertia, r.link2.inertia) == (0.0104, 0.0297)
+    assert (r.link1.damping, r.link2.damping) == (0.035, 0.03)
+    rj = nominal_params().robot.flipped("per_joint")
+    assert (rj.link1.damping, rj.link2.damping) == (0.03, 0.035)
+    t = true_params().subsystem(2).robot
+    assert t.link2.com == pytest.approx(0.110) and t.link2.mass == 1.240
+    assert nominal_params().robot.flipped().flipped() == nominal_params().robot
+
+
+# --- bad inputs --------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "call, exc, match",
+    [
+        (lambda: link1_with_mass_change(-1.39), ValueError, "non-positive mass"),
+        (lambda: link1_with_mass_change(-2.0), ValueError, "non-positive mass"),
+        (lambda: link1_with_mass_change(float("nan")), ValueError, "finite"),
+        (lambda: true_params(-1.5), ValueError, "non-positive mass"),
+        (lambda: LinkParams(0.0, 0.01, 0.46, 0.2, 0.0), ValueError, "mass"),
+        (lambda: LinkParams(1.0, 0.01, 0.46, 0.5, 0.0), ValueError, "com"),
+        (lambda: RobotParams().flipped("both"), ValueError, "per_link"),
+        (lambda: nominal_params().subsystem(3), ValueError, "subsystem"),
+        (lambda: dyn.f(np.zeros(7), np.zeros(2), nominal_params()), ValueError, r"shape \(8,\)"),
+        (lambda: dyn.f(np.zeros((3, 8)), np.zeros((2, 2)), nominal_params()), ValueError, "batch"),
+        (lambda: dyn.linearize(np.zeros(8), np.zeros(3), nominal_params()), ValueError, r"\(2,\)"),
+        (lambda: integrators.step(np.zeros(8), np.zeros(2), nominal_params(), 0.01, "rk5"), ValueError, "rk4"),
+        (lambda: integrators.rk4(lambda x, u: x, -0.1), ValueError, "dt"),
+        (lambda: integrators.euler(lambda x, u: x, 0.1, 0), ValueError, "substeps"),
+    ],
+)
+def test_bad_inputs(call, exc, match):
+    with pytest.raises(exc, match=match):
+        call()
+
+
+def test_rk4_is_fourth_order():
+    """Halving dt divides the RK4 one-second error by ~16 (a pendulum-like swing)."""
+    p = nominal_params()
+    x0 = np.array([0.8, 0.3, 0.0, 0.0, 0.2, 0.5, 0.0, 0.0])
+    u = np.array([0.2, 0.5])
+
+    def run(dt, steps):
+        x = x0.copy()
+        for _ in range(steps):
+            x = integrators.step(x, u, p, dt, "rk4", 1)
+        return x
+
+    ref = run(1e-4, 10000)
+    e1 = np.abs(run(0.02, 50) - ref).max()
+    e2 = np.abs(run(0.01, 100) - ref).max()
+    assert 12 < e1 / e2 < 20
+    assert math.isfinite(e1)
