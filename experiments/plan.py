@@ -1,0 +1,276 @@
+"""``brachiation plan``: plan with the hybrid iLQR (+ temporal optimisation), execute on an env.
+
+Writes ``results.json``, ``trajectory.npz``, ``phase_plot.png`` and ``stick_figure.png``.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.executor import Execution, FeedbackPlan, execute_plan
+from agents.ilqr import ILQRResult, ILQRSettings, solve
+from agents.problem import (
+    TaskSettings,
+    build_problem,
+    initial_controls,
+    phase_kinds,
+    phase_problem,
+)
+from agents.temporal import TemporalSettings, optimise_durations
+from brachiation_env.hybrid import DEFAULT_BARS, gripper_to_bar, task_phases
+from brachiation_env.params import BrachiatorParams, nominal_params, true_params
+
+from .records import write_json, write_npz
+
+__all__ = ["PlanConfig", "PlanOutcome", "plan_task", "run_plan"]
+
+MODELS = ("true", "nominal")
+
+
+@dataclass(frozen=True)
+class PlanConfig:
+    """Configuration of one ``brachiation plan`` run."""
+
+    task: str = "multi"  # "swing-up" | "brachiation" | "multi"
+    plan_model: str = "true"  # model the planner uses
+    plant: str = "true"  # env the plan runs on
+    mass_change: float = -0.15  # Δm of the true plant [kg]
+    temporal: bool = True  # optimise the durations (eq. 20)
+    seed: int = 0
+    phase: int = 1  # which brachiation for task="brachiation"
+    bars: tuple[float, ...] = DEFAULT_BARS
+    settings: TaskSettings = field(default_factory=TaskSettings)
+    ilqr: ILQRSettings = field(default_factory=lambda: ILQRSettings(max_iter=300))
+    temporal_settings: TemporalSettings = field(default_factory=TemporalSettings)
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.plan_model not in MODELS or self.plant not in MODELS:
+            raise ValueError(f"plan_model and plant must be in {MODELS}, got {self.plan_model!r}, {self.plant!r}")
+
+    def model_params(self, which: str) -> BrachiatorParams:
+        """Parameters of the ``"true"`` or ``"nominal"`` model."""
+        return true_params(self.mass_change) if which == "true" else nominal_params()
+
+    @property
+    def phase_indices(self) -> list[int]:
+        """Task phases covered by the plan."""
+        if self.task == "multi":
+            return list(range(len(self.bars)))
+        return [0] if self.task == "swing-up" else [self.phase]
+
+
+@dataclass
+class PlanOutcome:
+    """Everything a plan run produced (the CLI writes it to disk)."""
+
+    config: PlanConfig
+    result: ILQRResult
+    temporal: Any | None
+    execution: Execution
+    single_phase_costs: list[float] | None
+    wall_time: float
+
+
+def _progress(desc: str, enabled: bool):
+    from tqdm import tqdm
+
+    bar = tqdm(desc=desc, unit="it", disable=not enabled, leave=False)
+
+    def callback(record) -> None:
+        bar.update(1)
+        cost = getattr(record, "cost", None)
+        if cost is not None:
+            bar.set_postfix(J=f"{cost:.3f}")
+
+    return bar, callback
+
+
+def _solve(problem, u0, cfg: PlanConfig, desc: str):
+    bar, cb = _progress(desc, cfg.progress)
+    try:
+        if cfg.temporal:
+            tres = optimise_durations(
+                problem, u0, cfg.ilqr, cfg.temporal_settings, callback=None, inner_callback=cb
+            )
+            return tres.result, tres
+        return solve(problem, u0, cfg.ilqr, callback=cb), None
+    finally:
+        bar.close()
+
+
+def plan_task(cfg: PlanConfig) -> tuple[Any, ILQRResult, Any | None, list[float] | None]:
+    """Build and solve the planning problem of ``cfg``.
+
+    The multi-phase task is initialised, as in the paper (Sect. 4.2), with the individually
+    optimised phases concatenated; their costs are returned for the J comparison.
+    """
+    params = cfg.model_params(cfg.plan_model)
+    if cfg.task != "multi":
+        problem = build_problem(cfg.task, params, cfg.bars, cfg.settings, phase=cfg.phase)
+        u0 = initial_controls(problem, phase_kinds(cfg.task))
+        result, tres = _solve(problem, u0, cfg, f"iLQR {cfg.task}")
+        return problem, result, tres, None
+    singles, costs = [], []
+    for j, spec in enumerate(task_phases(cfg.bars)):
+        single = phase_problem(params, j, cfg.bars, cfg.settings)
+        res, _ = _solve(single, initial_controls(single, [spec.kind]), replace(cfg, temporal=False), f"phase {j}")
+        singles.append(res)
+        costs.append(res.cost)
+    problem = build_problem("multi", params, cfg.bars, cfg.settings)
+    result, tres = _solve(problem, [r.u[0] for r in singles], cfg, "iLQR multi-phase")
+    return problem, result, tres, costs
+
+
+def run_plan(cfg: PlanConfig, out: Path) -> PlanOutcome:
+    """Plan, execute on the chosen env and write the records and figures to ``out``."""
+    import gymnasium as gym
+
+    import brachiation_env  # noqa: F401 (registers the ids)
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        problem, result, tres, single_costs = plan_task(cfg)
+    for w in caught:
+        print(f"warning: {w.message}")
+    plan_time = time.perf_counter() - t0
+    env = gym.make(
+        "brachiation_env/VSABrachiator-v0",
+        mass_change=cfg.mass_change if cfg.plant == "true" else 0.0,
+        bars=cfg.bars,
+        **cfg.env_kwargs,
+    )
+    plan = FeedbackPlan.from_result(result, problem.u_min, problem.u_max)
+    first = cfg.phase_indices[0]
+    execution = execute_plan(env, plan, seed=cfg.seed, options={"phase": first})
+    outcome = PlanOutcome(cfg, result, tres, execution, single_costs, time.perf_counter() - t0)
+    summary = summarise(outcome, problem, plan_time)
+    write_json(out / "results.json", summary)
+    write_trajectory(out / "trajectory.npz", outcome)
+    from .plots import phase_plot, stick_figure
+
+    phase_plot(outcome, out / "phase_plot.png")
+    stick_figure(outcome, out / "stick_figure.png")
+    print_summary(summary)
+    print(f"wrote {out}/results.json, trajectory.npz, phase_plot.png, stick_figure.png")
+    return outcome
+
+
+def summarise(outcome: PlanOutcome, problem, plan_time: float) -> dict[str, Any]:
+    """The ``results.json`` record."""
+    cfg, res, ex = outcome.config, outcome.result, outcome.execution
+    specs = task_phases(cfg.bars)
+    phases = []
+    for local, j in enumerate(cfg.phase_indices):
+        spec = specs[j]
+        robot = problem.phases[local].dynamics.params.robot
+        planned = float(gripper_to_bar(res.x[local][-1], spec.interval, robot))
+        executed = next((g for g in ex.grasps if g.phase == local), None)
+        phases.append(
+            {
+                "phase": j,
+                "kind": spec.kind,
+                "subsystem": spec.subsystem,
+                "bar_interval_m": spec.interval,
+                "planned_final_distance_m": planned,
+                "executed_final_distance_m": None if executed is None else executed.distance,
+                "grasped": None if executed is None else executed.success,
+                "duration_s": float(res.u[local].shape[0] * res.dt[local]),
+                "dt_s": float(res.dt[local]),
+                "cost_J": float(res.phase_costs[local]),
+            }
+        )
+    out: dict[str, Any] = {
+        "config": {
+            **{k: v for k, v in asdict(cfg).items() if k not in ("settings", "ilqr", "temporal_settings")},
+            "settings": asdict(cfg.settings),
+            "ilqr": asdict(cfg.ilqr),
+            "temporal_settings": asdict(cfg.temporal_settings),
+        },
+        "phases": phases,
+        "J_total": float(res.cost),
+        "J_terms": res.cost_terms,
+        "J_executed_on_env": ex.cost,
+        "switching_times_s": res.switching_times,
+        "final_time_s": float(res.final_time),
+        "all_bars_reached": bool(ex.completed),
+        "solver": {
+            "iterations": int(res.nit),
+            "status": res.message,
+            "success": bool(res.success),
+            "plan_wall_time_s": plan_time,
+        },
+    }
+    if outcome.temporal is not None:
+        t = outcome.temporal
+        out["temporal"] = {
+            "beta": t.beta,
+            "durations_initial_s": t.durations_initial,
+            "durations_final_s": t.durations_final,
+            "J_initial": float(t.initial_result.cost),
+            "J_final": float(t.result.cost),
+            "outer_iterations": int(t.n_outer),
+            "inner_solves": int(t.n_inner_solves),
+            "message": t.message,
+        }
+    if outcome.single_phase_costs is not None:
+        s = float(np.sum(outcome.single_phase_costs))
+        out["single_phase_costs"] = outcome.single_phase_costs
+        out["J_sum_single_phases"] = s
+        out["J_multi_over_sum_single"] = float(res.cost) / s
+    return out
+
+
+def write_trajectory(path: Path, outcome: PlanOutcome) -> None:
+    """``trajectory.npz``: the executed rollout and the planned x̄, ū (stacked, with phase ids)."""
+    ex, res = outcome.execution, outcome.result
+    first = outcome.config.phase_indices[0]
+    plan_t = np.concatenate([t[:-1] if j < len(res.t) - 1 else t for j, t in enumerate(res.t)])
+    plan_x = np.concatenate([x[:-1] if j < len(res.x) - 1 else x for j, x in enumerate(res.x)])
+    plan_phase = np.concatenate(
+        [np.full(len(x) - (1 if j < len(res.x) - 1 else 0), first + j) for j, x in enumerate(res.x)]
+    )
+    write_npz(
+        path,
+        t=ex.t,
+        x=ex.x,
+        u=ex.u,
+        phase=ex.phase + first,
+        reward=ex.rewards,
+        plan_t=plan_t,
+        plan_x=plan_x,
+        plan_u=np.concatenate(res.u),
+        plan_phase=plan_phase,
+        plan_dt=np.asarray(res.dt),
+    )
+
+
+def print_summary(summary: dict[str, Any]) -> None:
+    """A short table on stdout."""
+    print(f"{'phase':>5} {'kind':>12} {'bar [m]':>8} {'T [s]':>6} {'J_j':>8} {'planned [m]':>12} {'executed [m]':>13}")
+    for p in summary["phases"]:
+        ex = p["executed_final_distance_m"]
+        print(
+            f"{p['phase']:>5} {p['kind']:>12} {p['bar_interval_m']:>8.2f} {p['duration_s']:>6.2f} "
+            f"{p['cost_J']:>8.3f} {p['planned_final_distance_m']:>12.4f} {'-' if ex is None else f'{ex:.4f}':>13}"
+        )
+    line = f"J = {summary['J_total']:.3f} (on the env: {summary['J_executed_on_env']:.3f})"
+    if "J_sum_single_phases" in summary:
+        line += f"; sum of single phases {summary['J_sum_single_phases']:.3f}, ratio {summary['J_multi_over_sum_single']:.3f}"
+    print(line)
+    if "temporal" in summary:
+        t = summary["temporal"]
+        print(
+            f"temporal: J {t['J_initial']:.3f} -> {t['J_final']:.3f}; durations "
+            f"{np.round(t['durations_initial_s'], 3).tolist()} -> {np.round(t['durations_final_s'], 3).tolist()} s"
+        )
