@@ -58,9 +58,11 @@ ENV_DEFAULTS: dict[str, Any] = {
     "damping": "per_link",
     "cost_weights": None,
     "grasp_tolerance": GRASP_TOLERANCE,
-    "time_limit": 10.0,
+    "time_limit": None,
     "render_mode": None,
 }
+#: Steps per episode when ``time_limit`` is not given; equals the registered ``max_episode_steps``.
+DEFAULT_MAX_STEPS = 1000
 #: Reward given once if the state becomes non-finite (the episode then terminates).
 NONFINITE_PENALTY = 1e6
 
@@ -106,10 +108,13 @@ class BrachiationEnv(gym.Env):
 
     ## Episode End
     Terminated when the last bar is grasped, or when the state becomes non-finite (reward
-    ``−1e6``, reason in ``info["termination"]``). Truncated after ``time_limit`` seconds,
-    which the env applies itself so it can add ``−φ``; the registered ``max_episode_steps``
-    (1000) equals the default ``time_limit / dt``. A shorter ``TimeLimit`` wrapper truncates
-    without ``−φ``; ``info["terminal_cost"]`` always holds the φ the env would add.
+    ``−1e6``, reason in ``info["termination"]``). Truncated after 1000 steps (the registered
+    ``max_episode_steps``; 10 s at the default ``dt``), which the env counts itself so that it
+    can add ``−φ`` (``info["truncation"] = "time limit"``). ``time_limit`` [s] changes the
+    env's count; for more than 1000 steps pass the matching ``max_episode_steps`` to
+    ``gymnasium.make`` too (the env warns), since a ``TimeLimit`` wrapper that cuts earlier
+    ends episodes without ``−φ``.
+    ``info["terminal_cost"]`` always holds the φ the env would add now.
 
     ## Grasping
     A grasp succeeds iff the free gripper is within ``grasp_tolerance`` (ε_T = 0.04 m) of the
@@ -130,7 +135,7 @@ class BrachiationEnv(gym.Env):
     | damping | "per_link" | joint damping in the flipped model (SPEC §2.2) |
     | cost_weights | CostWeights() | weights of the composite cost (SPEC §7) |
     | grasp_tolerance | 0.04 | ε_T [m] |
-    | time_limit | 10.0 | episode length [s] |
+    | time_limit | None (1000 steps) | episode length [s] |
     | render_mode | None | "human" or "rgb_array" (matplotlib) |
 
     ## Version History
@@ -185,10 +190,20 @@ class BrachiationEnv(gym.Env):
         self.grasp_tolerance = float(cfg["grasp_tolerance"])
         if not (math.isfinite(self.grasp_tolerance) and self.grasp_tolerance > 0):
             raise ValueError(f"grasp_tolerance must be > 0 m, got {cfg['grasp_tolerance']!r}")
-        self.time_limit = float(cfg["time_limit"])
-        if not (math.isfinite(self.time_limit) and self.time_limit >= self.dt):
-            raise ValueError(f"time_limit must be >= dt, got {cfg['time_limit']!r}")
-        self.max_steps = int(round(self.time_limit / self.dt))
+        if cfg["time_limit"] is None:
+            self.max_steps = DEFAULT_MAX_STEPS
+        else:
+            limit = float(cfg["time_limit"])
+            if not (math.isfinite(limit) and limit >= self.dt):
+                raise ValueError(f"time_limit must be >= dt = {self.dt} s, got {cfg['time_limit']!r}")
+            self.max_steps = int(round(limit / self.dt))
+            if self.max_steps > DEFAULT_MAX_STEPS:
+                gym.logger.warn(
+                    f"time_limit={limit} s is {self.max_steps} steps; pass max_episode_steps={self.max_steps} "
+                    f"to gymnasium.make as well (the registered TimeLimit of {DEFAULT_MAX_STEPS} steps would "
+                    "otherwise end episodes without the terminal cost)"
+                )
+        self.time_limit = self.max_steps * self.dt
         render_mode = cfg["render_mode"]
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
@@ -299,7 +314,6 @@ class BrachiationEnv(gym.Env):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Start an episode; ``options`` may hold ``"phase"`` (int) and ``"state"`` (8 floats)."""
-        super().reset(seed=seed)
         options = {} if options is None else options
         if not isinstance(options, dict):
             raise ValueError(f"options must be a dict or None, got {options!r}")
@@ -317,6 +331,7 @@ class BrachiationEnv(gym.Env):
             state = np.array(options["state"], dtype=np.float64)
             if state.shape != (N_X,) or not np.all(np.isfinite(state)):
                 raise ValueError(f"options['state'] must be 8 finite floats, got {options['state']!r}")
+        super().reset(seed=seed)
         self.phase = int(phase)
         self.state = state
         self.time = 0.0
@@ -332,7 +347,7 @@ class BrachiationEnv(gym.Env):
         a = np.asarray(action, dtype=np.float64)
         if a.shape != self.action_space.shape:
             raise ValueError(f"action must have shape {self.action_space.shape}, got {a.shape}")
-        if not math.isfinite(a.sum()):
+        if not np.isfinite(a).all():
             raise ValueError(f"action must be finite, got {action!r}")
         u = self.action_to_command(a)
         params = self.subsystem_params
@@ -352,12 +367,13 @@ class BrachiationEnv(gym.Env):
         self.steps += 1
 
         terminated = truncated = False
-        if not math.isfinite(new.sum()):
+        if not np.isfinite(new).all():
             rx = ry = dist = float("nan")
             info = self._info(rx, ry, dist)
             info["termination"] = "non-finite state"
             info["cost_terms"] = {**cost, "nonfinite": NONFINITE_PENALTY}
-            return np.nan_to_num(self._obs()), -NONFINITE_PENALTY - effort - tension_cost, True, False, info
+            reward = -NONFINITE_PENALTY - float(effort) - float(tension_cost)
+            return np.nan_to_num(self._obs()), reward, True, False, info
 
         rx, ry = self._gripper(new)
         dist = math.hypot(rx - self.phase_spec.interval, ry)
@@ -395,6 +411,7 @@ class BrachiationEnv(gym.Env):
         info["terminal_cost"] = sum(terminal.values())
         if not terminated and self.steps >= self.max_steps:
             truncated = True
+            info["truncation"] = "time limit"
             for k, v in terminal.items():
                 cost[f"terminal_{k}"] = v
         info["cost_terms"] = cost

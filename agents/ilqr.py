@@ -1,0 +1,1450 @@
+"""Hybrid (multi-phase) iLQR with box-limited controls (paper §2.4, Algorithm 1 step 5).
+
+Solves the problem of :class:`agents.ocp.HybridProblem`,
+
+    J = φ(x_f) + Σ_j ψ_j(x(T_j⁻)) + Σ_k h(x_k, u_k) Δt_j          (eqs. 9, 16)
+
+by iterating the steps below, each a module-level function that can be tested on its own:
+
+* :func:`rollout` — nonlinear hybrid rollout (explicit Euler, Δ at the switches) with the
+  feedback law ``u = clip(ū + α l + L (x − x̄))``; several α at once as a batch.
+* :func:`linearize` — ``A = I + Δt f_x``, ``B = Δt f_u`` (eq. 12), ``Γ`` at the switches
+  (eq. 13), cost derivatives times Δt (eq. 16); one batched call per phase.
+* :func:`backward_pass` — Riccati recursion for ``v = ½ δxᵀ S δx + δxᵀ s`` (eq. 17) with the
+  switch update ``S⁻ = ΓᵀS⁺Γ + ψ_xx``, ``s⁻ = Γᵀs⁺ + ψ_x`` (from eqs. 11, 16, 17); the control
+  step ``δu = l + L δx`` (eq. 18) from a box-constrained QP per knot (projected Newton,
+  Tassa, Mansard & Todorov, ICRA 2014), feedback only on the free dimensions;
+  Levenberg–Marquardt regularisation. A numba kernel.
+* :func:`line_search` — all candidate step sizes α in one batched rollout; the largest α
+  whose actual/expected improvement ratio exceeds ``z_min`` is accepted (Tassa's iLQG rule).
+* :func:`converged` — the stopping rules (cost change, gradient norm).
+
+:func:`solve` composes them with Tassa's regularisation schedule and returns an
+:class:`ILQRResult`. Internally controls and gains are stacked over all phases,
+``(M, ·)`` with ``M = Σ_j N_j``; the result splits them per phase.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+
+from .ocp import HybridProblem
+from .types import Array
+
+__all__ = [
+    "MESSAGES",
+    "ILQRSettings",
+    "ILQRConvergenceWarning",
+    "IterationRecord",
+    "ILQRResult",
+    "Trajectory",
+    "RolloutBatch",
+    "Linearization",
+    "BackwardPassResult",
+    "LineSearchResult",
+    "BoxQPResult",
+    "BOXQP_MESSAGES",
+    "box_qp",
+    "rollout",
+    "linearize",
+    "backward_pass",
+    "line_search",
+    "converged",
+    "gradient_norm",
+    "trajectory_cost_terms",
+    "solve",
+]
+
+MESSAGES: dict[int, str] = {
+    0: "converged: cost improvement below tolerance (tol_fun)",
+    1: "converged: gradient norm below tol_grad",
+    2: "maximum number of iterations reached",
+    3: "regularisation exceeded lambda_max without an improving step",
+    4: "the initial rollout is not finite",
+    5: "stopped by the callback",
+}
+_SUCCESS = (0, 1)
+
+BOXQP_MESSAGES: dict[int, str] = {
+    -1: "Hessian is not positive definite",
+    0: "no descent direction found",
+    1: "maximum main iterations exceeded",
+    2: "maximum line-search iterations exceeded",
+    3: "no bounds, returning Newton point",
+    4: "improvement smaller than tolerance",
+    5: "gradient norm smaller than tolerance",
+    6: "all dimensions are clamped",
+}
+
+
+class ILQRConvergenceWarning(RuntimeWarning):
+    """Emitted when :func:`solve` stops without meeting a convergence criterion."""
+
+
+@dataclass(frozen=True)
+class ILQRSettings:
+    """Solver knobs; defaults follow Tassa's ``iLQG.m`` / ``boxQP.m`` (SPEC §8).
+
+    Attributes:
+        max_iter: Maximum number of iterations (backward pass + line search).
+        tol_fun: Stop when an accepted step improves J by less than
+            ``tol_fun + tol_fun_rel * |J|``.
+        tol_fun_rel: Relative part of the cost-change tolerance (0: Tassa's absolute rule).
+        tol_grad: Stop when ``mean_k max_i |l_ki| / (|u_ki| + 1) < tol_grad`` and λ < 1e-5.
+        lambda_init: Initial Levenberg–Marquardt regularisation λ.
+        lambda_factor: Multiplicative growth of the λ step.
+        lambda_min: Below this λ is set to 0.
+        lambda_max: Give up when λ exceeds this.
+        reg_type: 1: ``Q_uu + λI`` (Tassa's default); 2: ``S' + λI`` inside Q_uu and Q_ux.
+        alphas: Line-search step sizes, tried largest first (all in one batched rollout).
+        z_min: Accept a step if actual / expected improvement > z_min.
+        boxqp_max_iter: Projected-Newton iterations per knot.
+        boxqp_min_grad: Stop when the free gradient norm is below this.
+        boxqp_min_rel_improve: Stop when the relative QP improvement is below this.
+        boxqp_step_dec: Armijo backtracking factor.
+        boxqp_min_step: Smallest Armijo step.
+        boxqp_armijo: Armijo sufficient-decrease constant.
+        final_gains: Recompute l, L at the final nominal (with λ = 0 when Q_uu allows it), so
+            the returned feedback law belongs to the returned trajectory.
+        warn: Warn (:class:`ILQRConvergenceWarning`) when not converged.
+    """
+
+    max_iter: int = 500
+    tol_fun: float = 1e-7
+    tol_fun_rel: float = 0.0
+    tol_grad: float = 1e-4
+    lambda_init: float = 1.0
+    lambda_factor: float = 1.6
+    lambda_min: float = 1e-6
+    lambda_max: float = 1e10
+    reg_type: int = 1
+    alphas: tuple[float, ...] = tuple(float(a) for a in 10.0 ** np.linspace(0.0, -3.0, 11))
+    z_min: float = 0.0
+    boxqp_max_iter: int = 100
+    boxqp_min_grad: float = 1e-8
+    boxqp_min_rel_improve: float = 1e-8
+    boxqp_step_dec: float = 0.6
+    boxqp_min_step: float = 1e-22
+    boxqp_armijo: float = 0.1
+    final_gains: bool = True
+    warn: bool = True
+
+    def __post_init__(self) -> None:
+        if (
+            isinstance(self.max_iter, bool)
+            or not isinstance(self.max_iter, int)
+            or self.max_iter < 0
+        ):
+            raise ValueError(f"max_iter must be a non-negative int, got {self.max_iter!r}")
+        for name in ("tol_fun", "tol_fun_rel", "tol_grad", "lambda_init", "lambda_min"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
+        if not self.lambda_factor > 1:
+            raise ValueError(f"lambda_factor must be > 1, got {self.lambda_factor!r}")
+        if not self.lambda_max > self.lambda_min:
+            raise ValueError(
+                f"lambda_max must exceed lambda_min, got {self.lambda_max!r} <= {self.lambda_min!r}"
+            )
+        if self.reg_type not in (1, 2):
+            raise ValueError(f"reg_type must be one of [1, 2], got {self.reg_type!r}")
+        a = tuple(float(x) for x in self.alphas)
+        if len(a) == 0 or any(not (0 < x <= 1) for x in a):
+            raise ValueError(f"alphas must be a non-empty sequence in (0, 1], got {self.alphas!r}")
+        object.__setattr__(self, "alphas", tuple(sorted(a, reverse=True)))
+        if not (0 < self.boxqp_step_dec < 1):
+            raise ValueError(f"boxqp_step_dec must be in (0, 1), got {self.boxqp_step_dec!r}")
+        if self.boxqp_max_iter < 1:
+            raise ValueError(f"boxqp_max_iter must be >= 1, got {self.boxqp_max_iter!r}")
+
+
+# ======================================================================================
+# numba kernels (plain arrays)
+# ======================================================================================
+_JIT = {"cache": True, "nogil": True}
+
+
+@njit(**_JIT)
+def _chol(H, idx, nf):  # pragma: no cover - compiled
+    """Lower Cholesky factor of H[idx[:nf]][:, idx[:nf]]; (C, ok)."""
+    C = np.zeros((nf, nf))
+    for j in range(nf):
+        s = H[idx[j], idx[j]]
+        for k in range(j):
+            s -= C[j, k] * C[j, k]
+        if not (s > 0.0) or not np.isfinite(s):
+            return C, False
+        d = math.sqrt(s)
+        C[j, j] = d
+        for i in range(j + 1, nf):
+            t = H[idx[i], idx[j]]
+            for k in range(j):
+                t -= C[i, k] * C[j, k]
+            C[i, j] = t / d
+    return C, True
+
+
+@njit(**_JIT)
+def _chol_solve(C, b):  # pragma: no cover - compiled
+    """Solve (C Cᵀ) y = b for a 1-D b."""
+    n = b.shape[0]
+    y = np.empty(n)
+    for i in range(n):
+        t = b[i]
+        for k in range(i):
+            t -= C[i, k] * y[k]
+        y[i] = t / C[i, i]
+    for i in range(n - 1, -1, -1):
+        t = y[i]
+        for k in range(i + 1, n):
+            t -= C[k, i] * y[k]
+        y[i] = t / C[i, i]
+    return y
+
+
+@njit(**_JIT)
+def _qp_value(H, g, x):  # pragma: no cover - compiled
+    n = g.shape[0]
+    v = 0.0
+    for i in range(n):
+        t = 0.0
+        for j in range(n):
+            t += H[i, j] * x[j]
+        v += x[i] * (g[i] + 0.5 * t)
+    return v
+
+
+@njit(**_JIT)
+def _box_qp_kernel(
+    H, g, lower, upper, x0, max_iter, min_grad, min_rel_improve, step_dec, min_step, armijo
+):  # pragma: no cover - compiled
+    """Projected-Newton box QP, min ½xᵀHx + gᵀx s.t. lower ≤ x ≤ upper (Tassa's boxQP.m).
+
+    Returns (x, result, free, C, idx, nf, n_iter); C is the Cholesky factor of the free block
+    H[idx[:nf], idx[:nf]] of the last factorisation.
+    """
+    n = g.shape[0]
+    x = np.empty(n)
+    for i in range(n):
+        xi = min(max(x0[i], lower[i]), upper[i])
+        if not np.isfinite(xi):
+            xi = min(max(0.0, lower[i]), upper[i])
+        x[i] = xi
+    free = np.ones(n, dtype=np.bool_)
+    clamped = np.zeros(n, dtype=np.bool_)
+    idx = np.arange(n)
+    nf = n
+    C = np.zeros((0, 0))
+    # no finite bound: plain Newton step
+    unbounded = True
+    for i in range(n):
+        if np.isfinite(lower[i]) or np.isfinite(upper[i]):
+            unbounded = False
+    if unbounded:
+        C, ok = _chol(H, idx, n)
+        if not ok:
+            return x, -1, free, C, idx, nf, 0
+        y = _chol_solve(C, g)
+        for i in range(n):
+            x[i] = -y[i]
+        return x, 3, free, C, idx, nf, 0
+
+    result = 0
+    value = _qp_value(H, g, x)
+    oldvalue = 0.0
+    grad = np.empty(n)
+    search = np.empty(n)
+    xc = np.empty(n)
+    n_iter = 0
+    finished = False
+    for it in range(1, max_iter + 1):
+        n_iter = it
+        if result != 0:
+            finished = True
+            break
+        # relative improvement
+        if it > 1 and (oldvalue - value) < min_rel_improve * abs(oldvalue):
+            result = 4
+            finished = True
+            break
+        oldvalue = value
+        for i in range(n):
+            t = g[i]
+            for j in range(n):
+                t += H[i, j] * x[j]
+            grad[i] = t
+        # clamped dimensions: at a bound with the gradient pointing outwards
+        changed = False
+        n_clamped = 0
+        for i in range(n):
+            c = (x[i] == lower[i] and grad[i] > 0.0) or (x[i] == upper[i] and grad[i] < 0.0)
+            if c != clamped[i]:
+                changed = True
+            clamped[i] = c
+            free[i] = not c
+            if c:
+                n_clamped += 1
+        if n_clamped == n:
+            result = 6
+            finished = True
+            break
+        if it == 1 or changed:
+            nf = 0
+            for i in range(n):
+                if free[i]:
+                    idx[nf] = i
+                    nf += 1
+            C, ok = _chol(H, idx, nf)
+            if not ok:
+                result = -1
+                finished = True
+                break
+        gn = 0.0
+        for i in range(n):
+            if free[i]:
+                gn += grad[i] * grad[i]
+        if math.sqrt(gn) < min_grad:
+            result = 5
+            finished = True
+            break
+        # Newton step on the free dimensions, clamped ones fixed
+        b = np.empty(nf)
+        for a in range(nf):
+            i = idx[a]
+            t = g[i]
+            for j in range(n):
+                if clamped[j]:
+                    t += H[i, j] * x[j]
+            b[a] = t
+        y = _chol_solve(C, b)
+        for i in range(n):
+            search[i] = 0.0
+        for a in range(nf):
+            i = idx[a]
+            search[i] = -y[a] - x[i]
+        sdotg = 0.0
+        for i in range(n):
+            sdotg += search[i] * grad[i]
+        if sdotg >= 0.0:  # should not happen
+            finished = True
+            break
+        # Armijo line search on the projected path
+        step = 1.0
+        for i in range(n):
+            xc[i] = min(max(x[i] + step * search[i], lower[i]), upper[i])
+        vc = _qp_value(H, g, xc)
+        while (vc - oldvalue) / (step * sdotg) < armijo:
+            step *= step_dec
+            for i in range(n):
+                xc[i] = min(max(x[i] + step * search[i], lower[i]), upper[i])
+            vc = _qp_value(H, g, xc)
+            if step < min_step:
+                result = 2
+                break
+        for i in range(n):
+            x[i] = xc[i]
+        value = vc
+    if not finished and result == 0:
+        result = 1
+    return x, result, free, C, idx, nf, n_iter
+
+
+@njit(**_JIT)
+def _backward_kernel(
+    A,
+    B,
+    hx,
+    hu,
+    hxx,
+    hux,
+    huu,
+    starts,
+    G,
+    psix,
+    psixx,
+    phix,
+    phixx,
+    u,
+    umin,
+    umax,
+    lam,
+    reg_type,
+    l_warm,
+    qp_max_iter,
+    qp_min_grad,
+    qp_min_rel,
+    qp_step_dec,
+    qp_min_step,
+    qp_armijo,
+):  # pragma: no cover - compiled
+    """Backward pass over all phases; returns (l, L, dV, diverged_at, Vx0, Vxx0)."""
+    M, n, m = B.shape
+    P = starts.shape[0] - 1
+    l = np.zeros((M, m))  # noqa: E741 (paper's l)
+    L = np.zeros((M, m, n))
+    dV = np.zeros(2)
+    Vx = phix.copy()  # terminal cost: s_N = φ_x, S_N = φ_xx
+    Vxx = phixx.copy()
+    Vx2 = np.empty(n)
+    Vxx2 = np.empty((n, n))
+    Qx = np.empty(n)
+    Qu = np.empty(m)
+    Qxx = np.empty((n, n))
+    Quu = np.empty((m, m))
+    QuuF = np.empty((m, m))
+    Qux = np.empty((m, n))
+    Quxr = np.empty((m, n))
+    VA = np.empty((n, n))
+    VB = np.empty((n, m))
+    VG = np.empty((n, n))
+    lo = np.empty(m)
+    hi = np.empty(m)
+    K = np.empty((m, n))
+    for j in range(P - 1, -1, -1):
+        if j < P - 1:
+            # switch j+1 between phase j and j+1:
+            # S⁻ = ΓᵀS⁺Γ + ψ_xx, s⁻ = Γᵀs⁺ + ψ_x (from eqs. 11, 16, 17)
+            Gj = G[j]
+            for a in range(n):
+                t = psix[j, a]
+                for b in range(n):
+                    t += Gj[b, a] * Vx[b]
+                Vx2[a] = t
+            for a in range(n):
+                for b in range(n):
+                    t = 0.0
+                    for c in range(n):
+                        t += Vxx[a, c] * Gj[c, b]
+                    VG[a, b] = t
+            for a in range(n):
+                for b in range(n):
+                    t = psixx[j, a, b]
+                    for c in range(n):
+                        t += Gj[c, a] * VG[c, b]
+                    Vxx2[a, b] = t
+            for a in range(n):
+                Vx[a] = Vx2[a]
+                for b in range(n):
+                    Vxx[a, b] = 0.5 * (Vxx2[a, b] + Vxx2[b, a])
+        for k in range(starts[j + 1] - 1, starts[j] - 1, -1):
+            Ak = A[k]
+            Bk = B[k]
+            # Q-function (eqs. 16, 19): Q_x = h_x Δt + Aᵀs', Q_u = h_u Δt + Bᵀs', ...
+            for a in range(n):
+                t = hx[k, a]
+                for b in range(n):
+                    t += Ak[b, a] * Vx[b]
+                Qx[a] = t
+            for a in range(m):
+                t = hu[k, a]
+                for b in range(n):
+                    t += Bk[b, a] * Vx[b]
+                Qu[a] = t
+            for a in range(n):
+                for b in range(n):
+                    t = 0.0
+                    for c in range(n):
+                        t += Vxx[a, c] * Ak[c, b]
+                    VA[a, b] = t
+                for b in range(m):
+                    t = 0.0
+                    for c in range(n):
+                        t += Vxx[a, c] * Bk[c, b]
+                    VB[a, b] = t
+            for a in range(n):
+                for b in range(a, n):
+                    t = hxx[k, a, b]
+                    for c in range(n):
+                        t += Ak[c, a] * VA[c, b]
+                    Qxx[a, b] = t
+                    Qxx[b, a] = t
+            for a in range(m):
+                for b in range(m):
+                    t = huu[k, a, b]
+                    for c in range(n):
+                        t += Bk[c, a] * VB[c, b]
+                    Quu[a, b] = t
+                for b in range(n):
+                    t = hux[k, a, b]
+                    for c in range(n):
+                        t += Bk[c, a] * VA[c, b]
+                    Qux[a, b] = t
+            # Levenberg–Marquardt regularisation
+            for a in range(m):
+                for b in range(m):
+                    QuuF[a, b] = 0.5 * (Quu[a, b] + Quu[b, a])
+                for b in range(n):
+                    Quxr[a, b] = Qux[a, b]
+            if reg_type == 1:
+                for a in range(m):
+                    QuuF[a, a] += lam
+            else:
+                for a in range(m):
+                    for b in range(m):
+                        t = 0.0
+                        for c in range(n):
+                            t += Bk[c, a] * Bk[c, b]
+                        QuuF[a, b] += lam * t
+                    for b in range(n):
+                        t = 0.0
+                        for c in range(n):
+                            t += Bk[c, a] * Ak[c, b]
+                        Quxr[a, b] += lam * t
+            # box QP on δu: u_min − ū ≤ δu ≤ u_max − ū
+            for a in range(m):
+                lo[a] = umin[a] - u[k, a]
+                hi[a] = umax[a] - u[k, a]
+            lk, res, free, C, idx, nf, _ = _box_qp_kernel(
+                QuuF,
+                Qu,
+                lo,
+                hi,
+                l_warm[k],
+                qp_max_iter,
+                qp_min_grad,
+                qp_min_rel,
+                qp_step_dec,
+                qp_min_step,
+                qp_armijo,
+            )
+            if res < 1:
+                return l, L, dV, k, Vx, Vxx
+            # feedback gains on the free dimensions only (eq. 18)
+            for a in range(m):
+                l[k, a] = lk[a]
+                for b in range(n):
+                    K[a, b] = 0.0
+            if res != 6 and nf > 0:
+                rhs = np.empty(nf)
+                for b in range(n):
+                    for a in range(nf):
+                        rhs[a] = -Quxr[idx[a], b]
+                    y = _chol_solve(C, rhs)
+                    for a in range(nf):
+                        K[idx[a], b] = y[a]
+            for a in range(m):
+                for b in range(n):
+                    L[k, a, b] = K[a, b]
+            # expected improvement terms and value update (Tassa's iLQG)
+            for a in range(m):
+                dV[0] += lk[a] * Qu[a]
+                t = 0.0
+                for b in range(m):
+                    t += Quu[a, b] * lk[b]
+                dV[1] += 0.5 * lk[a] * t
+            # s = Q_x + Kᵀ Q_uu l + Kᵀ Q_u + Q_uxᵀ l
+            for a in range(n):
+                t = Qx[a]
+                for b in range(m):
+                    w = Qu[b]
+                    for c in range(m):
+                        w += Quu[b, c] * lk[c]
+                    t += K[b, a] * w + Qux[b, a] * lk[b]
+                Vx[a] = t
+            # S = Q_xx + Kᵀ Q_uu K + Kᵀ Q_ux + Q_uxᵀ K
+            for a in range(n):
+                for b in range(a, n):
+                    t = Qxx[a, b]
+                    for c in range(m):
+                        w = Qux[c, b]
+                        for d in range(m):
+                            w += Quu[c, d] * K[d, b]
+                        t += K[c, a] * w + Qux[c, a] * K[c, b]
+                    Vxx2[a, b] = t  # every term is symmetric: fill from the upper triangle
+            for a in range(n):
+                for b in range(a, n):
+                    Vxx[a, b] = Vxx2[a, b]
+                    Vxx[b, a] = Vxx2[a, b]
+    return l, L, dV, -1, Vx, Vxx
+
+
+@njit(**_JIT)
+def _feedback_row(X, k, Uff, xbar, L, umin, umax, U):  # pragma: no cover - compiled
+    """U[k] = clip(Uff[k] + L[k] (X[k] − x̄[k])) for every batch member."""
+    na, n = X.shape[1], X.shape[2]
+    m = U.shape[2]
+    for a in range(na):
+        for i in range(m):
+            v = Uff[k, a, i]
+            for j in range(n):
+                v += L[k, i, j] * (X[k, a, j] - xbar[k, j])
+            U[k, a, i] = min(max(v, umin[i]), umax[i])
+
+
+@njit(**_JIT)
+def _euler_feedback(X, k, F, dt, Uff, xbar, L, umin, umax, U):  # pragma: no cover - compiled
+    """Eq. (12) forward: X[k+1] = X[k] + Δt F, then the feedback control at k+1."""
+    na, n = X.shape[1], X.shape[2]
+    for a in range(na):
+        for j in range(n):
+            X[k + 1, a, j] = X[k, a, j] + dt * F[a, j]
+    if k + 1 < U.shape[0]:
+        _feedback_row(X, k + 1, Uff, xbar, L, umin, umax, U)
+
+
+@njit(**_JIT)
+def _euler(X, k, F, dt):  # pragma: no cover - compiled
+    na, n = X.shape[1], X.shape[2]
+    for a in range(na):
+        for j in range(n):
+            X[k + 1, a, j] = X[k, a, j] + dt * F[a, j]
+
+
+# ======================================================================================
+# Box QP (public wrapper)
+# ======================================================================================
+@dataclass(frozen=True)
+class BoxQPResult:
+    """Solution of ``min ½xᵀHx + gᵀx`` s.t. ``lower ≤ x ≤ upper``.
+
+    Attributes:
+        x: Minimiser ``[n]``.
+        status: Code of :data:`BOXQP_MESSAGES` (``< 1`` is a failure).
+        free: Free (not clamped) dimensions at the solution ``[n]`` (bool).
+        n_iter: Projected-Newton iterations.
+    """
+
+    x: Array
+    status: int
+    free: Array
+    n_iter: int
+
+    @property
+    def message(self) -> str:
+        """Text of :attr:`status`."""
+        return BOXQP_MESSAGES[self.status]
+
+
+def box_qp(
+    H: Array,  # noqa: N803
+    g: Array,
+    lower: Array,
+    upper: Array,
+    x0: Array | None = None,
+    settings: ILQRSettings | None = None,
+) -> BoxQPResult:
+    """Projected-Newton box-constrained QP (Tassa, Mansard & Todorov, ICRA 2014, ``boxQP.m``).
+
+    Args:
+        H: Hessian ``[n, n]`` (positive definite on the free set).
+        g: Gradient ``[n]``.
+        lower: Lower bounds ``[n]`` (``-inf`` allowed).
+        upper: Upper bounds ``[n]`` (``+inf`` allowed).
+        x0: Warm start ``[n]`` (clamped into the box; default the origin clamped).
+        settings: Supplies the ``boxqp_*`` knobs.
+
+    Returns:
+        A :class:`BoxQPResult`.
+    """
+    s = settings or ILQRSettings()
+    H = np.ascontiguousarray(H, dtype=float)
+    g = np.ascontiguousarray(g, dtype=float).reshape(-1)
+    n = g.shape[0]
+    if H.shape != (n, n):
+        raise ValueError(f"H must have shape ({n}, {n}), got {H.shape}")
+    lower = np.ascontiguousarray(np.broadcast_to(np.asarray(lower, dtype=float), (n,)))
+    upper = np.ascontiguousarray(np.broadcast_to(np.asarray(upper, dtype=float), (n,)))
+    if np.any(lower > upper):
+        raise ValueError(f"lower must be <= upper, got lower={lower}, upper={upper}")
+    x0 = np.zeros(n) if x0 is None else np.ascontiguousarray(x0, dtype=float).reshape(n)
+    x, res, free, _, _, _, it = _box_qp_kernel(
+        H,
+        g,
+        lower,
+        upper,
+        x0,
+        s.boxqp_max_iter,
+        s.boxqp_min_grad,
+        s.boxqp_min_rel_improve,
+        s.boxqp_step_dec,
+        s.boxqp_min_step,
+        s.boxqp_armijo,
+    )
+    return BoxQPResult(x=x, status=int(res), free=free.copy(), n_iter=int(it))
+
+
+# ======================================================================================
+# Data passed between the steps
+# ======================================================================================
+@dataclass
+class Trajectory:
+    """One hybrid trajectory and its cost.
+
+    Attributes:
+        x: States per phase, ``[N_j + 1, n_x]`` each (last = pre-switch state).
+        u: Controls per phase, ``[N_j, n_u]`` each.
+        cost: Total cost J (eq. 16); ``inf`` if the rollout is not finite.
+        running: Running cost per phase ``Σ_k h Δt_j`` ``[n_phases]``.
+        via: Via-point cost per switch ``[K]``.
+        terminal: Terminal cost.
+    """
+
+    x: list[Array]
+    u: list[Array]
+    cost: float
+    running: Array
+    via: Array
+    terminal: float
+
+    @property
+    def u_stacked(self) -> Array:
+        """Controls of all phases stacked, ``[ΣN_j, n_u]``."""
+        return np.concatenate(self.u, axis=0)
+
+
+@dataclass
+class RolloutBatch:
+    """Several rollouts at once (one per step size α).
+
+    Attributes:
+        x: States per phase, ``[n_a, N_j + 1, n_x]`` each.
+        u: Controls per phase, ``[n_a, N_j, n_u]`` each.
+        cost: Total cost ``[n_a]`` (``inf`` where not finite).
+        running: ``[n_a, n_phases]``.
+        via: ``[n_a, K]``.
+        terminal: ``[n_a]``.
+        alphas: Step sizes ``[n_a]``.
+    """
+
+    x: list[Array]
+    u: list[Array]
+    cost: Array
+    running: Array
+    via: Array
+    terminal: Array
+    alphas: Array
+
+    def trajectory(self, i: int) -> Trajectory:
+        """Member ``i`` as a :class:`Trajectory` (contiguous copies)."""
+        return Trajectory(
+            x=[np.ascontiguousarray(xj[i]) for xj in self.x],
+            u=[np.ascontiguousarray(uj[i]) for uj in self.u],
+            cost=float(self.cost[i]),
+            running=self.running[i].copy(),
+            via=self.via[i].copy(),
+            terminal=float(self.terminal[i]),
+        )
+
+
+@dataclass
+class Linearization:
+    """Local LQ model along a trajectory, stacked over phases (``M = ΣN_j`` knots).
+
+    Attributes:
+        A: ``I + Δt f_x`` ``[M, n_x, n_x]`` (eq. 12).
+        B: ``Δt f_u`` ``[M, n_x, n_u]`` (eq. 12).
+        f: Continuous-time ``f`` at the knots ``[M, n_x]`` (used by the duration gradient).
+        hx, hu, hxx, hux, huu: Running-cost derivatives times Δt (eq. 16).
+        starts: Knot offsets of the phases ``[n_phases + 1]``.
+        G: ``Γ`` at the switches ``[K, n_x, n_x]`` (eq. 13).
+        psix, psixx: Via-cost gradient and Hessian at the pre-switch states ``[K, …]``.
+        phix, phixx: Terminal-cost gradient and Hessian.
+        dt_knot: Step of each knot ``[M]``.
+    """
+
+    A: Array
+    B: Array
+    f: Array
+    hx: Array
+    hu: Array
+    hxx: Array
+    hux: Array
+    huu: Array
+    starts: Array
+    G: Array
+    psix: Array
+    psixx: Array
+    phix: Array
+    phixx: Array
+    dt_knot: Array
+
+
+@dataclass
+class BackwardPassResult:
+    """Output of :func:`backward_pass`.
+
+    Attributes:
+        l: Feed-forward steps ``[M, n_u]`` (eq. 18).
+        L: Feedback gains ``[M, n_u, n_x]`` (eq. 18), zero rows on clamped dimensions.
+        dV: ``(Σ lᵀQ_u, ½ Σ lᵀQ_uu l)``; expected change ``α dV[0] + α² dV[1]``.
+        diverged: The box QP failed at some knot (Q_uu not positive definite).
+        diverged_at: Stacked knot index of the failure (-1 if none).
+        Vx0, Vxx0: Value gradient and Hessian at the first knot.
+    """
+
+    l: Array  # noqa: E741
+    L: Array
+    dV: Array
+    diverged: bool
+    diverged_at: int
+    Vx0: Array
+    Vxx0: Array
+
+
+@dataclass
+class LineSearchResult:
+    """Output of :func:`line_search`.
+
+    Attributes:
+        accepted: Whether some α was accepted.
+        alpha: Accepted step (``nan`` if none).
+        trajectory: The accepted trajectory (``None`` if none).
+        improvement: Actual decrease of J for the accepted α (``nan`` if none).
+        expected: Expected decrease for the accepted α (or the smallest α tried).
+        costs: Costs of all candidates ``[n_a]``.
+    """
+
+    accepted: bool
+    alpha: float
+    trajectory: Trajectory | None
+    improvement: float
+    expected: float
+    costs: Array
+
+
+@dataclass(frozen=True)
+class IterationRecord:
+    """One solver iteration, passed to the callback and kept in the history.
+
+    Attributes:
+        iteration: 1-based iteration number.
+        cost: J after the iteration.
+        alpha: Accepted step (``nan`` if the step was rejected or not tried).
+        lam: λ used in the (last) backward pass.
+        improvement: Actual decrease of J (``nan`` if rejected).
+        expected: Expected decrease of J for the accepted step.
+        grad_norm: ``mean_k max_i |l_ki| / (|u_ki| + 1)``.
+        accepted: Whether the step was accepted.
+        n_backward: Backward passes run (more than 1 when Q_uu was not positive definite).
+        t_linearize: Linearisation wall time [s].
+        t_backward: Backward-pass wall time [s].
+        t_line_search: Line-search wall time [s].
+    """
+
+    iteration: int
+    cost: float
+    alpha: float
+    lam: float
+    improvement: float
+    expected: float
+    grad_norm: float
+    accepted: bool
+    n_backward: int
+    t_linearize: float
+    t_backward: float
+    t_line_search: float
+
+    @property
+    def t_total(self) -> float:
+        """Sum of the three timings [s]."""
+        return self.t_linearize + self.t_backward + self.t_line_search
+
+
+@dataclass(frozen=True)
+class ILQRResult:
+    """Result of :func:`solve`.
+
+    Attributes:
+        x: Nominal states per phase, ``[N_j + 1, n_x]`` each (x̄).
+        u: Nominal controls per phase, ``[N_j, n_u]`` each (ū).
+        l: Feed-forward steps per phase, ``[N_j, n_u]`` each.
+        L: Feedback gains per phase, ``[N_j, n_u, n_x]`` each.
+        dt: Step of each phase ``[n_phases]`` [s].
+        t: Knot times per phase ``[N_j + 1]`` [s] (the last is the switching time).
+        switching_times: ``T_1 … T_K`` [s].
+        final_time: ``T_f`` [s].
+        cost: Total J (eq. 16).
+        cost_terms: Named terms: ``"phase{j}.{term}"`` (running, summed × Δt),
+            ``"switch{j}.{term}"`` (via point at ``T_j``), ``"terminal.{term}"``.
+        phase_costs: Cost attributed to each phase ``[n_phases]``: its running cost plus the
+            via cost at its end (terminal cost for the last phase).
+        history: One :class:`IterationRecord` per iteration.
+        success: Whether a convergence criterion was met.
+        status: Code of :data:`MESSAGES`.
+        message: Text of the status.
+        nit: Number of iterations.
+        lam: Final regularisation λ.
+        wall_time: Wall time of the solve [s].
+        problem: The solved problem (box and time grid of the feedback law).
+    """
+
+    x: list[Array]
+    u: list[Array]
+    l: list[Array]  # noqa: E741
+    L: list[Array]
+    dt: Array
+    t: list[Array]
+    switching_times: Array
+    final_time: float
+    cost: float
+    cost_terms: dict[str, float]
+    phase_costs: Array
+    history: list[IterationRecord]
+    success: bool
+    status: int
+    message: str
+    nit: int
+    lam: float
+    wall_time: float
+    problem: HybridProblem = field(repr=False)
+
+    MESSAGES = MESSAGES
+
+    @property
+    def u_stacked(self) -> Array:
+        """Controls of all phases stacked, ``[ΣN_j, n_u]``."""
+        return np.concatenate(self.u, axis=0)
+
+    def feedback(self, x: Array, phase: int, k: int) -> Array:
+        """Feedback law ``u = clip(ū_k + L_k (x − x̄_k))`` of phase ``phase``, knot ``k``.
+
+        Args:
+            x: Measured state ``[n_x]`` (or a batch ``[N, n_x]``).
+            phase: Phase index.
+            k: Knot index within the phase, ``0 ≤ k < N_j``.
+        """
+        if not 0 <= phase < len(self.u):
+            raise ValueError(f"phase must be in [0, {len(self.u) - 1}], got {phase}")
+        if not 0 <= k < self.u[phase].shape[0]:
+            raise ValueError(f"k must be in [0, {self.u[phase].shape[0] - 1}], got {k}")
+        dx = np.asarray(x, dtype=float) - self.x[phase][k]
+        u = self.u[phase][k] + dx @ self.L[phase][k].T
+        return np.clip(u, self.problem.u_min, self.problem.u_max)
+
+    def locate(self, t: float) -> tuple[int, int]:
+        """``(phase, k)`` of the knot interval holding time ``t`` [s] (zero-order hold)."""
+        for j, tj in enumerate(self.t):
+            if t < tj[-1] or j == len(self.t) - 1:
+                k = int(np.searchsorted(tj, t, side="right")) - 1
+                return j, int(min(max(k, 0), self.u[j].shape[0] - 1))
+        raise AssertionError("unreachable")
+
+
+# ======================================================================================
+# The steps
+# ======================================================================================
+def _stack_controls(problem: HybridProblem, u: Array | Sequence[Array]) -> Array:
+    return np.ascontiguousarray(np.concatenate(problem.split_controls(u), axis=0))
+
+
+def _starts(problem: HybridProblem) -> Array:
+    return np.cumsum((0,) + problem.n_steps).astype(np.int64)
+
+
+def rollout(
+    problem: HybridProblem,
+    u: Array | Sequence[Array],
+    x_nom: Sequence[Array] | None = None,
+    l: Array | None = None,  # noqa: E741
+    L: Array | None = None,
+    alphas: Sequence[float] | Array | None = None,
+) -> RolloutBatch:
+    """Nonlinear hybrid rollout (explicit Euler, eq. 12; Δ at the switches, eq. 2).
+
+    Open loop (``x_nom`` None): ``u`` is clipped to the box and applied (batch of one).
+    Closed loop: for each ``α`` in ``alphas``,
+    ``u_k = clip(ū_k + α l_k + L_k (x_k − x̄_k))`` (eq. 18 with a line-search step).
+
+    Args:
+        problem: The problem.
+        u: Nominal controls ū, stacked ``[M, n_u]`` or per phase.
+        x_nom: Nominal states x̄ per phase (needed with ``L``).
+        l: Feed-forward steps, stacked ``[M, n_u]`` (default 0).
+        L: Feedback gains, stacked ``[M, n_u, n_x]``.
+        alphas: Step sizes (default ``[1.0]``).
+
+    Returns:
+        A :class:`RolloutBatch` with one member per α.
+    """
+    u = _stack_controls(problem, u)
+    n_x, n_u, P = problem.n_x, problem.n_u, problem.n_phases
+    starts = _starts(problem)
+    closed = x_nom is not None
+    if closed and L is None:
+        raise ValueError("a closed-loop rollout needs the gains L together with x_nom")
+    a = np.array([1.0] if alphas is None else alphas, dtype=float).reshape(-1)
+    na = a.shape[0]
+    umin = np.ascontiguousarray(problem.u_min)
+    umax = np.ascontiguousarray(problem.u_max)
+    xs: list[Array] = []
+    us: list[Array] = []
+    running = np.zeros((na, P))
+    via = np.zeros((na, max(P - 1, 0)))
+    x_start = np.repeat(problem.x0[None, :], na, axis=0)
+    with np.errstate(all="ignore"):
+        for j, ph in enumerate(problem.phases):
+            N, dt = ph.n_steps, ph.dt
+            s, e = starts[j], starts[j + 1]
+            f = ph.dynamics.f
+            X = np.empty((N + 1, na, n_x))
+            X[0] = x_start
+            if closed:
+                xbar = np.ascontiguousarray(x_nom[j], dtype=float)  # type: ignore[index]
+                Lj = np.ascontiguousarray(L[s:e])  # type: ignore[index]
+                Uff = np.repeat(u[s:e, None, :], na, axis=1)
+                if l is not None:
+                    Uff += a[None, :, None] * l[s:e, None, :]
+                U = np.empty((N, na, n_u))
+                _feedback_row(X, 0, Uff, xbar, Lj, umin, umax, U)
+                for k in range(N):
+                    F = f(X[k], U[k])
+                    _euler_feedback(X, k, F, dt, Uff, xbar, Lj, umin, umax, U)
+            else:
+                U = np.repeat(np.clip(u[s:e], umin, umax)[:, None, :], na, axis=1)
+                for k in range(N):
+                    F = f(X[k], U[k])
+                    _euler(X, k, F, dt)
+            # running cost Σ_k h(x_k, u_k) Δt_j (eq. 16), one batched call
+            h = ph.running_cost.h(X[:-1].reshape(N * na, n_x), U.reshape(N * na, n_u))
+            running[:, j] = np.asarray(h).reshape(N, na).sum(axis=0) * dt
+            xN = X[N]
+            if j < P - 1:
+                sw = problem.switches[j]
+                if sw.via_cost is not None:
+                    via[:, j] = np.asarray(sw.via_cost.phi(xN), dtype=float).reshape(na)
+                x_start = np.asarray(sw.transition.Delta(xN), dtype=float).reshape(na, n_x)
+            xs.append(X.transpose(1, 0, 2))
+            us.append(U.transpose(1, 0, 2))
+        if problem.terminal_cost is not None:
+            terminal = np.asarray(problem.terminal_cost.phi(xs[-1][:, -1]), dtype=float).reshape(na)
+        else:
+            terminal = np.zeros(na)
+        cost = running.sum(axis=1) + via.sum(axis=1) + terminal
+    finite = np.isfinite(cost)
+    for xj in xs:
+        finite &= np.all(np.isfinite(xj), axis=(1, 2))
+    cost = np.where(finite, cost, np.inf)
+    return RolloutBatch(
+        x=xs, u=us, cost=cost, running=running, via=via, terminal=terminal, alphas=a
+    )
+
+
+def linearize(problem: HybridProblem, traj: Trajectory) -> Linearization:
+    """Local LQ model along ``traj`` (eqs. 10–13, 16); one batched call per phase and cost.
+
+    Args:
+        problem: The problem.
+        traj: Nominal trajectory.
+
+    Returns:
+        A :class:`Linearization` stacked over phases.
+    """
+    n_x, n_u, P = problem.n_x, problem.n_u, problem.n_phases
+    starts = _starts(problem)
+    M = int(starts[-1])
+    A = np.empty((M, n_x, n_x))
+    B = np.empty((M, n_x, n_u))
+    f = np.empty((M, n_x))
+    hx = np.empty((M, n_x))
+    hu = np.empty((M, n_u))
+    hxx = np.empty((M, n_x, n_x))
+    hux = np.empty((M, n_u, n_x))
+    huu = np.empty((M, n_u, n_u))
+    dt_knot = np.empty(M)
+    K = max(P - 1, 0)
+    G = np.zeros((K, n_x, n_x))
+    psix = np.zeros((K, n_x))
+    psixx = np.zeros((K, n_x, n_x))
+    eye = np.eye(n_x)
+    for j, ph in enumerate(problem.phases):
+        s, e, dt = starts[j], starts[j + 1], ph.dt
+        x, u = traj.x[j], traj.u[j]
+        fj, fx, fu = ph.dynamics.linearize(x[:-1], u)
+        f[s:e] = fj
+        np.multiply(fx, dt, out=A[s:e])
+        A[s:e] += eye  # A = I + Δt f_x (eq. 12)
+        np.multiply(fu, dt, out=B[s:e])  # B = Δt f_u (eq. 12)
+        d = ph.running_cost.h_derivatives(x[:-1], u)  # eq. (16): derivatives × Δt_j
+        np.multiply(d.h_x, dt, out=hx[s:e])
+        np.multiply(d.h_u, dt, out=hu[s:e])
+        np.multiply(d.h_xx, dt, out=hxx[s:e])
+        np.multiply(d.h_ux, dt, out=hux[s:e])
+        np.multiply(d.h_uu, dt, out=huu[s:e])
+        dt_knot[s:e] = dt
+        if j < P - 1:
+            sw = problem.switches[j]
+            xm = x[-1]
+            G[j] = sw.transition.Gamma(xm)  # eq. (13)
+            if sw.via_cost is not None:
+                psix[j] = sw.via_cost.phi_x(xm)
+                psixx[j] = sw.via_cost.phi_xx(xm)
+    if problem.terminal_cost is not None:
+        xf = traj.x[-1][-1]
+        phix = np.array(problem.terminal_cost.phi_x(xf), dtype=float)
+        phixx = np.array(problem.terminal_cost.phi_xx(xf), dtype=float)
+    else:
+        phix, phixx = np.zeros(n_x), np.zeros((n_x, n_x))
+    return Linearization(
+        A=A,
+        B=B,
+        f=f,
+        hx=hx,
+        hu=hu,
+        hxx=hxx,
+        hux=hux,
+        huu=huu,
+        starts=starts,
+        G=G,
+        psix=psix,
+        psixx=psixx,
+        phix=phix,
+        phixx=phixx,
+        dt_knot=dt_knot,
+    )
+
+
+def backward_pass(
+    lin: Linearization,
+    u: Array,
+    u_min: Array,
+    u_max: Array,
+    lam: float,
+    settings: ILQRSettings | None = None,
+    l_warm: Array | None = None,
+) -> BackwardPassResult:
+    """Riccati backward pass with switch updates and a box QP per knot (eqs. 16–19).
+
+    Args:
+        lin: Local model from :func:`linearize`.
+        u: Nominal controls, stacked ``[M, n_u]``.
+        u_min: Lower bounds ``[n_u]``.
+        u_max: Upper bounds ``[n_u]``.
+        lam: Levenberg–Marquardt λ.
+        settings: Regularisation type and box-QP knobs.
+        l_warm: Warm start of the box QPs ``[M, n_u]`` (e.g. the previous l; default 0).
+
+    Returns:
+        A :class:`BackwardPassResult`; ``diverged`` when a box QP found Q_uu indefinite.
+    """
+    s = settings or ILQRSettings()
+    u = np.ascontiguousarray(u, dtype=float)
+    M, n_u = u.shape
+    lw = np.zeros((M, n_u)) if l_warm is None else np.ascontiguousarray(l_warm, dtype=float)
+    l, L, dV, div, Vx, Vxx = _backward_kernel(  # noqa: E741 (paper's l, L)
+        lin.A,
+        lin.B,
+        lin.hx,
+        lin.hu,
+        lin.hxx,
+        lin.hux,
+        lin.huu,
+        lin.starts,
+        lin.G,
+        lin.psix,
+        lin.psixx,
+        lin.phix,
+        lin.phixx,
+        u,
+        np.ascontiguousarray(u_min, dtype=float),
+        np.ascontiguousarray(u_max, dtype=float),
+        float(lam),
+        int(s.reg_type),
+        lw,
+        s.boxqp_max_iter,
+        s.boxqp_min_grad,
+        s.boxqp_min_rel_improve,
+        s.boxqp_step_dec,
+        s.boxqp_min_step,
+        s.boxqp_armijo,
+    )
+    return BackwardPassResult(
+        l=l, L=L, dV=dV, diverged=bool(div >= 0), diverged_at=int(div), Vx0=Vx, Vxx0=Vxx
+    )
+
+
+def line_search(
+    problem: HybridProblem,
+    traj: Trajectory,
+    bp: BackwardPassResult,
+    settings: ILQRSettings | None = None,
+) -> LineSearchResult:
+    """Try all step sizes α in one batched rollout; accept the largest with z > z_min.
+
+    ``z = (J − J_α) / expected_α`` with ``expected_α = −α (dV[0] + α dV[1])`` (Tassa's iLQG);
+    when the expected decrease is not positive, ``z = sign(J − J_α)``.
+
+    Args:
+        problem: The problem.
+        traj: Current nominal trajectory.
+        bp: Backward-pass output (l, L, dV).
+        settings: Step sizes and ``z_min``.
+
+    Returns:
+        A :class:`LineSearchResult`.
+    """
+    s = settings or ILQRSettings()
+    alphas = np.array(s.alphas)
+    batch = rollout(problem, traj.u_stacked, x_nom=traj.x, l=bp.l, L=bp.L, alphas=alphas)
+    dcost = traj.cost - batch.cost
+    expected = -alphas * (bp.dV[0] + alphas * bp.dV[1])
+    with np.errstate(all="ignore"):
+        z = np.where(expected > 0, dcost / np.where(expected > 0, expected, 1.0), np.sign(dcost))
+    ok = np.isfinite(batch.cost) & (z > s.z_min)
+    if not np.any(ok):
+        return LineSearchResult(False, math.nan, None, math.nan, float(expected[-1]), batch.cost)
+    i = int(np.argmax(ok))  # alphas are sorted largest first
+    return LineSearchResult(
+        True, float(alphas[i]), batch.trajectory(i), float(dcost[i]), float(expected[i]), batch.cost
+    )
+
+
+def gradient_norm(l: Array, u: Array) -> float:  # noqa: E741
+    """Tassa's ``mean_k max_i |l_ki| / (|u_ki| + 1)``."""
+    if l.shape[0] == 0:
+        return 0.0
+    return float(np.mean(np.max(np.abs(l) / (np.abs(u) + 1.0), axis=1)))
+
+
+def converged(
+    settings: ILQRSettings,
+    *,
+    cost: float | None = None,
+    improvement: float | None = None,
+    grad_norm: float | None = None,
+    lam: float | None = None,
+) -> int | None:
+    """Stopping rules; returns the :data:`MESSAGES` code that fires, or ``None``.
+
+    * gradient rule (checked after the backward pass): ``grad_norm < tol_grad`` and λ < 1e-5;
+    * cost rule (checked after an accepted step): ``improvement < tol_fun + tol_fun_rel |J|``.
+    """
+    if grad_norm is not None and lam is not None:
+        if grad_norm < settings.tol_grad and lam < 1e-5:
+            return 1
+    if improvement is not None:
+        c = 0.0 if cost is None else abs(cost)
+        if improvement < settings.tol_fun + settings.tol_fun_rel * c:
+            return 0
+    return None
+
+
+def trajectory_cost_terms(problem: HybridProblem, traj: Trajectory) -> dict[str, float]:
+    """Named cost terms of a trajectory (see :attr:`ILQRResult.cost_terms`)."""
+    out: dict[str, float] = {}
+    for j, ph in enumerate(problem.phases):
+        x, u = traj.x[j], traj.u[j]
+        for name, v in ph.running_cost.h_terms(x[:-1], u).items():
+            out[f"phase{j}.{name}"] = float(np.sum(v) * ph.dt)
+        if j < problem.n_phases - 1 and problem.switches[j].via_cost is not None:
+            for name, v in problem.switches[j].via_cost.phi_terms(x[-1]).items():
+                out[f"switch{j + 1}.{name}"] = float(v)
+    if problem.terminal_cost is not None:
+        for name, v in problem.terminal_cost.phi_terms(traj.x[-1][-1]).items():
+            out[f"terminal.{name}"] = float(v)
+    return out
+
+
+# ======================================================================================
+# solve()
+# ======================================================================================
+def _increase(lam: float, dlam: float, s: ILQRSettings) -> tuple[float, float]:
+    dlam = max(dlam * s.lambda_factor, s.lambda_factor)
+    return max(lam * dlam, s.lambda_min), dlam
+
+
+def _decrease(lam: float, dlam: float, s: ILQRSettings) -> tuple[float, float]:
+    dlam = min(dlam / s.lambda_factor, 1.0 / s.lambda_factor)
+    lam = lam * dlam
+    return (lam if lam > s.lambda_min else 0.0), dlam
+
+
+def _initial_controls(problem: HybridProblem, u_init: object) -> tuple[Array, Array | None]:
+    if u_init is None:
+        return problem.clip(np.zeros((sum(problem.n_steps), problem.n_u))), None
+    if isinstance(u_init, ILQRResult):
+        if tuple(ui.shape[0] for ui in u_init.u) != problem.n_steps:
+            raise ValueError(
+                f"warm start has knots {tuple(ui.shape[0] for ui in u_init.u)}, the problem "
+                f"needs {problem.n_steps}"
+            )
+        return problem.clip(u_init.u_stacked), np.concatenate(u_init.l, axis=0)
+    return problem.clip(_stack_controls(problem, u_init)), None  # type: ignore[arg-type]
+
+
+def _split(a: Array, starts: Array) -> list[Array]:
+    return [np.ascontiguousarray(a[starts[j] : starts[j + 1]]) for j in range(len(starts) - 1)]
+
+
+def solve(
+    problem: HybridProblem,
+    u_init: Array | Sequence[Array] | ILQRResult | None = None,
+    settings: ILQRSettings | None = None,
+    callback: Callable[[IterationRecord], bool | None] | None = None,
+) -> ILQRResult:
+    """Solve a hybrid problem by iLQR with box-limited controls (Algorithm 1, step 5).
+
+    Args:
+        problem: The problem.
+        u_init: Initial controls (stacked ``[M, n_u]`` or per phase), or a previous
+            :class:`ILQRResult` with the same knot counts (warm start: its ū, and its l as
+            the box-QP warm start); default zeros clipped to the box.
+        settings: Solver knobs (default :class:`ILQRSettings`).
+        callback: Called with each :class:`IterationRecord`; returning ``True`` stops.
+
+    Returns:
+        An :class:`ILQRResult`. If no convergence criterion is met, an
+        :class:`ILQRConvergenceWarning` is issued and ``success`` is False.
+    """
+    s = settings or ILQRSettings()
+    t_start = time.perf_counter()
+    starts = _starts(problem)
+    u0, l_warm = _initial_controls(problem, u_init)
+    traj = rollout(problem, u0).trajectory(0)
+    umin, umax = problem.u_min, problem.u_max
+    lam, dlam = s.lambda_init, 1.0
+    history: list[IterationRecord] = []
+    status: int | None = None
+    bp: BackwardPassResult | None = None
+    lin: Linearization | None = None
+    lin_current = False
+    if not math.isfinite(traj.cost):
+        status = 4
+    it = 0
+    while status is None and it < s.max_iter:
+        it += 1
+        # STEP 1: linearise around the current nominal (eqs. 10–13, 16)
+        t0 = time.perf_counter()
+        if not lin_current:
+            lin = linearize(problem, traj)
+            lin_current = True
+        t1 = time.perf_counter()
+        # STEP 2: backward pass; raise λ until every box QP is positive definite
+        n_bw = 0
+        while True:
+            n_bw += 1
+            bp = backward_pass(lin, traj.u_stacked, umin, umax, lam, s, l_warm)  # type: ignore[arg-type]
+            if not bp.diverged:
+                break
+            lam, dlam = _increase(lam, dlam, s)
+            if lam > s.lambda_max:
+                break
+        t2 = time.perf_counter()
+        lam_used = lam
+        if bp.diverged:
+            status = 3
+            rec = IterationRecord(
+                it,
+                traj.cost,
+                math.nan,
+                lam_used,
+                math.nan,
+                math.nan,
+                math.nan,
+                False,
+                n_bw,
+                t1 - t0,
+                t2 - t1,
+                0.0,
+            )
+            history.append(rec)
+            if callback is not None:
+                callback(rec)
+            break
+        l_warm = bp.l
+        gn = gradient_norm(bp.l, traj.u_stacked)
+        if converged(s, grad_norm=gn, lam=lam) is not None:
+            lam, dlam = _decrease(lam, dlam, s)
+            status = 1
+            rec = IterationRecord(
+                it, traj.cost, math.nan, lam_used, 0.0, 0.0, gn, False, n_bw, t1 - t0, t2 - t1, 0.0
+            )
+            history.append(rec)
+            if callback is not None:
+                callback(rec)
+            break
+        # STEP 3: line search over α, all candidates in one batched rollout
+        ls = line_search(problem, traj, bp, s)
+        t3 = time.perf_counter()
+        # STEP 4: accept or reject; update λ (Tassa's schedule)
+        if ls.accepted:
+            lam, dlam = _decrease(lam, dlam, s)
+            traj = ls.trajectory  # type: ignore[assignment]
+            lin_current = False
+            status = converged(s, cost=traj.cost, improvement=ls.improvement)
+        else:
+            lam, dlam = _increase(lam, dlam, s)
+            if lam > s.lambda_max:
+                status = 3
+        rec = IterationRecord(
+            it,
+            traj.cost,
+            ls.alpha,
+            lam_used,
+            ls.improvement,
+            ls.expected,
+            gn,
+            ls.accepted,
+            n_bw,
+            t1 - t0,
+            t2 - t1,
+            t3 - t2,
+        )
+        history.append(rec)
+        if callback is not None and callback(rec) and status is None:
+            status = 5
+    if status is None:
+        status = 2
+
+    # gains that belong to the returned nominal (λ = 0 if Q_uu allows it)
+    M = int(starts[-1])
+    if status != 4 and s.final_gains:
+        if not lin_current:
+            lin = linearize(problem, traj)
+        for lam_f in (0.0, max(lam, s.lambda_min)):
+            bpf = backward_pass(lin, traj.u_stacked, umin, umax, lam_f, s, l_warm)  # type: ignore[arg-type]
+            if not bpf.diverged:
+                bp = bpf
+                break
+    if bp is None or bp.diverged:
+        l_all, L_all = np.zeros((M, problem.n_u)), np.zeros((M, problem.n_u, problem.n_x))
+    else:
+        l_all, L_all = bp.l, bp.L
+
+    success = status in _SUCCESS
+    if not success and s.warn:
+        warnings.warn(
+            f"iLQR did not converge: {MESSAGES[status]} "
+            f"(after {it} iterations, J = {traj.cost:.6g})",
+            ILQRConvergenceWarning,
+            stacklevel=2,
+        )
+    return _make_result(problem, traj, l_all, L_all, starts, history, status, it, lam, t_start)
+
+
+def _make_result(problem, traj, l_all, L_all, starts, history, status, nit, lam, t_start):
+    t0s = np.concatenate(([0.0], np.cumsum(problem.durations)))
+    t = [t0s[j] + ph.dt * np.arange(ph.n_steps + 1) for j, ph in enumerate(problem.phases)]
+    finite = math.isfinite(traj.cost)
+    terms = trajectory_cost_terms(problem, traj) if finite else {}
+    phase_costs = traj.running.copy()
+    if problem.n_phases > 1:
+        phase_costs[:-1] += traj.via
+    phase_costs[-1] += traj.terminal
+    return ILQRResult(
+        x=[np.ascontiguousarray(xj) for xj in traj.x],
+        u=[np.ascontiguousarray(uj) for uj in traj.u],
+        l=_split(l_all, starts),
+        L=_split(L_all, starts),
+        dt=problem.dts,
+        t=t,
+        switching_times=problem.switching_times,
+        final_time=problem.final_time,
+        cost=float(traj.cost),
+        cost_terms=terms,
+        phase_costs=phase_costs,
+        history=history,
+        success=status in _SUCCESS,
+        status=int(status),
+        message=MESSAGES[status],
+        nit=int(nit),
+        lam=float(lam),
+        wall_time=time.perf_counter() - t_start,
+        problem=problem,
+    )

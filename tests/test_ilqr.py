@@ -1,0 +1,455 @@
+"""Tests of the hybrid iLQR (agents.ilqr) and the problem description (agents.ocp).
+
+References used:
+
+* single-phase LQ: the discrete Riccati recursion (gains and optimal cost x0ᵀP0x0/2);
+* two-phase LQ with a non-trivial linear transition and via-point cost: the exact optimum of
+  the stacked least-squares problem (unconstrained: ``numpy.linalg.lstsq``; box-limited:
+  ``scipy.optimize.lsq_linear``), computed by an independent simulation in this file;
+* box QP: enumeration of all active sets (exact for small n).
+"""
+
+from __future__ import annotations
+
+import itertools
+import warnings
+
+import numpy as np
+import pytest
+from scipy.optimize import lsq_linear
+
+from agents.costs import QuadraticPointCost, QuadraticRunningCost
+from agents.ilqr import (
+    ILQRConvergenceWarning,
+    ILQRResult,
+    ILQRSettings,
+    backward_pass,
+    box_qp,
+    linearize,
+    rollout,
+    solve,
+)
+from agents.models import LinearDynamics
+from agents.ocp import HybridProblem, IdentityTransition, LinearTransition, Phase, Switch
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(20240611)
+
+
+# --------------------------------------------------------------------------------------
+# problems
+# --------------------------------------------------------------------------------------
+class Pendulum:
+    """θ̈ = −(g/l) sin θ − b θ̇ + u (unit inertia)."""
+
+    n_x, n_u = 2, 1
+
+    def f(self, x, u):
+        return np.stack([x[:, 1], -9.81 * np.sin(x[:, 0]) - 0.1 * x[:, 1] + u[:, 0]], axis=1)
+
+    def linearize(self, x, u):
+        n = x.shape[0]
+        fx = np.zeros((n, 2, 2))
+        fx[:, 0, 1] = 1.0
+        fx[:, 1, 0] = -9.81 * np.cos(x[:, 0])
+        fx[:, 1, 1] = -0.1
+        fu = np.zeros((n, 2, 1))
+        fu[:, 1, 0] = 1.0
+        return self.f(x, u), fx, fu
+
+    def f_x(self, x, u):
+        return self.linearize(x, u)[1]
+
+    def f_u(self, x, u):
+        return self.linearize(x, u)[2]
+
+
+def pendulum_problem(u_max=3.0, n_steps=200, dt=0.02) -> HybridProblem:
+    ph = Phase(
+        Pendulum(), QuadraticRunningCost(np.zeros((2, 2)), [0.01], name="effort"), n_steps, dt
+    )
+    term = QuadraticPointCost(np.diag([100.0, 10.0]), [np.pi, 0.0], name="upright")
+    return HybridProblem([ph], [], term, [0.0, 0.0], u_min=[-u_max], u_max=[u_max])
+
+
+def random_lq(rng, n_x=4, n_u=2):
+    Ac = 0.5 * rng.normal(size=(n_x, n_x))
+    Bc = rng.normal(size=(n_x, n_u))
+    return Ac, Bc
+
+
+def spd(rng, n, scale=1.0):
+    M = rng.normal(size=(n, n))
+    return scale * (M @ M.T / n + 0.5 * np.eye(n))
+
+
+def two_phase_lq(rng, u_min=None, u_max=None):
+    """Two linear phases, a random transition Δ(x) = Gx + c and quadratic costs with references."""
+    n_x, n_u = 4, 2
+    A1, B1 = random_lq(rng, n_x, n_u)
+    A2, B2 = random_lq(rng, n_x, n_u)
+    G = np.eye(n_x) + 0.5 * rng.normal(size=(n_x, n_x))
+    c = rng.normal(size=n_x)
+    ph1 = Phase(
+        LinearDynamics(A1, B1),
+        QuadraticRunningCost(
+            spd(rng, n_x, 0.5), spd(rng, n_u, 0.2), rng.normal(size=n_x), rng.normal(size=n_u)
+        ),
+        30,
+        0.03,
+    )
+    ph2 = Phase(
+        LinearDynamics(A2, B2, c=0.3 * rng.normal(size=n_x)),
+        QuadraticRunningCost(spd(rng, n_x, 0.5), spd(rng, n_u, 0.2), rng.normal(size=n_x)),
+        20,
+        0.05,
+    )
+    sw = Switch(
+        LinearTransition(G, c), QuadraticPointCost(spd(rng, n_x, 5.0), rng.normal(size=n_x))
+    )
+    term = QuadraticPointCost(spd(rng, n_x, 10.0), rng.normal(size=n_x))
+    return HybridProblem([ph1, ph2], [sw], term, rng.normal(size=n_x), u_min=u_min, u_max=u_max)
+
+
+def lq_residuals(problem: HybridProblem, U: np.ndarray) -> np.ndarray:
+    """Residual vector r(U) with J = ‖r‖², by an independent Euler simulation (eq. 12, 16)."""
+    r = []
+    x = problem.x0.copy()
+    k0 = 0
+    for j, ph in enumerate(problem.phases):
+        dyn, cost, dt = ph.dynamics, ph.running_cost, ph.dt
+        Cq = np.linalg.cholesky(cost.Q).T
+        Cr = np.linalg.cholesky(cost.R).T
+        for k in range(ph.n_steps):
+            u = U[k0 + k]
+            r.append(np.sqrt(dt) * Cq @ (x - cost.x_ref))
+            r.append(np.sqrt(dt) * Cr @ (u - cost.u_ref))
+            x = x + dt * (dyn.A @ x + dyn.B @ u + dyn.c)
+        k0 += ph.n_steps
+        pc = problem.switches[j].via_cost if j < problem.n_phases - 1 else problem.terminal_cost
+        r.append(np.linalg.cholesky(pc.Q).T @ (x - pc.x_ref))
+        if j < problem.n_phases - 1:
+            tr = problem.switches[j].transition
+            x = tr.G @ x + tr.c
+    return np.concatenate(r)
+
+
+def lq_reference(problem: HybridProblem, bounded: bool):
+    M, n_u = sum(problem.n_steps), problem.n_u
+    U0 = np.zeros((M, n_u))
+    r0 = lq_residuals(problem, U0)
+    J = np.empty((r0.size, M * n_u))
+    for i in range(M * n_u):
+        e = np.zeros(M * n_u)
+        e[i] = 1.0
+        J[:, i] = lq_residuals(problem, e.reshape(M, n_u)) - r0
+    if bounded:
+        lo = np.tile(problem.u_min, M)
+        hi = np.tile(problem.u_max, M)
+        sol = lsq_linear(J, -r0, bounds=(lo, hi), tol=1e-14, method="bvls")
+        u = sol.x
+    else:
+        u = np.linalg.lstsq(J, -r0, rcond=None)[0]
+    return u.reshape(M, n_u), float(np.sum((r0 + J @ u) ** 2))
+
+
+# --------------------------------------------------------------------------------------
+# LQ references
+# --------------------------------------------------------------------------------------
+def test_lq_single_phase_matches_riccati(rng):
+    n_x, n_u, N, dt = 4, 2, 50, 0.02
+    Ac, Bc = random_lq(rng, n_x, n_u)
+    Q, R, Qf = spd(rng, n_x), spd(rng, n_u, 0.1), spd(rng, n_x, 10.0)
+    ph = Phase(LinearDynamics(Ac, Bc), QuadraticRunningCost(Q, R), N, dt)
+    problem = HybridProblem([ph], [], QuadraticPointCost(Qf), rng.normal(size=n_x))
+    res = solve(problem)
+    assert res.success
+    # discrete Riccati with the cost Hessians (h = xᵀQx + uᵀRu ⇒ ∇² = 2Q, 2R) times Δt
+    A, B = np.eye(n_x) + dt * Ac, dt * Bc
+    P = 2 * Qf
+    gains = []
+    for _ in range(N):
+        K = np.linalg.solve(2 * dt * R + B.T @ P @ B, B.T @ P @ A)
+        gains.append(K)
+        P = 2 * dt * Q + A.T @ P @ (A - B @ K)
+    gains = gains[::-1]
+    # tolerance: round-off only (the LQ problem is solved exactly by one unregularised pass)
+    assert res.cost == pytest.approx(0.5 * problem.x0 @ P @ problem.x0, rel=1e-10)
+    np.testing.assert_allclose(res.L[0], -np.array(gains), atol=1e-9)
+    # the nominal is the Riccati closed loop (to the solver's stopping tolerance: the last
+    # steps are taken with λ > 0 and stop at tol_grad = 1e-4 relative step size)
+    x = problem.x0.copy()
+    for k in range(N):
+        np.testing.assert_allclose(res.u[0][k], -gains[k] @ x, atol=1e-5)
+        x = A @ x + B @ res.u[0][k]
+
+
+def test_two_phase_lq_matches_least_squares(rng):
+    """The switch update S⁻ = ΓᵀS⁺Γ + ψ_xx, s⁻ = Γᵀs⁺ + ψ_x gives the exact LQ optimum."""
+    problem = two_phase_lq(rng)
+    res = solve(problem)
+    assert res.success
+    u_ref, J_ref = lq_reference(problem, bounded=False)
+    assert res.cost == pytest.approx(J_ref, rel=1e-9)
+    np.testing.assert_allclose(res.u_stacked, u_ref, atol=1e-7)
+    # the Γ-propagated value gradient at x0 is ∂J*/∂x0 (envelope): check by finite differences
+    lin = linearize(problem, rollout(problem, res.u_stacked).trajectory(0))
+    bp = backward_pass(lin, res.u_stacked, problem.u_min, problem.u_max, 0.0)
+    eps = 1e-5
+    fd = np.empty(problem.n_x)
+    for i in range(problem.n_x):
+        e = np.zeros(problem.n_x)
+        e[i] = eps
+        jp = lq_reference(_with_x0(problem, problem.x0 + e), bounded=False)[1]
+        jm = lq_reference(_with_x0(problem, problem.x0 - e), bounded=False)[1]
+        fd[i] = (jp - jm) / (2 * eps)
+    np.testing.assert_allclose(bp.Vx0, fd, rtol=1e-5, atol=1e-6)
+
+
+def _with_x0(problem, x0):
+    import dataclasses
+
+    return dataclasses.replace(problem, x0=x0)
+
+
+def test_two_phase_lq_box_matches_bounded_least_squares(rng):
+    """With binding limits iLQR + box QP reaches the optimum of the convex box-constrained QP."""
+    problem = two_phase_lq(rng, u_min=[-0.8, -0.5], u_max=[0.8, 0.4])
+    res = solve(problem, settings=ILQRSettings(tol_grad=1e-9, tol_fun=1e-13))
+    u_ref, J_ref = lq_reference(problem, bounded=True)
+    assert np.any(np.isclose(u_ref, problem.u_min) | np.isclose(u_ref, problem.u_max))
+    assert res.cost == pytest.approx(J_ref, rel=1e-7)
+    np.testing.assert_allclose(res.u_stacked, u_ref, atol=1e-4)
+
+
+# --------------------------------------------------------------------------------------
+# nonlinear behaviour
+# --------------------------------------------------------------------------------------
+def test_pendulum_swing_up_converges_with_binding_limits():
+    problem = pendulum_problem(u_max=3.0)
+    res = solve(problem)
+    assert res.success, res.message
+    assert abs(res.x[0][-1, 0] - np.pi) < 0.01 and abs(res.x[0][-1, 1]) < 0.05
+    u = res.u[0]
+    assert np.all(u >= -3.0) and np.all(u <= 3.0)
+    assert np.mean(np.isclose(np.abs(u), 3.0)) > 0.2  # the limits bind
+    # feedback only on free dimensions: zero gains exactly where the box QP clamps, which
+    # here is every saturated knot, and nowhere else
+    sat = np.isclose(np.abs(u[:, 0]), 3.0)
+    zero_gain = np.abs(res.L[0]).max(axis=(1, 2)) == 0.0
+    np.testing.assert_array_equal(zero_gain, sat)
+    # the feedback law stays in the box for perturbed states
+    for k in range(0, 200, 7):
+        uk = res.feedback(res.x[0][k] + np.array([0.5, -2.0]), 0, k)
+        assert -3.0 <= uk[0] <= 3.0
+
+
+def test_cost_never_increases_across_iterations():
+    res = solve(pendulum_problem(u_max=3.0))
+    costs = [r.cost for r in res.history]
+    assert np.all(np.diff(costs) <= 0.0)
+    accepted = [r for r in res.history if r.accepted]
+    assert all(r.improvement >= 0 for r in accepted)
+
+
+def test_warm_start_needs_fewer_iterations():
+    problem = pendulum_problem(u_max=3.0)
+    first = solve(problem)
+    changed = problem.scaled([1.05])
+    cold = solve(changed)
+    warm = solve(changed, first)
+    assert warm.success and cold.success
+    assert warm.nit < cold.nit
+    assert warm.cost <= cold.cost * (1 + 1e-3)
+
+
+def test_non_convergence_warns_and_sets_success_false():
+    with pytest.warns(ILQRConvergenceWarning, match="did not converge"):
+        res = solve(pendulum_problem(), settings=ILQRSettings(max_iter=3))
+    assert not res.success and res.status == 2
+    assert res.message == ILQRResult.MESSAGES[2] and res.nit == 3
+
+
+def test_callback_receives_records_and_can_stop():
+    seen = []
+
+    def cb(rec):
+        seen.append(rec)
+        return len(seen) >= 2
+
+    with pytest.warns(ILQRConvergenceWarning):
+        res = solve(pendulum_problem(), callback=cb)
+    assert res.status == 5 and len(seen) == 2 and res.nit == 2
+    assert seen[0].t_linearize >= 0 and seen[0].t_backward > 0 and seen[0].t_line_search > 0
+
+
+def test_batched_rollout_equals_single_rollouts(rng):
+    problem = two_phase_lq(rng, u_min=[-0.5, -0.5], u_max=[0.5, 0.5])
+    M = sum(problem.n_steps)
+    u = rng.uniform(-0.4, 0.4, size=(M, 2))
+    nominal = rollout(problem, u).trajectory(0)
+    l = rng.normal(size=(M, 2)) * 0.3  # noqa: E741
+    L = rng.normal(size=(M, 2, 4)) * 0.1
+    alphas = [1.0, 0.3, 0.01]
+    batch = rollout(problem, u, x_nom=nominal.x, l=l, L=L, alphas=alphas)
+    for i, a in enumerate(alphas):
+        single = rollout(problem, u, x_nom=nominal.x, l=l, L=L, alphas=[a]).trajectory(0)
+        assert batch.cost[i] == pytest.approx(single.cost, rel=1e-12)
+        np.testing.assert_allclose(batch.x[1][i], single.x[1], atol=1e-12)
+    # with L = 0 the closed loop is the open loop of clip(ū + α l)
+    ol = rollout(problem, np.clip(u + 0.3 * l, -0.5, 0.5)).trajectory(0)
+    cl = rollout(problem, u, x_nom=nominal.x, l=l, L=np.zeros_like(L), alphas=[0.3]).trajectory(0)
+    assert cl.cost == pytest.approx(ol.cost, rel=1e-12)
+    # the switch applies Δ to the pre-switch state
+    tr = problem.switches[0].transition
+    np.testing.assert_allclose(nominal.x[1][0], tr.G @ nominal.x[0][-1] + tr.c, atol=1e-12)
+
+
+def test_result_fields_and_cost_terms(rng):
+    problem = two_phase_lq(rng)
+    res = solve(problem)
+    assert [x.shape for x in res.x] == [(31, 4), (21, 4)]
+    assert [L.shape for L in res.L] == [(30, 2, 4), (20, 2, 4)]
+    np.testing.assert_allclose(res.switching_times, [30 * 0.03])
+    assert res.final_time == pytest.approx(30 * 0.03 + 20 * 0.05)
+    np.testing.assert_allclose(res.t[1][[0, -1]], [0.9, 1.9])
+    assert sum(res.cost_terms.values()) == pytest.approx(res.cost, rel=1e-12)
+    assert sum(res.phase_costs) == pytest.approx(res.cost, rel=1e-12)
+    assert {
+        "phase0.quadratic_x",
+        "phase1.quadratic_u",
+        "switch1.quadratic",
+        "terminal.quadratic",
+    } <= set(res.cost_terms)
+    assert res.locate(0.0) == (0, 0) and res.locate(0.95) == (1, 1) and res.locate(5.0) == (1, 19)
+
+
+# --------------------------------------------------------------------------------------
+# box QP
+# --------------------------------------------------------------------------------------
+def brute_force_box_qp(H, g, lo, hi):
+    n = g.size
+    best, best_x = np.inf, None
+    for assign in itertools.product((0, 1, 2), repeat=n):  # 0 free, 1 lower, 2 upper
+        x = np.zeros(n)
+        fixed = np.array([a != 0 for a in assign])
+        if any(
+            (a == 1 and not np.isfinite(lo[i])) or (a == 2 and not np.isfinite(hi[i]))
+            for i, a in enumerate(assign)
+        ):
+            continue
+        for i, a in enumerate(assign):
+            if a == 1:
+                x[i] = lo[i]
+            elif a == 2:
+                x[i] = hi[i]
+        fr = ~fixed
+        if fr.any():
+            x[fr] = np.linalg.solve(H[np.ix_(fr, fr)], -(g[fr] + H[np.ix_(fr, fixed)] @ x[fixed]))
+        if np.all(x >= lo - 1e-12) and np.all(x <= hi + 1e-12):
+            v = 0.5 * x @ H @ x + g @ x
+            if v < best:
+                best, best_x = v, x
+    return best_x, best
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4])
+def test_box_qp_matches_brute_force(rng, n):
+    for _ in range(40):
+        H = spd(rng, n)
+        g = 2.0 * rng.normal(size=n)
+        lo = -rng.uniform(0.1, 1.0, size=n)
+        hi = rng.uniform(0.1, 1.0, size=n)
+        lo[rng.random(n) < 0.2] = -np.inf
+        hi[rng.random(n) < 0.2] = np.inf
+        x0 = rng.normal(size=n)
+        res = box_qp(H, g, lo, hi, x0)
+        assert res.status >= 1, res.message
+        x_ref, v_ref = brute_force_box_qp(H, g, lo, hi)
+        v = 0.5 * res.x @ H @ res.x + g @ res.x
+        assert v == pytest.approx(v_ref, rel=1e-8, abs=1e-10)
+        np.testing.assert_allclose(res.x, x_ref, atol=1e-6)
+        assert np.all(res.x >= lo) and np.all(res.x <= hi)
+        at_bound = np.isclose(res.x, lo) | np.isclose(res.x, hi)
+        assert np.all(res.free | at_bound)
+
+
+def test_box_qp_unbounded_and_indefinite():
+    H = np.array([[2.0, 0.5], [0.5, 1.0]])
+    g = np.array([1.0, -1.0])
+    res = box_qp(H, g, [-np.inf] * 2, [np.inf] * 2)
+    assert res.status == 3
+    np.testing.assert_allclose(res.x, -np.linalg.solve(H, g))
+    bad = box_qp(np.array([[1.0, 0.0], [0.0, -1.0]]), g, [-1.0, -1.0], [1.0, 1.0])
+    assert bad.status == -1
+
+
+# --------------------------------------------------------------------------------------
+# bad input
+# --------------------------------------------------------------------------------------
+def _phase(n_x=2, n_u=1, n_steps=10, dt=0.1):
+    return Phase(
+        LinearDynamics(np.eye(n_x), np.ones((n_x, n_u))),
+        QuadraticRunningCost(np.eye(n_x), np.eye(n_u)),
+        n_steps,
+        dt,
+    )
+
+
+BAD_PROBLEMS = [
+    (lambda: Phase(_phase().dynamics, _phase().running_cost, 0, 0.1), "n_steps"),
+    (lambda: Phase(_phase().dynamics, _phase().running_cost, 2.5, 0.1), "n_steps"),
+    (lambda: Phase(_phase().dynamics, _phase().running_cost, 10, -0.1), "dt"),
+    (lambda: Phase(_phase().dynamics, _phase().running_cost, 10, float("nan")), "dt"),
+    (lambda: Phase(object(), _phase().running_cost, 10, 0.1), "n_x"),
+    (lambda: Phase(_phase().dynamics, object(), 10, 0.1), "running_cost"),
+    (lambda: Switch(object()), "transition"),
+    (lambda: HybridProblem([], [], None, [0.0, 0.0]), "phases"),
+    (lambda: HybridProblem([_phase(), _phase()], [], None, [0.0, 0.0]), "len\\(switches\\)"),
+    (lambda: HybridProblem([_phase()], [Switch(IdentityTransition(2))], None, [0, 0]), "switches"),
+    (
+        lambda: HybridProblem(
+            [_phase(), _phase(n_x=3)], [Switch(IdentityTransition(2))], None, [0.0, 0.0]
+        ),
+        "share",
+    ),
+    (lambda: HybridProblem([_phase()], [], None, [0.0, 0.0, 0.0]), "x0"),
+    (lambda: HybridProblem([_phase()], [], None, [0.0, np.nan]), "x0"),
+    (lambda: HybridProblem([_phase()], [], None, [0.0, 0.0], u_min=[1.0], u_max=[0.0]), "u_min"),
+    (lambda: HybridProblem([_phase()], [], None, [0.0, 0.0], u_min=[0.0, 0.0]), "u_min"),
+    (lambda: HybridProblem([_phase()], [], object(), [0.0, 0.0]), "terminal_cost"),
+    (lambda: HybridProblem([_phase()], [], None, [0.0, 0.0]).scaled([0.0]), "beta"),
+    (lambda: HybridProblem([_phase()], [], None, [0.0, 0.0]).scaled([1.0, 1.0]), "beta"),
+    (lambda: solve(HybridProblem([_phase()], [], None, [0.0, 0.0]), np.zeros((9, 1))), "shape"),
+    (lambda: ILQRSettings(reg_type=3), "reg_type"),
+    (lambda: ILQRSettings(alphas=(1.0, 2.0)), "alphas"),
+    (lambda: ILQRSettings(lambda_factor=1.0), "lambda_factor"),
+    (lambda: ILQRSettings(max_iter=-1), "max_iter"),
+]
+
+
+@pytest.mark.parametrize("make, match", BAD_PROBLEMS, ids=[m for _, m in BAD_PROBLEMS])
+def test_bad_definitions_raise_value_error(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
+def test_problem_scaling_and_splitting():
+    problem = HybridProblem(
+        [_phase(n_steps=10, dt=0.1), _phase(n_steps=5, dt=0.2)],
+        [Switch(IdentityTransition(2))],
+        None,
+        [1.0, 0.0],
+    )
+    sc = problem.scaled([2.0, 0.5])
+    np.testing.assert_allclose(sc.dts, [0.05, 0.4])
+    np.testing.assert_allclose(sc.switching_times, [0.5])
+    assert sc.final_time == pytest.approx(2.5)
+    parts = problem.split_controls(np.arange(15.0).reshape(15, 1))
+    assert [p.shape for p in parts] == [(10, 1), (5, 1)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = solve(problem, parts)
+    assert res.success

@@ -1,0 +1,190 @@
+"""Tests of the temporal optimisation (agents.temporal): adjoint gradients vs finite differences."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agents.costs import QuadraticPointCost, QuadraticRunningCost
+from agents.ilqr import ILQRSettings, rollout, solve
+from agents.ocp import HybridProblem, Phase, Switch
+from agents.temporal import (
+    TemporalSettings,
+    beta_gradient,
+    duration_gradient,
+    optimise_durations,
+)
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(7)
+
+
+class Pendulum:
+    """θ̈ = −(g/l) sin θ − b θ̇ + u."""
+
+    n_x, n_u = 2, 1
+
+    def __init__(self, g=9.81, b=0.1):
+        self.g, self.b = g, b
+
+    def f(self, x, u):
+        return np.stack([x[:, 1], -self.g * np.sin(x[:, 0]) - self.b * x[:, 1] + u[:, 0]], axis=1)
+
+    def linearize(self, x, u):
+        n = x.shape[0]
+        fx = np.zeros((n, 2, 2))
+        fx[:, 0, 1] = 1.0
+        fx[:, 1, 0] = -self.g * np.cos(x[:, 0])
+        fx[:, 1, 1] = -self.b
+        fu = np.zeros((n, 2, 1))
+        fu[:, 1, 0] = 1.0
+        return self.f(x, u), fx, fu
+
+    def f_x(self, x, u):
+        return self.linearize(x, u)[1]
+
+    def f_u(self, x, u):
+        return self.linearize(x, u)[2]
+
+
+class KickTransition:
+    """A nonlinear transition: Δ(θ, ω) = (θ + 0.3 sin ω, −0.8 ω + 0.1 θ²)."""
+
+    def Delta(self, x):  # noqa: N802
+        x = np.asarray(x, dtype=float)
+        th, om = x[..., 0], x[..., 1]
+        return np.stack([th + 0.3 * np.sin(om), -0.8 * om + 0.1 * th**2], axis=-1)
+
+    def Gamma(self, x):  # noqa: N802
+        x = np.asarray(x, dtype=float)
+        th, om = x[..., 0], x[..., 1]
+        G = np.zeros(x.shape[:-1] + (2, 2))
+        G[..., 0, 0] = 1.0
+        G[..., 0, 1] = 0.3 * np.cos(om)
+        G[..., 1, 0] = 0.2 * th
+        G[..., 1, 1] = -0.8
+        return G
+
+
+def hybrid_pendulum(n_steps=(60, 40), dt=(0.02, 0.025), u_max=4.0, q=(0.1, 0.01)) -> HybridProblem:
+    """Swing to a via point, a kick transition, then to a terminal target."""
+    run = QuadraticRunningCost(np.diag(q), [0.05], name="effort")
+    ph = [Phase(Pendulum(), run, n, d) for n, d in zip(n_steps, dt, strict=True)]
+    via = QuadraticPointCost(np.diag([50.0, 2.0]), [1.5, 0.0], name="via")
+    term = QuadraticPointCost(np.diag([50.0, 2.0]), [-0.5, 0.0], name="target")
+    return HybridProblem(
+        ph, [Switch(KickTransition(), via)], term, [0.2, 0.0], u_min=[-u_max], u_max=[u_max]
+    )
+
+
+def cost_at_beta(problem, beta, u):
+    return rollout(problem.scaled(beta), u).cost[0]
+
+
+def test_gamma_propagated_costate_matches_finite_differences(rng):
+    """λ_0 = ∂J/∂x0 through a nonlinear switch (λ⁻ = ψ_x + Γᵀλ⁺), controls fixed."""
+    problem = hybrid_pendulum()
+    u = rng.uniform(-2, 2, size=(100, 1))
+    grad = duration_gradient(problem, u)
+    import dataclasses
+
+    eps = 1e-6
+    for i in range(2):
+        e = np.zeros(2)
+        e[i] = eps
+        jp = rollout(dataclasses.replace(problem, x0=problem.x0 + e), u).cost[0]
+        jm = rollout(dataclasses.replace(problem, x0=problem.x0 - e), u).cost[0]
+        assert grad.costates[0][0, i] == pytest.approx((jp - jm) / (2 * eps), rel=1e-6, abs=1e-8)
+    # and at the post-switch state: λ_{1,0} = ∂J/∂x_{1,0}
+    assert grad.costates[1].shape == (41, 2)
+
+
+@pytest.mark.parametrize("beta", [[1.0, 1.0], [0.8, 1.3]])
+def test_beta_gradient_matches_finite_differences(rng, beta):
+    problem = hybrid_pendulum()
+    u = np.clip(rng.normal(size=(100, 1)) * 2, -4, 4)
+    beta = np.array(beta)
+    g = beta_gradient(problem, beta, u)
+    assert g.cost == pytest.approx(cost_at_beta(problem, beta, u), rel=1e-12)
+    # O(h²) central differences; the Euler-discretised J is smooth in β
+    h = 1e-6
+    for j in range(2):
+        e = np.zeros(2)
+        e[j] = h
+        fd = (cost_at_beta(problem, beta + e, u) - cost_at_beta(problem, beta - e, u)) / (2 * h)
+        assert g.dJ_dbeta[j] == pytest.approx(fd, rel=1e-5, abs=1e-7)
+    # consistency of the two parametrisations: ∂J/∂β = −(Δt⁰/β²) ∂J/∂Δt
+    dt0 = problem.dts
+    np.testing.assert_allclose(g.dJ_dbeta, -(dt0 / beta**2) * g.dJ_ddt, rtol=1e-12)
+
+
+def test_gradient_at_optimum_is_derivative_of_reoptimised_cost():
+    """Envelope theorem: ∂J*/∂β ≈ ∂J/∂β at the converged controls (loose: re-optimised FD)."""
+    problem = hybrid_pendulum()
+    s = ILQRSettings(tol_fun=1e-12, tol_grad=1e-8, max_iter=400)
+    res = solve(problem, settings=s)
+    g = beta_gradient(problem, np.ones(2), res.u).dJ_dbeta
+    h = 1e-3
+    for j in range(2):
+        e = np.zeros(2)
+        e[j] = h
+        jp = solve(problem.scaled(1 + e), res, s).cost
+        jm = solve(problem.scaled(1 - e), res, s).cost
+        assert g[j] == pytest.approx((jp - jm) / (2 * h), rel=0.05, abs=1e-3)
+
+
+def test_optimise_durations_lowers_cost_and_respects_bounds():
+    # a state cost that makes long phases expensive and limits that make short ones so:
+    # the optimum is inside the β box
+    problem = hybrid_pendulum(n_steps=(50, 40), dt=(0.03, 0.03), u_max=8.0, q=(1.0, 0.1))
+    ts = TemporalSettings(max_outer=30)
+    records = []
+    out = optimise_durations(problem, None, ILQRSettings(max_iter=300), ts, callback=records.append)
+    assert out.success, out.message
+    assert out.cost < 0.9 * out.initial_result.cost
+    assert np.all(np.diff(out.cost_history) < 0)
+    assert np.all(out.beta > 0.3) and np.all(out.beta < 3.0)
+    np.testing.assert_allclose(out.durations_final, out.durations_initial / out.beta)
+    np.testing.assert_allclose(out.durations_initial, [1.5, 1.2])
+    assert out.switching_times_final[0] == pytest.approx(out.durations_final[0])
+    assert out.final_time_final == pytest.approx(out.durations_final.sum())
+    assert out.result.problem.dts == pytest.approx(problem.dts / out.beta)
+    assert len(records) == out.n_outer and len(out.beta_history) == len(out.cost_history)
+    assert out.n_inner_solves >= len(out.cost_history)
+    # starting from other durations reaches the same optimum (loose: stopping at 1e-4 in J)
+    other = hybrid_pendulum(n_steps=(50, 40), dt=(0.05, 0.05), u_max=8.0, q=(1.0, 0.1))
+    out2 = optimise_durations(other, None, ILQRSettings(max_iter=300), ts)
+    np.testing.assert_allclose(out2.durations_final, out.durations_final, rtol=0.05)
+    assert out2.cost == pytest.approx(out.cost, rel=1e-2)
+
+
+def test_optimise_durations_clips_beta_at_bound():
+    problem = hybrid_pendulum(n_steps=(50, 40), dt=(0.02, 0.02))
+    ts = TemporalSettings(max_outer=4, beta_min=0.95, beta_max=1.05, initial_step=0.5)
+    out = optimise_durations(problem, None, ILQRSettings(max_iter=300), ts)
+    assert np.all(out.beta >= 0.95 - 1e-15) and np.all(out.beta <= 1.05 + 1e-15)
+    assert np.any(np.isclose(out.beta, 0.95) | np.isclose(out.beta, 1.05))
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"beta_min": 0.0}, "beta_min"),
+        ({"beta_min": 1.2}, "beta_min"),
+        ({"beta_max": 0.9}, "beta_max"),
+        ({"step_shrink": 1.0}, "step_shrink"),
+        ({"initial_step": 0.0}, "initial_step"),
+        ({"max_outer": -1}, "max_outer"),
+    ],
+)
+def test_bad_temporal_settings_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        TemporalSettings(**kwargs)
+
+
+def test_duration_gradient_bad_beta():
+    problem = hybrid_pendulum()
+    with pytest.raises(ValueError, match="beta"):
+        duration_gradient(problem, np.zeros((100, 1)), beta=[1.0, -1.0])
