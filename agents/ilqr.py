@@ -36,7 +36,7 @@ import numpy as np
 from numba import njit
 
 from .ocp import HybridProblem
-from .types import Array
+from .types import Array, Dynamics
 
 __all__ = [
     "MESSAGES",
@@ -53,6 +53,8 @@ __all__ = [
     "BOXQP_MESSAGES",
     "box_qp",
     "rollout",
+    "discrete_step",
+    "discrete_jacobians",
     "linearize",
     "backward_pass",
     "line_search",
@@ -738,9 +740,10 @@ class Linearization:
     """Local LQ model along a trajectory, stacked over phases (``M = ΣN_j`` knots).
 
     Attributes:
-        A: ``I + Δt f_x`` ``[M, n_x, n_x]`` (eq. 12).
-        B: ``Δt f_u`` ``[M, n_x, n_u]`` (eq. 12).
-        f: Continuous-time ``f`` at the knots ``[M, n_x]`` (used by the duration gradient).
+        A: ``∂x_{k+1}/∂x_k``, ``I + Δt f_x`` for Euler ``[M, n_x, n_x]`` (eq. 12).
+        B: ``∂x_{k+1}/∂u_k``, ``Δt f_u`` for Euler ``[M, n_x, n_u]`` (eq. 12).
+        f: ``∂x_{k+1}/∂Δt`` at the knots ``[M, n_x]`` (= ``f`` for Euler; used by the
+            duration gradient).
         hx, hu, hxx, hux, huu: Running-cost derivatives times Δt (eq. 16).
         starts: Knot offsets of the phases ``[n_phases + 1]``.
         G: ``Γ`` at the switches ``[K, n_x, n_x]`` (eq. 13).
@@ -938,6 +941,69 @@ def _starts(problem: HybridProblem) -> Array:
     return np.cumsum((0,) + problem.n_steps).astype(np.int64)
 
 
+def _rk4_rate(f: Callable[[Array, Array], Array], x: Array, u: Array, dt: float) -> Array:
+    """Mean RK4 slope: the classical step is ``x + Δt · rate`` (zero-order-hold ``u``)."""
+    k1 = f(x, u)
+    k2 = f(x + 0.5 * dt * k1, u)
+    k3 = f(x + 0.5 * dt * k2, u)
+    k4 = f(x + dt * k3, u)
+    return (k1 + 2.0 * (k2 + k3) + k4) / 6.0
+
+
+def discrete_step(dynamics: Dynamics, x: Array, u: Array, dt: float, integrator: str = "euler") -> Array:
+    """One step of a phase's discretisation for a batch: ``x_{k+1}`` ``(N, n_x)``.
+
+    ``"euler"`` is the paper's eq. (12); ``"rk4"`` the classical fourth-order Runge-Kutta step.
+    """
+    if integrator == "euler":
+        return x + dt * dynamics.f(x, u)
+    if integrator == "rk4":
+        return x + dt * _rk4_rate(dynamics.f, x, u, dt)
+    raise ValueError(f"integrator must be one of ('euler', 'rk4'), got {integrator!r}")
+
+
+def discrete_jacobians(
+    dynamics: Dynamics, x: Array, u: Array, dt: float, integrator: str = "euler"
+) -> tuple[Array, Array, Array]:
+    """``(∂x_{k+1}/∂Δt, A, B)`` of :func:`discrete_step` for a batch of knots.
+
+    Euler (eq. 12): ``∂x_{k+1}/∂Δt = f``, ``A = I + Δt f_x``, ``B = Δt f_u``. RK4: the chain rule
+    through the stages ``k_i`` with stage Jacobians ``A_i = f_x(x_i)``, ``B_i = f_u(x_i)``:
+    ``∂k_2/∂x = A_2 (I + Δt/2 ∂k_1/∂x)`` etc., and ``∂k_2/∂Δt = A_2 k_1/2``,
+    ``∂k_3/∂Δt = A_3 (k_2/2 + Δt/2 ∂k_2/∂Δt)``, ``∂k_4/∂Δt = A_4 (k_3 + Δt ∂k_3/∂Δt)``.
+    The Δt-derivative feeds the temporal gradient (SPEC §9) for either integrator.
+
+    Returns:
+        Shapes ``(N, n_x)``, ``(N, n_x, n_x)``, ``(N, n_x, n_u)``.
+    """
+    n_x = x.shape[-1]
+    eye = np.eye(n_x)
+    k1, a1, b1 = dynamics.linearize(x, u)
+    if integrator == "euler":
+        return k1, eye + dt * a1, dt * b1
+    if integrator != "rk4":
+        raise ValueError(f"integrator must be one of ('euler', 'rk4'), got {integrator!r}")
+    h = dt
+    k2, a2, b2 = dynamics.linearize(x + 0.5 * h * k1, u)
+    k3, a3, b3 = dynamics.linearize(x + 0.5 * h * k2, u)
+    k4, a4, b4 = dynamics.linearize(x + h * k3, u)
+    dk2x = a2 + 0.5 * h * (a2 @ a1)
+    dk3x = a3 + 0.5 * h * (a3 @ dk2x)
+    dk4x = a4 + h * (a4 @ dk3x)
+    dk2u = b2 + 0.5 * h * (a2 @ b1)
+    dk3u = b3 + 0.5 * h * (a3 @ dk2u)
+    dk4u = b4 + h * (a4 @ dk3u)
+    mv = np.einsum
+    dk2h = 0.5 * mv("nij,nj->ni", a2, k1)
+    dk3h = mv("nij,nj->ni", a3, 0.5 * k2 + 0.5 * h * dk2h)
+    dk4h = mv("nij,nj->ni", a4, k3 + h * dk3h)
+    rate = (k1 + 2.0 * (k2 + k3) + k4) / 6.0
+    d_dt = rate + h / 6.0 * (2.0 * (dk2h + dk3h) + dk4h)
+    A = eye + h / 6.0 * (a1 + 2.0 * (dk2x + dk3x) + dk4x)
+    B = h / 6.0 * (b1 + 2.0 * (dk2u + dk3u) + dk4u)
+    return d_dt, A, B
+
+
 def rollout(
     problem: HybridProblem,
     u: Array | Sequence[Array],
@@ -946,7 +1012,7 @@ def rollout(
     L: Array | None = None,
     alphas: Sequence[float] | Array | None = None,
 ) -> RolloutBatch:
-    """Nonlinear hybrid rollout (explicit Euler, eq. 12; Δ at the switches, eq. 2).
+    """Nonlinear hybrid rollout (each phase's integrator, eq. 12; Δ at the switches, eq. 2).
 
     Open loop (``x_nom`` None): ``u`` is clipped to the box and applied (batch of one).
     Closed loop: for each ``α`` in ``alphas``,
@@ -983,6 +1049,7 @@ def rollout(
             N, dt = ph.n_steps, ph.dt
             s, e = starts[j], starts[j + 1]
             f = ph.dynamics.f
+            rk4 = ph.integrator == "rk4"
             X = np.empty((N + 1, na, n_x))
             X[0] = x_start
             if closed:
@@ -994,12 +1061,12 @@ def rollout(
                 U = np.empty((N, na, n_u))
                 _feedback_row(X, 0, Uff, xbar, Lj, umin, umax, U)
                 for k in range(N):
-                    F = f(X[k], U[k])
+                    F = _rk4_rate(f, X[k], U[k], dt) if rk4 else f(X[k], U[k])
                     _euler_feedback(X, k, F, dt, Uff, xbar, Lj, umin, umax, U)
             else:
                 U = np.repeat(np.clip(u[s:e], umin, umax)[:, None, :], na, axis=1)
                 for k in range(N):
-                    F = f(X[k], U[k])
+                    F = _rk4_rate(f, X[k], U[k], dt) if rk4 else f(X[k], U[k])
                     _euler(X, k, F, dt)
             # running cost Σ_k h(x_k, u_k) Δt_j (eq. 16), one batched call
             h = ph.running_cost.h(X[:-1].reshape(N * na, n_x), U.reshape(N * na, n_u))
@@ -1052,15 +1119,10 @@ def linearize(problem: HybridProblem, traj: Trajectory) -> Linearization:
     G = np.zeros((K, n_x, n_x))
     psix = np.zeros((K, n_x))
     psixx = np.zeros((K, n_x, n_x))
-    eye = np.eye(n_x)
     for j, ph in enumerate(problem.phases):
         s, e, dt = starts[j], starts[j + 1], ph.dt
         x, u = traj.x[j], traj.u[j]
-        fj, fx, fu = ph.dynamics.linearize(x[:-1], u)
-        f[s:e] = fj
-        np.multiply(fx, dt, out=A[s:e])
-        A[s:e] += eye  # A = I + Δt f_x (eq. 12)
-        np.multiply(fu, dt, out=B[s:e])  # B = Δt f_u (eq. 12)
+        f[s:e], A[s:e], B[s:e] = discrete_jacobians(ph.dynamics, x[:-1], u, dt, ph.integrator)
         d = ph.running_cost.h_derivatives(x[:-1], u)  # eq. (16): derivatives × Δt_j
         np.multiply(d.h_x, dt, out=hx[s:e])
         np.multiply(d.h_u, dt, out=hu[s:e])

@@ -14,7 +14,8 @@ Knot convention (used by the solver and by :class:`agents.ilqr.ILQRResult`):
 * phase ``j`` has controls ``u_{j,0..N_j-1}`` and states ``x_{j,0..N_j}``;
 * ``x_{j,N_j}`` is the pre-switch state ``x(T_{j+1}⁻)``, where ``ψ_{j+1}`` is evaluated;
 * ``x_{j+1,0} = Δ_{j+1}(x_{j,N_j})``; ``x_{0,0} = x0``;
-* explicit Euler inside a phase, ``x_{k+1} = x_k + Δt_j f(x_k, u_k)`` (eq. 12);
+* explicit Euler inside a phase, ``x_{k+1} = x_k + Δt_j f(x_k, u_k)`` (eq. 12), or RK4
+  per phase (``Phase.integrator``);
 * ``J = φ(x_{K,N_K}) + Σ_j ψ_j(x_{j-1,N_{j-1}}) + Σ_j Σ_k h(x_{j,k}, u_{j,k}) Δt_j`` (eq. 16).
 
 Switches are numbered 1..K as in the paper: ``switches[j - 1]`` sits at ``T_j``, between
@@ -33,12 +34,17 @@ import numpy as np
 from .types import Array, Dynamics, PointCost, RunningCost, Transition
 
 __all__ = [
+    "INTEGRATORS",
     "Phase",
     "Switch",
     "HybridProblem",
     "IdentityTransition",
     "LinearTransition",
 ]
+
+
+#: Discretisations a :class:`Phase` may use (see :func:`agents.ilqr.discrete_step`).
+INTEGRATORS = ("euler", "rk4")
 
 
 # --------------------------------------------------------------------------------------
@@ -113,6 +119,10 @@ class Phase:
         n_steps: Number of control knots ``N_j`` (the phase has ``N_j + 1`` states).
         dt: Step ``Δt_j`` [s]; the phase lasts ``N_j Δt_j``.
         name: Optional label used in cost-term names and reports.
+        integrator: Discretisation of ``f`` over one step: ``"euler"`` (the paper's eq. 12,
+            ``x_{k+1} = x_k + Δt f``, ``A = I + Δt f_x``) or ``"rk4"`` (classical Runge-Kutta
+            with zero-order-hold controls; ``A``, ``B`` and ``∂x_{k+1}/∂Δt`` by the chain rule
+            through the four stages). See :data:`INTEGRATORS`.
     """
 
     dynamics: Dynamics
@@ -120,8 +130,11 @@ class Phase:
     n_steps: int
     dt: float
     name: str = ""
+    integrator: str = "euler"
 
     def __post_init__(self) -> None:
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(f"Phase.integrator must be one of {INTEGRATORS}, got {self.integrator!r}")
         object.__setattr__(self, "n_steps", _check_positive_int(self.n_steps, "Phase.n_steps"))
         object.__setattr__(self, "dt", _check_positive_float(self.dt, "Phase.dt"))
         for attr in ("n_x", "n_u"):

@@ -1,0 +1,460 @@
+"""Tests of agents.lwpr (LWPR: locally weighted projection regression).
+
+Reference numbers come from the issue (#4) / ``LWPR_NOTES.md``: the reference C library
+(ipab-slmc/lwpr 1.2.6) reaches nMSE 0.070 / 0.036 / 0.024 / 0.018 on the cross function after
+1k / 5k / 20k / 100k updates with 42 / 54 / 57 / 57 receptive fields (demo settings).
+The goal is within 10 % of those nMSE values with at most 1.3x the fields.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agents.lwpr import FORMAT_VERSION, LWPR
+
+CROSS_SETTINGS = dict(init_D=50.0, init_alpha=250.0, w_gen=0.2)  # reference demo settings
+CUTOFF = 0.001  # reference demo prediction cutoff
+
+
+def cross(X: np.ndarray) -> np.ndarray:
+    """The 'cross' benchmark function, (N, 2) -> (N,)."""
+    return np.maximum.reduce(
+        [
+            np.exp(-10.0 * X[:, 0] ** 2),
+            np.exp(-50.0 * X[:, 1] ** 2),
+            1.25 * np.exp(-5.0 * (X[:, 0] ** 2 + X[:, 1] ** 2)),
+        ]
+    )
+
+
+def cross_stream(n: int, seed: int = 0, noise: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """First n samples of the benchmark's fixed-seed stream (as benchmarks/bench_lwpr.py).
+
+    x ~ U[-1, 1]^2, y = cross(x) + N(0, noise^2); 100k inputs are drawn first, then the noise.
+    """
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-1.0, 1.0, (100_000, 2))
+    y = cross(X) + noise * rng.standard_normal(100_000)
+    return X[:n], y[:n, None]
+
+
+def cross_grid() -> tuple[np.ndarray, np.ndarray]:
+    g = np.linspace(-1.0, 1.0, 41)
+    G = np.array([[a, b] for a in g for b in g])
+    return G, cross(G)
+
+
+def nmse(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
+    return np.mean((pred - target) ** 2, axis=0) / np.var(target, axis=0)
+
+
+def dyn_task(seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return rng.normal(0.0, 0.8, (6, 4)), rng.normal(0.0, 0.3, 6)
+
+
+def dyn_sample(n: int, task, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Dynamics-like data: z = (x; u) with x = (q1, q2, dq1, dq2) and closed-loop u (6-D).
+
+    Outputs are smooth 'residual accelerations' (2-D); the inputs have intrinsic dimension ~4.
+    """
+    K, k = task
+    x = rng.uniform(-1.0, 1.0, (n, 4))
+    u = np.tanh(x @ K.T + k) + rng.normal(0.0, 0.05, (n, 6))
+    Z = np.hstack([x, u])
+    q1, q2, dq1, dq2 = Z[:, 0], Z[:, 1], Z[:, 2], Z[:, 3]
+    y1 = (
+        0.8 * np.sin(q1 + q2) * dq1**2
+        - 0.5 * np.cos(q2) * u[:, 0]
+        + 0.3 * np.tanh(2.0 * u[:, 1] * u[:, 2])
+        + 0.2 * dq2 * u[:, 3]
+    )
+    y2 = (
+        0.6 * np.cos(q1) * dq2 + 0.4 * q2 * u[:, 4] - 0.3 * np.sin(2.0 * u[:, 5]) + 0.25 * dq1 * dq2
+    )
+    return Z, np.stack([y1, y2], axis=1)
+
+
+def state(m: LWPR) -> dict[str, np.ndarray]:
+    """Every array of the model's state, trimmed to the RFs in use."""
+    K = int(m.num_rfs.max())
+    return {
+        "mat": m._rf_mat[:, :K],
+        "vec": m._rf_vec[:, :K],
+        "scal": m._rf_scal[:, :K],
+        "int": m._rf_int[:, :K],
+        "num_rfs": m.num_rfs,
+        "n_pruned": m.n_pruned,
+        "stats": m._stats,
+        "n_data": m._n_data,
+    }
+
+
+def assert_same_state(a: LWPR, b: LWPR) -> None:
+    sa, sb = state(a), state(b)
+    for key in sa:
+        np.testing.assert_array_equal(sa[key], sb[key], err_msg=key)
+
+
+@pytest.fixture(scope="module")
+def cross_model() -> LWPR:
+    X, y = cross_stream(5000)
+    m = LWPR(2, 1, **CROSS_SETTINGS)
+    m.update(X, y)
+    return m
+
+
+@pytest.fixture(scope="module")
+def dyn_model() -> tuple[LWPR, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(1)
+    task = dyn_task(0)
+    Z, Y = dyn_sample(3000, task, rng)
+    m = LWPR(10, 2, init_D=3.0, init_alpha=100.0, w_gen=0.2, norm_in=1.0, norm_out=[1.0, 0.5])
+    m.update(Z, Y + rng.normal(0.0, 0.02, Y.shape))
+    Zt, Yt = dyn_sample(500, task, rng)
+    return m, Zt, Yt
+
+
+# ----------------------------------------------------------------------------- defaults
+def test_defaults_follow_reference():
+    """Defaults of lwpr_init_model (LWPR_NOTES.md §2)."""
+    m = LWPR(3, 2)
+    np.testing.assert_array_equal(m.init_D, 25.0 * np.eye(3))
+    np.testing.assert_array_equal(m.init_M, 5.0 * np.eye(3))
+    np.testing.assert_array_equal(m.init_alpha, np.full((3, 3), 50.0))
+    expected = dict(
+        w_gen=0.1, w_prune=1.0, penalty=1e-6, meta=False, meta_rate=250.0, diag_only=True,
+        update_D=True, init_lambda=0.999, final_lambda=0.99999, tau_lambda=0.9999,
+        init_S2=1e-10, add_threshold=0.5, kernel="Gaussian",
+    )  # fmt: skip
+    for name, value in expected.items():
+        assert getattr(m, name) == value, name
+    np.testing.assert_array_equal(m.norm_in, np.ones(3))
+    np.testing.assert_array_equal(m.norm_out, np.ones(2))
+    assert m.n_data == 0 and m.num_rfs.tolist() == [0, 0]
+    np.testing.assert_array_equal(m.predict(np.zeros(3)), np.zeros(2))
+
+
+def test_init_D_forms():
+    m = LWPR(2, 1, init_D=[4.0, 9.0])
+    np.testing.assert_array_equal(m.init_M, np.diag([2.0, 3.0]))
+    A = np.array([[4.0, 1.0], [1.0, 3.0]])
+    m.init_D = A
+    np.testing.assert_allclose(m.init_M.T @ m.init_M, A, rtol=1e-15)
+    assert m.init_M[1, 0] == 0.0
+
+
+# ----------------------------------------------------------------------------- accuracy
+def test_cross_5k_matches_reference(cross_model):
+    """Reference: nMSE 0.036 with 54 RFs after 5k updates (issue #4); goal within 10 %, <= 1.3x.
+
+    Regression value 0.0341 (55 RFs): this implementation, seed 0, 2025-06 (tolerance 5 %).
+    """
+    G, yt = cross_grid()
+    e = nmse(cross_model.predict(G, cutoff=CUTOFF)[:, 0], yt)
+    assert e <= 0.036 * 1.10
+    assert cross_model.num_rfs[0] <= 1.3 * 54
+    assert e == pytest.approx(0.0341, rel=0.05)
+
+
+def test_cross_1k():
+    """Reference: nMSE 0.070 with 42 RFs after 1k updates."""
+    X, y = cross_stream(1000)
+    m = LWPR(2, 1, **CROSS_SETTINGS)
+    m.update(X, y)
+    G, yt = cross_grid()
+    assert nmse(m.predict(G, cutoff=CUTOFF)[:, 0], yt) <= 0.070 * 1.10
+    assert m.num_rfs[0] <= 1.3 * 42
+
+
+@pytest.mark.slow
+def test_cross_benchmark_100k():
+    """Full benchmark: within 10 % of the reference nMSE (or better) with <= 1.3x the fields."""
+    X, y = cross_stream(100_000)
+    G, yt = cross_grid()
+    m = LWPR(2, 1, **CROSS_SETTINGS)
+    for n, ref_e, ref_k in [(1000, 0.070, 42), (5000, 0.036, 54), (20000, 0.024, 57),
+                            (100000, 0.018, 57)]:  # fmt: skip
+        m.update(X[m.n_data : n], y[m.n_data : n])
+        e = nmse(m.predict(G, cutoff=CUTOFF)[:, 0], yt)
+        assert e <= ref_e * 1.10, (n, e)
+        assert m.num_rfs[0] <= 1.3 * ref_k, (n, m.num_rfs)
+
+
+def test_dynamics_10_in_2_out_learns(dyn_model):
+    """10 inputs, 2 outputs: nMSE on fresh samples well below 1 after 3000 updates.
+
+    Measured (seed 1/0): about 0.04 and 0.02; the bound 0.1 leaves room for platforms.
+    """
+    m, Zt, Yt = dyn_model
+    e = nmse(m.predict(Zt, cutoff=CUTOFF), Yt)
+    assert np.all(e < 0.1), e
+    assert np.all(m.num_rfs > 10)
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        dict(diag_only=False),
+        dict(meta=True),
+        dict(diag_only=False, meta=True, init_D=25.0),
+        dict(kernel="BiSquare"),
+        dict(update_D=False),
+    ],
+    ids=["full-metric", "meta", "full-meta", "bisquare", "fixed-D"],
+)
+def test_variants_learn_cross(options):
+    X, y = cross_stream(3000)
+    m = LWPR(2, 1, **{**CROSS_SETTINGS, **options})
+    m.update(X, y)
+    G, yt = cross_grid()
+    assert nmse(m.predict(G, cutoff=CUTOFF)[:, 0], yt) < 0.1
+    if options.get("diag_only") is False:
+        D = m.rf_D(0, 0)
+        assert np.all(np.isfinite(D)) and np.all(np.linalg.eigvalsh(D) > 0)
+
+
+def test_pruning_removes_overlapping_rfs():
+    X, y = cross_stream(3000)
+    m = LWPR(2, 1, **{**CROSS_SETTINGS, "w_prune": 0.3})
+    m.update(X, y)
+    assert m.n_pruned[0] > 0
+    G, yt = cross_grid()
+    assert nmse(m.predict(G, cutoff=CUTOFF)[:, 0], yt) < 0.2
+
+
+def test_projections_are_added_in_10d(dyn_model):
+    m = dyn_model[0]
+    nreg = [m.rf_nreg(d, k) for d in range(2) for k in range(m.num_rfs[d])]
+    assert min(nreg) >= 2 and max(nreg) > 2 and max(nreg) <= 10
+
+
+# ----------------------------------------------------------------------------- Jacobian
+def _activations(m: LWPR, d: int, x: np.ndarray) -> np.ndarray:
+    """Activations of all RFs of output d at raw input x (Gaussian kernel)."""
+    xn = x / m.norm_in
+    w = []
+    for k in range(m.num_rfs[d]):
+        xt = xn - m.rf_center(d, k) / m.norm_in
+        w.append(np.exp(-0.5 * xt @ m.rf_D(d, k) @ xt))
+    return np.array(w)
+
+
+def _fd_jacobian(m: LWPR, x: np.ndarray, cutoff: float, h: float) -> np.ndarray:
+    J = np.empty((m.n_out, m.n_in))
+    for j in range(m.n_in):
+        e = np.zeros(m.n_in)
+        e[j] = h
+        J[:, j] = (m.predict(x + e, cutoff) - m.predict(x - e, cutoff)) / (2 * h)
+    return J
+
+
+def _crosses_cutoff(m: LWPR, x: np.ndarray, cutoff: float, h: float) -> bool:
+    for d in range(m.n_out):
+        ref = _activations(m, d, x) > cutoff
+        for j in range(m.n_in):
+            for sign in (-1.0, 1.0):
+                e = np.zeros(m.n_in)
+                e[j] = sign * h
+                if np.any((_activations(m, d, x + e) > cutoff) != ref):
+                    return True
+    return False
+
+
+@pytest.mark.parametrize("cutoff", [0.0, CUTOFF])
+@pytest.mark.parametrize("case", ["cross", "dyn"])
+def test_predict_J_matches_finite_differences(case, cutoff, cross_model, dyn_model):
+    """Relative error <= 1e-6 of central differences (h = 1e-6), away from cutoff crossings."""
+    rng = np.random.default_rng(7)
+    if case == "cross":
+        m, pts = cross_model, rng.uniform(-1.0, 1.0, (15, 2))
+    else:
+        m, pts = dyn_model[0], dyn_model[1][:15]
+    h = 1e-6
+    checked = 0
+    for x in pts:
+        if cutoff > 0 and _crosses_cutoff(m, x, cutoff, h):
+            continue
+        y, J = m.predict_J(x, cutoff)
+        np.testing.assert_array_equal(y, m.predict(x, cutoff))
+        J_fd = _fd_jacobian(m, x, cutoff, h)
+        rel = np.linalg.norm(J - J_fd) / max(np.linalg.norm(J), 1e-3)
+        assert rel <= 1e-6, (x, rel)
+        checked += 1
+    assert checked >= 10
+
+
+def test_predict_J_scales_with_normalisation(cross_model, tmp_path):
+    """J in raw units: scaling inputs by a (with norm_in = a) divides J by a."""
+    X, y = cross_stream(2000)
+    a, b = np.array([2.0, 0.5]), 3.0
+    m1 = LWPR(2, 1, **CROSS_SETTINGS)
+    m1.update(X, y)
+    m2 = LWPR(2, 1, **CROSS_SETTINGS, norm_in=a, norm_out=b)
+    m2.update(X * a, y * b)
+    x = np.array([0.1, -0.2])
+    y1, J1 = m1.predict_J(x)
+    y2, J2 = m2.predict_J(x * a)
+    np.testing.assert_allclose(y2, b * y1, rtol=1e-9)
+    np.testing.assert_allclose(J2, b * J1 / a, rtol=1e-7)
+
+
+# ----------------------------------------------------------------------------- batching
+def test_batched_update_equals_one_by_one():
+    rng = np.random.default_rng(3)
+    task = dyn_task(2)
+    Z, Y = dyn_sample(400, task, rng)
+    a = LWPR(10, 2, init_D=3.0, w_gen=0.2, norm_out=[1.0, 2.0])
+    b = LWPR(10, 2, init_D=3.0, w_gen=0.2, norm_out=[1.0, 2.0])
+    yp_batch = a.update(Z, Y)
+    yp_single = np.array([b.update(z, y) for z, y in zip(Z, Y, strict=True)])
+    np.testing.assert_array_equal(yp_batch, yp_single)
+    assert_same_state(a, b)
+    assert a.num_rfs.max() > 16  # the RF arrays grew during the batch
+
+
+@pytest.mark.parametrize("cutoff", [0.0, CUTOFF])
+def test_batched_predict_equals_one_by_one(dyn_model, cutoff):
+    m, Zt, _ = dyn_model
+    Zq = Zt[:40]
+    y = m.predict(Zq, cutoff)
+    yc, conf = m.predict_conf(Zq, cutoff)
+    yj, J = m.predict_J(Zq, cutoff)
+    assert y.shape == (40, 2) and conf.shape == (40, 2) and J.shape == (40, 2, 10)
+    for i, z in enumerate(Zq):
+        np.testing.assert_array_equal(m.predict(z, cutoff), y[i])
+        c1 = m.predict_conf(z, cutoff)
+        np.testing.assert_array_equal(c1[0], yc[i])
+        np.testing.assert_array_equal(c1[1], conf[i])
+        j1 = m.predict_J(z, cutoff)
+        np.testing.assert_array_equal(j1[0], yj[i])
+        np.testing.assert_array_equal(j1[1], J[i])
+    np.testing.assert_array_equal(y, yc)
+    np.testing.assert_array_equal(y, yj)
+
+
+def test_determinism():
+    X, y = cross_stream(1500, seed=5)
+    a = LWPR(2, 1, **CROSS_SETTINGS)
+    b = LWPR(2, 1, **CROSS_SETTINGS)
+    a.update(X, y)
+    b.update(X, y)
+    assert_same_state(a, b)
+
+
+# ----------------------------------------------------------------------------- files
+def test_save_load_round_trip(dyn_model, tmp_path):
+    m, Zt, _ = dyn_model
+    m.meta = True  # non-default hyperparameters survive too
+    m.kernel = "Gaussian"
+    path = tmp_path / "model.lwpr"  # any name; no suffix is appended
+    m.save(path)
+    assert path.exists()
+    with np.load(path, allow_pickle=False) as f:
+        assert int(f["format_version"]) == FORMAT_VERSION
+    r = LWPR.load(path)
+    assert_same_state(m, r)
+    for name in LWPR.HYPERPARAMETERS + ("init_M",):
+        np.testing.assert_array_equal(getattr(r, name), getattr(m, name), err_msg=name)
+    np.testing.assert_array_equal(r.predict_J(Zt)[1], m.predict_J(Zt)[1])
+    np.testing.assert_array_equal(r.predict_conf(Zt)[1], m.predict_conf(Zt)[1])
+    # both continue identically
+    m2 = LWPR.load(path)
+    rng = np.random.default_rng(4)
+    Z, Y = dyn_sample(50, dyn_task(0), rng)
+    m2.update(Z, Y)
+    r.update(Z, Y)
+    assert_same_state(m2, r)
+    m.meta = False
+
+
+def test_load_rejects_other_files(tmp_path):
+    np.savez(tmp_path / "x.npz", a=np.zeros(2))
+    with pytest.raises(ValueError, match="not an agents.lwpr file"):
+        LWPR.load(tmp_path / "x.npz")
+    m = LWPR(1, 1)
+    m.save(tmp_path / "m.npz")
+    data = dict(np.load(tmp_path / "m.npz"))
+    data["format_version"] = np.array(99)
+    np.savez(tmp_path / "future.npz", **data)
+    with pytest.raises(ValueError, match="unsupported format_version 99"):
+        LWPR.load(tmp_path / "future.npz")
+
+
+# ----------------------------------------------------------------------------- confidence
+def test_confidence_bounds_sensible():
+    """conf ~ the noise std inside the data, grows with the noise, 1e20 where no RF is active."""
+    G, _ = cross_grid()
+    medians = []
+    for noise in (0.1, 0.3):
+        X, y = cross_stream(5000, noise=noise)
+        m = LWPR(2, 1, **CROSS_SETTINGS)
+        m.update(X, y)
+        _, conf = m.predict_conf(G, cutoff=CUTOFF)
+        assert np.all(np.isfinite(conf)) and np.all(conf > 0)
+        medians.append(np.median(conf))
+        assert 0.5 * noise < medians[-1] < 2.0 * noise
+        y_far, conf_far = m.predict_conf(np.array([5.0, 5.0]), cutoff=CUTOFF)
+        assert conf_far[0] == 1e20 and y_far[0] == 0.0
+    assert medians[1] > 2.0 * medians[0]
+
+
+# ----------------------------------------------------------------------------- bad inputs
+def _m() -> LWPR:
+    return LWPR(2, 1)
+
+
+BAD_INPUTS = [
+    (lambda: LWPR(0, 1), ValueError, "n_in must be >= 1"),
+    (lambda: LWPR(2.0, 1), TypeError, "n_in must be an int"),
+    (lambda: LWPR(2, 1, wgen=0.2), TypeError, "unrecognized keyword"),
+    (lambda: LWPR(2, 1, w_gen=1.5), ValueError, "w_gen must be in"),
+    (lambda: LWPR(2, 1, w_gen="0.2"), TypeError, "w_gen must be a real number"),
+    (lambda: LWPR(2, 1, init_lambda=1.2), ValueError, "init_lambda must be in"),
+    (lambda: LWPR(2, 1, penalty=-1.0), ValueError, "penalty must be in"),
+    (lambda: LWPR(2, 1, meta="yes"), TypeError, "meta must be a bool"),
+    (lambda: LWPR(2, 1, kernel="gauss"), ValueError, "kernel must be one of"),
+    (lambda: LWPR(2, 1, init_D=[[1.0, 2.0], [2.0, 1.0]]), ValueError, "positive definite"),
+    (lambda: LWPR(2, 1, init_D=[[1.0, 0.5], [0.0, 1.0]]), ValueError, "symmetric"),
+    (lambda: LWPR(2, 1, init_D=np.eye(3)), ValueError, "init_D must be"),
+    (lambda: LWPR(2, 1, init_alpha=-1.0), ValueError, "init_alpha must be finite and > 0"),
+    (lambda: LWPR(2, 1, norm_in=[1.0, 0.0]), ValueError, "norm_in must be finite and > 0"),
+    (lambda: LWPR(2, 1, norm_out=[1.0, 1.0]), ValueError, r"norm_out must be .* shape \(1,\)"),
+    (lambda: _m().update([0.0, 0.0, 0.0], [1.0]), ValueError, r"x must have shape \(2,\)"),
+    (lambda: _m().update([0.0, 0.0], [1.0, 2.0]), ValueError, r"y must have shape \(1,\)"),
+    (lambda: _m().update(np.zeros((3, 2)), np.zeros(4)), ValueError, r"y must have shape \(3, 1\)"),
+    (lambda: _m().update([np.nan, 0.0], [1.0]), ValueError, "x must be finite"),
+    (lambda: _m().update([0.0, 0.0], [np.inf]), ValueError, "y must be finite"),
+    (lambda: _m().update(["a", "b"], [1.0]), TypeError, "x must contain real numbers"),
+    (lambda: _m().predict(np.zeros((4, 3))), ValueError, r"x must have shape"),
+    (lambda: _m().predict([0.0, np.inf]), ValueError, "x must be finite"),
+    (lambda: _m().predict([0.0, 0.0], cutoff=-0.1), ValueError, "cutoff must be in"),
+    (lambda: _m().predict_J([0.0, 0.0], cutoff=None), TypeError, "cutoff must be a real"),
+    (lambda: _m().rf_center(0, 0), ValueError, r"n must be in \[0, 0\)"),
+]
+
+
+@pytest.mark.parametrize(
+    "call, exception, match", BAD_INPUTS, ids=[str(i) for i in range(len(BAD_INPUTS))]
+)
+def test_bad_inputs(call, exception, match):
+    with pytest.raises(exception, match=match):
+        call()
+
+
+@pytest.mark.parametrize(
+    "x, y",
+    [
+        (np.array([[0.1, 0.2], [np.nan, 0.0]]), np.zeros((2, 1))),  # NaN in the 2nd row
+        (np.zeros((2, 2)), np.array([[0.0], [np.inf]])),
+        (np.zeros((2, 3)), np.zeros((2, 1))),
+    ],
+)
+def test_failed_update_leaves_model_unchanged(cross_model, x, y):
+    before = {k: v.copy() for k, v in state(cross_model).items()}
+    with pytest.raises(ValueError):
+        cross_model.update(x, y)
+    after = state(cross_model)
+    for key in before:
+        np.testing.assert_array_equal(before[key], after[key], err_msg=key)
