@@ -950,6 +950,13 @@ def _rk4_rate(f: Callable[[Array, Array], Array], x: Array, u: Array, dt: float)
     return (k1 + 2.0 * (k2 + k3) + k4) / 6.0
 
 
+def _rate(f, stepper, x: Array, u: Array, dt: float, rk4: bool, integrator: str) -> Array:
+    """Slope F with ``x_{k+1} = x_k + Δt F`` for the phase's integrator (or its compiled step)."""
+    if stepper is not None:
+        return (stepper(x, u, dt, integrator) - x) / dt
+    return _rk4_rate(f, x, u, dt) if rk4 else f(x, u)
+
+
 def discrete_step(dynamics: Dynamics, x: Array, u: Array, dt: float, integrator: str = "euler") -> Array:
     """One step of a phase's discretisation for a batch: ``x_{k+1}`` ``(N, n_x)``.
 
@@ -1050,6 +1057,7 @@ def rollout(
             s, e = starts[j], starts[j + 1]
             f = ph.dynamics.f
             rk4 = ph.integrator == "rk4"
+            stepper = getattr(ph.dynamics, "step", None)  # optional compiled step (types.py)
             X = np.empty((N + 1, na, n_x))
             X[0] = x_start
             if closed:
@@ -1061,12 +1069,12 @@ def rollout(
                 U = np.empty((N, na, n_u))
                 _feedback_row(X, 0, Uff, xbar, Lj, umin, umax, U)
                 for k in range(N):
-                    F = _rk4_rate(f, X[k], U[k], dt) if rk4 else f(X[k], U[k])
+                    F = _rate(f, stepper, X[k], U[k], dt, rk4, ph.integrator)
                     _euler_feedback(X, k, F, dt, Uff, xbar, Lj, umin, umax, U)
             else:
                 U = np.repeat(np.clip(u[s:e], umin, umax)[:, None, :], na, axis=1)
                 for k in range(N):
-                    F = _rk4_rate(f, X[k], U[k], dt) if rk4 else f(X[k], U[k])
+                    F = _rate(f, stepper, X[k], U[k], dt, rk4, ph.integrator)
                     _euler(X, k, F, dt)
             # running cost Σ_k h(x_k, u_k) Δt_j (eq. 16), one batched call
             h = ph.running_cost.h(X[:-1].reshape(N * na, n_x), U.reshape(N * na, n_u))

@@ -6,18 +6,19 @@ and the multi-phase movement (swing-up + brachiations, subsystem sequence 1, 2, 
 with the composite cost of SPEC §7 (eq. 9).
 
 Shipped defaults (see :class:`TaskSettings` and the README for how they were chosen):
-Δt⁰ = 0.01 s; swing-up N = 300 knots (3.0 s); each brachiation N = 80 knots (0.8 s);
-weights of :class:`brachiation_env.costs.CostWeights`.
+Δt⁰ = 0.01 s with RK4 per step; swing-up N = 400 knots (4.0 s); each brachiation N = 70
+knots (0.7 s); weights of :class:`brachiation_env.costs.CostWeights`.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from brachiation_env import _kernels
 from brachiation_env import dynamics as dyn
 from brachiation_env.costs import (
     RUNNING_TERMS,
@@ -52,6 +53,7 @@ __all__ = [
     "phase_problem",
     "multi_phase_problem",
     "initial_controls",
+    "swing_up_controls",
     "phase_kinds",
 ]
 
@@ -70,10 +72,43 @@ class BrachiatorDynamics:
 
     def __init__(self, params: BrachiatorParams) -> None:
         self.params = params
+        self._packed = params.packed
 
     def f(self, x: Array, u: Array) -> Array:
-        """``dx/dt``, eq. (7)."""
+        """``dx/dt``, eq. (7).
+
+        Batches of C-contiguous float64 ``(N, 8)``/``(N, 2)`` arrays (what the solver passes
+        in its rollouts) go straight to the compiled kernel; anything else through the
+        validating :func:`brachiation_env.dynamics.f`.
+        """
+        if (
+            isinstance(x, np.ndarray)
+            and isinstance(u, np.ndarray)
+            and x.ndim == 2
+            and u.ndim == 2
+            and x.dtype == np.float64
+            and u.dtype == np.float64
+            and x.flags.c_contiguous
+            and u.flags.c_contiguous
+            and x.shape[1] == dyn.N_X
+            and u.shape == (x.shape[0], dyn.N_U)
+        ):
+            out = np.empty_like(x)
+            _kernels.f_batch(x, u, self._packed, out)
+            return out
         return dyn.f(x, u, self.params)
+
+    def step(self, x: Array, u: Array, dt: float, integrator: str = "euler") -> Array:
+        """Optional fast path of the solver: one compiled ``integrator`` step for a batch.
+
+        Equals :func:`agents.ilqr.discrete_step` on this dynamics (tested); one kernel call
+        per knot instead of four ``f`` calls and the array arithmetic between them.
+        """
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        out = np.empty_like(x)
+        _kernels.step_batch(x, u, self._packed, float(dt), 1, integrator == "rk4", out)
+        return out
 
     def f_x(self, x: Array, u: Array) -> Array:
         """``∂f/∂x``."""
@@ -173,8 +208,15 @@ class TaskSettings:
 
     Attributes:
         dt: Nominal step Δt⁰ of every phase [s] (SPEC §9).
-        swing_up_steps: Knots N_0 of the swing-up (3.0 s at Δt⁰ = 0.01 s).
-        brachiation_steps: Knots N_j of each brachiation (0.8 s).
+        swing_up_steps: Knots N_0 of the swing-up (4.0 s at Δt⁰ = 0.01 s; SPEC §9 guessed
+            3.0 s, which with RK4 physics lands in poor local minima from every pumping guess
+            tried: best 0.0038 m but typically 0.06-0.08 m; 4.0 s reaches 0.0037 m at J 15.9).
+        brachiation_steps: Knots N_j of each brachiation *within the multi-phase movement*
+            (0.7 s: the swing carries the momentum of the previous phase).
+        single_brachiation_steps: Knots of a brachiation planned *on its own*, from rest at
+            the ideal grasp posture (2.2 s). From rest one forward swing is too weak: a scan
+            over 0.60-0.90 s gets no closer than 0.023 m (best at 0.70 s; SPEC §9's 0.8 s ends
+            0.10 m short); with a back-swing first, 2.2 s reaches the bar within 0.2 mm.
         weights: Composite-cost weights (SPEC §7).
         damping: Damping rule of the flipped model (SPEC §2.2).
         integrator: Discretisation of each phase, ``"rk4"`` (default) or ``"euler"`` (eq. 12).
@@ -185,15 +227,18 @@ class TaskSettings:
     """
 
     dt: float = 0.01
-    swing_up_steps: int = 300
+    swing_up_steps: int = 400
     brachiation_steps: int = 70
+    single_brachiation_steps: int = 220
     weights: CostWeights = field(default_factory=CostWeights)
     damping: str = "per_link"
     integrator: str = "rk4"
 
-    def steps(self, spec: PhaseSpec) -> int:
-        """Knots of a phase."""
-        return self.swing_up_steps if spec.kind == "swing-up" else self.brachiation_steps
+    def steps(self, spec: PhaseSpec, single: bool = False) -> int:
+        """Knots of a phase (``single``: planned on its own rather than in the movement)."""
+        if spec.kind == "swing-up":
+            return self.swing_up_steps
+        return self.single_brachiation_steps if single else self.brachiation_steps
 
 
 def _start_state(phases: tuple[PhaseSpec, ...], j: int, params: BrachiatorParams, damping: str) -> Array:
@@ -203,12 +248,12 @@ def _start_state(phases: tuple[PhaseSpec, ...], j: int, params: BrachiatorParams
     return grasp_posture_state(prev.interval, params.subsystem(prev.subsystem, damping).robot)
 
 
-def _phase(spec: PhaseSpec, params: BrachiatorParams, settings: TaskSettings) -> Phase:
+def _phase(spec: PhaseSpec, params: BrachiatorParams, settings: TaskSettings, single: bool = False) -> Phase:
     sub = params.subsystem(spec.subsystem, settings.damping)
     return Phase(
         dynamics=BrachiatorDynamics(sub),
         running_cost=BrachiationRunningCost(settings.weights, sub.maccepa),
-        n_steps=settings.steps(spec),
+        n_steps=settings.steps(spec, single),
         dt=settings.dt,
         integrator=settings.integrator,
         name=f"{spec.kind}{spec.index}" if spec.kind == "brachiation" else "swing-up",
@@ -222,6 +267,7 @@ def phase_problem(
     settings: TaskSettings | None = None,
     x0: Array | None = None,
     target_offset: Sequence[float] = (0.0, 0.0),
+    n_steps: int | None = None,
 ) -> HybridProblem:
     """A single-phase problem: phase ``phase`` of the task on its own (SPEC §4.1, Fig. 5).
 
@@ -233,6 +279,7 @@ def phase_problem(
         x0: Start state (default: the phase's nominal start).
         target_offset: (dx, dy) added to the target bar position [m] (artificial targets
             of Algorithm 2).
+        n_steps: Knots (default :meth:`TaskSettings.steps` for a phase planned on its own).
     """
     settings = settings or TaskSettings()
     phases = task_phases(tuple(bars))
@@ -244,8 +291,11 @@ def phase_problem(
     if any(target_offset):
         terminal.y_target = terminal.y_target + np.array([*target_offset, 0.0, 0.0])
     x0 = _start_state(phases, phase, params, settings.damping) if x0 is None else np.asarray(x0, float)
+    ph = _phase(spec, params, settings, single=True)
+    if n_steps is not None:
+        ph = replace(ph, n_steps=n_steps)
     return HybridProblem(
-        phases=(_phase(spec, params, settings),),
+        phases=(ph,),
         switches=(),
         terminal_cost=terminal,
         x0=x0,
@@ -305,16 +355,24 @@ def _square_wave(n: int, dt: float, freq: float, amp: float) -> Array:
     return amp * np.sign(np.sin(2 * math.pi * freq * t) + 1e-12)
 
 
+def swing_up_controls(phase: Phase, freq: float = 0.6, u2: float = math.pi / 4) -> Array:
+    """Pumping guess for the swing-up (SPEC §9): a square wave ±π/2 in u1 at ``freq`` Hz
+    (the hanging pendulum's frequency is ≈ 0.67 Hz) with constant pretension ``u2``."""
+    u = np.empty((phase.n_steps, 2))
+    u[:, 0] = _square_wave(phase.n_steps, phase.dt, freq, math.pi / 2)
+    u[:, 1] = u2
+    return u
+
+
 def initial_controls(problem: HybridProblem, kinds: Sequence[str]) -> list[Array]:
-    """Initial commands per phase (SPEC §9): swing-up a square wave in u1 at the hanging
-    pendulum frequency (0.67 Hz) with u2 = π/4; brachiation u = (+π/2, 0) (toward the swing)."""
+    """Initial commands per phase (SPEC §9): the swing-up pumping guess of
+    :func:`swing_up_controls`; a brachiation u = (+π/2, 0) (toward the swing)."""
     out = []
     for ph, kind in zip(problem.phases, kinds, strict=True):
-        u = np.zeros((ph.n_steps, 2))
         if kind == "swing-up":
-            u[:, 0] = _square_wave(ph.n_steps, ph.dt, 0.67, math.pi / 2)
-            u[:, 1] = math.pi / 4
+            u = swing_up_controls(ph)
         else:
+            u = np.zeros((ph.n_steps, 2))
             u[:, 0] = math.pi / 2
         out.append(problem.clip(u))
     return out

@@ -81,6 +81,9 @@ class Dynamics(Protocol):
         """``(f, f_x, f_u)`` in one call (implementations share work between the three)."""
         ...
 
+    # Optional (not part of the Protocol check): ``step(x, u, dt, integrator) -> x_next`` for a
+    # batch, a compiled version of ``agents.ilqr.discrete_step`` that the rollouts use if present.
+
 
 class RunningCostDerivatives(NamedTuple):
     """First and second derivatives of the running cost density ``h`` (batched)."""

@@ -210,3 +210,13 @@ def euler_step(x, u, p, dt, substeps, out):  # pragma: no cover - compiled
         for i in range(n):
             y[i] += h * k[i]
     out[:] = y
+
+
+@njit(**_JIT)
+def step_batch(x, u, p, dt, substeps, rk4, out):  # pragma: no cover - compiled
+    """One RK4 (``rk4``) or Euler step for every row of ``x``/``u`` into ``out``."""
+    for n in range(x.shape[0]):
+        if rk4:
+            rk4_step(x[n], u[n], p, dt, substeps, out[n])
+        else:
+            euler_step(x[n], u[n], p, dt, substeps, out[n])

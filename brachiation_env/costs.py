@@ -57,7 +57,11 @@ def _positive_tuple(value: tuple[float, ...], n: int, name: str) -> tuple[float,
 
 @dataclass(frozen=True)
 class CostWeights:
-    """Weights of the composite cost (SPEC §7 defaults, marked [UNVERIFIED] there).
+    """Weights of the composite cost (SPEC §7, [UNVERIFIED] there; position weight raised).
+
+    SPEC §7 suggests QT = diag(1e4, 1e4, 10, 10). With it the exact-model multi-phase plan
+    grasps 6 / 5 / 2 mm from the bars; the paper reports 2 mm. The shipped position weight
+    1e5 gives 0.8 / 0.7 / 0.2 mm at a total J of 27.4 (vs 25.9), see the README.
 
     Attributes:
         effort: diag(R1) on (u1, u2) [1/(rad² s)]; u is a position command, so a regulariser.
@@ -68,7 +72,7 @@ class CostWeights:
 
     effort: tuple[float, float] = (1e-4, 1e-4)
     tension: float = 0.01
-    terminal: tuple[float, float, float, float] = (1e4, 1e4, 10.0, 10.0)
+    terminal: tuple[float, float, float, float] = (1e5, 1e5, 10.0, 10.0)
     via: tuple[float, float, float, float] | None = None
 
     def __post_init__(self) -> None:

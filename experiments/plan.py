@@ -14,16 +14,10 @@ from typing import Any
 import numpy as np
 
 from agents.executor import Execution, FeedbackPlan, execute_plan
-from agents.ilqr import ILQRResult, ILQRSettings, solve
-from agents.problem import (
-    TaskSettings,
-    build_problem,
-    initial_controls,
-    phase_kinds,
-    phase_problem,
-)
-from agents.temporal import TemporalSettings, optimise_durations
-from brachiation_env.hybrid import DEFAULT_BARS, gripper_to_bar, task_phases
+from agents.ilqr import ILQRResult
+from agents.planning import Plan, PlannerSettings, final_distances, plan_multi, plan_phase
+from agents.problem import TASKS, TaskSettings
+from brachiation_env.hybrid import DEFAULT_BARS, task_phases
 from brachiation_env.params import BrachiatorParams, nominal_params, true_params
 
 from .records import write_json, write_npz
@@ -46,14 +40,17 @@ class PlanConfig:
     phase: int = 1  # which brachiation for task="brachiation"
     bars: tuple[float, ...] = DEFAULT_BARS
     settings: TaskSettings = field(default_factory=TaskSettings)
-    ilqr: ILQRSettings = field(default_factory=lambda: ILQRSettings(max_iter=300))
-    temporal_settings: TemporalSettings = field(default_factory=TemporalSettings)
+    planner: PlannerSettings = field(default_factory=PlannerSettings)
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     progress: bool = True
 
     def __post_init__(self) -> None:
         if self.plan_model not in MODELS or self.plant not in MODELS:
             raise ValueError(f"plan_model and plant must be in {MODELS}, got {self.plan_model!r}, {self.plant!r}")
+        if self.task not in TASKS:
+            raise ValueError(f"task must be one of {TASKS}, got {self.task!r}")
+        if self.task == "brachiation" and not (1 <= self.phase < len(self.bars)):
+            raise ValueError(f"phase must be in [1, {len(self.bars) - 1}] for a brachiation, got {self.phase!r}")
 
     def model_params(self, which: str) -> BrachiatorParams:
         """Parameters of the ``"true"`` or ``"nominal"`` model."""
@@ -72,61 +69,34 @@ class PlanOutcome:
     """Everything a plan run produced (the CLI writes it to disk)."""
 
     config: PlanConfig
-    result: ILQRResult
-    temporal: Any | None
+    plan: Plan
     execution: Execution
-    single_phase_costs: list[float] | None
     wall_time: float
 
+    @property
+    def result(self) -> ILQRResult:
+        """The executed plan's iLQR result."""
+        return self.plan.result
 
-def _progress(desc: str, enabled: bool):
+
+def plan_task(cfg: PlanConfig) -> Plan:
+    """Solve the planning problem of ``cfg`` with the recipe of :mod:`agents.planning`."""
     from tqdm import tqdm
 
-    bar = tqdm(desc=desc, unit="it", disable=not enabled, leave=False)
+    params = cfg.model_params(cfg.plan_model)
+    settings = replace(cfg.planner, optimise_time=cfg.temporal)
+    bar = tqdm(desc=f"planning {cfg.task}", unit=" iLQR it", disable=not cfg.progress, mininterval=1.0)
 
     def callback(record) -> None:
         bar.update(1)
-        cost = getattr(record, "cost", None)
-        if cost is not None:
-            bar.set_postfix(J=f"{cost:.3f}")
+        bar.set_postfix(J=f"{record.cost:.3f}", refresh=False)
 
-    return bar, callback
-
-
-def _solve(problem, u0, cfg: PlanConfig, desc: str):
-    bar, cb = _progress(desc, cfg.progress)
     try:
-        if cfg.temporal:
-            tres = optimise_durations(
-                problem, u0, cfg.ilqr, cfg.temporal_settings, callback=None, inner_callback=cb
-            )
-            return tres.result, tres
-        return solve(problem, u0, cfg.ilqr, callback=cb), None
+        if cfg.task == "multi":
+            return plan_multi(params, cfg.bars, cfg.settings, settings, callback)
+        return plan_phase(params, cfg.phase_indices[0], cfg.bars, cfg.settings, settings, callback)
     finally:
         bar.close()
-
-
-def plan_task(cfg: PlanConfig) -> tuple[Any, ILQRResult, Any | None, list[float] | None]:
-    """Build and solve the planning problem of ``cfg``.
-
-    The multi-phase task is initialised, as in the paper (Sect. 4.2), with the individually
-    optimised phases concatenated; their costs are returned for the J comparison.
-    """
-    params = cfg.model_params(cfg.plan_model)
-    if cfg.task != "multi":
-        problem = build_problem(cfg.task, params, cfg.bars, cfg.settings, phase=cfg.phase)
-        u0 = initial_controls(problem, phase_kinds(cfg.task))
-        result, tres = _solve(problem, u0, cfg, f"iLQR {cfg.task}")
-        return problem, result, tres, None
-    singles, costs = [], []
-    for j, spec in enumerate(task_phases(cfg.bars)):
-        single = phase_problem(params, j, cfg.bars, cfg.settings)
-        res, _ = _solve(single, initial_controls(single, [spec.kind]), replace(cfg, temporal=False), f"phase {j}")
-        singles.append(res)
-        costs.append(res.cost)
-    problem = build_problem("multi", params, cfg.bars, cfg.settings)
-    result, tres = _solve(problem, [r.u[0] for r in singles], cfg, "iLQR multi-phase")
-    return problem, result, tres, costs
 
 
 def run_plan(cfg: PlanConfig, out: Path) -> PlanOutcome:
@@ -140,20 +110,21 @@ def run_plan(cfg: PlanConfig, out: Path) -> PlanOutcome:
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        problem, result, tres, single_costs = plan_task(cfg)
+        plan = plan_task(cfg)
     for w in caught:
         print(f"warning: {w.message}")
     plan_time = time.perf_counter() - t0
+    problem, result = plan.problem, plan.result
     env = gym.make(
         "brachiation_env/VSABrachiator-v0",
         mass_change=cfg.mass_change if cfg.plant == "true" else 0.0,
         bars=cfg.bars,
         **cfg.env_kwargs,
     )
-    plan = FeedbackPlan.from_result(result, problem.u_min, problem.u_max)
+    law = FeedbackPlan.from_result(result, problem.u_min, problem.u_max)
     first = cfg.phase_indices[0]
-    execution = execute_plan(env, plan, seed=cfg.seed, options={"phase": first})
-    outcome = PlanOutcome(cfg, result, tres, execution, single_costs, time.perf_counter() - t0)
+    execution = execute_plan(env, law, seed=cfg.seed, options={"phase": first})
+    outcome = PlanOutcome(cfg, plan, execution, time.perf_counter() - t0)
     summary = summarise(outcome, problem, plan_time)
     write_json(out / "results.json", summary)
     write_trajectory(out / "trajectory.npz", outcome)
@@ -168,13 +139,13 @@ def run_plan(cfg: PlanConfig, out: Path) -> PlanOutcome:
 
 def summarise(outcome: PlanOutcome, problem, plan_time: float) -> dict[str, Any]:
     """The ``results.json`` record."""
-    cfg, res, ex = outcome.config, outcome.result, outcome.execution
+    cfg, res, ex, plan = outcome.config, outcome.result, outcome.execution, outcome.plan
     specs = task_phases(cfg.bars)
     phases = []
+    planned_d = plan.distances
     for local, j in enumerate(cfg.phase_indices):
         spec = specs[j]
-        robot = problem.phases[local].dynamics.params.robot
-        planned = float(gripper_to_bar(res.x[local][-1], spec.interval, robot))
+        planned = planned_d[local]
         executed = next((g for g in ex.grasps if g.phase == local), None)
         phases.append(
             {
@@ -191,41 +162,43 @@ def summarise(outcome: PlanOutcome, problem, plan_time: float) -> dict[str, Any]
             }
         )
     out: dict[str, Any] = {
-        "config": {
-            **{k: v for k, v in asdict(cfg).items() if k not in ("settings", "ilqr", "temporal_settings")},
-            "settings": asdict(cfg.settings),
-            "ilqr": asdict(cfg.ilqr),
-            "temporal_settings": asdict(cfg.temporal_settings),
-        },
+        "config": asdict(cfg),
         "phases": phases,
         "J_total": float(res.cost),
         "J_terms": res.cost_terms,
-        "J_executed_on_env": ex.cost,
+        "J_executed_on_env": ex.cost if ex.completed else None,
+        "J_executed_running_only": None if ex.completed else ex.cost,
         "switching_times_s": res.switching_times,
         "final_time_s": float(res.final_time),
         "all_bars_reached": bool(ex.completed),
         "solver": {
-            "iterations": int(res.nit),
+            "iterations_final_solve": int(res.nit),
+            "swing_up_starts_tried": plan.starts_tried,
             "status": res.message,
             "success": bool(res.success),
             "plan_wall_time_s": plan_time,
         },
     }
-    if outcome.temporal is not None:
-        t = outcome.temporal
+    if plan.temporal is not None:
+        t = plan.temporal
         out["temporal"] = {
             "beta": t.beta,
             "durations_initial_s": t.durations_initial,
-            "durations_final_s": t.durations_final,
-            "J_initial": float(t.initial_result.cost),
-            "J_final": float(t.result.cost),
+            "durations_optimised_s": t.durations_final,
+            "durations_executed_s": [float(u.shape[0] * dt) for u, dt in zip(res.u, res.dt, strict=True)],
+            "J_fixed_durations": float(t.initial_result.cost),
+            "J_optimised_durations": float(t.result.cost),
+            "J_after_regrid": float(res.cost) if plan.continuous_result is not None else None,
             "outer_iterations": int(t.n_outer),
             "inner_solves": int(t.n_inner_solves),
             "message": t.message,
+            "wall_time_s": t.wall_time,
         }
-    if outcome.single_phase_costs is not None:
-        s = float(np.sum(outcome.single_phase_costs))
-        out["single_phase_costs"] = outcome.single_phase_costs
+    if plan.single_results is not None:
+        costs = [float(r.cost) for r in plan.single_results]
+        s = float(np.sum(costs))
+        out["single_phase_costs"] = costs
+        out["single_phase_distances_m"] = [final_distances(r.problem, r)[0] for r in plan.single_results]
         out["J_sum_single_phases"] = s
         out["J_multi_over_sum_single"] = float(res.cost) / s
     return out
@@ -264,13 +237,15 @@ def print_summary(summary: dict[str, Any]) -> None:
             f"{p['phase']:>5} {p['kind']:>12} {p['bar_interval_m']:>8.2f} {p['duration_s']:>6.2f} "
             f"{p['cost_J']:>8.3f} {p['planned_final_distance_m']:>12.4f} {'-' if ex is None else f'{ex:.4f}':>13}"
         )
-    line = f"J = {summary['J_total']:.3f} (on the env: {summary['J_executed_on_env']:.3f})"
+    je = summary["J_executed_on_env"]
+    line = f"J = {summary['J_total']:.3f} (on the env: {'missed a bar' if je is None else f'{je:.3f}'})"
     if "J_sum_single_phases" in summary:
         line += f"; sum of single phases {summary['J_sum_single_phases']:.3f}, ratio {summary['J_multi_over_sum_single']:.3f}"
     print(line)
     if "temporal" in summary:
         t = summary["temporal"]
         print(
-            f"temporal: J {t['J_initial']:.3f} -> {t['J_final']:.3f}; durations "
-            f"{np.round(t['durations_initial_s'], 3).tolist()} -> {np.round(t['durations_final_s'], 3).tolist()} s"
+            f"temporal: J {t['J_fixed_durations']:.3f} -> {t['J_optimised_durations']:.3f}; durations "
+            f"{np.round(t['durations_initial_s'], 3).tolist()} -> {np.round(t['durations_optimised_s'], 3).tolist()} s"
+            + (f"; regridded J {t['J_after_regrid']:.3f}" if t["J_after_regrid"] is not None else "")
         )
