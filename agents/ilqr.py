@@ -801,7 +801,7 @@ class LineSearchResult:
         trajectory: The accepted trajectory (``None`` if none).
         improvement: Actual decrease of J for the accepted α (``nan`` if none).
         expected: Expected decrease for the accepted α (or the smallest α tried).
-        costs: Costs of all candidates ``[n_a]``.
+        costs: Costs of the candidates ``[n_a]`` (``nan`` for those not rolled out).
     """
 
     accepted: bool
@@ -1066,11 +1066,15 @@ def rollout(
                 Uff = np.repeat(u[s:e, None, :], na, axis=1)
                 if l is not None:
                     Uff += a[None, :, None] * l[s:e, None, :]
-                U = np.empty((N, na, n_u))
-                _feedback_row(X, 0, Uff, xbar, Lj, umin, umax, U)
-                for k in range(N):
-                    F = _rate(f, stepper, X[k], U[k], dt, rk4, ph.integrator)
-                    _euler_feedback(X, k, F, dt, Uff, xbar, Lj, umin, umax, U)
+                hook = getattr(ph.dynamics, "rollout_feedback", None)  # optional (types.py)
+                if hook is not None:
+                    X, U = hook(x_start, Uff, xbar, Lj, umin, umax, dt, ph.integrator)
+                else:
+                    U = np.empty((N, na, n_u))
+                    _feedback_row(X, 0, Uff, xbar, Lj, umin, umax, U)
+                    for k in range(N):
+                        F = _rate(f, stepper, X[k], U[k], dt, rk4, ph.integrator)
+                        _euler_feedback(X, k, F, dt, Uff, xbar, Lj, umin, umax, U)
             else:
                 U = np.repeat(np.clip(u[s:e], umin, umax)[:, None, :], na, axis=1)
                 for k in range(N):
@@ -1235,7 +1239,7 @@ def line_search(
     bp: BackwardPassResult,
     settings: ILQRSettings | None = None,
 ) -> LineSearchResult:
-    """Try all step sizes α in one batched rollout; accept the largest with z > z_min.
+    """Try the step sizes α (the full step, then the rest batched); accept the largest with z > z_min.
 
     ``z = (J − J_α) / expected_α`` with ``expected_α = −α (dV[0] + α dV[1])`` (Tassa's iLQG);
     when the expected decrease is not positive, ``z = sign(J − J_α)``.
@@ -1251,18 +1255,26 @@ def line_search(
     """
     s = settings or ILQRSettings()
     alphas = np.array(s.alphas)
-    batch = rollout(problem, traj.u_stacked, x_nom=traj.x, l=bp.l, L=bp.L, alphas=alphas)
-    dcost = traj.cost - batch.cost
-    expected = -alphas * (bp.dV[0] + alphas * bp.dV[1])
-    with np.errstate(all="ignore"):
-        z = np.where(expected > 0, dcost / np.where(expected > 0, expected, 1.0), np.sign(dcost))
-    ok = np.isfinite(batch.cost) & (z > s.z_min)
-    if not np.any(ok):
-        return LineSearchResult(False, math.nan, None, math.nan, float(expected[-1]), batch.cost)
-    i = int(np.argmax(ok))  # alphas are sorted largest first
-    return LineSearchResult(
-        True, float(alphas[i]), batch.trajectory(i), float(dcost[i]), float(expected[i]), batch.cost
-    )
+    costs = np.full(alphas.shape, np.nan)
+    # Stage 1 tries the full step alone (usually accepted); stage 2 the rest in one batch.
+    # The largest acceptable α is chosen either way, so this equals one batch of all α.
+    for stage in (slice(0, 1), slice(1, None)):
+        a = alphas[stage]
+        if a.size == 0:
+            continue
+        batch = rollout(problem, traj.u_stacked, x_nom=traj.x, l=bp.l, L=bp.L, alphas=a)
+        costs[stage] = batch.cost
+        dcost = traj.cost - batch.cost
+        expected = -a * (bp.dV[0] + a * bp.dV[1])
+        with np.errstate(all="ignore"):
+            z = np.where(expected > 0, dcost / np.where(expected > 0, expected, 1.0), np.sign(dcost))
+        ok = np.isfinite(batch.cost) & (z > s.z_min)
+        if np.any(ok):
+            i = int(np.argmax(ok))  # alphas are sorted largest first
+            return LineSearchResult(
+                True, float(a[i]), batch.trajectory(i), float(dcost[i]), float(expected[i]), costs
+            )
+    return LineSearchResult(False, math.nan, None, math.nan, float(expected[-1]), costs)
 
 
 def gradient_norm(l: Array, u: Array) -> float:  # noqa: E741

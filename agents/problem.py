@@ -110,6 +110,37 @@ class BrachiatorDynamics:
         _kernels.step_batch(x, u, self._packed, float(dt), 1, integrator == "rk4", out)
         return out
 
+    def rollout_feedback(
+        self, x0: Array, uff: Array, xbar: Array, gains: Array, u_min: Array, u_max: Array, dt: float, integrator: str
+    ) -> tuple[Array, Array]:
+        """Optional fast path of the solver: a whole phase of batched closed-loop rollout.
+
+        ``u_k = clip(uff_k + L_k (x_k − x̄_k))`` then one ``integrator`` step, for every batch
+        member, in one compiled call (equal to the solver's generic loop; tested).
+
+        Args:
+            x0: Start states ``(na, 8)``.
+            uff: Feed-forward commands ``(N, na, 2)``.
+            xbar: Nominal states ``(N + 1, 8)``.
+            gains: Feedback gains ``(N, 2, 8)``.
+            u_min, u_max: Box ``(2,)``.
+            dt: Step [s].
+            integrator: ``"rk4"`` or ``"euler"``.
+
+        Returns:
+            States ``(N + 1, na, 8)`` and applied commands ``(N, na, 2)``.
+        """
+        n, na = uff.shape[0], uff.shape[1]
+        X = np.empty((n + 1, na, dyn.N_X))
+        U = np.empty((n, na, dyn.N_U))
+        c = np.ascontiguousarray
+        _kernels.closed_loop_rollout(
+            c(x0, dtype=np.float64), c(uff, dtype=np.float64), c(xbar, dtype=np.float64),
+            c(gains, dtype=np.float64), c(u_min, dtype=np.float64), c(u_max, dtype=np.float64),
+            self._packed, float(dt), integrator == "rk4", X, U,
+        )
+        return X, U
+
     def f_x(self, x: Array, u: Array) -> Array:
         """``∂f/∂x``."""
         return dyn.f_x(x, u, self.params)

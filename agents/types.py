@@ -81,8 +81,10 @@ class Dynamics(Protocol):
         """``(f, f_x, f_u)`` in one call (implementations share work between the three)."""
         ...
 
-    # Optional (not part of the Protocol check): ``step(x, u, dt, integrator) -> x_next`` for a
-    # batch, a compiled version of ``agents.ilqr.discrete_step`` that the rollouts use if present.
+    # Optional hooks (not part of the Protocol check) that the solver's rollouts use if present:
+    # ``step(x, u, dt, integrator) -> x_next`` for a batch, a compiled version of
+    # ``agents.ilqr.discrete_step``; ``rollout_feedback(x0, uff, xbar, L, u_min, u_max, dt,
+    # integrator) -> (X, U)``, a whole phase of the batched closed-loop line-search rollout.
 
 
 class RunningCostDerivatives(NamedTuple):

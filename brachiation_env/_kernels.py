@@ -76,7 +76,8 @@ def eval_state(x, u, p, fout, fx, fu, jac):  # pragma: no cover - compiled
 
     s1, c1 = math.sin(q1), math.cos(q1)
     s2, c2 = math.sin(q2), math.cos(q2)
-    s12, c12 = math.sin(q1 + q2), math.cos(q1 + q2)
+    s12 = s1 * c2 + c1 * s2  # sin(q1 + q2) by angle addition (two trig calls fewer)
+    c12 = c1 * c2 - s1 * s2
 
     # Inertia matrix (SPEC §2, eq. 21)
     k0 = m2 * l1 * lc2
@@ -170,31 +171,33 @@ def linearize_batch(x, u, p, out, fx, fu):  # pragma: no cover - compiled
 
 
 @njit(**_JIT)
-def rk4_step(x, u, p, dt, substeps, out):  # pragma: no cover - compiled
-    """Classical RK4 over ``dt`` with ``substeps`` equal substeps, zero-order-hold u."""
-    dummy = np.empty((0, 0))
+def _rk4_into(x, u, p, dt, substeps, out, k1, k2, k3, k4, tmp, dummy):  # pragma: no cover - compiled
+    """RK4 of one state into ``out`` using caller-provided scratch vectors (no allocation)."""
     h = dt / substeps
     n = x.shape[0]
-    y = x.copy()
-    k1 = np.empty(n)
-    k2 = np.empty(n)
-    k3 = np.empty(n)
-    k4 = np.empty(n)
-    tmp = np.empty(n)
+    for i in range(n):
+        out[i] = x[i]
     for _ in range(substeps):
-        eval_state(y, u, p, k1, dummy, dummy, False)
+        eval_state(out, u, p, k1, dummy, dummy, False)
         for i in range(n):
-            tmp[i] = y[i] + 0.5 * h * k1[i]
+            tmp[i] = out[i] + 0.5 * h * k1[i]
         eval_state(tmp, u, p, k2, dummy, dummy, False)
         for i in range(n):
-            tmp[i] = y[i] + 0.5 * h * k2[i]
+            tmp[i] = out[i] + 0.5 * h * k2[i]
         eval_state(tmp, u, p, k3, dummy, dummy, False)
         for i in range(n):
-            tmp[i] = y[i] + h * k3[i]
+            tmp[i] = out[i] + h * k3[i]
         eval_state(tmp, u, p, k4, dummy, dummy, False)
         for i in range(n):
-            y[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-    out[:] = y
+            out[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+
+
+@njit(**_JIT)
+def rk4_step(x, u, p, dt, substeps, out):  # pragma: no cover - compiled
+    """Classical RK4 over ``dt`` with ``substeps`` equal substeps, zero-order-hold u."""
+    n = x.shape[0]
+    scratch = np.empty((5, n))
+    _rk4_into(x, u, p, dt, substeps, out, scratch[0], scratch[1], scratch[2], scratch[3], scratch[4], np.empty((0, 0)))
 
 
 @njit(**_JIT)
@@ -215,8 +218,38 @@ def euler_step(x, u, p, dt, substeps, out):  # pragma: no cover - compiled
 @njit(**_JIT)
 def step_batch(x, u, p, dt, substeps, rk4, out):  # pragma: no cover - compiled
     """One RK4 (``rk4``) or Euler step for every row of ``x``/``u`` into ``out``."""
+    m = x.shape[1]
+    scratch = np.empty((5, m))
+    dummy = np.empty((0, 0))
     for n in range(x.shape[0]):
         if rk4:
-            rk4_step(x[n], u[n], p, dt, substeps, out[n])
+            _rk4_into(x[n], u[n], p, dt, substeps, out[n], scratch[0], scratch[1], scratch[2], scratch[3], scratch[4], dummy)
         else:
             euler_step(x[n], u[n], p, dt, substeps, out[n])
+
+
+@njit(**_JIT)
+def closed_loop_rollout(x0, uff, xbar, gains, umin, umax, p, dt, rk4, X, U):  # pragma: no cover - compiled
+    """Roll a batch of feedback laws ``u_k = clip(uff_k + L_k (x_k − x̄_k))`` through the plant.
+
+    Shapes: ``x0`` (na, n), ``uff`` (N, na, m), ``xbar`` (N + 1, n), ``gains`` (N, m, n);
+    writes ``X`` (N + 1, na, n) and ``U`` (N, na, m). One RK4 (or Euler) step per knot.
+    """
+    n_steps, na, m = uff.shape
+    n = x0.shape[1]
+    scratch = np.empty((5, n))
+    dummy = np.empty((0, 0))
+    for a in range(na):
+        for j in range(n):
+            X[0, a, j] = x0[a, j]
+    for k in range(n_steps):
+        for a in range(na):
+            for i in range(m):
+                v = uff[k, a, i]
+                for j in range(n):
+                    v += gains[k, i, j] * (X[k, a, j] - xbar[k, j])
+                U[k, a, i] = min(max(v, umin[i]), umax[i])
+            if rk4:
+                _rk4_into(X[k, a], U[k, a], p, dt, 1, X[k + 1, a], scratch[0], scratch[1], scratch[2], scratch[3], scratch[4], dummy)
+            else:
+                euler_step(X[k, a], U[k, a], p, dt, 1, X[k + 1, a])
