@@ -34,6 +34,7 @@ from brachiation_env.hybrid import (
     GAMMA,
     PhaseSpec,
     grasp_posture_state,
+    target_posture,
     task_phases,
     transition,
 )
@@ -221,16 +222,34 @@ class GripperTargetCost:
 
 
 class GraspTransition:
-    """The grasp map Δ of SPEC §5.2 and its constant Jacobian Γ (eqs. 2, 13)."""
+    """The grasp map of SPEC §5.2 (eqs. 2, 13), optionally with the gripper's re-seating.
+
+    Without ``posture``: Δ, the re-labelling of the state in the new bar's frame, and its
+    constant Jacobian Γ. With ``posture`` (the ideal grasp angles (q1*, q2*) for the bar):
+    the configuration is first set to that posture — the env's ``reseat`` (the paper's
+    footnote 6: the grabber pulls the gripper onto the bar) — keeping velocities and motor
+    states, so ``x⁺ = Δ(S x⁻ + s)`` and ``Γ = Γ_Δ S`` with ``S = diag(0, 0, 1, …, 1)``. The
+    planner then predicts exactly what the env does at a successful grasp.
+    """
+
+    def __init__(self, posture: Sequence[float] | None = None) -> None:
+        self.posture = None if posture is None else np.asarray(posture, dtype=np.float64).reshape(2)
+        self._gamma = GAMMA.copy()
+        if self.posture is not None:
+            self._gamma[:, :2] = 0.0
 
     def Delta(self, x: Array) -> Array:  # noqa: N802
         """Post-grasp state in the new bar's frame."""
+        if self.posture is None:
+            return transition(x)
+        x = np.array(x, dtype=np.float64, copy=True)
+        x[..., :2] = self.posture
         return transition(x)
 
     def Gamma(self, x: Array) -> Array:  # noqa: N802
-        """Γ (constant)."""
+        """∂Δ/∂x (constant)."""
         x = np.asarray(x)
-        return GAMMA.copy() if x.ndim == 1 else np.broadcast_to(GAMMA, (x.shape[0], 8, 8)).copy()
+        return self._gamma.copy() if x.ndim == 1 else np.broadcast_to(self._gamma, (x.shape[0], 8, 8)).copy()
 
 
 @dataclass(frozen=True)
@@ -250,6 +269,8 @@ class TaskSettings:
             0.10 m short); with a back-swing first, 2.2 s reaches the bar within 0.2 mm.
         weights: Composite-cost weights (SPEC §7).
         damping: Damping rule of the flipped model (SPEC §2.2).
+        reseat: Model the env's re-seating at a grasp in the transition (see
+            :class:`GraspTransition`); must match the env's ``reseat`` (default True in both).
         integrator: Discretisation of each phase, ``"rk4"`` (default) or ``"euler"`` (eq. 12).
             Euler at Δt = 0.01 s inflates the pendulum's swing amplitude by about
             (1 + (ωΔt)²)^(N/2) ≈ 1.45 over the 3-s swing-up (ω ≈ 5 rad/s): a plan that uses
@@ -263,6 +284,7 @@ class TaskSettings:
     single_brachiation_steps: int = 220
     weights: CostWeights = field(default_factory=CostWeights)
     damping: str = "per_link"
+    reseat: bool = True
     integrator: str = "rk4"
 
     def steps(self, spec: PhaseSpec, single: bool = False) -> int:
@@ -347,7 +369,10 @@ def multi_phase_problem(
     for spec in phases[:-1]:
         sub = params.subsystem(spec.subsystem, settings.damping)
         via = GripperTargetCost(spec.interval, settings.weights.via_weights, sub.robot)
-        switches.append(Switch(transition=GraspTransition(), via_cost=via, name=f"grasp{spec.index + 1}"))
+        posture = target_posture(spec.interval, sub.robot) if settings.reseat else None
+        switches.append(
+            Switch(transition=GraspTransition(posture), via_cost=via, name=f"grasp{spec.index + 1}")
+        )
     last = phases[-1]
     terminal = GripperTargetCost(
         last.interval, settings.weights.terminal, params.subsystem(last.subsystem, settings.damping).robot

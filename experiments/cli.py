@@ -47,7 +47,11 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     from .plan import PlanConfig, run_plan
 
     seed = _resolve_seed(args.seed)
+    from agents.problem import TaskSettings
+
     cfg = PlanConfig(
+        settings=TaskSettings(reseat=not args.no_reseat),
+        env_kwargs={"reseat": not args.no_reseat},
         task=args.task,
         plan_model=args.plan_model,
         plant=args.plant,
@@ -88,6 +92,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--phase", type=int, default=1, help="brachiation phase index for --task brachiation")
     p.add_argument("--mass-change", type=float, default=-0.15, help="Δm of the true plant [kg]")
     p.add_argument("--no-temporal", action="store_true", help="keep the initial durations")
+    p.add_argument(
+        "--no-reseat",
+        action="store_true",
+        help="grasps only re-label the state (no re-seating onto the bar) in the env and the plan",
+    )
     p.add_argument("--seed", type=int, default=None, help="random seed (drawn and printed if omitted)")
     p.add_argument("--out", default="runs/plan", help="output directory (default runs/plan)")
     return parser

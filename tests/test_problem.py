@@ -159,3 +159,18 @@ def test_regression_brachiation_at_movement_horizon():
     assert plan.result.cost == pytest.approx(70.734, rel=1e-3)
     d = gripper_to_bar(plan.result.x[0][-1], 0.42, pr.phases[0].dynamics.params.robot)
     assert d == pytest.approx(0.0228, abs=5e-4)
+
+
+def test_reseating_transition():
+    """With a posture, Δ first snaps (q1, q2) onto the bar; Γ matches finite differences and
+    the post-grasp state equals the env's reseat + transition."""
+    from brachiation_env.hybrid import reseat, target_posture, transition
+
+    robot = true_params().robot
+    t = GraspTransition(target_posture(0.40, robot))
+    x = random_states(np.random.default_rng(1), 1)[0]
+    np.testing.assert_array_equal(t.Delta(x), transition(reseat(x, 0.40, robot)))
+    np.testing.assert_allclose(t.Gamma(x), central_diff(t.Delta, x), atol=1e-9)
+    assert np.all(t.Gamma(x)[:, :2] == 0.0)
+    batch = random_states(np.random.default_rng(2), 3)
+    np.testing.assert_array_equal(t.Delta(batch)[1], t.Delta(batch[1]))
