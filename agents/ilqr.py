@@ -957,7 +957,9 @@ def _rate(f, stepper, x: Array, u: Array, dt: float, rk4: bool, integrator: str)
     return _rk4_rate(f, x, u, dt) if rk4 else f(x, u)
 
 
-def discrete_step(dynamics: Dynamics, x: Array, u: Array, dt: float, integrator: str = "euler") -> Array:
+def discrete_step(
+    dynamics: Dynamics, x: Array, u: Array, dt: float, integrator: str = "euler"
+) -> Array:
     """One step of a phase's discretisation for a batch: ``x_{k+1}`` ``(N, n_x)``.
 
     ``"euler"`` is the paper's eq. (12); ``"rk4"`` the classical fourth-order Runge-Kutta step.
@@ -1267,7 +1269,9 @@ def line_search(
         dcost = traj.cost - batch.cost
         expected = -a * (bp.dV[0] + a * bp.dV[1])
         with np.errstate(all="ignore"):
-            z = np.where(expected > 0, dcost / np.where(expected > 0, expected, 1.0), np.sign(dcost))
+            z = np.where(
+                expected > 0, dcost / np.where(expected > 0, expected, 1.0), np.sign(dcost)
+            )
         ok = np.isfinite(batch.cost) & (z > s.z_min)
         if np.any(ok):
             i = int(np.argmax(ok))  # alphas are sorted largest first

@@ -134,7 +134,9 @@ class Phase:
 
     def __post_init__(self) -> None:
         if self.integrator not in INTEGRATORS:
-            raise ValueError(f"Phase.integrator must be one of {INTEGRATORS}, got {self.integrator!r}")
+            raise ValueError(
+                f"Phase.integrator must be one of {INTEGRATORS}, got {self.integrator!r}"
+            )
         object.__setattr__(self, "n_steps", _check_positive_int(self.n_steps, "Phase.n_steps"))
         object.__setattr__(self, "dt", _check_positive_float(self.dt, "Phase.dt"))
         for attr in ("n_x", "n_u"):

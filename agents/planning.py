@@ -30,7 +30,13 @@ from brachiation_env.params import BrachiatorParams
 
 from .ilqr import ILQRResult, ILQRSettings, IterationRecord, solve
 from .ocp import HybridProblem
-from .problem import TaskSettings, initial_controls, multi_phase_problem, phase_problem, swing_up_controls
+from .problem import (
+    TaskSettings,
+    initial_controls,
+    multi_phase_problem,
+    phase_problem,
+    swing_up_controls,
+)
 from .temporal import TemporalResult, TemporalSettings, optimise_durations
 from .types import Array
 
@@ -118,7 +124,9 @@ def final_distances(problem: HybridProblem, result: ILQRResult) -> list[float]:
     return out
 
 
-def regrid(problem: HybridProblem, result: ILQRResult, dt: float) -> tuple[HybridProblem, list[Array]]:
+def regrid(
+    problem: HybridProblem, result: ILQRResult, dt: float
+) -> tuple[HybridProblem, list[Array]]:
     """Round each phase's duration to a multiple of ``dt`` and resample the commands (ZOH).
 
     Returns:
@@ -138,7 +146,9 @@ def _optimise(problem: HybridProblem, u0, settings: PlannerSettings, callback: C
     result = solve(problem, u0, settings.ilqr, callback)
     if not settings.optimise_time:
         return Plan(problem, result)
-    tres = optimise_durations(problem, result, settings.inner, settings.temporal, inner_callback=callback)
+    tres = optimise_durations(
+        problem, result, settings.inner, settings.temporal, inner_callback=callback
+    )
     if settings.regrid_dt is None:
         return Plan(tres.problem, tres.result, temporal=tres)
     grid_problem, u_grid = regrid(tres.problem, tres.result, settings.regrid_dt)
@@ -175,13 +185,19 @@ def plan_phase(
     tried = 0
     for freq, u2 in settings.swing_up_starts:
         tried += 1
-        cand = solve(problem, [swing_up_controls(problem.phases[0], freq, u2)], settings.ilqr, callback)
+        cand = solve(
+            problem, [swing_up_controls(problem.phases[0], freq, u2)], settings.ilqr, callback
+        )
         if best is None or cand.cost < best.cost:
             best = cand
         if final_distances(problem, cand)[0] <= settings.accept_distance:
             break
     assert best is not None
-    plan = _optimise(problem, best, settings, callback) if settings.optimise_time else Plan(problem, best)
+    plan = (
+        _optimise(problem, best, settings, callback)
+        if settings.optimise_time
+        else Plan(problem, best)
+    )
     plan.starts_tried = tried
     return plan
 

@@ -112,7 +112,15 @@ class BrachiatorDynamics:
         return out
 
     def rollout_feedback(
-        self, x0: Array, uff: Array, xbar: Array, gains: Array, u_min: Array, u_max: Array, dt: float, integrator: str
+        self,
+        x0: Array,
+        uff: Array,
+        xbar: Array,
+        gains: Array,
+        u_min: Array,
+        u_max: Array,
+        dt: float,
+        integrator: str,
     ) -> tuple[Array, Array]:
         """Optional fast path of the solver: a whole phase of batched closed-loop rollout.
 
@@ -136,9 +144,17 @@ class BrachiatorDynamics:
         U = np.empty((n, na, dyn.N_U))
         c = np.ascontiguousarray
         _kernels.closed_loop_rollout(
-            c(x0, dtype=np.float64), c(uff, dtype=np.float64), c(xbar, dtype=np.float64),
-            c(gains, dtype=np.float64), c(u_min, dtype=np.float64), c(u_max, dtype=np.float64),
-            self._packed, float(dt), integrator == "rk4", X, U,
+            c(x0, dtype=np.float64),
+            c(uff, dtype=np.float64),
+            c(xbar, dtype=np.float64),
+            c(gains, dtype=np.float64),
+            c(u_min, dtype=np.float64),
+            c(u_max, dtype=np.float64),
+            self._packed,
+            float(dt),
+            integrator == "rk4",
+            X,
+            U,
         )
         return X, U
 
@@ -167,7 +183,9 @@ class BrachiationRunningCost:
         gauss_newton: Drop the ``F F_xx`` term of ``h_xx`` so it stays PSD (default True).
     """
 
-    def __init__(self, weights: CostWeights, maccepa: MaccepaParams, gauss_newton: bool = True) -> None:
+    def __init__(
+        self, weights: CostWeights, maccepa: MaccepaParams, gauss_newton: bool = True
+    ) -> None:
         self.weights = weights
         self.maccepa = maccepa
         self.gauss_newton = gauss_newton
@@ -249,7 +267,11 @@ class GraspTransition:
     def Gamma(self, x: Array) -> Array:  # noqa: N802
         """∂Δ/∂x (constant)."""
         x = np.asarray(x)
-        return self._gamma.copy() if x.ndim == 1 else np.broadcast_to(self._gamma, (x.shape[0], 8, 8)).copy()
+        return (
+            self._gamma.copy()
+            if x.ndim == 1
+            else np.broadcast_to(self._gamma, (x.shape[0], 8, 8)).copy()
+        )
 
 
 @dataclass(frozen=True)
@@ -294,14 +316,18 @@ class TaskSettings:
         return self.single_brachiation_steps if single else self.brachiation_steps
 
 
-def _start_state(phases: tuple[PhaseSpec, ...], j: int, params: BrachiatorParams, damping: str) -> Array:
+def _start_state(
+    phases: tuple[PhaseSpec, ...], j: int, params: BrachiatorParams, damping: str
+) -> Array:
     if j == 0:
         return np.zeros(dyn.N_X)
     prev = phases[j - 1]
     return grasp_posture_state(prev.interval, params.subsystem(prev.subsystem, damping).robot)
 
 
-def _phase(spec: PhaseSpec, params: BrachiatorParams, settings: TaskSettings, single: bool = False) -> Phase:
+def _phase(
+    spec: PhaseSpec, params: BrachiatorParams, settings: TaskSettings, single: bool = False
+) -> Phase:
     sub = params.subsystem(spec.subsystem, settings.damping)
     return Phase(
         dynamics=BrachiatorDynamics(sub),
@@ -343,7 +369,11 @@ def phase_problem(
     terminal = GripperTargetCost(spec.interval, settings.weights.terminal, sub.robot)
     if any(target_offset):
         terminal.y_target = terminal.y_target + np.array([*target_offset, 0.0, 0.0])
-    x0 = _start_state(phases, phase, params, settings.damping) if x0 is None else np.asarray(x0, float)
+    x0 = (
+        _start_state(phases, phase, params, settings.damping)
+        if x0 is None
+        else np.asarray(x0, float)
+    )
     ph = _phase(spec, params, settings, single=True)
     if n_steps is not None:
         ph = replace(ph, n_steps=n_steps)
@@ -375,7 +405,9 @@ def multi_phase_problem(
         )
     last = phases[-1]
     terminal = GripperTargetCost(
-        last.interval, settings.weights.terminal, params.subsystem(last.subsystem, settings.damping).robot
+        last.interval,
+        settings.weights.terminal,
+        params.subsystem(last.subsystem, settings.damping).robot,
     )
     return HybridProblem(
         phases=tuple(_phase(s, params, settings) for s in phases),
@@ -439,5 +471,3 @@ def phase_kinds(task: str, bars: Sequence[float] = DEFAULT_BARS) -> list[str]:
     if task == "multi":
         return [p.kind for p in task_phases(tuple(bars))]
     return ["swing-up" if task == "swing-up" else "brachiation"]
-
-

@@ -24,7 +24,13 @@ import numpy as np
 
 from agents.ilqr import ILQRSettings, solve
 from agents.planning import PlannerSettings, _optimise, plan_phase
-from agents.problem import TaskSettings, initial_controls, multi_phase_problem, phase_kinds, phase_problem
+from agents.problem import (
+    TaskSettings,
+    initial_controls,
+    multi_phase_problem,
+    phase_kinds,
+    phase_problem,
+)
 from brachiation_env.params import true_params
 
 
@@ -34,7 +40,10 @@ def time_iterations(problem, n_iter: int) -> dict[str, float]:
     u0 = initial_controls(problem, phase_kinds("multi"))
     res = solve(problem, u0, ILQRSettings(max_iter=n_iter, lambda_init=1e-3, warn=False))
     hist = res.history[5:] or res.history
-    med = {k: 1e3 * float(np.mean([getattr(r, k) for r in hist])) for k in ("t_linearize", "t_backward", "t_line_search")}
+    med = {
+        k: 1e3 * float(np.mean([getattr(r, k) for r in hist]))
+        for k in ("t_linearize", "t_backward", "t_line_search")
+    }
     med["total"] = 1e3 * float(np.mean([r.t_total for r in hist]))
     return med
 
@@ -46,16 +55,27 @@ def main() -> None:
     warnings.simplefilter("ignore")
     params = true_params()
     # warm up the compiled kernels
-    solve(multi_phase_problem(params, settings=TaskSettings(swing_up_steps=10, brachiation_steps=5)), None, ILQRSettings(max_iter=2, warn=False))
+    solve(
+        multi_phase_problem(params, settings=TaskSettings(swing_up_steps=10, brachiation_steps=5)),
+        None,
+        ILQRSettings(max_iter=2, warn=False),
+    )
 
     n_iter = 20 if args.quick else 60
     configs = [
-        ("300+80+80 euler (eq. 12)", TaskSettings(swing_up_steps=300, brachiation_steps=80, integrator="euler")),
+        (
+            "300+80+80 euler (eq. 12)",
+            TaskSettings(swing_up_steps=300, brachiation_steps=80, integrator="euler"),
+        ),
         ("300+80+80 rk4", TaskSettings(swing_up_steps=300, brachiation_steps=80, integrator="rk4")),
         ("400+70+70 rk4 (shipped)", TaskSettings()),
     ]
-    print("one iLQR iteration of the 3-phase multi-phase problem [ms] (mean over iterations 5-%d)" % n_iter)
-    print(f"{'problem':<28} {'knots':>6} {'linearize':>10} {'backward':>9} {'line search':>12} {'total':>7} {'goal':>6}")
+    print(
+        f"one iLQR iteration of the 3-phase multi-phase problem [ms] (mean over iterations 5-{n_iter})"
+    )
+    print(
+        f"{'problem':<28} {'knots':>6} {'linearize':>10} {'backward':>9} {'line search':>12} {'total':>7} {'goal':>6}"
+    )
     for name, task in configs:
         pr = multi_phase_problem(params, settings=task)
         t = time_iterations(pr, n_iter)
@@ -90,8 +110,12 @@ def main() -> None:
         f"    temporal: {tr.n_outer} outer steps, {tr.n_inner_solves} inner solves, {tr.wall_time:.1f} s; "
         f"J {tr.initial_result.cost:.3f} -> {tr.result.cost:.3f} -> regridded {plan.result.cost:.3f}"
     )
-    print(f"    durations {np.round(tr.durations_initial, 3).tolist()} -> {np.round(tr.durations_final, 3).tolist()} s")
-    print(f"    planned distances to the bars [mm]: {np.round(1e3 * np.array(plan.distances), 2).tolist()}")
+    print(
+        f"    durations {np.round(tr.durations_initial, 3).tolist()} -> {np.round(tr.durations_final, 3).tolist()} s"
+    )
+    print(
+        f"    planned distances to the bars [mm]: {np.round(1e3 * np.array(plan.distances), 2).tolist()}"
+    )
 
 
 if __name__ == "__main__":

@@ -171,7 +171,9 @@ def linearize_batch(x, u, p, out, fx, fu):  # pragma: no cover - compiled
 
 
 @njit(**_JIT)
-def _rk4_into(x, u, p, dt, substeps, out, k1, k2, k3, k4, tmp, dummy):  # pragma: no cover - compiled
+def _rk4_into(
+    x, u, p, dt, substeps, out, k1, k2, k3, k4, tmp, dummy
+):  # pragma: no cover - compiled
     """RK4 of one state into ``out`` using caller-provided scratch vectors (no allocation)."""
     h = dt / substeps
     n = x.shape[0]
@@ -197,7 +199,20 @@ def rk4_step(x, u, p, dt, substeps, out):  # pragma: no cover - compiled
     """Classical RK4 over ``dt`` with ``substeps`` equal substeps, zero-order-hold u."""
     n = x.shape[0]
     scratch = np.empty((5, n))
-    _rk4_into(x, u, p, dt, substeps, out, scratch[0], scratch[1], scratch[2], scratch[3], scratch[4], np.empty((0, 0)))
+    _rk4_into(
+        x,
+        u,
+        p,
+        dt,
+        substeps,
+        out,
+        scratch[0],
+        scratch[1],
+        scratch[2],
+        scratch[3],
+        scratch[4],
+        np.empty((0, 0)),
+    )
 
 
 @njit(**_JIT)
@@ -223,13 +238,28 @@ def step_batch(x, u, p, dt, substeps, rk4, out):  # pragma: no cover - compiled
     dummy = np.empty((0, 0))
     for n in range(x.shape[0]):
         if rk4:
-            _rk4_into(x[n], u[n], p, dt, substeps, out[n], scratch[0], scratch[1], scratch[2], scratch[3], scratch[4], dummy)
+            _rk4_into(
+                x[n],
+                u[n],
+                p,
+                dt,
+                substeps,
+                out[n],
+                scratch[0],
+                scratch[1],
+                scratch[2],
+                scratch[3],
+                scratch[4],
+                dummy,
+            )
         else:
             euler_step(x[n], u[n], p, dt, substeps, out[n])
 
 
 @njit(**_JIT)
-def closed_loop_rollout(x0, uff, xbar, gains, umin, umax, p, dt, rk4, X, U):  # pragma: no cover - compiled
+def closed_loop_rollout(
+    x0, uff, xbar, gains, umin, umax, p, dt, rk4, X, U
+):  # pragma: no cover - compiled
     """Roll a batch of feedback laws ``u_k = clip(uff_k + L_k (x_k − x̄_k))`` through the plant.
 
     Shapes: ``x0`` (na, n), ``uff`` (N, na, m), ``xbar`` (N + 1, n), ``gains`` (N, m, n);
@@ -250,6 +280,19 @@ def closed_loop_rollout(x0, uff, xbar, gains, umin, umax, p, dt, rk4, X, U):  # 
                     v += gains[k, i, j] * (X[k, a, j] - xbar[k, j])
                 U[k, a, i] = min(max(v, umin[i]), umax[i])
             if rk4:
-                _rk4_into(X[k, a], U[k, a], p, dt, 1, X[k + 1, a], scratch[0], scratch[1], scratch[2], scratch[3], scratch[4], dummy)
+                _rk4_into(
+                    X[k, a],
+                    U[k, a],
+                    p,
+                    dt,
+                    1,
+                    X[k + 1, a],
+                    scratch[0],
+                    scratch[1],
+                    scratch[2],
+                    scratch[3],
+                    scratch[4],
+                    dummy,
+                )
             else:
                 euler_step(X[k, a], U[k, a], p, dt, 1, X[k + 1, a])

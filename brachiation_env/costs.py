@@ -104,7 +104,11 @@ def running_cost_terms(
 
 
 def running_cost_derivatives(
-    x: ArrayLike, u: ArrayLike, weights: CostWeights, maccepa: MaccepaParams, gauss_newton: bool = False
+    x: ArrayLike,
+    u: ArrayLike,
+    weights: CostWeights,
+    maccepa: MaccepaParams,
+    gauss_newton: bool = False,
 ) -> tuple[Array, Array, Array, Array, Array]:
     """``(h_x, h_u, h_xx, h_ux, h_uu)`` of ``h`` for a batch (SPEC §7).
 

@@ -208,9 +208,7 @@ def spring_tension(x: ArrayLike, maccepa: MaccepaParams) -> Array:
     return tension[0] if single else tension
 
 
-def spring_tension_derivatives(
-    x: ArrayLike, maccepa: MaccepaParams
-) -> tuple[Array, Array, Array]:
+def spring_tension_derivatives(x: ArrayLike, maccepa: MaccepaParams) -> tuple[Array, Array, Array]:
     """Tension F, gradient ``∂F/∂x`` ``(N, 8)`` and Hessian ``∂²F/∂x²`` ``(N, 8, 8)``.
 
     F depends on x only through φ = qm1 − q2 and qm2 (SPEC §3):

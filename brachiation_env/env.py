@@ -169,7 +169,11 @@ class BrachiationEnv(gym.Env):
             raise ValueError(f"integrator must be one of {INTEGRATORS}, got {cfg['integrator']!r}")
         self.integrator = cfg["integrator"]
         substeps = cfg["substeps"]
-        if not (isinstance(substeps, (int, np.integer)) and not isinstance(substeps, bool) and substeps >= 1):
+        if not (
+            isinstance(substeps, (int, np.integer))
+            and not isinstance(substeps, bool)
+            and substeps >= 1
+        ):
             raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
         self.substeps = int(substeps)
         if cfg["grasp"] not in GRASP_MODES:
@@ -185,7 +189,9 @@ class BrachiationEnv(gym.Env):
         elif isinstance(weights, dict):
             weights = CostWeights(**weights)
         elif not isinstance(weights, CostWeights):
-            raise TypeError(f"cost_weights must be a CostWeights, a dict or None, got {type(weights).__name__}")
+            raise TypeError(
+                f"cost_weights must be a CostWeights, a dict or None, got {type(weights).__name__}"
+            )
         self.cost_weights = weights
         self.grasp_tolerance = float(cfg["grasp_tolerance"])
         if not (math.isfinite(self.grasp_tolerance) and self.grasp_tolerance > 0):
@@ -195,7 +201,9 @@ class BrachiationEnv(gym.Env):
         else:
             limit = float(cfg["time_limit"])
             if not (math.isfinite(limit) and limit >= self.dt):
-                raise ValueError(f"time_limit must be >= dt = {self.dt} s, got {cfg['time_limit']!r}")
+                raise ValueError(
+                    f"time_limit must be >= dt = {self.dt} s, got {cfg['time_limit']!r}"
+                )
             self.max_steps = int(round(limit / self.dt))
             if self.max_steps > DEFAULT_MAX_STEPS:
                 gym.logger.warn(
@@ -218,7 +226,9 @@ class BrachiationEnv(gym.Env):
         self._u_span = self.params.box.high - self._u_low
         n_act = 3 if self.grasp_mode == "commanded" else 2
         self.action_space = spaces.Box(-1.0, 1.0, shape=(n_act,), dtype=np.float32)
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(len(OBS_NAMES),), dtype=np.float64)
+        self.observation_space = spaces.Box(
+            -np.inf, np.inf, shape=(len(OBS_NAMES),), dtype=np.float64
+        )
 
         self.state = np.zeros(N_X)
         self.phase = 0
@@ -321,16 +331,22 @@ class BrachiationEnv(gym.Env):
         if unknown:
             raise ValueError(f"unknown reset option(s) {unknown}; allowed: ['phase', 'state']")
         phase = options.get("phase", 0)
-        if isinstance(phase, bool) or not isinstance(phase, (int, np.integer)) or not (
-            0 <= phase < len(self.phases)
+        if (
+            isinstance(phase, bool)
+            or not isinstance(phase, (int, np.integer))
+            or not (0 <= phase < len(self.phases))
         ):
-            raise ValueError(f"options['phase'] must be an int in [0, {len(self.phases) - 1}], got {phase!r}")
+            raise ValueError(
+                f"options['phase'] must be an int in [0, {len(self.phases) - 1}], got {phase!r}"
+            )
         if options.get("state") is None:
             state = self.default_start_state(int(phase))
         else:
             state = np.array(options["state"], dtype=np.float64)
             if state.shape != (N_X,) or not np.all(np.isfinite(state)):
-                raise ValueError(f"options['state'] must be 8 finite floats, got {options['state']!r}")
+                raise ValueError(
+                    f"options['state'] must be 8 finite floats, got {options['state']!r}"
+                )
         super().reset(seed=seed)
         self.phase = int(phase)
         self.state = state

@@ -55,7 +55,9 @@ class LinkParams:
         for name in ("mass", "inertia", "length"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"LinkParams.{name} must be a finite positive number, got {value!r}")
+                raise ValueError(
+                    f"LinkParams.{name} must be a finite positive number, got {value!r}"
+                )
         if not (math.isfinite(self.com) and 0.0 <= self.com <= self.length):
             raise ValueError(
                 f"LinkParams.com must lie in [0, length={self.length}] m, got {self.com!r}"
@@ -142,7 +144,9 @@ class ServoParams:
         if len(self.bandwidth) != 2 or not all(
             math.isfinite(a) and a > 0.0 for a in self.bandwidth
         ):
-            raise ValueError(f"ServoParams.bandwidth must be two positive numbers, got {self.bandwidth!r}")
+            raise ValueError(
+                f"ServoParams.bandwidth must be two positive numbers, got {self.bandwidth!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -154,10 +158,14 @@ class CommandBox:
 
     def __post_init__(self) -> None:
         if len(self.u_min) != 2 or len(self.u_max) != 2:
-            raise ValueError(f"CommandBox needs two bounds each, got {self.u_min!r}, {self.u_max!r}")
+            raise ValueError(
+                f"CommandBox needs two bounds each, got {self.u_min!r}, {self.u_max!r}"
+            )
         for lo, hi in zip(self.u_min, self.u_max, strict=True):
             if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-                raise ValueError(f"CommandBox bounds must be finite with u_min < u_max, got {lo!r}, {hi!r}")
+                raise ValueError(
+                    f"CommandBox bounds must be finite with u_min < u_max, got {lo!r}, {hi!r}"
+                )
 
     @property
     def low(self) -> np.ndarray:
@@ -214,7 +222,9 @@ class BrachiatorParams:
         return p
 
 
-def link1_with_mass_change(mass_change: float, link1: LinkParams = TABLE1_NOMINAL_LINK1) -> LinkParams:
+def link1_with_mass_change(
+    mass_change: float, link1: LinkParams = TABLE1_NOMINAL_LINK1
+) -> LinkParams:
     """Link 1 with a point mass ``mass_change`` added at its elbow end (SPEC §2.1).
 
     The mass change Δm sits at distance ``l1`` from the gripper. The new COM is

@@ -20,7 +20,9 @@ __all__ = ["Renderer", "robot_points", "draw_robot"]
 MACCEPA_SCALE = 2.0
 
 
-def robot_points(x: np.ndarray, params: BrachiatorParams, held_bar_x: float) -> dict[str, np.ndarray]:
+def robot_points(
+    x: np.ndarray, params: BrachiatorParams, held_bar_x: float
+) -> dict[str, np.ndarray]:
     """World positions of pivot, elbow, free gripper and the MACCEPA lever tip and pin."""
     robot, mac = params.robot, params.maccepa
     pivot = np.array([held_bar_x, 0.0])
@@ -29,8 +31,12 @@ def robot_points(x: np.ndarray, params: BrachiatorParams, held_bar_x: float) -> 
     # the lever points along the equilibrium direction q1 + qm1, the pin sits on link 2
     lever_dir = x[0] + x[4]
     link2_dir = x[0] + x[1]
-    lever = elbow + MACCEPA_SCALE * mac.lever_length * np.array([math.sin(lever_dir), -math.cos(lever_dir)])
-    pin = elbow + MACCEPA_SCALE * mac.pin_displacement * np.array([math.sin(link2_dir), -math.cos(link2_dir)])
+    lever = elbow + MACCEPA_SCALE * mac.lever_length * np.array(
+        [math.sin(lever_dir), -math.cos(lever_dir)]
+    )
+    pin = elbow + MACCEPA_SCALE * mac.pin_displacement * np.array(
+        [math.sin(link2_dir), -math.cos(link2_dir)]
+    )
     return {"pivot": pivot, "elbow": elbow, "gripper": tip, "lever": lever, "pin": pin}
 
 
@@ -41,13 +47,33 @@ def draw_robot(ax, x, params, held_bar_x, subsystem=1, alpha=1.0, color_links=No
     heavy, light = ("#1f3b73", "#6a9fd8") if color_links is None else color_links
     c_hold, c_swing = (heavy, light) if subsystem == 1 else (light, heavy)
     artists = []
-    artists += ax.plot(*zip(pts["pivot"], pts["elbow"]), "-", lw=6, color=c_hold, alpha=alpha, solid_capstyle="round")
-    artists += ax.plot(*zip(pts["elbow"], pts["gripper"]), "-", lw=6, color=c_swing, alpha=alpha, solid_capstyle="round")
+    artists += ax.plot(
+        *zip(pts["pivot"], pts["elbow"], strict=True),
+        "-",
+        lw=6,
+        color=c_hold,
+        alpha=alpha,
+        solid_capstyle="round",
+    )
+    artists += ax.plot(
+        *zip(pts["elbow"], pts["gripper"], strict=True),
+        "-",
+        lw=6,
+        color=c_swing,
+        alpha=alpha,
+        solid_capstyle="round",
+    )
     tension = float(spring_tension(x, params.maccepa))
     shade = min(1.0, tension / 38.0)  # 38 N is the tension at full pretension (SPEC §3)
-    artists += ax.plot(*zip(pts["elbow"], pts["lever"]), "-", lw=2, color="0.2", alpha=alpha)
     artists += ax.plot(
-        *zip(pts["lever"], pts["pin"]), "-", lw=2, color=(0.9, 0.5 * (1 - shade), 0.1), alpha=alpha
+        *zip(pts["elbow"], pts["lever"], strict=True), "-", lw=2, color="0.2", alpha=alpha
+    )
+    artists += ax.plot(
+        *zip(pts["lever"], pts["pin"], strict=True),
+        "-",
+        lw=2,
+        color=(0.9, 0.5 * (1 - shade), 0.1),
+        alpha=alpha,
     )
     artists += ax.plot(*pts["pivot"], "o", ms=9, mfc="none", mec="k", mew=2, alpha=alpha)
     artists += ax.plot(*pts["gripper"], "o", ms=9, mfc="none", mec="0.3", mew=2, alpha=alpha)
@@ -58,7 +84,9 @@ def draw_robot(ax, x, params, held_bar_x, subsystem=1, alpha=1.0, color_links=No
 class Renderer:
     """Keeps one figure and redraws the scene for each frame."""
 
-    def __init__(self, bars: tuple[float, ...], human: bool = False, size: tuple[float, float] = (6.4, 4.0)):
+    def __init__(
+        self, bars: tuple[float, ...], human: bool = False, size: tuple[float, float] = (6.4, 4.0)
+    ):
         import matplotlib
 
         if not human:

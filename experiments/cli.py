@@ -38,7 +38,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
     seed = _resolve_seed(args.seed)
-    res = run_demo(Path(args.out), env_id=args.env, seconds=args.seconds, seed=seed, gif=not args.no_gif)
+    res = run_demo(
+        Path(args.out), env_id=args.env, seconds=args.seconds, seed=seed, gif=not args.no_gif
+    )
     print(f"wrote {res['strip']}" + (f" and {res['gif']}" if "gif" in res else ""))
     return 0
 
@@ -82,14 +84,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--env", type=_env_id, default=ENV_IDS[0], help="registered env id")
     p.add_argument("--seconds", type=float, default=3.0, help="rollout length [s] (default 3)")
     p.add_argument("--no-gif", action="store_true", help="only write the PNG strip")
-    p.add_argument("--seed", type=int, default=None, help="random seed (drawn and printed if omitted)")
+    p.add_argument(
+        "--seed", type=int, default=None, help="random seed (drawn and printed if omitted)"
+    )
     p.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
 
     p = sub.add_parser("plan", help="hybrid iLQR (+ temporal optimisation), executed on an env")
-    p.add_argument("--plan-model", choices=("true", "nominal"), default="true", help="model to plan with")
+    p.add_argument(
+        "--plan-model", choices=("true", "nominal"), default="true", help="model to plan with"
+    )
     p.add_argument("--plant", choices=("true", "nominal"), default="true", help="env to execute on")
     p.add_argument("--task", choices=("swing-up", "brachiation", "multi"), default="multi")
-    p.add_argument("--phase", type=int, default=1, help="brachiation phase index for --task brachiation")
+    p.add_argument(
+        "--phase", type=int, default=1, help="brachiation phase index for --task brachiation"
+    )
     p.add_argument("--mass-change", type=float, default=-0.15, help="Δm of the true plant [kg]")
     p.add_argument("--no-temporal", action="store_true", help="keep the initial durations")
     p.add_argument(
@@ -97,7 +105,9 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="grasps only re-label the state (no re-seating onto the bar) in the env and the plan",
     )
-    p.add_argument("--seed", type=int, default=None, help="random seed (drawn and printed if omitted)")
+    p.add_argument(
+        "--seed", type=int, default=None, help="random seed (drawn and printed if omitted)"
+    )
     p.add_argument("--out", default="runs/plan", help="output directory (default runs/plan)")
     return parser
 

@@ -52,7 +52,9 @@ def run_demo(
         if k == n:
             break
         a1 = 1.0 if math.sin(2 * math.pi * 0.67 * k * dt) >= 0 else -1.0
-        obs, reward, terminated, truncated, info = env.step(np.array([a1, 0.0, -1.0], dtype=np.float32))
+        obs, reward, terminated, truncated, info = env.step(
+            np.array([a1, 0.0, -1.0], dtype=np.float32)
+        )
         total += reward
         if terminated or truncated:
             break
@@ -65,7 +67,12 @@ def run_demo(
     strip_path = out / "demo_strip.png"
     fig.savefig(strip_path, dpi=100)
     plt.close(fig)
-    result = {"strip": str(strip_path), "return": total, "steps": k, "final_state": obs[:8].tolist()}
+    result = {
+        "strip": str(strip_path),
+        "return": total,
+        "steps": k,
+        "final_state": obs[:8].tolist(),
+    }
     if gif:
         gif_path = out / "demo.gif"
         images = [Image.fromarray(f) for f in movie]

@@ -46,11 +46,15 @@ class PlanConfig:
 
     def __post_init__(self) -> None:
         if self.plan_model not in MODELS or self.plant not in MODELS:
-            raise ValueError(f"plan_model and plant must be in {MODELS}, got {self.plan_model!r}, {self.plant!r}")
+            raise ValueError(
+                f"plan_model and plant must be in {MODELS}, got {self.plan_model!r}, {self.plant!r}"
+            )
         if self.task not in TASKS:
             raise ValueError(f"task must be one of {TASKS}, got {self.task!r}")
         if self.task == "brachiation" and not (1 <= self.phase < len(self.bars)):
-            raise ValueError(f"phase must be in [1, {len(self.bars) - 1}] for a brachiation, got {self.phase!r}")
+            raise ValueError(
+                f"phase must be in [1, {len(self.bars) - 1}] for a brachiation, got {self.phase!r}"
+            )
 
     def model_params(self, which: str) -> BrachiatorParams:
         """Parameters of the ``"true"`` or ``"nominal"`` model."""
@@ -85,7 +89,9 @@ def plan_task(cfg: PlanConfig) -> Plan:
 
     params = cfg.model_params(cfg.plan_model)
     settings = replace(cfg.planner, optimise_time=cfg.temporal)
-    bar = tqdm(desc=f"planning {cfg.task}", unit=" iLQR it", disable=not cfg.progress, mininterval=1.0)
+    bar = tqdm(
+        desc=f"planning {cfg.task}", unit=" iLQR it", disable=not cfg.progress, mininterval=1.0
+    )
 
     def callback(record) -> None:
         bar.update(1)
@@ -185,7 +191,9 @@ def summarise(outcome: PlanOutcome, problem, plan_time: float) -> dict[str, Any]
             "beta": t.beta,
             "durations_initial_s": t.durations_initial,
             "durations_optimised_s": t.durations_final,
-            "durations_executed_s": [float(u.shape[0] * dt) for u, dt in zip(res.u, res.dt, strict=True)],
+            "durations_executed_s": [
+                float(u.shape[0] * dt) for u, dt in zip(res.u, res.dt, strict=True)
+            ],
             "J_fixed_durations": float(t.initial_result.cost),
             "J_optimised_durations": float(t.result.cost),
             "J_after_regrid": float(res.cost) if plan.continuous_result is not None else None,
@@ -198,7 +206,9 @@ def summarise(outcome: PlanOutcome, problem, plan_time: float) -> dict[str, Any]
         costs = [float(r.cost) for r in plan.single_results]
         s = float(np.sum(costs))
         out["single_phase_costs"] = costs
-        out["single_phase_distances_m"] = [final_distances(r.problem, r)[0] for r in plan.single_results]
+        out["single_phase_distances_m"] = [
+            final_distances(r.problem, r)[0] for r in plan.single_results
+        ]
         out["J_sum_single_phases"] = s
         out["J_multi_over_sum_single"] = float(res.cost) / s
     return out
@@ -230,7 +240,9 @@ def write_trajectory(path: Path, outcome: PlanOutcome) -> None:
 
 def print_summary(summary: dict[str, Any]) -> None:
     """A short table on stdout."""
-    print(f"{'phase':>5} {'kind':>12} {'bar [m]':>8} {'T [s]':>6} {'J_j':>8} {'planned [m]':>12} {'executed [m]':>13}")
+    print(
+        f"{'phase':>5} {'kind':>12} {'bar [m]':>8} {'T [s]':>6} {'J_j':>8} {'planned [m]':>12} {'executed [m]':>13}"
+    )
     for p in summary["phases"]:
         ex = p["executed_final_distance_m"]
         print(
@@ -247,5 +259,9 @@ def print_summary(summary: dict[str, Any]) -> None:
         print(
             f"temporal: J {t['J_fixed_durations']:.3f} -> {t['J_optimised_durations']:.3f}; durations "
             f"{np.round(t['durations_initial_s'], 3).tolist()} -> {np.round(t['durations_optimised_s'], 3).tolist()} s"
-            + (f"; regridded J {t['J_after_regrid']:.3f}" if t["J_after_regrid"] is not None else "")
+            + (
+                f"; regridded J {t['J_after_regrid']:.3f}"
+                if t["J_after_regrid"] is not None
+                else ""
+            )
         )

@@ -49,8 +49,17 @@ def phase_plot(outcome: Any, path: Path) -> None:
         j = first + local
         m = ex.phase == local
         for ax, (qi, dqi) in zip(axes[:2], [(0, 2), (1, 3)], strict=True):
-            ax.plot(xs[:, qi], xs[:, dqi], color="0.6", lw=4, alpha=0.6, label="planned" if local == 0 else None)
-            ax.plot(ex.x[m, qi], ex.x[m, dqi], color=colors[local], lw=1.5, label=f"executed, phase {j}")
+            ax.plot(
+                xs[:, qi],
+                xs[:, dqi],
+                color="0.6",
+                lw=4,
+                alpha=0.6,
+                label="planned" if local == 0 else None,
+            )
+            ax.plot(
+                ex.x[m, qi], ex.x[m, dqi], color=colors[local], lw=1.5, label=f"executed, phase {j}"
+            )
         g_plan = _world_gripper(outcome, xs, np.full(len(xs), j))
         axes[2].plot(*g_plan.T, color="0.6", lw=4, alpha=0.6)
         if m.any():
@@ -59,7 +68,9 @@ def phase_plot(outcome: Any, path: Path) -> None:
     bars = bar_positions(cfg.bars)
     axes[2].plot(bars, np.zeros_like(bars), "ks", ms=7)
     axes[2].set_aspect("equal")
-    for ax, title in zip(axes, ["q1 vs dq1", "q2 vs dq2", "free gripper path (world)"], strict=True):
+    for ax, title in zip(
+        axes, ["q1 vs dq1", "q2 vs dq2", "free gripper path (world)"], strict=True
+    ):
         ax.set_title(title)
     axes[0].set_xlabel("q1 [rad]")
     axes[0].set_ylabel("dq1 [rad/s]")
@@ -83,12 +94,23 @@ def stick_figure(outcome: Any, path: Path, every: float = 0.1) -> None:
     first = cfg.phase_indices[0]
     bars = bar_positions(cfg.bars)
     fig, ax = plt.subplots(figsize=(10, 4))
-    idx = np.unique(np.r_[np.arange(0, len(ex.t), max(1, int(round(every / np.diff(ex.t[:2])[0])))), len(ex.t) - 1])
+    idx = np.unique(
+        np.r_[
+            np.arange(0, len(ex.t), max(1, int(round(every / np.diff(ex.t[:2])[0])))), len(ex.t) - 1
+        ]
+    )
     for n, i in enumerate(idx):
         j = first + int(ex.phase[i])
         params = _phase_params(outcome, j)
         spec = task_phases(cfg.bars)[j]
-        draw_robot(ax, ex.x[i], params, bars[j], spec.subsystem, alpha=0.15 + 0.85 * n / max(1, len(idx) - 1))
+        draw_robot(
+            ax,
+            ex.x[i],
+            params,
+            bars[j],
+            spec.subsystem,
+            alpha=0.15 + 0.85 * n / max(1, len(idx) - 1),
+        )
     ax.plot(bars, np.zeros_like(bars), "ks", ms=8)
     ax.set_aspect("equal")
     ax.set_title(f"executed movement, snapshots every {every:.2f} s")

@@ -52,7 +52,11 @@ def test_batched_equals_single(any_params, rng):
     fb, fxb, fub = dyn.linearize(xs, us, any_params)
     for i in range(7):
         f1, fx1, fu1 = dyn.linearize(xs[i], us[i], any_params)
-        assert np.array_equal(f1, fb[i]) and np.array_equal(fx1, fxb[i]) and np.array_equal(fu1, fub[i])
+        assert (
+            np.array_equal(f1, fb[i])
+            and np.array_equal(fx1, fxb[i])
+            and np.array_equal(fu1, fub[i])
+        )
     np.testing.assert_array_equal(dyn.f(xs, us, any_params), fb)
     np.testing.assert_array_equal(dyn.f_x(xs, us, any_params), fxb)
     np.testing.assert_array_equal(dyn.f_u(xs, us, any_params), fub)
@@ -83,7 +87,9 @@ def test_maccepa_derivatives(rng):
         assert tau_grad[4] == pytest.approx(k, rel=1e-6, abs=1e-8)
         np.testing.assert_allclose(tau_grad[[0, 2, 3, 6, 7]], 0, atol=1e-9)
         tension, grad, hess = dyn.spring_tension_derivatives(x, mac)
-        np.testing.assert_allclose(grad, central_diff(lambda z: dyn.spring_tension(z, mac), x), atol=1e-6)
+        np.testing.assert_allclose(
+            grad, central_diff(lambda z: dyn.spring_tension(z, mac), x), atol=1e-6
+        )
         num_hess = central_diff(lambda z: dyn.spring_tension_derivatives(z, mac)[1], x, eps=1e-5)
         np.testing.assert_allclose(hess, num_hess, atol=1e-5)
 
@@ -108,10 +114,14 @@ def test_gripper_jacobians(any_params, rng):
     r = any_params.robot
     for x in random_states(rng, 10):
         np.testing.assert_allclose(
-            dyn.gripper_jacobian(x[:2], r), central_diff(lambda q: dyn.gripper_position(q, r), x[:2]), atol=1e-8
+            dyn.gripper_jacobian(x[:2], r),
+            central_diff(lambda q: dyn.gripper_position(q, r), x[:2]),
+            atol=1e-8,
         )
         np.testing.assert_allclose(
-            dyn.gripper_state_jacobian(x, r), central_diff(lambda z: dyn.gripper_state(z, r), x), atol=1e-7
+            dyn.gripper_state_jacobian(x, r),
+            central_diff(lambda z: dyn.gripper_state(z, r), x),
+            atol=1e-7,
         )
 
 
@@ -130,7 +140,8 @@ def _undamped(p: BrachiatorParams) -> BrachiatorParams:
 
     r = p.robot
     return replace(
-        p, robot=replace(r, link1=replace(r.link1, damping=0.0), link2=replace(r.link2, damping=0.0))
+        p,
+        robot=replace(r, link1=replace(r.link1, damping=0.0), link2=replace(r.link2, damping=0.0)),
     )
 
 
@@ -166,7 +177,11 @@ def test_energy_decreases_with_damping(any_params):
 
 def test_table1_true_column_exact():
     assert true_params().robot.link1 == TABLE1_TRUE_LINK1
-    assert (TABLE1_TRUE_LINK1.mass, TABLE1_TRUE_LINK1.inertia, TABLE1_TRUE_LINK1.com) == (1.240, 0.0278, 0.350)
+    assert (TABLE1_TRUE_LINK1.mass, TABLE1_TRUE_LINK1.inertia, TABLE1_TRUE_LINK1.com) == (
+        1.240,
+        0.0278,
+        0.350,
+    )
     assert true_params().robot.link2 == nominal_params().robot.link2
 
 
@@ -222,7 +237,11 @@ def test_flipped_model_values():
         (lambda: dyn.f(np.zeros(7), np.zeros(2), nominal_params()), ValueError, r"shape \(8,\)"),
         (lambda: dyn.f(np.zeros((3, 8)), np.zeros((2, 2)), nominal_params()), ValueError, "batch"),
         (lambda: dyn.linearize(np.zeros(8), np.zeros(3), nominal_params()), ValueError, r"\(2,\)"),
-        (lambda: integrators.step(np.zeros(8), np.zeros(2), nominal_params(), 0.01, "rk5"), ValueError, "rk4"),
+        (
+            lambda: integrators.step(np.zeros(8), np.zeros(2), nominal_params(), 0.01, "rk5"),
+            ValueError,
+            "rk4",
+        ),
         (lambda: integrators.rk4(lambda x, u: x, -0.1), ValueError, "dt"),
         (lambda: integrators.euler(lambda x, u: x, 0.1, 0), ValueError, "substeps"),
     ],

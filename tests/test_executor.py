@@ -33,8 +33,12 @@ def test_command_at_knots_and_between(rng):
     expected = np.clip(plan.u[1][1] + plan.L[1][1] @ (x - xm), U_MIN, U_MAX)
     np.testing.assert_allclose(plan.command(1, 0.03, x), expected, rtol=1e-12)
     # past the end: the last knot's command; no feedback: the nominal
-    np.testing.assert_allclose(plan.command(1, 5.0, plan.x[1][-1]), np.clip(plan.u[1][-1], U_MIN, U_MAX))
-    np.testing.assert_allclose(plan.command(0, 0.0, x, feedback=False), np.clip(plan.u[0][0], U_MIN, U_MAX))
+    np.testing.assert_allclose(
+        plan.command(1, 5.0, plan.x[1][-1]), np.clip(plan.u[1][-1], U_MIN, U_MAX)
+    )
+    np.testing.assert_allclose(
+        plan.command(0, 0.0, x, feedback=False), np.clip(plan.u[0][0], U_MIN, U_MAX)
+    )
 
 
 def test_plan_shape_errors(rng):
@@ -42,14 +46,18 @@ def test_plan_shape_errors(rng):
     with pytest.raises(ValueError, match="one entry per phase"):
         FeedbackPlan(x=plan.x, u=plan.u[:1], L=plan.L, dt=plan.dt, u_min=U_MIN, u_max=U_MAX)
     with pytest.raises(ValueError, match="N\\+1 states"):
-        FeedbackPlan(x=[plan.x[0][:-1], plan.x[1]], u=plan.u, L=plan.L, dt=plan.dt, u_min=U_MIN, u_max=U_MAX)
+        FeedbackPlan(
+            x=[plan.x[0][:-1], plan.x[1]], u=plan.u, L=plan.L, dt=plan.dt, u_min=U_MIN, u_max=U_MAX
+        )
 
 
 @pytest.fixture(scope="module")
 def short_swing():
     """A 0.5-s swing-up plan (it cannot reach the bar; the run ends with a missed grasp)."""
     problem = phase_problem(true_params(), 0, settings=TaskSettings(swing_up_steps=50))
-    result = solve(problem, initial_controls(problem, ["swing-up"]), ILQRSettings(max_iter=5, warn=False))
+    result = solve(
+        problem, initial_controls(problem, ["swing-up"]), ILQRSettings(max_iter=5, warn=False)
+    )
     return problem, result
 
 
@@ -81,7 +89,9 @@ def test_noise_is_seeded(short_swing):
     problem, result = short_swing
     law = FeedbackPlan.from_result(result, problem.u_min, problem.u_max)
     runs = [
-        execute_plan(gym.make("brachiation_env/VSABrachiator-v0"), law, command_noise=(0.1, 0.05), rng=seed)
+        execute_plan(
+            gym.make("brachiation_env/VSABrachiator-v0"), law, command_noise=(0.1, 0.05), rng=seed
+        )
         for seed in (3, 3, 4)
     ]
     np.testing.assert_array_equal(runs[0].u, runs[1].u)

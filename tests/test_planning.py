@@ -9,13 +9,15 @@ import pytest
 import brachiation_env  # noqa: F401
 from agents.executor import FeedbackPlan, execute_plan
 from agents.ilqr import ILQRSettings, solve
-from agents.planning import PlannerSettings, final_distances, plan_multi, regrid
-from agents.problem import TaskSettings, multi_phase_problem, phase_kinds, initial_controls
+from agents.planning import final_distances, plan_multi, regrid
+from agents.problem import TaskSettings, initial_controls, multi_phase_problem, phase_kinds
 from brachiation_env.params import true_params
 
 
 def test_regrid_rounds_durations_and_resamples():
-    problem = multi_phase_problem(true_params(), settings=TaskSettings(swing_up_steps=30, brachiation_steps=20))
+    problem = multi_phase_problem(
+        true_params(), settings=TaskSettings(swing_up_steps=30, brachiation_steps=20)
+    )
     scaled = problem.with_dts([0.0113, 0.0097, 0.01])  # 0.339 s, 0.194 s, 0.2 s
     u = [np.arange(n, dtype=float)[:, None].repeat(2, axis=1) for n in scaled.n_steps]
 
@@ -28,13 +30,21 @@ def test_regrid_rounds_durations_and_resamples():
     assert grid.n_steps == (34, 19, 20)
     np.testing.assert_allclose(grid.dts, 0.01)
     # knot k of the new grid takes the old knot containing its midpoint (k + 0.5) * 0.01
-    np.testing.assert_array_equal(ug[0][:, 0], np.minimum(((np.arange(34) + 0.5) * 0.01 / 0.0113).astype(int), 29))
+    np.testing.assert_array_equal(
+        ug[0][:, 0], np.minimum(((np.arange(34) + 0.5) * 0.01 / 0.0113).astype(int), 29)
+    )
     np.testing.assert_array_equal(ug[2], u[2])
 
 
 def test_final_distances_match_gripper_positions():
-    problem = multi_phase_problem(true_params(), settings=TaskSettings(swing_up_steps=20, brachiation_steps=10))
-    res = solve(problem, initial_controls(problem, phase_kinds("multi")), ILQRSettings(max_iter=1, warn=False))
+    problem = multi_phase_problem(
+        true_params(), settings=TaskSettings(swing_up_steps=20, brachiation_steps=10)
+    )
+    res = solve(
+        problem,
+        initial_controls(problem, phase_kinds("multi")),
+        ILQRSettings(max_iter=1, warn=False),
+    )
     d = final_distances(problem, res)
     assert len(d) == 3 and all(0.0 < v < 2.0 for v in d)
 
@@ -46,7 +56,9 @@ def test_multi_phase_exact_model_reaches_every_bar():
     optimisation not worse than the fixed durations. ~35 s."""
     plan = plan_multi(true_params())
     env = gym.make("brachiation_env/VSABrachiator-v0")
-    ex = execute_plan(env, FeedbackPlan.from_result(plan.result, plan.problem.u_min, plan.problem.u_max))
+    ex = execute_plan(
+        env, FeedbackPlan.from_result(plan.result, plan.problem.u_min, plan.problem.u_max)
+    )
     assert ex.completed
     assert max(ex.final_distances()) <= 0.002
     assert plan.result.cost < sum(r.cost for r in plan.single_results)

@@ -19,8 +19,6 @@ from agents.problem import (
     TaskSettings,
     build_problem,
     initial_controls,
-    multi_phase_problem,
-    phase_kinds,
     phase_problem,
 )
 from agents.types import Dynamics, PointCost, RunningCost, Transition
@@ -58,7 +56,10 @@ def test_compiled_step_equals_discrete_step(any_params, rng, integrator):
         linearize = staticmethod(d.linearize)
 
     np.testing.assert_allclose(
-        d.step(x, u, 0.013, integrator), discrete_step(Plain(), x, u, 0.013, integrator), rtol=0, atol=1e-13
+        d.step(x, u, 0.013, integrator),
+        discrete_step(Plain(), x, u, 0.013, integrator),
+        rtol=0,
+        atol=1e-13,
     )
 
 
@@ -68,10 +69,22 @@ def test_running_cost_derivatives(rng):
     x, u = random_states(rng, 4), random_commands(rng, 4)
     d = c.h_derivatives(x, u)
     for i in range(4):
-        np.testing.assert_allclose(d.h_x[i], central_diff(lambda z, i=i: c.h(z[None], u[i : i + 1])[0], x[i]), rtol=1e-6, atol=1e-8)
+        np.testing.assert_allclose(
+            d.h_x[i],
+            central_diff(lambda z, i=i: c.h(z[None], u[i : i + 1])[0], x[i]),
+            rtol=1e-6,
+            atol=1e-8,
+        )
         # FD noise ~ 1e-16 h / eps ~ 1e-9 with h ~ 10: atol 1e-8
-        np.testing.assert_allclose(d.h_u[i], central_diff(lambda v, i=i: c.h(x[i : i + 1], v[None])[0], u[i]), rtol=1e-6, atol=1e-8)
-        hxx = central_diff(lambda z, i=i: c.h_derivatives(z[None], u[i : i + 1]).h_x[0], x[i], eps=1e-5)
+        np.testing.assert_allclose(
+            d.h_u[i],
+            central_diff(lambda v, i=i: c.h(x[i : i + 1], v[None])[0], u[i]),
+            rtol=1e-6,
+            atol=1e-8,
+        )
+        hxx = central_diff(
+            lambda z, i=i: c.h_derivatives(z[None], u[i : i + 1]).h_x[0], x[i], eps=1e-5
+        )
         np.testing.assert_allclose(d.h_xx[i], hxx, rtol=1e-5, atol=1e-6)
     gn = BrachiationRunningCost(CostWeights(), p.maccepa).h_derivatives(x, u).h_xx
     assert np.linalg.eigvalsh(gn).min() > -1e-12  # Gauss-Newton Hessian is PSD

@@ -12,7 +12,11 @@ from experiments.records import read_json, read_npz, write_json, write_npz
 
 
 def test_npz_round_trip_bit_identical(tmp_path, rng):
-    arrays = {"a": rng.normal(size=(7, 3)), "b": np.arange(5), "c": np.array([np.nan, np.inf, -0.0])}
+    arrays = {
+        "a": rng.normal(size=(7, 3)),
+        "b": np.arange(5),
+        "c": np.array([np.nan, np.inf, -0.0]),
+    }
     back = read_npz(write_npz(tmp_path / "r.npz", **arrays))
     for k, v in arrays.items():
         assert back[k].dtype == v.dtype and back[k].tobytes() == v.tobytes()
@@ -42,7 +46,9 @@ def test_unknown_env_id_suggests(capsys):
 
 
 def test_demo_writes_strip(tmp_path, capsys):
-    assert main(["demo", "--seconds", "0.2", "--no-gif", "--seed", "3", "--out", str(tmp_path)]) == 0
+    assert (
+        main(["demo", "--seconds", "0.2", "--no-gif", "--seed", "3", "--out", str(tmp_path)]) == 0
+    )
     assert (tmp_path / "demo_strip.png").stat().st_size > 1000
     assert "seed: 3" in capsys.readouterr().out
 
@@ -50,7 +56,23 @@ def test_demo_writes_strip(tmp_path, capsys):
 def test_plan_writes_records(tmp_path, capsys):
     """A short end-to-end plan (one brachiation from rest, fixed durations; ~5 s)."""
     out = tmp_path / "plan"
-    assert main(["plan", "--task", "brachiation", "--phase", "2", "--no-temporal", "--seed", "1", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "plan",
+                "--task",
+                "brachiation",
+                "--phase",
+                "2",
+                "--no-temporal",
+                "--seed",
+                "1",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     res = json.loads((out / "results.json").read_text())
     assert res["config"]["seed"] == 1 and res["config"]["task"] == "brachiation"
     (phase,) = res["phases"]
