@@ -85,8 +85,9 @@ def phase_plot(outcome: Any, path: Path) -> None:
     plt.close(fig)
 
 
-def stick_figure(outcome: Any, path: Path, every: float = 0.1) -> None:
-    """Snapshots of the executed movement every ``every`` seconds, in the world frame."""
+def stick_figure(outcome: Any, path: Path, every: float | None = None) -> None:
+    """Snapshots of the executed movement every ``every`` seconds (default: ~24 snapshots per
+    phase's worth of time, at least 0.05 s apart), in the world frame."""
     from brachiation_env.render import draw_robot
 
     plt = _plt()
@@ -94,6 +95,8 @@ def stick_figure(outcome: Any, path: Path, every: float = 0.1) -> None:
     first = cfg.phase_indices[0]
     bars = bar_positions(cfg.bars)
     fig, ax = plt.subplots(figsize=(10, 4))
+    if every is None:
+        every = max(0.05, round(float(ex.t[-1]) / 36, 2))
     idx = np.unique(
         np.r_[
             np.arange(0, len(ex.t), max(1, int(round(every / np.diff(ex.t[:2])[0])))), len(ex.t) - 1
