@@ -171,16 +171,22 @@ def linearize_batch(x, u, p, out, fx, fu):  # pragma: no cover - compiled
 
 
 @njit(**_JIT)
-def _rk4_into(
-    x, u, p, dt, substeps, out, k1, k2, k3, k4, tmp, dummy
-):  # pragma: no cover - compiled
-    """RK4 of one state into ``out`` using caller-provided scratch vectors (no allocation)."""
+def _step_into(x, u, p, dt, substeps, rk4, out, scratch, dummy):  # pragma: no cover - compiled
+    """One RK4 (``rk4``) or explicit-Euler step of one state into ``out``, zero-order-hold u.
+
+    ``scratch`` is a caller-provided (5, 8) work array, so nothing is allocated per step.
+    """
     h = dt / substeps
     n = x.shape[0]
+    k1, k2, k3, k4, tmp = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4]
     for i in range(n):
         out[i] = x[i]
     for _ in range(substeps):
         eval_state(out, u, p, k1, dummy, dummy, False)
+        if not rk4:  # eq. (12)
+            for i in range(n):
+                out[i] += h * k1[i]
+            continue
         for i in range(n):
             tmp[i] = out[i] + 0.5 * h * k1[i]
         eval_state(tmp, u, p, k2, dummy, dummy, False)
@@ -197,63 +203,22 @@ def _rk4_into(
 @njit(**_JIT)
 def rk4_step(x, u, p, dt, substeps, out):  # pragma: no cover - compiled
     """Classical RK4 over ``dt`` with ``substeps`` equal substeps, zero-order-hold u."""
-    n = x.shape[0]
-    scratch = np.empty((5, n))
-    _rk4_into(
-        x,
-        u,
-        p,
-        dt,
-        substeps,
-        out,
-        scratch[0],
-        scratch[1],
-        scratch[2],
-        scratch[3],
-        scratch[4],
-        np.empty((0, 0)),
-    )
+    _step_into(x, u, p, dt, substeps, True, out, np.empty((5, x.shape[0])), np.empty((0, 0)))
 
 
 @njit(**_JIT)
 def euler_step(x, u, p, dt, substeps, out):  # pragma: no cover - compiled
     """Explicit Euler (eq. 12) over ``dt`` with ``substeps`` equal substeps."""
-    dummy = np.empty((0, 0))
-    h = dt / substeps
-    n = x.shape[0]
-    y = x.copy()
-    k = np.empty(n)
-    for _ in range(substeps):
-        eval_state(y, u, p, k, dummy, dummy, False)
-        for i in range(n):
-            y[i] += h * k[i]
-    out[:] = y
+    _step_into(x, u, p, dt, substeps, False, out, np.empty((5, x.shape[0])), np.empty((0, 0)))
 
 
 @njit(**_JIT)
 def step_batch(x, u, p, dt, substeps, rk4, out):  # pragma: no cover - compiled
     """One RK4 (``rk4``) or Euler step for every row of ``x``/``u`` into ``out``."""
-    m = x.shape[1]
-    scratch = np.empty((5, m))
+    scratch = np.empty((5, x.shape[1]))
     dummy = np.empty((0, 0))
     for n in range(x.shape[0]):
-        if rk4:
-            _rk4_into(
-                x[n],
-                u[n],
-                p,
-                dt,
-                substeps,
-                out[n],
-                scratch[0],
-                scratch[1],
-                scratch[2],
-                scratch[3],
-                scratch[4],
-                dummy,
-            )
-        else:
-            euler_step(x[n], u[n], p, dt, substeps, out[n])
+        _step_into(x[n], u[n], p, dt, substeps, rk4, out[n], scratch, dummy)
 
 
 @njit(**_JIT)
@@ -279,20 +244,4 @@ def closed_loop_rollout(
                 for j in range(n):
                     v += gains[k, i, j] * (X[k, a, j] - xbar[k, j])
                 U[k, a, i] = min(max(v, umin[i]), umax[i])
-            if rk4:
-                _rk4_into(
-                    X[k, a],
-                    U[k, a],
-                    p,
-                    dt,
-                    1,
-                    X[k + 1, a],
-                    scratch[0],
-                    scratch[1],
-                    scratch[2],
-                    scratch[3],
-                    scratch[4],
-                    dummy,
-                )
-            else:
-                euler_step(X[k, a], U[k, a], p, dt, 1, X[k + 1, a])
+            _step_into(X[k, a], U[k, a], p, dt, 1, rk4, X[k + 1, a], scratch, dummy)
