@@ -120,7 +120,8 @@ class ResidualDynamics:
 
     The residual model maps ``z = (x; u)`` to the correction of ``rows`` of ``dx/dt`` (for
     the brachiator's mass error: the two joint accelerations, paper Sect. 4). Any object
-    with ``predict_J(Z, cutoff) -> (Y (N, r), J (N, r, n_x + n_u))`` works, e.g.
+    with ``predict(Z, cutoff) -> Y (N, r)`` and ``predict_J(Z, cutoff) -> (Y, J (N, r,
+    n_x + n_u))`` works, e.g.
     :class:`agents.lwpr.LWPR`; its Jacobian is split into the ``∂/∂x`` and ``∂/∂u`` blocks
     (eqs. 14-15) and added to the nominal ``f_x``, ``f_u``.
 
@@ -159,8 +160,7 @@ class ResidualDynamics:
         """``f̃ + f̄``."""
         z, single = self._z(x, u)
         out = np.array(self.nominal.f(z[:, : self.n_x], z[:, self.n_x :]), dtype=float)
-        y, _ = self.residual.predict_J(z, self.cutoff)
-        out[:, self.rows] += y
+        out[:, self.rows] += self.residual.predict(z, self.cutoff)
         return out[0] if single else out
 
     def linearize(self, x: Array, u: Array) -> tuple[Array, Array, Array]:
