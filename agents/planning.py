@@ -46,7 +46,10 @@ Callback = Callable[[IterationRecord], Any] | None
 
 
 def _default_ilqr() -> ILQRSettings:
-    return ILQRSettings(max_iter=400, lambda_init=1e-3, warn=False)
+    # Converged when an accepted step improves J by less than 1e-6·J (J ≈ 20-30 here): with
+    # the absolute 1e-7 alone the 540-knot solves run into max_iter while J changes in the
+    # 5th digit. λ0 = 1e-3: Q_uu ~ Δt·R1 is tiny (u is a position command).
+    return ILQRSettings(max_iter=400, lambda_init=1e-3, tol_fun_rel=1e-6, warn=False)
 
 
 def _default_inner() -> ILQRSettings:
