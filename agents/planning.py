@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -233,11 +232,9 @@ def plan_multi(
     for j in range(n_phases):
         single = phase_problem(params, j, bars, task, n_steps=problem.phases[j].n_steps)
         inits.append(plan_phase(params, j, bars, task, fixed, callback, problem=single).result.u[0])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        plan = _optimise(problem, inits, settings, callback)
-        if compare_singles:
-            plan.single_results = [
-                plan_phase(params, j, bars, task, fixed, callback).result for j in range(n_phases)
-            ]
+    plan = _optimise(problem, inits, settings, callback)
+    if compare_singles:
+        plan.single_results = [
+            plan_phase(params, j, bars, task, fixed, callback).result for j in range(n_phases)
+        ]
     return plan

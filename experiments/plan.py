@@ -131,7 +131,7 @@ def run_plan(cfg: PlanConfig, out: Path) -> PlanOutcome:
     first = cfg.phase_indices[0]
     execution = execute_plan(env, law, seed=cfg.seed, options={"phase": first})
     outcome = PlanOutcome(cfg, plan, execution, time.perf_counter() - t0)
-    summary = summarise(outcome, problem, plan_time)
+    summary = summarise(outcome, plan_time)
     write_json(out / "results.json", summary)
     write_trajectory(out / "trajectory.npz", outcome)
     from .plots import phase_plot, stick_figure
@@ -143,7 +143,7 @@ def run_plan(cfg: PlanConfig, out: Path) -> PlanOutcome:
     return outcome
 
 
-def summarise(outcome: PlanOutcome, problem, plan_time: float) -> dict[str, Any]:
+def summarise(outcome: PlanOutcome, plan_time: float) -> dict[str, Any]:
     """The ``results.json`` record."""
     cfg, res, ex, plan = outcome.config, outcome.result, outcome.execution, outcome.plan
     specs = task_phases(cfg.bars)
