@@ -1028,3 +1028,13 @@ def test_euler_and_rk4_differ():
         env.reset(options={"state": x0})
         out[name] = env.step(action(0.5, 0.5))[0]
     assert np.max(np.abs(out["rk4"] - out["euler"])) > 1e-6
+
+
+def test_docstring_arguments_table_lists_every_keyword():
+    """The class docstring is the manual: its Arguments table names every accepted keyword."""
+    from brachiation_env.env import ENV_DEFAULTS, BrachiationEnv
+
+    doc = BrachiationEnv.__doc__
+    table = doc[doc.index("## Arguments") : doc.index("## Version History")]
+    rows = {line.split("|")[1].strip() for line in table.splitlines() if line.startswith("    | ")}
+    assert set(ENV_DEFAULTS) <= rows, sorted(set(ENV_DEFAULTS) - rows)
