@@ -46,6 +46,20 @@ def _ref(r: Array | None, n: int, what: str) -> Array:
     return r
 
 
+def _weighted_terms(terms: Mapping, sub_terms) -> dict:
+    """Flatten the named terms of weighted sub-costs: a single-term sub-cost keeps its own
+    name, a multi-term one is reported as ``"name.term"``; each value times its weight."""
+    out: dict = {}
+    for name, (c, w) in terms.items():
+        sub = sub_terms(c)
+        if len(sub) == 1:
+            out[name] = w * next(iter(sub.values()))
+        else:
+            for k, v in sub.items():
+                out[f"{name}.{k}"] = w * v
+    return out
+
+
 class QuadraticRunningCost:
     """``h = (x − x_ref)ᵀQ(x − x_ref) + (u − u_ref)ᵀR(u − u_ref)``, reported as two terms.
 
@@ -179,15 +193,7 @@ class SumRunningCost:
 
     def h_terms(self, x: Array, u: Array) -> dict[str, Array]:
         """Named weighted terms, each ``(N,)``."""
-        out: dict[str, Array] = {}
-        for name, (c, w) in self.terms.items():
-            sub = c.h_terms(x, u)
-            if len(sub) == 1:
-                out[name] = w * next(iter(sub.values()))
-            else:
-                for k, v in sub.items():
-                    out[f"{name}.{k}"] = w * v
-        return out
+        return _weighted_terms(self.terms, lambda c: c.h_terms(x, u))
 
     def h_derivatives(self, x: Array, u: Array) -> RunningCostDerivatives:
         """Weighted sum of the terms' derivatives."""
@@ -226,12 +232,4 @@ class SumPointCost:
 
     def phi_terms(self, x: Array) -> dict[str, float | Array]:
         """Named weighted terms."""
-        out: dict[str, float | Array] = {}
-        for name, (c, w) in self.terms.items():
-            sub = c.phi_terms(x)
-            if len(sub) == 1:
-                out[name] = w * next(iter(sub.values()))
-            else:
-                for k, v in sub.items():
-                    out[f"{name}.{k}"] = w * v
-        return out
+        return _weighted_terms(self.terms, lambda c: c.phi_terms(x))

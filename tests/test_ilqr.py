@@ -16,6 +16,7 @@ import warnings
 
 import numpy as np
 import pytest
+from pendulum import Pendulum
 from scipy.optimize import lsq_linear
 
 from agents.costs import QuadraticPointCost, QuadraticRunningCost
@@ -41,31 +42,6 @@ def rng() -> np.random.Generator:
 # --------------------------------------------------------------------------------------
 # problems
 # --------------------------------------------------------------------------------------
-class Pendulum:
-    """θ̈ = −(g/l) sin θ − b θ̇ + u (unit inertia)."""
-
-    n_x, n_u = 2, 1
-
-    def f(self, x, u):
-        return np.stack([x[:, 1], -9.81 * np.sin(x[:, 0]) - 0.1 * x[:, 1] + u[:, 0]], axis=1)
-
-    def linearize(self, x, u):
-        n = x.shape[0]
-        fx = np.zeros((n, 2, 2))
-        fx[:, 0, 1] = 1.0
-        fx[:, 1, 0] = -9.81 * np.cos(x[:, 0])
-        fx[:, 1, 1] = -0.1
-        fu = np.zeros((n, 2, 1))
-        fu[:, 1, 0] = 1.0
-        return self.f(x, u), fx, fu
-
-    def f_x(self, x, u):
-        return self.linearize(x, u)[1]
-
-    def f_u(self, x, u):
-        return self.linearize(x, u)[2]
-
-
 def pendulum_problem(u_max=3.0, n_steps=200, dt=0.02) -> HybridProblem:
     ph = Phase(
         Pendulum(), QuadraticRunningCost(np.zeros((2, 2)), [0.01], name="effort"), n_steps, dt
