@@ -1,16 +1,25 @@
-"""Solvers and learners: hybrid iLQR with temporal optimisation, LWPR, plan execution.
+"""Solvers and learners for multi-phase optimal control with learned dynamics.
 
-The solver modules (``ocp``, ``ilqr``, ``temporal``, ``costs``, ``models``, ``lwpr``,
-``executor``) know nothing about the brachiator; ``problem`` and ``planning`` build and solve
-the brachiation problems. Import what you need from the submodules, e.g.
-``from agents.ilqr import solve``; the most used names are re-exported here.
+The package is layered; imports only run downwards (a test holds this):
+
+* :mod:`agents.control` — generic optimal control that knows no robot: the ``Dynamics`` and
+  ``Cost`` protocols, hybrid problems (phases and switches), named costs, models,
+  discretisation, the box-QP, the hybrid iLQR and temporal optimisation, the feedback law.
+* :mod:`agents.learning` — generic learning that knows no robot: LWPR and the composite model
+  of eq. (8) (nominal dynamics plus a learned residual).
+* :mod:`agents.brachiation` — the robot's recipes: problem builder, planning recipe and the
+  executor that runs a feedback law on the Gymnasium env.
+
+The most used names are re-exported here.
 """
 
-from .executor import Execution, FeedbackPlan, execute_plan
-from .ilqr import ILQRResult, ILQRSettings, solve
-from .lwpr import LWPR
-from .ocp import HybridProblem, Phase, Switch
-from .temporal import TemporalResult, TemporalSettings, optimise_durations
+from .brachiation.executor import Execution, execute_plan
+from .control.feedback import FeedbackPlan
+from .control.ilqr import ILQRResult, ILQRSettings, solve
+from .control.ocp import HybridProblem, Phase, Switch
+from .control.temporal import TemporalResult, TemporalSettings, optimise_durations
+from .learning.composite import ResidualDynamics
+from .learning.lwpr import LWPR
 
 __all__ = [
     "Execution",
@@ -20,6 +29,7 @@ __all__ = [
     "ILQRSettings",
     "LWPR",
     "Phase",
+    "ResidualDynamics",
     "Switch",
     "TemporalResult",
     "TemporalSettings",

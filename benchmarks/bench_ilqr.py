@@ -22,9 +22,9 @@ import time
 import numpy as np
 from numba import njit
 
-from agents.costs import QuadraticPointCost, QuadraticRunningCost
-from agents.ilqr import ILQRSettings, backward_pass, line_search, linearize, rollout, solve
-from agents.ocp import HybridProblem, LinearTransition, Phase, Switch
+from agents.control.costs import QuadraticPointCost, QuadraticRunningCost
+from agents.control.ilqr import ILQRSettings, backward_pass, line_search, linearize, rollout, solve
+from agents.control.ocp import HybridProblem, LinearTransition, Phase, Switch
 
 N_PEND = 4
 G_L = 9.81  # g / l [1/s²]
@@ -196,7 +196,7 @@ def main() -> None:
     print(f"  saturated control entries: {n_sat} of {2 * M}")
 
     if args.temporal:
-        from agents.temporal import TemporalSettings, optimise_durations
+        from agents.control.temporal import TemporalSettings, optimise_durations
 
         t0 = time.perf_counter()
         tr = optimise_durations(problem, u0, settings, TemporalSettings())

@@ -1,4 +1,4 @@
-"""Benchmark of agents.lwpr against the reference LWPR C library's numbers (issue #4).
+"""Benchmark of agents.learning.lwpr against the reference LWPR C library's numbers (issue #4).
 
 Prints nMSE, receptive fields, µs per update / predict / predict_J and the batched
 predict_J time for 500 points, for
@@ -186,7 +186,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=0, help="also run cross-2D over this many seeds")
     args = ap.parse_args()
     t = time.perf_counter()
-    from agents.lwpr import LWPR
+    from agents.learning.lwpr import LWPR
 
     m = LWPR(2, 1)
     m.update(np.zeros((3, 2)), np.zeros((3, 1)))

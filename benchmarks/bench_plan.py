@@ -22,15 +22,15 @@ import warnings
 
 import numpy as np
 
-from agents.ilqr import ILQRSettings, solve
-from agents.planning import PlannerSettings, _optimise, plan_phase
-from agents.problem import (
+from agents.brachiation.planning import PlannerSettings, _optimise, plan_phase
+from agents.brachiation.problem import (
     TaskSettings,
     initial_controls,
     multi_phase_problem,
     phase_kinds,
     phase_problem,
 )
+from agents.control.ilqr import ILQRSettings, solve
 from brachiation_env.params import true_params
 
 

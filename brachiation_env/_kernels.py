@@ -171,7 +171,7 @@ def linearize_batch(x, u, p, out, fx, fu):  # pragma: no cover - compiled
 
 
 @njit(**_JIT)
-def _step_into(x, u, p, dt, substeps, rk4, out, scratch, dummy):  # pragma: no cover - compiled
+def step_into(x, u, p, dt, substeps, rk4, out, scratch, dummy):  # pragma: no cover - compiled
     """One RK4 (``rk4``) or explicit-Euler step of one state into ``out``, zero-order-hold u.
 
     ``scratch`` is a caller-provided (5, 8) work array, so nothing is allocated per step.
@@ -203,13 +203,13 @@ def _step_into(x, u, p, dt, substeps, rk4, out, scratch, dummy):  # pragma: no c
 @njit(**_JIT)
 def rk4_step(x, u, p, dt, substeps, out):  # pragma: no cover - compiled
     """Classical RK4 over ``dt`` with ``substeps`` equal substeps, zero-order-hold u."""
-    _step_into(x, u, p, dt, substeps, True, out, np.empty((5, x.shape[0])), np.empty((0, 0)))
+    step_into(x, u, p, dt, substeps, True, out, np.empty((5, x.shape[0])), np.empty((0, 0)))
 
 
 @njit(**_JIT)
 def euler_step(x, u, p, dt, substeps, out):  # pragma: no cover - compiled
     """Explicit Euler (eq. 12) over ``dt`` with ``substeps`` equal substeps."""
-    _step_into(x, u, p, dt, substeps, False, out, np.empty((5, x.shape[0])), np.empty((0, 0)))
+    step_into(x, u, p, dt, substeps, False, out, np.empty((5, x.shape[0])), np.empty((0, 0)))
 
 
 @njit(**_JIT)
@@ -218,30 +218,4 @@ def step_batch(x, u, p, dt, substeps, rk4, out):  # pragma: no cover - compiled
     scratch = np.empty((5, x.shape[1]))
     dummy = np.empty((0, 0))
     for n in range(x.shape[0]):
-        _step_into(x[n], u[n], p, dt, substeps, rk4, out[n], scratch, dummy)
-
-
-@njit(**_JIT)
-def closed_loop_rollout(
-    x0, uff, xbar, gains, umin, umax, p, dt, rk4, X, U
-):  # pragma: no cover - compiled
-    """Roll a batch of feedback laws ``u_k = clip(uff_k + L_k (x_k − x̄_k))`` through the plant.
-
-    Shapes: ``x0`` (na, n), ``uff`` (N, na, m), ``xbar`` (N + 1, n), ``gains`` (N, m, n);
-    writes ``X`` (N + 1, na, n) and ``U`` (N, na, m). One RK4 (or Euler) step per knot.
-    """
-    n_steps, na, m = uff.shape
-    n = x0.shape[1]
-    scratch = np.empty((5, n))
-    dummy = np.empty((0, 0))
-    for a in range(na):
-        for j in range(n):
-            X[0, a, j] = x0[a, j]
-    for k in range(n_steps):
-        for a in range(na):
-            for i in range(m):
-                v = uff[k, a, i]
-                for j in range(n):
-                    v += gains[k, i, j] * (X[k, a, j] - xbar[k, j])
-                U[k, a, i] = min(max(v, umin[i]), umax[i])
-            _step_into(X[k, a], U[k, a], p, dt, 1, rk4, X[k + 1, a], scratch, dummy)
+        step_into(x[n], u[n], p, dt, substeps, rk4, out[n], scratch, dummy)

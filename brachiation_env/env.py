@@ -409,6 +409,7 @@ class BrachiationEnv(gym.Env):
                     for k, v in self._target_cost(new, w.via_weights).items():
                         cost[f"via{self.phase + 1}_{k}"] = v
                     spec = self.phase_spec
+                    info["pre_grasp_state"] = new.copy()  # in the old bar's frame
                     x_pre = reseat(new, spec.interval, params.robot) if self.reseat else new
                     self.state = transition(x_pre)
                     self.phase += 1

@@ -49,7 +49,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     from .plan import PlanConfig, run_plan
 
     seed = _resolve_seed(args.seed)
-    from agents.problem import TaskSettings
+    from agents.brachiation.problem import TaskSettings
 
     cfg = PlanConfig(
         settings=TaskSettings(reseat=not args.no_reseat),

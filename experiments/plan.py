@@ -13,10 +13,17 @@ from typing import Any
 
 import numpy as np
 
-from agents.executor import Execution, FeedbackPlan, execute_plan
-from agents.ilqr import ILQRResult
-from agents.planning import Plan, PlannerSettings, final_distances, plan_multi, plan_phase
-from agents.problem import TASKS, TaskSettings
+from agents.brachiation.executor import Execution, execute_plan
+from agents.brachiation.planning import (
+    Plan,
+    PlannerSettings,
+    final_distances,
+    plan_multi,
+    plan_phase,
+)
+from agents.brachiation.problem import TASKS, TaskSettings
+from agents.control.feedback import FeedbackPlan
+from agents.control.ilqr import ILQRResult
 from brachiation_env.hybrid import DEFAULT_BARS, task_phases
 from brachiation_env.params import BrachiatorParams, nominal_params, true_params
 
@@ -84,7 +91,7 @@ class PlanOutcome:
 
 
 def plan_task(cfg: PlanConfig) -> Plan:
-    """Solve the planning problem of ``cfg`` with the recipe of :mod:`agents.planning`."""
+    """Solve the planning problem of ``cfg`` with the recipe of :mod:`agents.brachiation.planning`."""
     from tqdm import tqdm
 
     params = cfg.model_params(cfg.plan_model)

@@ -6,7 +6,7 @@ import numpy as np
 
 
 class Pendulum:
-    """θ̈ = −(g/l) sin θ − b θ̇ + u (unit inertia); a batched :class:`agents.types.Dynamics`."""
+    """θ̈ = −(g/l) sin θ − b θ̇ + u (unit inertia); a batched :class:`agents.control.types.Dynamics`."""
 
     n_x, n_u = 2, 1
 

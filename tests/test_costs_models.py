@@ -1,14 +1,19 @@
-"""Contract tests of agents.costs and agents.models (derivatives vs finite differences)."""
+"""Contract tests of agents.control.costs and agents.control.models (derivatives vs finite differences)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from agents.costs import QuadraticPointCost, QuadraticRunningCost, SumPointCost, SumRunningCost
-from agents.models import FiniteDiffDynamics, LinearDynamics
-from agents.ocp import IdentityTransition, LinearTransition
-from agents.types import Dynamics, PointCost, RunningCost, Transition
+from agents.control.costs import (
+    QuadraticPointCost,
+    QuadraticRunningCost,
+    SumPointCost,
+    SumRunningCost,
+)
+from agents.control.models import FiniteDiffDynamics, LinearDynamics
+from agents.control.ocp import IdentityTransition, LinearTransition
+from agents.control.types import Dynamics, PointCost, RunningCost, Transition
 
 
 @pytest.fixture

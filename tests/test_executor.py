@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 import brachiation_env  # noqa: F401
-from agents.executor import FeedbackPlan, execute_plan
-from agents.ilqr import ILQRSettings, solve
-from agents.problem import TaskSettings, initial_controls, phase_problem
+from agents.brachiation.executor import execute_plan
+from agents.brachiation.problem import TaskSettings, initial_controls, phase_problem
+from agents.control.feedback import FeedbackPlan
+from agents.control.ilqr import ILQRSettings, solve
 from brachiation_env.params import true_params
 
 U_MIN, U_MAX = np.array([-np.pi / 2, 0.0]), np.array([np.pi / 2, np.pi / 2])
@@ -45,7 +46,7 @@ def test_plan_shape_errors(rng):
     plan = _plan(rng)
     with pytest.raises(ValueError, match="one entry per phase"):
         FeedbackPlan(x=plan.x, u=plan.u[:1], L=plan.L, dt=plan.dt, u_min=U_MIN, u_max=U_MAX)
-    with pytest.raises(ValueError, match="N\\+1 states"):
+    with pytest.raises(ValueError, match="need x of shape"):
         FeedbackPlan(
             x=[plan.x[0][:-1], plan.x[1]], u=plan.u, L=plan.L, dt=plan.dt, u_min=U_MIN, u_max=U_MAX
         )
@@ -69,7 +70,8 @@ def test_execution_reproduces_plan_on_matching_env(short_swing):
     env = gym.make("brachiation_env/VSABrachiator-v0", substeps=1)
     ex = execute_plan(env, FeedbackPlan.from_result(result, problem.u_min, problem.u_max))
     np.testing.assert_allclose(ex.x, result.x[0], rtol=0, atol=1e-6)
-    np.testing.assert_allclose(ex.u, result.u[0], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(ex.u[:-1], result.u[0], rtol=0, atol=1e-6)
+    assert np.all(np.isnan(ex.u[-1]))  # the grasp-instant sample starts no step
     assert len(ex.grasps) == 1 and not ex.grasps[0].success and not ex.completed
     assert ex.grasps[0].time == pytest.approx(0.5)
     running = sum(v for k, v in result.cost_terms.items() if k.startswith("phase0."))
@@ -82,7 +84,9 @@ def test_resampling_to_a_coarser_env(short_swing):
     problem, result = short_swing
     env = gym.make("brachiation_env/VSABrachiator-v0", dt=0.02)
     ex = execute_plan(env, FeedbackPlan.from_result(result, problem.u_min, problem.u_max))
-    assert len(ex.u) == 25 and ex.grasps[0].time == pytest.approx(0.5)
+    assert (
+        len(ex.u) == 26 and np.isfinite(ex.u[:-1]).all() and ex.grasps[0].time == pytest.approx(0.5)
+    )
 
 
 def test_noise_is_seeded(short_swing):
@@ -95,5 +99,6 @@ def test_noise_is_seeded(short_swing):
         for seed in (3, 3, 4)
     ]
     np.testing.assert_array_equal(runs[0].u, runs[1].u)
-    assert not np.array_equal(runs[0].u, runs[2].u)
-    assert np.all(runs[0].u >= problem.u_min) and np.all(runs[0].u <= problem.u_max)
+    assert not np.array_equal(runs[0].u[:-1], runs[2].u[:-1])
+    u = runs[0].u[:-1]
+    assert np.all(u >= problem.u_min) and np.all(u <= problem.u_max)

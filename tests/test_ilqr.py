@@ -1,4 +1,4 @@
-"""Tests of the hybrid iLQR (agents.ilqr) and the problem description (agents.ocp).
+"""Tests of the hybrid iLQR (agents.control.ilqr) and the problem description (agents.control.ocp).
 
 References used:
 
@@ -19,19 +19,20 @@ import pytest
 from pendulum import Pendulum
 from scipy.optimize import lsq_linear
 
-from agents.costs import QuadraticPointCost, QuadraticRunningCost
-from agents.ilqr import (
+from agents.control.boxqp import box_qp
+from agents.control.costs import QuadraticPointCost, QuadraticRunningCost
+from agents.control.feedback import FeedbackPlan
+from agents.control.ilqr import (
     ILQRConvergenceWarning,
     ILQRResult,
     ILQRSettings,
     backward_pass,
-    box_qp,
     linearize,
     rollout,
     solve,
 )
-from agents.models import LinearDynamics
-from agents.ocp import HybridProblem, IdentityTransition, LinearTransition, Phase, Switch
+from agents.control.models import LinearDynamics
+from agents.control.ocp import HybridProblem, IdentityTransition, LinearTransition, Phase, Switch
 
 
 @pytest.fixture
@@ -217,8 +218,9 @@ def test_pendulum_swing_up_converges_with_binding_limits():
     zero_gain = np.abs(res.L[0]).max(axis=(1, 2)) == 0.0
     np.testing.assert_array_equal(zero_gain, sat)
     # the feedback law stays in the box for perturbed states
+    law = FeedbackPlan.from_result(res)
     for k in range(0, 200, 7):
-        uk = res.feedback(res.x[0][k] + np.array([0.5, -2.0]), 0, k)
+        uk = law.command(0, k * res.dt[0], res.x[0][k] + np.array([0.5, -2.0]))
         assert -3.0 <= uk[0] <= 3.0
 
 
@@ -299,7 +301,6 @@ def test_result_fields_and_cost_terms(rng):
         "switch1.quadratic",
         "terminal.quadratic",
     } <= set(res.cost_terms)
-    assert res.locate(0.0) == (0, 0) and res.locate(0.95) == (1, 1) and res.locate(5.0) == (1, 19)
 
 
 # --------------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""Tests of agents.lwpr (LWPR: locally weighted projection regression).
+"""Tests of agents.learning.lwpr (LWPR: locally weighted projection regression).
 
 Reference numbers come from the issue (#4) / ``LWPR_NOTES.md``: the reference C library
 (ipab-slmc/lwpr 1.2.6) reaches nMSE 0.070 / 0.036 / 0.024 / 0.018 on the cross function after
@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agents.lwpr import FORMAT_VERSION, LWPR
+from agents.learning.lwpr import FORMAT_VERSION, LWPR
 
 CROSS_SETTINGS = dict(init_D=50.0, init_alpha=250.0, w_gen=0.2)  # reference demo settings
 CUTOFF = 0.001  # reference demo prediction cutoff

@@ -7,10 +7,16 @@ import numpy as np
 import pytest
 
 import brachiation_env  # noqa: F401
-from agents.executor import FeedbackPlan, execute_plan
-from agents.ilqr import ILQRSettings, solve
-from agents.planning import final_distances, plan_multi, regrid
-from agents.problem import TaskSettings, initial_controls, multi_phase_problem, phase_kinds
+from agents.brachiation.executor import execute_plan
+from agents.brachiation.planning import final_distances, plan_multi, regrid
+from agents.brachiation.problem import (
+    TaskSettings,
+    initial_controls,
+    multi_phase_problem,
+    phase_kinds,
+)
+from agents.control.feedback import FeedbackPlan
+from agents.control.ilqr import ILQRSettings, solve
 from brachiation_env.params import true_params
 
 

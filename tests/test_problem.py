@@ -9,8 +9,7 @@ from conftest import random_commands, random_states
 from test_dynamics import central_diff
 
 import brachiation_env  # noqa: F401
-from agents.ilqr import discrete_step, rollout
-from agents.problem import (
+from agents.brachiation.problem import (
     TASKS,
     BrachiationRunningCost,
     BrachiatorDynamics,
@@ -21,7 +20,9 @@ from agents.problem import (
     initial_controls,
     phase_problem,
 )
-from agents.types import Dynamics, PointCost, RunningCost, Transition
+from agents.control.discretisation import discrete_step
+from agents.control.ilqr import rollout
+from agents.control.types import Dynamics, PointCost, RunningCost, Transition
 from brachiation_env import dynamics as dyn
 from brachiation_env.costs import CostWeights
 from brachiation_env.hybrid import GAMMA, gripper_to_bar
@@ -46,7 +47,7 @@ def test_dynamics_fast_path_equals_validating_path(any_params, rng):
 
 @pytest.mark.parametrize("integrator", ["euler", "rk4"])
 def test_compiled_step_equals_discrete_step(any_params, rng, integrator):
-    """BrachiatorDynamics.step (compiled) == agents.ilqr.discrete_step (generic) to 1e-13."""
+    """BrachiatorDynamics.step (compiled) == agents.control.discretisation.discrete_step (generic) to 1e-13."""
     d = BrachiatorDynamics(any_params)
     x, u = random_states(rng, 6), random_commands(rng, 6)
 
@@ -164,7 +165,7 @@ def test_planner_rollout_equals_env_rollout():
 def test_regression_brachiation_at_movement_horizon():
     """Regression: brachiation 1 from rest at 0.7 s (fixed), shipped settings. Reference from
     the run that set the defaults (J = 70.734, 0.0228 m short of the bar); tolerance 1e-3."""
-    from agents.planning import PlannerSettings, plan_phase
+    from agents.brachiation.planning import PlannerSettings, plan_phase
 
     params = true_params()
     pr = phase_problem(params, 1, n_steps=70)

@@ -81,6 +81,6 @@ def test_plan_writes_records(tmp_path, capsys):
     assert res["J_total"] == pytest.approx(phase["cost_J"])
     traj = read_npz(out / "trajectory.npz")
     assert {"t", "x", "u", "phase", "plan_x", "plan_u"} <= set(traj)
-    assert traj["x"].shape[1] == 8 and len(traj["t"]) == len(traj["x"]) == len(traj["u"]) + 1
+    assert traj["x"].shape[1] == 8 and len(traj["t"]) == len(traj["x"]) == len(traj["u"])
     for png in ("phase_plot.png", "stick_figure.png"):
         assert (out / png).stat().st_size > 10_000

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from test_dynamics import central_diff
 
-from agents.ilqr import ILQRSettings, solve
-from agents.lwpr import LWPR
-from agents.models import ResidualDynamics
-from agents.ocp import HybridProblem, Phase
-from agents.problem import BrachiationRunningCost, BrachiatorDynamics, GripperTargetCost
+from agents.brachiation.problem import BrachiationRunningCost, BrachiatorDynamics, GripperTargetCost
+from agents.control.ilqr import ILQRSettings, solve
+from agents.control.ocp import HybridProblem, Phase
+from agents.learning.composite import ResidualDynamics
+from agents.learning.lwpr import LWPR
 from brachiation_env.costs import CostWeights
 from brachiation_env.params import nominal_params, true_params
 
@@ -45,7 +45,7 @@ def _residual(x, u):
 def _rollouts(rng, n_rollouts, n_steps=150):
     """States and commands along brachiation swings of the true plant (subsystem 2, from the
     rear-bar posture) under randomly switched noisy commands: the kind of data iLQG-LD sees."""
-    from agents.problem import BrachiatorDynamics as Dyn
+    from agents.brachiation.problem import BrachiatorDynamics as Dyn
     from brachiation_env.hybrid import grasp_posture_state
 
     plant = Dyn(true_params().subsystem(2))

@@ -1,4 +1,4 @@
-"""Tests of the temporal optimisation (agents.temporal): adjoint gradients vs finite differences."""
+"""Tests of the temporal optimisation (agents.control.temporal): adjoint gradients vs finite differences."""
 
 from __future__ import annotations
 
@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from pendulum import Pendulum
 
-from agents.costs import QuadraticPointCost, QuadraticRunningCost
-from agents.ilqr import ILQRSettings, rollout, solve
-from agents.ocp import HybridProblem, Phase, Switch
-from agents.temporal import (
+from agents.control.costs import QuadraticPointCost, QuadraticRunningCost
+from agents.control.ilqr import ILQRSettings, rollout, solve
+from agents.control.ocp import HybridProblem, Phase, Switch
+from agents.control.temporal import (
     TemporalSettings,
     beta_gradient,
     duration_gradient,

@@ -1,4 +1,4 @@
-"""Generic named quadratic costs implementing the :mod:`agents.types` cost Protocols.
+"""Generic named quadratic costs implementing the :mod:`agents.control.types` cost Protocols.
 
 Conventions (no factor ½, as in SPEC §7):
 

@@ -34,7 +34,7 @@ from typing import Any, Generic, TypeVar
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from agents import _lwpr_kernels as _k
+from . import _lwpr_kernels as _k
 
 Array = NDArray[np.float64]
 
@@ -42,7 +42,7 @@ __all__ = ["LWPR", "FORMAT_VERSION", "KERNELS"]
 
 #: Version of the ``.npz`` file layout written by :meth:`LWPR.save`.
 FORMAT_VERSION = 1
-_FORMAT_TAG = "agents.lwpr"
+_FORMAT_TAG = "agents.lwpr"  # format name (kept from the first release), not a module path
 
 #: Activation kernels and their ids in the compiled code.
 KERNELS: dict[str, int] = {"Gaussian": 0, "BiSquare": 1}

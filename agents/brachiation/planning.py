@@ -1,12 +1,12 @@
 """The brachiation planning recipe: initial guesses, iLQR, temporal optimisation, regridding.
 
-Algorithm 1 of the paper on the problems of :mod:`agents.problem`:
+Algorithm 1 of the paper on the problems of :mod:`agents.brachiation.problem`:
 
 1. single phases from the initial commands of SPEC §9 — the swing-up, whose cost landscape
    has many local minima, from a few pumping patterns (multi-start, best J kept);
 2. the multi-phase movement initialised with the single-phase optima concatenated (paper
    Sect. 4.2);
-3. temporal optimisation of the phase durations (eq. 20, :func:`agents.temporal.optimise_durations`);
+3. temporal optimisation of the phase durations (eq. 20, :func:`agents.control.temporal.optimise_durations`);
 4. *regridding*: the optimised steps Δt_j = Δt⁰/β_j are generally not multiples of the
    controller's interval, and zero-order-hold resampling of a bang-bang plan shifts its
    switching instants by up to one interval (measured: a 4.6 cm miss after the 4.4-s
@@ -24,20 +24,19 @@ from typing import Any
 
 import numpy as np
 
-from brachiation_env.hybrid import DEFAULT_BARS, gripper_to_bar, task_phases
-from brachiation_env.params import BrachiatorParams
-
-from .ilqr import ILQRResult, ILQRSettings, IterationRecord, solve
-from .ocp import HybridProblem
-from .problem import (
+from agents.brachiation.problem import (
     TaskSettings,
     initial_controls,
     multi_phase_problem,
     phase_problem,
     swing_up_controls,
 )
-from .temporal import TemporalResult, TemporalSettings, optimise_durations
-from .types import Array
+from agents.control.ilqr import ILQRResult, ILQRSettings, IterationRecord, solve
+from agents.control.ocp import HybridProblem
+from agents.control.temporal import TemporalResult, TemporalSettings, optimise_durations
+from agents.control.types import Array
+from brachiation_env.hybrid import DEFAULT_BARS, gripper_to_bar, task_phases
+from brachiation_env.params import BrachiatorParams
 
 __all__ = ["PlannerSettings", "Plan", "plan_phase", "plan_multi", "regrid", "final_distances"]
 

@@ -2,7 +2,7 @@
 
 Each phase ``j`` keeps its knot count ``N_j`` and gets the step ``Δt'_j = Δt⁰_j / β_j``
 (eq. 20; ``β_j > 1`` shortens the phase). The outer loop alternates a converged iLQR solve
-(:func:`agents.ilqr.solve`, warm-started) with a projected gradient step on β.
+(:func:`agents.control.ilqr.solve`, warm-started) with a projected gradient step on β.
 
 Gradient (SPEC §9, adjoint of the discretised dynamics with the controls held fixed):
 

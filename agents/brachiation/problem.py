@@ -1,7 +1,7 @@
 """Builds the brachiation optimal-control problems (the only agents module that knows the robot).
 
-Turns the physics of :mod:`brachiation_env` into the generic :class:`agents.ocp.HybridProblem`
-that :mod:`agents.ilqr` solves: swing-up to the first bar, one brachiation to the next bar,
+Turns the physics of :mod:`brachiation_env` into the generic :class:`agents.control.ocp.HybridProblem`
+that :mod:`agents.control.ilqr` solves: swing-up to the first bar, one brachiation to the next bar,
 and the multi-phase movement (swing-up + brachiations, subsystem sequence 1, 2, 1, SPEC §5.1)
 with the composite cost of SPEC §7 (eq. 9).
 
@@ -18,6 +18,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from agents.control.ocp import HybridProblem, Phase, Switch
+from agents.control.types import Array, RunningCostDerivatives
 from brachiation_env import _kernels
 from brachiation_env import dynamics as dyn
 from brachiation_env.costs import (
@@ -40,8 +42,7 @@ from brachiation_env.hybrid import (
 )
 from brachiation_env.params import BrachiatorParams, MaccepaParams, RobotParams
 
-from .ocp import HybridProblem, Phase, Switch
-from .types import Array, RunningCostDerivatives
+from . import _kernels as _rollout_kernels
 
 __all__ = [
     "BrachiatorDynamics",
@@ -62,7 +63,7 @@ TASKS = ("swing-up", "brachiation", "multi")
 
 
 class BrachiatorDynamics:
-    """The analytic brachiator dynamics of one subsystem as a :class:`agents.types.Dynamics`.
+    """The analytic brachiator dynamics of one subsystem as a :class:`agents.control.types.Dynamics`.
 
     Args:
         params: Parameters of the subsystem (e.g. ``nominal_params().subsystem(2)``).
@@ -102,7 +103,7 @@ class BrachiatorDynamics:
     def step(self, x: Array, u: Array, dt: float, integrator: str = "euler") -> Array:
         """Optional fast path of the solver: one compiled ``integrator`` step for a batch.
 
-        Equals :func:`agents.ilqr.discrete_step` on this dynamics (tested); one kernel call
+        Equals :func:`agents.control.discretisation.discrete_step` on this dynamics (tested); one kernel call
         per knot instead of four ``f`` calls and the array arithmetic between them.
         """
         x = np.ascontiguousarray(x, dtype=np.float64)
@@ -143,7 +144,7 @@ class BrachiatorDynamics:
         X = np.empty((n + 1, na, dyn.N_X))
         U = np.empty((n, na, dyn.N_U))
         c = np.ascontiguousarray
-        _kernels.closed_loop_rollout(
+        _rollout_kernels.closed_loop_rollout(
             c(x0, dtype=np.float64),
             c(uff, dtype=np.float64),
             c(xbar, dtype=np.float64),
@@ -175,7 +176,7 @@ class BrachiatorDynamics:
 
 
 class BrachiationRunningCost:
-    """``h = uᵀR1u + R2F²`` (SPEC §7) as a :class:`agents.types.RunningCost`.
+    """``h = uᵀR1u + R2F²`` (SPEC §7) as a :class:`agents.control.types.RunningCost`.
 
     Args:
         weights: Cost weights.

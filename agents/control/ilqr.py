@@ -1,6 +1,6 @@
 """Hybrid (multi-phase) iLQR with box-limited controls (paper §2.4, Algorithm 1 step 5).
 
-Solves the problem of :class:`agents.ocp.HybridProblem`,
+Solves the problem of :class:`agents.control.ocp.HybridProblem`,
 
     J = φ(x_f) + Σ_j ψ_j(x(T_j⁻)) + Σ_k h(x_k, u_k) Δt_j          (eqs. 9, 16)
 
@@ -33,10 +33,12 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
 
+from . import _kernels as _k
+from .boxqp import BoxQPSettings
+from .discretisation import discrete_jacobians, step_rate
 from .ocp import HybridProblem
-from .types import Array, Dynamics
+from .types import Array
 
 __all__ = [
     "MESSAGES",
@@ -49,12 +51,7 @@ __all__ = [
     "Linearization",
     "BackwardPassResult",
     "LineSearchResult",
-    "BoxQPResult",
-    "BOXQP_MESSAGES",
-    "box_qp",
     "rollout",
-    "discrete_step",
-    "discrete_jacobians",
     "linearize",
     "backward_pass",
     "line_search",
@@ -73,17 +70,6 @@ MESSAGES: dict[int, str] = {
     5: "stopped by the callback",
 }
 _SUCCESS = (0, 1)
-
-BOXQP_MESSAGES: dict[int, str] = {
-    -1: "Hessian is not positive definite",
-    0: "no descent direction found",
-    1: "maximum main iterations exceeded",
-    2: "maximum line-search iterations exceeded",
-    3: "no bounds, returning Newton point",
-    4: "improvement smaller than tolerance",
-    5: "gradient norm smaller than tolerance",
-    6: "all dimensions are clamped",
-}
 
 
 class ILQRConvergenceWarning(RuntimeWarning):
@@ -107,12 +93,7 @@ class ILQRSettings:
         reg_type: 1: ``Q_uu + λI`` (Tassa's default); 2: ``S' + λI`` inside Q_uu and Q_ux.
         alphas: Line-search step sizes, tried largest first (all in one batched rollout).
         z_min: Accept a step if actual / expected improvement > z_min.
-        boxqp_max_iter: Projected-Newton iterations per knot.
-        boxqp_min_grad: Stop when the free gradient norm is below this.
-        boxqp_min_rel_improve: Stop when the relative QP improvement is below this.
-        boxqp_step_dec: Armijo backtracking factor.
-        boxqp_min_step: Smallest Armijo step.
-        boxqp_armijo: Armijo sufficient-decrease constant.
+        boxqp: Knobs of the per-knot box QP (:class:`agents.control.boxqp.BoxQPSettings`).
         final_gains: Recompute l, L at the final nominal (with λ = 0 when Q_uu allows it), so
             the returned feedback law belongs to the returned trajectory.
         warn: Warn (:class:`ILQRConvergenceWarning`) when not converged.
@@ -129,12 +110,7 @@ class ILQRSettings:
     reg_type: int = 1
     alphas: tuple[float, ...] = tuple(float(a) for a in 10.0 ** np.linspace(0.0, -3.0, 11))
     z_min: float = 0.0
-    boxqp_max_iter: int = 100
-    boxqp_min_grad: float = 1e-8
-    boxqp_min_rel_improve: float = 1e-8
-    boxqp_step_dec: float = 0.6
-    boxqp_min_step: float = 1e-22
-    boxqp_armijo: float = 0.1
+    boxqp: BoxQPSettings = BoxQPSettings()
     final_gains: bool = True
     warn: bool = True
 
@@ -161,517 +137,13 @@ class ILQRSettings:
         if len(a) == 0 or any(not (0 < x <= 1) for x in a):
             raise ValueError(f"alphas must be a non-empty sequence in (0, 1], got {self.alphas!r}")
         object.__setattr__(self, "alphas", tuple(sorted(a, reverse=True)))
-        if not (0 < self.boxqp_step_dec < 1):
-            raise ValueError(f"boxqp_step_dec must be in (0, 1), got {self.boxqp_step_dec!r}")
-        if self.boxqp_max_iter < 1:
-            raise ValueError(f"boxqp_max_iter must be >= 1, got {self.boxqp_max_iter!r}")
+        if not isinstance(self.boxqp, BoxQPSettings):
+            raise TypeError(f"boxqp must be a BoxQPSettings, got {self.boxqp!r}")
 
 
 # ======================================================================================
 # numba kernels (plain arrays)
 # ======================================================================================
-_JIT = {"cache": True, "nogil": True}
-
-
-@njit(**_JIT)
-def _chol(H, idx, nf):  # pragma: no cover - compiled
-    """Lower Cholesky factor of H[idx[:nf]][:, idx[:nf]]; (C, ok)."""
-    C = np.zeros((nf, nf))
-    for j in range(nf):
-        s = H[idx[j], idx[j]]
-        for k in range(j):
-            s -= C[j, k] * C[j, k]
-        if not (s > 0.0) or not np.isfinite(s):
-            return C, False
-        d = math.sqrt(s)
-        C[j, j] = d
-        for i in range(j + 1, nf):
-            t = H[idx[i], idx[j]]
-            for k in range(j):
-                t -= C[i, k] * C[j, k]
-            C[i, j] = t / d
-    return C, True
-
-
-@njit(**_JIT)
-def _chol_solve(C, b):  # pragma: no cover - compiled
-    """Solve (C Cᵀ) y = b for a 1-D b."""
-    n = b.shape[0]
-    y = np.empty(n)
-    for i in range(n):
-        t = b[i]
-        for k in range(i):
-            t -= C[i, k] * y[k]
-        y[i] = t / C[i, i]
-    for i in range(n - 1, -1, -1):
-        t = y[i]
-        for k in range(i + 1, n):
-            t -= C[k, i] * y[k]
-        y[i] = t / C[i, i]
-    return y
-
-
-@njit(**_JIT)
-def _qp_value(H, g, x):  # pragma: no cover - compiled
-    n = g.shape[0]
-    v = 0.0
-    for i in range(n):
-        t = 0.0
-        for j in range(n):
-            t += H[i, j] * x[j]
-        v += x[i] * (g[i] + 0.5 * t)
-    return v
-
-
-@njit(**_JIT)
-def _box_qp_kernel(
-    H, g, lower, upper, x0, max_iter, min_grad, min_rel_improve, step_dec, min_step, armijo
-):  # pragma: no cover - compiled
-    """Projected-Newton box QP, min ½xᵀHx + gᵀx s.t. lower ≤ x ≤ upper (Tassa's boxQP.m).
-
-    Returns (x, result, free, C, idx, nf, n_iter); C is the Cholesky factor of the free block
-    H[idx[:nf], idx[:nf]] of the last factorisation.
-    """
-    n = g.shape[0]
-    x = np.empty(n)
-    for i in range(n):
-        xi = min(max(x0[i], lower[i]), upper[i])
-        if not np.isfinite(xi):
-            xi = min(max(0.0, lower[i]), upper[i])
-        x[i] = xi
-    free = np.ones(n, dtype=np.bool_)
-    clamped = np.zeros(n, dtype=np.bool_)
-    idx = np.arange(n)
-    nf = n
-    C = np.zeros((0, 0))
-    # no finite bound: plain Newton step
-    unbounded = True
-    for i in range(n):
-        if np.isfinite(lower[i]) or np.isfinite(upper[i]):
-            unbounded = False
-    if unbounded:
-        C, ok = _chol(H, idx, n)
-        if not ok:
-            return x, -1, free, C, idx, nf, 0
-        y = _chol_solve(C, g)
-        for i in range(n):
-            x[i] = -y[i]
-        return x, 3, free, C, idx, nf, 0
-
-    result = 0
-    value = _qp_value(H, g, x)
-    oldvalue = 0.0
-    grad = np.empty(n)
-    search = np.empty(n)
-    xc = np.empty(n)
-    n_iter = 0
-    finished = False
-    for it in range(1, max_iter + 1):
-        n_iter = it
-        if result != 0:
-            finished = True
-            break
-        # relative improvement
-        if it > 1 and (oldvalue - value) < min_rel_improve * abs(oldvalue):
-            result = 4
-            finished = True
-            break
-        oldvalue = value
-        for i in range(n):
-            t = g[i]
-            for j in range(n):
-                t += H[i, j] * x[j]
-            grad[i] = t
-        # clamped dimensions: at a bound with the gradient pointing outwards
-        changed = False
-        n_clamped = 0
-        for i in range(n):
-            c = (x[i] == lower[i] and grad[i] > 0.0) or (x[i] == upper[i] and grad[i] < 0.0)
-            if c != clamped[i]:
-                changed = True
-            clamped[i] = c
-            free[i] = not c
-            if c:
-                n_clamped += 1
-        if n_clamped == n:
-            result = 6
-            finished = True
-            break
-        if it == 1 or changed:
-            nf = 0
-            for i in range(n):
-                if free[i]:
-                    idx[nf] = i
-                    nf += 1
-            C, ok = _chol(H, idx, nf)
-            if not ok:
-                result = -1
-                finished = True
-                break
-        gn = 0.0
-        for i in range(n):
-            if free[i]:
-                gn += grad[i] * grad[i]
-        if math.sqrt(gn) < min_grad:
-            result = 5
-            finished = True
-            break
-        # Newton step on the free dimensions, clamped ones fixed
-        b = np.empty(nf)
-        for a in range(nf):
-            i = idx[a]
-            t = g[i]
-            for j in range(n):
-                if clamped[j]:
-                    t += H[i, j] * x[j]
-            b[a] = t
-        y = _chol_solve(C, b)
-        for i in range(n):
-            search[i] = 0.0
-        for a in range(nf):
-            i = idx[a]
-            search[i] = -y[a] - x[i]
-        sdotg = 0.0
-        for i in range(n):
-            sdotg += search[i] * grad[i]
-        if sdotg >= 0.0:  # should not happen
-            finished = True
-            break
-        # Armijo line search on the projected path
-        step = 1.0
-        for i in range(n):
-            xc[i] = min(max(x[i] + step * search[i], lower[i]), upper[i])
-        vc = _qp_value(H, g, xc)
-        while (vc - oldvalue) / (step * sdotg) < armijo:
-            step *= step_dec
-            for i in range(n):
-                xc[i] = min(max(x[i] + step * search[i], lower[i]), upper[i])
-            vc = _qp_value(H, g, xc)
-            if step < min_step:
-                result = 2
-                break
-        for i in range(n):
-            x[i] = xc[i]
-        value = vc
-    if not finished and result == 0:
-        result = 1
-    return x, result, free, C, idx, nf, n_iter
-
-
-@njit(**_JIT)
-def _backward_kernel(
-    A,
-    B,
-    hx,
-    hu,
-    hxx,
-    hux,
-    huu,
-    starts,
-    G,
-    psix,
-    psixx,
-    phix,
-    phixx,
-    u,
-    umin,
-    umax,
-    lam,
-    reg_type,
-    l_warm,
-    qp_max_iter,
-    qp_min_grad,
-    qp_min_rel,
-    qp_step_dec,
-    qp_min_step,
-    qp_armijo,
-):  # pragma: no cover - compiled
-    """Backward pass over all phases; returns (l, L, dV, diverged_at, Vx0, Vxx0)."""
-    M, n, m = B.shape
-    P = starts.shape[0] - 1
-    l = np.zeros((M, m))  # noqa: E741 (paper's l)
-    L = np.zeros((M, m, n))
-    dV = np.zeros(2)
-    Vx = phix.copy()  # terminal cost: s_N = φ_x, S_N = φ_xx
-    Vxx = phixx.copy()
-    Vx2 = np.empty(n)
-    Vxx2 = np.empty((n, n))
-    Qx = np.empty(n)
-    Qu = np.empty(m)
-    Qxx = np.empty((n, n))
-    Quu = np.empty((m, m))
-    QuuF = np.empty((m, m))
-    Qux = np.empty((m, n))
-    Quxr = np.empty((m, n))
-    VA = np.empty((n, n))
-    VB = np.empty((n, m))
-    VG = np.empty((n, n))
-    lo = np.empty(m)
-    hi = np.empty(m)
-    K = np.empty((m, n))
-    for j in range(P - 1, -1, -1):
-        if j < P - 1:
-            # switch j+1 between phase j and j+1:
-            # S⁻ = ΓᵀS⁺Γ + ψ_xx, s⁻ = Γᵀs⁺ + ψ_x (from eqs. 11, 16, 17)
-            Gj = G[j]
-            for a in range(n):
-                t = psix[j, a]
-                for b in range(n):
-                    t += Gj[b, a] * Vx[b]
-                Vx2[a] = t
-            for a in range(n):
-                for b in range(n):
-                    t = 0.0
-                    for c in range(n):
-                        t += Vxx[a, c] * Gj[c, b]
-                    VG[a, b] = t
-            for a in range(n):
-                for b in range(n):
-                    t = psixx[j, a, b]
-                    for c in range(n):
-                        t += Gj[c, a] * VG[c, b]
-                    Vxx2[a, b] = t
-            for a in range(n):
-                Vx[a] = Vx2[a]
-                for b in range(n):
-                    Vxx[a, b] = 0.5 * (Vxx2[a, b] + Vxx2[b, a])
-        for k in range(starts[j + 1] - 1, starts[j] - 1, -1):
-            Ak = A[k]
-            Bk = B[k]
-            # Q-function (eqs. 16, 19): Q_x = h_x Δt + Aᵀs', Q_u = h_u Δt + Bᵀs', ...
-            for a in range(n):
-                t = hx[k, a]
-                for b in range(n):
-                    t += Ak[b, a] * Vx[b]
-                Qx[a] = t
-            for a in range(m):
-                t = hu[k, a]
-                for b in range(n):
-                    t += Bk[b, a] * Vx[b]
-                Qu[a] = t
-            for a in range(n):
-                for b in range(n):
-                    t = 0.0
-                    for c in range(n):
-                        t += Vxx[a, c] * Ak[c, b]
-                    VA[a, b] = t
-                for b in range(m):
-                    t = 0.0
-                    for c in range(n):
-                        t += Vxx[a, c] * Bk[c, b]
-                    VB[a, b] = t
-            for a in range(n):
-                for b in range(a, n):
-                    t = hxx[k, a, b]
-                    for c in range(n):
-                        t += Ak[c, a] * VA[c, b]
-                    Qxx[a, b] = t
-                    Qxx[b, a] = t
-            for a in range(m):
-                for b in range(m):
-                    t = huu[k, a, b]
-                    for c in range(n):
-                        t += Bk[c, a] * VB[c, b]
-                    Quu[a, b] = t
-                for b in range(n):
-                    t = hux[k, a, b]
-                    for c in range(n):
-                        t += Bk[c, a] * VA[c, b]
-                    Qux[a, b] = t
-            # Levenberg–Marquardt regularisation
-            for a in range(m):
-                for b in range(m):
-                    QuuF[a, b] = 0.5 * (Quu[a, b] + Quu[b, a])
-                for b in range(n):
-                    Quxr[a, b] = Qux[a, b]
-            if reg_type == 1:
-                for a in range(m):
-                    QuuF[a, a] += lam
-            else:
-                for a in range(m):
-                    for b in range(m):
-                        t = 0.0
-                        for c in range(n):
-                            t += Bk[c, a] * Bk[c, b]
-                        QuuF[a, b] += lam * t
-                    for b in range(n):
-                        t = 0.0
-                        for c in range(n):
-                            t += Bk[c, a] * Ak[c, b]
-                        Quxr[a, b] += lam * t
-            # box QP on δu: u_min − ū ≤ δu ≤ u_max − ū
-            for a in range(m):
-                lo[a] = umin[a] - u[k, a]
-                hi[a] = umax[a] - u[k, a]
-            lk, res, free, C, idx, nf, _ = _box_qp_kernel(
-                QuuF,
-                Qu,
-                lo,
-                hi,
-                l_warm[k],
-                qp_max_iter,
-                qp_min_grad,
-                qp_min_rel,
-                qp_step_dec,
-                qp_min_step,
-                qp_armijo,
-            )
-            if res < 1:
-                return l, L, dV, k, Vx, Vxx
-            # feedback gains on the free dimensions only (eq. 18)
-            for a in range(m):
-                l[k, a] = lk[a]
-                for b in range(n):
-                    K[a, b] = 0.0
-            if res != 6 and nf > 0:
-                rhs = np.empty(nf)
-                for b in range(n):
-                    for a in range(nf):
-                        rhs[a] = -Quxr[idx[a], b]
-                    y = _chol_solve(C, rhs)
-                    for a in range(nf):
-                        K[idx[a], b] = y[a]
-            for a in range(m):
-                for b in range(n):
-                    L[k, a, b] = K[a, b]
-            # expected improvement terms and value update (Tassa's iLQG)
-            for a in range(m):
-                dV[0] += lk[a] * Qu[a]
-                t = 0.0
-                for b in range(m):
-                    t += Quu[a, b] * lk[b]
-                dV[1] += 0.5 * lk[a] * t
-            # s = Q_x + Kᵀ Q_uu l + Kᵀ Q_u + Q_uxᵀ l
-            for a in range(n):
-                t = Qx[a]
-                for b in range(m):
-                    w = Qu[b]
-                    for c in range(m):
-                        w += Quu[b, c] * lk[c]
-                    t += K[b, a] * w + Qux[b, a] * lk[b]
-                Vx[a] = t
-            # S = Q_xx + Kᵀ Q_uu K + Kᵀ Q_ux + Q_uxᵀ K
-            for a in range(n):
-                for b in range(a, n):
-                    t = Qxx[a, b]
-                    for c in range(m):
-                        w = Qux[c, b]
-                        for d in range(m):
-                            w += Quu[c, d] * K[d, b]
-                        t += K[c, a] * w + Qux[c, a] * K[c, b]
-                    Vxx2[a, b] = t  # every term is symmetric: fill from the upper triangle
-            for a in range(n):
-                for b in range(a, n):
-                    Vxx[a, b] = Vxx2[a, b]
-                    Vxx[b, a] = Vxx2[a, b]
-    return l, L, dV, -1, Vx, Vxx
-
-
-@njit(**_JIT)
-def _feedback_row(X, k, Uff, xbar, L, umin, umax, U):  # pragma: no cover - compiled
-    """U[k] = clip(Uff[k] + L[k] (X[k] − x̄[k])) for every batch member."""
-    na, n = X.shape[1], X.shape[2]
-    m = U.shape[2]
-    for a in range(na):
-        for i in range(m):
-            v = Uff[k, a, i]
-            for j in range(n):
-                v += L[k, i, j] * (X[k, a, j] - xbar[k, j])
-            U[k, a, i] = min(max(v, umin[i]), umax[i])
-
-
-@njit(**_JIT)
-def _euler_feedback(X, k, F, dt, Uff, xbar, L, umin, umax, U):  # pragma: no cover - compiled
-    """Eq. (12) forward: X[k+1] = X[k] + Δt F, then the feedback control at k+1."""
-    na, n = X.shape[1], X.shape[2]
-    for a in range(na):
-        for j in range(n):
-            X[k + 1, a, j] = X[k, a, j] + dt * F[a, j]
-    if k + 1 < U.shape[0]:
-        _feedback_row(X, k + 1, Uff, xbar, L, umin, umax, U)
-
-
-@njit(**_JIT)
-def _euler(X, k, F, dt):  # pragma: no cover - compiled
-    na, n = X.shape[1], X.shape[2]
-    for a in range(na):
-        for j in range(n):
-            X[k + 1, a, j] = X[k, a, j] + dt * F[a, j]
-
-
-# ======================================================================================
-# Box QP (public wrapper)
-# ======================================================================================
-@dataclass(frozen=True)
-class BoxQPResult:
-    """Solution of ``min ½xᵀHx + gᵀx`` s.t. ``lower ≤ x ≤ upper``.
-
-    Attributes:
-        x: Minimiser ``[n]``.
-        status: Code of :data:`BOXQP_MESSAGES` (``< 1`` is a failure).
-        free: Free (not clamped) dimensions at the solution ``[n]`` (bool).
-        n_iter: Projected-Newton iterations.
-    """
-
-    x: Array
-    status: int
-    free: Array
-    n_iter: int
-
-    @property
-    def message(self) -> str:
-        """Text of :attr:`status`."""
-        return BOXQP_MESSAGES[self.status]
-
-
-def box_qp(
-    H: Array,  # noqa: N803
-    g: Array,
-    lower: Array,
-    upper: Array,
-    x0: Array | None = None,
-    settings: ILQRSettings | None = None,
-) -> BoxQPResult:
-    """Projected-Newton box-constrained QP (Tassa, Mansard & Todorov, ICRA 2014, ``boxQP.m``).
-
-    Args:
-        H: Hessian ``[n, n]`` (positive definite on the free set).
-        g: Gradient ``[n]``.
-        lower: Lower bounds ``[n]`` (``-inf`` allowed).
-        upper: Upper bounds ``[n]`` (``+inf`` allowed).
-        x0: Warm start ``[n]`` (clamped into the box; default the origin clamped).
-        settings: Supplies the ``boxqp_*`` knobs.
-
-    Returns:
-        A :class:`BoxQPResult`.
-    """
-    s = settings or ILQRSettings()
-    H = np.ascontiguousarray(H, dtype=float)
-    g = np.ascontiguousarray(g, dtype=float).reshape(-1)
-    n = g.shape[0]
-    if H.shape != (n, n):
-        raise ValueError(f"H must have shape ({n}, {n}), got {H.shape}")
-    lower = np.ascontiguousarray(np.broadcast_to(np.asarray(lower, dtype=float), (n,)))
-    upper = np.ascontiguousarray(np.broadcast_to(np.asarray(upper, dtype=float), (n,)))
-    if np.any(lower > upper):
-        raise ValueError(f"lower must be <= upper, got lower={lower}, upper={upper}")
-    x0 = np.zeros(n) if x0 is None else np.ascontiguousarray(x0, dtype=float).reshape(n)
-    x, res, free, _, _, _, it = _box_qp_kernel(
-        H,
-        g,
-        lower,
-        upper,
-        x0,
-        s.boxqp_max_iter,
-        s.boxqp_min_grad,
-        s.boxqp_min_rel_improve,
-        s.boxqp_step_dec,
-        s.boxqp_min_step,
-        s.boxqp_armijo,
-    )
-    return BoxQPResult(x=x, status=int(res), free=free.copy(), n_iter=int(it))
-
-
 # ======================================================================================
 # Data passed between the steps
 # ======================================================================================
@@ -833,16 +305,16 @@ class IterationRecord:
 
     iteration: int
     cost: float
-    alpha: float
     lam: float
-    improvement: float
-    expected: float
-    grad_norm: float
-    accepted: bool
     n_backward: int
     t_linearize: float
     t_backward: float
-    t_line_search: float
+    alpha: float = math.nan
+    improvement: float = math.nan
+    expected: float = math.nan
+    grad_norm: float = math.nan
+    accepted: bool = False
+    t_line_search: float = 0.0
 
     @property
     def t_total(self) -> float:
@@ -905,30 +377,6 @@ class ILQRResult:
         """Controls of all phases stacked, ``[ΣN_j, n_u]``."""
         return np.concatenate(self.u, axis=0)
 
-    def feedback(self, x: Array, phase: int, k: int) -> Array:
-        """Feedback law ``u = clip(ū_k + L_k (x − x̄_k))`` of phase ``phase``, knot ``k``.
-
-        Args:
-            x: Measured state ``[n_x]`` (or a batch ``[N, n_x]``).
-            phase: Phase index.
-            k: Knot index within the phase, ``0 ≤ k < N_j``.
-        """
-        if not 0 <= phase < len(self.u):
-            raise ValueError(f"phase must be in [0, {len(self.u) - 1}], got {phase}")
-        if not 0 <= k < self.u[phase].shape[0]:
-            raise ValueError(f"k must be in [0, {self.u[phase].shape[0] - 1}], got {k}")
-        dx = np.asarray(x, dtype=float) - self.x[phase][k]
-        u = self.u[phase][k] + dx @ self.L[phase][k].T
-        return np.clip(u, self.problem.u_min, self.problem.u_max)
-
-    def locate(self, t: float) -> tuple[int, int]:
-        """``(phase, k)`` of the knot interval holding time ``t`` [s] (zero-order hold)."""
-        for j, tj in enumerate(self.t):
-            if t < tj[-1] or j == len(self.t) - 1:
-                k = int(np.searchsorted(tj, t, side="right")) - 1
-                return j, int(min(max(k, 0), self.u[j].shape[0] - 1))
-        raise AssertionError("unreachable")
-
 
 # ======================================================================================
 # The steps
@@ -939,78 +387,6 @@ def _stack_controls(problem: HybridProblem, u: Array | Sequence[Array]) -> Array
 
 def _starts(problem: HybridProblem) -> Array:
     return np.cumsum((0,) + problem.n_steps).astype(np.int64)
-
-
-def _rk4_rate(f: Callable[[Array, Array], Array], x: Array, u: Array, dt: float) -> Array:
-    """Mean RK4 slope: the classical step is ``x + Δt · rate`` (zero-order-hold ``u``)."""
-    k1 = f(x, u)
-    k2 = f(x + 0.5 * dt * k1, u)
-    k3 = f(x + 0.5 * dt * k2, u)
-    k4 = f(x + dt * k3, u)
-    return (k1 + 2.0 * (k2 + k3) + k4) / 6.0
-
-
-def _rate(f, stepper, x: Array, u: Array, dt: float, rk4: bool, integrator: str) -> Array:
-    """Slope F with ``x_{k+1} = x_k + Δt F`` for the phase's integrator (or its compiled step)."""
-    if stepper is not None:
-        return (stepper(x, u, dt, integrator) - x) / dt
-    return _rk4_rate(f, x, u, dt) if rk4 else f(x, u)
-
-
-def discrete_step(
-    dynamics: Dynamics, x: Array, u: Array, dt: float, integrator: str = "euler"
-) -> Array:
-    """One step of a phase's discretisation for a batch: ``x_{k+1}`` ``(N, n_x)``.
-
-    ``"euler"`` is the paper's eq. (12); ``"rk4"`` the classical fourth-order Runge-Kutta step.
-    """
-    if integrator == "euler":
-        return x + dt * dynamics.f(x, u)
-    if integrator == "rk4":
-        return x + dt * _rk4_rate(dynamics.f, x, u, dt)
-    raise ValueError(f"integrator must be one of ('euler', 'rk4'), got {integrator!r}")
-
-
-def discrete_jacobians(
-    dynamics: Dynamics, x: Array, u: Array, dt: float, integrator: str = "euler"
-) -> tuple[Array, Array, Array]:
-    """``(∂x_{k+1}/∂Δt, A, B)`` of :func:`discrete_step` for a batch of knots.
-
-    Euler (eq. 12): ``∂x_{k+1}/∂Δt = f``, ``A = I + Δt f_x``, ``B = Δt f_u``. RK4: the chain rule
-    through the stages ``k_i`` with stage Jacobians ``A_i = f_x(x_i)``, ``B_i = f_u(x_i)``:
-    ``∂k_2/∂x = A_2 (I + Δt/2 ∂k_1/∂x)`` etc., and ``∂k_2/∂Δt = A_2 k_1/2``,
-    ``∂k_3/∂Δt = A_3 (k_2/2 + Δt/2 ∂k_2/∂Δt)``, ``∂k_4/∂Δt = A_4 (k_3 + Δt ∂k_3/∂Δt)``.
-    The Δt-derivative feeds the temporal gradient (SPEC §9) for either integrator.
-
-    Returns:
-        Shapes ``(N, n_x)``, ``(N, n_x, n_x)``, ``(N, n_x, n_u)``.
-    """
-    n_x = x.shape[-1]
-    eye = np.eye(n_x)
-    k1, a1, b1 = dynamics.linearize(x, u)
-    if integrator == "euler":
-        return k1, eye + dt * a1, dt * b1
-    if integrator != "rk4":
-        raise ValueError(f"integrator must be one of ('euler', 'rk4'), got {integrator!r}")
-    h = dt
-    k2, a2, b2 = dynamics.linearize(x + 0.5 * h * k1, u)
-    k3, a3, b3 = dynamics.linearize(x + 0.5 * h * k2, u)
-    k4, a4, b4 = dynamics.linearize(x + h * k3, u)
-    dk2x = a2 + 0.5 * h * (a2 @ a1)
-    dk3x = a3 + 0.5 * h * (a3 @ dk2x)
-    dk4x = a4 + h * (a4 @ dk3x)
-    dk2u = b2 + 0.5 * h * (a2 @ b1)
-    dk3u = b3 + 0.5 * h * (a3 @ dk2u)
-    dk4u = b4 + h * (a4 @ dk3u)
-    mv = np.einsum
-    dk2h = 0.5 * mv("nij,nj->ni", a2, k1)
-    dk3h = mv("nij,nj->ni", a3, 0.5 * k2 + 0.5 * h * dk2h)
-    dk4h = mv("nij,nj->ni", a4, k3 + h * dk3h)
-    rate = (k1 + 2.0 * (k2 + k3) + k4) / 6.0
-    d_dt = rate + h / 6.0 * (2.0 * (dk2h + dk3h) + dk4h)
-    A = eye + h / 6.0 * (a1 + 2.0 * (dk2x + dk3x) + dk4x)
-    B = h / 6.0 * (b1 + 2.0 * (dk2u + dk3u) + dk4u)
-    return d_dt, A, B
 
 
 def rollout(
@@ -1057,9 +433,6 @@ def rollout(
         for j, ph in enumerate(problem.phases):
             N, dt = ph.n_steps, ph.dt
             s, e = starts[j], starts[j + 1]
-            f = ph.dynamics.f
-            rk4 = ph.integrator == "rk4"
-            stepper = getattr(ph.dynamics, "step", None)  # optional compiled step (types.py)
             X = np.empty((N + 1, na, n_x))
             X[0] = x_start
             if closed:
@@ -1073,15 +446,17 @@ def rollout(
                     X, U = hook(x_start, Uff, xbar, Lj, umin, umax, dt, ph.integrator)
                 else:
                     U = np.empty((N, na, n_u))
-                    _feedback_row(X, 0, Uff, xbar, Lj, umin, umax, U)
+                    _k.feedback_row(X, 0, Uff, xbar, Lj, umin, umax, U)
                     for k in range(N):
-                        F = _rate(f, stepper, X[k], U[k], dt, rk4, ph.integrator)
-                        _euler_feedback(X, k, F, dt, Uff, xbar, Lj, umin, umax, U)
+                        F = step_rate(ph.dynamics, X[k], U[k], dt, ph.integrator)
+                        _k.advance(X, k, F, dt)
+                        if k + 1 < N:
+                            _k.feedback_row(X, k + 1, Uff, xbar, Lj, umin, umax, U)
             else:
                 U = np.repeat(np.clip(u[s:e], umin, umax)[:, None, :], na, axis=1)
                 for k in range(N):
-                    F = _rate(f, stepper, X[k], U[k], dt, rk4, ph.integrator)
-                    _euler(X, k, F, dt)
+                    F = step_rate(ph.dynamics, X[k], U[k], dt, ph.integrator)
+                    _k.advance(X, k, F, dt)
             # running cost Σ_k h(x_k, u_k) Δt_j (eq. 16), one batched call
             h = ph.running_cost.h(X[:-1].reshape(N * na, n_x), U.reshape(N * na, n_u))
             running[:, j] = np.asarray(h).reshape(N, na).sum(axis=0) * dt
@@ -1203,7 +578,7 @@ def backward_pass(
     u = np.ascontiguousarray(u, dtype=float)
     M, n_u = u.shape
     lw = np.zeros((M, n_u)) if l_warm is None else np.ascontiguousarray(l_warm, dtype=float)
-    l, L, dV, div, Vx, Vxx = _backward_kernel(  # noqa: E741 (paper's l, L)
+    l, L, dV, div, Vx, Vxx = _k.backward_kernel(  # noqa: E741 (paper's l, L)
         lin.A,
         lin.B,
         lin.hx,
@@ -1223,12 +598,7 @@ def backward_pass(
         float(lam),
         int(s.reg_type),
         lw,
-        s.boxqp_max_iter,
-        s.boxqp_min_grad,
-        s.boxqp_min_rel_improve,
-        s.boxqp_step_dec,
-        s.boxqp_min_step,
-        s.boxqp_armijo,
+        *s.boxqp.kernel_args,
     )
     return BackwardPassResult(
         l=l, L=L, dV=dV, diverged=bool(div >= 0), diverged_at=int(div), Vx0=Vx, Vxx0=Vxx
@@ -1358,6 +728,19 @@ def _split(a: Array, starts: Array) -> list[Array]:
     return [np.ascontiguousarray(a[starts[j] : starts[j + 1]]) for j in range(len(starts) - 1)]
 
 
+def _emit(
+    history: list[IterationRecord],
+    callback: Callable[[IterationRecord], bool | None] | None,
+    *,
+    it: int,
+    **fields: float | int | bool,
+) -> bool:
+    """Build the iteration's record by keyword, keep it, and report it; True if the callback stops."""
+    rec = IterationRecord(iteration=it, **fields)  # type: ignore[arg-type]
+    history.append(rec)
+    return bool(callback(rec)) if callback is not None else False
+
+
 def solve(
     problem: HybridProblem,
     u_init: Array | Sequence[Array] | ILQRResult | None = None,
@@ -1413,37 +796,20 @@ def solve(
                 break
         t2 = time.perf_counter()
         lam_used = lam
+        timing = {"n_backward": n_bw, "t_linearize": t1 - t0, "t_backward": t2 - t1}
         if bp.diverged:
             status = 3
-            rec = IterationRecord(
-                it,
-                traj.cost,
-                math.nan,
-                lam_used,
-                math.nan,
-                math.nan,
-                math.nan,
-                False,
-                n_bw,
-                t1 - t0,
-                t2 - t1,
-                0.0,
-            )
-            history.append(rec)
-            if callback is not None:
-                callback(rec)
+            _emit(history, callback, it=it, cost=traj.cost, lam=lam_used, **timing)
             break
         l_warm = bp.l
         gn = gradient_norm(bp.l, traj.u_stacked)
         if converged(s, grad_norm=gn, lam=lam) is not None:
             lam, dlam = _decrease(lam, dlam, s)
             status = 1
-            rec = IterationRecord(
-                it, traj.cost, math.nan, lam_used, 0.0, 0.0, gn, False, n_bw, t1 - t0, t2 - t1, 0.0
-            )
-            history.append(rec)
-            if callback is not None:
-                callback(rec)
+            _emit(
+                history, callback, it=it, cost=traj.cost, lam=lam_used, grad_norm=gn,
+                improvement=0.0, expected=0.0, **timing,
+            )  # fmt: skip
             break
         # STEP 3: line search over α, all candidates in one batched rollout
         ls = line_search(problem, traj, bp, s)
@@ -1458,22 +824,12 @@ def solve(
             lam, dlam = _increase(lam, dlam, s)
             if lam > s.lambda_max:
                 status = 3
-        rec = IterationRecord(
-            it,
-            traj.cost,
-            ls.alpha,
-            lam_used,
-            ls.improvement,
-            ls.expected,
-            gn,
-            ls.accepted,
-            n_bw,
-            t1 - t0,
-            t2 - t1,
-            t3 - t2,
-        )
-        history.append(rec)
-        if callback is not None and callback(rec) and status is None:
+        stop = _emit(
+            history, callback, it=it, cost=traj.cost, lam=lam_used, alpha=ls.alpha,
+            improvement=ls.improvement, expected=ls.expected, grad_norm=gn,
+            accepted=ls.accepted, t_line_search=t3 - t2, **timing,
+        )  # fmt: skip
+        if stop and status is None:
             status = 5
     if status is None:
         status = 2

@@ -9,7 +9,7 @@ A movement is a sequence of phases with a given switching order (paper §2.1, §
   at the pre-switch state (eq. 9);
 * a terminal cost ``φ`` is charged at the final state.
 
-Knot convention (used by the solver and by :class:`agents.ilqr.ILQRResult`):
+Knot convention (used by the solver and by :class:`agents.control.ilqr.ILQRResult`):
 
 * phase ``j`` has controls ``u_{j,0..N_j-1}`` and states ``x_{j,0..N_j}``;
 * ``x_{j,N_j}`` is the pre-switch state ``x(T_{j+1}⁻)``, where ``ψ_{j+1}`` is evaluated;
@@ -31,20 +31,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .discretisation import INTEGRATORS, Integrator
 from .types import Array, Dynamics, PointCost, RunningCost, Transition
 
 __all__ = [
-    "INTEGRATORS",
     "Phase",
     "Switch",
     "HybridProblem",
     "IdentityTransition",
     "LinearTransition",
 ]
-
-
-#: Discretisations a :class:`Phase` may use (see :func:`agents.ilqr.discrete_step`).
-INTEGRATORS = ("euler", "rk4")
 
 
 # --------------------------------------------------------------------------------------
@@ -122,7 +118,7 @@ class Phase:
         integrator: Discretisation of ``f`` over one step: ``"euler"`` (the paper's eq. 12,
             ``x_{k+1} = x_k + Δt f``, ``A = I + Δt f_x``) or ``"rk4"`` (classical Runge-Kutta
             with zero-order-hold controls; ``A``, ``B`` and ``∂x_{k+1}/∂Δt`` by the chain rule
-            through the four stages). See :data:`INTEGRATORS`.
+            through the four stages). See :data:`agents.control.discretisation.INTEGRATORS`.
     """
 
     dynamics: Dynamics
@@ -130,7 +126,7 @@ class Phase:
     n_steps: int
     dt: float
     name: str = ""
-    integrator: str = "euler"
+    integrator: Integrator = "euler"
 
     def __post_init__(self) -> None:
         if self.integrator not in INTEGRATORS:

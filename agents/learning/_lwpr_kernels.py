@@ -1,6 +1,6 @@
-"""Compiled kernels of :mod:`agents.lwpr` (numba, ``@njit(cache=True)``).
+"""Compiled kernels of :mod:`agents.learning.lwpr` (numba, ``@njit(cache=True)``).
 
-Private module: the public class :class:`agents.lwpr.LWPR` owns the arrays and validates every
+Private module: the public class :class:`agents.learning.lwpr.LWPR` owns the arrays and validates every
 input before calling in here. Nothing here allocates model state; kernels work in place on a
 "structure of arrays" layout (one slot per receptive field, RF):
 

@@ -83,7 +83,7 @@ class Dynamics(Protocol):
 
     # Optional hooks (not part of the Protocol check) that the solver's rollouts use if present:
     # ``step(x, u, dt, integrator) -> x_next`` for a batch, a compiled version of
-    # ``agents.ilqr.discrete_step``; ``rollout_feedback(x0, uff, xbar, L, u_min, u_max, dt,
+    # ``agents.control.discretisation.discrete_step``; ``rollout_feedback(x0, uff, xbar, L, u_min, u_max, dt,
     # integrator) -> (X, U)``, a whole phase of the batched closed-loop line-search rollout.
 
 

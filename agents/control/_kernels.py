@@ -1,0 +1,441 @@
+"""Compiled kernels of the iLQR solver (private): box-QP, backward pass, feedback law, steps.
+
+Plain-array numba functions, called only through the public wrappers in
+:mod:`agents.control.boxqp`, :mod:`agents.control.ilqr` and :mod:`agents.control.feedback`.
+:func:`feedback_law` is the one implementation of the paper's feedback law
+``u = clip(ū + L (x − x̄))`` (Algorithm 1, output; eq. 18 with ``l`` folded into ``ū``);
+every rollout, the executor and robot-specific compiled rollouts call it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_JIT = {"cache": True, "nogil": True}
+
+
+@njit(**_JIT)
+def _chol(H, idx, nf):  # pragma: no cover - compiled
+    """Lower Cholesky factor of H[idx[:nf]][:, idx[:nf]]; (C, ok)."""
+    C = np.zeros((nf, nf))
+    for j in range(nf):
+        s = H[idx[j], idx[j]]
+        for k in range(j):
+            s -= C[j, k] * C[j, k]
+        if not (s > 0.0) or not np.isfinite(s):
+            return C, False
+        d = math.sqrt(s)
+        C[j, j] = d
+        for i in range(j + 1, nf):
+            t = H[idx[i], idx[j]]
+            for k in range(j):
+                t -= C[i, k] * C[j, k]
+            C[i, j] = t / d
+    return C, True
+
+
+@njit(**_JIT)
+def _chol_solve(C, b):  # pragma: no cover - compiled
+    """Solve (C Cᵀ) y = b for a 1-D b."""
+    n = b.shape[0]
+    y = np.empty(n)
+    for i in range(n):
+        t = b[i]
+        for k in range(i):
+            t -= C[i, k] * y[k]
+        y[i] = t / C[i, i]
+    for i in range(n - 1, -1, -1):
+        t = y[i]
+        for k in range(i + 1, n):
+            t -= C[k, i] * y[k]
+        y[i] = t / C[i, i]
+    return y
+
+
+@njit(**_JIT)
+def _qp_value(H, g, x):  # pragma: no cover - compiled
+    n = g.shape[0]
+    v = 0.0
+    for i in range(n):
+        t = 0.0
+        for j in range(n):
+            t += H[i, j] * x[j]
+        v += x[i] * (g[i] + 0.5 * t)
+    return v
+
+
+@njit(**_JIT)
+def box_qp_kernel(
+    H, g, lower, upper, x0, max_iter, min_grad, min_rel_improve, step_dec, min_step, armijo
+):  # pragma: no cover - compiled
+    """Projected-Newton box QP, min ½xᵀHx + gᵀx s.t. lower ≤ x ≤ upper (Tassa's boxQP.m).
+
+    Returns (x, result, free, C, idx, nf, n_iter); C is the Cholesky factor of the free block
+    H[idx[:nf], idx[:nf]] of the last factorisation.
+    """
+    n = g.shape[0]
+    x = np.empty(n)
+    for i in range(n):
+        xi = min(max(x0[i], lower[i]), upper[i])
+        if not np.isfinite(xi):
+            xi = min(max(0.0, lower[i]), upper[i])
+        x[i] = xi
+    free = np.ones(n, dtype=np.bool_)
+    clamped = np.zeros(n, dtype=np.bool_)
+    idx = np.arange(n)
+    nf = n
+    C = np.zeros((0, 0))
+    # no finite bound: plain Newton step
+    unbounded = True
+    for i in range(n):
+        if np.isfinite(lower[i]) or np.isfinite(upper[i]):
+            unbounded = False
+    if unbounded:
+        C, ok = _chol(H, idx, n)
+        if not ok:
+            return x, -1, free, C, idx, nf, 0
+        y = _chol_solve(C, g)
+        for i in range(n):
+            x[i] = -y[i]
+        return x, 3, free, C, idx, nf, 0
+
+    result = 0
+    value = _qp_value(H, g, x)
+    oldvalue = 0.0
+    grad = np.empty(n)
+    search = np.empty(n)
+    xc = np.empty(n)
+    n_iter = 0
+    finished = False
+    for it in range(1, max_iter + 1):
+        n_iter = it
+        if result != 0:
+            finished = True
+            break
+        # relative improvement
+        if it > 1 and (oldvalue - value) < min_rel_improve * abs(oldvalue):
+            result = 4
+            finished = True
+            break
+        oldvalue = value
+        for i in range(n):
+            t = g[i]
+            for j in range(n):
+                t += H[i, j] * x[j]
+            grad[i] = t
+        # clamped dimensions: at a bound with the gradient pointing outwards
+        changed = False
+        n_clamped = 0
+        for i in range(n):
+            c = (x[i] == lower[i] and grad[i] > 0.0) or (x[i] == upper[i] and grad[i] < 0.0)
+            if c != clamped[i]:
+                changed = True
+            clamped[i] = c
+            free[i] = not c
+            if c:
+                n_clamped += 1
+        if n_clamped == n:
+            result = 6
+            finished = True
+            break
+        if it == 1 or changed:
+            nf = 0
+            for i in range(n):
+                if free[i]:
+                    idx[nf] = i
+                    nf += 1
+            C, ok = _chol(H, idx, nf)
+            if not ok:
+                result = -1
+                finished = True
+                break
+        gn = 0.0
+        for i in range(n):
+            if free[i]:
+                gn += grad[i] * grad[i]
+        if math.sqrt(gn) < min_grad:
+            result = 5
+            finished = True
+            break
+        # Newton step on the free dimensions, clamped ones fixed
+        b = np.empty(nf)
+        for a in range(nf):
+            i = idx[a]
+            t = g[i]
+            for j in range(n):
+                if clamped[j]:
+                    t += H[i, j] * x[j]
+            b[a] = t
+        y = _chol_solve(C, b)
+        for i in range(n):
+            search[i] = 0.0
+        for a in range(nf):
+            i = idx[a]
+            search[i] = -y[a] - x[i]
+        sdotg = 0.0
+        for i in range(n):
+            sdotg += search[i] * grad[i]
+        if sdotg >= 0.0:  # should not happen
+            finished = True
+            break
+        # Armijo line search on the projected path
+        step = 1.0
+        for i in range(n):
+            xc[i] = min(max(x[i] + step * search[i], lower[i]), upper[i])
+        vc = _qp_value(H, g, xc)
+        while (vc - oldvalue) / (step * sdotg) < armijo:
+            step *= step_dec
+            for i in range(n):
+                xc[i] = min(max(x[i] + step * search[i], lower[i]), upper[i])
+            vc = _qp_value(H, g, xc)
+            if step < min_step:
+                result = 2
+                break
+        for i in range(n):
+            x[i] = xc[i]
+        value = vc
+    if not finished and result == 0:
+        result = 1
+    return x, result, free, C, idx, nf, n_iter
+
+
+@njit(**_JIT)
+def backward_kernel(
+    A,
+    B,
+    hx,
+    hu,
+    hxx,
+    hux,
+    huu,
+    starts,
+    G,
+    psix,
+    psixx,
+    phix,
+    phixx,
+    u,
+    umin,
+    umax,
+    lam,
+    reg_type,
+    l_warm,
+    qp_max_iter,
+    qp_min_grad,
+    qp_min_rel,
+    qp_step_dec,
+    qp_min_step,
+    qp_armijo,
+):  # pragma: no cover - compiled
+    """Backward pass over all phases; returns (l, L, dV, diverged_at, Vx0, Vxx0)."""
+    M, n, m = B.shape
+    P = starts.shape[0] - 1
+    l = np.zeros((M, m))  # noqa: E741 (paper's l)
+    L = np.zeros((M, m, n))
+    dV = np.zeros(2)
+    Vx = phix.copy()  # terminal cost: s_N = φ_x, S_N = φ_xx
+    Vxx = phixx.copy()
+    Vx2 = np.empty(n)
+    Vxx2 = np.empty((n, n))
+    Qx = np.empty(n)
+    Qu = np.empty(m)
+    Qxx = np.empty((n, n))
+    Quu = np.empty((m, m))
+    QuuF = np.empty((m, m))
+    Qux = np.empty((m, n))
+    Quxr = np.empty((m, n))
+    VA = np.empty((n, n))
+    VB = np.empty((n, m))
+    VG = np.empty((n, n))
+    lo = np.empty(m)
+    hi = np.empty(m)
+    K = np.empty((m, n))
+    for j in range(P - 1, -1, -1):
+        if j < P - 1:
+            # switch j+1 between phase j and j+1:
+            # S⁻ = ΓᵀS⁺Γ + ψ_xx, s⁻ = Γᵀs⁺ + ψ_x (from eqs. 11, 16, 17)
+            Gj = G[j]
+            for a in range(n):
+                t = psix[j, a]
+                for b in range(n):
+                    t += Gj[b, a] * Vx[b]
+                Vx2[a] = t
+            for a in range(n):
+                for b in range(n):
+                    t = 0.0
+                    for c in range(n):
+                        t += Vxx[a, c] * Gj[c, b]
+                    VG[a, b] = t
+            for a in range(n):
+                for b in range(n):
+                    t = psixx[j, a, b]
+                    for c in range(n):
+                        t += Gj[c, a] * VG[c, b]
+                    Vxx2[a, b] = t
+            for a in range(n):
+                Vx[a] = Vx2[a]
+                for b in range(n):
+                    Vxx[a, b] = 0.5 * (Vxx2[a, b] + Vxx2[b, a])
+        for k in range(starts[j + 1] - 1, starts[j] - 1, -1):
+            Ak = A[k]
+            Bk = B[k]
+            # Q-function (eqs. 16, 19): Q_x = h_x Δt + Aᵀs', Q_u = h_u Δt + Bᵀs', ...
+            for a in range(n):
+                t = hx[k, a]
+                for b in range(n):
+                    t += Ak[b, a] * Vx[b]
+                Qx[a] = t
+            for a in range(m):
+                t = hu[k, a]
+                for b in range(n):
+                    t += Bk[b, a] * Vx[b]
+                Qu[a] = t
+            for a in range(n):
+                for b in range(n):
+                    t = 0.0
+                    for c in range(n):
+                        t += Vxx[a, c] * Ak[c, b]
+                    VA[a, b] = t
+                for b in range(m):
+                    t = 0.0
+                    for c in range(n):
+                        t += Vxx[a, c] * Bk[c, b]
+                    VB[a, b] = t
+            for a in range(n):
+                for b in range(a, n):
+                    t = hxx[k, a, b]
+                    for c in range(n):
+                        t += Ak[c, a] * VA[c, b]
+                    Qxx[a, b] = t
+                    Qxx[b, a] = t
+            for a in range(m):
+                for b in range(m):
+                    t = huu[k, a, b]
+                    for c in range(n):
+                        t += Bk[c, a] * VB[c, b]
+                    Quu[a, b] = t
+                for b in range(n):
+                    t = hux[k, a, b]
+                    for c in range(n):
+                        t += Bk[c, a] * VA[c, b]
+                    Qux[a, b] = t
+            # Levenberg–Marquardt regularisation
+            for a in range(m):
+                for b in range(m):
+                    QuuF[a, b] = 0.5 * (Quu[a, b] + Quu[b, a])
+                for b in range(n):
+                    Quxr[a, b] = Qux[a, b]
+            if reg_type == 1:
+                for a in range(m):
+                    QuuF[a, a] += lam
+            else:
+                for a in range(m):
+                    for b in range(m):
+                        t = 0.0
+                        for c in range(n):
+                            t += Bk[c, a] * Bk[c, b]
+                        QuuF[a, b] += lam * t
+                    for b in range(n):
+                        t = 0.0
+                        for c in range(n):
+                            t += Bk[c, a] * Ak[c, b]
+                        Quxr[a, b] += lam * t
+            # box QP on δu: u_min − ū ≤ δu ≤ u_max − ū
+            for a in range(m):
+                lo[a] = umin[a] - u[k, a]
+                hi[a] = umax[a] - u[k, a]
+            lk, res, free, C, idx, nf, _ = box_qp_kernel(
+                QuuF,
+                Qu,
+                lo,
+                hi,
+                l_warm[k],
+                qp_max_iter,
+                qp_min_grad,
+                qp_min_rel,
+                qp_step_dec,
+                qp_min_step,
+                qp_armijo,
+            )
+            if res < 1:
+                return l, L, dV, k, Vx, Vxx
+            # feedback gains on the free dimensions only (eq. 18)
+            for a in range(m):
+                l[k, a] = lk[a]
+                for b in range(n):
+                    K[a, b] = 0.0
+            if res != 6 and nf > 0:
+                rhs = np.empty(nf)
+                for b in range(n):
+                    for a in range(nf):
+                        rhs[a] = -Quxr[idx[a], b]
+                    y = _chol_solve(C, rhs)
+                    for a in range(nf):
+                        K[idx[a], b] = y[a]
+            for a in range(m):
+                for b in range(n):
+                    L[k, a, b] = K[a, b]
+            # expected improvement terms and value update (Tassa's iLQG)
+            for a in range(m):
+                dV[0] += lk[a] * Qu[a]
+                t = 0.0
+                for b in range(m):
+                    t += Quu[a, b] * lk[b]
+                dV[1] += 0.5 * lk[a] * t
+            # s = Q_x + Kᵀ Q_uu l + Kᵀ Q_u + Q_uxᵀ l
+            for a in range(n):
+                t = Qx[a]
+                for b in range(m):
+                    w = Qu[b]
+                    for c in range(m):
+                        w += Quu[b, c] * lk[c]
+                    t += K[b, a] * w + Qux[b, a] * lk[b]
+                Vx[a] = t
+            # S = Q_xx + Kᵀ Q_uu K + Kᵀ Q_ux + Q_uxᵀ K
+            for a in range(n):
+                for b in range(a, n):
+                    t = Qxx[a, b]
+                    for c in range(m):
+                        w = Qux[c, b]
+                        for d in range(m):
+                            w += Quu[c, d] * K[d, b]
+                        t += K[c, a] * w + Qux[c, a] * K[c, b]
+                    Vxx2[a, b] = t  # every term is symmetric: fill from the upper triangle
+            for a in range(n):
+                for b in range(a, n):
+                    Vxx[a, b] = Vxx2[a, b]
+                    Vxx[b, a] = Vxx2[a, b]
+    return l, L, dV, -1, Vx, Vxx
+
+
+@njit(**_JIT)
+def feedback_law(u_ff, gains, x, x_bar, u_min, u_max, out):  # pragma: no cover - compiled
+    """``out = clip(u_ff + gains (x − x_bar), u_min, u_max)`` for one state.
+
+    Shapes: ``u_ff`` (m,), ``gains`` (m, n), ``x`` and ``x_bar`` (n,), ``out`` (m,).
+    """
+    m, n = gains.shape
+    for i in range(m):
+        v = u_ff[i]
+        for j in range(n):
+            v += gains[i, j] * (x[j] - x_bar[j])
+        out[i] = min(max(v, u_min[i]), u_max[i])
+
+
+@njit(**_JIT)
+def feedback_row(X, k, Uff, xbar, L, umin, umax, U):  # pragma: no cover - compiled
+    """``U[k, a] = feedback_law(Uff[k, a], L[k], X[k, a], x̄[k])`` for every batch member a."""
+    for a in range(X.shape[1]):
+        feedback_law(Uff[k, a], L[k], X[k, a], xbar[k], umin, umax, U[k, a])
+
+
+@njit(**_JIT)
+def advance(X, k, F, dt):  # pragma: no cover - compiled
+    """``X[k+1] = X[k] + Δt F`` for every batch member (F is the step's mean slope)."""
+    na, n = X.shape[1], X.shape[2]
+    for a in range(na):
+        for j in range(n):
+            X[k + 1, a, j] = X[k, a, j] + dt * F[a, j]

@@ -1,0 +1,156 @@
+"""Discretisation of ``dx/dt = f(x, u)`` with zero-order-hold controls, and its Jacobians.
+
+The one Python home of the integrators (trajax keeps them apart from the optimiser too):
+
+* :func:`euler` and :func:`rk4` turn any (batched) ``f(x, u)`` into a step ``x_next = step(x, u)``;
+* :func:`discrete_step` is one step of a :class:`agents.control.types.Dynamics` by name, and
+  :func:`step_rate` its mean slope ``F`` with ``x_{k+1} = x_k + Δt F`` (what the rollout uses);
+* :func:`discrete_jacobians` gives ``(∂x_{k+1}/∂Δt, A, B)`` of that step (eq. 12 for Euler; the
+  chain rule through the four stages for RK4).
+
+Compiled, robot-specific steps (the env's plant) may be faster, and are tested against these.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Literal, get_args
+
+import numpy as np
+
+from .types import Array, Dynamics
+
+__all__ = [
+    "Integrator",
+    "INTEGRATORS",
+    "check_integrator",
+    "euler",
+    "rk4",
+    "step_rate",
+    "discrete_step",
+    "discrete_jacobians",
+]
+
+#: Names of the discretisations: ``"euler"`` is the paper's eq. (12), ``"rk4"`` the classical
+#: fourth-order Runge-Kutta step.
+Integrator = Literal["euler", "rk4"]
+INTEGRATORS: tuple[str, ...] = get_args(Integrator)
+
+Field = Callable[[Array, Array], Array]
+
+
+def check_integrator(name: object) -> str:
+    """Return ``name`` if it is one of :data:`INTEGRATORS`, else raise a ``ValueError``."""
+    if not isinstance(name, str) or name not in INTEGRATORS:
+        raise ValueError(f"integrator must be one of {INTEGRATORS}, got {name!r}")
+    return name
+
+
+def _check(dt: float, substeps: int) -> None:
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a finite positive number, got {dt!r}")
+    if isinstance(substeps, bool) or not (
+        isinstance(substeps, (int, np.integer)) and substeps >= 1
+    ):
+        raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
+
+
+def _rk4_rate(f: Field, x: Array, u: Array, h: float) -> Array:
+    """Mean RK4 slope: the classical step is ``x + h · rate``."""
+    k1 = f(x, u)
+    k2 = f(x + 0.5 * h * k1, u)
+    k3 = f(x + 0.5 * h * k2, u)
+    k4 = f(x + h * k3, u)
+    return (k1 + 2.0 * (k2 + k3) + k4) / 6.0
+
+
+def euler(f: Field, dt: float, substeps: int = 1) -> Field:
+    """Explicit Euler step ``x + h f(x, u)`` (eq. 12), ``substeps`` times with ``h = dt/substeps``."""
+    _check(dt, substeps)
+    h = dt / substeps
+
+    def step_fn(x: Array, u: Array) -> Array:
+        for _ in range(substeps):
+            x = x + h * f(x, u)
+        return x
+
+    return step_fn
+
+
+def rk4(f: Field, dt: float, substeps: int = 1) -> Field:
+    """Classical fourth-order Runge-Kutta step, ``substeps`` substeps of ``dt/substeps``."""
+    _check(dt, substeps)
+    h = dt / substeps
+
+    def step_fn(x: Array, u: Array) -> Array:
+        for _ in range(substeps):
+            x = x + h * _rk4_rate(f, x, u, h)
+        return x
+
+    return step_fn
+
+
+def step_rate(dynamics: Dynamics, x: Array, u: Array, dt: float, integrator: str) -> Array:
+    """Mean slope ``F`` of one step, ``x_{k+1} = x_k + Δt F``, for a batch ``(N, n_x)``.
+
+    Uses the dynamics' optional compiled ``step(x, u, dt, integrator)`` when it has one
+    (:class:`agents.control.types.Dynamics`), else ``f`` through :func:`rk4` / :func:`euler`.
+    """
+    stepper = getattr(dynamics, "step", None)
+    if stepper is not None:
+        return (stepper(x, u, dt, integrator) - x) / dt
+    if check_integrator(integrator) == "rk4":
+        return _rk4_rate(dynamics.f, x, u, dt)
+    return dynamics.f(x, u)
+
+
+def discrete_step(
+    dynamics: Dynamics, x: Array, u: Array, dt: float, integrator: str = "euler"
+) -> Array:
+    """One step of a phase's discretisation for a batch: ``x_{k+1}`` ``(N, n_x)``.
+
+    The reference for every compiled step (evaluates ``dynamics.f`` only).
+    """
+    make = rk4 if check_integrator(integrator) == "rk4" else euler
+    return make(dynamics.f, dt)(x, u)
+
+
+def discrete_jacobians(
+    dynamics: Dynamics, x: Array, u: Array, dt: float, integrator: str = "euler"
+) -> tuple[Array, Array, Array]:
+    """``(∂x_{k+1}/∂Δt, A, B)`` of :func:`discrete_step` for a batch of knots.
+
+    Euler (eq. 12): ``∂x_{k+1}/∂Δt = f``, ``A = I + Δt f_x``, ``B = Δt f_u``. RK4: the chain rule
+    through the stages ``k_i`` with stage Jacobians ``A_i = f_x(x_i)``, ``B_i = f_u(x_i)``:
+    ``∂k_2/∂x = A_2 (I + Δt/2 ∂k_1/∂x)`` etc., and ``∂k_2/∂Δt = A_2 k_1/2``,
+    ``∂k_3/∂Δt = A_3 (k_2/2 + Δt/2 ∂k_2/∂Δt)``, ``∂k_4/∂Δt = A_4 (k_3 + Δt ∂k_3/∂Δt)``.
+    The Δt-derivative feeds the temporal gradient (SPEC §9) for either integrator.
+
+    Returns:
+        Shapes ``(N, n_x)``, ``(N, n_x, n_x)``, ``(N, n_x, n_u)``.
+    """
+    check_integrator(integrator)
+    n_x = x.shape[-1]
+    eye = np.eye(n_x)
+    k1, a1, b1 = dynamics.linearize(x, u)
+    if integrator == "euler":
+        return k1, eye + dt * a1, dt * b1
+    h = dt
+    k2, a2, b2 = dynamics.linearize(x + 0.5 * h * k1, u)
+    k3, a3, b3 = dynamics.linearize(x + 0.5 * h * k2, u)
+    k4, a4, b4 = dynamics.linearize(x + h * k3, u)
+    dk2x = a2 + 0.5 * h * (a2 @ a1)
+    dk3x = a3 + 0.5 * h * (a3 @ dk2x)
+    dk4x = a4 + h * (a4 @ dk3x)
+    dk2u = b2 + 0.5 * h * (a2 @ b1)
+    dk3u = b3 + 0.5 * h * (a3 @ dk2u)
+    dk4u = b4 + h * (a4 @ dk3u)
+    mv = np.einsum
+    dk2h = 0.5 * mv("nij,nj->ni", a2, k1)
+    dk3h = mv("nij,nj->ni", a3, 0.5 * k2 + 0.5 * h * dk2h)
+    dk4h = mv("nij,nj->ni", a4, k3 + h * dk3h)
+    rate = (k1 + 2.0 * (k2 + k3) + k4) / 6.0
+    d_dt = rate + h / 6.0 * (2.0 * (dk2h + dk3h) + dk4h)
+    A = eye + h / 6.0 * (a1 + 2.0 * (dk2x + dk3x) + dk4x)
+    B = h / 6.0 * (b1 + 2.0 * (dk2u + dk3u) + dk4u)
+    return d_dt, A, B
