@@ -12,6 +12,14 @@ from __future__ import annotations
 
 import gymnasium as gym
 
+from .constants import (
+    DEFAULT_MASS_CHANGE,
+    ENV_ID,
+    ENV_IDS,
+    MAX_EPISODE_STEPS,
+    MODEL_NAMES,
+    NOMINAL_ENV_ID,
+)
 from .params import (
     BrachiatorParams,
     CommandBox,
@@ -24,7 +32,11 @@ from .params import (
 )
 
 __all__ = [
+    "DEFAULT_MASS_CHANGE",
     "ENV_ID",
+    "ENV_IDS",
+    "MAX_EPISODE_STEPS",
+    "MODEL_NAMES",
     "NOMINAL_ENV_ID",
     "BrachiatorParams",
     "CommandBox",
@@ -36,17 +48,12 @@ __all__ = [
     "true_params",
 ]
 
-ENV_ID = "brachiation_env/VSABrachiator-v0"
-NOMINAL_ENV_ID = "brachiation_env/VSABrachiatorNominal-v0"
-#: Default episode length in steps: time_limit 10 s / dt 0.01 s.
-MAX_EPISODE_STEPS = 1000
-
 if ENV_ID not in gym.registry:
     gym.register(
         id=ENV_ID,
         entry_point="brachiation_env.env:BrachiationEnv",
         max_episode_steps=MAX_EPISODE_STEPS,
-        kwargs={"mass_change": -0.15},
+        kwargs={"mass_change": DEFAULT_MASS_CHANGE},
     )
 if NOMINAL_ENV_ID not in gym.registry:
     gym.register(

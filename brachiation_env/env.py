@@ -14,6 +14,7 @@ import numpy as np
 from gymnasium import spaces
 
 from . import _kernels
+from .constants import MAX_EPISODE_STEPS
 from .costs import CostWeights
 from .dynamics import N_X
 from .hybrid import (
@@ -62,7 +63,7 @@ ENV_DEFAULTS: dict[str, Any] = {
     "render_mode": None,
 }
 #: Steps per episode when ``time_limit`` is not given; equals the registered ``max_episode_steps``.
-DEFAULT_MAX_STEPS = 1000
+DEFAULT_MAX_STEPS = MAX_EPISODE_STEPS
 #: Reward given once if the state becomes non-finite (the episode then terminates).
 NONFINITE_PENALTY = 1e6
 
