@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -50,6 +51,7 @@ __all__ = [
     "GripperTargetCost",
     "GraspTransition",
     "TaskSettings",
+    "Task",
     "TASKS",
     "build_problem",
     "phase_problem",
@@ -59,7 +61,9 @@ __all__ = [
     "phase_kinds",
 ]
 
-TASKS = ("swing-up", "brachiation", "multi")
+#: What ``build_problem`` plans: the swing-up, one brachiation or the whole movement.
+Task = Literal["swing-up", "brachiation", "multi"]
+TASKS: tuple[str, ...] = get_args(Task)
 
 
 class BrachiatorDynamics:
