@@ -130,6 +130,9 @@ def discrete_jacobians(
         Shapes ``(N, n_x)``, ``(N, n_x, n_x)``, ``(N, n_x, n_u)``.
     """
     check_integrator(integrator)
+    hook = getattr(dynamics, "discrete_jacobians", None)  # optional (types.py): a discrete model
+    if hook is not None:
+        return hook(x, u, dt, integrator)
     n_x = x.shape[-1]
     eye = np.eye(n_x)
     k1, a1, b1 = dynamics.linearize(x, u)

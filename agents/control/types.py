@@ -84,7 +84,9 @@ class Dynamics(Protocol):
     # Optional hooks (not part of the Protocol check) that the solver's rollouts use if present:
     # ``step(x, u, dt, integrator) -> x_next`` for a batch, a compiled version of
     # ``agents.control.discretisation.discrete_step``; ``rollout_feedback(x0, uff, xbar, L, u_min, u_max, dt,
-    # integrator) -> (X, U)``, a whole phase of the batched closed-loop line-search rollout.
+    # integrator) -> (X, U)``, a whole phase of the batched closed-loop line-search rollout;
+    # ``discrete_jacobians(x, u, dt, integrator) -> (dx_next/ddt, A, B)`` for a model defined by its
+    # discrete step (e.g. a learned residual of the step, agents.learning.composite).
 
 
 class RunningCostDerivatives(NamedTuple):

@@ -4,15 +4,56 @@ iLQG-LD plans on ``f_c(x, u) = f̃(x, u) + f̄(x, u)``, where ``f̃`` is an anal
 model and ``f̄`` a learned correction of some state rows (LWPR in the paper). The residual's
 Jacobian is split into its ``∂/∂x`` and ``∂/∂u`` blocks (eqs. 14–15) and added to the nominal
 ``f_x``, ``f_u``, so the iLQR solver sees one more :class:`agents.control.types.Dynamics`.
+
+Two forms:
+
+* :class:`ResidualDynamics` adds f̄ inside the continuous-time f (eq. 8 literally), so an RK4
+  planner evaluates it at all four stages; no finite set of observed transitions gives its
+  exact training target.
+* :class:`StepResidualDynamics` (what iLQG-LD uses) adds the learned residual to the planner's
+  *discrete step*: ``x_{k+1} = F̃(x_k, u_k) + Δt P f̄(z_k)``, trained on the target
+  ``y_k = (x_{k+1} − F̃(x_k, u_k))[rows] / Δt`` computed from an observed plant transition.
+  With the exact residual this step *is* the plant's step (tested), whatever integrator the
+  plant and the planner use; f̄ is an acceleration (rate) like eq. 8's, evaluated once per
+  knot. It gives the solver the ``step``, ``rollout_feedback`` and ``discrete_jacobians`` hooks
+  of :class:`agents.control.types.Dynamics`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import Any
+
 import numpy as np
 
+from agents.control import _kernels as _ck
+from agents.control.discretisation import check_integrator, discrete_jacobians, discrete_step
 from agents.control.types import Array
 
-__all__ = ["ResidualDynamics"]
+__all__ = ["ResidualDynamics", "StepResidualDynamics", "CompiledStep", "nmse"]
+
+
+def nmse(y: Array, y_hat: Array) -> float:
+    """Normalised mean squared error ``(1/(n σ_y²)) Σ (y − ŷ)²`` (paper §4.1), mean over outputs.
+
+    Args:
+        y: Targets ``(n, r)``.
+        y_hat: Predictions ``(n, r)``.
+
+    Returns:
+        The nMSE averaged over the r outputs (an output with zero target variance uses the
+        mean square of its targets, or 1, as σ²).
+    """
+    y = np.atleast_2d(np.asarray(y, dtype=float))
+    y_hat = np.atleast_2d(np.asarray(y_hat, dtype=float))
+    if y.shape != y_hat.shape or y.shape[0] == 0:
+        raise ValueError(
+            f"y and y_hat must have the same non-empty shape, got {y.shape}, {y_hat.shape}"
+        )
+    var = np.var(y, axis=0)
+    ms = np.mean(y * y, axis=0)
+    var = np.where(var > 0, var, np.where(ms > 0, ms, 1.0))
+    return float(np.mean(np.mean((y - y_hat) ** 2, axis=0) / var))
 
 
 class ResidualDynamics:
@@ -85,4 +126,236 @@ class ResidualDynamics:
 
     def f_u(self, x: Array, u: Array) -> Array:
         """``∂f/∂u``."""
+        return self.linearize(x, u)[2]
+
+
+class CompiledStep:
+    """A nominal model's compiled one-state step, for the fused rollout of
+    :class:`StepResidualDynamics` (see :mod:`agents.learning._composite_kernels` for the
+    contract of ``fn``).
+
+    Args:
+        fn: numba-compiled ``fn(x, u, p, dt, substeps, rk4, out, scratch, dummy)``.
+        params: Its packed parameter vector ``p``.
+        substeps: Substeps per step (must equal the nominal model's own ``step``; default 1).
+    """
+
+    def __init__(self, fn: Any, params: Array, substeps: int = 1) -> None:
+        self.fn = fn
+        self.params = np.ascontiguousarray(params, dtype=np.float64)
+        self.substeps = int(substeps)
+
+
+class StepResidualDynamics:
+    """Composite model on the discrete step: ``x_{k+1} = F̃(x_k, u_k) + Δt P f̄(z_k)`` (iLQG-LD).
+
+    ``F̃`` is the nominal model's step with the phase's integrator (its compiled ``step`` hook
+    when it has one); ``f̄`` maps ``z = (x; u)[inputs]`` to one correction per entry of ``rows``
+    (a rate: it is multiplied by Δt). For a second-order model the correction of a velocity
+    row also moves its position row by ``Δt²/2 f̄`` (a constant acceleration over the step),
+    set by ``coupled_rows``; the default pairs the joint accelerations (rows 2, 3) with the
+    joint angles (rows 0, 1), which captures 95 % of the angle rows' residual of a step (the
+    rest, ~5e-5 rad per 0.01-s step on the brachiator, stays unmodelled unless the angle rows
+    are learned too: ``rows=(0, 1, 2, 3), coupled_rows=None``).
+
+    The residual model needs ``predict(Z, cutoff)`` and ``predict_J(Z, cutoff)`` (e.g.
+    :class:`agents.learning.lwpr.LWPR`); with ``compiled_step`` and an LWPR residual the
+    solver's closed-loop rollout runs as one compiled call per phase.
+
+    Args:
+        nominal: The analytic model ``f̃`` (a :class:`agents.control.types.Dynamics`).
+        residual: The learned model.
+        rows: State rows the residual corrects (default ``(2, 3)``: ``ddq``, paper §4).
+        coupled_rows: Per entry of ``rows``, the row that also gets ``Δt²/2 ×`` the correction
+            (``-1``/``None`` for none); default ``(0, 1)``.
+        inputs: Indices into ``z = (x; u)`` the residual takes (default all ``n_x + n_u``).
+        cutoff: Activation cutoff of the residual's predictions.
+        compiled_step: The nominal's compiled step for the fused rollout (optional).
+    """
+
+    def __init__(
+        self,
+        nominal: Any,
+        residual: Any,
+        rows: Sequence[int] = (2, 3),
+        coupled_rows: Sequence[int] | None = (0, 1),
+        inputs: Sequence[int] | None = None,
+        cutoff: float = 0.001,
+        compiled_step: CompiledStep | None = None,
+    ) -> None:
+        self.nominal = nominal
+        self.residual = residual
+        self.n_x, self.n_u = int(nominal.n_x), int(nominal.n_u)
+        n_z = self.n_x + self.n_u
+        self.rows = tuple(int(r) for r in rows)
+        if not self.rows or not all(0 <= r < self.n_x for r in self.rows):
+            raise ValueError(f"rows must index the state (0..{self.n_x - 1}), got {rows!r}")
+        if coupled_rows is None:
+            coupled = (-1,) * len(self.rows)
+        else:
+            coupled = tuple(-1 if c is None else int(c) for c in coupled_rows)
+        if len(coupled) != len(self.rows) or not all(-1 <= c < self.n_x for c in coupled):
+            raise ValueError(
+                f"coupled_rows must give one state row (or -1) per entry of rows {self.rows}, "
+                f"got {coupled_rows!r}"
+            )
+        self.coupled_rows = coupled
+        self.inputs = tuple(range(n_z)) if inputs is None else tuple(int(i) for i in inputs)
+        if not self.inputs or not all(0 <= i < n_z for i in self.inputs):
+            raise ValueError(f"inputs must index z = (x; u) (0..{n_z - 1}), got {inputs!r}")
+        self.cutoff = float(cutoff)
+        for attr, want in (("n_in", len(self.inputs)), ("n_out", len(self.rows))):
+            if hasattr(residual, attr) and int(getattr(residual, attr)) != want:
+                raise ValueError(f"residual.{attr} must be {want}, got {getattr(residual, attr)}")
+        self.compiled_step = compiled_step
+        self._inputs = np.array(self.inputs, dtype=np.int64)
+        self._rows = np.array(self.rows, dtype=np.int64)
+        self._coupled = np.array(self.coupled_rows, dtype=np.int64)
+        # P: (n_x, r) maps one residual output onto the state, as a function of Δt
+        self._P1 = np.zeros((self.n_x, len(self.rows)))  # × Δt
+        self._P2 = np.zeros((self.n_x, len(self.rows)))  # × Δt²/2
+        for o, (r, c) in enumerate(zip(self.rows, self.coupled_rows, strict=True)):
+            self._P1[r, o] = 1.0
+            if c >= 0:
+                self._P2[c, o] = 0.5
+
+    # ------------------------------------------------------------------ helpers
+    def _batch(self, x: Array, u: Array) -> tuple[Array, Array, bool]:
+        x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
+        single = x.ndim == 1
+        xb, ub = np.atleast_2d(x), np.atleast_2d(u)
+        if ub.shape[0] == 1 and xb.shape[0] > 1:
+            ub = np.broadcast_to(ub, (xb.shape[0], ub.shape[1]))
+        return np.ascontiguousarray(xb), np.ascontiguousarray(ub), single
+
+    def z(self, x: Array, u: Array) -> Array:
+        """Residual inputs ``(x; u)[inputs]`` for a batch, ``(N, n_in)``."""
+        xb, ub, _ = self._batch(x, u)
+        return np.ascontiguousarray(np.concatenate([xb, ub], axis=1)[:, self._inputs])
+
+    def _map(self, dt: float) -> Array:
+        """``P(Δt) = Δt P1 + Δt² P2`` ``(n_x, r)``: state change per unit residual."""
+        return dt * self._P1 + dt * dt * self._P2
+
+    def nominal_step(self, x: Array, u: Array, dt: float, integrator: str) -> Array:
+        """``F̃(x, u)`` for a batch, ``(N, n_x)``."""
+        xb, ub, _ = self._batch(x, u)
+        stepper = getattr(self.nominal, "step", None)
+        if stepper is not None:
+            return np.asarray(stepper(xb, ub, dt, integrator), dtype=float)
+        return discrete_step(self.nominal, xb, ub, dt, integrator)
+
+    def targets(self, x: Array, u: Array, x_next: Array, dt: float, integrator: str) -> Array:
+        """Training targets of observed transitions: ``(x_{k+1} − F̃(x_k, u_k))[rows] / Δt``.
+
+        Args:
+            x, u, x_next: States ``(N, n_x)``, applied commands ``(N, n_u)``, next states.
+            dt: Step of the transitions [s] (the phase's Δt).
+            integrator: The planner's integrator of the phase.
+
+        Returns:
+            ``(N, r)``. For coupled rows, only the velocity rows define the target.
+        """
+        xn = np.atleast_2d(np.asarray(x_next, dtype=float))
+        return (xn - self.nominal_step(x, u, dt, integrator))[:, self._rows] / dt
+
+    # ------------------------------------------------------------------ Dynamics
+    def step(self, x: Array, u: Array, dt: float, integrator: str = "rk4") -> Array:
+        """The composite step ``F̃(x, u) + P(Δt) f̄(z)`` for a batch (the solver's hook)."""
+        check_integrator(integrator)
+        xb, ub, single = self._batch(x, u)
+        out = self.nominal_step(xb, ub, dt, integrator)
+        out = out + self.residual.predict(self.z(xb, ub), self.cutoff) @ self._map(dt).T
+        return out[0] if single else out
+
+    def discrete_jacobians(
+        self, x: Array, u: Array, dt: float, integrator: str = "rk4"
+    ) -> tuple[Array, Array, Array]:
+        """``(∂x_{k+1}/∂Δt, A, B)`` of :meth:`step` (the solver's hook; eqs. 12, 14-15).
+
+        ``A = Ã + P(Δt) ∂f̄/∂x``, ``B = B̃ + P(Δt) ∂f̄/∂u`` with the LWPR Jacobian (eq. 14)
+        split into its state and command columns; ``∂x_{k+1}/∂Δt`` adds ``(P1 + 2Δt P2) f̄``
+        (the residual treated as a rate of Δt, for temporal optimisation).
+        """
+        xb, ub, _ = self._batch(x, u)
+        d_dt, A, B = discrete_jacobians(self.nominal, xb, ub, dt, integrator)
+        y, J = self.residual.predict_J(self.z(xb, ub), self.cutoff)
+        Pm = self._map(dt)
+        jz = np.zeros((xb.shape[0], len(self.rows), self.n_x + self.n_u))
+        jz[:, :, self._inputs] = J
+        A = A + np.einsum("ir,nrj->nij", Pm, jz[:, :, : self.n_x])
+        B = B + np.einsum("ir,nrj->nij", Pm, jz[:, :, self.n_x :])
+        d_dt = d_dt + y @ (self._P1 + 2.0 * dt * self._P2).T
+        return d_dt, A, B
+
+    def rollout_feedback(
+        self,
+        x0: Array,
+        uff: Array,
+        xbar: Array,
+        gains: Array,
+        u_min: Array,
+        u_max: Array,
+        dt: float,
+        integrator: str,
+    ) -> tuple[Array, Array]:
+        """A whole phase of the solver's batched closed-loop rollout (the solver's hook).
+
+        ``u_k = clip(uff_k + L_k (x_k − x̄_k))`` then :meth:`step`, for every batch member:
+        one compiled call with ``compiled_step`` and an LWPR residual (fused nominal step and
+        LWPR prediction), else a loop over the knots. Shapes as
+        ``agents.brachiation.problem.BrachiatorDynamics.rollout_feedback``.
+        """
+        c = np.ascontiguousarray
+        n, na = uff.shape[0], uff.shape[1]
+        X = np.empty((n + 1, na, self.n_x))
+        U = np.empty((n, na, self.n_u))
+        x0, uff, xbar, gains = (c(a, dtype=np.float64) for a in (x0, uff, xbar, gains))
+        u_min, u_max = c(u_min, dtype=np.float64), c(u_max, dtype=np.float64)
+        state = getattr(self.residual, "kernel_state", None)
+        cs = self.compiled_step
+        if cs is not None and state is not None:
+            from . import _composite_kernels as _ck2
+
+            _ck2.rollout_feedback(
+                cs.fn, cs.params, cs.substeps, x0, uff, xbar, gains, u_min, u_max, float(dt),
+                check_integrator(integrator) == "rk4", self._inputs, self._rows, self._coupled,
+                0.5, *state(), self.cutoff, X, U,
+            )  # fmt: skip
+            return X, U
+        X[0] = x0
+        for k in range(n):
+            for a in range(na):
+                _ck.feedback_law(uff[k, a], gains[k], X[k, a], xbar[k], u_min, u_max, U[k, a])
+            X[k + 1] = self.step(X[k], U[k], dt, integrator)
+        return X, U
+
+    def f(self, x: Array, u: Array) -> Array:
+        """Continuous-time approximation ``f̃ + E f̄`` (the solver uses :meth:`step`)."""
+        xb, ub, single = self._batch(x, u)
+        out = np.array(self.nominal.f(xb, ub), dtype=float)
+        out[:, self._rows] += self.residual.predict(self.z(xb, ub), self.cutoff)
+        return out[0] if single else out
+
+    def linearize(self, x: Array, u: Array) -> tuple[Array, Array, Array]:
+        """Continuous-time approximation of ``(f, f_x, f_u)`` (the solver uses
+        :meth:`discrete_jacobians`)."""
+        xb, ub, single = self._batch(x, u)
+        f, fx, fu = (np.array(a, dtype=float) for a in self.nominal.linearize(xb, ub))
+        y, J = self.residual.predict_J(self.z(xb, ub), self.cutoff)
+        jz = np.zeros((xb.shape[0], len(self.rows), self.n_x + self.n_u))
+        jz[:, :, self._inputs] = J
+        f[:, self._rows] += y
+        fx[:, self._rows, :] += jz[:, :, : self.n_x]
+        fu[:, self._rows, :] += jz[:, :, self.n_x :]
+        if single:
+            return f[0], fx[0], fu[0]
+        return f, fx, fu
+
+    def f_x(self, x: Array, u: Array) -> Array:
+        """``∂f/∂x`` of :meth:`linearize`."""
+        return self.linearize(x, u)[1]
+
+    def f_u(self, x: Array, u: Array) -> Array:
+        """``∂f/∂u`` of :meth:`linearize`."""
         return self.linearize(x, u)[2]

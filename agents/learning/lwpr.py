@@ -365,6 +365,26 @@ class LWPR:
         self._check_rf(dim, n)
         return int(self._rf_int[dim, n, _k.NREG])
 
+    def kernel_state(self) -> tuple[Any, ...]:
+        """The arrays the compiled prediction reads, for fused kernels (no copies; private layout).
+
+        Returns ``(norm_in, norm_out, rf_mat, rf_vec, rf_scal, rf_int, num_rfs, kernel_id)``
+        with every cached slope refreshed, as :func:`agents.learning._lwpr_kernels.predict_batch`
+        takes them. Valid until the next :meth:`update` (which may reallocate the arrays).
+        """
+        _k.refresh_slopes(self._rf_mat, self._rf_vec, self._rf_int, self._num_rfs)
+        g = self._hp
+        return (
+            g["norm_in"],
+            g["norm_out"],
+            self._rf_mat,
+            self._rf_vec,
+            self._rf_scal,
+            self._rf_int,
+            self._num_rfs,
+            KERNELS[g["kernel"]],
+        )
+
     def _check_rf(self, dim: int, n: int) -> None:
         if not 0 <= dim < self.n_out:
             raise ValueError(f"dim must be in [0, {self.n_out}), got {dim}")

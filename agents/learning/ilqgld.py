@@ -1,0 +1,484 @@
+"""iLQG-LD: learn the plant's residual dynamics through the env API and re-plan (Algorithm 2).
+
+The generic loop of the paper's Algorithm 2 (§2.2, §4.1; SPEC §10). It knows no robot: the
+caller supplies
+
+* the **plant**, a Gymnasium env, touched only through ``reset`` and ``step``;
+* a :class:`Planner`: plans a single-phase feedback law on a given model for the real target
+  or an artificial one sampled around it;
+* a :class:`PlantInterface`: how a command becomes an action, an observation a state, and an
+  episode's outcome a task error (e.g. the gripper-to-bar distance);
+* a :class:`Learner`: stores observed transitions, trains the residual and hands out the
+  composite model (:class:`ResidualLearner` is the LWPR one).
+
+Algorithm 2:
+
+1. **Pre-training** (``n_pretrain`` episodes of plans): plan on the nominal model for an
+   artificial target, run the feedback law on the plant closed loop, once clean and
+   ``n_noisy`` times with i.i.d. Gaussian command noise; train on all the data.
+2. **iLQG-LD**: plan on the composite model for the real target (warm-started from the last
+   plan), run it on the plant, add the data, re-train, re-plan — until the task error is
+   within ``eps_T`` **and** the model error below ``eps_M``, and then on while it still improves
+   (``patience``) or until ``goal`` / ``max_episodes``.
+
+The model error is measured from plant data only: the nMSE of the composite model's one-step
+prediction on the transitions of the episode just run, *before* training on them (how well the
+model predicted the trajectory its plan produced). An ``evaluator`` (e.g. the nMSE on the true
+optimal trajectory, which needs the true model) is only recorded, never used to decide.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from agents.control.feedback import FeedbackPlan
+from agents.control.types import Array
+
+from .composite import StepResidualDynamics, nmse
+
+__all__ = [
+    "ILQGLDSettings",
+    "PlannedLaw",
+    "Planner",
+    "PlantInterface",
+    "Learner",
+    "ResidualLearner",
+    "EpisodeData",
+    "EpisodeRecord",
+    "ILQGLDResult",
+    "run_episode",
+    "run_ilqgld",
+]
+
+KINDS = ("pre-training", "ilqg-ld", "multi-phase")
+
+
+@dataclass(frozen=True)
+class ILQGLDSettings:
+    """Knobs of Algorithm 2 (defaults: SPEC §10's guesses unless stated).
+
+    Attributes:
+        n_pretrain: Artificial targets ``p`` planned on the nominal model (SPEC: 5).
+        n_noisy: Noise-contaminated closed-loop runs of each pre-training plan (paper: 10).
+        include_clean: Also run each pre-training plan once without noise.
+        command_noise: Std of the i.i.d. Gaussian command noise per command entry (the robot's
+            recipe sets it; ``None``: no noise).
+        eps_T: Task-error threshold ε_T (paper: 0.04 m).
+        eps_M: Model-error threshold ε_M (nMSE of the one-step prediction on the new episode).
+        max_episodes: Cap on iLQG-LD episodes.
+        patience: Once ε_T and ε_M hold, stop after this many episodes without a new best error.
+        goal: Stop as soon as the error is ≤ ``goal`` and ε_M holds (0: never early).
+        explore_noise: Command noise of the iLQG-LD episodes (``None``: run the law as planned).
+        seed: Seed of the noise and target sampling.
+    """
+
+    n_pretrain: int = 5
+    n_noisy: int = 10
+    include_clean: bool = True
+    command_noise: tuple[float, ...] | None = None
+    eps_T: float = 0.04
+    eps_M: float = 1e-3
+    max_episodes: int = 20
+    patience: int = 2
+    goal: float = 0.0
+    explore_noise: tuple[float, ...] | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("n_pretrain", "n_noisy", "max_episodes", "patience"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+                raise ValueError(f"{name} must be an int >= 0, got {v!r}")
+        for name in ("eps_T", "eps_M", "goal"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        for name in ("command_noise", "explore_noise"):
+            v = getattr(self, name)
+            if v is not None:
+                a = np.asarray(v, dtype=float)
+                if a.ndim != 1 or not np.all(np.isfinite(a) & (a >= 0)):
+                    raise ValueError(f"{name} must be None or finite stds >= 0, got {v!r}")
+                object.__setattr__(self, name, tuple(float(s) for s in a))
+
+
+@dataclass
+class PlannedLaw:
+    """A single-phase feedback law from a :class:`Planner`.
+
+    Attributes:
+        law: The law ``u_k = clip(ū_k + L_k (x − x̄_k))`` (one phase).
+        cost: Planned J on the planning model.
+        cost_terms: Its named terms.
+        predicted_error: Task error the planning model predicts (e.g. planned distance) [m].
+        warm: Opaque warm start for the next :meth:`Planner.plan`.
+        info: Anything else worth recording (e.g. switching times).
+    """
+
+    law: FeedbackPlan
+    cost: float
+    cost_terms: dict[str, float]
+    predicted_error: float
+    warm: Any = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_steps(self) -> int:
+        """Knots of the law."""
+        return int(self.law.u[0].shape[0])
+
+    @property
+    def dt(self) -> float:
+        """Step of the law [s]."""
+        return float(self.law.dt[0])
+
+
+class Planner(Protocol):
+    """Plans on a model (``None``: the nominal model) for a target (``None``: the real one)."""
+
+    def plan(self, model: Any | None, target: Any | None, warm: Any | None) -> PlannedLaw:
+        """A feedback law; ``warm`` is a previous :attr:`PlannedLaw.warm` (or ``None``)."""
+        ...
+
+    def sample_target(self, rng: np.random.Generator) -> Any:
+        """An artificial target around the real one (Algorithm 2, pre-training)."""
+        ...
+
+
+class PlantInterface(Protocol):
+    """How the loop talks to the env (only through ``reset``/``step``)."""
+
+    def reset_options(self) -> dict[str, Any]:
+        """``options`` of ``env.reset``."""
+        ...
+
+    def state(self, obs: Array, info: dict[str, Any]) -> Array:
+        """The model's state ``(n_x,)`` from an observation (and its info)."""
+        ...
+
+    def action(self, u: Array, last: bool) -> Array:
+        """The env action for command ``u``; ``last`` marks the law's final step."""
+        ...
+
+    def error(self, obs: Array, info: dict[str, Any]) -> float:
+        """Task error after the final step (e.g. the gripper-to-bar distance [m])."""
+        ...
+
+
+class Learner(Protocol):
+    """The learned model of the loop."""
+
+    def model(self) -> Any:
+        """The composite model to plan on."""
+        ...
+
+    def add(self, x: Array, u: Array, x_next: Array, dt: float, passes: int) -> None:
+        """Store transitions and train on them ``passes`` times."""
+        ...
+
+    def prediction_nmse(self, x: Array, u: Array, x_next: Array, dt: float) -> float:
+        """nMSE of the current model's one-step prediction of the learned rows."""
+        ...
+
+    def n_rfs(self) -> list[int]:
+        """Receptive fields per output."""
+        ...
+
+
+class ResidualLearner:
+    """LWPR residual of the discrete step (:class:`StepResidualDynamics`), trained on targets
+    ``(x_{k+1} − F̃(x_k, u_k))[rows]/Δt`` of observed transitions.
+
+    Args:
+        composite: The composite model (holds the nominal model and the LWPR residual).
+        integrator: The planner's integrator (the targets must match it).
+        replay: After each episode also re-train on this many old transitions, drawn at
+            random (0: only the new data).
+        seed: Seed of the shuffling.
+    """
+
+    def __init__(
+        self, composite: StepResidualDynamics, integrator: str = "rk4", replay: int = 0,
+        seed: int = 0,
+    ) -> None:  # fmt: skip
+        self.composite = composite
+        self.integrator = integrator
+        self.replay = int(replay)
+        self._rng = np.random.default_rng(seed)
+        self._Z: list[Array] = []
+        self._Y: list[Array] = []
+
+    @property
+    def lwpr(self) -> Any:
+        """The residual model."""
+        return self.composite.residual
+
+    def model(self) -> StepResidualDynamics:
+        """The composite model."""
+        return self.composite
+
+    def data(self) -> tuple[Array, Array]:
+        """All stored inputs and targets ``(N, n_in)``, ``(N, r)``."""
+        if not self._Z:
+            return np.zeros((0, len(self.composite.inputs))), np.zeros(
+                (0, len(self.composite.rows))
+            )
+        return np.concatenate(self._Z), np.concatenate(self._Y)
+
+    def add(self, x: Array, u: Array, x_next: Array, dt: float, passes: int = 1) -> None:
+        """Store the transitions and train ``passes`` shuffled passes over them (+ replay)."""
+        z = self.composite.z(x, u)
+        y = self.composite.targets(x, u, x_next, dt, self.integrator)
+        ok = np.all(np.isfinite(z), axis=1) & np.all(np.isfinite(y), axis=1)
+        z, y = z[ok], y[ok]
+        old_z, old_y = self.data()
+        self._Z.append(z)
+        self._Y.append(y)
+        for _ in range(int(passes)):
+            zs, ys = z, y
+            if self.replay and old_z.shape[0]:
+                idx = self._rng.choice(old_z.shape[0], min(self.replay, old_z.shape[0]), False)
+                zs, ys = np.concatenate([z, old_z[idx]]), np.concatenate([y, old_y[idx]])
+            order = self._rng.permutation(zs.shape[0])
+            self.lwpr.update(zs[order], ys[order])
+
+    def train_all(self, passes: int) -> None:
+        """``passes`` shuffled passes over every stored transition."""
+        z, y = self.data()
+        for _ in range(int(passes)):
+            order = self._rng.permutation(z.shape[0])
+            self.lwpr.update(z[order], y[order])
+
+    def prediction_nmse(self, x: Array, u: Array, x_next: Array, dt: float) -> float:
+        """nMSE of the residual's prediction of the step targets (learned rows)."""
+        y = self.composite.targets(x, u, x_next, dt, self.integrator)
+        return nmse(y, self.lwpr.predict(self.composite.z(x, u), self.composite.cutoff))
+
+    def n_rfs(self) -> list[int]:
+        """Receptive fields per output."""
+        return [int(k) for k in self.lwpr.num_rfs]
+
+
+@dataclass
+class EpisodeData:
+    """One closed-loop run on the plant.
+
+    Attributes:
+        x: States ``(N + 1, n_x)`` (the last one before any grasp transition).
+        u: Applied commands ``(N, n_u)`` (after noise and clipping).
+        error: Task error at the end [m].
+        env_steps: ``env.step`` calls.
+        reward: Sum of the rewards (−J on the env).
+    """
+
+    x: Array
+    u: Array
+    error: float
+    env_steps: int
+    reward: float
+
+
+@dataclass
+class EpisodeRecord:
+    """What the loop records per true-plant episode (one per ``reset``)."""
+
+    index: int
+    kind: str  # "pre-training" | "ilqg-ld" | "multi-phase"
+    env_steps: int
+    final_distance_m: float
+    planned_distance_m: float
+    J: float
+    J_terms: dict[str, float]
+    J_env: float
+    noisy: bool
+    model_nmse: float  # one-step prediction nMSE on this episode, before training on it
+    eval_nmse: float  # evaluator's nMSE after training (nan without an evaluator)
+    receptive_fields: list[int]
+    wall_time_s: float
+    target: Any = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class ILQGLDResult:
+    """Outcome of :func:`run_ilqgld`.
+
+    Attributes:
+        episodes: Every true-plant episode in order.
+        best: The law whose iLQG-LD episode had the smallest error (``None`` if none ran).
+        best_error: Its error [m].
+        best_data: Its executed rollout.
+        last: The last planned law.
+        converged: ε_T and ε_M were met at some episode.
+        n_ilqgld: iLQG-LD episodes run.
+        reason: Why the loop stopped.
+    """
+
+    episodes: list[EpisodeRecord]
+    best: PlannedLaw | None
+    best_error: float
+    best_data: EpisodeData | None
+    last: PlannedLaw | None
+    converged: bool
+    n_ilqgld: int
+    reason: str
+
+    @property
+    def env_steps(self) -> int:
+        """All ``env.step`` calls of the run."""
+        return int(sum(e.env_steps for e in self.episodes))
+
+
+def run_episode(
+    env: Any,
+    planned: PlannedLaw,
+    interface: PlantInterface,
+    noise: Sequence[float] | None = None,
+    rng: np.random.Generator | None = None,
+) -> EpisodeData:
+    """Run a single-phase law on ``env`` closed loop, through ``reset``/``step`` only.
+
+    ``u_k = clip(ū_k + L_k (x_k − x̄_k))``, plus i.i.d. Gaussian ``noise`` (std per entry),
+    clipped again to the box (Algorithm 2's noise-contaminated commands).
+    """
+    law = planned.law
+    lo, hi = law.u_min, law.u_max
+    obs, info = env.reset(options=interface.reset_options())
+    x = np.asarray(interface.state(obs, info), dtype=float)
+    n = planned.n_steps
+    xs = np.empty((n + 1, law.n_x))
+    us = np.empty((n, law.n_u))
+    xs[0] = x
+    sig = None if noise is None else np.asarray(noise, dtype=float)
+    reward = 0.0
+    steps = 0
+    for k in range(n):
+        u = law.command(0, k * planned.dt, x)
+        if sig is not None and rng is not None:
+            u = np.clip(u + sig * rng.standard_normal(u.shape), lo, hi)
+        obs, r, terminated, truncated, info = env.step(interface.action(u, k == n - 1))
+        steps += 1
+        reward += float(r)
+        x = np.asarray(interface.state(obs, info), dtype=float)
+        us[k] = u
+        xs[k + 1] = x
+        if (terminated or truncated) and k < n - 1:
+            xs, us = xs[: k + 2], us[: k + 1]
+            break
+    return EpisodeData(xs, us, float(interface.error(obs, info)), steps, reward)
+
+
+def _finite(x: Array, u: Array) -> tuple[Array, Array, Array]:
+    ok = np.all(np.isfinite(x[:-1]), axis=1) & np.all(np.isfinite(x[1:]), axis=1)
+    return x[:-1][ok], u[ok], x[1:][ok]
+
+
+def run_ilqgld(
+    env: Any,
+    planner: Planner,
+    learner: Learner,
+    interface: PlantInterface,
+    settings: ILQGLDSettings | None = None,
+    *,
+    pretrain_passes: int = 20,
+    episode_passes: int = 10,
+    evaluator: Callable[[], float] | None = None,
+    callback: Callable[[EpisodeRecord], Any] | None = None,
+    warm: Any = None,
+) -> ILQGLDResult:
+    """Algorithm 2 on one phase: pre-training, then iLQG-LD episodes (module docstring).
+
+    Args:
+        env: The plant (a Gymnasium env); only ``reset``/``step`` are called.
+        planner: Plans on the nominal (``model=None``) or the composite model.
+        learner: Stores data, trains, gives the composite model.
+        interface: Commands/actions, observations/states, task error.
+        settings: Loop knobs.
+        pretrain_passes: Training passes over all pre-training data.
+        episode_passes: Training passes over each iLQG-LD episode's data.
+        evaluator: Called after each training to record an evaluation nMSE (not used to decide).
+        callback: Called with each :class:`EpisodeRecord`.
+        warm: Warm start of the first composite-model plan (default: the nominal real-target plan).
+
+    Returns:
+        An :class:`ILQGLDResult`.
+    """
+    s = settings or ILQGLDSettings()
+    rng = np.random.default_rng(s.seed)
+    episodes: list[EpisodeRecord] = []
+
+    def record(kind, planned, data, model_err, ev, t0, target=None, noisy=False):
+        rec = EpisodeRecord(
+            index=len(episodes), kind=kind, env_steps=data.env_steps,
+            final_distance_m=data.error, planned_distance_m=planned.predicted_error,
+            J=planned.cost, J_terms=dict(planned.cost_terms), J_env=-data.reward, noisy=noisy,
+            model_nmse=model_err, eval_nmse=ev, receptive_fields=learner.n_rfs(),
+            wall_time_s=time.perf_counter() - t0, target=target, info=dict(planned.info),
+        )  # fmt: skip
+        episodes.append(rec)
+        if callback is not None:
+            callback(rec)
+        return rec
+
+    # ---- 1. pre-training on artificial targets, nominal model ------------------------------
+    pre: list[tuple[EpisodeData, float]] = []
+    for _ in range(s.n_pretrain):
+        t0 = time.perf_counter()
+        target = planner.sample_target(rng)
+        planned = planner.plan(None, target, None)
+        runs = ([None] if s.include_clean else []) + [s.command_noise] * s.n_noisy
+        for i, noise in enumerate(runs):
+            t1 = t0 if i == 0 else time.perf_counter()
+            data = run_episode(env, planned, interface, noise, rng)
+            pre.append((data, planned.dt))
+            record("pre-training", planned, data, math.nan, math.nan, t1, target, noise is not None)
+    if pre:
+        for data, dt in pre:
+            x, u, xn = _finite(data.x, data.u)
+            learner.add(x, u, xn, dt, passes=0)
+        train_all = getattr(learner, "train_all", None)
+        if train_all is not None:
+            train_all(pretrain_passes)
+        if episodes and evaluator is not None:
+            episodes[-1].eval_nmse = float(evaluator())
+
+    # ---- 2. iLQG-LD episodes on the composite model ------------------------------------
+    best: PlannedLaw | None = None
+    best_data: EpisodeData | None = None
+    best_err = math.inf
+    last: PlannedLaw | None = None
+    converged = False
+    since_best = 0
+    reason = "max_episodes"
+    n_ilqgld = 0
+    for _ in range(s.max_episodes):
+        t0 = time.perf_counter()
+        planned = planner.plan(learner.model(), None, warm)
+        last = planned
+        warm = planned.warm
+        data = run_episode(env, planned, interface, s.explore_noise, rng)
+        n_ilqgld += 1
+        x, u, xn = _finite(data.x, data.u)
+        model_err = learner.prediction_nmse(x, u, xn, planned.dt) if x.shape[0] else math.inf
+        learner.add(x, u, xn, planned.dt, passes=episode_passes)
+        ev = float(evaluator()) if evaluator is not None else math.nan
+        record("ilqg-ld", planned, data, model_err, ev, t0, None, s.explore_noise is not None)
+        ok = data.error <= s.eps_T and model_err < s.eps_M
+        if data.error < best_err:
+            best, best_data, best_err, since_best = planned, data, data.error, 0
+        else:
+            since_best += 1
+        converged = converged or ok
+        if ok and data.error <= s.goal:
+            reason = "goal"
+            break
+        if converged and since_best >= s.patience:
+            reason = "no further improvement"
+            break
+    return ILQGLDResult(episodes, best, best_err, best_data, last, converged, n_ilqgld, reason)

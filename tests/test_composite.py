@@ -1,0 +1,186 @@
+"""The step-residual composite model (iLQG-LD's planning model, agents.learning.composite).
+
+References: the nominal and true brachiator steps (compiled kernels of brachiation_env, the
+plant the env runs: RK4 with 2 substeps per 0.01-s step) and the env itself.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from test_residual_dynamics import NORM_IN, _samples
+
+import brachiation_env  # noqa: F401 (registers the ids)
+from agents.brachiation.problem import BrachiatorDynamics
+from agents.control.discretisation import discrete_jacobians
+from agents.learning.composite import CompiledStep, StepResidualDynamics, nmse
+from agents.learning.lwpr import LWPR
+from brachiation_env import _kernels
+from brachiation_env.constants import ENV_ID
+from brachiation_env.params import nominal_params, true_params
+
+DT = 0.01
+SUB = 2  # the brachiator's subsystem of a first brachiation
+
+
+def _true_step(x, u, substeps=2):
+    out = np.empty_like(x)
+    _kernels.step_batch(x, u, true_params().subsystem(SUB).packed, DT, substeps, True, out)
+    return out
+
+
+class Oracle:
+    """The exact residual of the plant's step, (F_true − F̃)[rows]/Δt, as a residual model."""
+
+    def __init__(self, comp_rows, inputs_all=True):
+        self.rows = np.array(comp_rows)
+        self.nom = BrachiatorDynamics(nominal_params().subsystem(SUB))
+
+    def predict(self, z, cutoff=0.0):
+        x, u = np.ascontiguousarray(z[:, :8]), np.ascontiguousarray(z[:, 8:])
+        return (_true_step(x, u) - self.nom.step(x, u, DT, "rk4"))[:, self.rows] / DT
+
+
+def _nominal():
+    return BrachiatorDynamics(nominal_params().subsystem(SUB))
+
+
+def test_untrained_residual_equals_nominal():
+    """An LWPR without data predicts 0: step, Jacobians and f equal the nominal's exactly."""
+    rng = np.random.default_rng(1)
+    x, u = _samples(rng, 50)
+    nom = _nominal()
+    comp = StepResidualDynamics(nom, LWPR(10, 2, norm_in=NORM_IN))
+    np.testing.assert_array_equal(comp.step(x, u, DT, "rk4"), nom.step(x, u, DT, "rk4"))
+    for got, want in zip(
+        comp.discrete_jacobians(x, u, DT, "rk4"),
+        discrete_jacobians(nom, x, u, DT, "rk4"),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(comp.f(x, u), nom.f(x, u))
+
+
+def test_exact_residual_gives_the_true_step():
+    """With the exact residual of all rows the composite step is the plant's step (2 RK4
+    substeps) to rounding; with the paper's 2 outputs on ddq (angle rows coupled by Δt²/2)
+    the velocity rows are exact and the angle rows within 6e-5 rad (measured max 4.7e-5 of a
+    residual of up to 8.4e-4 rad per step)."""
+    rng = np.random.default_rng(2)
+    x, u = _samples(rng, 500)
+    true = _true_step(x, u)
+    full = StepResidualDynamics(_nominal(), Oracle(range(8)), rows=range(8), coupled_rows=None)
+    np.testing.assert_allclose(full.step(x, u, DT, "rk4"), true, rtol=0, atol=1e-12)
+    paper = StepResidualDynamics(_nominal(), Oracle((2, 3)))
+    got = paper.step(x, u, DT, "rk4")
+    np.testing.assert_allclose(got[:, 2:4], true[:, 2:4], rtol=0, atol=1e-12)
+    assert np.max(np.abs(got[:, :2] - true[:, :2])) < 6e-5
+    assert np.max(np.abs(_nominal().step(x, u, DT, "rk4")[:, :2] - true[:, :2])) > 5e-4
+    # the same through the env's reset/step (the plant of iLQG-LD)
+    env = gym.make(ENV_ID)
+    base = env.unwrapped
+    for i in range(5):
+        obs, _ = env.reset(options={"phase": 1, "state": x[i]})
+        action = base.command_to_action(u[i])  # float32: the env applies a rounded command
+        obs, *_ = env.step(action)
+        ui = base.action_to_command(action)
+        np.testing.assert_allclose(full.step(x[i], ui, DT, "rk4"), obs[:8], rtol=0, atol=1e-12)
+
+
+def test_targets_recover_the_exact_residual():
+    rng = np.random.default_rng(3)
+    x, u = _samples(rng, 100)
+    comp = StepResidualDynamics(_nominal(), Oracle((2, 3)))
+    np.testing.assert_allclose(
+        comp.targets(x, u, _true_step(x, u), DT, "rk4"), Oracle((2, 3)).predict(comp.z(x, u)),
+        rtol=0, atol=1e-12,
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def trained():
+    rng = np.random.default_rng(4)
+    x, u = _samples(rng, 1500)
+    nom = _nominal()
+    lw = LWPR(10, 2, init_D=3.0, w_gen=0.2, norm_in=NORM_IN)
+    comp = StepResidualDynamics(
+        nom, lw, compiled_step=CompiledStep(_kernels.step_into, nom._packed)
+    )
+    y = comp.targets(x, u, _true_step(x, u), DT, "rk4")
+    lw.norm_out = y.std(axis=0)
+    lw.update(comp.z(x, u), y)
+    return comp, x, u
+
+
+def test_discrete_jacobians_match_finite_differences(trained):
+    """A, B of the composite step against central differences of :meth:`step` (cutoff 0 so the
+    prediction is smooth); relative error < 1e-5."""
+    comp, x, u = trained
+    comp = StepResidualDynamics(comp.nominal, comp.residual, cutoff=0.0)
+    xs, us = x[:5], u[:5]
+    _, A, B = comp.discrete_jacobians(xs, us, DT, "rk4")
+    eps = 1e-6
+    for j in range(8):
+        d = np.zeros(8)
+        d[j] = eps
+        fd = (comp.step(xs + d, us, DT, "rk4") - comp.step(xs - d, us, DT, "rk4")) / (2 * eps)
+        np.testing.assert_allclose(A[:, :, j], fd, rtol=1e-5, atol=1e-7)
+    for j in range(2):
+        d = np.zeros(2)
+        d[j] = eps
+        fd = (comp.step(xs, us + d, DT, "rk4") - comp.step(xs, us - d, DT, "rk4")) / (2 * eps)
+        np.testing.assert_allclose(B[:, :, j], fd, rtol=1e-5, atol=1e-7)
+
+
+def test_fused_rollout_equals_the_python_loop(trained):
+    """The compiled rollout (nominal step + LWPR prediction fused) equals the knot-by-knot loop."""
+    comp, x, _ = trained
+    rng = np.random.default_rng(5)
+    n, na = 40, 3
+    args = (
+        np.repeat(x[:1], na, 0), rng.uniform(-1, 1, (n, na, 2)), rng.normal(0, 0.1, (n + 1, 8)),
+        rng.normal(0, 0.2, (n, 2, 8)), np.array([-np.pi / 2, 0]), np.array([np.pi / 2, np.pi / 2]),
+        DT, "rk4",
+    )  # fmt: skip
+    X, U = comp.rollout_feedback(*args)
+    slow = StepResidualDynamics(comp.nominal, comp.residual)
+    X2, U2 = slow.rollout_feedback(*args)
+    np.testing.assert_allclose(X, X2, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(U, U2, rtol=0, atol=1e-12)
+    assert np.all(np.abs(X - X2) == 0) or np.max(np.abs(X)) > 0
+
+
+def test_nmse_and_validation():
+    y = np.array([[0.0], [1.0], [2.0]])
+    assert nmse(y, y) == 0.0
+    assert nmse(y, np.full_like(y, 1.0)) == pytest.approx(1.0)  # predicting the mean
+    with pytest.raises(ValueError, match="rows"):
+        StepResidualDynamics(_nominal(), LWPR(10, 2), rows=(9,))
+    with pytest.raises(ValueError, match="n_out"):
+        StepResidualDynamics(_nominal(), LWPR(10, 3))
+    with pytest.raises(ValueError, match="coupled_rows"):
+        StepResidualDynamics(_nominal(), LWPR(10, 2), coupled_rows=(0,))
+
+
+def test_agents_learning_imports_no_robot():
+    """No module of agents.learning (incl. the loop and the fused kernels) imports the robot."""
+    import ast
+    from pathlib import Path
+
+    import agents.learning
+
+    bad = []
+    for path in Path(agents.learning.__file__).parent.glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module]
+            bad += [
+                (path.name, n)
+                for n in names
+                if n.startswith(("brachiation_env", "agents.brachiation"))
+            ]
+    assert not bad, bad

@@ -1,0 +1,177 @@
+"""The generic iLQG-LD loop (Algorithm 2) on the shared test pendulum with a mass error.
+
+The plant is a Gymnasium env (registered here, made with ``gymnasium.make``) whose pendulum is
+30 % heavier than the planner's nominal model; the loop touches it only through reset/step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium import spaces
+from pendulum import Pendulum
+
+from agents.control.costs import QuadraticPointCost, QuadraticRunningCost
+from agents.control.discretisation import rk4
+from agents.control.feedback import FeedbackPlan
+from agents.control.ilqr import ILQRSettings, solve
+from agents.control.ocp import HybridProblem, Phase
+from agents.learning.composite import StepResidualDynamics
+from agents.learning.ilqgld import (
+    ILQGLDSettings,
+    PlannedLaw,
+    ResidualLearner,
+    run_episode,
+    run_ilqgld,
+)
+from agents.learning.lwpr import LWPR
+
+DT, N, U_MAX, THETA_T = 0.02, 150, 4.0, 2.0
+MASS = 1.3  # true mass / nominal mass (unit length: inertia scales with it)
+
+
+class HeavyPendulum:
+    """``m θ̈ = −m g sin θ − b θ̇ + u``: the nominal pendulum with its mass times ``MASS``."""
+
+    n_x, n_u = 2, 1
+
+    def f(self, x, u):
+        return np.stack(
+            [x[:, 1], -9.81 * np.sin(x[:, 0]) + (-0.1 * x[:, 1] + u[:, 0]) / MASS], axis=1
+        )
+
+
+class PendulumEnv(gym.Env):
+    """The heavy pendulum as an env: RK4 with 2 substeps per 0.02-s step, torque action."""
+
+    def __init__(self):
+        self.action_space = spaces.Box(-U_MAX, U_MAX, (1,), np.float64)
+        self.observation_space = spaces.Box(-np.inf, np.inf, (2,), np.float64)
+        self._step = rk4(HeavyPendulum().f, DT, substeps=2)
+        self.state = np.zeros(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.state = np.zeros(2)
+        return self.state.copy(), {}
+
+    def step(self, action):
+        u = np.clip(np.asarray(action, dtype=float), -U_MAX, U_MAX)
+        self.state = self._step(self.state[None], u[None])[0]
+        return self.state.copy(), -float(u[0] ** 2) * DT, False, False, {}
+
+
+ENV = "test_ilqgld/HeavyPendulum-v0"
+if ENV not in gym.registry:
+    gym.register(id=ENV, entry_point=PendulumEnv)
+
+
+class Interface:
+    def reset_options(self):
+        return {}
+
+    def state(self, obs, info):
+        return np.asarray(obs, dtype=float)
+
+    def action(self, u, last):
+        return np.asarray(u, dtype=float)
+
+    def error(self, obs, info):
+        return abs(float(obs[0]) - THETA_T)
+
+
+class PendulumPlanner:
+    """iLQR (RK4) to θ = target at rest in N steps; artificial targets ±0.3 rad."""
+
+    def __init__(self):
+        self.nominal = Pendulum()
+
+    def problem(self, model, target):
+        ph = Phase(model, QuadraticRunningCost(np.zeros((2, 2)), [0.01]), N, DT, integrator="rk4")
+        term = QuadraticPointCost(np.diag([1000.0, 10.0]), [target, 0.0])
+        return HybridProblem([ph], [], term, [0.0, 0.0], u_min=[-U_MAX], u_max=[U_MAX])
+
+    def plan(self, model, target, warm):
+        target = THETA_T if target is None else target
+        prob = self.problem(self.nominal if model is None else model, target)
+        if warm is None:  # one pumping period: 0.5-Hz square wave at full torque
+            warm = U_MAX * np.sign(np.sin(np.pi * DT * np.arange(N)))[:, None]
+        res = solve(prob, warm, ILQRSettings(max_iter=200, lambda_init=1e-3, warn=False))
+        return PlannedLaw(
+            FeedbackPlan.from_result(res), res.cost, res.cost_terms,
+            abs(float(res.x[0][-1, 0]) - target), warm=res.u[0],
+        )  # fmt: skip
+
+    def sample_target(self, rng):
+        return THETA_T + rng.uniform(-0.3, 0.3)
+
+
+def make_learner(seed=0):
+    lw = LWPR(3, 1, init_D=10.0, w_gen=0.2, init_alpha=50.0, norm_in=[np.pi, 8.0, U_MAX])
+    comp = StepResidualDynamics(Pendulum(), lw, rows=(1,), coupled_rows=(0,))
+    return ResidualLearner(comp, "rk4", seed=seed)
+
+
+def true_step_targets(x, u):
+    """Exact targets of the env's step: (F_true − F_nom)[rows]/Δt."""
+    comp = make_learner().composite
+    true = rk4(HeavyPendulum().f, DT, substeps=2)(x, u)
+    return comp.targets(x, u, true, DT, "rk4")
+
+
+def test_nominal_plan_misses_on_the_heavy_plant():
+    """Reference for the convergence test: the nominal plan misses by more than 0.1 rad."""
+    planner = PendulumPlanner()
+    nominal = planner.plan(None, None, None)
+    assert nominal.predicted_error < 1e-2  # the planner itself reaches the target
+    data = run_episode(gym.make(ENV), nominal, Interface())
+    assert data.error > 0.1, data.error
+
+
+def test_loop_converges_with_a_mass_error():
+    """Algorithm 2 recovers the target: error ≤ 0.01 rad within 6 iLQG-LD episodes (measured
+    0.3+ rad for the nominal plan, see the test above), and the recorded episodes add up."""
+    env = gym.make(ENV)
+    s = ILQGLDSettings(
+        n_pretrain=3, n_noisy=3, command_noise=(0.3,), eps_T=0.05, eps_M=0.05, max_episodes=6,
+        patience=1, goal=0.01, seed=3,
+    )  # fmt: skip
+    res = run_ilqgld(env, PendulumPlanner(), make_learner(), Interface(), s)
+    kinds = [e.kind for e in res.episodes]
+    assert kinds[: 3 * 4] == ["pre-training"] * 12
+    assert res.n_ilqgld == kinds.count("ilqg-ld") <= 6
+    assert res.env_steps == sum(e.env_steps for e in res.episodes) == N * len(res.episodes)
+    assert res.converged
+    assert res.best_error <= 0.01, [e.final_distance_m for e in res.episodes]
+
+
+def test_learning_shrinks_one_step_prediction_error():
+    """One-step error of the composite step on the heavy plant's transitions shrinks with
+    learning: untrained it is the nominal error (nMSE 1 of the targets' scale), trained it
+    drops below 0.05 on held-out transitions."""
+    rng = np.random.default_rng(0)
+    learner = make_learner()
+    comp = learner.composite
+    x = np.column_stack([rng.uniform(-0.5, 2.5, 3000), rng.uniform(-6, 6, 3000)])
+    u = rng.uniform(-U_MAX, U_MAX, (3000, 1))
+    true = rk4(HeavyPendulum().f, DT, substeps=2)(x, u)
+    err0 = np.sqrt(np.mean((comp.step(x[2000:], u[2000:], DT, "rk4") - true[2000:]) ** 2))
+    nmse0 = learner.prediction_nmse(x[2000:], u[2000:], true[2000:], DT)
+    learner.add(x[:2000], u[:2000], true[:2000], DT, passes=5)
+    err1 = np.sqrt(np.mean((comp.step(x[2000:], u[2000:], DT, "rk4") - true[2000:]) ** 2))
+    nmse1 = learner.prediction_nmse(x[2000:], u[2000:], true[2000:], DT)
+    assert nmse0 > 0.9  # predicting 0 gives mean(y²)/var(y) >= 1
+    assert nmse1 < 0.05, nmse1
+    assert err1 < 0.3 * err0, (err0, err1)
+
+
+def test_settings_validation():
+    with pytest.raises(ValueError, match="n_pretrain"):
+        ILQGLDSettings(n_pretrain=-1)
+    with pytest.raises(ValueError, match="eps_T"):
+        ILQGLDSettings(eps_T=math.nan)
+    with pytest.raises(ValueError, match="command_noise"):
+        ILQGLDSettings(command_noise=(-1.0,))
