@@ -7,7 +7,8 @@ A thin shell over :mod:`brachiation_env.dynamics` (physics), :mod:`brachiation_e
 from __future__ import annotations
 
 import math
-from typing import Any
+from numbers import Real
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
@@ -27,10 +28,22 @@ from .hybrid import (
     task_phases,
     transition,
 )
-from .integrators import INTEGRATORS
+from .integrators import INTEGRATORS, STABILITY_MARGIN, STEP_LIMIT, max_stable_substep
 from .params import DAMPING_MODES, TABLE1_MASS_CHANGE, BrachiatorParams, true_params
 
-__all__ = ["BrachiationEnv", "GRASP_MODES", "OBS_NAMES", "ENV_DEFAULTS"]
+if TYPE_CHECKING:
+    from .render import Renderer
+
+__all__ = [
+    "BrachiationEnv",
+    "GRASP_MODES",
+    "OBS_NAMES",
+    "ENV_DEFAULTS",
+    "INFO_KEYS",
+    "CONDITIONAL_INFO_KEYS",
+    "STATE_BOUND",
+    "DIVERGENCE_PENALTY",
+]
 
 GRASP_MODES = ("commanded", "auto")
 #: Entries of the observation vector.
@@ -64,8 +77,51 @@ ENV_DEFAULTS: dict[str, Any] = {
 }
 #: Steps per episode when ``time_limit`` is not given; equals the registered ``max_episode_steps``.
 DEFAULT_MAX_STEPS = MAX_EPISODE_STEPS
-#: Reward given once if the state becomes non-finite (the episode then terminates).
-NONFINITE_PENALTY = 1e6
+#: Bound on the Euclidean norm of the 8-dim state (rad, rad/s): a step whose new state has
+#: ``‖x‖₂ > STATE_BOUND`` (or a non-finite entry) terminates with ``"state bound"``. Physically
+#: reachable states stay below ~50 (60 s of random and resonant bang-bang commands, RK4 at
+#: 2 ms: |dq| ≤ 31 rad/s, |dqm| ≤ 23 rad/s, |q|, |qm| ≤ 3.1 rad, Δm from −0.9 to +3 kg).
+STATE_BOUND = 1e3
+#: The reward of a step that leaves the state bound, exactly ``−DIVERGENCE_PENALTY``.
+DIVERGENCE_PENALTY = 1e6
+#: Keys of ``info`` after every ``reset`` and ``step`` (see the class docstring).
+INFO_KEYS = (
+    "phase",
+    "subsystem",
+    "time",
+    "gripper_position",
+    "gripper_world",
+    "distance_to_bar",
+    "grasp",
+    "cost_terms",
+    "terminal_cost",
+)
+#: Keys that a ``step``'s ``info`` holds only in the situations the class docstring names.
+CONDITIONAL_INFO_KEYS = (
+    "grasp_distance",
+    "pre_grasp_state",
+    "termination",
+    "truncation",
+    "diverged_state",
+)
+
+
+def _real(name: str, value: Any) -> float:
+    """``value`` as a float if it is a real number (``bool`` and strings are refused)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, Real):
+        raise TypeError(f"{name} must be a real number, got {value!r} ({type(value).__name__})")
+    return float(value)
+
+
+def _choice(name: str, value: Any, allowed: tuple[str, ...]) -> str:
+    """``value`` if it is one of the strings ``allowed``."""
+    if not isinstance(value, str):
+        raise TypeError(
+            f"{name} must be a str, one of {allowed}, got {value!r} ({type(value).__name__})"
+        )
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+    return value
 
 
 class BrachiationEnv(gym.Env):
@@ -100,22 +156,54 @@ class BrachiationEnv(gym.Env):
     Minus the composite cost of eq. (9), so an episode's return is ``−J``:
     ``−h(x, u)·dt`` every step (``h = uᵀR1u + R2F²``), ``−ψ_j`` at a successful
     intermediate grasp, ``−φ`` at the episode's end (last bar grasped, or the time limit)
-    against the current target. Every term is in ``info["cost_terms"]``.
+    against the current target. Every term is in ``info["cost_terms"]``. A step that leaves
+    the state bound instead earns exactly ``−1e6`` (``DIVERGENCE_PENALTY``; its only cost term
+    is ``"divergence"``). Rewards and observations are always finite.
 
     ## Starting State
     ``reset(options={"phase": j, "state": x})``: phase ``j`` (default 0) at state ``x``
     (default: the suspended posture for the swing-up, the ideal grasp posture on the
-    previous bar for a brachiation).
+    previous bar for a brachiation). ``x`` must be 8 finite floats with ``‖x‖₂ ≤ 1e3``
+    (``STATE_BOUND``), else ``ValueError``.
 
     ## Episode End
-    Terminated when the last bar is grasped, or when the state becomes non-finite (reward
-    ``−1e6``, reason in ``info["termination"]``). Truncated after 1000 steps (the registered
-    ``max_episode_steps``; 10 s at the default ``dt``), which the env counts itself so that it
-    can add ``−φ`` (``info["truncation"] = "time limit"``). ``time_limit`` [s] changes the
-    env's count; for more than 1000 steps pass the matching ``max_episode_steps`` to
-    ``gymnasium.make`` too (the env warns), since a ``TimeLimit`` wrapper that cuts earlier
-    ends episodes without ``−φ``.
-    ``info["terminal_cost"]`` always holds the φ the env would add now.
+    Terminated (``info["termination"]``) when
+
+    * ``"last bar grasped"``: a grasp of the last bar succeeds (``−φ`` added);
+    * ``"state bound"``: the state after a step has ``‖x‖₂ > 1e3`` (``STATE_BOUND``, rad and
+      rad/s; physically reachable states stay below ~50) or a non-finite entry, i.e. the
+      integration diverged. The reward is exactly ``−1e6``; the env keeps the last state
+      within the bound (the pre-step state: observation and info are finite) and reports
+      the offending state in ``info["diverged_state"]``. Stepping again without ``reset``
+      raises ``RuntimeError``. With an accepted ``dt``/``substeps`` (see Arguments) this is
+      a last-resort guard that normal episodes never reach.
+
+    Truncated after 1000 steps (the registered ``max_episode_steps``; 10 s at the default
+    ``dt``), which the env counts itself so that it can add ``−φ``
+    (``info["truncation"] = "time limit"``). ``time_limit`` [s] changes the env's count; for
+    more than 1000 steps pass the matching ``max_episode_steps`` to ``gymnasium.make`` too
+    (the env warns), since a ``TimeLimit`` wrapper that cuts earlier ends episodes without
+    ``−φ``. After ``"last bar grasped"`` or a truncation, further steps (Gymnasium leaves
+    this undefined) keep integrating and keep returning finite values: a grasp of the last
+    bar or a step past the time limit adds ``−φ`` again.
+
+    ## Info
+    ``reset`` and every ``step`` return the keys ``INFO_KEYS``:
+
+    | key | meaning |
+    |---|---|
+    | phase, subsystem | current phase j and its subsystem (1 or 2) |
+    | time | time since reset [s] |
+    | gripper_position | free gripper (x, y) [m] in the held bar's frame |
+    | gripper_world | free gripper (x, y) [m], start bar at x = 0 |
+    | distance_to_bar | free gripper to the current target bar [m] |
+    | grasp | "none", "missed" or "success" (this step; "none" after reset) |
+    | cost_terms | this step's cost terms (``{}`` after reset); reward = −their sum |
+    | terminal_cost | φ against the current target at the current state (what truncation now would add) |
+
+    and, only when it applies (``CONDITIONAL_INFO_KEYS``): ``grasp_distance`` [m] (a grasp
+    attempt), ``pre_grasp_state`` (an intermediate grasp: ``x(T_j⁻)`` in the old bar's
+    frame), ``termination``, ``truncation``, ``diverged_state`` (a ``"state bound"`` end).
 
     ## Grasping
     A grasp succeeds iff the free gripper is within ``grasp_tolerance`` (ε_T = 0.04 m) of the
@@ -124,23 +212,43 @@ class BrachiationEnv(gym.Env):
     reported in ``info["grasp"]`` and the robot keeps swinging.
 
     ## Arguments
-    | name | default | meaning |
-    |---|---|---|
-    | mass_change | −0.15 (``VSABrachiator-v0``), 0.0 (``...Nominal-v0``) | Δm [kg] at the elbow end of link 1 |
-    | bars | (0.40, 0.42, 0.46) | bar intervals [m]: swing-up target, then each brachiation |
-    | dt | 0.01 | control interval [s] (zero-order hold) |
-    | integrator | "rk4" | plant integrator: "rk4" or "euler" |
-    | substeps | 2 | integrator substeps per control interval |
-    | grasp | "commanded" | "commanded" (action[2] > 0) or "auto" (whenever within ε_T) |
-    | reseat | True | re-seat to the ideal posture at a successful grasp (footnote 6) |
-    | damping | "per_link" | joint damping in the flipped model (SPEC §2.2) |
-    | cost_weights | CostWeights() | weights of the composite cost (SPEC §7) |
-    | grasp_tolerance | 0.04 | ε_T [m] |
-    | time_limit | None (1000 steps) | episode length [s] |
-    | render_mode | None | "human" or "rgb_array" (matplotlib) |
+    Every keyword is type-checked: a value of the wrong type raises ``TypeError`` (``bool``
+    is not a number, ``"False"`` is not a bool), a value of the right type out of range
+    ``ValueError``; both name the value and what is allowed.
+
+    | name | type | default | meaning |
+    |---|---|---|---|
+    | mass_change | real | −0.15 (``VSABrachiator-v0``), 0.0 (``...Nominal-v0``) | Δm [kg] at the elbow end of link 1; must exceed −0.95896 kg, where link 1's inertia about its COM reaches 0 (``params.min_mass_change``) |
+    | bars | list/tuple/1-D array of reals | (0.40, 0.42, 0.46) | bar intervals [m] in (0, l1 + l2): swing-up target, then each brachiation |
+    | dt | real | 0.01 | control interval [s] (zero-order hold), in (0, 0.1] |
+    | integrator | str | "rk4" | plant integrator: "rk4" or "euler" |
+    | substeps | int | 2 | integrator substeps per control interval, >= 1 |
+    | grasp | str | "commanded" | "commanded" (action[2] > 0) or "auto" (whenever within ε_T) |
+    | reseat | bool | True | re-seat to the ideal posture at a successful grasp (footnote 6) |
+    | damping | str | "per_link" | joint damping in the flipped model (SPEC §2.2): "per_link" or "per_joint" |
+    | cost_weights | CostWeights, dict or None | CostWeights() | weights of the composite cost (SPEC §7) |
+    | grasp_tolerance | real | 0.04 | ε_T [m], > 0 |
+    | time_limit | real or None | None (1000 steps) | episode length [s], >= dt |
+    | render_mode | str or None | None | "human" (pyplot window) or "rgb_array" (matplotlib without pyplot) |
+
+    ``dt`` and ``substeps`` must give a stable substep ``h = dt / substeps``:
+    ``h · ω_max ≤ ½ · STEP_LIMIT`` with ``ω_max = 25`` rad/s (the servo bandwidth α2, the
+    plant's stiffest mode; the joint modes are slower) and ``STEP_LIMIT`` = 2.785 for "rk4"
+    (its real-axis stability boundary) and 1.0 for "euler" (where its servo pole ``1 − hα``
+    turns negative and the measured rollouts start to diverge), i.e. ``h ≤ 0.0557`` s (RK4)
+    and ``h ≤ 0.02`` s (Euler); otherwise ``ValueError`` naming ``h`` and the bound
+    (derivation and measurements: :mod:`brachiation_env.integrators`).
 
     ## Version History
     * v0: initial version.
+    * v0, revised (same id; no result of an accepted configuration changes): unstable
+      ``dt``/``substeps`` (e.g. Euler at ``dt = 0.1``, one substep) are refused at
+      construction; the ``"state bound"`` termination (``‖x‖₂ > 1e3``, reward exactly
+      ``−1e6``, ``RuntimeError`` on a further step) replaces ``"non-finite state"``
+      (``−1e6`` minus the step's running cost), and ``reset`` refuses start states with
+      ``‖x‖₂ > 1e3``; every keyword is type-checked (``TypeError``);
+      ``mass_change`` must exceed −0.959 kg (was: an inconsistent −1.39 kg message);
+      ``reset``'s info has ``terminal_cost``; ``rgb_array`` rendering no longer uses pyplot.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
@@ -152,38 +260,38 @@ class BrachiationEnv(gym.Env):
                 f"unrecognized keyword(s) {unknown} for BrachiationEnv; allowed: {sorted(ENV_DEFAULTS)}"
             )
         cfg = {**ENV_DEFAULTS, **kwargs}
-        self.mass_change = float(cfg["mass_change"])
+        self.mass_change = _real("mass_change", cfg["mass_change"])
         self.params: BrachiatorParams = true_params(self.mass_change)  # subsystem 1, validates Δm
         bars = cfg["bars"]
-        try:
-            bars = tuple(float(b) for b in bars)
-        except TypeError as e:
-            raise ValueError(f"bars must be a sequence of bar intervals in m, got {bars!r}") from e
+        if isinstance(bars, (str, bytes)) or not isinstance(bars, (list, tuple, np.ndarray)):
+            raise TypeError(
+                f"bars must be a list, tuple or 1-D array of bar intervals in m, got {bars!r} "
+                f"({type(bars).__name__})"
+            )
+        bars = tuple(_real(f"bars[{i}]", b) for i, b in enumerate(bars))
         reach = self.params.robot.link1.length + self.params.robot.link2.length
         if not bars or not all(math.isfinite(b) and 0.0 < b < reach for b in bars):
             raise ValueError(f"bars must be non-empty intervals in (0, {reach}) m, got {bars!r}")
         self.bars = bars
-        self.dt = float(cfg["dt"])
+        self.dt = _real("dt", cfg["dt"])
         if not (math.isfinite(self.dt) and 0.0 < self.dt <= 0.1):
             raise ValueError(f"dt must be in (0, 0.1] s, got {cfg['dt']!r}")
-        if cfg["integrator"] not in INTEGRATORS:
-            raise ValueError(f"integrator must be one of {INTEGRATORS}, got {cfg['integrator']!r}")
-        self.integrator = cfg["integrator"]
+        self.integrator = _choice("integrator", cfg["integrator"], INTEGRATORS)
         substeps = cfg["substeps"]
-        if not (
-            isinstance(substeps, (int, np.integer))
-            and not isinstance(substeps, bool)
-            and substeps >= 1
-        ):
+        if isinstance(substeps, (bool, np.bool_)) or not isinstance(substeps, (int, np.integer)):
+            raise TypeError(
+                f"substeps must be an int >= 1, got {substeps!r} ({type(substeps).__name__})"
+            )
+        if substeps < 1:
             raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
         self.substeps = int(substeps)
-        if cfg["grasp"] not in GRASP_MODES:
-            raise ValueError(f"grasp must be one of {GRASP_MODES}, got {cfg['grasp']!r}")
-        self.grasp_mode = cfg["grasp"]
+        self.grasp_mode = _choice("grasp", cfg["grasp"], GRASP_MODES)
+        if not isinstance(cfg["reseat"], (bool, np.bool_)):
+            raise TypeError(
+                f"reseat must be a bool, got {cfg['reseat']!r} ({type(cfg['reseat']).__name__})"
+            )
         self.reseat = bool(cfg["reseat"])
-        if cfg["damping"] not in DAMPING_MODES:
-            raise ValueError(f"damping must be one of {DAMPING_MODES}, got {cfg['damping']!r}")
-        self.damping = cfg["damping"]
+        self.damping = _choice("damping", cfg["damping"], DAMPING_MODES)
         weights = cfg["cost_weights"]
         if weights is None:
             weights = CostWeights()
@@ -194,13 +302,13 @@ class BrachiationEnv(gym.Env):
                 f"cost_weights must be a CostWeights, a dict or None, got {type(weights).__name__}"
             )
         self.cost_weights = weights
-        self.grasp_tolerance = float(cfg["grasp_tolerance"])
+        self.grasp_tolerance = _real("grasp_tolerance", cfg["grasp_tolerance"])
         if not (math.isfinite(self.grasp_tolerance) and self.grasp_tolerance > 0):
             raise ValueError(f"grasp_tolerance must be > 0 m, got {cfg['grasp_tolerance']!r}")
         if cfg["time_limit"] is None:
             self.max_steps = DEFAULT_MAX_STEPS
         else:
-            limit = float(cfg["time_limit"])
+            limit = _real("time_limit", cfg["time_limit"])
             if not (math.isfinite(limit) and limit >= self.dt):
                 raise ValueError(
                     f"time_limit must be >= dt = {self.dt} s, got {cfg['time_limit']!r}"
@@ -214,14 +322,13 @@ class BrachiationEnv(gym.Env):
                 )
         self.time_limit = self.max_steps * self.dt
         render_mode = cfg["render_mode"]
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}"
-            )
+        if render_mode is not None:
+            render_mode = _choice("render_mode", render_mode, tuple(self.metadata["render_modes"]))
         self.render_mode = render_mode
 
         self.phases: tuple[PhaseSpec, ...] = task_phases(self.bars)
         self._sub_params = {i: self.params.subsystem(i, self.damping) for i in (1, 2)}
+        self._check_stability()
         self._bar_world = bar_positions(self.bars)
         self._u_low = self.params.box.low
         self._u_span = self.params.box.high - self._u_low
@@ -235,9 +342,26 @@ class BrachiationEnv(gym.Env):
         self.phase = 0
         self.time = 0.0
         self.steps = 0
-        self._renderer = None
+        self._diverged = False  # set by a "state bound" termination, cleared by reset
+        self._renderer: Renderer | None = None
 
     # --- helpers --------------------------------------------------------------------------
+
+    def _check_stability(self) -> None:
+        """Refuse a substep ``h = dt / substeps`` beyond :func:`integrators.max_stable_substep`."""
+        h = self.dt / self.substeps
+        h_max = min(max_stable_substep(p, self.integrator) for p in self._sub_params.values())
+        if h > h_max:
+            bound = STABILITY_MARGIN * STEP_LIMIT[self.integrator]
+            omega = bound / h_max
+            need = math.ceil(self.dt / h_max)
+            raise ValueError(
+                f"dt/substeps = {self.dt!r}/{self.substeps} = {h:.4g} s per substep is unstable "
+                f"with integrator={self.integrator!r}: h*omega_max = {h * omega:.3g} exceeds "
+                f"{bound:.4g} (omega_max = {omega:.4g} rad/s, the plant's stiffest mode); "
+                f"allowed: dt/substeps <= {h_max:.4g} s, e.g. substeps >= {need} at "
+                f"dt={self.dt!r}"
+            )
 
     @property
     def phase_spec(self) -> PhaseSpec:
@@ -308,6 +432,7 @@ class BrachiationEnv(gym.Env):
         return obs
 
     def _info(self, rx: float, ry: float, dist: float) -> dict[str, Any]:
+        """The keys of :data:`INFO_KEYS` except ``terminal_cost`` (the callers add it)."""
         return {
             "phase": self.phase,
             "subsystem": self.phase_spec.subsystem,
@@ -324,7 +449,12 @@ class BrachiationEnv(gym.Env):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Start an episode; ``options`` may hold ``"phase"`` (int) and ``"state"`` (8 floats)."""
+        """Start an episode; ``options`` may hold ``"phase"`` (int) and ``"state"`` (8 floats).
+
+        Raises:
+            ValueError: for unknown options, a phase outside ``[0, len(bars) − 1]`` or a state
+                that is not 8 finite floats with ``‖x‖₂ <= STATE_BOUND``.
+        """
         options = {} if options is None else options
         if not isinstance(options, dict):
             raise ValueError(f"options must be a dict or None, got {options!r}")
@@ -348,19 +478,40 @@ class BrachiationEnv(gym.Env):
                 raise ValueError(
                     f"options['state'] must be 8 finite floats, got {options['state']!r}"
                 )
+            norm = math.hypot(*state.tolist())
+            if norm > STATE_BOUND:
+                raise ValueError(
+                    f"options['state'] has norm {norm:.6g} beyond the state bound "
+                    f"STATE_BOUND = {STATE_BOUND:g} (rad, rad/s), got {options['state']!r}"
+                )
         super().reset(seed=seed)
         self.phase = int(phase)
         self.state = state
         self.time = 0.0
         self.steps = 0
+        self._diverged = False
         rx, ry = self._gripper(self.state)
         info = self._info(rx, ry, math.hypot(rx - self.phase_spec.interval, ry))
+        info["terminal_cost"] = sum(
+            self._target_cost(self.state, self.cost_weights.terminal).values()
+        )
         if self.render_mode == "human":
             self.render()
         return self._obs(), info
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        """Advance one control interval; see the class docstring for rewards and grasping."""
+        """Advance one control interval; see the class docstring for rewards and grasping.
+
+        Raises:
+            ValueError: for an action of the wrong shape or with a non-finite entry (the state
+                is left unchanged).
+            RuntimeError: after a ``"state bound"`` termination, until :meth:`reset`.
+        """
+        if self._diverged:
+            raise RuntimeError(
+                "step() called after the episode terminated with 'state bound' (the "
+                "integration diverged); call reset() first"
+            )
         a = np.asarray(action, dtype=np.float64)
         if a.shape != self.action_space.shape:
             raise ValueError(f"action must have shape {self.action_space.shape}, got {a.shape}")
@@ -369,29 +520,24 @@ class BrachiationEnv(gym.Env):
         u = self.action_to_command(a)
         params = self.subsystem_params
         x = self.state
-        w = self.cost_weights
-        tension = _kernels.maccepa(x[1], x[4], x[5], params.packed)[2]
-        effort = (w.effort[0] * u[0] * u[0] + w.effort[1] * u[1] * u[1]) * self.dt
-        tension_cost = w.tension * tension * tension * self.dt
-        cost = {"effort": float(effort), "tension": float(tension_cost)}
         new = np.empty(N_X)
         if self.integrator == "rk4":
             _kernels.rk4_step(x, u, params.packed, self.dt, self.substeps, new)
         else:
             _kernels.euler_step(x, u, params.packed, self.dt, self.substeps, new)
-        self.state = new
         self.time += self.dt
         self.steps += 1
+        # one cheap check (no numpy temporaries, no overflow warning): false for NaN and inf too
+        if not math.hypot(*new.tolist()) <= STATE_BOUND:
+            return self._diverge(new)
 
+        w = self.cost_weights
+        tension = _kernels.maccepa(x[1], x[4], x[5], params.packed)[2]
+        effort = (w.effort[0] * u[0] * u[0] + w.effort[1] * u[1] * u[1]) * self.dt
+        tension_cost = w.tension * tension * tension * self.dt
+        cost = {"effort": float(effort), "tension": float(tension_cost)}
+        self.state = new
         terminated = truncated = False
-        if not np.isfinite(new).all():
-            rx = ry = dist = float("nan")
-            info = self._info(rx, ry, dist)
-            info["termination"] = "non-finite state"
-            info["cost_terms"] = {**cost, "nonfinite": NONFINITE_PENALTY}
-            reward = -NONFINITE_PENALTY - float(effort) - float(tension_cost)
-            return np.nan_to_num(self._obs()), reward, True, False, info
-
         rx, ry = self._gripper(new)
         dist = math.hypot(rx - self.phase_spec.interval, ry)
         info = self._info(rx, ry, dist)
@@ -437,6 +583,23 @@ class BrachiationEnv(gym.Env):
         if self.render_mode == "human":
             self.render()
         return self._obs(), float(reward), terminated, truncated, info
+
+    def _diverge(self, new: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """End the episode on a step that left the state bound (see ## Episode End).
+
+        The env keeps the last state within the bound (the pre-step state), so the observation
+        and every info entry are finite; the offending state goes to ``info["diverged_state"]``.
+        """
+        self._diverged = True
+        rx, ry = self._gripper(self.state)
+        info = self._info(rx, ry, math.hypot(rx - self.phase_spec.interval, ry))
+        info["terminal_cost"] = sum(
+            self._target_cost(self.state, self.cost_weights.terminal).values()
+        )
+        info["termination"] = "state bound"
+        info["diverged_state"] = new
+        info["cost_terms"] = {"divergence": DIVERGENCE_PENALTY}
+        return self._obs(), -DIVERGENCE_PENALTY, True, False, info
 
     def render(self) -> np.ndarray | None:
         """Draw the robot, bars, MACCEPA spring and target bar (matplotlib)."""

@@ -40,7 +40,8 @@ Array = NDArray[np.float64]
 
 #: Bar intervals of the paper's task (SEED §4): swing-up to 0.40 m, then 0.42 m and 0.46 m.
 DEFAULT_BARS = (0.40, 0.42, 0.46)
-#: ε_T, the grasp tolerance on the gripper-to-bar distance [m] (SEED §4.1).
+#: ε_T, the grasp tolerance on the gripper-to-bar distance [m]: the paper's target threshold
+#: (Sect. 4.1, 0.040 m), used as the grasp condition in footnote 6 (Sect. 4.2); SPEC §5.2, §6.
 GRASP_TOLERANCE = 0.04
 
 #: Γ = ∂Δ/∂x of the grasp transition (SPEC §5.2), state order of dynamics.STATE_NAMES.

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 from functools import cached_property
+from numbers import Real
 
 import numpy as np
 
@@ -32,6 +33,7 @@ __all__ = [
     "nominal_params",
     "true_params",
     "link1_with_mass_change",
+    "min_mass_change",
     "DAMPING_MODES",
 ]
 
@@ -222,6 +224,23 @@ class BrachiatorParams:
         return p
 
 
+def min_mass_change(link1: LinkParams = TABLE1_NOMINAL_LINK1) -> float:
+    """The most negative Δm [kg] the point-mass rule admits (exclusive bound).
+
+    Removing a point mass ``|Δm|`` at the elbow end (distance ``d = l1 − lc`` from the COM)
+    leaves the inertia about the new COM
+    ``I'(Δm) = I + m lc² + Δm l1² − (m lc + Δm l1)² / (m + Δm)`` (parallel-axis rule about
+    the gripper, then back to the new COM). ``I'(Δm) = 0`` at
+    ``Δm* = −I m / (I + m d²)``, and ``I' > 0`` for every ``Δm > Δm*``. The mass and the COM
+    bounds (``m + Δm > 0``, i.e. ``Δm > −m``; ``lc' ≥ 0``, i.e. ``Δm ≥ −m lc / l1``) are
+    weaker (``Δm* > −m lc / l1 > −m``), so the inertia is what fails first.
+    For Table 1's nominal link 1: ``Δm* = −0.0297·1.390 / (0.0297 + 1.390·0.098²) =
+    −0.95896`` kg (mass bound −1.390, COM bound −1.094).
+    """
+    d = link1.length - link1.com
+    return -link1.inertia * link1.mass / (link1.inertia + link1.mass * d * d)
+
+
 def link1_with_mass_change(
     mass_change: float, link1: LinkParams = TABLE1_NOMINAL_LINK1
 ) -> LinkParams:
@@ -233,12 +252,20 @@ def link1_with_mass_change(
     Table 1's right column is returned exactly (I = 0.0278 there; the rule gives 0.0281).
 
     Args:
-        mass_change: Δm [kg]; 0 returns ``link1`` unchanged.
+        mass_change: Δm [kg], a real number > :func:`min_mass_change` (−0.959 kg for Table 1);
+            0 returns ``link1`` unchanged.
         link1: the nominal link 1.
 
     Raises:
-        ValueError: if Δm is not finite or leaves a non-positive mass or inertia.
+        TypeError: if Δm is not a real number (``bool`` and strings are refused).
+        ValueError: if Δm is not finite or is ``<=`` :func:`min_mass_change` (the inertia
+            about the new COM would not be positive).
     """
+    if isinstance(mass_change, (bool, np.bool_)) or not isinstance(mass_change, Real):
+        raise TypeError(
+            f"mass_change must be a real number in kg, got {mass_change!r} "
+            f"({type(mass_change).__name__})"
+        )
     dm = float(mass_change)
     if not math.isfinite(dm):
         raise ValueError(f"mass_change must be finite, got {mass_change!r}")
@@ -246,19 +273,16 @@ def link1_with_mass_change(
         return link1
     if link1 == TABLE1_NOMINAL_LINK1 and abs(dm - TABLE1_MASS_CHANGE) < 1e-12:
         return TABLE1_TRUE_LINK1
-    m = link1.mass + dm
-    if m <= 0.0:
+    dm_min = min_mass_change(link1)
+    if dm <= dm_min:
         raise ValueError(
-            f"mass_change={dm!r} kg leaves link 1 with a non-positive mass {m:.4g} kg; "
-            f"it must exceed {-link1.mass!r} kg"
+            f"mass_change={dm!r} kg leaves link 1 with a non-positive inertia about its COM "
+            f"(point-mass rule: I' = 0 at dm = -I m / (I + m (l1 - lc)^2)); it must exceed "
+            f"{dm_min:.5f} kg"
         )
+    m = link1.mass + dm
     lc = (link1.mass * link1.com + dm * link1.length) / m
     inertia = link1.inertia + link1.mass * (link1.com - lc) ** 2 + dm * (link1.length - lc) ** 2
-    if inertia <= 0.0 or not (0.0 <= lc <= link1.length):
-        raise ValueError(
-            f"mass_change={dm!r} kg gives a non-physical link 1 (inertia {inertia:.4g} kg m^2, "
-            f"COM {lc:.4g} m)"
-        )
     return replace(link1, mass=m, com=lc, inertia=inertia)
 
 

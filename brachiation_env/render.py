@@ -7,6 +7,8 @@ MACCEPA (lever B and pin C, millimetres in reality) is drawn enlarged so it is v
 from __future__ import annotations
 
 import math
+import weakref
+from typing import Any
 
 import numpy as np
 
@@ -82,24 +84,38 @@ def draw_robot(ax, x, params, held_bar_x, subsystem=1, alpha=1.0, color_links=No
 
 
 class Renderer:
-    """Keeps one figure and redraws the scene for each frame."""
+    """Keeps one figure and redraws the scene for each frame.
+
+    ``human=False`` (the env's ``"rgb_array"``): a :class:`matplotlib.figure.Figure` on its own
+    :class:`~matplotlib.backends.backend_agg.FigureCanvasAgg`, without pyplot, so rendering
+    neither switches the global backend nor registers a figure with pyplot (a dropped env
+    leaks nothing). ``human=True``: a pyplot window (interactive backend), closed by
+    :meth:`close` or, at the latest, when the renderer is garbage-collected.
+    """
 
     def __init__(
         self, bars: tuple[float, ...], human: bool = False, size: tuple[float, float] = (6.4, 4.0)
     ):
-        import matplotlib
-
-        if not human:
-            matplotlib.use("Agg", force=False)
-        import matplotlib.pyplot as plt
-
-        self._plt = plt
         self.human = human
         self.bars_world = bar_positions(bars)
-        self.fig, self.ax = plt.subplots(figsize=size, dpi=80)
+        self._plt: Any = None
+        self._finalizer: weakref.finalize[Any, Any] | None = None
         if human:
+            import matplotlib.pyplot as plt
+
+            self._plt = plt
+            self.fig, self.ax = plt.subplots(figsize=size, dpi=80)
+            # close the window when the renderer is dropped without close()
+            self._finalizer = weakref.finalize(self, plt.close, self.fig)
             plt.ion()
             plt.show(block=False)
+        else:
+            from matplotlib.backends.backend_agg import FigureCanvasAgg
+            from matplotlib.figure import Figure
+
+            self.fig = Figure(figsize=size, dpi=80)
+            FigureCanvasAgg(self.fig)  # attaches itself as fig.canvas
+            self.ax = self.fig.add_subplot()
 
     def draw(self, x, params, held_bar_x, phase, subsystem, time) -> np.ndarray:
         """Redraw and return the frame as an (H, W, 3) uint8 array."""
@@ -125,11 +141,15 @@ class Renderer:
         ax.set_xticks([])
         ax.set_yticks([])
         self.fig.canvas.draw()
-        frame = np.asarray(self.fig.canvas.buffer_rgba())[..., :3].copy()
-        if self.human:
+        canvas: Any = self.fig.canvas  # Agg-based in both modes
+        frame = np.asarray(canvas.buffer_rgba())[..., :3].copy()
+        if self._plt is not None:
             self._plt.pause(0.001)
         return frame
 
     def close(self) -> None:
-        """Close the figure."""
-        self._plt.close(self.fig)
+        """Close the window (human) or drop the figure's artists (rgb_array)."""
+        if self._finalizer is not None:
+            self._finalizer()  # plt.close(fig), once
+        else:
+            self.fig.clear()

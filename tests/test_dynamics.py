@@ -8,14 +8,18 @@ import numpy as np
 import pytest
 from conftest import random_commands, random_states
 
+from agents.control import discretisation
 from brachiation_env import dynamics as dyn
 from brachiation_env import integrators
 from brachiation_env.params import (
+    TABLE1_NOMINAL_LINK1,
     TABLE1_TRUE_LINK1,
     BrachiatorParams,
     LinkParams,
     RobotParams,
+    ServoParams,
     link1_with_mass_change,
+    min_mass_change,
     nominal_params,
     true_params,
 )
@@ -226,10 +230,13 @@ def test_flipped_model_values():
 @pytest.mark.parametrize(
     "call, exc, match",
     [
-        (lambda: link1_with_mass_change(-1.39), ValueError, "non-positive mass"),
-        (lambda: link1_with_mass_change(-2.0), ValueError, "non-positive mass"),
+        (lambda: link1_with_mass_change(-1.39), ValueError, r"-1\.39 kg .*exceed -0\.95896 kg"),
+        (lambda: link1_with_mass_change(-2.0), ValueError, "non-positive inertia"),
+        (lambda: link1_with_mass_change(-0.959), ValueError, r"-0\.959 kg .*inertia"),
         (lambda: link1_with_mass_change(float("nan")), ValueError, "finite"),
-        (lambda: true_params(-1.5), ValueError, "non-positive mass"),
+        (lambda: link1_with_mass_change("0.1"), TypeError, r"got '0\.1' \(str\)"),
+        (lambda: link1_with_mass_change(True), TypeError, r"got True \(bool\)"),
+        (lambda: true_params(-1.5), ValueError, r"-1\.5 kg .*exceed -0\.95896 kg"),
         (lambda: LinkParams(0.0, 0.01, 0.46, 0.2, 0.0), ValueError, "mass"),
         (lambda: LinkParams(1.0, 0.01, 0.46, 0.5, 0.0), ValueError, "com"),
         (lambda: RobotParams().flipped("both"), ValueError, "per_link"),
@@ -242,8 +249,19 @@ def test_flipped_model_values():
             ValueError,
             "rk4",
         ),
-        (lambda: integrators.rk4(lambda x, u: x, -0.1), ValueError, "dt"),
-        (lambda: integrators.euler(lambda x, u: x, 0.1, 0), ValueError, "substeps"),
+        (
+            lambda: integrators.step(np.zeros(8), np.zeros(2), nominal_params(), -0.1),
+            ValueError,
+            r"dt must be a finite positive number, got -0\.1",
+        ),
+        (
+            lambda: integrators.step(np.zeros(8), np.zeros(2), nominal_params(), 0.1, "rk4", 0),
+            ValueError,
+            "substeps must be an integer >= 1, got 0",
+        ),
+        (lambda: integrators.max_stable_substep(nominal_params(), "rk5"), ValueError, "rk5"),
+        (lambda: discretisation.rk4(lambda x, u: x, -0.1), ValueError, "dt"),
+        (lambda: discretisation.euler(lambda x, u: x, 0.1, 0), ValueError, "substeps"),
     ],
 )
 def test_bad_inputs(call, exc, match):
@@ -268,3 +286,63 @@ def test_rk4_is_fourth_order():
     e2 = np.abs(run(0.01, 100) - ref).max()
     assert 12 < e1 / e2 < 20
     assert math.isfinite(e1)
+
+
+# --- point-mass bound, stiffest mode, compiled step vs the reference integrators ---------------
+
+
+def test_mass_change_bound_closed_form():
+    """I'(Δm) of the point-mass rule vanishes at Δm* = −I m / (I + m (l1 − lc)²): the inertia
+    just above Δm* is ≈ (dI'/dΔm)·ε > 0 (slope by central differences); mass and COM bounds
+    (−1.39 kg, −m lc / l1 = −1.0939 kg) are weaker."""
+    link = TABLE1_NOMINAL_LINK1
+    dm_star = min_mass_change(link)
+    assert dm_star == pytest.approx(-0.0297 * 1.39 / (0.0297 + 1.39 * 0.098**2), rel=1e-12)
+    assert -link.mass < -link.mass * link.com / link.length < dm_star
+    lo, hi = link1_with_mass_change(dm_star + 1e-4), link1_with_mass_change(dm_star + 2e-4)
+    slope = (hi.inertia - lo.inertia) / 1e-4
+    assert lo.inertia == pytest.approx(slope * 1e-4, rel=1e-3)  # linear through 0 at Δm*
+    assert link1_with_mass_change(dm_star + 1e-9).inertia > 0.0
+    with pytest.raises(ValueError, match="non-positive inertia"):
+        link1_with_mass_change(dm_star)
+
+
+def test_stiffest_rate_is_the_servo_and_joint_modes_match_small_oscillations(any_params):
+    """ω_max = 25 rad/s (α2) for the Table 1 plants. With the servos slowed to 1 rad/s the rate
+    is the fastest joint mode at the suspended posture: the small-oscillation frequency
+    sqrt(eig(M⁻¹K)), K = ∂(g(q) − [0, τ(q)])/∂q by central differences at full pretension
+    (damping only shifts |λ| by ~d/(2M), < 1 %)."""
+    from dataclasses import replace
+
+    assert integrators.stiffest_rate(any_params) == 25.0
+    slow = replace(any_params, servo=ServoParams(bandwidth=(1.0, 1.0)))
+    rate = integrators.stiffest_rate(slow)
+
+    def torque(q, qm2):
+        x = np.zeros(8)
+        x[:2], x[5] = q, qm2
+        g = dyn.gravity_vector(q, any_params.robot)
+        return g - np.array([0.0, float(dyn.maccepa_torque(x, any_params.maccepa))])
+
+    omegas = []
+    for qm2 in (0.0, np.pi / 2):
+        k = central_diff(lambda q, qm2=qm2: torque(q, qm2), np.zeros(2))
+        m = dyn.mass_matrix(np.zeros(2), any_params.robot)
+        omegas.append(np.sqrt(np.linalg.eigvals(np.linalg.solve(m, k)).real.max()))
+    assert rate == pytest.approx(max(omegas), rel=1e-2)
+    assert 7.0 < rate < 10.0  # SPEC §2 plants: well below the servo's 20-25 rad/s
+
+
+@pytest.mark.parametrize("integrator", ["rk4", "euler"])
+def test_compiled_step_matches_the_reference_integrators(any_params, integrator, rng):
+    """integrators.step == agents.control.discretisation.rk4/euler(dynamics.f) to 1e-12."""
+    make = discretisation.rk4 if integrator == "rk4" else discretisation.euler
+    for dt, substeps in ((0.01, 1), (0.02, 3)):
+        ref = make(lambda x, u: dyn.f(x, u, any_params), dt, substeps)
+        for x, u in zip(random_states(rng, 5), random_commands(rng, 5), strict=True):
+            np.testing.assert_allclose(
+                integrators.step(x, u, any_params, dt, integrator, substeps),
+                ref(x, u),
+                rtol=1e-12,
+                atol=1e-12,
+            )

@@ -3,7 +3,8 @@
 Contract tests parametrised over both registered ids, then the env's documented behaviour
 (class docstring of :class:`brachiation_env.env.BrachiationEnv`, SPEC §5-§7): kwargs, action
 mapping, reset options, grasping, reward = −J term by term, truncation, determinism,
-pickling, rendering, and the plant step against the reference integrators.
+pickling, rendering, the plant step against the reference integrators
+(:mod:`agents.control.discretisation`), the step-size stability rule and the state bound.
 """
 
 from __future__ import annotations
@@ -18,14 +19,22 @@ import numpy as np
 import pytest
 
 import brachiation_env
+from agents.control import discretisation
 from brachiation_env import costs, dynamics, hybrid, integrators
 from brachiation_env.costs import CostWeights
-from brachiation_env.env import BrachiationEnv
+from brachiation_env.env import (
+    CONDITIONAL_INFO_KEYS,
+    DIVERGENCE_PENALTY,
+    INFO_KEYS,
+    STATE_BOUND,
+    BrachiationEnv,
+)
 from brachiation_env.params import (
     TABLE1_LINK2,
     TABLE1_NOMINAL_LINK1,
     TABLE1_TRUE_LINK1,
     link1_with_mass_change,
+    min_mass_change,
     true_params,
 )
 
@@ -195,6 +204,16 @@ KWARG_CASES = [
     ({"time_limit": 2.0}, lambda u: u.time_limit == 2.0 and u.max_steps == 200),
     ({"render_mode": "rgb_array"}, lambda u: u.render_mode == "rgb_array"),
     ({"render_mode": None}, lambda u: u.render_mode is None),
+    # numpy scalars and arrays of the right kind are accepted
+    ({"reseat": np.bool_(False)}, lambda u: u.reseat is False),
+    ({"substeps": np.int64(3)}, lambda u: u.substeps == 3 and type(u.substeps) is int),
+    ({"mass_change": np.float64(-0.2)}, lambda u: u.mass_change == -0.2),
+    ({"bars": np.array([0.3, 0.35])}, lambda u: u.bars == (0.3, 0.35)),
+    ({"time_limit": 2}, lambda u: u.max_steps == 200),
+    # the largest stable substeps: 0.5·2.785/25 = 0.0557 s (RK4), 0.5·1/25 = 0.02 s (Euler)
+    ({"dt": 0.1, "substeps": 2}, lambda u: u.dt / u.substeps == 0.05),
+    ({"dt": 0.1, "substeps": 5, "integrator": "euler"}, lambda u: u.dt / u.substeps == 0.02),
+    ({"dt": 0.02, "substeps": 1, "integrator": "euler"}, lambda u: u.substeps == 1),
 ]
 
 
@@ -228,6 +247,20 @@ def test_make_kwargs_change_behaviour():
         assert not np.array_equal(one_step(**kwargs), base), kwargs
 
 
+def test_mass_change_bound_is_where_the_inertia_vanishes():
+    """Δm* = −I m / (I + m (l1 − lc)²) = −0.0297·1.39 / (0.0297 + 1.39·0.098²) = −0.958965 kg
+    (Table 1, hand computation): just above it the env builds a link 1 with a tiny positive
+    inertia, at and below it the env refuses with that bound in the message."""
+    dm_star = -0.0297 * 1.39 / (0.0297 + 1.39 * 0.098**2)
+    assert dm_star == pytest.approx(-0.958965, abs=1e-6)
+    assert min_mass_change() == pytest.approx(dm_star, rel=1e-12)
+    link = BrachiationEnv(mass_change=dm_star + 1e-6).params.robot.link1
+    assert 0.0 < link.inertia < 1e-6 and link.mass == pytest.approx(1.39 + dm_star, abs=2e-6)
+    for dm in (dm_star, dm_star - 1e-6, -1.0, -1.2):
+        with pytest.raises(ValueError, match=r"non-positive inertia.*must exceed -0\.95896 kg"):
+            BrachiationEnv(mass_change=dm)
+
+
 @pytest.mark.parametrize("env_id", ENV_IDS, ids=ENV_ID_NAMES)
 def test_unknown_keyword_raises_type_error(env_id):
     with pytest.raises(TypeError, match="frobnicate"):
@@ -236,27 +269,77 @@ def test_unknown_keyword_raises_type_error(env_id):
         BrachiationEnv(mas_change=-0.15)
 
 
+#: Bad keyword values: the exception and a pattern naming the value (and, for ranges, the
+#: bound). Wrong types raise TypeError, wrong values of the right type ValueError.
 BAD_KWARGS = [
-    ({"mass_change": -1.39}, ValueError, "non-positive mass"),
+    # mass_change: the point-mass rule's real bound, −I m / (I + m (l1 − lc)²) = −0.95896 kg
+    ({"mass_change": -1.39}, ValueError, r"-1\.39 kg .*must exceed -0\.95896 kg"),
+    ({"mass_change": -0.96}, ValueError, r"-0\.96 kg .*inertia.*must exceed -0\.95896 kg"),
     ({"mass_change": float("nan")}, ValueError, "finite"),
+    ({"mass_change": "0.1"}, TypeError, r"mass_change must be a real number, got '0\.1' \(str\)"),
+    ({"mass_change": True}, TypeError, r"mass_change .* got True \(bool\)"),
+    ({"mass_change": None}, TypeError, r"got None \(NoneType\)"),
+    # bars
     ({"bars": ()}, ValueError, re.escape("got ()")),
     ({"bars": (0.4, 1.0)}, ValueError, re.escape("(0.4, 1.0)")),
     ({"bars": (0.4, -0.1)}, ValueError, "bars must be"),
-    ({"bars": 0.4}, ValueError, "bars must be a sequence"),
+    ({"bars": 0.4}, TypeError, r"bars must be a list, tuple or 1-D array .*got 0\.4 \(float\)"),
+    ({"bars": "0.4"}, TypeError, r"got '0\.4' \(str\)"),
+    ({"bars": (0.4, "0.42")}, TypeError, r"bars\[1\] must be a real number, got '0\.42'"),
+    ({"bars": [True]}, TypeError, r"bars\[0\] .* got True \(bool\)"),
+    # dt
     ({"dt": 0.0}, ValueError, "dt must be"),
     ({"dt": float("inf")}, ValueError, "dt must be"),
+    ({"dt": 0.2}, ValueError, r"dt must be in \(0, 0\.1\] s, got 0\.2"),
+    ({"dt": "0.01"}, TypeError, r"dt must be a real number, got '0\.01' \(str\)"),
+    ({"dt": True}, TypeError, r"dt .* got True \(bool\)"),
+    # integrator
     ({"integrator": "rk45"}, ValueError, "'rk45'"),
+    ({"integrator": 4}, TypeError, r"integrator must be a str, one of \('rk4', 'euler'\), got 4"),
+    # substeps
     ({"substeps": 0}, ValueError, "substeps must be"),
-    ({"substeps": 1.5}, ValueError, "1.5"),
-    ({"substeps": True}, ValueError, "True"),
+    ({"substeps": 1.5}, TypeError, r"substeps must be an int >= 1, got 1\.5 \(float\)"),
+    ({"substeps": True}, TypeError, r"got True \(bool\)"),
+    ({"substeps": "2"}, TypeError, r"got '2' \(str\)"),
+    ({"substeps": np.float64(2.0)}, TypeError, r"got np\.float64\(2\.0\) \(float64\)"),
+    # grasp, reseat, damping
     ({"grasp": "sometimes"}, ValueError, "'sometimes'"),
+    ({"grasp": None}, TypeError, r"grasp must be a str.*got None"),
+    ({"reseat": "False"}, TypeError, r"reseat must be a bool, got 'False' \(str\)"),
+    ({"reseat": 0}, TypeError, r"reseat must be a bool, got 0 \(int\)"),
+    ({"reseat": None}, TypeError, r"reseat must be a bool, got None"),
     ({"damping": "per_bar"}, ValueError, "'per_bar'"),
+    ({"damping": 1}, TypeError, r"damping must be a str.*got 1 \(int\)"),
+    # cost_weights
     ({"cost_weights": 3}, TypeError, "int"),
     ({"cost_weights": {"effrt": (1, 1)}}, TypeError, "effrt"),
     ({"cost_weights": {"tension": -1.0}}, ValueError, "tension"),
+    # grasp_tolerance, time_limit, render_mode
     ({"grasp_tolerance": 0.0}, ValueError, "grasp_tolerance"),
+    ({"grasp_tolerance": "0.04"}, TypeError, r"grasp_tolerance must be a real number, got '0\.04'"),
     ({"time_limit": 0.001}, ValueError, "time_limit"),
+    ({"time_limit": "2"}, TypeError, r"time_limit must be a real number, got '2' \(str\)"),
     ({"render_mode": "ascii"}, ValueError, "'ascii'"),
+    ({"render_mode": 1}, TypeError, r"render_mode must be a str.*got 1 \(int\)"),
+    # unstable substeps h = dt/substeps: h·25 rad/s must stay <= 0.5·2.785 (RK4), 0.5 (Euler)
+    (
+        {"dt": 0.1, "substeps": 1, "integrator": "euler"},
+        ValueError,
+        r"0\.1/1 = 0\.1 s per substep .*'euler'.*2\.5 exceeds 0\.5 .*<= 0\.02 s.*substeps >= 5",
+    ),
+    (
+        {"dt": 0.07, "substeps": 1, "integrator": "euler"},
+        ValueError,
+        r"0\.07 s per substep .*1\.75 exceeds 0\.5 .*<= 0\.02 s, e\.g\. substeps >= 4",
+    ),
+    ({"dt": 0.1, "substeps": 4, "integrator": "euler"}, ValueError, r"0\.025 s per substep"),
+    ({"dt": 0.021, "integrator": "euler", "substeps": 1}, ValueError, r"0\.021 s .*<= 0\.02 s"),
+    (
+        {"dt": 0.1, "substeps": 1, "integrator": "rk4"},
+        ValueError,
+        r"0\.1 s per substep .*'rk4'.*2\.5 exceeds 1\.393 .*<= 0\.05571 s.*substeps >= 2",
+    ),
+    ({"dt": 0.06, "substeps": 1}, ValueError, r"0\.06 s per substep .*<= 0\.05571 s"),
 ]
 
 
@@ -269,6 +352,8 @@ BAD_KWARGS = [
 def test_bad_kwargs(kwargs, exc, match):
     with pytest.raises(exc, match=match):
         BrachiationEnv(**kwargs)
+    if not isinstance(kwargs.get("render_mode", ""), str):
+        return  # gymnasium.make itself calls render_mode.endswith() before the env sees it
     with pytest.raises(exc, match=match):
         gym.make(brachiation_env.ENV_ID, **kwargs)
 
@@ -310,6 +395,47 @@ def test_public_attributes_and_observation(env_id, rng):
     obs, _ = env.reset(options={"phase": 2})
     assert obs[10] == 1.0
     env.close()
+
+
+@parametrize_ids
+def test_reset_and_step_info_have_the_documented_keys(env_id, rng):
+    """reset's and step's info hold exactly INFO_KEYS (+ the documented conditional keys when
+    they apply); terminal_cost after reset is φ of the start state (costs module reference)."""
+    env = make(env_id)
+    _, info = env.reset(seed=0)
+    assert set(info) == set(INFO_KEYS)
+    assert info["grasp"] == "none" and info["cost_terms"] == {} and info["time"] == 0.0
+    phi = costs.target_cost_terms(
+        np.zeros(8), [0.40, 0, 0, 0], CostWeights().terminal, sub_params(env_id, 1).robot
+    )
+    assert info["terminal_cost"] == pytest.approx(
+        float(phi["position"] + phi["velocity"]), rel=1e-12
+    )
+    assert info["terminal_cost"] > 1e3  # the gripper hangs ~1 m from the bar, QT = 1e4
+    x = random_state(rng)
+    _, info = env.reset(options={"phase": 1, "state": x})
+    phi = costs.target_cost_terms(
+        x, [0.42, 0, 0, 0], CostWeights().terminal, sub_params(env_id, 2).robot
+    )
+    assert info["terminal_cost"] == pytest.approx(
+        float(phi["position"] + phi["velocity"]), rel=1e-12
+    )
+    _, _, _, _, info = env.step(action())
+    assert set(info) == set(INFO_KEYS)
+    _, _, _, _, info = env.step(action(grasp=1.0))  # far from the bar: a missed grasp
+    assert set(info) == set(INFO_KEYS) | {"grasp_distance"}
+    env.reset(options={"state": on_bar_state(0.40, sub_params(env_id, 1).robot)})
+    _, _, _, _, info = env.step(action(grasp=1.0))  # an intermediate grasp
+    assert info["grasp"] == "success"
+    assert set(info) == set(INFO_KEYS) | {"grasp_distance", "pre_grasp_state"}
+    assert set(CONDITIONAL_INFO_KEYS).isdisjoint(INFO_KEYS)
+
+
+def test_docstring_info_section_lists_every_key():
+    doc = BrachiationEnv.__doc__
+    section = doc[doc.index("## Info") : doc.index("## Grasping")]
+    for key in INFO_KEYS + CONDITIONAL_INFO_KEYS:
+        assert key in section, key
 
 
 # --- action mapping ------------------------------------------------------------------------------
@@ -354,7 +480,7 @@ def test_action_mapping_reaches_the_plant(a, u_expected, rng):
     env.reset(options={"state": x0})
     _, reward, _, _, info = env.step(action(*a))
     params = sub_params(brachiation_env.ENV_ID, 1)
-    ref = integrators.rk4(lambda x, u: dynamics.f(x, u, params), 0.01, 2)(
+    ref = discretisation.rk4(lambda x, u: dynamics.f(x, u, params), 0.01, 2)(
         x0, np.asarray(u_expected, float)
     )
     np.testing.assert_allclose(env.unwrapped.state, ref, rtol=1e-12, atol=1e-12)
@@ -872,18 +998,201 @@ def test_longer_time_limit_with_matching_max_episode_steps():
     assert env.unwrapped.steps == 10
 
 
-@parametrize_ids
-def test_nonfinite_state_terminates(env_id):
-    env = make(env_id)
-    x = np.zeros(8)
-    x[2] = 1e200  # finite, but the next RK4 step overflows
-    env.reset(options={"state": x})
+def test_state_bound_terminates_with_the_penalty():
+    """A step whose new state leaves ‖x‖₂ ≤ 1e3: terminated "state bound", reward exactly
+    −1e6, the env keeps the pre-step state (finite observation), and a further step raises."""
+    env = make()
+    u = env.unwrapped
+    x0 = np.zeros(8)
+    x0[0], x0[2] = 999.1, 40.0  # ‖x0‖ = 999.9 (accepted by reset); q1 grows by ~0.4 rad
+    assert np.linalg.norm(x0) < STATE_BOUND
+    nxt = integrators.step(x0, command(action()), u.subsystem_params, 0.01, "rk4", 2)
+    assert np.linalg.norm(nxt) > STATE_BOUND  # reference: the same step outside the env
+    env.reset(options={"state": x0})
     obs, reward, terminated, truncated, info = env.step(action())
     assert terminated and not truncated
-    assert info["termination"] == "non-finite state"
-    assert info["cost_terms"]["nonfinite"] == 1e6
-    assert reward == pytest.approx(-sum(info["cost_terms"].values()), rel=1e-15)
-    assert np.all(np.isfinite(obs)) and np.isfinite(reward)
+    assert info["termination"] == "state bound"
+    assert reward == -DIVERGENCE_PENALTY == -1e6
+    assert info["cost_terms"] == {"divergence": 1e6}
+    np.testing.assert_array_equal(u.state, x0)  # the last state within the bound
+    np.testing.assert_array_equal(obs[:8], x0)
+    np.testing.assert_allclose(info["diverged_state"], nxt, rtol=1e-12)
+    assert set(info) == set(INFO_KEYS) | {"termination", "diverged_state"}
+    assert all(np.all(np.isfinite(v)) for v in info.values() if not isinstance(v, (str, dict)))
+    with pytest.raises(RuntimeError, match="state bound.*call reset"):
+        env.step(action())
+    env.reset()  # clears it
+    assert np.isfinite(env.step(action())[1])
+
+
+@parametrize_ids
+def test_nonfinite_state_terminates_finitely(env_id):
+    """A state whose next step overflows to inf (set directly, since reset refuses it): the same
+    "state bound" end, finite observation and reward, no warning."""
+    env = make(env_id)
+    env.reset()
+    x = np.zeros(8)
+    x[6] = 1e308  # finite, but the servo's −2α·dqm1 overflows in the next RK4 step
+    env.unwrapped.state = x
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # and the check itself warns about nothing
+        obs, reward, terminated, truncated, info = env.step(action())
+    assert terminated and not truncated and info["termination"] == "state bound"
+    assert not np.all(np.isfinite(info["diverged_state"]))
+    assert reward == -1e6 and np.all(np.isfinite(obs))
+
+
+@pytest.mark.parametrize(
+    ("state", "match"),
+    [
+        ([1e3, 1.0, 0, 0, 0, 0, 0, 0], r"norm 1000 .*STATE_BOUND = 1000"),
+        ([0, 0, 800.0, 0, 0, 0, 601.0, 0], r"norm 1000\.6 beyond the state bound"),
+    ],
+    ids=["q1", "velocities"],
+)
+def test_reset_refuses_states_beyond_the_bound(state, match):
+    env = make()
+    with pytest.raises(ValueError, match=match):
+        env.reset(options={"state": state})
+    env.reset(options={"state": [999.0, 0, 0, 0, 0, 0, 0, 0]})  # just inside: accepted
+
+
+def test_unstable_integration_is_caught_by_the_bound():
+    """The guard works even when the stability check is bypassed: Euler at dt = 0.1 s, one
+    substep (refused by the constructor, forced here) ends with "state bound" before the state
+    grows past 1e3 (it used to reach 1e306 and rewards of −1e276 and −inf)."""
+    env = make(integrator="euler", dt=0.02, substeps=1)
+    u = env.unwrapped
+    u.dt, u.substeps = 0.1, 1  # h·25 = 2.5 > 2: the Euler servo itself diverges
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    rewards = []
+    for _ in range(200):
+        _, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        rewards.append(reward)
+        assert np.linalg.norm(u.state) <= STATE_BOUND
+        if terminated or truncated:
+            break
+    assert info["termination"] == "state bound" and len(rewards) < 200
+    assert np.all(np.isfinite(rewards)) and min(rewards) == -1e6
+
+
+@parametrize_ids
+@pytest.mark.parametrize("grasp_mode", ["commanded", "auto"])
+def test_rewards_and_observations_stay_finite_past_the_end(env_id, grasp_mode, rng):
+    """Stepping on after "last bar grasped" and after truncation keeps returning finite values
+    (documented); random starts, random actions (clipped entries included)."""
+    robot = sub_params(env_id, 1).robot
+    env = make(env_id, grasp=grasp_mode, time_limit=0.1)
+    n = env.action_space.shape[0]
+    for start in (on_bar_state(0.46, robot, rng), random_state(rng)):
+        env.reset(options={"phase": 2, "state": start})
+        ends = 0
+        for k in range(60):
+            a = rng.uniform(-1.5, 1.5, n).astype(np.float32)
+            if n == 3:
+                a[2] = 1.0 if k == 0 else a[2]
+            obs, reward, terminated, truncated, info = env.step(a)
+            ends += terminated or truncated
+            assert np.all(np.isfinite(obs)) and np.isfinite(reward)
+            assert math.isfinite(info["terminal_cost"])
+            assert info.get("termination") != "state bound"
+        assert ends >= 50  # steps 10.. are past the time limit
+
+
+# --- the step-size stability rule ----------------------------------------------------------------
+
+
+def test_stability_bounds_from_the_servo_bandwidth():
+    """ω_max = α2 = 25 rad/s (ServoParams; the joint modes are slower) for every subsystem of
+    both ids; the largest substeps are 0.5·2.7853/25 = 0.055706 s (RK4) and 0.5/25 = 0.02 s."""
+    for env_id in ENV_IDS:
+        for sub in (1, 2):
+            p = sub_params(env_id, sub)
+            assert integrators.stiffest_rate(p) == 25.0
+            assert integrators.max_stable_substep(p, "rk4") == pytest.approx(0.0557059, rel=1e-6)
+            assert integrators.max_stable_substep(p, "euler") == pytest.approx(0.02, rel=1e-15)
+
+
+def test_stability_boundary_accepts_h_max_refuses_just_above():
+    for integrator in ("rk4", "euler"):
+        h_max = min(
+            integrators.max_stable_substep(sub_params(ENV_IDS[0], i), integrator) for i in (1, 2)
+        )
+        BrachiationEnv(dt=h_max, substeps=1, integrator=integrator)
+        BrachiationEnv(dt=1.5 * h_max, substeps=2, integrator=integrator)
+        with pytest.raises(ValueError, match="per substep is unstable"):
+            BrachiationEnv(dt=h_max * 1.0001, substeps=1, integrator=integrator)
+        with pytest.raises(ValueError, match="per substep is unstable"):
+            BrachiationEnv(dt=1.5 * h_max, substeps=1, integrator=integrator)
+
+
+def _random_rollout_norm(env: gym.Env, seed: int, steps: int = 1000) -> tuple[float, str | None]:
+    """Largest ‖x‖₂ over a random-action rollout (actions held 0.1 s), and how it ended."""
+    rng = np.random.default_rng(seed)
+    n = env.action_space.shape[0]
+    env.reset(seed=seed, options={"state": random_state(rng)} if seed % 2 else None)
+    hold = max(1, round(0.1 / env.unwrapped.dt))
+    top, end = 0.0, None
+    for k in range(steps):
+        if k % hold == 0:
+            a = rng.uniform(-1, 1, n).astype(np.float32)
+            a[-1] = -1.0 if n == 3 else a[-1]
+        _, _, terminated, truncated, info = env.step(a)
+        top = max(top, float(np.linalg.norm(env.unwrapped.state)))
+        if terminated or truncated:
+            end = info.get("termination", info.get("truncation"))
+            break
+    return top, end
+
+
+@parametrize_ids
+@pytest.mark.parametrize("integrator", ["rk4", "euler"])
+def test_accepted_settings_at_the_bound_stay_bounded(env_id, integrator):
+    """At the largest accepted substep (one per control step), random-action rollouts of the
+    full 1000 steps stay far inside the state bound. Reference (same measurement, 32 runs per
+    step size): max ‖x‖ 23 (RK4, h = 0.056 s) and 42 (Euler, h = 0.02 s); physically ≤ ~50."""
+    h = 0.0557 if integrator == "rk4" else 0.02
+    env = make(env_id, integrator=integrator, dt=h, substeps=1, grasp="auto", bars=(0.9,))
+    for seed in range(4):
+        top, end = _random_rollout_norm(env, seed)
+        assert end == "time limit" and top < 100.0, (seed, top, end)
+
+
+@pytest.mark.parametrize(
+    ("integrator", "h"),
+    [("euler", 0.08), ("euler", 0.1), ("rk4", 0.115), ("rk4", 0.12)],
+    ids=["euler-h.08", "euler-h.1", "rk4-h.115", "rk4-h.12"],
+)
+def test_refused_settings_diverge(integrator, h):
+    """Substeps the constructor refuses, run with the compiled step directly: at and beyond the
+    integrators' limits (Euler: h·25 = 2.0, 2.5; RK4: h·25 = 2.875, 3.0 > 2.785, outside the
+    env's dt range) every random-action rollout leaves ‖x‖ ≤ 1e3 within 1000 steps. (RK4
+    substeps in (0.0557, 0.1] s are refused by the margin but do not diverge.)"""
+    with pytest.raises(ValueError, match=r"per substep is unstable|dt must be in \(0, 0\.1\]"):
+        BrachiationEnv(integrator=integrator, dt=h, substeps=1)
+    p = sub_params(ENV_IDS[0], 1)
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        x = np.zeros(8)
+        for _ in range(1000):
+            x = integrators.step(x, command(rng.uniform(-1, 1, 2)), p, h, integrator, 1)
+            if not np.linalg.norm(x) <= 1e3:
+                break
+        assert not np.linalg.norm(x) <= 1e3, seed
+
+
+def test_rk4_step_limit_is_the_real_axis_stability_boundary():
+    """|R(z)| = 1 at z = −STEP_LIMIT["rk4"] for R(z) = 1 + z + z²/2 + z³/6 + z⁴/24, |R| < 1
+    just inside; the Euler pole 1 − hα is 0 at STEP_LIMIT["euler"] = 1."""
+
+    def amp(z):
+        return 1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24
+
+    z = integrators.STEP_LIMIT["rk4"]
+    assert amp(-z) == pytest.approx(1.0, abs=1e-13)
+    assert abs(amp(-z + 1e-3)) < 1.0 < abs(amp(-z - 1e-3))
+    assert 1.0 - integrators.STEP_LIMIT["euler"] == 0.0
 
 
 # --- determinism and pickling --------------------------------------------------------------------
@@ -981,6 +1290,43 @@ def test_render_rgb_array(env_id):
     env.close()
 
 
+def test_rgb_array_render_leaves_the_global_backend_alone():
+    """rgb_array draws on its own Agg canvas: the user's backend (here "svg") is unchanged and
+    pyplot is not involved (the old renderer called matplotlib.use("Agg"))."""
+    matplotlib = pytest.importorskip("matplotlib")
+    before = matplotlib.rcParams._get_backend_or_none()  # None: not yet resolved
+    matplotlib.use("svg")
+    try:
+        env = make(render_mode="rgb_array")
+        env.reset(seed=0)
+        frame = env.render()
+        assert frame.shape[2] == 3 and frame.std() > 1.0
+        assert matplotlib.get_backend() == "svg"
+        env.close()
+        assert matplotlib.get_backend() == "svg"
+    finally:
+        # restore the user's state, including "not yet resolved"
+        matplotlib.rcParams["backend"] = (
+            before if before is not None else matplotlib.rcsetup._auto_backend_sentinel
+        )
+
+
+def test_dropped_rgb_array_envs_leak_no_figures():
+    """Five rendered rgb_array envs dropped without close(): pyplot's figure list is unchanged."""
+    plt = pytest.importorskip("matplotlib.pyplot")
+    import gc
+
+    before = plt.get_fignums()
+    for seed in range(5):
+        env = make(render_mode="rgb_array")
+        env.reset(seed=seed)
+        env.render()
+        assert plt.get_fignums() == before  # nothing registered with pyplot at all
+        del env
+    gc.collect()
+    assert plt.get_fignums() == before
+
+
 def test_render_without_mode_warns_and_returns_none():
     env = make()
     env.reset()
@@ -1002,11 +1348,11 @@ def test_render_without_mode_warns_and_returns_none():
 )
 @pytest.mark.parametrize("phase", [0, 1], ids=["sub1", "sub2"])
 def test_plant_step_matches_reference_integrator(env_id, integrator, dt, substeps, phase, rng):
-    """env.step == integrators.rk4/euler(dynamics.f, dt, substeps) with the subsystem's
+    """env.step == discretisation.rk4/euler(dynamics.f, dt, substeps) with the subsystem's
     parameters (built independently), 20 consecutive steps, to 1e-12."""
     env = make(env_id, integrator=integrator, dt=dt, substeps=substeps)
     params = sub_params(env_id, 1 if phase == 0 else 2)
-    transformer = integrators.rk4 if integrator == "rk4" else integrators.euler
+    transformer = discretisation.rk4 if integrator == "rk4" else discretisation.euler
     ref_step = transformer(lambda x, u: dynamics.f(x, u, params), dt, substeps)
     x = random_state(rng)
     env.reset(options={"phase": phase, "state": x})
@@ -1017,6 +1363,12 @@ def test_plant_step_matches_reference_integrator(env_id, integrator, dt, substep
         env.step(a)
         np.testing.assert_allclose(env.unwrapped.state, x, rtol=1e-12, atol=1e-12)
         x = env.unwrapped.state.copy()  # compare one step at a time (no error accumulation)
+
+
+def test_integrator_names_match_the_planner():
+    """The env's plant integrators and the planner's discretisations are the same set."""
+    assert set(integrators.INTEGRATORS) == set(discretisation.INTEGRATORS) == {"rk4", "euler"}
+    assert not hasattr(integrators, "rk4") and not hasattr(integrators, "euler")  # one RK4
 
 
 def test_euler_and_rk4_differ():
