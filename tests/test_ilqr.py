@@ -156,7 +156,7 @@ def test_lq_single_phase_matches_riccati(rng):
     assert res.cost == pytest.approx(0.5 * problem.x0 @ P @ problem.x0, rel=1e-10)
     np.testing.assert_allclose(res.L[0], -np.array(gains), atol=1e-9)
     # the nominal is the Riccati closed loop (to the solver's stopping tolerance: the last
-    # steps are taken with λ > 0 and stop at tol_grad = 1e-4 relative step size)
+    # steps are taken with λ > 0 and stop at the default tolerances)
     x = problem.x0.copy()
     for k in range(N):
         np.testing.assert_allclose(res.u[0][k], -gains[k] @ x, atol=1e-5)
@@ -194,7 +194,7 @@ def _with_x0(problem, x0):
 def test_two_phase_lq_box_matches_bounded_least_squares(rng):
     """With binding limits iLQR + box QP reaches the optimum of the convex box-constrained QP."""
     problem = two_phase_lq(rng, u_min=[-0.8, -0.5], u_max=[0.8, 0.4])
-    res = solve(problem, settings=ILQRSettings(tol_grad=1e-9, tol_fun=1e-13))
+    res = solve(problem, settings=ILQRSettings(tol_grad=1e-9, tol_expected=1e-13))
     u_ref, J_ref = lq_reference(problem, bounded=True)
     assert np.any(np.isclose(u_ref, problem.u_min) | np.isclose(u_ref, problem.u_max))
     assert res.cost == pytest.approx(J_ref, rel=1e-7)

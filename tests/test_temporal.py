@@ -96,7 +96,7 @@ def test_beta_gradient_matches_finite_differences(rng, beta):
 def test_gradient_at_optimum_is_derivative_of_reoptimised_cost():
     """Envelope theorem: ∂J*/∂β ≈ ∂J/∂β at the converged controls (loose: re-optimised FD)."""
     problem = hybrid_pendulum()
-    s = ILQRSettings(tol_fun=1e-12, tol_grad=1e-8, max_iter=400)
+    s = ILQRSettings(tol_expected=1e-12, tol_grad=1e-8, max_iter=400)
     res = solve(problem, settings=s)
     g = beta_gradient(problem, np.ones(2), res.u).dJ_dbeta
     h = 1e-3

@@ -2,11 +2,15 @@
 
 Algorithm 1 of the paper on the problems of :mod:`agents.brachiation.problem`:
 
-1. single phases from the initial commands of SPEC §9 — the swing-up, whose cost landscape
-   has many local minima, from a few pumping patterns (multi-start, best J kept);
+1. single phases by multi-start iLQR (:mod:`agents.control.multistart`): the initial commands
+   of SPEC §9 (pumping square waves for the swing-up, a forward push for a brachiation), the
+   mid-box sequence and seeded smooth random sequences; the best J is kept;
 2. the multi-phase movement initialised with the single-phase optima concatenated (paper
-   Sect. 4.2);
-3. temporal optimisation of the phase durations (eq. 20, :func:`agents.control.temporal.optimise_durations`);
+   Sect. 4.2), then a *global search over the brachiation durations* (coordinate-wise over a
+   grid from 0.5 to 2.6 s, each point warm-started from the best movement so far with its
+   commands time-resampled), because the β-gradient of step 3 is local;
+3. temporal optimisation of the phase durations from the best point (eq. 20,
+   :func:`agents.control.temporal.optimise_durations`);
 4. *regridding*: the optimised steps Δt_j = Δt⁰/β_j are generally not multiples of the
    controller's interval, and zero-order-hold resampling of a bang-bang plan shifts its
    switching instants by up to one interval (measured: a 4.6 cm miss after the 4.4-s
@@ -18,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -32,26 +37,42 @@ from agents.brachiation.problem import (
     swing_up_controls,
 )
 from agents.control.ilqr import ILQRResult, ILQRSettings, IterationRecord, solve
+from agents.control.multistart import (
+    MultiStartResult,
+    MultiStartSettings,
+    mid_box_controls,
+    random_controls,
+    solve_many,
+    solve_multistart,
+)
 from agents.control.ocp import HybridProblem
 from agents.control.temporal import TemporalResult, TemporalSettings, optimise_durations
 from agents.control.types import Array
 from brachiation_env.hybrid import DEFAULT_BARS, gripper_to_bar, task_phases
 from brachiation_env.params import BrachiatorParams
 
-__all__ = ["PlannerSettings", "Plan", "plan_phase", "plan_multi", "regrid", "final_distances"]
+__all__ = [
+    "PlannerSettings",
+    "Plan",
+    "DurationSearch",
+    "plan_phase",
+    "plan_multi",
+    "regrid",
+    "final_distances",
+    "phase_starts",
+]
 
 Callback = Callable[[IterationRecord], Any] | None
 
 
 def _default_ilqr() -> ILQRSettings:
-    # Converged when an accepted step improves J by less than 1e-6·J (J ≈ 20-30 here): with
-    # the absolute 1e-7 alone the 540-knot solves run into max_iter while J changes in the
-    # 5th digit. λ0 = 1e-3: Q_uu ~ Δt·R1 is tiny (u is a position command).
-    return ILQRSettings(max_iter=400, lambda_init=1e-3, tol_fun_rel=1e-6, warn=False)
+    # λ0 = 1e-3: Q_uu ~ Δt·R1 is tiny (u is a position command). The cap is a safety net:
+    # the swing-up needs ~1000 iterations to reach its optimum from the pumping guesses.
+    return ILQRSettings(max_iter=3000, lambda_init=1e-3, lambda_factor=1.2, warn=False)
 
 
 def _default_inner() -> ILQRSettings:
-    return ILQRSettings(max_iter=100, lambda_init=1e-3, tol_fun_rel=1e-6, warn=False)
+    return ILQRSettings(max_iter=300, lambda_init=1e-3, lambda_factor=1.2, warn=False)
 
 
 def _default_temporal() -> TemporalSettings:
@@ -71,8 +92,14 @@ class PlannerSettings:
         optimise_time: Run temporal optimisation (Algorithm 1, step 7).
         regrid_dt: Controller interval to regrid onto after temporal optimisation [s];
             ``None`` keeps the optimised steps.
+        n_starts: Initial command sequences per single-phase problem (the family's own
+            guesses first, then mid-box, then seeded random sequences).
+        multistart: Screening budget and worker processes of the multi-start.
+        seed: Seed of the random starts (the plan depends on it, not on the worker count).
         swing_up_starts: (frequency [Hz], u2 [rad]) of the square-wave pumping guesses.
-        accept_distance: Multi-start stops at the first swing-up plan this close to the bar [m].
+        duration_search: Search the brachiation durations of the multi-phase movement.
+        brachiation_durations: Grid of that search [s].
+        search_iter: iLQR iteration cap of each grid point's solve.
     """
 
     ilqr: ILQRSettings = field(default_factory=_default_ilqr)
@@ -80,13 +107,51 @@ class PlannerSettings:
     temporal: TemporalSettings = field(default_factory=_default_temporal)
     optimise_time: bool = True
     regrid_dt: float | None = 0.01
+    n_starts: int = 6
+    multistart: MultiStartSettings = field(default_factory=MultiStartSettings)
+    seed: int = 0
     swing_up_starts: tuple[tuple[float, float], ...] = (
         (0.60, math.pi / 4),
         (0.65, math.pi / 4),
         (0.70, 0.0),
         (0.60, 0.0),
     )
-    accept_distance: float = 0.01
+    duration_search: bool = True
+    brachiation_durations: tuple[float, ...] = (0.5, 0.7, 1.0, 1.4, 1.9, 2.6)
+    search_iter: int = 600
+
+    def __post_init__(self) -> None:
+        if isinstance(self.n_starts, bool) or not isinstance(self.n_starts, int):
+            raise TypeError(f"n_starts must be an int, got {self.n_starts!r}")
+        if self.n_starts < 1:
+            raise ValueError(f"n_starts must be >= 1, got {self.n_starts}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative int, got {self.seed!r}")
+        if not self.brachiation_durations or any(
+            not (math.isfinite(d) and d > 0) for d in self.brachiation_durations
+        ):
+            raise ValueError(
+                f"brachiation_durations must be positive, got {self.brachiation_durations!r}"
+            )
+        if self.regrid_dt is not None and not (
+            math.isfinite(self.regrid_dt) and self.regrid_dt > 0
+        ):
+            raise ValueError(f"regrid_dt must be positive or None, got {self.regrid_dt!r}")
+
+
+@dataclass(frozen=True)
+class DurationSearch:
+    """The global search over brachiation durations of a multi-phase plan.
+
+    Attributes:
+        durations: Phase durations of every grid point solved ``[n_points, n_phases]`` [s].
+        costs: J of each point (``inf`` if its solve failed).
+        best: Index of the best point.
+    """
+
+    durations: Array
+    costs: Array
+    best: int
 
 
 @dataclass
@@ -98,16 +163,26 @@ class Plan:
         result: The final iLQR result (feedback law, costs).
         temporal: The temporal optimisation run, if any.
         continuous_result: The result before regridding (the temporal optimum), if regridded.
-        single_results: For multi-phase plans, the individually optimised phases.
-        starts_tried: Number of initial guesses tried for the swing-up.
+        multistart: The multi-start of a single-phase plan.
+        search: The duration search of a multi-phase plan.
+        single_results: For multi-phase plans, each phase planned on its own with the same
+            recipe (multi-start, temporal optimisation as in the movement): the fair
+            comparison of J.
+        single_fixed_results: The same single phases at their fixed horizons (reference).
+        starts_tried: Initial guesses tried (all phases).
+        wall_time: Wall time of the planning [s].
     """
 
     problem: HybridProblem
     result: ILQRResult
     temporal: TemporalResult | None = None
     continuous_result: ILQRResult | None = None
+    multistart: MultiStartResult | None = None
+    search: DurationSearch | None = None
     single_results: list[ILQRResult] | None = None
+    single_fixed_results: list[ILQRResult] | None = None
     starts_tried: int = 1
+    wall_time: float = 0.0
 
     @property
     def distances(self) -> list[float]:
@@ -143,8 +218,11 @@ def regrid(
     return dataclasses.replace(problem, phases=tuple(phases)), controls
 
 
-def _optimise(problem: HybridProblem, u0, settings: PlannerSettings, callback: Callback) -> Plan:
-    result = solve(problem, u0, settings.ilqr, callback)
+def _optimise(problem: HybridProblem, start, settings: PlannerSettings, callback: Callback) -> Plan:
+    """Solve from ``start``, then (optionally) temporal optimisation, regridding and polish."""
+    result = (
+        start if _converged_on(start, problem) else solve(problem, start, settings.ilqr, callback)
+    )
     if not settings.optimise_time:
         return Plan(problem, result)
     tres = optimise_durations(
@@ -157,6 +235,42 @@ def _optimise(problem: HybridProblem, u0, settings: PlannerSettings, callback: C
     return Plan(grid_problem, polished, temporal=tres, continuous_result=tres.result)
 
 
+def _converged_on(start: object, problem: HybridProblem) -> bool:
+    """A converged result on this problem's grid (e.g. a multi-start's best): no re-solve."""
+    return (
+        isinstance(start, ILQRResult)
+        and start.success
+        and tuple(start.problem.n_steps) == tuple(problem.n_steps)
+    )
+
+
+def _seeds(settings: PlannerSettings, key: int, n: int) -> list[np.random.SeedSequence]:
+    return np.random.SeedSequence([settings.seed, key]).spawn(n)
+
+
+def phase_starts(
+    problem: HybridProblem, kind: str, settings: PlannerSettings, key: int = 0
+) -> list[list[Array]]:
+    """The ``settings.n_starts`` initial command sequences of a one-phase problem.
+
+    The family's own guesses first (SPEC §9: the pumping square waves of
+    :attr:`PlannerSettings.swing_up_starts` for a swing-up; a forward push for a brachiation),
+    then the mid-box sequence, then smooth random sequences seeded by ``(seed, key)``.
+    """
+    if kind == "swing-up":
+        own = [[swing_up_controls(problem.phases[0], f, u2)] for f, u2 in settings.swing_up_starts]
+    else:
+        own = [initial_controls(problem, [kind])]
+    starts = own[: settings.n_starts]
+    if len(starts) < settings.n_starts:
+        starts.append(mid_box_controls(problem))
+    n_rand = settings.n_starts - len(starts)
+    starts += [
+        random_controls(problem, np.random.default_rng(s)) for s in _seeds(settings, key, n_rand)
+    ]
+    return [[problem.clip(u) for u in st] for st in starts]
+
+
 def plan_phase(
     params: BrachiatorParams,
     phase: int,
@@ -165,8 +279,9 @@ def plan_phase(
     settings: PlannerSettings | None = None,
     callback: Callback = None,
     problem: HybridProblem | None = None,
+    on_solve: Callable[[], None] | None = None,
 ) -> Plan:
-    """Plan one phase on its own (swing-up: multi-start over :attr:`PlannerSettings.swing_up_starts`).
+    """Plan one phase on its own: multi-start iLQR, then temporal optimisation (if enabled).
 
     Args:
         params: Subsystem-1 parameters of the planning model.
@@ -174,33 +289,71 @@ def plan_phase(
         bars: Bar intervals [m].
         task: Horizons and weights.
         settings: Recipe settings.
-        callback: Called with every iLQR iteration record (progress bars).
+        callback: Called with every iLQR iteration record of the in-process solves.
         problem: A prebuilt problem (e.g. with learned dynamics) instead of the analytic one.
+        on_solve: Called after each multi-start solve (progress bars).
     """
+    t0 = time.perf_counter()
     settings = settings or PlannerSettings()
     problem = problem or phase_problem(params, phase, bars, task)
     kind = task_phases(tuple(bars))[phase].kind
-    if kind != "swing-up":
-        return _optimise(problem, initial_controls(problem, [kind]), settings, callback)
-    best: ILQRResult | None = None
-    tried = 0
-    for freq, u2 in settings.swing_up_starts:
-        tried += 1
-        cand = solve(
-            problem, [swing_up_controls(problem.phases[0], freq, u2)], settings.ilqr, callback
-        )
-        if best is None or cand.cost < best.cost:
-            best = cand
-        if final_distances(problem, cand)[0] <= settings.accept_distance:
-            break
-    assert best is not None
-    plan = (
-        _optimise(problem, best, settings, callback)
-        if settings.optimise_time
-        else Plan(problem, best)
-    )
-    plan.starts_tried = tried
+    starts = phase_starts(problem, kind, settings, key=phase)
+    ms = solve_multistart(problem, starts, settings.ilqr, settings.multistart, on_solve)
+    plan = _optimise(problem, ms.best, settings, callback)
+    plan.multistart = ms
+    plan.starts_tried = ms.n_starts
+    plan.wall_time = time.perf_counter() - t0
     return plan
+
+
+def with_durations(problem: HybridProblem, durations: Sequence[float], dt: float) -> HybridProblem:
+    """``problem`` with phase ``j`` lasting ``round(durations[j]/dt)`` knots of ``dt``."""
+    phases = tuple(
+        dataclasses.replace(ph, n_steps=max(1, int(round(d / dt))), dt=float(dt))
+        for ph, d in zip(problem.phases, durations, strict=True)
+    )
+    return dataclasses.replace(problem, phases=phases)
+
+
+def _resample(u: Array, n_new: int) -> Array:
+    """Time-scale a command sequence onto ``n_new`` knots (zero-order hold at knot centres)."""
+    idx = np.minimum(((np.arange(n_new) + 0.5) * u.shape[0] / n_new).astype(int), u.shape[0] - 1)
+    return np.ascontiguousarray(u[idx])
+
+
+def _search_durations(
+    base: ILQRResult, settings: PlannerSettings, dt: float, on_solve
+) -> tuple[ILQRResult, DurationSearch]:
+    """Coordinate-wise grid search over the brachiation durations, warm-started (see module)."""
+    search = dataclasses.replace(settings.ilqr, max_iter=settings.search_iter)
+    best = base
+    tried: dict[tuple[int, ...], float] = {tuple(base.problem.n_steps): base.cost}
+    for j in range(1, base.problem.n_phases):
+        jobs, keys = [], []
+        for d in settings.brachiation_durations:
+            durations = list(best.problem.durations)
+            durations[j] = d
+            pr = with_durations(best.problem, durations, dt)
+            key = tuple(pr.n_steps)
+            if key in tried:
+                continue
+            u0 = [
+                _resample(u, n) if i == j else u
+                for i, (u, n) in enumerate(zip(best.u, pr.n_steps, strict=True))
+            ]
+            jobs.append((pr, u0, search))
+            keys.append(key)
+        for key, res in zip(
+            keys, solve_many(jobs, settings.multistart.workers, on_solve), strict=True
+        ):
+            c = res.cost if np.isfinite(res.cost) else math.inf
+            tried[key] = c
+            if c < best.cost:
+                best = res
+    keys = list(tried)
+    durations = np.array([[n * dt for n in k] for k in keys])
+    costs = np.array([tried[k] for k in keys])
+    return best, DurationSearch(durations, costs, int(keys.index(tuple(best.problem.n_steps))))
 
 
 def plan_multi(
@@ -210,30 +363,59 @@ def plan_multi(
     settings: PlannerSettings | None = None,
     callback: Callback = None,
     compare_singles: bool = True,
+    on_solve: Callable[[], None] | None = None,
 ) -> Plan:
     """The multi-phase movement (eq. 9), initialised as in the paper (Sect. 4.2).
 
-    The initial commands are the single-phase optima at the movement's own horizons,
-    concatenated. For the comparison of J with "the sum of the costs of the individual phase
-    solutions", each phase is also planned on its own the way it would be if it were the
-    whole task (``compare_singles``): from rest, with its own horizon
-    (:attr:`TaskSettings.single_brachiation_steps`), durations fixed; those results go to
-    :attr:`Plan.single_results`. (With temporal optimisation a lone brachiation from rest,
-    which pays nothing for time, stretches towards the β bound and becomes very cheap; the
-    README reports that case too.)
+    1. Each phase on its own (:func:`plan_phase`, multi-start) at the movement's horizons
+       gives the initial commands, concatenated. The swing-up's single-phase problem is the
+       movement's first phase, so its multi-start is shared with the comparison below.
+    2. The movement is solved from them, then the global duration search and temporal
+       optimisation (module docstring).
+    3. ``compare_singles``: every phase planned on its own as if it were the whole task (from
+       rest, its own horizon, :attr:`TaskSettings.single_brachiation_steps`) with the same
+       multi-start budget, at fixed horizons (:attr:`Plan.single_fixed_results`) and with
+       temporal optimisation when the movement has it (:attr:`Plan.single_results`).
     """
+    t0 = time.perf_counter()
     settings = settings or PlannerSettings()
     task = task or TaskSettings()
     fixed = dataclasses.replace(settings, optimise_time=False)
     n_phases = len(tuple(bars))
     problem = multi_phase_problem(params, bars, task)
+    singles_fixed: list[Plan] = []
     inits = []
+    n_tried = 0
     for j in range(n_phases):
-        single = phase_problem(params, j, bars, task, n_steps=problem.phases[j].n_steps)
-        inits.append(plan_phase(params, j, bars, task, fixed, callback, problem=single).result.u[0])
-    plan = _optimise(problem, inits, settings, callback)
+        alone = phase_problem(params, j, bars, task)
+        inside = phase_problem(params, j, bars, task, n_steps=problem.phases[j].n_steps)
+        same = alone.phases[0].n_steps == inside.phases[0].n_steps
+        p_inside = plan_phase(params, j, bars, task, fixed, callback, inside, on_solve)
+        n_tried += p_inside.starts_tried
+        inits.append(p_inside.result.u[0])
+        if compare_singles:
+            p_alone = (
+                p_inside
+                if same
+                else plan_phase(params, j, bars, task, fixed, callback, alone, on_solve)
+            )
+            n_tried += 0 if same else p_alone.starts_tried
+            singles_fixed.append(p_alone)
+    base = solve(problem, inits, settings.ilqr, callback)
+    search = None
+    if settings.duration_search and n_phases > 1:
+        base, search = _search_durations(base, settings, task.dt, on_solve)
+        base = solve(base.problem, base, settings.ilqr, callback)  # to convergence
+    plan = _optimise(base.problem, base, settings, callback)
+    plan.search = search
+    plan.starts_tried = n_tried
     if compare_singles:
+        plan.single_fixed_results = [p.result for p in singles_fixed]
         plan.single_results = [
-            plan_phase(params, j, bars, task, fixed, callback).result for j in range(n_phases)
+            _optimise(p.problem, p.result, settings, callback).result
+            if settings.optimise_time
+            else p.result
+            for p in singles_fixed
         ]
+    plan.wall_time = time.perf_counter() - t0
     return plan

@@ -439,3 +439,41 @@ def advance(X, k, F, dt):  # pragma: no cover - compiled
     for a in range(na):
         for j in range(n):
             X[k + 1, a, j] = X[k, a, j] + dt * F[a, j]
+
+
+@njit(**_JIT)
+def adjoint_gradient(A, B, hx, hu, starts, G, psix, phix, out):  # pragma: no cover - compiled
+    """∂J/∂u_k of the discrete hybrid problem by the adjoint recursion (eqs. 11, 16).
+
+    ``λ_N = φ_x``; within a phase ``g_k = h_u,k + B_kᵀ λ_{k+1}``, ``λ_k = h_x,k + A_kᵀ λ_{k+1}``;
+    at the switch ending phase j, ``λ(x_{N_j}) = Γ_jᵀ λ(x⁺) + ψ_x`` (``A, B, h`` as in
+    :class:`agents.control.ilqr.Linearization`, cost derivatives already times Δt).
+    Writes ``out`` (M, m).
+    """
+    n = A.shape[1]
+    m = B.shape[2]
+    P = starts.shape[0] - 1
+    lam = phix.copy()
+    tmp = np.empty(n)
+    for j in range(P - 1, -1, -1):
+        if j < P - 1:  # from the start of phase j+1 back across switch j
+            for a in range(n):
+                v = psix[j, a]
+                for b in range(n):
+                    v += G[j, b, a] * lam[b]
+                tmp[a] = v
+            for a in range(n):
+                lam[a] = tmp[a]
+        for k in range(starts[j + 1] - 1, starts[j] - 1, -1):
+            for i in range(m):
+                v = hu[k, i]
+                for a in range(n):
+                    v += B[k, a, i] * lam[a]
+                out[k, i] = v
+            for a in range(n):
+                v = hx[k, a]
+                for b in range(n):
+                    v += A[k, b, a] * lam[b]
+                tmp[a] = v
+            for a in range(n):
+                lam[a] = tmp[a]

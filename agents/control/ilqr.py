@@ -56,14 +56,17 @@ __all__ = [
     "backward_pass",
     "line_search",
     "converged",
-    "gradient_norm",
+    "cost_gradient",
+    "projected_gradient_norm",
     "trajectory_cost_terms",
     "solve",
 ]
 
 MESSAGES: dict[int, str] = {
-    0: "converged: cost improvement below tolerance (tol_fun)",
-    1: "converged: gradient norm below tol_grad",
+    0: "converged: expected improvement below tol_expected and projected gradient below "
+    "tol_grad, with the regulariser at its floor",
+    1: "converged: no descent left (projected gradient below tol_grad at the regulariser floor, "
+    "and no step size improves J)",
     2: "maximum number of iterations reached",
     3: "regularisation exceeded lambda_max without an improving step",
     4: "the initial rollout is not finite",
@@ -81,11 +84,14 @@ class ILQRSettings:
     """Solver knobs; defaults follow Tassa's ``iLQG.m`` / ``boxQP.m`` (SPEC §8).
 
     Attributes:
-        max_iter: Maximum number of iterations (backward pass + line search).
-        tol_fun: Stop when an accepted step improves J by less than
-            ``tol_fun + tol_fun_rel * |J|``.
-        tol_fun_rel: Relative part of the cost-change tolerance (0: Tassa's absolute rule).
-        tol_grad: Stop when ``mean_k max_i |l_ki| / (|u_ki| + 1) < tol_grad`` and λ < 1e-5.
+        max_iter: Safety cap on iterations; hitting it is reported (status 2), not success.
+        tol_expected: Converged when the quadratic model's expected decrease of the full
+            step, ``−(dV₁ + dV₂)``, is below ``tol_expected · (1 + |J|)`` ...
+        tol_grad: ... and the projected gradient norm (:func:`projected_gradient_norm`,
+            the L² norm over time of ``∂J/∂u`` with the components that push into an active
+            bound removed) is below ``tol_grad · (1 + |J|)`` ...
+        lambda_converged: ... and λ ≤ this (the regulariser at its floor: the step is the
+            Newton step of the quadratic model, not a shortened gradient step).
         lambda_init: Initial Levenberg–Marquardt regularisation λ.
         lambda_factor: Multiplicative growth of the λ step.
         lambda_min: Below this λ is set to 0.
@@ -100,9 +106,9 @@ class ILQRSettings:
     """
 
     max_iter: int = 500
-    tol_fun: float = 1e-7
-    tol_fun_rel: float = 0.0
+    tol_expected: float = 1e-9
     tol_grad: float = 1e-4
+    lambda_converged: float = 1e-5
     lambda_init: float = 1.0
     lambda_factor: float = 1.6
     lambda_min: float = 1e-6
@@ -121,7 +127,7 @@ class ILQRSettings:
             or self.max_iter < 0
         ):
             raise ValueError(f"max_iter must be a non-negative int, got {self.max_iter!r}")
-        for name in ("tol_fun", "tol_fun_rel", "tol_grad", "lambda_init", "lambda_min"):
+        for name in ("tol_expected", "tol_grad", "lambda_converged", "lambda_init", "lambda_min"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
@@ -274,6 +280,8 @@ class LineSearchResult:
         improvement: Actual decrease of J for the accepted α (``nan`` if none).
         expected: Expected decrease for the accepted α (or the smallest α tried).
         costs: Costs of the candidates ``[n_a]`` (``nan`` for those not rolled out).
+        index: Index of the accepted α in ``settings.alphas`` (-1 if none).
+        n_rollouts: Trial rollouts made.
     """
 
     accepted: bool
@@ -282,6 +290,8 @@ class LineSearchResult:
     improvement: float
     expected: float
     costs: Array
+    index: int = -1
+    n_rollouts: int = 0
 
 
 @dataclass(frozen=True)
@@ -295,7 +305,10 @@ class IterationRecord:
         lam: λ used in the (last) backward pass.
         improvement: Actual decrease of J (``nan`` if rejected).
         expected: Expected decrease of J for the accepted step.
-        grad_norm: ``mean_k max_i |l_ki| / (|u_ki| + 1)``.
+        grad_norm: Projected gradient norm at the iteration's nominal
+            (:func:`projected_gradient_norm`).
+        expected_full: Expected decrease of the full step, ``−(dV₁ + dV₂)``.
+        n_rollouts: Trial rollouts of the line search (batch members).
         accepted: Whether the step was accepted.
         n_backward: Backward passes run (more than 1 when Q_uu was not positive definite).
         t_linearize: Linearisation wall time [s].
@@ -313,6 +326,8 @@ class IterationRecord:
     improvement: float = math.nan
     expected: float = math.nan
     grad_norm: float = math.nan
+    expected_full: float = math.nan
+    n_rollouts: int = 0
     accepted: bool = False
     t_line_search: float = 0.0
 
@@ -605,22 +620,40 @@ def backward_pass(
     )
 
 
+def _stages(n: int, centre: int) -> list[slice]:
+    """Batches of step-size indices: around ``centre``, then smaller steps, then larger ones."""
+    c = min(max(int(centre), 0), n - 1)
+    lo, hi = max(c - 1, 0), min(c + 2, n)
+    stages = [slice(lo, hi)]
+    if hi < n:
+        stages.append(slice(hi, n))
+    if lo > 0:
+        stages.append(slice(0, lo))
+    return stages
+
+
 def line_search(
     problem: HybridProblem,
     traj: Trajectory,
     bp: BackwardPassResult,
     settings: ILQRSettings | None = None,
+    centre: int = 0,
 ) -> LineSearchResult:
-    """Try the step sizes α (the full step, then the rest batched); accept the largest with z > z_min.
+    """Try step sizes α in small batches; accept the largest of a batch with ``z > z_min``.
 
-    ``z = (J − J_α) / expected_α`` with ``expected_α = −α (dV[0] + α dV[1])`` (Tassa's iLQG);
-    when the expected decrease is not positive, ``z = sign(J − J_α)``.
+    ``z = (J − J_α) / expected_α`` with ``expected_α = −α (dV[0] + α dV[1])`` (Tassa's iLQG
+    acceptance test on the expected improvement); when the expected decrease is not positive,
+    ``z = sign(J − J_α)``. The first batch holds ``alphas[centre]`` and its two neighbours
+    (the solver passes the index accepted last time, since successive iterations tend to
+    accept similar steps), then all smaller α in one batch, then the larger ones. So a typical
+    iteration rolls out 2–3 trajectories instead of all ``len(alphas)``.
 
     Args:
         problem: The problem.
         traj: Current nominal trajectory.
         bp: Backward-pass output (l, L, dV).
         settings: Step sizes and ``z_min``.
+        centre: Index into ``settings.alphas`` of the first batch's middle step.
 
     Returns:
         A :class:`LineSearchResult`.
@@ -628,13 +661,12 @@ def line_search(
     s = settings or ILQRSettings()
     alphas = np.array(s.alphas)
     costs = np.full(alphas.shape, np.nan)
-    # Stage 1 tries the full step alone (usually accepted); stage 2 the rest in one batch.
-    # The largest acceptable α is chosen either way, so this equals one batch of all α.
-    for stage in (slice(0, 1), slice(1, None)):
+    n_roll = 0
+    expected = np.array([math.nan])
+    for stage in _stages(alphas.size, centre):
         a = alphas[stage]
-        if a.size == 0:
-            continue
         batch = rollout(problem, traj.u_stacked, x_nom=traj.x, l=bp.l, L=bp.L, alphas=a)
+        n_roll += a.size
         costs[stage] = batch.cost
         dcost = traj.cost - batch.cost
         expected = -a * (bp.dV[0] + a * bp.dV[1])
@@ -646,39 +678,72 @@ def line_search(
         if np.any(ok):
             i = int(np.argmax(ok))  # alphas are sorted largest first
             return LineSearchResult(
-                True, float(a[i]), batch.trajectory(i), float(dcost[i]), float(expected[i]), costs
+                accepted=True,
+                alpha=float(a[i]),
+                trajectory=batch.trajectory(i),
+                improvement=float(dcost[i]),
+                expected=float(expected[i]),
+                costs=costs,
+                index=int(stage.start + i),
+                n_rollouts=n_roll,
             )
-    return LineSearchResult(False, math.nan, None, math.nan, float(expected[-1]), costs)
+    return LineSearchResult(
+        accepted=False,
+        alpha=math.nan,
+        trajectory=None,
+        improvement=math.nan,
+        expected=float(expected[-1]),
+        costs=costs,
+        index=-1,
+        n_rollouts=n_roll,
+    )
 
 
-def gradient_norm(l: Array, u: Array) -> float:  # noqa: E741
-    """Tassa's ``mean_k max_i |l_ki| / (|u_ki| + 1)``."""
-    if l.shape[0] == 0:
-        return 0.0
-    return float(np.mean(np.max(np.abs(l) / (np.abs(u) + 1.0), axis=1)))
+def cost_gradient(lin: Linearization) -> Array:
+    """``∂J/∂u_k`` of the discrete problem at the linearisation's nominal, stacked ``[M, n_u]``.
+
+    The adjoint recursion through the phases and the switch Jacobians Γ (eqs. 11, 13, 16);
+    independent of the regularisation, so it measures optimality where the step does not.
+    """
+    out = np.empty(lin.B.shape[0:1] + lin.B.shape[2:3])
+    _k.adjoint_gradient(lin.A, lin.B, lin.hx, lin.hu, lin.starts, lin.G, lin.psix, lin.phix, out)
+    return out
+
+
+def projected_gradient_norm(
+    g: Array, u: Array, u_min: Array, u_max: Array, dt_knot: Array
+) -> float:
+    """L² norm over time of the projected gradient, ``sqrt(Σ_k |P g_k|² / Δt_k)``.
+
+    ``P`` zeroes the components whose descent direction ``−g`` points out of an active bound
+    (the first-order optimality measure of a box-constrained problem). Dividing by Δt makes
+    it the norm of the functional gradient ``g_k / Δt_k``, independent of the grid.
+    """
+    at_lo = (u <= u_min + 1e-12) & (g > 0)
+    at_hi = (u >= u_max - 1e-12) & (g < 0)
+    pg = np.where(at_lo | at_hi, 0.0, g)
+    return float(np.sqrt(np.sum(pg * pg / dt_knot[:, None])))
 
 
 def converged(
-    settings: ILQRSettings,
-    *,
-    cost: float | None = None,
-    improvement: float | None = None,
-    grad_norm: float | None = None,
-    lam: float | None = None,
-) -> int | None:
-    """Stopping rules; returns the :data:`MESSAGES` code that fires, or ``None``.
+    settings: ILQRSettings, *, cost: float, expected: float, grad_norm: float, lam: float
+) -> bool:
+    """The stopping rule (status 0): all three convergence measures are small.
 
-    * gradient rule (checked after the backward pass): ``grad_norm < tol_grad`` and λ < 1e-5;
-    * cost rule (checked after an accepted step): ``improvement < tol_fun + tol_fun_rel |J|``.
+    * ``expected``: the quadratic model's decrease for the full step, ``−(dV₁ + dV₂)``, below
+      ``tol_expected · (1 + |J|)``;
+    * ``grad_norm``: :func:`projected_gradient_norm` below ``tol_grad · (1 + |J|)``;
+    * ``lam``: the regulariser at its floor, ``λ ≤ lambda_converged``.
+
+    A small *accepted* step says nothing on its own (far from the optimum the line search often
+    shortens the step), so the size of the actual improvement is not part of the rule.
     """
-    if grad_norm is not None and lam is not None:
-        if grad_norm < settings.tol_grad and lam < 1e-5:
-            return 1
-    if improvement is not None:
-        c = 0.0 if cost is None else abs(cost)
-        if improvement < settings.tol_fun + settings.tol_fun_rel * c:
-            return 0
-    return None
+    scale = 1.0 + abs(cost)
+    return (
+        lam <= settings.lambda_converged
+        and expected <= settings.tol_expected * scale
+        and grad_norm <= settings.tol_grad * scale
+    )
 
 
 def trajectory_cost_terms(problem: HybridProblem, traj: Trajectory) -> dict[str, float]:
@@ -773,6 +838,8 @@ def solve(
     bp: BackwardPassResult | None = None
     lin: Linearization | None = None
     lin_current = False
+    gn: float | None = None  # projected gradient norm at the current nominal
+    centre = 0  # index of the step size accepted last (line-search start)
     if not math.isfinite(traj.cost):
         status = 4
     it = 0
@@ -802,32 +869,32 @@ def solve(
             _emit(history, callback, it=it, cost=traj.cost, lam=lam_used, **timing)
             break
         l_warm = bp.l
-        gn = gradient_norm(bp.l, traj.u_stacked)
-        if converged(s, grad_norm=gn, lam=lam) is not None:
-            lam, dlam = _decrease(lam, dlam, s)
-            status = 1
-            _emit(
-                history, callback, it=it, cost=traj.cost, lam=lam_used, grad_norm=gn,
-                improvement=0.0, expected=0.0, **timing,
-            )  # fmt: skip
+        if gn is None:  # once per linearisation: the gradient does not depend on λ
+            gn = projected_gradient_norm(
+                cost_gradient(lin), traj.u_stacked, umin, umax, lin.dt_knot
+            )  # type: ignore[arg-type]
+        exp_full = float(-(bp.dV[0] + bp.dV[1]))
+        info = {"grad_norm": gn, "expected_full": exp_full, **timing}
+        if converged(s, cost=traj.cost, expected=exp_full, grad_norm=gn, lam=lam):
+            status = 0
+            _emit(history, callback, it=it, cost=traj.cost, lam=lam_used, **info)
             break
-        # STEP 3: line search over α, all candidates in one batched rollout
-        ls = line_search(problem, traj, bp, s)
+        # STEP 3: line search over α in small batches, starting near the last accepted α
+        ls = line_search(problem, traj, bp, s, centre=centre)
         t3 = time.perf_counter()
         # STEP 4: accept or reject; update λ (Tassa's schedule)
         if ls.accepted:
             lam, dlam = _decrease(lam, dlam, s)
             traj = ls.trajectory  # type: ignore[assignment]
-            lin_current = False
-            status = converged(s, cost=traj.cost, improvement=ls.improvement)
+            lin_current, gn, centre = False, None, ls.index
         else:
             lam, dlam = _increase(lam, dlam, s)
-            if lam > s.lambda_max:
-                status = 3
+            if lam > s.lambda_max:  # no step improves J: optimal if the gradient vanishes
+                status = 1 if gn <= s.tol_grad * (1.0 + abs(traj.cost)) else 3
         stop = _emit(
             history, callback, it=it, cost=traj.cost, lam=lam_used, alpha=ls.alpha,
-            improvement=ls.improvement, expected=ls.expected, grad_norm=gn,
-            accepted=ls.accepted, t_line_search=t3 - t2, **timing,
+            improvement=ls.improvement, expected=ls.expected, accepted=ls.accepted,
+            n_rollouts=ls.n_rollouts, t_line_search=t3 - t2, **info,
         )  # fmt: skip
         if stop and status is None:
             status = 5

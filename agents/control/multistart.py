@@ -1,0 +1,211 @@
+"""Multi-start iLQR: solve one problem from several initial command sequences, keep the best.
+
+iLQR converges to a local optimum of its initial guess; the brachiation problems have several
+(README: two optima of the lone brachiation 15 % apart). :func:`solve_multistart` screens every
+start with a short iteration budget, continues the most promising ``keep`` to convergence and
+returns the best. Starts run in worker processes; the result depends only on the starts and the
+settings, never on the number of workers (ties are broken by start index).
+
+Generic start families are here (:func:`mid_box_controls`, :func:`random_controls`); robot
+recipes add their own (e.g. pumping square waves for a swing-up).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import multiprocessing as mp
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from .ilqr import ILQRResult, ILQRSettings, solve
+from .ocp import HybridProblem
+from .types import Array
+
+__all__ = [
+    "MultiStartSettings",
+    "MultiStartResult",
+    "mid_box_controls",
+    "random_controls",
+    "resolve_workers",
+    "solve_many",
+    "solve_multistart",
+]
+
+
+@dataclass(frozen=True)
+class MultiStartSettings:
+    """Budget of a multi-start solve.
+
+    Attributes:
+        screen_iter: Iterations every start gets in the screening round.
+        keep: Number of screened starts (lowest J) continued to convergence.
+        workers: Worker processes; ``None`` = one per core (``os.cpu_count()``), ``1`` = in
+            this process.
+    """
+
+    screen_iter: int = 300
+    keep: int = 2
+    workers: int | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("screen_iter", "keep"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+        if self.workers is not None:
+            resolve_workers(self.workers)
+
+
+@dataclass(frozen=True)
+class MultiStartResult:
+    """Outcome of :func:`solve_multistart`.
+
+    Attributes:
+        best: The lowest-cost result (ties: the lowest start index).
+        index: Index of the start that produced it.
+        screened_costs: J of every start after screening ``[n_starts]`` (``inf`` if failed).
+        final_costs: J after the continuation (``nan`` for starts not continued).
+        results: Final result per continued start (``None`` for the others).
+    """
+
+    best: ILQRResult
+    index: int
+    screened_costs: Array
+    final_costs: Array
+    results: list[ILQRResult | None]
+
+    @property
+    def n_starts(self) -> int:
+        """Number of starts tried."""
+        return len(self.screened_costs)
+
+
+def resolve_workers(workers: int | None) -> int:
+    """``None`` → one per core; otherwise a positive int (``ValueError`` if not)."""
+    if workers is None:
+        return max(1, os.cpu_count() or 1)
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive int or None, got {workers!r}")
+    return workers
+
+
+def mid_box_controls(problem: HybridProblem) -> list[Array]:
+    """Every command at the centre of the box, per phase."""
+    mid = 0.5 * (problem.u_min + problem.u_max)
+    return [np.tile(mid, (n, 1)) for n in problem.n_steps]
+
+
+def random_controls(
+    problem: HybridProblem, rng: np.random.Generator | int | None, correlation_time: float = 0.2
+) -> list[Array]:
+    """A smooth random command sequence inside the box, per phase.
+
+    Gaussian noise low-pass filtered with time constant ``correlation_time`` [s], scaled to
+    0.7 of the box's half-width (standard deviation) around its centre, then clipped.
+    """
+    if not (math.isfinite(correlation_time) and correlation_time > 0):
+        raise ValueError(f"correlation_time must be positive, got {correlation_time!r}")
+    gen = np.random.default_rng(rng)
+    mid, half = 0.5 * (problem.u_min + problem.u_max), 0.5 * (problem.u_max - problem.u_min)
+    out = []
+    for ph in problem.phases:
+        a = math.exp(-ph.dt / correlation_time)
+        w = gen.standard_normal((ph.n_steps, problem.n_u))
+        z = np.empty_like(w)
+        z[0] = w[0]
+        for k in range(1, ph.n_steps):
+            z[k] = a * z[k - 1] + math.sqrt(1 - a * a) * w[k]
+        out.append(problem.clip(mid + 0.7 * half * z))
+    return out
+
+
+def _solve_one(args: tuple) -> ILQRResult:
+    problem, u0, settings = args
+    return solve(problem, u0, settings)
+
+
+def solve_many(
+    jobs: Sequence[tuple[HybridProblem, object, ILQRSettings]],
+    workers: int | None = None,
+    on_done: Callable[[], None] | None = None,
+) -> list[ILQRResult]:
+    """``[solve(problem, u0, settings) for problem, u0, settings in jobs]`` in worker processes.
+
+    The results are in job order and do not depend on ``workers``.
+    """
+    return _map(_solve_one, list(jobs), resolve_workers(workers), on_done)
+
+
+def _map(fn, jobs: list, workers: int, on_done: Callable[[], None] | None) -> list:
+    if not jobs:
+        return []
+    if workers == 1 or len(jobs) == 1:
+        out = []
+        for job in jobs:
+            out.append(fn(job))
+            if on_done is not None:
+                on_done()
+        return out
+    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context(method)) as ex:
+        futures = [ex.submit(fn, job) for job in jobs]
+        for f in futures:
+            f.result()
+            if on_done is not None:
+                on_done()
+        return [f.result() for f in futures]
+
+
+def solve_multistart(
+    problem: HybridProblem,
+    starts: Sequence[Sequence[Array] | Array | ILQRResult],
+    settings: ILQRSettings | None = None,
+    multistart: MultiStartSettings | None = None,
+    on_done: Callable[[], None] | None = None,
+) -> MultiStartResult:
+    """Solve ``problem`` from every start; continue the best ``keep``; return the best.
+
+    Args:
+        problem: The problem.
+        starts: Initial commands (per phase or stacked) or warm-start results, one per start.
+        settings: iLQR settings of the continuation (the screening uses the same settings
+            with ``max_iter = screen_iter``).
+        multistart: Budget and workers.
+        on_done: Called once per finished solve (progress bars).
+
+    Returns:
+        A :class:`MultiStartResult`. Deterministic for given starts and settings: the worker
+        count only changes the wall time.
+    """
+    if len(starts) == 0:
+        raise ValueError("starts must hold at least one initial guess")
+    s = settings or ILQRSettings()
+    ms = multistart or MultiStartSettings()
+    workers = resolve_workers(ms.workers)
+    screen = dataclasses.replace(s, max_iter=min(ms.screen_iter, s.max_iter), warn=False)
+    first = _map(_solve_one, [(problem, u0, screen) for u0 in starts], workers, on_done)
+    screened = np.array([r.cost if math.isfinite(r.cost) else math.inf for r in first])
+    order = sorted(range(len(first)), key=lambda i: (screened[i], i))[: ms.keep]
+    pending = [i for i in order if first[i].status == 2]  # hit the screening cap: continue
+    cont = _map(_solve_one, [(problem, first[i], s) for i in pending], workers, on_done)
+    results: list[ILQRResult | None] = [None] * len(first)
+    for i in order:
+        results[i] = first[i]
+    for i, r in zip(pending, cont, strict=True):
+        results[i] = r
+    final = np.full(len(first), np.nan)
+    for i in order:
+        final[i] = results[i].cost  # type: ignore[union-attr]
+    best_i = min(order, key=lambda i: (final[i], i))
+    return MultiStartResult(
+        best=results[best_i],  # type: ignore[arg-type]
+        index=int(best_i),
+        screened_costs=screened,
+        final_costs=final,
+        results=results,
+    )
