@@ -1,0 +1,267 @@
+"""Evaluate and reload trained SB3 agents on their task, scored by the env's own cost J.
+
+A saved agent is a folder with ``model.zip`` (SB3), ``vecnormalize.pkl`` (SB3's
+``VecNormalize`` statistics, when the agent was trained with them) and ``agent.json`` (what
+the env around it was: task, plant, helper wrappers), written by
+:func:`agents.baselines.train.train`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .tasks import TaskSpec, make_task_env
+
+__all__ = [
+    "AgentSpec",
+    "Evaluation",
+    "LoadedAgent",
+    "make_vec_env",
+    "evaluate_agent",
+    "load_agent",
+    "ALGO_NAMES",
+    "algo_class",
+]
+
+ALGO_NAMES: tuple[str, ...] = ("ppo", "sac", "td3")
+
+
+def algo_class(algo: str) -> Any:
+    """The stable-baselines3 class of ``"ppo"``, ``"sac"`` or ``"td3"``."""
+    from stable_baselines3 import PPO, SAC, TD3
+
+    classes = {"ppo": PPO, "sac": SAC, "td3": TD3}
+    if algo not in classes:
+        raise ValueError(f"algo must be one of {ALGO_NAMES}, got {algo!r}")
+    return classes[algo]
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """Everything needed to rebuild the env a saved agent acts in (``agent.json``).
+
+    Attributes:
+        algo: ``"ppo"``, ``"sac"`` or ``"td3"``.
+        task: The task.
+        model: Plant the agent was (last) trained on, ``"true"`` or ``"nominal"``.
+        mass_change: Δm [kg] of the true plant, ``None`` for the registered one.
+        env_wrapper: Helper wrappers (zoo-style list, see :mod:`agents.baselines.wrappers`).
+        normalize: ``VecNormalize`` keyword arguments, ``None`` if not used.
+    """
+
+    algo: str
+    task: TaskSpec
+    model: str = "true"
+    mass_change: float | None = None
+    env_wrapper: list[Any] = field(default_factory=list)
+    normalize: dict[str, Any] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> AgentSpec:
+        """Inverse of :meth:`to_dict`."""
+        t = dict(d["task"])
+        t["bars"] = tuple(t["bars"])
+        return cls(
+            algo=d["algo"],
+            task=TaskSpec(**t),
+            model=d["model"],
+            mass_change=d.get("mass_change"),
+            env_wrapper=list(d.get("env_wrapper", [])),
+            normalize=d.get("normalize"),
+        )
+
+
+def make_vec_env(
+    spec: AgentSpec,
+    n_envs: int = 1,
+    model: str | None = None,
+    monitor_dir: Path | None = None,
+    vec_env: str = "dummy",
+) -> Any:
+    """A ``DummyVecEnv``/``SubprocVecEnv`` of ``n_envs`` task envs (Monitor inside the helpers).
+
+    Args:
+        spec: Task, plant and helpers.
+        n_envs: Number of env copies.
+        model: Plant override (``"true"``/``"nominal"``); default ``spec.model``.
+        monitor_dir: Folder of the Monitor CSVs (``None``: not written).
+        vec_env: ``"dummy"`` (one process) or ``"subproc"`` (one process per env).
+    """
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    if vec_env not in ("dummy", "subproc"):
+        raise ValueError(f"vec_env must be 'dummy' or 'subproc', got {vec_env!r}")
+    plant = spec.model if model is None else model
+    mass = spec.mass_change if plant == "true" else None
+    fns = []
+    for i in range(n_envs):
+        path = None if monitor_dir is None else str(Path(monitor_dir) / f"env{i}")
+        fns.append(_EnvFactory(spec.task, plant, mass, path, spec.env_wrapper))
+    cls = DummyVecEnv if vec_env == "dummy" else SubprocVecEnv
+    return cls(fns)
+
+
+@dataclass(frozen=True)
+class _EnvFactory:
+    """Picklable env constructor (``SubprocVecEnv`` sends it to its workers)."""
+
+    task: TaskSpec
+    model: str
+    mass_change: float | None
+    monitor_file: str | None
+    wrappers: list[Any]
+
+    def __call__(self) -> Any:
+        import brachiation_env  # noqa: F401 (registers the ids in a fresh process)
+
+        return make_task_env(
+            self.task, self.model, self.mass_change, self.monitor_file, list(self.wrappers)
+        )
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Deterministic-policy episodes on a task, scored by the env's own cost.
+
+    Attributes:
+        episodes: Number of episodes.
+        success_rate: Fraction of episodes in which every grasp was within ε_T = 0.04 m.
+        final_distance_m: Mean gripper-to-bar distance [m] at the last grasp (or the end).
+        min_distance_m: Mean closest approach [m] to the bar of the phase the episode ended in.
+        J: Mean cost J = −(the env's episode return).
+        env_steps: Env steps the evaluation took.
+        per_episode: One dict per episode (``J``, ``is_success``, distances, ``length``).
+    """
+
+    episodes: int
+    success_rate: float
+    final_distance_m: float
+    min_distance_m: float
+    J: float
+    env_steps: int
+    per_episode: list[dict[str, Any]]
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict."""
+        return asdict(self)
+
+
+def evaluate_agent(
+    model: Any, venv: Any, n_episodes: int = 1, deterministic: bool = True
+) -> Evaluation:
+    """Run ``n_episodes`` with SB3's ``evaluate_policy`` and collect the task's statistics.
+
+    The episode return comes from the ``Monitor`` inside the helper wrappers, i.e. the env's
+    own reward (``−J``), whatever shaping the agent was trained with.
+
+    Args:
+        model: A stable-baselines3 model.
+        venv: Its evaluation ``VecEnv`` (``VecNormalize`` with ``training=False`` if used).
+        n_episodes: Episodes (the env and a deterministic policy are deterministic, so one
+            episode already is the evaluation; more only repeat it).
+        deterministic: Use the policy's mean action.
+    """
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    if isinstance(n_episodes, bool) or not isinstance(n_episodes, int) or n_episodes < 1:
+        raise ValueError(f"n_episodes must be an int >= 1, got {n_episodes!r}")
+    stats: list[dict[str, Any]] = []
+
+    def collect(locals_: dict[str, Any], _globals: dict[str, Any]) -> None:
+        if locals_["done"] and "episode" in locals_["info"]:
+            info = locals_["info"]
+            stats.append(_episode_record(info))
+
+    returns, lengths = evaluate_policy(
+        model,
+        venv,
+        n_eval_episodes=n_episodes,
+        deterministic=deterministic,
+        return_episode_rewards=True,
+        callback=collect,
+    )
+    return summarise_episodes(stats, int(np.sum(lengths)))
+
+
+def _episode_record(info: dict[str, Any]) -> dict[str, Any]:
+    ep = info["episode"]
+    return {
+        "J": -float(ep["r"]),
+        "length": int(ep["l"]),
+        "is_success": bool(info["is_success"]),
+        "final_distance_m": float(info["final_distance_m"]),
+        "min_distance_m": float(info["min_distance_m"]),
+        "phases_grasped": int(info["phases_grasped"]),
+        "grasp_distances_m": [float(g) for g in info.get("grasp_distances_m", [])],
+    }
+
+
+def summarise_episodes(stats: list[dict[str, Any]], env_steps: int) -> Evaluation:
+    """Means over episode records (see :class:`Evaluation`)."""
+    if not stats:
+        raise ValueError("no finished episode to summarise")
+
+    def mean(key: str) -> float:
+        v = float(np.mean([s[key] for s in stats]))
+        return v if math.isfinite(v) else float(np.finfo(float).max)
+
+    return Evaluation(
+        episodes=len(stats),
+        success_rate=mean("is_success"),
+        final_distance_m=mean("final_distance_m"),
+        min_distance_m=mean("min_distance_m"),
+        J=mean("J"),
+        env_steps=env_steps,
+        per_episode=stats,
+    )
+
+
+@dataclass
+class LoadedAgent:
+    """A saved agent and its evaluation env (statistics frozen)."""
+
+    model: Any
+    env: Any
+    spec: AgentSpec
+    path: Path
+
+    def evaluate(self, n_episodes: int = 1) -> Evaluation:
+        """Deterministic evaluation on the env the agent was saved with."""
+        return evaluate_agent(self.model, self.env, n_episodes)
+
+
+def load_agent(path: str | Path, model: str | None = None) -> LoadedAgent:
+    """Load ``model.zip`` (+ ``vecnormalize.pkl``) from a run folder, with a fresh eval env.
+
+    Args:
+        path: The run folder (``brachiation baseline --out``) or its ``agent`` subfolder.
+        model: Plant to evaluate on (``"true"``/``"nominal"``); default the one it trained on.
+
+    Raises:
+        FileNotFoundError: No ``agent.json``/``model.zip`` in the folder.
+    """
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    path = Path(path)
+    if not (path / "agent.json").exists() and (path / "agent" / "agent.json").exists():
+        path = path / "agent"
+    if not (path / "agent.json").exists() or not (path / "model.zip").exists():
+        raise FileNotFoundError(f"{path} holds no saved agent (agent.json and model.zip)")
+    spec = AgentSpec.from_dict(json.loads((path / "agent.json").read_text()))
+    venv = make_vec_env(spec, 1, model=model)
+    if spec.normalize is not None:
+        venv = VecNormalize.load(str(path / "vecnormalize.pkl"), venv)
+        venv.training = False
+        venv.norm_reward = False
+    agent = algo_class(spec.algo).load(str(path / "model.zip"), env=venv, device="cpu")
+    return LoadedAgent(agent, venv, spec, path)

@@ -1,0 +1,557 @@
+"""Train PPO, SAC or TD3 (stable-baselines3 as published) on a brachiation task.
+
+Hyperparameters come from per-task YAML files in ``agents/baselines/configs/`` in the
+rl-baselines3-zoo format (one entry per algorithm: ``n_timesteps``, ``policy``, ``n_envs``,
+``normalize``, ``env_wrapper``, TD3's ``noise_type``/``noise_std``, ``lin_<x>`` schedules, then
+the algorithm's own keyword arguments). Each file says which zoo entries it started from.
+
+:func:`train` writes into a run folder: ``agent/`` (``model.zip``, ``vecnormalize.pkl``,
+``agent.json``), ``monitor/`` (SB3 ``Monitor`` CSVs of the training episodes), ``logs/``
+(SB3's ``progress.csv``), ``curve.csv`` (the learning curve) and ``evaluations.npz``
+(``EvalCallback``'s record); the caller writes ``results.json`` from the returned
+:class:`BaselineResult`.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import math
+import platform
+import time
+from dataclasses import asdict, dataclass, field, replace
+from importlib import metadata, resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .evaluate import (
+    ALGO_NAMES,
+    AgentSpec,
+    Evaluation,
+    _episode_record,
+    algo_class,
+    evaluate_agent,
+    load_agent,
+    make_vec_env,
+    summarise_episodes,
+)
+from .tasks import TASK_NAMES, TaskSpec, task_spec
+from .wrappers import wrapper_names
+
+__all__ = [
+    "BaselineConfig",
+    "BaselineResult",
+    "CurvePoint",
+    "load_hyperparams",
+    "config_path",
+    "train",
+    "package_versions",
+]
+
+_ZOO_KEYS = ("n_timesteps", "policy", "n_envs", "normalize", "env_wrapper", "eval_freq")
+
+
+@dataclass(frozen=True)
+class BaselineConfig:
+    """One training run (``brachiation baseline``).
+
+    Attributes:
+        algo: ``"ppo"``, ``"sac"`` or ``"td3"``.
+        task: ``"swing-up"``, ``"brachiation"`` or ``"multi"``.
+        phase: Which brachiation (1 or 2) for ``task="brachiation"``.
+        seed: Seed of the policy, SB3's RNGs and the envs.
+        timesteps: Training env steps; ``None`` takes the YAML's ``n_timesteps``.
+        model: Plant to train on, ``"true"`` or ``"nominal"``.
+        mass_change: Δm [kg] of the true plant; ``None`` for the registered −0.15 kg.
+        helpers: Use the YAML's ``env_wrapper`` and ``normalize`` (``False``: the env as is).
+        from_nominal: Run folder of an agent trained on the nominal model to fine-tune on the
+            true plant (only true-plant steps are counted).
+        eval_freq: Env steps between evaluations; ``None`` takes the YAML's ``eval_freq``.
+        n_eval_episodes: Episodes per evaluation (deterministic env and policy: 1 suffices).
+        vec_env: ``"dummy"`` or ``"subproc"`` for the training envs.
+        config_file: YAML file to read instead of the shipped one for the task.
+        overrides: Hyperparameters replacing the YAML's (zoo keys or the algorithm's).
+        torch_threads: ``torch.set_num_threads`` for this run.
+        progress: Show a progress bar.
+    """
+
+    algo: str = "sac"
+    task: str = "brachiation"
+    phase: int = 1
+    seed: int = 0
+    timesteps: int | None = None
+    model: str = "true"
+    mass_change: float | None = None
+    helpers: bool = True
+    from_nominal: str | None = None
+    eval_freq: int | None = None
+    n_eval_episodes: int = 1
+    vec_env: str = "dummy"
+    config_file: str | None = None
+    overrides: dict[str, Any] = field(default_factory=dict)
+    torch_threads: int = 1
+    progress: bool = False
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGO_NAMES:
+            raise ValueError(f"algo must be one of {ALGO_NAMES}, got {self.algo!r}")
+        if self.task not in TASK_NAMES:
+            raise ValueError(f"task must be one of {TASK_NAMES}, got {self.task!r}")
+        if self.model not in ("true", "nominal"):
+            raise ValueError(f"model must be 'true' or 'nominal', got {self.model!r}")
+        for name in ("timesteps", "eval_freq"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+                raise ValueError(f"{name} must be None or an int >= 1, got {v!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
+        if self.from_nominal is not None and self.model != "true":
+            raise ValueError("from_nominal fine-tunes on the true plant; use model='true'")
+        if self.vec_env not in ("dummy", "subproc"):
+            raise ValueError(f"vec_env must be 'dummy' or 'subproc', got {self.vec_env!r}")
+
+    @property
+    def task_spec(self) -> TaskSpec:
+        """The task."""
+        return task_spec(self.task, self.phase)
+
+    @property
+    def label(self) -> str:
+        """Run label, e.g. ``"brachiation1-sac-s0"``."""
+        tag = "" if self.helpers else "-plain"
+        tag += "-ft" if self.from_nominal else ("-nominal" if self.model == "nominal" else "")
+        return f"{self.task_spec.label}-{self.algo}{tag}-s{self.seed}"
+
+
+def config_path(task: TaskSpec | str) -> Path:
+    """The shipped YAML of a task (``configs/<task>.yaml``; both brachiations share one)."""
+    name = task.name if isinstance(task, TaskSpec) else task
+    if name not in TASK_NAMES:
+        raise ValueError(f"task must be one of {TASK_NAMES}, got {name!r}")
+    return Path(str(resources.files("agents.baselines").joinpath(f"configs/{name}.yaml")))
+
+
+def load_hyperparams(algo: str, task: str, path: str | Path | None = None) -> dict[str, Any]:
+    """The zoo-style hyperparameter entry of ``algo`` in a task's YAML (a fresh dict)."""
+    import yaml
+
+    file = Path(path) if path is not None else config_path(task)
+    data = yaml.safe_load(file.read_text())
+    if not isinstance(data, dict) or algo not in data:
+        raise ValueError(f"{file} has no entry for {algo!r} (entries: {sorted(data or {})})")
+    return copy.deepcopy(data[algo])
+
+
+class LinearSchedule:
+    """Zoo's ``lin_<x>``: the value falls linearly from ``x`` to 0 over training."""
+
+    def __init__(self, initial: float) -> None:
+        self.initial = float(initial)
+
+    def __call__(self, progress_remaining: float) -> float:
+        return progress_remaining * self.initial
+
+    def __repr__(self) -> str:
+        return f"lin_{self.initial}"
+
+
+def _schedule(value: Any) -> Any:
+    if isinstance(value, str) and value.startswith("lin_"):
+        return LinearSchedule(float(value[4:]))
+    return value
+
+
+def _policy_kwargs(pk: dict[str, Any] | None) -> dict[str, Any] | None:
+    if pk is None:
+        return None
+    import torch.nn as nn
+
+    pk = dict(pk)
+    acts = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "leaky_relu": nn.LeakyReLU}
+    if "activation_fn" in pk:
+        name = pk["activation_fn"]
+        if name not in acts:
+            raise ValueError(f"activation_fn must be one of {sorted(acts)}, got {name!r}")
+        pk["activation_fn"] = acts[name]
+    return pk
+
+
+def algo_kwargs(algo: str, hp: dict[str, Any], n_actions: int) -> dict[str, Any]:
+    """The algorithm's keyword arguments from a zoo entry (zoo-only keys removed)."""
+    kw = {k: v for k, v in hp.items() if k not in _ZOO_KEYS}
+    for key in ("learning_rate", "clip_range"):
+        if key in kw:
+            kw[key] = _schedule(kw[key])
+    if "train_freq" in kw and isinstance(kw["train_freq"], list):
+        kw["train_freq"] = tuple(kw["train_freq"])
+    if "policy_kwargs" in kw:
+        kw["policy_kwargs"] = _policy_kwargs(kw["policy_kwargs"])
+    noise_type = kw.pop("noise_type", None)
+    noise_std = float(kw.pop("noise_std", 0.1))
+    if noise_type is not None:
+        from stable_baselines3.common.noise import (
+            NormalActionNoise,
+            OrnsteinUhlenbeckActionNoise,
+        )
+
+        mean, sigma = np.zeros(n_actions), noise_std * np.ones(n_actions)
+        if noise_type == "normal":
+            kw["action_noise"] = NormalActionNoise(mean, sigma)
+        elif noise_type == "ornstein-uhlenbeck":
+            kw["action_noise"] = OrnsteinUhlenbeckActionNoise(mean, sigma)
+        else:
+            raise ValueError(
+                f"noise_type must be 'normal' or 'ornstein-uhlenbeck', got {noise_type!r}"
+            )
+    return kw
+
+
+def _normalize_kwargs(value: Any) -> dict[str, Any] | None:
+    if value is None or value is False:
+        return None
+    if value is True:
+        return {"norm_obs": True, "norm_reward": True}
+    if isinstance(value, dict):
+        return dict(value)
+    raise ValueError(f"normalize must be a bool or a mapping, got {value!r}")
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of Python and the packages a run depends on."""
+    out = {"python": platform.python_version()}
+    for pkg in ("brachiation-ilqgld", "stable-baselines3", "torch", "gymnasium", "numpy"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+@dataclass(frozen=True)
+class CurvePoint:
+    """One evaluation of the learning curve.
+
+    Attributes:
+        env_steps: Training env steps so far (on the plant trained on).
+        episodes: Training episodes finished so far.
+        train_successes: Training episodes so far that ended in success.
+        success_rate: Evaluation success rate (within ε_T at every grasp).
+        final_distance_m: Evaluation gripper-to-bar distance [m] at the last grasp (or end).
+        min_distance_m: Evaluation closest approach [m].
+        J: Evaluation cost (−return of the env).
+        wall_time_s: Seconds since training started.
+    """
+
+    env_steps: int
+    episodes: int
+    train_successes: int
+    success_rate: float
+    final_distance_m: float
+    min_distance_m: float
+    J: float
+    wall_time_s: float
+
+
+@dataclass
+class BaselineResult:
+    """Everything a run measured (``results.json``)."""
+
+    config: BaselineConfig
+    hyperparams: dict[str, Any]
+    agent: AgentSpec
+    timesteps: int
+    curve: list[CurvePoint]
+    final: Evaluation
+    train_episodes: int
+    first_success: dict[str, Any] | None
+    best_train_distance_m: float
+    eval_env_steps: int
+    wall_time_s: float
+    pretraining: dict[str, Any] | None
+    versions: dict[str, str]
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``results.json`` record."""
+        hp = {
+            k: (repr(v) if isinstance(v, LinearSchedule) else v)
+            for k, v in self.hyperparams.items()
+        }
+        return {
+            "kind": "baseline",
+            "label": self.config.label,
+            "method": self.config.algo.upper() + ("" if self.config.helpers else " (env as is)"),
+            "algo": self.config.algo,
+            "task": self.agent.task.label,
+            "config": asdict(self.config),
+            "hyperparams": hp,
+            "agent": self.agent.to_dict(),
+            "timesteps": self.timesteps,
+            "true_plant_steps": self.timesteps if self.agent.model == "true" else 0,
+            "train_episodes": self.train_episodes,
+            "first_success": self.first_success,
+            "best_train_distance_m": self.best_train_distance_m,
+            "final": self.final.to_dict(),
+            "curve": [asdict(p) for p in self.curve],
+            "eval_env_steps": self.eval_env_steps,
+            "wall_time_s": self.wall_time_s,
+            "train_steps_per_s": self.timesteps / self.wall_time_s if self.wall_time_s > 0 else 0.0,
+            "pretraining": self.pretraining,
+            "versions": self.versions,
+        }
+
+
+def _curve_callback(eval_env: Any, eval_freq: int, n_eval: int, curve_file: Path, t0: float):
+    """An SB3 ``EvalCallback`` that also records the task statistics and training successes."""
+    from stable_baselines3.common.callbacks import EvalCallback
+
+    class CurveCallback(EvalCallback):
+        def __init__(self) -> None:
+            super().__init__(
+                eval_env,
+                n_eval_episodes=n_eval,
+                eval_freq=eval_freq,
+                log_path=str(curve_file.parent),
+                deterministic=True,
+                verbose=0,
+                warn=False,
+            )
+            self.curve: list[CurvePoint] = []
+            self.episodes = 0
+            self.successes = 0
+            self.first_success: dict[str, Any] | None = None
+            self.best_distance = math.inf
+            self.eval_steps = 0
+            self._stats: list[dict[str, Any]] = []
+            self._t0 = t0
+
+        def _log_success_callback(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
+            super()._log_success_callback(locals_, globals_)
+            if locals_["done"] and "episode" in locals_["info"]:
+                self._stats.append(_episode_record(locals_["info"]))
+
+        def add_point(self, ev: Evaluation) -> None:
+            self.eval_steps += ev.env_steps
+            p = CurvePoint(
+                int(self.num_timesteps),
+                self.episodes,
+                self.successes,
+                ev.success_rate,
+                ev.final_distance_m,
+                ev.min_distance_m,
+                ev.J,
+                time.perf_counter() - self._t0,
+            )
+            self.curve.append(p)
+            new = not curve_file.exists()
+            with curve_file.open("a", newline="") as fh:
+                w = csv.writer(fh)
+                if new:
+                    w.writerow(list(asdict(p)))
+                w.writerow(list(asdict(p).values()))
+
+        def _on_step(self) -> bool:
+            for info in self.locals["infos"]:
+                if "episode" in info:
+                    self.episodes += 1
+                    self.best_distance = min(self.best_distance, float(info["final_distance_m"]))
+                    if info["is_success"]:
+                        self.successes += 1
+                        if self.first_success is None:
+                            self.first_success = {
+                                "env_steps": int(self.num_timesteps),
+                                "episodes": self.episodes,
+                                "final_distance_m": float(info["final_distance_m"]),
+                                "J": -float(info["episode"]["r"]),
+                            }
+            # the last step's evaluation is the final one, taken after the last update
+            due = (
+                self.eval_freq > 0
+                and self.n_calls % self.eval_freq == 0
+                and self.num_timesteps < self.model._total_timesteps
+            )
+            if not due:
+                return True
+            self._stats = []
+            keep = super()._on_step()
+            self.add_point(
+                summarise_episodes(self._stats, int(np.sum(self.evaluations_length[-1])))
+            )
+            return keep
+
+    return CurveCallback()
+
+
+def _progress_callback(total: int):
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm import tqdm
+
+    class Progress(BaseCallback):
+        def _on_training_start(self) -> None:
+            self.bar = tqdm(total=total, unit=" steps", mininterval=1.0)
+
+        def _on_step(self) -> bool:
+            self.bar.update(self.training_env.num_envs)
+            return True
+
+        def _on_training_end(self) -> None:
+            self.bar.close()
+
+    return Progress()
+
+
+def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
+    """Train, evaluate and save one agent into the folder ``out`` (see the module docstring).
+
+    Args:
+        config: The run.
+        out: Folder to write into (created; its files are overwritten).
+
+    Returns:
+        The run's measurements; ``result.to_dict()`` is the ``results.json`` record.
+    """
+    import torch
+    from stable_baselines3.common.callbacks import CallbackList
+    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    torch.set_num_threads(config.torch_threads)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "curve.csv").unlink(missing_ok=True)
+    task = config.task_spec
+    pretraining = None
+    if config.from_nominal is not None:
+        src = load_agent(config.from_nominal)
+        if src.spec.model != "nominal" or src.spec.task != task or src.spec.algo != config.algo:
+            raise ValueError(
+                f"--from-nominal {config.from_nominal}: need a {config.algo} agent trained on the "
+                f"nominal model on {task.label}, got {src.spec.algo} on {src.spec.model} / "
+                f"{src.spec.task.label}"
+            )
+        spec = replace(src.spec, model="true", mass_change=config.mass_change)
+        hp = load_hyperparams(config.algo, config.task, config.config_file)
+        hp.update(config.overrides)
+        pretraining = _pretraining_record(Path(config.from_nominal))
+        src.env.close()
+    else:
+        hp = load_hyperparams(config.algo, config.task, config.config_file)
+        hp.update(config.overrides)
+        wrappers = hp.get("env_wrapper") or []
+        wrapper_names(wrappers)  # validate
+        if not config.helpers:
+            wrappers, hp["normalize"] = [], False
+        wrappers = _with_gamma(wrappers, float(hp.get("gamma", 0.99)))
+        spec = AgentSpec(
+            config.algo,
+            task,
+            config.model,
+            config.mass_change if config.model == "true" else None,
+            wrappers,
+            _normalize_kwargs(hp.get("normalize")),
+        )
+    timesteps = int(config.timesteps or float(hp["n_timesteps"]))
+    n_envs = int(hp.get("n_envs", 1))
+    eval_freq = int(config.eval_freq or hp.get("eval_freq", max(1, timesteps // 10)))
+
+    venv = make_vec_env(spec, n_envs, monitor_dir=out / "monitor", vec_env=config.vec_env)
+    eval_env = make_vec_env(spec, 1)
+    if spec.normalize is not None:
+        if config.from_nominal is not None:
+            venv = VecNormalize.load(str(Path(src.path) / "vecnormalize.pkl"), venv)
+            venv.training = True
+        else:
+            venv = VecNormalize(venv, gamma=float(hp.get("gamma", 0.99)), **spec.normalize)
+        eval_env = VecNormalize(
+            eval_env, training=False, **{**spec.normalize, "norm_reward": False}
+        )
+    cls = algo_class(config.algo)
+    n_actions = int(venv.action_space.shape[0])
+    if config.from_nominal is not None:
+        model = cls.load(
+            str(Path(src.path) / "model.zip"), env=venv, device="cpu", seed=config.seed
+        )
+        if hasattr(model, "learning_starts"):
+            model.learning_starts = 0  # the replay buffer starts empty: act with the policy
+    else:
+        kw = algo_kwargs(config.algo, hp, n_actions)
+        model = cls(hp.get("policy", "MlpPolicy"), venv, seed=config.seed, device="cpu", **kw)
+    model.set_logger(configure(str(out / "logs"), ["csv"]))
+
+    t0 = time.perf_counter()
+    cb = _curve_callback(
+        eval_env, max(1, eval_freq // n_envs), config.n_eval_episodes, out / "curve.csv", t0
+    )
+    cb.init_callback(model)
+    cb.add_point(_evaluate_now(model, venv, eval_env, config.n_eval_episodes))  # step 0
+    callbacks = [cb] + ([_progress_callback(timesteps)] if config.progress else [])
+    model.learn(
+        total_timesteps=timesteps, callback=CallbackList(callbacks), reset_num_timesteps=True
+    )
+    wall = time.perf_counter() - t0
+    final = _evaluate_now(model, venv, eval_env, config.n_eval_episodes)
+    cb.add_point(final)
+
+    agent_dir = out / "agent"
+    agent_dir.mkdir(exist_ok=True)
+    model.save(str(agent_dir / "model.zip"))
+    if spec.normalize is not None:
+        venv.save(str(agent_dir / "vecnormalize.pkl"))
+    import json
+
+    (agent_dir / "agent.json").write_text(json.dumps(spec.to_dict(), indent=2))
+    venv.close()
+    eval_env.close()
+    return BaselineResult(
+        config=config,
+        hyperparams={k: v for k, v in hp.items()},
+        agent=spec,
+        timesteps=int(model.num_timesteps),
+        curve=cb.curve,
+        final=final,
+        train_episodes=cb.episodes,
+        first_success=cb.first_success,
+        best_train_distance_m=cb.best_distance if math.isfinite(cb.best_distance) else None,
+        eval_env_steps=cb.eval_steps,
+        wall_time_s=wall,
+        pretraining=pretraining,
+        versions=package_versions(),
+    )
+
+
+def _with_gamma(wrappers: list[Any], gamma: float) -> list[Any]:
+    out: list[Any] = []
+    for item in wrappers:
+        if item == "potential_shaping":
+            item = {"potential_shaping": {"gamma": gamma}}
+        elif isinstance(item, dict) and "potential_shaping" in item:
+            kwargs = dict(item["potential_shaping"] or {})
+            kwargs.setdefault("gamma", gamma)
+            item = {"potential_shaping": kwargs}
+        out.append(item)
+    return out
+
+
+def _evaluate_now(model: Any, venv: Any, eval_env: Any, n: int) -> Evaluation:
+    from stable_baselines3.common.vec_env import sync_envs_normalization
+
+    if model.get_vec_normalize_env() is not None:
+        sync_envs_normalization(venv, eval_env)
+    return evaluate_agent(model, eval_env, n)
+
+
+def _pretraining_record(src: Path) -> dict[str, Any]:
+    import json
+
+    rec: dict[str, Any] = {"from": str(src)}
+    res = src / "results.json"
+    if res.exists():
+        d = json.loads(res.read_text())
+        rec.update(
+            nominal_steps=d.get("timesteps"),
+            nominal_episodes=d.get("train_episodes"),
+            nominal_wall_time_s=d.get("wall_time_s"),
+            nominal_final=d.get("final"),
+        )
+    return rec

@@ -1,0 +1,176 @@
+"""Named, optional RL helpers (Gymnasium wrappers). None of them changes the scored cost.
+
+Every comparison scores the env's own return (``−J``), which SB3's ``Monitor`` records *inside*
+these wrappers (:func:`agents.baselines.tasks.make_task_env`). The helpers only change what
+the learner sees, each against one difficulty measured in ``/work/shared/RL_NOTES.md``:
+
+| name | flag in ``env_wrapper`` | what the learner sees |
+|---|---|---|
+| :class:`TimeObservation` | ``time_observation`` | the observation plus the elapsed fraction of the episode, t / T ∈ [0, 1] (the terminal cost is charged at T, which the env's observation does not show) |
+| :class:`PotentialShaping` | ``potential_shaping`` | ``r + γΦ(s′) − Φ(s)`` with Φ = −scale · (distance to the current bar + the distances of the phases still to come); Φ = 0 at the episode's end, so every policy's return changes by the same constant −Φ(s₀) (Ng et al., 1999) |
+| :class:`HorizonTermination` | ``horizon_termination`` | the env's time-limit end reported as ``terminated`` (the task's horizon is part of the problem, not a cut of an endless one), so SB3 does not bootstrap a value past it |
+
+Reward and observation scaling use SB3's own ``VecNormalize`` (``normalize`` in the YAML).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from .tasks import TaskSpec
+
+__all__ = [
+    "TimeObservation",
+    "PotentialShaping",
+    "HorizonTermination",
+    "WRAPPERS",
+    "apply_wrappers",
+    "wrapper_names",
+]
+
+
+class TimeObservation(gym.Wrapper):
+    """Append the elapsed fraction of the episode t / T to the observation (one more entry).
+
+    Args:
+        env: The env.
+        max_steps: Steps T / dt of the task's episode (the env's ``time_limit`` / ``dt``).
+    """
+
+    def __init__(self, env: gym.Env, max_steps: int) -> None:
+        super().__init__(env)
+        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+            raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}")
+        self.max_steps = max_steps
+        box = env.observation_space
+        assert isinstance(box, spaces.Box)
+        self.observation_space = spaces.Box(
+            np.append(box.low, 0.0), np.append(box.high, 1.0), dtype=box.dtype
+        )
+        self._steps = 0
+
+    def _obs(self, obs: np.ndarray) -> np.ndarray:
+        return np.append(obs, min(1.0, self._steps / self.max_steps)).astype(obs.dtype)
+
+    def reset(self, **kwargs: Any):
+        obs, info = self.env.reset(**kwargs)
+        self._steps = 0
+        return self._obs(obs), info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._steps += 1
+        return self._obs(obs), reward, terminated, truncated, info
+
+
+class PotentialShaping(gym.Wrapper):
+    """Potential-based shaping ``r' = r + γΦ(s′) − Φ(s)``, Φ(s_end) = 0 (policy-invariant).
+
+    Φ(s) = −scale · (d + Σ_{k > j} (b_{k−1} + b_k)): ``d`` is the env's ``info["distance_to_bar"]``
+    (free gripper to the current phase's bar, [m]), ``j`` the phase and ``b`` the bar intervals;
+    each later brachiation starts (after re-seating) ``b_{k−1} + b_k`` from its bar, so Φ does
+    not jump at a successful grasp. With Φ(s_end) = 0 the shaped discounted return is the env's
+    minus Φ(s₀), the same for every policy, so the optimal policy is unchanged.
+
+    Args:
+        env: The env.
+        task: The task (its bars and first phase).
+        gamma: The learner's discount factor γ.
+        scale: Potential per metre [cost units / m].
+    """
+
+    def __init__(self, env: gym.Env, task: TaskSpec, gamma: float, scale: float = 1000.0) -> None:
+        super().__init__(env)
+        if not (0.0 < gamma <= 1.0):
+            raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
+        if not (np.isfinite(scale) and scale > 0.0):
+            raise ValueError(f"scale must be > 0, got {scale!r}")
+        self.gamma = float(gamma)
+        self.scale = float(scale)
+        b = task.bars
+        # distance still to cover after phase j's bar, [m]
+        self._rest = [sum(b[k - 1] + b[k] for k in range(j + 1, len(b))) for j in range(len(b))]
+        self._phi = 0.0
+
+    def _potential(self, info: dict[str, Any]) -> float:
+        d = float(info["distance_to_bar"])
+        if not np.isfinite(d):
+            return self._phi  # non-finite state: the episode ends on this step anyway
+        return -self.scale * (d + self._rest[int(info["phase"])])
+
+    def reset(self, **kwargs: Any):
+        obs, info = self.env.reset(**kwargs)
+        self._phi = self._potential(info)
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        phi = 0.0 if (terminated or truncated) else self._potential(info)
+        shaped = float(reward) + self.gamma * phi - self._phi
+        self._phi = phi
+        info["shaping"] = shaped - float(reward)
+        return obs, shaped, terminated, truncated, info
+
+
+class HorizonTermination(gym.Wrapper):
+    """Report the env's own time-limit end (``info["truncation"] == "time limit"``) as terminated."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if truncated and info.get("truncation") == "time limit":
+            terminated, truncated = True, False
+        return obs, reward, terminated, truncated, info
+
+
+#: Flag name → wrapper class.
+WRAPPERS: dict[str, type[gym.Wrapper]] = {
+    "time_observation": TimeObservation,
+    "potential_shaping": PotentialShaping,
+    "horizon_termination": HorizonTermination,
+}
+
+
+def _entries(spec: list[Any]) -> list[tuple[str, dict[str, Any]]]:
+    out = []
+    for item in spec:
+        if isinstance(item, str):
+            name, kwargs = item, {}
+        elif isinstance(item, dict) and len(item) == 1:
+            name, kwargs = next(iter(item.items()))
+            kwargs = dict(kwargs or {})
+        else:
+            raise ValueError(
+                f"env_wrapper entries must be a name or {{name: kwargs}}, got {item!r}"
+            )
+        if name not in WRAPPERS:
+            raise ValueError(f"unknown wrapper {name!r}; known: {sorted(WRAPPERS)}")
+        out.append((name, kwargs))
+    return out
+
+
+def wrapper_names(spec: list[Any]) -> list[str]:
+    """The flag names in a zoo-style ``env_wrapper`` list (validated)."""
+    return [name for name, _ in _entries(spec)]
+
+
+def apply_wrappers(env: gym.Env, spec: list[Any], task: TaskSpec) -> gym.Env:
+    """Wrap ``env`` in the helpers of a zoo-style ``env_wrapper`` list, in order.
+
+    Args:
+        env: The (Monitor-wrapped) task env.
+        spec: Entries ``"name"`` or ``{"name": {kwarg: value}}`` with names from :data:`WRAPPERS`;
+            ``potential_shaping`` needs ``gamma`` (the trainer passes the learner's).
+        task: The task (horizon for the time observation, bars for the potential).
+    """
+    for name, kwargs in _entries(spec):
+        if name == "time_observation":
+            env = TimeObservation(env, kwargs.pop("max_steps", task.max_steps), **kwargs)
+        elif name == "potential_shaping":
+            env = PotentialShaping(env, task, **kwargs)
+        else:
+            env = HorizonTermination(env, **kwargs)
+    return env

@@ -1,0 +1,288 @@
+"""``brachiation baseline``: train PPO / SAC / TD3 (stable-baselines3) on a task, evaluate, save.
+
+One algorithm × task × seed writes ``OUT/results.json`` (learning curve: env steps and episodes
+vs success rate, final gripper distance and J; first training success; wall time; config with
+seed, hyperparameters and package versions), the saved agent ``OUT/agent/`` (``model.zip``,
+``vecnormalize.pkl``, ``agent.json``), SB3's CSV logs (``monitor/``, ``logs/progress.csv``) and
+``curve.csv``. Several algorithms, tasks or seeds make a sweep: one such folder per run under
+``OUT/<task>-<algo>-s<seed>/`` and ``OUT/sweep.json``, run in parallel worker processes
+(``--workers``; ``--backend ray`` hands them to Ray).
+
+Command-module contract: :func:`add_arguments`, :func:`from_args`, :func:`run`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from agents.baselines.evaluate import ALGO_NAMES
+from agents.baselines.sweep import BACKENDS, run_sweep
+from agents.baselines.tasks import TASK_NAMES
+from agents.baselines.train import BaselineConfig
+from brachiation_env.constants import MODEL_NAMES
+
+from .options import check_choice, check_seed, seed_arg
+from .records import read_json, write_json
+
+__all__ = ["HELP", "BaselineRun", "add_arguments", "from_args", "run", "run_job"]
+
+HELP = "train PPO / SAC / TD3 (stable-baselines3) on a task; evaluate, save (sweeps in parallel)"
+
+
+@dataclass(frozen=True)
+class BaselineRun:
+    """A ``brachiation baseline`` invocation: one or more training runs and how to run them.
+
+    Attributes:
+        runs: The training runs (one per task × algorithm × seed).
+        workers: Parallel runs of a sweep (``None``: the CPU count).
+        backend: ``"local"`` (spawned processes) or ``"ray"``.
+        ray_address: Ray cluster to connect to (``None``: start a local instance).
+    """
+
+    runs: tuple[BaselineConfig, ...]
+    workers: int | None = None
+    backend: str = "local"
+    ray_address: str | None = None
+
+    def __post_init__(self) -> None:
+        if not self.runs:
+            raise ValueError("a baseline invocation needs at least one run")
+        labels = [r.label for r in self.runs]
+        if len(set(labels)) != len(labels):
+            raise ValueError(f"runs must differ in task, algorithm or seed, got {labels}")
+        check_choice("backend", self.backend, BACKENDS)
+        if self.workers is not None and (
+            isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1
+        ):
+            raise ValueError(f"workers must be None or an int >= 1, got {self.workers!r}")
+        for r in self.runs:
+            check_seed(r.seed)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``brachiation baseline`` (``--seed``/``--out``/``--overwrite`` from the CLI)."""
+    parser.add_argument(
+        "--algo", nargs="+", choices=ALGO_NAMES, default=["sac"], help="algorithm(s) (default sac)"
+    )
+    parser.add_argument(
+        "--task", nargs="+", choices=TASK_NAMES, default=["brachiation"], help="task(s)"
+    )
+    parser.add_argument(
+        "--phase", type=int, default=1, help="brachiation phase for --task brachiation (default 1)"
+    )
+    parser.add_argument(
+        "--timesteps",
+        type=int,
+        default=None,
+        help="training env steps (default: the YAML's n_timesteps)",
+    )
+    parser.add_argument(
+        "--seeds",
+        nargs="+",
+        type=seed_arg,
+        default=None,
+        metavar="N",
+        help="several seeds (a sweep); replaces --seed",
+    )
+    parser.add_argument(
+        "--plant", choices=MODEL_NAMES, default="true", help="env to train on (default true)"
+    )
+    parser.add_argument(
+        "--from-nominal",
+        metavar="MODEL",
+        default=None,
+        help="fine-tune on the true plant an agent trained with --plant nominal (its run folder, "
+        "or a sweep folder holding <task>-<algo>-nominal-s<seed>); only true-plant steps count",
+    )
+    parser.add_argument("--mass-change", type=float, default=None, help="Δm of the true plant [kg]")
+    parser.add_argument(
+        "--no-helpers",
+        action="store_true",
+        help="train on the env as is (drop the YAML's env_wrapper and normalize)",
+    )
+    parser.add_argument(
+        "--hyperparams",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override YAML entries (VALUE is YAML, e.g. n_steps=64 policy_kwargs={net_arch:[8]})",
+    )
+    parser.add_argument("--eval-freq", type=int, default=None, help="env steps between evaluations")
+    parser.add_argument("--n-eval-episodes", type=int, default=1, help="episodes per evaluation")
+    parser.add_argument(
+        "--vec-env", choices=("dummy", "subproc"), default="dummy", help="training VecEnv"
+    )
+    parser.add_argument("--config", default=None, help="YAML hyperparameter file (zoo format)")
+    parser.add_argument(
+        "--workers", type=int, default=None, help="parallel runs of a sweep (default: CPU count)"
+    )
+    parser.add_argument("--backend", choices=BACKENDS, default="local", help="sweep backend")
+    parser.add_argument(
+        "--ray-address", default=None, help="Ray cluster address (default: start a local one)"
+    )
+    parser.add_argument("--progress", action="store_true", help="progress bar (single run)")
+
+
+def _overrides(items: list[str]) -> dict[str, Any]:
+    import yaml
+
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--hyperparams entries must be KEY=VALUE, got {item!r}")
+        out[key] = yaml.safe_load(value)
+    return out
+
+
+def from_args(args: argparse.Namespace) -> BaselineRun:
+    """The config of the parsed arguments (``ValueError`` if invalid)."""
+    seeds = list(args.seeds) if args.seeds else [args.seed]
+    overrides = _overrides(args.hyperparams)
+    runs = []
+    for task in args.task:
+        for algo in args.algo:
+            for seed in seeds:
+                cfg = BaselineConfig(
+                    algo=algo,
+                    task=task,
+                    phase=args.phase,
+                    seed=seed,
+                    timesteps=args.timesteps,
+                    model=args.plant,
+                    mass_change=args.mass_change,
+                    helpers=not args.no_helpers,
+                    eval_freq=args.eval_freq,
+                    n_eval_episodes=args.n_eval_episodes,
+                    vec_env=args.vec_env,
+                    config_file=args.config,
+                    overrides=overrides,
+                    progress=args.progress,
+                )
+                if args.from_nominal is not None:
+                    src = _nominal_source(Path(args.from_nominal), cfg)
+                    cfg = replace(cfg, from_nominal=str(src))
+                runs.append(cfg)
+    return BaselineRun(tuple(runs), args.workers, args.backend, args.ray_address)
+
+
+def _nominal_source(path: Path, cfg: BaselineConfig) -> Path:
+    """The nominal-model run folder for ``cfg`` inside ``path`` (a run or a sweep folder)."""
+    if (path / "agent" / "agent.json").exists():
+        return path
+    nominal = replace(cfg, model="nominal", from_nominal=None)
+    candidate = path / nominal.label
+    if (candidate / "agent" / "agent.json").exists():
+        return candidate
+    raise ValueError(
+        f"--from-nominal {path}: neither a run folder (agent/agent.json) nor a sweep folder "
+        f"holding {nominal.label}/"
+    )
+
+
+def run_job(cfg: BaselineConfig) -> dict[str, Any]:
+    """Train one run in a scratch folder; return its record and files (so any worker can run it).
+
+    Returns:
+        ``{"results": <results.json dict>, "files": {relative path: bytes}}``.
+    """
+    from agents.baselines.train import train
+
+    with tempfile.TemporaryDirectory(prefix="baseline-") as tmp:
+        result = train(cfg, tmp)
+        files = {
+            str(p.relative_to(tmp)): p.read_bytes() for p in Path(tmp).rglob("*") if p.is_file()
+        }
+    return {"results": result.to_dict(), "files": files}
+
+
+def _write_job(out: Path, record: dict[str, Any]) -> dict[str, Any]:
+    for rel, data in record["files"].items():
+        path = out / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data)
+    write_json(out / "results.json", record["results"])
+    return read_json(out / "results.json")
+
+
+def run(config: BaselineRun, out: Path) -> list[dict[str, Any]]:
+    """Train every run of ``config`` and write the records into ``out`` (see the module docstring).
+
+    Raises:
+        RuntimeError: Some run failed (the others' records are not written either).
+    """
+    out = Path(out)
+    single = len(config.runs) == 1
+    if single:
+        outcomes = [run_sweep(run_job, config.runs, workers=1)[0]]
+    else:
+        outcomes = run_sweep(
+            run_job, config.runs, config.backend, config.workers, config.ray_address
+        )
+    failed = [o for o in outcomes if not o.ok]
+    if failed:
+        msg = "\n".join(f"{o.job.label}:\n{o.error}" for o in failed)
+        raise RuntimeError(f"{len(failed)} of {len(outcomes)} baseline runs failed:\n{msg}")
+    results = []
+    for o in outcomes:
+        folder = out if single else out / o.job.label
+        results.append(_write_job(folder, o.result))
+    if not single:
+        write_json(
+            out / "sweep.json",
+            {
+                "kind": "baseline-sweep",
+                "backend": config.backend,
+                "workers": config.workers,
+                "runs": [r["label"] for r in results],
+                "configs": [asdict(c) for c in config.runs],
+            },
+        )
+    print_table(results)
+    return results
+
+
+def print_table(results: list[dict[str, Any]]) -> None:
+    """One line per run: success, distance, J, first training success, wall time."""
+    print(
+        f"{'run':<32} {'steps':>8} {'success':>7} {'dist [m]':>9} {'min [m]':>8} {'J':>10} "
+        f"{'1st success (steps/ep.)':>24} {'wall [s]':>8}"
+    )
+    for r in results:
+        f, fs = r["final"], r["first_success"]
+        first = "none" if fs is None else f"{fs['env_steps']} / {fs['episodes']}"
+        print(
+            f"{r['label']:<32} {r['timesteps']:>8} {f['success_rate']:>7.2f} "
+            f"{f['final_distance_m']:>9.4f} {f['min_distance_m']:>8.4f} {f['J']:>10.2f} "
+            f"{first:>24} {r['wall_time_s']:>8.1f}"
+        )
+
+
+def _main(argv: list[str] | None = None) -> int:
+    """``python -m experiments.baseline``: the same command outside the ``brachiation`` runner."""
+    from .options import draw_seed
+    from .records import run_folder
+
+    parser = argparse.ArgumentParser(prog="brachiation baseline", description=HELP)
+    add_arguments(parser)
+    parser.add_argument("--seed", type=seed_arg, default=None, help="random seed")
+    parser.add_argument("--out", default="runs/baseline", help="output folder")
+    parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
+    args = parser.parse_args(argv)
+    if args.seed is None:
+        args.seed = draw_seed()
+    config = from_args(args)
+    with run_folder(args.out, args.overwrite) as tmp:
+        print(f"seed: {args.seed}")
+        run(config, tmp)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(_main())

@@ -1,0 +1,446 @@
+"""``brachiation compare``: RL baselines beside the nominal-model iLQR plan and iLQG-LD.
+
+Reads finished run folders and writes ``table.md`` (the markdown table), ``results.json``
+(the same rows as numbers) and ``learning_curves.png``:
+
+* ``--runs DIR ...``: ``brachiation baseline`` folders (single runs or sweeps; every
+  ``results.json`` with ``"kind": "baseline"`` below them). Seeds of one method and task are
+  pooled: mean ± standard deviation over seeds.
+* ``--plan DIR ...``: ``brachiation plan --plan-model nominal --task brachiation --phase 1``
+  folders (``--run-plan`` computes that plan instead, with :mod:`experiments.plan`).
+* ``--learn DIR ...``: ``brachiation learn`` folders (iLQG-LD; ``results.json`` with
+  ``episodes``, each with ``env_steps`` and ``final_distance_m``). Without them the iLQG-LD
+  rows say *missing*; nothing is invented.
+
+Per method and task: success within ε_T = 0.04 m, final gripper distance, J (minus the env's
+return), true-plant env steps and episodes until the first success, wall time; and the
+sample-efficiency ratio (the best RL method's true-plant steps to first success ÷ iLQG-LD's),
+a lower bound when no RL run succeeded within its budget.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .options import check_seed
+from .records import read_json, write_json
+
+__all__ = ["HELP", "CompareConfig", "add_arguments", "from_args", "run", "collect_rows"]
+
+HELP = "table and plots of the RL baselines beside nominal-model iLQR and iLQG-LD"
+
+#: ε_T [m] (SEED §4.1): a grasp succeeds within it.
+EPS_T = 0.04
+RL_METHODS = ("PPO", "SAC", "TD3")
+
+
+@dataclass(frozen=True)
+class CompareConfig:
+    """Configuration of one ``brachiation compare`` run.
+
+    Attributes:
+        runs: ``brachiation baseline`` folders.
+        plan: ``brachiation plan`` folders (nominal-model iLQR).
+        learn: ``brachiation learn`` folders (iLQG-LD).
+        run_plan: Compute the nominal-model plan of the first brachiation if ``plan`` is empty.
+        seed: Seed of a computed plan's ``env.reset`` (recorded).
+    """
+
+    runs: tuple[str, ...] = ()
+    plan: tuple[str, ...] = ()
+    learn: tuple[str, ...] = ()
+    run_plan: bool = False
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("runs", "plan", "learn"):
+            for d in getattr(self, name):
+                if not Path(d).is_dir():
+                    raise ValueError(f"--{name} {d!r} is not a folder")
+        if not (self.runs or self.plan or self.learn or self.run_plan):
+            raise ValueError("nothing to compare: give --runs, --plan, --learn or --run-plan")
+        check_seed(self.seed)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``brachiation compare`` (``--seed``/``--out``/``--overwrite`` from the CLI)."""
+    parser.add_argument("--runs", nargs="+", default=[], metavar="DIR", help="baseline folders")
+    parser.add_argument("--plan", nargs="+", default=[], metavar="DIR", help="plan folders")
+    parser.add_argument("--learn", nargs="+", default=[], metavar="DIR", help="learn folders")
+    parser.add_argument(
+        "--run-plan",
+        action="store_true",
+        help="compute the nominal-model plan of the first brachiation (when no --plan is given)",
+    )
+
+
+def from_args(args: argparse.Namespace) -> CompareConfig:
+    """The config of the parsed arguments (``ValueError`` if invalid)."""
+    return CompareConfig(
+        tuple(args.runs), tuple(args.plan), tuple(args.learn), args.run_plan, args.seed
+    )
+
+
+# --- reading records --------------------------------------------------------------------------
+
+
+def _records(folders: tuple[str, ...] | list[Path], kind: str | None = None) -> list[dict]:
+    out = []
+    for d in folders:
+        for path in sorted(Path(d).rglob("results.json")):
+            rec = read_json(path)
+            if kind is None or rec.get("kind") == kind:
+                rec["_path"] = str(path.parent)
+                out.append(rec)
+    return out
+
+
+def _task_label(task: str, phase: int | None) -> str:
+    return f"brachiation{phase or 1}" if task == "brachiation" else task
+
+
+def _mean_std(values: list[float]) -> tuple[float, float] | None:
+    v = [x for x in values if x is not None and math.isfinite(x)]
+    if not v:
+        return None
+    return float(np.mean(v)), float(np.std(v))
+
+
+def baseline_rows(records: list[dict]) -> list[dict[str, Any]]:
+    """One row per (method, task) pooling the seeds of ``brachiation baseline`` records."""
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in records:
+        groups.setdefault((r["method"], r["task"]), []).append(r)
+    rows = []
+    for (method, task), rs in sorted(groups.items()):
+        rs = sorted(rs, key=lambda r: r["config"]["seed"])
+        firsts = [r["first_success"] for r in rs]
+        hit = [f for f in firsts if f is not None]
+        rows.append(
+            {
+                "method": method,
+                "task": task,
+                "kind": "rl",
+                "seeds": [r["config"]["seed"] for r in rs],
+                "true_plant_steps": [r["true_plant_steps"] for r in rs],
+                "nominal_steps": [(r["pretraining"] or {}).get("nominal_steps") or 0 for r in rs],
+                "success": [bool(r["final"]["success_rate"] >= 1.0) for r in rs],
+                "final_distance_m": _mean_std([r["final"]["final_distance_m"] for r in rs]),
+                "min_distance_m": _mean_std([r["final"]["min_distance_m"] for r in rs]),
+                "J": _mean_std([r["final"]["J"] for r in rs]),
+                "best_train_distance_m": min(
+                    (
+                        r["best_train_distance_m"]
+                        for r in rs
+                        if r["best_train_distance_m"] is not None
+                    ),
+                    default=None,
+                ),
+                "first_success_steps": [None if f is None else f["env_steps"] for f in firsts],
+                "first_success_episodes": [None if f is None else f["episodes"] for f in firsts],
+                "steps_to_first_success": float(np.median([f["env_steps"] for f in hit]))
+                if hit
+                else None,
+                "wall_time_s": _mean_std([r["wall_time_s"] for r in rs]),
+                "curves": [r["curve"] for r in rs],
+            }
+        )
+    return rows
+
+
+def plan_row(rec: dict[str, Any]) -> dict[str, Any]:
+    """The nominal-model iLQR row of a ``brachiation plan`` record."""
+    cfg = rec["config"]
+    phases = rec["phases"]
+    last = phases[-1]
+    dist = last.get("executed_final_distance_m")
+    success = all(bool(p.get("grasped")) for p in phases)
+    wall = (rec.get("solver") or {}).get("plan_wall_time_s")
+    return {
+        "method": f"iLQR ({cfg.get('plan_model', '?')} model)",
+        "task": _task_label(cfg["task"], cfg.get("phase")),
+        "kind": "plan",
+        "seeds": [cfg.get("seed")],
+        "true_plant_steps": [0],
+        "success": [success],
+        "final_distance_m": None if dist is None else (float(dist), 0.0),
+        "min_distance_m": None,
+        "J": None
+        if rec.get("J_executed_on_env") is None
+        else (float(rec["J_executed_on_env"]), 0.0),
+        "J_note": None if rec.get("J_executed_on_env") is not None else "grasp missed",
+        "first_success_steps": [0 if success else None],
+        "first_success_episodes": [1 if success else None],
+        "steps_to_first_success": 0.0 if success else None,
+        "wall_time_s": None if wall is None else (float(wall), 0.0),
+        "curves": [],
+    }
+
+
+def _learn_episodes(rec: dict[str, Any]) -> list[dict[str, Any]]:
+    if isinstance(rec.get("episodes"), list):
+        return rec["episodes"]
+    eps: list[dict[str, Any]] = []
+    for p in rec.get("phases", []) or []:
+        eps.extend(p.get("episodes", []) or [])
+    return eps
+
+
+def _distance(v: Any) -> float | None:
+    if isinstance(v, (list, tuple)):
+        vals = [float(x) for x in v if x is not None]
+        return max(vals) if vals else None  # every phase must be within ε_T
+    return None if v is None else float(v)
+
+
+def learn_row(rec: dict[str, Any]) -> dict[str, Any]:
+    """The iLQG-LD row of a ``brachiation learn`` record (true-plant steps summed in order)."""
+    cfg = rec.get("config", {}) or {}
+    episodes = _learn_episodes(rec)
+    steps = 0
+    first = None
+    curve = []
+    for i, e in enumerate(episodes):
+        steps += int(e.get("env_steps", 0))
+        d = _distance(e.get("final_distance_m"))
+        curve.append({"env_steps": steps, "episodes": i + 1, "final_distance_m": d})
+        if first is None and d is not None and d <= EPS_T:
+            first = (steps, i + 1)
+    final = _distance(rec.get("final_distance_m"))
+    if final is None and curve:
+        final = curve[-1]["final_distance_m"]
+    J = rec.get("J", rec.get("J_env"))
+    wall = rec.get("wall_time_s")
+    return {
+        "method": "iLQG-LD",
+        "task": _task_label(cfg.get("task", "brachiation"), cfg.get("phase")),
+        "kind": "learn",
+        "seeds": [cfg.get("seed")],
+        "true_plant_steps": [steps],
+        "success": [final is not None and final <= EPS_T],
+        "final_distance_m": None if final is None else (final, 0.0),
+        "min_distance_m": None,
+        "J": None if J is None else (float(J), 0.0),
+        "first_success_steps": [None if first is None else first[0]],
+        "first_success_episodes": [None if first is None else first[1]],
+        "steps_to_first_success": None if first is None else float(first[0]),
+        "wall_time_s": None if wall is None else (float(wall), 0.0),
+        "curves": [curve],
+    }
+
+
+def missing_row(method: str, task: str, why: str) -> dict[str, Any]:
+    """A row that says the method was not run (nothing invented)."""
+    return {"method": method, "task": task, "kind": "missing", "missing": why}
+
+
+def collect_rows(config: CompareConfig, plan_dirs: list[Path]) -> list[dict[str, Any]]:
+    """Every row of the comparison, missing iLQR/iLQG-LD rows included."""
+    rows = baseline_rows(_records(config.runs, "baseline"))
+    plans = [r for r in _records(plan_dirs) if "phases" in r and "config" in r]
+    rows += [plan_row(r) for r in plans]
+    learns = [r for r in _records(config.learn) if _learn_episodes(r)]
+    rows += [learn_row(r) for r in learns]
+    tasks = sorted({r["task"] for r in rows}) or ["brachiation1"]
+    for task in tasks:
+        if not any(r["method"].startswith("iLQR") and r["task"] == task for r in rows):
+            rows.append(
+                missing_row(
+                    "iLQR (nominal model)",
+                    task,
+                    f"no plan folder (brachiation plan --plan-model nominal --task ... ) for {task}",
+                )
+            )
+        if not any(r["method"] == "iLQG-LD" and r["task"] == task for r in rows):
+            rows.append(missing_row("iLQG-LD", task, f"no brachiation learn folder for {task}"))
+    return rows
+
+
+def efficiency(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Sample-efficiency ratio per task: best RL steps to first success ÷ iLQG-LD's."""
+    out: dict[str, Any] = {}
+    for task in sorted({r["task"] for r in rows}):
+        rl = [
+            r
+            for r in rows
+            if r["task"] == task and r.get("kind") == "rl" and r["method"] in RL_METHODS
+        ]
+        lr = [r for r in rows if r["task"] == task and r.get("kind") == "learn"]
+        entry: dict[str, Any] = {
+            "ilqgld_steps": None,
+            "rl_best": None,
+            "ratio": None,
+            "bound": None,
+        }
+        succeeded = [r for r in rl if r["steps_to_first_success"] is not None]
+        if succeeded:
+            best = min(succeeded, key=lambda r: r["steps_to_first_success"])
+            entry["rl_best"] = {"method": best["method"], "steps": best["steps_to_first_success"]}
+        elif rl:
+            budget = max(max(r["true_plant_steps"]) for r in rl)
+            entry["rl_best"] = {"method": None, "steps": None, "no_success_within": budget}
+        if lr and lr[0]["steps_to_first_success"] is not None:
+            n = lr[0]["steps_to_first_success"]
+            entry["ilqgld_steps"] = n
+            if entry["rl_best"] and entry["rl_best"]["steps"] is not None:
+                entry["ratio"] = entry["rl_best"]["steps"] / n
+            elif entry["rl_best"]:
+                entry["ratio"] = entry["rl_best"]["no_success_within"] / n
+                entry["bound"] = "lower"  # RL had not succeeded at its whole budget
+        out[task] = entry
+    return out
+
+
+# --- formatting -------------------------------------------------------------------------------
+
+
+def _fmt_ms(ms: tuple[float, float] | None, scale: float = 1.0, digits: int = 1) -> str:
+    if ms is None:
+        return "—"
+    m, s = ms[0] * scale, ms[1] * scale
+    return f"{m:.{digits}f} ± {s:.{digits}f}" if s > 0 else f"{m:.{digits}f}"
+
+
+def _fmt_steps(row: dict[str, Any]) -> tuple[str, str]:
+    steps, eps = row["first_success_steps"], row["first_success_episodes"]
+    n = len(steps)
+    hit = [(s, e) for s, e in zip(steps, eps, strict=True) if s is not None]
+    if row["kind"] == "plan":
+        return ("0 (no learning)", "1") if hit else ("never (no learning)", "—")
+    if not hit:
+        return f"none in {max(row['true_plant_steps']):,}", "—"
+    med_s = int(np.median([h[0] for h in hit]))
+    med_e = int(np.median([h[1] for h in hit]))
+    tag = "" if n == 1 else f" ({len(hit)}/{n} seeds)"
+    return f"{med_s:,}{tag}", f"{med_e:,}"
+
+
+def markdown_table(rows: list[dict[str, Any]], eff: dict[str, Any]) -> str:
+    """The README-ready markdown table and the efficiency lines."""
+    head = (
+        "| method | task | true-plant steps (budget) | success (ε_T = 0.04 m) | final distance [mm] "
+        "| J | true-plant steps to first success | episodes to first success | wall time [s] |\n"
+        "|---|---|---|---|---|---|---|---|---|\n"
+    )
+    lines = []
+    order = {"iLQR": 0, "iLQG-LD": 1}
+    for r in sorted(
+        rows, key=lambda r: (r["task"], order.get(r["method"].split(" ")[0], 2), r["method"])
+    ):
+        if r["kind"] == "missing":
+            lines.append(
+                f"| {r['method']} | {r['task']} | missing | missing | missing | missing | missing | missing | missing |"
+            )
+            continue
+        n, k = len(r["success"]), sum(r["success"])
+        budget = "—" if r["kind"] == "plan" else f"{max(r['true_plant_steps']):,}"
+        if r["kind"] == "rl" and any(r.get("nominal_steps") or []):
+            budget += f" (+{max(r['nominal_steps']):,} nominal)"
+        success = f"{k}/{n} seeds" if r["kind"] == "rl" else ("yes" if k else "no")
+        J = _fmt_ms(r["J"], 1.0, 1) if r["J"] is not None else (r.get("J_note") or "—")
+        s1, e1 = _fmt_steps(r)
+        lines.append(
+            f"| {r['method']} | {r['task']} | {budget} | {success} | "
+            f"{_fmt_ms(r['final_distance_m'], 1e3, 1)} | {J} | {s1} | {e1} | "
+            f"{_fmt_ms(r['wall_time_s'], 1.0, 0)} |"
+        )
+    text = head + "\n".join(lines) + "\n"
+    notes = []
+    for task, e in eff.items():
+        if e["ilqgld_steps"] is None:
+            notes.append(
+                f"- {task}: sample-efficiency ratio: missing (no iLQG-LD success recorded)"
+            )
+        elif e["bound"] == "lower":
+            notes.append(
+                f"- {task}: sample-efficiency ratio > {e['ratio']:.0f} (no RL run succeeded within "
+                f"{e['rl_best']['no_success_within']:,} true-plant steps; iLQG-LD: {e['ilqgld_steps']:,.0f})"
+            )
+        elif e["ratio"] is not None:
+            notes.append(
+                f"- {task}: sample-efficiency ratio {e['ratio']:.1f} ({e['rl_best']['method']} "
+                f"{e['rl_best']['steps']:,.0f} ÷ iLQG-LD {e['ilqgld_steps']:,.0f} true-plant steps)"
+            )
+    return text + ("\n" + "\n".join(notes) + "\n" if notes else "")
+
+
+def plot_curves(rows: list[dict[str, Any]], path: Path) -> None:
+    """Evaluation distance vs true-plant env steps per method (mean over seeds), log-log."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = sorted({r["task"] for r in rows if r["kind"] != "missing"}) or ["brachiation1"]
+    fig, axes = plt.subplots(1, len(tasks), figsize=(6 * len(tasks), 4), squeeze=False)
+    for ax, task in zip(axes[0], tasks, strict=True):
+        for r in rows:
+            if r["task"] != task or r["kind"] not in ("rl", "learn"):
+                continue
+            for i, curve in enumerate(r["curves"]):
+                x = [max(1, p["env_steps"]) for p in curve if p.get("final_distance_m") is not None]
+                y = [p["final_distance_m"] for p in curve if p.get("final_distance_m") is not None]
+                if x:
+                    ax.plot(
+                        x,
+                        y,
+                        marker="." if r["kind"] == "learn" else None,
+                        alpha=0.8,
+                        label=r["method"] if i == 0 else None,
+                        color=None if i == 0 else ax.lines[-1].get_color(),
+                    )
+            if r["kind"] == "rl":
+                pass
+        for r in rows:
+            if r["task"] == task and r["kind"] == "plan" and r["final_distance_m"] is not None:
+                ax.axhline(r["final_distance_m"][0], ls=":", color="k", label=r["method"])
+        ax.axhline(EPS_T, ls="--", color="r", label="ε_T = 0.04 m")
+        ax.set(
+            xscale="log",
+            yscale="log",
+            xlabel="true-plant env steps",
+            title=task,
+            ylabel="gripper-to-bar distance at the end [m]",
+        )
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run(config: CompareConfig, out: Path) -> dict[str, Any]:
+    """Collect the rows, write ``table.md``, ``results.json`` and ``learning_curves.png``."""
+    out = Path(out)
+    plan_dirs = [Path(p) for p in config.plan]
+    if not plan_dirs and config.run_plan:
+        from . import plan as plan_cmd
+
+        cfg = plan_cmd.PlanConfig(
+            task="brachiation", plan_model="nominal", plant="true", phase=1, seed=config.seed
+        )
+        target = out / "plan-nominal-brachiation1"
+        target.mkdir(parents=True, exist_ok=True)
+        plan_cmd.run(cfg, target)
+        plan_dirs = [target]
+    rows = collect_rows(config, plan_dirs)
+    eff = efficiency(rows)
+    table = markdown_table(rows, eff)
+    (out / "table.md").write_text(table)
+    record = {
+        "kind": "compare",
+        "config": {**config.__dict__},
+        "eps_T_m": EPS_T,
+        "rows": [{k: v for k, v in r.items() if k != "curves"} for r in rows],
+        "efficiency": eff,
+    }
+    write_json(out / "results.json", json.loads(json.dumps(record, default=str)))
+    plot_curves(rows, out / "learning_curves.png")
+    print(table)
+    return record

@@ -1,0 +1,338 @@
+"""SB3 baselines: tasks, helper wrappers, tiny training runs through the command, save/load,
+seeding, sweeps (local processes, Ray if installed) and ``brachiation compare``.
+
+Training runs here are a few hundred steps with tiny networks (``--hyperparams``): they check
+the plumbing and the bookkeeping, not learning.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+pytest.importorskip("yaml")
+
+import brachiation_env  # noqa: E402
+from agents.baselines.evaluate import load_agent  # noqa: E402
+from agents.baselines.sweep import ray_available, run_sweep  # noqa: E402
+from agents.baselines.tasks import PAPER_BARS, make_task_env, task_spec  # noqa: E402
+from agents.baselines.train import load_hyperparams  # noqa: E402
+from agents.baselines.wrappers import PotentialShaping  # noqa: E402
+from experiments import baseline, compare  # noqa: E402
+from experiments.records import read_json, run_folder  # noqa: E402
+
+TINY = {
+    # (hyperparameter overrides, timesteps, eval_freq, env steps SB3 actually runs)
+    # SAC collects train_freq = 8 steps at a time: 320 = 40 x 8.
+    "sac": (
+        [
+            "learning_starts=100",
+            "batch_size=32",
+            "buffer_size=2000",
+            "policy_kwargs={log_std_init: -3, net_arch: [16, 16]}",
+        ],
+        320,
+        160,
+        320,
+    ),
+    # TD3 trains after every episode (train_freq [1, episode]): two whole 250-step episodes.
+    "td3": (
+        ["learning_starts=100", "batch_size=32", "policy_kwargs={net_arch: [16, 16]}"],
+        300,
+        150,
+        500,
+    ),
+    # PPO: 2 envs x n_steps 64 = 128 steps per rollout, two rollouts.
+    "ppo": (
+        ["n_envs=2", "n_steps=64", "batch_size=64", "n_epochs=2", "policy_kwargs={net_arch: [16]}"],
+        256,
+        128,
+        256,
+    ),
+}
+
+
+def _parse(argv: list[str]) -> argparse.Namespace:
+    """Parse like ``brachiation baseline`` (the runner adds ``--seed``)."""
+    parser = argparse.ArgumentParser()
+    baseline.add_arguments(parser)
+    parser.add_argument("--seed", type=int, default=0)
+    return parser.parse_args(argv)
+
+
+def _tiny_argv(algo: str, seed: int = 0) -> list[str]:
+    hp, steps, freq, _ = TINY[algo]
+    return [
+        "--algo", algo, "--seed", str(seed), "--timesteps", str(steps),
+        "--eval-freq", str(freq), "--hyperparams", *hp,
+    ]  # fmt: skip
+
+
+def _run_command(argv: list[str], out: Path) -> None:
+    """What the CLI does: from_args, then run into an all-or-nothing folder."""
+    config = baseline.from_args(_parse(argv))
+    with run_folder(out) as tmp:
+        baseline.run(config, tmp)
+
+
+@pytest.fixture(scope="module")
+def tiny_runs(tmp_path_factory) -> dict[str, Path]:
+    """One tiny run per algorithm (seed 0), through the command module."""
+    root = tmp_path_factory.mktemp("tiny")
+    out = {}
+    for algo in TINY:
+        _run_command(_tiny_argv(algo), root / algo)
+        out[algo] = root / algo
+    return out
+
+
+def _replay_on_raw_env(actions: list[np.ndarray]) -> tuple[float, dict]:
+    """Return and last info of ``actions`` on the registered env made by hand (no wrappers)."""
+    env = gym.make(brachiation_env.ENV_ID, bars=PAPER_BARS[:2], time_limit=2.5)
+    env.reset(seed=0, options={"phase": 1})
+    total, info = 0.0, {}
+    for a in actions:
+        _, r, term, trunc, info = env.step(a)
+        total += r
+        if term or trunc:
+            break
+    return total, info
+
+
+# --- tasks and wrappers -----------------------------------------------------------------------
+
+
+def test_paper_bars_are_the_env_defaults():
+    """The tasks cut the env's own default bars (documented in the env's Arguments table)."""
+    env = gym.make(brachiation_env.ENV_ID)
+    assert env.unwrapped.bars == PAPER_BARS
+
+
+def test_task_start_distance_and_time_limit_end():
+    """Brachiation 1 starts at the ideal grasp posture on the 0.40-m bar, 0.40 + 0.42 m from the
+    0.42-m bar (bars at equal height); its episode ends after 2.5 s = 250 steps with the env's
+    time-limit truncation (reported as terminated by ``horizon_termination``)."""
+    task = task_spec("brachiation", 1)
+    env = make_task_env(task, wrappers=["time_observation", "horizon_termination"])
+    obs, info = env.reset(seed=0)
+    assert info["phase"] == 1
+    assert info["distance_to_bar"] == pytest.approx(0.82, abs=1e-9)
+    assert obs.shape == (12,) and obs[-1] == 0.0
+    a = np.array([0.0, -1.0, -1.0], dtype=np.float32)  # never grasp
+    for k in range(1, 251):
+        obs, _, term, trunc, info = env.step(a)
+        assert obs[-1] == pytest.approx(k / 250)
+        if term or trunc:
+            break
+    assert k == 250 and term and not trunc
+    assert info["truncation"] == "time limit"
+    assert info["is_success"] is False and info["phases_grasped"] == 0
+    assert info["final_distance_m"] == pytest.approx(info["distance_to_bar"])
+    assert info["min_distance_m"] <= info["final_distance_m"]
+
+
+@pytest.mark.parametrize("gamma", [1.0, 0.99])
+def test_potential_shaping_changes_every_return_by_minus_phi0(gamma, rng):
+    """Ng et al. (1999): with Φ(end) = 0, Σ γᵗ r'ₜ = Σ γᵗ rₜ − Φ(s₀) for any action sequence;
+    Φ(s₀) = −scale · 0.82 m here (start distance of brachiation 1, no later phases)."""
+    task = task_spec("brachiation", 1)
+    env = PotentialShaping(make_task_env(task), task, gamma=gamma, scale=1000.0)
+    env.reset(seed=0)
+    raw = shaped = 0.0
+    for t in range(task.max_steps):
+        a = rng.uniform(-1, 1, 3).astype(np.float32)
+        _, r, term, trunc, info = env.step(a)
+        shaped += gamma**t * r
+        raw += gamma**t * (r - info["shaping"])
+        if term or trunc:
+            break
+    assert shaped - raw == pytest.approx(1000.0 * 0.82, rel=1e-9)
+
+
+def test_potential_does_not_jump_at_a_grasp():
+    """In the multi-phase task Φ adds the later phases' start distances (b_{k-1} + b_k), which
+    after re-seating is exactly the new phase's distance: Φ is continuous through a grasp."""
+    task = task_spec("multi")
+    env = PotentialShaping(make_task_env(task), task, gamma=1.0)
+    rest = env._rest
+    assert rest == pytest.approx([0.82 + 0.88, 0.88, 0.0])
+
+
+def test_shipped_configs_parse():
+    for task in ("swing-up", "brachiation", "multi"):
+        for algo in ("ppo", "sac", "td3"):
+            hp = load_hyperparams(algo, task)
+            assert float(hp["n_timesteps"]) >= 2e4
+            assert hp["env_wrapper"] == [
+                "time_observation",
+                "potential_shaping",
+                "horizon_termination",
+            ]
+
+
+# --- training through the command ------------------------------------------------------------
+
+
+@pytest.mark.parametrize("algo", list(TINY))
+def test_tiny_training_run(algo, tiny_runs):
+    """The command writes the record and the agent; J is the env's own return (replayed by hand)."""
+    res = read_json(tiny_runs[algo] / "results.json")
+    expected_steps = TINY[algo][3]
+    assert res["kind"] == "baseline" and res["algo"] == algo
+    assert res["timesteps"] == expected_steps == res["true_plant_steps"]
+    assert res["config"]["seed"] == 0
+    assert res["versions"]["stable-baselines3"] != "not installed"
+    steps = [p["env_steps"] for p in res["curve"]]
+    assert steps[0] == 0 and steps[-1] == expected_steps and steps == sorted(steps)
+    # finished 250-step episodes: SAC 320 steps -> 1, TD3 500 -> 2, PPO 2 envs x 128 -> 0
+    assert res["train_episodes"] == {"sac": 1, "td3": 2, "ppo": 0}[algo]
+    for name in ("model.zip", "agent.json"):
+        assert (tiny_runs[algo] / "agent" / name).exists()
+    assert (tiny_runs[algo] / "agent" / "vecnormalize.pkl").exists()  # normalize: helpers on
+    assert (tiny_runs[algo] / "curve.csv").read_text().count("\n") == len(res["curve"]) + 1
+
+    # the final evaluation's actions, replayed on the raw registered env, give back -J
+    agent = load_agent(tiny_runs[algo])
+    venv = agent.env
+    obs = venv.reset()
+    actions = []
+    for _ in range(250):
+        a, _ = agent.model.predict(obs, deterministic=True)
+        actions.append(a[0])
+        obs, _, done, _ = venv.step(a)
+        if done[0]:
+            break
+    ret, info = _replay_on_raw_env(actions)
+    ep = res["final"]["per_episode"][0]
+    assert ep["J"] == pytest.approx(-ret, abs=1e-6)  # SB3's Monitor rounds returns to 1e-6
+    assert ep["length"] == len(actions)
+    d = info["grasp_distance"] if info.get("grasp") == "success" else info["distance_to_bar"]
+    assert ep["final_distance_m"] == pytest.approx(d, rel=1e-12)
+
+
+def test_save_load_gives_identical_actions(tiny_runs):
+    """The reloaded agent repeats the final evaluation (taken in memory before saving) exactly:
+    the deterministic env and policy give bit-identical J and distance only if every action is."""
+    for algo in TINY:
+        res = read_json(tiny_runs[algo] / "results.json")
+        ev = load_agent(tiny_runs[algo]).evaluate(1)
+        assert ev.J == res["final"]["J"]
+        assert ev.final_distance_m == res["final"]["final_distance_m"]
+
+
+def test_same_seed_same_first_evaluation(tiny_runs, tiny_sweep, tmp_path):
+    """Seed 0 again reproduces the learning curve of the fixture run; seed 1 changes it."""
+    ref = read_json(tiny_runs["sac"] / "results.json")
+    _run_command(_tiny_argv("sac", 0), tmp_path / "again")
+    again = read_json(tmp_path / "again" / "results.json")
+    other = read_json(tiny_sweep / "brachiation1-sac-s1" / "results.json")
+
+    def strip(curve):
+        return [{k: v for k, v in p.items() if k != "wall_time_s"} for p in curve]
+
+    assert strip(again["curve"]) == strip(ref["curve"])
+    assert other["curve"][1]["J"] != ref["curve"][1]["J"]
+
+
+def test_from_args_rejects_bad_values():
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        baseline.from_args(_parse(["--hyperparams", "n_steps"]))
+    with pytest.raises(ValueError, match="timesteps"):
+        baseline.from_args(_parse(["--timesteps", "0"]))
+    with pytest.raises(ValueError, match="differ"):
+        baseline.from_args(_parse(["--seeds", "1", "1"]))
+
+
+# --- sweeps -----------------------------------------------------------------------------------
+
+
+def _sweep_argv() -> list[str]:
+    hp, steps, freq, _ = TINY["sac"]
+    return [
+        "--algo", "sac", "--seeds", "0", "1", "--timesteps", str(steps), "--eval-freq", str(freq),
+        "--hyperparams", *hp,
+    ]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def tiny_sweep(tmp_path_factory) -> Path:
+    """SAC seeds 0 and 1 on two spawned worker processes (the local backend)."""
+    out = tmp_path_factory.mktemp("sweep") / "sweep"
+    _run_command([*_sweep_argv(), "--workers", "2"], out)
+    return out
+
+
+def test_local_sweep_matches_single_runs(tiny_sweep, tiny_runs):
+    """Each worker's run equals the in-process run of the same seed (curves, final J)."""
+    sweep = read_json(tiny_sweep / "sweep.json")
+    assert sweep["runs"] == ["brachiation1-sac-s0", "brachiation1-sac-s1"]
+    s0 = read_json(tiny_sweep / "brachiation1-sac-s0" / "results.json")
+    ref = read_json(tiny_runs["sac"] / "results.json")
+    assert s0["final"]["J"] == ref["final"]["J"]
+    assert [p["J"] for p in s0["curve"]] == [p["J"] for p in ref["curve"]]
+
+
+def test_run_sweep_local_and_errors():
+    """Results in job order from two spawned workers; a failing job is reported, not raised."""
+    out = run_sweep(math.factorial, [3, 4, 5], workers=2)
+    assert [o.result for o in out] == [6, 24, 120]
+    bad = run_sweep(math.sqrt, [4.0, -1.0], workers=1)
+    assert bad[0].result == 2.0 and not bad[1].ok and "ValueError" in bad[1].error
+    with pytest.raises(ValueError, match="backend"):
+        run_sweep(math.factorial, [1], backend="slurm")
+
+
+@pytest.mark.skipif(not ray_available(), reason="ray is not installed (optional extra)")
+def test_ray_sweep_matches_local(tiny_runs):
+    """The same SAC job on a local Ray instance gives the in-process run's result."""
+    config = baseline.from_args(_parse(_tiny_argv("sac", 0)))
+    out = run_sweep(baseline.run_job, config.runs, backend="ray", workers=1)
+    assert out[0].ok, out[0].error
+    ref = read_json(tiny_runs["sac"] / "results.json")
+    assert out[0].result["results"]["final"]["J"] == ref["final"]["J"]
+
+
+# --- compare ----------------------------------------------------------------------------------
+
+
+def _fake_learn(path: Path) -> None:
+    """An iLQG-LD record: episodes of 220 true-plant steps missing by 60, 50, 30, 10 mm."""
+    path.mkdir(parents=True)
+    episodes = [{"env_steps": 220, "final_distance_m": d} for d in (0.06, 0.05, 0.03, 0.01)]
+    rec = {"config": {"task": "brachiation", "phase": 1, "seed": 0}, "episodes": episodes,
+           "final_distance_m": 0.01, "J": 30.0, "wall_time_s": 12.0}  # fmt: skip
+    (path / "results.json").write_text(json.dumps(rec))
+
+
+def test_compare_table(tiny_sweep, tiny_runs, tmp_path):
+    """The table pools the seeds, shows iLQG-LD and iLQR as missing without their folders, and
+    computes the sample-efficiency bound from a learn record (first success at 3 x 220 steps)."""
+    cfg = compare.CompareConfig(runs=(str(tiny_sweep),), seed=0)
+    with run_folder(tmp_path / "cmp") as tmp:
+        compare.run(cfg, tmp)
+    table = (tmp_path / "cmp" / "table.md").read_text()
+    assert "| SAC | brachiation1 | 320 | 0/2 seeds |" in table
+    assert "| iLQG-LD | brachiation1 | missing |" in table
+    assert "| iLQR (nominal model) | brachiation1 | missing |" in table
+    assert (tmp_path / "cmp" / "learning_curves.png").stat().st_size > 1000
+
+    _fake_learn(tmp_path / "learn")
+    cfg = compare.CompareConfig(runs=(str(tiny_sweep),), learn=(str(tmp_path / "learn"),))
+    with run_folder(tmp_path / "cmp2") as tmp:
+        record = compare.run(cfg, tmp)
+    row = next(r for r in record["rows"] if r["method"] == "iLQG-LD")
+    assert row["first_success_steps"] == [660] and row["first_success_episodes"] == [3]
+    eff = record["efficiency"]["brachiation1"]
+    # no SAC run succeeded within 320 steps: ratio > 320 / 660
+    assert eff["bound"] == "lower" and eff["ratio"] == pytest.approx(320 / 660)
+    assert (
+        "| iLQG-LD | brachiation1 | 880 | yes | 10.0 | 30.0 | 660 | 3 |"
+        in (tmp_path / "cmp2" / "table.md").read_text()
+    )
