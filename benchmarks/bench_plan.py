@@ -48,6 +48,58 @@ def time_iterations(problem, n_iter: int) -> dict[str, float]:
     return med
 
 
+def composite_iteration(params, n_iter: int, n_fields: int = 150) -> None:
+    """One iteration on the composite model (nominal + LWPR residual per phase, iLQG-LD's
+    planning model, fused compiled rollout) beside the nominal one, shipped 540-knot problem.
+
+    The LWPR models are trained on the exact step residual of the true plant along noisy
+    closed-loop swings until each output has about ``n_fields`` receptive fields (what a full
+    iLQG-LD run ends with); goal: <= 3x the nominal iteration.
+    """
+    from agents.brachiation.learning import LearningSettings, make_composite
+    from brachiation_env.params import nominal_params
+
+    task = TaskSettings()
+    nominal = multi_phase_problem(nominal_params(), settings=task)
+    rng = np.random.default_rng(0)
+    phases = []
+    fields = []
+    for j, ph in enumerate(nominal.phases):
+        comp = make_composite(j, settings=LearningSettings(init_D=30.0))
+        x = rng.normal(0, [0.6, 1.0, 2.0, 4.0, 0.8, 0.4, 5.0, 5.0], (6000, 8))
+        u = np.column_stack([rng.uniform(-1.5, 1.5, 6000), rng.uniform(0, 1.5, 6000)])
+        xn = _true_step(x, u, j)
+        y = comp.targets(x, u, xn, task.dt, task.integrator)
+        comp.residual.norm_out = y.std(axis=0)
+        k = 0
+        while comp.residual.num_rfs.min() < n_fields and k < 6000:
+            comp.residual.update(comp.z(x[k : k + 200], u[k : k + 200]), y[k : k + 200])
+            k += 200
+        fields.append(comp.residual.num_rfs.tolist())
+        phases.append(dataclasses.replace(ph, dynamics=comp))
+    problem = dataclasses.replace(nominal, phases=tuple(phases))
+    t_nom = time_iterations(nominal, n_iter)
+    t_comp = time_iterations(problem, n_iter)
+    print()
+    print(f"composite model (nominal + LWPR residual per phase; receptive fields {fields}):")
+    for name, t in (("nominal model", t_nom), ("composite model", t_comp)):
+        print(
+            f"{name:<28} {sum(problem.n_steps):>6} {t['t_linearize']:>10.2f} {t['t_backward']:>9.2f} "
+            f"{t['t_line_search']:>12.2f} {t['total']:>7.2f}"
+        )
+    print(f"ratio composite / nominal: {t_comp['total'] / t_nom['total']:.2f} (goal <= 3)")
+
+
+def _true_step(x, u, phase):
+    from brachiation_env import _kernels
+    from brachiation_env.hybrid import task_phases
+
+    sub = true_params().subsystem(task_phases((0.40, 0.42, 0.46))[phase].subsystem)
+    out = np.empty_like(x)
+    _kernels.step_batch(x, u, sub.packed, 0.01, 2, True, out)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer iterations, no full solve")
@@ -83,6 +135,7 @@ def main() -> None:
             f"{name:<28} {sum(pr.n_steps):>6} {t['t_linearize']:>10.2f} {t['t_backward']:>9.2f} "
             f"{t['t_line_search']:>12.2f} {t['total']:>7.2f} {'<= 10':>6}"
         )
+    composite_iteration(params, n_iter)
     if args.quick:
         return
 

@@ -219,6 +219,12 @@ class StepResidualDynamics:
             if c >= 0:
                 self._P2[c, o] = 0.5
 
+    def __getattr__(self, name: str) -> Any:
+        """Other attributes (e.g. a robot model's ``params``) are the nominal model's."""
+        if name in ("nominal", "residual") or name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(self.nominal, name)
+
     # ------------------------------------------------------------------ helpers
     def _batch(self, x: Array, u: Array) -> tuple[Array, Array, bool]:
         x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)

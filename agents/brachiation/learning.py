@@ -1,0 +1,509 @@
+"""The brachiator's iLQG-LD recipe (paper §4, Algorithm 2; SPEC §10): one learned model per phase.
+
+Puts the generic loop of :mod:`agents.learning.ilqgld` on the brachiation env:
+
+* **plant**: the true env (``brachiation_env.constants.ENV_ID``), only ``reset``/``step``; a phase
+  runs on its own from its nominal start (``reset(options={"phase": j})``) and ends with the
+  commanded grasp; its error is the env's ``grasp_distance``;
+* **model**: nominal Table-1 dynamics + an LWPR residual of the planner's RK4 step on the joint
+  accelerations (:class:`agents.learning.composite.StepResidualDynamics`, 2 outputs as the
+  paper, angle rows coupled by Δt²/2), with the fused compiled rollout;
+* **planner**: the planning recipe of :mod:`agents.brachiation.planning` at a fixed horizon
+  (temporal optimisation off by default), warm-started from the previous plan;
+* **agent**: :class:`ILQGLDAgent`, shaped like a Stable-Baselines3 model (``learn``,
+  ``predict``, ``save``, ``load``).
+
+Every knob is in :class:`LearningSettings` with its default and the reason for it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.brachiation.planning import final_distances
+from agents.brachiation.problem import (
+    BrachiatorDynamics,
+    TaskSettings,
+    initial_controls,
+    phase_problem,
+    swing_up_controls,
+)
+from agents.control.feedback import FeedbackPlan
+from agents.control.ilqr import ILQRResult, ILQRSettings, solve
+from agents.control.ocp import HybridProblem
+from agents.learning.composite import CompiledStep, StepResidualDynamics, nmse
+from agents.learning.ilqgld import (
+    EpisodeRecord,
+    ILQGLDResult,
+    ILQGLDSettings,
+    PlannedLaw,
+    ResidualLearner,
+    run_ilqgld,
+)
+from agents.learning.lwpr import LWPR
+from brachiation_env import _kernels
+from brachiation_env.hybrid import DEFAULT_BARS, task_phases
+from brachiation_env.params import BrachiatorParams, nominal_params, true_params
+
+__all__ = [
+    "LearningSettings",
+    "BrachiationPlanner",
+    "BrachiationInterface",
+    "PhaseLearning",
+    "learn_phase",
+    "make_composite",
+    "true_optimum",
+    "true_optimum_nmse",
+    "TrueOptimum",
+    "ILQGLDAgent",
+]
+
+#: Input scales of z = (x; u) for LWPR's norm_in (SPEC §10's per-input ranges).
+NORM_IN = (1.0, 5.0, 8.0, 12.0, math.pi, math.pi / 2, 30.0, 30.0, math.pi, math.pi / 2)
+
+
+def _default_ilqgld() -> ILQGLDSettings:
+    return ILQGLDSettings(
+        n_pretrain=5, n_noisy=10, command_noise=(0.1, 0.05), eps_T=0.04, eps_M=1e-2,
+        max_episodes=8, patience=2, goal=0.001,
+    )  # fmt: skip
+
+
+def _default_solver() -> ILQRSettings:
+    return ILQRSettings(max_iter=200, lambda_init=1e-3, warn=False)
+
+
+@dataclass(frozen=True)
+class LearningSettings:
+    """Knobs of the brachiation recipe (defaults and why).
+
+    Attributes:
+        loop: Algorithm 2's knobs (:class:`agents.learning.ilqgld.ILQGLDSettings`): 5
+            artificial targets × (1 clean + 10 noisy) runs, noise σ = (0.1, 0.05) rad
+            (SPEC §10), ε_T = 0.04 m, ε_M = 1e-2 (one-step nMSE on the new episode), ≤ 8 iLQG-LD
+            episodes, stop after 2 without a new best or at 1 mm.
+        target_box: Artificial targets: bar position perturbed uniformly by ±(dx, dy) [m].
+        rows: State rows the residual corrects (paper: the 2 joint accelerations).
+        coupled_rows: Angle rows coupled by Δt²/2 (see StepResidualDynamics).
+        inputs: Indices into z = (x; u) of LWPR's inputs. Default ``(0, …, 5)`` = (q, dq, qm):
+            the mass error enters the joint accelerations only through them (SPEC §10), and
+            on the first brachiation it learned with 4x fewer fields and reached 5 mm where
+            all 10 inputs (the paper's eq. 14, ``tuple(range(10))``) swung between 15 and 75 mm.
+        init_D: LWPR's initial distance metric on normalised inputs (per input or scalar).
+        w_gen, init_alpha, penalty, diag_only: LWPR settings (SPEC §10).
+        norm_in: LWPR input scales (per entry of z before ``inputs`` selection).
+        pretrain_passes: Training passes over the pre-training data.
+        episode_passes: Passes over each iLQG-LD episode's data.
+        replay: Old transitions replayed with each iLQG-LD pass (against forgetting).
+        cutoff: LWPR activation cutoff in predictions.
+        optimise_time: Temporal optimisation in each plan (not implemented in the loop: fixed
+            horizons, so a warm start keeps its knots).
+        ilqr: Solver settings of every plan (λ0 = 1e-3 as the planning recipe, the solver's
+            stopping rule, at most 200 iterations).
+        swing_up_starts: (frequency [Hz], u2 [rad]) of the swing-up's pumping guesses.
+        cold_restarts: Also re-plan each iLQG-LD episode from the cold guesses, keep the
+            cheaper plan (off: warm start only).
+    """
+
+    loop: ILQGLDSettings = field(default_factory=_default_ilqgld)
+    target_box: tuple[float, float] = (0.03, 0.02)
+    rows: tuple[int, ...] = (2, 3)
+    coupled_rows: tuple[int, ...] | None = (0, 1)
+    inputs: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
+    init_D: float | tuple[float, ...] = 30.0
+    w_gen: float = 0.2
+    init_alpha: float = 50.0
+    penalty: float = 1e-6
+    diag_only: bool = True
+    norm_in: tuple[float, ...] = NORM_IN
+    pretrain_passes: int = 10
+    episode_passes: int = 5
+    replay: int = 2000
+    cutoff: float = 0.001
+    optimise_time: bool = False
+    ilqr: ILQRSettings = field(default_factory=_default_solver)
+    swing_up_starts: tuple[tuple[float, float], ...] = (
+        (0.60, math.pi / 4),
+        (0.65, math.pi / 4),
+        (0.70, 0.0),
+        (0.60, 0.0),
+    )
+    cold_restarts: bool = False
+
+
+def _sub_params(params: BrachiatorParams, phase: int, bars: Sequence[float], task: TaskSettings):
+    spec = task_phases(tuple(bars))[phase]
+    return spec, params.subsystem(spec.subsystem, task.damping)
+
+
+def make_composite(
+    phase: int,
+    bars: Sequence[float] = DEFAULT_BARS,
+    task: TaskSettings | None = None,
+    settings: LearningSettings | None = None,
+    lwpr: LWPR | None = None,
+) -> StepResidualDynamics:
+    """Nominal dynamics of ``phase``'s subsystem + a (new or given) LWPR residual, fused rollout."""
+    task = task or TaskSettings()
+    s = settings or LearningSettings()
+    _, sub = _sub_params(nominal_params(), phase, bars, task)
+    nom = BrachiatorDynamics(sub)
+    if lwpr is None:
+        d = np.asarray(s.init_D, dtype=float)
+        init_D = np.diag(np.broadcast_to(d, (len(s.inputs),)).copy()) if d.ndim else float(d)
+        lwpr = LWPR(
+            len(s.inputs), len(s.rows), init_D=init_D, w_gen=s.w_gen, init_alpha=s.init_alpha,
+            penalty=s.penalty, diag_only=s.diag_only,
+            norm_in=np.asarray(s.norm_in, dtype=float)[list(s.inputs)],
+        )  # fmt: skip
+    return StepResidualDynamics(
+        nom, lwpr, rows=s.rows, coupled_rows=s.coupled_rows, inputs=s.inputs, cutoff=s.cutoff,
+        compiled_step=CompiledStep(_kernels.step_into, sub.packed),
+    )  # fmt: skip
+
+
+class BrachiationPlanner:
+    """Plans one phase on the nominal or a composite model (the loop's :class:`Planner`)."""
+
+    def __init__(
+        self,
+        phase: int,
+        bars: Sequence[float] = DEFAULT_BARS,
+        task: TaskSettings | None = None,
+        settings: LearningSettings | None = None,
+        callback: Callable[[Any], Any] | None = None,
+    ) -> None:
+        self.phase = int(phase)
+        self.bars = tuple(bars)
+        self.task = task or TaskSettings()
+        self.settings = settings or LearningSettings()
+        self.callback = callback
+        self.kind = task_phases(self.bars)[self.phase].kind
+
+    def problem(self, model: Any | None, target: Any | None) -> HybridProblem:
+        """The phase's problem, with ``model`` as its dynamics and the target offset by ``target``."""
+        prob = phase_problem(
+            nominal_params(), self.phase, self.bars, self.task,
+            target_offset=(0.0, 0.0) if target is None else tuple(target),
+        )  # fmt: skip
+        if model is None:
+            return prob
+        ph = dataclasses.replace(prob.phases[0], dynamics=model)
+        return dataclasses.replace(prob, phases=(ph,))
+
+    def _cold(self, prob: HybridProblem) -> ILQRResult:
+        """Solve from the recipe's initial guesses (SPEC §9); the swing-up tries each pumping
+        pattern of :attr:`LearningSettings.swing_up_starts` and keeps the best J."""
+        ilqr = self.settings.ilqr
+        if self.kind != "swing-up":
+            return solve(prob, initial_controls(prob, [self.kind]), ilqr, self.callback)
+        best: ILQRResult | None = None
+        for freq, u2 in self.settings.swing_up_starts:
+            cand = solve(prob, [swing_up_controls(prob.phases[0], freq, u2)], ilqr, self.callback)
+            if best is None or cand.cost < best.cost:
+                best = cand
+        assert best is not None
+        return best
+
+    def plan(self, model: Any | None, target: Any | None, warm: Any | None) -> PlannedLaw:
+        """Plan: cold from the initial guesses, or warm from a previous :class:`ILQRResult`
+        re-solved on the new model (also cold when ``settings.cold_restarts``; cheaper J kept)."""
+        prob = self.problem(model, target)
+        if isinstance(warm, ILQRResult) and warm.u[0].shape[0] == prob.n_steps[0]:
+            res = solve(prob, warm, self.settings.ilqr, self.callback)
+            if self.settings.cold_restarts:
+                cold = self._cold(prob)
+                if cold.cost < res.cost:
+                    res = cold
+        else:
+            res = self._cold(prob)
+        law = FeedbackPlan.from_result(res)
+        info = {"switching_times_s": [float(res.final_time)], "iterations": int(res.nit)}
+        dist = final_distances(res.problem, res)[0]
+        return PlannedLaw(law, float(res.cost), dict(res.cost_terms), float(dist), res, info)
+
+    def sample_target(self, rng: np.random.Generator) -> tuple[float, float]:
+        """Bar position offset uniformly within ±target_box."""
+        bx, by = self.settings.target_box
+        return (float(rng.uniform(-bx, bx)), float(rng.uniform(-by, by)))
+
+
+class BrachiationInterface:
+    """Env contract (see :mod:`agents.brachiation.executor`): the observation starts with the
+    state; ``command_to_action`` maps commands; the last step commands the grasp; the error is
+    the env's ``grasp_distance``; after a successful grasp the state is ``pre_grasp_state``."""
+
+    def __init__(self, env: Any, phase: int) -> None:
+        self.base = env.unwrapped
+        self.phase = int(phase)
+
+    def reset_options(self) -> dict[str, Any]:
+        """Start the phase at its nominal start."""
+        return {"phase": self.phase}
+
+    def state(self, obs: Any, info: dict[str, Any]) -> np.ndarray:
+        """The 8-dim state in the phase's own frame."""
+        if "pre_grasp_state" in info:
+            return np.asarray(info["pre_grasp_state"], dtype=float)
+        return np.asarray(obs[:8], dtype=float)
+
+    def action(self, u: np.ndarray, last: bool) -> np.ndarray:
+        """The env action; grasp on the last step."""
+        return self.base.command_to_action(u, last)
+
+    def error(self, obs: Any, info: dict[str, Any]) -> float:
+        """Gripper-to-bar distance at the commanded grasp [m]."""
+        return float(info.get("grasp_distance", info.get("distance_to_bar", math.nan)))
+
+
+def _true_step(x: np.ndarray, u: np.ndarray, sub: BrachiatorParams, dt: float, substeps: int):
+    out = np.empty_like(x)
+    c = np.ascontiguousarray
+    _kernels.step_batch(c(x), c(u), sub.packed, float(dt), int(substeps), True, out)
+    return out
+
+
+@dataclass
+class TrueOptimum:
+    """The true-model optimum of a phase and the exact residual targets along it (evaluation)."""
+
+    x: np.ndarray
+    u: np.ndarray
+    y: np.ndarray
+    distance_m: float
+    cost: float
+
+
+def true_optimum(
+    phase: int,
+    mass_change: float,
+    bars: Sequence[float] = DEFAULT_BARS,
+    task: TaskSettings | None = None,
+    settings: LearningSettings | None = None,
+    env_substeps: int = 2,
+) -> TrueOptimum:
+    """Plan ``phase`` on the **true** model (evaluation only, as the paper's nMSE) and compute the
+    exact step-residual targets of the plant (RK4 with ``env_substeps``) along it."""
+    task = task or TaskSettings()
+    s = settings or LearningSettings()
+    tp = true_params(mass_change)
+    _, sub = _sub_params(tp, phase, bars, task)
+    bp = BrachiationPlanner(phase, bars, task, s)
+    prob = phase_problem(tp, phase, bars, task)
+    res = bp._cold(prob)
+    comp = make_composite(phase, bars, task, s)
+    x, u = res.x[0][:-1], res.u[0]
+    dt = float(res.dt[0])
+    y = comp.targets(x, u, _true_step(x, u, sub, dt, env_substeps), dt, task.integrator)
+    return TrueOptimum(x, u, y, final_distances(prob, res)[0], float(res.cost))
+
+
+def true_optimum_nmse(composite: StepResidualDynamics, opt: TrueOptimum) -> float:
+    """nMSE of the residual's prediction against the exact residual on the true optimum."""
+    return nmse(opt.y, composite.residual.predict(composite.z(opt.x, opt.u), composite.cutoff))
+
+
+@dataclass
+class PhaseLearning:
+    """What :func:`learn_phase` produced for one phase."""
+
+    phase: int
+    composite: StepResidualDynamics
+    result: ILQGLDResult
+    nominal_error_m: float
+    wall_time_s: float
+
+
+def learn_phase(
+    env: Any,
+    phase: int,
+    bars: Sequence[float] = DEFAULT_BARS,
+    task: TaskSettings | None = None,
+    settings: LearningSettings | None = None,
+    evaluate: TrueOptimum | None = None,
+    callback: Callable[[EpisodeRecord], Any] | None = None,
+    seed: int = 0,
+) -> PhaseLearning:
+    """Algorithm 2 on one phase of the brachiator (env: the true plant)."""
+    t0 = time.perf_counter()
+    task = task or TaskSettings()
+    s = settings or LearningSettings()
+    loop = dataclasses.replace(s.loop, seed=seed)
+    comp = make_composite(phase, bars, task, s)
+    learner = ResidualLearner(comp, task.integrator, replay=s.replay, seed=seed)
+    bp = BrachiationPlanner(phase, bars, task, s)
+    interface = BrachiationInterface(env, phase)
+    # LWPR's norm_out: the std of the pre-training targets, set once before training
+    state = {"norm_set": False}
+    orig_train_all = learner.train_all
+
+    def train_all(passes: int) -> None:
+        _, y = learner.data()
+        if not state["norm_set"] and y.shape[0] > 1:
+            comp.residual.norm_out = np.maximum(y.std(axis=0), 1e-6)
+            state["norm_set"] = True
+        orig_train_all(passes)
+
+    learner.train_all = train_all  # type: ignore[method-assign]
+    evaluator = None if evaluate is None else (lambda: true_optimum_nmse(comp, evaluate))
+    res = run_ilqgld(
+        env, bp, learner, interface, loop, pretrain_passes=s.pretrain_passes,
+        episode_passes=s.episode_passes, evaluator=evaluator, callback=callback,
+    )  # fmt: skip
+    pre = [e for e in res.episodes if e.kind == "pre-training"]
+    nominal_err = math.nan
+    return PhaseLearning(
+        phase, comp, res, nominal_err if not pre else nominal_err, time.perf_counter() - t0
+    )
+
+
+class ILQGLDAgent:
+    """iLQG-LD as an SB3-shaped agent: ``learn`` / ``predict`` / ``save`` / ``load``.
+
+    The agent learns each of its ``phases`` on its own (Algorithm 2) on the env it was given;
+    :meth:`predict` then runs the best feedback law of the phase the observation belongs to,
+    with the time index of the law in ``state``.
+
+    Args:
+        env: The true plant (a Gymnasium env of :mod:`brachiation_env`).
+        phases: Task phases to learn (0 = swing-up, 1 = first brachiation, ...).
+        settings: Recipe knobs.
+        task: Horizons and weights.
+        seed: Seed of noise and artificial targets.
+    """
+
+    def __init__(
+        self,
+        env: Any,
+        phases: Sequence[int] = (1,),
+        settings: LearningSettings | None = None,
+        task: TaskSettings | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.env = env
+        self.phases = tuple(int(p) for p in phases)
+        self.settings = settings or LearningSettings()
+        self.task = task or TaskSettings()
+        self.seed = int(seed)
+        self.bars = (
+            tuple(getattr(env.unwrapped, "bars", DEFAULT_BARS)) if env is not None else DEFAULT_BARS
+        )
+        self.models: dict[int, LWPR] = {}
+        self.laws: dict[int, FeedbackPlan] = {}
+        self.results: dict[int, PhaseLearning] = {}
+        self.num_timesteps = 0
+
+    def learn(
+        self,
+        total_timesteps: int | None = None,
+        callback: Callable[[EpisodeRecord], Any] | None = None,
+        progress_bar: bool = False,
+        evaluate: dict[int, TrueOptimum] | None = None,
+    ) -> ILQGLDAgent:
+        """Run Algorithm 2 on every phase (``total_timesteps`` is ignored: the loop stops on
+        its own criteria; the env steps used are in :attr:`num_timesteps`)."""
+        for j in self.phases:
+            pl = learn_phase(
+                self.env, j, self.bars, self.task, self.settings,
+                evaluate=None if evaluate is None else evaluate.get(j), callback=callback,
+                seed=self.seed + j,
+            )  # fmt: skip
+            self.results[j] = pl
+            self.models[j] = pl.composite.residual
+            if pl.result.best is not None:
+                self.laws[j] = pl.result.best.law
+            self.num_timesteps += pl.result.env_steps
+        return self
+
+    def predict(
+        self,
+        observation: Any,
+        state: Any = None,
+        episode_start: Any = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, Any]:
+        """The action of the learned feedback law; ``state = (phase, k)`` is the law's clock.
+
+        The phase is read from the observation's ``phase_fraction``; ``k`` restarts at 0 on
+        ``episode_start`` or a phase change; the grasp is commanded at the law's last knot.
+        """
+        obs = np.asarray(observation, dtype=float)
+        n_ph = len(self.bars)
+        phase = int(round(float(obs[10]) * max(1, n_ph - 1)))
+        restart = state is None or bool(np.any(episode_start)) or state[0] != phase
+        k = 0 if restart else int(state[1])
+        law = self.laws.get(phase)
+        if law is None:
+            raise ValueError(
+                f"no learned law for phase {phase}; learned phases: {sorted(self.laws)}"
+            )
+        u = law.command(0, k * float(law.dt[0]), obs[:8])
+        last = k + 1 >= law.u[0].shape[0]
+        return self.env.unwrapped.command_to_action(u, last), (phase, k + 1)
+
+    def save(self, path: str | Path) -> None:
+        """A directory: ``lwpr_phase{j}.npz`` (LWPR format), ``law_phase{j}.npz``, ``agent.json``."""
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        for j, m in self.models.items():
+            m.save(path / f"lwpr_phase{j}.npz")
+        for j, law in self.laws.items():
+            np.savez(
+                path / f"law_phase{j}.npz", x=law.x[0], u=law.u[0], L=law.L[0],
+                dt=np.asarray(law.dt), u_min=law.u_min, u_max=law.u_max,
+            )  # fmt: skip
+        meta = {
+            "phases": list(self.phases),
+            "bars": list(self.bars),
+            "seed": self.seed,
+            "num_timesteps": self.num_timesteps,
+            "settings": _jsonable(dataclasses.asdict(self.settings)),
+        }
+        (path / "agent.json").write_text(json.dumps(meta, indent=2))
+
+    @classmethod
+    def load(cls, path: str | Path, env: Any = None) -> ILQGLDAgent:
+        """Read a directory written by :meth:`save`."""
+        path = Path(path)
+        meta = json.loads((path / "agent.json").read_text())
+        s = dict(meta["settings"])
+        s.pop("ilqr", None)  # solver settings: the defaults (not round-tripped)
+        loop = ILQGLDSettings(**{k: _tuples(v) for k, v in s.pop("loop").items()})
+        s = {k: _tuples(v) for k, v in s.items()}
+        agent = cls(env, meta["phases"], LearningSettings(loop=loop, **s), seed=meta["seed"])
+        agent.bars = tuple(meta["bars"])
+        agent.num_timesteps = int(meta["num_timesteps"])
+        for j in agent.phases:
+            f = path / f"lwpr_phase{j}.npz"
+            if f.exists():
+                agent.models[j] = LWPR.load(f)
+            f = path / f"law_phase{j}.npz"
+            if f.exists():
+                with np.load(f) as d:
+                    agent.laws[j] = FeedbackPlan(
+                        [d["x"]], [d["u"]], [d["L"]], d["dt"], d["u_min"], d["u_max"]
+                    )
+        return agent
+
+
+def _tuples(v: Any) -> Any:
+    return tuple(_tuples(a) for a in v) if isinstance(v, list) else v
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
