@@ -36,13 +36,13 @@ from agents.brachiation.problem import (
     phase_problem,
     swing_up_controls,
 )
+from agents.control.durations import DurationSearch, search_durations
 from agents.control.ilqr import ILQRResult, ILQRSettings, IterationRecord, solve
 from agents.control.multistart import (
     MultiStartResult,
     MultiStartSettings,
     mid_box_controls,
     random_controls,
-    solve_many,
     solve_multistart,
 )
 from agents.control.ocp import HybridProblem
@@ -137,21 +137,6 @@ class PlannerSettings:
             math.isfinite(self.regrid_dt) and self.regrid_dt > 0
         ):
             raise ValueError(f"regrid_dt must be positive or None, got {self.regrid_dt!r}")
-
-
-@dataclass(frozen=True)
-class DurationSearch:
-    """The global search over brachiation durations of a multi-phase plan.
-
-    Attributes:
-        durations: Phase durations of every grid point solved ``[n_points, n_phases]`` [s].
-        costs: J of each point (``inf`` if its solve failed).
-        best: Index of the best point.
-    """
-
-    durations: Array
-    costs: Array
-    best: int
 
 
 @dataclass
@@ -306,56 +291,6 @@ def plan_phase(
     return plan
 
 
-def with_durations(problem: HybridProblem, durations: Sequence[float], dt: float) -> HybridProblem:
-    """``problem`` with phase ``j`` lasting ``round(durations[j]/dt)`` knots of ``dt``."""
-    phases = tuple(
-        dataclasses.replace(ph, n_steps=max(1, int(round(d / dt))), dt=float(dt))
-        for ph, d in zip(problem.phases, durations, strict=True)
-    )
-    return dataclasses.replace(problem, phases=phases)
-
-
-def _resample(u: Array, n_new: int) -> Array:
-    """Time-scale a command sequence onto ``n_new`` knots (zero-order hold at knot centres)."""
-    idx = np.minimum(((np.arange(n_new) + 0.5) * u.shape[0] / n_new).astype(int), u.shape[0] - 1)
-    return np.ascontiguousarray(u[idx])
-
-
-def _search_durations(
-    base: ILQRResult, settings: PlannerSettings, dt: float, on_solve
-) -> tuple[ILQRResult, DurationSearch]:
-    """Coordinate-wise grid search over the brachiation durations, warm-started (see module)."""
-    search = dataclasses.replace(settings.ilqr, max_iter=settings.search_iter)
-    best = base
-    tried: dict[tuple[int, ...], float] = {tuple(base.problem.n_steps): base.cost}
-    for j in range(1, base.problem.n_phases):
-        jobs, keys = [], []
-        for d in settings.brachiation_durations:
-            durations = list(best.problem.durations)
-            durations[j] = d
-            pr = with_durations(best.problem, durations, dt)
-            key = tuple(pr.n_steps)
-            if key in tried:
-                continue
-            u0 = [
-                _resample(u, n) if i == j else u
-                for i, (u, n) in enumerate(zip(best.u, pr.n_steps, strict=True))
-            ]
-            jobs.append((pr, u0, search))
-            keys.append(key)
-        for key, res in zip(
-            keys, solve_many(jobs, settings.multistart.workers, on_solve), strict=True
-        ):
-            c = res.cost if np.isfinite(res.cost) else math.inf
-            tried[key] = c
-            if c < best.cost:
-                best = res
-    keys = list(tried)
-    durations = np.array([[n * dt for n in k] for k in keys])
-    costs = np.array([tried[k] for k in keys])
-    return best, DurationSearch(durations, costs, int(keys.index(tuple(best.problem.n_steps))))
-
-
 def plan_multi(
     params: BrachiatorParams,
     bars: Sequence[float] = DEFAULT_BARS,
@@ -404,8 +339,13 @@ def plan_multi(
     base = solve(problem, inits, settings.ilqr, callback)
     search = None
     if settings.duration_search and n_phases > 1:
-        base, search = _search_durations(base, settings, task.dt, on_solve)
-        base = solve(base.problem, base, settings.ilqr, callback)  # to convergence
+        alone = {j: p.result.u[0] for j, p in enumerate(singles_fixed) if j > 0}
+        grids = {j: settings.brachiation_durations for j in range(1, n_phases)}
+        cap = dataclasses.replace(settings.ilqr, max_iter=settings.search_iter)
+        search = search_durations(
+            base, grids, task.dt, cap, alone, settings.multistart.workers, on_solve
+        )
+        base = solve(search.result.problem, search.result, settings.ilqr, callback)
     plan = _optimise(base.problem, base, settings, callback)
     plan.search = search
     plan.starts_tried = n_tried

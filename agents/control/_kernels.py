@@ -477,3 +477,72 @@ def adjoint_gradient(A, B, hx, hu, starts, G, psix, phix, out):  # pragma: no co
                 tmp[a] = v
             for a in range(n):
                 lam[a] = tmp[a]
+
+
+@njit(**_JIT)
+def rk4_jacobians(
+    h, k1, a1, b1, k2, a2, b2, k3, a3, b3, k4, a4, b4, d_dt, A, B
+):  # pragma: no cover
+    """Chain rule of one RK4 step through its stages, for every knot (see
+    :func:`agents.control.discretisation.discrete_jacobians`): writes ``d_dt`` (N, n),
+    ``A`` (N, n, n) and ``B`` (N, n, m) from the stage slopes ``k_i`` and Jacobians ``a_i, b_i``."""
+    N, n = k1.shape
+    m = b1.shape[2]
+    d2x = np.empty((n, n))
+    d3x = np.empty((n, n))
+    d2u = np.empty((n, m))
+    d3u = np.empty((n, m))
+    d2h = np.empty(n)
+    d3h = np.empty(n)
+    for q in range(N):
+        for i in range(n):
+            v = 0.0
+            for j in range(n):
+                v += a2[q, i, j] * k1[q, j]
+            d2h[i] = 0.5 * v
+        for i in range(n):
+            v = 0.0
+            for j in range(n):
+                v += a3[q, i, j] * (0.5 * k2[q, j] + 0.5 * h * d2h[j])
+            d3h[i] = v
+        for i in range(n):
+            v = 0.0
+            for j in range(n):
+                v += a4[q, i, j] * (k3[q, j] + h * d3h[j])
+            rate = (k1[q, i] + 2.0 * (k2[q, i] + k3[q, i]) + k4[q, i]) / 6.0
+            d_dt[q, i] = rate + h / 6.0 * (2.0 * (d2h[i] + d3h[i]) + v)
+        # ∂k2/∂x = a2 (I + h/2 a1), ∂k3/∂x = a3 (I + h/2 ∂k2/∂x), ∂k4/∂x = a4 (I + h ∂k3/∂x)
+        for i in range(n):
+            for j in range(n):
+                v = a2[q, i, j]
+                for r in range(n):
+                    v += 0.5 * h * a2[q, i, r] * a1[q, r, j]
+                d2x[i, j] = v
+            for j in range(m):
+                v = b2[q, i, j]
+                for r in range(n):
+                    v += 0.5 * h * a2[q, i, r] * b1[q, r, j]
+                d2u[i, j] = v
+        for i in range(n):
+            for j in range(n):
+                v = a3[q, i, j]
+                for r in range(n):
+                    v += 0.5 * h * a3[q, i, r] * d2x[r, j]
+                d3x[i, j] = v
+            for j in range(m):
+                v = b3[q, i, j]
+                for r in range(n):
+                    v += 0.5 * h * a3[q, i, r] * d2u[r, j]
+                d3u[i, j] = v
+        for i in range(n):
+            for j in range(n):
+                v = a4[q, i, j]
+                for r in range(n):
+                    v += h * a4[q, i, r] * d3x[r, j]
+                A[q, i, j] = h / 6.0 * (a1[q, i, j] + 2.0 * (d2x[i, j] + d3x[i, j]) + v)
+            A[q, i, i] += 1.0
+            for j in range(m):
+                v = b4[q, i, j]
+                for r in range(n):
+                    v += h * a4[q, i, r] * d3u[r, j]
+                B[q, i, j] = h / 6.0 * (b1[q, i, j] + 2.0 * (d2u[i, j] + d3u[i, j]) + v)

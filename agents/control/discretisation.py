@@ -18,6 +18,7 @@ from typing import Literal, get_args
 
 import numpy as np
 
+from . import _kernels as _k
 from .types import Array, Dynamics
 
 __all__ = [
@@ -138,22 +139,17 @@ def discrete_jacobians(
     k1, a1, b1 = dynamics.linearize(x, u)
     if integrator == "euler":
         return k1, eye + dt * a1, dt * b1
-    h = dt
+    h = float(dt)
     k2, a2, b2 = dynamics.linearize(x + 0.5 * h * k1, u)
     k3, a3, b3 = dynamics.linearize(x + 0.5 * h * k2, u)
     k4, a4, b4 = dynamics.linearize(x + h * k3, u)
-    dk2x = a2 + 0.5 * h * (a2 @ a1)
-    dk3x = a3 + 0.5 * h * (a3 @ dk2x)
-    dk4x = a4 + h * (a4 @ dk3x)
-    dk2u = b2 + 0.5 * h * (a2 @ b1)
-    dk3u = b3 + 0.5 * h * (a3 @ dk2u)
-    dk4u = b4 + h * (a4 @ dk3u)
-    mv = np.einsum
-    dk2h = 0.5 * mv("nij,nj->ni", a2, k1)
-    dk3h = mv("nij,nj->ni", a3, 0.5 * k2 + 0.5 * h * dk2h)
-    dk4h = mv("nij,nj->ni", a4, k3 + h * dk3h)
-    rate = (k1 + 2.0 * (k2 + k3) + k4) / 6.0
-    d_dt = rate + h / 6.0 * (2.0 * (dk2h + dk3h) + dk4h)
-    A = eye + h / 6.0 * (a1 + 2.0 * (dk2x + dk3x) + dk4x)
-    B = h / 6.0 * (b1 + 2.0 * (dk2u + dk3u) + dk4u)
+    c = np.ascontiguousarray
+    n_knots, n_u = x.shape[0], b1.shape[-1]
+    d_dt, A, B = (
+        np.empty((n_knots, n_x)),
+        np.empty((n_knots, n_x, n_x)),
+        np.empty((n_knots, n_x, n_u)),
+    )
+    stages = [c(a, dtype=np.float64) for a in (k1, a1, b1, k2, a2, b2, k3, a3, b3, k4, a4, b4)]
+    _k.rk4_jacobians(h, *stages, d_dt, A, B)  # the chain rule above, compiled
     return d_dt, A, B

@@ -621,12 +621,15 @@ def backward_pass(
 
 
 def _stages(n: int, centre: int) -> list[slice]:
-    """Batches of step-size indices: around ``centre``, then smaller steps, then larger ones."""
+    """Batches of step-size indices: the last accepted α and the next larger one; then the
+    next three smaller; then all smaller; then all larger (indices into descending alphas)."""
     c = min(max(int(centre), 0), n - 1)
-    lo, hi = max(c - 1, 0), min(c + 2, n)
-    stages = [slice(lo, hi)]
-    if hi < n:
-        stages.append(slice(hi, n))
+    lo = max(c - 1, 0)
+    stages = [slice(lo, c + 1)]
+    if c + 1 < n:
+        stages.append(slice(c + 1, min(c + 4, n)))
+    if c + 4 < n:
+        stages.append(slice(c + 4, n))
     if lo > 0:
         stages.append(slice(0, lo))
     return stages
@@ -643,10 +646,10 @@ def line_search(
 
     ``z = (J − J_α) / expected_α`` with ``expected_α = −α (dV[0] + α dV[1])`` (Tassa's iLQG
     acceptance test on the expected improvement); when the expected decrease is not positive,
-    ``z = sign(J − J_α)``. The first batch holds ``alphas[centre]`` and its two neighbours
+    ``z = sign(J − J_α)``. The first batch holds ``alphas[centre]`` and the next larger step
     (the solver passes the index accepted last time, since successive iterations tend to
-    accept similar steps), then all smaller α in one batch, then the larger ones. So a typical
-    iteration rolls out 2–3 trajectories instead of all ``len(alphas)``.
+    accept similar steps), then the next three smaller, then the rest (:func:`_stages`). So a
+    typical iteration rolls out 2–3 trajectories instead of all ``len(alphas)``.
 
     Args:
         problem: The problem.

@@ -1,0 +1,129 @@
+"""Global search over phase durations: a grid, each point a warm-started iLQR solve.
+
+Temporal optimisation by the β-gradient (eq. 20, :mod:`agents.control.temporal`) is local:
+from a movement in one local optimum it moves the durations by hundredths of a second. This
+outer search explores the durations globally, coordinate by coordinate: for each searched
+phase ``j`` in turn, every grid duration of ``j`` (the other phases at the best durations so
+far) is solved from a warm start — the best solution's commands with phase ``j``'s sequence
+time-resampled onto the new knot count, or an alternative sequence for that phase (e.g. its
+optimum when planned alone), whichever has the lower open-loop cost. The points of one
+coordinate are independent and run in worker processes; the result does not depend on the
+number of workers. The β descent then refines the best point.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .ilqr import ILQRResult, ILQRSettings, rollout
+from .multistart import solve_many
+from .ocp import HybridProblem
+from .types import Array
+
+__all__ = ["DurationSearch", "resample_controls", "with_durations", "search_durations"]
+
+
+@dataclass(frozen=True)
+class DurationSearch:
+    """Outcome of :func:`search_durations`.
+
+    Attributes:
+        result: The best solution found (on its own problem, ``result.problem``).
+        durations: Phase durations of every point solved ``[n_points, n_phases]`` [s]
+            (the first row is the starting solution).
+        costs: J of each point (``inf`` where the solve failed).
+        best: Row of the best point.
+    """
+
+    result: ILQRResult
+    durations: Array
+    costs: Array
+    best: int
+
+
+def with_durations(problem: HybridProblem, durations: Sequence[float], dt: float) -> HybridProblem:
+    """``problem`` with phase ``j`` lasting ``round(durations[j] / dt)`` knots of ``dt``."""
+    if len(durations) != problem.n_phases:
+        raise ValueError(f"need {problem.n_phases} durations, got {len(durations)}")
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be positive, got {dt!r}")
+    phases = tuple(
+        dataclasses.replace(ph, n_steps=max(1, int(round(d / dt))), dt=float(dt))
+        for ph, d in zip(problem.phases, durations, strict=True)
+    )
+    return dataclasses.replace(problem, phases=phases)
+
+
+def resample_controls(u: Array, n_new: int) -> Array:
+    """Time-scale a command sequence ``[N, n_u]`` onto ``n_new`` knots (hold at knot centres)."""
+    n = u.shape[0]
+    idx = np.minimum(((np.arange(n_new) + 0.5) * n / n_new).astype(int), n - 1)
+    return np.ascontiguousarray(u[idx])
+
+
+def search_durations(
+    start: ILQRResult,
+    grids: Mapping[int, Sequence[float]],
+    dt: float,
+    settings: ILQRSettings,
+    alternatives: Mapping[int, Array] | None = None,
+    workers: int | None = None,
+    on_solve: Callable[[], None] | None = None,
+) -> DurationSearch:
+    """Coordinate-wise grid search over the durations of the phases in ``grids``.
+
+    Args:
+        start: A solution of the problem at its current durations (``start.problem``).
+        grids: Phase index → candidate durations [s], searched in index order.
+        dt: Step of every phase at the grid points [s].
+        settings: iLQR settings of each point's solve (a moderate ``max_iter`` is enough:
+            the search ranks points, the caller polishes the best).
+        alternatives: Phase index → alternative command sequence for its warm start.
+        workers: Worker processes (``None``: one per core).
+        on_solve: Called after each solve (progress).
+
+    Returns:
+        A :class:`DurationSearch`.
+    """
+    alternatives = alternatives or {}
+    best = start
+    tried: dict[tuple[int, ...], float] = {tuple(start.problem.n_steps): float(start.cost)}
+    for j in sorted(grids):
+        if not 0 <= j < start.problem.n_phases:
+            raise ValueError(f"phase {j} is not in the problem (0..{start.problem.n_phases - 1})")
+        jobs, keys = [], []
+        for d in grids[j]:
+            durations = list(best.problem.durations)
+            durations[j] = float(d)
+            pr = with_durations(best.problem, durations, dt)
+            key = tuple(pr.n_steps)
+            if key in tried or key in keys:
+                continue
+            sources = [best.u[j]] + ([alternatives[j]] if j in alternatives else [])
+            cands = [
+                [
+                    resample_controls(src, pr.n_steps[i]) if i == j else u
+                    for i, u in enumerate(best.u)
+                ]
+                for src in sources
+            ]
+            costs = [float(rollout(pr, c).cost[0]) for c in cands]
+            jobs.append((pr, cands[int(np.argmin(costs))], settings))
+            keys.append(key)
+        for key, res in zip(keys, solve_many(jobs, workers, on_solve), strict=True):
+            c = float(res.cost) if math.isfinite(res.cost) else math.inf
+            tried[key] = c
+            if c < best.cost:
+                best = res
+    keys = list(tried)
+    return DurationSearch(
+        result=best,
+        durations=np.array([[n * dt for n in k] for k in keys]),
+        costs=np.array([tried[k] for k in keys]),
+        best=keys.index(tuple(best.problem.n_steps)),
+    )

@@ -1,0 +1,174 @@
+"""The planner finds the best optimum (issue 8): gradient, stopping rule, multi-start, durations.
+
+References: the adjoint gradient against central differences of the rollout cost; the stopping
+rule against the old "small accepted step" rule on the lone first brachiation (where the old
+rule fired with a projected gradient 10⁴× the tolerance, measured); multi-start determinism
+across worker counts; the duration search against a dense scan of a damped oscillator whose
+duration cost J(T) has one minimum per half period.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from agents.brachiation.problem import (
+    TaskSettings,
+    initial_controls,
+    multi_phase_problem,
+    phase_problem,
+)
+from agents.control.costs import QuadraticPointCost, QuadraticRunningCost
+from agents.control.durations import resample_controls, search_durations, with_durations
+from agents.control.ilqr import (
+    ILQRSettings,
+    cost_gradient,
+    linearize,
+    projected_gradient_norm,
+    rollout,
+    solve,
+)
+from agents.control.models import LinearDynamics
+from agents.control.multistart import (
+    MultiStartSettings,
+    mid_box_controls,
+    random_controls,
+    solve_multistart,
+)
+from agents.control.ocp import HybridProblem, Phase
+from brachiation_env.params import true_params
+
+
+def test_adjoint_gradient_matches_central_differences():
+    """∂J/∂u of a 3-phase brachiation problem (switches with Γ, via and terminal costs) vs
+    central differences of the open-loop rollout cost, step 1e-6: relative error ≤ 1e-4, plus an
+    absolute round-off allowance of 1e3·ε·J/h (J ≈ 1e4 at these random commands)."""
+    pr = multi_phase_problem(
+        true_params(), settings=TaskSettings(swing_up_steps=60, brachiation_steps=20)
+    )
+    gen = np.random.default_rng(7)
+    # interior commands, so that no central difference straddles a bound
+    u = np.concatenate(
+        [np.column_stack([gen.uniform(-1.2, 1.2, n), gen.uniform(0.2, 1.3, n)]) for n in pr.n_steps]
+    )
+    traj = rollout(pr, u).trajectory(0)
+    g = cost_gradient(linearize(pr, traj))
+    round_off = 1e3 * np.finfo(float).eps * traj.cost / 1e-6
+    for k in (0, 5, 59, 60, 70, 79, 80, 99):
+        for i in range(2):
+            up, um = u.copy(), u.copy()
+            up[k, i] += 1e-6
+            um[k, i] -= 1e-6
+            fd = (rollout(pr, up).cost[0] - rollout(pr, um).cost[0]) / 2e-6
+            assert g[k, i] == pytest.approx(fd, rel=1e-4, abs=round_off)
+
+
+def test_projected_gradient_ignores_components_pushing_into_active_bounds():
+    g = np.array([[1.0, -1.0], [-2.0, 3.0]])
+    u = np.array([[0.0, 1.0], [0.5, 0.5]])  # knot 0: both at a bound, pushing outward
+    n = projected_gradient_norm(
+        g, u, np.array([0.0, 0.0]), np.array([1.0, 1.0]), np.array([0.01, 0.01])
+    )
+    assert n == pytest.approx(math.sqrt((4 + 9) / 0.01))
+
+
+def test_stopping_rule_does_not_stop_where_the_gradient_is_large():
+    """Lone first brachiation (220 knots) from the SPEC §9 push: the old rule "an accepted step
+    improves J by less than 1e-7 + 1e-6·|J|" fires at an iteration whose projected gradient is
+    still far above the tolerance (measured: 23.7 vs 2.6e-3 at J = 24.5168); the new rule keeps
+    going to J = 24.51428 (the local optimum; crocoddyl's BoxFDDP from the same start: 24.51)."""
+    pr = phase_problem(true_params(), 1)
+    s = ILQRSettings(max_iter=3000, lambda_init=1e-3, lambda_factor=1.2, warn=False)
+    res = solve(pr, initial_controls(pr, ["brachiation"]), s)
+    assert res.success and res.status == 0, res.message
+    old = [h for h in res.history if h.accepted and h.improvement < 1e-7 + 1e-6 * abs(h.cost)]
+    assert old, "the old rule would never have fired"
+    first = old[0]
+    tol = s.tol_grad * (1 + abs(first.cost))
+    assert first.grad_norm > 100 * tol  # the old rule quits here, far from stationarity
+    assert res.history[-1].grad_norm <= s.tol_grad * (1 + res.cost)
+    assert res.cost < first.cost - 1e-3
+    assert res.cost == pytest.approx(24.51428, abs=1e-4)
+
+
+def _oscillator(n_steps: int, dt: float = 0.02) -> HybridProblem:
+    """Damped oscillator ẍ = −ω²x − 2ζωẋ + u (ω = 2π·0.5 rad/s, ζ = 0.05) from x = 1 at rest,
+    to reach x = −1 at rest at the end; effort weight 1, terminal weight 1e3."""
+    w, z = math.pi, 0.05
+    dyn = LinearDynamics([[0.0, 1.0], [-w * w, -2 * z * w]], [[0.0], [1.0]])
+    ph = Phase(
+        dyn,
+        QuadraticRunningCost(np.zeros((2, 2)), [1.0], name="effort"),
+        n_steps,
+        dt,
+        integrator="rk4",
+    )
+    term = QuadraticPointCost(np.diag([1e3, 1e3]), [-1.0, 0.0], name="target")
+    return HybridProblem([ph], [], term, [1.0, 0.0], u_min=[-20.0], u_max=[20.0])
+
+
+def test_duration_search_finds_the_global_optimum_of_a_non_convex_duration_cost():
+    """J(T) of the oscillator has a minimum near each half period (T ≈ 1, 3, 5 s; the free swing
+    reaches the far side then); with damping the lowest is the first. A dense scan (every 0.02 s
+    from 0.4 to 4 s, each point solved exactly: the problem is LQ) is the reference. Started at
+    T = 2.9 s (next to the second minimum), the coarse search lands within one grid step of the
+    global minimiser and within 5 % of its J, which the local basin cannot reach."""
+    s = ILQRSettings(max_iter=50, warn=False)
+    scan_T = np.arange(20, 201) * 0.02
+    scan_J = np.array([solve(_oscillator(int(round(T / 0.02))), settings=s).cost for T in scan_T])
+    T_star, J_star = scan_T[np.argmin(scan_J)], scan_J.min()
+    local = [
+        i
+        for i in range(1, len(scan_J) - 1)
+        if scan_J[i] < scan_J[i - 1] and scan_J[i] < scan_J[i + 1]
+    ]
+    assert len(local) >= 2  # non-convex: at least two local minima
+    start = solve(_oscillator(145), settings=s)  # 2.9 s
+    grid = tuple(np.round(np.arange(0.5, 4.01, 0.25), 2))
+    out = search_durations(start, {0: grid}, 0.02, s, workers=1)
+    assert abs(out.result.problem.durations[0] - T_star) <= 0.25
+    assert out.result.cost <= 1.05 * J_star
+    second_basin = scan_J[np.abs(scan_T - 2.9) < 0.5].min()
+    assert second_basin > 1.5 * J_star
+
+
+def test_with_durations_and_resampling():
+    pr = _oscillator(100)
+    assert with_durations(pr, [1.3], 0.01).n_steps == (130,)
+    u = np.arange(4.0)[:, None]
+    np.testing.assert_array_equal(resample_controls(u, 8)[:, 0], [0, 0, 1, 1, 2, 2, 3, 3])
+    with pytest.raises(ValueError, match="durations"):
+        with_durations(pr, [1.0, 2.0], 0.01)
+
+
+def test_multistart_returns_the_best_start_and_is_deterministic_across_workers():
+    """Lone first brachiation from six starts (SPEC §9 push, mid-box, four seeded random): the
+    best equals the lowest final cost of the continued starts, and one and two workers give
+    bit-identical plans. The better optimum (J = 20.79, crocoddyl: 20.79) is found."""
+    pr = phase_problem(true_params(), 1)
+    starts = [initial_controls(pr, ["brachiation"]), mid_box_controls(pr)]
+    starts += [
+        random_controls(pr, np.random.default_rng(s)) for s in np.random.SeedSequence(0).spawn(4)
+    ]
+    s = ILQRSettings(max_iter=3000, lambda_init=1e-3, lambda_factor=1.2, warn=False)
+    runs = [
+        solve_multistart(pr, starts, s, MultiStartSettings(screen_iter=300, keep=2, workers=w))
+        for w in (1, 2)
+    ]
+    a, b = runs
+    assert a.index == b.index
+    np.testing.assert_array_equal(a.best.u[0], b.best.u[0])
+    np.testing.assert_array_equal(a.screened_costs, b.screened_costs)
+    assert a.best.cost == np.nanmin(a.final_costs)
+    assert a.best.cost == pytest.approx(20.7928, abs=2e-3)
+
+
+def test_multistart_rejects_bad_settings():
+    with pytest.raises(ValueError, match="keep"):
+        MultiStartSettings(keep=0)
+    with pytest.raises(ValueError, match="workers"):
+        MultiStartSettings(workers=0)
+    with pytest.raises(ValueError, match="at least one"):
+        solve_multistart(_oscillator(10), [])
