@@ -175,3 +175,42 @@ def test_settings_validation():
         ILQGLDSettings(eps_T=math.nan)
     with pytest.raises(ValueError, match="command_noise"):
         ILQGLDSettings(command_noise=(-1.0,))
+
+
+@pytest.mark.slow
+def test_brachiation_agent_learn_predict_save_load(tmp_path):
+    """The SB3-shaped agent on the first brachiation (tiny budget): env steps add up, predict()
+    through reset/step reproduces the best episode's grasp distance (deterministic env), and
+    a saved agent loads to the same actions."""
+    import dataclasses
+
+    import brachiation_env  # noqa: F401
+    from agents.brachiation.learning import ILQGLDAgent, LearningSettings
+    from brachiation_env.constants import ENV_ID
+
+    s = LearningSettings()
+    s = dataclasses.replace(
+        s, loop=dataclasses.replace(s.loop, n_pretrain=1, n_noisy=1, max_episodes=1),
+        pretrain_passes=2, episode_passes=1,
+    )  # fmt: skip
+    env = gym.make(ENV_ID)
+    agent = ILQGLDAgent(env, (1,), s, seed=0).learn()
+    res = agent.results[1].result
+    assert [e.kind for e in res.episodes] == ["pre-training"] * 2 + ["ilqg-ld"]
+    assert agent.num_timesteps == res.env_steps == 3 * 220
+    obs, _ = env.reset(options={"phase": 1})
+    state, start, info = None, True, {}
+    for _ in range(220):
+        action, state = agent.predict(obs, state, episode_start=start)
+        start = False
+        obs, _, term, trunc, info = env.step(action)
+    assert info["grasp_distance"] == pytest.approx(res.best_error, abs=1e-9)
+    agent.save(tmp_path / "agent")
+    loaded = ILQGLDAgent.load(tmp_path / "agent", env)
+    obs, _ = env.reset(options={"phase": 1})
+    a1, _ = agent.predict(obs)
+    a2, _ = loaded.predict(obs)
+    np.testing.assert_array_equal(a1, a2)
+    np.testing.assert_array_equal(
+        loaded.models[1].predict(np.zeros(6)), agent.models[1].predict(np.zeros(6))
+    )
