@@ -1,121 +1,152 @@
 """``brachiation``: the experiment runner. It only parses arguments and dispatches.
 
-Subcommands map to library functions through :data:`COMMANDS`; every run prints and
-records its seed (a seed is drawn when none is given).
+Commands
+    Each subcommand is a module of this package, registered with one line in
+    :data:`COMMANDS` (``"learn": learn``). A command module exposes:
+
+    * ``HELP: str``: its one-line description for ``brachiation --help``;
+    * ``add_arguments(parser: argparse.ArgumentParser) -> None``: adds the command's own
+      options to its subparser (use ``choices=literal_choices(SomeLiteral)`` for string
+      choices and the argument types of :mod:`experiments.options`);
+    * ``from_args(args: argparse.Namespace) -> Config``: builds the command's frozen config
+      dataclass from the parsed arguments. The dataclass validates *everything* in
+      ``__post_init__`` and raises ``ValueError``/``TypeError`` naming the bad value and what
+      is allowed; nothing may be computed or written before it returns;
+    * ``run(config: Config, out: pathlib.Path) -> object``: does the work and writes its files
+      into ``out``, an existing empty folder (it may create subfolders). It must not print
+      where it wrote; the CLI does.
+
+Options every command gets from the CLI (do not add them in ``add_arguments``)
+    ``--seed N`` (an int in ``[0, 2**32)``; drawn from OS entropy when omitted; always an int
+    in ``args.seed`` by the time ``from_args`` runs, printed as ``seed: N`` and to be recorded
+    by the command in its config), ``--out DIR`` (default ``runs/<command>``) and
+    ``--overwrite``.
+
+A run
+    parse → ``from_args`` (all validation) → check ``--out`` → print the seed →
+    ``with records.run_folder(out, overwrite) as tmp: run(config, tmp)`` → print the files
+    written. ``--out`` therefore appears complete or not at all: a failed or interrupted run
+    leaves an existing ``--out`` untouched and no temporary folder behind
+    (:func:`experiments.records.run_folder`).
+
+Errors
+    Every user mistake (bad option value, invalid config, unusable ``--out``) prints one line
+    ``brachiation <command>: error: <message>`` on stderr and returns exit code 2 before any
+    work, creating nothing. Ctrl-C returns 130. Other exceptions are bugs and propagate with
+    their traceback.
 """
 
 from __future__ import annotations
 
 import argparse
-import difflib
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
+from contextlib import ExitStack
 from pathlib import Path
+from types import ModuleType
+from typing import NoReturn
 
-import numpy as np
+from . import demo, plan
+from .options import draw_seed, seed_arg
+from .records import OutputFolderError, run_folder
 
-__all__ = ["main", "build_parser", "COMMANDS"]
+__all__ = ["main", "build_parser", "COMMANDS", "UsageError"]
 
-ENV_IDS = ("brachiation_env/VSABrachiator-v0", "brachiation_env/VSABrachiatorNominal-v0")
-
-
-def _resolve_seed(seed: int | None) -> int:
-    if seed is None:
-        seed = int(np.random.SeedSequence().entropy % (2**31))
-    print(f"seed: {seed}")
-    return seed
-
-
-def _env_id(name: str) -> str:
-    if name in ENV_IDS:
-        return name
-    guess = difflib.get_close_matches(name, ENV_IDS, n=1)
-    hint = f"; did you mean {guess[0]!r}?" if guess else ""
-    raise argparse.ArgumentTypeError(f"unknown env id {name!r}{hint} (known: {', '.join(ENV_IDS)})")
-
-
-def _cmd_demo(args: argparse.Namespace) -> int:
-    from .demo import run_demo
-
-    seed = _resolve_seed(args.seed)
-    res = run_demo(
-        Path(args.out), env_id=args.env, seconds=args.seconds, seed=seed, gif=not args.no_gif
-    )
-    print(f"wrote {res['strip']}" + (f" and {res['gif']}" if "gif" in res else ""))
-    return 0
-
-
-def _cmd_plan(args: argparse.Namespace) -> int:
-    from .plan import PlanConfig, run_plan
-
-    seed = _resolve_seed(args.seed)
-    from agents.brachiation.problem import TaskSettings
-
-    cfg = PlanConfig(
-        settings=TaskSettings(reseat=not args.no_reseat),
-        env_kwargs={"reseat": not args.no_reseat},
-        task=args.task,
-        plan_model=args.plan_model,
-        plant=args.plant,
-        mass_change=args.mass_change,
-        temporal=not args.no_temporal,
-        seed=seed,
-        phase=args.phase,
-    )
-    run_plan(cfg, Path(args.out))
-    return 0
-
-
-COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
-    "demo": _cmd_demo,
-    "plan": _cmd_plan,
+#: Subcommand name → command module (see the module docstring for the contract).
+COMMANDS: dict[str, ModuleType] = {
+    "demo": demo,
+    "plan": plan,
 }
+
+#: Exit code of a user mistake (argparse's convention).
+EXIT_USAGE = 2
+#: Exit code after Ctrl-C (128 + SIGINT).
+EXIT_INTERRUPTED = 130
+
+
+class UsageError(Exception):
+    """A user mistake, reported as one line ``<prog>: error: <message>``."""
+
+    def __init__(self, prog: str, message: str) -> None:
+        self.prog = prog
+        self.message = " ".join(str(message).split())  # one line
+        super().__init__(f"{prog}: error: {self.message}")
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose errors raise :class:`UsageError` instead of exiting."""
+
+    def error(self, message: str) -> NoReturn:
+        raise UsageError(self.prog, message)
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with one subparser per entry of :data:`COMMANDS`."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="brachiation",
         description="Multi-phase optimal control with learned dynamics on a VSA brachiating robot.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-
-    p = sub.add_parser("demo", help="short rollout of the env saved as a PNG strip and a GIF")
-    p.add_argument("--env", type=_env_id, default=ENV_IDS[0], help="registered env id")
-    p.add_argument("--seconds", type=float, default=3.0, help="rollout length [s] (default 3)")
-    p.add_argument("--no-gif", action="store_true", help="only write the PNG strip")
-    p.add_argument(
-        "--seed", type=int, default=None, help="random seed (drawn and printed if omitted)"
-    )
-    p.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
-
-    p = sub.add_parser("plan", help="hybrid iLQR (+ temporal optimisation), executed on an env")
-    p.add_argument(
-        "--plan-model", choices=("true", "nominal"), default="true", help="model to plan with"
-    )
-    p.add_argument("--plant", choices=("true", "nominal"), default="true", help="env to execute on")
-    p.add_argument("--task", choices=("swing-up", "brachiation", "multi"), default="multi")
-    p.add_argument(
-        "--phase", type=int, default=1, help="brachiation phase index for --task brachiation"
-    )
-    p.add_argument("--mass-change", type=float, default=-0.15, help="Δm of the true plant [kg]")
-    p.add_argument("--no-temporal", action="store_true", help="keep the initial durations")
-    p.add_argument(
-        "--no-reseat",
-        action="store_true",
-        help="grasps only re-label the state (no re-seating onto the bar) in the env and the plan",
-    )
-    p.add_argument(
-        "--seed", type=int, default=None, help="random seed (drawn and printed if omitted)"
-    )
-    p.add_argument("--out", default="runs/plan", help="output directory (default runs/plan)")
+    for name, module in COMMANDS.items():
+        p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        module.add_arguments(p)
+        common = p.add_argument_group("options of every command")
+        common.add_argument(
+            "--seed",
+            type=seed_arg,
+            default=None,
+            help="random seed in [0, 2**32) (drawn, printed and recorded if omitted)",
+        )
+        common.add_argument(
+            "--out", default=f"runs/{name}", help=f"output folder (default runs/{name})"
+        )
+        common.add_argument(
+            "--overwrite",
+            action="store_true",
+            help="replace a non-empty --out (only once the new run is complete)",
+        )
     return parser
 
 
+def _error(err: UsageError) -> int:
+    print(err, file=sys.stderr)
+    return EXIT_USAGE
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``brachiation`` console script."""
-    args = build_parser().parse_args(argv)
-    return COMMANDS[args.command](args)
+    """Entry point of the ``brachiation`` console script; returns the exit code."""
+    parser = build_parser()
+    try:
+        args, unknown = parser.parse_known_args(argv)
+    except UsageError as e:
+        return _error(e)
+    except SystemExit as e:  # --help
+        return e.code if isinstance(e.code, int) else 0
+    prog = f"{parser.prog} {args.command}"
+    if unknown:  # reported by the subcommand, not the top-level parser
+        return _error(UsageError(prog, f"unrecognized arguments: {' '.join(unknown)}"))
+    command = COMMANDS[args.command]
+    if args.seed is None:
+        args.seed = draw_seed()
+    try:
+        config = command.from_args(args)
+    except ValueError as e:  # the config's validation (a TypeError would be a bug here)
+        return _error(UsageError(prog, str(e)))
+    out = Path(args.out)
+    try:
+        with ExitStack() as stack:
+            try:
+                tmp = stack.enter_context(run_folder(args.out, args.overwrite))
+            except OutputFolderError as e:  # e.g. a read-only location
+                return _error(UsageError(prog, str(e)))
+            print(f"seed: {args.seed}")
+            command.run(config, tmp)
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted; {str(out)!r} left as it was", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    files = sorted(p.name for p in out.iterdir())
+    print(f"wrote {out}: {', '.join(files)}")
+    return 0
 
 
 if __name__ == "__main__":

@@ -1,53 +1,112 @@
-"""The README's first job: a short rollout of the environment, saved as a PNG strip and a GIF.
+"""``brachiation demo``: a short rollout of the environment, saved as a PNG strip and a GIF.
 
 The policy is an open-loop pumping pattern (a square wave on the equilibrium command at the
-hanging pendulum's frequency, constant pretension) — it shows the robot, the MACCEPA spring
+hanging pendulum's frequency, constant pretension): it shows the robot, the MACCEPA spring
 and the bars; it is not a controller (``brachiation plan`` is).
+
+Writes ``demo_strip.png``, ``demo.gif`` (unless ``--no-gif``) and ``results.json`` (the
+config, seed included, and the rollout's return, steps and final state).
 """
 
 from __future__ import annotations
 
+import argparse
 import math
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["run_demo"]
+from brachiation_env.constants import ENV_ID, MAX_EPISODE_STEPS
+from brachiation_env.env import ENV_DEFAULTS
+
+from .options import check_env_id, check_positive_finite, check_seed, env_id_arg
+from .records import write_json
+
+__all__ = ["HELP", "DemoConfig", "add_arguments", "from_args", "run"]
+
+HELP = "short rollout of the env saved as a PNG strip and a GIF"
+
+#: Longest rollout [s]: the registered episode length (``MAX_EPISODE_STEPS`` env steps).
+MAX_SECONDS = MAX_EPISODE_STEPS * ENV_DEFAULTS["dt"]
 
 
-def run_demo(
-    out: Path,
-    env_id: str = "brachiation_env/VSABrachiator-v0",
-    seconds: float = 3.0,
-    frames: int = 8,
-    seed: int = 0,
-    gif: bool = True,
-    progress: bool = True,
-) -> dict[str, Any]:
-    """Roll out the pumping pattern and save ``demo_strip.png`` (+ ``demo.gif``) in ``out``."""
+@dataclass(frozen=True)
+class DemoConfig:
+    """Configuration of one ``brachiation demo`` run.
+
+    Attributes:
+        env: Registered env id.
+        seconds: Rollout length [s], in ``(0, MAX_SECONDS]``.
+        frames: Snapshots in the PNG strip (≥ 1).
+        seed: Seed of ``env.reset``, in ``[0, 2**32)``.
+        gif: Also write ``demo.gif`` (25 frames/s).
+        progress: Show a progress bar.
+    """
+
+    env: str = ENV_ID
+    seconds: float = 3.0
+    frames: int = 8
+    seed: int = 0
+    gif: bool = True
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        check_env_id(self.env)
+        check_positive_finite("seconds", self.seconds)
+        if self.seconds > MAX_SECONDS:
+            raise ValueError(
+                f"seconds must be at most {MAX_SECONDS:g} (the registered episode length), "
+                f"got {self.seconds!r}"
+            )
+        if isinstance(self.frames, bool) or not isinstance(self.frames, int) or self.frames < 1:
+            raise ValueError(f"frames must be an int >= 1, got {self.frames!r}")
+        check_seed(self.seed)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``brachiation demo`` (``--seed``/``--out``/``--overwrite`` come from the CLI)."""
+    parser.add_argument("--env", type=env_id_arg, default=ENV_ID, help="registered env id")
+    parser.add_argument(
+        "--seconds",
+        type=float,
+        default=DemoConfig.seconds,
+        help=f"rollout length [s] in (0, {MAX_SECONDS:g}] (default {DemoConfig.seconds:g})",
+    )
+    parser.add_argument("--no-gif", action="store_true", help="only write the PNG strip")
+
+
+def from_args(args: argparse.Namespace) -> DemoConfig:
+    """The config of the parsed arguments (``ValueError`` if invalid)."""
+    return DemoConfig(env=args.env, seconds=args.seconds, seed=args.seed, gif=not args.no_gif)
+
+
+def run(config: DemoConfig, out: Path) -> dict[str, Any]:
+    """Roll out the pumping pattern and write the demo's files into the folder ``out``."""
     import gymnasium as gym
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from PIL import Image
     from tqdm import tqdm
 
     import brachiation_env  # noqa: F401  (registers the ids)
 
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    env = gym.make(env_id, render_mode="rgb_array")
-    obs, info = env.reset(seed=seed)
+    env = gym.make(config.env, render_mode="rgb_array")
+    obs, info = env.reset(seed=config.seed)
     dt = env.unwrapped.dt
-    n = int(round(seconds / dt))
-    every = max(1, n // max(1, frames - 1))
+    n = max(1, int(round(config.seconds / dt)))
+    every = max(1, n // max(1, config.frames - 1))
     gif_every = max(1, int(round(0.04 / dt)))
     strip, movie, total = [], [], 0.0
-    for k in tqdm(range(n + 1), desc="demo rollout", disable=not progress, unit="step"):
-        if k % every == 0 and len(strip) < frames:
+    end = "time"
+    for k in tqdm(range(n + 1), desc="demo rollout", disable=not config.progress, unit="step"):
+        if k % every == 0 and len(strip) < config.frames:
             strip.append(env.render())
-        if gif and k % gif_every == 0:
+        if config.gif and k % gif_every == 0:
             movie.append(env.render())
         if k == n:
             break
@@ -57,6 +116,7 @@ def run_demo(
         )
         total += reward
         if terminated or truncated:
+            end = info.get("termination", info.get("truncation", "episode end"))
             break
     env.close()
     fig, axes = plt.subplots(1, len(strip), figsize=(2.6 * len(strip), 2.0))
@@ -64,18 +124,21 @@ def run_demo(
         ax.imshow(frame)
         ax.axis("off")
     fig.tight_layout()
-    strip_path = out / "demo_strip.png"
-    fig.savefig(strip_path, dpi=100)
+    fig.savefig(out / "demo_strip.png", dpi=100)
     plt.close(fig)
+    if config.gif:
+        from PIL import Image
+
+        images = [Image.fromarray(f) for f in movie]
+        images[0].save(
+            out / "demo.gif", save_all=True, append_images=images[1:], duration=40, loop=0
+        )
     result = {
-        "strip": str(strip_path),
+        "config": asdict(config),
         "return": total,
         "steps": k,
-        "final_state": obs[:8].tolist(),
+        "end": end,
+        "final_state": obs[:8],
     }
-    if gif:
-        gif_path = out / "demo.gif"
-        images = [Image.fromarray(f) for f in movie]
-        images[0].save(gif_path, save_all=True, append_images=images[1:], duration=40, loop=0)
-        result["gif"] = str(gif_path)
+    write_json(out / "results.json", result)
     return result

@@ -1,10 +1,12 @@
 """``brachiation plan``: plan with the hybrid iLQR (+ temporal optimisation), execute on an env.
 
-Writes ``results.json``, ``trajectory.npz``, ``phase_plot.png`` and ``stick_figure.png``.
+Writes ``results.json``, ``trajectory.npz`` (arrays: :data:`experiments.records.TRAJECTORY_SCHEMA`),
+``phase_plot.png`` and ``stick_figure.png``.
 """
 
 from __future__ import annotations
 
+import argparse
 import time
 import warnings
 from dataclasses import asdict, dataclass, field, replace
@@ -21,30 +23,41 @@ from agents.brachiation.planning import (
     plan_multi,
     plan_phase,
 )
-from agents.brachiation.problem import TASKS, TaskSettings
+from agents.brachiation.problem import TASKS, Task, TaskSettings
 from agents.control.feedback import FeedbackPlan
 from agents.control.ilqr import ILQRResult
+from brachiation_env.constants import DEFAULT_MASS_CHANGE, ENV_ID, MODEL_NAMES, ModelName
 from brachiation_env.hybrid import DEFAULT_BARS, task_phases
 from brachiation_env.params import BrachiatorParams, nominal_params, true_params
 
-from .records import write_json, write_npz
+from .options import check_choice, check_seed, literal_choices
+from .records import TRAJECTORY_SCHEMA, write_json, write_npz
 
-__all__ = ["PlanConfig", "PlanOutcome", "plan_task", "run_plan"]
+__all__ = [
+    "HELP",
+    "PlanConfig",
+    "PlanOutcome",
+    "plan_task",
+    "run_plan",
+    "add_arguments",
+    "from_args",
+    "run",
+]
 
-MODELS = ("true", "nominal")
+HELP = "hybrid iLQR (+ temporal optimisation), executed on an env"
 
 
 @dataclass(frozen=True)
 class PlanConfig:
     """Configuration of one ``brachiation plan`` run."""
 
-    task: str = "multi"  # "swing-up" | "brachiation" | "multi"
-    plan_model: str = "true"  # model the planner uses
-    plant: str = "true"  # env the plan runs on
-    mass_change: float = -0.15  # Δm of the true plant [kg]
+    task: Task = "multi"
+    plan_model: ModelName = "true"  # model the planner uses
+    plant: ModelName = "true"  # env the plan runs on
+    mass_change: float = DEFAULT_MASS_CHANGE  # Δm of the true plant [kg]
     temporal: bool = True  # optimise the durations (eq. 20)
-    seed: int = 0
-    phase: int = 1  # which brachiation for task="brachiation"
+    seed: int = 0  # of env.reset, in [0, 2**32)
+    phase: int | None = None  # which brachiation for task="brachiation" (None: 1); else None
     bars: tuple[float, ...] = DEFAULT_BARS
     settings: TaskSettings = field(default_factory=TaskSettings)
     planner: PlannerSettings = field(default_factory=PlannerSettings)
@@ -52,13 +65,25 @@ class PlanConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        if self.plan_model not in MODELS or self.plant not in MODELS:
-            raise ValueError(
-                f"plan_model and plant must be in {MODELS}, got {self.plan_model!r}, {self.plant!r}"
-            )
-        if self.task not in TASKS:
-            raise ValueError(f"task must be one of {TASKS}, got {self.task!r}")
-        if self.task == "brachiation" and not (1 <= self.phase < len(self.bars)):
+        check_choice("plan_model", self.plan_model, MODEL_NAMES)
+        check_choice("plant", self.plant, MODEL_NAMES)
+        check_choice("task", self.task, TASKS)
+        true_params(self.mass_change)  # ValueError if Δm is not finite or not physical
+        check_seed(self.seed)
+        if self.task != "brachiation":
+            if self.phase is not None:
+                raise ValueError(
+                    f"phase is only used by task 'brachiation', got phase={self.phase!r} "
+                    f"with task {self.task!r}"
+                )
+            return
+        if self.phase is None:
+            object.__setattr__(self, "phase", 1)
+        if (
+            isinstance(self.phase, bool)
+            or not isinstance(self.phase, int)
+            or not (1 <= self.phase < len(self.bars))
+        ):
             raise ValueError(
                 f"phase must be in [1, {len(self.bars) - 1}] for a brachiation, got {self.phase!r}"
             )
@@ -72,7 +97,7 @@ class PlanConfig:
         """Task phases covered by the plan."""
         if self.task == "multi":
             return list(range(len(self.bars)))
-        return [0] if self.task == "swing-up" else [self.phase]
+        return [0] if self.task == "swing-up" else [int(self.phase or 1)]
 
 
 @dataclass
@@ -113,7 +138,7 @@ def plan_task(cfg: PlanConfig) -> Plan:
 
 
 def run_plan(cfg: PlanConfig, out: Path) -> PlanOutcome:
-    """Plan, execute on the chosen env and write the records and figures to ``out``."""
+    """Plan, execute on the chosen env and write the records and figures into the folder ``out``."""
     import gymnasium as gym
 
     import brachiation_env  # noqa: F401 (registers the ids)
@@ -129,7 +154,7 @@ def run_plan(cfg: PlanConfig, out: Path) -> PlanOutcome:
     plan_time = time.perf_counter() - t0
     problem, result = plan.problem, plan.result
     env = gym.make(
-        "brachiation_env/VSABrachiator-v0",
+        ENV_ID,
         mass_change=cfg.mass_change if cfg.plant == "true" else 0.0,
         bars=cfg.bars,
         **cfg.env_kwargs,
@@ -146,7 +171,6 @@ def run_plan(cfg: PlanConfig, out: Path) -> PlanOutcome:
     phase_plot(outcome, out / "phase_plot.png")
     stick_figure(outcome, out / "stick_figure.png")
     print_summary(summary)
-    print(f"wrote {out}/results.json, trajectory.npz, phase_plot.png, stick_figure.png")
     return outcome
 
 
@@ -222,25 +246,28 @@ def summarise(outcome: PlanOutcome, plan_time: float) -> dict[str, Any]:
 
 
 def write_trajectory(path: Path, outcome: PlanOutcome) -> None:
-    """``trajectory.npz``: the executed rollout and the planned x̄, ū (stacked, with phase ids)."""
+    """``trajectory.npz``: the executed samples and the plan, as :data:`TRAJECTORY_SCHEMA` says."""
     ex, res = outcome.execution, outcome.result
     first = outcome.config.phase_indices[0]
-    plan_t = np.concatenate([t[:-1] if j < len(res.t) - 1 else t for j, t in enumerate(res.t)])
-    plan_x = np.concatenate([x[:-1] if j < len(res.x) - 1 else x for j, x in enumerate(res.x)])
-    plan_phase = np.concatenate(
-        [np.full(len(x) - (1 if j < len(res.x) - 1 else 0), first + j) for j, x in enumerate(res.x)]
-    )
+    steps = ~np.isnan(ex.u).any(axis=1)  # samples that start an env step, one per reward
+    reward = np.full(len(ex.t), np.nan)
+    reward[steps] = ex.rewards
+    nan_u = np.full((1, res.u[0].shape[1]), np.nan)  # a phase's last knot starts no step
     write_npz(
         path,
+        schema=TRAJECTORY_SCHEMA,
         t=ex.t,
         x=ex.x,
         u=ex.u,
         phase=ex.phase + first,
-        reward=ex.rewards,
-        plan_t=plan_t,
-        plan_x=plan_x,
-        plan_u=np.concatenate(res.u),
-        plan_phase=plan_phase,
+        reward=reward,
+        grasp_sample=np.array([g.sample for g in ex.grasps], dtype=np.int64),
+        grasp_success=np.array([g.success for g in ex.grasps], dtype=bool),
+        grasp_distance=np.array([g.distance for g in ex.grasps], dtype=np.float64),
+        plan_t=np.concatenate(res.t),
+        plan_x=np.concatenate(res.x),
+        plan_u=np.concatenate([np.vstack([u, nan_u]) for u in res.u]),
+        plan_phase=np.concatenate([np.full(len(x), first + j) for j, x in enumerate(res.x)]),
         plan_dt=np.asarray(res.dt),
     )
 
@@ -272,3 +299,51 @@ def print_summary(summary: dict[str, Any]) -> None:
                 else ""
             )
         )
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``brachiation plan`` (``--seed``/``--out``/``--overwrite`` come from the CLI)."""
+    models = literal_choices(ModelName)
+    parser.add_argument("--plan-model", choices=models, default="true", help="model to plan with")
+    parser.add_argument("--plant", choices=models, default="true", help="env to execute on")
+    parser.add_argument(
+        "--task", choices=literal_choices(Task), default="multi", help="what to plan (default multi)"
+    )
+    parser.add_argument(
+        "--phase",
+        type=int,
+        default=None,
+        help="brachiation phase index for --task brachiation (default 1)",
+    )
+    parser.add_argument(
+        "--mass-change",
+        type=float,
+        default=DEFAULT_MASS_CHANGE,
+        help=f"Δm of the true plant [kg] (default {DEFAULT_MASS_CHANGE:g})",
+    )
+    parser.add_argument("--no-temporal", action="store_true", help="keep the initial durations")
+    parser.add_argument(
+        "--no-reseat",
+        action="store_true",
+        help="grasps only re-label the state (no re-seating onto the bar) in the env and the plan",
+    )
+
+
+def from_args(args: argparse.Namespace) -> PlanConfig:
+    """The config of the parsed arguments (``ValueError`` if invalid)."""
+    return PlanConfig(
+        settings=TaskSettings(reseat=not args.no_reseat),
+        env_kwargs={"reseat": not args.no_reseat},
+        task=args.task,
+        plan_model=args.plan_model,
+        plant=args.plant,
+        mass_change=args.mass_change,
+        temporal=not args.no_temporal,
+        seed=args.seed,
+        phase=args.phase,
+    )
+
+
+def run(config: PlanConfig, out: Path) -> PlanOutcome:
+    """The command's entry point (:func:`run_plan`)."""
+    return run_plan(config, out)

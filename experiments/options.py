@@ -1,0 +1,93 @@
+"""Checks and argument types shared by the commands: seeds, env ids, string choices.
+
+The command configs call the ``check_*`` functions in ``__post_init__`` (``ValueError``
+naming the value and what is allowed); :mod:`experiments.cli` uses :func:`seed_arg` and
+:func:`draw_seed` for the ``--seed`` every command has.
+"""
+
+from __future__ import annotations
+
+import argparse
+import difflib
+import math
+from typing import Any, get_args
+
+import numpy as np
+
+from brachiation_env.constants import ENV_IDS
+
+__all__ = [
+    "SEED_BOUND",
+    "check_seed",
+    "seed_arg",
+    "draw_seed",
+    "check_env_id",
+    "env_id_arg",
+    "check_choice",
+    "check_positive_finite",
+    "literal_choices",
+]
+
+#: Seeds are integers in ``[0, SEED_BOUND)`` (what ``np.random.SeedSequence`` and
+#: ``gymnasium``'s ``reset(seed=...)`` both accept, and what fits a uint32 record).
+SEED_BOUND = 2**32
+
+
+def check_seed(seed: Any) -> int:
+    """``seed`` if it is an int in ``[0, 2**32)``, else ``ValueError``/``TypeError``."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise TypeError(f"seed must be an int in [0, 2**32), got {seed!r}")
+    if not 0 <= int(seed) < SEED_BOUND:
+        raise ValueError(f"seed must be an int in [0, 2**32), got {seed!r}")
+    return int(seed)
+
+
+def seed_arg(text: str) -> int:
+    """``argparse`` type of ``--seed``."""
+    try:
+        return check_seed(int(text))
+    except (TypeError, ValueError):
+        raise argparse.ArgumentTypeError(
+            f"must be an integer in [0, 2**32), got {text!r}"
+        ) from None
+
+
+def draw_seed() -> int:
+    """A fresh seed from the OS entropy pool, in ``[0, 2**32)``."""
+    return int(np.random.SeedSequence().entropy % SEED_BOUND)
+
+
+def check_env_id(env_id: str) -> str:
+    """``env_id`` if registered, else ``ValueError`` with a "did you mean" suggestion."""
+    if env_id in ENV_IDS:
+        return env_id
+    guess = difflib.get_close_matches(str(env_id), ENV_IDS, n=1)
+    hint = f"; did you mean {guess[0]!r}?" if guess else ""
+    raise ValueError(f"unknown env id {env_id!r}{hint} (known: {', '.join(ENV_IDS)})")
+
+
+def env_id_arg(text: str) -> str:
+    """``argparse`` type of ``--env``."""
+    try:
+        return check_env_id(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def literal_choices(literal: Any) -> tuple[str, ...]:
+    """The strings of a ``Literal[...]`` type (for ``argparse`` ``choices``)."""
+    return tuple(get_args(literal))
+
+
+def check_choice(name: str, value: Any, allowed: tuple[str, ...]) -> None:
+    """``ValueError`` unless ``value`` is one of ``allowed``."""
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
+
+
+def check_positive_finite(name: str, value: Any) -> None:
+    """``ValueError`` unless ``value`` is a finite number > 0."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"{name} must be a finite number > 0, got {value!r}")
+    if not (math.isfinite(float(value)) and value > 0):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")

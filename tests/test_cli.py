@@ -1,0 +1,419 @@
+"""The ``brachiation`` CLI, run in-process through ``main([...])``.
+
+Every user mistake: one stderr line ``brachiation <cmd>: error: ...``, exit code 2, nothing
+created, no work started. Runs: all-or-nothing ``--out``, seeds printed and recorded, and
+``trajectory.npz`` as :data:`experiments.records.TRAJECTORY_SCHEMA` documents it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import stat
+import types
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from brachiation_env.constants import DEFAULT_MASS_CHANGE, ENV_ID
+from brachiation_env.dynamics import gripper_position
+from brachiation_env.hybrid import DEFAULT_BARS, gripper_to_bar, task_phases
+from brachiation_env.params import true_params
+from experiments import demo, plan
+from experiments.cli import COMMANDS, build_parser, main
+from experiments.options import SEED_BOUND
+from experiments.plan import PlanConfig
+from experiments.records import TRAJECTORY_SCHEMA, read_json, read_npz
+
+
+def run_cli(capsys, *argv: str) -> tuple[int, str, str]:
+    """``main(argv)`` → (exit code, stdout, stderr)."""
+    code = main(list(argv))
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def _listing(folder: Path) -> list[str]:
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*"))
+
+
+# ----------------------------------------------------------------------------- help, parser
+@pytest.mark.parametrize("argv", [["--help"], *[[name, "--help"] for name in COMMANDS]])
+def test_help(argv, capsys):
+    code, out, err = run_cli(capsys, *argv)
+    assert code == 0 and err == ""
+    assert out.startswith(f"usage: brachiation {argv[0] if len(argv) > 1 else ''}".rstrip())
+    if len(argv) > 1:  # the options every command gets from the CLI
+        assert "--seed" in out and "--out" in out and "--overwrite" in out
+
+
+def test_plan_defaults_are_unchanged():
+    """Defaults of the first release, now taken from brachiation_env.constants."""
+    args = build_parser().parse_args(["plan"])
+    assert (args.task, args.plan_model, args.plant) == ("multi", "true", "true")
+    assert args.mass_change == DEFAULT_MASS_CHANGE == -0.15
+    assert args.phase is None and not args.no_temporal and not args.no_reseat
+    assert args.out == "runs/plan" and args.seed is None and not args.overwrite
+    cfg = plan.from_args(dict_args(args, seed=0))
+    assert (
+        cfg == PlanConfig(seed=0, env_kwargs={"reseat": True})
+        and cfg.phase is None
+        and cfg.phase_indices == [0, 1, 2]
+    )
+    brach = PlanConfig(task="brachiation")
+    assert brach.phase == 1 and brach.phase_indices == [1]  # the documented default phase
+    args = build_parser().parse_args(["demo"])
+    assert (args.env, args.seconds, args.no_gif, args.out) == (ENV_ID, 3.0, False, "runs/demo")
+
+
+def dict_args(args, **changes):
+    return types.SimpleNamespace(**{**vars(args), **changes})
+
+
+# ----------------------------------------------------------------------------- user mistakes
+SEED_MSG = "argument --seed: must be an integer in [0, 2**32)"
+MISTAKES = [
+    (["plan", "--seed", "-1"], f"{SEED_MSG}, got '-1'"),
+    (["plan", "--seed", str(2**32)], f"{SEED_MSG}, got '4294967296'"),
+    (["plan", "--seed", "1.5"], f"{SEED_MSG}, got '1.5'"),
+    (["plan", "--mass-change", "nan"], "mass_change must be finite, got nan"),
+    (["plan", "--mass-change", "inf"], "mass_change must be finite, got inf"),
+    (["plan", "--mass-change=-inf"], "mass_change must be finite, got -inf"),  # "=": argparse
+    (["plan", "--mass-change", "-2"], "mass_change=-2.0 kg"),
+    (["plan", "--task", "brachiation", "--phase", "5"], "phase must be in [1, 2]"),
+    (["plan", "--task", "brachiation", "--phase", "0"], "phase must be in [1, 2]"),
+    (["plan", "--task", "brachiation", "--phase", "-1"], "phase must be in [1, 2]"),
+    (["plan", "--task", "swing-up", "--phase", "1"], "phase is only used by task 'brachiation'"),
+    (["plan", "--task", "multi", "--phase", "2"], "phase is only used by task 'brachiation'"),
+    (["plan", "--phase", "1"], "phase is only used by task 'brachiation'"),
+    (["plan", "--task", "walk"], "argument --task: invalid choice: 'walk'"),
+    (["plan", "--plant", "truee"], "argument --plant: invalid choice: 'truee'"),
+    (["plan", "--plan-model", "learned"], "argument --plan-model: invalid choice"),
+    (["plan", "--sed", "1"], "unrecognized arguments: --sed 1"),
+    (["plan", "--out", ""], "--out must be a folder path, got an empty string"),
+    (["plan", "--out", "afile"], "--out 'afile' exists and is not a folder"),
+    (["plan", "--out", "afile/sub"], "lies below"),
+    (["plan", "--out", "full"], "--out 'full' is not empty; pass --overwrite to replace it"),
+    (["demo", "--seconds", "nan"], "seconds must be a finite number > 0, got nan"),
+    (["demo", "--seconds", "inf"], "seconds must be a finite number > 0, got inf"),
+    (["demo", "--seconds", "-1"], "seconds must be a finite number > 0, got -1.0"),
+    (["demo", "--seconds", "0"], "seconds must be a finite number > 0, got 0.0"),
+    (["demo", "--seconds", "11"], "seconds must be at most 10 (the registered episode length)"),
+    (["demo", "--seed", "-3"], f"{SEED_MSG}, got '-3'"),
+    (
+        ["demo", "--env", "brachiation_env/VSABrachiatr-v0"],
+        "did you mean 'brachiation_env/VSABrachiator-v0'?",
+    ),
+    (["demo", "--out", "full"], "is not empty; pass --overwrite"),
+    ([], "the following arguments are required: COMMAND"),
+    (["learn"], "argument COMMAND: invalid choice: 'learn'"),
+]
+
+
+@pytest.fixture
+def workdir(tmp_path, monkeypatch):
+    """A working directory with a file ``afile`` and a non-empty folder ``full``; no command
+    may start work (their ``run`` fails the test)."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "afile").write_text("")
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "keep.txt").write_text("keep")
+
+    def no_work(config, out):
+        raise AssertionError("work started before validation finished")
+
+    for module in COMMANDS.values():
+        monkeypatch.setattr(module, "run", no_work)
+    return tmp_path
+
+
+@pytest.mark.parametrize(
+    "argv, message", MISTAKES, ids=[" ".join(a) or "(none)" for a, _ in MISTAKES]
+)
+def test_user_mistake_is_one_line_exit_2_nothing_created(workdir, capsys, argv, message):
+    before = _listing(workdir)
+    if "--out" not in argv and argv[:1] in (["plan"], ["demo"]):
+        argv = [*argv, "--out", "o1"]
+    code, out, err = run_cli(capsys, *argv)
+    prog = f"brachiation {argv[0]}" if argv and argv[0] in COMMANDS else "brachiation"
+    assert code == 2
+    assert out == ""  # no seed line, no progress: nothing started
+    assert err.count("\n") == 1 and err.startswith(f"{prog}: error: "), err
+    assert message in err, err
+    assert _listing(workdir) == before
+
+
+def test_mass_change_bound_comes_from_true_params():
+    """The config accepts Δm exactly when ``true_params`` does, with its message."""
+    for dm in np.linspace(-1.5, 1.0, 51):
+        try:
+            true_params(float(dm))
+        except ValueError as ref:
+            with pytest.raises(ValueError) as got:
+                PlanConfig(mass_change=float(dm))
+            assert str(got.value) == str(ref)
+        else:
+            assert PlanConfig(mass_change=float(dm)).mass_change == dm
+    with pytest.raises(ValueError):
+        true_params(-1.5)  # both classes occur on the grid
+    true_params(1.0)
+
+
+def test_unwritable_location_is_a_user_mistake(workdir, capsys):
+    """sysfs refuses new folders to every user (root included), so this runs everywhere on
+    Linux; the check happens when the temporary folder is made, before any work."""
+    if not Path("/sys/kernel").is_dir():
+        pytest.skip("needs Linux sysfs")
+    code, out, err = run_cli(capsys, "plan", "--out", "/sys/brachiation-test-run")
+    assert code == 2 and out == ""
+    assert err == "brachiation plan: error: cannot write to '/sys': Operation not permitted\n"
+
+
+# ----------------------------------------------------------------------------- the contract
+@dataclass(frozen=True)
+class StubConfig:
+    n: int
+    seed: int
+
+    def __post_init__(self) -> None:
+        if self.n < 0:
+            raise ValueError(f"n must be >= 0, got {self.n}")
+
+
+def _stub(calls: list, interrupt: bool = False) -> types.SimpleNamespace:
+    def add_arguments(parser):
+        parser.add_argument("--n", type=int, default=1)
+
+    def run(config, out):
+        calls.append((config, out))
+        (out / "n.txt").write_text(str(config.n))
+        if interrupt:
+            raise KeyboardInterrupt
+
+    return types.SimpleNamespace(
+        HELP="a stub command",
+        add_arguments=add_arguments,
+        from_args=lambda args: StubConfig(args.n, args.seed),
+        run=run,
+    )
+
+
+def test_a_command_plugs_in_with_one_registration(tmp_path, capsys, monkeypatch):
+    calls: list = []
+    monkeypatch.setitem(COMMANDS, "stub", _stub(calls))
+    out = tmp_path / "r"
+    assert run_cli(capsys, "--help")[1].count("a stub command") == 1
+    code, stdout, _ = run_cli(capsys, "stub", "--n", "3", "--seed", "7", "--out", str(out))
+    assert code == 0
+    assert stdout == f"seed: 7\nwrote {out}: n.txt\n"
+    ((config, tmp),) = calls
+    assert config == StubConfig(3, 7)
+    assert tmp.parent == tmp_path and tmp.name.startswith("r.tmp-")  # written aside, renamed
+    assert (out / "n.txt").read_text() == "3" and _listing(tmp_path) == ["r", "r/n.txt"]
+
+    code, _, err = run_cli(capsys, "stub", "--n", "-1", "--out", str(tmp_path / "s"))
+    assert (code, err) == (2, "brachiation stub: error: n must be >= 0, got -1\n")
+    code, _, err = run_cli(capsys, "stub", "--out", str(out))
+    assert code == 2 and "is not empty; pass --overwrite" in err
+    assert len(calls) == 1
+    code, _, _ = run_cli(capsys, "stub", "--n", "5", "--out", str(out), "--overwrite")
+    assert code == 0 and (out / "n.txt").read_text() == "5"
+    assert _listing(tmp_path) == ["r", "r/n.txt"]
+
+
+def test_seed_is_drawn_printed_and_passed_on(tmp_path, capsys, monkeypatch):
+    calls: list = []
+    monkeypatch.setitem(COMMANDS, "stub", _stub(calls))
+    seeds = []
+    for k in range(2):
+        code, out, _ = run_cli(capsys, "stub", "--out", str(tmp_path / f"r{k}"))
+        assert code == 0
+        seed = calls[-1][0].seed
+        assert out.startswith(f"seed: {seed}\n") and 0 <= seed < SEED_BOUND
+        seeds.append(seed)
+    assert seeds[0] != seeds[1]  # drawn from OS entropy (equal with probability 2**-32)
+
+
+def test_interrupted_run_exits_130_and_keeps_the_old_folder(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(COMMANDS, "stub", _stub([], interrupt=True))
+    out = tmp_path / "r"
+    out.mkdir()
+    (out / "old.txt").write_text("old")
+    code, _, err = run_cli(capsys, "stub", "--out", str(out), "--overwrite")
+    assert code == 130
+    assert err == f"brachiation stub: interrupted; {str(out)!r} left as it was\n"
+    assert _listing(tmp_path) == ["r", "r/old.txt"]
+
+
+# ----------------------------------------------------------------------------- demo
+def test_demo_writes_strip_and_records_its_seed(tmp_path, capsys):
+    out = tmp_path / "demo"
+    code, stdout, _ = run_cli(
+        capsys, "demo", "--seconds", "0.2", "--no-gif", "--seed", "3", "--out", str(out)
+    )
+    assert code == 0
+    assert stdout.splitlines() == ["seed: 3", f"wrote {out}: demo_strip.png, results.json"]
+    assert (out / "demo_strip.png").stat().st_size > 1000
+    res = read_json(out / "results.json")
+    assert res["config"]["seed"] == 3 and res["config"]["env"] == ENV_ID
+    assert res["steps"] == 20  # 0.2 s at the registered dt 0.01 s
+
+
+def test_demo_interrupted_mid_way_leaves_old_run(tmp_path, capsys, monkeypatch):
+    """Ctrl-C after the strip was written (while writing results.json)."""
+    out = tmp_path / "demo"
+    out.mkdir()
+    (out / "old.txt").write_text("old")
+
+    def interrupt(path, data):
+        assert (path.parent / "demo_strip.png").exists()  # really mid-way
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(demo, "write_json", interrupt)
+    argv = ["demo", "--seconds", "0.1", "--no-gif", "--seed", "0", "--out", str(out)]
+    code, _, err = run_cli(capsys, *argv, "--overwrite")
+    assert code == 130 and err.endswith("left as it was\n")
+    assert _listing(tmp_path) == ["demo", "demo/old.txt"]
+
+
+# ----------------------------------------------------------------------------- plan runs
+@contextlib.contextmanager
+def _umask(mask: int):
+    old = os.umask(mask)
+    try:
+        yield
+    finally:
+        os.umask(old)
+
+
+def _plan_run(tmp_path_factory, name: str, argv: list[str]) -> tuple[Path, str]:
+    out = tmp_path_factory.mktemp(name) / "run"
+    stdout = io.StringIO()
+    with _umask(0o022), contextlib.redirect_stdout(stdout):
+        code = main(["plan", *argv, "--out", str(out)])
+    assert code == 0
+    return out, stdout.getvalue()
+
+
+@pytest.fixture(scope="module")
+def brachiation_run(tmp_path_factory):
+    """One brachiation from rest (phase 1, fixed durations); its grasp switches the env's phase."""
+    return _plan_run(
+        tmp_path_factory,
+        "brachiation",
+        ["--task", "brachiation", "--phase", "1", "--no-temporal", "--seed", "1"],
+    )
+
+
+@pytest.fixture(scope="module")
+def multi_run(tmp_path_factory):
+    """The multi-phase movement with fixed durations (three phases, two transitions)."""
+    return _plan_run(tmp_path_factory, "multi", ["--task", "multi", "--no-temporal", "--seed", "2"])
+
+
+def _strict_json(path: Path) -> dict:
+    def reject(name):
+        raise AssertionError(f"{path.name} holds {name}")
+
+    return json.loads(path.read_text(), parse_constant=reject)
+
+
+def check_plan_run(out: Path, stdout: str, phases: list[int], seed: int) -> None:
+    """What every plan run must hold (see TRAJECTORY_SCHEMA)."""
+    files = ["phase_plot.png", "results.json", "stick_figure.png", "trajectory.npz"]
+    assert sorted(p.name for p in out.parent.iterdir()) == ["run"]  # no temporary folder left
+    assert sorted(p.name for p in out.iterdir()) == files
+    assert stdout.startswith(f"seed: {seed}\n") and stdout.endswith(
+        f"wrote {out}: {', '.join(files)}\n"
+    )
+    assert stat.S_IMODE(out.stat().st_mode) == 0o755  # umask 022
+    for f in files:
+        assert stat.S_IMODE((out / f).stat().st_mode) == 0o644, f
+    res = _strict_json(out / "results.json")
+    assert res["config"]["seed"] == seed
+    assert [p["phase"] for p in res["phases"]] == phases
+
+    tr = read_npz(out / "trajectory.npz")
+    assert set(tr) == set(TRAJECTORY_SCHEMA)
+    t, x, u, phase, reward = tr["t"], tr["x"], tr["u"], tr["phase"], tr["reward"]
+    n = len(t)
+    assert x.shape == (n, 8) and u.shape == (n, 2) and phase.shape == reward.shape == (n,)
+    specs = task_phases(DEFAULT_BARS)
+    params = true_params(DEFAULT_MASS_CHANGE)
+    robot = {j: params.subsystem(specs[j].subsystem).robot for j in phases}
+
+    # the grasp instants: one per phase, labelled with the grasping phase, the distance as
+    # recorded, no step starting there; after a switch the new phase starts at the same time
+    g = tr["grasp_sample"]
+    assert list(phase[g]) == phases and tr["grasp_success"].all()
+    for k, (i, j) in enumerate(zip(g, phases, strict=True)):
+        d = gripper_to_bar(x[i], specs[j].interval, robot[j])
+        assert d == pytest.approx(tr["grasp_distance"][k], rel=1e-12)
+        assert d == pytest.approx(res["phases"][k]["executed_final_distance_m"], rel=1e-12)
+        assert np.isnan(u[i]).all() and np.isnan(reward[i])
+        if k + 1 < len(phases):
+            assert t[i + 1] == t[i] and phase[i + 1] == j + 1
+    assert g[-1] == n - 1
+    starts = ~np.isnan(u).any(axis=1)
+    assert set(np.flatnonzero(~starts)) == set(g)  # no step starts exactly there
+    assert np.array_equal(np.isnan(reward), ~starts)
+    assert -reward[starts].sum() == pytest.approx(res["J_executed_on_env"], rel=1e-12)
+    assert np.all(np.diff(t) >= 0)
+
+    # within each label the free gripper moves continuously in that bar's frame: steps of
+    # 0.01 s at gripper speeds below ~6 m/s move it less than 0.1 m, while a grasp sample
+    # labelled with the new phase would jump by about twice the bar interval (0.8 m).
+    for j in phases:
+        idx = np.flatnonzero(phase == j)
+        assert np.array_equal(idx, np.arange(idx[0], idx[-1] + 1))  # one block per phase
+        r = gripper_position(x[idx, :2], robot[j])
+        assert np.abs(np.diff(r, axis=0)).max() < 0.1, j
+        if j != phases[0]:  # the post-transition state: the old gripper holds the old bar
+            prev = specs[j - 1].interval
+            np.testing.assert_allclose(r[0], [-prev, 0.0], atol=2e-3)
+    for i, j in zip(g[:-1], phases[:-1], strict=True):  # why the labels matter
+        wrong = gripper_position(x[i, :2], robot[j + 1]) - gripper_position(
+            x[i + 1, :2], robot[j + 1]
+        )
+        assert np.hypot(*wrong) > 0.5
+
+    # the plan, same convention: every knot of every phase, the pre-grasp knot included
+    pt, px, pu, pp = tr["plan_t"], tr["plan_x"], tr["plan_u"], tr["plan_phase"]
+    assert list(np.unique(pp)) == phases and len(tr["plan_dt"]) == len(phases)
+    for k, j in enumerate(phases):
+        idx = np.flatnonzero(pp == j)
+        last = idx[-1]
+        assert np.isnan(pu[last]).all() and not np.isnan(pu[idx[:-1]]).any()
+        d = gripper_to_bar(px[last], specs[j].interval, robot[j])
+        assert d == pytest.approx(res["phases"][k]["planned_final_distance_m"], rel=1e-9)
+        if k + 1 < len(phases):
+            assert pt[last + 1] == pytest.approx(pt[last], abs=1e-12) and pp[last + 1] == j + 1
+        r = gripper_position(px[idx, :2], robot[j])
+        assert np.abs(np.diff(r, axis=0)).max() < 0.1
+
+
+def test_brachiation_run_records(brachiation_run):
+    out, stdout = brachiation_run
+    check_plan_run(out, stdout, phases=[1], seed=1)
+    res = read_json(out / "results.json")
+    assert res["config"]["phase"] == 1 and res["phases"][0]["grasped"]
+    assert res["phases"][0]["planned_final_distance_m"] < 0.04  # the bar's grasp tolerance
+
+
+@pytest.mark.slow
+def test_multi_run_records(multi_run):
+    out, stdout = multi_run
+    check_plan_run(out, stdout, phases=[0, 1, 2], seed=2)
+    assert read_json(out / "results.json")["config"]["phase"] is None  # not a brachiation task
+
+
+def test_rerun_without_overwrite_keeps_the_run(brachiation_run, capsys):
+    out, _ = brachiation_run
+    before = (out / "results.json").read_bytes()
+    code, _, err = run_cli(capsys, "plan", "--task", "brachiation", "--out", str(out))
+    assert code == 2 and "is not empty; pass --overwrite" in err
+    assert (out / "results.json").read_bytes() == before

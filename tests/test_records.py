@@ -1,0 +1,228 @@
+"""Run records: bit-identical NPZ, strict JSON, umask-respecting files, all-or-nothing folders."""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments.records import (
+    TRAJECTORY_SCHEMA,
+    OutputFolderError,
+    check_out,
+    read_json,
+    read_npz,
+    run_folder,
+    to_jsonable,
+    write_json,
+    write_npz,
+)
+
+
+@pytest.fixture
+def umask_022():
+    """Run with the usual umask 022 (files 0644, folders 0755), restored afterwards."""
+    old = os.umask(0o022)
+    try:
+        yield
+    finally:
+        os.umask(old)
+
+
+def _mode(path: Path) -> int:
+    return stat.S_IMODE(path.stat().st_mode)
+
+
+def _siblings(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir())
+
+
+def test_npz_round_trip_bit_identical(tmp_path, rng):
+    arrays = {
+        "a": rng.normal(size=(7, 3)),
+        "b": np.arange(5),
+        "c": np.array([np.nan, np.inf, -0.0]),
+    }
+    back = read_npz(write_npz(tmp_path / "r.npz", **arrays))
+    for k, v in arrays.items():
+        assert back[k].dtype == v.dtype and back[k].tobytes() == v.tobytes()
+    with pytest.raises(ValueError, match="dtype object"):
+        write_npz(tmp_path / "bad.npz", x=np.array([{}, 1], dtype=object))
+
+
+def test_npz_schema_is_enforced(tmp_path):
+    full = {k: np.zeros(1) for k in TRAJECTORY_SCHEMA}
+    write_npz(tmp_path / "ok.npz", schema=TRAJECTORY_SCHEMA, **full)
+    with pytest.raises(ValueError, match=r"missing \['t'\], undocumented \['time'\]"):
+        write_npz(
+            tmp_path / "bad.npz",
+            schema=TRAJECTORY_SCHEMA,
+            **{("time" if k == "t" else k): v for k, v in full.items()},
+        )
+    assert not (tmp_path / "bad.npz").exists()
+
+
+def test_json_is_strict_and_maps_nonfinite_to_null(tmp_path):
+    data = {
+        "x": np.float64(0.1),
+        "v": np.arange(3),
+        "nested": {"t": (1, 2), "a": np.array([1.0, np.nan, -np.inf])},
+        "nan": float("nan"),
+        "inf": np.float32("inf"),
+        "flag": np.bool_(True),
+        "path": Path("runs/plan"),
+    }
+    path = write_json(tmp_path / "r.json", data)
+
+    def reject(name):
+        raise AssertionError(f"non-standard JSON constant {name}")
+
+    strict = json.loads(path.read_text(), parse_constant=reject)
+    assert (
+        strict
+        == read_json(path)
+        == {
+            "x": 0.1,
+            "v": [0, 1, 2],
+            "nested": {"t": [1, 2], "a": [1.0, None, None]},
+            "nan": None,
+            "inf": None,
+            "flag": True,
+            "path": "runs/plan",
+        }
+    )
+    assert to_jsonable([np.nan, 2]) == [None, 2]
+    assert _siblings(tmp_path) == ["r.json"]  # the atomic write leaves no temporary file
+
+
+def test_files_and_folders_respect_the_umask(tmp_path, umask_022):
+    """Reference: umask 022 gives 0644 files and 0755 folders (what ``touch``/``mkdir`` give)."""
+    with run_folder(tmp_path / "run") as tmp:
+        write_json(tmp / "results.json", {"a": 1})
+        write_npz(tmp / "trajectory.npz", t=np.zeros(2))
+    run = tmp_path / "run"
+    assert _mode(run) == 0o755
+    assert _mode(run / "results.json") == 0o644
+    assert _mode(run / "trajectory.npz") == 0o644
+    os.umask(0o077)
+    write_json(tmp_path / "private.json", {})
+    assert _mode(tmp_path / "private.json") == 0o600
+
+
+def test_run_folder_creates_out_only_at_the_end(tmp_path):
+    out = tmp_path / "a" / "b" / "run"
+    with run_folder(out) as tmp:
+        assert tmp.parent == out.parent and tmp.name.startswith("run.tmp-")
+        assert not out.exists()
+        (tmp / "f.txt").write_text("new")
+    assert (out / "f.txt").read_text() == "new"
+    assert _siblings(out.parent) == ["run"]
+
+
+def test_run_folder_fills_an_existing_empty_folder(tmp_path):
+    (tmp_path / "run").mkdir()
+    with run_folder(tmp_path / "run") as tmp:
+        (tmp / "f.txt").write_text("new")
+    assert _siblings(tmp_path / "run") == ["f.txt"]
+    assert _siblings(tmp_path) == ["run"]
+
+
+def _old_run(tmp_path: Path) -> Path:
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "old.txt").write_text("old")
+    return out
+
+
+def test_run_folder_refuses_a_nonempty_folder_without_overwrite(tmp_path):
+    out = _old_run(tmp_path)
+    with pytest.raises(OutputFolderError, match="is not empty; pass --overwrite"):
+        with run_folder(out):
+            raise AssertionError("the block must not run")
+    assert _siblings(out) == ["old.txt"] and _siblings(tmp_path) == ["run"]
+
+
+def test_overwrite_replaces_only_after_the_new_run_is_complete(tmp_path):
+    out = _old_run(tmp_path)
+    with run_folder(out, overwrite=True) as tmp:
+        (tmp / "new.txt").write_text("new")
+        assert _siblings(out) == ["old.txt"]  # still the old run while the new one works
+    assert _siblings(out) == ["new.txt"]
+    assert _siblings(tmp_path) == ["run"]  # neither the temporary nor the old folder is left
+
+
+@pytest.mark.parametrize("exc", [RuntimeError, KeyboardInterrupt])
+def test_interrupted_run_leaves_the_old_folder_and_no_temporary(tmp_path, exc):
+    out = _old_run(tmp_path)
+    with pytest.raises(exc):
+        with run_folder(out, overwrite=True) as tmp:
+            (tmp / "half.txt").write_text("half")
+            raise exc()
+    assert _siblings(out) == ["old.txt"] and (out / "old.txt").read_text() == "old"
+    assert _siblings(tmp_path) == ["run"]
+
+
+def test_interrupted_run_removes_the_parents_it_created(tmp_path):
+    with pytest.raises(KeyboardInterrupt):
+        with run_folder(tmp_path / "a" / "b" / "run"):
+            raise KeyboardInterrupt
+    assert _siblings(tmp_path) == []
+
+
+@pytest.mark.parametrize(
+    "name, match",
+    [
+        ("", "empty string"),
+        ("afile", "exists and is not a folder"),
+        ("afile/sub", "lies below .*afile', a file"),
+    ],
+)
+def test_check_out_rejects(tmp_path, monkeypatch, name, match):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "afile").write_text("")
+    with pytest.raises(OutputFolderError, match=match):
+        check_out(name)
+    with pytest.raises(OutputFolderError, match=match):
+        with run_folder(name):
+            raise AssertionError("the block must not run")
+    assert _siblings(tmp_path) == ["afile"]
+
+
+def _root_writes_anyway(folder: Path) -> bool:
+    probe = folder / "probe"
+    try:
+        probe.mkdir()
+    except OSError:
+        return False
+    probe.rmdir()
+    return True
+
+
+def test_read_only_parent(tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        if _root_writes_anyway(ro):
+            pytest.skip("permission bits do not bind this user (root)")
+        with pytest.raises(OutputFolderError, match="cannot write to .*Permission denied"):
+            with run_folder(ro / "run"):
+                raise AssertionError("the block must not run")
+        assert _siblings(ro) == []
+    finally:
+        ro.chmod(0o755)
+
+
+@pytest.mark.skipif(not Path("/sys/kernel").is_dir(), reason="needs Linux sysfs")
+def test_unwritable_location_even_for_root():
+    """sysfs refuses new folders to every user, root included."""
+    assert sys.platform.startswith("linux")
+    with pytest.raises(OutputFolderError, match="cannot write to '/sys'"):
+        with run_folder("/sys/brachiation-test-run"):
+            raise AssertionError("the block must not run")
+    assert not Path("/sys/brachiation-test-run").exists()
