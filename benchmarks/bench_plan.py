@@ -73,8 +73,8 @@ def composite_iteration(params, n_iter: int, n_fields: int = 150) -> None:
         comp.residual.norm_out = y.std(axis=0)
         k = 0
         while comp.residual.num_rfs.min() < n_fields and k < 6000:
-            comp.residual.update(comp.z(x[k : k + 200], u[k : k + 200]), y[k : k + 200])
-            k += 200
+            comp.residual.update(comp.z(x[k : k + 20], u[k : k + 20]), y[k : k + 20])
+            k += 20
         fields.append(comp.residual.num_rfs.tolist())
         phases.append(dataclasses.replace(ph, dynamics=comp))
     problem = dataclasses.replace(nominal, phases=tuple(phases))

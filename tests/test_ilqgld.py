@@ -214,3 +214,28 @@ def test_brachiation_agent_learn_predict_save_load(tmp_path):
     np.testing.assert_array_equal(
         loaded.models[1].predict(np.zeros(6)), agent.models[1].predict(np.zeros(6))
     )
+
+
+@pytest.mark.slow
+def test_reproduce_quick_report_and_resume(tmp_path):
+    """``reproduce --quick`` end to end into a temporary folder: the report has every row; a
+    second run over the same folder (as after an interruption) re-runs nothing."""
+    from experiments.reproduce import ReproduceConfig, run
+
+    cfg = ReproduceConfig(quick=True, seed=0, progress=False)
+    out = tmp_path / "rep"
+    res = run(cfg, out)
+    report = (out / "report.md").read_text()
+    for row in (
+        "brachiation error after learning", "swing-up error after learning", "Δm −0.20",
+        "Δm +0.30", "final nMSE on the true optimum", "iLQG-LD episodes", "widest Δm range",
+        "Fig. 6", "stick-figure GIF",
+    ):  # fmt: skip
+        assert row in report, row
+    r = res["brachiation-1"]
+    assert r["env_steps"] == sum(e["env_steps"] for e in r["episodes"])
+    assert {e["kind"] for e in r["episodes"]} == {"pre-training", "ilqg-ld"}
+    stamp = (out / "brachiation-1" / "results.json").stat().st_mtime_ns
+    assert not list(out.glob(".*tmp*"))  # no half-written experiment folder
+    run(cfg, out)  # resume: the finished experiment is kept, not redone
+    assert (out / "brachiation-1" / "results.json").stat().st_mtime_ns == stamp

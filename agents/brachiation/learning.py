@@ -73,8 +73,8 @@ NORM_IN = (1.0, 5.0, 8.0, 12.0, math.pi, math.pi / 2, 30.0, 30.0, math.pi, math.
 
 def _default_ilqgld() -> ILQGLDSettings:
     return ILQGLDSettings(
-        n_pretrain=5, n_noisy=10, command_noise=(0.1, 0.05), eps_T=0.04, eps_M=1e-2,
-        max_episodes=8, patience=2, goal=0.001,
+        n_pretrain=5, n_noisy=10, command_noise=(0.1, 0.05), eps_T=0.04, eps_M=0.05,
+        max_episodes=8, patience=2, goal=0.002,
     )  # fmt: skip
 
 
@@ -89,8 +89,10 @@ class LearningSettings:
     Attributes:
         loop: Algorithm 2's knobs (:class:`agents.learning.ilqgld.ILQGLDSettings`): 5
             artificial targets × (1 clean + 10 noisy) runs, noise σ = (0.1, 0.05) rad
-            (SPEC §10), ε_T = 0.04 m, ε_M = 1e-2 (one-step nMSE on the new episode), ≤ 8 iLQG-LD
-            episodes, stop after 2 without a new best or at 1 mm.
+            (SPEC §10), ε_T = 0.04 m, ε_M = 0.05 (one-step nMSE of the new episode before
+            training on it: it stays 1-3e-2 on the brachiation while the nMSE on the true
+            optimum is 5e-3, so SPEC's 1e-3 would never hold), ≤ 8 iLQG-LD episodes, stop
+            after 2 without a new best, or at the issue's goal of 2 mm.
         target_box: Artificial targets: bar position perturbed uniformly by ±(dx, dy) [m].
         rows: State rows the residual corrects (paper: the 2 joint accelerations).
         coupled_rows: Angle rows coupled by Δt²/2 (see StepResidualDynamics).
@@ -99,6 +101,9 @@ class LearningSettings:
             on the first brachiation it learned with 4x fewer fields and reached 5 mm where
             all 10 inputs (the paper's eq. 14, ``tuple(range(10))``) swung between 15 and 75 mm.
         init_D: LWPR's initial distance metric on normalised inputs (per input or scalar).
+            On the first brachiation (seed 0, 8 episodes) 30 first reached ≤ 2 mm at episode 4
+            (1.89 mm, ~125 fields per output, nMSE on the true optimum 5e-3); 100 at episode 7
+            (1.17 mm, ~265 fields, 3e-3).
         w_gen, init_alpha, penalty, diag_only: LWPR settings (SPEC §10).
         norm_in: LWPR input scales (per entry of z before ``inputs`` selection).
         pretrain_passes: Training passes over the pre-training data.
