@@ -97,11 +97,13 @@ def run(config: DemoConfig, out: Path) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     env = gym.make(config.env, render_mode="rgb_array")
     obs, info = env.reset(seed=config.seed)
-    dt = env.unwrapped.dt
+    dt = float(env.unwrapped.dt)  # type: ignore[attr-defined]
     n = max(1, int(round(config.seconds / dt)))
     every = max(1, n // max(1, config.frames - 1))
     gif_every = max(1, int(round(0.04 / dt)))
-    strip, movie, total = [], [], 0.0
+    strip: list[Any] = []
+    movie: list[Any] = []
+    total = 0.0
     end = "time"
     for k in tqdm(range(n + 1), desc="demo rollout", disable=not config.progress, unit="step"):
         if k % every == 0 and len(strip) < config.frames:
@@ -114,7 +116,7 @@ def run(config: DemoConfig, out: Path) -> dict[str, Any]:
         obs, reward, terminated, truncated, info = env.step(
             np.array([a1, 0.0, -1.0], dtype=np.float32)
         )
-        total += reward
+        total += float(reward)
         if terminated or truncated:
             end = info.get("termination", info.get("truncation", "episode end"))
             break

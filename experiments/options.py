@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import difflib
 import math
+import secrets
 from typing import Any, get_args
 
 import numpy as np
@@ -54,7 +55,7 @@ def seed_arg(text: str) -> int:
 
 def draw_seed() -> int:
     """A fresh seed from the OS entropy pool, in ``[0, 2**32)``."""
-    return int(np.random.SeedSequence().entropy % SEED_BOUND)
+    return secrets.randbits(32)
 
 
 def check_env_id(env_id: str) -> str:

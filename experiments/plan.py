@@ -255,7 +255,7 @@ def write_trajectory(path: Path, outcome: PlanOutcome) -> None:
     nan_u = np.full((1, res.u[0].shape[1]), np.nan)  # a phase's last knot starts no step
     write_npz(
         path,
-        schema=TRAJECTORY_SCHEMA,
+        TRAJECTORY_SCHEMA,
         t=ex.t,
         x=ex.x,
         u=ex.u,
@@ -307,7 +307,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plan-model", choices=models, default="true", help="model to plan with")
     parser.add_argument("--plant", choices=models, default="true", help="env to execute on")
     parser.add_argument(
-        "--task", choices=literal_choices(Task), default="multi", help="what to plan (default multi)"
+        "--task",
+        choices=literal_choices(Task),
+        default="multi",
+        help="what to plan (default multi)",
     )
     parser.add_argument(
         "--phase",

@@ -248,20 +248,21 @@ def read_json(path: str | Path) -> dict[str, Any]:
 
 
 def write_npz(
-    path: str | Path, schema: Mapping[str, str] | None = None, **arrays: np.ndarray
+    path: str | Path, schema: Mapping[str, str] | None = None, /, **arrays: np.ndarray
 ) -> Path:
     """Write numeric arrays to an uncompressed ``.npz`` (atomically, no pickled objects).
 
     Args:
         path: The file.
-        schema: If given, the arrays must be exactly its keys (e.g. :data:`TRAJECTORY_SCHEMA`).
+        schema: If given (positionally), the arrays must be exactly its keys (e.g.
+            :data:`TRAJECTORY_SCHEMA`).
         **arrays: The arrays, by name.
 
     Raises:
         ValueError: If an array has dtype object or the names differ from ``schema``.
     """
     path = Path(path)
-    clean = {k: np.asarray(v) for k, v in arrays.items()}
+    clean: dict[str, Any] = {k: np.asarray(v) for k, v in arrays.items()}
     if schema is not None and set(clean) != set(schema):
         raise ValueError(
             f"arrays {sorted(clean)} differ from the schema: missing "

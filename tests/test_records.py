@@ -57,11 +57,11 @@ def test_npz_round_trip_bit_identical(tmp_path, rng):
 
 def test_npz_schema_is_enforced(tmp_path):
     full = {k: np.zeros(1) for k in TRAJECTORY_SCHEMA}
-    write_npz(tmp_path / "ok.npz", schema=TRAJECTORY_SCHEMA, **full)
+    write_npz(tmp_path / "ok.npz", TRAJECTORY_SCHEMA, **full)
     with pytest.raises(ValueError, match=r"missing \['t'\], undocumented \['time'\]"):
         write_npz(
             tmp_path / "bad.npz",
-            schema=TRAJECTORY_SCHEMA,
+            TRAJECTORY_SCHEMA,
             **{("time" if k == "t" else k): v for k, v in full.items()},
         )
     assert not (tmp_path / "bad.npz").exists()
