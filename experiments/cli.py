@@ -46,7 +46,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import NoReturn
 
-from . import demo, plan
+from . import demo, learn, plan, reproduce
 from .options import draw_seed, seed_arg
 from .records import OutputFolderError, run_folder
 
@@ -56,6 +56,8 @@ __all__ = ["main", "build_parser", "COMMANDS", "UsageError"]
 COMMANDS: dict[str, ModuleType] = {
     "demo": demo,
     "plan": plan,
+    "learn": learn,
+    "reproduce": reproduce,
 }
 
 #: Exit code of a user mistake (argparse's convention).
@@ -144,6 +146,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"{prog}: interrupted; {str(out)!r} left as it was", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except OutputFolderError as e:  # --out was filled by someone else while the run worked
+        return _error(UsageError(prog, str(e)))
     files = sorted(p.name for p in out.iterdir())
     print(f"wrote {out}: {', '.join(files)}")
     return 0

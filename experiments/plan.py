@@ -304,12 +304,16 @@ def print_summary(summary: dict[str, Any]) -> None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``brachiation plan`` (``--seed``/``--out``/``--overwrite`` come from the CLI)."""
     models = literal_choices(ModelName)
-    parser.add_argument("--plan-model", choices=models, default="true", help="model to plan with")
-    parser.add_argument("--plant", choices=models, default="true", help="env to execute on")
+    parser.add_argument(
+        "--plan-model", choices=models, default=PlanConfig.plan_model, help="model to plan with"
+    )
+    parser.add_argument(
+        "--plant", choices=models, default=PlanConfig.plant, help="env to execute on"
+    )
     parser.add_argument(
         "--task",
         choices=literal_choices(Task),
-        default="multi",
+        default=PlanConfig.task,
         help="what to plan (default multi)",
     )
     parser.add_argument(

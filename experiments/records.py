@@ -135,7 +135,9 @@ def run_folder(out: str | os.PathLike[str], overwrite: bool = False) -> Iterator
     is renamed to ``out``; an existing ``out`` (``overwrite=True``) is first renamed aside to
     ``<out>.old-XXXXXXXX``, and deleted only once the new folder is in place. If the block
     raises (any exception, ``KeyboardInterrupt`` included) the temporary folder and any
-    parents created for it are removed and ``out`` is left as it was.
+    parents created for it are removed and ``out`` is left as it was. If ``out`` was filled
+    by someone else while the block ran (and ``overwrite`` is false), the finished temporary
+    folder is kept and :class:`OutputFolderError` names it.
 
     Args:
         out: The run folder.
@@ -146,7 +148,8 @@ def run_folder(out: str | os.PathLike[str], overwrite: bool = False) -> Iterator
 
     Raises:
         OutputFolderError: On entry, if ``out`` is unusable (see :func:`check_out`) or the
-            temporary folder cannot be created there (e.g. a read-only location).
+            temporary folder cannot be created there (e.g. a read-only location); at the end,
+            if ``out`` was filled meanwhile.
     """
     path = check_out(out, overwrite)
     try:
@@ -161,11 +164,14 @@ def run_folder(out: str | os.PathLike[str], overwrite: bool = False) -> Iterator
         raise OutputFolderError(f"cannot write to {str(path.parent)!r}: {e.strerror or e}") from e
     try:
         yield tmp
-        _commit(tmp, path, overwrite)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         _remove_empty(created)
         raise
+    try:
+        _commit(tmp, path, overwrite)
+    except OutputFolderError as e:  # the finished run is not thrown away
+        raise OutputFolderError(f"{e}; the finished run is in {str(tmp)!r}") from None
 
 
 def _commit(tmp: Path, path: Path, overwrite: bool) -> None:

@@ -167,6 +167,17 @@ def test_interrupted_run_leaves_the_old_folder_and_no_temporary(tmp_path, exc):
     assert _siblings(tmp_path) == ["run"]
 
 
+def test_out_filled_during_the_run_keeps_both(tmp_path):
+    """Someone else writes --out while the run works: neither run is lost."""
+    out = tmp_path / "run"
+    with pytest.raises(OutputFolderError, match="filled by someone else.*finished run is in"):
+        with run_folder(out) as tmp:
+            (tmp / "mine.txt").write_text("mine")
+            out.mkdir()
+            (out / "theirs.txt").write_text("theirs")
+    assert _siblings(out) == ["theirs.txt"] and _siblings(tmp) == ["mine.txt"]
+
+
 def test_interrupted_run_removes_the_parents_it_created(tmp_path):
     with pytest.raises(KeyboardInterrupt):
         with run_folder(tmp_path / "a" / "b" / "run"):
