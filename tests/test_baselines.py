@@ -336,3 +336,22 @@ def test_compare_table(tiny_sweep, tiny_runs, tmp_path):
         "| iLQG-LD | brachiation1 | 880 | yes | 10.0 | 30.0 | 660 | 3 |"
         in (tmp_path / "cmp2" / "table.md").read_text()
     )
+
+
+def test_fine_tune_from_nominal_counts_true_plant_steps_only(tmp_path):
+    """Adaptation: a tiny SAC agent trained on the nominal model, fine-tuned on the true plant.
+    The record counts the 320 fine-tuning steps as true-plant steps and keeps the nominal ones
+    apart; the fine-tuned agent acts in the true plant and its first evaluation (step 0) is the
+    nominal agent's zero-shot transfer."""
+    _run_command([*_tiny_argv("sac"), "--plant", "nominal"], tmp_path / "nominal")
+    nominal = read_json(tmp_path / "nominal" / "results.json")
+    assert nominal["label"] == "brachiation1-sac-nominal-s0" and nominal["true_plant_steps"] == 0
+    _run_command([*_tiny_argv("sac"), "--from-nominal", str(tmp_path / "nominal")], tmp_path / "ft")
+    ft = read_json(tmp_path / "ft" / "results.json")
+    assert ft["label"] == "brachiation1-sac-ft-s0"
+    assert ft["true_plant_steps"] == 320 and ft["pretraining"]["nominal_steps"] == 320
+    assert ft["agent"]["model"] == "true"
+    # step 0 is the nominal agent's zero-shot transfer: its policy evaluated on the true plant
+    zero_shot = load_agent(tmp_path / "nominal", model="true").evaluate(1)
+    assert ft["curve"][0]["J"] == zero_shot.J != nominal["final"]["J"]
+    assert load_agent(tmp_path / "ft").spec.model == "true"
