@@ -56,6 +56,7 @@ class ReproduceConfig:
     quick: bool = False
     seed: int = 0
     progress: bool = True
+    partial: Path | None = None  # where finished experiments survive an interruption
 
     def __post_init__(self) -> None:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
@@ -88,39 +89,45 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def from_args(args: argparse.Namespace) -> ReproduceConfig:
     """The config of the parsed arguments."""
-    return ReproduceConfig(quick=bool(args.quick), seed=args.seed)
+    out = Path(getattr(args, "out", None) or "runs/reproduce")
+    return ReproduceConfig(
+        quick=bool(args.quick), seed=args.seed, partial=out.with_name(out.name + ".partial")
+    )
 
 
-def run(config: ReproduceConfig, out: Path, resume_from: Path | None = None) -> dict[str, Any]:
+def run(config: ReproduceConfig, out: Path) -> dict[str, Any]:
     """Run every experiment into ``out/<name>/`` and write ``out/report.md``.
 
-    ``resume_from``: a previous (interrupted) ``OUT``; its finished experiment folders are
-    copied instead of re-run.
+    Each experiment is written into ``<partial>/.<name>.tmp-<pid>`` and renamed to
+    ``<partial>/<name>`` when it finished (``partial`` defaults to ``out`` itself), then copied
+    into ``out``; a later run with the same ``partial`` folder (the CLI uses
+    ``<--out>.partial``, which survives the CLI's all-or-nothing ``--out``) reuses every
+    finished experiment instead of re-running it. The partial folder is removed once the
+    report is written.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    partial = out if config.partial is None else Path(config.partial)
+    partial.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict[str, Any]] = {}
     for name in config.experiments:
-        final = out / name
-        prev = None if resume_from is None else Path(resume_from) / name
-        if (
-            not (final / "results.json").exists()
-            and prev is not None
-            and (prev / "results.json").exists()
-        ):
-            shutil.copytree(prev, final)
-        if not (final / "results.json").exists():
-            tmp = out / f".{name}.tmp-{os.getpid()}"
+        done = partial / name
+        if not (done / "results.json").exists():
+            tmp = partial / f".{name}.tmp-{os.getpid()}"
             if tmp.exists():
                 shutil.rmtree(tmp)
             try:
                 run_learn(config.learn_config(name), tmp)
-                os.replace(tmp, final)
+                os.replace(tmp, done)
             finally:
                 if tmp.exists():
                     shutil.rmtree(tmp)
-        results[name] = read_json(final / "results.json")
+        if partial != out:
+            shutil.copytree(done, out / name, dirs_exist_ok=True)
+        results[name] = read_json(out / name / "results.json")
     (out / "report.md").write_text(report(config, results))
+    if partial != out:
+        shutil.rmtree(partial, ignore_errors=True)
     return results
 
 

@@ -222,9 +222,10 @@ def test_reproduce_quick_report_and_resume(tmp_path):
     second run over the same folder (as after an interruption) re-runs nothing."""
     from experiments.reproduce import ReproduceConfig, run
 
-    cfg = ReproduceConfig(quick=True, seed=0, progress=False)
+    cfg = ReproduceConfig(quick=True, seed=0, progress=False, partial=tmp_path / "rep.partial")
     out = tmp_path / "rep"
     res = run(cfg, out)
+    assert not (tmp_path / "rep.partial").exists()  # removed once the report is written
     report = (out / "report.md").read_text()
     for row in (
         "brachiation error after learning", "swing-up error after learning", "Δm −0.20",
@@ -235,7 +236,13 @@ def test_reproduce_quick_report_and_resume(tmp_path):
     r = res["brachiation-1"]
     assert r["env_steps"] == sum(e["env_steps"] for e in r["episodes"])
     assert {e["kind"] for e in r["episodes"]} == {"pre-training", "ilqg-ld"}
-    stamp = (out / "brachiation-1" / "results.json").stat().st_mtime_ns
+    # an interrupted run: the finished experiment sits in the partial folder, --out is gone
+    import shutil
+
+    shutil.copytree(out, tmp_path / "rep.partial")
+    stamp = (tmp_path / "rep.partial" / "brachiation-1" / "results.json").read_text()
+    shutil.rmtree(out)
+    res2 = run(cfg, out)  # resumes: reuses the finished experiment instead of re-running it
+    assert (out / "brachiation-1" / "results.json").read_text() == stamp
+    assert res2["brachiation-1"] == res["brachiation-1"]
     assert not list(out.glob(".*tmp*"))  # no half-written experiment folder
-    run(cfg, out)  # resume: the finished experiment is kept, not redone
-    assert (out / "brachiation-1" / "results.json").stat().st_mtime_ns == stamp
