@@ -110,7 +110,10 @@ MISTAKES = [
     ),
     (["demo", "--out", "full"], "is not empty; pass --overwrite"),
     ([], "the following arguments are required: COMMAND"),
-    (["learn"], "argument COMMAND: invalid choice: 'learn'"),
+    (["learnn"], "argument COMMAND: invalid choice: 'learnn'"),
+    (["learn", "--mass-change", "nan"], "mass_change must be a finite number [kg], got nan"),
+    (["learn", "--task", "walk"], "argument --task: invalid choice: 'walk'"),
+    (["learn", "--max-episodes", "0"], "--max-episodes must be >= 1, got 0"),
 ]
 
 
