@@ -72,7 +72,8 @@ class ILQGLDSettings:
         eps_T: Task-error threshold ε_T (paper: 0.04 m).
         eps_M: Model-error threshold ε_M (nMSE of the one-step prediction on the new episode).
         max_episodes: Cap on iLQG-LD episodes.
-        patience: Once ε_T and ε_M hold, stop after this many episodes without a new best error.
+        patience: Once ε_T and ε_M have held, stop after this many further episodes without a
+            new best error.
         goal: Stop as soon as the error is ≤ ``goal`` and ε_M holds (0: never early).
         explore_noise: Command noise of the iLQG-LD episodes (``None``: run the law as planned).
         seed: Seed of the noise and target sampling.
@@ -474,6 +475,8 @@ def run_ilqgld(
             best, best_data, best_err, since_best = planned, data, data.error, 0
         else:
             since_best += 1
+        if ok and not converged:
+            since_best = 0  # "then keep going while it still improves": count from here
         converged = converged or ok
         if ok and data.error <= s.goal:
             reason = "goal"
