@@ -4,9 +4,9 @@
    backward pass, line search), for the issue's ~460-knot configuration (300 + 80 + 80
    knots) with the paper's Euler step (eq. 12) and with RK4, and for the shipped 400 + 70 +
    70 RK4 problem. Timed on the iterations of a real solve (mean over iterations 5-60).
-2. The full spatio-temporal multi-phase solve as the planner runs it: iLQR from the
-   concatenated single-phase optima, temporal optimisation, regridding and the final
-   polish (the singles themselves are timed separately).
+2. The planner (issue 8): the fixed-horizon swing-up and lone brachiation by multi-start
+   (J, starts, wall time), and the default multi-phase plan end to end (multi-start,
+   duration search, temporal optimisation, the single-phase comparison).
 
 Run::
 
@@ -22,16 +22,26 @@ import warnings
 
 import numpy as np
 
-from agents.brachiation.planning import PlannerSettings, _optimise, plan_phase
+from agents.brachiation.planning import PlannerSettings, plan_multi, plan_phase
 from agents.brachiation.problem import (
     TaskSettings,
     initial_controls,
     multi_phase_problem,
     phase_kinds,
-    phase_problem,
 )
 from agents.control.ilqr import ILQRSettings, solve
+from agents.control.multistart import MultiStartSettings
 from brachiation_env.params import true_params
+
+
+class Counter:
+    """Counts the planner's solves (its ``on_solve`` hook)."""
+
+    def __init__(self) -> None:
+        self.n = 0
+
+    def update(self) -> None:
+        self.n += 1
 
 
 def time_iterations(problem, n_iter: int) -> dict[str, float]:
@@ -45,6 +55,7 @@ def time_iterations(problem, n_iter: int) -> dict[str, float]:
         for k in ("t_linearize", "t_backward", "t_line_search")
     }
     med["total"] = 1e3 * float(np.mean([r.t_total for r in hist]))
+    med["rollouts"] = float(np.mean([r.n_rollouts for r in hist]))
     return med
 
 
@@ -103,6 +114,7 @@ def _true_step(x, u, phase):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer iterations, no full solve")
+    ap.add_argument("--workers", type=int, default=2, help="multi-start worker processes")
     args = ap.parse_args()
     warnings.simplefilter("ignore")
     params = true_params()
@@ -126,48 +138,52 @@ def main() -> None:
         f"one iLQR iteration of the 3-phase multi-phase problem [ms] (mean over iterations 5-{n_iter})"
     )
     print(
-        f"{'problem':<28} {'knots':>6} {'linearize':>10} {'backward':>9} {'line search':>12} {'total':>7} {'goal':>6}"
+        f"{'problem':<28} {'knots':>6} {'linearize':>10} {'backward':>9} {'line search':>12} {'total':>7} {'goal':>6} {'rollouts':>9}"
     )
     for name, task in configs:
         pr = multi_phase_problem(params, settings=task)
         t = time_iterations(pr, n_iter)
         print(
             f"{name:<28} {sum(pr.n_steps):>6} {t['t_linearize']:>10.2f} {t['t_backward']:>9.2f} "
-            f"{t['t_line_search']:>12.2f} {t['total']:>7.2f} {'<= 10':>6}"
+            f"{t['t_line_search']:>12.2f} {t['total']:>7.2f} {'<= 4':>6} {t['rollouts']:>9.1f}"
         )
     composite_iteration(params, n_iter)
     if args.quick:
         return
 
-    settings = PlannerSettings()
-    fixed = dataclasses.replace(settings, optimise_time=False)
-    task = TaskSettings()
-    problem = multi_phase_problem(params, settings=task)
-    t0 = time.perf_counter()
-    inits = []
-    for j in range(3):
-        single = phase_problem(params, j, settings=task, n_steps=problem.phases[j].n_steps)
-        inits.append(plan_phase(params, j, settings=fixed, problem=single).result.u[0])
-    t_init = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    plan = _optimise(problem, inits, settings, None)
-    t_full = time.perf_counter() - t0
-    tr = plan.temporal
+    workers = args.workers
     print()
-    print("full spatio-temporal multi-phase solve (shipped problem, 540 knots):")
-    print(f"  initial guesses (single phases, swing-up multi-start): {t_init:6.1f} s")
+    print(f"planner (issue 8), multi-start on {workers} worker processes:")
+    fixed = PlannerSettings(optimise_time=False, multistart=MultiStartSettings(workers=workers))
+    for phase, name, goal in (
+        (0, "swing-up, fixed 4.0 s", 16.02),
+        (1, "brachiation 1, fixed 2.2 s", 20.79),
+    ):
+        counter = Counter()
+        t0 = time.perf_counter()
+        plan = plan_phase(params, phase, settings=fixed, on_solve=counter.update)
+        dt = time.perf_counter() - t0
+        print(
+            f"  {name:<28} J = {plan.result.cost:8.4f} (goal <= {goal}), {plan.starts_tried} starts, "
+            f"{counter.n} solves, {dt:5.1f} s, grasp {1e3 * plan.distances[0]:.2f} mm, {plan.result.message[:30]}"
+        )
+    counter = Counter()
+    t0 = time.perf_counter()
+    plan = plan_multi(
+        params,
+        settings=PlannerSettings(multistart=MultiStartSettings(workers=workers)),
+        on_solve=counter.update,
+    )
+    dt = time.perf_counter() - t0
+    singles = sum(r.cost for r in plan.single_results)
     print(
-        f"  iLQR + temporal optimisation + regrid + polish:        {t_full:6.1f} s   (goal <= 30 s)"
+        f"  default multi-phase plan (multi-start, duration search, temporal, singles): {dt:.1f} s "
+        f"(goal <= 60 s), {counter.n} solves"
     )
     print(
-        f"    temporal: {tr.n_outer} outer steps, {tr.n_inner_solves} inner solves, {tr.wall_time:.1f} s; "
-        f"J {tr.initial_result.cost:.3f} -> {tr.result.cost:.3f} -> regridded {plan.result.cost:.3f}"
-    )
-    print(
-        f"    durations {np.round(tr.durations_initial, 3).tolist()} -> {np.round(tr.durations_final, 3).tolist()} s"
-    )
-    print(
-        f"    planned distances to the bars [mm]: {np.round(1e3 * np.array(plan.distances), 2).tolist()}"
+        f"    J = {plan.result.cost:.3f}, durations {np.round(plan.problem.durations, 2).tolist()} s, "
+        f"grasps {np.round(1e3 * np.array(plan.distances), 2).tolist()} mm; "
+        f"sum of singles (temporal) {singles:.3f}, ratio {plan.result.cost / singles:.3f}"
     )
 
 

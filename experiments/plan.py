@@ -63,8 +63,16 @@ class PlanConfig:
     planner: PlannerSettings = field(default_factory=PlannerSettings)
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     progress: bool = True
+    starts: int = PlannerSettings.n_starts  # initial command sequences per phase problem
+    workers: int | None = None  # worker processes of the multi-start (None: one per core)
 
     def __post_init__(self) -> None:
+        if isinstance(self.starts, bool) or not isinstance(self.starts, int) or self.starts < 1:
+            raise ValueError(f"starts must be an int >= 1, got {self.starts!r}")
+        if self.workers is not None and (
+            isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1
+        ):
+            raise ValueError(f"workers must be an int >= 1, got {self.workers!r}")
         check_choice("plan_model", self.plan_model, MODEL_NAMES)
         check_choice("plant", self.plant, MODEL_NAMES)
         check_choice("task", self.task, TASKS)
@@ -120,19 +128,33 @@ def plan_task(cfg: PlanConfig) -> Plan:
     from tqdm import tqdm
 
     params = cfg.model_params(cfg.plan_model)
-    settings = replace(cfg.planner, optimise_time=cfg.temporal)
-    bar = tqdm(
-        desc=f"planning {cfg.task}", unit=" iLQR it", disable=not cfg.progress, mininterval=1.0
+    settings = replace(
+        cfg.planner,
+        optimise_time=cfg.temporal,
+        n_starts=cfg.starts,
+        seed=cfg.seed,
+        multistart=replace(cfg.planner.multistart, workers=cfg.workers),
     )
+    bar = tqdm(desc=f"planning {cfg.task}", unit=" solve", disable=not cfg.progress)
 
-    def callback(record) -> None:
+    def callback(record) -> None:  # iterations of the solves in this process
+        bar.set_postfix(J=f"{record.cost:.3f}", it=record.iteration, refresh=False)
+
+    def on_solve() -> None:  # each solve of a multi-start or duration search (any process)
         bar.update(1)
-        bar.set_postfix(J=f"{record.cost:.3f}", refresh=False)
 
     try:
         if cfg.task == "multi":
-            return plan_multi(params, cfg.bars, cfg.settings, settings, callback)
-        return plan_phase(params, cfg.phase_indices[0], cfg.bars, cfg.settings, settings, callback)
+            return plan_multi(params, cfg.bars, cfg.settings, settings, callback, on_solve=on_solve)
+        return plan_phase(
+            params,
+            cfg.phase_indices[0],
+            cfg.bars,
+            cfg.settings,
+            settings,
+            callback,
+            on_solve=on_solve,
+        )
     finally:
         bar.close()
 
@@ -210,12 +232,29 @@ def summarise(outcome: PlanOutcome, plan_time: float) -> dict[str, Any]:
         "all_bars_reached": bool(ex.completed),
         "solver": {
             "iterations_final_solve": int(res.nit),
-            "swing_up_starts_tried": plan.starts_tried,
+            "starts_tried": plan.starts_tried,
+            "starts_per_phase": cfg.starts,
+            "workers": cfg.workers,
+            "status_code": int(res.status),
             "status": res.message,
             "success": bool(res.success),
+            "iteration_cap_hit": bool(res.status == 2),
             "plan_wall_time_s": plan_time,
         },
     }
+    if plan.multistart is not None:
+        ms = plan.multistart
+        out["multistart"] = {
+            "best_start": ms.index,
+            "screened_J": ms.screened_costs,
+            "final_J": ms.final_costs,
+        }
+    if plan.search is not None:
+        out["duration_search"] = {
+            "durations_s": plan.search.durations,
+            "J": plan.search.costs,
+            "best": plan.search.best,
+        }
     if plan.temporal is not None:
         t = plan.temporal
         out["temporal"] = {
@@ -233,15 +272,44 @@ def summarise(outcome: PlanOutcome, plan_time: float) -> dict[str, Any]:
             "message": t.message,
             "wall_time_s": t.wall_time,
         }
-    if plan.single_results is not None:
-        costs = [float(r.cost) for r in plan.single_results]
-        s = float(np.sum(costs))
-        out["single_phase_costs"] = costs
-        out["single_phase_distances_m"] = [
-            final_distances(r.problem, r)[0] for r in plan.single_results
-        ]
-        out["J_sum_single_phases"] = s
-        out["J_multi_over_sum_single"] = float(res.cost) / s
+    if plan.single_results is not None and plan.single_fixed_results is not None:
+        out["comparison"] = _comparison(plan)
+    return out
+
+
+def _comparison(plan: Plan) -> dict[str, Any]:
+    """J of the movement vs the sum of the phases planned alone, both with the same recipe.
+
+    ``temporal``: the singles with temporal optimisation and the same multi-start budget as the
+    movement (the fair comparison when the movement has temporal optimisation); ``fixed``: the
+    singles at their fixed horizons (4.0 / 2.2 / 2.2 s), for reference. Per phase, the cost terms
+    show where the difference comes from.
+    """
+    res = plan.result
+    out: dict[str, Any] = {"J_multi": float(res.cost)}
+    for name, singles in (("temporal", plan.single_results), ("fixed", plan.single_fixed_results)):
+        costs = [float(r.cost) for r in singles]  # type: ignore[union-attr]
+        total = float(np.sum(costs))
+        out[name] = {
+            "J_single_phases": costs,
+            "J_sum": total,
+            "ratio_multi_over_sum": float(res.cost) / total,
+            "durations_s": [float(r.final_time) for r in singles],  # type: ignore[union-attr]
+            "distances_m": [final_distances(r.problem, r)[0] for r in singles],  # type: ignore[union-attr]
+            "terms": [_phase_terms(r.cost_terms, 0, 0) for r in singles],  # type: ignore[union-attr]
+        }
+    out["multi_terms"] = [_phase_terms(res.cost_terms, j, j) for j in range(len(res.u))]
+    out["paper"] = {"J_multi": 39.17, "J_sum": 58.23, "ratio": 39.17 / 58.23}
+    return out
+
+
+def _phase_terms(terms: dict[str, float], j: int, switch: int) -> dict[str, float]:
+    """Running terms of phase ``j`` plus its end cost (via point ``switch + 1`` or terminal)."""
+    out = {k.split(".", 1)[1]: v for k, v in terms.items() if k.startswith(f"phase{j}.")}
+    end = {k.split(".", 1)[1]: v for k, v in terms.items() if k.startswith(f"switch{switch + 1}.")}
+    if not end:
+        end = {k.split(".", 1)[1]: v for k, v in terms.items() if k.startswith("terminal.")}
+    out.update({f"end.{k}": v for k, v in end.items()})
     return out
 
 
@@ -284,10 +352,26 @@ def print_summary(summary: dict[str, Any]) -> None:
             f"{p['cost_J']:>8.3f} {p['planned_final_distance_m']:>12.4f} {'-' if ex is None else f'{ex:.4f}':>13}"
         )
     je = summary["J_executed_on_env"]
-    line = f"J = {summary['J_total']:.3f} (on the env: {'missed a bar' if je is None else f'{je:.3f}'})"
-    if "J_sum_single_phases" in summary:
-        line += f"; sum of single phases {summary['J_sum_single_phases']:.3f}, ratio {summary['J_multi_over_sum_single']:.3f}"
-    print(line)
+    print(
+        f"J = {summary['J_total']:.3f} (on the env: {'missed a bar' if je is None else f'{je:.3f}'})"
+    )
+    sol = summary["solver"]
+    cap = "  ** iteration cap hit **" if sol["iteration_cap_hit"] else ""
+    print(
+        f"solver: {sol['status']} ({sol['iterations_final_solve']} iterations in the final solve; "
+        f"{sol['starts_tried']} starts; plan {sol['plan_wall_time_s']:.1f} s){cap}"
+    )
+    if "comparison" in summary:
+        c = summary["comparison"]
+        for name, label in (("temporal", "temporal, same starts"), ("fixed", "fixed horizons")):
+            v = c[name]
+            print(
+                f"singles ({label}): "
+                + " + ".join(f"{x:.3f}" for x in v["J_single_phases"])
+                + f" = {v['J_sum']:.3f} ({' / '.join(f'{d:.2f}' for d in v['durations_s'])} s); "
+                f"J_multi / sum = {v['ratio_multi_over_sum']:.3f}"
+            )
+        print(f"paper: 39.17 / 58.23 = {c['paper']['ratio']:.3f}")
     if "temporal" in summary:
         t = summary["temporal"]
         print(
@@ -330,6 +414,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-temporal", action="store_true", help="keep the initial durations")
     parser.add_argument(
+        "--starts",
+        type=int,
+        default=PlanConfig.starts,
+        help=f"initial command sequences per phase problem (default {PlanConfig.starts})",
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="worker processes for the multi-start and duration search (default: one per core)",
+    )
+    parser.add_argument(
         "--no-reseat",
         action="store_true",
         help="grasps only re-label the state (no re-seating onto the bar) in the env and the plan",
@@ -348,6 +444,8 @@ def from_args(args: argparse.Namespace) -> PlanConfig:
         temporal=not args.no_temporal,
         seed=args.seed,
         phase=args.phase,
+        starts=args.starts,
+        workers=args.workers,
     )
 
 

@@ -841,7 +841,7 @@ def solve(
     bp: BackwardPassResult | None = None
     lin: Linearization | None = None
     lin_current = False
-    gn: float | None = None  # projected gradient norm at the current nominal
+    gn = math.inf  # projected gradient norm at the current nominal
     centre = 0  # index of the step size accepted last (line-search start)
     if not math.isfinite(traj.cost):
         status = 4
@@ -853,6 +853,9 @@ def solve(
         if not lin_current:
             lin = linearize(problem, traj)
             lin_current = True
+            # the optimality measure, once per linearisation (it does not depend on λ)
+            g = cost_gradient(lin)
+            gn = projected_gradient_norm(g, traj.u_stacked, umin, umax, lin.dt_knot)
         t1 = time.perf_counter()
         # STEP 2: backward pass; raise λ until every box QP is positive definite
         n_bw = 0
@@ -872,10 +875,6 @@ def solve(
             _emit(history, callback, it=it, cost=traj.cost, lam=lam_used, **timing)
             break
         l_warm = bp.l
-        if gn is None:  # once per linearisation: the gradient does not depend on λ
-            gn = projected_gradient_norm(
-                cost_gradient(lin), traj.u_stacked, umin, umax, lin.dt_knot
-            )  # type: ignore[arg-type]
         exp_full = float(-(bp.dV[0] + bp.dV[1]))
         info = {"grad_norm": gn, "expected_full": exp_full, **timing}
         if converged(s, cost=traj.cost, expected=exp_full, grad_norm=gn, lam=lam):
@@ -889,7 +888,7 @@ def solve(
         if ls.accepted:
             lam, dlam = _decrease(lam, dlam, s)
             traj = ls.trajectory  # type: ignore[assignment]
-            lin_current, gn, centre = False, None, ls.index
+            lin_current, centre = False, ls.index
         else:
             lam, dlam = _increase(lam, dlam, s)
             if lam > s.lambda_max:  # no step improves J: optimal if the gradient vanishes
