@@ -46,7 +46,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import NoReturn
 
-from . import demo, learn, plan, reproduce
+from . import baseline, compare, demo, learn, plan, reproduce
 from .options import draw_seed, seed_arg
 from .records import OutputFolderError, run_folder
 
@@ -58,6 +58,8 @@ COMMANDS: dict[str, ModuleType] = {
     "plan": plan,
     "learn": learn,
     "reproduce": reproduce,
+    "baseline": baseline,
+    "compare": compare,
 }
 
 #: Exit code of a user mistake (argparse's convention).
