@@ -148,7 +148,9 @@ def test_fused_rollout_equals_the_python_loop(trained):
     X2, U2 = slow.rollout_feedback(*args)
     np.testing.assert_allclose(X, X2, rtol=0, atol=1e-12)
     np.testing.assert_allclose(U, U2, rtol=0, atol=1e-12)
-    assert np.all(np.abs(X - X2) == 0) or np.max(np.abs(X)) > 0
+    # the residual mattered: the nominal-only rollout differs
+    Xn, _ = comp.nominal.rollout_feedback(*args)
+    assert np.max(np.abs(Xn - X)) > 1e-3
 
 
 def test_nmse_and_validation():
