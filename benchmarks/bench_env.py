@@ -127,6 +127,7 @@ def per_call_us(fn, n_calls: int, reps: int) -> list[float]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark and print its table; returns the exit code."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
         "--quick", action="store_true", help="short run (a few seconds), no cold compile"

@@ -87,15 +87,19 @@ class ChainDynamics:
     n_u = 2
 
     def f(self, x, u):
+        """State derivative, batched: ``x`` (N, 8), ``u`` (N, 2) -> (N, 8)."""
         return _chain_f(x, u)
 
     def linearize(self, x, u):
+        """``(f, f_x, f_u)`` at every row of ``x`` (N, 8) and ``u`` (N, 2)."""
         return _chain_linearize(x, u)
 
     def f_x(self, x, u):
+        """State Jacobian ``∂f/∂x``, (N, 8, 8)."""
         return _chain_linearize(x, u)[1]
 
     def f_u(self, x, u):
+        """Control Jacobian ``∂f/∂u``, (N, 8, 2)."""
         return _chain_linearize(x, u)[2]
 
 
@@ -134,6 +138,7 @@ def _ms(v: float) -> str:
 
 
 def main() -> None:
+    """Run the benchmark and print the timings."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeat", type=int, default=20, help="repeats of the single-step timings")
     ap.add_argument("--max-iter", type=int, default=200, help="iterations of the full solve")

@@ -56,6 +56,7 @@ def cross_stream(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def cross_grid() -> tuple[np.ndarray, np.ndarray]:
+    """The noise-free 41×41 test grid on [-1, 1]²: inputs (1681, 2) and targets (1681,)."""
     g = np.linspace(-1.0, 1.0, 41)
     G = np.array([[a, b] for a in g for b in g])
     return G, cross(G)
@@ -80,21 +81,24 @@ def dyn_sample(n: int, task, rng: np.random.Generator) -> tuple[np.ndarray, np.n
 
 
 def nmse(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Normalised mean squared error per output: MSE / variance of the target."""
     return np.mean((pred - target) ** 2, axis=0) / np.var(target, axis=0)
 
 
 def per_call_us(fn, args_list) -> float:
+    """Mean wall time [µs] of ``fn(*a)`` over the argument tuples ``a`` of ``args_list``."""
     t = time.perf_counter()
     for a in args_list:
         fn(*a)
     return (time.perf_counter() - t) / len(args_list) * 1e6
 
 
-def bench_cross(n_total: int, LWPR) -> None:
+def bench_cross(n_total: int, lwpr_cls) -> None:
+    """Cross-2D with the reference settings: nMSE/RFs against the C library, and timings."""
     print(f"== cross-2D, reference demo settings, one pass over seed 0 ({n_total} updates)")
     X, y = cross_stream(100_000, seed=0)
     G, yt = cross_grid()
-    m = LWPR(2, 1, **CROSS_SETTINGS)
+    m = lwpr_cls(2, 1, **CROSS_SETTINGS)
     t_upd = 0.0
     print(f"{'updates':>8} {'nMSE':>8} {'ref':>6} {'ratio':>6} {'RFs':>4} {'ref':>4} {'ratio':>6}")
     for n, (ref_e, ref_k) in REF_CROSS.items():
@@ -115,7 +119,7 @@ def bench_cross(n_total: int, LWPR) -> None:
     m.predict_J(G[:500], cutoff=CUTOFF)
     ms_b = (time.perf_counter() - t) * 1e3
     Xb, yb = cross_stream(20_000, seed=1)
-    mb = LWPR(2, 1, **CROSS_SETTINGS)
+    mb = lwpr_cls(2, 1, **CROSS_SETTINGS)
     t = time.perf_counter()
     mb.update(Xb, yb)
     us_batch = (time.perf_counter() - t) / 20_000 * 1e6
@@ -127,14 +131,15 @@ def bench_cross(n_total: int, LWPR) -> None:
     print(f"predict_J batched, 500 points: {ms_b:.3f} ms ({ms_b * 2:.2f} µs/point)")
 
 
-def cross_seeds(n_seeds: int, LWPR) -> None:
+def cross_seeds(n_seeds: int, lwpr_cls) -> None:
+    """Cross-2D nMSE and receptive fields over seeds ``0..n_seeds-1`` (batched updates)."""
     print(f"== cross-2D nMSE over seeds 0..{n_seeds - 1} (batched updates)")
     G, yt = cross_grid()
     res = {n: [] for n in REF_CROSS}
     rfs = {n: [] for n in REF_CROSS}
     for s in range(n_seeds):
         X, y = cross_stream(100_000, seed=s)
-        m = LWPR(2, 1, **CROSS_SETTINGS)
+        m = lwpr_cls(2, 1, **CROSS_SETTINGS)
         for n in REF_CROSS:
             m.update(X[m.n_data : n], y[m.n_data : n])
             res[n].append(nmse(m.predict(G, cutoff=CUTOFF)[:, 0], yt))
@@ -147,7 +152,8 @@ def cross_seeds(n_seeds: int, LWPR) -> None:
         )
 
 
-def bench_dyn(n_total: int, LWPR) -> None:
+def bench_dyn(n_total: int, lwpr_cls) -> None:
+    """The 10-input / 2-output dynamics-like case: nMSE, receptive fields and timings."""
     print(f"== 10-in/2-out dynamics-like, {n_total} updates (init_D = 3·I, init_alpha = 100,"
           " w_gen = 0.2)")  # fmt: skip
     rng = np.random.default_rng(0)
@@ -155,7 +161,7 @@ def bench_dyn(n_total: int, LWPR) -> None:
     Z, Y = dyn_sample(n_total, task, rng)
     Y = Y + rng.normal(0.0, 0.02, Y.shape)
     Zt, Yt = dyn_sample(2000, task, rng)
-    m = LWPR(10, 2, init_D=3.0, init_alpha=100.0, w_gen=0.2)
+    m = lwpr_cls(10, 2, init_D=3.0, init_alpha=100.0, w_gen=0.2)
     t = time.perf_counter()
     for i in range(n_total):
         m.update(Z[i], Y[i])
@@ -181,6 +187,7 @@ def bench_dyn(n_total: int, LWPR) -> None:
 
 
 def main() -> None:
+    """Parse the options, time the first calls and run the benchmarks."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="20k cross / 5k dynamics updates")
     ap.add_argument("--seeds", type=int, default=0, help="also run cross-2D over this many seeds")

@@ -41,12 +41,16 @@ class Counter:
         self.n = 0
 
     def update(self) -> None:
+        """Count one solve."""
         self.n += 1
 
 
 def time_iterations(problem, n_iter: int) -> dict[str, float]:
-    """Mean per-iteration times [ms] over iterations 5..n_iter of a solve (an iteration whose
-    backward pass fails re-linearises nothing, so the mean, not the median, is what a solve pays)."""
+    """Mean per-iteration times [ms] over iterations 5..n_iter of a solve.
+
+    An iteration whose backward pass fails re-linearises nothing, so the mean, not the
+    median, is what a solve pays.
+    """
     u0 = initial_controls(problem, phase_kinds("multi"))
     res = solve(problem, u0, ILQRSettings(max_iter=n_iter, lambda_init=1e-3, warn=False))
     hist = res.history[5:] or res.history
@@ -60,8 +64,10 @@ def time_iterations(problem, n_iter: int) -> dict[str, float]:
 
 
 def composite_iteration(params, n_iter: int, n_fields: int = 150) -> None:
-    """One iteration on the composite model (nominal + LWPR residual per phase, iLQG-LD's
-    planning model, fused compiled rollout) beside the nominal one, shipped 540-knot problem.
+    """One iteration on the composite model beside the nominal one, shipped 540-knot problem.
+
+    The composite model is nominal + LWPR residual per phase (iLQG-LD's planning model,
+    fused compiled rollout).
 
     The LWPR models are trained on the exact step residual of the true plant along noisy
     closed-loop swings until each output has about ``n_fields`` receptive fields (what a full
@@ -112,6 +118,7 @@ def _true_step(x, u, phase):
 
 
 def main() -> None:
+    """Parse the options and run the selected benchmark sections."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer iterations, no full solve")
     ap.add_argument("--workers", type=int, default=2, help="multi-start worker processes")

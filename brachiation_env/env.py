@@ -253,7 +253,7 @@ class BrachiationEnv(gym.Env):
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
 
-    def __init__(self, **kwargs: Any) -> None:
+    def __init__(self, **kwargs: Any) -> None:  # noqa: C901 (one check per kwarg, read in order)
         unknown = sorted(set(kwargs) - set(ENV_DEFAULTS))
         if unknown:
             raise TypeError(

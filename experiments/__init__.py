@@ -1,0 +1,1 @@
+"""Experiments: the ``brachiation`` command line (:mod:`experiments.cli`), its commands and run records."""

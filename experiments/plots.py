@@ -86,8 +86,10 @@ def phase_plot(outcome: Any, path: Path) -> None:
 
 
 def stick_figure(outcome: Any, path: Path, every: float | None = None) -> None:
-    """Snapshots of the executed movement every ``every`` seconds (default: ~24 snapshots per
-    phase's worth of time, at least 0.05 s apart), in the world frame."""
+    """Snapshots of the executed movement every ``every`` seconds, in the world frame.
+
+    ``every`` defaults to ~24 snapshots per phase's worth of time, at least 0.05 s apart.
+    """
     from brachiation_env.render import draw_robot
 
     plt = _plt()

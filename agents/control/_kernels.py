@@ -483,9 +483,11 @@ def adjoint_gradient(A, B, hx, hu, starts, G, psix, phix, out):  # pragma: no co
 def rk4_jacobians(
     h, k1, a1, b1, k2, a2, b2, k3, a3, b3, k4, a4, b4, d_dt, A, B
 ):  # pragma: no cover
-    """Chain rule of one RK4 step through its stages, for every knot (see
-    :func:`agents.control.discretisation.discrete_jacobians`): writes ``d_dt`` (N, n),
-    ``A`` (N, n, n) and ``B`` (N, n, m) from the stage slopes ``k_i`` and Jacobians ``a_i, b_i``."""
+    """Chain rule of one RK4 step through its stages, for every knot.
+
+    See :func:`agents.control.discretisation.discrete_jacobians`: writes ``d_dt`` (N, n),
+    ``A`` (N, n, n) and ``B`` (N, n, m) from the stage slopes ``k_i`` and Jacobians ``a_i, b_i``.
+    """
     N, n = k1.shape
     m = b1.shape[2]
     d2x = np.empty((n, n))

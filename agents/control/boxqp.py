@@ -97,7 +97,7 @@ class BoxQPResult:
 
 
 def box_qp(
-    H: Array,  # noqa: N803
+    H: Array,
     g: Array,
     lower: Array,
     upper: Array,

@@ -26,7 +26,7 @@ __all__ = [
 ]
 
 
-def _sym(M: Array, n: int, what: str) -> Array:  # noqa: N803
+def _sym(M: Array, n: int, what: str) -> Array:
     M = np.array(M, dtype=float)
     if M.ndim == 1:
         M = np.diag(M)
@@ -47,8 +47,11 @@ def _ref(r: Array | None, n: int, what: str) -> Array:
 
 
 def _weighted_terms(terms: Mapping, sub_terms) -> dict:
-    """Flatten the named terms of weighted sub-costs: a single-term sub-cost keeps its own
-    name, a multi-term one is reported as ``"name.term"``; each value times its weight."""
+    """Flatten the named terms of weighted sub-costs, each value times its weight.
+
+    A single-term sub-cost keeps its own name, a multi-term one is reported as
+    ``"name.term"``.
+    """
     out: dict = {}
     for name, (c, w) in terms.items():
         sub = sub_terms(c)
@@ -73,8 +76,8 @@ class QuadraticRunningCost:
 
     def __init__(
         self,
-        Q: Array,  # noqa: N803
-        R: Array,  # noqa: N803
+        Q: Array,
+        R: Array,
         x_ref: Array | None = None,
         u_ref: Array | None = None,
         name: str = "quadratic",
@@ -126,7 +129,7 @@ class QuadraticPointCost:
         name: Term name reported by ``phi_terms``.
     """
 
-    def __init__(self, Q: Array, x_ref: Array | None = None, name: str = "quadratic") -> None:  # noqa: N803
+    def __init__(self, Q: Array, x_ref: Array | None = None, name: str = "quadratic") -> None:
         Q = np.asarray(Q, dtype=float)
         self.n_x = Q.shape[0]
         self.Q = _sym(Q, self.n_x, "Q")

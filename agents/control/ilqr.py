@@ -453,20 +453,20 @@ def rollout(
             if closed:
                 xbar = np.ascontiguousarray(x_nom[j], dtype=float)  # type: ignore[index]
                 Lj = np.ascontiguousarray(L[s:e])  # type: ignore[index]
-                Uff = np.repeat(u[s:e, None, :], na, axis=1)
+                U_ff = np.repeat(u[s:e, None, :], na, axis=1)
                 if l is not None:
-                    Uff += a[None, :, None] * l[s:e, None, :]
+                    U_ff += a[None, :, None] * l[s:e, None, :]
                 hook = getattr(ph.dynamics, "rollout_feedback", None)  # optional (types.py)
                 if hook is not None:
-                    X, U = hook(x_start, Uff, xbar, Lj, umin, umax, dt, ph.integrator)
+                    X, U = hook(x_start, U_ff, xbar, Lj, umin, umax, dt, ph.integrator)
                 else:
                     U = np.empty((N, na, n_u))
-                    _k.feedback_row(X, 0, Uff, xbar, Lj, umin, umax, U)
+                    _k.feedback_row(X, 0, U_ff, xbar, Lj, umin, umax, U)
                     for k in range(N):
                         F = step_rate(ph.dynamics, X[k], U[k], dt, ph.integrator)
                         _k.advance(X, k, F, dt)
                         if k + 1 < N:
-                            _k.feedback_row(X, k + 1, Uff, xbar, Lj, umin, umax, U)
+                            _k.feedback_row(X, k + 1, U_ff, xbar, Lj, umin, umax, U)
             else:
                 U = np.repeat(np.clip(u[s:e], umin, umax)[:, None, :], na, axis=1)
                 for k in range(N):
@@ -475,12 +475,12 @@ def rollout(
             # running cost Σ_k h(x_k, u_k) Δt_j (eq. 16), one batched call
             h = ph.running_cost.h(X[:-1].reshape(N * na, n_x), U.reshape(N * na, n_u))
             running[:, j] = np.asarray(h).reshape(N, na).sum(axis=0) * dt
-            xN = X[N]
+            x_N = X[N]
             if j < P - 1:
                 sw = problem.switches[j]
                 if sw.via_cost is not None:
-                    via[:, j] = np.asarray(sw.via_cost.phi(xN), dtype=float).reshape(na)
-                x_start = np.asarray(sw.transition.Delta(xN), dtype=float).reshape(na, n_x)
+                    via[:, j] = np.asarray(sw.via_cost.phi(x_N), dtype=float).reshape(na)
+                x_start = np.asarray(sw.transition.Delta(x_N), dtype=float).reshape(na, n_x)
             xs.append(X.transpose(1, 0, 2))
             us.append(U.transpose(1, 0, 2))
         if problem.terminal_cost is not None:
@@ -621,8 +621,11 @@ def backward_pass(
 
 
 def _stages(n: int, centre: int) -> list[slice]:
-    """Batches of step-size indices: the last accepted α and the next larger one; then the
-    next three smaller; then all smaller; then all larger (indices into descending alphas)."""
+    """Batches of step-size indices (into the descending alphas), tried in order.
+
+    The last accepted α and the next larger one; then the next three smaller; then all
+    smaller; then all larger.
+    """
     c = min(max(int(centre), 0), n - 1)
     lo = max(c - 1, 0)
     stages = [slice(lo, c + 1)]
@@ -809,7 +812,7 @@ def _emit(
     return bool(callback(rec)) if callback is not None else False
 
 
-def solve(
+def solve(  # noqa: C901 (Algorithm 1 as one loop: steps 1-4 and their status exits)
     problem: HybridProblem,
     u_init: Array | Sequence[Array] | ILQRResult | None = None,
     settings: ILQRSettings | None = None,

@@ -25,7 +25,7 @@ class LinearDynamics:
         c: Constant drift ``[n_x]`` (default 0).
     """
 
-    def __init__(self, A: Array, B: Array, c: Array | None = None) -> None:  # noqa: N803
+    def __init__(self, A: Array, B: Array, c: Array | None = None) -> None:
         A = np.array(A, dtype=float)
         B = np.array(B, dtype=float)
         if A.ndim != 2 or A.shape[0] != A.shape[1]:

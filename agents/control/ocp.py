@@ -54,7 +54,7 @@ class LinearTransition:
         c: Offset ``[n_x]`` (default zero).
     """
 
-    def __init__(self, G: Array, c: Array | None = None) -> None:  # noqa: N803
+    def __init__(self, G: Array, c: Array | None = None) -> None:
         G = np.array(G, dtype=float)
         if G.ndim != 2 or G.shape[0] != G.shape[1]:
             raise ValueError(f"G must be a square matrix, got shape {G.shape}")
@@ -197,7 +197,7 @@ class HybridProblem:
     u_min: Array | None = None
     u_max: Array | None = None
 
-    def __post_init__(self) -> None:
+    def __post_init__(self) -> None:  # noqa: C901 (one check per field, read in order)
         phases = tuple(self.phases) if isinstance(self.phases, Sequence) else self.phases
         switches = tuple(self.switches) if isinstance(self.switches, Sequence) else self.switches
         if not isinstance(phases, tuple) or len(phases) == 0:
