@@ -137,7 +137,8 @@ class BrachiatorDynamics:
             uff: Feed-forward commands ``(N, na, 2)``.
             xbar: Nominal states ``(N + 1, 8)``.
             gains: Feedback gains ``(N, 2, 8)``.
-            u_min, u_max: Box ``(2,)``.
+            u_min: Lower command bound ``(2,)``.
+            u_max: Upper command bound ``(2,)``.
             dt: Step [s].
             integrator: ``"rk4"`` or ``"euler"``.
 
@@ -449,8 +450,11 @@ def _square_wave(n: int, dt: float, freq: float, amp: float) -> Array:
 
 
 def swing_up_controls(phase: Phase, freq: float = 0.6, u2: float = math.pi / 4) -> Array:
-    """Pumping guess for the swing-up (SPEC §9): a square wave ±π/2 in u1 at ``freq`` Hz
-    (the hanging pendulum's frequency is ≈ 0.67 Hz) with constant pretension ``u2``."""
+    """Pumping guess for the swing-up (SPEC §9).
+
+    A square wave ±π/2 in u1 at ``freq`` Hz (the hanging pendulum's frequency is ≈ 0.67 Hz)
+    with constant pretension ``u2``.
+    """
     u = np.empty((phase.n_steps, 2))
     u[:, 0] = _square_wave(phase.n_steps, phase.dt, freq, math.pi / 2)
     u[:, 1] = u2
@@ -458,8 +462,11 @@ def swing_up_controls(phase: Phase, freq: float = 0.6, u2: float = math.pi / 4) 
 
 
 def initial_controls(problem: HybridProblem, kinds: Sequence[str]) -> list[Array]:
-    """Initial commands per phase (SPEC §9): the swing-up pumping guess of
-    :func:`swing_up_controls`; a brachiation u = (+π/2, 0) (toward the swing)."""
+    """Initial commands per phase (SPEC §9).
+
+    The swing-up pumping guess of :func:`swing_up_controls`; a brachiation u = (+π/2, 0)
+    (toward the swing).
+    """
     out = []
     for ph, kind in zip(problem.phases, kinds, strict=True):
         if kind == "swing-up":
