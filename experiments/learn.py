@@ -251,19 +251,18 @@ def run_learn(cfg: LearnConfig, out: Path) -> dict[str, Any]:
     except Exception as exc:  # pragma: no cover - figures are optional
         print(f"warning: figure not written: {exc}")
     for p in phases:
-        ex = p["executed_final_distance_m"]
+        dist: float | None = p["executed_final_distance_m"]  # type: ignore[assignment]
         print(
             f"phase {p['phase']} ({p['kind']}): {p['ilqgld_episodes']} iLQG-LD episodes, "
             f"{p['env_steps']} env steps, final distance "
-            f"{'-' if ex is None else f'{ex * 1e3:.2f} mm'}"
+            f"{'-' if dist is None else f'{dist * 1e3:.2f} mm'}"
             + (f", nMSE {final_nmse[str(p['phase'])]:.2e}" if str(p["phase"]) in final_nmse else "")
         )
     return summary
 
 
 def _nominal_distance(records: list[dict[str, Any]], j: int) -> float | None:
-    """There is no nominal real-target run in Algorithm 2; the first iLQG-LD episode's
-    predecessor is pre-training. Returns None (the nominal plan's miss is in ``plan``)."""
+    """None: Algorithm 2 runs no nominal real-target plan (``brachiation plan`` measures it)."""
     return None
 
 

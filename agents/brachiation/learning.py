@@ -206,8 +206,11 @@ class BrachiationPlanner:
         return dataclasses.replace(prob, phases=(ph,))
 
     def _cold(self, prob: HybridProblem) -> ILQRResult:
-        """Solve from the recipe's initial guesses (SPEC §9); the swing-up tries each pumping
-        pattern of :attr:`LearningSettings.swing_up_starts` and keeps the best J."""
+        """Solve from the recipe's initial guesses (SPEC §9).
+
+        The swing-up tries each pumping pattern of :attr:`LearningSettings.swing_up_starts`
+        and keeps the best J.
+        """
         ilqr = self.settings.ilqr
         if self.kind != "swing-up":
             return solve(prob, initial_controls(prob, [self.kind]), ilqr, self.callback)
@@ -220,8 +223,11 @@ class BrachiationPlanner:
         return best
 
     def plan(self, model: Any | None, target: Any | None, warm: Any | None) -> PlannedLaw:
-        """Plan: cold from the initial guesses, or warm from a previous :class:`ILQRResult`
-        re-solved on the new model (also cold when ``settings.cold_restarts``; cheaper J kept)."""
+        """Plan cold from the initial guesses, or warm from a previous :class:`ILQRResult`.
+
+        Warm: the previous result re-solved on the new model (also cold when
+        ``settings.cold_restarts``; the cheaper J is kept).
+        """
         prob = self.problem(model, target)
         if isinstance(warm, ILQRResult) and warm.u[0].shape[0] == prob.n_steps[0]:
             res = solve(prob, warm, self.settings.ilqr, self.callback)
@@ -243,9 +249,12 @@ class BrachiationPlanner:
 
 
 class BrachiationInterface:
-    """Env contract (see :mod:`agents.brachiation.executor`): the observation starts with the
+    """The loop's :class:`PlantInterface` on the brachiation env.
+
+    Env contract (see :mod:`agents.brachiation.executor`): the observation starts with the
     state; ``command_to_action`` maps commands; the last step commands the grasp; the error is
-    the env's ``grasp_distance``; after a successful grasp the state is ``pre_grasp_state``."""
+    the env's ``grasp_distance``; after a successful grasp the state is ``pre_grasp_state``.
+    """
 
     def __init__(self, env: Any, phase: int) -> None:
         self.base = env.unwrapped
@@ -296,8 +305,11 @@ def true_optimum(
     settings: LearningSettings | None = None,
     env_substeps: int = 2,
 ) -> TrueOptimum:
-    """Plan ``phase`` on the **true** model (evaluation only, as the paper's nMSE) and compute the
-    exact step-residual targets of the plant (RK4 with ``env_substeps``) along it."""
+    """The true-model optimum of ``phase`` and the exact residual targets along it.
+
+    Plans on the **true** model (evaluation only, as the paper's nMSE) and computes the exact
+    step-residual targets of the plant (RK4 with ``env_substeps``) along the optimum.
+    """
     task = task or TaskSettings()
     s = settings or LearningSettings()
     tp = true_params(mass_change)
@@ -414,8 +426,11 @@ class ILQGLDAgent:
         progress_bar: bool = False,
         evaluate: dict[int, TrueOptimum] | None = None,
     ) -> ILQGLDAgent:
-        """Run Algorithm 2 on every phase (``total_timesteps`` is ignored: the loop stops on
-        its own criteria; the env steps used are in :attr:`num_timesteps`)."""
+        """Run Algorithm 2 on every phase.
+
+        ``total_timesteps`` is ignored: the loop stops on its own criteria; the env steps used
+        are in :attr:`num_timesteps`.
+        """
         for j in self.phases:
             pl = learn_phase(
                 self.env, j, self.bars, self.task, self.settings,

@@ -57,8 +57,7 @@ def nmse(y: Array, y_hat: Array) -> float:
 
 
 class ResidualDynamics:
-    """Composite model ``f_c = f̃ + f̄`` of the paper's eq. (8): a nominal model plus a
-    learned residual on some state rows (iLQG-LD).
+    """Composite model ``f_c = f̃ + f̄`` of eq. (8): nominal model + learned residual in f.
 
     The residual model maps ``z = (x; u)`` to the correction of ``rows`` of ``dx/dt`` (for
     the brachiator's mass error: the two joint accelerations, paper Sect. 4). Any object
@@ -130,9 +129,10 @@ class ResidualDynamics:
 
 
 class CompiledStep:
-    """A nominal model's compiled one-state step, for the fused rollout of
-    :class:`StepResidualDynamics` (see :mod:`agents.learning._composite_kernels` for the
-    contract of ``fn``).
+    """A nominal model's compiled one-state step, for the fused rollout.
+
+    Used by :class:`StepResidualDynamics`; see :mod:`agents.learning._composite_kernels` for
+    the contract of ``fn``.
 
     Args:
         fn: numba-compiled ``fn(x, u, p, dt, substeps, rk4, out, scratch, dummy)``.
@@ -255,7 +255,9 @@ class StepResidualDynamics:
         """Training targets of observed transitions: ``(x_{k+1} − F̃(x_k, u_k))[rows] / Δt``.
 
         Args:
-            x, u, x_next: States ``(N, n_x)``, applied commands ``(N, n_u)``, next states.
+            x: States ``(N, n_x)``.
+            u: Applied commands ``(N, n_u)``.
+            x_next: Observed next states ``(N, n_x)``.
             dt: Step of the transitions [s] (the phase's Δt).
             integrator: The planner's integrator of the phase.
 
@@ -344,8 +346,7 @@ class StepResidualDynamics:
         return out[0] if single else out
 
     def linearize(self, x: Array, u: Array) -> tuple[Array, Array, Array]:
-        """Continuous-time approximation of ``(f, f_x, f_u)`` (the solver uses
-        :meth:`discrete_jacobians`)."""
+        """Continuous-time approximation of ``(f, f_x, f_u)`` (the solver uses the discrete hook)."""
         xb, ub, single = self._batch(x, u)
         f, fx, fu = (np.array(a, dtype=float) for a in self.nominal.linearize(xb, ub))
         y, J = self.residual.predict_J(self.z(xb, ub), self.cutoff)

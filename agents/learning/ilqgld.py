@@ -193,8 +193,9 @@ class Learner(Protocol):
 
 
 class ResidualLearner:
-    """LWPR residual of the discrete step (:class:`StepResidualDynamics`), trained on targets
-    ``(x_{k+1} − F̃(x_k, u_k))[rows]/Δt`` of observed transitions.
+    """LWPR residual of the discrete step (:class:`StepResidualDynamics`) as a :class:`Learner`.
+
+    Trained on the targets ``(x_{k+1} − F̃(x_k, u_k))[rows]/Δt`` of observed transitions.
 
     Args:
         composite: The composite model (holds the nominal model and the LWPR residual).
