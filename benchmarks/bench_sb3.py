@@ -103,6 +103,7 @@ def train_rate(factory: Any, n: int, kind: str, steps: int, repeats: int) -> flo
 
 
 def main() -> None:
+    """Run every measurement and print the table (and the JSON with ``--json``)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=20000, help="random steps per measurement")
     parser.add_argument("--train-steps", type=int, default=8192, help="PPO steps per measurement")

@@ -185,49 +185,64 @@ def plan_row(rec: dict[str, Any]) -> dict[str, Any]:
 
 
 def _learn_episodes(rec: dict[str, Any]) -> list[dict[str, Any]]:
-    if isinstance(rec.get("episodes"), list):
-        return rec["episodes"]
-    eps: list[dict[str, Any]] = []
-    for p in rec.get("phases", []) or []:
-        eps.extend(p.get("episodes", []) or [])
-    return eps
+    eps = rec.get("episodes")
+    return eps if isinstance(eps, list) else []
 
 
-def _distance(v: Any) -> float | None:
-    if isinstance(v, (list, tuple)):
-        vals = [float(x) for x in v if x is not None]
-        return max(vals) if vals else None  # every phase must be within ε_T
-    return None if v is None else float(v)
+def _per_phase(v: Any, phase: int | None) -> dict[str, float]:
+    """``final_distance_m`` of a learn episode as ``{phase: distance}`` (a dict or a number)."""
+    if isinstance(v, dict):
+        return {str(k): float(d) for k, d in v.items() if d is not None}
+    if v is None:
+        return {}
+    return {str(phase): float(v)}
 
 
 def learn_row(rec: dict[str, Any]) -> dict[str, Any]:
-    """The iLQG-LD row of a ``brachiation learn`` record (true-plant steps summed in order)."""
+    """The iLQG-LD row of a ``brachiation learn`` record.
+
+    True-plant steps are summed over the episodes in order (pre-training rollouts included);
+    the first success is the first episode after which every phase of the task has had an
+    episode within ε_T. Final distance and J are those of the run's final rollout: the
+    record's ``final_distance_m`` and the env cost ``J_env`` of the best iLQG-LD episode
+    (whose law the final rollout repeats on the deterministic env).
+    """
     cfg = rec.get("config", {}) or {}
+    phases = [int(p["phase"]) for p in rec.get("phases", []) or [] if "phase" in p]
     episodes = _learn_episodes(rec)
     steps = 0
+    hit: dict[str, int] = {}
     first = None
     curve = []
     for i, e in enumerate(episodes):
         steps += int(e.get("env_steps", 0))
-        d = _distance(e.get("final_distance_m"))
-        curve.append({"env_steps": steps, "episodes": i + 1, "final_distance_m": d})
-        if first is None and d is not None and d <= EPS_T:
+        d = _per_phase(e.get("final_distance_m"), e.get("phase"))
+        for k, v in d.items():
+            if v <= EPS_T:
+                hit.setdefault(k, i)
+        worst = max(d.values()) if d else None
+        curve.append({"env_steps": steps, "episodes": i + 1, "final_distance_m": worst})
+        needed = {str(j) for j in phases} or set(d)
+        if first is None and needed and needed <= set(hit):
             first = (steps, i + 1)
-    final = _distance(rec.get("final_distance_m"))
-    if final is None and curve:
-        final = curve[-1]["final_distance_m"]
-    J = rec.get("J", rec.get("J_env"))
+    final = rec.get("final_distance_m")
+    final = None if final is None or not math.isfinite(float(final)) else float(final)
+    ilqg = [e for e in episodes if e.get("kind") == "ilqg-ld" and e.get("J_env") is not None]
+    best = min(ilqg, key=lambda e: max(_per_phase(e["final_distance_m"], e.get("phase")).values()),
+               default=None)  # fmt: skip
+    J = None if best is None else float(best["J_env"])
     wall = rec.get("wall_time_s")
+    task = cfg.get("task", "brachiation")
     return {
         "method": "iLQG-LD",
-        "task": _task_label(cfg.get("task", "brachiation"), cfg.get("phase")),
+        "task": _task_label(task, phases[0] if phases else None),
         "kind": "learn",
         "seeds": [cfg.get("seed")],
         "true_plant_steps": [steps],
         "success": [final is not None and final <= EPS_T],
         "final_distance_m": None if final is None else (final, 0.0),
         "min_distance_m": None,
-        "J": None if J is None else (float(J), 0.0),
+        "J": None if J is None else (J, 0.0),
         "first_success_steps": [None if first is None else first[0]],
         "first_success_episodes": [None if first is None else first[1]],
         "steps_to_first_success": None if first is None else float(first[0]),

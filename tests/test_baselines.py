@@ -19,14 +19,15 @@ import pytest
 pytest.importorskip("stable_baselines3")
 pytest.importorskip("yaml")
 
-import brachiation_env  # noqa: E402
-from agents.baselines.evaluate import load_agent  # noqa: E402
-from agents.baselines.sweep import ray_available, run_sweep  # noqa: E402
-from agents.baselines.tasks import PAPER_BARS, make_task_env, task_spec  # noqa: E402
-from agents.baselines.train import load_hyperparams  # noqa: E402
-from agents.baselines.wrappers import PotentialShaping  # noqa: E402
-from experiments import baseline, compare  # noqa: E402
-from experiments.records import read_json, run_folder  # noqa: E402
+import brachiation_env
+from agents.baselines.evaluate import load_agent
+from agents.baselines.sweep import ray_available, run_sweep
+from agents.baselines.tasks import PAPER_BARS, make_task_env, task_spec
+from agents.baselines.train import load_hyperparams
+from agents.baselines.wrappers import PotentialShaping
+from experiments import baseline
+from experiments.cli import main as cli_main
+from experiments.records import read_json
 
 TINY = {
     # (hyperparameter overrides, timesteps, eval_freq, env steps SB3 actually runs)
@@ -75,11 +76,9 @@ def _tiny_argv(algo: str, seed: int = 0) -> list[str]:
     ]  # fmt: skip
 
 
-def _run_command(argv: list[str], out: Path) -> None:
-    """What the CLI does: from_args, then run into an all-or-nothing folder."""
-    config = baseline.from_args(_parse(argv))
-    with run_folder(out) as tmp:
-        baseline.run(config, tmp)
+def _run_command(argv: list[str], out: Path, command: str = "baseline") -> None:
+    """``brachiation <command> ARGV --out OUT`` through the CLI (exit code 0)."""
+    assert cli_main([command, *argv, "--out", str(out)]) == 0
 
 
 @pytest.fixture(scope="module")
@@ -303,20 +302,27 @@ def test_ray_sweep_matches_local(tiny_runs):
 
 
 def _fake_learn(path: Path) -> None:
-    """An iLQG-LD record: episodes of 220 true-plant steps missing by 60, 50, 30, 10 mm."""
+    """A ``brachiation learn`` record (its format): brachiation 1, two pre-training rollouts
+    and three iLQG-LD episodes of 220 true-plant steps, missing by 60, 70, 50, 30, 10 mm."""
     path.mkdir(parents=True)
-    episodes = [{"env_steps": 220, "final_distance_m": d} for d in (0.06, 0.05, 0.03, 0.01)]
-    rec = {"config": {"task": "brachiation", "phase": 1, "seed": 0}, "episodes": episodes,
-           "final_distance_m": 0.01, "J": 30.0, "wall_time_s": 12.0}  # fmt: skip
+    kinds = ["pre-training"] * 2 + ["ilqg-ld"] * 3
+    misses = [0.06, 0.07, 0.05, 0.03, 0.01]
+    episodes = [
+        {"kind": k, "phase": 1, "env_steps": 220, "final_distance_m": {"1": d}, "J_env": 20.0 + d}
+        for k, d in zip(kinds, misses, strict=True)
+    ]
+    rec = {
+        "config": {"task": "brachiation", "seed": 0},
+        "phases": [{"phase": 1, "executed_final_distance_m": 0.01, "grasped": True}],
+        "final_distance_m": 0.01, "env_steps": 1100, "episodes": episodes, "wall_time_s": 12.0,
+    }  # fmt: skip
     (path / "results.json").write_text(json.dumps(rec))
 
 
 def test_compare_table(tiny_sweep, tiny_runs, tmp_path):
     """The table pools the seeds, shows iLQG-LD and iLQR as missing without their folders, and
     computes the sample-efficiency bound from a learn record (first success at 3 x 220 steps)."""
-    cfg = compare.CompareConfig(runs=(str(tiny_sweep),), seed=0)
-    with run_folder(tmp_path / "cmp") as tmp:
-        compare.run(cfg, tmp)
+    _run_command(["--runs", str(tiny_sweep)], tmp_path / "cmp", "compare")
     table = (tmp_path / "cmp" / "table.md").read_text()
     assert "| SAC | brachiation1 | 320 | 0/2 seeds |" in table
     assert "| iLQG-LD | brachiation1 | missing |" in table
@@ -324,18 +330,18 @@ def test_compare_table(tiny_sweep, tiny_runs, tmp_path):
     assert (tmp_path / "cmp" / "learning_curves.png").stat().st_size > 1000
 
     _fake_learn(tmp_path / "learn")
-    cfg = compare.CompareConfig(runs=(str(tiny_sweep),), learn=(str(tmp_path / "learn"),))
-    with run_folder(tmp_path / "cmp2") as tmp:
-        record = compare.run(cfg, tmp)
+    argv = ["--runs", str(tiny_sweep), "--learn", str(tmp_path / "learn")]
+    _run_command(argv, tmp_path / "cmp2", "compare")
+    record = read_json(tmp_path / "cmp2" / "results.json")
     row = next(r for r in record["rows"] if r["method"] == "iLQG-LD")
-    assert row["first_success_steps"] == [660] and row["first_success_episodes"] == [3]
+    # first episode within 40 mm: the 4th (30 mm), after 4 x 220 true-plant steps
+    assert row["first_success_steps"] == [880] and row["first_success_episodes"] == [4]
     eff = record["efficiency"]["brachiation1"]
-    # no SAC run succeeded within 320 steps: ratio > 320 / 660
-    assert eff["bound"] == "lower" and eff["ratio"] == pytest.approx(320 / 660)
-    assert (
-        "| iLQG-LD | brachiation1 | 880 | yes | 10.0 | 30.0 | 660 | 3 |"
-        in (tmp_path / "cmp2" / "table.md").read_text()
-    )
+    # no SAC run succeeded within 320 steps: the ratio is only bounded, > 320 / 880
+    assert eff["bound"] == "lower" and eff["ratio"] == pytest.approx(320 / 880)
+    # final: 10 mm; J = J_env of the best iLQG-LD episode, 20.01; 5 x 220 steps in all
+    table = (tmp_path / "cmp2" / "table.md").read_text()
+    assert "| iLQG-LD | brachiation1 | 1,100 | yes | 10.0 | 20.0 | 880 | 4 | 12 |" in table
 
 
 def test_fine_tune_from_nominal_counts_true_plant_steps_only(tmp_path):

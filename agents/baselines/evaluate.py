@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -103,7 +104,7 @@ def make_vec_env(
         raise ValueError(f"vec_env must be 'dummy' or 'subproc', got {vec_env!r}")
     plant = spec.model if model is None else model
     mass = spec.mass_change if plant == "true" else None
-    fns = []
+    fns: list[Callable[[], Any]] = []
     for i in range(n_envs):
         path = None if monitor_dir is None else str(Path(monitor_dir) / f"env{i}")
         fns.append(_EnvFactory(spec.task, plant, mass, path, spec.env_wrapper))

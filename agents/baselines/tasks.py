@@ -166,6 +166,7 @@ class TaskEpisode(gym.Wrapper):
         self._grasps: list[float] = []
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Reset into the task's first phase (``options`` may add the env's own reset options)."""
         opts = {"phase": self.task.first_phase, **(options or {})}
         obs, info = self.env.reset(seed=seed, options=opts)
         self._grasps = []
@@ -174,6 +175,7 @@ class TaskEpisode(gym.Wrapper):
         return obs, info
 
     def step(self, action):
+        """The env's step; the episode's statistics are added to the last step's ``info``."""
         obs, reward, terminated, truncated, info = self.env.step(action)
         if info.get("grasp") == "success":
             self._grasps.append(float(info["grasp_distance"]))

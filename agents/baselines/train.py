@@ -266,7 +266,7 @@ class BaselineResult:
     final: Evaluation
     train_episodes: int
     first_success: dict[str, Any] | None
-    best_train_distance_m: float
+    best_train_distance_m: float | None
     eval_env_steps: int
     wall_time_s: float
     pretraining: dict[str, Any] | None

@@ -57,11 +57,13 @@ class TimeObservation(gym.Wrapper):
         return np.append(obs, min(1.0, self._steps / self.max_steps)).astype(obs.dtype)
 
     def reset(self, **kwargs: Any):
+        """Reset; the time entry is 0."""
         obs, info = self.env.reset(**kwargs)
         self._steps = 0
         return self._obs(obs), info
 
     def step(self, action):
+        """Step; the time entry is steps / ``max_steps`` (at most 1)."""
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._steps += 1
         return self._obs(obs), reward, terminated, truncated, info
@@ -103,11 +105,13 @@ class PotentialShaping(gym.Wrapper):
         return -self.scale * (d + self._rest[int(info["phase"])])
 
     def reset(self, **kwargs: Any):
+        """Reset and remember Φ(s₀)."""
         obs, info = self.env.reset(**kwargs)
         self._phi = self._potential(info)
         return obs, info
 
     def step(self, action):
+        """Step with the shaped reward; ``info["shaping"]`` holds γΦ(s′) − Φ(s)."""
         obs, reward, terminated, truncated, info = self.env.step(action)
         phi = 0.0 if (terminated or truncated) else self._potential(info)
         shaped = float(reward) + self.gamma * phi - self._phi
@@ -120,6 +124,7 @@ class HorizonTermination(gym.Wrapper):
     """Report the env's own time-limit end (``info["truncation"] == "time limit"``) as terminated."""
 
     def step(self, action):
+        """Step; a time-limit truncation becomes a termination."""
         obs, reward, terminated, truncated, info = self.env.step(action)
         if truncated and info.get("truncation") == "time limit":
             terminated, truncated = True, False
@@ -137,6 +142,7 @@ WRAPPERS: dict[str, type[gym.Wrapper]] = {
 def _entries(spec: list[Any]) -> list[tuple[str, dict[str, Any]]]:
     out = []
     for item in spec:
+        kwargs: dict[str, Any]
         if isinstance(item, str):
             name, kwargs = item, {}
         elif isinstance(item, dict) and len(item) == 1:
