@@ -15,10 +15,12 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Literal, get_args
+from typing import Literal, cast, get_args
 
 import numpy as np
+from numpy.typing import ArrayLike
 
+from agents.control.discretisation import Integrator
 from agents.control.ocp import HybridProblem, Phase, Switch
 from agents.control.types import Array, RunningCostDerivatives
 from brachiation_env import _kernels
@@ -203,7 +205,7 @@ class BrachiationRunningCost:
     def h(self, x: Array, u: Array) -> Array:
         """Cost density."""
         terms = self.h_terms(x, u)
-        return sum(terms[k] for k in RUNNING_TERMS)
+        return cast(Array, sum(terms[k] for k in RUNNING_TERMS))
 
     def h_derivatives(self, x: Array, u: Array) -> RunningCostDerivatives:
         """All derivatives (batched)."""
@@ -256,7 +258,7 @@ class GraspTransition:
     planner then predicts exactly what the env does at a successful grasp.
     """
 
-    def __init__(self, posture: Sequence[float] | None = None) -> None:
+    def __init__(self, posture: ArrayLike | None = None) -> None:
         self.posture = None if posture is None else np.asarray(posture, dtype=np.float64).reshape(2)
         self._gamma = GAMMA.copy()
         if self.posture is not None:
@@ -313,7 +315,7 @@ class TaskSettings:
     weights: CostWeights = field(default_factory=CostWeights)
     damping: str = "per_link"
     reseat: bool = True
-    integrator: str = "rk4"
+    integrator: Integrator = "rk4"
 
     def steps(self, spec: PhaseSpec, single: bool = False) -> int:
         """Knots of a phase (``single``: planned on its own rather than in the movement)."""

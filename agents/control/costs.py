@@ -164,7 +164,7 @@ def _check_terms(terms: Mapping[str, tuple[object, float]], methods: tuple[str, 
     out = {}
     for name, entry in terms.items():
         try:
-            cost, weight = entry  # type: ignore[misc]
+            cost, weight = entry
         except (TypeError, ValueError):
             raise ValueError(
                 f"term {name!r} must be a (cost, weight) pair, got {entry!r}"

@@ -82,7 +82,7 @@ class FeedbackPlan:
 
         The box defaults to the result's problem (``result.problem.u_min/u_max``).
         """
-        problem = getattr(result, "problem", None)
+        problem: Any = getattr(result, "problem", None)
         lo = problem.u_min if u_min is None else u_min
         hi = problem.u_max if u_max is None else u_max
         return cls(x=result.x, u=result.u, L=result.L, dt=result.dt, u_min=lo, u_max=hi)

@@ -31,6 +31,7 @@ import time
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 
@@ -759,12 +760,13 @@ def trajectory_cost_terms(problem: HybridProblem, traj: Trajectory) -> dict[str,
         x, u = traj.x[j], traj.u[j]
         for name, v in ph.running_cost.h_terms(x[:-1], u).items():
             out[f"phase{j}.{name}"] = float(np.sum(v) * ph.dt)
-        if j < problem.n_phases - 1 and problem.switches[j].via_cost is not None:
-            for name, v in problem.switches[j].via_cost.phi_terms(x[-1]).items():
-                out[f"switch{j + 1}.{name}"] = float(v)
+        via = problem.switches[j].via_cost if j < problem.n_phases - 1 else None
+        if via is not None:
+            for name, c in via.phi_terms(x[-1]).items():
+                out[f"switch{j + 1}.{name}"] = float(c)
     if problem.terminal_cost is not None:
-        for name, v in problem.terminal_cost.phi_terms(traj.x[-1][-1]).items():
-            out[f"terminal.{name}"] = float(v)
+        for name, c in problem.terminal_cost.phi_terms(traj.x[-1][-1]).items():
+            out[f"terminal.{name}"] = float(c)
     return out
 
 
@@ -837,7 +839,7 @@ def solve(  # noqa: C901 (Algorithm 1 as one loop: steps 1-4 and their status ex
     starts = _starts(problem)
     u0, l_warm = _initial_controls(problem, u_init)
     traj = rollout(problem, u0).trajectory(0)
-    umin, umax = problem.u_min, problem.u_max
+    umin, umax = cast(Array, problem.u_min), cast(Array, problem.u_max)  # set by __post_init__
     lam, dlam = s.lambda_init, 1.0
     history: list[IterationRecord] = []
     status: int | None = None

@@ -28,6 +28,7 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
@@ -292,7 +293,8 @@ class HybridProblem:
     @property
     def has_bounds(self) -> bool:
         """Whether any control bound is finite."""
-        return bool(np.any(np.isfinite(self.u_min)) or np.any(np.isfinite(self.u_max)))
+        lo, hi = cast(Array, self.u_min), cast(Array, self.u_max)  # arrays after __post_init__
+        return bool(np.any(np.isfinite(lo)) or np.any(np.isfinite(hi)))
 
     def clip(self, u: Array) -> Array:
         """Clip controls to the box ``[u_min, u_max]``."""

@@ -37,6 +37,7 @@ Point costs (``phi``, ``psi``) and transitions take a single state ``x`` of shap
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
@@ -120,8 +121,8 @@ class RunningCost(Protocol):
 class PointCost(Protocol):
     """A cost on a single state: terminal cost φ or via-point cost ψ_j (eq. 9)."""
 
-    def phi(self, x: Array) -> float:
-        """Cost value."""
+    def phi(self, x: Array) -> float | Array:
+        """Cost value: a float for one state ``(n_x,)``, ``(N,)`` for a batch ``(N, n_x)``."""
         ...
 
     def phi_x(self, x: Array) -> Array:
@@ -132,7 +133,7 @@ class PointCost(Protocol):
         """Hessian (or a PSD Gauss-Newton approximation), ``(n_x, n_x)``."""
         ...
 
-    def phi_terms(self, x: Array) -> dict[str, float]:
+    def phi_terms(self, x: Array) -> Mapping[str, float | Array]:
         """The named terms whose sum is ``phi``."""
         ...
 
