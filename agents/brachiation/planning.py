@@ -42,8 +42,10 @@ from agents.control.multistart import (
     MultiStartResult,
     MultiStartSettings,
     mid_box_controls,
+    parallel_map,
     random_controls,
     solve_multistart,
+    solve_multistart_batch,
 )
 from agents.control.ocp import HybridProblem
 from agents.control.temporal import TemporalResult, TemporalSettings, optimise_durations
@@ -291,6 +293,12 @@ def plan_phase(
     return plan
 
 
+def _optimise_job(job: tuple) -> Plan:
+    """Worker entry point: :func:`_optimise` without a callback (module level, picklable)."""
+    problem, start, settings = job
+    return _optimise(problem, start, settings, None)
+
+
 def plan_multi(
     params: BrachiatorParams,
     bars: Sequence[float] = DEFAULT_BARS,
@@ -302,60 +310,67 @@ def plan_multi(
 ) -> Plan:
     """The multi-phase movement (eq. 9), initialised as in the paper (Sect. 4.2).
 
-    1. Each phase on its own (:func:`plan_phase`, multi-start) at the movement's horizons
+    1. Each phase on its own (multi-start, :func:`phase_starts`) at the movement's horizons
        gives the initial commands, concatenated. The swing-up's single-phase problem is the
-       movement's first phase, so its multi-start is shared with the comparison below.
-    2. The movement is solved from them, then the global duration search and temporal
-       optimisation (module docstring).
+       movement's first phase, so its multi-start also serves the comparison below. All
+       multi-starts share one pool of workers.
+    2. The movement is solved from them, then the global duration search
+       (:func:`agents.control.durations.search_durations`) and temporal optimisation.
     3. ``compare_singles``: every phase planned on its own as if it were the whole task (from
        rest, its own horizon, :attr:`TaskSettings.single_brachiation_steps`) with the same
        multi-start budget, at fixed horizons (:attr:`Plan.single_fixed_results`) and with
-       temporal optimisation when the movement has it (:attr:`Plan.single_results`).
+       temporal optimisation when the movement has it (:attr:`Plan.single_results`); these
+       temporal optimisations run in the workers beside the movement's.
     """
     t0 = time.perf_counter()
     settings = settings or PlannerSettings()
     task = task or TaskSettings()
-    fixed = dataclasses.replace(settings, optimise_time=False)
     n_phases = len(tuple(bars))
+    specs = task_phases(tuple(bars))
     problem = multi_phase_problem(params, bars, task)
-    singles_fixed: list[Plan] = []
-    inits = []
-    n_tried = 0
+    # 1. single-phase multi-starts: inside the movement (its horizons) and alone
+    items, keys = [], []
     for j in range(n_phases):
-        alone = phase_problem(params, j, bars, task)
         inside = phase_problem(params, j, bars, task, n_steps=problem.phases[j].n_steps)
-        same = alone.phases[0].n_steps == inside.phases[0].n_steps
-        p_inside = plan_phase(params, j, bars, task, fixed, callback, inside, on_solve)
-        n_tried += p_inside.starts_tried
-        inits.append(p_inside.result.u[0])
-        if compare_singles:
-            p_alone = (
-                p_inside
-                if same
-                else plan_phase(params, j, bars, task, fixed, callback, alone, on_solve)
-            )
-            n_tried += 0 if same else p_alone.starts_tried
-            singles_fixed.append(p_alone)
+        items.append((inside, phase_starts(inside, specs[j].kind, settings, key=j)))
+        keys.append(("inside", j))
+        alone = phase_problem(params, j, bars, task)
+        if compare_singles and alone.phases[0].n_steps != inside.phases[0].n_steps:
+            items.append((alone, phase_starts(alone, specs[j].kind, settings, key=j)))
+            keys.append(("alone", j))
+    ms = dict(
+        zip(
+            keys,
+            solve_multistart_batch(items, settings.ilqr, settings.multistart, on_solve),
+            strict=True,
+        )
+    )
+    n_tried = sum(len(st) for _, st in items)
+    singles = [ms.get(("alone", j), ms[("inside", j)]) for j in range(n_phases)]
+    # 2. the movement: from the concatenated optima, duration search, final solve
+    inits = [ms[("inside", j)].best.u[0] for j in range(n_phases)]
     base = solve(problem, inits, settings.ilqr, callback)
     search = None
     if settings.duration_search and n_phases > 1:
-        alone = {j: p.result.u[0] for j, p in enumerate(singles_fixed) if j > 0}
+        alone_u = {j: singles[j].best.u[0] for j in range(1, n_phases)}
         grids = {j: settings.brachiation_durations for j in range(1, n_phases)}
         cap = dataclasses.replace(settings.ilqr, max_iter=settings.search_iter)
         search = search_durations(
-            base, grids, task.dt, cap, alone, settings.multistart.workers, on_solve
+            base, grids, task.dt, cap, alone_u, settings.multistart.workers, on_solve
         )
         base = solve(search.result.problem, search.result, settings.ilqr, callback)
-    plan = _optimise(base.problem, base, settings, callback)
+    # 3. temporal optimisation of the movement and (for the comparison) of each single phase
+    jobs = [(base.problem, base, settings)]
+    if compare_singles and settings.optimise_time:
+        jobs += [(r.best.problem, r.best, settings) for r in singles]
+    plans = parallel_map(_optimise_job, jobs, settings.multistart.workers, on_solve)
+    plan = plans[0]
     plan.search = search
     plan.starts_tried = n_tried
     if compare_singles:
-        plan.single_fixed_results = [p.result for p in singles_fixed]
-        plan.single_results = [
-            _optimise(p.problem, p.result, settings, callback).result
-            if settings.optimise_time
-            else p.result
-            for p in singles_fixed
-        ]
+        plan.single_fixed_results = [r.best for r in singles]
+        plan.single_results = (
+            [p.result for p in plans[1:]] if settings.optimise_time else plan.single_fixed_results
+        )
     plan.wall_time = time.perf_counter() - t0
     return plan

@@ -19,6 +19,7 @@ import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -33,6 +34,8 @@ __all__ = [
     "random_controls",
     "resolve_workers",
     "solve_many",
+    "solve_multistart_batch",
+    "parallel_map",
     "solve_multistart",
 ]
 
@@ -182,30 +185,70 @@ def solve_multistart(
         A :class:`MultiStartResult`. Deterministic for given starts and settings: the worker
         count only changes the wall time.
     """
-    if len(starts) == 0:
-        raise ValueError("starts must hold at least one initial guess")
+    return solve_multistart_batch([(problem, starts)], settings, multistart, on_done)[0]
+
+
+def solve_multistart_batch(
+    items: Sequence[tuple[HybridProblem, Sequence[Sequence[Array] | Array | ILQRResult]]],
+    settings: ILQRSettings | None = None,
+    multistart: MultiStartSettings | None = None,
+    on_done: Callable[[], None] | None = None,
+) -> list[MultiStartResult]:
+    """:func:`solve_multistart` for several problems at once, sharing one pool of workers.
+
+    All screening solves of all problems run as one batch, then all continuations, so the
+    workers stay busy when the problems differ in size.
+    """
+    if any(len(starts) == 0 for _, starts in items):
+        raise ValueError("starts must hold at least one initial guess for every problem")
     s = settings or ILQRSettings()
     ms = multistart or MultiStartSettings()
     workers = resolve_workers(ms.workers)
     screen = dataclasses.replace(s, max_iter=min(ms.screen_iter, s.max_iter), warn=False)
-    first = _map(_solve_one, [(problem, u0, screen) for u0 in starts], workers, on_done)
-    screened = np.array([r.cost if math.isfinite(r.cost) else math.inf for r in first])
-    order = sorted(range(len(first)), key=lambda i: (screened[i], i))[: ms.keep]
-    pending = [i for i in order if first[i].status == 2]  # hit the screening cap: continue
-    cont = _map(_solve_one, [(problem, first[i], s) for i in pending], workers, on_done)
-    results: list[ILQRResult | None] = [None] * len(first)
-    for i in order:
-        results[i] = first[i]
-    for i, r in zip(pending, cont, strict=True):
-        results[i] = r
-    final = np.full(len(first), np.nan)
-    for i in order:
-        final[i] = results[i].cost  # type: ignore[union-attr]
-    best_i = min(order, key=lambda i: (final[i], i))
-    return MultiStartResult(
-        best=results[best_i],  # type: ignore[arg-type]
-        index=int(best_i),
-        screened_costs=screened,
-        final_costs=final,
-        results=results,
-    )
+    jobs = [(pr, u0, screen) for pr, starts in items for u0 in starts]
+    flat = _map(_solve_one, jobs, workers, on_done)
+    firsts, off = [], 0
+    for _, starts in items:
+        firsts.append(flat[off : off + len(starts)])
+        off += len(starts)
+    orders, pending = [], []
+    for b, first in enumerate(firsts):
+        screened = [r.cost if math.isfinite(r.cost) else math.inf for r in first]
+        order = sorted(range(len(first)), key=lambda i: (screened[i], i))[: ms.keep]
+        orders.append(order)
+        pending += [(b, i) for i in order if first[i].status == 2]  # hit the screening cap
+    cont = _map(_solve_one, [(items[b][0], firsts[b][i], s) for b, i in pending], workers, on_done)
+    continued = dict(zip(pending, cont, strict=True))
+    out = []
+    for b, first in enumerate(firsts):
+        results: list[ILQRResult | None] = [None] * len(first)
+        final = np.full(len(first), np.nan)
+        for i in orders[b]:
+            results[i] = continued.get((b, i), first[i])
+            final[i] = results[i].cost  # type: ignore[union-attr]
+        best_i = min(orders[b], key=lambda i: (final[i], i))
+        out.append(
+            MultiStartResult(
+                best=results[best_i],  # type: ignore[arg-type]
+                index=int(best_i),
+                screened_costs=np.array(
+                    [r.cost if math.isfinite(r.cost) else math.inf for r in first]
+                ),
+                final_costs=final,
+                results=results,
+            )
+        )
+    return out
+
+
+def parallel_map(
+    fn: Callable[[Any], Any],
+    jobs: Sequence[Any],
+    workers: int | None = None,
+    on_done: Callable[[], None] | None = None,
+) -> list[Any]:
+    """``[fn(job) for job in jobs]`` in worker processes (``fn`` must be a module-level function).
+
+    Results are in job order, whatever the number of workers.
+    """
+    return _map(fn, list(jobs), resolve_workers(workers), on_done)
