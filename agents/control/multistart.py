@@ -19,7 +19,7 @@ import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -99,7 +99,8 @@ def resolve_workers(workers: int | None) -> int:
 
 def mid_box_controls(problem: HybridProblem) -> list[Array]:
     """Every command at the centre of the box, per phase."""
-    mid = 0.5 * (problem.u_min + problem.u_max)
+    lo, hi = cast(Array, problem.u_min), cast(Array, problem.u_max)  # set by __post_init__
+    mid = 0.5 * (lo + hi)
     return [np.tile(mid, (n, 1)) for n in problem.n_steps]
 
 
@@ -114,7 +115,8 @@ def random_controls(
     if not (math.isfinite(correlation_time) and correlation_time > 0):
         raise ValueError(f"correlation_time must be positive, got {correlation_time!r}")
     gen = np.random.default_rng(rng)
-    mid, half = 0.5 * (problem.u_min + problem.u_max), 0.5 * (problem.u_max - problem.u_min)
+    lo, hi = cast(Array, problem.u_min), cast(Array, problem.u_max)  # set by __post_init__
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
     out = []
     for ph in problem.phases:
         a = math.exp(-ph.dt / correlation_time)
