@@ -25,11 +25,13 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
 from agents.brachiation.problem import (
+    BrachiatorDynamics,
+    GripperTargetCost,
     TaskSettings,
     initial_controls,
     multi_phase_problem,
@@ -181,9 +183,11 @@ def final_distances(problem: HybridProblem, result: ILQRResult) -> list[float]:
     """Gripper-to-bar distance at the end of each phase of a brachiation plan [m]."""
     out = []
     for j, ph in enumerate(problem.phases):
+        # the brachiation problem's via and terminal costs and dynamics (problem.py)
         cost = problem.switches[j].via_cost if j < problem.n_phases - 1 else problem.terminal_cost
-        interval = float(cost.y_target[0])
-        out.append(float(gripper_to_bar(result.x[j][-1], interval, ph.dynamics.params.robot)))
+        interval = float(cast(GripperTargetCost, cost).y_target[0])
+        robot = cast(BrachiatorDynamics, ph.dynamics).params.robot
+        out.append(float(gripper_to_bar(result.x[j][-1], interval, robot)))
     return out
 
 
