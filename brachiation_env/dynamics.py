@@ -30,7 +30,6 @@ __all__ = [
     "f_x",
     "f_u",
     "linearize",
-    "joint_accelerations",
     "mass_matrix",
     "coriolis_vector",
     "gravity_vector",
@@ -116,13 +115,6 @@ def f_x(x: ArrayLike, u: ArrayLike, params: BrachiatorParams) -> Array:
 def f_u(x: ArrayLike, u: ArrayLike, params: BrachiatorParams) -> Array:
     """``∂f/∂u`` (non-zero only in the servo rows: α²), ``(8, 2)`` or ``(N, 8, 2)``."""
     return linearize(x, u, params)[2]
-
-
-def joint_accelerations(x: ArrayLike, params: BrachiatorParams) -> Array:
-    """``ddq`` of eq. (21): ``(2,)`` or ``(N, 2)`` (independent of u)."""
-    xb, single = _as_batch(x, N_X, "x")
-    out = f(xb, np.zeros((xb.shape[0], N_U)), params)[:, 2:4]
-    return out[0] if single else out
 
 
 # --- rigid body terms (numpy, for tests and analysis) ---------------------------------------

@@ -22,10 +22,8 @@ from .params import RobotParams
 __all__ = [
     "GAMMA",
     "transition",
-    "transition_jacobian",
     "wrap_angle",
     "target_posture",
-    "rear_posture",
     "grasp_posture_state",
     "reseat",
     "PhaseSpec",
@@ -89,16 +87,6 @@ def transition(x: ArrayLike, wrap: bool = False) -> Array:
     return out[0] if single else out
 
 
-def transition_jacobian(x: ArrayLike | None = None) -> Array:
-    """Γ = ∂Δ/∂x (eq. 13): constant; a batch ``(N, 8)`` gives ``(N, 8, 8)``."""
-    if x is None:
-        return GAMMA.copy()
-    xb, single = _as_batch(x, N_X, "x")
-    if single:
-        return GAMMA.copy()
-    return np.broadcast_to(GAMMA, (xb.shape[0], N_X, N_X)).copy()
-
-
 def target_posture(distance: float, robot: RobotParams, height: float = 0.0) -> Array:
     """Joint angles (q1, q2) that put the free gripper on a bar at (distance, height).
 
@@ -119,11 +107,6 @@ def target_posture(distance: float, robot: RobotParams, height: float = 0.0) -> 
     # angle of the gripper direction from the downward vertical, minus the elbow offset
     q1 = math.atan2(distance, -height) - math.atan2(l2 * math.sin(q2), l1 + l2 * math.cos(q2))
     return np.array([q1, q2])
-
-
-def rear_posture(distance: float, robot: RobotParams) -> Array:
-    """Joint angles with the free gripper on the *rear* bar at (−distance, 0): the mirror."""
-    return -target_posture(distance, robot)
 
 
 def grasp_posture_state(previous_interval: float, robot_before: RobotParams) -> Array:

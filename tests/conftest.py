@@ -1,4 +1,7 @@
-"""Shared fixtures: a seeded rng and the parameter sets of both subsystems."""
+"""Shared fixtures: the one seeded ``rng`` and the parameter sets of both subsystems.
+
+Helpers (central differences, random states, the test pendulum) live in ``helpers.py``.
+"""
 
 from __future__ import annotations
 
@@ -7,11 +10,16 @@ import pytest
 
 from brachiation_env.params import nominal_params, true_params
 
+#: Seed of the ``rng`` fixture (a date, 2026-12-13; any fixed value works — no test result
+#: depends on this particular draw beyond the tolerances each test states).
+RNG_SEED = 20261213
+
 
 @pytest.fixture
 def rng() -> np.random.Generator:
-    """A seeded generator: every random test input comes from here."""
-    return np.random.default_rng(20261213)
+    """A fresh generator seeded with :data:`RNG_SEED` per test: every random test input comes
+    from here (or from an explicit ``np.random.default_rng(seed)`` next to a measured number)."""
+    return np.random.default_rng(RNG_SEED)
 
 
 @pytest.fixture(params=["nominal-1", "nominal-2", "true-1", "true-2"])
@@ -20,16 +28,3 @@ def any_params(request):
     model, sub = request.param.split("-")
     base = nominal_params() if model == "nominal" else true_params()
     return base.subsystem(int(sub))
-
-
-def random_states(rng: np.random.Generator, n: int) -> np.ndarray:
-    """States spread over the task's range (SPEC §10 input ranges)."""
-    scale = np.array([1.5, 2.5, 6.0, 10.0, 1.6, 0.8, 20.0, 20.0])
-    x = rng.uniform(-1, 1, size=(n, 8)) * scale
-    x[:, 5] = np.abs(x[:, 5])
-    return x
-
-
-def random_commands(rng: np.random.Generator, n: int) -> np.ndarray:
-    """Commands inside the box."""
-    return np.column_stack([rng.uniform(-np.pi / 2, np.pi / 2, n), rng.uniform(0, np.pi / 2, n)])

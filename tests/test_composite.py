@@ -9,7 +9,8 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
-from test_residual_dynamics import NORM_IN, _samples
+from helpers import NORM_IN
+from helpers import swing_samples as _samples
 
 import brachiation_env  # noqa: F401 (registers the ids)
 from agents.brachiation.problem import BrachiatorDynamics

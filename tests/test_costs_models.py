@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import central_diff
 
 from agents.control.costs import (
     QuadraticPointCost,
@@ -14,11 +15,6 @@ from agents.control.costs import (
 from agents.control.models import FiniteDiffDynamics, LinearDynamics
 from agents.control.ocp import IdentityTransition, LinearTransition
 from agents.control.types import Dynamics, PointCost, RunningCost, Transition
-
-
-@pytest.fixture
-def rng() -> np.random.Generator:
-    return np.random.default_rng(1234)
 
 
 def pendulum_f(x, u):
@@ -90,15 +86,6 @@ def test_finite_diff_dynamics_calls_f_once_per_linearize(rng):
     assert calls == [5 * (1 + 2 * 2 + 2 * 1)]
 
 
-def _fd_grad(fun, z, eps=1e-6):
-    g = np.zeros_like(z)
-    for i in range(z.size):
-        e = np.zeros_like(z)
-        e[i] = eps
-        g[i] = (fun(z + e) - fun(z - e)) / (2 * eps)
-    return g
-
-
 def test_quadratic_running_cost_derivatives(rng):
     Q = rng.normal(size=(3, 3))
     R = rng.normal(size=(2, 2))
@@ -108,16 +95,11 @@ def test_quadratic_running_cost_derivatives(rng):
     d = c.h_derivatives(x, u)
     for n in range(4):
         xn, un = x[n : n + 1], u[n : n + 1]
-        gx = _fd_grad(lambda z, un=un: c.h(z[None], un)[0], x[n])
-        gu = _fd_grad(lambda z, xn=xn: c.h(xn, z[None])[0], u[n])
+        gx = central_diff(lambda z, un=un: c.h(z[None], un)[0], x[n])
+        gu = central_diff(lambda z, xn=xn: c.h(xn, z[None])[0], u[n])
         np.testing.assert_allclose(d.h_x[n], gx, atol=1e-6)
         np.testing.assert_allclose(d.h_u[n], gu, atol=1e-6)
-        hxx = np.array(
-            [
-                _fd_grad(lambda z, un=un, i=i: c.h_derivatives(z[None], un).h_x[0, i], x[n])
-                for i in range(3)
-            ]
-        )
+        hxx = central_diff(lambda z, un=un: c.h_derivatives(z[None], un).h_x[0], x[n])
         np.testing.assert_allclose(d.h_xx[n], hxx, atol=1e-6)
     assert np.all(d.h_ux == 0)
     terms = c.h_terms(x, u)
@@ -132,7 +114,7 @@ def test_quadratic_point_cost_single_and_batched(rng):
     assert batch.shape == (5,)
     for n in range(5):
         assert c.phi(X[n]) == pytest.approx(batch[n])
-        np.testing.assert_allclose(c.phi_x(X[n]), _fd_grad(c.phi, X[n]), atol=1e-6)
+        np.testing.assert_allclose(c.phi_x(X[n]), central_diff(c.phi, X[n]), atol=1e-6)
         np.testing.assert_allclose(c.phi_xx(X)[n], c.phi_xx(X[n]))
     assert isinstance(c.phi(X[0]), float)
     assert c.phi_terms(X[0]) == {"target": c.phi(X[0])}

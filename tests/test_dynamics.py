@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import random_commands, random_states
+from helpers import central_diff, random_commands, random_states
 
 from agents.control import discretisation
 from brachiation_env import dynamics as dyn
@@ -23,18 +23,6 @@ from brachiation_env.params import (
     nominal_params,
     true_params,
 )
-
-
-def central_diff(fun, x, eps=1e-6):
-    """Central finite-difference Jacobian of fun: R^n -> R^m at x."""
-    x = np.asarray(x, dtype=np.float64)
-    cols = []
-    for i in range(x.size):
-        e = np.zeros_like(x)
-        e[i] = eps
-        cols.append((np.asarray(fun(x + e)) - np.asarray(fun(x - e))) / (2 * eps))
-    return np.stack(cols, axis=-1)
-
 
 # --- Jacobians -------------------------------------------------------------------------------
 

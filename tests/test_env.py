@@ -51,12 +51,6 @@ UNBOUNDED_OBS_WARNINGS = ("minimum value is -infinity", "maximum value is infini
 parametrize_ids = pytest.mark.parametrize("env_id", ENV_IDS, ids=ENV_ID_NAMES)
 
 
-@pytest.fixture
-def rng() -> np.random.Generator:
-    """Seeded generator for every random input of this module."""
-    return np.random.default_rng(31415)
-
-
 def make(env_id: str = brachiation_env.ENV_ID, **kwargs) -> gym.Env:
     """``gym.make`` with the standard wrappers (order enforcing, passive checker, time limit)."""
     with warnings.catch_warnings():

@@ -12,6 +12,7 @@ import re
 
 import numpy as np
 import pytest
+from helpers import central_diff, random_states
 
 from brachiation_env import dynamics, hybrid
 from brachiation_env.params import nominal_params, true_params
@@ -21,24 +22,6 @@ PARAMS = {
     "true": true_params(-0.15),
     "heavier": true_params(0.30),
 }
-
-
-@pytest.fixture
-def rng() -> np.random.Generator:
-    """Seeded generator for every random input of this module."""
-    return np.random.default_rng(20240611)
-
-
-def random_states(rng: np.random.Generator, n: int = 64) -> np.ndarray:
-    """Random states covering both swing directions, velocities and motor deflections."""
-    x = np.empty((n, dynamics.N_X))
-    x[:, 0] = rng.uniform(-1.2, 1.2, n)  # q1
-    x[:, 1] = rng.uniform(-2.8, 2.8, n)  # q2
-    x[:, 2:4] = rng.normal(0.0, 3.0, (n, 2))  # dq
-    x[:, 4] = rng.uniform(-math.pi / 2, math.pi / 2, n)  # qm1
-    x[:, 5] = rng.uniform(0.0, math.pi / 2, n)  # qm2
-    x[:, 6:8] = rng.normal(0.0, 5.0, (n, 2))  # dqm
-    return x
 
 
 def grasp_state(d: float, robot, rng: np.random.Generator | None = None) -> np.ndarray:
@@ -82,7 +65,7 @@ def test_transition_continuity_general_states(which, direction, rng):
     the old pivot becomes the free gripper (SPEC §5.2; Δ^{1,2} = Δ^{2,1}; batch of 64, 1e-12)."""
     before, after = (1, 2) if direction == "1->2" else (2, 1)
     pb, pa = PARAMS[which].subsystem(before).robot, PARAMS[which].subsystem(after).robot
-    x = random_states(rng)
+    x = random_states(rng, 64)
     xp = hybrid.transition(x)
     new_origin = dynamics.gripper_position(x[:, :2], pb)
     np.testing.assert_allclose(
@@ -98,7 +81,7 @@ def test_transition_continuity_general_states(which, direction, rng):
 
 def test_transition_keeps_absolute_link_angular_velocities(rng):
     """Old link 2 (abs. rate dq1 + dq2) becomes new link 1 and vice versa (SPEC §5.2)."""
-    x = random_states(rng)
+    x = random_states(rng, 64)
     xp = hybrid.transition(x)
     old_link1, old_link2 = x[:, 2], x[:, 2] + x[:, 3]
     new_link1, new_link2 = xp[:, 2], xp[:, 2] + xp[:, 3]
@@ -112,7 +95,7 @@ def test_transition_keeps_absolute_link_angular_velocities(rng):
 def test_transition_maccepa_torque_and_tension(rng):
     """τ⁺ = −τ⁻ (same physical torque in the flipped joint coordinate), F⁺ = F⁻ (SPEC §5.2)."""
     mac = nominal_params().maccepa
-    x = random_states(rng)
+    x = random_states(rng, 64)
     xp = hybrid.transition(x)
     tau, tau_p = dynamics.maccepa_torque(x, mac), dynamics.maccepa_torque(xp, mac)
     assert np.max(np.abs(tau)) > 0.1  # non-trivial torques were tested
@@ -141,7 +124,7 @@ def test_transition_single_matches_batch(rng):
 
 def test_transition_wrap(rng):
     """``wrap=True`` puts q1⁺ in (−π, π] and changes nothing else (modulo 2π)."""
-    x = random_states(rng)
+    x = random_states(rng, 64)
     xp, xw = hybrid.transition(x), hybrid.transition(x, wrap=True)
     assert np.all((xw[:, 0] > -math.pi) & (xw[:, 0] <= math.pi))
     np.testing.assert_allclose(np.cos(xw[:, 0]), np.cos(xp[:, 0]), atol=1e-12)
@@ -153,31 +136,22 @@ def test_transition_wrap(rng):
 
 
 def test_gamma_matches_central_differences(rng):
-    """Γ = ∂Δ/∂x vs central finite differences (h = 1e-6; Δ is affine, so the FD is exact up
-    to rounding: tolerance 1e-8)."""
-    h = 1e-6
+    """Γ = ∂Δ/∂x vs central differences of Δ (h = 1e-6; Δ is affine, so the difference
+    quotient is exact up to rounding, ≈ 1e-16·|x|/h ≈ 1e-9: tolerance 1e-8)."""
     for x in random_states(rng, 8):
-        fd = np.empty((8, 8))
-        for j in range(8):
-            e = np.zeros(8)
-            e[j] = h
-            fd[:, j] = (hybrid.transition(x + e) - hybrid.transition(x - e)) / (2 * h)
-        np.testing.assert_allclose(hybrid.transition_jacobian(x), fd, rtol=0, atol=1e-8)
-        np.testing.assert_array_equal(hybrid.transition_jacobian(x), hybrid.GAMMA)
+        fd = central_diff(hybrid.transition, x)
+        np.testing.assert_allclose(hybrid.GAMMA, fd, rtol=0, atol=1e-8)
 
 
-def test_gamma_shapes_and_spec_rows(rng):
-    """Γ rows as written in SPEC §5.2; a batch gives (N, 8, 8); GAMMA is read-only."""
+def test_gamma_spec_rows_and_read_only():
+    """Γ rows as written in SPEC §5.2; GAMMA is read-only."""
     expected = np.zeros((8, 8))
     expected[0, :2] = 1, 1
     expected[1, 1] = -1
     expected[2, 2:4] = 1, 1
     expected[3, 3] = -1
     expected[4, 4], expected[5, 5], expected[6, 6], expected[7, 7] = -1, 1, -1, 1
-    np.testing.assert_array_equal(hybrid.transition_jacobian(), expected)
-    batch = hybrid.transition_jacobian(random_states(rng, 3))
-    assert batch.shape == (3, 8, 8)
-    np.testing.assert_array_equal(batch, np.broadcast_to(expected, (3, 8, 8)))
+    np.testing.assert_array_equal(hybrid.GAMMA, expected)
     with pytest.raises(ValueError):
         hybrid.GAMMA[0, 0] = 2.0
 
@@ -185,7 +159,7 @@ def test_gamma_shapes_and_spec_rows(rng):
 def test_transition_is_involution_up_to_2pi(rng):
     """Δ∘Δ = id except q1, which comes back shifted by −2π (q1⁺⁺ = q1 − 2π), the convention of
     the unwrapped Δ; with wrap=True the result is the identity modulo 2π."""
-    x = random_states(rng)
+    x = random_states(rng, 64)
     xx = hybrid.transition(hybrid.transition(x))
     shift = np.zeros(8)
     shift[0] = -2 * math.pi
@@ -237,15 +211,13 @@ def test_target_posture_with_height_and_unequal_links():
 
 
 @pytest.mark.parametrize("d", [0.40, 0.46], ids=["d=0.40", "d=0.46"])
-def test_rear_posture_and_grasp_posture_state(d):
-    """Rear posture mirrors the target; grasp_posture_state = Δ(target at rest) puts the free
-    gripper on the rear bar (−d, 0) to 1e-12 (SPEC §6)."""
+def test_grasp_posture_state(d):
+    """grasp_posture_state = Δ(target at rest) puts the free gripper on the rear bar (−d, 0) to
+    1e-12 (SPEC §6); for equal links its angles are the mirror −(q1*, q2*) of the target."""
     p = nominal_params()
     robot1, robot2 = p.subsystem(1).robot, p.subsystem(2).robot
-    np.testing.assert_array_equal(hybrid.rear_posture(d, robot1), -hybrid.target_posture(d, robot1))
-    np.testing.assert_allclose(
-        dynamics.gripper_position(hybrid.rear_posture(d, robot1), robot1), [-d, 0.0], atol=1e-12
-    )
+    mirror = -hybrid.target_posture(d, robot2)
+    np.testing.assert_allclose(dynamics.gripper_position(mirror, robot2), [-d, 0.0], atol=1e-12)
     x0 = hybrid.grasp_posture_state(d, robot1)
     assert x0.shape == (8,)
     np.testing.assert_allclose(
@@ -253,9 +225,7 @@ def test_rear_posture_and_grasp_posture_state(d):
     )
     np.testing.assert_array_equal(x0[2:], 0.0)
     # equal link lengths: Δ of the target is the rear posture up to the 2π convention
-    np.testing.assert_allclose(
-        hybrid.wrap_angle(x0[:2]), hybrid.rear_posture(d, robot2), rtol=0, atol=1e-12
-    )
+    np.testing.assert_allclose(hybrid.wrap_angle(x0[:2]), mirror, rtol=0, atol=1e-12)
 
 
 def test_reseat_moves_configuration_only(rng):
@@ -325,7 +295,6 @@ def test_constants():
 BAD_INPUTS = [
     (hybrid.transition, (np.zeros(7),), ValueError, re.escape("(8,) or (N, 8)")),
     (hybrid.transition, (np.zeros((2, 3, 8)),), ValueError, re.escape("got (2, 3, 8)")),
-    (hybrid.transition_jacobian, (np.zeros(9),), ValueError, re.escape("got (9,)")),
     (
         hybrid.gripper_to_bar,
         (np.zeros(4), 0.4, nominal_params().robot),

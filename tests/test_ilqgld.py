@@ -12,7 +12,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium import spaces
-from pendulum import Pendulum
+from helpers import Pendulum
 
 from agents.control.costs import QuadraticPointCost, QuadraticRunningCost
 from agents.control.discretisation import rk4

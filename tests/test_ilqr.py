@@ -16,7 +16,7 @@ import warnings
 
 import numpy as np
 import pytest
-from pendulum import Pendulum
+from helpers import Pendulum, central_diff
 from scipy.optimize import lsq_linear
 
 from agents.control.boxqp import box_qp
@@ -33,11 +33,6 @@ from agents.control.ilqr import (
 )
 from agents.control.models import LinearDynamics
 from agents.control.ocp import HybridProblem, IdentityTransition, LinearTransition, Phase, Switch
-
-
-@pytest.fixture
-def rng() -> np.random.Generator:
-    return np.random.default_rng(20240611)
 
 
 # --------------------------------------------------------------------------------------
@@ -135,13 +130,20 @@ def lq_reference(problem: HybridProblem, bounded: bool):
 # --------------------------------------------------------------------------------------
 # LQ references
 # --------------------------------------------------------------------------------------
+#: λ0 = 0: the first backward pass is the unregularised Newton step, which solves an LQ
+#: problem exactly, so the solution is exact up to round-off for any random instance (with the
+#: default λ0 = 1 the solver stops at its tolerances, and the controls' agreement with the
+#: reference then depends on the instance's conditioning: 1e-5 held for some seeds only).
+EXACT_LQ = ILQRSettings(lambda_init=0.0)
+
+
 def test_lq_single_phase_matches_riccati(rng):
     n_x, n_u, N, dt = 4, 2, 50, 0.02
     Ac, Bc = random_lq(rng, n_x, n_u)
     Q, R, Qf = spd(rng, n_x), spd(rng, n_u, 0.1), spd(rng, n_x, 10.0)
     ph = Phase(LinearDynamics(Ac, Bc), QuadraticRunningCost(Q, R), N, dt)
     problem = HybridProblem([ph], [], QuadraticPointCost(Qf), rng.normal(size=n_x))
-    res = solve(problem)
+    res = solve(problem, settings=EXACT_LQ)
     assert res.success
     # discrete Riccati with the cost Hessians (h = xᵀQx + uᵀRu ⇒ ∇² = 2Q, 2R) times Δt
     A, B = np.eye(n_x) + dt * Ac, dt * Bc
@@ -155,18 +157,17 @@ def test_lq_single_phase_matches_riccati(rng):
     # tolerance: round-off only (the LQ problem is solved exactly by one unregularised pass)
     assert res.cost == pytest.approx(0.5 * problem.x0 @ P @ problem.x0, rel=1e-10)
     np.testing.assert_allclose(res.L[0], -np.array(gains), atol=1e-9)
-    # the nominal is the Riccati closed loop (to the solver's stopping tolerance: the last
-    # steps are taken with λ > 0 and stop at the default tolerances)
+    # the nominal is the Riccati closed loop (round-off: the first step is the exact LQ step)
     x = problem.x0.copy()
     for k in range(N):
-        np.testing.assert_allclose(res.u[0][k], -gains[k] @ x, atol=1e-5)
+        np.testing.assert_allclose(res.u[0][k], -gains[k] @ x, atol=1e-9)
         x = A @ x + B @ res.u[0][k]
 
 
 def test_two_phase_lq_matches_least_squares(rng):
     """The switch update S⁻ = ΓᵀS⁺Γ + ψ_xx, s⁻ = Γᵀs⁺ + ψ_x gives the exact LQ optimum."""
     problem = two_phase_lq(rng)
-    res = solve(problem)
+    res = solve(problem, settings=EXACT_LQ)
     assert res.success
     u_ref, J_ref = lq_reference(problem, bounded=False)
     assert res.cost == pytest.approx(J_ref, rel=1e-9)
@@ -174,14 +175,9 @@ def test_two_phase_lq_matches_least_squares(rng):
     # the Γ-propagated value gradient at x0 is ∂J*/∂x0 (envelope): check by finite differences
     lin = linearize(problem, rollout(problem, res.u_stacked).trajectory(0))
     bp = backward_pass(lin, res.u_stacked, problem.u_min, problem.u_max, 0.0)
-    eps = 1e-5
-    fd = np.empty(problem.n_x)
-    for i in range(problem.n_x):
-        e = np.zeros(problem.n_x)
-        e[i] = eps
-        jp = lq_reference(_with_x0(problem, problem.x0 + e), bounded=False)[1]
-        jm = lq_reference(_with_x0(problem, problem.x0 - e), bounded=False)[1]
-        fd[i] = (jp - jm) / (2 * eps)
+    fd = central_diff(
+        lambda x0: lq_reference(_with_x0(problem, x0), bounded=False)[1], problem.x0, eps=1e-5
+    )
     np.testing.assert_allclose(bp.Vx0, fd, rtol=1e-5, atol=1e-6)
 
 

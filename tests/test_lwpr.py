@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import central_diff
 
 from agents.learning.lwpr import FORMAT_VERSION, LWPR
 
@@ -241,15 +242,6 @@ def _activations(m: LWPR, d: int, x: np.ndarray) -> np.ndarray:
     return np.array(w)
 
 
-def _fd_jacobian(m: LWPR, x: np.ndarray, cutoff: float, h: float) -> np.ndarray:
-    J = np.empty((m.n_out, m.n_in))
-    for j in range(m.n_in):
-        e = np.zeros(m.n_in)
-        e[j] = h
-        J[:, j] = (m.predict(x + e, cutoff) - m.predict(x - e, cutoff)) / (2 * h)
-    return J
-
-
 def _crosses_cutoff(m: LWPR, x: np.ndarray, cutoff: float, h: float) -> bool:
     for d in range(m.n_out):
         ref = _activations(m, d, x) > cutoff
@@ -278,7 +270,7 @@ def test_predict_J_matches_finite_differences(case, cutoff, cross_model, dyn_mod
             continue
         y, J = m.predict_J(x, cutoff)
         np.testing.assert_array_equal(y, m.predict(x, cutoff))
-        J_fd = _fd_jacobian(m, x, cutoff, h)
+        J_fd = central_diff(lambda z: m.predict(z, cutoff), x, eps=h)
         rel = np.linalg.norm(J - J_fd) / max(np.linalg.norm(J), 1e-3)
         assert rel <= 1e-6, (x, rel)
         checked += 1

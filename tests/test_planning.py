@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+from types import SimpleNamespace
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -16,7 +19,10 @@ from agents.brachiation.problem import (
     phase_kinds,
 )
 from agents.control.feedback import FeedbackPlan
-from agents.control.ilqr import ILQRSettings, solve
+from agents.control.ilqr import rollout
+from brachiation_env.constants import ENV_ID
+from brachiation_env.dynamics import gripper_position
+from brachiation_env.hybrid import DEFAULT_BARS, task_phases
 from brachiation_env.params import true_params
 
 
@@ -43,16 +49,27 @@ def test_regrid_rounds_durations_and_resamples():
 
 
 def test_final_distances_match_gripper_positions():
+    """final_distances = |gripper − bar| at the end of each phase, in that phase's frame.
+
+    Open-loop rollout of the SPEC §9 initial commands on a short multi-phase problem (20 / 10 /
+    10 knots). Reference 1: the distance computed here from the phase's subsystem kinematics
+    (``params.subsystem(1, 2, 1)``) and the bar intervals of DEFAULT_BARS, 1e-15. Reference 2:
+    the measured values 0.976948 / 0.765646 / 0.925667 m (physics regression, 1e-9: the rollout
+    is deterministic RK4)."""
+    params = true_params()
     problem = multi_phase_problem(
-        true_params(), settings=TaskSettings(swing_up_steps=20, brachiation_steps=10)
+        params, settings=TaskSettings(swing_up_steps=20, brachiation_steps=10)
     )
-    res = solve(
-        problem,
-        initial_controls(problem, phase_kinds("multi")),
-        ILQRSettings(max_iter=1, warn=False),
+    traj = rollout(problem, initial_controls(problem, phase_kinds("multi"))).trajectory(0)
+    d = final_distances(problem, SimpleNamespace(x=traj.x))
+    want = []
+    for spec, x in zip(task_phases(DEFAULT_BARS), traj.x, strict=True):
+        r = gripper_position(x[-1, :2], params.subsystem(spec.subsystem).robot)
+        want.append(math.hypot(r[0] - spec.interval, r[1]))
+    np.testing.assert_allclose(d, want, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(
+        d, [0.976948045270103, 0.7656460080554439, 0.9256668568186588], atol=1e-9
     )
-    d = final_distances(problem, res)
-    assert len(d) == 3 and all(0.0 < v < 2.0 for v in d)
 
 
 @pytest.mark.slow
@@ -61,7 +78,7 @@ def test_multi_phase_exact_model_reaches_every_bar():
     number), J_multi below the sum of the individually optimised phases, and temporal
     optimisation not worse than the fixed durations. ~35 s."""
     plan = plan_multi(true_params())
-    env = gym.make("brachiation_env/VSABrachiator-v0")
+    env = gym.make(ENV_ID)
     ex = execute_plan(
         env, FeedbackPlan.from_result(plan.result, plan.problem.u_min, plan.problem.u_max)
     )

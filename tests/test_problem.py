@@ -1,40 +1,34 @@
-"""The brachiation problem builder: interfaces, derivatives, and planner cost == env cost."""
+"""The brachiation problem builder: the grasp map, problem shapes, planner cost == env cost.
+
+The Protocol contracts of its pieces (BrachiatorDynamics, BrachiationRunningCost,
+GripperTargetCost, GraspTransition: shapes, batching, derivatives vs central differences,
+compiled step == discrete_step) are in ``test_contracts.py``.
+"""
 
 from __future__ import annotations
+
+import math
 
 import gymnasium as gym
 import numpy as np
 import pytest
-from conftest import random_commands, random_states
-from test_dynamics import central_diff
+from helpers import random_commands, random_states
 
 import brachiation_env  # noqa: F401
 from agents.brachiation.problem import (
-    TASKS,
-    BrachiationRunningCost,
     BrachiatorDynamics,
     GraspTransition,
     GripperTargetCost,
     TaskSettings,
-    build_problem,
     initial_controls,
+    multi_phase_problem,
     phase_problem,
 )
-from agents.control.discretisation import discrete_step
 from agents.control.ilqr import rollout
-from agents.control.types import Dynamics, PointCost, RunningCost, Transition
 from brachiation_env import dynamics as dyn
 from brachiation_env.costs import CostWeights
-from brachiation_env.hybrid import GAMMA, gripper_to_bar
+from brachiation_env.hybrid import gripper_to_bar, reseat, target_posture, transition
 from brachiation_env.params import nominal_params, true_params
-
-
-def test_protocols():
-    p = nominal_params()
-    assert isinstance(BrachiatorDynamics(p), Dynamics)
-    assert isinstance(BrachiationRunningCost(CostWeights(), p.maccepa), RunningCost)
-    assert isinstance(GripperTargetCost(0.4, (1, 1, 1, 1), p.robot), PointCost)
-    assert isinstance(GraspTransition(), Transition)
 
 
 def test_dynamics_fast_path_equals_validating_path(any_params, rng):
@@ -45,79 +39,79 @@ def test_dynamics_fast_path_equals_validating_path(any_params, rng):
     np.testing.assert_array_equal(d.f(np.asfortranarray(x), u), dyn.f(x, u, any_params))
 
 
-@pytest.mark.parametrize("integrator", ["euler", "rk4"])
-def test_compiled_step_equals_discrete_step(any_params, rng, integrator):
-    """BrachiatorDynamics.step (compiled) == agents.control.discretisation.discrete_step (generic) to 1e-13."""
-    d = BrachiatorDynamics(any_params)
-    x, u = random_states(rng, 6), random_commands(rng, 6)
-
-    class Plain:  # the same dynamics without the optional step hook
-        n_x, n_u = 8, 2
-        f = staticmethod(d.f)
-        linearize = staticmethod(d.linearize)
-
-    np.testing.assert_allclose(
-        d.step(x, u, 0.013, integrator),
-        discrete_step(Plain(), x, u, 0.013, integrator),
-        rtol=0,
-        atol=1e-13,
-    )
-
-
-def test_running_cost_derivatives(rng):
-    p = true_params()
-    c = BrachiationRunningCost(CostWeights(), p.maccepa, gauss_newton=False)
-    x, u = random_states(rng, 4), random_commands(rng, 4)
-    d = c.h_derivatives(x, u)
-    for i in range(4):
-        np.testing.assert_allclose(
-            d.h_x[i],
-            central_diff(lambda z, i=i: c.h(z[None], u[i : i + 1])[0], x[i]),
-            rtol=1e-6,
-            atol=1e-8,
-        )
-        # FD noise ~ 1e-16 h / eps ~ 1e-9 with h ~ 10: atol 1e-8
-        np.testing.assert_allclose(
-            d.h_u[i],
-            central_diff(lambda v, i=i: c.h(x[i : i + 1], v[None])[0], u[i]),
-            rtol=1e-6,
-            atol=1e-8,
-        )
-        hxx = central_diff(
-            lambda z, i=i: c.h_derivatives(z[None], u[i : i + 1]).h_x[0], x[i], eps=1e-5
-        )
-        np.testing.assert_allclose(d.h_xx[i], hxx, rtol=1e-5, atol=1e-6)
-    gn = BrachiationRunningCost(CostWeights(), p.maccepa).h_derivatives(x, u).h_xx
-    assert np.linalg.eigvalsh(gn).min() > -1e-12  # Gauss-Newton Hessian is PSD
-
-
-def test_target_cost_derivatives(rng):
-    p = nominal_params().subsystem(2)
-    c = GripperTargetCost(0.42, CostWeights().terminal, p.robot)
-    for x in random_states(rng, 4):
-        np.testing.assert_allclose(c.phi_x(x), central_diff(c.phi, x), rtol=1e-6, atol=1e-4)
-        assert np.linalg.eigvalsh(c.phi_xx(x)).min() > -1e-9
+def test_target_cost_vanishes_on_the_bar():
+    """At the SPEC §6 posture for d = 0.42 (gripper on the bar, at rest) φ ≈ 0: the posture is
+    printed to 4 decimals, i.e. ≤ 5e-5 rad off, ≤ 1e-4 m at the gripper, so φ ≤ 1e5·(1e-4)²."""
+    c = GripperTargetCost(0.42, CostWeights().terminal, nominal_params().subsystem(2).robot)
     x = np.zeros(8)
-    x[:2] = [0.4741, 2.1934]  # SPEC §6 posture for d = 0.42: on the bar, at rest
+    x[:2] = [0.4741, 2.1934]
     assert c.phi(x) < 1e5 * 1e-8
 
 
-def test_transition_jacobian():
-    t = GraspTransition()
-    np.testing.assert_array_equal(t.Gamma(np.zeros(8)), GAMMA)
-    assert t.Gamma(np.zeros((3, 8))).shape == (3, 8, 8)
+def _gamma_closed_form(reseated: bool) -> np.ndarray:
+    """Γ = ∂Δ/∂x written from SPEC §5.2's map, not from brachiation_env.hybrid.GAMMA:
+    q1⁺ = q1 + q2 − π, q2⁺ = −q2, dq1⁺ = dq1 + dq2, dq2⁺ = −dq2, qm1⁺ = −qm1, qm2⁺ = qm2,
+    dqm1⁺ = −dqm1, dqm2⁺ = dqm2. Re-seating first sets (q1, q2) to constants: their columns
+    vanish (Γ = Γ_Δ S, S = diag(0, 0, 1, …, 1))."""
+    g = np.zeros((8, 8))
+    g[0, 0] = g[0, 1] = 1.0
+    g[1, 1] = -1.0
+    g[2, 2] = g[2, 3] = 1.0
+    g[3, 3] = -1.0
+    g[4, 4], g[5, 5], g[6, 6], g[7, 7] = -1.0, 1.0, -1.0, 1.0
+    if reseated:
+        g[:, :2] = 0.0
+    return g
 
 
-@pytest.mark.parametrize("task", TASKS)
-def test_build_problem_shapes(task):
+@pytest.mark.parametrize("reseated", [False, True], ids=["plain", "reseat"])
+def test_grasp_transition_jacobian_closed_form(reseated, rng):
+    """GraspTransition.Gamma equals the closed form of SPEC §5.2 (exactly: integer entries)
+    for one state and a batch; Δ(x) − Δ(x') = Γ (x − x') (Δ is affine, 1e-12)."""
+    robot = true_params().robot
+    t = GraspTransition(target_posture(0.40, robot) if reseated else None)
+    want = _gamma_closed_form(reseated)
+    x = random_states(rng, 4)
+    np.testing.assert_array_equal(t.Gamma(x[0]), want)
+    np.testing.assert_array_equal(t.Gamma(x), np.broadcast_to(want, (4, 8, 8)))
+    np.testing.assert_allclose(
+        t.Delta(x[1:]) - t.Delta(x[:1]), (x[1:] - x[:1]) @ want.T, rtol=0, atol=1e-12
+    )
+
+
+def test_reseating_transition_equals_env_reseat_then_transition(rng):
+    """With a posture, Δ first snaps (q1, q2) onto the bar: the post-grasp state equals the
+    env's reseat + transition (exactly); without a posture Δ is the plain transition."""
+    robot = true_params().robot
+    t = GraspTransition(target_posture(0.40, robot))
+    x = random_states(rng, 3)
+    for xi in x:
+        np.testing.assert_array_equal(t.Delta(xi), transition(reseat(xi, 0.40, robot)))
+    np.testing.assert_array_equal(GraspTransition().Delta(x), transition(x))
+    # q1⁺ = q1* + q2* − π: the re-seated gripper becomes the new pivot
+    q = target_posture(0.40, robot)
+    assert t.Delta(x[0])[0] == pytest.approx(q[0] + q[1] - math.pi, abs=1e-15)
+
+
+SHAPES = {
+    "swing-up": (lambda s: phase_problem(true_params(), 0, settings=s), ("swing_up_steps",)),
+    "brachiation": (
+        lambda s: phase_problem(true_params(), 1, settings=s),
+        ("single_brachiation_steps",),
+    ),
+    "multi": (
+        lambda s: multi_phase_problem(true_params(), settings=s),
+        ("swing_up_steps", "brachiation_steps", "brachiation_steps"),
+    ),
+}
+
+
+@pytest.mark.parametrize("task", list(SHAPES), ids=list(SHAPES))
+def test_problem_shapes(task):
     settings = TaskSettings()
-    pr = build_problem(task, true_params(), settings=settings)
-    expected = {
-        "swing-up": (settings.swing_up_steps,),
-        "brachiation": (settings.single_brachiation_steps,),
-        "multi": (settings.swing_up_steps, settings.brachiation_steps, settings.brachiation_steps),
-    }[task]
-    assert pr.n_steps == expected
+    build, steps = SHAPES[task]
+    pr = build(settings)
+    assert pr.n_steps == tuple(getattr(settings, s) for s in steps)
     np.testing.assert_allclose(pr.u_min, [-np.pi / 2, 0.0])
     np.testing.assert_allclose(pr.u_max, [np.pi / 2, np.pi / 2])
     assert all(ph.integrator == "rk4" for ph in pr.phases)
@@ -128,18 +122,10 @@ def test_build_problem_shapes(task):
         np.testing.assert_array_equal(pr.x0, np.zeros(8))
 
 
-@pytest.mark.parametrize(
-    "call, match",
-    [
-        (lambda: build_problem("walk", true_params()), "task must be one of"),
-        (lambda: build_problem("brachiation", true_params(), phase=0), "phase"),
-        (lambda: phase_problem(true_params(), 5), "phase must be"),
-        (lambda: phase_problem(true_params(), 1.0), "phase must be"),
-    ],
-)
-def test_bad_inputs(call, match):
-    with pytest.raises(ValueError, match=match):
-        call()
+@pytest.mark.parametrize("phase", [5, 1.0, -1], ids=["too-large", "float", "negative"])
+def test_bad_phase(phase):
+    with pytest.raises(ValueError, match="phase must be"):
+        phase_problem(true_params(), phase)
 
 
 def test_planner_rollout_equals_env_rollout():
@@ -173,18 +159,3 @@ def test_regression_brachiation_at_movement_horizon():
     assert plan.result.cost == pytest.approx(70.734, rel=1e-3)
     d = gripper_to_bar(plan.result.x[0][-1], 0.42, pr.phases[0].dynamics.params.robot)
     assert d == pytest.approx(0.0228, abs=5e-4)
-
-
-def test_reseating_transition():
-    """With a posture, Δ first snaps (q1, q2) onto the bar; Γ matches finite differences and
-    the post-grasp state equals the env's reseat + transition."""
-    from brachiation_env.hybrid import reseat, target_posture, transition
-
-    robot = true_params().robot
-    t = GraspTransition(target_posture(0.40, robot))
-    x = random_states(np.random.default_rng(1), 1)[0]
-    np.testing.assert_array_equal(t.Delta(x), transition(reseat(x, 0.40, robot)))
-    np.testing.assert_allclose(t.Gamma(x), central_diff(t.Delta, x), atol=1e-9)
-    assert np.all(t.Gamma(x)[:, :2] == 0.0)
-    batch = random_states(np.random.default_rng(2), 3)
-    np.testing.assert_array_equal(t.Delta(batch)[1], t.Delta(batch[1]))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from pendulum import Pendulum
+from helpers import Pendulum, central_diff
 
 from agents.control.costs import QuadraticPointCost, QuadraticRunningCost
 from agents.control.ilqr import ILQRSettings, rollout, solve
@@ -15,11 +15,6 @@ from agents.control.temporal import (
     duration_gradient,
     optimise_durations,
 )
-
-
-@pytest.fixture
-def rng() -> np.random.Generator:
-    return np.random.default_rng(7)
 
 
 class KickTransition:
@@ -63,13 +58,11 @@ def test_gamma_propagated_costate_matches_finite_differences(rng):
     grad = duration_gradient(problem, u)
     import dataclasses
 
-    eps = 1e-6
+    fd = central_diff(
+        lambda x0: rollout(dataclasses.replace(problem, x0=x0), u).cost[0], problem.x0
+    )
     for i in range(2):
-        e = np.zeros(2)
-        e[i] = eps
-        jp = rollout(dataclasses.replace(problem, x0=problem.x0 + e), u).cost[0]
-        jm = rollout(dataclasses.replace(problem, x0=problem.x0 - e), u).cost[0]
-        assert grad.costates[0][0, i] == pytest.approx((jp - jm) / (2 * eps), rel=1e-6, abs=1e-8)
+        assert grad.costates[0][0, i] == pytest.approx(fd[i], rel=1e-6, abs=1e-8)
     # and at the post-switch state: λ_{1,0} = ∂J/∂x_{1,0}
     assert grad.costates[1].shape == (41, 2)
 
@@ -82,12 +75,9 @@ def test_beta_gradient_matches_finite_differences(rng, beta):
     g = beta_gradient(problem, beta, u)
     assert g.cost == pytest.approx(cost_at_beta(problem, beta, u), rel=1e-12)
     # O(h²) central differences; the Euler-discretised J is smooth in β
-    h = 1e-6
+    fd = central_diff(lambda b: cost_at_beta(problem, b, u), beta, eps=1e-6)
     for j in range(2):
-        e = np.zeros(2)
-        e[j] = h
-        fd = (cost_at_beta(problem, beta + e, u) - cost_at_beta(problem, beta - e, u)) / (2 * h)
-        assert g.dJ_dbeta[j] == pytest.approx(fd, rel=1e-5, abs=1e-7)
+        assert g.dJ_dbeta[j] == pytest.approx(fd[j], rel=1e-5, abs=1e-7)
     # consistency of the two parametrisations: ∂J/∂β = −(Δt⁰/β²) ∂J/∂Δt
     dt0 = problem.dts
     np.testing.assert_allclose(g.dJ_dbeta, -(dt0 / beta**2) * g.dJ_ddt, rtol=1e-12)
@@ -99,13 +89,9 @@ def test_gradient_at_optimum_is_derivative_of_reoptimised_cost():
     s = ILQRSettings(tol_expected=1e-12, tol_grad=1e-8, max_iter=400)
     res = solve(problem, settings=s)
     g = beta_gradient(problem, np.ones(2), res.u).dJ_dbeta
-    h = 1e-3
+    fd = central_diff(lambda b: solve(problem.scaled(b), res, s).cost, np.ones(2), eps=1e-3)
     for j in range(2):
-        e = np.zeros(2)
-        e[j] = h
-        jp = solve(problem.scaled(1 + e), res, s).cost
-        jm = solve(problem.scaled(1 - e), res, s).cost
-        assert g[j] == pytest.approx((jp - jm) / (2 * h), rel=0.05, abs=1e-3)
+        assert g[j] == pytest.approx(fd[j], rel=0.05, abs=1e-3)
 
 
 def test_optimise_durations_lowers_cost_and_respects_bounds():

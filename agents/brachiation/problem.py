@@ -55,7 +55,6 @@ __all__ = [
     "TaskSettings",
     "Task",
     "TASKS",
-    "build_problem",
     "phase_problem",
     "multi_phase_problem",
     "initial_controls",
@@ -63,7 +62,7 @@ __all__ = [
     "phase_kinds",
 ]
 
-#: What ``build_problem`` plans: the swing-up, one brachiation or the whole movement.
+#: What a plan covers: the swing-up, one brachiation or the whole movement (the CLI's ``--task``).
 Task = Literal["swing-up", "brachiation", "multi"]
 TASKS: tuple[str, ...] = get_args(Task)
 
@@ -425,25 +424,6 @@ def multi_phase_problem(
         u_min=params.box.low,
         u_max=params.box.high,
     )
-
-
-def build_problem(
-    task: str,
-    params: BrachiatorParams,
-    bars: Sequence[float] = DEFAULT_BARS,
-    settings: TaskSettings | None = None,
-    phase: int = 1,
-) -> HybridProblem:
-    """``task`` in :data:`TASKS`: ``"swing-up"`` (phase 0), ``"brachiation"`` (phase ``phase``), ``"multi"``."""
-    if task == "swing-up":
-        return phase_problem(params, 0, bars, settings)
-    if task == "brachiation":
-        if phase < 1:
-            raise ValueError(f"a brachiation phase index must be >= 1, got {phase!r}")
-        return phase_problem(params, phase, bars, settings)
-    if task == "multi":
-        return multi_phase_problem(params, bars, settings)
-    raise ValueError(f"task must be one of {TASKS}, got {task!r}")
 
 
 def _square_wave(n: int, dt: float, freq: float, amp: float) -> Array:
