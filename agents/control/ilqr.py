@@ -884,7 +884,12 @@ def solve(  # noqa: C901 (Algorithm 1 as one loop: steps 1-4 and their status ex
         info = {"grad_norm": gn, "expected_full": exp_full, **timing}
         if converged(s, cost=traj.cost, expected=exp_full, grad_norm=gn, lam=lam):
             status = 0
-            _emit(history, callback, it=it, cost=traj.cost, lam=lam_used, **info)
+            # polish: the model's full Newton step at the floor, kept only if J drops (for an
+            # LQ problem it lands on the exact optimum)
+            full = rollout(problem, traj.u_stacked, x_nom=traj.x, l=bp.l, L=bp.L, alphas=[1.0])
+            if full.cost[0] < traj.cost:
+                traj, lin_current = full.trajectory(0), False
+            _emit(history, callback, it=it, cost=traj.cost, lam=lam_used, n_rollouts=1, **info)
             break
         # STEP 3: line search over α in small batches, starting near the last accepted α
         ls = line_search(problem, traj, bp, s, centre=centre)
