@@ -134,7 +134,8 @@ def test_plan_on_learned_model_misses_less_than_nominal_plan_on_true_env():
     true residual Jacobian on held-out states, which is itself ~10 % of the nominal rows) is as
     large as the terms, and iLQR with the nominal Jacobians still converges on the composite
     model's rollouts. The gradient test above is the one that catches that deletion.
-    ~3 min on 2 busy cores (~1.5 min of it the composite solve).
+    37 s on an idle 2-core machine (~3 min when the cores are shared), most of it the
+    composite solve.
     """
     fixed = PlannerSettings(optimise_time=False)
     nominal_plan = plan_phase(nominal_params(), 1, settings=fixed)
