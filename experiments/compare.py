@@ -333,8 +333,11 @@ def _fmt_steps(row: dict[str, Any]) -> tuple[str, str]:
         return f"none in {max(row['true_plant_steps']):,}", "—"
     med_s = int(np.median([h[0] for h in hit]))
     med_e = int(np.median([h[1] for h in hit]))
-    tag = "" if n == 1 else f" ({len(hit)}/{n} seeds)"
-    return f"{med_s:,}{tag}", f"{med_e:,}"
+    if n == 1:
+        return f"{med_s:,}", f"{med_e:,}"
+    lo, hi = min(h[0] for h in hit), max(h[0] for h in hit)
+    span = f", {lo:,}–{hi:,}" if len(hit) > 1 else ""
+    return f"{med_s:,} (median{span}; {len(hit)}/{n} seeds)", f"{med_e:,}"
 
 
 def markdown_table(rows: list[dict[str, Any]], eff: dict[str, Any]) -> str:
@@ -407,12 +410,11 @@ def plot_curves(rows: list[dict[str, Any]], path: Path) -> None:
                         x,
                         y,
                         marker="." if r["kind"] == "learn" else None,
+                        ls="--" if "as is" in r["method"] else "-",
                         alpha=0.8,
                         label=r["method"] if i == 0 else None,
                         color=None if i == 0 else ax.lines[-1].get_color(),
                     )
-            if r["kind"] == "rl":
-                pass
         for r in rows:
             if r["task"] == task and r["kind"] == "plan" and r["final_distance_m"] is not None:
                 ax.axhline(r["final_distance_m"][0], ls=":", color="k", label=r["method"])
