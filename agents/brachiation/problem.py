@@ -355,7 +355,7 @@ def phase_problem(
     target_offset: Sequence[float] = (0.0, 0.0),
     n_steps: int | None = None,
 ) -> HybridProblem:
-    """A single-phase problem: phase ``phase`` of the task on its own (SPEC §4.1, Fig. 5).
+    """A single-phase problem: phase ``phase`` of the task on its own (paper Sect. 4.1, Fig. 5).
 
     Args:
         params: Subsystem-1 parameters of the model to plan with (nominal or true).

@@ -80,7 +80,8 @@ class _Hyper(Generic[T]):
 
 
 class _Float(_Hyper[float]):
-    def __init__(self, doc: str, lo: float, hi: float, lo_open: bool, hi_open: bool) -> None:
+    def __init__(self, doc: str, lo: float, hi: float, lo_open: int, hi_open: int) -> None:
+        """``lo_open``/``hi_open``: 1 if the bound itself is excluded, 0 if allowed."""
         super().__init__(doc)
         self.lo, self.hi, self.lo_open, self.hi_open = lo, hi, lo_open, hi_open
 
