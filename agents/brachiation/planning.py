@@ -353,19 +353,16 @@ def plan_multi(
     singles = [ms.get(("alone", j), ms[("inside", j)]) for j in range(n_phases)]
     # 2. the movement: from the concatenated optima, duration search, final solve
     inits = [ms[("inside", j)].best.u[0] for j in range(n_phases)]
+    base = solve(problem, inits, settings.ilqr, callback)
     search = None
     if settings.duration_search and n_phases > 1:
-        # the search ranks points at a capped budget; its best is solved to convergence below
-        cap = dataclasses.replace(settings.ilqr, max_iter=settings.search_iter)
-        base = solve(problem, inits, cap, callback)
         alone_u = {j: singles[j].best.u[0] for j in range(1, n_phases)}
         grids = {j: settings.brachiation_durations for j in range(1, n_phases)}
+        cap = dataclasses.replace(settings.ilqr, max_iter=settings.search_iter)
         search = search_durations(
             base, grids, task.dt, cap, alone_u, settings.multistart.workers, on_solve
         )
         base = solve(search.result.problem, search.result, settings.ilqr, callback)
-    else:
-        base = solve(problem, inits, settings.ilqr, callback)
     # 3. temporal optimisation of the movement and (for the comparison) of each single phase
     jobs = [(base.problem, base, settings)]
     if compare_singles and settings.optimise_time:
