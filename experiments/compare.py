@@ -38,7 +38,6 @@ HELP = "table and plots of the RL baselines beside nominal-model iLQR and iLQG-L
 
 #: ε_T [m] (SEED §4.1): a grasp succeeds within it.
 EPS_T = 0.04
-RL_METHODS = ("PPO", "SAC", "TD3")
 
 
 @dataclass(frozen=True)
@@ -145,6 +144,7 @@ def baseline_rows(records: list[dict]) -> list[dict[str, Any]]:
                 ),
                 "first_success_steps": [None if f is None else f["env_steps"] for f in firsts],
                 "first_success_episodes": [None if f is None else f["episodes"] for f in firsts],
+                "first_eval_success_steps": [_first_eval_success(r["curve"]) for r in rs],
                 "steps_to_first_success": float(np.median([f["env_steps"] for f in hit]))
                 if hit
                 else None,
@@ -153,6 +153,11 @@ def baseline_rows(records: list[dict]) -> list[dict[str, Any]]:
             }
         )
     return rows
+
+
+def _first_eval_success(curve: list[dict[str, Any]]) -> int | None:
+    """Training steps before the first evaluation in which the deterministic policy succeeded."""
+    return next((int(p["env_steps"]) for p in curve if p["success_rate"] >= 1.0), None)
 
 
 def plan_row(rec: dict[str, Any]) -> dict[str, Any]:
@@ -279,14 +284,16 @@ def collect_rows(config: CompareConfig, plan_dirs: list[Path]) -> list[dict[str,
 
 
 def efficiency(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """Sample-efficiency ratio per task: best RL steps to first success ÷ iLQG-LD's."""
+    """Sample-efficiency ratio per task: best RL steps to first success ÷ iLQG-LD's.
+
+    "Best RL" is the RL row (any algorithm, with or without helpers, fine-tuned or not) with
+    the fewest true-plant steps to its first successful training episode (median over the
+    seeds that had one), the figure most favourable to RL. If no RL run succeeded, the ratio
+    is a lower bound: the largest RL budget ÷ iLQG-LD's steps.
+    """
     out: dict[str, Any] = {}
     for task in sorted({r["task"] for r in rows}):
-        rl = [
-            r
-            for r in rows
-            if r["task"] == task and r.get("kind") == "rl" and r["method"] in RL_METHODS
-        ]
+        rl = [r for r in rows if r["task"] == task and r.get("kind") == "rl"]
         lr = [r for r in rows if r["task"] == task and r.get("kind") == "learn"]
         entry: dict[str, Any] = {
             "ilqgld_steps": None,
@@ -297,7 +304,12 @@ def efficiency(rows: list[dict[str, Any]]) -> dict[str, Any]:
         succeeded = [r for r in rl if r["steps_to_first_success"] is not None]
         if succeeded:
             best = min(succeeded, key=lambda r: r["steps_to_first_success"])
-            entry["rl_best"] = {"method": best["method"], "steps": best["steps_to_first_success"]}
+            n_hit = sum(x is not None for x in best["first_success_steps"])
+            entry["rl_best"] = {
+                "method": best["method"],
+                "steps": best["steps_to_first_success"],
+                "seeds": f"{n_hit}/{len(best['first_success_steps'])}",
+            }
         elif rl:
             budget = max(max(r["true_plant_steps"]) for r in rl)
             entry["rl_best"] = {"method": None, "steps": None, "no_success_within": budget}
@@ -340,12 +352,23 @@ def _fmt_steps(row: dict[str, Any]) -> tuple[str, str]:
     return f"{med_s:,} (median{span}; {len(hit)}/{n} seeds)", f"{med_e:,}"
 
 
+def _fmt_eval(row: dict[str, Any]) -> str:
+    if row["kind"] != "rl":
+        return "—"  # the plan and every iLQG-LD episode already run the method's own policy
+    hits = [s for s in row["first_eval_success_steps"] if s is not None]
+    n = len(row["first_eval_success_steps"])
+    if not hits:
+        return "none"
+    return f"{int(np.median(hits)):,} (median; {len(hits)}/{n} seeds)"
+
+
 def markdown_table(rows: list[dict[str, Any]], eff: dict[str, Any]) -> str:
     """The README-ready markdown table and the efficiency lines."""
     head = (
         "| method | task | true-plant steps (budget) | success (ε_T = 0.04 m) | final distance [mm] "
-        "| J | true-plant steps to first success | episodes to first success | wall time [s] |\n"
-        "|---|---|---|---|---|---|---|---|---|\n"
+        "| J | true-plant steps to first success | episodes to first success "
+        "| steps to first successful evaluation | wall time [s] |\n"
+        "|---|---|---|---|---|---|---|---|---|---|\n"
     )
     lines = []
     order = {"iLQR": 0, "iLQG-LD": 1}
@@ -353,9 +376,7 @@ def markdown_table(rows: list[dict[str, Any]], eff: dict[str, Any]) -> str:
         rows, key=lambda r: (r["task"], order.get(r["method"].split(" ")[0], 2), r["method"])
     ):
         if r["kind"] == "missing":
-            lines.append(
-                f"| {r['method']} | {r['task']} | missing | missing | missing | missing | missing | missing | missing |"
-            )
+            lines.append(f"| {r['method']} | {r['task']} |" + " missing |" * 8)
             continue
         n, k = len(r["success"]), sum(r["success"])
         budget = "—" if r["kind"] == "plan" else f"{max(r['true_plant_steps']):,}"
@@ -366,7 +387,7 @@ def markdown_table(rows: list[dict[str, Any]], eff: dict[str, Any]) -> str:
         s1, e1 = _fmt_steps(r)
         lines.append(
             f"| {r['method']} | {r['task']} | {budget} | {success} | "
-            f"{_fmt_ms(r['final_distance_m'], 1e3, 1)} | {J} | {s1} | {e1} | "
+            f"{_fmt_ms(r['final_distance_m'], 1e3, 1)} | {J} | {s1} | {e1} | {_fmt_eval(r)} | "
             f"{_fmt_ms(r['wall_time_s'], 1.0, 0)} |"
         )
     text = head + "\n".join(lines) + "\n"
@@ -384,7 +405,9 @@ def markdown_table(rows: list[dict[str, Any]], eff: dict[str, Any]) -> str:
         elif e["ratio"] is not None:
             notes.append(
                 f"- {task}: sample-efficiency ratio {e['ratio']:.1f} ({e['rl_best']['method']} "
-                f"{e['rl_best']['steps']:,.0f} ÷ iLQG-LD {e['ilqgld_steps']:,.0f} true-plant steps)"
+                f"{e['rl_best']['steps']:,.0f} (median of {e['rl_best']['seeds']} seeds that "
+                f"succeeded) ÷ iLQG-LD {e['ilqgld_steps']:,.0f} true-plant steps to the first "
+                "success)"
             )
     return text + ("\n" + "\n".join(notes) + "\n" if notes else "")
 

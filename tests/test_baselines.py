@@ -341,7 +341,7 @@ def test_compare_table(tiny_sweep, tiny_runs, tmp_path):
     assert eff["bound"] == "lower" and eff["ratio"] == pytest.approx(320 / 880)
     # final: 10 mm; J = J_env of the best iLQG-LD episode, 20.01; 5 x 220 steps in all
     table = (tmp_path / "cmp2" / "table.md").read_text()
-    assert "| iLQG-LD | brachiation1 | 1,100 | yes | 10.0 | 20.0 | 880 | 4 | 12 |" in table
+    assert "| iLQG-LD | brachiation1 | 1,100 | yes | 10.0 | 20.0 | 880 | 4 | — | 12 |" in table
 
 
 def test_fine_tune_from_nominal_counts_true_plant_steps_only(tmp_path):
@@ -361,3 +361,26 @@ def test_fine_tune_from_nominal_counts_true_plant_steps_only(tmp_path):
     zero_shot = load_agent(tmp_path / "nominal", model="true").evaluate(1)
     assert ft["curve"][0]["J"] == zero_shot.J != nominal["final"]["J"]
     assert load_agent(tmp_path / "ft").spec.model == "true"
+
+
+def test_efficiency_ratio_uses_the_best_rl_row():
+    """Best RL row = fewest steps to its first training success (median over the seeds that had
+    one): PPO's median of 1,000 and 3,000 is 2,000; ÷ iLQG-LD's 100 steps gives 20."""
+    from experiments.compare import efficiency
+
+    def rl(method, firsts):
+        hit = [f for f in firsts if f is not None]
+        return {"method": method, "task": "b1", "kind": "rl", "first_success_steps": firsts,
+                "steps_to_first_success": float(np.median(hit)) if hit else None,
+                "true_plant_steps": [50_000] * len(firsts)}  # fmt: skip
+
+    rows = [
+        rl("PPO", [1000, None, 3000]),
+        rl("SAC", [None, None, None]),
+        {"method": "iLQG-LD", "task": "b1", "kind": "learn", "steps_to_first_success": 100.0},
+    ]
+    e = efficiency(rows)["b1"]
+    assert e["ratio"] == 20.0 and e["bound"] is None
+    assert e["rl_best"] == {"method": "PPO", "steps": 2000.0, "seeds": "2/3"}
+    e = efficiency([rows[1], rows[2]])["b1"]  # no RL success: bound from the 50,000-step budget
+    assert e["ratio"] == 500.0 and e["bound"] == "lower"
