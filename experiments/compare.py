@@ -113,12 +113,18 @@ def _mean_std(values: list[float]) -> tuple[float, float] | None:
 
 
 def baseline_rows(records: list[dict]) -> list[dict[str, Any]]:
-    """One row per (method, task) pooling the seeds of ``brachiation baseline`` records."""
-    groups: dict[tuple[str, str], list[dict]] = {}
-    for r in records:
-        groups.setdefault((r["method"], r["task"]), []).append(r)
+    """One row per (method, task, budget) pooling the seeds of ``brachiation baseline`` records.
+
+    Agents trained on the nominal model (``--plant nominal``, the pre-training of a fine-tuned
+    run) are left out: they were evaluated on the nominal model, not on the true plant.
+    """
+    groups: dict[tuple[str, str, int], list[dict]] = {}
+    for r in records:  # seeds of one method, task and budget form a row
+        if r["agent"]["model"] != "true":
+            continue
+        groups.setdefault((r["method"], r["task"], int(r["timesteps"])), []).append(r)
     rows = []
-    for (method, task), rs in sorted(groups.items()):
+    for (method, task, _), rs in sorted(groups.items()):
         rs = sorted(rs, key=lambda r: r["config"]["seed"])
         firsts = [r["first_success"] for r in rs]
         hit = [f for f in firsts if f is not None]

@@ -272,6 +272,16 @@ class BaselineResult:
     pretraining: dict[str, Any] | None
     versions: dict[str, str]
 
+    @property
+    def method(self) -> str:
+        """Method label: ``"SAC"``, ``"SAC (env as is)"``, ``"SAC (nominal → true)"``, ..."""
+        tags = [] if self.config.helpers else ["env as is"]
+        if self.config.from_nominal is not None:
+            tags.append("nominal → true")
+        elif self.config.model == "nominal":
+            tags.append("nominal model")
+        return self.config.algo.upper() + (f" ({', '.join(tags)})" if tags else "")
+
     def to_dict(self) -> dict[str, Any]:
         """The ``results.json`` record."""
         hp = {
@@ -281,7 +291,7 @@ class BaselineResult:
         return {
             "kind": "baseline",
             "label": self.config.label,
-            "method": self.config.algo.upper() + ("" if self.config.helpers else " (env as is)"),
+            "method": self.method,
             "algo": self.config.algo,
             "task": self.agent.task.label,
             "config": asdict(self.config),
