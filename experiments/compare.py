@@ -102,7 +102,23 @@ def _records(folders: tuple[str, ...] | list[Path], kind: str | None = None) -> 
 
 
 def _task_label(task: str, phase: int | None) -> str:
+    """One label per task: ``"brachiation1"`` for ``("brachiation", 1)`` or ``"brachiation-1"``."""
+    if task.startswith("brachiation-") and task[len("brachiation-") :].isdigit():
+        return "brachiation" + task[len("brachiation-") :]
     return f"brachiation{phase or 1}" if task == "brachiation" else task
+
+
+def censored_median(values: list[float | int | None]) -> float | None:
+    """Median over seeds where ``None`` (no success within the budget) counts as +∞.
+
+    ``None`` if that median is +∞ (half or more of the seeds never succeeded).
+    """
+    if not values:
+        return None
+    v = sorted(math.inf if x is None else float(x) for x in values)
+    n = len(v)
+    m = v[n // 2] if n % 2 else 0.5 * (v[n // 2 - 1] + v[n // 2])
+    return None if math.isinf(m) else m
 
 
 def _mean_std(values: list[float]) -> tuple[float, float] | None:
@@ -127,7 +143,6 @@ def baseline_rows(records: list[dict]) -> list[dict[str, Any]]:
     for (method, task, _), rs in sorted(groups.items()):
         rs = sorted(rs, key=lambda r: r["config"]["seed"])
         firsts = [r["first_success"] for r in rs]
-        hit = [f for f in firsts if f is not None]
         rows.append(
             {
                 "method": method,
@@ -151,9 +166,9 @@ def baseline_rows(records: list[dict]) -> list[dict[str, Any]]:
                 "first_success_steps": [None if f is None else f["env_steps"] for f in firsts],
                 "first_success_episodes": [None if f is None else f["episodes"] for f in firsts],
                 "first_eval_success_steps": [_first_eval_success(r["curve"]) for r in rs],
-                "steps_to_first_success": float(np.median([f["env_steps"] for f in hit]))
-                if hit
-                else None,
+                "steps_to_first_success": censored_median(
+                    [None if f is None else f["env_steps"] for f in firsts]
+                ),
                 "wall_time_s": _mean_std([r["wall_time_s"] for r in rs]),
                 "curves": [r["curve"] for r in rs],
             }
@@ -293,9 +308,10 @@ def efficiency(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """Sample-efficiency ratio per task: best RL steps to first success ÷ iLQG-LD's.
 
     "Best RL" is the RL row (any algorithm, with or without helpers, fine-tuned or not) with
-    the fewest true-plant steps to its first successful training episode (median over the
-    seeds that had one), the figure most favourable to RL. If no RL run succeeded, the ratio
-    is a lower bound: the largest RL budget ÷ iLQG-LD's steps.
+    the fewest true-plant steps to its first successful training episode, as the median over
+    its seeds with a seed that never succeeded counted as +∞ (:func:`censored_median`). If no
+    RL row has a finite median, the ratio is a lower bound: the largest RL budget ÷ iLQG-LD's
+    steps.
     """
     out: dict[str, Any] = {}
     for task in sorted({r["task"] for r in rows}):
@@ -349,23 +365,26 @@ def _fmt_steps(row: dict[str, Any]) -> tuple[str, str]:
         return ("0 (no learning)", "1") if hit else ("never (no learning)", "—")
     if not hit:
         return f"none in {max(row['true_plant_steps']):,}", "—"
-    med_s = int(np.median([h[0] for h in hit]))
-    med_e = int(np.median([h[1] for h in hit]))
     if n == 1:
-        return f"{med_s:,}", f"{med_e:,}"
-    lo, hi = min(h[0] for h in hit), max(h[0] for h in hit)
-    span = f", {lo:,}–{hi:,}" if len(hit) > 1 else ""
-    return f"{med_s:,} (median{span}; {len(hit)}/{n} seeds)", f"{med_e:,}"
+        return f"{hit[0][0]:,}", f"{hit[0][1]:,}"
+    med_s, med_e = censored_median(steps), censored_median(eps)
+    each = ", ".join("—" if x is None else f"{x:,}" for x in steps)
+    budget = max(row["true_plant_steps"])
+    s_txt = f"> {budget:,}" if med_s is None else f"{med_s:,.0f}"
+    e_txt = "—" if med_e is None else f"{med_e:,.0f}"
+    return f"{s_txt} (median of {n} seeds: {each})", e_txt
 
 
 def _fmt_eval(row: dict[str, Any]) -> str:
     if row["kind"] != "rl":
         return "—"  # the plan and every iLQG-LD episode already run the method's own policy
-    hits = [s for s in row["first_eval_success_steps"] if s is not None]
-    n = len(row["first_eval_success_steps"])
-    if not hits:
+    steps = row["first_eval_success_steps"]
+    if all(x is None for x in steps):
         return "none"
-    return f"{int(np.median(hits)):,} (median; {len(hits)}/{n} seeds)"
+    med = censored_median(steps)
+    each = ", ".join("—" if x is None else f"{x:,}" for x in steps)
+    head = f"> {max(row['true_plant_steps']):,}" if med is None else f"{med:,.0f}"
+    return f"{head} ({each})"
 
 
 def markdown_table(rows: list[dict[str, Any]], eff: dict[str, Any]) -> str:
@@ -405,14 +424,14 @@ def markdown_table(rows: list[dict[str, Any]], eff: dict[str, Any]) -> str:
             )
         elif e["bound"] == "lower":
             notes.append(
-                f"- {task}: sample-efficiency ratio > {e['ratio']:.0f} (no RL run succeeded within "
+                f"- {task}: sample-efficiency ratio > {e['ratio']:.0f} (no RL method's median seed succeeded within "
                 f"{e['rl_best']['no_success_within']:,} true-plant steps; iLQG-LD: {e['ilqgld_steps']:,.0f})"
             )
         elif e["ratio"] is not None:
             notes.append(
                 f"- {task}: sample-efficiency ratio {e['ratio']:.1f} ({e['rl_best']['method']} "
-                f"{e['rl_best']['steps']:,.0f} (median of {e['rl_best']['seeds']} seeds that "
-                f"succeeded) ÷ iLQG-LD {e['ilqgld_steps']:,.0f} true-plant steps to the first "
+                f"{e['rl_best']['steps']:,.0f} (median over seeds; {e['rl_best']['seeds']} succeeded) "
+                f"÷ iLQG-LD {e['ilqgld_steps']:,.0f} true-plant steps to the first "
                 "success)"
             )
     return text + ("\n" + "\n".join(notes) + "\n" if notes else "")

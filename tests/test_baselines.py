@@ -364,23 +364,23 @@ def test_fine_tune_from_nominal_counts_true_plant_steps_only(tmp_path):
 
 
 def test_efficiency_ratio_uses_the_best_rl_row():
-    """Best RL row = fewest steps to its first training success (median over the seeds that had
-    one): PPO's median of 1,000 and 3,000 is 2,000; ÷ iLQG-LD's 100 steps gives 20."""
-    from experiments.compare import efficiency
+    """Best RL row = fewest steps to its first training success, median over seeds with a seed
+    that never succeeded counted as +∞: PPO (1,000, 3,000, never) → 3,000; SAC (500, never,
+    never) → never, although its one success came first. 3,000 ÷ iLQG-LD's 100 steps = 30."""
+    from experiments.compare import censored_median, efficiency
 
     def rl(method, firsts):
-        hit = [f for f in firsts if f is not None]
         return {"method": method, "task": "b1", "kind": "rl", "first_success_steps": firsts,
-                "steps_to_first_success": float(np.median(hit)) if hit else None,
+                "steps_to_first_success": censored_median(firsts),
                 "true_plant_steps": [50_000] * len(firsts)}  # fmt: skip
 
-    rows = [
-        rl("PPO", [1000, None, 3000]),
-        rl("SAC", [None, None, None]),
-        {"method": "iLQG-LD", "task": "b1", "kind": "learn", "steps_to_first_success": 100.0},
-    ]
+    assert censored_median([1000, None, 3000]) == 3000.0
+    assert censored_median([500, None, None]) is None
+    assert censored_median([1000, 3000]) == 2000.0 and censored_median([1000, None]) is None
+    learn = {"method": "iLQG-LD", "task": "b1", "kind": "learn", "steps_to_first_success": 100.0}
+    rows = [rl("PPO", [1000, None, 3000]), rl("SAC", [500, None, None]), learn]
     e = efficiency(rows)["b1"]
-    assert e["ratio"] == 20.0 and e["bound"] is None
-    assert e["rl_best"] == {"method": "PPO", "steps": 2000.0, "seeds": "2/3"}
-    e = efficiency([rows[1], rows[2]])["b1"]  # no RL success: bound from the 50,000-step budget
+    assert e["ratio"] == 30.0 and e["bound"] is None
+    assert e["rl_best"] == {"method": "PPO", "steps": 3000.0, "seeds": "2/3"}
+    e = efficiency([rows[1], learn])["b1"]  # no median success: bound from the 50,000 budget
     assert e["ratio"] == 500.0 and e["bound"] == "lower"
