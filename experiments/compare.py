@@ -229,7 +229,8 @@ def learn_row(rec: dict[str, Any]) -> dict[str, Any]:
 
     True-plant steps are summed over the episodes in order (pre-training rollouts included);
     the first success is the first episode after which every phase of the task has had an
-    episode within ε_T. Final distance and J are those of the run's final rollout: the
+    episode within ε_T that aimed at the real bar: a pre-training rollout that lands near the
+    bar on its way to an artificial target does not count. Final distance and J are those of the run's final rollout: the
     record's ``final_distance_m`` and the env cost ``J_env`` of the best iLQG-LD episode
     (whose law the final rollout repeats on the deterministic env).
     """
@@ -243,8 +244,9 @@ def learn_row(rec: dict[str, Any]) -> dict[str, Any]:
     for i, e in enumerate(episodes):
         steps += int(e.get("env_steps", 0))
         d = _per_phase(e.get("final_distance_m"), e.get("phase"))
+        aimed = e.get("kind") != "pre-training"  # pre-training aims at artificial targets
         for k, v in d.items():
-            if v <= EPS_T:
+            if v <= EPS_T and aimed:
                 hit.setdefault(k, i)
         worst = max(d.values()) if d else None
         curve.append({"env_steps": steps, "episodes": i + 1, "final_distance_m": worst})

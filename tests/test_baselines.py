@@ -384,3 +384,36 @@ def test_efficiency_ratio_uses_the_best_rl_row():
     assert e["rl_best"] == {"method": "PPO", "steps": 3000.0, "seeds": "2/3"}
     e = efficiency([rows[1], learn])["b1"]  # no median success: bound from the 50,000 budget
     assert e["ratio"] == 500.0 and e["bound"] == "lower"
+
+
+def test_learn_row_counts_only_episodes_aimed_at_the_bar():
+    """A pre-training rollout that ends near the bar on its way to an artificial target is not
+    the method's success (measured: the first pre-training rollout of `brachiation learn
+    --task brachiation-1 --seed 0` ended 11.9 mm from the bar); the first iLQG-LD episode within
+    ε_T is, and the steps before it (pre-training included) are what it cost."""
+    from experiments.compare import learn_row
+
+    eps = [
+        {"kind": "pre-training", "phase": 1, "env_steps": 220, "final_distance_m": {"1": 0.012}},
+        {"kind": "pre-training", "phase": 1, "env_steps": 220, "final_distance_m": {"1": 0.09}},
+        {
+            "kind": "ilqg-ld",
+            "phase": 1,
+            "env_steps": 220,
+            "final_distance_m": {"1": 0.06},
+            "J_env": 30.0,
+        },
+        {
+            "kind": "ilqg-ld",
+            "phase": 1,
+            "env_steps": 220,
+            "final_distance_m": {"1": 0.005},
+            "J_env": 25.0,
+        },
+    ]
+    rec = {"config": {"task": "brachiation-1", "seed": 0}, "phases": [{"phase": 1}],
+           "episodes": eps, "final_distance_m": 0.005}  # fmt: skip
+    row = learn_row(rec)
+    assert row["steps_to_first_success"] == 880.0
+    assert row["first_success_episodes"] == [4]
+    assert row["true_plant_steps"] == [880]
