@@ -91,18 +91,19 @@ def rk4(f: Field, dt: float, substeps: int = 1) -> Field:
     return step_fn
 
 
-def step_rate(dynamics: Dynamics, x: Array, u: Array, dt: float, integrator: str) -> Array:
-    """Mean slope ``F`` of one step, ``x_{k+1} = x_k + Δt F``, for a batch ``(N, n_x)``.
+def step_rate(dynamics: Dynamics, dt: float, integrator: str) -> Callable[[Array, Array], Array]:
+    """The mean slope ``F(x, u)`` of one step, ``x_{k+1} = x_k + Δt F``, for batches ``(N, n_x)``.
 
-    Uses the dynamics' optional compiled ``step(x, u, dt, integrator)`` when it has one
-    (:class:`agents.control.types.Dynamics`), else ``f`` through :func:`rk4` / :func:`euler`.
+    Resolved once per phase (the rollout calls the returned function at every knot): the
+    dynamics' optional compiled ``step(x, u, dt, integrator)`` when it has one
+    (:class:`agents.control.types.Dynamics`), else ``f`` through the RK4 or Euler slope.
     """
     stepper = getattr(dynamics, "step", None)
     if stepper is not None:
-        return (stepper(x, u, dt, integrator) - x) / dt
+        return lambda x, u: (stepper(x, u, dt, integrator) - x) / dt
     if check_integrator(integrator) == "rk4":
-        return _rk4_rate(dynamics.f, x, u, dt)
-    return dynamics.f(x, u)
+        return lambda x, u: _rk4_rate(dynamics.f, x, u, dt)
+    return dynamics.f
 
 
 def discrete_step(

@@ -127,7 +127,6 @@ class FeedbackPlan:
         u_bar, x_bar, gains = self.u[phase], self.x[phase], self.L[phase]
         s = max(0.0, tau / dt)
         k = min(int(math.floor(s + 1e-9)), u_bar.shape[0] - 1)
-        out = np.empty(self.n_u)
         if not feedback:
             return np.clip(u_bar[k], self.u_min, self.u_max)
         x = np.ascontiguousarray(x, dtype=np.float64)
@@ -135,5 +134,6 @@ class FeedbackPlan:
             raise ValueError(f"x must have shape ({self.n_x},), got {x.shape}")
         frac = min(1.0, max(0.0, s - k))
         xk = x_bar[k] + frac * (x_bar[k + 1] - x_bar[k])
+        out = np.empty(self.n_u)
         _k.feedback_law(u_bar[k], gains[k], x, xk, self.u_min, self.u_max, out)
         return out

@@ -451,6 +451,7 @@ def rollout(
             s, e = starts[j], starts[j + 1]
             X = np.empty((N + 1, na, n_x))
             X[0] = x_start
+            rate = step_rate(ph.dynamics, dt, ph.integrator)  # resolved once per phase
             if closed:
                 xbar = np.ascontiguousarray(x_nom[j], dtype=float)  # type: ignore[index]
                 Lj = np.ascontiguousarray(L[s:e])  # type: ignore[index]
@@ -464,14 +465,14 @@ def rollout(
                     U = np.empty((N, na, n_u))
                     _k.feedback_row(X, 0, U_ff, xbar, Lj, umin, umax, U)
                     for k in range(N):
-                        F = step_rate(ph.dynamics, X[k], U[k], dt, ph.integrator)
+                        F = rate(X[k], U[k])
                         _k.advance(X, k, F, dt)
                         if k + 1 < N:
                             _k.feedback_row(X, k + 1, U_ff, xbar, Lj, umin, umax, U)
             else:
                 U = np.repeat(np.clip(u[s:e], umin, umax)[:, None, :], na, axis=1)
                 for k in range(N):
-                    F = step_rate(ph.dynamics, X[k], U[k], dt, ph.integrator)
+                    F = rate(X[k], U[k])
                     _k.advance(X, k, F, dt)
             # running cost Σ_k h(x_k, u_k) Δt_j (eq. 16), one batched call
             h = ph.running_cost.h(X[:-1].reshape(N * na, n_x), U.reshape(N * na, n_u))
