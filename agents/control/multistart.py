@@ -143,7 +143,7 @@ def solve_many(
 
     The results are in job order and do not depend on ``workers``.
     """
-    return _map(_solve_one, list(jobs), resolve_workers(workers), on_done)
+    return parallel_map(_solve_one, jobs, workers, on_done)
 
 
 def _map(fn, jobs: list, workers: int, on_done: Callable[[], None] | None) -> list:
@@ -205,10 +205,10 @@ def solve_multistart_batch(
         raise ValueError("starts must hold at least one initial guess for every problem")
     s = settings or ILQRSettings()
     ms = multistart or MultiStartSettings()
-    workers = resolve_workers(ms.workers)
+    workers = ms.workers
     screen = dataclasses.replace(s, max_iter=min(ms.screen_iter, s.max_iter), warn=False)
     jobs = [(pr, u0, screen) for pr, starts in items for u0 in starts]
-    flat = _map(_solve_one, jobs, workers, on_done)
+    flat = solve_many(jobs, workers, on_done)
     firsts, off = [], 0
     for _, starts in items:
         firsts.append(flat[off : off + len(starts)])
@@ -219,7 +219,7 @@ def solve_multistart_batch(
         order = sorted(range(len(first)), key=lambda i: (screened[i], i))[: ms.keep]
         orders.append(order)
         pending += [(b, i) for i in order if first[i].status == 2]  # hit the screening cap
-    cont = _map(_solve_one, [(items[b][0], firsts[b][i], s) for b, i in pending], workers, on_done)
+    cont = solve_many([(items[b][0], firsts[b][i], s) for b, i in pending], workers, on_done)
     continued = dict(zip(pending, cont, strict=True))
     out = []
     for b, first in enumerate(firsts):
