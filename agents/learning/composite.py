@@ -59,10 +59,10 @@ def nmse(y: Array, y_hat: Array) -> float:
 class ResidualDynamics:
     """Composite model ``f_c = f̃ + f̄`` of eq. (8): nominal model + learned residual in f.
 
-    The residual model maps ``z = (x; u)`` to the correction of ``rows`` of ``dx/dt`` (for
-    the brachiator's mass error: the two joint accelerations, paper Sect. 4). Any object
+    The residual model maps ``z = (x; u)[inputs]`` to the correction of ``rows`` of ``dx/dt``
+    (for the brachiator's mass error: the two joint accelerations, paper Sect. 4). Any object
     with ``predict(Z, cutoff) -> Y (N, r)`` and ``predict_J(Z, cutoff) -> (Y, J (N, r,
-    n_x + n_u))`` works, e.g.
+    n_in))`` works, e.g.
     :class:`agents.learning.lwpr.LWPR`; its Jacobian is split into the ``∂/∂x`` and ``∂/∂u`` blocks
     (eqs. 14-15) and added to the nominal ``f_x``, ``f_u``.
 
@@ -71,50 +71,73 @@ class ResidualDynamics:
         residual: The learned model ``f̄``.
         rows: State rows the residual corrects (default ``(2, 3)``: ``ddq``).
         cutoff: Activation cutoff passed to the residual's ``predict_J``.
+        inputs: Indices into ``z = (x; u)`` the residual takes (default all ``n_x + n_u``).
     """
 
-    def __init__(self, nominal, residual, rows=(2, 3), cutoff: float = 0.001) -> None:
+    def __init__(
+        self,
+        nominal: Any,
+        residual: Any,
+        rows: Sequence[int] = (2, 3),
+        cutoff: float = 0.001,
+        inputs: Sequence[int] | None = None,
+    ) -> None:
         self.nominal = nominal
         self.residual = residual
-        self.rows = tuple(int(r) for r in rows)
-        self.cutoff = float(cutoff)
         self.n_x, self.n_u = int(nominal.n_x), int(nominal.n_u)
+        n_z = self.n_x + self.n_u
+        self.rows = tuple(int(r) for r in rows)
         if not self.rows or not all(0 <= r < self.n_x for r in self.rows):
             raise ValueError(f"rows must index the state (0..{self.n_x - 1}), got {rows!r}")
-        for attr in ("n_in", "n_out"):
-            if hasattr(residual, attr):
-                want = self.n_x + self.n_u if attr == "n_in" else len(self.rows)
-                if int(getattr(residual, attr)) != want:
-                    raise ValueError(
-                        f"residual.{attr} must be {want}, got {getattr(residual, attr)}"
-                    )
+        self.inputs = tuple(range(n_z)) if inputs is None else tuple(int(i) for i in inputs)
+        if not self.inputs or not all(0 <= i < n_z for i in self.inputs):
+            raise ValueError(f"inputs must index z = (x; u) (0..{n_z - 1}), got {inputs!r}")
+        self.cutoff = float(cutoff)
+        for attr, want in (("n_in", len(self.inputs)), ("n_out", len(self.rows))):
+            if hasattr(residual, attr) and int(getattr(residual, attr)) != want:
+                raise ValueError(f"residual.{attr} must be {want}, got {getattr(residual, attr)}")
+        self._inputs = np.array(self.inputs, dtype=np.int64)
+        self._rows = np.array(self.rows, dtype=np.int64)
 
-    def _z(self, x: Array, u: Array) -> tuple[Array, bool]:
+    def _batch(self, x: Array, u: Array) -> tuple[Array, Array, bool]:
         x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
         single = x.ndim == 1
         xb, ub = np.atleast_2d(x), np.atleast_2d(u)
         if ub.shape[0] == 1 and xb.shape[0] > 1:
             ub = np.broadcast_to(ub, (xb.shape[0], ub.shape[1]))
-        return np.concatenate([xb, ub], axis=1), single
+        return np.ascontiguousarray(xb), np.ascontiguousarray(ub), single
+
+    def _zb(self, xb: Array, ub: Array) -> Array:
+        """:meth:`z` of arrays already through :meth:`_batch`."""
+        return np.ascontiguousarray(np.concatenate([xb, ub], axis=1)[:, self._inputs])
+
+    def z(self, x: Array, u: Array) -> Array:
+        """Residual inputs ``(x; u)[inputs]`` for a batch, ``(N, n_in)``."""
+        xb, ub, _ = self._batch(x, u)
+        return self._zb(xb, ub)
+
+    def _jz(self, J: Array) -> Array:
+        """The residual's Jacobian ``(N, r, n_in)`` scattered into the columns of ``z = (x; u)``."""
+        jz = np.zeros((J.shape[0], len(self.rows), self.n_x + self.n_u))
+        jz[:, :, self._inputs] = J
+        return jz
 
     def f(self, x: Array, u: Array) -> Array:
         """``f̃ + f̄``."""
-        z, single = self._z(x, u)
-        out = np.array(self.nominal.f(z[:, : self.n_x], z[:, self.n_x :]), dtype=float)
-        out[:, self.rows] += self.residual.predict(z, self.cutoff)
+        xb, ub, single = self._batch(x, u)
+        out = np.array(self.nominal.f(xb, ub), dtype=float)
+        out[:, self._rows] += self.residual.predict(self._zb(xb, ub), self.cutoff)
         return out[0] if single else out
 
     def linearize(self, x: Array, u: Array) -> tuple[Array, Array, Array]:
         """``(f, f_x, f_u)`` of the composite model."""
-        z, single = self._z(x, u)
-        f, fx, fu = (
-            np.array(a, dtype=float)
-            for a in self.nominal.linearize(z[:, : self.n_x], z[:, self.n_x :])
-        )
-        y, jac = self.residual.predict_J(z, self.cutoff)
-        f[:, self.rows] += y
-        fx[:, self.rows, :] += jac[:, :, : self.n_x]
-        fu[:, self.rows, :] += jac[:, :, self.n_x :]
+        xb, ub, single = self._batch(x, u)
+        f, fx, fu = (np.array(a, dtype=float) for a in self.nominal.linearize(xb, ub))
+        y, J = self.residual.predict_J(self._zb(xb, ub), self.cutoff)
+        jz = self._jz(J)
+        f[:, self._rows] += y
+        fx[:, self._rows, :] += jz[:, :, : self.n_x]
+        fu[:, self._rows, :] += jz[:, :, self.n_x :]
         if single:
             return f[0], fx[0], fu[0]
         return f, fx, fu
@@ -146,7 +169,7 @@ class CompiledStep:
         self.substeps = int(substeps)
 
 
-class StepResidualDynamics:
+class StepResidualDynamics(ResidualDynamics):
     """Composite model on the discrete step: ``x_{k+1} = F̃(x_k, u_k) + Δt P f̄(z_k)`` (iLQG-LD).
 
     ``F̃`` is the nominal model's step with the phase's integrator (its compiled ``step`` hook
@@ -160,7 +183,8 @@ class StepResidualDynamics:
 
     The residual model needs ``predict(Z, cutoff)`` and ``predict_J(Z, cutoff)`` (e.g.
     :class:`agents.learning.lwpr.LWPR`); with ``compiled_step`` and an LWPR residual the
-    solver's closed-loop rollout runs as one compiled call per phase.
+    solver's closed-loop rollout runs as one compiled call per phase. ``f``/``linearize`` are
+    :class:`ResidualDynamics`' continuous-time ``f̃ + E f̄`` (the solver uses the discrete hooks).
 
     Args:
         nominal: The analytic model ``f̃`` (a :class:`agents.control.types.Dynamics`).
@@ -183,13 +207,7 @@ class StepResidualDynamics:
         cutoff: float = 0.001,
         compiled_step: CompiledStep | None = None,
     ) -> None:
-        self.nominal = nominal
-        self.residual = residual
-        self.n_x, self.n_u = int(nominal.n_x), int(nominal.n_u)
-        n_z = self.n_x + self.n_u
-        self.rows = tuple(int(r) for r in rows)
-        if not self.rows or not all(0 <= r < self.n_x for r in self.rows):
-            raise ValueError(f"rows must index the state (0..{self.n_x - 1}), got {rows!r}")
+        super().__init__(nominal, residual, rows, cutoff, inputs)
         if coupled_rows is None:
             coupled = (-1,) * len(self.rows)
         else:
@@ -200,16 +218,7 @@ class StepResidualDynamics:
                 f"got {coupled_rows!r}"
             )
         self.coupled_rows = coupled
-        self.inputs = tuple(range(n_z)) if inputs is None else tuple(int(i) for i in inputs)
-        if not self.inputs or not all(0 <= i < n_z for i in self.inputs):
-            raise ValueError(f"inputs must index z = (x; u) (0..{n_z - 1}), got {inputs!r}")
-        self.cutoff = float(cutoff)
-        for attr, want in (("n_in", len(self.inputs)), ("n_out", len(self.rows))):
-            if hasattr(residual, attr) and int(getattr(residual, attr)) != want:
-                raise ValueError(f"residual.{attr} must be {want}, got {getattr(residual, attr)}")
         self.compiled_step = compiled_step
-        self._inputs = np.array(self.inputs, dtype=np.int64)
-        self._rows = np.array(self.rows, dtype=np.int64)
         self._coupled = np.array(self.coupled_rows, dtype=np.int64)
         # P: (n_x, r) maps one residual output onto the state, as a function of Δt
         self._P1 = np.zeros((self.n_x, len(self.rows)))  # × Δt
@@ -226,19 +235,6 @@ class StepResidualDynamics:
         return getattr(self.nominal, name)
 
     # ------------------------------------------------------------------ helpers
-    def _batch(self, x: Array, u: Array) -> tuple[Array, Array, bool]:
-        x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
-        single = x.ndim == 1
-        xb, ub = np.atleast_2d(x), np.atleast_2d(u)
-        if ub.shape[0] == 1 and xb.shape[0] > 1:
-            ub = np.broadcast_to(ub, (xb.shape[0], ub.shape[1]))
-        return np.ascontiguousarray(xb), np.ascontiguousarray(ub), single
-
-    def z(self, x: Array, u: Array) -> Array:
-        """Residual inputs ``(x; u)[inputs]`` for a batch, ``(N, n_in)``."""
-        xb, ub, _ = self._batch(x, u)
-        return np.ascontiguousarray(np.concatenate([xb, ub], axis=1)[:, self._inputs])
-
     def _map(self, dt: float) -> Array:
         """``P(Δt) = Δt P1 + Δt² P2`` ``(n_x, r)``: state change per unit residual."""
         return dt * self._P1 + dt * dt * self._P2
@@ -246,6 +242,10 @@ class StepResidualDynamics:
     def nominal_step(self, x: Array, u: Array, dt: float, integrator: str) -> Array:
         """``F̃(x, u)`` for a batch, ``(N, n_x)``."""
         xb, ub, _ = self._batch(x, u)
+        return self._nominal_step(xb, ub, dt, integrator)
+
+    def _nominal_step(self, xb: Array, ub: Array, dt: float, integrator: str) -> Array:
+        """:meth:`nominal_step` of arrays already through :meth:`_batch`."""
         stepper = getattr(self.nominal, "step", None)
         if stepper is not None:
             return np.asarray(stepper(xb, ub, dt, integrator), dtype=float)
@@ -272,8 +272,8 @@ class StepResidualDynamics:
         """The composite step ``F̃(x, u) + P(Δt) f̄(z)`` for a batch (the solver's hook)."""
         check_integrator(integrator)
         xb, ub, single = self._batch(x, u)
-        out = self.nominal_step(xb, ub, dt, integrator)
-        out = out + self.residual.predict(self.z(xb, ub), self.cutoff) @ self._map(dt).T
+        out = self._nominal_step(xb, ub, dt, integrator)
+        out = out + self.residual.predict(self._zb(xb, ub), self.cutoff) @ self._map(dt).T
         return out[0] if single else out
 
     def discrete_jacobians(
@@ -287,10 +287,9 @@ class StepResidualDynamics:
         """
         xb, ub, _ = self._batch(x, u)
         d_dt, A, B = discrete_jacobians(self.nominal, xb, ub, dt, integrator)
-        y, J = self.residual.predict_J(self.z(xb, ub), self.cutoff)
+        y, J = self.residual.predict_J(self._zb(xb, ub), self.cutoff)
         Pm = self._map(dt)
-        jz = np.zeros((xb.shape[0], len(self.rows), self.n_x + self.n_u))
-        jz[:, :, self._inputs] = J
+        jz = self._jz(J)
         A = A + np.einsum("ir,nrj->nij", Pm, jz[:, :, : self.n_x])
         B = B + np.einsum("ir,nrj->nij", Pm, jz[:, :, self.n_x :])
         d_dt = d_dt + y @ (self._P1 + 2.0 * dt * self._P2).T
@@ -333,36 +332,14 @@ class StepResidualDynamics:
             return X, U
         X[0] = x0
         for k in range(n):
-            for a in range(na):
-                _ck.feedback_law(uff[k, a], gains[k], X[k, a], xbar[k], u_min, u_max, U[k, a])
+            _ck.feedback_row(X, k, uff, xbar, gains, u_min, u_max, U)
             X[k + 1] = self.step(X[k], U[k], dt, integrator)
         return X, U
 
     def f(self, x: Array, u: Array) -> Array:
         """Continuous-time approximation ``f̃ + E f̄`` (the solver uses :meth:`step`)."""
-        xb, ub, single = self._batch(x, u)
-        out = np.array(self.nominal.f(xb, ub), dtype=float)
-        out[:, self._rows] += self.residual.predict(self.z(xb, ub), self.cutoff)
-        return out[0] if single else out
+        return super().f(x, u)
 
     def linearize(self, x: Array, u: Array) -> tuple[Array, Array, Array]:
         """Continuous-time approximation of ``(f, f_x, f_u)`` (the solver uses the discrete hook)."""
-        xb, ub, single = self._batch(x, u)
-        f, fx, fu = (np.array(a, dtype=float) for a in self.nominal.linearize(xb, ub))
-        y, J = self.residual.predict_J(self.z(xb, ub), self.cutoff)
-        jz = np.zeros((xb.shape[0], len(self.rows), self.n_x + self.n_u))
-        jz[:, :, self._inputs] = J
-        f[:, self._rows] += y
-        fx[:, self._rows, :] += jz[:, :, : self.n_x]
-        fu[:, self._rows, :] += jz[:, :, self.n_x :]
-        if single:
-            return f[0], fx[0], fu[0]
-        return f, fx, fu
-
-    def f_x(self, x: Array, u: Array) -> Array:
-        """``∂f/∂x`` of :meth:`linearize`."""
-        return self.linearize(x, u)[1]
-
-    def f_u(self, x: Array, u: Array) -> Array:
-        """``∂f/∂u`` of :meth:`linearize`."""
-        return self.linearize(x, u)[2]
+        return super().linearize(x, u)
