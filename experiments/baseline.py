@@ -19,14 +19,14 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from agents.baselines.evaluate import ALGO_NAMES
+from agents.baselines.evaluate import ALGO_NAMES, VEC_ENVS
 from agents.baselines.sweep import BACKENDS, run_sweep
 from agents.baselines.tasks import TASK_NAMES
 from agents.baselines.train import BaselineConfig
 from brachiation_env.constants import MODEL_NAMES
 
-from .options import check_choice, check_seed, seed_arg
-from .records import read_json, write_json
+from .options import check_choice, check_positive_int, check_seed, seed_arg
+from .records import to_jsonable, write_json
 
 __all__ = ["HELP", "BaselineRun", "add_arguments", "from_args", "run", "run_job"]
 
@@ -56,10 +56,7 @@ class BaselineRun:
         if len(set(labels)) != len(labels):
             raise ValueError(f"runs must differ in task, algorithm or seed, got {labels}")
         check_choice("backend", self.backend, BACKENDS)
-        if self.workers is not None and (
-            isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1
-        ):
-            raise ValueError(f"workers must be None or an int >= 1, got {self.workers!r}")
+        check_positive_int("workers", self.workers, optional=True)
         for r in self.runs:
             check_seed(r.seed)
 
@@ -114,9 +111,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--eval-freq", type=int, default=None, help="env steps between evaluations")
     parser.add_argument("--n-eval-episodes", type=int, default=1, help="episodes per evaluation")
-    parser.add_argument(
-        "--vec-env", choices=("dummy", "subproc"), default="dummy", help="training VecEnv"
-    )
+    parser.add_argument("--vec-env", choices=VEC_ENVS, default="dummy", help="training VecEnv")
     parser.add_argument("--config", default=None, help="YAML hyperparameter file (zoo format)")
     parser.add_argument(
         "--workers", type=int, default=None, help="parallel runs of a sweep (default: CPU count)"
@@ -207,7 +202,7 @@ def _write_job(out: Path, record: dict[str, Any]) -> dict[str, Any]:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(data)
     write_json(out / "results.json", record["results"])
-    return read_json(out / "results.json")
+    return to_jsonable(record["results"])  # what results.json now holds
 
 
 def run(config: BaselineRun, out: Path) -> list[dict[str, Any]]:
@@ -264,24 +259,12 @@ def print_table(results: list[dict[str, Any]]) -> None:
 
 
 def _main(argv: list[str] | None = None) -> int:
-    """``python -m experiments.baseline``: the same command outside the ``brachiation`` runner."""
-    from .options import draw_seed
-    from .records import run_folder
+    """``python -m experiments.baseline``: ``brachiation baseline`` (:func:`experiments.cli.main`)."""
+    import sys
 
-    parser = argparse.ArgumentParser(prog="brachiation baseline", description=HELP)
-    add_arguments(parser)
-    parser.add_argument("--seed", type=seed_arg, default=None, help="random seed")
-    parser.add_argument("--out", default="runs/baseline", help="output folder")
-    parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
-    args = parser.parse_args(argv)
-    if args.seed is None:
-        args.seed = draw_seed()
-    config = from_args(args)
-    with run_folder(args.out, args.overwrite) as tmp:
-        print(f"seed: {args.seed}")
-        run(config, tmp)
-    print(f"wrote {args.out}")
-    return 0
+    from .cli import main
+
+    return main(["baseline", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

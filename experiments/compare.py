@@ -21,13 +21,14 @@ a lower bound when no RL run succeeded within its budget.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from brachiation_env.hybrid import GRASP_TOLERANCE
 
 from .options import check_seed
 from .records import read_json, write_json
@@ -36,8 +37,8 @@ __all__ = ["HELP", "CompareConfig", "add_arguments", "from_args", "run", "collec
 
 HELP = "table and plots of the RL baselines beside nominal-model iLQR and iLQG-LD"
 
-#: ε_T [m] (SEED §4.1): a grasp succeeds within it.
-EPS_T = 0.04
+#: ε_T [m] (SEED §4.1): a grasp succeeds within it (the env's grasp tolerance).
+EPS_T = GRASP_TOLERANCE
 
 
 @dataclass(frozen=True)
@@ -143,6 +144,7 @@ def baseline_rows(records: list[dict]) -> list[dict[str, Any]]:
     for (method, task, _), rs in sorted(groups.items()):
         rs = sorted(rs, key=lambda r: r["config"]["seed"])
         firsts = [r["first_success"] for r in rs]
+        first_steps = [None if f is None else f["env_steps"] for f in firsts]
         rows.append(
             {
                 "method": method,
@@ -163,12 +165,10 @@ def baseline_rows(records: list[dict]) -> list[dict[str, Any]]:
                     ),
                     default=None,
                 ),
-                "first_success_steps": [None if f is None else f["env_steps"] for f in firsts],
+                "first_success_steps": first_steps,
                 "first_success_episodes": [None if f is None else f["episodes"] for f in firsts],
                 "first_eval_success_steps": [_first_eval_success(r["curve"]) for r in rs],
-                "steps_to_first_success": censored_median(
-                    [None if f is None else f["env_steps"] for f in firsts]
-                ),
+                "steps_to_first_success": censored_median(first_steps),
                 "wall_time_s": _mean_std([r["wall_time_s"] for r in rs]),
                 "curves": [r["curve"] for r in rs],
             }
@@ -507,7 +507,7 @@ def run(config: CompareConfig, out: Path) -> dict[str, Any]:
         "rows": [{k: v for k, v in r.items() if k != "curves"} for r in rows],
         "efficiency": eff,
     }
-    write_json(out / "results.json", json.loads(json.dumps(record, default=str)))
+    write_json(out / "results.json", record)
     plot_curves(rows, out / "learning_curves.png")
     print(table)
     return record

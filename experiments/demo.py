@@ -21,7 +21,13 @@ import numpy as np
 from brachiation_env.constants import ENV_ID, MAX_EPISODE_STEPS
 from brachiation_env.env import ENV_DEFAULTS
 
-from .options import check_env_id, check_positive_finite, check_seed, env_id_arg
+from .options import (
+    check_env_id,
+    check_positive_finite,
+    check_positive_int,
+    check_seed,
+    env_id_arg,
+)
 from .records import write_json
 
 __all__ = ["HELP", "DemoConfig", "add_arguments", "from_args", "run"]
@@ -60,8 +66,7 @@ class DemoConfig:
                 f"seconds must be at most {MAX_SECONDS:g} (the registered episode length), "
                 f"got {self.seconds!r}"
             )
-        if isinstance(self.frames, bool) or not isinstance(self.frames, int) or self.frames < 1:
-            raise ValueError(f"frames must be an int >= 1, got {self.frames!r}")
+        check_positive_int("frames", self.frames)
         check_seed(self.seed)
 
 

@@ -26,6 +26,7 @@ __all__ = [
     "env_id_arg",
     "check_choice",
     "check_positive_finite",
+    "check_positive_int",
     "literal_choices",
 ]
 
@@ -92,3 +93,12 @@ def check_positive_finite(name: str, value: Any) -> None:
         raise TypeError(f"{name} must be a finite number > 0, got {value!r}")
     if not (math.isfinite(float(value)) and value > 0):
         raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+
+
+def check_positive_int(name: str, value: Any, optional: bool = False) -> None:
+    """``ValueError`` unless ``value`` is an int >= 1 (or ``None`` when ``optional``)."""
+    if optional and value is None:
+        return
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        none = "None or " if optional else ""
+        raise ValueError(f"{name} must be {none}an int >= 1, got {value!r}")

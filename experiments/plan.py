@@ -30,7 +30,7 @@ from brachiation_env.constants import DEFAULT_MASS_CHANGE, ENV_ID, MODEL_NAMES, 
 from brachiation_env.hybrid import DEFAULT_BARS, task_phases
 from brachiation_env.params import BrachiatorParams, nominal_params, true_params
 
-from .options import check_choice, check_seed, literal_choices
+from .options import check_choice, check_positive_int, check_seed, literal_choices
 from .records import TRAJECTORY_SCHEMA, write_json, write_npz
 
 __all__ = [
@@ -67,12 +67,9 @@ class PlanConfig:
     workers: int | None = None  # worker processes of the multi-start (None: one per core)
 
     def __post_init__(self) -> None:
-        if isinstance(self.starts, bool) or not isinstance(self.starts, int) or self.starts < 1:
-            raise ValueError(f"starts must be an int >= 1, got {self.starts!r}")
-        if self.workers is not None and (
-            isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1
-        ):
-            raise ValueError(f"workers must be an int >= 1, got {self.workers!r}")
+        check_positive_int("starts", self.starts)
+        if self.workers is not None:
+            check_positive_int("workers", self.workers)
         check_choice("plan_model", self.plan_model, MODEL_NAMES)
         check_choice("plant", self.plant, MODEL_NAMES)
         check_choice("task", self.task, TASKS)

@@ -22,7 +22,7 @@ pytest.importorskip("yaml")
 import brachiation_env
 from agents.baselines.evaluate import load_agent
 from agents.baselines.sweep import ray_available, run_sweep
-from agents.baselines.tasks import PAPER_BARS, make_task_env, task_spec
+from agents.baselines.tasks import GRASP_TOLERANCE_M, PAPER_BARS, make_task_env, task_spec
 from agents.baselines.train import load_hyperparams
 from agents.baselines.wrappers import PotentialShaping
 from experiments import baseline
@@ -112,6 +112,15 @@ def test_paper_bars_are_the_env_defaults():
     """The tasks cut the env's own default bars (documented in the env's Arguments table)."""
     env = gym.make(brachiation_env.ENV_ID)
     assert env.unwrapped.bars == PAPER_BARS
+
+
+def test_grasp_tolerance_is_the_envs():
+    """``agents.baselines`` may not import ``brachiation_env.hybrid``: its ε_T copy is pinned here
+    to the env's grasp tolerance (0.04 m, SEED §4.1) and the env's default ``grasp_tolerance``."""
+    from brachiation_env.hybrid import GRASP_TOLERANCE
+
+    assert GRASP_TOLERANCE_M == GRASP_TOLERANCE == 0.04
+    assert gym.make(brachiation_env.ENV_ID).unwrapped.grasp_tolerance == GRASP_TOLERANCE_M
 
 
 def test_task_start_distance_and_time_limit_end():

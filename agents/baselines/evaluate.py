@@ -27,10 +27,13 @@ __all__ = [
     "evaluate_agent",
     "load_agent",
     "ALGO_NAMES",
+    "VEC_ENVS",
     "algo_class",
 ]
 
 ALGO_NAMES: tuple[str, ...] = ("ppo", "sac", "td3")
+#: SB3 ``VecEnv`` kinds of :func:`make_vec_env`: ``DummyVecEnv`` or ``SubprocVecEnv``.
+VEC_ENVS: tuple[str, ...] = ("dummy", "subproc")
 
 
 def algo_class(algo: str) -> Any:
@@ -100,7 +103,7 @@ def make_vec_env(
     """
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-    if vec_env not in ("dummy", "subproc"):
+    if vec_env not in VEC_ENVS:
         raise ValueError(f"vec_env must be 'dummy' or 'subproc', got {vec_env!r}")
     plant = spec.model if model is None else model
     mass = spec.mass_change if plant == "true" else None

@@ -26,8 +26,11 @@ from typing import Any
 
 import numpy as np
 
+from brachiation_env.constants import MODEL_NAMES
+
 from .evaluate import (
     ALGO_NAMES,
+    VEC_ENVS,
     AgentSpec,
     Evaluation,
     _episode_record,
@@ -99,7 +102,7 @@ class BaselineConfig:
             raise ValueError(f"algo must be one of {ALGO_NAMES}, got {self.algo!r}")
         if self.task not in TASK_NAMES:
             raise ValueError(f"task must be one of {TASK_NAMES}, got {self.task!r}")
-        if self.model not in ("true", "nominal"):
+        if self.model not in MODEL_NAMES:
             raise ValueError(f"model must be 'true' or 'nominal', got {self.model!r}")
         for name in ("timesteps", "eval_freq"):
             v = getattr(self, name)
@@ -109,7 +112,7 @@ class BaselineConfig:
             raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
         if self.from_nominal is not None and self.model != "true":
             raise ValueError("from_nominal fine-tunes on the true plant; use model='true'")
-        if self.vec_env not in ("dummy", "subproc"):
+        if self.vec_env not in VEC_ENVS:
             raise ValueError(f"vec_env must be 'dummy' or 'subproc', got {self.vec_env!r}")
 
     @property
@@ -432,6 +435,8 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
     (out / "curve.csv").unlink(missing_ok=True)
     task = config.task_spec
     pretraining = None
+    hp = load_hyperparams(config.algo, config.task, config.config_file)
+    hp.update(config.overrides)
     if config.from_nominal is not None:
         src = load_agent(config.from_nominal)
         if src.spec.model != "nominal" or src.spec.task != task or src.spec.algo != config.algo:
@@ -441,13 +446,9 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
                 f"{src.spec.task.label}"
             )
         spec = replace(src.spec, model="true", mass_change=config.mass_change)
-        hp = load_hyperparams(config.algo, config.task, config.config_file)
-        hp.update(config.overrides)
         pretraining = _pretraining_record(Path(config.from_nominal))
         src.env.close()
     else:
-        hp = load_hyperparams(config.algo, config.task, config.config_file)
-        hp.update(config.overrides)
         wrappers = hp.get("env_wrapper") or []
         wrapper_names(wrappers)  # validate
         if not config.helpers:
@@ -515,7 +516,7 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
     eval_env.close()
     return BaselineResult(
         config=config,
-        hyperparams={k: v for k, v in hp.items()},
+        hyperparams=dict(hp),
         agent=spec,
         timesteps=int(model.num_timesteps),
         curve=cb.curve,
