@@ -34,6 +34,7 @@ from agents.brachiation.learning import (
     LearningSettings,
     TrueOptimum,
     true_optimum,
+    true_optimum_nmse,
 )
 from brachiation_env.constants import DEFAULT_MASS_CHANGE, ENV_ID
 from brachiation_env.hybrid import DEFAULT_BARS, task_phases
@@ -158,22 +159,15 @@ def run_learn(cfg: LearnConfig, out: Path) -> dict[str, Any]:
     agent = ILQGLDAgent(env, cfg.phases, cfg.settings, seed=cfg.seed)
     bar = tqdm(desc=f"iLQG-LD {cfg.task}", unit=" episode", disable=not cfg.progress)
     records: list[dict[str, Any]] = []
-    current = {"phase": cfg.phases[0]}
 
     def callback(e) -> None:
         bar.update(1)
         bar.set_postfix(err=f"{e.final_distance_m * 1e3:.1f}mm", refresh=False)
 
     specs = task_phases(bars)
+    agent.learn(callback=callback, evaluate=opts)
     for j in cfg.phases:
-        current["phase"] = j
-        single = ILQGLDAgent(env, (j,), cfg.settings, seed=cfg.seed)
-        single.learn(callback=callback, evaluate=opts)
-        agent.results.update(single.results)
-        agent.models.update(single.models)
-        agent.laws.update(single.laws)
-        agent.num_timesteps += single.num_timesteps
-        for e in single.results[j].result.episodes:
+        for e in agent.results[j].result.episodes:
             records.append(
                 {
                     "index": len(records), "kind": e.kind, "phase": j, "env_steps": e.env_steps,
@@ -208,8 +202,6 @@ def run_learn(cfg: LearnConfig, out: Path) -> dict[str, Any]:
             t_off = float(arrays["t"][-1][-1])
         worst = max(worst, math.inf if executed is None else executed)
         if j in opts:
-            from agents.brachiation.learning import true_optimum_nmse
-
             final_nmse[str(j)] = true_optimum_nmse(pl.composite, opts[j])
         best = pl.result.best
         phases.append(
@@ -218,7 +210,8 @@ def run_learn(cfg: LearnConfig, out: Path) -> dict[str, Any]:
                 "bar_interval_m": specs[j].interval,
                 "planned_final_distance_m": None if best is None else best.predicted_error,
                 "executed_final_distance_m": executed, "grasped": grasped,
-                "nominal_plan_distance_m": _nominal_distance(records, j),
+                # None: Algorithm 2 runs no nominal real-target plan (`brachiation plan` does)
+                "nominal_plan_distance_m": None,
                 "true_optimum_distance_m": opts[j].distance_m if j in opts else None,
                 "ilqgld_episodes": pl.result.n_ilqgld, "converged": pl.result.converged,
                 "stop_reason": pl.result.reason, "env_steps": pl.result.env_steps,
@@ -259,11 +252,6 @@ def run_learn(cfg: LearnConfig, out: Path) -> dict[str, Any]:
             + (f", nMSE {final_nmse[str(p['phase'])]:.2e}" if str(p["phase"]) in final_nmse else "")
         )
     return summary
-
-
-def _nominal_distance(records: list[dict[str, Any]], j: int) -> float | None:
-    """None: Algorithm 2 runs no nominal real-target plan (``brachiation plan`` measures it)."""
-    return None
 
 
 def _figure(records: list[dict[str, Any]], path: Path) -> None:

@@ -246,3 +246,27 @@ def test_reproduce_quick_report_and_resume(tmp_path):
     assert (out / "brachiation-1" / "results.json").read_text() == stamp
     assert res2["brachiation-1"] == res["brachiation-1"]
     assert not list(out.glob(".*tmp*"))  # no half-written experiment folder
+
+
+def test_residual_learner_sets_norm_out_once_from_the_targets():
+    """``norm_out_from_data``: the first ``train_all`` sets LWPR's norm_out to the std of the
+    stored targets (reference: numpy's std of :meth:`ResidualLearner.data`), later ones keep
+    it; without the flag norm_out stays LWPR's default 1."""
+    gen = np.random.default_rng(5)
+    x = gen.uniform(-1.0, 1.0, (40, 2))
+    u = gen.uniform(-U_MAX, U_MAX, (40, 1))
+    xn = rk4(HeavyPendulum().f, DT, substeps=2)(x, u)
+    plain = make_learner()
+    plain.add(x, u, xn, DT, passes=0)
+    plain.train_all(1)
+    np.testing.assert_array_equal(plain.lwpr.norm_out, [1.0])
+    comp = make_learner().composite
+    learner = ResidualLearner(comp, "rk4", norm_out_from_data=True)
+    learner.add(x[:20], u[:20], xn[:20], DT, passes=0)
+    learner.train_all(1)
+    want = learner.data()[1].std(axis=0)
+    assert want[0] > 0.1, want  # a real scale, not the floor
+    np.testing.assert_allclose(learner.lwpr.norm_out, want, rtol=1e-12)
+    learner.add(x[20:], u[20:], xn[20:], DT, passes=0)
+    learner.train_all(1)
+    np.testing.assert_allclose(learner.lwpr.norm_out, want, rtol=1e-12)

@@ -145,9 +145,11 @@ class LearningSettings:
     cold_restarts: bool = False
 
 
-def _sub_params(params: BrachiatorParams, phase: int, bars: Sequence[float], task: TaskSettings):
-    spec = task_phases(tuple(bars))[phase]
-    return spec, params.subsystem(spec.subsystem, task.damping)
+def _sub_params(
+    params: BrachiatorParams, phase: int, bars: Sequence[float], task: TaskSettings
+) -> BrachiatorParams:
+    """The parameters of ``phase``'s subsystem."""
+    return params.subsystem(task_phases(tuple(bars))[phase].subsystem, task.damping)
 
 
 def make_composite(
@@ -160,7 +162,7 @@ def make_composite(
     """Nominal dynamics of ``phase``'s subsystem + a (new or given) LWPR residual, fused rollout."""
     task = task or TaskSettings()
     s = settings or LearningSettings()
-    _, sub = _sub_params(nominal_params(), phase, bars, task)
+    sub = _sub_params(nominal_params(), phase, bars, task)
     nom = BrachiatorDynamics(sub)
     if lwpr is None:
         d = np.asarray(s.init_D, dtype=float)
@@ -313,7 +315,7 @@ def true_optimum(
     task = task or TaskSettings()
     s = settings or LearningSettings()
     tp = true_params(mass_change)
-    _, sub = _sub_params(tp, phase, bars, task)
+    sub = _sub_params(tp, phase, bars, task)
     bp = BrachiationPlanner(phase, bars, task, s)
     prob = phase_problem(tp, phase, bars, task)
     res = bp._cold(prob)
@@ -336,7 +338,6 @@ class PhaseLearning:
     phase: int
     composite: StepResidualDynamics
     result: ILQGLDResult
-    nominal_error_m: float
     wall_time_s: float
 
 
@@ -356,31 +357,18 @@ def learn_phase(
     s = settings or LearningSettings()
     loop = dataclasses.replace(s.loop, seed=seed)
     comp = make_composite(phase, bars, task, s)
-    learner = ResidualLearner(comp, task.integrator, replay=s.replay, seed=seed)
+    # LWPR's norm_out: the std of the pre-training targets, set once before training
+    learner = ResidualLearner(
+        comp, task.integrator, replay=s.replay, seed=seed, norm_out_from_data=True
+    )
     bp = BrachiationPlanner(phase, bars, task, s)
     interface = BrachiationInterface(env, phase)
-    # LWPR's norm_out: the std of the pre-training targets, set once before training
-    state = {"norm_set": False}
-    orig_train_all = learner.train_all
-
-    def train_all(passes: int) -> None:
-        _, y = learner.data()
-        if not state["norm_set"] and y.shape[0] > 1:
-            comp.residual.norm_out = np.maximum(y.std(axis=0), 1e-6)
-            state["norm_set"] = True
-        orig_train_all(passes)
-
-    learner.train_all = train_all  # type: ignore[method-assign]
     evaluator = None if evaluate is None else (lambda: true_optimum_nmse(comp, evaluate))
     res = run_ilqgld(
         env, bp, learner, interface, loop, pretrain_passes=s.pretrain_passes,
         episode_passes=s.episode_passes, evaluator=evaluator, callback=callback,
     )  # fmt: skip
-    pre = [e for e in res.episodes if e.kind == "pre-training"]
-    nominal_err = math.nan
-    return PhaseLearning(
-        phase, comp, res, nominal_err if not pre else nominal_err, time.perf_counter() - t0
-    )
+    return PhaseLearning(phase, comp, res, time.perf_counter() - t0)
 
 
 class ILQGLDAgent:

@@ -203,15 +203,18 @@ class ResidualLearner:
         replay: After each episode also re-train on this many old transitions, drawn at
             random (0: only the new data).
         seed: Seed of the shuffling.
+        norm_out_from_data: Set the residual's ``norm_out`` to the std of the stored targets
+            (floored at 1e-6) at the first :meth:`train_all` with more than one transition.
     """
 
     def __init__(
         self, composite: StepResidualDynamics, integrator: str = "rk4", replay: int = 0,
-        seed: int = 0,
+        seed: int = 0, norm_out_from_data: bool = False,
     ) -> None:  # fmt: skip
         self.composite = composite
         self.integrator = integrator
         self.replay = int(replay)
+        self._set_norm_out = bool(norm_out_from_data)
         self._rng = np.random.default_rng(seed)
         self._Z: list[Array] = []
         self._Y: list[Array] = []
@@ -253,6 +256,9 @@ class ResidualLearner:
     def train_all(self, passes: int) -> None:
         """``passes`` shuffled passes over every stored transition."""
         z, y = self.data()
+        if self._set_norm_out and y.shape[0] > 1:
+            self.lwpr.norm_out = np.maximum(y.std(axis=0), 1e-6)
+            self._set_norm_out = False
         for _ in range(int(passes)):
             order = self._rng.permutation(z.shape[0])
             self.lwpr.update(z[order], y[order])

@@ -568,6 +568,15 @@ class LWPR:
     _RF_SCAL_FIELDS = ("beta0", "sum_e2", "SSp")
     _RF_INT_FIELDS = ("nReg", "trustworthy", "full", "slope_ok")
 
+    def _rf_tables(self) -> tuple[tuple[np.ndarray, tuple[str, ...]], ...]:
+        """The four per-field tables and their file field names (what save/load walk)."""
+        return (
+            (self._rf_mat, self._RF_MAT_FIELDS),
+            (self._rf_vec, self._RF_VEC_FIELDS),
+            (self._rf_scal, self._RF_SCAL_FIELDS),
+            (self._rf_int, self._RF_INT_FIELDS),
+        )
+
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write the model to ``path`` as an uncompressed ``.npz`` (no pickle).
 
@@ -594,12 +603,7 @@ class LWPR:
             p = f"sub{d}."
             out[p + "num_rfs"] = np.array(K)
             out[p + "n_pruned"] = np.array(self._n_pruned[d])
-            for arr, fields in (
-                (self._rf_mat, self._RF_MAT_FIELDS),
-                (self._rf_vec, self._RF_VEC_FIELDS),
-                (self._rf_scal, self._RF_SCAL_FIELDS),
-                (self._rf_int, self._RF_INT_FIELDS),
-            ):
+            for arr, fields in self._rf_tables():
                 for f, name in enumerate(fields):
                     out[p + name] = arr[d, :K, f].copy()
         with open(path, "wb") as fh:
@@ -650,12 +654,7 @@ class LWPR:
                 p = f"sub{d}."
                 model._num_rfs[d] = K[d]
                 model._n_pruned[d] = int(f[p + "n_pruned"])
-                for arr, fields in (
-                    (model._rf_mat, cls._RF_MAT_FIELDS),
-                    (model._rf_vec, cls._RF_VEC_FIELDS),
-                    (model._rf_scal, cls._RF_SCAL_FIELDS),
-                    (model._rf_int, cls._RF_INT_FIELDS),
-                ):
+                for arr, fields in model._rf_tables():
                     for i, name in enumerate(fields):
                         arr[d, : K[d], i] = f[p + name]
         return model
