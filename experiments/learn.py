@@ -30,12 +30,17 @@ from typing import Any
 import numpy as np
 
 from agents.brachiation.learning import (
+    BrachiationInterface,
+    BrachiationPlanner,
     ILQGLDAgent,
     LearningSettings,
     TrueOptimum,
     true_optimum,
     true_optimum_nmse,
 )
+from agents.brachiation.movement import MovementSettings
+from agents.control.feedback import FeedbackPlan
+from agents.learning.ilqgld import run_episode
 from brachiation_env.constants import DEFAULT_MASS_CHANGE, ENV_ID
 from brachiation_env.hybrid import DEFAULT_BARS, task_phases
 
@@ -72,6 +77,9 @@ class LearnConfig:
         settings: The recipe's knobs (:class:`LearningSettings`).
         evaluate: Record the nMSE on the true optimum (plans once on the true model; evaluation only).
         progress: Show a progress bar.
+        plant: Env id of the true plant.
+        movement: Knobs of the multi-phase continuation (task ``multi`` only).
+        figures: Write the figures (and run the nominal reference episodes they show).
     """
 
     task: str = "brachiation-1"
@@ -81,6 +89,8 @@ class LearnConfig:
     evaluate: bool = True
     progress: bool = True
     plant: str = ENV_ID
+    movement: MovementSettings = field(default_factory=MovementSettings)
+    figures: bool = True
 
     def __post_init__(self) -> None:
         if self.task not in LEARN_TASKS:
@@ -139,34 +149,26 @@ def run(config: LearnConfig, out: Path) -> dict[str, Any]:
     return run_learn(config, out)
 
 
-def run_learn(cfg: LearnConfig, out: Path) -> dict[str, Any]:
-    """Learn every phase of ``cfg.task``, write the records into ``out``; returns results.json."""
-    import gymnasium as gym
-    from tqdm import tqdm
+def _nominal_references(env: Any, agent: ILQGLDAgent, cfg: LearnConfig) -> dict[int, Any]:
+    """Per phase, the nominal-model plan run once on the true plant (Figs. 5 and 7).
 
-    import brachiation_env  # noqa: F401 (registers the ids)
-    from agents.brachiation.executor import execute_plan
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    bars = DEFAULT_BARS
-    env = gym.make(cfg.plant, mass_change=cfg.mass_change, bars=bars)
-    opts: dict[int, TrueOptimum] = {}
-    if cfg.evaluate:
-        for j in cfg.phases:
-            opts[j] = true_optimum(j, cfg.mass_change, bars, settings=cfg.settings)
-    agent = ILQGLDAgent(env, cfg.phases, cfg.settings, seed=cfg.seed)
-    bar = tqdm(desc=f"iLQG-LD {cfg.task}", unit=" episode", disable=not cfg.progress)
-    records: list[dict[str, Any]] = []
-
-    def callback(e) -> None:
-        bar.update(1)
-        bar.set_postfix(err=f"{e.final_distance_m * 1e3:.1f}mm", refresh=False)
-
-    specs = task_phases(bars)
-    agent.learn(callback=callback, evaluate=opts)
+    Algorithm 2 itself never runs the nominal real-target plan; these reference episodes are
+    for the figures only, are not learned from and are counted apart
+    (``reference_env_steps``).
+    """
+    refs = {}
     for j in cfg.phases:
+        planner = BrachiationPlanner(
+            j, agent.bars, agent.task, cfg.settings, n_steps=agent.horizon(j)
+        )
+        planned = planner.plan(None, None, None)
+        refs[j] = run_episode(env, planned, BrachiationInterface(env, j))
+    return refs
+
+
+def _phase_records(agent: ILQGLDAgent) -> list[dict[str, Any]]:
+    records: list[dict[str, Any]] = []
+    for j in agent.phases:
         for e in agent.results[j].result.episodes:
             records.append(
                 {
@@ -180,38 +182,147 @@ def run_learn(cfg: LearnConfig, out: Path) -> dict[str, Any]:
                     "target_offset_m": e.target, "wall_time_s": e.wall_time_s,
                 }
             )  # fmt: skip
-    bar.close()
+    return records
 
-    phases, worst = [], 0.0
+
+def _movement_records(agent: ILQGLDAgent, start: int) -> list[dict[str, Any]]:
+    ml = agent.movement_result
+    if ml is None:
+        return []
+    keys = [str(j) for j in agent.phases]
+    return [
+        {
+            "index": start + i,
+            "kind": "multi-phase",
+            "phase": None,
+            "env_steps": e.env_steps,
+            "final_distance_m": dict(zip(keys, e.final_distance_m, strict=True)),
+            "grasped": dict(zip(keys, e.grasped, strict=True)),
+            "planned_distance_m": dict(zip(keys, e.planned_distance_m, strict=True)),
+            "nmse": {
+                k: {"one_step": a, "true_optimum": b}
+                for k, a, b in zip(keys, e.model_nmse, e.eval_nmse, strict=True)
+            },
+            "J": e.J,
+            "J_terms": e.J_terms,
+            "J_env": e.J_env,
+            "noisy": False,
+            "durations_s": e.durations_s,
+            "switching_times_s": e.switching_times_s,
+            "receptive_fields": dict(zip(keys, e.receptive_fields, strict=True)),
+            "wall_time_s": e.wall_time_s,
+        }  # fmt: skip
+        for i, e in enumerate(ml.episodes)
+    ]
+
+
+def _movement_summary(agent: ILQGLDAgent, execution: Any) -> dict[str, Any] | None:
+    """Fig. 6's numbers: J of the movement on the learned models vs Σ of the per-phase optima."""
+    ml = agent.movement_result
+    if ml is None:
+        return None
+    singles = ml.single_costs
+    first, best = ml.first.result, ml.best.result
+    singles_env = [agent.results[j].result.best_data.reward for j in agent.phases]  # type: ignore[union-attr]
+    return {
+        "J_multi_first": first.cost, "J_multi": best.cost, "J_singles": singles,
+        "J_singles_sum": float(sum(singles)), "J_ratio": best.cost / float(sum(singles)),
+        "J_multi_env": execution.cost, "J_singles_env_sum": -float(sum(singles_env)),
+        "durations_first_s": [float(n * dt) for n, dt in zip(first.problem.n_steps, first.dt, strict=True)],
+        "durations_s": [float(n * dt) for n, dt in zip(best.problem.n_steps, best.dt, strict=True)],
+        "episodes": len(ml.episodes), "env_steps": ml.env_steps, "converged": ml.converged,
+        "stop_reason": ml.reason, "grasp_distances_m": [g.distance for g in execution.grasps],
+        "completed": execution.completed, "wall_time_s": ml.wall_time_s,
+        "note": "J_singles: each phase's own optimum on its learned model at the movement's "
+        "horizons (fixed durations), the movement's initialisation (paper Sect. 4.2); "
+        "J_multi: the movement on the same models with temporal optimisation. J_*_env: the "
+        "cost of the executed runs on the true plant.",
+    }  # fmt: skip
+
+
+def run_learn(cfg: LearnConfig, out: Path) -> dict[str, Any]:
+    """Learn every phase of ``cfg.task`` (and the movement for ``multi``); write the records."""
+    import gymnasium as gym
+    from tqdm import tqdm
+
+    import brachiation_env  # noqa: F401 (registers the ids)
+    from agents.brachiation.executor import execute_plan
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    bars = DEFAULT_BARS
+    env = gym.make(cfg.plant, mass_change=cfg.mass_change, bars=bars)
+    movement = cfg.movement if cfg.task == "multi" else None
+    agent = ILQGLDAgent(env, cfg.phases, cfg.settings, seed=cfg.seed, movement=movement)
+    opts: dict[int, TrueOptimum] = {}
+    if cfg.evaluate:
+        for j in cfg.phases:
+            opts[j] = true_optimum(
+                j, cfg.mass_change, bars, settings=cfg.settings, n_steps=agent.horizon(j)
+            )
+    refs = _nominal_references(env, agent, cfg) if cfg.figures else {}
+    bar = tqdm(desc=f"iLQG-LD {cfg.task}", unit=" episode", disable=not cfg.progress)
+
+    def callback(e) -> None:
+        bar.update(1)
+        bar.set_postfix(err=f"{e.final_distance_m * 1e3:.1f}mm", refresh=False)
+
+    def movement_callback(e) -> None:
+        bar.update(1)
+        bar.set_postfix(movement=f"{e.worst * 1e3:.1f}mm", refresh=False)
+
+    specs = task_phases(bars)
+    agent.learn(callback=callback, evaluate=opts, movement_callback=movement_callback)
+    bar.close()
+    records = _phase_records(agent)
+    records += _movement_records(agent, len(records))
+
+    # the final rollout: the best law run once more on the (deterministic) env, not counted
     arrays: dict[str, list[np.ndarray]] = {"t": [], "x": [], "u": [], "phase": []}
-    final_nmse: dict[str, float] = {}
-    t_off = 0.0
-    for j in cfg.phases:
-        pl = agent.results[j]
-        law = agent.laws.get(j)
-        executed = None
-        grasped = None
-        if law is not None:
+    executed: dict[int, tuple[float | None, bool | None]] = {}
+    movement_ex = None
+    if agent.movement_result is not None:
+        law = FeedbackPlan.from_result(agent.movement_result.best.result)
+        movement_ex = execute_plan(env, law, seed=cfg.seed, options={"phase": 0})
+        for g in movement_ex.grasps:
+            executed[g.phase] = (g.distance, g.success)
+        for k, v in (("t", movement_ex.t), ("x", movement_ex.x), ("u", movement_ex.u),
+                     ("phase", movement_ex.phase)):  # fmt: skip
+            arrays[k].append(v)
+    else:
+        t_off = 0.0
+        for j in cfg.phases:
+            law = agent.laws.get(j)
+            if law is None:
+                continue
             ex = execute_plan(env, law, seed=cfg.seed, options={"phase": j})
-            executed = ex.grasps[0].distance if ex.grasps else None
-            grasped = ex.grasps[0].success if ex.grasps else None
+            executed[j] = (
+                (ex.grasps[0].distance, ex.grasps[0].success) if ex.grasps else (None, None)
+            )
             arrays["t"].append(ex.t + t_off)
             arrays["x"].append(ex.x)
             arrays["u"].append(ex.u)
             arrays["phase"].append(ex.phase + j)
             t_off = float(arrays["t"][-1][-1])
-        worst = max(worst, math.inf if executed is None else executed)
+
+    phases, worst = [], 0.0
+    final_nmse: dict[str, float] = {}
+    for j in cfg.phases:
+        pl = agent.results[j]
+        dist, grasped = executed.get(j, (None, None))
+        worst = max(worst, math.inf if dist is None else dist)
         if j in opts:
             final_nmse[str(j)] = true_optimum_nmse(pl.composite, opts[j])
         best = pl.result.best
         phases.append(
             {
                 "phase": j, "kind": specs[j].kind, "subsystem": specs[j].subsystem,
-                "bar_interval_m": specs[j].interval,
+                "bar_interval_m": specs[j].interval, "n_steps": agent.horizon(j),
                 "planned_final_distance_m": None if best is None else best.predicted_error,
-                "executed_final_distance_m": executed, "grasped": grasped,
-                # None: Algorithm 2 runs no nominal real-target plan (`brachiation plan` does)
-                "nominal_plan_distance_m": None,
+                "executed_final_distance_m": dist, "grasped": grasped,
+                "phase_alone_final_distance_m": pl.result.best_error,
+                "nominal_plan_distance_m": refs[j].error if j in refs else None,
                 "true_optimum_distance_m": opts[j].distance_m if j in opts else None,
                 "ilqgld_episodes": pl.result.n_ilqgld, "converged": pl.result.converged,
                 "stop_reason": pl.result.reason, "env_steps": pl.result.env_steps,
@@ -230,49 +341,61 @@ def run_learn(cfg: LearnConfig, out: Path) -> dict[str, Any]:
             "task": cfg.task, "mass_change": cfg.mass_change, "plant": cfg.plant,
             "seed": cfg.seed, "version": _version(),
             "settings": dataclasses.asdict(cfg.settings), "evaluate": cfg.evaluate,
+            "movement_settings": None if movement is None else dataclasses.asdict(movement),
         },
         "phases": phases,
         "final_distance_m": worst,
         "final_nmse": final_nmse,
+        "movement": None if movement_ex is None else _movement_summary(agent, movement_ex),
         "env_steps": int(sum(r["env_steps"] for r in records)),
+        "reference_env_steps": int(sum(r.env_steps for r in refs.values())),
         "episodes": records,
         "wall_time_s": time.perf_counter() - t0,
     }  # fmt: skip
     write_json(out / "results.json", summary)
-    try:
-        _figure(records, out / "learning.png")
-    except Exception as exc:  # pragma: no cover - figures are optional
-        print(f"warning: figure not written: {exc}")
+    if cfg.figures:
+        _figures(cfg, agent, refs, records, movement_ex, out)
+    _print(phases, final_nmse, summary["movement"])
+    return summary
+
+
+def _figures(cfg, agent, refs, records, movement_ex, out: Path) -> None:
+    from brachiation_env.params import true_params
+
+    from . import learn_plots
+
+    learn_plots.learning_curves(records, out / "learning.png")
+    for j in cfg.phases:
+        eps = [e.trajectory for e in agent.results[j].result.episodes if e.trajectory is not None]
+        best = agent.results[j].result.best
+        learn_plots.phase_portraits(
+            j, refs[j].x if j in refs else None, eps, None if best is None else best.law.x[0],
+            out / f"phase{j}.png",
+            f"phase {j}: Δm = {cfg.mass_change:+.2f} kg — nominal plan vs iLQG-LD on the true plant",
+        )  # fmt: skip
+    if movement_ex is not None and agent.movement_result is not None:
+        res = agent.movement_result.best.result
+        params = true_params(cfg.mass_change)
+        learn_plots.movement_figure(
+            res.x, res.dt, movement_ex, agent.bars, params, out / "movement.png",
+            "multi-phase movement: planned on the learned models vs executed on the true plant",
+        )  # fmt: skip
+        learn_plots.movement_gif(movement_ex, agent.bars, params, out / "movement.gif")
+
+
+def _print(phases, final_nmse, movement) -> None:
     for p in phases:
-        dist: float | None = p["executed_final_distance_m"]  # type: ignore[assignment]
+        dist = p["executed_final_distance_m"]
         print(
             f"phase {p['phase']} ({p['kind']}): {p['ilqgld_episodes']} iLQG-LD episodes, "
             f"{p['env_steps']} env steps, final distance "
             f"{'-' if dist is None else f'{dist * 1e3:.2f} mm'}"
             + (f", nMSE {final_nmse[str(p['phase'])]:.2e}" if str(p["phase"]) in final_nmse else "")
         )
-    return summary
-
-
-def _figure(records: list[dict[str, Any]], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
-    for j in sorted({r["phase"] for r in records}):
-        rs = [r for r in records if r["phase"] == j]
-        idx = np.arange(len(rs))
-        d = np.array([r["final_distance_m"][str(j)] for r in rs]) * 1e3
-        ax[0].semilogy(idx, d, ".-", label=f"phase {j}")
-        n = np.array([r["nmse"][str(j)]["true_optimum"] for r in rs], dtype=float)
-        ok = np.isfinite(n)
-        ax[1].semilogy(idx[ok], n[ok], "o-", label=f"phase {j}")
-    ax[0].axhline(40, color="grey", lw=0.8, ls="--")
-    ax[0].set(xlabel="episode", ylabel="final gripper distance [mm]")
-    ax[1].set(xlabel="episode", ylabel="nMSE on the true optimum")
-    ax[0].legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    if movement is not None:
+        print(
+            f"movement on the learned models: {movement['episodes']} multi-phase episodes, "
+            f"grasps {', '.join(f'{1e3 * d:.2f} mm' for d in movement['grasp_distances_m'])}, "
+            f"J = {movement['J_multi']:.3f} vs Σ singles {movement['J_singles_sum']:.3f} "
+            f"(ratio {movement['J_ratio']:.3f}; paper 39.17 / 58.23 = 0.67)"
+        )

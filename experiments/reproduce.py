@@ -1,20 +1,26 @@
-"""``brachiation reproduce``: the iLQG-LD experiments of the paper's §4, one after another.
+"""``brachiation reproduce``: the iLQG-LD experiments of the paper's §4, one report.
 
 Each experiment is a ``brachiation learn`` run (:func:`experiments.learn.run_learn`) in its own
 sub-folder of ``OUT``, written all-or-nothing (a temporary sibling renamed into place when it
 finished), so an interrupted run resumes where it stopped: finished experiment folders are
-kept and skipped. ``OUT/report.md`` puts each paper number beside ours with the command that
-produced it.
+kept and skipped. Independent experiments run in ``--workers`` processes (default: one per
+core); each is seeded on its own, so the results do not depend on the worker count.
+``OUT/report.md`` puts each paper number beside ours with the command that produced it.
 
-Experiments (``--quick``: a reduced budget — 1 artificial target × 2 noisy runs, ≤ 2 iLQG-LD
-episodes, no true-optimum evaluation — on the first brachiation only):
+Experiments (Δm = −0.15 kg unless named):
 
-* ``brachiation-1``: the first brachiation with Δm = −0.15 kg (Figs. 4–5);
-* ``swing-up``: the swing-up with Δm = −0.15 kg (Figs. 4–5);
-* ``dm-0.20`` / ``dm+0.30``: the first brachiation with Δm = −0.20 / +0.30 kg (Fig. 7).
+* ``swing-up``, ``brachiation-1``, ``brachiation-2``: each phase on its own (Figs. 4-5);
+* ``multi``: the multi-phase movement — each phase learned at the movement's horizons, the
+  movement planned on the learned models with temporal optimisation, iLQG-LD continued on it
+  (Fig. 6, J multi vs Σ singles, the stick-figure GIF ``movement.gif``);
+* ``dm-0.20`` / ``dm+0.30``: the first brachiation with Δm = −0.20 / +0.30 kg (Fig. 7);
+* ``sweep/<phase><Δm>``: Δm from −0.40 to +0.60 kg in 0.05-kg steps on every phase, each
+  run stopping as soon as its grasp is within ε_T (recovered) or after the episode cap; the
+  widest Δm interval recovered in all phases (``sweep.png``).
 
-Not implemented (reported as such in the report): Fig. 6 (multi-phase on the learned models,
-J multi vs Σ singles), the Δm range sweep and the stick-figure GIF.
+``--quick`` (≤ 2 minutes, a test runs it): a reduced budget — 1 artificial target × 2 noisy
+runs, ≤ 2 iLQG-LD episodes, no true-optimum evaluation — on the first brachiation and a
+two-point sweep on it.
 
 Command-module contract of :mod:`experiments.cli`: ``HELP``, :func:`add_arguments`,
 :func:`from_args`, :func:`run`.
@@ -24,75 +30,181 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import multiprocessing as mp
 import os
 import shutil
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from agents.brachiation.learning import LearningSettings
+from brachiation_env.constants import DEFAULT_MASS_CHANGE
 
 from .learn import LearnConfig, run_learn
 from .records import read_json
 
-__all__ = ["HELP", "ReproduceConfig", "EXPERIMENTS", "add_arguments", "from_args", "run"]
+__all__ = [
+    "HELP",
+    "Experiment",
+    "ReproduceConfig",
+    "SWEEP_MASS_CHANGES",
+    "add_arguments",
+    "from_args",
+    "run",
+    "report",
+    "sweep_summary",
+]
 
 HELP = "every iLQG-LD experiment of the paper's §4 with a report (paper vs ours)"
 
-#: name → (task, Δm [kg]); the order they run in.
-EXPERIMENTS: dict[str, tuple[str, float]] = {
-    "brachiation-1": ("brachiation-1", -0.15),
-    "swing-up": ("swing-up", -0.15),
-    "dm-0.20": ("brachiation-1", -0.20),
-    "dm+0.30": ("brachiation-1", 0.30),
-}
-QUICK = ("brachiation-1",)
+#: Δm of the range sweep [kg]: −0.40 … +0.60 in 0.05-kg steps.
+SWEEP_MASS_CHANGES: tuple[float, ...] = tuple(round(-0.40 + 0.05 * i, 2) for i in range(21))
+SWEEP_TASKS = ("swing-up", "brachiation-1", "brachiation-2")
+EPS_T = 0.04
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """One ``learn`` run of the report: its folder name, task, Δm and budget."""
+
+    name: str
+    task: str
+    mass_change: float
+    budget: str = "full"  # "full" | "sweep" | "quick" | "quick-sweep"
+
+
+def _main_experiments() -> tuple[Experiment, ...]:
+    dm = DEFAULT_MASS_CHANGE
+    return (
+        Experiment("multi", "multi", dm),
+        Experiment("swing-up", "swing-up", dm),
+        Experiment("brachiation-1", "brachiation-1", dm),
+        Experiment("brachiation-2", "brachiation-2", dm),
+        Experiment("dm-0.20", "brachiation-1", -0.20),
+        Experiment("dm+0.30", "brachiation-1", 0.30),
+    )
+
+
+def _sweep(tasks: tuple[str, ...], dms: tuple[float, ...], budget: str) -> tuple[Experiment, ...]:
+    return tuple(Experiment(f"sweep/{t}{dm:+.2f}", t, dm, budget) for t in tasks for dm in dms)
 
 
 @dataclass(frozen=True)
 class ReproduceConfig:
-    """A ``brachiation reproduce`` run."""
+    """A ``brachiation reproduce`` run.
+
+    Attributes:
+        quick: The reduced version (module docstring).
+        seed: Seed of every experiment.
+        workers: Processes running experiments side by side (``None``: one per core).
+        progress: Show a progress bar.
+        partial: Where finished experiments survive an interruption (default: the output).
+    """
 
     quick: bool = False
     seed: int = 0
+    workers: int | None = None
     progress: bool = True
-    partial: Path | None = None  # where finished experiments survive an interruption
+    partial: Path | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
+        if self.workers is not None and (
+            isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1
+        ):
+            raise ValueError(f"workers must be a positive int or None, got {self.workers!r}")
 
     @property
-    def experiments(self) -> tuple[str, ...]:
-        """Names of the experiments run."""
-        return QUICK if self.quick else tuple(EXPERIMENTS)
-
-    def learn_config(self, name: str) -> LearnConfig:
-        """The ``learn`` run of experiment ``name``."""
-        task, dm = EXPERIMENTS[name]
-        s = LearningSettings()
+    def experiments(self) -> tuple[Experiment, ...]:
+        """The experiments run, longest first (so the workers stay busy)."""
         if self.quick:
+            return (Experiment("brachiation-1", "brachiation-1", DEFAULT_MASS_CHANGE, "quick"),) + (
+                _sweep(("brachiation-1",), (-0.40, 0.60), "quick-sweep")
+            )
+        return _main_experiments() + _sweep(SWEEP_TASKS, SWEEP_MASS_CHANGES, "sweep")
+
+    def learn_config(self, exp: Experiment) -> LearnConfig:
+        """The ``learn`` run of an experiment."""
+        s = LearningSettings()
+        if exp.budget in ("quick", "quick-sweep"):
             s = dataclasses.replace(
                 s, loop=dataclasses.replace(s.loop, n_pretrain=1, n_noisy=2, max_episodes=2),
                 pretrain_passes=3, episode_passes=2,
             )  # fmt: skip
+        if exp.budget in ("sweep", "quick-sweep"):
+            # recovered = within ε_T: stop at the first such episode
+            s = dataclasses.replace(s, loop=dataclasses.replace(s.loop, goal=s.loop.eps_T))
         return LearnConfig(
-            task=task, mass_change=dm, seed=self.seed, settings=s, evaluate=not self.quick,
-            progress=self.progress,
+            task=exp.task, mass_change=exp.mass_change, seed=self.seed, settings=s,
+            evaluate=exp.budget == "full", progress=False, figures=exp.budget != "sweep",
         )  # fmt: skip
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``brachiation reproduce``."""
     parser.add_argument("--quick", action="store_true", help="reduced version (≤ 2 minutes)")
+    parser.add_argument(
+        "--workers", type=int, default=None, help="experiments run side by side (default: cores)"
+    )
 
 
 def from_args(args: argparse.Namespace) -> ReproduceConfig:
     """The config of the parsed arguments."""
     out = Path(getattr(args, "out", None) or "runs/reproduce")
+    workers = getattr(args, "workers", None)
+    if workers is not None and workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {workers}")
     return ReproduceConfig(
-        quick=bool(args.quick), seed=args.seed, partial=out.with_name(out.name + ".partial")
-    )
+        quick=bool(args.quick), seed=args.seed, workers=workers,
+        partial=out.with_name(out.name + ".partial"),
+    )  # fmt: skip
+
+
+def _run_one(job: tuple[ReproduceConfig, Experiment, Path]) -> str:
+    """Worker: one experiment into ``partial/<name>`` via a temporary sibling."""
+    cfg, exp, partial = job
+    done = partial / exp.name
+    tmp = done.with_name(f".{done.name}.tmp-{os.getpid()}")
+    tmp.parent.mkdir(parents=True, exist_ok=True)
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    try:
+        import contextlib
+        import io
+
+        with contextlib.redirect_stdout(io.StringIO()):
+            run_learn(cfg.learn_config(exp), tmp)
+        os.replace(tmp, done)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return exp.name
+
+
+def _run_all(cfg: ReproduceConfig, jobs: list[Experiment], partial: Path) -> None:
+    from tqdm import tqdm
+
+    from agents.control.multistart import resolve_workers
+
+    workers = min(resolve_workers(cfg.workers), max(1, len(jobs)))
+    bar = tqdm(total=len(jobs), desc="reproduce", unit=" experiment", disable=not cfg.progress)
+    if workers == 1:
+        for exp in jobs:
+            bar.set_postfix_str(exp.name, refresh=True)
+            _run_one((cfg, exp, partial))
+            bar.update(1)
+    else:
+        method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context(method)) as pool:
+            futures = [pool.submit(_run_one, (cfg, exp, partial)) for exp in jobs]
+            for f in as_completed(futures):
+                bar.set_postfix_str(f.result(), refresh=False)
+                bar.update(1)
+    bar.close()
 
 
 def run(config: ReproduceConfig, out: Path) -> dict[str, Any]:
@@ -109,94 +221,227 @@ def run(config: ReproduceConfig, out: Path) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     partial = out if config.partial is None else Path(config.partial)
     partial.mkdir(parents=True, exist_ok=True)
+    exps = config.experiments
+    pending = [e for e in exps if not (partial / e.name / "results.json").exists()]
+    _run_all(config, pending, partial)
     results: dict[str, dict[str, Any]] = {}
-    for name in config.experiments:
-        done = partial / name
-        if not (done / "results.json").exists():
-            tmp = partial / f".{name}.tmp-{os.getpid()}"
-            if tmp.exists():
-                shutil.rmtree(tmp)
-            try:
-                run_learn(config.learn_config(name), tmp)
-                os.replace(tmp, done)
-            finally:
-                if tmp.exists():
-                    shutil.rmtree(tmp)
+    for e in exps:
         if partial != out:
-            shutil.copytree(done, out / name, dirs_exist_ok=True)
-        results[name] = read_json(out / name / "results.json")
-    (out / "report.md").write_text(report(config, results))
+            shutil.copytree(partial / e.name, out / e.name, dirs_exist_ok=True)
+        results[e.name] = read_json(out / e.name / "results.json")
+    sweep = sweep_summary(config, results)
+    if sweep["rows"]:
+        _sweep_figure(sweep, out / "sweep.png")
+    if (out / "multi" / "movement.gif").exists():
+        shutil.copy2(out / "multi" / "movement.gif", out / "movement.gif")
+    (out / "report.md").write_text(report(config, results, sweep))
     if partial != out:
         shutil.rmtree(partial, ignore_errors=True)
     return results
+
+
+# ---- the range sweep --------------------------------------------------------------------
+
+
+def _first_success(r: dict[str, Any], eps: float = EPS_T) -> int | None:
+    """1-based index of the first iLQG-LD episode within ε_T (``None``: never)."""
+    n = 0
+    for e in r["episodes"]:
+        if e["kind"] != "ilqg-ld":
+            continue
+        n += 1
+        d = next(iter(e["final_distance_m"].values()))
+        if d is not None and d <= eps:
+            return n
+    return None
+
+
+def sweep_summary(config: ReproduceConfig, results: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The range sweep's table and its widest interval.
+
+    Per sweep run: recovered (a grasp within ε_T), episodes needed, final error; and the
+    widest interval of Δm around 0 recovered in every phase.
+    """
+    rows = []
+    for e in config.experiments:
+        if not e.name.startswith("sweep/"):
+            continue
+        r = results[e.name]
+        first = _first_success(r)
+        ph = r["phases"][0]
+        rows.append(
+            {
+                "task": e.task, "mass_change": e.mass_change, "recovered": first is not None,
+                "episodes_needed": first, "ilqgld_episodes": ph["ilqgld_episodes"],
+                "final_distance_m": r["final_distance_m"], "env_steps": r["env_steps"],
+            }
+        )  # fmt: skip
+    tasks = sorted({r["task"] for r in rows})
+    dms = sorted({r["mass_change"] for r in rows})
+    ok = {dm: all(r["recovered"] for r in rows if r["mass_change"] == dm) for dm in dms}
+    lo = hi = None
+    if dms:
+        centre = min(dms, key=abs)
+        if ok[centre]:
+            i = j = dms.index(centre)
+            while i > 0 and ok[dms[i - 1]]:
+                i -= 1
+            while j < len(dms) - 1 and ok[dms[j + 1]]:
+                j += 1
+            lo, hi = dms[i], dms[j]
+    return {"rows": rows, "tasks": tasks, "mass_changes": dms, "widest": (lo, hi)}
+
+
+def _sweep_figure(sweep: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 3.8))
+    for k, task in enumerate(sweep["tasks"]):
+        rs = sorted((r for r in sweep["rows"] if r["task"] == task), key=lambda r: r["mass_change"])
+        dm = np.array([r["mass_change"] for r in rs])
+        d = np.array(
+            [np.inf if r["final_distance_m"] is None else r["final_distance_m"] for r in rs]
+        )
+        rec = np.array([r["recovered"] for r in rs])
+        c = f"C{k}"
+        ax.semilogy(dm, np.minimum(d, 1.0) * 1e3, "-", color=c, lw=0.8, label=task)
+        ax.semilogy(dm[rec], np.minimum(d[rec], 1.0) * 1e3, "o", color=c)
+        ax.semilogy(dm[~rec], np.minimum(d[~rec], 1.0) * 1e3, "x", color=c, ms=8)
+    ax.axhline(EPS_T * 1e3, color="grey", ls="--", lw=0.8, label="ε_T")
+    lo, hi = sweep["widest"]
+    if lo is not None:
+        ax.axvspan(
+            lo, hi, color="green", alpha=0.08, label=f"recovered in all: [{lo:+.2f}, {hi:+.2f}] kg"
+        )
+    ax.set(xlabel="Δm on link 1 [kg]", ylabel="final grasp error [mm] (o recovered, x not)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# ---- the report -------------------------------------------------------------------------
 
 
 def _mm(v: Any) -> str:
     return "—" if v is None else f"{1e3 * float(v):.2f} mm"
 
 
-def report(config: ReproduceConfig, results: dict[str, dict[str, Any]]) -> str:
+def report(
+    config: ReproduceConfig, results: dict[str, dict[str, Any]], sweep: dict[str, Any] | None = None
+) -> str:
     """The markdown report: paper number, ours, the command."""
+    sweep = sweep or sweep_summary(config, results)
     q = " --quick" if config.quick else ""
     cmd = f"`brachiation reproduce --seed {config.seed}{q}`"
+    by_name = {e.name: e for e in config.experiments}
+    not_run = f"not run{' (--quick)' if config.quick else ''}"
+
+    def learn_cmd(name: str) -> str:
+        e = by_name.get(name) or next(x for x in _main_experiments() if x.name == name)
+        return f"`brachiation learn --task {e.task} --mass-change {e.mass_change:g} --seed {config.seed}`"
+
     rows = [
         "| quantity | paper | goal | ours | experiment / command |",
         "|---|---|---|---|---|",
     ]
-
-    def learn_cmd(name: str) -> str:
-        task, dm = EXPERIMENTS[name]
-        return f"`brachiation learn --task {task} --mass-change {dm:g} --seed {config.seed}`"
-
     spec = [
-        ("brachiation-1", "brachiation error after learning (Δm −0.15)", "0.004 m", "≤ 0.002 m"),
         ("swing-up", "swing-up error after learning (Δm −0.15)", "0.033 m", "≤ 0.005 m"),
+        ("brachiation-1", "brachiation error after learning, first (Δm −0.15)", "0.004 m", "≤ 0.002 m"),
+        ("brachiation-2", "brachiation error after learning, second (Δm −0.15)", "0.004 m", "≤ 0.002 m"),
         ("dm-0.20", "first brachiation, Δm −0.20: error", "< ε_T", "≤ 0.002 m"),
         ("dm+0.30", "first brachiation, Δm +0.30: error", "< ε_T", "≤ 0.002 m"),
-    ]
+    ]  # fmt: skip
     for name, what, paper, goal in spec:
         r = results.get(name)
         if r is None:
-            rows.append(
-                f"| {what} | {paper} | {goal} | not run{' (--quick)' if config.quick else ''} | {learn_cmd(name)} |"
-            )
+            rows.append(f"| {what} | {paper} | {goal} | {not_run} | {learn_cmd(name)} |")
             continue
         ph = r["phases"][0]
-        nm = next(iter(r["final_nmse"].values()), None)
-        eps = ph["ilqgld_episodes"]
         rows.append(
-            f"| {what} | {paper} | {goal} | {_mm(r['final_distance_m'])} "
-            f"({eps} iLQG-LD episodes, {r['env_steps']} env steps"
-            + (f", nMSE {nm:.1e}" if nm is not None else "")
-            + f") | {name}/ — {learn_cmd(name)} |"
+            f"| {what} | {paper} | {goal} | {_mm(r['final_distance_m'])} (nominal plan on the "
+            f"true plant {_mm(ph.get('nominal_plan_distance_m'))}; {ph['ilqgld_episodes']} "
+            f"iLQG-LD episodes, {r['env_steps']} env steps) | {name}/ — {learn_cmd(name)} |"
         )
-    for name in ("brachiation-1", "swing-up"):
+    for name in ("swing-up", "brachiation-1", "brachiation-2"):
         r = results.get(name)
         nm = None if r is None else next(iter(r["final_nmse"].values()), None)
         rows.append(
             f"| final nMSE on the true optimum, {name} | ~1e-4 | ≤ 1e-4 | "
-            f"{'—' if nm is None else f'{nm:.1e}'} | {name}/ |"
+            f"{not_run if r is None else ('—' if nm is None else f'{nm:.1e}')} | {name}/ |"
         )
     eps = [
-        f"{n}: {results[n]['phases'][0]['ilqgld_episodes']}"
+        f"{n}: {results[n]['phases'][0]['ilqgld_episodes']} (first within ε_T: {_first_success(results[n])})"
         for n in ("brachiation-1", "dm-0.20", "dm+0.30")
         if n in results
     ]
     rows.append(
-        f"| iLQG-LD episodes, Δm −0.15 / −0.20 / +0.30 | < 10 | ≤ 5 | {', '.join(eps) or '—'} | |"
+        f"| iLQG-LD episodes, Δm −0.15 / −0.20 / +0.30 | < 10 | ≤ 5 | {'; '.join(eps) or '—'} | |"
     )
+    lo, hi = sweep["widest"]
+    if sweep["rows"]:
+        n_rec = sum(r["recovered"] for r in sweep["rows"])
+        widest = "none" if lo is None else f"[{lo:+.2f}, {hi:+.2f}] kg"
+        ours = f"{widest} ({n_rec}/{len(sweep['rows'])} runs recovered; sweep.png, table below)"
+    else:
+        ours = not_run
     rows.append(
-        "| widest Δm range recovered (sweep −0.40…+0.60) | [−0.20, +0.30] kg | [−0.30, +0.45] kg | not implemented | |"
+        f"| widest Δm range recovered, all phases (sweep −0.40…+0.60) | [−0.20, +0.30] kg | "
+        f"[−0.30, +0.45] kg | {ours} | sweep/ |"
     )
-    rows.append(
-        "| Fig. 6: J multi vs Σ singles on the learned models | 39.17 vs 58.23 | | not implemented | |"
-    )
-    rows.append(
-        "| stick-figure GIF of the learned multi-phase movement | — | | not implemented | |"
-    )
+    m = results.get("multi", {}).get("movement")
+    if m:
+        grasps = ", ".join(_mm(d) for d in m["grasp_distances_m"])
+        rows.append(
+            f"| Fig. 6: multi-phase movement on the learned models, grasp errors on the true "
+            f"plant | < ε_T | ≤ 0.002 m | {grasps} ({m['episodes']} multi-phase episodes, "
+            f"{m['env_steps']} env steps; durations "
+            f"{' / '.join(f'{d:.2f}' for d in m['durations_s'])} s) | multi/ — {learn_cmd('multi')} |"
+        )
+        rows.append(
+            f"| Fig. 6: J multi vs Σ singles (learned models) | 39.17 vs 58.23 (0.67) | | "
+            f"{m['J_multi']:.2f} vs {m['J_singles_sum']:.2f} ({m['J_ratio']:.2f}); on the true "
+            f"plant {m['J_multi_env']:.2f} vs {m['J_singles_env_sum']:.2f} | multi/results.json |"
+        )
+        rows.append(
+            "| stick-figure GIF of the learned multi-phase movement | — | | movement.gif | multi/ |"
+        )
+    else:
+        rows.append(
+            f"| Fig. 6: J multi vs Σ singles on the learned models | 39.17 vs 58.23 | | {not_run} | {learn_cmd('multi')} |"
+        )
+        rows.append(f"| stick-figure GIF of the learned multi-phase movement | — | | {not_run} | |")
+    steps = [
+        f"{n}: {results[n]['env_steps']}" for n in ("swing-up", "brachiation-1", "brachiation-2", "multi")
+        if n in results
+    ]  # fmt: skip
+    rows.append(f"| true-plant env steps, per phase | — | report | {'; '.join(steps) or '—'} | |")
     head = (
         "# iLQG-LD reproduction report\n\n"
         f"Produced by {cmd}. Each row's run folder holds results.json, trajectory.npz, the LWPR\n"
-        "models, the saved agent and learning.png (Fig. 4-style error/nMSE per episode).\n\n"
+        "models, the saved agent, learning.png (Fig. 4: error and nMSE per episode) and\n"
+        "phase<j>.png (Figs. 5/7: the nominal plan on the true plant, the intermediate and final\n"
+        "iLQG-LD episodes); multi/ also movement.png (Fig. 6) and movement.gif.\n\n"
     )
-    return head + "\n".join(rows) + "\n"
+    body = head + "\n".join(rows) + "\n"
+    if sweep["rows"]:
+        body += "\n## Range sweep (recovered: a grasp within ε_T = 40 mm)\n\n"
+        body += "| Δm [kg] | " + " | ".join(sweep["tasks"]) + " |\n"
+        body += "|---|" + "---|" * len(sweep["tasks"]) + "\n"
+        for dm in sweep["mass_changes"]:
+            cells = []
+            for t in sweep["tasks"]:
+                r = next(
+                    (x for x in sweep["rows"] if x["task"] == t and x["mass_change"] == dm), None
+                )
+                if r is None:
+                    cells.append("—")
+                elif r["recovered"]:
+                    cells.append(f"✓ ep {r['episodes_needed']}, {_mm(r['final_distance_m'])}")
+                else:
+                    cells.append(f"✗ {_mm(r['final_distance_m'])}")
+            body += f"| {dm:+.2f} | " + " | ".join(cells) + " |\n"
+    return body

@@ -29,6 +29,12 @@ from typing import Any
 
 import numpy as np
 
+from agents.brachiation.movement import (
+    MovementEpisode,
+    MovementLearning,
+    MovementSettings,
+    learn_movement,
+)
 from agents.brachiation.planning import final_distances
 from agents.brachiation.problem import (
     BrachiatorDynamics,
@@ -179,7 +185,12 @@ def make_composite(
 
 
 class BrachiationPlanner:
-    """Plans one phase on the nominal or a composite model (the loop's :class:`Planner`)."""
+    """Plans one phase on the nominal or a composite model (the loop's :class:`Planner`).
+
+    ``n_steps``: the phase's knots (default: the phase planned on its own,
+    :meth:`TaskSettings.steps`; the multi-phase task learns each phase at the movement's
+    horizons, as :func:`agents.brachiation.planning.plan_multi` initialises it).
+    """
 
     def __init__(
         self,
@@ -188,8 +199,10 @@ class BrachiationPlanner:
         task: TaskSettings | None = None,
         settings: LearningSettings | None = None,
         callback: Callable[[Any], Any] | None = None,
+        n_steps: int | None = None,
     ) -> None:
         self.phase = int(phase)
+        self.n_steps = None if n_steps is None else int(n_steps)
         self.bars = tuple(bars)
         self.task = task or TaskSettings()
         self.settings = settings or LearningSettings()
@@ -200,7 +213,7 @@ class BrachiationPlanner:
         """The phase's problem, with ``model`` as its dynamics and the target offset by ``target``."""
         prob = phase_problem(
             nominal_params(), self.phase, self.bars, self.task,
-            target_offset=(0.0, 0.0) if target is None else tuple(target),
+            target_offset=(0.0, 0.0) if target is None else tuple(target), n_steps=self.n_steps,
         )  # fmt: skip
         if model is None:
             return prob
@@ -306,6 +319,7 @@ def true_optimum(
     task: TaskSettings | None = None,
     settings: LearningSettings | None = None,
     env_substeps: int = 2,
+    n_steps: int | None = None,
 ) -> TrueOptimum:
     """The true-model optimum of ``phase`` and the exact residual targets along it.
 
@@ -316,8 +330,8 @@ def true_optimum(
     s = settings or LearningSettings()
     tp = true_params(mass_change)
     sub = _sub_params(tp, phase, bars, task)
-    bp = BrachiationPlanner(phase, bars, task, s)
-    prob = phase_problem(tp, phase, bars, task)
+    bp = BrachiationPlanner(phase, bars, task, s, n_steps=n_steps)
+    prob = phase_problem(tp, phase, bars, task, n_steps=n_steps)
     res = bp._cold(prob)
     comp = make_composite(phase, bars, task, s)
     x, u = res.x[0][:-1], res.u[0]
@@ -339,6 +353,7 @@ class PhaseLearning:
     composite: StepResidualDynamics
     result: ILQGLDResult
     wall_time_s: float
+    learner: ResidualLearner | None = None
 
 
 def learn_phase(
@@ -350,8 +365,9 @@ def learn_phase(
     evaluate: TrueOptimum | None = None,
     callback: Callable[[EpisodeRecord], Any] | None = None,
     seed: int = 0,
+    n_steps: int | None = None,
 ) -> PhaseLearning:
-    """Algorithm 2 on one phase of the brachiator (env: the true plant)."""
+    """Algorithm 2 on one phase of the brachiator (env: the true plant; ``n_steps``: knots)."""
     t0 = time.perf_counter()
     task = task or TaskSettings()
     s = settings or LearningSettings()
@@ -361,14 +377,14 @@ def learn_phase(
     learner = ResidualLearner(
         comp, task.integrator, replay=s.replay, seed=seed, norm_out_from_data=True
     )
-    bp = BrachiationPlanner(phase, bars, task, s)
+    bp = BrachiationPlanner(phase, bars, task, s, n_steps=n_steps)
     interface = BrachiationInterface(env, phase)
     evaluator = None if evaluate is None else (lambda: true_optimum_nmse(comp, evaluate))
     res = run_ilqgld(
         env, bp, learner, interface, loop, pretrain_passes=s.pretrain_passes,
         episode_passes=s.episode_passes, evaluator=evaluator, callback=callback,
     )  # fmt: skip
-    return PhaseLearning(phase, comp, res, time.perf_counter() - t0)
+    return PhaseLearning(phase, comp, res, time.perf_counter() - t0, learner)
 
 
 class ILQGLDAgent:
@@ -378,12 +394,19 @@ class ILQGLDAgent:
     :meth:`predict` then runs the best feedback law of the phase the observation belongs to,
     with the time index of the law in ``state``.
 
+    With ``movement`` settings the agent learns the whole multi-phase movement (``phases``
+    must be every phase of the task): each phase on its own at the movement's horizons, then
+    the movement planned on the learned models and iLQG-LD continued on it
+    (:func:`agents.brachiation.movement.learn_movement`); :meth:`predict` then runs the best
+    movement law, phase by phase.
+
     Args:
         env: The true plant (a Gymnasium env of :mod:`brachiation_env`).
         phases: Task phases to learn (0 = swing-up, 1 = first brachiation, ...).
         settings: Recipe knobs.
         task: Horizons and weights.
         seed: Seed of noise and artificial targets.
+        movement: Learn the multi-phase movement (``None``: the phases each on their own).
     """
 
     def __init__(
@@ -393,9 +416,11 @@ class ILQGLDAgent:
         settings: LearningSettings | None = None,
         task: TaskSettings | None = None,
         seed: int = 0,
+        movement: MovementSettings | None = None,
     ) -> None:
         self.env = env
         self.phases = tuple(int(p) for p in phases)
+        self.movement = movement
         self.settings = settings or LearningSettings()
         self.task = task or TaskSettings()
         self.seed = int(seed)
@@ -405,7 +430,18 @@ class ILQGLDAgent:
         self.models: dict[int, LWPR] = {}
         self.laws: dict[int, FeedbackPlan] = {}
         self.results: dict[int, PhaseLearning] = {}
+        self.movement_result: MovementLearning | None = None
         self.num_timesteps = 0
+        n_task = len(task_phases(self.bars))
+        if movement is not None and self.phases != tuple(range(n_task)):
+            raise ValueError(
+                f"movement learning needs every phase {tuple(range(n_task))}, got {self.phases}"
+            )
+
+    def horizon(self, phase: int) -> int:
+        """Knots of ``phase`` as learned: the movement's, or the phase's own."""
+        spec = task_phases(self.bars)[phase]
+        return self.task.steps(spec, single=self.movement is None)
 
     def learn(
         self,
@@ -413,24 +449,55 @@ class ILQGLDAgent:
         callback: Callable[[EpisodeRecord], Any] | None = None,
         progress_bar: bool = False,
         evaluate: dict[int, TrueOptimum] | None = None,
+        movement_callback: Callable[[MovementEpisode], Any] | None = None,
     ) -> ILQGLDAgent:
-        """Run Algorithm 2 on every phase.
+        """Run Algorithm 2 on every phase (then on the movement, with ``movement`` settings).
 
         ``total_timesteps`` is ignored: the loop stops on its own criteria; the env steps used
-        are in :attr:`num_timesteps`.
+        are in :attr:`num_timesteps`. ``evaluate``: per phase, the true optimum the nMSE is
+        recorded on (at :meth:`horizon`'s knots).
         """
         for j in self.phases:
             pl = learn_phase(
                 self.env, j, self.bars, self.task, self.settings,
                 evaluate=None if evaluate is None else evaluate.get(j), callback=callback,
-                seed=self.seed + j,
+                seed=self.seed + j, n_steps=self.horizon(j),
             )  # fmt: skip
             self.results[j] = pl
             self.models[j] = pl.composite.residual
             if pl.result.best is not None:
                 self.laws[j] = pl.result.best.law
             self.num_timesteps += pl.result.env_steps
+        if self.movement is not None:
+            self._learn_movement(evaluate, movement_callback)
         return self
+
+    def _learn_movement(
+        self,
+        evaluate: dict[int, TrueOptimum] | None,
+        callback: Callable[[MovementEpisode], Any] | None,
+    ) -> None:
+        pls = [self.results[j] for j in self.phases]
+        missing = [p.phase for p in pls if p.result.best is None or p.learner is None]
+        if missing:
+            raise RuntimeError(f"no learned plan for phases {missing}; cannot plan the movement")
+        evaluators = None
+        if evaluate is not None and all(j in evaluate for j in self.phases):
+            evaluators = [
+                (lambda c=p.composite, o=evaluate[p.phase]: true_optimum_nmse(c, o)) for p in pls
+            ]
+        ml = learn_movement(
+            self.env, [p.learner for p in pls], [p.result.best.law.u[0] for p in pls],  # type: ignore[union-attr]
+            [p.result.best.cost for p in pls], self.bars, self.task, self.movement,  # type: ignore[union-attr]
+            evaluators, callback, seed=self.seed,
+        )  # fmt: skip
+        self.movement_result = ml
+        law = FeedbackPlan.from_result(ml.best.result)
+        for j in self.phases:
+            self.laws[j] = FeedbackPlan(
+                [law.x[j]], [law.u[j]], [law.L[j]], law.dt[j : j + 1], law.u_min, law.u_max
+            )
+        self.num_timesteps += ml.env_steps
 
     def predict(
         self,
@@ -474,6 +541,7 @@ class ILQGLDAgent:
             "bars": list(self.bars),
             "seed": self.seed,
             "num_timesteps": self.num_timesteps,
+            "movement": self.movement is not None,
             "settings": _jsonable(dataclasses.asdict(self.settings)),
         }
         (path / "agent.json").write_text(json.dumps(meta, indent=2))
@@ -487,7 +555,10 @@ class ILQGLDAgent:
         s.pop("ilqr", None)  # solver settings: the defaults (not round-tripped)
         loop = ILQGLDSettings(**{k: _tuples(v) for k, v in s.pop("loop").items()})
         s = {k: _tuples(v) for k, v in s.items()}
-        agent = cls(env, meta["phases"], LearningSettings(loop=loop, **s), seed=meta["seed"])
+        agent = cls(
+            env, meta["phases"], LearningSettings(loop=loop, **s), seed=meta["seed"],
+            movement=MovementSettings() if meta.get("movement") else None,
+        )  # fmt: skip
         agent.bars = tuple(meta["bars"])
         agent.num_timesteps = int(meta["num_timesteps"])
         for j in agent.phases:

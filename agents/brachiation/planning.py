@@ -61,6 +61,7 @@ __all__ = [
     "DurationSearch",
     "plan_phase",
     "plan_multi",
+    "optimise_plan",
     "regrid",
     "final_distances",
     "phase_starts",
@@ -209,8 +210,15 @@ def regrid(
     return dataclasses.replace(problem, phases=tuple(phases)), controls
 
 
-def _optimise(problem: HybridProblem, start, settings: PlannerSettings, callback: Callback) -> Plan:
-    """Solve from ``start``, then (optionally) temporal optimisation, regridding and polish."""
+def optimise_plan(
+    problem: HybridProblem, start, settings: PlannerSettings, callback: Callback = None
+) -> Plan:
+    """Solve from ``start``, then (optionally) temporal optimisation, regridding and polish.
+
+    Algorithm 1's steps after the initial guess, on any problem (e.g. one whose phases plan
+    on learned models); ``start`` is commands or an :class:`ILQRResult` (a converged result
+    on ``problem``'s grid is not re-solved).
+    """
     result = (
         start if _converged_on(start, problem) else solve(problem, start, settings.ilqr, callback)
     )
@@ -290,7 +298,7 @@ def plan_phase(
     kind = task_phases(tuple(bars))[phase].kind
     starts = phase_starts(problem, kind, settings, key=phase)
     ms = solve_multistart(problem, starts, settings.ilqr, settings.multistart, on_solve)
-    plan = _optimise(problem, ms.best, settings, callback)
+    plan = optimise_plan(problem, ms.best, settings, callback)
     plan.multistart = ms
     plan.starts_tried = ms.n_starts
     plan.wall_time = time.perf_counter() - t0
@@ -298,9 +306,9 @@ def plan_phase(
 
 
 def _optimise_job(job: tuple) -> Plan:
-    """Worker entry point: :func:`_optimise` without a callback (module level, picklable)."""
+    """Worker entry point: `optimise_plan` without a callback (module level, picklable)."""
     problem, start, settings = job
-    return _optimise(problem, start, settings, None)
+    return optimise_plan(problem, start, settings, None)
 
 
 def plan_multi(

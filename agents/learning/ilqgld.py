@@ -76,6 +76,9 @@ class ILQGLDSettings:
             new best error.
         goal: Stop as soon as the error is ≤ ``goal`` and ε_M holds (0: never early).
         explore_noise: Command noise of the iLQG-LD episodes (``None``: run the law as planned).
+        warm_from_best: Warm-start each re-plan from the plan of the best episode so far
+            (``False``: from the last plan, which lets the planner wander off into regions
+            the model has not seen after a bad episode).
         seed: Seed of the noise and target sampling.
     """
 
@@ -89,6 +92,7 @@ class ILQGLDSettings:
     patience: int = 2
     goal: float = 0.0
     explore_noise: tuple[float, ...] | None = None
+    warm_from_best: bool = False
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -311,6 +315,7 @@ class EpisodeRecord:
     wall_time_s: float
     target: Any = None
     info: dict[str, Any] = field(default_factory=dict)
+    trajectory: Array | None = None  # executed states (iLQG-LD episodes only; Fig. 5)
 
 
 @dataclass
@@ -421,13 +426,14 @@ def run_ilqgld(
     rng = np.random.default_rng(s.seed)
     episodes: list[EpisodeRecord] = []
 
-    def record(kind, planned, data, model_err, ev, t0, target=None, noisy=False):
+    def record(kind, planned, data, model_err, ev, t0, target=None, noisy=False, keep=False):
         rec = EpisodeRecord(
             index=len(episodes), kind=kind, env_steps=data.env_steps,
             final_distance_m=data.error, planned_distance_m=planned.predicted_error,
             J=planned.cost, J_terms=dict(planned.cost_terms), J_env=-data.reward, noisy=noisy,
             model_nmse=model_err, eval_nmse=ev, receptive_fields=learner.n_rfs(),
             wall_time_s=time.perf_counter() - t0, target=target, info=dict(planned.info),
+            trajectory=data.x.copy() if keep else None,
         )  # fmt: skip
         episodes.append(rec)
         if callback is not None:
@@ -469,19 +475,19 @@ def run_ilqgld(
         t0 = time.perf_counter()
         planned = planner.plan(learner.model(), None, warm)
         last = planned
-        warm = planned.warm
         data = run_episode(env, planned, interface, s.explore_noise, rng)
         n_ilqgld += 1
         x, u, xn = _finite(data.x, data.u)
         model_err = learner.prediction_nmse(x, u, xn, planned.dt) if x.shape[0] else math.inf
         learner.add(x, u, xn, planned.dt, passes=episode_passes)
         ev = float(evaluator()) if evaluator is not None else math.nan
-        record("ilqg-ld", planned, data, model_err, ev, t0, None, s.explore_noise is not None)
+        record("ilqg-ld", planned, data, model_err, ev, t0, None, s.explore_noise is not None, True)
         ok = data.error <= s.eps_T and model_err < s.eps_M
         if data.error < best_err:
             best, best_data, best_err, since_best = planned, data, data.error, 0
         else:
             since_best += 1
+        warm = best.warm if s.warm_from_best and best is not None else planned.warm
         if ok and not converged:
             since_best = 0  # "then keep going while it still improves": count from here
         converged = converged or ok
