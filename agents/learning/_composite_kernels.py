@@ -6,48 +6,57 @@ The composite step of :class:`agents.learning.composite.StepResidualDynamics` is
 
 with F̃ the nominal model's discrete step and ŷ an LWPR prediction. These kernels fuse the
 feedback law (:func:`agents.control._kernels.feedback_law`), the caller's compiled nominal step
-and LWPR's per-point prediction (:func:`agents.learning._lwpr_kernels._predict_point`) into one
-call per phase of the line search, so no Python runs per knot. The nominal step arrives as a
-compiled function argument (numba first-class dispatcher) with the contract
+and LWPR's per-point prediction from its prediction tables
+(:func:`agents.learning._lwpr_kernels.predict_tab_point`) into one call per phase of the line
+search, so no Python runs per knot. The nominal step arrives as a first-class function
+(:data:`STEP_FN`, a numba dispatcher converted to a function pointer) with the contract
 
     step_fn(x (n,), u (m,), p (packed params), dt, substeps, rk4, out (n,), scratch (5, n),
             dummy (0, 0))
 
-(e.g. :func:`brachiation_env._kernels.step_into`), so this module knows no robot.
+(e.g. :func:`brachiation_env._kernels.step_into`), so this module knows no robot. The kernels
+have explicit signatures: every array argument is C-contiguous, writeable float64 (int64 for
+index arrays), as :class:`agents.learning.composite.StepResidualDynamics` passes them.
+
+numba's on-disk cache does not notice changes to the kernels called from other modules: after
+editing :mod:`agents.learning._lwpr_kernels`, delete ``agents/learning/__pycache__/
+_composite_kernels.*`` so the fused kernel is rebuilt.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 
 from agents.control._kernels import feedback_law
 
 from . import _lwpr_kernels as _lk
 
-_JIT = {"cache": True, "nogil": True}
+_f8, _i8, _b1 = types.float64, types.int64, types.boolean
+_F1, _F2, _F3, _F4 = (types.Array(_f8, d, "C") for d in (1, 2, 3, 4))
+_I1, _I2 = (types.Array(_i8, d, "C") for d in (1, 2))
+
+#: The nominal step's type: ``step_fn(x, u, p, dt, substeps, rk4, out, scratch, dummy)``. The
+#: kernels take it as a first-class function of this type (a function pointer), not as a
+#: dispatcher: a dispatcher argument makes numba's on-disk cache key unpicklable across
+#: processes (every process recompiled, and the cache index could fail to save).
+STEP_FN = types.FunctionType(types.void(_F1, _F1, _F1, _f8, _i8, _b1, _F1, _F2, _F2))
 
 
-@njit(**_JIT)
-def _scratch(n_in, n_out, num_rfs):  # pragma: no cover - compiled
-    kmax = _lk._kmax(num_rfs)
-    return (
-        np.empty(kmax, np.int64),
-        np.empty(kmax),
-        np.empty(kmax),
-        np.empty(kmax),
-        np.empty(n_in),
-        np.empty(n_in),
-        np.empty(n_in),
-        np.empty(n_in),
-    )
-
-
-@njit(**_JIT)
+@njit(
+    types.void(
+        STEP_FN, _F1, _i8, _F2, _F3, _F2, _F3, _F1, _F1, _f8, _b1,
+        _I1, _I1, _I1, _f8,
+        _F1, _F1, _I1, _F3, _F3, _F4, _I2, _i8, _f8,
+        _F3, _F3,
+    ),
+    cache=True,
+    nogil=True,
+)  # fmt: skip
 def rollout_feedback(
     step_fn, p, substeps, x0, uff, xbar, gains, umin, umax, dt, rk4,
     inputs, rows, coupled, coupling,
-    norm_in, norm_out, rf_mat, rf_vec, rf_scal, rf_int, num_rfs, kernel, cutoff,
+    norm_in, norm_out, tab_n, tab_scan, tab_lin, tab_D, tab_full, kernel, cutoff,
     X, U,
 ):  # fmt: skip  # pragma: no cover - compiled
     """Closed-loop rollout of a batch of feedback laws through the composite step.
@@ -57,7 +66,9 @@ def rollout_feedback(
     (× coupling Δt²) to row ``coupled[o]``.
 
     Shapes: ``x0`` (na, n), ``uff`` (N, na, m), ``xbar`` (N + 1, n), ``gains`` (N, m, n);
-    ``inputs`` (n_in,) indexes z = (x; u); writes ``X`` (N + 1, na, n) and ``U`` (N, na, m).
+    ``inputs`` (n_in,) indexes z = (x; u); the LWPR prediction tables as
+    :func:`agents.learning._lwpr_kernels.predict_tab_point`; writes ``X`` (N + 1, na, n) and
+    ``U`` (N, na, m).
     """
     n_steps, na, m = uff.shape
     n = x0.shape[1]
@@ -65,12 +76,17 @@ def rollout_feedback(
     n_out = rows.shape[0]
     scratch = np.empty((5, n))
     dummy = np.empty((0, 0))
-    zq = np.empty((1, n_in))
-    y = np.empty((1, n_out))
-    conf = np.empty((0, n_out))
-    jac = np.empty((0, n_out, n_in))
+    zq = np.empty(n_in)
+    y = np.empty(n_out)
+    jac = np.empty((0, n_in))
     zfull = np.empty(n + m)
-    act_k, act_w, act_dw, act_y, xs, xt, zz, g = _scratch(n_in, n_out, num_rfs)
+    kmax = _lk._kmax(tab_n)
+    act_t = np.empty(kmax, np.int64)
+    act_w = np.empty(kmax)
+    act_dw = np.empty(kmax)
+    act_y = np.empty(kmax)
+    xt = np.empty(n_in)
+    g = np.empty(n_in)
     qmax = _lk.q_limit(cutoff, kernel)
     for a in range(na):
         for j in range(n):
@@ -83,13 +99,13 @@ def rollout_feedback(
             for j in range(m):
                 zfull[n + j] = U[k, a, j]
             for j in range(n_in):
-                zq[0, j] = zfull[inputs[j]]
+                zq[j] = zfull[inputs[j]] / norm_in[j]
             step_fn(X[k, a], U[k, a], p, dt, substeps, rk4, X[k + 1, a], scratch, dummy)
-            _lk._predict_point(
-                0, zq, norm_in, norm_out, rf_mat, rf_vec, rf_scal, rf_int, num_rfs, kernel,
-                cutoff, 0, y, conf, jac, act_k, act_w, act_dw, act_y, xs, xt, zz, g, qmax,
+            _lk.predict_tab_point(
+                zq, norm_in, norm_out, tab_n, tab_scan, tab_lin, tab_D, tab_full, kernel,
+                cutoff, qmax, False, y, jac, act_t, act_w, act_dw, act_y, xt, g,
             )  # fmt: skip
             for o in range(n_out):
-                X[k + 1, a, rows[o]] += dt * y[0, o]
+                X[k + 1, a, rows[o]] += dt * y[o]
                 if coupled[o] >= 0:
-                    X[k + 1, a, coupled[o]] += coupling * dt * dt * y[0, o]
+                    X[k + 1, a, coupled[o]] += coupling * dt * dt * y[o]

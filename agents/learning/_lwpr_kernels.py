@@ -739,3 +739,158 @@ def predict_batch(
             i, X, norm_in, norm_out, rf_mat, rf_vec, rf_scal, rf_int, num_rfs, kernel, cutoff,
             mode, out_y, out_conf, out_J, act_k, act_w, act_dw, act_y, x, xt, z, g, qmax,
         )  # fmt: skip
+
+
+# --- prediction tables ------------------------------------------------------------------------
+# Predictions read only the trustworthy RFs, and of those only c, D, beta0, slope and mean_x.
+# build_tables copies them, in RF order (so every sum runs in the same order as over the RF
+# arrays, bit for bit), into small contiguous arrays per output:
+#   tab_n    (n_out,)                   number of trustworthy RFs t = 0..tab_n[d]-1
+#   tab_scan (n_out, T, 2 n)            (c_0, D_00, c_1, D_11, ...): what the activation scan
+#                                       reads, one cache line or two per RF
+#   tab_lin  (n_out, T, 2 n + 1)        beta0, slope (n), mean_x (n): the local linear model
+#   tab_D    (n_out, T, n, n)           D (read only for RFs with a full metric)
+#   tab_full (n_out, T)                 1 if the RF's metric is full
+TAB_BETA0 = 0
+TAB_SLOPE = 1  # slope_j at TAB_SLOPE + j, mean_x_j at TAB_SLOPE + n + j
+
+
+@njit(cache=True)
+def build_tables(rf_mat, rf_vec, rf_scal, rf_int, num_rfs):
+    """Refresh stale slopes and copy the trustworthy RFs into the prediction tables."""
+    refresh_slopes(rf_mat, rf_vec, rf_int, num_rfs)
+    n_out = rf_mat.shape[0]
+    n = rf_mat.shape[3]
+    tab_n = np.zeros(n_out, np.int64)
+    for d in range(n_out):
+        for k in range(num_rfs[d]):
+            if rf_int[d, k, TRUST]:
+                tab_n[d] += 1
+    T = max(1, _kmax(tab_n))
+    tab_scan = np.zeros((n_out, T, 2 * n))
+    tab_lin = np.zeros((n_out, T, 2 * n + 1))
+    tab_D = np.zeros((n_out, T, n, n))
+    tab_full = np.zeros((n_out, T), np.int64)
+    for d in range(n_out):
+        t = 0
+        for k in range(num_rfs[d]):
+            if not rf_int[d, k, TRUST]:
+                continue
+            for j in range(n):
+                tab_scan[d, t, 2 * j] = rf_vec[d, k, C, j]
+                tab_scan[d, t, 2 * j + 1] = rf_mat[d, k, D, j, j]
+                tab_lin[d, t, TAB_SLOPE + j] = rf_vec[d, k, SLOPE, j]
+                tab_lin[d, t, TAB_SLOPE + n + j] = rf_vec[d, k, MEAN_X, j]
+                for ll in range(n):
+                    tab_D[d, t, j, ll] = rf_mat[d, k, D, j, ll]
+            tab_lin[d, t, TAB_BETA0] = rf_scal[d, k, BETA0]
+            tab_full[d, t] = rf_int[d, k, FULL]
+            t += 1
+    return tab_n, tab_scan, tab_lin, tab_D, tab_full
+
+
+@njit(cache=True)
+def predict_tab_point(
+    x, norm_in, norm_out, tab_n, tab_scan, tab_lin, tab_D, tab_full, kernel, cutoff, qmax,
+    jac, out_y, out_J, act_t, act_w, act_dw, act_y, xt, g,
+):  # fmt: skip
+    """Prediction (and Jacobian if ``jac``) at one normalised point x from the tables.
+
+    The same numbers as :func:`_predict_point` (modes 0 and 2) at ``x · norm_in``: ``out_y``
+    (n_out,) and ``out_J`` (n_out, n) in raw units; act_*, xt, g are scratch space. The
+    tables are indexed element by element (no array views inside the loops: each view costs
+    a reference-count increment and decrement, which dominated the scan).
+    """
+    n = x.shape[0]
+    for d in range(tab_n.shape[0]):
+        cnt = 0
+        W = 0.0
+        S = 0.0
+        for t in range(tab_n[d]):
+            # q = (x - c)^T D (x - c) exactly as _quad_limited / _quad
+            q = 0.0
+            if tab_full[d, t]:
+                for j in range(n):
+                    xt[j] = x[j] - tab_scan[d, t, 2 * j]
+                for j in range(n):
+                    acc = 0.0
+                    for ll in range(n):
+                        acc += tab_D[d, t, j, ll] * xt[ll]
+                    q += xt[j] * acc
+            else:
+                for j in range(n):
+                    r = x[j] - tab_scan[d, t, 2 * j]
+                    q += r * (tab_scan[d, t, 2 * j + 1] * r)
+                    if q > qmax:
+                        break
+            if q > qmax:
+                continue
+            w, dwdq, _ = _kernel(q, kernel)
+            if w > cutoff:
+                yk = tab_lin[d, t, TAB_BETA0]
+                for j in range(n):
+                    yk += tab_lin[d, t, TAB_SLOPE + j] * (x[j] - tab_lin[d, t, TAB_SLOPE + n + j])
+                act_t[cnt] = t
+                act_w[cnt] = w
+                act_dw[cnt] = dwdq
+                act_y[cnt] = yk
+                cnt += 1
+                W += w
+                S += w * yk
+        if cnt == 0:
+            out_y[d] = 0.0
+            if jac:
+                for j in range(n):
+                    out_J[d, j] = 0.0
+            continue
+        yhat = S / W
+        out_y[d] = yhat * norm_out[d]
+        if jac:
+            # grad y = sum_k (w_k b_k + (y_k - y) grad w_k) / W, grad w_k = 2 w'(q) D_k xt
+            for j in range(n):
+                g[j] = 0.0
+            for a in range(cnt):
+                t = act_t[a]
+                w = act_w[a]
+                c2 = 2.0 * act_dw[a] * (act_y[a] - yhat)
+                for j in range(n):
+                    xt[j] = x[j] - tab_scan[d, t, 2 * j]
+                if tab_full[d, t]:
+                    for j in range(n):
+                        acc = 0.0
+                        for ll in range(n):
+                            acc += tab_D[d, t, j, ll] * xt[ll]
+                        g[j] += w * tab_lin[d, t, TAB_SLOPE + j] + c2 * acc
+                else:
+                    for j in range(n):
+                        g[j] += w * tab_lin[d, t, TAB_SLOPE + j] + c2 * (
+                            tab_scan[d, t, 2 * j + 1] * xt[j]
+                        )
+            for j in range(n):
+                out_J[d, j] = g[j] / W * norm_out[d] / norm_in[j]
+
+
+@njit(cache=True)
+def predict_tab_batch(
+    X, norm_in, norm_out, tab_n, tab_scan, tab_lin, tab_D, tab_full, kernel, cutoff, jac,
+    out_y, out_J,
+):  # fmt: skip
+    """:func:`predict_batch` modes 0 (``jac`` False) and 2 (True) from the prediction tables."""
+    N, n = X.shape
+    kmax = _kmax(tab_n)
+    qmax = q_limit(cutoff, kernel)
+    act_t = np.empty(kmax, np.int64)
+    act_w = np.empty(kmax)
+    act_dw = np.empty(kmax)
+    act_y = np.empty(kmax)
+    x = np.empty(n)
+    xt = np.empty(n)
+    g = np.empty(n)
+    dummy = np.empty((0, n))
+    for i in range(N):
+        for j in range(n):
+            x[j] = X[i, j] / norm_in[j]
+        predict_tab_point(
+            x, norm_in, norm_out, tab_n, tab_scan, tab_lin, tab_D, tab_full, kernel, cutoff,
+            qmax, jac, out_y[i], out_J[i] if jac else dummy, act_t, act_w, act_dw, act_y, xt, g,
+        )  # fmt: skip

@@ -151,6 +151,12 @@ class ResidualDynamics:
         return self.linearize(x, u)[2]
 
 
+def _writable(a: Any) -> Array:
+    """``a`` as a C-contiguous, writeable float64 array (the compiled kernels' argument type)."""
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    return a if a.flags.writeable else a.copy()
+
+
 class CompiledStep:
     """A nominal model's compiled one-state step, for the fused rollout.
 
@@ -165,7 +171,7 @@ class CompiledStep:
 
     def __init__(self, fn: Any, params: Array, substeps: int = 1) -> None:
         self.fn = fn
-        self.params = np.ascontiguousarray(params, dtype=np.float64)
+        self.params = _writable(params)
         self.substeps = int(substeps)
 
 
@@ -313,12 +319,12 @@ class StepResidualDynamics(ResidualDynamics):
         LWPR prediction), else a loop over the knots. Shapes as
         ``agents.brachiation.problem.BrachiatorDynamics.rollout_feedback``.
         """
-        c = np.ascontiguousarray
         n, na = uff.shape[0], uff.shape[1]
         X = np.empty((n + 1, na, self.n_x))
         U = np.empty((n, na, self.n_u))
-        x0, uff, xbar, gains = (c(a, dtype=np.float64) for a in (x0, uff, xbar, gains))
-        u_min, u_max = c(u_min, dtype=np.float64), c(u_max, dtype=np.float64)
+        x0, uff, xbar, gains, u_min, u_max = (
+            _writable(a) for a in (x0, uff, xbar, gains, u_min, u_max)
+        )
         state = getattr(self.residual, "kernel_state", None)
         cs = self.compiled_step
         if cs is not None and state is not None:

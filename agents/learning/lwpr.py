@@ -369,22 +369,20 @@ class LWPR:
     def kernel_state(self) -> tuple[Any, ...]:
         """The arrays the compiled prediction reads, for fused kernels (no copies; private layout).
 
-        Returns ``(norm_in, norm_out, rf_mat, rf_vec, rf_scal, rf_int, num_rfs, kernel_id)``
-        with every cached slope refreshed, as :func:`agents.learning._lwpr_kernels.predict_batch`
-        takes them. Valid until the next :meth:`update` (which may reallocate the arrays).
+        Returns ``(norm_in, norm_out, tab_n, tab_scan, tab_lin, tab_D, tab_full, kernel_id)``,
+        the prediction tables as :func:`agents.learning._lwpr_kernels.predict_tab_point` takes
+        them. Valid until the next :meth:`update`.
         """
-        _k.refresh_slopes(self._rf_mat, self._rf_vec, self._rf_int, self._num_rfs)
         g = self._hp
-        return (
-            g["norm_in"],
-            g["norm_out"],
-            self._rf_mat,
-            self._rf_vec,
-            self._rf_scal,
-            self._rf_int,
-            self._num_rfs,
-            KERNELS[g["kernel"]],
-        )
+        return (g["norm_in"], g["norm_out"], *self._prediction_tables(), KERNELS[g["kernel"]])
+
+    def _prediction_tables(self) -> tuple[Any, ...]:
+        """The trustworthy RFs in contiguous tables (built once per model change)."""
+        if self._tables is None:
+            self._tables = _k.build_tables(
+                self._rf_mat, self._rf_vec, self._rf_scal, self._rf_int, self._num_rfs
+            )
+        return self._tables
 
     def _check_rf(self, dim: int, n: int) -> None:
         if not 0 <= dim < self.n_out:
@@ -399,6 +397,7 @@ class LWPR:
         self._rf_vec = np.zeros((m, cap, _k.N_VEC, n))
         self._rf_scal = np.zeros((m, cap, _k.N_SCAL))
         self._rf_int = np.zeros((m, cap, _k.N_INT), np.int64)
+        self._tables: tuple[Any, ...] | None = None  # prediction tables; None: stale
 
     def _grow(self) -> None:
         old = (self._rf_mat, self._rf_vec, self._rf_scal, self._rf_int)
@@ -497,6 +496,7 @@ class LWPR:
         yp = np.zeros((X.shape[0], self.n_out))
         hp = self._hp_vector()
         g = self._hp
+        self._tables = None
         i = 0
         while i < X.shape[0]:
             i = _k.update_batch(
@@ -517,10 +517,16 @@ class LWPR:
         conf = np.empty((N if mode == 1 else 0, self.n_out))
         J = np.empty((N if mode == 2 else 0, self.n_out, self.n_in))
         g = self._hp
-        _k.predict_batch(
-            X, g["norm_in"], g["norm_out"], self._rf_mat, self._rf_vec, self._rf_scal,
-            self._rf_int, self._num_rfs, KERNELS[g["kernel"]], cutoff, mode, y, conf, J,
-        )  # fmt: skip
+        if mode == 1:
+            _k.predict_batch(
+                X, g["norm_in"], g["norm_out"], self._rf_mat, self._rf_vec, self._rf_scal,
+                self._rf_int, self._num_rfs, KERNELS[g["kernel"]], cutoff, mode, y, conf, J,
+            )  # fmt: skip
+        else:
+            _k.predict_tab_batch(
+                X, g["norm_in"], g["norm_out"], *self._prediction_tables(),
+                KERNELS[g["kernel"]], cutoff, mode == 2, y, J,
+            )  # fmt: skip
         return y, conf, J, single
 
     def predict(self, x: ArrayLike, cutoff: float = 0.0) -> Array:
@@ -657,6 +663,7 @@ class LWPR:
                 for arr, fields in model._rf_tables():
                     for i, name in enumerate(fields):
                         arr[d, : K[d], i] = f[p + name]
+        model._tables = None  # (also reset by _allocate; the arrays were written after it)
         return model
 
     def __repr__(self) -> str:
