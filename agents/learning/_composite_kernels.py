@@ -47,7 +47,7 @@ STEP_FN = types.FunctionType(types.void(_F1, _F1, _F1, _f8, _i8, _b1, _F1, _F2, 
     types.void(
         STEP_FN, _F1, _i8, _F2, _F3, _F2, _F3, _F1, _F1, _f8, _b1,
         _I1, _I1, _I1, _f8,
-        _F1, _F1, _I1, _F3, _F3, _F4, _I2, _i8, _f8,
+        _F1, _F1, _I1, _F3, _F3, _F3, _F4, _I2, _i8, _f8,
         _F3, _F3,
     ),
     cache=True,
@@ -56,7 +56,7 @@ STEP_FN = types.FunctionType(types.void(_F1, _F1, _F1, _f8, _i8, _b1, _F1, _F2, 
 def rollout_feedback(
     step_fn, p, substeps, x0, uff, xbar, gains, umin, umax, dt, rk4,
     inputs, rows, coupled, coupling,
-    norm_in, norm_out, tab_n, tab_scan, tab_lin, tab_D, tab_full, kernel, cutoff,
+    norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, kernel, cutoff,
     X, U,
 ):  # fmt: skip  # pragma: no cover - compiled
     """Closed-loop rollout of a batch of feedback laws through the composite step.
@@ -81,6 +81,7 @@ def rollout_feedback(
     jac = np.empty((0, n_in))
     zfull = np.empty(n + m)
     kmax = _lk._kmax(tab_n)
+    qs = np.empty(kmax)
     act_t = np.empty(kmax, np.int64)
     act_w = np.empty(kmax)
     act_dw = np.empty(kmax)
@@ -102,8 +103,8 @@ def rollout_feedback(
                 zq[j] = zfull[inputs[j]] / norm_in[j]
             step_fn(X[k, a], U[k, a], p, dt, substeps, rk4, X[k + 1, a], scratch, dummy)
             _lk.predict_tab_point(
-                zq, norm_in, norm_out, tab_n, tab_scan, tab_lin, tab_D, tab_full, kernel,
-                cutoff, qmax, False, y, jac, act_t, act_w, act_dw, act_y, xt, g,
+                zq, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, kernel,
+                cutoff, qmax, False, y, jac, qs, act_t, act_w, act_dw, act_y, xt, g,
             )  # fmt: skip
             for o in range(n_out):
                 X[k + 1, a, rows[o]] += dt * y[o]

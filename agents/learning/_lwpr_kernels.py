@@ -746,11 +746,12 @@ def predict_batch(
 # build_tables copies them, in RF order (so every sum runs in the same order as over the RF
 # arrays, bit for bit), into small contiguous arrays per output:
 #   tab_n    (n_out,)                   number of trustworthy RFs t = 0..tab_n[d]-1
-#   tab_scan (n_out, T, 2 n)            (c_0, D_00, c_1, D_11, ...): what the activation scan
-#                                       reads, one cache line or two per RF
+#   tab_c    (n_out, n, T)              centres, one row per input (t contiguous: the
+#                                       activation scan runs over all RFs at once, vectorised)
+#   tab_d    (n_out, n, T)              diagonals of D, the same layout
 #   tab_lin  (n_out, T, 2 n + 1)        beta0, slope (n), mean_x (n): the local linear model
-#   tab_D    (n_out, T, n, n)           D (read only for RFs with a full metric)
-#   tab_full (n_out, T)                 1 if the RF's metric is full
+#   tab_D    (n_out, F, n, n)           D of the RFs with a full metric (F >= 1 slots)
+#   tab_full (n_out, T)                 slot of the RF in tab_D if its metric is full, else -1
 TAB_BETA0 = 0
 TAB_SLOPE = 1  # slope_j at TAB_SLOPE + j, mean_x_j at TAB_SLOPE + n + j
 
@@ -762,67 +763,80 @@ def build_tables(rf_mat, rf_vec, rf_scal, rf_int, num_rfs):
     n_out = rf_mat.shape[0]
     n = rf_mat.shape[3]
     tab_n = np.zeros(n_out, np.int64)
+    n_full = np.zeros(n_out, np.int64)
     for d in range(n_out):
         for k in range(num_rfs[d]):
             if rf_int[d, k, TRUST]:
                 tab_n[d] += 1
-    T = max(1, _kmax(tab_n))
-    tab_scan = np.zeros((n_out, T, 2 * n))
+                if rf_int[d, k, FULL]:
+                    n_full[d] += 1
+    T = _kmax(tab_n)
+    tab_c = np.zeros((n_out, n, T))
+    tab_d = np.zeros((n_out, n, T))
     tab_lin = np.zeros((n_out, T, 2 * n + 1))
-    tab_D = np.zeros((n_out, T, n, n))
-    tab_full = np.zeros((n_out, T), np.int64)
+    tab_D = np.zeros((n_out, _kmax(n_full), n, n))
+    tab_full = np.full((n_out, T), -1, np.int64)
     for d in range(n_out):
         t = 0
+        f = 0
         for k in range(num_rfs[d]):
             if not rf_int[d, k, TRUST]:
                 continue
             for j in range(n):
-                tab_scan[d, t, 2 * j] = rf_vec[d, k, C, j]
-                tab_scan[d, t, 2 * j + 1] = rf_mat[d, k, D, j, j]
+                tab_c[d, j, t] = rf_vec[d, k, C, j]
+                tab_d[d, j, t] = rf_mat[d, k, D, j, j]
                 tab_lin[d, t, TAB_SLOPE + j] = rf_vec[d, k, SLOPE, j]
                 tab_lin[d, t, TAB_SLOPE + n + j] = rf_vec[d, k, MEAN_X, j]
-                for ll in range(n):
-                    tab_D[d, t, j, ll] = rf_mat[d, k, D, j, ll]
             tab_lin[d, t, TAB_BETA0] = rf_scal[d, k, BETA0]
-            tab_full[d, t] = rf_int[d, k, FULL]
+            if rf_int[d, k, FULL]:
+                tab_full[d, t] = f
+                for j in range(n):
+                    for ll in range(n):
+                        tab_D[d, f, j, ll] = rf_mat[d, k, D, j, ll]
+                f += 1
             t += 1
-    return tab_n, tab_scan, tab_lin, tab_D, tab_full
+    return tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full
 
 
 @njit(cache=True)
 def predict_tab_point(
-    x, norm_in, norm_out, tab_n, tab_scan, tab_lin, tab_D, tab_full, kernel, cutoff, qmax,
-    jac, out_y, out_J, act_t, act_w, act_dw, act_y, xt, g,
+    x, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, kernel, cutoff, qmax,
+    jac, out_y, out_J, qs, act_t, act_w, act_dw, act_y, xt, g,
 ):  # fmt: skip
     """Prediction (and Jacobian if ``jac``) at one normalised point x from the tables.
 
     The same numbers as :func:`_predict_point` (modes 0 and 2) at ``x · norm_in``: ``out_y``
-    (n_out,) and ``out_J`` (n_out, n) in raw units; act_*, xt, g are scratch space. The
-    tables are indexed element by element (no array views inside the loops: each view costs
-    a reference-count increment and decrement, which dominated the scan).
+    (n_out,) and ``out_J`` (n_out, n) in raw units; qs, act_*, xt, g are scratch space (qs
+    and act_* of length >= max(tab_n)).
+
+    The activations' q = (x - c)ᵀ D (x - c) of the diagonal metrics are summed over the
+    inputs in order for all RFs at once (a vectorised loop over t; the same additions in the
+    same order as :func:`_quad_limited`, so the same q wherever that one does not stop early,
+    and where it stops, q > qmax here too because the terms are >= 0); full metrics take
+    :func:`_quad`. The tables are indexed element by element: an array view costs a
+    reference-count increment and decrement, which once dominated the scan.
     """
     n = x.shape[0]
     for d in range(tab_n.shape[0]):
+        T = tab_n[d]
+        for t in range(T):
+            qs[t] = 0.0
+        for j in range(n):
+            xj = x[j]
+            for t in range(T):
+                r = xj - tab_c[d, j, t]
+                qs[t] += r * (tab_d[d, j, t] * r)
         cnt = 0
         W = 0.0
         S = 0.0
-        for t in range(tab_n[d]):
-            # q = (x - c)^T D (x - c) exactly as _quad_limited / _quad
-            q = 0.0
-            if tab_full[d, t]:
+        for t in range(T):
+            f = tab_full[d, t]
+            if f >= 0:
                 for j in range(n):
-                    xt[j] = x[j] - tab_scan[d, t, 2 * j]
-                for j in range(n):
-                    acc = 0.0
-                    for ll in range(n):
-                        acc += tab_D[d, t, j, ll] * xt[ll]
-                    q += xt[j] * acc
+                    xt[j] = x[j] - tab_c[d, j, t]
+                q = _quad(tab_D[d, f], xt, 1)
             else:
-                for j in range(n):
-                    r = x[j] - tab_scan[d, t, 2 * j]
-                    q += r * (tab_scan[d, t, 2 * j + 1] * r)
-                    if q > qmax:
-                        break
+                q = qs[t]
             if q > qmax:
                 continue
             w, dwdq, _ = _kernel(q, kernel)
@@ -854,31 +868,31 @@ def predict_tab_point(
                 w = act_w[a]
                 c2 = 2.0 * act_dw[a] * (act_y[a] - yhat)
                 for j in range(n):
-                    xt[j] = x[j] - tab_scan[d, t, 2 * j]
-                if tab_full[d, t]:
+                    xt[j] = x[j] - tab_c[d, j, t]
+                f = tab_full[d, t]
+                if f >= 0:
                     for j in range(n):
                         acc = 0.0
                         for ll in range(n):
-                            acc += tab_D[d, t, j, ll] * xt[ll]
+                            acc += tab_D[d, f, j, ll] * xt[ll]
                         g[j] += w * tab_lin[d, t, TAB_SLOPE + j] + c2 * acc
                 else:
                     for j in range(n):
-                        g[j] += w * tab_lin[d, t, TAB_SLOPE + j] + c2 * (
-                            tab_scan[d, t, 2 * j + 1] * xt[j]
-                        )
+                        g[j] += w * tab_lin[d, t, TAB_SLOPE + j] + c2 * (tab_d[d, j, t] * xt[j])
             for j in range(n):
                 out_J[d, j] = g[j] / W * norm_out[d] / norm_in[j]
 
 
 @njit(cache=True)
 def predict_tab_batch(
-    X, norm_in, norm_out, tab_n, tab_scan, tab_lin, tab_D, tab_full, kernel, cutoff, jac,
+    X, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, kernel, cutoff, jac,
     out_y, out_J,
 ):  # fmt: skip
     """:func:`predict_batch` modes 0 (``jac`` False) and 2 (True) from the prediction tables."""
     N, n = X.shape
     kmax = _kmax(tab_n)
     qmax = q_limit(cutoff, kernel)
+    qs = np.empty(kmax)
     act_t = np.empty(kmax, np.int64)
     act_w = np.empty(kmax)
     act_dw = np.empty(kmax)
@@ -891,6 +905,7 @@ def predict_tab_batch(
         for j in range(n):
             x[j] = X[i, j] / norm_in[j]
         predict_tab_point(
-            x, norm_in, norm_out, tab_n, tab_scan, tab_lin, tab_D, tab_full, kernel, cutoff,
-            qmax, jac, out_y[i], out_J[i] if jac else dummy, act_t, act_w, act_dw, act_y, xt, g,
+            x, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, kernel, cutoff,
+            qmax, jac, out_y[i], out_J[i] if jac else dummy, qs, act_t, act_w, act_dw, act_y,
+            xt, g,
         )  # fmt: skip

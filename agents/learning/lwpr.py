@@ -369,7 +369,7 @@ class LWPR:
     def kernel_state(self) -> tuple[Any, ...]:
         """The arrays the compiled prediction reads, for fused kernels (no copies; private layout).
 
-        Returns ``(norm_in, norm_out, tab_n, tab_scan, tab_lin, tab_D, tab_full, kernel_id)``,
+        Returns ``(norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, kernel_id)``,
         the prediction tables as :func:`agents.learning._lwpr_kernels.predict_tab_point` takes
         them. Valid until the next :meth:`update`.
         """
