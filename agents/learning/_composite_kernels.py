@@ -110,3 +110,75 @@ def rollout_feedback(
                 X[k + 1, a, rows[o]] += dt * y[o]
                 if coupled[o] >= 0:
                     X[k + 1, a, coupled[o]] += coupling * dt * dt * y[o]
+
+
+@njit(
+    types.void(
+        _F2, _F2, _I1, _F2, _F2,
+        _F1, _F1, _I1, _F3, _F3, _F3, _F4, _I2, _i8, _f8,
+        _F2, _F3, _F3, _F2, _F3, _F3,
+    ),
+    cache=True,
+    nogil=True,
+)  # fmt: skip
+def residual_jacobians(
+    x, u, inputs, Pm, Q,
+    norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, kernel, cutoff,
+    d_dt, A, B, d_dt_out, A_out, B_out,
+):  # fmt: skip  # pragma: no cover - compiled
+    """The residual's part of the composite step's Jacobians (eqs. 12, 14-15), every knot.
+
+    With the LWPR prediction ŷ and Jacobian J = ∂ŷ/∂z at z = (x; u)[inputs] (scattered into
+    the columns jz of (x; u)): ``A_out = A + Pm jz[:, :n]``, ``B_out = B + Pm jz[:, n:]``,
+    ``d_dt_out = d_dt + Q ŷ`` (``Pm`` = P(Δt), ``Q`` = P1 + 2Δt P2, both (n, r)), each entry
+    summed over the outputs in order from 0.0, as the einsum / matmul it replaces.
+
+    Shapes: ``x`` (N, n), ``u`` (N, m), ``A``/``A_out`` (N, n, n), ``B``/``B_out`` (N, n, m),
+    ``d_dt``/``d_dt_out`` (N, n); the LWPR tables as
+    :func:`agents.learning._lwpr_kernels.predict_tab_point`.
+    """
+    N, n = x.shape
+    m = u.shape[1]
+    n_in = inputs.shape[0]
+    n_out = Pm.shape[1]
+    kmax = _lk._kmax(tab_n)
+    qs = np.empty(kmax)
+    act_t = np.empty(kmax, np.int64)
+    act_w = np.empty(kmax)
+    act_dw = np.empty(kmax)
+    act_y = np.empty(kmax)
+    xt = np.empty(n_in)
+    g = np.empty(n_in)
+    qmax = _lk.q_limit(cutoff, kernel)
+    zfull = np.empty(n + m)
+    zq = np.empty(n_in)
+    y = np.empty(n_out)
+    J = np.empty((n_out, n_in))
+    jz = np.zeros((n_out, n + m))
+    for i in range(N):
+        for j in range(n):
+            zfull[j] = x[i, j]
+        for j in range(m):
+            zfull[n + j] = u[i, j]
+        for j in range(n_in):
+            zq[j] = zfull[inputs[j]] / norm_in[j]
+        _lk.predict_tab_point(
+            zq, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, kernel,
+            cutoff, qmax, True, y, J, qs, act_t, act_w, act_dw, act_y, xt, g,
+        )  # fmt: skip
+        for o in range(n_out):
+            for j in range(n_in):
+                jz[o, inputs[j]] = J[o, j]
+        for r in range(n):
+            s = 0.0
+            for o in range(n_out):
+                s += y[o] * Q[r, o]
+            d_dt_out[i, r] = d_dt[i, r] + s
+            for j in range(n + m):
+                s = 0.0
+                for o in range(n_out):
+                    s += Pm[r, o] * jz[o, j]
+                if j < n:
+                    A_out[i, r, j] = A[i, r, j] + s
+                else:
+                    B_out[i, r, j - n] = B[i, r, j - n] + s

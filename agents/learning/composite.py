@@ -293,8 +293,20 @@ class StepResidualDynamics(ResidualDynamics):
         """
         xb, ub, _ = self._batch(x, u)
         d_dt, A, B = discrete_jacobians(self.nominal, xb, ub, dt, integrator)
-        y, J = self.residual.predict_J(self._zb(xb, ub), self.cutoff)
         Pm = self._map(dt)
+        state = getattr(self.residual, "kernel_state", None)
+        if state is not None and np.isfinite(xb).all() and np.isfinite(ub).all():
+            # LWPR: one compiled call for its predict_J and the chain rule below (the same
+            # numbers; non-finite inputs take the path below, whose predict_J rejects them)
+            from . import _composite_kernels as _ck2
+
+            out = (np.empty(d_dt.shape), np.empty(A.shape), np.empty(B.shape))
+            _ck2.residual_jacobians(
+                _writable(xb), _writable(ub), self._inputs, Pm, self._P1 + 2.0 * dt * self._P2,
+                *state(), self.cutoff, *(_writable(a) for a in (d_dt, A, B)), *out,
+            )  # fmt: skip
+            return out
+        y, J = self.residual.predict_J(self._zb(xb, ub), self.cutoff)
         jz = self._jz(J)
         A = A + np.einsum("ir,nrj->nij", Pm, jz[:, :, : self.n_x])
         B = B + np.einsum("ir,nrj->nij", Pm, jz[:, :, self.n_x :])
