@@ -1,16 +1,26 @@
-"""``brachiation learn``: one iLQG-LD run (Algorithm 2) on the true plant, per phase.
+"""``brachiation learn``: one iLQG-LD run (Algorithm 2) on the true plant.
+
+``--task swing-up|brachiation-1|brachiation-2`` learns that phase on its own (its own
+horizon). ``--task multi`` learns each phase on its own at the movement's horizons, then plans
+the whole movement on the learned models (temporal optimisation) and continues iLQG-LD on the
+movement until every grasp holds (:mod:`agents.brachiation.movement`).
 
 Writes into ``OUT``: ``results.json`` (config, phases, ``final_distance_m``, ``final_nmse``,
-``episodes``), ``trajectory.npz`` (the final executed rollout: ``t, x, u, phase``), the LWPR
-models ``lwpr_phase{j}.npz`` and the saved agent ``agent/`` (:class:`ILQGLDAgent`), and
-``learning.png`` (error and nMSE per episode).
+``movement``, ``episodes``), ``trajectory.npz`` (the final executed rollout: ``t, x, u,
+phase``), the LWPR models ``lwpr_phase{j}.npz``, the saved agent ``agent/``
+(:class:`ILQGLDAgent`) and the figures of :mod:`experiments.learn_plots`: ``learning.png``
+(Fig. 4), ``phase{j}.png`` (Figs. 5/7) and, for ``multi``, ``movement.png`` (Fig. 6) and
+``movement.gif``.
 
 ``episodes`` has one record per true-plant episode (one ``reset``), in order: ``kind``
-("pre-training" / "ilqg-ld"), ``phase``, ``env_steps``, ``final_distance_m`` (per phase:
-``{phase: distance}``), ``nmse`` (per phase: one-step prediction nMSE on the episode before
+("pre-training" / "ilqg-ld" / "multi-phase"), ``phase`` (``null`` for a multi-phase episode),
+``env_steps``, ``final_distance_m`` (per phase: ``{phase: distance}``, ``null`` for a phase the
+run did not reach), ``nmse`` (per phase: one-step prediction nMSE on the episode before
 training, and the nMSE on the true optimum after it), ``J`` and ``J_terms`` (planned),
-``switching_times_s``, ``receptive_fields`` per model and ``wall_time_s``. The final rollout is
-the best iLQG-LD episode's law run once more on the (deterministic) env; it is not counted.
+``J_env`` (executed), ``switching_times_s``, ``receptive_fields`` per model and
+``wall_time_s``. The final rollout is the best law run once more on the (deterministic) env;
+it is not counted. The figures' reference — the nominal-model plan of each phase run once on
+the true plant — is not learned from and is counted apart (``reference_env_steps``).
 
 Command-module contract of :mod:`experiments.cli`: ``HELP``, :func:`add_arguments`,
 :func:`from_args`, :func:`run`.
@@ -221,22 +231,21 @@ def _movement_summary(agent: ILQGLDAgent, execution: Any) -> dict[str, Any] | No
     ml = agent.movement_result
     if ml is None:
         return None
-    singles = ml.single_costs
+    inits = ml.single_costs
     first, best = ml.first.result, ml.best.result
-    singles_env = [agent.results[j].result.best_data.reward for j in agent.phases]  # type: ignore[union-attr]
     return {
-        "J_multi_first": first.cost, "J_multi": best.cost, "J_singles": singles,
-        "J_singles_sum": float(sum(singles)), "J_ratio": best.cost / float(sum(singles)),
-        "J_multi_env": execution.cost, "J_singles_env_sum": -float(sum(singles_env)),
+        "J_multi_first": first.cost, "J_multi": best.cost, "J_multi_terms": dict(best.cost_terms),
+        "J_phase_inits": inits, "J_multi_env": execution.cost,
         "durations_first_s": [float(n * dt) for n, dt in zip(first.problem.n_steps, first.dt, strict=True)],
         "durations_s": [float(n * dt) for n, dt in zip(best.problem.n_steps, best.dt, strict=True)],
         "episodes": len(ml.episodes), "env_steps": ml.env_steps, "converged": ml.converged,
         "stop_reason": ml.reason, "grasp_distances_m": [g.distance for g in execution.grasps],
         "completed": execution.completed, "wall_time_s": ml.wall_time_s,
-        "note": "J_singles: each phase's own optimum on its learned model at the movement's "
-        "horizons (fixed durations), the movement's initialisation (paper Sect. 4.2); "
-        "J_multi: the movement on the same models with temporal optimisation. J_*_env: the "
-        "cost of the executed runs on the true plant.",
+        "note": "J_phase_inits: each phase's own optimum on its learned model at the "
+        "movement's horizons (from its nominal start; the movement's initialisation, paper "
+        "Sect. 4.2) -- not the fair comparison, which `reproduce` makes against the phases "
+        "learned on their own horizons. J_multi: the movement on the learned models with "
+        "temporal optimisation; J_multi_env: its executed cost on the true plant.",
     }  # fmt: skip
 
 
@@ -328,6 +337,7 @@ def run_learn(cfg: LearnConfig, out: Path) -> dict[str, Any]:
                 "stop_reason": pl.result.reason, "env_steps": pl.result.env_steps,
                 "receptive_fields": [int(k) for k in pl.composite.residual.num_rfs],
                 "cost_J": None if best is None else best.cost,
+                "executed_cost_J": None if pl.result.best_data is None else -pl.result.best_data.reward,
                 "duration_s": None if best is None else best.n_steps * best.dt,
                 "wall_time_s": pl.wall_time_s,
             }
@@ -396,6 +406,5 @@ def _print(phases, final_nmse, movement) -> None:
         print(
             f"movement on the learned models: {movement['episodes']} multi-phase episodes, "
             f"grasps {', '.join(f'{1e3 * d:.2f} mm' for d in movement['grasp_distances_m'])}, "
-            f"J = {movement['J_multi']:.3f} vs Σ singles {movement['J_singles_sum']:.3f} "
-            f"(ratio {movement['J_ratio']:.3f}; paper 39.17 / 58.23 = 0.67)"
+            f"J = {movement['J_multi']:.3f} planned, {movement['J_multi_env']:.3f} executed"
         )

@@ -158,7 +158,9 @@ def movement_figure(
     ge = _world(ex.x, ex.phase, bars, params)
     for j in np.unique(ex.phase):  # one line per phase: the free gripper changes at a grasp
         m = ex.phase == j
-        axes[1].plot(*ge[m].T, color="C3", lw=1.2, label="executed (true plant)" if j == 0 else None)
+        axes[1].plot(
+            *ge[m].T, color="C3", lw=1.2, label="executed (true plant)" if j == 0 else None
+        )
     pos = bar_positions(tuple(bars))
     axes[1].plot(pos, np.zeros_like(pos), "ks", ms=7)
     axes[1].set_aspect("equal")

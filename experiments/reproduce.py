@@ -401,10 +401,20 @@ def report(
             f"{m['env_steps']} env steps; durations "
             f"{' / '.join(f'{d:.2f}' for d in m['durations_s'])} s) | multi/ — {learn_cmd('multi')} |"
         )
+        lone = [results.get(n) for n in ("swing-up", "brachiation-1", "brachiation-2")]
+        if all(r is not None for r in lone):
+            j_s = sum(r["phases"][0]["cost_J"] for r in lone)  # type: ignore[index]
+            j_e = sum(r["phases"][0]["executed_cost_J"] for r in lone)  # type: ignore[index]
+            ours = (
+                f"{m['J_multi']:.2f} vs {j_s:.2f} (ratio {m['J_multi'] / j_s:.2f}); executed on "
+                f"the true plant {m['J_multi_env']:.2f} vs {j_e:.2f} ({m['J_multi_env'] / j_e:.2f})"
+            )
+        else:
+            ours = f"{m['J_multi']:.2f} vs {not_run}"
         rows.append(
-            f"| Fig. 6: J multi vs Σ singles (learned models) | 39.17 vs 58.23 (0.67) | | "
-            f"{m['J_multi']:.2f} vs {m['J_singles_sum']:.2f} ({m['J_ratio']:.2f}); on the true "
-            f"plant {m['J_multi_env']:.2f} vs {m['J_singles_env_sum']:.2f} | multi/results.json |"
+            "| Fig. 6: J multi (learned models, temporal opt.) vs Σ J of the phases learned and "
+            f"planned on their own (fixed horizons) | 39.17 vs 58.23 (0.67) | | {ours} | "
+            "multi/, swing-up/, brachiation-1/, brachiation-2/ |"
         )
         rows.append(
             "| stick-figure GIF of the learned multi-phase movement | — | | movement.gif | multi/ |"

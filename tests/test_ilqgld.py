@@ -228,11 +228,14 @@ def test_reproduce_quick_report_and_resume(tmp_path):
     assert not (tmp_path / "rep.partial").exists()  # removed once the report is written
     report = (out / "report.md").read_text()
     for row in (
-        "brachiation error after learning", "swing-up error after learning", "Δm −0.20",
-        "Δm +0.30", "final nMSE on the true optimum", "iLQG-LD episodes", "widest Δm range",
-        "Fig. 6", "stick-figure GIF",
+        "brachiation error after learning, first", "brachiation error after learning, second",
+        "swing-up error after learning", "Δm −0.20", "Δm +0.30", "final nMSE on the true optimum",
+        "iLQG-LD episodes", "widest Δm range", "Fig. 6", "stick-figure GIF", "env steps",
+        "## Range sweep",
     ):  # fmt: skip
         assert row in report, row
+    assert set(res) == {"brachiation-1", "sweep/brachiation-1-0.40", "sweep/brachiation-1+0.60"}
+    assert (out / "sweep.png").exists()
     r = res["brachiation-1"]
     assert r["env_steps"] == sum(e["env_steps"] for e in r["episodes"])
     assert {e["kind"] for e in r["episodes"]} == {"pre-training", "ilqg-ld"}

@@ -123,6 +123,14 @@ class LearningSettings:
         swing_up_starts: (frequency [Hz], u2 [rad]) of the swing-up's pumping guesses.
         cold_restarts: Also re-plan each iLQG-LD episode from the cold guesses, keep the
             cheaper plan (off: warm start only).
+        warm_from_nominal: Warm-start the first composite-model plan from the nominal
+            model's real-target plan (whose neighbourhood the pre-training data covers);
+            ``False``: from the cold guesses. Measured (seed 0, Δm −0.15, ≤ 8 episodes, each
+            phase on its own, nMSE evaluation on): swing-up first
+            iLQG-LD episode 19.7 mm instead of 772 mm, best 3.74 mm instead of 9.7 mm, 55 s
+            instead of 178 s; first brachiation 0.14 mm in 5 episodes instead of 1.89 mm in 4.
+            (Also tried: ``ILQGLDSettings.warm_from_best``: swing-up best 3.72 mm, first
+            brachiation 0.32 mm — no gain, left off.)
     """
 
     loop: ILQGLDSettings = field(default_factory=_default_ilqgld)
@@ -149,6 +157,7 @@ class LearningSettings:
         (0.60, 0.0),
     )
     cold_restarts: bool = False
+    warm_from_nominal: bool = True
 
 
 def _sub_params(
@@ -380,9 +389,10 @@ def learn_phase(
     bp = BrachiationPlanner(phase, bars, task, s, n_steps=n_steps)
     interface = BrachiationInterface(env, phase)
     evaluator = None if evaluate is None else (lambda: true_optimum_nmse(comp, evaluate))
+    warm = bp.plan(None, None, None).warm if s.warm_from_nominal else None
     res = run_ilqgld(
         env, bp, learner, interface, loop, pretrain_passes=s.pretrain_passes,
-        episode_passes=s.episode_passes, evaluator=evaluator, callback=callback,
+        episode_passes=s.episode_passes, evaluator=evaluator, callback=callback, warm=warm,
     )  # fmt: skip
     return PhaseLearning(phase, comp, res, time.perf_counter() - t0, learner)
 
