@@ -70,8 +70,10 @@ class MovementSettings:
 
     Attributes:
         max_episodes: Cap on multi-phase episodes on the plant (the first one runs the plan
-            made from the per-phase models, before any movement data).
-        patience: Once every grasp held, stop after this many episodes without a new best.
+            made from the per-phase models, before any movement data). Each costs one
+            warm-started plan (≈ 7 s) and 540 env steps.
+        patience: Once every grasp held, stop after this many episodes without a new best
+            (the worst grasp swings between episodes: seed 0 went 36, 11, 5.0, 18 mm).
         eps_T: Grasp tolerance ε_T [m] (paper: 0.04 m).
         goal: Stop as soon as every grasp is within ``goal`` [m] (the issue's 2 mm).
         episode_passes: Training passes over each episode's transitions (as the phases).
@@ -80,8 +82,8 @@ class MovementSettings:
             plan; later plans keep its durations and are warm-started on its grid).
     """
 
-    max_episodes: int = 6
-    patience: int = 2
+    max_episodes: int = 10
+    patience: int = 3
     eps_T: float = 0.04
     goal: float = 0.002
     episode_passes: int = 5
