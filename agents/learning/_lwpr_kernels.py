@@ -826,19 +826,26 @@ def predict_tab_point(
             for t in range(T):
                 r = xj - tab_c[d, j, t]
                 qs[t] += r * (tab_d[d, j, t] * r)
+        # candidates: q <= qmax, and every full metric (branch-free: a branch here, with the
+        # sums below in its loop, serialised the loop on them)
+        nc = 0
+        for t in range(T):
+            act_t[nc] = t
+            nc += (qs[t] <= qmax) | (tab_full[d, t] >= 0)
         cnt = 0
         W = 0.0
         S = 0.0
-        for t in range(T):
+        for a in range(nc):
+            t = act_t[a]  # act_t[:cnt] is overwritten below, cnt <= a
             f = tab_full[d, t]
             if f >= 0:
                 for j in range(n):
                     xt[j] = x[j] - tab_c[d, j, t]
                 q = _quad(tab_D[d, f], xt, 1)
+                if q > qmax:
+                    continue
             else:
                 q = qs[t]
-            if q > qmax:
-                continue
             w, dwdq, _ = _kernel(q, kernel)
             if w > cutoff:
                 yk = tab_lin[d, t, TAB_BETA0]
