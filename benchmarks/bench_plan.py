@@ -4,6 +4,8 @@
    backward pass, line search), for the issue's ~460-knot configuration (300 + 80 + 80
    knots) with the paper's Euler step (eq. 12) and with RK4, and for the shipped 400 + 70 +
    70 RK4 problem. Timed on the iterations of a real solve (mean over iterations 5-60).
+   Then the same iteration on the composite model (nominal + LWPR residual per phase, issue
+   9; goal <= 3x the nominal one).
 2. The planner (issue 8): the fixed-horizon swing-up and lone brachiation by multi-start
    (J, starts, wall time), and the default multi-phase plan end to end (multi-start,
    duration search, temporal optimisation, the single-phase comparison).
@@ -63,7 +65,7 @@ def time_iterations(problem, n_iter: int) -> dict[str, float]:
     return med
 
 
-def composite_iteration(params, n_iter: int, n_fields: int = 150) -> None:
+def composite_iteration(params, n_iter: int, n_fields: int = 150, passes: int = 3) -> None:
     """One iteration on the composite model beside the nominal one, shipped 540-knot problem.
 
     The composite model is nominal + LWPR residual per phase (iLQG-LD's planning model,
@@ -71,16 +73,22 @@ def composite_iteration(params, n_iter: int, n_fields: int = 150) -> None:
 
     The LWPR models are trained on the exact step residual of the true plant along noisy
     closed-loop swings until each output has about ``n_fields`` receptive fields (what a full
-    iLQG-LD run ends with); goal: <= 3x the nominal iteration.
+    iLQG-LD run ends with); goal: <= 3x the nominal iteration. Only the RFs that have seen
+    enough data are trustworthy (used in predictions): ~40 % of them after this one pass, all
+    in a long iLQG-LD run, so the models are timed again after ``passes`` more passes over
+    the same data (~90 % trustworthy). The solver takes other steps on other models, so the
+    rollouts per iteration (the line search's batch members) differ between the rows; the
+    line search per rollout (540 knots) compares the models' cost per step.
     """
     from agents.brachiation.learning import LearningSettings, make_composite
+    from agents.learning import _lwpr_kernels
     from brachiation_env.params import nominal_params
 
     task = TaskSettings()
     nominal = multi_phase_problem(nominal_params(), settings=task)
     rng = np.random.default_rng(0)
     phases = []
-    fields = []
+    data = []
     for j, ph in enumerate(nominal.phases):
         comp = make_composite(j, settings=LearningSettings(init_D=30.0))
         x = rng.normal(0, [0.6, 1.0, 2.0, 4.0, 0.8, 0.4, 5.0, 5.0], (6000, 8))
@@ -92,19 +100,42 @@ def composite_iteration(params, n_iter: int, n_fields: int = 150) -> None:
         while comp.residual.num_rfs.min() < n_fields and k < 6000:
             comp.residual.update(comp.z(x[k : k + 20], u[k : k + 20]), y[k : k + 20])
             k += 20
-        fields.append(comp.residual.num_rfs.tolist())
+        data.append((comp.z(x[:k], u[:k]), y[:k]))
         phases.append(dataclasses.replace(ph, dynamics=comp))
     problem = dataclasses.replace(nominal, phases=tuple(phases))
-    t_nom = time_iterations(nominal, n_iter)
-    t_comp = time_iterations(problem, n_iter)
+
+    def fields() -> str:
+        out = []
+        for ph in problem.phases:
+            m = ph.dynamics.residual
+            trusted = [int(m._rf_int[d, : m.num_rfs[d], _lwpr_kernels.TRUST].sum()) for d in (0, 1)]
+            out.append(f"{m.num_rfs.tolist()}/{trusted}")
+        return ", ".join(out)
+
+    rows = [("nominal model", time_iterations(nominal, n_iter))]
     print()
-    print(f"composite model (nominal + LWPR residual per phase; receptive fields {fields}):")
-    for name, t in (("nominal model", t_nom), ("composite model", t_comp)):
+    print("composite model (nominal + LWPR residual per phase; receptive fields / trustworthy):")
+    print(f"  one pass: {fields()}")
+    rows.append(("composite model", time_iterations(problem, n_iter)))
+    for (z, y), ph in zip(data, problem.phases, strict=True):
+        for _ in range(passes):
+            ph.dynamics.residual.update(z, y)
+    print(f"  {passes} more passes: {fields()}")
+    rows.append((f"composite, {passes} more passes", time_iterations(problem, n_iter)))
+    print(
+        f"{'model':<28} {'knots':>6} {'linearize':>10} {'backward':>9} {'line search':>12} "
+        f"{'total':>7} {'ratio':>6} {'rollouts':>9} {'ms/rollout':>11}"
+    )
+    t_nom = rows[0][1]["total"]
+    for name, t in rows:
         print(
-            f"{name:<28} {sum(problem.n_steps):>6} {t['t_linearize']:>10.2f} {t['t_backward']:>9.2f} "
-            f"{t['t_line_search']:>12.2f} {t['total']:>7.2f}"
+            f"{name:<28} {sum(problem.n_steps):>6} {t['t_linearize']:>10.2f} "
+            f"{t['t_backward']:>9.2f} {t['t_line_search']:>12.2f} {t['total']:>7.2f} "
+            f"{t['total'] / t_nom:>6.2f} {t['rollouts']:>9.1f} "
+            f"{t['t_line_search'] / max(t['rollouts'], 1.0):>11.2f}"
         )
-    print(f"ratio composite / nominal: {t_comp['total'] / t_nom['total']:.2f} (goal <= 3)")
+    ratio = rows[1][1]["total"] / t_nom
+    print(f"ratio composite / nominal: {ratio:.2f} (goal <= 3)")
 
 
 def _true_step(x, u, phase):
