@@ -798,7 +798,7 @@ def build_tables(rf_mat, rf_vec, rf_scal, rf_int, num_rfs):
     return tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def predict_tab_point(
     x, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, kernel, cutoff, qmax,
     jac, out_y, out_J, qs, act_t, act_w, act_dw, act_y, xt, g,

@@ -301,10 +301,11 @@ class StepResidualDynamics(ResidualDynamics):
             from . import _composite_kernels as _ck2
 
             out = (np.empty(d_dt.shape), np.empty(A.shape), np.empty(B.shape))
-            _ck2.residual_jacobians(
+            args = (
                 _writable(xb), _writable(ub), self._inputs, Pm, self._P1 + 2.0 * dt * self._P2,
-                *state(), self.cutoff, *(_writable(a) for a in (d_dt, A, B)), *out,
+                *state(), self.cutoff, _writable(d_dt), _writable(A), _writable(B), *out,
             )  # fmt: skip
+            _ck2.residual_jacobians(*args)
             return out
         y, J = self.residual.predict_J(self._zb(xb, ub), self.cutoff)
         jz = self._jz(J)
@@ -342,11 +343,12 @@ class StepResidualDynamics(ResidualDynamics):
         if cs is not None and state is not None:
             from . import _composite_kernels as _ck2
 
-            _ck2.rollout_feedback(
+            args = (
                 cs.fn, cs.params, cs.substeps, x0, uff, xbar, gains, u_min, u_max, float(dt),
                 check_integrator(integrator) == "rk4", self._inputs, self._rows, self._coupled,
                 0.5, *state(), self.cutoff, X, U,
             )  # fmt: skip
+            _ck2.rollout_feedback(*args)
             return X, U
         X[0] = x0
         for k in range(n):

@@ -49,6 +49,10 @@ KERNELS: dict[str, int] = {"Gaussian": 0, "BiSquare": 1}
 
 _MIN_CAPACITY = 16
 
+#: The prediction tables (tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full) of
+#: :func:`agents.learning._lwpr_kernels.build_tables`.
+_Tables = tuple[NDArray[np.int64], Array, Array, Array, Array, NDArray[np.int64]]
+
 T = TypeVar("T")
 
 
@@ -202,6 +206,8 @@ class LWPR:
     norm_in = _Norm("Input normalisation (n_in,): x / norm_in before kernels (default 1).", "n_in")
     norm_out = _Norm("Output normalisation (n_out,) (default 1).", "n_out")
     init_alpha = _Alpha("Initial learning rates of M, (n_in, n_in) (scalar accepted; 50).")
+
+    _tables: _Tables | None  # see _lwpr_kernels.build_tables
 
     #: Names accepted as keyword arguments (and saved with the model).
     HYPERPARAMETERS: tuple[str, ...] = (
@@ -367,16 +373,17 @@ class LWPR:
         return int(self._rf_int[dim, n, _k.NREG])
 
     def kernel_state(self) -> tuple[Any, ...]:
-        """The arrays the compiled prediction reads, for fused kernels (no copies; private layout).
+        """The arrays the compiled prediction reads, for fused kernels (private layout).
 
         Returns ``(norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, kernel_id)``,
         the prediction tables as :func:`agents.learning._lwpr_kernels.predict_tab_point` takes
-        them. Valid until the next :meth:`update`.
+        them (built from the RF arrays once per model change, returned without copying).
+        Valid until the next :meth:`update`.
         """
         g = self._hp
         return (g["norm_in"], g["norm_out"], *self._prediction_tables(), KERNELS[g["kernel"]])
 
-    def _prediction_tables(self) -> tuple[Any, ...]:
+    def _prediction_tables(self) -> _Tables:
         """The trustworthy RFs in contiguous tables (built once per model change)."""
         if self._tables is None:
             self._tables = _k.build_tables(
@@ -397,7 +404,7 @@ class LWPR:
         self._rf_vec = np.zeros((m, cap, _k.N_VEC, n))
         self._rf_scal = np.zeros((m, cap, _k.N_SCAL))
         self._rf_int = np.zeros((m, cap, _k.N_INT), np.int64)
-        self._tables: tuple[Any, ...] | None = None  # prediction tables; None: stale
+        self._tables = None  # prediction tables; None: stale
 
     def _grow(self) -> None:
         old = (self._rf_mat, self._rf_vec, self._rf_scal, self._rf_int)
