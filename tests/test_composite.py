@@ -134,6 +134,33 @@ def test_discrete_jacobians_match_finite_differences(trained):
         np.testing.assert_allclose(B[:, :, j], fd, rtol=1e-5, atol=1e-7)
 
 
+class _NoKernels:
+    """The LWPR behind its public predict/predict_J only (no compiled fast paths)."""
+
+    def __init__(self, lwpr):
+        self.lwpr = lwpr
+
+    def predict(self, z, cutoff=0.0):
+        return self.lwpr.predict(z, cutoff)
+
+    def predict_J(self, z, cutoff=0.0):
+        return self.lwpr.predict_J(z, cutoff)
+
+
+@pytest.mark.parametrize("integrator", ["rk4", "euler"])
+def test_fused_jacobians_equal_the_numpy_chain_rule(trained, integrator):
+    """discrete_jacobians' compiled path (LWPR predict_J and the chain rule in one call) gives
+    the numbers of the NumPy path (predict_J, then einsum / matmul) bit for bit."""
+    comp, x, u = trained
+    slow = StepResidualDynamics(comp.nominal, _NoKernels(comp.residual))
+    fast = comp.discrete_jacobians(x[:200], u[:200], DT, integrator)
+    ref = slow.discrete_jacobians(x[:200], u[:200], DT, integrator)
+    nominal = discrete_jacobians(comp.nominal, x[:200], u[:200], DT, integrator)
+    for got, want, nom in zip(fast, ref, nominal, strict=True):
+        np.testing.assert_array_equal(got, want)
+        assert np.max(np.abs(got - nom)) > 1e-6  # the residual's part is in there
+
+
 def test_fused_rollout_equals_the_python_loop(trained):
     """The compiled rollout (nominal step + LWPR prediction fused) equals the knot-by-knot loop."""
     comp, x, _ = trained

@@ -326,6 +326,35 @@ def test_batched_predict_equals_one_by_one(dyn_model, cutoff):
     np.testing.assert_array_equal(y, yj)
 
 
+@pytest.mark.parametrize("options", [dict(), dict(diag_only=False), dict(kernel="BiSquare")])
+@pytest.mark.parametrize("cutoff", [0.0, CUTOFF])
+def test_prediction_tables_equal_the_rf_arrays(options, cutoff):
+    """predict/predict_J read the prediction tables (trustworthy RFs, structure of arrays);
+    reference: the kernel over the RF arrays themselves (_lwpr_kernels.predict_batch, modes 0
+    and 2), bit for bit, also for full metrics and the BiSquare kernel."""
+    from agents.learning import _lwpr_kernels as _k
+
+    X, y = cross_stream(2000, seed=3)
+    m = LWPR(2, 1, **{**CROSS_SETTINGS, **options})
+    m.update(X, y)
+    G = cross_grid()[0][::7]
+    ref_y, ref_J = np.empty((len(G), 1)), np.empty((len(G), 1, 2))
+    for mode, out_J in ((0, np.empty((0, 1, 2))), (2, ref_J)):
+        _k.predict_batch(
+            G, m.norm_in, m.norm_out, m._rf_mat, m._rf_vec, m._rf_scal, m._rf_int, m._num_rfs,
+            1 if options.get("kernel") == "BiSquare" else 0, cutoff, mode,
+            ref_y, np.empty((0, 1)), out_J,
+        )  # fmt: skip
+        if mode == 0:
+            np.testing.assert_array_equal(m.predict(G, cutoff), ref_y)
+    yj, J = m.predict_J(G, cutoff)
+    np.testing.assert_array_equal(yj, ref_y)
+    np.testing.assert_array_equal(J, ref_J)
+    assert np.count_nonzero(J) > len(G)  # the Jacobians are not trivially zero
+    if options.get("diag_only") is False:
+        assert m._rf_int[0, : m.num_rfs[0], _k.FULL].all()
+
+
 def test_determinism():
     X, y = cross_stream(1500, seed=5)
     a = LWPR(2, 1, **CROSS_SETTINGS)
