@@ -376,11 +376,12 @@ def _figures(cfg, agent, refs, records, movement_ex, out: Path) -> None:
 
     learn_plots.learning_curves(records, out / "learning.png")
     for j in cfg.phases:
-        eps = [e.trajectory for e in agent.results[j].result.episodes if e.trajectory is not None]
-        best = agent.results[j].result.best
+        res = agent.results[j].result
+        eps = [e.trajectory for e in res.episodes if e.trajectory is not None]
+        final = None if res.best_data is None else res.best_data.x
         learn_plots.phase_portraits(
-            j, refs[j].x if j in refs else None, eps, None if best is None else best.law.x[0],
-            out / f"phase{j}.png",
+            j, refs[j].x if j in refs else None, eps, final,
+            None if res.best is None else res.best.law.x[0], out / f"phase{j}.png",
             f"phase {j}: Δm = {cfg.mass_change:+.2f} kg — nominal plan vs iLQG-LD on the true plant",
         )  # fmt: skip
     if movement_ex is not None and agent.movement_result is not None:

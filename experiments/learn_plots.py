@@ -47,8 +47,12 @@ def learning_curves(records: Sequence[Mapping[str, Any]], path: Path) -> None:
         ev = np.array(
             [(r["nmse"].get(key) or {}).get("true_optimum", np.nan) for r in records], float
         )
+        noisy = np.array([bool(r.get("noisy")) and r["kind"] == "ilqg-ld" for r in records])
+        if (noisy & np.isfinite(d)).any():
+            m = noisy & np.isfinite(d)
+            ax[0].semilogy(idx[m], d[m], ".", color="C9", ms=3, alpha=0.6)
         for kind, (color, marker) in _KIND_STYLE.items():
-            m = np.array([r["kind"] == kind for r in records]) & np.isfinite(d)
+            m = np.array([r["kind"] == kind for r in records]) & np.isfinite(d) & ~noisy
             if m.any():
                 ax[0].semilogy(idx[m], d[m], marker, color=color, ms=3 if kind == "pre-training" else 5,
                                alpha=0.5 + 0.5 * (kind != "pre-training"))  # fmt: skip
@@ -61,6 +65,7 @@ def learning_curves(records: Sequence[Mapping[str, Any]], path: Path) -> None:
         )
     for kind, (color, marker) in _KIND_STYLE.items():
         ax[0].plot([], [], marker, color=color, label=kind)
+    ax[0].plot([], [], ".", color="C9", label="ilqg-ld exploration (noisy)")
     ax[0].axhline(40, color="grey", lw=0.8, ls="--", label="ε_T = 40 mm")
     ax[0].axhline(2, color="green", lw=0.8, ls=":", label="goal 2 mm")
     ax[0].set(xlabel="true-plant episode", ylabel="grasp error [mm]", title="task error")
@@ -79,6 +84,7 @@ def phase_portraits(
     phase: int,
     nominal: np.ndarray | None,
     episodes: Sequence[np.ndarray],
+    final: np.ndarray | None,
     planned: np.ndarray | None,
     path: Path,
     title: str = "",
@@ -88,25 +94,26 @@ def phase_portraits(
     Args:
         phase: Task phase.
         nominal: The nominal-model plan executed on the true plant ``(N + 1, 8)`` (red, dashed).
-        episodes: The executed iLQG-LD episodes in order; the last is drawn in blue, the others grey.
-        planned: The final composite-model plan ``(N + 1, 8)`` (black, thin).
+        episodes: The executed iLQG-LD episodes (grey).
+        final: The executed episode of the agent's law (the best episode; blue).
+        planned: That law's composite-model plan ``(N + 1, 8)`` (black, thin).
         path: Output PNG.
         title: Figure title.
     """
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for ax, (qi, dqi) in zip(axes, [(0, 2), (1, 3)], strict=True):
-        for x in episodes[:-1]:
+        for x in episodes:
             ax.plot(x[:, qi], x[:, dqi], color="0.75", lw=0.8)
         if nominal is not None:
             ax.plot(nominal[:, qi], nominal[:, dqi], "--", color="C3", lw=1.5,
                     label="nominal plan on the true plant")  # fmt: skip
-        if episodes:
-            ax.plot(episodes[-1][:, qi], episodes[-1][:, dqi], color="C0", lw=2,
-                    label="final iLQG-LD episode (true plant)")  # fmt: skip
+        if final is not None:
+            ax.plot(final[:, qi], final[:, dqi], color="C0", lw=2,
+                    label="best iLQG-LD episode (true plant)")  # fmt: skip
         if planned is not None:
             ax.plot(planned[:, qi], planned[:, dqi], color="k", lw=0.8,
-                    label="final plan (composite model)")  # fmt: skip
+                    label="its plan (composite model)")  # fmt: skip
         ax.set(xlabel=f"q{qi + 1} [rad]", ylabel=f"dq{qi + 1} [rad/s]")
     axes[0].plot([], [], color="0.75", label="intermediate episodes")
     axes[0].legend(fontsize=7)

@@ -247,7 +247,7 @@ def _first_success(r: dict[str, Any], eps: float = EPS_T) -> int | None:
     """1-based index of the first iLQG-LD episode within ε_T (``None``: never)."""
     n = 0
     for e in r["episodes"]:
-        if e["kind"] != "ilqg-ld":
+        if e["kind"] != "ilqg-ld" or e.get("noisy"):
             continue
         n += 1
         d = next(iter(e["final_distance_m"].values()))

@@ -273,3 +273,23 @@ def test_residual_learner_sets_norm_out_once_from_the_targets():
     learner.add(x[20:], u[20:], xn[20:], DT, passes=0)
     learner.train_all(1)
     np.testing.assert_allclose(learner.lwpr.norm_out, want, rtol=1e-12)
+
+
+def test_exploration_runs_are_learned_from_but_do_not_count_as_episodes():
+    """``n_explore``: each iLQG-LD episode is followed by noisy runs of its law; they are
+    recorded (noisy, same kind), their data goes into the learner, and only the clean runs
+    count as iLQG-LD episodes and decide the best error."""
+    env = gym.make(ENV)
+    s = ILQGLDSettings(
+        n_pretrain=1, n_noisy=1, command_noise=(0.3,), eps_T=0.0, max_episodes=2, n_explore=2,
+        seed=1,
+    )  # fmt: skip
+    learner = make_learner()
+    res = run_ilqgld(env, PendulumPlanner(), learner, Interface(), s)
+    ilqg = [e for e in res.episodes if e.kind == "ilqg-ld"]
+    assert [e.noisy for e in ilqg] == [False, True, True] * 2
+    assert res.n_ilqgld == 2
+    assert res.best_error == min(e.final_distance_m for e in ilqg if not e.noisy)
+    assert learner.data()[0].shape[0] == N * len(res.episodes)  # every run was learned from
+    with pytest.raises(ValueError, match="n_explore"):
+        ILQGLDSettings(n_explore=-1)

@@ -168,7 +168,7 @@ def test_learn_multi_runs_the_movement_and_the_agent_replays_it(tmp_path):
         action, state = agent.predict(obs, state, episode_start=start)
         start = False
         obs, _, term, trunc, info = env.step(action)
-        if "grasp_distance" in info:
+        if info.get("grasp", "none") != "none":  # a commanded grasp (success or miss)
             dists.append(info["grasp_distance"])
         if term or trunc:
             break

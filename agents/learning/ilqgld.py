@@ -76,6 +76,10 @@ class ILQGLDSettings:
             new best error.
         goal: Stop as soon as the error is ≤ ``goal`` and ε_M holds (0: never early).
         explore_noise: Command noise of the iLQG-LD episodes (``None``: run the law as planned).
+        n_explore: After each iLQG-LD episode, also run its law this many times with
+            ``command_noise`` and learn from those runs too (data around the current plan,
+            as the pre-training gathers it around the nominal plans); their error is recorded
+            but does not count as the episode's error.
         warm_from_best: Warm-start each re-plan from the plan of the best episode so far
             (``False``: from the last plan, which lets the planner wander off into regions
             the model has not seen after a bad episode).
@@ -92,11 +96,12 @@ class ILQGLDSettings:
     patience: int = 2
     goal: float = 0.0
     explore_noise: tuple[float, ...] | None = None
+    n_explore: int = 0
     warm_from_best: bool = False
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("n_pretrain", "n_noisy", "max_episodes", "patience"):
+        for name in ("n_pretrain", "n_noisy", "max_episodes", "patience", "n_explore"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
                 raise ValueError(f"{name} must be an int >= 0, got {v!r}")
@@ -392,6 +397,29 @@ def _finite(x: Array, u: Array) -> tuple[Array, Array, Array]:
     return x[:-1][ok], u[ok], x[1:][ok]
 
 
+def _pretrain(
+    env, planner, learner, interface, s: ILQGLDSettings, rng, record, passes: int
+) -> None:
+    """Algorithm 2's pre-training: nominal plans for artificial targets, clean + noisy runs."""
+    pre: list[tuple[EpisodeData, float]] = []
+    for _ in range(s.n_pretrain):
+        t0 = time.perf_counter()
+        target = planner.sample_target(rng)
+        planned = planner.plan(None, target, None)
+        runs = ([None] if s.include_clean else []) + [s.command_noise] * s.n_noisy
+        for i, noise in enumerate(runs):
+            t1 = t0 if i == 0 else time.perf_counter()
+            data = run_episode(env, planned, interface, noise, rng)
+            pre.append((data, planned.dt))
+            record("pre-training", planned, data, math.nan, math.nan, t1, target, noise is not None)
+    for data, dt in pre:
+        x, u, xn = _finite(data.x, data.u)
+        learner.add(x, u, xn, dt, passes=0)
+    train_all = getattr(learner, "train_all", None)
+    if pre and train_all is not None:
+        train_all(passes)
+
+
 def run_ilqgld(
     env: Any,
     planner: Planner,
@@ -441,26 +469,9 @@ def run_ilqgld(
         return rec
 
     # ---- 1. pre-training on artificial targets, nominal model ------------------------------
-    pre: list[tuple[EpisodeData, float]] = []
-    for _ in range(s.n_pretrain):
-        t0 = time.perf_counter()
-        target = planner.sample_target(rng)
-        planned = planner.plan(None, target, None)
-        runs = ([None] if s.include_clean else []) + [s.command_noise] * s.n_noisy
-        for i, noise in enumerate(runs):
-            t1 = t0 if i == 0 else time.perf_counter()
-            data = run_episode(env, planned, interface, noise, rng)
-            pre.append((data, planned.dt))
-            record("pre-training", planned, data, math.nan, math.nan, t1, target, noise is not None)
-    if pre:
-        for data, dt in pre:
-            x, u, xn = _finite(data.x, data.u)
-            learner.add(x, u, xn, dt, passes=0)
-        train_all = getattr(learner, "train_all", None)
-        if train_all is not None:
-            train_all(pretrain_passes)
-        if episodes and evaluator is not None:
-            episodes[-1].eval_nmse = float(evaluator())
+    _pretrain(env, planner, learner, interface, s, rng, record, pretrain_passes)
+    if episodes and evaluator is not None:
+        episodes[-1].eval_nmse = float(evaluator())
 
     # ---- 2. iLQG-LD episodes on the composite model ------------------------------------
     best: PlannedLaw | None = None
@@ -482,6 +493,13 @@ def run_ilqgld(
         learner.add(x, u, xn, planned.dt, passes=episode_passes)
         ev = float(evaluator()) if evaluator is not None else math.nan
         record("ilqg-ld", planned, data, model_err, ev, t0, None, s.explore_noise is not None, True)
+        for _ in range(s.n_explore):
+            t1 = time.perf_counter()
+            extra = run_episode(env, planned, interface, s.command_noise, rng)
+            xe, ue, xne = _finite(extra.x, extra.u)
+            if xe.shape[0]:
+                learner.add(xe, ue, xne, planned.dt, passes=episode_passes)
+            record("ilqg-ld", planned, extra, math.nan, math.nan, t1, None, True)
         ok = data.error <= s.eps_T and model_err < s.eps_M
         if data.error < best_err:
             best, best_data, best_err, since_best = planned, data, data.error, 0
