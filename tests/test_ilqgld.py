@@ -293,3 +293,19 @@ def test_exploration_runs_are_learned_from_but_do_not_count_as_episodes():
     assert learner.data()[0].shape[0] == N * len(res.episodes)  # every run was learned from
     with pytest.raises(ValueError, match="n_explore"):
         ILQGLDSettings(n_explore=-1)
+
+
+def test_stopping_rule_waits_for_the_criteria_then_for_no_improvement():
+    """Algorithm 2's stop: nothing stops before the criteria first hold; from then on
+    ``patience`` episodes without a new best stop it; an ok episode within ``goal`` stops at once."""
+    from agents.learning.ilqgld import StoppingRule
+
+    rule = StoppingRule(goal=0.002, patience=2)
+    seq = [(0.10, False), (0.20, False), (0.30, False), (0.05, True), (0.06, True), (0.07, True)]
+    out = [rule.update(e, ok) for e, ok in seq]
+    assert [b for b, _ in out] == [True, False, False, True, False, False]
+    assert [r for _, r in out] == [None] * 5 + ["no further improvement"]
+    assert rule.best_error == 0.05 and rule.converged
+    rule = StoppingRule(goal=0.002, patience=5)
+    assert rule.update(0.001, False) == (True, None)  # within goal but the criteria fail
+    assert rule.update(0.0015, True) == (False, "goal")

@@ -40,6 +40,7 @@ from agents.control.ilqr import ILQRSettings, solve
 from agents.control.ocp import HybridProblem
 from agents.control.temporal import TemporalSettings
 from agents.control.types import Array
+from agents.learning.ilqgld import StoppingRule
 from brachiation_env.hybrid import DEFAULT_BARS
 from brachiation_env.params import nominal_params
 
@@ -270,9 +271,10 @@ def learn_movement(
             )
     episodes: list[MovementEpisode] = []
     first: Plan | None = None
-    best: tuple[float, Plan, Execution] | None = None
+    best: tuple[Plan, Execution] | None = None
     plan: Plan | None = None
-    converged, since_best, reason = False, 0, "max_episodes"
+    rule = StoppingRule(s.goal, s.patience)
+    reason = "max_episodes"
     for e in range(max(1, s.max_episodes)):
         t0 = time.perf_counter()
         if plan is None:
@@ -297,22 +299,14 @@ def learn_movement(
         episodes.append(rec)
         if callback is not None:
             callback(rec)
-        if best is None or rec.worst < best[0]:
-            best, since_best = (rec.worst, plan, ex), 0
-        else:
-            since_best += 1
-        ok = rec.holds and rec.worst <= s.eps_T
-        if ok and not converged:
-            since_best = 0
-        converged = converged or ok
-        if ok and rec.worst <= s.goal:
-            reason = "goal"
-            break
-        if converged and since_best >= s.patience:
-            reason = "no further improvement"
+        is_best, stop = rule.update(rec.worst, rec.holds and rec.worst <= s.eps_T)
+        if is_best or best is None:
+            best = (plan, ex)
+        if stop is not None:
+            reason = stop
             break
     assert first is not None and best is not None
     return MovementLearning(
-        episodes, first, best[1], best[2], [float(c) for c in single_costs], converged, reason,
-        time.perf_counter() - t_start,
+        episodes, first, best[0], best[1], [float(c) for c in single_costs], rule.converged,
+        reason, time.perf_counter() - t_start,
     )  # fmt: skip

@@ -54,6 +54,7 @@ __all__ = [
     "ILQGLDResult",
     "run_episode",
     "run_ilqgld",
+    "StoppingRule",
 ]
 
 KINDS = ("pre-training", "ilqg-ld", "multi-phase")
@@ -353,6 +354,39 @@ class ILQGLDResult:
         return int(sum(e.env_steps for e in self.episodes))
 
 
+@dataclass
+class StoppingRule:
+    """Algorithm 2's stop: the task holds, then on while it still improves.
+
+    Feed each episode's error and whether its criteria held (``ok``: task error ≤ ε_T and
+    model error < ε_M); :meth:`update` says whether the episode is the best so far and, if the
+    loop should stop, why: ``"goal"`` (``ok`` and error ≤ ``goal``) or ``"no further
+    improvement"`` (``patience`` episodes without a new best since the criteria first held).
+    """
+
+    goal: float
+    patience: int
+    best_error: float = math.inf
+    converged: bool = False
+    since_best: int = 0
+
+    def update(self, error: float, ok: bool) -> tuple[bool, str | None]:
+        """Record an episode; returns (it is the new best, stop reason or ``None``)."""
+        is_best = error < self.best_error
+        if is_best:
+            self.best_error, self.since_best = error, 0
+        else:
+            self.since_best += 1
+        if ok and not self.converged:
+            self.since_best = 0  # "then keep going while it still improves": count from here
+        self.converged = self.converged or ok
+        if ok and error <= self.goal:
+            return is_best, "goal"
+        if self.converged and self.since_best >= self.patience:
+            return is_best, "no further improvement"
+        return is_best, None
+
+
 def run_episode(
     env: Any,
     planned: PlannedLaw,
@@ -476,10 +510,8 @@ def run_ilqgld(
     # ---- 2. iLQG-LD episodes on the composite model ------------------------------------
     best: PlannedLaw | None = None
     best_data: EpisodeData | None = None
-    best_err = math.inf
     last: PlannedLaw | None = None
-    converged = False
-    since_best = 0
+    rule = StoppingRule(s.goal, s.patience)
     reason = "max_episodes"
     n_ilqgld = 0
     for _ in range(s.max_episodes):
@@ -500,19 +532,13 @@ def run_ilqgld(
             if xe.shape[0]:
                 learner.add(xe, ue, xne, planned.dt, passes=episode_passes)
             record("ilqg-ld", planned, extra, math.nan, math.nan, t1, None, True)
-        ok = data.error <= s.eps_T and model_err < s.eps_M
-        if data.error < best_err:
-            best, best_data, best_err, since_best = planned, data, data.error, 0
-        else:
-            since_best += 1
+        is_best, stop = rule.update(data.error, data.error <= s.eps_T and model_err < s.eps_M)
+        if is_best:
+            best, best_data = planned, data
         warm = best.warm if s.warm_from_best and best is not None else planned.warm
-        if ok and not converged:
-            since_best = 0  # "then keep going while it still improves": count from here
-        converged = converged or ok
-        if ok and data.error <= s.goal:
-            reason = "goal"
+        if stop is not None:
+            reason = stop
             break
-        if converged and since_best >= s.patience:
-            reason = "no further improvement"
-            break
-    return ILQGLDResult(episodes, best, best_err, best_data, last, converged, n_ilqgld, reason)
+    return ILQGLDResult(
+        episodes, best, rule.best_error, best_data, last, rule.converged, n_ilqgld, reason
+    )
