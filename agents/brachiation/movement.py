@@ -18,7 +18,9 @@ the movement), the movement is planned on the learned models:
    movement itself: the executed transitions of each phase are added to that phase's model
    and the movement is re-planned warm-started — episodes of kind ``"multi-phase"`` — until
    every grasp holds (≤ ε_T) and then on while the worst grasp still improves (``patience``),
-   or until ``goal`` / ``max_episodes``.
+   or until ``goal`` / ``max_episodes``. Unlike the per-phase loop, the stop does not test
+   ε_M: the models already passed it phase by phase, and each phase's one-step nMSE on the
+   movement is recorded (``MovementEpisode.model_nmse``).
 """
 
 from __future__ import annotations
