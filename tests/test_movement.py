@@ -170,6 +170,6 @@ def test_learn_multi_runs_the_movement_and_the_agent_replays_it(tmp_path):
         obs, _, term, trunc, info = env.step(action)
         if info.get("grasp", "none") != "none":  # a commanded grasp (success or miss)
             dists.append(info["grasp_distance"])
-        if term or trunc:
+        if term or trunc or info.get("grasp") == "missed":  # the executor stops at a miss too
             break
     np.testing.assert_allclose(dists, m["grasp_distances_m"], atol=1e-9)

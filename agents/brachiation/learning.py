@@ -111,11 +111,23 @@ class LearningSettings:
             the mass error enters the joint accelerations only through them (SPEC §10), and
             on the first brachiation it learned with 4x fewer fields and reached 5 mm where
             all 10 inputs (the paper's eq. 14, ``tuple(range(10))``) swung between 15 and 75 mm.
-        init_D: LWPR's initial distance metric on normalised inputs (per input or scalar).
-            On the first brachiation (seed 0, 8 episodes) 30 first reached ≤ 2 mm at episode 4
-            (1.89 mm, ~125 fields per output, nMSE on the true optimum 5e-3); 100 at episode 7
-            (1.17 mm, ~265 fields, 3e-3).
+        init_D: LWPR's initial distance metric on normalised inputs, per input of
+            (q1, q2, dq1, dq2, qm1, qm2): proportional to the residual's curvature along each
+            (RMS second derivative per normalised input ≈ 90 for q2, 2-7 for dq and qm1, 0.15
+            for q1, 2e-4 for qm2; an offline study on the first brachiation's data). Isotropic
+            30 (the previous default) needs ~4x the fields for the same accuracy.
         w_gen, init_alpha, penalty, diag_only: LWPR settings (SPEC §10).
+        init_lambda, final_lambda, add_threshold, update_D: LWPR's forgetting schedule, its
+            test for adding a PLS projection and whether the metric adapts. With the
+            reference defaults (λ 0.999 → 0.99999, add_threshold 0.5) the fields keep 2-3 of
+            the 6 projections and fit with a bias (nMSE 1e-3 even on noise-free data);
+            λ = 0.99 with add_threshold 1.5 gives all 6, and an adapting metric widened the
+            fields along q2 and raised the nMSE 20x, so it is fixed. Offline on the loop's
+            schedule: nMSE on the true optimum 3.5e-5 instead of 5e-3 (first brachiation,
+            ~200 fields). In the loop (seed 0, Δm −0.15 unless said, against the previous
+            isotropic 30 / reference λ / 10+5 passes): first brachiation 1.5 mm in 2
+            episodes (nMSE 1.3e-3) vs 0.14 mm in 5 (4.6e-3); Δm +0.30 1.97 mm vs 21.6 mm;
+            swing-up 5.6 mm vs 3.7 mm.
         norm_in: LWPR input scales (per entry of z before ``inputs`` selection).
         pretrain_passes: Training passes over the pre-training data.
         episode_passes: Passes over each iLQG-LD episode's data.
@@ -143,14 +155,18 @@ class LearningSettings:
     rows: tuple[int, ...] = (2, 3)
     coupled_rows: tuple[int, ...] | None = (0, 1)
     inputs: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
-    init_D: float | tuple[float, ...] = 30.0
+    init_D: float | tuple[float, ...] = (30.0, 3000.0, 100.0, 100.0, 300.0, 10.0)
     w_gen: float = 0.2
     init_alpha: float = 50.0
     penalty: float = 1e-6
     diag_only: bool = True
+    init_lambda: float = 0.99
+    final_lambda: float = 0.99
+    add_threshold: float = 1.5
+    update_D: bool = False
     norm_in: tuple[float, ...] = NORM_IN
-    pretrain_passes: int = 10
-    episode_passes: int = 5
+    pretrain_passes: int = 20
+    episode_passes: int = 10
     replay: int = 2000
     cutoff: float = 0.001
     optimise_time: bool = False
@@ -189,7 +205,8 @@ def make_composite(
         init_D = np.diag(np.broadcast_to(d, (len(s.inputs),)).copy()) if d.ndim else float(d)
         lwpr = LWPR(
             len(s.inputs), len(s.rows), init_D=init_D, w_gen=s.w_gen, init_alpha=s.init_alpha,
-            penalty=s.penalty, diag_only=s.diag_only,
+            penalty=s.penalty, diag_only=s.diag_only, init_lambda=s.init_lambda,
+            final_lambda=s.final_lambda, add_threshold=s.add_threshold, update_D=s.update_D,
             norm_in=np.asarray(s.norm_in, dtype=float)[list(s.inputs)],
         )  # fmt: skip
     return StepResidualDynamics(
