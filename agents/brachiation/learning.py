@@ -96,8 +96,8 @@ class LearningSettings:
         loop: Algorithm 2's knobs (:class:`agents.learning.ilqgld.ILQGLDSettings`): 5
             artificial targets × (1 clean + 10 noisy) runs, noise σ = (0.1, 0.05) rad
             (SPEC §10), ε_T = 0.04 m, ε_M = 0.05 (one-step nMSE of the new episode before
-            training on it: it stays 1-3e-2 on the brachiation while the nMSE on the true
-            optimum is 5e-3, so SPEC's 1e-3 would never hold), ≤ 8 iLQG-LD episodes, stop
+            training on it: it stays 1e-2 – 1e-1 on the brachiation while the nMSE on the
+            true optimum is ~1e-3, so SPEC's 1e-3 would never hold), ≤ 8 iLQG-LD episodes, stop
             after 2 without a new best, or at the issue's goal of 2 mm. ``n_explore`` (noisy
             runs of each episode's law, learned from) is off: measured over two full
             ``brachiation reproduce --seed 0`` runs, 3 against 0: swing-up Δm −0.15 1.27 vs
