@@ -162,16 +162,19 @@ def run(config: LearnConfig, out: Path) -> dict[str, Any]:
 def _nominal_references(env: Any, agent: ILQGLDAgent, cfg: LearnConfig) -> dict[int, Any]:
     """Per phase, the nominal-model plan run once on the true plant (Figs. 5 and 7).
 
-    Algorithm 2 itself never runs the nominal real-target plan; these reference episodes are
-    for the figures only, are not learned from and are counted apart
-    (``reference_env_steps``).
+    Algorithm 2 never runs the nominal real-target plan on the plant; these reference
+    episodes (after learning, on the deterministic env) are for the figures only, are not
+    learned from and are counted apart (``reference_env_steps``). The plan is the one the
+    recipe warm-started from (planned again only with ``warm_from_nominal`` off).
     """
     refs = {}
     for j in cfg.phases:
-        planner = BrachiationPlanner(
-            j, agent.bars, agent.task, cfg.settings, n_steps=agent.horizon(j)
-        )
-        planned = planner.plan(None, None, None)
+        planned = agent.results[j].nominal
+        if planned is None:
+            planner = BrachiationPlanner(
+                j, agent.bars, agent.task, cfg.settings, n_steps=agent.horizon(j)
+            )
+            planned = planner.plan(None, None, None)
         refs[j] = run_episode(env, planned, BrachiationInterface(env, j))
     return refs
 
@@ -270,7 +273,6 @@ def run_learn(cfg: LearnConfig, out: Path) -> dict[str, Any]:
             opts[j] = true_optimum(
                 j, cfg.mass_change, bars, settings=cfg.settings, n_steps=agent.horizon(j)
             )
-    refs = _nominal_references(env, agent, cfg) if cfg.figures else {}
     bar = tqdm(desc=f"iLQG-LD {cfg.task}", unit=" episode", disable=not cfg.progress)
 
     def callback(e) -> None:
@@ -284,6 +286,7 @@ def run_learn(cfg: LearnConfig, out: Path) -> dict[str, Any]:
     specs = task_phases(bars)
     agent.learn(callback=callback, evaluate=opts, movement_callback=movement_callback)
     bar.close()
+    refs = _nominal_references(env, agent, cfg) if cfg.figures else {}
     records = _phase_records(agent)
     records += _movement_records(agent, len(records))
 

@@ -29,11 +29,11 @@ Command-module contract of :mod:`experiments.cli`: ``HELP``, :func:`add_argument
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
-import multiprocessing as mp
+import io
 import os
 import shutil
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,6 +44,7 @@ from agents.brachiation.learning import LearningSettings
 from brachiation_env.constants import DEFAULT_MASS_CHANGE
 
 from .learn import LearnConfig, run_learn
+from .options import check_positive_int
 from .records import read_json
 
 __all__ = [
@@ -113,10 +114,7 @@ class ReproduceConfig:
     def __post_init__(self) -> None:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
-        if self.workers is not None and (
-            isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1
-        ):
-            raise ValueError(f"workers must be a positive int or None, got {self.workers!r}")
+        check_positive_int("workers", self.workers, optional=True)
 
     @property
     def experiments(self) -> tuple[Experiment, ...]:
@@ -156,8 +154,7 @@ def from_args(args: argparse.Namespace) -> ReproduceConfig:
     """The config of the parsed arguments."""
     out = Path(getattr(args, "out", None) or "runs/reproduce")
     workers = getattr(args, "workers", None)
-    if workers is not None and workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {workers}")
+    check_positive_int("--workers", workers, optional=True)
     return ReproduceConfig(
         quick=bool(args.quick), seed=args.seed, workers=workers,
         partial=out.with_name(out.name + ".partial"),
@@ -173,9 +170,6 @@ def _run_one(job: tuple[ReproduceConfig, Experiment, Path]) -> str:
     if tmp.exists():
         shutil.rmtree(tmp)
     try:
-        import contextlib
-        import io
-
         with contextlib.redirect_stdout(io.StringIO()):
             run_learn(cfg.learn_config(exp), tmp)
         os.replace(tmp, done)
@@ -188,22 +182,14 @@ def _run_one(job: tuple[ReproduceConfig, Experiment, Path]) -> str:
 def _run_all(cfg: ReproduceConfig, jobs: list[Experiment], partial: Path) -> None:
     from tqdm import tqdm
 
-    from agents.control.multistart import resolve_workers
+    from agents.control.multistart import parallel_map
 
-    workers = min(resolve_workers(cfg.workers), max(1, len(jobs)))
     bar = tqdm(total=len(jobs), desc="reproduce", unit=" experiment", disable=not cfg.progress)
-    if workers == 1:
-        for exp in jobs:
-            bar.set_postfix_str(exp.name, refresh=True)
-            _run_one((cfg, exp, partial))
-            bar.update(1)
-    else:
-        method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context(method)) as pool:
-            futures = [pool.submit(_run_one, (cfg, exp, partial)) for exp in jobs]
-            for f in as_completed(futures):
-                bar.set_postfix_str(f.result(), refresh=False)
-                bar.update(1)
+
+    def done() -> None:
+        bar.update(1)
+
+    parallel_map(_run_one, [(cfg, e, partial) for e in jobs], cfg.workers, done)
     bar.close()
 
 

@@ -385,6 +385,7 @@ class PhaseLearning:
     result: ILQGLDResult
     wall_time_s: float
     learner: ResidualLearner | None = None
+    nominal: PlannedLaw | None = None  # the nominal real-target plan (warm start), if made
 
 
 def learn_phase(
@@ -411,12 +412,13 @@ def learn_phase(
     bp = BrachiationPlanner(phase, bars, task, s, n_steps=n_steps)
     interface = BrachiationInterface(env, phase)
     evaluator = None if evaluate is None else (lambda: true_optimum_nmse(comp, evaluate))
-    warm = bp.plan(None, None, None).warm if s.warm_from_nominal else None
+    nominal = bp.plan(None, None, None) if s.warm_from_nominal else None
+    warm = None if nominal is None else nominal.warm
     res = run_ilqgld(
         env, bp, learner, interface, loop, pretrain_passes=s.pretrain_passes,
         episode_passes=s.episode_passes, evaluator=evaluator, callback=callback, warm=warm,
     )  # fmt: skip
-    return PhaseLearning(phase, comp, res, time.perf_counter() - t0, learner)
+    return PhaseLearning(phase, comp, res, time.perf_counter() - t0, learner, nominal)
 
 
 class ILQGLDAgent:

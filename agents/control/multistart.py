@@ -17,7 +17,7 @@ import math
 import multiprocessing as mp
 import os
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from typing import Any, cast
 
@@ -159,7 +159,7 @@ def _map(fn, jobs: list, workers: int, on_done: Callable[[], None] | None) -> li
     method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
     with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context(method)) as ex:
         futures = [ex.submit(fn, job) for job in jobs]
-        for f in futures:
+        for f in as_completed(futures):  # progress as jobs finish; results in job order below
             f.result()
             if on_done is not None:
                 on_done()
@@ -251,6 +251,7 @@ def parallel_map(
 ) -> list[Any]:
     """``[fn(job) for job in jobs]`` in worker processes (``fn`` must be a module-level function).
 
-    Results are in job order, whatever the number of workers.
+    Results are in job order, whatever the number of workers; ``on_done`` is called as each
+    job finishes (progress bars).
     """
     return _map(fn, list(jobs), resolve_workers(workers), on_done)
