@@ -27,6 +27,7 @@ from .dynamics import (
     _as_batch,
     gripper_state,
     gripper_state_jacobian,
+    spring_tension,
     spring_tension_derivatives,
 )
 from .params import MaccepaParams, RobotParams
@@ -95,7 +96,7 @@ def running_cost_terms(
     """Named terms of ``h(x, u)``: ``{"effort": uᵀR1u, "tension": R2 F²}``, each ``(N,)``."""
     xb, single = _as_batch(x, N_X, "x")
     ub, _ = _as_batch(u, N_U, "u")
-    tension, _, _ = spring_tension_derivatives(xb, maccepa)
+    tension = spring_tension(xb, maccepa)
     terms = {
         "effort": ub**2 @ np.asarray(weights.effort),
         "tension": weights.tension * tension**2,

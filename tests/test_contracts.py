@@ -41,7 +41,7 @@ from agents.control.costs import (
     SumPointCost,
     SumRunningCost,
 )
-from agents.control.discretisation import INTEGRATORS, discrete_step
+from agents.control.discretisation import INTEGRATORS, discrete_jacobians, discrete_step
 from agents.control.models import FiniteDiffDynamics, LinearDynamics
 from agents.control.ocp import IdentityTransition, LinearTransition
 from agents.control.types import Dynamics, PointCost, RunningCost, Transition
@@ -243,6 +243,32 @@ def test_dynamics_step_hooks(dyn_case, integrator):
 
 
 @pytest.mark.parametrize("integrator", INTEGRATORS)
+@pytest.mark.parametrize("model", ["nominal", "true"])
+@pytest.mark.parametrize("subsystem", [1, 2])
+def test_brachiator_discrete_hooks_equal_the_generic_discretisation(
+    model, subsystem, integrator, rng
+):
+    """The brachiator's compiled ``step`` and ``discrete_jacobians`` are the generic RK4/Euler of
+    its ``f`` and ``linearize`` (:mod:`agents.control.discretisation`): step to 1e-12 relative,
+    the Jacobians bit for bit (the same stage evaluations and the same chain-rule kernel)."""
+    params = nominal_params() if model == "nominal" else true_params()
+    dyn = BrachiatorDynamics(params.subsystem(subsystem))
+
+    class Continuous:  # the same model without its hooks
+        n_x, n_u = dyn.n_x, dyn.n_u
+        f, f_x, f_u, linearize = dyn.f, dyn.f_x, dyn.f_u, dyn.linearize
+
+    x, u = random_states(rng, 40), random_commands(rng, 40)
+    want = discrete_step(Continuous(), x, u, 0.01, integrator)
+    np.testing.assert_allclose(
+        dyn.step(x, u, 0.01, integrator), want, rtol=1e-12, atol=1e-12 * np.abs(want).max()
+    )
+    ref = discrete_jacobians(Continuous(), x, u, 0.01, integrator)
+    for got, exp in zip(dyn.discrete_jacobians(x, u, 0.01, integrator), ref, strict=True):
+        np.testing.assert_array_equal(got, exp)
+
+
+@pytest.mark.parametrize("integrator", INTEGRATORS)
 def test_dynamics_rollout_feedback_hook(dyn_case, integrator):
     """``rollout_feedback`` (a whole closed-loop phase in one call) equals the feedback law
     ``clip(uff + L (x − x̄))`` followed by ``step`` knot by knot (1e-12 relative)."""
@@ -405,6 +431,11 @@ def test_point_cost_contract(name, rng):
         assert sum(c.phi_terms(X[i]).values()) == pytest.approx(one, rel=1e-12)
         np.testing.assert_allclose(c.phi_x(X[i]), gx[i], rtol=1e-13)
         np.testing.assert_allclose(c.phi_xx(X[i]), hxx[i], rtol=1e-13)
+        hook = getattr(c, "phi_derivatives", None)  # optional (types.py): both in one call
+        if hook is not None:
+            hx, hh = hook(X[i])
+            np.testing.assert_array_equal(hx, c.phi_x(X[i]))
+            np.testing.assert_array_equal(hh, c.phi_xx(X[i]))
         fd = central_diff(c.phi, X[i])
         np.testing.assert_allclose(gx[i], fd, rtol=0, atol=_jac_atol(fd))
         if exact_hessian:

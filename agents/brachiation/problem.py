@@ -165,6 +165,29 @@ class BrachiatorDynamics:
         )
         return X, U
 
+    def discrete_jacobians(
+        self, x: Array, u: Array, dt: float, integrator: str
+    ) -> tuple[Array, Array, Array]:
+        """Optional fast path of the linearisation: ``(∂x_{k+1}/∂Δt, A, B)`` for a batch.
+
+        RK4 in one compiled pass (the four stage linearisations and the chain rule, equal to
+        the generic :func:`agents.control.discretisation.discrete_jacobians`; tested); Euler
+        (eq. 12) from one :meth:`linearize`.
+        """
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        if integrator != "rk4":
+            f, fx, fu = self.linearize(x, u)
+            return f, np.eye(dyn.N_X) + dt * fx, dt * fu
+        n = x.shape[0]
+        d_dt, A, B = (
+            np.empty((n, dyn.N_X)),
+            np.empty((n, dyn.N_X, dyn.N_X)),
+            np.empty((n, dyn.N_X, dyn.N_U)),
+        )
+        _rollout_kernels.rk4_step_jacobians(x, u, self._packed, float(dt), d_dt, A, B)
+        return d_dt, A, B
+
     def f_x(self, x: Array, u: Array) -> Array:
         """``∂f/∂x``."""
         return dyn.f_x(x, u, self.params)
@@ -244,6 +267,10 @@ class GripperTargetCost:
     def phi_xx(self, x: Array) -> Array:
         """Gauss-Newton Hessian ``2 Yᵀ Q Y``."""
         return target_cost_derivatives(x, self.y_target, self.q_diag, self.robot)[1]
+
+    def phi_derivatives(self, x: Array) -> tuple[Array, Array]:
+        """``(phi_x, phi_xx)`` from one evaluation (the solver's optional hook, types.py)."""
+        return target_cost_derivatives(x, self.y_target, self.q_diag, self.robot)
 
 
 class GraspTransition:

@@ -488,63 +488,88 @@ def rk4_jacobians(
     See :func:`agents.control.discretisation.discrete_jacobians`: writes ``d_dt`` (N, n),
     ``A`` (N, n, n) and ``B`` (N, n, m) from the stage slopes ``k_i`` and Jacobians ``a_i, b_i``.
     """
-    N, n = k1.shape
+    n = k1.shape[1]
     m = b1.shape[2]
-    d2x = np.empty((n, n))
-    d3x = np.empty((n, n))
-    d2u = np.empty((n, m))
-    d3u = np.empty((n, m))
-    d2h = np.empty(n)
-    d3h = np.empty(n)
-    for q in range(N):
-        for i in range(n):
-            v = 0.0
-            for j in range(n):
-                v += a2[q, i, j] * k1[q, j]
-            d2h[i] = 0.5 * v
-        for i in range(n):
-            v = 0.0
-            for j in range(n):
-                v += a3[q, i, j] * (0.5 * k2[q, j] + 0.5 * h * d2h[j])
-            d3h[i] = v
-        for i in range(n):
-            v = 0.0
-            for j in range(n):
-                v += a4[q, i, j] * (k3[q, j] + h * d3h[j])
-            rate = (k1[q, i] + 2.0 * (k2[q, i] + k3[q, i]) + k4[q, i]) / 6.0
-            d_dt[q, i] = rate + h / 6.0 * (2.0 * (d2h[i] + d3h[i]) + v)
-        # ∂k2/∂x = a2 (I + h/2 a1), ∂k3/∂x = a3 (I + h/2 ∂k2/∂x), ∂k4/∂x = a4 (I + h ∂k3/∂x)
-        for i in range(n):
-            for j in range(n):
-                v = a2[q, i, j]
-                for r in range(n):
-                    v += 0.5 * h * a2[q, i, r] * a1[q, r, j]
-                d2x[i, j] = v
-            for j in range(m):
-                v = b2[q, i, j]
-                for r in range(n):
-                    v += 0.5 * h * a2[q, i, r] * b1[q, r, j]
-                d2u[i, j] = v
-        for i in range(n):
-            for j in range(n):
-                v = a3[q, i, j]
-                for r in range(n):
-                    v += 0.5 * h * a3[q, i, r] * d2x[r, j]
-                d3x[i, j] = v
-            for j in range(m):
-                v = b3[q, i, j]
-                for r in range(n):
-                    v += 0.5 * h * a3[q, i, r] * d2u[r, j]
-                d3u[i, j] = v
-        for i in range(n):
-            for j in range(n):
-                v = a4[q, i, j]
-                for r in range(n):
-                    v += h * a4[q, i, r] * d3x[r, j]
-                A[q, i, j] = h / 6.0 * (a1[q, i, j] + 2.0 * (d2x[i, j] + d3x[i, j]) + v)
-            A[q, i, i] += 1.0
-            for j in range(m):
-                v = b4[q, i, j]
-                for r in range(n):
-                    v += h * a4[q, i, r] * d3u[r, j]
-                B[q, i, j] = h / 6.0 * (b1[q, i, j] + 2.0 * (d2u[i, j] + d3u[i, j]) + v)
+    work = np.empty((3, max(n, 4), n + m))
+    for q in range(k1.shape[0]):
+        rk4_chain(
+            h, k1[q], a1[q], b1[q], k2[q], a2[q], b2[q], k3[q], a3[q], b3[q], k4[q], a4[q],
+            b4[q], d_dt[q], A[q], B[q], work,
+        )  # fmt: skip
+
+
+@njit(**_JIT)
+def rk4_chain(
+    h, k1, a1, b1, k2, a2, b2, k3, a3, b3, k4, a4, b4, d_dt, A, B, work
+):  # pragma: no cover
+    """:func:`rk4_jacobians` at one knot.
+
+    Stage slopes ``k_i`` (n,), Jacobians ``a_i`` (n, n), ``b_i`` (n, m) into ``d_dt`` (n,),
+    ``A`` (n, n), ``B`` (n, m); scratch ``work`` (3, max(n, 4), n + m).
+    """
+    n = k1.shape[0]
+    m = b1.shape[1]
+    d2x, d2u = work[0, :n, :n], work[0, :n, n:]
+    d3x, d3u = work[1, :n, :n], work[1, :n, n:]
+    d2h, d3h, d4x, d4u = work[2, 0, :n], work[2, 1, :n], work[2, 2, :n], work[2, 3, :m]
+    for i in range(n):
+        v = 0.0
+        for j in range(n):
+            v += a2[i, j] * k1[j]
+        d2h[i] = 0.5 * v
+    for i in range(n):
+        v = 0.0
+        for j in range(n):
+            v += a3[i, j] * (0.5 * k2[j] + 0.5 * h * d2h[j])
+        d3h[i] = v
+    for i in range(n):
+        v = 0.0
+        for j in range(n):
+            v += a4[i, j] * (k3[j] + h * d3h[j])
+        rate = (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i]) / 6.0
+        d_dt[i] = rate + h / 6.0 * (2.0 * (d2h[i] + d3h[i]) + v)
+    # ∂k2/∂x = a2 (I + h/2 a1), ∂k3/∂x = a3 (I + h/2 ∂k2/∂x), ∂k4/∂x = a4 (I + h ∂k3/∂x).
+    # Row by row, skipping the structural zeros of the left factor (a stage Jacobian
+    # f_x is sparse for mechanical systems: q̇ rows are unit rows); each element still sums
+    # its terms in increasing r, so the result equals the dense product.
+    for i in range(n):
+        for j in range(n):
+            d2x[i, j] = a2[i, j]
+        for j in range(m):
+            d2u[i, j] = b2[i, j]
+        for r in range(n):
+            c = 0.5 * h * a2[i, r]
+            if c != 0.0:
+                for j in range(n):
+                    d2x[i, j] += c * a1[r, j]
+                for j in range(m):
+                    d2u[i, j] += c * b1[r, j]
+    for i in range(n):
+        for j in range(n):
+            d3x[i, j] = a3[i, j]
+        for j in range(m):
+            d3u[i, j] = b3[i, j]
+        for r in range(n):
+            c = 0.5 * h * a3[i, r]
+            if c != 0.0:
+                for j in range(n):
+                    d3x[i, j] += c * d2x[r, j]
+                for j in range(m):
+                    d3u[i, j] += c * d2u[r, j]
+    for i in range(n):
+        for j in range(n):
+            d4x[j] = a4[i, j]
+        for j in range(m):
+            d4u[j] = b4[i, j]
+        for r in range(n):
+            c = h * a4[i, r]
+            if c != 0.0:
+                for j in range(n):
+                    d4x[j] += c * d3x[r, j]
+                for j in range(m):
+                    d4u[j] += c * d3u[r, j]
+        for j in range(n):
+            A[i, j] = h / 6.0 * (a1[i, j] + 2.0 * (d2x[i, j] + d3x[i, j]) + d4x[j])
+        A[i, i] += 1.0
+        for j in range(m):
+            B[i, j] = h / 6.0 * (b1[i, j] + 2.0 * (d2u[i, j] + d3u[i, j]) + d4u[j])

@@ -39,7 +39,7 @@ from . import _kernels as _k
 from .boxqp import BoxQPSettings
 from .discretisation import discrete_jacobians, step_rate
 from .ocp import HybridProblem
-from .types import Array
+from .types import Array, PointCost
 
 __all__ = [
     "MESSAGES",
@@ -541,12 +541,9 @@ def linearize(problem: HybridProblem, traj: Trajectory) -> Linearization:
             xm = x[-1]
             G[j] = sw.transition.Gamma(xm)  # eq. (13)
             if sw.via_cost is not None:
-                psix[j] = sw.via_cost.phi_x(xm)
-                psixx[j] = sw.via_cost.phi_xx(xm)
+                psix[j], psixx[j] = _point_derivatives(sw.via_cost, xm)
     if problem.terminal_cost is not None:
-        xf = traj.x[-1][-1]
-        phix = np.array(problem.terminal_cost.phi_x(xf), dtype=float)
-        phixx = np.array(problem.terminal_cost.phi_xx(xf), dtype=float)
+        phix, phixx = _point_derivatives(problem.terminal_cost, traj.x[-1][-1])
     else:
         phix, phixx = np.zeros(n_x), np.zeros((n_x, n_x))
     return Linearization(
@@ -566,6 +563,13 @@ def linearize(problem: HybridProblem, traj: Trajectory) -> Linearization:
         phixx=phixx,
         dt_knot=dt_knot,
     )
+
+
+def _point_derivatives(cost: PointCost, x: Array) -> tuple[Array, Array]:
+    """``(φ_x, φ_xx)`` of a point cost at one state, by its ``phi_derivatives`` hook if it has one."""
+    hook = getattr(cost, "phi_derivatives", None)  # optional (types.py)
+    gx, gxx = hook(x) if hook is not None else (cost.phi_x(x), cost.phi_xx(x))
+    return np.array(gx, dtype=float), np.array(gxx, dtype=float)
 
 
 def backward_pass(

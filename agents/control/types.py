@@ -137,6 +137,10 @@ class PointCost(Protocol):
         """The named terms whose sum is ``phi``."""
         ...
 
+    # Optional hook (not part of the Protocol check) that the linearisation uses if present:
+    # ``phi_derivatives(x) -> (phi_x, phi_xx)`` for one state, both from one evaluation (the
+    # solver needs both at every switch and at the end, once per iteration).
+
 
 @runtime_checkable
 class Transition(Protocol):
