@@ -309,3 +309,135 @@ def test_stopping_rule_waits_for_the_criteria_then_for_no_improvement():
     rule = StoppingRule(goal=0.002, patience=5)
     assert rule.update(0.001, False) == (True, None)  # within goal but the criteria fail
     assert rule.update(0.0015, True) == (False, "goal")
+
+
+def test_proximal_cost_adds_the_anchor_term_with_exact_derivatives():
+    """:class:`ProximalRunningCost`: ``h + ρ w_k ‖(x − r_k)/S‖²`` by hand, its derivatives
+    against central differences (1e-6 step, tol 1e-6), the knot-major layout of stacked
+    line-search rollouts, no term past a short anchor's end, and a bad batch size refused."""
+    from agents.learning.ilqgld import ProximalRunningCost
+
+    gen = np.random.default_rng(2)
+    base = QuadraticRunningCost(np.diag([1.0, 2.0]), [0.5])
+    n, rho, scales = 4, 3.0, np.array([2.0, 0.5])
+    ref = gen.normal(size=(n, 2))
+    cost = ProximalRunningCost(base, ref, rho, scales, n)
+    x, u = gen.normal(size=(n, 2)), gen.normal(size=(n, 1))
+    want = base.h(x, u) + rho * np.sum(((x - ref) / scales) ** 2, axis=1)
+    np.testing.assert_allclose(cost.h(x, u), want, rtol=1e-12)
+    terms = cost.h_terms(x, u)
+    np.testing.assert_allclose(terms["trust"], want - base.h(x, u), rtol=1e-12)
+    d, eps = cost.h_derivatives(x, u), 1e-6
+    for i in range(2):
+        e = np.zeros(2)
+        e[i] = eps
+        fd = (cost.h(x + e, u) - cost.h(x - e, u)) / (2 * eps)
+        np.testing.assert_allclose(d.h_x[:, i], fd, atol=1e-6)
+        fd2 = (cost.h_derivatives(x + e, u).h_x - cost.h_derivatives(x - e, u).h_x) / (2 * eps)
+        np.testing.assert_allclose(d.h_xx[:, :, i], fd2, atol=1e-6)
+    # three rollouts stacked knot-major (row k·3 + a), as the solver's line search calls it
+    X = gen.normal(size=(n, 3, 2))
+    U = gen.normal(size=(n, 3, 1))
+    stacked = cost.h(X.reshape(3 * n, 2), U.reshape(3 * n, 1)).reshape(n, 3)
+    for a in range(3):
+        np.testing.assert_allclose(stacked[:, a], cost.h(X[:, a], U[:, a]), rtol=1e-12)
+    short = ProximalRunningCost(base, ref[:2], rho, scales, n)
+    np.testing.assert_allclose(short.h_terms(x, u)["trust"][2:], 0.0)
+    np.testing.assert_allclose(short.h_terms(x, u)["trust"][:2], terms["trust"][:2])
+    with pytest.raises(ValueError, match="N·n_a"):
+        cost.h(np.zeros((5, 2)), np.zeros((5, 1)))
+    with pytest.raises(ValueError, match="scales"):
+        ProximalRunningCost(base, ref, rho, [1.0, 0.0], n)
+
+
+class RecordingPlanner(PendulumPlanner):
+    """The pendulum planner with the trust region's anchor as a proximal cost; records it."""
+
+    def __init__(self):
+        super().__init__()
+        self.trusts = []
+
+    def plan(self, model, target, warm, trust=None):
+        from agents.learning.ilqgld import ProximalRunningCost
+
+        if model is not None:
+            self.trusts.append(trust)
+        if trust is None:
+            return super().plan(model, target, warm)
+        prob = self.problem(model, THETA_T)
+        ph = prob.phases[0]
+        cost = ProximalRunningCost(ph.running_cost, trust.x[:N], trust.weight, [np.pi, 8.0], N)
+        prob = HybridProblem(
+            [Phase(model, cost, N, DT, integrator="rk4")], [], prob.terminal_cost, [0.0, 0.0],
+            u_min=[-U_MAX], u_max=[U_MAX],
+        )  # fmt: skip
+        res = solve(prob, warm, ILQRSettings(max_iter=200, lambda_init=1e-3, warn=False))
+        trust_cost = res.cost_terms.pop("phase0.trust")
+        return PlannedLaw(
+            FeedbackPlan.from_result(res), res.cost - trust_cost, res.cost_terms,
+            abs(float(res.x[0][-1, 0]) - THETA_T), warm=res.u[0],
+        )  # fmt: skip
+
+
+def test_trust_region_anchors_at_the_best_episode_and_adapts_its_weight():
+    """``trust_weight``: the first re-plan has no anchor; every later one is anchored at the
+    executed states of the best episode so far, with ρ shrunk by ``trust_shrink`` after a new
+    best and grown by ``trust_grow`` otherwise, clamped to ``trust_bounds`` (reference: the
+    rule replayed on the recorded errors)."""
+    env = gym.make(ENV)
+    s = ILQGLDSettings(
+        n_pretrain=1, n_noisy=1, command_noise=(0.3,), eps_T=0.0, max_episodes=5, seed=1,
+        trust_weight=2.0, trust_shrink=0.5, trust_grow=4.0, trust_bounds=(0.75, 10.0),
+    )  # fmt: skip
+    planner = RecordingPlanner()
+    res = run_ilqgld(env, planner, make_learner(), Interface(), s)
+    eps = [e for e in res.episodes if e.kind == "ilqg-ld"]
+    assert len(eps) == len(planner.trusts) == 5
+    assert planner.trusts[0] is None and "trust_weight" not in eps[0].info
+    best, rho = 0, 2.0
+    for i in range(1, 5):
+        tr = planner.trusts[i]
+        np.testing.assert_array_equal(tr.x, eps[best].trajectory)
+        assert tr.weight == pytest.approx(rho) == eps[i].info["trust_weight"]
+        is_best = eps[i].final_distance_m < eps[best].final_distance_m
+        best = i if is_best else best
+        rho = min(max(rho * (0.5 if is_best else 4.0), 0.75), 10.0)
+    assert res.best_error == min(e.final_distance_m for e in eps)
+    with pytest.raises(ValueError, match="trust_bounds"):
+        ILQGLDSettings(trust_bounds=(2.0, 1.0))
+    with pytest.raises(ValueError, match="trust_grow"):
+        ILQGLDSettings(trust_grow=0.0)
+
+
+def test_brachiation_planner_trust_region_pulls_the_plan_to_the_anchor():
+    """``BrachiationPlanner.plan(..., trust)``: anchored at the nominal plan's rollout on the
+    Δm −0.15 plant, ρ = 100 halves the plan's RMS distance to the anchor (in the trust scales)
+    — measured 0.049 without the term, 0.024 with it — and the reported J excludes the term
+    (J + ``info["trust_cost"]`` = the solver's J)."""
+    import brachiation_env  # noqa: F401
+    from agents.brachiation.learning import (
+        BrachiationInterface,
+        BrachiationPlanner,
+        LearningSettings,
+    )
+    from agents.learning.ilqgld import TrustRegion
+    from brachiation_env.constants import ENV_ID
+
+    bp = BrachiationPlanner(1)
+    nominal = bp.plan(None, None, None)
+    env = gym.make(ENV_ID, mass_change=-0.15)
+    data = run_episode(env, nominal, BrachiationInterface(env, 1))
+    scales = np.asarray(LearningSettings().trust_scales)
+
+    def distance(p):
+        return float(np.sqrt(np.mean(((p.law.x[0][:-1] - data.x[:-1]) / scales) ** 2)))
+
+    anchored = bp.plan(None, None, nominal.warm, TrustRegion(data.x, data.u, 100.0))
+    assert distance(nominal) == pytest.approx(0.049, abs=0.005)
+    assert distance(anchored) == pytest.approx(0.024, abs=0.005)
+    assert "phase0.trust" not in anchored.cost_terms
+    assert anchored.cost + anchored.info["trust_cost"] == pytest.approx(
+        anchored.warm.cost, rel=1e-12
+    )
+    assert anchored.info["trust_cost"] > 0.5  # measured 1.04: the term is active
+    assert anchored.predicted_error < 2e-3  # still reaches the bar on its model

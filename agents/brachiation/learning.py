@@ -52,7 +52,9 @@ from agents.learning.ilqgld import (
     ILQGLDResult,
     ILQGLDSettings,
     PlannedLaw,
+    ProximalRunningCost,
     ResidualLearner,
+    TrustRegion,
     run_ilqgld,
 )
 from agents.learning.lwpr import LWPR
@@ -148,6 +150,10 @@ class LearningSettings:
             instead of 178 s; first brachiation 0.14 mm in 5 episodes instead of 1.89 mm in 4.
             (Also tried: ``ILQGLDSettings.warm_from_best``: swing-up best 3.72 mm, first
             brachiation 0.32 mm — no gain, left off.)
+        trust_scales: State scales ``S`` [rad, rad/s] of the trust region's proximal cost
+            ``ρ Σ_k ‖(x_k − x^e_k)/S‖² Δt`` (:class:`ProximalRunningCost`; ρ and its adaptation
+            are ``loop.trust_*``): LWPR's input scales of the state, so the anchor measures
+            the distance from the data in the units the model's receptive fields see it.
     """
 
     loop: ILQGLDSettings = field(default_factory=_default_ilqgld)
@@ -179,6 +185,7 @@ class LearningSettings:
     )
     cold_restarts: bool = False
     warm_from_nominal: bool = True
+    trust_scales: tuple[float, ...] = NORM_IN[:8]
 
 
 def _sub_params(
@@ -268,13 +275,27 @@ class BrachiationPlanner:
         assert best is not None
         return best
 
-    def plan(self, model: Any | None, target: Any | None, warm: Any | None) -> PlannedLaw:
+    def plan(
+        self, model: Any | None, target: Any | None, warm: Any | None,
+        trust: TrustRegion | None = None,
+    ) -> PlannedLaw:  # fmt: skip
         """Plan cold from the initial guesses, or warm from a previous :class:`ILQRResult`.
 
         Warm: the previous result re-solved on the new model (also cold when
-        ``settings.cold_restarts``; the cheaper J is kept).
+        ``settings.cold_restarts``; the cheaper J is kept). ``trust``: add the proximal term
+        of :class:`ProximalRunningCost` to the cost (anchored at ``trust.x``'s knots, scales
+        ``settings.trust_scales``); the reported J and terms exclude it (its value is in
+        ``info["trust_cost"]``).
         """
         prob = self.problem(model, target)
+        if trust is not None and trust.weight > 0:
+            ph = prob.phases[0]
+            ref = np.asarray(trust.x, dtype=float)[: ph.n_steps]
+            proximal = ProximalRunningCost(
+                ph.running_cost, ref, trust.weight, self.settings.trust_scales, ph.n_steps
+            )
+            ph = dataclasses.replace(ph, running_cost=proximal)
+            prob = dataclasses.replace(prob, phases=(ph,))
         if isinstance(warm, ILQRResult) and warm.u[0].shape[0] == prob.n_steps[0]:
             res = solve(prob, warm, self.settings.ilqr, self.callback)
             if self.settings.cold_restarts:
@@ -284,9 +305,16 @@ class BrachiationPlanner:
         else:
             res = self._cold(prob)
         law = FeedbackPlan.from_result(res)
-        info = {"switching_times_s": [float(res.final_time)], "iterations": int(res.nit)}
+        info: dict[str, Any] = {
+            "switching_times_s": [float(res.final_time)], "iterations": int(res.nit)
+        }  # fmt: skip
         dist = final_distances(res.problem, res)[0]
-        return PlannedLaw(law, float(res.cost), dict(res.cost_terms), float(dist), res, info)
+        terms = dict(res.cost_terms)
+        cost = float(res.cost)
+        if "phase0.trust" in terms:
+            info["trust_cost"] = terms.pop("phase0.trust")
+            cost -= info["trust_cost"]
+        return PlannedLaw(law, cost, terms, float(dist), res, info)
 
     def sample_target(self, rng: np.random.Generator) -> tuple[float, float]:
         """Bar position offset uniformly within ±target_box."""

@@ -21,6 +21,18 @@ Algorithm 2:
    within ``eps_T`` **and** the model error below ``eps_M``, and then on while it still improves
    (``patience``) or until ``goal`` / ``max_episodes``.
 
+**Trust region** (``trust_weight`` > 0; not in the paper): each re-plan after the first is
+anchored to the rollout the learned model has seen best — the executed states of the episode
+with the smallest error so far — by a proximal cost ``ρ Σ_k ‖S (x_k − x^e_k)‖² Δt`` that the
+planner adds to its cost (:class:`TrustRegion`; ``S``: the planner's state scales). A re-plan on
+the composite model is only trustworthy near the data it was trained on; without the anchor,
+one re-plan can move a long movement into states the model never saw, where its prediction is
+arbitrary (the swing-up's errors jumped from tens to hundreds of mm). ``ρ`` adapts as a trust
+region's radius does: after an episode that improved on the best, the anchor moves to it and
+``ρ`` shrinks by ``trust_shrink`` (the model was trustworthy that far: allow larger steps);
+after one that did not, the anchor stays at the best episode, the re-plan restarts from the
+best plan and ``ρ`` grows by ``trust_grow`` (a smaller step), within ``trust_bounds``.
+
 The model error is measured from plant data only: the nMSE of the composite model's one-step
 prediction on the transitions of the episode just run, *before* training on them (how well the
 model predicted the trajectory its plan produced). An ``evaluator`` (e.g. the nMSE on the true
@@ -38,7 +50,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from agents.control.feedback import FeedbackPlan
-from agents.control.types import Array
+from agents.control.types import Array, RunningCostDerivatives
 
 from .composite import StepResidualDynamics, nmse
 
@@ -55,6 +67,8 @@ __all__ = [
     "run_episode",
     "run_ilqgld",
     "StoppingRule",
+    "TrustRegion",
+    "ProximalRunningCost",
 ]
 
 KINDS = ("pre-training", "ilqg-ld", "multi-phase")
@@ -84,6 +98,12 @@ class ILQGLDSettings:
         warm_from_best: Warm-start each re-plan from the plan of the best episode so far
             (``False``: from the last plan, which lets the planner wander off into regions
             the model has not seen after a bad episode).
+        trust_weight: Initial weight ρ of the trust region's proximal cost (module docstring;
+            0: off, plans as the paper).
+        trust_shrink: Factor on ρ after an episode with a new best error (< 1 to widen the
+            region).
+        trust_grow: Factor on ρ after an episode without a new best (> 1 to narrow it).
+        trust_bounds: ``(ρ_min, ρ_max)`` clamp of the adapted weight.
         seed: Seed of the noise and target sampling.
     """
 
@@ -99,6 +119,10 @@ class ILQGLDSettings:
     explore_noise: tuple[float, ...] | None = None
     n_explore: int = 0
     warm_from_best: bool = False
+    trust_weight: float = 0.0
+    trust_shrink: float = 0.5
+    trust_grow: float = 4.0
+    trust_bounds: tuple[float, float] = (1e-3, 1e3)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -106,10 +130,23 @@ class ILQGLDSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
                 raise ValueError(f"{name} must be an int >= 0, got {v!r}")
-        for name in ("eps_T", "eps_M", "goal"):
+        for name in ("eps_T", "eps_M", "goal", "trust_weight"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        for name in ("trust_shrink", "trust_grow"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        lo_hi = tuple(self.trust_bounds)
+        if len(lo_hi) != 2 or not all(
+            isinstance(b, (int, float)) and math.isfinite(b) and b > 0 for b in lo_hi
+        ) or lo_hi[0] > lo_hi[1]:  # fmt: skip
+            raise ValueError(
+                f"trust_bounds must be (ρ_min, ρ_max) with 0 < ρ_min <= ρ_max finite, "
+                f"got {self.trust_bounds!r}"
+            )
+        object.__setattr__(self, "trust_bounds", (float(lo_hi[0]), float(lo_hi[1])))
         for name in ("command_noise", "explore_noise"):
             v = getattr(self, name)
             if v is not None:
@@ -150,11 +187,112 @@ class PlannedLaw:
         return float(self.law.dt[0])
 
 
+@dataclass(frozen=True)
+class TrustRegion:
+    """The anchor of a re-plan: add ``weight · Σ_k ‖S (x_k − x[k])‖² Δt`` to the plan's cost.
+
+    Attributes:
+        x: Executed states of the anchor episode ``(M + 1, n_x)`` (``M`` ≤ the law's knots:
+            an episode that ended early is shorter; the planner decides how to treat the rest).
+        u: Its applied commands ``(M, n_u)``.
+        weight: ρ ≥ 0 (the state scales ``S`` are the planner's).
+    """
+
+    x: Array
+    u: Array
+    weight: float
+
+
+class ProximalRunningCost:
+    """A phase's running cost plus a trust region's proximal term (``"trust"``).
+
+    ``h(x_k, u_k) + ρ w_k ‖(x_k − r_k)/S‖²`` at knot ``k`` (the solver multiplies by Δt, eq. 16),
+    with ``r_k`` the anchor's executed state and ``w_k`` = 1 where the anchor has one (0 past
+    the end of an episode that stopped early). The term is time-varying while a running cost
+    is called on a batch of states, so it reads the knot from the batch's layout, as
+    :mod:`agents.control.ilqr` calls it: one phase's ``N`` knots in order (derivatives and
+    cost terms), or ``N · n_a`` rows for ``n_a`` line-search rollouts stacked knot-major
+    (row ``k · n_a + a``); any other batch size is a ``ValueError``.
+
+    Args:
+        base: The phase's running cost.
+        reference: Anchor states ``(M, n_x)``, ``M`` ≤ ``n_steps``.
+        weight: ρ ≥ 0.
+        scales: ``S`` ``(n_x,)`` > 0.
+        n_steps: The phase's knots ``N``.
+    """
+
+    def __init__(
+        self, base: Any, reference: Array, weight: float, scales: Sequence[float],
+        n_steps: int,
+    ) -> None:  # fmt: skip
+        ref = np.asarray(reference, dtype=float)
+        sc = np.asarray(scales, dtype=float)
+        if ref.ndim != 2 or ref.shape[1] != sc.shape[0] or ref.shape[0] > n_steps:
+            raise ValueError(
+                f"reference must be (M <= {n_steps}, {sc.shape[0]}), got shape {ref.shape}"
+            )
+        if not (np.all(np.isfinite(sc)) and np.all(sc > 0)):
+            raise ValueError(f"scales must be finite and > 0, got {scales!r}")
+        if not (math.isfinite(weight) and weight >= 0):
+            raise ValueError(f"weight must be a finite number >= 0, got {weight!r}")
+        self.base = base
+        self.n_steps = int(n_steps)
+        self.weight = float(weight)
+        self.ref = np.zeros((self.n_steps, sc.shape[0]))
+        self.ref[: ref.shape[0]] = ref
+        self.mask = np.zeros(self.n_steps)
+        self.mask[: ref.shape[0]] = 1.0
+        self.w2 = 1.0 / sc**2  # diag(S⁻²)
+
+    def _layout(self, x: Array) -> tuple[Array, Array]:
+        rows = x.shape[0]
+        if rows % self.n_steps:
+            raise ValueError(
+                f"ProximalRunningCost expects a batch of N·n_a = {self.n_steps}·n_a states "
+                f"(knot-major), got {rows}"
+            )
+        na = rows // self.n_steps
+        return np.repeat(self.ref, na, axis=0), np.repeat(self.mask, na) * self.weight
+
+    def _trust(self, x: Array) -> Array:
+        ref, w = self._layout(x)
+        d = np.asarray(x, dtype=float) - ref
+        return w * np.einsum("ni,i,ni->n", d, self.w2, d)
+
+    def h_terms(self, x: Array, u: Array) -> dict[str, Array]:
+        """The base terms and ``"trust"``, each ``(N,)``."""
+        out = dict(self.base.h_terms(x, u))
+        out["trust"] = self._trust(x)
+        return out
+
+    def h(self, x: Array, u: Array) -> Array:
+        """Cost density."""
+        return np.asarray(self.base.h(x, u), dtype=float) + self._trust(x)
+
+    def h_derivatives(self, x: Array, u: Array) -> RunningCostDerivatives:
+        """The base derivatives plus the proximal term's (exact: it is quadratic)."""
+        d = self.base.h_derivatives(x, u)
+        ref, w = self._layout(x)
+        h_x = np.array(d.h_x, dtype=float) + 2.0 * w[:, None] * (x - ref) * self.w2
+        h_xx = np.array(d.h_xx, dtype=float)
+        idx = np.arange(h_xx.shape[1])
+        h_xx[:, idx, idx] += 2.0 * w[:, None] * self.w2
+        return RunningCostDerivatives(h_x, d.h_u, h_xx, d.h_ux, d.h_uu)
+
+
 class Planner(Protocol):
     """Plans on a model (``None``: the nominal model) for a target (``None``: the real one)."""
 
-    def plan(self, model: Any | None, target: Any | None, warm: Any | None) -> PlannedLaw:
-        """A feedback law; ``warm`` is a previous :attr:`PlannedLaw.warm` (or ``None``)."""
+    def plan(
+        self, model: Any | None, target: Any | None, warm: Any | None,
+        trust: TrustRegion | None = None,
+    ) -> PlannedLaw:  # fmt: skip
+        """A feedback law; ``warm`` is a previous :attr:`PlannedLaw.warm` (or ``None``).
+
+        ``trust``: the proximal anchor (only passed when the loop's trust region is on; the
+        reported :attr:`PlannedLaw.cost` must exclude the proximal term).
+        """
         ...
 
     def sample_target(self, rng: np.random.Generator) -> Any:
@@ -514,9 +652,17 @@ def run_ilqgld(
     rule = StoppingRule(s.goal, s.patience)
     reason = "max_episodes"
     n_ilqgld = 0
+    rho = float(s.trust_weight)
     for _ in range(s.max_episodes):
         t0 = time.perf_counter()
-        planned = planner.plan(learner.model(), None, warm)
+        trust = None
+        if rho > 0 and best_data is not None:
+            trust = TrustRegion(best_data.x, best_data.u, rho)
+        if trust is None:
+            planned = planner.plan(learner.model(), None, warm)
+        else:
+            planned = planner.plan(learner.model(), None, warm, trust)
+            planned.info["trust_weight"] = rho
         last = planned
         data = run_episode(env, planned, interface, s.explore_noise, rng)
         n_ilqgld += 1
@@ -535,7 +681,11 @@ def run_ilqgld(
         is_best, stop = rule.update(data.error, data.error <= s.eps_T and model_err < s.eps_M)
         if is_best:
             best, best_data = planned, data
-        warm = best.warm if s.warm_from_best and best is not None else planned.warm
+        if rho > 0 and n_ilqgld > 1:  # the first re-plan had no anchor: nothing to adapt
+            lo, hi = s.trust_bounds
+            rho = min(max(rho * (s.trust_shrink if is_best else s.trust_grow), lo), hi)
+        from_best = s.warm_from_best or (rho > 0 and not is_best)
+        warm = best.warm if from_best and best is not None else planned.warm
         if stop is not None:
             reason = stop
             break
