@@ -32,7 +32,9 @@ from agents.control.ilqr import (
 )
 from agents.control.models import LinearDynamics
 from agents.control.multistart import (
+    BackgroundPool,
     MultiStartSettings,
+    _solve_one,
     mid_box_controls,
     random_controls,
     solve_multistart,
@@ -165,7 +167,84 @@ def test_multistart_returns_the_best_start_and_is_deterministic_across_workers()
     assert a.best.cost == pytest.approx(20.7928, abs=2e-3)
 
 
+def test_multistart_keep_within_prunes_far_starts():
+    """Short lone brachiation (60 knots) from six starts screened for 10 iterations (screened J
+    684.8 … 979.7, measured): ``keep = 3`` continues the three lowest; with ``keep_within =
+    1.05`` only those within 5 % of the best screened J (≤ 719.1) go on, i.e. the best alone,
+    and it still wins (634.115, as without the limit)."""
+    pr = phase_problem(true_params(), 1, n_steps=60)
+    starts = [initial_controls(pr, ["brachiation"]), mid_box_controls(pr)]
+    starts += [random_controls(pr, np.random.default_rng(s)) for s in range(4)]
+    s = ILQRSettings(max_iter=200, lambda_init=1e-3, lambda_factor=1.2, warn=False)
+    runs = {
+        kw: solve_multistart(
+            pr, starts, s, MultiStartSettings(screen_iter=10, keep=3, keep_within=kw, workers=1)
+        )
+        for kw in (None, 1.05)
+    }
+    free, pruned = runs[None], runs[1.05]
+    assert np.count_nonzero(np.isfinite(free.final_costs)) == 3
+    assert np.count_nonzero(np.isfinite(pruned.final_costs)) == 1
+    best_screened = int(np.argmin(pruned.screened_costs))
+    assert pruned.index == free.index == best_screened
+    assert [r is None for r in pruned.results].count(False) == 1
+    assert pruned.best.cost == free.best.cost == pytest.approx(634.115, abs=1e-3)
+
+
+def test_background_pool_equals_serial_and_runs_in_process_without_workers():
+    """Jobs in a background worker return what they return in this process, in submission
+    order; with 0 workers they run when asked; a job's exception reaches the caller."""
+    pr = _oscillator(50)
+    jobs = [(pr, np.full((50, 1), v), ILQRSettings(max_iter=3, warn=False)) for v in (0, 1, 2)]
+    want = [_solve_one(j).cost for j in jobs]
+    for workers in (0, 1):
+        with BackgroundPool(workers) as pool:
+            pending = [pool.submit(_solve_one, j) for j in jobs]
+            assert [p.result().cost for p in pending] == want
+    with BackgroundPool(1) as pool:
+        bad = pool.submit(_solve_one, (pr, np.full((7, 1), 0.0), jobs[0][2]))
+        with pytest.raises(ValueError):
+            bad.result()
+    with pytest.raises(ValueError, match="workers"):
+        BackgroundPool(-1)
+
+
+def test_duration_search_screening_continues_only_the_best_points():
+    """Successive halving in the duration search: on the oscillator (LQ, so one iteration
+    already ranks the points) a 1-iteration screening with ``keep = 1`` finds the same best
+    duration as solving every point in full, and only one point is solved beyond the
+    screening (on_solve counts 15 screenings + 1 continuation)."""
+    s = ILQRSettings(max_iter=50, warn=False)
+    start = solve(_oscillator(145), settings=s)
+    grid = tuple(np.round(np.arange(0.5, 4.01, 0.25), 2))
+    full = search_durations(start, {0: grid}, 0.02, s, workers=1)
+    calls = []
+    halved = search_durations(
+        start, {0: grid}, 0.02, s, workers=1, on_solve=lambda: calls.append(1), screen_iter=1
+    )
+    assert halved.result.problem.durations[0] == full.result.problem.durations[0]
+    assert halved.result.cost == pytest.approx(full.result.cost, rel=1e-9)
+    assert len(calls) == len(halved.costs) - 1 + 1
+    with pytest.raises(ValueError, match="screen_iter"):
+        search_durations(start, {0: grid}, 0.02, s, screen_iter=0)
+
+
+def test_planner_settings_reject_bad_search_budgets():
+    from agents.brachiation.planning import PlannerSettings
+
+    for kw, name in (
+        ({"search_screen_iter": 0}, "search_screen_iter"),
+        ({"search_keep": 0}, "search_keep"),
+        ({"search_iter": True}, "search_iter"),
+        ({"n_starts": 0}, "n_starts"),
+    ):
+        with pytest.raises((ValueError, TypeError), match=name):
+            PlannerSettings(**kw)
+
+
 def test_multistart_rejects_bad_settings():
+    with pytest.raises(ValueError, match="keep_within"):
+        MultiStartSettings(keep_within=0.5)
     with pytest.raises(ValueError, match="keep"):
         MultiStartSettings(keep=0)
     with pytest.raises(ValueError, match="workers"):

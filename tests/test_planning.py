@@ -19,7 +19,7 @@ from agents.brachiation.problem import (
     phase_kinds,
 )
 from agents.control.feedback import FeedbackPlan
-from agents.control.ilqr import rollout
+from agents.control.ilqr import ILQRSettings, rollout, solve
 from brachiation_env.constants import ENV_ID
 from brachiation_env.dynamics import gripper_position
 from brachiation_env.hybrid import DEFAULT_BARS, task_phases
@@ -33,11 +33,13 @@ def test_regrid_rounds_durations_and_resamples():
     scaled = problem.with_dts([0.0113, 0.0097, 0.01])  # 0.339 s, 0.194 s, 0.2 s
     u = [np.arange(n, dtype=float)[:, None].repeat(2, axis=1) for n in scaled.n_steps]
 
-    class R:
+    class R:  # a result without feedback (L = 0): the closed-loop start equals the hold
         pass
 
     r = R()
     r.u = u
+    r.x = [np.zeros((n + 1, 8)) for n in scaled.n_steps]
+    r.L = [np.zeros((n, 2, 8)) for n in scaled.n_steps]
     grid, ug = regrid(scaled, r, 0.01)
     assert grid.n_steps == (34, 19, 20)
     np.testing.assert_allclose(grid.dts, 0.01)
@@ -46,6 +48,36 @@ def test_regrid_rounds_durations_and_resamples():
         ug[0][:, 0], np.minimum(((np.arange(34) + 0.5) * 0.01 / 0.0113).astype(int), 29)
     )
     np.testing.assert_array_equal(ug[2], u[2])
+
+
+def test_regrid_keeps_the_better_warm_start():
+    """With feedback gains, the regridded warm start is the lower-J of the zero-order hold and
+    the optimum's feedback law run on the new grid; on an unchanged grid both are the plan
+    itself (x̄ interpolated at the old knots is x̄, so the law adds nothing)."""
+    problem = multi_phase_problem(
+        true_params(), settings=TaskSettings(swing_up_steps=30, brachiation_steps=20)
+    )
+    scaled = problem.with_dts([0.0113, 0.0097, 0.01])
+    res = solve(
+        scaled,
+        initial_controls(scaled, phase_kinds("multi")),
+        ILQRSettings(max_iter=30, warn=False),
+    )
+    grid, ug = regrid(scaled, res, 0.01)
+    hold = [
+        res.u[j][np.minimum(((np.arange(n) + 0.5) * 0.01 / dt).astype(int), len(res.u[j]) - 1)]
+        for j, (n, dt) in enumerate(zip(grid.n_steps, scaled.dts, strict=True))
+    ]
+    assert rollout(grid, ug).cost[0] <= rollout(grid, hold).cost[0] + 1e-12
+    same = solve(
+        problem,
+        initial_controls(problem, phase_kinds("multi")),
+        ILQRSettings(max_iter=30, warn=False),
+    )
+    grid2, ug2 = regrid(problem, same, 0.01)
+    assert grid2.n_steps == problem.n_steps
+    for a, b in zip(ug2, same.u, strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_final_distances_match_gripper_positions():
@@ -77,7 +109,7 @@ def test_multi_phase_exact_model_reaches_every_bar():
     """Plan on the true model, execute on the true env: every bar within 0.002 m (the paper's
     number); the fair comparison (issue 8, measured with the shipped recipe, seed 0): the
     movement J = 25.84 is *above* the sum of the phases optimised alone with temporal
-    optimisation and the same starts (15.87 + 3.08 + 3.24 = 22.19; lone brachiations stretch
+    optimisation and the same starts (15.87 + 3.10 + 3.24 = 22.22; lone brachiations stretch
     to ~2.45 s) and below the fixed-horizon singles (16.01 + 20.79 + 18.37 = 55.17); temporal
     optimisation not worse than the fixed durations. Minutes on 2 cores."""
     plan = plan_multi(true_params())
@@ -88,7 +120,7 @@ def test_multi_phase_exact_model_reaches_every_bar():
     assert ex.completed
     assert max(ex.final_distances()) <= 0.002
     assert plan.result.cost == pytest.approx(25.84, abs=0.05)
-    assert sum(r.cost for r in plan.single_results) == pytest.approx(22.19, abs=0.05)
+    assert sum(r.cost for r in plan.single_results) == pytest.approx(22.22, abs=0.05)
     assert sum(r.cost for r in plan.single_fixed_results) == pytest.approx(55.17, abs=0.05)
     assert plan.temporal.result.cost <= plan.temporal.initial_result.cost
     assert max(plan.distances) <= 0.002

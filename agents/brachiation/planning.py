@@ -39,13 +39,14 @@ from agents.brachiation.problem import (
     swing_up_controls,
 )
 from agents.control.durations import DurationSearch, search_durations
-from agents.control.ilqr import ILQRResult, ILQRSettings, IterationRecord, solve
+from agents.control.ilqr import ILQRResult, ILQRSettings, IterationRecord, rollout, solve
 from agents.control.multistart import (
+    BackgroundPool,
     MultiStartResult,
     MultiStartSettings,
     mid_box_controls,
-    parallel_map,
     random_controls,
+    resolve_workers,
     solve_multistart,
     solve_multistart_batch,
 )
@@ -82,8 +83,14 @@ def _default_inner() -> ILQRSettings:
 
 def _default_temporal() -> TemporalSettings:
     # First β step changes the largest β by 0.01: the 4-s pumping swing-up is so sensitive to
-    # its step that 0.1 (the generic default) makes every warm-started trial diverge.
-    return TemporalSettings(max_outer=10, initial_step=0.01, warn=False)
+    # its step that 0.1 (the generic default) makes every warm-started trial diverge. Two
+    # backtracks (a step of 1/4 of the rejected one) and a stop below 0.1 % of decrease:
+    # each trial costs a 300-iteration inner solve, and the polish after regridding moves J
+    # by more than that (with seed 0: 26.149 -> 25.841 for the movement; after the movement's
+    # second β step, 0.06 % down, every further trial was rejected).
+    return TemporalSettings(
+        max_outer=10, initial_step=0.01, max_backtrack=2, tol_rel=1e-3, warn=False
+    )
 
 
 @dataclass(frozen=True)
@@ -105,6 +112,11 @@ class PlannerSettings:
         duration_search: Search the brachiation durations of the multi-phase movement.
         brachiation_durations: Grid of that search [s].
         search_iter: iLQR iteration cap of each grid point's solve.
+        search_screen_iter: Screening budget of each grid point: the points of a coordinate
+            are solved this long, and only the ``search_keep`` lowest go on to
+            ``search_iter`` (successive halving, as the multi-start); ``None`` solves every
+            point to ``search_iter``.
+        search_keep: Grid points per coordinate continued after the screening.
     """
 
     ilqr: ILQRSettings = field(default_factory=_default_ilqr)
@@ -124,6 +136,8 @@ class PlannerSettings:
     duration_search: bool = True
     brachiation_durations: tuple[float, ...] = (0.5, 0.7, 1.0, 1.4, 1.9, 2.6)
     search_iter: int = 600
+    search_screen_iter: int | None = 200
+    search_keep: int = 1
 
     def __post_init__(self) -> None:
         if isinstance(self.n_starts, bool) or not isinstance(self.n_starts, int):
@@ -138,6 +152,13 @@ class PlannerSettings:
             raise ValueError(
                 f"brachiation_durations must be positive, got {self.brachiation_durations!r}"
             )
+        for name in ("search_iter", "search_keep"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+        v = self.search_screen_iter
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+            raise ValueError(f"search_screen_iter must be an int >= 1 or None, got {v!r}")
         if self.regrid_dt is not None and not (
             math.isfinite(self.regrid_dt) and self.regrid_dt > 0
         ):
@@ -195,19 +216,42 @@ def final_distances(problem: HybridProblem, result: ILQRResult) -> list[float]:
 def regrid(
     problem: HybridProblem, result: ILQRResult, dt: float
 ) -> tuple[HybridProblem, list[Array]]:
-    """Round each phase's duration to a multiple of ``dt`` and resample the commands (ZOH).
+    """Round each phase's duration to a multiple of ``dt`` and warm-start the new grid.
+
+    Two warm starts are rolled out on the new grid and the one with the lower J is returned:
+
+    * *zero-order hold*: ū resampled at the new knot centres (shifts a bang-bang plan's
+      switching instants by up to one interval);
+    * *closed loop*: the optimum's own feedback law (eq. 18) run on the new grid,
+      ``u_k = clip(ū_k + L(t_k) (x_k − x̄(t_k)))`` with ū held as above, L of the old knot
+      at or before t_k and x̄ interpolated linearly, which keeps the state on the path (measured on
+      the 4.0-s swing-up: J 16.11 instead of 40.6 at the start of the polish, 225 iterations
+      instead of 2602 to the same optimum); across a grasp, where the rounded phase ends
+      off the optimum's switching instant, the hold can be the better one.
 
     Returns:
-        The problem on the new grid and the resampled commands (a warm start for it).
+        The problem on the new grid and the warm-start commands for it.
     """
-    phases, controls = [], []
-    for ph, u in zip(problem.phases, result.u, strict=True):
+    phases, u_hold, x_bar, gains = [], [], [], []
+    for j, ph in enumerate(problem.phases):
         n_new = max(1, int(round(ph.n_steps * ph.dt / dt)))
         t_mid = (np.arange(n_new) + 0.5) * dt
         idx = np.minimum((t_mid / ph.dt).astype(int), ph.n_steps - 1)
         phases.append(dataclasses.replace(ph, n_steps=n_new, dt=float(dt)))
-        controls.append(u[idx])
-    return dataclasses.replace(problem, phases=tuple(phases)), controls
+        u_hold.append(result.u[j][idx])
+        # the law at knot k (time t_k): the held ū, x̄(t_k) interpolated between the old
+        # knots around t_k, and the gain L of the old knot at or before t_k
+        s = np.arange(n_new + 1) * dt / ph.dt
+        i = np.minimum(s.astype(int), ph.n_steps - 1)
+        w = np.clip(s - i, 0.0, 1.0)[:, None]
+        x_bar.append((1.0 - w) * result.x[j][i] + w * result.x[j][i + 1])
+        gains.append(result.L[j][i[:-1]])
+    grid = dataclasses.replace(problem, phases=tuple(phases))
+    hold_cost = float(rollout(grid, u_hold).cost[0])
+    law = rollout(grid, u_hold, x_nom=x_bar, L=np.concatenate(gains), alphas=[1.0]).trajectory(0)
+    if law.cost < hold_cost:
+        return grid, [np.ascontiguousarray(u) for u in law.u]
+    return grid, u_hold
 
 
 def optimise_plan(
@@ -305,6 +349,21 @@ def plan_phase(
     return plan
 
 
+def _tick(on_solve: Callable[[], None] | None, n: int = 1) -> None:
+    """Report ``n`` finished solves to the progress hook."""
+    for _ in range(n if on_solve is not None else 0):
+        on_solve()  # type: ignore[misc]
+
+
+def _search_job(job: tuple) -> DurationSearch:
+    """Worker entry point: the movement's duration search, its points solved in this worker."""
+    start, grids, dt, cap, alone_u, settings = job
+    return search_durations(
+        start, grids, dt, cap, alone_u, 1,
+        screen_iter=settings.search_screen_iter, keep=settings.search_keep,
+    )  # fmt: skip
+
+
 def _optimise_job(job: tuple) -> Plan:
     """Worker entry point: `optimise_plan` without a callback (module level, picklable)."""
     problem, start, settings = job
@@ -326,13 +385,17 @@ def plan_multi(
        gives the initial commands, concatenated. The swing-up's single-phase problem is the
        movement's first phase, so its multi-start also serves the comparison below. All
        multi-starts share one pool of workers.
-    2. The movement is solved from them, then the global duration search
-       (:func:`agents.control.durations.search_durations`) and temporal optimisation.
+    2. The movement is solved from them, then temporal optimisation, regridding and polish
+       (:func:`optimise_plan`). The global duration search
+       (:func:`agents.control.durations.search_durations`) starts from the same solution in a
+       background worker; if one of its grid points beats the starting durations, the
+       movement is also planned from that point and the lower J is kept.
     3. ``compare_singles``: every phase planned on its own as if it were the whole task (from
        rest, its own horizon, :attr:`TaskSettings.single_brachiation_steps`) with the same
        multi-start budget, at fixed horizons (:attr:`Plan.single_fixed_results`) and with
        temporal optimisation when the movement has it (:attr:`Plan.single_results`); these
-       temporal optimisations run in the workers beside the movement's.
+       temporal optimisations run in background workers (all workers but one) while this
+       process plans the movement, whose duration search gets the remaining workers.
     """
     t0 = time.perf_counter()
     settings = settings or PlannerSettings()
@@ -359,30 +422,54 @@ def plan_multi(
     )
     n_tried = sum(len(st) for _, st in items)
     singles = [ms.get(("alone", j), ms[("inside", j)]) for j in range(n_phases)]
-    # 2. the movement: from the concatenated optima, duration search, final solve
-    inits = [ms[("inside", j)].best.u[0] for j in range(n_phases)]
-    base = solve(problem, inits, settings.ilqr, callback)
-    search = None
-    if settings.duration_search and n_phases > 1:
-        alone_u = {j: singles[j].best.u[0] for j in range(1, n_phases)}
-        grids = {j: settings.brachiation_durations for j in range(1, n_phases)}
-        cap = dataclasses.replace(settings.ilqr, max_iter=settings.search_iter)
-        search = search_durations(
-            base, grids, task.dt, cap, alone_u, settings.multistart.workers, on_solve
-        )
-        base = solve(search.result.problem, search.result, settings.ilqr, callback)
-    # 3. temporal optimisation of the movement and (for the comparison) of each single phase
-    jobs = [(base.problem, base, settings)]
-    if compare_singles and settings.optimise_time:
-        jobs += [(r.best.problem, r.best, settings) for r in singles]
-    plans = parallel_map(_optimise_job, jobs, settings.multistart.workers, on_solve)
-    plan = plans[0]
+    # 3 (in the background). every phase alone with temporal optimisation, for the comparison:
+    # independent of the movement, so it runs in a background worker while this process
+    # plans the movement (with one worker in all, it runs here at the end)
+    single_jobs = (
+        [(r.best.problem, r.best, settings) for r in singles]
+        if compare_singles and settings.optimise_time
+        else []
+    )
+    workers = resolve_workers(settings.multistart.workers)
+    n_background = len(single_jobs) + int(settings.duration_search and n_phases > 1)
+    with BackgroundPool(max(0, min(n_background, workers - 1))) as background:
+        single_pending = [background.submit(_optimise_job, job) for job in single_jobs]
+        # 2. the movement: from the concatenated optima, then temporal optimisation, regrid
+        # and polish. The global duration search starts from the same solution, queued in
+        # the background behind the single phases: it rarely wins, so it is kept off the
+        # critical path.
+        inits = [ms[("inside", j)].best.u[0] for j in range(n_phases)]
+        base = solve(problem, inits, settings.ilqr, callback)
+        search_pending = None
+        if settings.duration_search and n_phases > 1:
+            alone_u = {j: singles[j].best.u[0] for j in range(1, n_phases)}
+            grids = {j: settings.brachiation_durations for j in range(1, n_phases)}
+            cap = dataclasses.replace(settings.ilqr, max_iter=settings.search_iter)
+            search_pending = background.submit(
+                _search_job, (base, grids, task.dt, cap, alone_u, settings)
+            )
+        if not base.success:  # converge before the β-gradient (it assumes an optimum)
+            base = solve(problem, base, settings.ilqr, callback)
+        plan = optimise_plan(base.problem, base, settings, callback)
+        _tick(on_solve)
+        search = None if search_pending is None else search_pending.result()
+        if search is not None:
+            _tick(on_solve, len(search.costs) - 1)
+            if search.best != 0:  # a grid point beat the starting durations: plan from it too
+                point = solve(search.result.problem, search.result, settings.ilqr, callback)
+                alt = optimise_plan(point.problem, point, settings, callback)
+                if alt.result.cost < plan.result.cost:
+                    plan = alt
+        single_plans = [p.result() for p in single_pending]
+        _tick(on_solve, len(single_plans))
     plan.search = search
     plan.starts_tried = n_tried
     if compare_singles:
         plan.single_fixed_results = [r.best for r in singles]
         plan.single_results = (
-            [p.result for p in plans[1:]] if settings.optimise_time else plan.single_fixed_results
+            [p.result for p in single_plans]
+            if settings.optimise_time
+            else plan.single_fixed_results
         )
     plan.wall_time = time.perf_counter() - t0
     return plan

@@ -74,8 +74,16 @@ def search_durations(
     alternatives: Mapping[int, Array] | None = None,
     workers: int | None = None,
     on_solve: Callable[[], None] | None = None,
+    screen_iter: int | None = None,
+    keep: int = 1,
 ) -> DurationSearch:
     """Coordinate-wise grid search over the durations of the phases in ``grids``.
+
+    With ``screen_iter``, the points of a coordinate are ranked by successive halving, as the
+    multi-start does (:func:`agents.control.multistart.solve_multistart`): every point is
+    solved for ``screen_iter`` iterations, and only the ``keep`` lowest go on to the full
+    ``settings.max_iter`` (warm-started from their screening). A point that is not continued
+    keeps its screened J, an upper bound of what its solve would reach.
 
     Args:
         start: A solution of the problem at its current durations (``start.problem``).
@@ -86,10 +94,18 @@ def search_durations(
         alternatives: Phase index → alternative command sequence for its warm start.
         workers: Worker processes (``None``: one per core).
         on_solve: Called after each solve (progress).
+        screen_iter: Screening budget per point (``None``: every point gets ``max_iter``).
+        keep: Points per coordinate continued after the screening (``>= 1``).
 
     Returns:
         A :class:`DurationSearch`.
     """
+    if screen_iter is not None and (
+        isinstance(screen_iter, bool) or not isinstance(screen_iter, int) or screen_iter < 1
+    ):
+        raise ValueError(f"screen_iter must be an int >= 1 or None, got {screen_iter!r}")
+    if isinstance(keep, bool) or not isinstance(keep, int) or keep < 1:
+        raise ValueError(f"keep must be an int >= 1, got {keep!r}")
     alternatives = alternatives or {}
     best = start
     tried: dict[tuple[int, ...], float] = {tuple(start.problem.n_steps): float(start.cost)}
@@ -115,7 +131,8 @@ def search_durations(
             costs = [float(rollout(pr, c).cost[0]) for c in cands]
             jobs.append((pr, cands[int(np.argmin(costs))], settings))
             keys.append(key)
-        for key, res in zip(keys, solve_many(jobs, workers, on_solve), strict=True):
+        solved = _solve_points(jobs, workers, on_solve, screen_iter, keep)
+        for key, res in zip(keys, solved, strict=True):
             c = float(res.cost) if math.isfinite(res.cost) else math.inf
             tried[key] = c
             if c < best.cost:
@@ -127,3 +144,27 @@ def search_durations(
         costs=np.array([tried[k] for k in keys]),
         best=keys.index(tuple(best.problem.n_steps)),
     )
+
+
+def _solve_points(
+    jobs: list[tuple[HybridProblem, list[Array], ILQRSettings]],
+    workers: int | None,
+    on_solve: Callable[[], None] | None,
+    screen_iter: int | None,
+    keep: int,
+) -> list[ILQRResult]:
+    """Solve a coordinate's points: all in full, or screened and the ``keep`` best continued."""
+    if screen_iter is None or not jobs or screen_iter >= jobs[0][2].max_iter:
+        return solve_many(jobs, workers, on_solve)
+    full = jobs[0][2]
+    screen = dataclasses.replace(full, max_iter=screen_iter)
+    screened = solve_many([(pr, u, screen) for pr, u, _ in jobs], workers, on_solve)
+    costs = [r.cost if math.isfinite(r.cost) else math.inf for r in screened]
+    order = sorted(range(len(jobs)), key=lambda i: (costs[i], i))[:keep]
+    go_on = [i for i in order if screened[i].status == 2]  # still running at the cap
+    rest = dataclasses.replace(full, max_iter=full.max_iter - screen_iter)
+    cont = solve_many([(jobs[i][0], screened[i], rest) for i in go_on], workers, on_solve)
+    out = list(screened)
+    for i, r in zip(go_on, cont, strict=True):
+        out[i] = r
+    return out

@@ -36,6 +36,8 @@ __all__ = [
     "solve_many",
     "solve_multistart_batch",
     "parallel_map",
+    "BackgroundPool",
+    "Pending",
     "solve_multistart",
 ]
 
@@ -47,12 +49,18 @@ class MultiStartSettings:
     Attributes:
         screen_iter: Iterations every start gets in the screening round.
         keep: Number of screened starts (lowest J) continued to convergence.
+        keep_within: ... of which only those with a screened J at most ``keep_within`` times
+            the best screened J (``None``: no such limit). With seed 0 the brachiation
+            problems' starts screen within 1.15× of each other; the swing-up's second-best
+            pumping start screens at 4× the best (80.5 against 20.3) and its 1549-iteration
+            continuation ends at 80.4, far from the best's 16.01.
         workers: Worker processes; ``None`` = one per core (``os.cpu_count()``), ``1`` = in
             this process.
     """
 
     screen_iter: int = 300
     keep: int = 2
+    keep_within: float | None = 2.0
     workers: int | None = None
 
     def __post_init__(self) -> None:
@@ -60,6 +68,12 @@ class MultiStartSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+        if self.keep_within is not None and not (
+            isinstance(self.keep_within, (int, float))
+            and math.isfinite(self.keep_within)
+            and self.keep_within >= 1.0
+        ):
+            raise ValueError(f"keep_within must be a number >= 1 or None, got {self.keep_within!r}")
         if self.workers is not None:
             resolve_workers(self.workers)
 
@@ -217,6 +231,9 @@ def solve_multistart_batch(
     for b, first in enumerate(firsts):
         screened = [r.cost if math.isfinite(r.cost) else math.inf for r in first]
         order = sorted(range(len(first)), key=lambda i: (screened[i], i))[: ms.keep]
+        if ms.keep_within is not None and math.isfinite(screened[order[0]]):
+            limit = ms.keep_within * max(screened[order[0]], 0.0)
+            order = [i for k, i in enumerate(order) if k == 0 or screened[i] <= limit]
         orders.append(order)
         pending += [(b, i) for i in order if first[i].status == 2]  # hit the screening cap
     cont = solve_many([(items[b][0], firsts[b][i], s) for b, i in pending], workers, on_done)
@@ -241,6 +258,52 @@ def solve_multistart_batch(
             )
         )
     return out
+
+
+class Pending:
+    """A job handed to a :class:`BackgroundPool`; :meth:`result` waits for it."""
+
+    def __init__(self, fn: Callable[[Any], Any], job: Any, future: Any = None) -> None:
+        self._fn, self._job, self._future = fn, job, future
+        self._done, self._value = False, None
+
+    def result(self) -> Any:
+        """The job's return value (re-raises its exception); runs it here if it has no worker."""
+        if not self._done:
+            self._value = self._fn(self._job) if self._future is None else self._future.result()
+            self._done = True
+        return self._value
+
+
+class BackgroundPool:
+    """Worker processes that run jobs while the caller goes on with other work.
+
+    ``submit(fn, job)`` queues ``fn(job)`` (``fn`` module level, as for :func:`parallel_map`)
+    and returns a :class:`Pending`; jobs start in submission order. With ``workers = 0``
+    nothing runs in the background: a job runs in this process when its result is asked for
+    (a one-core budget). Results never depend on the number of workers. Use it as a context
+    manager: leaving it stops the workers and cancels jobs not yet started.
+    """
+
+    def __init__(self, workers: int) -> None:
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
+            raise ValueError(f"workers must be an int >= 0, got {workers!r}")
+        self._pool: ProcessPoolExecutor | None = None
+        if workers > 0:
+            method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+            self._pool = ProcessPoolExecutor(workers, mp_context=mp.get_context(method))
+
+    def submit(self, fn: Callable[[Any], Any], job: Any) -> Pending:
+        """Queue ``fn(job)``."""
+        return Pending(fn, job, None if self._pool is None else self._pool.submit(fn, job))
+
+    def __enter__(self) -> BackgroundPool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
 
 
 def parallel_map(
