@@ -125,3 +125,38 @@ def test_multi_phase_exact_model_reaches_every_bar():
     assert plan.temporal.result.cost <= plan.temporal.initial_result.cost
     assert max(plan.distances) <= 0.002
     assert ex.cost == pytest.approx(plan.result.cost, rel=0.02)
+
+
+def test_plan_multi_is_identical_across_worker_counts():
+    """The movement, its duration search and the single phases of the comparison run in the
+    foreground and in background workers; the plan must not depend on how many: a reduced
+    problem (60 / 20 / 20 knots, 2 starts, capped solves) planned with 1 and 2 workers gives
+    bit-identical commands and costs."""
+    from dataclasses import replace
+
+    from agents.brachiation.planning import PlannerSettings
+    from agents.control.multistart import MultiStartSettings
+
+    task = TaskSettings(swing_up_steps=60, brachiation_steps=20, single_brachiation_steps=40)
+    base = PlannerSettings(
+        ilqr=ILQRSettings(max_iter=60, lambda_init=1e-3, lambda_factor=1.2, warn=False),
+        inner=ILQRSettings(max_iter=20, lambda_init=1e-3, lambda_factor=1.2, warn=False),
+        n_starts=2,
+        brachiation_durations=(0.15, 0.3),
+        search_iter=30,
+        search_screen_iter=10,
+    )
+    plans = [
+        plan_multi(
+            true_params(),
+            task=task,
+            settings=replace(base, multistart=MultiStartSettings(screen_iter=20, workers=w)),
+        )
+        for w in (1, 2)
+    ]
+    a, b = plans
+    assert a.result.cost == b.result.cost
+    for ua, ub in zip(a.result.u, b.result.u, strict=True):
+        np.testing.assert_array_equal(ua, ub)
+    assert [r.cost for r in a.single_results] == [r.cost for r in b.single_results]
+    np.testing.assert_array_equal(a.search.costs, b.search.costs)

@@ -44,11 +44,12 @@ from agents.control.multistart import (
     BackgroundPool,
     MultiStartResult,
     MultiStartSettings,
+    finish_multistart,
     mid_box_controls,
     random_controls,
     resolve_workers,
+    screen_multistart,
     solve_multistart,
-    solve_multistart_batch,
 )
 from agents.control.ocp import HybridProblem
 from agents.control.temporal import TemporalResult, TemporalSettings, optimise_durations
@@ -136,7 +137,7 @@ class PlannerSettings:
     duration_search: bool = True
     brachiation_durations: tuple[float, ...] = (0.5, 0.7, 1.0, 1.4, 1.9, 2.6)
     search_iter: int = 600
-    search_screen_iter: int | None = 200
+    search_screen_iter: int | None = 100
     search_keep: int = 1
 
     def __post_init__(self) -> None:
@@ -355,6 +356,22 @@ def _tick(on_solve: Callable[[], None] | None, n: int = 1) -> None:
         on_solve()  # type: ignore[misc]
 
 
+def _alone_job(job: tuple) -> tuple[MultiStartResult, Plan | None]:
+    """Worker entry point: a lone phase's multi-start continuation, then its plan.
+
+    The plan is temporal optimisation, regrid and polish (:func:`optimise_plan`) when
+    ``optimise``; otherwise ``None``.
+    """
+    problem, firsts, settings, optimise = job
+    ms = finish_multistart(
+        [(problem, ())],
+        [firsts],
+        settings.ilqr,
+        dataclasses.replace(settings.multistart, workers=1),
+    )[0]
+    return ms, (optimise_plan(problem, ms.best, settings, None) if optimise else None)
+
+
 def _search_job(job: tuple) -> DurationSearch:
     """Worker entry point: the movement's duration search, its points solved in this worker."""
     start, grids, dt, cap, alone_u, settings = job
@@ -413,27 +430,58 @@ def plan_multi(
         if compare_singles and alone.phases[0].n_steps != inside.phases[0].n_steps:
             items.append((alone, phase_starts(alone, specs[j].kind, settings, key=j)))
             keys.append(("alone", j))
-    ms = dict(
+    n_tried = sum(len(st) for _, st in items)
+    workers = resolve_workers(settings.multistart.workers)
+    # the screening round of every multi-start in one batch of workers
+    firsts = dict(
         zip(
             keys,
-            solve_multistart_batch(items, settings.ilqr, settings.multistart, on_solve),
+            screen_multistart(items, settings.ilqr, settings.multistart, on_solve),
             strict=True,
         )
     )
-    n_tried = sum(len(st) for _, st in items)
-    singles = [ms.get(("alone", j), ms[("inside", j)]) for j in range(n_phases)]
-    # 3 (in the background). every phase alone with temporal optimisation, for the comparison:
-    # independent of the movement, so it runs in a background worker while this process
-    # plans the movement (with one worker in all, it runs here at the end)
-    single_jobs = (
-        [(r.best.problem, r.best, settings) for r in singles]
-        if compare_singles and settings.optimise_time
-        else []
-    )
-    workers = resolve_workers(settings.multistart.workers)
-    n_background = len(single_jobs) + int(settings.duration_search and n_phases > 1)
+    problems = dict(zip(keys, (pr for pr, _ in items), strict=True))
+    optimise_singles = compare_singles and settings.optimise_time
+    search_on = settings.duration_search and n_phases > 1
+    n_alone = sum(k[0] == "alone" for k in keys)
+    n_background = n_alone + int(optimise_singles and ("alone", 0) not in keys) + int(search_on)
     with BackgroundPool(max(0, min(n_background, workers - 1))) as background:
-        single_pending = [background.submit(_optimise_job, job) for job in single_jobs]
+        # 3 (in the background). each phase alone, for the comparison: the rest of its
+        # multi-start, then temporal optimisation. Independent of the movement, so it runs in a
+        # background worker while this process plans the movement (with one worker in all, it
+        # runs here at the end)
+        lone_jobs = {
+            k[1]: background.submit(
+                _alone_job, (problems[k], firsts[k], settings, optimise_singles)
+            )
+            for k in keys
+            if k[0] == "alone"
+        }
+        inside_keys = [k for k in keys if k[0] == "inside"]
+        rest = dataclasses.replace(
+            settings.multistart, workers=max(1, workers - min(n_alone, workers - 1))
+        )
+        ms = dict(
+            zip(
+                inside_keys,
+                finish_multistart(
+                    [(problems[k], ()) for k in inside_keys],
+                    [firsts[k] for k in inside_keys],
+                    settings.ilqr,
+                    rest,
+                    on_solve,
+                ),
+                strict=True,
+            )
+        )
+        # a phase whose lone problem is its movement problem (the swing-up) is its own single
+        same = {
+            j: background.submit(
+                _optimise_job, (ms[("inside", j)].best.problem, ms[("inside", j)].best, settings)
+            )
+            for j in range(n_phases)
+            if j not in lone_jobs and optimise_singles
+        }
         # 2. the movement: from the concatenated optima, then temporal optimisation, regrid
         # and polish. The global duration search starts from the same solution, queued in
         # the background behind the single phases: it rarely wins, so it is kept off the
@@ -441,8 +489,11 @@ def plan_multi(
         inits = [ms[("inside", j)].best.u[0] for j in range(n_phases)]
         base = solve(problem, inits, settings.ilqr, callback)
         search_pending = None
-        if settings.duration_search and n_phases > 1:
-            alone_u = {j: singles[j].best.u[0] for j in range(1, n_phases)}
+        if search_on:
+            alone_u = {
+                j: (lone_jobs[j].result()[0] if j in lone_jobs else ms[("inside", j)]).best.u[0]
+                for j in range(1, n_phases)
+            }
             grids = {j: settings.brachiation_durations for j in range(1, n_phases)}
             cap = dataclasses.replace(settings.ilqr, max_iter=settings.search_iter)
             search_pending = background.submit(
@@ -460,15 +511,20 @@ def plan_multi(
                 alt = optimise_plan(point.problem, point, settings, callback)
                 if alt.result.cost < plan.result.cost:
                     plan = alt
-        single_plans = [p.result() for p in single_pending]
-        _tick(on_solve, len(single_plans))
+        lone = {j: p.result() for j, p in lone_jobs.items()}  # (multi-start, plan) per phase
+        lone_plans = {j: p.result() for j, p in same.items()}
+        _tick(on_solve, len(lone) + len(lone_plans))
+    singles = [lone[j][0] if j in lone else ms[("inside", j)] for j in range(n_phases)]
+    for j, (_, p) in lone.items():
+        if p is not None:
+            lone_plans[j] = p
     plan.search = search
     plan.starts_tried = n_tried
     if compare_singles:
         plan.single_fixed_results = [r.best for r in singles]
         plan.single_results = (
-            [p.result for p in single_plans]
-            if settings.optimise_time
+            [lone_plans[j].result for j in range(n_phases)]
+            if optimise_singles
             else plan.single_fixed_results
         )
     plan.wall_time = time.perf_counter() - t0

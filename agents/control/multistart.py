@@ -35,6 +35,8 @@ __all__ = [
     "resolve_workers",
     "solve_many",
     "solve_multistart_batch",
+    "screen_multistart",
+    "finish_multistart",
     "parallel_map",
     "BackgroundPool",
     "Pending",
@@ -215,18 +217,54 @@ def solve_multistart_batch(
     All screening solves of all problems run as one batch, then all continuations, so the
     workers stay busy when the problems differ in size.
     """
+    s = settings or ILQRSettings()
+    ms = multistart or MultiStartSettings()
+    firsts = screen_multistart(items, s, ms, on_done)
+    return finish_multistart(items, firsts, s, ms, on_done)
+
+
+def screen_multistart(
+    items: Sequence[tuple[HybridProblem, Sequence[Sequence[Array] | Array | ILQRResult]]],
+    settings: ILQRSettings | None = None,
+    multistart: MultiStartSettings | None = None,
+    on_done: Callable[[], None] | None = None,
+) -> list[list[ILQRResult]]:
+    """The screening round of :func:`solve_multistart_batch`.
+
+    Every start of every problem for ``screen_iter`` iterations, all in one batch of workers.
+
+    Returns:
+        Per problem, its starts' screened results.
+    """
     if any(len(starts) == 0 for _, starts in items):
         raise ValueError("starts must hold at least one initial guess for every problem")
     s = settings or ILQRSettings()
     ms = multistart or MultiStartSettings()
-    workers = ms.workers
     screen = dataclasses.replace(s, max_iter=min(ms.screen_iter, s.max_iter), warn=False)
     jobs = [(pr, u0, screen) for pr, starts in items for u0 in starts]
-    flat = solve_many(jobs, workers, on_done)
+    flat = solve_many(jobs, ms.workers, on_done)
     firsts, off = [], 0
     for _, starts in items:
         firsts.append(flat[off : off + len(starts)])
         off += len(starts)
+    return firsts
+
+
+def finish_multistart(
+    items: Sequence[tuple[HybridProblem, Sequence[Any]]],
+    firsts: Sequence[Sequence[ILQRResult]],
+    settings: ILQRSettings | None = None,
+    multistart: MultiStartSettings | None = None,
+    on_done: Callable[[], None] | None = None,
+) -> list[MultiStartResult]:
+    """The continuation round of :func:`solve_multistart_batch`.
+
+    From the screening results ``firsts`` of :func:`screen_multistart` (``items`` supplies the
+    problems): the ``keep`` lowest screened starts (within ``keep_within``) go on to
+    convergence; the best wins.
+    """
+    s = settings or ILQRSettings()
+    ms = multistart or MultiStartSettings()
     orders, pending = [], []
     for b, first in enumerate(firsts):
         screened = [r.cost if math.isfinite(r.cost) else math.inf for r in first]
@@ -236,7 +274,7 @@ def solve_multistart_batch(
             order = [i for k, i in enumerate(order) if k == 0 or screened[i] <= limit]
         orders.append(order)
         pending += [(b, i) for i in order if first[i].status == 2]  # hit the screening cap
-    cont = solve_many([(items[b][0], firsts[b][i], s) for b, i in pending], workers, on_done)
+    cont = solve_many([(items[b][0], firsts[b][i], s) for b, i in pending], ms.workers, on_done)
     continued = dict(zip(pending, cont, strict=True))
     out = []
     for b, first in enumerate(firsts):
