@@ -55,7 +55,7 @@ def rk4_step_jacobians(x, u, p, h, d_dt, A, B):  # pragma: no cover - compiled
     a = np.empty((4, n, n))
     b = np.empty((4, n, m))
     xs = np.empty(n)
-    work = np.empty((3, max(n, 4), n + m))
+    work = np.empty((4, max(n, 2), n + m))
     for q in range(N):
         a[:] = 0.0
         b[:] = 0.0

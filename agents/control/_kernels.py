@@ -490,7 +490,7 @@ def rk4_jacobians(
     """
     n = k1.shape[1]
     m = b1.shape[2]
-    work = np.empty((3, max(n, 4), n + m))
+    work = np.empty((4, max(n, 2), n + m))
     for q in range(k1.shape[0]):
         rk4_chain(
             h, k1[q], a1[q], b1[q], k2[q], a2[q], b2[q], k3[q], a3[q], b3[q], k4[q], a4[q],
@@ -505,13 +505,14 @@ def rk4_chain(
     """:func:`rk4_jacobians` at one knot.
 
     Stage slopes ``k_i`` (n,), Jacobians ``a_i`` (n, n), ``b_i`` (n, m) into ``d_dt`` (n,),
-    ``A`` (n, n), ``B`` (n, m); scratch ``work`` (3, max(n, 4), n + m).
+    ``A`` (n, n), ``B`` (n, m); scratch ``work`` (4, max(n, 2), n + m).
     """
     n = k1.shape[0]
     m = b1.shape[1]
     d2x, d2u = work[0, :n, :n], work[0, :n, n:]
     d3x, d3u = work[1, :n, :n], work[1, :n, n:]
-    d2h, d3h, d4x, d4u = work[2, 0, :n], work[2, 1, :n], work[2, 2, :n], work[2, 3, :m]
+    d4x, d4u = work[2, :n, :n], work[2, :n, n:]
+    d2h, d3h = work[3, 0, :n], work[3, 1, :n]
     for i in range(n):
         v = 0.0
         for j in range(n):
@@ -528,48 +529,37 @@ def rk4_chain(
             v += a4[i, j] * (k3[j] + h * d3h[j])
         rate = (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i]) / 6.0
         d_dt[i] = rate + h / 6.0 * (2.0 * (d2h[i] + d3h[i]) + v)
-    # ∂k2/∂x = a2 (I + h/2 a1), ∂k3/∂x = a3 (I + h/2 ∂k2/∂x), ∂k4/∂x = a4 (I + h ∂k3/∂x).
-    # Row by row, skipping the structural zeros of the left factor (a stage Jacobian
-    # f_x is sparse for mechanical systems: q̇ rows are unit rows); each element still sums
-    # its terms in increasing r, so the result equals the dense product.
+    # ∂k2/∂x = a2 (I + h/2 a1), ∂k3/∂x = a3 (I + h/2 ∂k2/∂x), ∂k4/∂x = a4 (I + h ∂k3/∂x)
+    _stage_product(0.5 * h, a2, a1, b1, b2, d2x, d2u)
+    _stage_product(0.5 * h, a3, d2x, d2u, b3, d3x, d3u)
+    _stage_product(h, a4, d3x, d3u, b4, d4x, d4u)
     for i in range(n):
         for j in range(n):
-            d2x[i, j] = a2[i, j]
-        for j in range(m):
-            d2u[i, j] = b2[i, j]
-        for r in range(n):
-            c = 0.5 * h * a2[i, r]
-            if c != 0.0:
-                for j in range(n):
-                    d2x[i, j] += c * a1[r, j]
-                for j in range(m):
-                    d2u[i, j] += c * b1[r, j]
-    for i in range(n):
-        for j in range(n):
-            d3x[i, j] = a3[i, j]
-        for j in range(m):
-            d3u[i, j] = b3[i, j]
-        for r in range(n):
-            c = 0.5 * h * a3[i, r]
-            if c != 0.0:
-                for j in range(n):
-                    d3x[i, j] += c * d2x[r, j]
-                for j in range(m):
-                    d3u[i, j] += c * d2u[r, j]
-    for i in range(n):
-        for j in range(n):
-            d4x[j] = a4[i, j]
-        for j in range(m):
-            d4u[j] = b4[i, j]
-        for r in range(n):
-            c = h * a4[i, r]
-            if c != 0.0:
-                for j in range(n):
-                    d4x[j] += c * d3x[r, j]
-                for j in range(m):
-                    d4u[j] += c * d3u[r, j]
-        for j in range(n):
-            A[i, j] = h / 6.0 * (a1[i, j] + 2.0 * (d2x[i, j] + d3x[i, j]) + d4x[j])
+            A[i, j] = h / 6.0 * (a1[i, j] + 2.0 * (d2x[i, j] + d3x[i, j]) + d4x[i, j])
         A[i, i] += 1.0
         for j in range(m):
-            B[i, j] = h / 6.0 * (b1[i, j] + 2.0 * (d2u[i, j] + d3u[i, j]) + d4u[j])
+            B[i, j] = h / 6.0 * (b1[i, j] + 2.0 * (d2u[i, j] + d3u[i, j]) + d4u[i, j])
+
+
+@njit(**_JIT)
+def _stage_product(c, a, rx, ru, b, out_x, out_u):  # pragma: no cover - compiled
+    """``out_x = a + c a rx``, ``out_u = b + c a ru`` for one RK4 stage (n × n, n × m).
+
+    Row by row, skipping the structural zeros of the left factor ``a`` (a stage Jacobian f_x
+    is sparse for mechanical systems: the q̇ rows are unit rows); each element still sums its
+    terms in increasing r, so the result equals the dense product.
+    """
+    n = a.shape[0]
+    m = b.shape[1]
+    for i in range(n):
+        for j in range(n):
+            out_x[i, j] = a[i, j]
+        for j in range(m):
+            out_u[i, j] = b[i, j]
+        for r in range(n):
+            w = c * a[i, r]
+            if w != 0.0:
+                for j in range(n):
+                    out_x[i, j] += w * rx[r, j]
+                for j in range(m):
+                    out_u[i, j] += w * ru[r, j]
