@@ -52,10 +52,10 @@ class MultiStartSettings:
         screen_iter: Iterations every start gets in the screening round.
         keep: Number of screened starts (lowest J) continued to convergence.
         keep_within: ... of which only those with a screened J at most ``keep_within`` times
-            the best screened J (``None``: no such limit). With seed 0 the brachiation
-            problems' starts screen within 1.15× of each other; the swing-up's second-best
-            pumping start screens at 4× the best (80.5 against 20.3) and its 1549-iteration
-            continuation ends at 80.4, far from the best's 16.01.
+            the best screened J (``None``: no such limit). With seed 0 the two best starts
+            of each brachiation problem screen within 1.14× of each other; the swing-up's
+            second-best pumping start screens at 4× the best (80.5 against 20.3) and its
+            1549-iteration continuation ends at 80.4, far from the best's 16.01.
         workers: Worker processes; ``None`` = one per core (``os.cpu_count()``), ``1`` = in
             this process.
     """
