@@ -139,6 +139,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-evaluate", action="store_true", help="skip the nMSE on the true optimum"
     )
+    parser.add_argument(
+        "--trust-weight",
+        type=float,
+        default=None,
+        help="initial weight ρ of the trust region between episodes (0: off; default: the "
+        "recipe's, LearningSettings.loop.trust_weight)",
+    )
 
 
 def from_args(args: argparse.Namespace) -> LearnConfig:
@@ -148,6 +155,12 @@ def from_args(args: argparse.Namespace) -> LearnConfig:
         if args.max_episodes < 1:
             raise ValueError(f"--max-episodes must be >= 1, got {args.max_episodes}")
         s = dataclasses.replace(s, loop=dataclasses.replace(s.loop, max_episodes=args.max_episodes))
+    if getattr(args, "trust_weight", None) is not None:
+        if not (math.isfinite(args.trust_weight) and args.trust_weight >= 0):
+            raise ValueError(
+                f"--trust-weight must be a finite number >= 0, got {args.trust_weight}"
+            )
+        s = dataclasses.replace(s, loop=dataclasses.replace(s.loop, trust_weight=args.trust_weight))
     return LearnConfig(
         task=args.task, mass_change=args.mass_change, seed=args.seed, settings=s,
         evaluate=not args.no_evaluate,

@@ -441,3 +441,46 @@ def test_brachiation_planner_trust_region_pulls_the_plan_to_the_anchor():
     )
     assert anchored.info["trust_cost"] > 0.5  # measured 1.04: the term is active
     assert anchored.predicted_error < 2e-3  # still reaches the bar on its model
+
+
+def test_learn_cli_trust_weight_option():
+    """``brachiation learn --trust-weight RHO`` sets the loop's initial trust-region weight (the
+    recipe's default without it); a negative or non-finite weight is refused."""
+    import argparse
+
+    from agents.brachiation.learning import LearningSettings
+    from experiments.learn import add_arguments, from_args
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    parser.add_argument("--seed", type=int, default=0)
+
+    def config(*argv):
+        return from_args(parser.parse_args(list(argv)))
+
+    default = LearningSettings().loop.trust_weight
+    assert config().settings.loop.trust_weight == default
+    assert config("--trust-weight", "0").settings.loop.trust_weight == 0.0
+    assert config("--trust-weight", "2.5").settings.loop.trust_weight == 2.5
+    for bad in ("-1", "nan"):
+        with pytest.raises(ValueError, match="--trust-weight must be a finite number >= 0"):
+            config("--trust-weight", bad)
+
+
+def test_trust_region_only_on_the_trust_phases():
+    """``LearningSettings.trust_phases``: the recipe's trust region (ρ0 = 1, never below it)
+    is on for the swing-up and off (ρ0 = 0, the paper's loop) for the brachiations; every
+    other loop knob and the seed pass through; unknown kinds are refused."""
+    import dataclasses
+
+    from agents.brachiation.learning import LearningSettings, phase_loop
+
+    s = LearningSettings()
+    assert s.loop.trust_weight == 1.0 and s.loop.trust_bounds == (1.0, 1e3)
+    swing, brach = phase_loop(s, 0, seed=4), phase_loop(s, 1, seed=5)
+    assert swing == dataclasses.replace(s.loop, seed=4)
+    assert brach == dataclasses.replace(s.loop, seed=5, trust_weight=0.0)
+    both = dataclasses.replace(s, trust_phases=("swing-up", "brachiation"))
+    assert phase_loop(both, 2).trust_weight == 1.0
+    with pytest.raises(ValueError, match="trust_phases"):
+        LearningSettings(trust_phases=("walk",))

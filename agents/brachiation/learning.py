@@ -68,12 +68,16 @@ __all__ = [
     "BrachiationInterface",
     "PhaseLearning",
     "learn_phase",
+    "phase_loop",
     "make_composite",
     "true_optimum",
     "true_optimum_nmse",
     "TrueOptimum",
     "ILQGLDAgent",
 ]
+
+#: Phase kinds of the task (:class:`brachiation_env.hybrid.PhaseSpec`).
+PHASE_KINDS = ("swing-up", "brachiation")
 
 #: Input scales of z = (x; u) for LWPR's norm_in (SPEC §10's per-input ranges).
 NORM_IN = (1.0, 5.0, 8.0, 12.0, math.pi, math.pi / 2, 30.0, 30.0, math.pi, math.pi / 2)
@@ -82,7 +86,8 @@ NORM_IN = (1.0, 5.0, 8.0, 12.0, math.pi, math.pi / 2, 30.0, 30.0, math.pi, math.
 def _default_ilqgld() -> ILQGLDSettings:
     return ILQGLDSettings(
         n_pretrain=5, n_noisy=10, command_noise=(0.1, 0.05), eps_T=0.04, eps_M=0.05,
-        max_episodes=8, patience=2, goal=0.002, n_explore=0,
+        max_episodes=8, patience=2, goal=0.002, n_explore=0, trust_weight=1.0,
+        trust_shrink=0.5, trust_grow=4.0, trust_bounds=(1.0, 1e3),
     )  # fmt: skip
 
 
@@ -106,6 +111,23 @@ class LearningSettings:
             3.74 mm, first brachiation 1.39 vs 0.14 mm, Δm −0.20 4.07 vs 2.65 mm, +0.30 15.0
             vs 21.6 mm, sweep 55 vs 57 of 63 recovered (range [−0.25, +0.15] vs
             [−0.35, +0.25] kg), with ~30 % more env steps.
+            **Trust region** on (``trust_weight`` ρ0 = 1, ×0.5 after a new best, ×4 otherwise,
+            never below ρ0: ``trust_bounds`` (1, 1e3)): every re-plan after the first is
+            anchored to the best episode's executed states in :attr:`trust_scales`. Without
+            it a swing-up re-plan often left the data and the next episode missed by
+            0.5-0.8 m, and the following re-plans started from there; with it such jumps
+            still occur (Δm +0.30: 0.48 m at episode 4), but the next re-plan restarts from
+            the best episode with a narrower region. ρ0 = 1 makes the proximal term ~0.3-1 on the first anchored re-plan,
+            the order of the terminal-error terms it trades against (J ≈ 16-21, mostly
+            tension); keeping ρ ≥ ρ0 (rather than shrinking it to 1e-3) because re-plans at
+            ρ 0.25-0.5 jumped to 0.4-0.7-m misses (Δm −0.25 then failed, 52 mm after 8
+            episodes; recovered at episode 6 with the floor). Measured on the swing-up (seed
+            0, before → after): Δm −0.15 5.61 mm → 1.13 mm (4 episodes both,
+            ``brachiation learn --task swing-up --mass-change -0.15 --seed 0``); sweep runs as
+            ``reproduce``'s (stop at ε_T), first episode within ε_T: Δm −0.30 none (75 mm) →
+            6, −0.25 5 → 6, +0.10 2 → 4, +0.25 none (47 mm) → 4, +0.30 7 → 7, +0.35 none
+            (60 mm) → 8, +0.40 none (72 mm) → 5, +0.45 6 → 7, +0.50 none (129 mm) → 5; the
+            first episode is unchanged (no anchor yet), so the points recovered there are.
         target_box: Artificial targets: bar position perturbed uniformly by ±(dx, dy) [m].
         rows: State rows the residual corrects (paper: the 2 joint accelerations).
         coupled_rows: Angle rows coupled by Δt²/2 (see StepResidualDynamics).
@@ -154,6 +176,13 @@ class LearningSettings:
             ``ρ Σ_k ‖(x_k − x^e_k)/S‖² Δt`` (:class:`ProximalRunningCost`; ρ and its adaptation
             are ``loop.trust_*``): LWPR's input scales of the state, so the anchor measures
             the distance from the data in the units the model's receptive fields see it.
+        trust_phases: Phase kinds (``"swing-up"``, ``"brachiation"``) whose loop uses the
+            trust region (``loop.trust_*``); the others plan as the paper (``trust_weight``
+            0). Default: the swing-up only — the 4-s pumping movement is where a re-plan
+            leaves the data; the 0.7-s brachiations converge in 1-2 episodes at most Δm and
+            their single-seed errors moved both ways with it (first brachiation, seed 0: Δm
+            −0.15 1.46 vs 1.50 mm, −0.20 3.10 vs 2.06 mm (ρ floor 1e-3: 1.48), +0.30 0.63 vs
+            1.97 mm, 6 episodes either way; second brachiation −0.15 0.72 vs 0.77 mm).
     """
 
     loop: ILQGLDSettings = field(default_factory=_default_ilqgld)
@@ -186,6 +215,15 @@ class LearningSettings:
     cold_restarts: bool = False
     warm_from_nominal: bool = True
     trust_scales: tuple[float, ...] = NORM_IN[:8]
+    trust_phases: tuple[str, ...] = ("swing-up",)
+
+    def __post_init__(self) -> None:
+        bad = [k for k in self.trust_phases if k not in PHASE_KINDS]
+        if bad:
+            raise ValueError(f"trust_phases must be kinds of {PHASE_KINDS}, got {bad}")
+        sc = np.asarray(self.trust_scales, dtype=float)
+        if sc.shape != (8,) or not np.all(np.isfinite(sc) & (sc > 0)):
+            raise ValueError(f"trust_scales must be 8 finite scales > 0, got {self.trust_scales!r}")
 
 
 def _sub_params(
@@ -416,6 +454,20 @@ class PhaseLearning:
     nominal: PlannedLaw | None = None  # the nominal real-target plan (warm start), if made
 
 
+def phase_loop(
+    settings: LearningSettings, phase: int, bars: Sequence[float] = DEFAULT_BARS, seed: int = 0
+) -> ILQGLDSettings:
+    """The loop knobs of ``phase``.
+
+    ``settings.loop`` with ``seed``, and the trust region off unless the phase's kind is in
+    ``settings.trust_phases``.
+    """
+    loop = dataclasses.replace(settings.loop, seed=seed)
+    if task_phases(tuple(bars))[phase].kind not in settings.trust_phases:
+        loop = dataclasses.replace(loop, trust_weight=0.0)
+    return loop
+
+
 def learn_phase(
     env: Any,
     phase: int,
@@ -431,7 +483,7 @@ def learn_phase(
     t0 = time.perf_counter()
     task = task or TaskSettings()
     s = settings or LearningSettings()
-    loop = dataclasses.replace(s.loop, seed=seed)
+    loop = phase_loop(s, phase, bars, seed)
     comp = make_composite(phase, bars, task, s)
     # LWPR's norm_out: the std of the pre-training targets, set once before training
     learner = ResidualLearner(
