@@ -400,8 +400,8 @@ def plan_multi(
 
     1. Each phase on its own (multi-start, :func:`phase_starts`) at the movement's horizons
        gives the initial commands, concatenated. The swing-up's single-phase problem is the
-       movement's first phase, so its multi-start also serves the comparison below. All
-       multi-starts share one pool of workers.
+       movement's first phase, so its multi-start also serves the comparison below. The
+       screening rounds of all multi-starts share one pool of workers.
     2. The movement is solved from them, then temporal optimisation, regridding and polish
        (:func:`optimise_plan`). The global duration search
        (:func:`agents.control.durations.search_durations`) starts from the same solution in a
@@ -410,9 +410,11 @@ def plan_multi(
     3. ``compare_singles``: every phase planned on its own as if it were the whole task (from
        rest, its own horizon, :attr:`TaskSettings.single_brachiation_steps`) with the same
        multi-start budget, at fixed horizons (:attr:`Plan.single_fixed_results`) and with
-       temporal optimisation when the movement has it (:attr:`Plan.single_results`); these
-       temporal optimisations run in background workers (all workers but one) while this
-       process plans the movement, whose duration search gets the remaining workers.
+       temporal optimisation when the movement has it (:attr:`Plan.single_results`). These
+       lone phases (the rest of their multi-starts, then their temporal optimisation) and the
+       duration search run in background workers (all workers but one) while this process
+       finishes the movement's own multi-starts and plans the movement. The plan does not
+       depend on the number of workers.
     """
     t0 = time.perf_counter()
     settings = settings or PlannerSettings()
