@@ -6,16 +6,18 @@ Algorithm 1 of the paper on the problems of :mod:`agents.brachiation.problem`:
    of SPEC §9 (pumping square waves for the swing-up, a forward push for a brachiation), the
    mid-box sequence and seeded smooth random sequences; the best J is kept;
 2. the multi-phase movement initialised with the single-phase optima concatenated (paper
-   Sect. 4.2), then a *global search over the brachiation durations* (coordinate-wise over a
-   grid from 0.5 to 2.6 s, each point warm-started from the best movement so far with its
-   commands time-resampled), because the β-gradient of step 3 is local;
-3. temporal optimisation of the phase durations from the best point (eq. 20,
+   Sect. 4.2), and a *global search over the brachiation durations* (coordinate-wise over a
+   grid from 0.5 to 2.6 s, each point warm-started from the movement's first solve with its
+   commands time-resampled, screened and the best continued), because the β-gradient of
+   step 3 is local; a point that beats the starting durations is planned too;
+3. temporal optimisation of the phase durations (eq. 20,
    :func:`agents.control.temporal.optimise_durations`);
 4. *regridding*: the optimised steps Δt_j = Δt⁰/β_j are generally not multiples of the
    controller's interval, and zero-order-hold resampling of a bang-bang plan shifts its
    switching instants by up to one interval (measured: a 4.6 cm miss after the 4.4-s
    swing-up). So the optimised durations are rounded to the controller's grid and iLQR
-   polishes the plan there (warm-started from the resampled commands); both J are reported.
+   polishes the plan there (warm-started from the better of the resampled commands and the
+   optimum's feedback law run on the grid, :func:`regrid`); both J are reported.
 """
 
 from __future__ import annotations
