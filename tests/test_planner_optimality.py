@@ -10,6 +10,8 @@ duration cost J(T) has one minimum per half period.
 from __future__ import annotations
 
 import math
+import os
+import time
 
 import numpy as np
 import pytest
@@ -207,6 +209,23 @@ def test_background_pool_equals_serial_and_runs_in_process_without_workers():
             bad.result()
     with pytest.raises(ValueError, match="workers"):
         BackgroundPool(-1)
+
+
+def _pid_after(seconds: float) -> int:
+    time.sleep(seconds)
+    return os.getpid()
+
+
+def test_background_pool_runs_a_job_here_when_no_worker_has_taken_it():
+    """One worker busy for 2 s (and one job already handed to its queue): a third job asked
+    for meanwhile runs in this process instead of waiting; the first ran in the worker."""
+    with BackgroundPool(1) as pool:
+        busy = pool.submit(_pid_after, 2.0)
+        pool.submit(_pid_after, 0.0)
+        time.sleep(0.2)
+        late = pool.submit(_pid_after, 0.0)
+        assert late.result() == os.getpid()
+        assert busy.result() != os.getpid()
 
 
 def test_duration_search_screening_continues_only_the_best_points():

@@ -109,7 +109,7 @@ def test_multi_phase_exact_model_reaches_every_bar():
     """Plan on the true model, execute on the true env: every bar within 0.002 m (the paper's
     number); the fair comparison (issue 8, measured with the shipped recipe, seed 0): the
     movement J = 25.84 is *above* the sum of the phases optimised alone with temporal
-    optimisation and the same starts (15.87 + 3.10 + 3.24 = 22.22; lone brachiations stretch
+    optimisation and the same starts (15.87 + 3.08 + 3.24 = 22.19; lone brachiations stretch
     to ~2.45 s) and below the fixed-horizon singles (16.01 + 20.79 + 18.37 = 55.17); temporal
     optimisation not worse than the fixed durations. Minutes on 2 cores."""
     plan = plan_multi(true_params())
@@ -120,7 +120,7 @@ def test_multi_phase_exact_model_reaches_every_bar():
     assert ex.completed
     assert max(ex.final_distances()) <= 0.002
     assert plan.result.cost == pytest.approx(25.84, abs=0.05)
-    assert sum(r.cost for r in plan.single_results) == pytest.approx(22.22, abs=0.05)
+    assert sum(r.cost for r in plan.single_results) == pytest.approx(22.19, abs=0.05)
     assert sum(r.cost for r in plan.single_fixed_results) == pytest.approx(55.17, abs=0.05)
     assert plan.temporal.result.cost <= plan.temporal.initial_result.cost
     assert max(plan.distances) <= 0.002

@@ -86,14 +86,13 @@ def _default_inner() -> ILQRSettings:
 
 def _default_temporal() -> TemporalSettings:
     # First β step changes the largest β by 0.01: the 4-s pumping swing-up is so sensitive to
-    # its step that 0.1 (the generic default) makes every warm-started trial diverge. Two
-    # backtracks (a step of 1/4 of the rejected one) and a stop below 0.1 % of decrease:
-    # each trial costs a 300-iteration inner solve, and the polish after regridding moves J
-    # by more than that (with seed 0: 26.149 -> 25.841 for the movement; after the movement's
-    # second β step, 0.06 % down, every further trial was rejected).
-    return TemporalSettings(
-        max_outer=10, initial_step=0.01, max_backtrack=2, tol_rel=1e-3, warn=False
-    )
+    # its step that 0.1 (the generic default) makes every warm-started trial diverge. A stop
+    # below 0.1 % of decrease: each trial costs a 300-iteration inner solve, and the polish
+    # after regridding moves J by more than that (with seed 0: 26.149 -> 25.841 for the
+    # movement; after its second β step, 0.06 % down, all 7 trials of the third were
+    # rejected). The 6 backtracks stay: with 2, the lone first brachiation of the comparison
+    # stopped early (J 3.636 instead of 3.093 with a drawn seed, 3.104 instead of 3.075 with 0).
+    return TemporalSettings(max_outer=10, initial_step=0.01, tol_rel=1e-3, warn=False)
 
 
 @dataclass(frozen=True)

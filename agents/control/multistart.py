@@ -306,8 +306,14 @@ class Pending:
         self._done, self._value = False, None
 
     def result(self) -> Any:
-        """The job's return value (re-raises its exception); runs it here if it has no worker."""
+        """The job's return value (re-raises its exception).
+
+        A job that has no worker, or has not started in one yet, runs here (the caller would
+        only wait otherwise); the value is the same wherever it runs.
+        """
         if not self._done:
+            if self._future is not None and self._future.cancel():
+                self._future = None
             self._value = self._fn(self._job) if self._future is None else self._future.result()
             self._done = True
         return self._value
@@ -317,10 +323,11 @@ class BackgroundPool:
     """Worker processes that run jobs while the caller goes on with other work.
 
     ``submit(fn, job)`` queues ``fn(job)`` (``fn`` module level, as for :func:`parallel_map`)
-    and returns a :class:`Pending`; jobs start in submission order. With ``workers = 0``
-    nothing runs in the background: a job runs in this process when its result is asked for
-    (a one-core budget). Results never depend on the number of workers. Use it as a context
-    manager: leaving it stops the workers and cancels jobs not yet started.
+    and returns a :class:`Pending`; jobs start in submission order. A job whose result is
+    asked for before a worker has taken it runs in this process instead (so the caller works
+    rather than waits). With ``workers = 0`` nothing runs in the background (a one-core
+    budget). Results never depend on where a job runs. Use it as a context manager: leaving it
+    stops the workers and cancels jobs not yet started.
     """
 
     def __init__(self, workers: int) -> None:
