@@ -273,16 +273,10 @@ def gripper_velocity(q: ArrayLike, dq: ArrayLike, robot: RobotParams) -> Array:
 def gripper_state(x: ArrayLike, robot: RobotParams) -> Array:
     """``y = [r(q); J(q) dq]``: free gripper position and velocity, ``(4,)`` or ``(N, 4)``."""
     xb, single = _as_batch(x, N_X, "x")
-    # r(q) and J(q) dq written out (gripper_position, gripper_jacobian): one pass of sin/cos
-    l1, l2 = robot.link1.length, robot.link2.length
-    q12 = xb[:, 0] + xb[:, 1]
-    s1, c1, s12, c12 = np.sin(xb[:, 0]), np.cos(xb[:, 0]), np.sin(q12), np.cos(q12)
-    dq1, dq2 = xb[:, 2], xb[:, 3]
-    y = np.empty((xb.shape[0], 4))
-    y[:, 0] = l1 * s1 + l2 * s12
-    y[:, 1] = -l1 * c1 - l2 * c12
-    y[:, 2] = (l1 * c1 + l2 * c12) * dq1 + l2 * c12 * dq2
-    y[:, 3] = (l1 * s1 + l2 * s12) * dq1 + l2 * s12 * dq2
+    y = np.concatenate(
+        [gripper_position(xb[:, :2], robot), gripper_velocity(xb[:, :2], xb[:, 2:4], robot)],
+        axis=-1,
+    )
     return y[0] if single else y
 
 

@@ -26,6 +26,7 @@ __all__ = [
     "target_posture",
     "grasp_posture_state",
     "reseat",
+    "PHASE_KINDS",
     "PhaseSpec",
     "task_phases",
     "bar_positions",
@@ -134,6 +135,10 @@ def reseat(x: ArrayLike, distance: float, robot: RobotParams) -> Array:
     return out
 
 
+#: The kinds of task phase: the first is the swing-up, every later one a brachiation.
+PHASE_KINDS = ("swing-up", "brachiation")
+
+
 @dataclass(frozen=True)
 class PhaseSpec:
     """One phase of the task (time-based switching with a given sequence)."""
@@ -141,7 +146,7 @@ class PhaseSpec:
     index: int  # j = 0..K
     subsystem: int  # 1: hanging from link 1, 2: from link 2
     interval: float  # [m] distance of the target bar ahead of the held bar
-    kind: str  # "swing-up" or "brachiation"
+    kind: str  # one of PHASE_KINDS
 
 
 def task_phases(bars: tuple[float, ...] = DEFAULT_BARS) -> tuple[PhaseSpec, ...]:
@@ -153,7 +158,7 @@ def task_phases(bars: tuple[float, ...] = DEFAULT_BARS) -> tuple[PhaseSpec, ...]
             index=j,
             subsystem=1 if j % 2 == 0 else 2,
             interval=float(d),
-            kind="swing-up" if j == 0 else "brachiation",
+            kind=PHASE_KINDS[0] if j == 0 else PHASE_KINDS[1],
         )
         for j, d in enumerate(bars)
     )

@@ -59,7 +59,7 @@ from agents.learning.ilqgld import (
 )
 from agents.learning.lwpr import LWPR
 from brachiation_env import _kernels
-from brachiation_env.hybrid import DEFAULT_BARS, task_phases
+from brachiation_env.hybrid import DEFAULT_BARS, PHASE_KINDS, task_phases
 from brachiation_env.params import BrachiatorParams, nominal_params, true_params
 
 __all__ = [
@@ -75,9 +75,6 @@ __all__ = [
     "TrueOptimum",
     "ILQGLDAgent",
 ]
-
-#: Phase kinds of the task (:class:`brachiation_env.hybrid.PhaseSpec`).
-PHASE_KINDS = ("swing-up", "brachiation")
 
 #: Input scales of z = (x; u) for LWPR's norm_in (SPEC §10's per-input ranges).
 NORM_IN = (1.0, 5.0, 8.0, 12.0, math.pi, math.pi / 2, 30.0, 30.0, math.pi, math.pi / 2)

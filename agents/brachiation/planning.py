@@ -515,18 +515,16 @@ def plan_multi(
                 if alt.result.cost < plan.result.cost:
                     plan = alt
         lone = {j: p.result() for j, p in lone_jobs.items()}  # (multi-start, plan) per phase
-        lone_plans = {j: p.result() for j, p in same.items()}
-        _tick(on_solve, len(lone) + len(lone_plans))
+        lone_plans = {j: lone_plan for j, (_, lone_plan) in lone.items()}
+        lone_plans |= {j: p.result() for j, p in same.items()}
+        _tick(on_solve, len(lone) + len(same))
     singles = [lone[j][0] if j in lone else ms[("inside", j)] for j in range(n_phases)]
-    for j, (_, p) in lone.items():
-        if p is not None:
-            lone_plans[j] = p
     plan.search = search
     plan.starts_tried = n_tried
     if compare_singles:
         plan.single_fixed_results = [r.best for r in singles]
         plan.single_results = (
-            [lone_plans[j].result for j in range(n_phases)]
+            [cast(Plan, lone_plans[j]).result for j in range(n_phases)]
             if optimise_singles
             else plan.single_fixed_results
         )

@@ -20,7 +20,7 @@ from typing import Literal, cast, get_args
 import numpy as np
 from numpy.typing import ArrayLike
 
-from agents.control.discretisation import Integrator
+from agents.control.discretisation import Integrator, euler_jacobians
 from agents.control.ocp import HybridProblem, Phase, Switch
 from agents.control.types import Array, RunningCostDerivatives
 from brachiation_env import _kernels
@@ -177,8 +177,7 @@ class BrachiatorDynamics:
         x = np.ascontiguousarray(x, dtype=np.float64)
         u = np.ascontiguousarray(u, dtype=np.float64)
         if integrator != "rk4":
-            f, fx, fu = self.linearize(x, u)
-            return f, np.eye(dyn.N_X) + dt * fx, dt * fu
+            return euler_jacobians(*self.linearize(x, u), dt)
         n = x.shape[0]
         d_dt, A, B = (
             np.empty((n, dyn.N_X)),

@@ -30,6 +30,7 @@ __all__ = [
     "step_rate",
     "discrete_step",
     "discrete_jacobians",
+    "euler_jacobians",
 ]
 
 #: Names of the discretisations: ``"euler"`` is the paper's eq. (12), ``"rk4"`` the classical
@@ -117,6 +118,11 @@ def discrete_step(
     return make(dynamics.f, dt)(x, u)
 
 
+def euler_jacobians(f: Array, f_x: Array, f_u: Array, dt: float) -> tuple[Array, Array, Array]:
+    """``(∂x_{k+1}/∂Δt, A, B) = (f, I + Δt f_x, Δt f_u)`` of the explicit-Euler step (eq. 12)."""
+    return f, np.eye(f_x.shape[-1]) + dt * f_x, dt * f_u
+
+
 def discrete_jacobians(
     dynamics: Dynamics, x: Array, u: Array, dt: float, integrator: str = "euler"
 ) -> tuple[Array, Array, Array]:
@@ -136,10 +142,9 @@ def discrete_jacobians(
     if hook is not None:
         return hook(x, u, dt, integrator)
     n_x = x.shape[-1]
-    eye = np.eye(n_x)
     k1, a1, b1 = dynamics.linearize(x, u)
     if integrator == "euler":
-        return k1, eye + dt * a1, dt * b1
+        return euler_jacobians(k1, a1, b1, dt)
     h = float(dt)
     k2, a2, b2 = dynamics.linearize(x + 0.5 * h * k1, u)
     k3, a3, b3 = dynamics.linearize(x + 0.5 * h * k2, u)

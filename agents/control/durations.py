@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .ilqr import ILQRResult, ILQRSettings, rollout
-from .multistart import solve_many
+from .multistart import kept_starts, solve_many
 from .ocp import HybridProblem
 from .types import Array
 
@@ -159,9 +159,7 @@ def _solve_points(
     full = jobs[0][2]
     screen = dataclasses.replace(full, max_iter=screen_iter)
     screened = solve_many([(pr, u, screen) for pr, u, _ in jobs], workers, on_solve)
-    costs = [r.cost if math.isfinite(r.cost) else math.inf for r in screened]
-    order = sorted(range(len(jobs)), key=lambda i: (costs[i], i))[:keep]
-    go_on = [i for i in order if screened[i].status == 2]  # still running at the cap
+    go_on = [i for i in kept_starts(screened, keep) if screened[i].status == 2]  # at the cap
     rest = dataclasses.replace(full, max_iter=full.max_iter - screen_iter)
     cont = solve_many([(jobs[i][0], screened[i], rest) for i in go_on], workers, on_solve)
     out = list(screened)

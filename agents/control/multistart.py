@@ -37,6 +37,7 @@ __all__ = [
     "solve_multistart_batch",
     "screen_multistart",
     "finish_multistart",
+    "kept_starts",
     "parallel_map",
     "BackgroundPool",
     "Pending",
@@ -162,6 +163,26 @@ def solve_many(
     return parallel_map(_solve_one, jobs, workers, on_done)
 
 
+def _mp_context() -> Any:
+    """Fork where the platform has it (workers inherit the compiled kernels), else spawn."""
+    return mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+
+
+def kept_starts(
+    results: Sequence[ILQRResult], keep: int, keep_within: float | None = None
+) -> list[int]:
+    """Indices of the ``keep`` lowest-J results, best first (ties: lowest index).
+
+    With ``keep_within``: only the best and those within ``keep_within`` × its J.
+    """
+    costs = [r.cost if math.isfinite(r.cost) else math.inf for r in results]
+    order = sorted(range(len(results)), key=lambda i: (costs[i], i))[:keep]
+    if keep_within is not None and math.isfinite(costs[order[0]]):
+        limit = keep_within * max(costs[order[0]], 0.0)
+        order = [i for k, i in enumerate(order) if k == 0 or costs[i] <= limit]
+    return order
+
+
 def _map(fn, jobs: list, workers: int, on_done: Callable[[], None] | None) -> list:
     if not jobs:
         return []
@@ -172,8 +193,7 @@ def _map(fn, jobs: list, workers: int, on_done: Callable[[], None] | None) -> li
             if on_done is not None:
                 on_done()
         return out
-    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context(method)) as ex:
+    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=_mp_context()) as ex:
         futures = [ex.submit(fn, job) for job in jobs]
         for f in as_completed(futures):  # progress as jobs finish; results in job order below
             f.result()
@@ -267,11 +287,7 @@ def finish_multistart(
     ms = multistart or MultiStartSettings()
     orders, pending = [], []
     for b, first in enumerate(firsts):
-        screened = [r.cost if math.isfinite(r.cost) else math.inf for r in first]
-        order = sorted(range(len(first)), key=lambda i: (screened[i], i))[: ms.keep]
-        if ms.keep_within is not None and math.isfinite(screened[order[0]]):
-            limit = ms.keep_within * max(screened[order[0]], 0.0)
-            order = [i for k, i in enumerate(order) if k == 0 or screened[i] <= limit]
+        order = kept_starts(first, ms.keep, ms.keep_within)
         orders.append(order)
         pending += [(b, i) for i in order if first[i].status == 2]  # hit the screening cap
     cont = solve_many([(items[b][0], firsts[b][i], s) for b, i in pending], ms.workers, on_done)
@@ -335,8 +351,7 @@ class BackgroundPool:
             raise ValueError(f"workers must be an int >= 0, got {workers!r}")
         self._pool: ProcessPoolExecutor | None = None
         if workers > 0:
-            method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-            self._pool = ProcessPoolExecutor(workers, mp_context=mp.get_context(method))
+            self._pool = ProcessPoolExecutor(workers, mp_context=_mp_context())
 
     def submit(self, fn: Callable[[Any], Any], job: Any) -> Pending:
         """Queue ``fn(job)``."""

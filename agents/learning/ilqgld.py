@@ -245,7 +245,9 @@ class ProximalRunningCost:
         self.mask[: ref.shape[0]] = 1.0
         self.w2 = 1.0 / sc**2  # diag(S⁻²)
 
-    def _layout(self, x: Array) -> tuple[Array, Array]:
+    def _deviation(self, x: Array) -> tuple[Array, Array]:
+        """``x − r`` row by row and the weight ``ρ w_k`` of each row (knot-major batch)."""
+        x = np.asarray(x, dtype=float)
         rows = x.shape[0]
         if rows % self.n_steps:
             raise ValueError(
@@ -253,11 +255,12 @@ class ProximalRunningCost:
                 f"(knot-major), got {rows}"
             )
         na = rows // self.n_steps
-        return np.repeat(self.ref, na, axis=0), np.repeat(self.mask, na) * self.weight
+        d = (x.reshape(self.n_steps, na, -1) - self.ref[:, None, :]).reshape(rows, -1)
+        w = np.broadcast_to((self.mask * self.weight)[:, None], (self.n_steps, na)).reshape(rows)
+        return d, w
 
     def _trust(self, x: Array) -> Array:
-        ref, w = self._layout(x)
-        d = np.asarray(x, dtype=float) - ref
+        d, w = self._deviation(x)
         return w * np.einsum("ni,i,ni->n", d, self.w2, d)
 
     def h_terms(self, x: Array, u: Array) -> dict[str, Array]:
@@ -273,8 +276,8 @@ class ProximalRunningCost:
     def h_derivatives(self, x: Array, u: Array) -> RunningCostDerivatives:
         """The base derivatives plus the proximal term's (exact: it is quadratic)."""
         d = self.base.h_derivatives(x, u)
-        ref, w = self._layout(x)
-        h_x = np.array(d.h_x, dtype=float) + 2.0 * w[:, None] * (x - ref) * self.w2
+        dev, w = self._deviation(x)
+        h_x = np.array(d.h_x, dtype=float) + 2.0 * w[:, None] * dev * self.w2
         h_xx = np.array(d.h_xx, dtype=float)
         idx = np.arange(h_xx.shape[1])
         h_xx[:, idx, idx] += 2.0 * w[:, None] * self.w2
