@@ -187,7 +187,7 @@ def _nominal_references(env: Any, agent: ILQGLDAgent, cfg: LearnConfig) -> dict[
             planner = BrachiationPlanner(
                 j, agent.bars, agent.task, cfg.settings, n_steps=agent.horizon(j)
             )
-            planned = planner.plan(None, None, None)
+            planned = planner.nominal_plan()
         refs[j] = run_episode(env, planned, BrachiationInterface(env, j))
     return refs
 

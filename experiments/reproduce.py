@@ -130,12 +130,16 @@ class ReproduceConfig:
         s = LearningSettings()
         if exp.budget in ("quick", "quick-sweep"):
             s = dataclasses.replace(
-                s, loop=dataclasses.replace(s.loop, n_pretrain=1, n_noisy=2, max_episodes=2),
+                s, loop=dataclasses.replace(
+                    s.loop, n_pretrain=1, n_noisy=2, max_episodes=2, min_episodes=0
+                ),
                 pretrain_passes=3, episode_passes=2,
             )  # fmt: skip
         if exp.budget in ("sweep", "quick-sweep"):
             # recovered = within ε_T: stop at the first such episode
-            s = dataclasses.replace(s, loop=dataclasses.replace(s.loop, goal=s.loop.eps_T))
+            s = dataclasses.replace(
+                s, loop=dataclasses.replace(s.loop, goal=s.loop.eps_T, min_episodes=0)
+            )
         return LearnConfig(
             task=exp.task, mass_change=exp.mass_change, seed=self.seed, settings=s,
             evaluate=exp.budget == "full", progress=False, figures=exp.budget != "sweep",

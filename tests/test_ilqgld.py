@@ -309,6 +309,12 @@ def test_stopping_rule_waits_for_the_criteria_then_for_no_improvement():
     rule = StoppingRule(goal=0.002, patience=5)
     assert rule.update(0.001, False) == (True, None)  # within goal but the criteria fail
     assert rule.update(0.0015, True) == (False, "goal")
+    rule = StoppingRule(goal=0.002, patience=1, min_episodes=3)  # keep going to 3 episodes
+    assert [rule.update(e, True) for e in (0.001, 0.003, 0.0005)] == [
+        (True, None), (False, None), (True, "goal")
+    ]  # fmt: skip
+    with pytest.raises(ValueError, match="min_episodes"):
+        ILQGLDSettings(min_episodes=-1)
 
 
 def test_proximal_cost_adds_the_anchor_term_with_exact_derivatives():
@@ -484,3 +490,51 @@ def test_trust_region_only_on_the_trust_phases():
     assert phase_loop(both, 2).trust_weight == 1.0
     with pytest.raises(ValueError, match="trust_phases"):
         LearningSettings(trust_phases=("walk",))
+
+
+class _RecordingPlanner(PendulumPlanner):
+    """Records the warm start of each nominal-model plan."""
+
+    def __init__(self):
+        super().__init__()
+        self.nominal_warm = []
+
+    def plan(self, model, target, warm):
+        if model is None:
+            self.nominal_warm.append(warm)
+        return super().plan(model, target, warm)
+
+
+@pytest.mark.parametrize("pretrain_warm", [False, True])
+def test_pretraining_plans_start_from_the_warm_plan_when_asked(pretrain_warm):
+    """``pretrain_warm``: every artificial-target plan starts from the loop's ``warm`` (the
+    real-target nominal plan); off, from the planner's cold guess (``warm=None``)."""
+    env = gym.make(ENV)
+    s = ILQGLDSettings(
+        n_pretrain=2, n_noisy=1, command_noise=(0.3,), eps_T=0.0, max_episodes=1,
+        pretrain_warm=pretrain_warm, seed=2,
+    )  # fmt: skip
+    planner = _RecordingPlanner()
+    warm = planner.plan(None, None, None).warm
+    planner.nominal_warm.clear()
+    run_ilqgld(env, planner, make_learner(), Interface(), s, warm=warm)
+    assert len(planner.nominal_warm) == 2
+    for w in planner.nominal_warm:
+        if pretrain_warm:
+            assert w is warm
+        else:
+            assert w is None
+
+
+def test_true_optimum_is_the_multi_start_optimum():
+    """The nMSE is evaluated on the true-model optimum found by the planner's multi-start, not
+    on a capped cold solve: first brachiation (2.2 s, Δm −0.15) J ≤ 20.80, grasp ≤ 0.5 mm
+    (reference: the independent solver's J = 20.79, grasp 0.23 mm, issue 8); the recipe's old
+    cold solve stopped at the 24.5 optimum."""
+    from agents.brachiation.learning import true_optimum
+
+    opt = true_optimum(1, -0.15)
+    assert opt.cost <= 20.80, opt.cost
+    assert opt.distance_m <= 5e-4, opt.distance_m
+    assert opt.x.shape == (220, 8) and opt.y.shape == (220, 2)
+    assert np.all(np.isfinite(opt.y))

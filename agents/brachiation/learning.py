@@ -19,6 +19,7 @@ Every knob is in :class:`LearningSettings` with its default and the reason for i
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import time
@@ -35,7 +36,7 @@ from agents.brachiation.movement import (
     MovementSettings,
     learn_movement,
 )
-from agents.brachiation.planning import final_distances
+from agents.brachiation.planning import PlannerSettings, final_distances, plan_phase
 from agents.brachiation.problem import (
     BrachiatorDynamics,
     TaskSettings,
@@ -45,6 +46,7 @@ from agents.brachiation.problem import (
 )
 from agents.control.feedback import FeedbackPlan
 from agents.control.ilqr import ILQRResult, ILQRSettings, solve
+from agents.control.multistart import MultiStartSettings
 from agents.control.ocp import HybridProblem
 from agents.learning.composite import CompiledStep, StepResidualDynamics, nmse
 from agents.learning.ilqgld import (
@@ -83,13 +85,19 @@ NORM_IN = (1.0, 5.0, 8.0, 12.0, math.pi, math.pi / 2, 30.0, 30.0, math.pi, math.
 def _default_ilqgld() -> ILQGLDSettings:
     return ILQGLDSettings(
         n_pretrain=5, n_noisy=10, command_noise=(0.1, 0.05), eps_T=0.04, eps_M=0.05,
-        max_episodes=8, patience=2, goal=0.002, n_explore=0, trust_weight=1.0,
+        max_episodes=8, patience=2, goal=0.002, min_episodes=4, n_explore=0, pretrain_warm=True,
+        trust_weight=1.0,
         trust_shrink=0.5, trust_grow=4.0, trust_bounds=(1.0, 1e3),
     )  # fmt: skip
 
 
 def _default_solver() -> ILQRSettings:
     return ILQRSettings(max_iter=200, lambda_init=1e-3, warn=False)
+
+
+def _default_optimum_planner() -> PlannerSettings:
+    # in-process: the loop may itself run in a worker process (``brachiation reproduce``)
+    return PlannerSettings(optimise_time=False, multistart=MultiStartSettings(workers=1))
 
 
 @dataclass(frozen=True)
@@ -107,7 +115,15 @@ class LearningSettings:
             ``brachiation reproduce --seed 0`` runs, 3 against 0: swing-up Δm −0.15 1.27 vs
             3.74 mm, first brachiation 1.39 vs 0.14 mm, Δm −0.20 4.07 vs 2.65 mm, +0.30 15.0
             vs 21.6 mm, sweep 55 vs 57 of 63 recovered (range [−0.25, +0.15] vs
-            [−0.35, +0.25] kg), with ~30 % more env steps.
+            [−0.35, +0.25] kg), with ~30 % more env steps. ``min_episodes`` 4: the loop
+            goes on after the 2-mm goal, since the model keeps improving along the
+            optimum (first brachiation, Δm −0.15, nMSE on the true optimum 2e-4 after the
+            first episode, which already met the goal; 6e-5 after the fourth).
+            ``pretrain_warm``: the artificial targets are planned from the nominal optimum
+            (:attr:`optimum_planner`), not from the cold guesses, so the pre-training data
+            covers the basin the loop plans in (first brachiation, seed 0: nMSE on the true
+            optimum 2.2e-4 instead of 3.3e-3 after the first episode; Δm +0.30: 0.89 mm in 3
+            episodes instead of 0.43 mm in 7; swing-up 1.19 mm in 5 instead of 0.84 mm in 4).
             **Trust region** on (``trust_weight`` ρ0 = 1, ×0.5 after a new best, ×4 otherwise,
             never below ρ0: ``trust_bounds`` (1, 1e3)): every re-plan after the first is
             anchored to the best episode's executed states in :attr:`trust_scales`. Without
@@ -136,7 +152,11 @@ class LearningSettings:
             (q1, q2, dq1, dq2, qm1, qm2): proportional to the residual's curvature along each
             (RMS second derivative per normalised input ≈ 90 for q2, 2-7 for dq and qm1, 0.15
             for q1, 2e-4 for qm2; an offline study on the first brachiation's data). Isotropic
-            30 (the previous default) needs ~4x the fields for the same accuracy.
+            30 (the previous default) needs ~4x the fields for the same accuracy. Twice the
+            metric of that study (30, 3000, 100, 100, 300, 10): twice the fields (first
+            brachiation, Δm −0.15, 8 episodes: 283 vs 148) and the nMSE on the true optimum
+            2.4e-5 instead of 1.6e-4 (Δm −0.20: 5.6e-5 after 6; second brachiation 7.7e-5;
+            swing-up 9.8e-4 after 8 episodes with 845 fields).
         w_gen, init_alpha, penalty, diag_only: LWPR settings (SPEC §10).
         init_lambda, final_lambda, add_threshold, update_D: LWPR's forgetting schedule, its
             test for adding a PLS projection and whether the metric adapts. With the
@@ -169,6 +189,15 @@ class LearningSettings:
             instead of 178 s; first brachiation 0.14 mm in 5 episodes instead of 1.89 mm in 4.
             (Also tried: ``ILQGLDSettings.warm_from_best``: swing-up best 3.72 mm, first
             brachiation 0.32 mm — no gain, left off.)
+        optimum_planner: Planner of the real-target nominal plan (the warm start above, and of
+            the pre-training's artificial targets when ``loop.pretrain_warm``) and of the
+            true-model optimum the nMSE is evaluated on: the multi-start recipe of
+            :func:`agents.brachiation.planning.plan_phase` at the loop's horizon, without
+            temporal optimisation, in-process (``None``: the cold guesses and the loop's
+            200-iteration solver, as ``plan(None, None, None)``). The cold solve stops in
+            worse local optima (swing-up J 26.3 and 4.1 mm instead of 16.01 and 0.39 mm on the
+            true model at Δm −0.15; first brachiation the 24.5-optimum instead of 20.79), so
+            the nMSE "on the true optimum" was measured on a trajectory no good plan follows.
         trust_scales: State scales ``S`` [rad, rad/s] of the trust region's proximal cost
             ``ρ Σ_k ‖(x_k − x^e_k)/S‖² Δt`` (:class:`ProximalRunningCost`; ρ and its adaptation
             are ``loop.trust_*``): LWPR's input scales of the state, so the anchor measures
@@ -187,7 +216,7 @@ class LearningSettings:
     rows: tuple[int, ...] = (2, 3)
     coupled_rows: tuple[int, ...] | None = (0, 1)
     inputs: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
-    init_D: float | tuple[float, ...] = (30.0, 3000.0, 100.0, 100.0, 300.0, 10.0)
+    init_D: float | tuple[float, ...] = (60.0, 6000.0, 200.0, 200.0, 600.0, 20.0)
     w_gen: float = 0.2
     init_alpha: float = 50.0
     penalty: float = 1e-6
@@ -211,6 +240,7 @@ class LearningSettings:
     )
     cold_restarts: bool = False
     warm_from_nominal: bool = True
+    optimum_planner: PlannerSettings | None = field(default_factory=_default_optimum_planner)
     trust_scales: tuple[float, ...] = NORM_IN[:8]
     trust_phases: tuple[str, ...] = ("swing-up",)
 
@@ -310,6 +340,15 @@ class BrachiationPlanner:
         assert best is not None
         return best
 
+    def nominal_plan(self) -> PlannedLaw:
+        """The real-target plan on the nominal model by ``settings.optimum_planner``."""
+        if self.settings.optimum_planner is None:
+            return self.plan(None, None, None)
+        res = _optimum(
+            None, self.phase, self.bars, self.task, self.settings.optimum_planner, self.n_steps
+        )
+        return self._planned(res)
+
     def plan(
         self, model: Any | None, target: Any | None, warm: Any | None,
         trust: TrustRegion | None = None,
@@ -339,6 +378,10 @@ class BrachiationPlanner:
                     res = cold
         else:
             res = self._cold(prob)
+        return self._planned(res)
+
+    def _planned(self, res: ILQRResult) -> PlannedLaw:
+        """The loop's view of a solve: its feedback law, J without the trust term, distance."""
         law = FeedbackPlan.from_result(res)
         info: dict[str, Any] = {
             "switching_times_s": [float(res.final_time)], "iterations": int(res.nit)
@@ -406,6 +449,23 @@ class TrueOptimum:
     cost: float
 
 
+@functools.lru_cache(maxsize=32)
+def _optimum(
+    mass_change: float | None,
+    phase: int,
+    bars: tuple[float, ...],
+    task: TaskSettings,
+    planner: PlannerSettings,
+    n_steps: int | None,
+) -> ILQRResult:
+    """The multi-start optimum of ``phase`` on the true (``mass_change``) or nominal (``None``)
+    model at the real target (cached per process: every sweep run of a phase shares the
+    nominal one; callers must not modify it)."""
+    params = nominal_params() if mass_change is None else true_params(mass_change)
+    prob = phase_problem(params, phase, bars, task, n_steps=n_steps)
+    return plan_phase(params, phase, bars, task, planner, problem=prob).result
+
+
 def true_optimum(
     phase: int,
     mass_change: float,
@@ -424,9 +484,11 @@ def true_optimum(
     s = settings or LearningSettings()
     tp = true_params(mass_change)
     sub = _sub_params(tp, phase, bars, task)
-    bp = BrachiationPlanner(phase, bars, task, s, n_steps=n_steps)
     prob = phase_problem(tp, phase, bars, task, n_steps=n_steps)
-    res = bp._cold(prob)
+    if s.optimum_planner is None:
+        res = BrachiationPlanner(phase, bars, task, s, n_steps=n_steps)._cold(prob)
+    else:
+        res = _optimum(mass_change, phase, tuple(bars), task, s.optimum_planner, n_steps)
     comp = make_composite(phase, bars, task, s)
     x, u = res.x[0][:-1], res.u[0]
     dt = float(res.dt[0])
@@ -489,7 +551,7 @@ def learn_phase(
     bp = BrachiationPlanner(phase, bars, task, s, n_steps=n_steps)
     interface = BrachiationInterface(env, phase)
     evaluator = None if evaluate is None else (lambda: true_optimum_nmse(comp, evaluate))
-    nominal = bp.plan(None, None, None) if s.warm_from_nominal else None
+    nominal = bp.nominal_plan() if s.warm_from_nominal else None
     warm = None if nominal is None else nominal.warm
     res = run_ilqgld(
         env, bp, learner, interface, loop, pretrain_passes=s.pretrain_passes,

@@ -82,6 +82,10 @@ class ILQGLDSettings:
         n_pretrain: Artificial targets ``p`` planned on the nominal model (SPEC: 5).
         n_noisy: Noise-contaminated closed-loop runs of each pre-training plan (paper: 10).
         include_clean: Also run each pre-training plan once without noise.
+        pretrain_warm: Plan the artificial targets warm-started from ``run_ilqgld``'s
+            ``warm`` (the real-target nominal plan), so the pre-training data lies around the
+            optimum the loop starts from; ``False``: the planner's cold guesses, whose plans
+            may fall into other local optima (other pumping patterns, other swings).
         command_noise: Std of the i.i.d. Gaussian command noise per command entry (the robot's
             recipe sets it; ``None``: no noise).
         eps_T: Task-error threshold ε_T (paper: 0.04 m).
@@ -90,6 +94,9 @@ class ILQGLDSettings:
         patience: Once ε_T and ε_M have held, stop after this many further episodes without a
             new best error.
         goal: Stop as soon as the error is ≤ ``goal`` and ε_M holds (0: never early).
+        min_episodes: iLQG-LD episodes run before either stop may end the loop ("then keep
+            going while it still improves": the model goes on improving along the optimum
+            after the task error is met; the best episode's law is kept whatever follows).
         explore_noise: Command noise of the iLQG-LD episodes (``None``: run the law as planned).
         n_explore: After each iLQG-LD episode, also run its law this many times with
             ``command_noise`` and learn from those runs too (data around the current plan,
@@ -110,12 +117,14 @@ class ILQGLDSettings:
     n_pretrain: int = 5
     n_noisy: int = 10
     include_clean: bool = True
+    pretrain_warm: bool = False
     command_noise: tuple[float, ...] | None = None
     eps_T: float = 0.04
     eps_M: float = 1e-3
     max_episodes: int = 20
     patience: int = 2
     goal: float = 0.0
+    min_episodes: int = 0
     explore_noise: tuple[float, ...] | None = None
     n_explore: int = 0
     warm_from_best: bool = False
@@ -126,7 +135,9 @@ class ILQGLDSettings:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("n_pretrain", "n_noisy", "max_episodes", "patience", "n_explore"):
+        for name in (
+            "n_pretrain", "n_noisy", "max_episodes", "patience", "n_explore", "min_episodes"
+        ):  # fmt: skip
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
                 raise ValueError(f"{name} must be an int >= 0, got {v!r}")
@@ -502,17 +513,21 @@ class StoppingRule:
     Feed each episode's error and whether its criteria held (``ok``: task error ≤ ε_T and
     model error < ε_M); :meth:`update` says whether the episode is the best so far and, if the
     loop should stop, why: ``"goal"`` (``ok`` and error ≤ ``goal``) or ``"no further
-    improvement"`` (``patience`` episodes without a new best since the criteria first held).
+    improvement"`` (``patience`` episodes without a new best since the criteria first held);
+    neither before ``min_episodes`` episodes.
     """
 
     goal: float
     patience: int
+    min_episodes: int = 0
     best_error: float = math.inf
     converged: bool = False
     since_best: int = 0
+    n_episodes: int = 0
 
     def update(self, error: float, ok: bool) -> tuple[bool, str | None]:
         """Record an episode; returns (it is the new best, stop reason or ``None``)."""
+        self.n_episodes += 1
         is_best = error < self.best_error
         if is_best:
             self.best_error, self.since_best = error, 0
@@ -521,6 +536,8 @@ class StoppingRule:
         if ok and not self.converged:
             self.since_best = 0  # "then keep going while it still improves": count from here
         self.converged = self.converged or ok
+        if self.n_episodes < self.min_episodes:
+            return is_best, None
         if ok and error <= self.goal:
             return is_best, "goal"
         if self.converged and self.since_best >= self.patience:
@@ -573,14 +590,14 @@ def _finite(x: Array, u: Array) -> tuple[Array, Array, Array]:
 
 
 def _pretrain(
-    env, planner, learner, interface, s: ILQGLDSettings, rng, record, passes: int
+    env, planner, learner, interface, s: ILQGLDSettings, rng, record, passes: int, warm: Any
 ) -> None:
     """Algorithm 2's pre-training: nominal plans for artificial targets, clean + noisy runs."""
     pre: list[tuple[EpisodeData, float]] = []
     for _ in range(s.n_pretrain):
         t0 = time.perf_counter()
         target = planner.sample_target(rng)
-        planned = planner.plan(None, target, None)
+        planned = planner.plan(None, target, warm if s.pretrain_warm else None)
         runs = ([None] if s.include_clean else []) + [s.command_noise] * s.n_noisy
         for i, noise in enumerate(runs):
             t1 = t0 if i == 0 else time.perf_counter()
@@ -620,7 +637,8 @@ def run_ilqgld(
         episode_passes: Training passes over each iLQG-LD episode's data.
         evaluator: Called after each training to record an evaluation nMSE (not used to decide).
         callback: Called with each :class:`EpisodeRecord`.
-        warm: Warm start of the first composite-model plan (default: the nominal real-target plan).
+        warm: Warm start of the first composite-model plan (default: the nominal real-target
+            plan), and of the pre-training plans if ``settings.pretrain_warm``.
 
     Returns:
         An :class:`ILQGLDResult`.
@@ -644,7 +662,7 @@ def run_ilqgld(
         return rec
 
     # ---- 1. pre-training on artificial targets, nominal model ------------------------------
-    _pretrain(env, planner, learner, interface, s, rng, record, pretrain_passes)
+    _pretrain(env, planner, learner, interface, s, rng, record, pretrain_passes, warm)
     if episodes and evaluator is not None:
         episodes[-1].eval_nmse = float(evaluator())
 
@@ -652,7 +670,7 @@ def run_ilqgld(
     best: PlannedLaw | None = None
     best_data: EpisodeData | None = None
     last: PlannedLaw | None = None
-    rule = StoppingRule(s.goal, s.patience)
+    rule = StoppingRule(s.goal, s.patience, s.min_episodes)
     reason = "max_episodes"
     n_ilqgld = 0
     rho = float(s.trust_weight)
