@@ -458,9 +458,11 @@ def _optimum(
     planner: PlannerSettings,
     n_steps: int | None,
 ) -> ILQRResult:
-    """The multi-start optimum of ``phase`` on the true (``mass_change``) or nominal (``None``)
-    model at the real target (cached per process: every sweep run of a phase shares the
-    nominal one; callers must not modify it)."""
+    """The multi-start optimum of ``phase`` at the real target, on a model.
+
+    The true model with ``mass_change``, or the nominal one (``None``). Cached per process:
+    every sweep run of a phase shares the nominal one; callers must not modify it.
+    """
     params = nominal_params() if mass_change is None else true_params(mass_change)
     prob = phase_problem(params, phase, bars, task, n_steps=n_steps)
     return plan_phase(params, phase, bars, task, planner, problem=prob).result
