@@ -159,3 +159,37 @@ def test_regression_brachiation_at_movement_horizon():
     assert plan.result.cost == pytest.approx(70.734, rel=1e-3)
     d = gripper_to_bar(plan.result.x[0][-1], 0.42, pr.phases[0].dynamics.params.robot)
     assert d == pytest.approx(0.0228, abs=5e-4)
+
+
+@pytest.mark.parametrize("gauss_newton", [True, False], ids=["gauss-newton", "exact"])
+def test_compiled_costs_equal_the_reference_cost_functions(gauss_newton, rng):
+    """The compiled batch paths of the planner's costs (``h``, its derivatives, φ and its
+    derivatives; one call per batch in the line search and linearisation) equal the readable
+    reference functions of :mod:`brachiation_env.costs` (rel. 1e-13: same formulas, same
+    order; measured bit-identical except φ's matmul order, 2e-16)."""
+    from agents.brachiation.problem import BrachiationRunningCost
+    from brachiation_env.costs import (
+        running_cost_derivatives,
+        running_cost_terms,
+        target_cost_derivatives,
+        target_cost_terms,
+    )
+
+    params = true_params()
+    sub = params.subsystem(1)
+    w = CostWeights()
+    x, u = random_states(rng, 300), random_commands(rng, 300)
+    rc = BrachiationRunningCost(w, sub.maccepa, gauss_newton)
+    t = running_cost_terms(x, u, w, sub.maccepa)
+    np.testing.assert_allclose(rc.h(x, u), t["effort"] + t["tension"], rtol=1e-13)
+    for got, want in zip(
+        rc.h_derivatives(x, u), running_cost_derivatives(x, u, w, sub.maccepa, gauss_newton)
+    ):
+        np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-13 * np.abs(want).max())
+    c = GripperTargetCost(0.42, w.terminal, sub.robot)
+    t = target_cost_terms(x, c.y_target, c.q_diag, c.robot)
+    np.testing.assert_allclose(c.phi(x), t["position"] + t["velocity"], rtol=1e-13)
+    g, h = c.phi_derivatives(x)
+    g_ref, h_ref = target_cost_derivatives(x, c.y_target, c.q_diag, c.robot)
+    np.testing.assert_allclose(g, g_ref, rtol=1e-13, atol=1e-13 * np.abs(g_ref).max())
+    np.testing.assert_allclose(h, h_ref, rtol=1e-13, atol=1e-13 * np.abs(h_ref).max())

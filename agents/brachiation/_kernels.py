@@ -7,6 +7,11 @@
 * :func:`rk4_step_jacobians` composes the compiled ``f, f_x, f_u``
   (:func:`brachiation_env._kernels.eval_state`) at the four RK4 stages with the one chain rule
   (:func:`agents.control._kernels.rk4_chain`), knot by knot without temporaries.
+* :func:`running_cost_values` and :func:`target_cost_values`: the values of ``h`` and of the
+  gripper-target cost φ/ψ for a batch in one call (the line search evaluates them on every
+  trial rollout); the same formulas, in the same order, as
+  :func:`brachiation_env.costs.running_cost_terms` and
+  :func:`brachiation_env.costs.target_cost_terms` (tested against them).
 """
 
 from __future__ import annotations
@@ -73,3 +78,118 @@ def rk4_step_jacobians(x, u, p, h, d_dt, A, B):  # pragma: no cover - compiled
             h, k[0], a[0], b[0], k[1], a[1], b[1], k[2], a[2], b[2], k[3], a[3], b[3],
             d_dt[q], A[q], B[q], work,
         )  # fmt: skip
+
+
+@njit(**_JIT)
+def running_cost_values(x, u, effort, w_tension, mp, out):  # pragma: no cover - compiled
+    """``h = uᵀR1u + R2 F²`` per row (SPEC §7); ``mp`` = (κ, B, C, r_d) of the MACCEPA.
+
+    F = κ (A + r_d qm2 − (C − B)), A = √(B² + C² − 2BC cos φ), φ = qm1 − q2 (SPEC §3).
+    """
+    kap, b, c, rd = mp[0], mp[1], mp[2], mp[3]
+    bc = b * c
+    for i in range(x.shape[0]):
+        phi = x[i, 4] - x[i, 1]
+        a = np.sqrt(b**2 + c**2 - 2 * bc * np.cos(phi))
+        beta = rd * x[i, 5] - (c - b)
+        tension = kap * (a + beta)
+        out[i] = (u[i, 0] ** 2 * effort[0] + u[i, 1] ** 2 * effort[1]) + w_tension * tension**2
+
+
+@njit(**_JIT)
+def target_cost_values(x, y_target, q, l1, l2, out):  # pragma: no cover - compiled
+    """``(y − y*)ᵀ Q (y − y*)`` per row, ``y = [r(q); J(q) dq]`` the free gripper (SPEC §1, §7)."""
+    for i in range(x.shape[0]):
+        q1, q12 = x[i, 0], x[i, 0] + x[i, 1]
+        s1, c1, s12, c12 = np.sin(q1), np.cos(q1), np.sin(q12), np.cos(q12)
+        j01 = l2 * c12
+        j00 = l1 * c1 + j01
+        j11 = l2 * s12
+        j10 = l1 * s1 + j11
+        e0 = l1 * s1 + l2 * s12 - y_target[0]
+        e1 = -l1 * c1 - l2 * c12 - y_target[1]
+        e2 = j00 * x[i, 2] + j01 * x[i, 3] - y_target[2]
+        e3 = j10 * x[i, 2] + j11 * x[i, 3] - y_target[3]
+        out[i] = (e0**2 * q[0] + e1**2 * q[1]) + (e2**2 * q[2] + e3**2 * q[3])
+
+
+@njit(**_JIT)
+def running_cost_derivatives_into(
+    x, u, effort, w_tension, mp, gauss_newton, hx, hu, hxx, hux, huu
+):  # pragma: no cover - compiled
+    """``(h_x, h_u, h_xx, h_ux, h_uu)`` of ``h`` per row, written into the outputs.
+
+    As :func:`brachiation_env.costs.running_cost_derivatives`: F depends on x only through
+    φ = qm1 − q2 (rows 1, 4) and qm2 (row 5); ``h_xx = 2 R2 (F_x F_xᵀ + F F_xx)``, the second
+    term dropped when ``gauss_newton``.
+    """
+    kap, b, c, rd = mp[0], mp[1], mp[2], mp[3]
+    bc = b * c
+    r2 = 2 * w_tension
+    idx = (1, 4, 5)
+    hx[:] = 0.0
+    hxx[:] = 0.0
+    hux[:] = 0.0
+    huu[:] = 0.0
+    g = np.zeros(3)
+    for i in range(x.shape[0]):
+        phi = x[i, 4] - x[i, 1]
+        sphi, cphi = np.sin(phi), np.cos(phi)
+        a = np.sqrt(b**2 + c**2 - 2 * bc * cphi)
+        tension = kap * (a + (rd * x[i, 5] - (c - b)))
+        dphi = kap * bc * sphi / a
+        g[0], g[1], g[2] = -dphi, dphi, kap * rd
+        for p in range(3):
+            hx[i, idx[p]] = r2 * tension * g[p]
+            for q in range(3):
+                hxx[i, idx[p], idx[q]] = r2 * g[p] * g[q]
+        if not gauss_newton:
+            d2 = r2 * tension * (kap * (bc * cphi / a - (bc * sphi) ** 2 / a**3))
+            hxx[i, 1, 1] += d2
+            hxx[i, 4, 4] += d2
+            hxx[i, 1, 4] -= d2
+            hxx[i, 4, 1] -= d2
+        for j in range(2):
+            hu[i, j] = 2 * effort[j] * u[i, j]
+            huu[i, j, j] = 2 * effort[j]
+
+
+@njit(**_JIT)
+def target_cost_derivatives_into(x, y_target, q, l1, l2, grad, hess):  # pragma: no cover
+    """Gradient ``2 Yᵀ Q (y − y*)`` and Gauss-Newton Hessian ``2 Yᵀ Q Y`` per row (Y = ∂y/∂x).
+
+    As :func:`brachiation_env.costs.target_cost_derivatives`; Y has nonzeros in the columns of
+    (q1, q2, dq1, dq2) only (:func:`brachiation_env.dynamics.gripper_state_jacobian`).
+    """
+    grad[:] = 0.0
+    hess[:] = 0.0
+    e = np.empty(4)
+    jy = np.zeros((4, 4))
+    for i in range(x.shape[0]):
+        q1, q12 = x[i, 0], x[i, 0] + x[i, 1]
+        dq1, w = x[i, 2], x[i, 2] + x[i, 3]
+        s1, c1, s12, c12 = np.sin(q1), np.cos(q1), np.sin(q12), np.cos(q12)
+        j01 = l2 * c12
+        j00 = l1 * c1 + j01
+        j11 = l2 * s12
+        j10 = l1 * s1 + j11
+        e[0] = l1 * s1 + l2 * s12 - y_target[0]
+        e[1] = -l1 * c1 - l2 * c12 - y_target[1]
+        e[2] = j00 * x[i, 2] + j01 * x[i, 3] - y_target[2]
+        e[3] = j10 * x[i, 2] + j11 * x[i, 3] - y_target[3]
+        jy[0, 0], jy[0, 1], jy[1, 0], jy[1, 1] = j00, j01, j10, j11
+        jy[2, 2], jy[2, 3], jy[3, 2], jy[3, 3] = j00, j01, j10, j11
+        jy[2, 0] = -l1 * s1 * dq1 - l2 * s12 * w
+        jy[2, 1] = -l2 * s12 * w
+        jy[3, 0] = l1 * c1 * dq1 + l2 * c12 * w
+        jy[3, 1] = l2 * c12 * w
+        for a in range(4):
+            acc = 0.0
+            for k in range(4):
+                acc += jy[k, a] * q[k] * e[k]
+            grad[i, a] = 2 * acc
+            for b in range(4):
+                acc = 0.0
+                for k in range(4):
+                    acc += jy[k, a] * q[k] * jy[k, b]
+                hess[i, a, b] = 2 * acc

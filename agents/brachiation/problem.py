@@ -218,21 +218,44 @@ class BrachiationRunningCost:
         self.weights = weights
         self.maccepa = maccepa
         self.gauss_newton = gauss_newton
+        self._effort = np.array(weights.effort, dtype=float)
+        m = maccepa
+        self._mp = np.array([m.spring_constant, m.lever_length, m.pin_displacement, m.drum_radius])
 
     def h_terms(self, x: Array, u: Array) -> dict[str, Array]:
         """``{"effort": ..., "tension": ...}``."""
         return running_cost_terms(x, u, self.weights, self.maccepa)
 
     def h(self, x: Array, u: Array) -> Array:
-        """Cost density."""
-        terms = self.h_terms(x, u)
-        return cast(Array, sum(terms[k] for k in RUNNING_TERMS))
+        """Cost density (a batch in one compiled call; the sum of :meth:`h_terms`)."""
+        xb, ub = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
+        if xb.ndim != 2 or ub.ndim != 2 or xb.shape[0] != ub.shape[0]:
+            terms = self.h_terms(x, u)
+            return cast(Array, sum(terms[k] for k in RUNNING_TERMS))
+        out = np.empty(xb.shape[0])
+        _rollout_kernels.running_cost_values(
+            np.ascontiguousarray(xb), np.ascontiguousarray(ub), self._effort,
+            float(self.weights.tension), self._mp, out,
+        )  # fmt: skip
+        return out
 
     def h_derivatives(self, x: Array, u: Array) -> RunningCostDerivatives:
-        """All derivatives (batched)."""
-        return RunningCostDerivatives(
-            *running_cost_derivatives(x, u, self.weights, self.maccepa, self.gauss_newton)
-        )
+        """All derivatives (batched; a batch in one compiled call)."""
+        xb, ub = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
+        if xb.ndim != 2 or ub.ndim != 2 or xb.shape[0] != ub.shape[0]:
+            return RunningCostDerivatives(
+                *running_cost_derivatives(x, u, self.weights, self.maccepa, self.gauss_newton)
+            )
+        n, nx, nu = xb.shape[0], xb.shape[1], ub.shape[1]
+        out = RunningCostDerivatives(
+            np.empty((n, nx)), np.empty((n, nu)), np.empty((n, nx, nx)),
+            np.empty((n, nu, nx)), np.empty((n, nu, nu)),
+        )  # fmt: skip
+        _rollout_kernels.running_cost_derivatives_into(
+            np.ascontiguousarray(xb), np.ascontiguousarray(ub), self._effort,
+            float(self.weights.tension), self._mp, bool(self.gauss_newton), *out,
+        )  # fmt: skip
+        return out
 
 
 class GripperTargetCost:
@@ -249,15 +272,24 @@ class GripperTargetCost:
         self.y_target = target_vector(self.interval)
         self.q_diag = tuple(float(q) for q in q_diag)
         self.robot = robot
+        self._q = np.array(self.q_diag, dtype=float)
+        self._l1, self._l2 = float(robot.link1.length), float(robot.link2.length)
 
     def phi_terms(self, x: Array) -> dict[str, Array]:
         """``{"position": ..., "velocity": ...}``."""
         return target_cost_terms(x, self.y_target, self.q_diag, self.robot)
 
     def phi(self, x: Array) -> Array:
-        """Cost value (float for one state, ``(N,)`` for a batch)."""
-        t = self.phi_terms(x)
-        return t["position"] + t["velocity"]
+        """Cost value (float for one state, ``(N,)`` for a batch in one compiled call)."""
+        xb = np.asarray(x, dtype=float)
+        if xb.ndim != 2:
+            t = self.phi_terms(x)
+            return t["position"] + t["velocity"]
+        out = np.empty(xb.shape[0])
+        _rollout_kernels.target_cost_values(
+            np.ascontiguousarray(xb), self.y_target, self._q, self._l1, self._l2, out
+        )
+        return out
 
     def phi_x(self, x: Array) -> Array:
         """Gradient."""
@@ -268,8 +300,18 @@ class GripperTargetCost:
         return target_cost_derivatives(x, self.y_target, self.q_diag, self.robot)[1]
 
     def phi_derivatives(self, x: Array) -> tuple[Array, Array]:
-        """``(phi_x, phi_xx)`` from one evaluation (the solver's optional hook, types.py)."""
-        return target_cost_derivatives(x, self.y_target, self.q_diag, self.robot)
+        """``(phi_x, phi_xx)`` from one compiled evaluation (the solver's optional hook, types.py)."""
+        xb = np.asarray(x, dtype=float)
+        single = xb.ndim == 1
+        xb = np.ascontiguousarray(xb.reshape(-1, xb.shape[-1]) if xb.ndim else xb)
+        if xb.ndim != 2 or xb.shape[1] != 8:
+            return target_cost_derivatives(x, self.y_target, self.q_diag, self.robot)
+        n = xb.shape[0]
+        grad, hess = np.empty((n, 8)), np.empty((n, 8, 8))
+        _rollout_kernels.target_cost_derivatives_into(
+            xb, self.y_target, self._q, self._l1, self._l2, grad, hess
+        )
+        return (grad[0], hess[0]) if single else (grad, hess)
 
 
 class GraspTransition:
