@@ -138,6 +138,38 @@ def composite_iteration(params, n_iter: int, n_fields: int = 150, passes: int = 
     print(f"ratio composite / nominal: {ratio:.2f} (goal <= 3)")
 
 
+def trained_composite_iteration(models: str, n_iter: int) -> None:
+    """The same iteration on the LWPR models a real run trained, beside the nominal model.
+
+    ``models`` holds ``lwpr_phase<j>.npz`` (e.g. the ``multi/`` folder of ``brachiation
+    reproduce``).
+    """
+    from pathlib import Path
+
+    from agents.brachiation.learning import make_composite
+    from agents.learning.lwpr import LWPR
+    from brachiation_env.params import nominal_params
+
+    nominal = multi_phase_problem(nominal_params(), settings=TaskSettings())
+    phases = []
+    for j, ph in enumerate(nominal.phases):
+        lw = LWPR.load(Path(models) / f"lwpr_phase{j}.npz")
+        phases.append(dataclasses.replace(ph, dynamics=make_composite(j, lwpr=lw)))
+    problem = dataclasses.replace(nominal, phases=tuple(phases))
+    fields = [ph.dynamics.residual.num_rfs.tolist() for ph in problem.phases]
+    t_nom = time_iterations(nominal, n_iter)
+    t_comp = time_iterations(problem, n_iter)
+    print()
+    print(f"composite model with the trained models of {models} (receptive fields {fields}):")
+    for name, t in (("nominal model", t_nom), ("composite model", t_comp)):
+        print(
+            f"  {name:<18} linearize {t['t_linearize']:.2f} backward {t['t_backward']:.2f} "
+            f"line search {t['t_line_search']:.2f} total {t['total']:.2f} ms, "
+            f"{t['rollouts']:.1f} rollouts, {t['t_line_search'] / max(t['rollouts'], 1.0):.2f} ms/rollout"
+        )
+    print(f"  ratio composite / nominal: {t_comp['total'] / t_nom['total']:.2f} (goal <= 3)")
+
+
 def _true_step(x, u, phase):
     from brachiation_env import _kernels
     from brachiation_env.hybrid import task_phases
@@ -153,6 +185,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer iterations, no full solve")
     ap.add_argument("--workers", type=int, default=2, help="multi-start worker processes")
+    ap.add_argument(
+        "--models", default=None,
+        help="folder with lwpr_phase<j>.npz of a real run (e.g. reproduce's multi/): also time "
+        "the composite iteration on those trained models",
+    )  # fmt: skip
     args = ap.parse_args()
     warnings.simplefilter("ignore")
     params = true_params()
@@ -186,6 +223,8 @@ def main() -> None:
             f"{t['t_line_search']:>12.2f} {t['total']:>7.2f} {'<= 4':>6} {t['rollouts']:>9.1f}"
         )
     composite_iteration(params, n_iter)
+    if args.models is not None:
+        trained_composite_iteration(args.models, n_iter)
     if args.quick:
         return
 

@@ -475,19 +475,21 @@ def test_learn_cli_trust_weight_option():
 
 def test_trust_region_only_on_the_trust_phases():
     """``LearningSettings.trust_phases``: the recipe's trust region (ρ0 = 1, never below it)
-    is on for the swing-up and off (ρ0 = 0, the paper's loop) for the brachiations; every
-    other loop knob and the seed pass through; unknown kinds are refused."""
+    is on for the phase kinds listed (default: both) and off (ρ0 = 0, the paper's loop) for
+    the others; every other loop knob and the seed pass through; unknown kinds are refused."""
     import dataclasses
 
     from agents.brachiation.learning import LearningSettings, phase_loop
 
     s = LearningSettings()
     assert s.loop.trust_weight == 1.0 and s.loop.trust_bounds == (1.0, 1e3)
-    swing, brach = phase_loop(s, 0, seed=4), phase_loop(s, 1, seed=5)
-    assert swing == dataclasses.replace(s.loop, seed=4)
+    assert s.trust_phases == ("swing-up", "brachiation")
+    assert phase_loop(s, 0, seed=4) == dataclasses.replace(s.loop, seed=4)
+    assert phase_loop(s, 2, seed=5) == dataclasses.replace(s.loop, seed=5)
+    swing_only = dataclasses.replace(s, trust_phases=("swing-up",))
+    assert phase_loop(swing_only, 0, seed=4) == dataclasses.replace(s.loop, seed=4)
+    brach = phase_loop(swing_only, 1, seed=5)
     assert brach == dataclasses.replace(s.loop, seed=5, trust_weight=0.0)
-    both = dataclasses.replace(s, trust_phases=("swing-up", "brachiation"))
-    assert phase_loop(both, 2).trust_weight == 1.0
     with pytest.raises(ValueError, match="trust_phases"):
         LearningSettings(trust_phases=("walk",))
 

@@ -183,7 +183,9 @@ def test_compiled_costs_equal_the_reference_cost_functions(gauss_newton, rng):
     t = running_cost_terms(x, u, w, sub.maccepa)
     np.testing.assert_allclose(rc.h(x, u), t["effort"] + t["tension"], rtol=1e-13)
     for got, want in zip(
-        rc.h_derivatives(x, u), running_cost_derivatives(x, u, w, sub.maccepa, gauss_newton)
+        rc.h_derivatives(x, u),
+        running_cost_derivatives(x, u, w, sub.maccepa, gauss_newton),
+        strict=True,
     ):
         np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-13 * np.abs(want).max())
     c = GripperTargetCost(0.42, w.terminal, sub.robot)

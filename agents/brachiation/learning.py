@@ -156,7 +156,8 @@ class LearningSettings:
             metric of that study (30, 3000, 100, 100, 300, 10): twice the fields (first
             brachiation, Δm −0.15, 8 episodes: 283 vs 148) and the nMSE on the true optimum
             2.4e-5 instead of 1.6e-4 (Δm −0.20: 5.6e-5 after 6; second brachiation 7.7e-5;
-            swing-up 9.8e-4 after 8 episodes with 845 fields).
+            swing-up 9.8e-4 after 8 episodes with 845 fields). With the single metric the
+            nMSE stayed 1.7e-4 / 3.0e-4 / 1.1e-4 (first, second brachiation, Δm −0.20).
         w_gen, init_alpha, penalty, diag_only: LWPR settings (SPEC §10).
         init_lambda, final_lambda, add_threshold, update_D: LWPR's forgetting schedule, its
             test for adding a PLS projection and whether the metric adapts. With the
@@ -204,11 +205,13 @@ class LearningSettings:
             the distance from the data in the units the model's receptive fields see it.
         trust_phases: Phase kinds (``"swing-up"``, ``"brachiation"``) whose loop uses the
             trust region (``loop.trust_*``); the others plan as the paper (``trust_weight``
-            0). Default: the swing-up only — the 4-s pumping movement is where a re-plan
-            leaves the data; the 0.7-s brachiations converge in 1-2 episodes at most Δm and
-            their single-seed errors moved both ways with it (first brachiation, seed 0: Δm
-            −0.15 1.46 vs 1.50 mm, −0.20 3.10 vs 2.06 mm (ρ floor 1e-3: 1.48), +0.30 0.63 vs
-            1.97 mm, 6 episodes either way; second brachiation −0.15 0.72 vs 0.77 mm).
+            0). Default: both kinds. With the doubled LWPR metric and ``min_episodes`` the
+            brachiations' re-plans after a miss wandered off too (first brachiation, Δm
+            +0.30, seed 0: 17.5, 34.9, 74.3, 36.4 mm without, 17.5, 22.4, 9.0, 44.0, 0.85 mm
+            with; Δm −0.15 0.20 vs 0.19 mm, nMSE 4.5e-5 vs 8.4e-5; −0.20 0.21 vs 0.48 mm,
+            7.0e-5 vs 8.0e-5; second brachiation 0.12 vs 0.13 mm; the movement run failed
+            its grasps without (4.6 mm) and held them with (0.88 mm)). Before those changes
+            the brachiations planned without it (their errors moved both ways with it).
     """
 
     loop: ILQGLDSettings = field(default_factory=_default_ilqgld)
@@ -242,7 +245,7 @@ class LearningSettings:
     warm_from_nominal: bool = True
     optimum_planner: PlannerSettings | None = field(default_factory=_default_optimum_planner)
     trust_scales: tuple[float, ...] = NORM_IN[:8]
-    trust_phases: tuple[str, ...] = ("swing-up",)
+    trust_phases: tuple[str, ...] = ("swing-up", "brachiation")
 
     def __post_init__(self) -> None:
         bad = [k for k in self.trust_phases if k not in PHASE_KINDS]
