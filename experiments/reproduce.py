@@ -65,6 +65,8 @@ HELP = "every iLQG-LD experiment of the paper's §4 with a report (paper vs ours
 SWEEP_MASS_CHANGES: tuple[float, ...] = tuple(round(-0.40 + 0.05 * i, 2) for i in range(21))
 SWEEP_TASKS = ("swing-up", "brachiation-1", "brachiation-2")
 EPS_T = 0.04
+#: The issue's error goal after learning [m] (the loop's ``goal``).
+GOAL_M = 0.002
 
 
 @dataclass(frozen=True)
@@ -364,7 +366,8 @@ def report(
             f"{not_run if r is None else ('—' if nm is None else f'{nm:.1e}')} | {name}/ |"
         )
     eps = [
-        f"{n}: {results[n]['phases'][0]['ilqgld_episodes']} (first within ε_T: {_first_success(results[n])})"
+        f"{n}: {results[n]['phases'][0]['ilqgld_episodes']} (first within ε_T: "
+        f"{_first_success(results[n])}, within 2 mm: {_first_success(results[n], GOAL_M)})"
         for n in ("brachiation-1", "dm-0.20", "dm+0.30")
         if n in results
     ]

@@ -40,8 +40,14 @@ def _chol(H, idx, nf):  # pragma: no cover - compiled
 @njit(**_JIT)
 def _chol_solve(C, b):  # pragma: no cover - compiled
     """Solve (C Cᵀ) y = b for a 1-D b."""
-    n = b.shape[0]
-    y = np.empty(n)
+    y = np.empty(b.shape[0])
+    _chol_solve_into(C, b, y, b.shape[0])
+    return y
+
+
+@njit(**_JIT)
+def _chol_solve_into(C, b, y, n):  # pragma: no cover - compiled
+    """Solve (C Cᵀ) y = b on the first ``n`` entries of ``b`` and ``y`` (no allocation)."""
     for i in range(n):
         t = b[i]
         for k in range(i):
@@ -52,7 +58,6 @@ def _chol_solve(C, b):  # pragma: no cover - compiled
         for k in range(i + 1, n):
             t -= C[k, i] * y[k]
         y[i] = t / C[i, i]
-    return y
 
 
 @njit(**_JIT)
@@ -108,6 +113,8 @@ def box_qp_kernel(
     grad = np.empty(n)
     search = np.empty(n)
     xc = np.empty(n)
+    b = np.empty(n)
+    y = np.empty(n)
     n_iter = 0
     finished = False
     for it in range(1, max_iter + 1):
@@ -161,7 +168,6 @@ def box_qp_kernel(
             finished = True
             break
         # Newton step on the free dimensions, clamped ones fixed
-        b = np.empty(nf)
         for a in range(nf):
             i = idx[a]
             t = g[i]
@@ -169,7 +175,7 @@ def box_qp_kernel(
                 if clamped[j]:
                     t += H[i, j] * x[j]
             b[a] = t
-        y = _chol_solve(C, b)
+        _chol_solve_into(C, b, y, nf)
         for i in range(n):
             search[i] = 0.0
         for a in range(nf):
@@ -253,6 +259,8 @@ def backward_kernel(
     lo = np.empty(m)
     hi = np.empty(m)
     K = np.empty((m, n))
+    rhs = np.empty(m)
+    ysol = np.empty(m)
     for j in range(P - 1, -1, -1):
         if j < P - 1:
             # switch j+1 between phase j and j+1:
@@ -368,13 +376,12 @@ def backward_kernel(
                 for b in range(n):
                     K[a, b] = 0.0
             if res != 6 and nf > 0:
-                rhs = np.empty(nf)
                 for b in range(n):
                     for a in range(nf):
                         rhs[a] = -Quxr[idx[a], b]
-                    y = _chol_solve(C, rhs)
+                    _chol_solve_into(C, rhs, ysol, nf)
                     for a in range(nf):
-                        K[idx[a], b] = y[a]
+                        K[idx[a], b] = ysol[a]
             for a in range(m):
                 for b in range(n):
                     L[k, a, b] = K[a, b]
