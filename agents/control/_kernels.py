@@ -18,15 +18,18 @@ _JIT = {"cache": True, "nogil": True}
 
 
 @njit(**_JIT)
-def _chol(H, idx, nf):  # pragma: no cover - compiled
-    """Lower Cholesky factor of H[idx[:nf]][:, idx[:nf]]; (C, ok)."""
-    C = np.zeros((nf, nf))
+def _chol_into(H, idx, nf, C):  # pragma: no cover - compiled
+    """Lower Cholesky factor of H[idx[:nf]][:, idx[:nf]] into ``C[:nf, :nf]``.
+
+    Writes the lower triangle only (the upper one is not touched); False if the block is not
+    positive definite.
+    """
     for j in range(nf):
         s = H[idx[j], idx[j]]
         for k in range(j):
             s -= C[j, k] * C[j, k]
         if not (s > 0.0) or not np.isfinite(s):
-            return C, False
+            return False
         d = math.sqrt(s)
         C[j, j] = d
         for i in range(j + 1, nf):
@@ -34,7 +37,7 @@ def _chol(H, idx, nf):  # pragma: no cover - compiled
             for k in range(j):
                 t -= C[i, k] * C[j, k]
             C[i, j] = t / d
-    return C, True
+    return True
 
 
 @njit(**_JIT)
@@ -82,39 +85,80 @@ def box_qp_kernel(
     H[idx[:nf], idx[:nf]] of the last factorisation.
     """
     n = g.shape[0]
-    x = np.empty(n)
+    x, free, idx, C, work = _qp_workspace(n)
+    result, nf, n_iter = box_qp_into(
+        H, g, lower, upper, x0, max_iter, min_grad, min_rel_improve, step_dec, min_step,
+        armijo, x, free, idx, C, work,
+    )  # fmt: skip
+    factor = np.zeros((nf, nf))
+    for i in range(nf):
+        for j in range(i + 1):
+            factor[i, j] = C[i, j]
+    return x, result, free, factor, idx, nf, n_iter
+
+
+@njit(**_JIT)
+def _qp_workspace(n):  # pragma: no cover - compiled
+    """Buffers of :func:`box_qp_into` for an n-dimensional QP: x, free, idx, C, work."""
+    return (
+        np.empty(n), np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.int64), np.empty((n, n)),
+        np.empty((6, n)),
+    )  # fmt: skip
+
+
+@njit(**_JIT)
+def box_qp_into(
+    H,
+    g,
+    lower,
+    upper,
+    x0,
+    max_iter,
+    min_grad,
+    min_rel_improve,
+    step_dec,
+    min_step,
+    armijo,
+    x,
+    free,
+    idx,
+    C,
+    work,
+):  # pragma: no cover - compiled
+    """:func:`box_qp_kernel` into caller buffers (no allocation); returns (result, nf, n_iter).
+
+    Writes x, the free set ``free``, ``idx[:nf]`` and the Cholesky factor of the free block in
+    ``C[:nf, :nf]`` (lower triangle); ``work`` is a (6, n) scratch array.
+    """
+    n = g.shape[0]
+    clamped = work[0]
+    grad, search, xc, b, y = work[1], work[2], work[3], work[4], work[5]
     for i in range(n):
         xi = min(max(x0[i], lower[i]), upper[i])
         if not np.isfinite(xi):
             xi = min(max(0.0, lower[i]), upper[i])
         x[i] = xi
-    free = np.ones(n, dtype=np.bool_)
-    clamped = np.zeros(n, dtype=np.bool_)
-    idx = np.arange(n)
+    for i in range(n):
+        free[i] = True
+        clamped[i] = 0.0
+        idx[i] = i
     nf = n
-    C = np.zeros((0, 0))
     # no finite bound: plain Newton step
     unbounded = True
     for i in range(n):
         if np.isfinite(lower[i]) or np.isfinite(upper[i]):
             unbounded = False
     if unbounded:
-        C, ok = _chol(H, idx, n)
-        if not ok:
-            return x, -1, free, C, idx, nf, 0
-        y = _chol_solve(C, g)
+        if not _chol_into(H, idx, n, C):
+            return -1, nf, 0
+        _chol_solve_into(C, g, y, n)
         for i in range(n):
             x[i] = -y[i]
-        return x, 3, free, C, idx, nf, 0
+        return 3, nf, 0
 
     result = 0
     value = _qp_value(H, g, x)
     oldvalue = 0.0
-    grad = np.empty(n)
-    search = np.empty(n)
-    xc = np.empty(n)
-    b = np.empty(n)
-    y = np.empty(n)
     n_iter = 0
     finished = False
     for it in range(1, max_iter + 1):
@@ -154,7 +198,7 @@ def box_qp_kernel(
                 if free[i]:
                     idx[nf] = i
                     nf += 1
-            C, ok = _chol(H, idx, nf)
+            ok = _chol_into(H, idx, nf, C)
             if not ok:
                 result = -1
                 finished = True
@@ -205,7 +249,7 @@ def box_qp_kernel(
         value = vc
     if not finished and result == 0:
         result = 1
-    return x, result, free, C, idx, nf, n_iter
+    return result, nf, n_iter
 
 
 @njit(**_JIT)
@@ -261,6 +305,7 @@ def backward_kernel(
     K = np.empty((m, n))
     rhs = np.empty(m)
     ysol = np.empty(m)
+    lk, free, idx, C, qp_work = _qp_workspace(m)
     for j in range(P - 1, -1, -1):
         if j < P - 1:
             # switch j+1 between phase j and j+1:
@@ -355,19 +400,10 @@ def backward_kernel(
             for a in range(m):
                 lo[a] = umin[a] - u[k, a]
                 hi[a] = umax[a] - u[k, a]
-            lk, res, free, C, idx, nf, _ = box_qp_kernel(
-                QuuF,
-                Qu,
-                lo,
-                hi,
-                l_warm[k],
-                qp_max_iter,
-                qp_min_grad,
-                qp_min_rel,
-                qp_step_dec,
-                qp_min_step,
-                qp_armijo,
-            )
+            res, nf, _ = box_qp_into(
+                QuuF, Qu, lo, hi, l_warm[k], qp_max_iter, qp_min_grad, qp_min_rel,
+                qp_step_dec, qp_min_step, qp_armijo, lk, free, idx, C, qp_work,
+            )  # fmt: skip
             if res < 1:
                 return l, L, dV, k, Vx, Vxx
             # feedback gains on the free dimensions only (eq. 18)
