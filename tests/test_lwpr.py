@@ -355,6 +355,34 @@ def test_prediction_tables_equal_the_rf_arrays(options, cutoff):
         assert m._rf_int[0, : m.num_rfs[0], _k.FULL].all()
 
 
+def test_activation_window_predicts_as_the_full_scan():
+    """With >= WINDOW_MIN_RFS trustworthy fields the tables predict through the activation
+    window (a binary search on the key input's sorted centres, active fields summed in field
+    order); reference: the kernel over the RF arrays (_lwpr_kernels.predict_batch), bit for
+    bit, at the cutoff (window) and at cutoff 0 (no window: every field is active)."""
+    from agents.learning import _lwpr_kernels as _k
+
+    X, y = cross_stream(4000, seed=4)
+    m = LWPR(2, 1, **{**CROSS_SETTINGS, "init_D": np.diag([4000.0, 400.0])})
+    m.update(X, y)
+    m.update(X, y)
+    tabs = m._prediction_tables()
+    assert tabs[0][0] >= _k.WINDOW_MIN_RFS, tabs[0]
+    assert tabs[6][0, 0] == 0  # the key input: the narrow one, where the centres spread most
+    G = np.concatenate([cross_grid()[0][::3], X[:300]])
+    for cutoff in (CUTOFF, 0.0):
+        ref_y, ref_J = np.empty((len(G), 1)), np.empty((len(G), 1, 2))
+        _k.predict_batch(
+            G, m.norm_in, m.norm_out, m._rf_mat, m._rf_vec, m._rf_scal, m._rf_int, m._num_rfs,
+            0, cutoff, 2, ref_y, np.empty((0, 1)), ref_J,
+        )  # fmt: skip
+        yj, J = m.predict_J(G, cutoff)
+        np.testing.assert_array_equal(yj, ref_y)
+        np.testing.assert_array_equal(J, ref_J)
+        np.testing.assert_array_equal(m.predict(G, cutoff), ref_y)
+    assert np.count_nonzero(J) > len(G)
+
+
 def test_determinism():
     X, y = cross_stream(1500, seed=5)
     a = LWPR(2, 1, **CROSS_SETTINGS)

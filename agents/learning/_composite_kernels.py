@@ -47,7 +47,7 @@ STEP_FN = types.FunctionType(types.void(_F1, _F1, _F1, _f8, _i8, _b1, _F1, _F2, 
     types.void(
         STEP_FN, _F1, _i8, _F2, _F3, _F2, _F3, _F1, _F1, _f8, _b1,
         _I1, _I1, _I1, _f8,
-        _F1, _F1, _I1, _F3, _F3, _F3, _F4, _I2, _i8, _f8,
+        _F1, _F1, _I1, _F3, _F3, _F3, _F4, _I2, _I2, _F3, _i8, _f8,
         _F3, _F3,
     ),
     cache=True,
@@ -56,7 +56,8 @@ STEP_FN = types.FunctionType(types.void(_F1, _F1, _F1, _f8, _i8, _b1, _F1, _F2, 
 def rollout_feedback(
     step_fn, p, substeps, x0, uff, xbar, gains, umin, umax, dt, rk4,
     inputs, rows, coupled, coupling,
-    norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, kernel, cutoff,
+    norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order, tab_key,
+    kernel, cutoff,
     X, U,
 ):  # fmt: skip  # pragma: no cover - compiled
     """Closed-loop rollout of a batch of feedback laws through the composite step.
@@ -103,8 +104,9 @@ def rollout_feedback(
                 zq[j] = zfull[inputs[j]] / norm_in[j]
             step_fn(X[k, a], U[k, a], p, dt, substeps, rk4, X[k + 1, a], scratch, dummy)
             _lk.predict_tab_point(
-                zq, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, kernel,
-                cutoff, qmax, False, y, jac, qs, act_t, act_w, act_dw, act_y, xt, g,
+                zq, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order,
+                tab_key, kernel, cutoff, qmax, False, y, jac, qs, act_t, act_w, act_dw, act_y,
+                xt, g,
             )  # fmt: skip
             for o in range(n_out):
                 X[k + 1, a, rows[o]] += dt * y[o]
@@ -115,7 +117,7 @@ def rollout_feedback(
 @njit(
     types.void(
         _F2, _F2, _I1, _F2, _F2,
-        _F1, _F1, _I1, _F3, _F3, _F3, _F4, _I2, _i8, _f8,
+        _F1, _F1, _I1, _F3, _F3, _F3, _F4, _I2, _I2, _F3, _i8, _f8,
         _F2, _F3, _F3, _F2, _F3, _F3,
     ),
     cache=True,
@@ -123,7 +125,8 @@ def rollout_feedback(
 )  # fmt: skip
 def residual_jacobians(
     x, u, inputs, Pm, Q,
-    norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, kernel, cutoff,
+    norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order, tab_key,
+    kernel, cutoff,
     d_dt, A, B, d_dt_out, A_out, B_out,
 ):  # fmt: skip  # pragma: no cover - compiled
     """The residual's part of the composite step's Jacobians (eqs. 12, 14-15), every knot.
@@ -163,8 +166,8 @@ def residual_jacobians(
         for j in range(n_in):
             zq[j] = zfull[inputs[j]] / norm_in[j]
         _lk.predict_tab_point(
-            zq, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, kernel,
-            cutoff, qmax, True, y, J, qs, act_t, act_w, act_dw, act_y, xt, g,
+            zq, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order,
+            tab_key, kernel, cutoff, qmax, True, y, J, qs, act_t, act_w, act_dw, act_y, xt, g,
         )  # fmt: skip
         for o in range(n_out):
             for j in range(n_in):

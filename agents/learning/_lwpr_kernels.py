@@ -752,6 +752,19 @@ def predict_batch(
 #   tab_lin  (n_out, T, 2 n + 1)        beta0, slope (n), mean_x (n): the local linear model
 #   tab_D    (n_out, F, n, n)           D of the RFs with a full metric (F >= 1 slots)
 #   tab_full (n_out, T)                 slot of the RF in tab_D if its metric is full, else -1
+#   tab_order (n_out, T + 1) int        [d, 0]: the key input j* (-1: no window, scan every
+#                                       RF); then the RF indices t sorted by their centre on j*
+#   tab_key  (n_out, T + 1, 2 n)        [d, 0, 0]: min over RFs of D_{j*j*}; then, in that
+#                                       sorted order, each RF's centre (n) and diagonal of D
+#                                       (n), contiguous, so the window is read sequentially
+# The window: q >= D_{j*j*} (x_{j*} − c_{j*})² for a diagonal metric, so only RFs with
+# |x_{j*} − c_{j*}| <= sqrt(qmax / min D_{j*j*}) can be active; a binary search in tab_key
+# finds them (j* is the input where the centres spread most in units of that half-width: on
+# the brachiator's swing-up model ~12 % of the RFs instead of all 888). The active RFs are
+# then summed in RF order, so the prediction is bit for bit the scan's. Below WINDOW_MIN_RFS
+# trustworthy RFs the vectorised scan of all of them is as fast (brachiator, predict_J per
+# point: 134 RFs 1.0 µs scan vs 1.4 µs window; 888 RFs 10.7 µs vs 4.0 µs).
+WINDOW_MIN_RFS = 256
 TAB_BETA0 = 0
 TAB_SLOPE = 1  # slope_j at TAB_SLOPE + j, mean_x_j at TAB_SLOPE + n + j
 
@@ -795,13 +808,108 @@ def build_tables(rf_mat, rf_vec, rf_scal, rf_int, num_rfs):
                         tab_D[d, f, j, ll] = rf_mat[d, k, D, j, ll]
                 f += 1
             t += 1
-    return tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full
+    tab_order, tab_key = _window_tables(tab_n, tab_c, tab_d, n_full)
+    return tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order, tab_key
+
+
+@njit(cache=True)
+def _window_tables(tab_n, tab_c, tab_d, n_full):
+    """``tab_order`` and ``tab_key`` of the activation window (see the layout above)."""
+    n_out, n, T = tab_c.shape
+    tab_order = np.zeros((n_out, T + 1), np.int64)
+    tab_key = np.zeros((n_out, T + 1, 2 * n))
+    for d in range(n_out):
+        Td = tab_n[d]
+        tab_order[d, 0] = -1
+        if Td < WINDOW_MIN_RFS or n_full[d] > 0:
+            continue
+        best = 0.0
+        for j in range(n):
+            dmin = tab_d[d, j, 0]
+            mean = 0.0
+            for t in range(Td):
+                dmin = min(dmin, tab_d[d, j, t])
+                mean += tab_c[d, j, t]
+            mean /= Td
+            var = 0.0
+            for t in range(Td):
+                var += (tab_c[d, j, t] - mean) ** 2
+            score = math.sqrt(var / Td * dmin) if dmin > 0.0 else 0.0
+            if score > best:
+                best = score
+                tab_order[d, 0] = j
+                tab_key[d, 0, 0] = dmin
+        j = tab_order[d, 0]
+        if j < 0:
+            continue
+        order = np.argsort(tab_c[d, j, :Td], kind="mergesort")
+        for a in range(Td):
+            t = order[a]
+            tab_order[d, 1 + a] = t
+            for i in range(n):
+                tab_key[d, 1 + a, i] = tab_c[d, i, t]
+                tab_key[d, 1 + a, n + i] = tab_d[d, i, t]
+    return tab_order, tab_key
+
+
+@njit(cache=True, inline="always")
+def _bisect(keys, d, j, lo, hi, v, right):
+    """First a in [lo, hi) with ``keys[d, a, j]`` (sorted in a) > v (``right``) or >= v."""
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if keys[d, mid, j] < v or (right and keys[d, mid, j] == v):
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@njit(cache=True, inline="always")
+def _predict_tail(
+    d, x, norm_in, norm_out, tab_c, tab_d, tab_lin, tab_D, tab_full, jac, out_y, out_J,
+    act_t, act_w, act_dw, act_y, xt, g, cnt, W, S,
+):  # fmt: skip
+    """Output d of :func:`predict_tab_point` from its active RFs.
+
+    ``act_*[:cnt]`` in RF order, with their sums W = Σ w and S = Σ w y.
+    """
+    n = x.shape[0]
+    if cnt == 0:
+        out_y[d] = 0.0
+        if jac:
+            for j in range(n):
+                out_J[d, j] = 0.0
+        return
+    yhat = S / W
+    out_y[d] = yhat * norm_out[d]
+    if jac:
+        # grad y = sum_k (w_k b_k + (y_k - y) grad w_k) / W, grad w_k = 2 w'(q) D_k xt
+        for j in range(n):
+            g[j] = 0.0
+        for a in range(cnt):
+            t = act_t[a]
+            w = act_w[a]
+            c2 = 2.0 * act_dw[a] * (act_y[a] - yhat)
+            for j in range(n):
+                xt[j] = x[j] - tab_c[d, j, t]
+            f = tab_full[d, t]
+            if f >= 0:
+                for j in range(n):
+                    acc = 0.0
+                    for ll in range(n):
+                        acc += tab_D[d, f, j, ll] * xt[ll]
+                    g[j] += w * tab_lin[d, t, TAB_SLOPE + j] + c2 * acc
+            else:
+                for j in range(n):
+                    g[j] += w * tab_lin[d, t, TAB_SLOPE + j] + c2 * (tab_d[d, j, t] * xt[j])
+        for j in range(n):
+            out_J[d, j] = g[j] / W * norm_out[d] / norm_in[j]
 
 
 @njit(cache=True, inline="always")
 def predict_tab_point(
-    x, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, kernel, cutoff, qmax,
-    jac, out_y, out_J, qs, act_t, act_w, act_dw, act_y, xt, g,
+    x, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order, tab_key,
+    kernel, cutoff, qmax, jac, out_y, out_J, qs, act_t, act_w, act_dw, act_y, xt, g,
 ):  # fmt: skip
     """Prediction (and Jacobian if ``jac``) at one normalised point x from the tables.
 
@@ -814,11 +922,60 @@ def predict_tab_point(
     same order as :func:`_quad_limited`, so the same q wherever that one does not stop early,
     and where it stops, q > qmax here too because the terms are >= 0); full metrics take
     :func:`_quad`. The tables are indexed element by element: an array view costs a
-    reference-count increment and decrement, which once dominated the scan.
+    reference-count increment and decrement, which once dominated the scan. An output with an
+    activation window (``tab_order[d, 0] >= 0``, see the table layout) scans only the RFs
+    inside it, with the same q per RF and the same sums in RF order.
     """
     n = x.shape[0]
     for d in range(tab_n.shape[0]):
         T = tab_n[d]
+        j0 = tab_order[d, 0]
+        hw = math.sqrt(qmax / tab_key[d, 0, 0]) if j0 >= 0 else math.inf
+        if hw < math.inf:
+            # the window (layout above), widened by a relative 1e-9 against rounding; the
+            # exact test q <= qmax follows
+            hw = hw * (1.0 + 1e-9) + 1e-300
+            lo = _bisect(tab_key, d, j0, 1, T + 1, x[j0] - hw, False)
+            hi = _bisect(tab_key, d, j0, lo, T + 1, x[j0] + hw, True)
+            cnt = 0
+            for a in range(lo, hi):
+                q = 0.0
+                for j in range(n):
+                    r = x[j] - tab_key[d, a, j]
+                    q += r * (tab_key[d, a, n + j] * r)
+                if q > qmax:
+                    continue
+                t = tab_order[d, a]
+                w, dwdq, _ = _kernel(q, kernel)
+                if w > cutoff:
+                    yk = tab_lin[d, t, TAB_BETA0]
+                    for j in range(n):
+                        yk += tab_lin[d, t, TAB_SLOPE + j] * (
+                            x[j] - tab_lin[d, t, TAB_SLOPE + n + j]
+                        )
+                    # insert in RF order (few are active), so the sums run as the scan's
+                    i = cnt
+                    while i > 0 and act_t[i - 1] > t:
+                        act_t[i] = act_t[i - 1]
+                        act_w[i] = act_w[i - 1]
+                        act_dw[i] = act_dw[i - 1]
+                        act_y[i] = act_y[i - 1]
+                        i -= 1
+                    act_t[i] = t
+                    act_w[i] = w
+                    act_dw[i] = dwdq
+                    act_y[i] = yk
+                    cnt += 1
+            W = 0.0
+            S = 0.0
+            for a in range(cnt):
+                W += act_w[a]
+                S += act_w[a] * act_y[a]
+            _predict_tail(
+                d, x, norm_in, norm_out, tab_c, tab_d, tab_lin, tab_D, tab_full, jac, out_y,
+                out_J, act_t, act_w, act_dw, act_y, xt, g, cnt, W, S,
+            )  # fmt: skip
+            continue
         for t in range(T):
             qs[t] = 0.0
         for j in range(n):
@@ -858,42 +1015,16 @@ def predict_tab_point(
                 cnt += 1
                 W += w
                 S += w * yk
-        if cnt == 0:
-            out_y[d] = 0.0
-            if jac:
-                for j in range(n):
-                    out_J[d, j] = 0.0
-            continue
-        yhat = S / W
-        out_y[d] = yhat * norm_out[d]
-        if jac:
-            # grad y = sum_k (w_k b_k + (y_k - y) grad w_k) / W, grad w_k = 2 w'(q) D_k xt
-            for j in range(n):
-                g[j] = 0.0
-            for a in range(cnt):
-                t = act_t[a]
-                w = act_w[a]
-                c2 = 2.0 * act_dw[a] * (act_y[a] - yhat)
-                for j in range(n):
-                    xt[j] = x[j] - tab_c[d, j, t]
-                f = tab_full[d, t]
-                if f >= 0:
-                    for j in range(n):
-                        acc = 0.0
-                        for ll in range(n):
-                            acc += tab_D[d, f, j, ll] * xt[ll]
-                        g[j] += w * tab_lin[d, t, TAB_SLOPE + j] + c2 * acc
-                else:
-                    for j in range(n):
-                        g[j] += w * tab_lin[d, t, TAB_SLOPE + j] + c2 * (tab_d[d, j, t] * xt[j])
-            for j in range(n):
-                out_J[d, j] = g[j] / W * norm_out[d] / norm_in[j]
+        _predict_tail(
+            d, x, norm_in, norm_out, tab_c, tab_d, tab_lin, tab_D, tab_full, jac, out_y, out_J,
+            act_t, act_w, act_dw, act_y, xt, g, cnt, W, S,
+        )  # fmt: skip
 
 
 @njit(cache=True)
 def predict_tab_batch(
-    X, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, kernel, cutoff, jac,
-    out_y, out_J,
+    X, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order, tab_key,
+    kernel, cutoff, jac, out_y, out_J,
 ):  # fmt: skip
     """:func:`predict_batch` modes 0 (``jac`` False) and 2 (True) from the prediction tables."""
     N, n = X.shape
@@ -912,7 +1043,7 @@ def predict_tab_batch(
         for j in range(n):
             x[j] = X[i, j] / norm_in[j]
         predict_tab_point(
-            x, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, kernel, cutoff,
-            qmax, jac, out_y[i], out_J[i] if jac else dummy, qs, act_t, act_w, act_dw, act_y,
-            xt, g,
+            x, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order,
+            tab_key, kernel, cutoff, qmax, jac, out_y[i], out_J[i] if jac else dummy, qs, act_t,
+            act_w, act_dw, act_y, xt, g,
         )  # fmt: skip

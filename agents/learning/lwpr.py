@@ -49,9 +49,11 @@ KERNELS: dict[str, int] = {"Gaussian": 0, "BiSquare": 1}
 
 _MIN_CAPACITY = 16
 
-#: The prediction tables (tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full) of
+#: The prediction tables (tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order, tab_key) of
 #: :func:`agents.learning._lwpr_kernels.build_tables`.
-_Tables = tuple[NDArray[np.int64], Array, Array, Array, Array, NDArray[np.int64]]
+_Tables = tuple[
+    NDArray[np.int64], Array, Array, Array, Array, NDArray[np.int64], NDArray[np.int64], Array
+]  # the last two: the activation window (tab_order, tab_key)
 
 T = TypeVar("T")
 
@@ -375,7 +377,8 @@ class LWPR:
     def kernel_state(self) -> tuple[Any, ...]:
         """The arrays the compiled prediction reads, for fused kernels (private layout).
 
-        Returns ``(norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, kernel_id)``,
+        Returns ``(norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order,
+        tab_key, kernel_id)``,
         the prediction tables as :func:`agents.learning._lwpr_kernels.predict_tab_point` takes
         them (built from the RF arrays once per model change, returned without copying).
         Valid until the next :meth:`update`.
