@@ -195,3 +195,10 @@ def test_compiled_costs_equal_the_reference_cost_functions(gauss_newton, rng):
     g_ref, h_ref = target_cost_derivatives(x, c.y_target, c.q_diag, c.robot)
     np.testing.assert_allclose(g, g_ref, rtol=1e-13, atol=1e-13 * np.abs(g_ref).max())
     np.testing.assert_allclose(h, h_ref, rtol=1e-13, atol=1e-13 * np.abs(h_ref).max())
+    # a bad shape never reaches the compiled kernels (no bounds checks there): a clear error
+    for call in (
+        lambda: rc.h(x[:, :4], u), lambda: rc.h_derivatives(x, np.zeros((300, 3))),
+        lambda: c.phi(x[:, :5]), lambda: c.phi_derivatives(x[:, :7]),
+    ):  # fmt: skip
+        with pytest.raises(ValueError, match="must have shape"):
+            call()

@@ -203,6 +203,11 @@ class BrachiatorDynamics:
         return f"BrachiatorDynamics(link1_mass={self.params.robot.link1.mass})"
 
 
+def _batch_of(x: Array, u: Array) -> bool:
+    """A batch of states ``(N, 8)`` with commands ``(N, 2)`` (the compiled costs' input)."""
+    return x.ndim == 2 and u.ndim == 2 and x.shape[1:] == (8,) and u.shape == (x.shape[0], 2)
+
+
 class BrachiationRunningCost:
     """``h = uᵀR1u + R2F²`` (SPEC §7) as a :class:`agents.control.types.RunningCost`.
 
@@ -229,7 +234,7 @@ class BrachiationRunningCost:
     def h(self, x: Array, u: Array) -> Array:
         """Cost density (a batch in one compiled call; the sum of :meth:`h_terms`)."""
         xb, ub = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
-        if xb.ndim != 2 or ub.ndim != 2 or xb.shape[0] != ub.shape[0]:
+        if not _batch_of(xb, ub):  # not a clean batch: the validating reference
             terms = self.h_terms(x, u)
             return cast(Array, sum(terms[k] for k in RUNNING_TERMS))
         out = np.empty(xb.shape[0])
@@ -242,7 +247,7 @@ class BrachiationRunningCost:
     def h_derivatives(self, x: Array, u: Array) -> RunningCostDerivatives:
         """All derivatives (batched; a batch in one compiled call)."""
         xb, ub = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
-        if xb.ndim != 2 or ub.ndim != 2 or xb.shape[0] != ub.shape[0]:
+        if not _batch_of(xb, ub):  # not a clean batch: the validating reference
             return RunningCostDerivatives(
                 *running_cost_derivatives(x, u, self.weights, self.maccepa, self.gauss_newton)
             )
@@ -282,7 +287,7 @@ class GripperTargetCost:
     def phi(self, x: Array) -> Array:
         """Cost value (float for one state, ``(N,)`` for a batch in one compiled call)."""
         xb = np.asarray(x, dtype=float)
-        if xb.ndim != 2:
+        if xb.ndim != 2 or xb.shape[1] != 8:  # one state or a bad shape: the reference
             t = self.phi_terms(x)
             return t["position"] + t["velocity"]
         out = np.empty(xb.shape[0])
