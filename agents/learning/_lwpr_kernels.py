@@ -763,7 +763,7 @@ def predict_batch(
 # the brachiator's swing-up model ~12 % of the RFs instead of all 888). The active RFs are
 # then summed in RF order, so the prediction is bit for bit the scan's. Below WINDOW_MIN_RFS
 # trustworthy RFs the vectorised scan of all of them is as fast (brachiator, predict_J per
-# point: 134 RFs 1.0 µs scan vs 1.4 µs window; 888 RFs 10.7 µs vs 4.0 µs).
+# point: 134 RFs 1.0 µs scan vs 1.4 µs window; 888 RFs 10.7 µs vs 2.7 µs).
 WINDOW_MIN_RFS = 256
 TAB_BETA0 = 0
 TAB_SLOPE = 1  # slope_j at TAB_SLOPE + j, mean_x_j at TAB_SLOPE + n + j
