@@ -96,21 +96,33 @@ def running_cost_values(x, u, effort, w_tension, mp, out):  # pragma: no cover -
         out[i] = (u[i, 0] ** 2 * effort[0] + u[i, 1] ** 2 * effort[1]) + w_tension * tension**2
 
 
+@njit(**_JIT, inline="always")
+def _gripper_error(x, y_target, l1, l2, e):  # pragma: no cover - compiled
+    """``e = y − y*`` of one state, ``y = [r(q); J(q) dq]`` the free gripper (SPEC §1).
+
+    Returns ``(s1, c1, s12, c12, j00, j01, j10, j11)``: the sines and cosines of q1 and q1 + q2
+    and the gripper Jacobian J(q), for the derivatives.
+    """
+    q1, q12 = x[0], x[0] + x[1]
+    s1, c1, s12, c12 = np.sin(q1), np.cos(q1), np.sin(q12), np.cos(q12)
+    j01 = l2 * c12
+    j00 = l1 * c1 + j01
+    j11 = l2 * s12
+    j10 = l1 * s1 + j11
+    e[0] = l1 * s1 + l2 * s12 - y_target[0]
+    e[1] = -l1 * c1 - l2 * c12 - y_target[1]
+    e[2] = j00 * x[2] + j01 * x[3] - y_target[2]
+    e[3] = j10 * x[2] + j11 * x[3] - y_target[3]
+    return s1, c1, s12, c12, j00, j01, j10, j11
+
+
 @njit(**_JIT)
 def target_cost_values(x, y_target, q, l1, l2, out):  # pragma: no cover - compiled
     """``(y − y*)ᵀ Q (y − y*)`` per row, ``y = [r(q); J(q) dq]`` the free gripper (SPEC §1, §7)."""
+    e = np.empty(4)
     for i in range(x.shape[0]):
-        q1, q12 = x[i, 0], x[i, 0] + x[i, 1]
-        s1, c1, s12, c12 = np.sin(q1), np.cos(q1), np.sin(q12), np.cos(q12)
-        j01 = l2 * c12
-        j00 = l1 * c1 + j01
-        j11 = l2 * s12
-        j10 = l1 * s1 + j11
-        e0 = l1 * s1 + l2 * s12 - y_target[0]
-        e1 = -l1 * c1 - l2 * c12 - y_target[1]
-        e2 = j00 * x[i, 2] + j01 * x[i, 3] - y_target[2]
-        e3 = j10 * x[i, 2] + j11 * x[i, 3] - y_target[3]
-        out[i] = (e0**2 * q[0] + e1**2 * q[1]) + (e2**2 * q[2] + e3**2 * q[3])
+        _gripper_error(x[i], y_target, l1, l2, e)
+        out[i] = (e[0] ** 2 * q[0] + e[1] ** 2 * q[1]) + (e[2] ** 2 * q[2] + e[3] ** 2 * q[3])
 
 
 @njit(**_JIT)
@@ -166,17 +178,8 @@ def target_cost_derivatives_into(x, y_target, q, l1, l2, grad, hess):  # pragma:
     e = np.empty(4)
     jy = np.zeros((4, 4))
     for i in range(x.shape[0]):
-        q1, q12 = x[i, 0], x[i, 0] + x[i, 1]
+        s1, c1, s12, c12, j00, j01, j10, j11 = _gripper_error(x[i], y_target, l1, l2, e)
         dq1, w = x[i, 2], x[i, 2] + x[i, 3]
-        s1, c1, s12, c12 = np.sin(q1), np.cos(q1), np.sin(q12), np.cos(q12)
-        j01 = l2 * c12
-        j00 = l1 * c1 + j01
-        j11 = l2 * s12
-        j10 = l1 * s1 + j11
-        e[0] = l1 * s1 + l2 * s12 - y_target[0]
-        e[1] = -l1 * c1 - l2 * c12 - y_target[1]
-        e[2] = j00 * x[i, 2] + j01 * x[i, 3] - y_target[2]
-        e[3] = j10 * x[i, 2] + j11 * x[i, 3] - y_target[3]
         jy[0, 0], jy[0, 1], jy[1, 0], jy[1, 1] = j00, j01, j10, j11
         jy[2, 2], jy[2, 3], jy[3, 2], jy[3, 3] = j00, j01, j10, j11
         jy[2, 0] = -l1 * s1 * dq1 - l2 * s12 * w
