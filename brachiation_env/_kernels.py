@@ -41,11 +41,16 @@ _JIT = {"cache": True, "nogil": True, "fastmath": False}
 
 @njit(**_JIT)
 def maccepa(q2, qm1, qm2, p):  # pragma: no cover - compiled
-    """MACCEPA torque, stiffness, tension and partials (SPEC §3).
+    """MACCEPA torque, stiffness, tension and partials (SPEC §3), from the packed parameters.
 
     Returns (tau, K, F, dtau_dqm2, dF_dphi, d2F_dphi2), with phi = qm1 - q2.
     """
-    kappa, b, c, rd = p[P_KAPPA], p[P_B], p[P_C], p[P_RD]
+    return maccepa_of(q2, qm1, qm2, p[P_KAPPA], p[P_B], p[P_C], p[P_RD])
+
+
+@njit(**_JIT, inline="always")
+def maccepa_of(q2, qm1, qm2, kappa, b, c, rd):  # pragma: no cover - compiled
+    """:func:`maccepa` from κ, B, C and r_d (e.g. the planner's cost kernels)."""
     phi = qm1 - q2
     sp, cp = math.sin(phi), math.cos(phi)
     bc = b * c

@@ -20,7 +20,7 @@ import numpy as np
 from numba import njit
 
 from agents.control._kernels import feedback_law, rk4_chain
-from brachiation_env._kernels import eval_state, step_into
+from brachiation_env._kernels import eval_state, maccepa_of, step_into
 
 _JIT = {"cache": True, "nogil": True}
 
@@ -84,15 +84,10 @@ def rk4_step_jacobians(x, u, p, h, d_dt, A, B):  # pragma: no cover - compiled
 def running_cost_values(x, u, effort, w_tension, mp, out):  # pragma: no cover - compiled
     """``h = uᵀR1u + R2 F²`` per row (SPEC §7); ``mp`` = (κ, B, C, r_d) of the MACCEPA.
 
-    F = κ (A + r_d qm2 − (C − B)), A = √(B² + C² − 2BC cos φ), φ = qm1 − q2 (SPEC §3).
+    F is the spring tension of :func:`brachiation_env._kernels.maccepa_of` (SPEC §3).
     """
-    kap, b, c, rd = mp[0], mp[1], mp[2], mp[3]
-    bc = b * c
     for i in range(x.shape[0]):
-        phi = x[i, 4] - x[i, 1]
-        a = np.sqrt(b**2 + c**2 - 2 * bc * np.cos(phi))
-        beta = rd * x[i, 5] - (c - b)
-        tension = kap * (a + beta)
+        tension = maccepa_of(x[i, 1], x[i, 4], x[i, 5], mp[0], mp[1], mp[2], mp[3])[2]
         out[i] = (u[i, 0] ** 2 * effort[0] + u[i, 1] ** 2 * effort[1]) + w_tension * tension**2
 
 
@@ -135,8 +130,6 @@ def running_cost_derivatives_into(
     φ = qm1 − q2 (rows 1, 4) and qm2 (row 5); ``h_xx = 2 R2 (F_x F_xᵀ + F F_xx)``, the second
     term dropped when ``gauss_newton``.
     """
-    kap, b, c, rd = mp[0], mp[1], mp[2], mp[3]
-    bc = b * c
     r2 = 2 * w_tension
     idx = (1, 4, 5)
     hx[:] = 0.0
@@ -145,18 +138,16 @@ def running_cost_derivatives_into(
     huu[:] = 0.0
     g = np.zeros(3)
     for i in range(x.shape[0]):
-        phi = x[i, 4] - x[i, 1]
-        sphi, cphi = np.sin(phi), np.cos(phi)
-        a = np.sqrt(b**2 + c**2 - 2 * bc * cphi)
-        tension = kap * (a + (rd * x[i, 5] - (c - b)))
-        dphi = kap * bc * sphi / a
-        g[0], g[1], g[2] = -dphi, dphi, kap * rd
+        _, _, tension, _, dphi, d2phi = maccepa_of(
+            x[i, 1], x[i, 4], x[i, 5], mp[0], mp[1], mp[2], mp[3]
+        )
+        g[0], g[1], g[2] = -dphi, dphi, mp[0] * mp[3]  # ∂F/∂(q2, qm1, qm2)
         for p in range(3):
             hx[i, idx[p]] = r2 * tension * g[p]
             for q in range(3):
                 hxx[i, idx[p], idx[q]] = r2 * g[p] * g[q]
         if not gauss_newton:
-            d2 = r2 * tension * (kap * (bc * cphi / a - (bc * sphi) ** 2 / a**3))
+            d2 = r2 * tension * d2phi
             hxx[i, 1, 1] += d2
             hxx[i, 4, 4] += d2
             hxx[i, 1, 4] -= d2

@@ -41,14 +41,6 @@ def _chol_into(H, idx, nf, C):  # pragma: no cover - compiled
 
 
 @njit(**_JIT)
-def _chol_solve(C, b):  # pragma: no cover - compiled
-    """Solve (C Cᵀ) y = b for a 1-D b."""
-    y = np.empty(b.shape[0])
-    _chol_solve_into(C, b, y, b.shape[0])
-    return y
-
-
-@njit(**_JIT)
 def _chol_solve_into(C, b, y, n):  # pragma: no cover - compiled
     """Solve (C Cᵀ) y = b on the first ``n`` entries of ``b`` and ``y`` (no allocation)."""
     for i in range(n):
@@ -85,10 +77,10 @@ def box_qp_kernel(
     H[idx[:nf], idx[:nf]] of the last factorisation.
     """
     n = g.shape[0]
-    x, free, idx, C, work = _qp_workspace(n)
+    x, free, clamped, idx, C, work = _qp_workspace(n)
     result, nf, n_iter = box_qp_into(
         H, g, lower, upper, x0, max_iter, min_grad, min_rel_improve, step_dec, min_step,
-        armijo, x, free, idx, C, work,
+        armijo, x, free, clamped, idx, C, work,
     )  # fmt: skip
     factor = np.zeros((nf, nf))
     for i in range(nf):
@@ -99,10 +91,10 @@ def box_qp_kernel(
 
 @njit(**_JIT)
 def _qp_workspace(n):  # pragma: no cover - compiled
-    """Buffers of :func:`box_qp_into` for an n-dimensional QP: x, free, idx, C, work."""
+    """Buffers of :func:`box_qp_into` for an n-dimensional QP: x, free, clamped, idx, C, work."""
     return (
-        np.empty(n), np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.int64), np.empty((n, n)),
-        np.empty((6, n)),
+        np.empty(n), np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_),
+        np.empty(n, dtype=np.int64), np.empty((n, n)), np.empty((5, n)),
     )  # fmt: skip
 
 
@@ -121,18 +113,18 @@ def box_qp_into(
     armijo,
     x,
     free,
+    clamped,
     idx,
     C,
     work,
 ):  # pragma: no cover - compiled
     """:func:`box_qp_kernel` into caller buffers (no allocation); returns (result, nf, n_iter).
 
-    Writes x, the free set ``free``, ``idx[:nf]`` and the Cholesky factor of the free block in
-    ``C[:nf, :nf]`` (lower triangle); ``work`` is a (6, n) scratch array.
+    Writes x, the free and clamped sets, ``idx[:nf]`` and the Cholesky factor of the free
+    block in ``C[:nf, :nf]`` (lower triangle); ``work`` is a (5, n) scratch array.
     """
     n = g.shape[0]
-    clamped = work[0]
-    grad, search, xc, b, y = work[1], work[2], work[3], work[4], work[5]
+    grad, search, xc, b, y = work[0], work[1], work[2], work[3], work[4]
     for i in range(n):
         xi = min(max(x0[i], lower[i]), upper[i])
         if not np.isfinite(xi):
@@ -140,7 +132,7 @@ def box_qp_into(
         x[i] = xi
     for i in range(n):
         free[i] = True
-        clamped[i] = 0.0
+        clamped[i] = False
         idx[i] = i
     nf = n
     # no finite bound: plain Newton step
@@ -305,7 +297,7 @@ def backward_kernel(
     K = np.empty((m, n))
     rhs = np.empty(m)
     ysol = np.empty(m)
-    lk, free, idx, C, qp_work = _qp_workspace(m)
+    lk, free, clamped, idx, C, qp_work = _qp_workspace(m)
     for j in range(P - 1, -1, -1):
         if j < P - 1:
             # switch j+1 between phase j and j+1:
@@ -402,7 +394,7 @@ def backward_kernel(
                 hi[a] = umax[a] - u[k, a]
             res, nf, _ = box_qp_into(
                 QuuF, Qu, lo, hi, l_warm[k], qp_max_iter, qp_min_grad, qp_min_rel,
-                qp_step_dec, qp_min_step, qp_armijo, lk, free, idx, C, qp_work,
+                qp_step_dec, qp_min_step, qp_armijo, lk, free, clamped, idx, C, qp_work,
             )  # fmt: skip
             if res < 1:
                 return l, L, dV, k, Vx, Vxx

@@ -252,8 +252,9 @@ class ProximalRunningCost:
         self.weight = float(weight)
         self.ref = np.zeros((self.n_steps, sc.shape[0]))
         self.ref[: ref.shape[0]] = ref
-        self.mask = np.zeros(self.n_steps)
-        self.mask[: ref.shape[0]] = 1.0
+        # ρ w_k per knot: ρ where the anchor has a state, 0 past the end of a short episode
+        self.knot_weight = np.zeros(self.n_steps)
+        self.knot_weight[: ref.shape[0]] = self.weight
         self.w2 = 1.0 / sc**2  # diag(S⁻²)
 
     def _deviation(self, x: Array) -> tuple[Array, Array]:
@@ -267,7 +268,7 @@ class ProximalRunningCost:
             )
         na = rows // self.n_steps
         d = (x.reshape(self.n_steps, na, -1) - self.ref[:, None, :]).reshape(rows, -1)
-        w = np.broadcast_to((self.mask * self.weight)[:, None], (self.n_steps, na)).reshape(rows)
+        w = np.broadcast_to(self.knot_weight[:, None], (self.n_steps, na)).reshape(rows)
         return d, w
 
     def _trust(self, x: Array) -> Array:
