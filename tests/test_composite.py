@@ -214,3 +214,126 @@ def test_agents_learning_imports_no_robot():
                 if n.startswith(("brachiation_env", "agents.brachiation"))
             ]
     assert not bad, bad
+
+
+# --- feature inputs: the nominal model's accelerations ----------------------------------------
+FEATURES = (2, 3)
+FEATURE_INPUTS = (0, 1, 2, 3, 10, 11)  # (q, dq, ã) of z = (x; u; f̃(x, u)[2:4])
+FEATURE_NORM = np.concatenate([NORM_IN, [80.0, 200.0]])[list(FEATURE_INPUTS)]
+
+
+@pytest.mark.parametrize("sub", [1, 2])
+def test_mass_error_is_linear_in_the_nominal_acceleration(sub):
+    """The premise of the feature inputs: for a mass change of a link the exact residual of the
+    accelerations is ``A(q) ã + c(q, q̇)`` with ``c`` quadratic in q̇ (the change of the
+    Coriolis and gravity terms), so it depends on the servos and commands only through ã.
+    Checked on the continuous models of both subsystems (sub 2 has the changed link as its
+    link 2, so its Coriolis terms change too) at 5 configurations q, each with 30 random (q̇,
+    servo states, u): the affine least-squares fit in (ã, q̇1², q̇1 q̇2, q̇2²) leaves < 1e-9 of a
+    residual of order 1; the affine fit in the raw inputs (q̇, qm) leaves > 1e-3 (measured
+    8e-3 – 0.2)."""
+    rng = np.random.default_rng(6)
+    nom = BrachiatorDynamics(nominal_params().subsystem(sub))
+    true = BrachiatorDynamics(true_params().subsystem(sub))
+    for _ in range(5):
+        x, u = _samples(rng, 30)
+        x[:, :2] = x[0, :2]  # one configuration q
+        res = true.f(x, u)[:, 2:4] - nom.f(x, u)[:, 2:4]
+        assert np.max(np.abs(res)) > 0.1
+        dq = x[:, 2:4]
+        feats = np.column_stack([nom.f(x, u)[:, 2:4], dq**2, dq[:, 0] * dq[:, 1]])
+        for cols, bound, below in ((feats, 1e-9, True), (x[:, 2:6], 1e-3, False)):
+            design = np.column_stack([cols, np.ones(len(x))])
+            fit = design @ np.linalg.lstsq(design, res, rcond=None)[0]
+            err = np.max(np.abs(fit - res))
+            assert (err < bound) if below else (err > bound), err
+
+
+@pytest.fixture(scope="module")
+def trained_features():
+    rng = np.random.default_rng(7)
+    x, u = _samples(rng, 1500)
+    nom = _nominal()
+    lw = LWPR(6, 2, init_D=3.0, w_gen=0.2, norm_in=FEATURE_NORM)
+    comp = StepResidualDynamics(
+        nom, lw, inputs=FEATURE_INPUTS, features=FEATURES,
+        compiled_step=CompiledStep(_kernels.step_into, nom._packed, f_fn=_kernels.eval_state),
+    )  # fmt: skip
+    y = comp.targets(x, u, _true_step(x, u), DT, "rk4")
+    lw.norm_out = y.std(axis=0)
+    lw.update(comp.z(x, u), y)
+    return comp, x, u
+
+
+def test_feature_inputs_are_the_nominal_accelerations(trained_features):
+    comp, x, u = trained_features
+    z = comp.z(x[:10], u[:10])
+    np.testing.assert_array_equal(z[:, :4], x[:10, :4])
+    np.testing.assert_array_equal(z[:, 4:], comp.nominal.f(x[:10], u[:10])[:, 2:4])
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_feature_jacobians_match_finite_differences(trained_features, fused):
+    """With feature inputs, A and B (the chain rule through f̃_x, f̃_u) against central
+    differences of :meth:`step` (cutoff 0), on the compiled path and the NumPy path."""
+    comp, x, u = trained_features
+    comp = StepResidualDynamics(
+        comp.nominal, comp.residual if fused else _NoKernels(comp.residual), cutoff=0.0,
+        inputs=FEATURE_INPUTS, features=FEATURES, compiled_step=comp.compiled_step,
+    )  # fmt: skip
+    xs, us = x[:5], u[:5]
+    _, A, B = comp.discrete_jacobians(xs, us, DT, "rk4")
+    _, A0, _ = discrete_jacobians(comp.nominal, xs, us, DT, "rk4")
+    assert np.max(np.abs(A - A0)) > 1e-4  # the residual's Jacobian is in there
+    eps = 1e-6
+    for j in range(8):
+        d = np.zeros(8)
+        d[j] = eps
+        fd = (comp.step(xs + d, us, DT, "rk4") - comp.step(xs - d, us, DT, "rk4")) / (2 * eps)
+        np.testing.assert_allclose(A[:, :, j], fd, rtol=1e-5, atol=1e-7)
+    for j in range(2):
+        d = np.zeros(2)
+        d[j] = eps
+        fd = (comp.step(xs, us + d, DT, "rk4") - comp.step(xs, us - d, DT, "rk4")) / (2 * eps)
+        np.testing.assert_allclose(B[:, :, j], fd, rtol=1e-5, atol=1e-7)
+
+
+def test_feature_paths_agree(trained_features):
+    """Compiled Jacobians and rollout with feature inputs equal the NumPy path / knot loop; a
+    composite without ``f_fn`` falls back to the loop."""
+    comp, x, u = trained_features
+    slow = StepResidualDynamics(
+        comp.nominal, _NoKernels(comp.residual), inputs=FEATURE_INPUTS, features=FEATURES
+    )
+    for got, want in zip(
+        comp.discrete_jacobians(x[:200], u[:200], DT, "rk4"),
+        slow.discrete_jacobians(x[:200], u[:200], DT, "rk4"),
+        strict=True,
+    ):
+        np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-13)
+    rng = np.random.default_rng(8)
+    n, na = 40, 3
+    args = (
+        np.repeat(x[:1], na, 0), rng.uniform(-1, 1, (n, na, 2)), rng.normal(0, 0.1, (n + 1, 8)),
+        rng.normal(0, 0.2, (n, 2, 8)), np.array([-np.pi / 2, 0]), np.array([np.pi / 2, np.pi / 2]),
+        DT, "rk4",
+    )  # fmt: skip
+    X, U = comp.rollout_feedback(*args)
+    no_f = StepResidualDynamics(
+        comp.nominal, comp.residual, inputs=FEATURE_INPUTS, features=FEATURES,
+        compiled_step=CompiledStep(_kernels.step_into, comp.nominal._packed),
+    )  # fmt: skip
+    X2, U2 = no_f.rollout_feedback(*args)
+    np.testing.assert_allclose(X, X2, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(U, U2, rtol=0, atol=1e-12)
+    Xn, _ = comp.nominal.rollout_feedback(*args)
+    assert np.max(np.abs(Xn - X)) > 1e-3
+
+
+def test_feature_validation():
+    with pytest.raises(ValueError, match="features must be rows"):
+        StepResidualDynamics(_nominal(), LWPR(6, 2), inputs=FEATURE_INPUTS, features=(8,))
+    with pytest.raises(ValueError, match=r"inputs must index z = \(x; u; f̃\[features\]\) \(0..11\)"):
+        StepResidualDynamics(_nominal(), LWPR(6, 2), inputs=(0, 1, 2, 3, 10, 12), features=(2, 3))
+    with pytest.raises(ValueError, match=r"\(0..9\)"):
+        StepResidualDynamics(_nominal(), LWPR(6, 2), inputs=FEATURE_INPUTS)

@@ -81,6 +81,10 @@ __all__ = [
 #: Input scales of z = (x; u) for LWPR's norm_in (SPEC §10's per-input ranges).
 NORM_IN = (1.0, 5.0, 8.0, 12.0, math.pi, math.pi / 2, 30.0, 30.0, math.pi, math.pi / 2)
 
+#: Scales of the feature inputs, the nominal joint accelerations ã = f̃(x, u)[2:4] [rad/s²]
+#: (their ranges in the learning runs' data: 69-78 and 197-199).
+NORM_FEATURES = (80.0, 200.0)
+
 
 def _default_ilqgld() -> ILQGLDSettings:
     return ILQGLDSettings(
@@ -218,8 +222,9 @@ class LearningSettings:
     target_box: tuple[float, float] = (0.03, 0.02)
     rows: tuple[int, ...] = (2, 3)
     coupled_rows: tuple[int, ...] | None = (0, 1)
-    inputs: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
-    init_D: float | tuple[float, ...] = (60.0, 6000.0, 200.0, 200.0, 600.0, 20.0)
+    features: tuple[int, ...] = (2, 3)
+    inputs: tuple[int, ...] = (0, 1, 2, 3, 10, 11)
+    init_D: float | tuple[float, ...] = (1000.0, 5000.0, 50.0, 10.0, 3.0, 1.5)
     w_gen: float = 0.2
     init_alpha: float = 50.0
     penalty: float = 1e-6
@@ -228,9 +233,9 @@ class LearningSettings:
     final_lambda: float = 0.99
     add_threshold: float = 1.5
     update_D: bool = False
-    norm_in: tuple[float, ...] = NORM_IN
+    norm_in: tuple[float, ...] = NORM_IN + NORM_FEATURES
     pretrain_passes: int = 20
-    episode_passes: int = 10
+    episode_passes: int = 20
     replay: int = 2000
     cutoff: float = 0.001
     optimise_time: bool = False
@@ -286,7 +291,8 @@ def make_composite(
         )  # fmt: skip
     return StepResidualDynamics(
         nom, lwpr, rows=s.rows, coupled_rows=s.coupled_rows, inputs=s.inputs, cutoff=s.cutoff,
-        compiled_step=CompiledStep(_kernels.step_into, sub.packed),
+        compiled_step=CompiledStep(_kernels.step_into, sub.packed, f_fn=_kernels.eval_state),
+        features=s.features,
     )  # fmt: skip
 
 

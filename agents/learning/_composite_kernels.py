@@ -42,10 +42,36 @@ _I1, _I2 = (types.Array(_i8, d, "C") for d in (1, 2))
 #: processes (every process recompiled, and the cache index could fail to save).
 STEP_FN = types.FunctionType(types.void(_F1, _F1, _F1, _f8, _i8, _b1, _F1, _F2, _F2))
 
+#: The nominal continuous model's type: ``f_fn(x, u, p, fout, fx, fu, jac)`` writes f̃(x, u)
+#: into ``fout`` and, if ``jac``, its nonzero Jacobian entries into the zero-initialised ``fx``
+#: (n, n) and ``fu`` (n, m) (e.g. :func:`brachiation_env._kernels.eval_state`). Used for the
+#: residual's feature inputs f̃(x, u)[features]; :func:`no_f` when there are none.
+F_FN = types.FunctionType(types.void(_F1, _F1, _F1, _F1, _F2, _F2, _b1))
+
+
+@njit(types.void(_F1, _F1, _F1, _F1, _F2, _F2, _b1), cache=True, nogil=True)
+def no_f(x, u, p, fout, fx, fu, jac):  # pragma: no cover - compiled
+    """The :data:`F_FN` of a composite model without feature inputs (never called)."""
+
+
+@njit(inline="always")
+def _fill_z(x, u, f_fn, p, features, zfull, fbuf, fx, fu, jac):  # pragma: no cover - compiled
+    """``zfull = (x; u; f̃(x, u)[features])``; f̃ (and its Jacobian if ``jac``) into the buffers."""
+    n, m = x.shape[0], u.shape[0]
+    for j in range(n):
+        zfull[j] = x[j]
+    for j in range(m):
+        zfull[n + j] = u[j]
+    if features.shape[0]:
+        f_fn(x, u, p, fbuf, fx, fu, jac)
+        for j in range(features.shape[0]):
+            zfull[n + m + j] = fbuf[features[j]]
+
 
 @njit(
     types.void(
         STEP_FN, _F1, _i8, _F2, _F3, _F2, _F3, _F1, _F1, _f8, _b1,
+        F_FN, _I1,
         _I1, _I1, _I1, _f8,
         _F1, _F1, _I1, _F3, _F3, _F3, _F4, _I2, _I2, _F3, _i8, _f8,
         _F3, _F3,
@@ -55,6 +81,7 @@ STEP_FN = types.FunctionType(types.void(_F1, _F1, _F1, _f8, _i8, _b1, _F1, _F2, 
 )  # fmt: skip
 def rollout_feedback(
     step_fn, p, substeps, x0, uff, xbar, gains, umin, umax, dt, rk4,
+    f_fn, features,
     inputs, rows, coupled, coupling,
     norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order, tab_key,
     kernel, cutoff,
@@ -67,7 +94,8 @@ def rollout_feedback(
     (× coupling Δt²) to row ``coupled[o]``.
 
     Shapes: ``x0`` (na, n), ``uff`` (N, na, m), ``xbar`` (N + 1, n), ``gains`` (N, m, n);
-    ``inputs`` (n_in,) indexes z = (x; u); the LWPR prediction tables as
+    ``inputs`` (n_in,) indexes z = (x; u; f̃(x, u)[features]) (``f_fn`` is f̃ with the
+    parameters ``p``, see :data:`F_FN`); the LWPR prediction tables as
     :func:`agents.learning._lwpr_kernels.predict_tab_point`; writes ``X`` (N + 1, na, n) and
     ``U`` (N, na, m).
     """
@@ -80,7 +108,8 @@ def rollout_feedback(
     zq = np.empty(n_in)
     y = np.empty(n_out)
     jac = np.empty((0, n_in))
-    zfull = np.empty(n + m)
+    zfull = np.empty(n + m + features.shape[0])
+    fbuf = np.empty(n)
     kmax = _lk._kmax(tab_n)
     qs = np.empty(kmax)
     act_t = np.empty(kmax, np.int64)
@@ -96,10 +125,7 @@ def rollout_feedback(
     for k in range(n_steps):
         for a in range(na):
             feedback_law(uff[k, a], gains[k], X[k, a], xbar[k], umin, umax, U[k, a])
-            for j in range(n):
-                zfull[j] = X[k, a, j]
-            for j in range(m):
-                zfull[n + j] = U[k, a, j]
+            _fill_z(X[k, a], U[k, a], f_fn, p, features, zfull, fbuf, dummy, dummy, False)
             for j in range(n_in):
                 zq[j] = zfull[inputs[j]] / norm_in[j]
             step_fn(X[k, a], U[k, a], p, dt, substeps, rk4, X[k + 1, a], scratch, dummy)
@@ -117,6 +143,7 @@ def rollout_feedback(
 @njit(
     types.void(
         _F2, _F2, _I1, _F2, _F2,
+        F_FN, _F1, _I1,
         _F1, _F1, _I1, _F3, _F3, _F3, _F4, _I2, _I2, _F3, _i8, _f8,
         _F2, _F3, _F3, _F2, _F3, _F3,
     ),
@@ -125,6 +152,7 @@ def rollout_feedback(
 )  # fmt: skip
 def residual_jacobians(
     x, u, inputs, Pm, Q,
+    f_fn, p, features,
     norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order, tab_key,
     kernel, cutoff,
     d_dt, A, B, d_dt_out, A_out, B_out,
@@ -132,7 +160,9 @@ def residual_jacobians(
     """The residual's part of the composite step's Jacobians (eqs. 12, 14-15), every knot.
 
     With the LWPR prediction ŷ and Jacobian J = ∂ŷ/∂z at z = (x; u)[inputs] (scattered into
-    the columns jz of (x; u)): ``A_out = A + Pm jz[:, :n]``, ``B_out = B + Pm jz[:, n:]``,
+    the columns jz of (x; u), a feature input f̃_i through the chain rule ``J ∂f̃_i/∂(x; u)``
+    with ``f_fn``, ``p``, ``features`` as :func:`rollout_feedback`):
+    ``A_out = A + Pm jz[:, :n]``, ``B_out = B + Pm jz[:, n:]``,
     ``d_dt_out = d_dt + Q ŷ`` (``Pm`` = P(Δt), ``Q`` = P1 + 2Δt P2, both (n, r)), each entry
     summed over the outputs in order from 0.0, as the einsum / matmul it replaces.
 
@@ -153,16 +183,16 @@ def residual_jacobians(
     xt = np.empty(n_in)
     g = np.empty(n_in)
     qmax = _lk.q_limit(cutoff, kernel)
-    zfull = np.empty(n + m)
+    zfull = np.empty(n + m + features.shape[0])
+    fbuf = np.empty(n)
+    fx = np.zeros((n, n))  # f_fn writes the same (structurally nonzero) entries every call
+    fu = np.zeros((n, m))
     zq = np.empty(n_in)
     y = np.empty(n_out)
     J = np.empty((n_out, n_in))
     jz = np.zeros((n_out, n + m))
     for i in range(N):
-        for j in range(n):
-            zfull[j] = x[i, j]
-        for j in range(m):
-            zfull[n + j] = u[i, j]
+        _fill_z(x[i], u[i], f_fn, p, features, zfull, fbuf, fx, fu, True)
         for j in range(n_in):
             zq[j] = zfull[inputs[j]] / norm_in[j]
         _lk.predict_tab_point(
@@ -170,8 +200,18 @@ def residual_jacobians(
             tab_key, kernel, cutoff, qmax, True, y, J, qs, act_t, act_w, act_dw, act_y, xt, g,
         )  # fmt: skip
         for o in range(n_out):
+            for j in range(n + m):
+                jz[o, j] = 0.0
             for j in range(n_in):
-                jz[o, inputs[j]] = J[o, j]
+                c = inputs[j]
+                if c < n + m:
+                    jz[o, c] += J[o, j]
+                else:  # a feature f̃_r: d f̃_r / d(x; u)
+                    r = features[c - n - m]
+                    for jj in range(n):
+                        jz[o, jj] += J[o, j] * fx[r, jj]
+                    for jj in range(m):
+                        jz[o, n + jj] += J[o, j] * fu[r, jj]
         for r in range(n):
             s = 0.0
             for o in range(n_out):

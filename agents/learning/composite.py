@@ -59,8 +59,16 @@ def nmse(y: Array, y_hat: Array) -> float:
 class ResidualDynamics:
     """Composite model ``f_c = f̃ + f̄`` of eq. (8): nominal model + learned residual in f.
 
-    The residual model maps ``z = (x; u)[inputs]`` to the correction of ``rows`` of ``dx/dt``
-    (for the brachiator's mass error: the two joint accelerations, paper Sect. 4). Any object
+    The residual model maps ``z = (x; u; f̃(x, u)[features])[inputs]`` to the correction of
+    ``rows`` of ``dx/dt`` (for the brachiator's mass error: the two joint accelerations, paper
+    Sect. 4). ``features`` (default none) appends rows of the nominal model's own ``f̃`` to the
+    paper's inputs (x; u): still a function of (x, u) (f̃ is known), but one in which an
+    error of the model's mass parameters is simple. For a mechanical system
+    ``M_t⁻¹ b_t − M̃⁻¹ b̃ = (M_t⁻¹ M̃ − I) ã + M_t⁻¹ (b_t − b̃)``: *linear* in the nominal
+    acceleration ã with coefficients of q alone, plus the change of the Coriolis and gravity
+    terms, a function of (q, q̇) — actuator, servo states and commands enter only through ã.
+    With inputs (q, q̇, ã) LWPR's local linear models are exact along ã, and its fields need
+    only resolve q and q̇. Any object
     with ``predict(Z, cutoff) -> Y (N, r)`` and ``predict_J(Z, cutoff) -> (Y, J (N, r,
     n_in))`` works, e.g.
     :class:`agents.learning.lwpr.LWPR`; its Jacobian is split into the ``∂/∂x`` and ``∂/∂u`` blocks
@@ -71,7 +79,10 @@ class ResidualDynamics:
         residual: The learned model ``f̄``.
         rows: State rows the residual corrects (default ``(2, 3)``: ``ddq``).
         cutoff: Activation cutoff passed to the residual's ``predict_J``.
-        inputs: Indices into ``z = (x; u)`` the residual takes (default all ``n_x + n_u``).
+        inputs: Indices into ``z = (x; u; f̃[features])`` the residual takes (default all
+            ``n_x + n_u`` of (x; u)).
+        features: Rows of the nominal ``f̃(x, u)`` appended to z (default none: the paper's
+            z = (x; u)); their Jacobians enter by the chain rule through ``f̃_x``, ``f̃_u``.
     """
 
     def __init__(
@@ -81,23 +92,35 @@ class ResidualDynamics:
         rows: Sequence[int] = (2, 3),
         cutoff: float = 0.001,
         inputs: Sequence[int] | None = None,
+        features: Sequence[int] = (),
     ) -> None:
         self.nominal = nominal
         self.residual = residual
         self.n_x, self.n_u = int(nominal.n_x), int(nominal.n_u)
-        n_z = self.n_x + self.n_u
         self.rows = tuple(int(r) for r in rows)
         if not self.rows or not all(0 <= r < self.n_x for r in self.rows):
             raise ValueError(f"rows must index the state (0..{self.n_x - 1}), got {rows!r}")
-        self.inputs = tuple(range(n_z)) if inputs is None else tuple(int(i) for i in inputs)
+        self.features = tuple(int(r) for r in features)
+        if not all(0 <= r < self.n_x for r in self.features):
+            raise ValueError(
+                f"features must be rows of f̃ (0..{self.n_x - 1}), got {features!r}"
+            )
+        n_xu = self.n_x + self.n_u
+        n_z = n_xu + len(self.features)
+        self.inputs = tuple(range(n_xu)) if inputs is None else tuple(int(i) for i in inputs)
         if not self.inputs or not all(0 <= i < n_z for i in self.inputs):
-            raise ValueError(f"inputs must index z = (x; u) (0..{n_z - 1}), got {inputs!r}")
+            raise ValueError(
+                f"inputs must index z = (x; u; f̃[features]) (0..{n_z - 1}), got {inputs!r}"
+            )
         self.cutoff = float(cutoff)
         for attr, want in (("n_in", len(self.inputs)), ("n_out", len(self.rows))):
             if hasattr(residual, attr) and int(getattr(residual, attr)) != want:
                 raise ValueError(f"residual.{attr} must be {want}, got {getattr(residual, attr)}")
         self._inputs = np.array(self.inputs, dtype=np.int64)
         self._rows = np.array(self.rows, dtype=np.int64)
+        self._features = np.array(self.features, dtype=np.int64)
+        # the features the inputs actually use (f̃ is evaluated only then)
+        self._uses_f = any(i >= n_xu for i in self.inputs)
 
     def _batch(self, x: Array, u: Array) -> tuple[Array, Array, bool]:
         x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
@@ -107,34 +130,47 @@ class ResidualDynamics:
             ub = np.broadcast_to(ub, (xb.shape[0], ub.shape[1]))
         return np.ascontiguousarray(xb), np.ascontiguousarray(ub), single
 
-    def _zb(self, xb: Array, ub: Array) -> Array:
-        """:meth:`z` of arrays already through :meth:`_batch`."""
-        return np.ascontiguousarray(np.concatenate([xb, ub], axis=1)[:, self._inputs])
+    def _zb(self, xb: Array, ub: Array, f: Array | None = None) -> Array:
+        """:meth:`z` of arrays already through :meth:`_batch` (``f``: f̃(xb, ub) if known)."""
+        parts = [xb, ub]
+        if self._uses_f:
+            f = np.asarray(self.nominal.f(xb, ub) if f is None else f, dtype=float)
+            parts.append(f[:, self._features])
+        return np.ascontiguousarray(np.concatenate(parts, axis=1)[:, self._inputs])
 
     def z(self, x: Array, u: Array) -> Array:
-        """Residual inputs ``(x; u)[inputs]`` for a batch, ``(N, n_in)``."""
+        """Residual inputs ``(x; u; f̃[features])[inputs]`` for a batch, ``(N, n_in)``."""
         xb, ub, _ = self._batch(x, u)
         return self._zb(xb, ub)
 
-    def _jz(self, J: Array) -> Array:
-        """The residual's Jacobian ``(N, r, n_in)`` scattered into the columns of ``z = (x; u)``."""
-        jz = np.zeros((J.shape[0], len(self.rows), self.n_x + self.n_u))
+    def _jz(self, J: Array, fx: Array | None = None, fu: Array | None = None) -> Array:
+        """The residual's Jacobian ``(N, r, n_in)`` as ``∂/∂(x; u)``, ``(N, r, n_x + n_u)``.
+
+        Scattered into the columns of (x; u), plus the feature columns by the chain rule through
+        the nominal ``fx`` = f̃_x, ``fu`` = f̃_u ``(N, n_x, ·)`` (needed when features are used).
+        """
+        n_xu = self.n_x + self.n_u
+        jz = np.zeros((J.shape[0], len(self.rows), n_xu + len(self.features)))
         jz[:, :, self._inputs] = J
-        return jz
+        if not self._uses_f:
+            return jz[:, :, :n_xu]
+        assert fx is not None and fu is not None
+        df = np.concatenate([fx, fu], axis=2)[:, self._features, :]  # (N, n_f, n_x + n_u)
+        return jz[:, :, :n_xu] + np.einsum("nrf,nfj->nrj", jz[:, :, n_xu:], df)
 
     def f(self, x: Array, u: Array) -> Array:
         """``f̃ + f̄``."""
         xb, ub, single = self._batch(x, u)
         out = np.array(self.nominal.f(xb, ub), dtype=float)
-        out[:, self._rows] += self.residual.predict(self._zb(xb, ub), self.cutoff)
+        out[:, self._rows] += self.residual.predict(self._zb(xb, ub, out), self.cutoff)
         return out[0] if single else out
 
     def linearize(self, x: Array, u: Array) -> tuple[Array, Array, Array]:
         """``(f, f_x, f_u)`` of the composite model."""
         xb, ub, single = self._batch(x, u)
         f, fx, fu = (np.array(a, dtype=float) for a in self.nominal.linearize(xb, ub))
-        y, J = self.residual.predict_J(self._zb(xb, ub), self.cutoff)
-        jz = self._jz(J)
+        y, J = self.residual.predict_J(self._zb(xb, ub, f), self.cutoff)
+        jz = self._jz(J, fx, fu)
         f[:, self._rows] += y
         fx[:, self._rows, :] += jz[:, :, : self.n_x]
         fu[:, self._rows, :] += jz[:, :, self.n_x :]
@@ -167,12 +203,18 @@ class CompiledStep:
         fn: numba-compiled ``fn(x, u, p, dt, substeps, rk4, out, scratch, dummy)``.
         params: Its packed parameter vector ``p``.
         substeps: Substeps per step (must equal the nominal model's own ``step``; default 1).
+        f_fn: numba-compiled continuous ``f̃``: ``f_fn(x, u, p, fout, fx, fu, jac)`` writes
+            f̃(x, u) into ``fout`` and, if ``jac``, its nonzero Jacobian entries into the
+            zero-initialised ``fx`` (n, n), ``fu`` (n, m) (e.g.
+            :func:`brachiation_env._kernels.eval_state`). Needed by the fused kernels only
+            when the residual takes features of f̃ (``inputs`` beyond (x; u)).
     """
 
-    def __init__(self, fn: Any, params: Array, substeps: int = 1) -> None:
+    def __init__(self, fn: Any, params: Array, substeps: int = 1, f_fn: Any = None) -> None:
         self.fn = fn
         self.params = _writable(params)
         self.substeps = int(substeps)
+        self.f_fn = f_fn
 
 
 class StepResidualDynamics(ResidualDynamics):
@@ -198,9 +240,13 @@ class StepResidualDynamics(ResidualDynamics):
         rows: State rows the residual corrects (default ``(2, 3)``: ``ddq``, paper §4).
         coupled_rows: Per entry of ``rows``, the row that also gets ``Δt²/2 ×`` the correction
             (``-1``/``None`` for none); default ``(0, 1)``.
-        inputs: Indices into ``z = (x; u)`` the residual takes (default all ``n_x + n_u``).
+        inputs: Indices into ``z = (x; u; f̃[features])`` the residual takes (default all
+            ``n_x + n_u`` of (x; u)).
         cutoff: Activation cutoff of the residual's predictions.
-        compiled_step: The nominal's compiled step for the fused rollout (optional).
+        compiled_step: The nominal's compiled step for the fused rollout (optional; with
+            features, its ``f_fn`` too, else the rollout runs knot by knot).
+        features: Rows of the nominal ``f̃(x, u)`` appended to z (see
+            :class:`ResidualDynamics`).
     """
 
     def __init__(
@@ -212,8 +258,9 @@ class StepResidualDynamics(ResidualDynamics):
         inputs: Sequence[int] | None = None,
         cutoff: float = 0.001,
         compiled_step: CompiledStep | None = None,
+        features: Sequence[int] = (),
     ) -> None:
-        super().__init__(nominal, residual, rows, cutoff, inputs)
+        super().__init__(nominal, residual, rows, cutoff, inputs, features)
         if coupled_rows is None:
             coupled = (-1,) * len(self.rows)
         else:
@@ -241,6 +288,17 @@ class StepResidualDynamics(ResidualDynamics):
         return getattr(self.nominal, name)
 
     # ------------------------------------------------------------------ helpers
+    def _fused_f(self) -> tuple[Any, Array] | None:
+        """``(f_fn, p)`` for the fused kernels, or ``None`` if features need an f̃ they lack."""
+        from . import _composite_kernels as _ck2
+
+        cs = self.compiled_step
+        if not self._uses_f:
+            return _ck2.no_f, np.zeros(0) if cs is None else cs.params
+        if cs is None or cs.f_fn is None:
+            return None
+        return cs.f_fn, cs.params
+
     def _map(self, dt: float) -> Array:
         """``P(Δt) = Δt P1 + Δt² P2`` ``(n_x, r)``: state change per unit residual."""
         return dt * self._P1 + dt * dt * self._P2
@@ -295,7 +353,11 @@ class StepResidualDynamics(ResidualDynamics):
         d_dt, A, B = discrete_jacobians(self.nominal, xb, ub, dt, integrator)
         Pm = self._map(dt)
         state = getattr(self.residual, "kernel_state", None)
-        if state is not None and np.isfinite(xb).all() and np.isfinite(ub).all():
+        fused = self._fused_f()
+        if (
+            state is not None and fused is not None
+            and np.isfinite(xb).all() and np.isfinite(ub).all()
+        ):  # fmt: skip
             # LWPR: one compiled call for its predict_J and the chain rule below (the same
             # numbers; non-finite inputs take the path below, whose predict_J rejects them)
             from . import _composite_kernels as _ck2
@@ -303,12 +365,15 @@ class StepResidualDynamics(ResidualDynamics):
             out = (np.empty(d_dt.shape), np.empty(A.shape), np.empty(B.shape))
             args = (
                 _writable(xb), _writable(ub), self._inputs, Pm, self._P1 + 2.0 * dt * self._P2,
-                *state(), self.cutoff, _writable(d_dt), _writable(A), _writable(B), *out,
+                *fused, self._features, *state(), self.cutoff, _writable(d_dt), _writable(A), _writable(B), *out,
             )  # fmt: skip
             _ck2.residual_jacobians(*args)
             return out
+        fx = fu = None
+        if self._uses_f:
+            _, fx, fu = (np.asarray(a, dtype=float) for a in self.nominal.linearize(xb, ub))
         y, J = self.residual.predict_J(self._zb(xb, ub), self.cutoff)
-        jz = self._jz(J)
+        jz = self._jz(J, fx, fu)
         A = A + np.einsum("ir,nrj->nij", Pm, jz[:, :, : self.n_x])
         B = B + np.einsum("ir,nrj->nij", Pm, jz[:, :, self.n_x :])
         d_dt = d_dt + y @ (self._P1 + 2.0 * dt * self._P2).T
@@ -340,12 +405,13 @@ class StepResidualDynamics(ResidualDynamics):
         )
         state = getattr(self.residual, "kernel_state", None)
         cs = self.compiled_step
-        if cs is not None and state is not None:
+        fused = self._fused_f()
+        if cs is not None and state is not None and fused is not None:
             from . import _composite_kernels as _ck2
 
             args = (
                 cs.fn, cs.params, cs.substeps, x0, uff, xbar, gains, u_min, u_max, float(dt),
-                check_integrator(integrator) == "rk4", self._inputs, self._rows, self._coupled,
+                check_integrator(integrator) == "rk4", fused[0], self._features, self._inputs, self._rows, self._coupled,
                 0.5, *state(), self.cutoff, X, U,
             )  # fmt: skip
             _ck2.rollout_feedback(*args)
