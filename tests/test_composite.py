@@ -333,7 +333,9 @@ def test_feature_paths_agree(trained_features):
 def test_feature_validation():
     with pytest.raises(ValueError, match="features must be rows"):
         StepResidualDynamics(_nominal(), LWPR(6, 2), inputs=FEATURE_INPUTS, features=(8,))
-    with pytest.raises(ValueError, match=r"inputs must index z = \(x; u; f̃\[features\]\) \(0..11\)"):
+    with pytest.raises(
+        ValueError, match=r"inputs must index z = \(x; u; f̃\[features\]\) \(0..11\)"
+    ):
         StepResidualDynamics(_nominal(), LWPR(6, 2), inputs=(0, 1, 2, 3, 10, 12), features=(2, 3))
     with pytest.raises(ValueError, match=r"\(0..9\)"):
         StepResidualDynamics(_nominal(), LWPR(6, 2), inputs=FEATURE_INPUTS)

@@ -102,9 +102,7 @@ class ResidualDynamics:
             raise ValueError(f"rows must index the state (0..{self.n_x - 1}), got {rows!r}")
         self.features = tuple(int(r) for r in features)
         if not all(0 <= r < self.n_x for r in self.features):
-            raise ValueError(
-                f"features must be rows of f̃ (0..{self.n_x - 1}), got {features!r}"
-            )
+            raise ValueError(f"features must be rows of f̃ (0..{self.n_x - 1}), got {features!r}")
         n_xu = self.n_x + self.n_u
         n_z = n_xu + len(self.features)
         self.inputs = tuple(range(n_xu)) if inputs is None else tuple(int(i) for i in inputs)
