@@ -15,6 +15,7 @@ from typing import Any, get_args
 
 import numpy as np
 
+from agents.control.checks import positive_int
 from brachiation_env.constants import ENV_IDS
 
 __all__ = [
@@ -97,8 +98,4 @@ def check_positive_finite(name: str, value: Any) -> None:
 
 def check_positive_int(name: str, value: Any, optional: bool = False) -> None:
     """``ValueError`` unless ``value`` is an int >= 1 (or ``None`` when ``optional``)."""
-    if optional and value is None:
-        return
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        none = "None or " if optional else ""
-        raise ValueError(f"{name} must be {none}an int >= 1, got {value!r}")
+    positive_int(name, value, optional)

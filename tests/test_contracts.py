@@ -459,3 +459,21 @@ def test_transition_contract(name, rng):
         np.testing.assert_allclose(t.Delta(X[i]), D[i], rtol=1e-13, atol=1e-13)  # BLAS blocking
         np.testing.assert_array_equal(t.Gamma(X[i]), G[i])
         np.testing.assert_allclose(G[i], central_diff(t.Delta, X[i]), rtol=0, atol=1e-8)
+
+
+# --- the shared argument check -----------------------------------------------------------------
+@pytest.mark.parametrize("bad", [0, -1, 1.5, 2.0, True, "3", None, np.int64(0)])
+def test_positive_int_rejects_naming_the_value(bad):
+    from agents.control.checks import positive_int
+
+    with pytest.raises(ValueError, match=r"^keep must be an int >= 1, got "):
+        positive_int("keep", bad)
+
+
+def test_positive_int_accepts():
+    from agents.control.checks import positive_int
+
+    assert positive_int("keep", np.int64(3)) == 3 and type(positive_int("keep", 3)) is int
+    assert positive_int("keep", None, optional=True) is None
+    with pytest.raises(ValueError, match=r"must be None or an int >= 1, got 0"):
+        positive_int("keep", 0, optional=True)

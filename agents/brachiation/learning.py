@@ -148,20 +148,36 @@ class LearningSettings:
         target_box: Artificial targets: bar position perturbed uniformly by ±(dx, dy) [m].
         rows: State rows the residual corrects (paper: the 2 joint accelerations).
         coupled_rows: Angle rows coupled by Δt²/2 (see StepResidualDynamics).
-        inputs: Indices into z = (x; u) of LWPR's inputs. Default ``(0, …, 5)`` = (q, dq, qm):
-            the mass error enters the joint accelerations only through them (SPEC §10), and
-            on the first brachiation it learned with 4x fewer fields and reached 5 mm where
-            all 10 inputs (the paper's eq. 14, ``tuple(range(10))``) swung between 15 and 75 mm.
+        features: Rows of the nominal model's f̃(x, u) appended to z as extra inputs
+            (:class:`agents.learning.composite.ResidualDynamics`): default ``(2, 3)``, the
+            nominal joint accelerations ã, so z = (x; u; ã) has 12 entries. ``()``: the
+            paper's z = (x; u).
+        inputs: Indices into z of LWPR's inputs. Default ``(0, 1, 2, 3, 10, 11)`` = (q, q̇, ã).
+            A mass error gives the exact residual ``(M_t⁻¹M̃ − I) ã + c(q, q̇)`` (linear in ã
+            with coefficients of q; c quadratic in q̇; tested in
+            ``tests/test_composite.py::test_mass_error_is_linear_in_the_nominal_acceleration``),
+            so the servo states and commands enter only through ã and LWPR's local linear
+            models are exact along it. Measured, seed 0, Δm −0.15, nMSE on the true optimum
+            at the loop's end, against the previous (q, q̇, qm) with its metric (60, 6000, 200,
+            200, 600, 20): swing-up 1.2e-4 with 430 fields (0.43 mm) instead of 2.3e-3 with
+            812 (1.17 mm); second brachiation 5.6e-6 with 203 instead of 1.2e-4 with 256 (10
+            passes per episode both). Offline, on the previous run's data (20 passes, scored on
+            the true optimum): swing-up (q, q̇, qm) 2.4e-3 / 810 fields, (q, ã) 1.1e-3 / 916,
+            (q, q̇, ã) 6.7e-5 / 453; second brachiation 1.1e-4 / 253 vs 1.4e-5 / 202. Before
+            that, (q, q̇, qm) had replaced all 10 entries of (x; u) (the paper's eq. 14,
+            ``tuple(range(10))`` with ``features=()``): on the first brachiation it learned with
+            4x fewer fields and reached 5 mm where (x; u) swung between 15 and 75 mm.
         init_D: LWPR's initial distance metric on normalised inputs, per input of
-            (q1, q2, dq1, dq2, qm1, qm2): proportional to the residual's curvature along each
-            (RMS second derivative per normalised input ≈ 90 for q2, 2-7 for dq and qm1, 0.15
-            for q1, 2e-4 for qm2; an offline study on the first brachiation's data). Isotropic
-            30 (the previous default) needs ~4x the fields for the same accuracy. Twice the
-            metric of that study (30, 3000, 100, 100, 300, 10): twice the fields (first
-            brachiation, Δm −0.15, 8 episodes: 283 vs 148) and the nMSE on the true optimum
-            2.4e-5 instead of 1.6e-4 (Δm −0.20: 5.6e-5 after 6; second brachiation 7.7e-5;
-            swing-up 9.8e-4 after 8 episodes with 845 fields). With the single metric the
-            nMSE stayed 1.7e-4 / 3.0e-4 / 1.1e-4 (first, second brachiation, Δm −0.20).
+            (q1, q2, q̇1, q̇2, ã1, ã2), from an offline grid on the swing-up's and second
+            brachiation's data (the values of the best per-input widths, ×(range/std)² from the
+            data-std units of the grid): narrow along q (the coefficients of ã are
+            trigonometric in q2, the gravity change in q1), wide along ã (the residual is
+            linear in it). In the loop (swing-up, seed 0): q̇ twice as narrow, (100, 20), sent the
+            first episode 62 mm off and the loop ended at 21.5 mm with nMSE 2.6e-2 (another
+            pumping pattern than the true optimum's); q twice as narrow, (2000, 10000): 0.42
+            mm, 1.1e-4 with 735 fields. (The metric of the (q, q̇, qm) inputs came from their
+            curvature: RMS second derivative per normalised input ≈ 90 for q2, 2-7 for q̇ and
+            qm1; doubled, it had halved the brachiations' nMSE.)
         w_gen, init_alpha, penalty, diag_only: LWPR settings (SPEC §10).
         init_lambda, final_lambda, add_threshold, update_D: LWPR's forgetting schedule, its
             test for adding a PLS projection and whether the metric adapts. With the
@@ -174,9 +190,13 @@ class LearningSettings:
             isotropic 30 / reference λ / 10+5 passes): first brachiation 1.5 mm in 2
             episodes (nMSE 1.3e-3) vs 0.14 mm in 5 (4.6e-3); Δm +0.30 1.97 mm vs 21.6 mm;
             swing-up 5.6 mm vs 3.7 mm.
-        norm_in: LWPR input scales (per entry of z before ``inputs`` selection).
+        norm_in: LWPR input scales (per entry of z = (x; u; f̃[features]) before ``inputs``
+            selection): SPEC §10's ranges of (x; u), then :data:`NORM_FEATURES`.
         pretrain_passes: Training passes over the pre-training data.
-        episode_passes: Passes over each iLQG-LD episode's data.
+        episode_passes: Passes over each iLQG-LD episode's data (each with ``replay`` old
+            transitions). 20: the swing-up's nMSE on the true optimum after 4 episodes 5.6e-5
+            instead of 1.2e-4 with 10 (same env steps); with 10 passes and 8 episodes
+            (``min_episodes`` 8) it reached 5.3e-5 after 6.
         replay: Old transitions replayed with each iLQG-LD pass (against forgetting).
         cutoff: LWPR activation cutoff in predictions.
         optimise_time: Temporal optimisation in each plan (not implemented in the loop: fixed

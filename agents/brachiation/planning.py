@@ -40,6 +40,7 @@ from agents.brachiation.problem import (
     phase_problem,
     swing_up_controls,
 )
+from agents.control.checks import positive_int
 from agents.control.durations import DurationSearch, search_durations
 from agents.control.ilqr import ILQRResult, ILQRSettings, IterationRecord, rollout, solve
 from agents.control.multistart import (
@@ -154,13 +155,9 @@ class PlannerSettings:
             raise ValueError(
                 f"brachiation_durations must be positive, got {self.brachiation_durations!r}"
             )
-        for name in ("search_iter", "search_keep"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {v!r}")
-        v = self.search_screen_iter
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
-            raise ValueError(f"search_screen_iter must be an int >= 1 or None, got {v!r}")
+        positive_int("search_iter", self.search_iter)
+        positive_int("search_keep", self.search_keep)
+        positive_int("search_screen_iter", self.search_screen_iter, optional=True)
         if self.regrid_dt is not None and not (
             math.isfinite(self.regrid_dt) and self.regrid_dt > 0
         ):

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .checks import positive_int
 from .ilqr import ILQRResult, ILQRSettings, rollout
 from .multistart import kept_starts, solve_many
 from .ocp import HybridProblem
@@ -100,12 +101,8 @@ def search_durations(
     Returns:
         A :class:`DurationSearch`.
     """
-    if screen_iter is not None and (
-        isinstance(screen_iter, bool) or not isinstance(screen_iter, int) or screen_iter < 1
-    ):
-        raise ValueError(f"screen_iter must be an int >= 1 or None, got {screen_iter!r}")
-    if isinstance(keep, bool) or not isinstance(keep, int) or keep < 1:
-        raise ValueError(f"keep must be an int >= 1, got {keep!r}")
+    positive_int("screen_iter", screen_iter, optional=True)
+    positive_int("keep", keep)
     alternatives = alternatives or {}
     best = start
     tried: dict[tuple[int, ...], float] = {tuple(start.problem.n_steps): float(start.cost)}

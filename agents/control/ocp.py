@@ -32,6 +32,7 @@ from typing import cast
 
 import numpy as np
 
+from .checks import positive_int
 from .discretisation import INTEGRATORS, Integrator
 from .types import Array, Dynamics, PointCost, RunningCost, Transition
 
@@ -90,12 +91,6 @@ class IdentityTransition(LinearTransition):
 # --------------------------------------------------------------------------------------
 # Problem description
 # --------------------------------------------------------------------------------------
-def _check_positive_int(value: object, what: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{what} must be a positive integer, got {value!r}")
-    return int(value)
-
-
 def _check_positive_float(value: object, what: str) -> float:
     try:
         v = float(value)  # type: ignore[arg-type]
@@ -134,12 +129,10 @@ class Phase:
             raise ValueError(
                 f"Phase.integrator must be one of {INTEGRATORS}, got {self.integrator!r}"
             )
-        object.__setattr__(self, "n_steps", _check_positive_int(self.n_steps, "Phase.n_steps"))
+        object.__setattr__(self, "n_steps", positive_int("Phase.n_steps", self.n_steps))
         object.__setattr__(self, "dt", _check_positive_float(self.dt, "Phase.dt"))
         for attr in ("n_x", "n_u"):
-            v = getattr(self.dynamics, attr, None)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"Phase.dynamics.{attr} must be a positive integer, got {v!r}")
+            positive_int(f"Phase.dynamics.{attr}", getattr(self.dynamics, attr, None))
         for meth in ("f", "linearize"):
             if not callable(getattr(self.dynamics, meth, None)):
                 raise ValueError(f"Phase.dynamics must provide a callable {meth}()")
