@@ -488,32 +488,35 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
     else:
         kw = algo_kwargs(config.algo, hp, n_actions)
         model = cls(hp.get("policy", "MlpPolicy"), venv, seed=config.seed, device="cpu", **kw)
-    model.set_logger(configure(str(out / "logs"), ["csv"]))
+    logger = configure(str(out / "logs"), ["csv"])
+    model.set_logger(logger)
+    try:
+        t0 = time.perf_counter()
+        cb = _curve_callback(
+            eval_env, max(1, eval_freq // n_envs), config.n_eval_episodes, out / "curve.csv", t0
+        )
+        cb.init_callback(model)
+        cb.add_point(_evaluate_now(model, venv, eval_env, config.n_eval_episodes))  # step 0
+        callbacks = [cb] + ([_progress_callback(timesteps)] if config.progress else [])
+        model.learn(
+            total_timesteps=timesteps, callback=CallbackList(callbacks), reset_num_timesteps=True
+        )
+        wall = time.perf_counter() - t0
+        final = _evaluate_now(model, venv, eval_env, config.n_eval_episodes)
+        cb.add_point(final)
 
-    t0 = time.perf_counter()
-    cb = _curve_callback(
-        eval_env, max(1, eval_freq // n_envs), config.n_eval_episodes, out / "curve.csv", t0
-    )
-    cb.init_callback(model)
-    cb.add_point(_evaluate_now(model, venv, eval_env, config.n_eval_episodes))  # step 0
-    callbacks = [cb] + ([_progress_callback(timesteps)] if config.progress else [])
-    model.learn(
-        total_timesteps=timesteps, callback=CallbackList(callbacks), reset_num_timesteps=True
-    )
-    wall = time.perf_counter() - t0
-    final = _evaluate_now(model, venv, eval_env, config.n_eval_episodes)
-    cb.add_point(final)
+        agent_dir = out / "agent"
+        agent_dir.mkdir(exist_ok=True)
+        model.save(str(agent_dir / "model.zip"))
+        if spec.normalize is not None:
+            venv.save(str(agent_dir / "vecnormalize.pkl"))
+        import json
 
-    agent_dir = out / "agent"
-    agent_dir.mkdir(exist_ok=True)
-    model.save(str(agent_dir / "model.zip"))
-    if spec.normalize is not None:
-        venv.save(str(agent_dir / "vecnormalize.pkl"))
-    import json
-
-    (agent_dir / "agent.json").write_text(json.dumps(spec.to_dict(), indent=2))
-    venv.close()
-    eval_env.close()
+        (agent_dir / "agent.json").write_text(json.dumps(spec.to_dict(), indent=2))
+        venv.close()
+        eval_env.close()
+    finally:
+        logger.close()  # SB3 leaves progress.csv open otherwise
     return BaselineResult(
         config=config,
         hyperparams=dict(hp),
