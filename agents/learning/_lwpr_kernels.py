@@ -939,10 +939,14 @@ def predict_tab_point(
             hi = _bisect(tab_key, d, j0, lo, T + 1, x[j0] + hw, True)
             cnt = 0
             for a in range(lo, hi):
+                # q summed in input order, as the scan; the terms are >= 0, so a partial sum
+                # above qmax already rejects the RF (most candidates, on the first inputs)
                 q = 0.0
                 for j in range(n):
                     r = x[j] - tab_key[d, a, j]
                     q += r * (tab_key[d, a, n + j] * r)
+                    if q > qmax:
+                        break
                 if q > qmax:
                     continue
                 t = tab_order[d, a]
