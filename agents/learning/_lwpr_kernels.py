@@ -760,7 +760,8 @@ def predict_batch(
 # The window: q >= D_{j*j*} (x_{j*} − c_{j*})² for a diagonal metric, so only RFs with
 # |x_{j*} − c_{j*}| <= sqrt(qmax / min D_{j*j*}) can be active; a binary search in tab_key
 # finds them (j* is the input where the centres spread most in units of that half-width: on
-# the brachiator's swing-up model ~12 % of the RFs instead of all 888). The active RFs are
+# the brachiator's swing-up models ~12 % of the RFs, e.g. 54 of 443 per query along its
+# trajectory, of which 5.5 are active). The active RFs are
 # then summed in RF order, so the prediction is bit for bit the scan's. Below WINDOW_MIN_RFS
 # trustworthy RFs the vectorised scan of all of them is as fast (brachiator, predict_J per
 # point: 134 RFs 1.0 µs scan vs 1.4 µs window; 888 RFs 10.7 µs vs 2.7 µs).
