@@ -9,7 +9,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
-from helpers import NORM_IN
+from helpers import NORM_IN, central_diff
 from helpers import swing_samples as _samples
 
 import brachiation_env  # noqa: F401 (registers the ids)
@@ -114,6 +114,15 @@ def trained():
     return comp, x, u
 
 
+def _assert_step_jacobians(comp, xs, us, A, B):
+    """A, B of each state against central differences of ``comp.step`` (relative < 1e-5)."""
+    for i in range(xs.shape[0]):
+        fd_a = central_diff(lambda x, i=i: comp.step(x, us[i], DT, "rk4"), xs[i])
+        fd_b = central_diff(lambda u, i=i: comp.step(xs[i], u, DT, "rk4"), us[i])
+        np.testing.assert_allclose(A[i], fd_a, rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(B[i], fd_b, rtol=1e-5, atol=1e-7)
+
+
 def test_discrete_jacobians_match_finite_differences(trained):
     """A, B of the composite step against central differences of :meth:`step` (cutoff 0 so the
     prediction is smooth); relative error < 1e-5."""
@@ -121,17 +130,7 @@ def test_discrete_jacobians_match_finite_differences(trained):
     comp = StepResidualDynamics(comp.nominal, comp.residual, cutoff=0.0)
     xs, us = x[:5], u[:5]
     _, A, B = comp.discrete_jacobians(xs, us, DT, "rk4")
-    eps = 1e-6
-    for j in range(8):
-        d = np.zeros(8)
-        d[j] = eps
-        fd = (comp.step(xs + d, us, DT, "rk4") - comp.step(xs - d, us, DT, "rk4")) / (2 * eps)
-        np.testing.assert_allclose(A[:, :, j], fd, rtol=1e-5, atol=1e-7)
-    for j in range(2):
-        d = np.zeros(2)
-        d[j] = eps
-        fd = (comp.step(xs, us + d, DT, "rk4") - comp.step(xs, us - d, DT, "rk4")) / (2 * eps)
-        np.testing.assert_allclose(B[:, :, j], fd, rtol=1e-5, atol=1e-7)
+    _assert_step_jacobians(comp, xs, us, A, B)
 
 
 class _NoKernels:
@@ -285,17 +284,7 @@ def test_feature_jacobians_match_finite_differences(trained_features, fused):
     _, A, B = comp.discrete_jacobians(xs, us, DT, "rk4")
     _, A0, _ = discrete_jacobians(comp.nominal, xs, us, DT, "rk4")
     assert np.max(np.abs(A - A0)) > 1e-4  # the residual's Jacobian is in there
-    eps = 1e-6
-    for j in range(8):
-        d = np.zeros(8)
-        d[j] = eps
-        fd = (comp.step(xs + d, us, DT, "rk4") - comp.step(xs - d, us, DT, "rk4")) / (2 * eps)
-        np.testing.assert_allclose(A[:, :, j], fd, rtol=1e-5, atol=1e-7)
-    for j in range(2):
-        d = np.zeros(2)
-        d[j] = eps
-        fd = (comp.step(xs, us + d, DT, "rk4") - comp.step(xs, us - d, DT, "rk4")) / (2 * eps)
-        np.testing.assert_allclose(B[:, :, j], fd, rtol=1e-5, atol=1e-7)
+    _assert_step_jacobians(comp, xs, us, A, B)
 
 
 def test_feature_paths_agree(trained_features):
