@@ -135,12 +135,14 @@ class ReproduceConfig:
                 s, loop=dataclasses.replace(
                     s.loop, n_pretrain=1, n_noisy=2, max_episodes=2, min_episodes=0
                 ),
-                pretrain_passes=3, episode_passes=2,
+                pretrain_passes=3, episode_passes=2, min_episodes_by_kind=(),
             )  # fmt: skip
         if exp.budget in ("sweep", "quick-sweep"):
             # recovered = within ε_T: stop at the first such episode
             s = dataclasses.replace(
-                s, loop=dataclasses.replace(s.loop, goal=s.loop.eps_T, min_episodes=0)
+                s,
+                loop=dataclasses.replace(s.loop, goal=s.loop.eps_T, min_episodes=0),
+                min_episodes_by_kind=(),
             )
         return LearnConfig(
             task=exp.task, mass_change=exp.mass_change, seed=self.seed, settings=s,

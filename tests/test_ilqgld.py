@@ -481,7 +481,7 @@ def test_trust_region_only_on_the_trust_phases():
 
     from agents.brachiation.learning import LearningSettings, phase_loop
 
-    s = LearningSettings()
+    s = LearningSettings(min_episodes_by_kind=())
     assert s.loop.trust_weight == 1.0 and s.loop.trust_bounds == (1.0, 1e3)
     assert s.trust_phases == ("swing-up", "brachiation")
     assert phase_loop(s, 0, seed=4) == dataclasses.replace(s.loop, seed=4)
@@ -492,6 +492,27 @@ def test_trust_region_only_on_the_trust_phases():
     assert brach == dataclasses.replace(s.loop, seed=5, trust_weight=0.0)
     with pytest.raises(ValueError, match="trust_phases"):
         LearningSettings(trust_phases=("walk",))
+
+
+def test_min_episodes_by_kind():
+    """``LearningSettings.min_episodes_by_kind``: the swing-up runs 8 iLQG-LD episodes by
+    default (= ``loop.max_episodes``, which stays the cap), the brachiations
+    ``loop.min_episodes``; bad pairs are refused naming the value."""
+    import dataclasses
+
+    from agents.brachiation.learning import LearningSettings, phase_loop
+
+    s = LearningSettings()
+    assert s.min_episodes_by_kind == (("swing-up", 8),)
+    assert phase_loop(s, 0).min_episodes == 8 and phase_loop(s, 0).max_episodes == 8
+    assert phase_loop(s, 1) == dataclasses.replace(s.loop, seed=0)
+    more = LearningSettings(min_episodes_by_kind=[["brachiation", 12]])  # JSON round trip
+    assert more.min_episodes_by_kind == (("brachiation", 12),)
+    assert phase_loop(more, 2).min_episodes == 12 and phase_loop(more, 2).max_episodes == 8
+    assert phase_loop(more, 0).min_episodes == s.loop.min_episodes
+    for bad in ((("walk", 3),), (("swing-up", -1),), (("swing-up", 2.5),), (("swing-up",),)):
+        with pytest.raises(ValueError, match="min_episodes_by_kind must be"):
+            LearningSettings(min_episodes_by_kind=bad)
 
 
 class _RecordingPlanner(PendulumPlanner):
