@@ -229,13 +229,14 @@ class LearningSettings:
             the distance from the data in the units the model's receptive fields see it.
         min_episodes_by_kind: ``(kind, n)`` pairs: phases of that kind run at least ``n``
             iLQG-LD episodes (overrides ``loop.min_episodes``; ``loop.max_episodes``, 8, still
-            caps the loop, e.g. ``brachiation learn --max-episodes``). Default: the swing-up 8 ("keep going while it still improves":
-            its 4-s pumping movement covers far more states than a brachiation, and the model
-            keeps improving along the optimum). Measured, nMSE on the true optimum after
-            episodes 4 / 8, seeds 1 and 2 (``--seed``): 1.4e-4 / 5.7e-5 and 1.3e-4 / 2.1e-5
-            (below 1e-4 from episode 7 and 5); grasp errors 0.49 → 0.39 and 0.42 → 0.39 mm;
-            +1,600 env steps (+7 %). The brachiations stay at ``loop.min_episodes`` (4): their
-            nMSE is 4-7e-6 after 4 (seeds 0-2).
+            caps the loop, e.g. ``brachiation learn --max-episodes``). Default: the swing-up
+            8 ("keep going while it still improves": its 4-s pumping movement covers far more
+            states than a brachiation, and the model keeps improving along the optimum).
+            Measured, nMSE on the true optimum after episodes 4 / 8, seeds 1 and 2
+            (``--seed``): 1.4e-4 / 5.7e-5 and 1.3e-4 / 2.1e-5 (below 1e-4 from episode 7 and
+            5); grasp errors 0.49 → 0.39 and 0.42 → 0.39 mm; +1,600 env steps (+7 %). The
+            brachiations stay at ``loop.min_episodes`` (4): their nMSE after 4 is 4.5-6.5e-6
+            (second brachiation, seeds 0-2; first brachiation, seed 0: 4.4e-6).
         trust_phases: Phase kinds (``"swing-up"``, ``"brachiation"``) whose loop uses the
             trust region (``loop.trust_*``); the others plan as the paper (``trust_weight``
             0). Default: both kinds. With the doubled LWPR metric and ``min_episodes`` the

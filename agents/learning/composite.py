@@ -363,7 +363,8 @@ class StepResidualDynamics(ResidualDynamics):
             out = (np.empty(d_dt.shape), np.empty(A.shape), np.empty(B.shape))
             args = (
                 _writable(xb), _writable(ub), self._inputs, Pm, self._P1 + 2.0 * dt * self._P2,
-                *fused, self._features, *state(), self.cutoff, _writable(d_dt), _writable(A), _writable(B), *out,
+                *fused, self._features, *state(), self.cutoff,
+                _writable(d_dt), _writable(A), _writable(B), *out,
             )  # fmt: skip
             _ck2.residual_jacobians(*args)
             return out
@@ -409,8 +410,8 @@ class StepResidualDynamics(ResidualDynamics):
 
             args = (
                 cs.fn, cs.params, cs.substeps, x0, uff, xbar, gains, u_min, u_max, float(dt),
-                check_integrator(integrator) == "rk4", fused[0], self._features, self._inputs, self._rows, self._coupled,
-                0.5, *state(), self.cutoff, X, U,
+                check_integrator(integrator) == "rk4", fused[0], self._features,
+                self._inputs, self._rows, self._coupled, 0.5, *state(), self.cutoff, X, U,
             )  # fmt: skip
             _ck2.rollout_feedback(*args)
             return X, U
