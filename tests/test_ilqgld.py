@@ -356,6 +356,33 @@ def test_proximal_cost_adds_the_anchor_term_with_exact_derivatives():
         ProximalRunningCost(base, ref, rho, [1.0, 0.0], n)
 
 
+def test_solver_batches_running_costs_knot_major():
+    """The layout :class:`ProximalRunningCost` relies on: the solver's batched rollout (the
+    line search's step sizes in one call) passes its running cost the rows knot-major, so
+    each step size's cost in the batch equals its cost rolled out alone (to 1e-12). A
+    rollout-major batch would score each member on the wrong knots' anchors."""
+    import dataclasses
+
+    from agents.control.ilqr import rollout
+    from agents.learning.ilqgld import ProximalRunningCost
+
+    planner = PendulumPlanner()
+    base = planner.problem(planner.nominal, THETA_T)
+    res = solve(base, np.zeros((N, 1)), ILQRSettings(max_iter=5, warn=False))
+    gen = np.random.default_rng(3)
+    ref = res.x[0][:-1] + gen.normal(0, 0.3, (N, 2))
+    ph = base.phases[0]
+    prox = ProximalRunningCost(ph.running_cost, ref, 5.0, [1.0, 2.0], N)
+    prob = dataclasses.replace(base, phases=(dataclasses.replace(ph, running_cost=prox),))
+    step = gen.normal(0, 0.5, (N, 1))
+    L = gen.normal(0, 0.5, (N, 1, 2))
+    alphas = [1.0, 0.5, 0.25]
+    batch = rollout(prob, res.u, res.x, step, L, alphas)
+    alone = [rollout(prob, res.u, res.x, step, L, [a]).cost[0] for a in alphas]
+    np.testing.assert_allclose(batch.cost, alone, rtol=1e-12)
+    assert np.ptp(alone) > 1e-3  # the members differ, so a scrambled layout would show
+
+
 class RecordingPlanner(PendulumPlanner):
     """The pendulum planner with the trust region's anchor as a proximal cost; records it."""
 

@@ -223,7 +223,9 @@ class ProximalRunningCost:
     is called on a batch of states, so it reads the knot from the batch's layout, as
     :mod:`agents.control.ilqr` calls it: one phase's ``N`` knots in order (derivatives and
     cost terms), or ``N · n_a`` rows for ``n_a`` line-search rollouts stacked knot-major
-    (row ``k · n_a + a``); any other batch size is a ``ValueError``.
+    (row ``k · n_a + a``; the solver's side of this contract is pinned by
+    ``tests/test_ilqgld.py::test_solver_batches_running_costs_knot_major``); any other batch
+    size is a ``ValueError``.
 
     Args:
         base: The phase's running cost.
