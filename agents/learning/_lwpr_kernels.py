@@ -612,7 +612,14 @@ def _predict_point(
     i, X, norm_in, norm_out, rf_mat, rf_vec, rf_scal, rf_int, num_rfs, kernel, cutoff, mode,
     out_y, out_conf, out_J, act_k, act_w, act_dw, act_y, x, xt, z, g, qmax,
 ):  # fmt: skip
-    """Prediction for row i of X; the act_* and vector arguments are scratch space."""
+    """Prediction for row i of X; the act_* and vector arguments are scratch space.
+
+    Reads the RF arrays themselves. ``LWPR.predict_conf`` uses it (mode 1); modes 0 and 2 are
+    the independent reference that the prediction tables' path (:func:`predict_tab_point`,
+    which ``predict`` / ``predict_J`` and the fused planner kernels use) is tested against bit
+    for bit (``tests/test_lwpr.py``), which is why its Jacobian loop is kept beside
+    :func:`_predict_tail`'s over the tables.
+    """
     n = X.shape[1]
     n_out = rf_mat.shape[0]
     for j in range(n):
