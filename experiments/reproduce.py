@@ -42,6 +42,7 @@ import numpy as np
 
 from agents.brachiation.learning import LearningSettings
 from brachiation_env.constants import DEFAULT_MASS_CHANGE
+from brachiation_env.hybrid import GRASP_TOLERANCE
 
 from .learn import LearnConfig, run_learn
 from .options import check_positive_int
@@ -64,9 +65,10 @@ HELP = "every iLQG-LD experiment of the paper's §4 with a report (paper vs ours
 #: Δm of the range sweep [kg]: −0.40 … +0.60 in 0.05-kg steps.
 SWEEP_MASS_CHANGES: tuple[float, ...] = tuple(round(-0.40 + 0.05 * i, 2) for i in range(21))
 SWEEP_TASKS = ("swing-up", "brachiation-1", "brachiation-2")
-EPS_T = 0.04
-#: The issue's error goal after learning [m] (the loop's ``goal``).
-GOAL_M = 0.002
+#: ε_T [m]: a grasp within it recovers a run (the env's grasp tolerance, the loop's ``eps_T``).
+EPS_T = GRASP_TOLERANCE
+#: The error goal after learning [m] (the recipe loop's ``goal``).
+GOAL_M = LearningSettings().loop.goal
 
 
 @dataclass(frozen=True)
@@ -132,17 +134,13 @@ class ReproduceConfig:
         s = LearningSettings()
         if exp.budget in ("quick", "quick-sweep"):
             s = dataclasses.replace(
-                s, loop=dataclasses.replace(
-                    s.loop, n_pretrain=1, n_noisy=2, max_episodes=2, min_episodes=0
-                ),
+                s, loop=dataclasses.replace(s.loop, n_pretrain=1, n_noisy=2, max_episodes=2),
                 pretrain_passes=3, episode_passes=2, min_episodes_by_kind=(),
             )  # fmt: skip
         if exp.budget in ("sweep", "quick-sweep"):
             # recovered = within ε_T: stop at the first such episode
             s = dataclasses.replace(
-                s,
-                loop=dataclasses.replace(s.loop, goal=s.loop.eps_T, min_episodes=0),
-                min_episodes_by_kind=(),
+                s, loop=dataclasses.replace(s.loop, goal=s.loop.eps_T), min_episodes_by_kind=()
             )
         return LearnConfig(
             task=exp.task, mass_change=exp.mass_change, seed=self.seed, settings=s,

@@ -160,16 +160,19 @@ def test_fused_jacobians_equal_the_numpy_chain_rule(trained, integrator):
         assert np.max(np.abs(got - nom)) > 1e-6  # the residual's part is in there
 
 
-def test_fused_rollout_equals_the_python_loop(trained):
-    """The compiled rollout (nominal step + LWPR prediction fused) equals the knot-by-knot loop."""
-    comp, x, _ = trained
-    rng = np.random.default_rng(5)
-    n, na = 40, 3
-    args = (
+def _rollout_args(x, rng, n=40, na=3):
+    """``rollout_feedback``'s arguments: ``na`` random feedback laws of ``n`` knots from x[0]."""
+    return (
         np.repeat(x[:1], na, 0), rng.uniform(-1, 1, (n, na, 2)), rng.normal(0, 0.1, (n + 1, 8)),
         rng.normal(0, 0.2, (n, 2, 8)), np.array([-np.pi / 2, 0]), np.array([np.pi / 2, np.pi / 2]),
         DT, "rk4",
     )  # fmt: skip
+
+
+def test_fused_rollout_equals_the_python_loop(trained):
+    """The compiled rollout (nominal step + LWPR prediction fused) equals the knot-by-knot loop."""
+    comp, x, _ = trained
+    args = _rollout_args(x, np.random.default_rng(5))
     X, U = comp.rollout_feedback(*args)
     slow = StepResidualDynamics(comp.nominal, comp.residual)
     X2, U2 = slow.rollout_feedback(*args)
@@ -300,13 +303,7 @@ def test_feature_paths_agree(trained_features):
         strict=True,
     ):
         np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-13)
-    rng = np.random.default_rng(8)
-    n, na = 40, 3
-    args = (
-        np.repeat(x[:1], na, 0), rng.uniform(-1, 1, (n, na, 2)), rng.normal(0, 0.1, (n + 1, 8)),
-        rng.normal(0, 0.2, (n, 2, 8)), np.array([-np.pi / 2, 0]), np.array([np.pi / 2, np.pi / 2]),
-        DT, "rk4",
-    )  # fmt: skip
+    args = _rollout_args(x, np.random.default_rng(8))
     X, U = comp.rollout_feedback(*args)
     no_f = StepResidualDynamics(
         comp.nominal, comp.residual, inputs=FEATURE_INPUTS, features=FEATURES,

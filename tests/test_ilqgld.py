@@ -523,16 +523,16 @@ def test_trust_region_only_on_the_trust_phases():
 
 def test_min_episodes_by_kind():
     """``LearningSettings.min_episodes_by_kind``: the swing-up runs 8 iLQG-LD episodes by
-    default (= ``loop.max_episodes``, which stays the cap), the brachiations
-    ``loop.min_episodes``; bad pairs are refused naming the value."""
+    default (= ``loop.max_episodes``, which stays the cap), the brachiations 4; a kind not
+    listed keeps ``loop.min_episodes``; bad pairs are refused naming the value."""
     import dataclasses
 
     from agents.brachiation.learning import LearningSettings, phase_loop
 
     s = LearningSettings()
-    assert s.min_episodes_by_kind == (("swing-up", 8),)
+    assert s.min_episodes_by_kind == (("swing-up", 8), ("brachiation", 4))
     assert phase_loop(s, 0).min_episodes == 8 and phase_loop(s, 0).max_episodes == 8
-    assert phase_loop(s, 1) == dataclasses.replace(s.loop, seed=0)
+    assert phase_loop(s, 1) == dataclasses.replace(s.loop, seed=0, min_episodes=4)
     more = LearningSettings(min_episodes_by_kind=[["brachiation", 12]])  # JSON round trip
     assert more.min_episodes_by_kind == (("brachiation", 12),)
     assert phase_loop(more, 2).min_episodes == 12 and phase_loop(more, 2).max_episodes == 8

@@ -199,6 +199,7 @@ def test_compiled_costs_equal_the_reference_cost_functions(gauss_newton, rng):
     for call in (
         lambda: rc.h(x[:, :4], u), lambda: rc.h_derivatives(x, np.zeros((300, 3))),
         lambda: c.phi(x[:, :5]), lambda: c.phi_derivatives(x[:, :7]),
+        lambda: c.phi_derivatives(x[:6].reshape(2, 3, 8)),  # not flattened into 6 states
     ):  # fmt: skip
         with pytest.raises(ValueError, match="must have shape"):
             call()

@@ -89,9 +89,8 @@ NORM_FEATURES = (80.0, 200.0)
 def _default_ilqgld() -> ILQGLDSettings:
     return ILQGLDSettings(
         n_pretrain=5, n_noisy=10, command_noise=(0.1, 0.05), eps_T=0.04, eps_M=0.05,
-        max_episodes=8, patience=2, goal=0.002, min_episodes=4, n_explore=0, pretrain_warm=True,
-        trust_weight=1.0,
-        trust_shrink=0.5, trust_grow=4.0, trust_bounds=(1.0, 1e3),
+        max_episodes=8, patience=2, goal=0.002, n_explore=0, pretrain_warm=True,
+        trust_weight=1.0, trust_shrink=0.5, trust_grow=4.0, trust_bounds=(1.0, 1e3),
     )  # fmt: skip
 
 
@@ -119,10 +118,8 @@ class LearningSettings:
             ``brachiation reproduce --seed 0`` runs, 3 against 0: swing-up Δm −0.15 1.27 vs
             3.74 mm, first brachiation 1.39 vs 0.14 mm, Δm −0.20 4.07 vs 2.65 mm, +0.30 15.0
             vs 21.6 mm, sweep 55 vs 57 of 63 recovered (range [−0.25, +0.15] vs
-            [−0.35, +0.25] kg), with ~30 % more env steps. ``min_episodes`` 4: the loop
-            goes on after the 2-mm goal, since the model keeps improving along the
-            optimum (first brachiation, Δm −0.15, nMSE on the true optimum 2e-4 after the
-            first episode, which already met the goal; 6e-5 after the fourth).
+            [−0.35, +0.25] kg), with ~30 % more env steps. ``min_episodes``: per phase kind,
+            :attr:`min_episodes_by_kind`.
             ``pretrain_warm``: the artificial targets are planned from the nominal optimum
             (:attr:`optimum_planner`), not from the cold guesses, so the pre-training data
             covers the basin the loop plans in (first brachiation, seed 0: nMSE on the true
@@ -228,15 +225,18 @@ class LearningSettings:
             are ``loop.trust_*``): LWPR's input scales of the state, so the anchor measures
             the distance from the data in the units the model's receptive fields see it.
         min_episodes_by_kind: ``(kind, n)`` pairs: phases of that kind run at least ``n``
-            iLQG-LD episodes (overrides ``loop.min_episodes``; ``loop.max_episodes``, 8, still
-            caps the loop, e.g. ``brachiation learn --max-episodes``). Default: the swing-up
-            8 ("keep going while it still improves": its 4-s pumping movement covers far more
-            states than a brachiation, and the model keeps improving along the optimum).
-            Measured, nMSE on the true optimum after episodes 4 / 8, seeds 1 and 2
-            (``--seed``): 1.4e-4 / 5.7e-5 and 1.3e-4 / 2.1e-5 (below 1e-4 from episode 7 and
-            5); grasp errors 0.49 → 0.39 and 0.42 → 0.39 mm; +1,600 env steps (+7 %). The
-            brachiations stay at ``loop.min_episodes`` (4): their nMSE after 4 is 4.5-6.5e-6
-            (second brachiation, seeds 0-2; first brachiation, seed 0: 4.4e-6).
+            iLQG-LD episodes (the loop's ``min_episodes``; a kind not listed keeps
+            ``loop.min_episodes``, 0; ``loop.max_episodes``, 8, still caps the loop, e.g.
+            ``brachiation learn --max-episodes``; ``()``: stop at the first goal, as
+            ``reproduce``'s sweep). "Then keep going while it still improves": the model
+            goes on improving along the optimum after the 2-mm goal. Default: the swing-up
+            8, the brachiations 4. First brachiation, Δm −0.15: nMSE on the true optimum 2e-4
+            after the first episode, which already met the goal, 6e-5 after the fourth; the
+            brachiations' nMSE after 4 is 4.5-6.5e-6 with the current inputs (second
+            brachiation, seeds 0-2; first brachiation, seed 0: 4.4e-6). The swing-up's 4-s
+            pumping movement covers far more states; its nMSE after episodes 4 / 8, seeds 1
+            and 2 (``--seed``): 1.4e-4 / 5.7e-5 and 1.3e-4 / 2.1e-5 (below 1e-4 from episode
+            7 and 5); grasp errors 0.49 → 0.39 and 0.42 → 0.39 mm; +1,600 env steps (+7 %).
         trust_phases: Phase kinds (``"swing-up"``, ``"brachiation"``) whose loop uses the
             trust region (``loop.trust_*``); the others plan as the paper (``trust_weight``
             0). Default: both kinds. With the doubled LWPR metric and ``min_episodes`` the
@@ -281,7 +281,7 @@ class LearningSettings:
     optimum_planner: PlannerSettings | None = field(default_factory=_default_optimum_planner)
     trust_scales: tuple[float, ...] = NORM_IN[:8]
     trust_phases: tuple[str, ...] = ("swing-up", "brachiation")
-    min_episodes_by_kind: tuple[tuple[str, int], ...] = (("swing-up", 8),)
+    min_episodes_by_kind: tuple[tuple[str, int], ...] = (("swing-up", 8), ("brachiation", 4))
 
     def __post_init__(self) -> None:
         bad = [k for k in self.trust_phases if k not in PHASE_KINDS]

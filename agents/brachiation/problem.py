@@ -203,9 +203,11 @@ class BrachiatorDynamics:
         return f"BrachiatorDynamics(link1_mass={self.params.robot.link1.mass})"
 
 
-def _batch_of(x: Array, u: Array) -> bool:
-    """A batch of states ``(N, 8)`` with commands ``(N, 2)`` (the compiled costs' input)."""
-    return x.ndim == 2 and u.ndim == 2 and x.shape[1:] == (8,) and u.shape == (x.shape[0], 2)
+def _batch_of(x: Array, u: Array | None = None) -> bool:
+    """A batch of states ``(N, 8)`` (with commands ``(N, 2)``): the compiled costs' input."""
+    if x.ndim != 2 or x.shape[1] != dyn.N_X:
+        return False
+    return u is None or u.shape == (x.shape[0], dyn.N_U)
 
 
 class BrachiationRunningCost:
@@ -287,7 +289,7 @@ class GripperTargetCost:
     def phi(self, x: Array) -> Array:
         """Cost value (float for one state, ``(N,)`` for a batch in one compiled call)."""
         xb = np.asarray(x, dtype=float)
-        if xb.ndim != 2 or xb.shape[1] != 8:  # one state or a bad shape: the reference
+        if not _batch_of(xb):  # one state or a bad shape: the reference
             t = self.phi_terms(x)
             return t["position"] + t["velocity"]
         out = np.empty(xb.shape[0])
@@ -308,13 +310,14 @@ class GripperTargetCost:
         """``(phi_x, phi_xx)`` from one compiled evaluation (the solver's optional hook, types.py)."""
         xb = np.asarray(x, dtype=float)
         single = xb.ndim == 1
-        xb = np.ascontiguousarray(xb.reshape(-1, xb.shape[-1]) if xb.ndim else xb)
-        if xb.ndim != 2 or xb.shape[1] != 8:
+        if single:
+            xb = xb[None, :]
+        if not _batch_of(xb):  # a bad shape: the reference's error
             return target_cost_derivatives(x, self.y_target, self.q_diag, self.robot)
         n = xb.shape[0]
-        grad, hess = np.empty((n, 8)), np.empty((n, 8, 8))
+        grad, hess = np.empty((n, dyn.N_X)), np.empty((n, dyn.N_X, dyn.N_X))
         _rollout_kernels.target_cost_derivatives_into(
-            xb, self.y_target, self._q, self._l1, self._l2, grad, hess
+            np.ascontiguousarray(xb), self.y_target, self._q, self._l1, self._l2, grad, hess
         )
         return (grad[0], hess[0]) if single else (grad, hess)
 
