@@ -169,18 +169,22 @@ def _rollout_args(x, rng, n=40, na=3):
     )  # fmt: skip
 
 
-def test_fused_rollout_equals_the_python_loop(trained):
-    """The compiled rollout (nominal step + LWPR prediction fused) equals the knot-by-knot loop."""
-    comp, x, _ = trained
-    args = _rollout_args(x, np.random.default_rng(5))
-    X, U = comp.rollout_feedback(*args)
-    slow = StepResidualDynamics(comp.nominal, comp.residual)
+def _assert_same_rollout(fast, slow, args):
+    """``fast`` and ``slow`` roll out the same (1e-12), and the residual mattered: the
+    nominal-only rollout differs by > 1e-3."""
+    X, U = fast.rollout_feedback(*args)
     X2, U2 = slow.rollout_feedback(*args)
     np.testing.assert_allclose(X, X2, rtol=0, atol=1e-12)
     np.testing.assert_allclose(U, U2, rtol=0, atol=1e-12)
-    # the residual mattered: the nominal-only rollout differs
-    Xn, _ = comp.nominal.rollout_feedback(*args)
+    Xn, _ = fast.nominal.rollout_feedback(*args)
     assert np.max(np.abs(Xn - X)) > 1e-3
+
+
+def test_fused_rollout_equals_the_python_loop(trained):
+    """The compiled rollout (nominal step + LWPR prediction fused) equals the knot-by-knot loop."""
+    comp, x, _ = trained
+    slow = StepResidualDynamics(comp.nominal, comp.residual)
+    _assert_same_rollout(comp, slow, _rollout_args(x, np.random.default_rng(5)))
 
 
 def test_nmse_and_validation():
@@ -303,17 +307,11 @@ def test_feature_paths_agree(trained_features):
         strict=True,
     ):
         np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-13)
-    args = _rollout_args(x, np.random.default_rng(8))
-    X, U = comp.rollout_feedback(*args)
     no_f = StepResidualDynamics(
         comp.nominal, comp.residual, inputs=FEATURE_INPUTS, features=FEATURES,
         compiled_step=CompiledStep(_kernels.step_into, comp.nominal._packed),
     )  # fmt: skip
-    X2, U2 = no_f.rollout_feedback(*args)
-    np.testing.assert_allclose(X, X2, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(U, U2, rtol=0, atol=1e-12)
-    Xn, _ = comp.nominal.rollout_feedback(*args)
-    assert np.max(np.abs(Xn - X)) > 1e-3
+    _assert_same_rollout(comp, no_f, _rollout_args(x, np.random.default_rng(8)))
 
 
 def test_feature_validation():
