@@ -99,19 +99,23 @@ def test_targets_recover_the_exact_residual():
     )  # fmt: skip
 
 
-@pytest.fixture(scope="module")
-def trained():
-    rng = np.random.default_rng(4)
-    x, u = _samples(rng, 1500)
+def _trained(seed, norm_in, f_fn=None, **composite):
+    """A composite model whose LWPR (init_D 3) saw one pass of 1500 swing samples' exact
+    step residuals; returns (model, x, u)."""
+    x, u = _samples(np.random.default_rng(seed), 1500)
     nom = _nominal()
-    lw = LWPR(10, 2, init_D=3.0, w_gen=0.2, norm_in=NORM_IN)
-    comp = StepResidualDynamics(
-        nom, lw, compiled_step=CompiledStep(_kernels.step_into, nom._packed)
-    )
+    lw = LWPR(len(norm_in), 2, init_D=3.0, w_gen=0.2, norm_in=norm_in)
+    step = CompiledStep(_kernels.step_into, nom._packed, f_fn=f_fn)
+    comp = StepResidualDynamics(nom, lw, compiled_step=step, **composite)
     y = comp.targets(x, u, _true_step(x, u), DT, "rk4")
     lw.norm_out = y.std(axis=0)
     lw.update(comp.z(x, u), y)
     return comp, x, u
+
+
+@pytest.fixture(scope="module")
+def trained():
+    return _trained(4, NORM_IN)
 
 
 def _assert_step_jacobians(comp, xs, us, A, B):
@@ -257,18 +261,7 @@ def test_mass_error_is_linear_in_the_nominal_acceleration(sub):
 
 @pytest.fixture(scope="module")
 def trained_features():
-    rng = np.random.default_rng(7)
-    x, u = _samples(rng, 1500)
-    nom = _nominal()
-    lw = LWPR(6, 2, init_D=3.0, w_gen=0.2, norm_in=FEATURE_NORM)
-    comp = StepResidualDynamics(
-        nom, lw, inputs=FEATURE_INPUTS, features=FEATURES,
-        compiled_step=CompiledStep(_kernels.step_into, nom._packed, f_fn=_kernels.eval_state),
-    )  # fmt: skip
-    y = comp.targets(x, u, _true_step(x, u), DT, "rk4")
-    lw.norm_out = y.std(axis=0)
-    lw.update(comp.z(x, u), y)
-    return comp, x, u
+    return _trained(7, FEATURE_NORM, _kernels.eval_state, inputs=FEATURE_INPUTS, features=FEATURES)
 
 
 def test_feature_inputs_are_the_nominal_accelerations(trained_features):
