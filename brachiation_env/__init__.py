@@ -4,7 +4,8 @@ Importing the package registers two environments by string entry point (cheap: t
 module is imported only by ``gymnasium.make``):
 
 * ``brachiation_env/VSABrachiator-v0``: the *true* plant (link 1 lighter by 0.15 kg,
-  Table 1's right column; ``mass_change`` overrides it);
+  Table 1's right column; ``plant=`` a :class:`brachiation_env.plant.Plant` or its spec, or
+  ``mass_change``, overrides it);
 * ``brachiation_env/VSABrachiatorNominal-v0``: the *nominal* model (Table 1, left columns).
 """
 
@@ -30,6 +31,7 @@ from .params import (
     nominal_params,
     true_params,
 )
+from .plant import Plant, resolve_plant
 
 __all__ = [
     "DEFAULT_MASS_CHANGE",
@@ -39,6 +41,8 @@ __all__ = [
     "MODEL_NAMES",
     "NOMINAL_ENV_ID",
     "BrachiatorParams",
+    "Plant",
+    "resolve_plant",
     "CommandBox",
     "LinkParams",
     "MaccepaParams",
@@ -53,12 +57,12 @@ if ENV_ID not in gym.registry:
         id=ENV_ID,
         entry_point="brachiation_env.env:BrachiationEnv",
         max_episode_steps=MAX_EPISODE_STEPS,
-        kwargs={"mass_change": DEFAULT_MASS_CHANGE},
+        kwargs={"plant": "true"},
     )
 if NOMINAL_ENV_ID not in gym.registry:
     gym.register(
         id=NOMINAL_ENV_ID,
         entry_point="brachiation_env.env:BrachiationEnv",
         max_episode_steps=MAX_EPISODE_STEPS,
-        kwargs={"mass_change": 0.0},
+        kwargs={"plant": "nominal"},
     )

@@ -22,6 +22,8 @@ from .params import (
     P_A2,
     P_B,
     P_C,
+    P_CF1,
+    P_CF2,
     P_D1,
     P_D2,
     P_G,
@@ -31,9 +33,14 @@ from .params import (
     P_L1,
     P_LC1,
     P_LC2,
+    P_LS1,
+    P_LS2,
     P_M1,
     P_M2,
     P_RD,
+    P_TE1,
+    P_TE2,
+    P_VC,
 )
 
 _JIT = {"cache": True, "nogil": True, "fastmath": False}
@@ -70,7 +77,10 @@ def eval_state(x, u, p, fout, fx, fu, jac):  # pragma: no cover - compiled
     """f(x, u) into ``fout`` and, if ``jac``, f_x into ``fx`` and f_u into ``fu``.
 
     ``fx`` and ``fu`` must be zero outside the entries written here (the caller allocates
-    them with zeros); only structurally non-zero entries are set.
+    them with zeros); only structurally non-zero entries are set. Beyond eq. (21)-(22): Coulomb
+    friction ``−c_i tanh(q̇_i / v_c)`` on each joint, load-dependent servo bandwidths
+    ``α_i / (1 + γ_i ℓ_i²)`` (ℓ_1 = τ, ℓ_2 = r_d F) and external joint torques; each term is
+    skipped when its parameter is zero, so Table 1's model is computed as before (docs/plant.md).
     """
     q1, q2, dq1, dq2 = x[0], x[1], x[2], x[3]
     qm1, qm2, dqm1, dqm2 = x[4], x[5], x[6], x[7]
@@ -98,11 +108,40 @@ def eval_state(x, u, p, fout, fx, fu, jac):  # pragma: no cover - compiled
     cc2 = h * dq1 * dq1
     g2 = m2 * g * lc2 * s12
     g1 = m1 * g * lc1 * s1 + m2 * g * l1 * s1 + g2
-    tau, stiff, _, dtau_dqm2, _, _ = maccepa(q2, qm1, qm2, p)
+    tau, stiff, tension, dtau_dqm2, df_dphi, _ = maccepa(q2, qm1, qm2, p)
     b1 = -cc1 - g1 - d1 * dq1
     b2 = -cc2 - g2 - d2 * dq2 + tau
+    # Coulomb friction -c tanh(dq / v_c) (SPEC-style formula in docs/plant.md) and its slope
+    cf1, cf2 = p[P_CF1], p[P_CF2]
+    dfr1 = dfr2 = 0.0
+    if cf1 != 0.0:
+        t = math.tanh(dq1 / p[P_VC])
+        b1 -= cf1 * t
+        dfr1 = cf1 * (1.0 - t * t) / p[P_VC]
+    if cf2 != 0.0:
+        t = math.tanh(dq2 / p[P_VC])
+        b2 -= cf2 * t
+        dfr2 = cf2 * (1.0 - t * t) / p[P_VC]
+    te1, te2 = p[P_TE1], p[P_TE2]  # external torque pulses (env only)
+    if te1 != 0.0:
+        b1 += te1
+    if te2 != 0.0:
+        b2 += te2
     ddq1 = inv11 * b1 + inv12 * b2
     ddq2 = inv12 * b1 + inv22 * b2
+
+    # load-dependent servo bandwidth alpha_i / (1 + gamma_i l_i^2), l1 = tau, l2 = r_d F
+    ls1, ls2 = p[P_LS1], p[P_LS2]
+    da1 = da2 = 0.0  # d alpha_i / d l_i
+    load2 = p[P_RD] * tension
+    if ls1 != 0.0:
+        den = 1.0 + ls1 * tau * tau
+        da1 = -a1 * 2.0 * ls1 * tau / (den * den)
+        a1 = a1 / den
+    if ls2 != 0.0:
+        den = 1.0 + ls2 * load2 * load2
+        da2 = -a2 * 2.0 * ls2 * load2 / (den * den)
+        a2 = a2 / den
 
     fout[0] = dq1
     fout[1] = dq2
@@ -126,6 +165,18 @@ def eval_state(x, u, p, fout, fx, fu, jac):  # pragma: no cover - compiled
     fx[7, 7] = -2.0 * a2
     fu[6, 0] = a1 * a1
     fu[7, 1] = a2 * a2
+    if da1 != 0.0:
+        # d f6 / d alpha1 * d alpha1 / d tau * d tau / d(q2, qm1, qm2) = (-K, K, dtau/dqm2)
+        ga = (-2.0 * a1 * (qm1 - u[0]) - 2.0 * dqm1) * da1
+        fx[6, 1] += -ga * stiff
+        fx[6, 4] += ga * stiff
+        fx[6, 5] += ga * dtau_dqm2
+    if da2 != 0.0:
+        # l2 = r_d F, dF / d(q2, qm1, qm2) = (-dF/dphi, dF/dphi, kappa r_d)
+        ga = (-2.0 * a2 * (qm2 - u[1]) - 2.0 * dqm2) * da2 * p[P_RD]
+        fx[7, 1] += -ga * df_dphi
+        fx[7, 4] += ga * df_dphi
+        fx[7, 5] += ga * p[P_KAPPA] * p[P_RD]
 
     # d(ddq)/dx = M^-1 (db/dx - dM/dx ddq)  (SPEC §4); only q2 enters M.
     gc12 = m2 * g * lc2 * c12
@@ -144,13 +195,13 @@ def eval_state(x, u, p, fout, fx, fu, jac):  # pragma: no cover - compiled
     fx[2, 1] = inv11 * db1 + inv12 * db2
     fx[3, 1] = inv12 * db1 + inv22 * db2
     # db/ddq1
-    db1 = 2.0 * h * dq2 - d1
+    db1 = 2.0 * h * dq2 - d1 - dfr1
     db2 = -2.0 * h * dq1
     fx[2, 2] = inv11 * db1 + inv12 * db2
     fx[3, 2] = inv12 * db1 + inv22 * db2
     # db/ddq2
     db1 = 2.0 * h * (dq1 + dq2)
-    db2 = -d2
+    db2 = -d2 - dfr2
     fx[2, 3] = inv11 * db1 + inv12 * db2
     fx[3, 3] = inv12 * db1 + inv22 * db2
     # db/dqm1 = [0, K], db/dqm2 = [0, dtau/dqm2]

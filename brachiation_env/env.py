@@ -7,6 +7,7 @@ A thin shell over :mod:`brachiation_env.dynamics` (physics), :mod:`brachiation_e
 from __future__ import annotations
 
 import math
+from collections import deque
 from numbers import Real
 from typing import TYPE_CHECKING, Any
 
@@ -29,7 +30,8 @@ from .hybrid import (
     transition,
 )
 from .integrators import INTEGRATORS, STABILITY_MARGIN, STEP_LIMIT, max_stable_substep
-from .params import DAMPING_MODES, TABLE1_MASS_CHANGE, BrachiatorParams, true_params
+from .params import DAMPING_MODES, P_TE1, P_TE2, TABLE1_MASS_CHANGE, BrachiatorParams
+from .plant import PLANT_BASES, Plant, resolve_plant
 
 if TYPE_CHECKING:
     from .render import Renderer
@@ -62,7 +64,8 @@ OBS_NAMES = (
 )
 #: Keyword arguments of :class:`BrachiationEnv` and their defaults (documented in the class).
 ENV_DEFAULTS: dict[str, Any] = {
-    "mass_change": TABLE1_MASS_CHANGE,
+    "plant": "true",
+    "mass_change": None,
     "bars": DEFAULT_BARS,
     "dt": 0.01,
     "integrator": "rk4",
@@ -103,6 +106,7 @@ CONDITIONAL_INFO_KEYS = (
     "termination",
     "truncation",
     "diverged_state",
+    "applied_command",
 )
 
 
@@ -203,7 +207,9 @@ class BrachiationEnv(gym.Env):
 
     and, only when it applies (``CONDITIONAL_INFO_KEYS``): ``grasp_distance`` [m] (a grasp
     attempt), ``pre_grasp_state`` (an intermediate grasp: ``x(T_j⁻)`` in the old bar's
-    frame), ``termination``, ``truncation``, ``diverged_state`` (a ``"state bound"`` end).
+    frame), ``termination``, ``truncation``, ``diverged_state`` (a ``"state bound"`` end),
+    ``applied_command`` (a plant with delay or command noise, any plant beyond its rigid body:
+    the command [rad] that acted over the step).
 
     ## Grasping
     A grasp succeeds iff the free gripper is within ``grasp_tolerance`` (ε_T = 0.04 m) of the
@@ -218,7 +224,8 @@ class BrachiationEnv(gym.Env):
 
     | name | type | default | meaning |
     |---|---|---|---|
-    | mass_change | real | −0.15 (``VSABrachiator-v0``), 0.0 (``...Nominal-v0``) | Δm [kg] at the elbow end of link 1; must exceed −0.95896 kg, where link 1's inertia about its COM reaches 0 (``params.min_mass_change``) |
+    | plant | Plant, dict, str or path | "true" (``VSABrachiator-v0``), "nominal" (``...Nominal-v0``) | the plant (:mod:`brachiation_env.plant`): a ``Plant``, a spec dict of dotted keys, ``"true"``/``"nominal"``, inline JSON or a JSON file (a spec or a run's ``results.json``) |
+    | mass_change | real or None | None | shorthand for the plant ``{"mass_change": Δm}``: Δm [kg] at the elbow end of link 1, > −0.95896 kg (``params.min_mass_change``); only with a named ``plant`` |
     | bars | list/tuple/1-D array of reals | (0.40, 0.42, 0.46) | bar intervals [m] in (0, l1 + l2): swing-up target, then each brachiation |
     | dt | real | 0.01 | control interval [s] (zero-order hold), in (0, 0.1] |
     | integrator | str | "rk4" | plant integrator: "rk4" or "euler" |
@@ -239,6 +246,17 @@ class BrachiationEnv(gym.Env):
     and ``h ≤ 0.02`` s (Euler); otherwise ``ValueError`` naming ``h`` and the bound
     (derivation and measurements: :mod:`brachiation_env.integrators`).
 
+    ## Plant effects
+    Beyond the rigid-body model a plant may carry (docs/plant.md): Coulomb friction and
+    load-dependent servos (in the physics); a command delay of ``delay_steps`` control periods
+    (the command given at step k acts over step k + d; before that, the command that holds the
+    start state's servo positions; pending commands keep their physical meaning across a grasp);
+    Gaussian command noise (on the applied command, clipped to the box) and sensor noise (on the
+    observed state ``obs[:8]`` and ``info["pre_grasp_state"]``), drawn from ``np_random``;
+    external torque pulses drawn at each reset; parameter drift between episodes
+    (``reset(options={"episode": e})`` sets the episode index, default: one more than the last).
+    For such a plant every ``step``'s info also has ``applied_command``.
+
     ## Version History
     * v0: initial version.
     * v0, revised (same id; no result of an accepted configuration changes): unstable
@@ -249,6 +267,8 @@ class BrachiationEnv(gym.Env):
       ``‖x‖₂ > 1e3``; every keyword is type-checked (``TypeError``);
       ``mass_change`` must exceed −0.959 kg (was: an inconsistent −1.39 kg message);
       ``reset``'s info has ``terminal_cost``; ``rgb_array`` rendering no longer uses pyplot.
+    * v0, revised (same id; Table 1's plants give the same numbers): the ``plant`` keyword (a
+      value of :mod:`brachiation_env.plant`), its effects and ``reset``'s ``episode`` option.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
@@ -260,8 +280,22 @@ class BrachiationEnv(gym.Env):
                 f"unrecognized keyword(s) {unknown} for BrachiationEnv; allowed: {sorted(ENV_DEFAULTS)}"
             )
         cfg = {**ENV_DEFAULTS, **kwargs}
-        self.mass_change = _real("mass_change", cfg["mass_change"])
-        self.params: BrachiatorParams = true_params(self.mass_change)  # subsystem 1, validates Δm
+        plant, mass_change = cfg["plant"], cfg["mass_change"]
+        if mass_change is not None:
+            mass_change = _real("mass_change", mass_change)
+            if not (isinstance(plant, str) and plant in PLANT_BASES):
+                raise ValueError(
+                    "mass_change is shorthand for the plant {'mass_change': dm}; with a plant "
+                    "spec, put 'mass_change' inside the spec instead of passing both"
+                )
+            plant = Plant.true(mass_change)  # validates Δm
+        elif isinstance(plant, str) and plant in PLANT_BASES:
+            mass_change = TABLE1_MASS_CHANGE if plant == "true" else 0.0
+        #: The plant this env runs (:class:`brachiation_env.plant.Plant`).
+        self.plant: Plant = resolve_plant(plant)
+        #: Δm [kg] when the plant was given as a mass change or a named base, else ``None``.
+        self.mass_change: float | None = mass_change
+        self.params: BrachiatorParams = self.plant.params  # subsystem 1 of the base plant
         bars = cfg["bars"]
         if isinstance(bars, (str, bytes)) or not isinstance(bars, (list, tuple, np.ndarray)):
             raise TypeError(
@@ -344,6 +378,14 @@ class BrachiationEnv(gym.Env):
         self.steps = 0
         self._diverged = False  # set by a "state bound" termination, cleared by reset
         self._renderer: Renderer | None = None
+        # effects outside the rigid-body model (docs/plant.md), drawn at each reset
+        self.episode = -1  # index of the current episode (drift), -1 before the first reset
+        self.episode_plant: Plant = self.plant
+        self._walk: dict[str, float] = {d.key: 0.0 for d in self.plant.drift}
+        self._pending: deque[np.ndarray] = deque()
+        self._pulses = np.zeros((0, 4))  # rows: start [s], width [s], torque 1, torque 2 [N m]
+        self._sensor_std = np.asarray(self.plant.sensor_noise, dtype=float)
+        self._command_std = np.asarray(self.plant.command_noise, dtype=float)
 
     # --- helpers --------------------------------------------------------------------------
 
@@ -425,7 +467,7 @@ class BrachiationEnv(gym.Env):
     def _obs(self) -> np.ndarray:
         rx, ry = self._gripper(self.state)
         obs = np.empty(len(OBS_NAMES))
-        obs[:N_X] = self.state
+        obs[:N_X] = self._observed(self.state)
         obs[N_X] = self.phase_spec.interval - rx
         obs[N_X + 1] = -ry
         obs[N_X + 2] = self.phase / max(1, len(self.phases) - 1)
@@ -458,9 +500,14 @@ class BrachiationEnv(gym.Env):
         options = {} if options is None else options
         if not isinstance(options, dict):
             raise ValueError(f"options must be a dict or None, got {options!r}")
-        unknown = sorted(set(options) - {"phase", "state"})
+        unknown = sorted(set(options) - {"phase", "state", "episode"})
         if unknown:
-            raise ValueError(f"unknown reset option(s) {unknown}; allowed: ['phase', 'state']")
+            raise ValueError(
+                f"unknown reset option(s) {unknown}; allowed: ['episode', 'phase', 'state']"
+            )
+        episode = options.get("episode", self.episode + 1)
+        if isinstance(episode, bool) or not isinstance(episode, (int, np.integer)) or episode < 0:
+            raise ValueError(f"options['episode'] must be an int >= 0, got {episode!r}")
         phase = options.get("phase", 0)
         if (
             isinstance(phase, bool)
@@ -485,11 +532,13 @@ class BrachiationEnv(gym.Env):
                     f"STATE_BOUND = {STATE_BOUND:g} (rad, rad/s), got {options['state']!r}"
                 )
         super().reset(seed=seed)
+        self._start_episode(int(episode))
         self.phase = int(phase)
         self.state = state
         self.time = 0.0
         self.steps = 0
         self._diverged = False
+        self._start_effects(state)
         rx, ry = self._gripper(self.state)
         info = self._info(rx, ry, math.hypot(rx - self.phase_spec.interval, ry))
         info["terminal_cost"] = sum(
@@ -498,6 +547,71 @@ class BrachiationEnv(gym.Env):
         if self.render_mode == "human":
             self.render()
         return self._obs(), info
+
+    def _start_episode(self, episode: int) -> None:
+        """Apply the drift schedules for ``episode`` (computed from the base plant)."""
+        self.episode = episode
+        if not self.plant.drift:
+            return
+        for d in self.plant.drift:
+            if d.schedule == "random_walk":
+                self._walk[d.key] += float(self.np_random.standard_normal())
+        self.episode_plant = self.plant.at_episode(episode, self._walk)
+        self._sub_params = {i: self.episode_plant.params.subsystem(i, self.damping) for i in (1, 2)}
+        self._check_stability()
+
+    def _start_effects(self, state: np.ndarray) -> None:
+        """Fill the delay line and draw this episode's torque pulses (docs/plant.md)."""
+        box = self.params.box
+        hold = np.clip(state[4:6], box.low, box.high)  # the command that keeps the servos put
+        self._pending = deque(hold.copy() for _ in range(self.plant.delay_steps))
+        pert = self.plant.perturbation
+        if pert.count == 0:
+            return
+        rng = self.np_random
+        t0 = rng.uniform(0.0, max(self.time_limit - pert.width, 0.0), size=pert.count)
+        amp = rng.uniform(pert.amplitude[0], pert.amplitude[1], size=(pert.count, 2))
+        sign = np.where(rng.random((pert.count, 2)) < 0.5, -1.0, 1.0)
+        self._pulses = np.column_stack([t0, np.full(pert.count, pert.width), amp * sign])
+
+    def _pulse_torque(self) -> tuple[float, float]:
+        """External torques averaged over the step starting now (the pulses' exact impulse)."""
+        t, dt = self.time, self.dt
+        start, width = self._pulses[:, 0], self._pulses[:, 1]
+        overlap = np.clip(np.minimum(start + width, t + dt) - np.maximum(start, t), 0.0, None)
+        frac = overlap / dt
+        return float(frac @ self._pulses[:, 2]), float(frac @ self._pulses[:, 3])
+
+    def _applied_command(self, u: np.ndarray) -> np.ndarray:
+        """The command that acts over this step: delayed, then with command noise, clipped."""
+        if self._pending:
+            self._pending.append(u)
+            u = self._pending.popleft()
+        if self._command_std.any():
+            u = u + self._command_std * self.np_random.standard_normal(2)
+            u = np.clip(u, self._u_low, self._u_low + self._u_span)
+        return u
+
+    def _observed(self, x: np.ndarray) -> np.ndarray:
+        """``x`` as the sensors report it (sensor noise from ``np_random``)."""
+        if not self._sensor_std.any():
+            return x
+        return x + self._sensor_std * self.np_random.standard_normal(N_X)
+
+    def _integrate(self, x: np.ndarray, u: np.ndarray, params: BrachiatorParams) -> np.ndarray:
+        """One control interval of the plant from ``x`` under the applied command ``u``."""
+        new = np.empty(N_X)
+        packed = params.packed
+        if self._pulses.shape[0]:
+            te1, te2 = self._pulse_torque()
+            if te1 != 0.0 or te2 != 0.0:
+                packed = packed.copy()
+                packed[P_TE1], packed[P_TE2] = te1, te2
+        if self.integrator == "rk4":
+            _kernels.rk4_step(x, u, packed, self.dt, self.substeps, new)
+        else:
+            _kernels.euler_step(x, u, packed, self.dt, self.substeps, new)
+        return new
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Advance one control interval; see the class docstring for rewards and grasping.
@@ -520,11 +634,9 @@ class BrachiationEnv(gym.Env):
         u = self.action_to_command(a)
         params = self.subsystem_params
         x = self.state
-        new = np.empty(N_X)
-        if self.integrator == "rk4":
-            _kernels.rk4_step(x, u, params.packed, self.dt, self.substeps, new)
-        else:
-            _kernels.euler_step(x, u, params.packed, self.dt, self.substeps, new)
+        rigid = self.plant.is_rigid_body
+        u_act = u if rigid else self._applied_command(u)
+        new = self._integrate(x, u_act, params)
         self.time += self.dt
         self.steps += 1
         # one cheap check (no numpy temporaries, no overflow warning): false for NaN and inf too
@@ -541,6 +653,8 @@ class BrachiationEnv(gym.Env):
         rx, ry = self._gripper(new)
         dist = math.hypot(rx - self.phase_spec.interval, ry)
         info = self._info(rx, ry, dist)
+        if not rigid:
+            info["applied_command"] = u_act
         attempt = a[2] > 0.0 if self.grasp_mode == "commanded" else dist <= self.grasp_tolerance
         if attempt:
             if dist <= self.grasp_tolerance:
@@ -556,9 +670,11 @@ class BrachiationEnv(gym.Env):
                     for k, v in self._target_cost(new, w.via_weights).items():
                         cost[f"via{self.phase + 1}_{k}"] = v
                     spec = self.phase_spec
-                    info["pre_grasp_state"] = new.copy()  # in the old bar's frame
+                    info["pre_grasp_state"] = self._observed(new.copy())  # old bar's frame
                     x_pre = reseat(new, spec.interval, params.robot) if self.reseat else new
                     self.state = transition(x_pre)
+                    for pending in self._pending:  # the same physical commands, new frame
+                        pending[0] = -pending[0]
                     self.phase += 1
                     rx, ry = self._gripper(self.state)
                     info.update(

@@ -40,7 +40,10 @@ __all__ = [
 # Layout of the packed parameter vector used by the compiled kernels (brachiation_env._kernels).
 P_M1, P_M2, P_I1, P_I2, P_L1, P_L2, P_LC1, P_LC2, P_D1, P_D2, P_G = range(11)
 P_KAPPA, P_B, P_C, P_RD, P_A1, P_A2 = range(11, 17)
-N_PACKED = 17
+# Coulomb friction per joint and its smoothing velocity, servo load sensitivities, and the
+# external joint torques (zero in every model; the env sets them while a pulse acts).
+P_CF1, P_CF2, P_VC, P_LS1, P_LS2, P_TE1, P_TE2 = range(17, 24)
+N_PACKED = 24
 
 
 @dataclass(frozen=True)
@@ -52,6 +55,7 @@ class LinkParams:
     length: float  # [m] gripper-to-elbow distance
     com: float  # [m] COM distance from the link's proximal joint
     damping: float  # [N m s/rad] viscous friction of the joint this link's row drives
+    coulomb: float = 0.0  # [N m] Coulomb friction of that joint, τ_c = −c tanh(q̇ / v_c)
 
     def __post_init__(self) -> None:
         for name in ("mass", "inertia", "length"):
@@ -64,8 +68,10 @@ class LinkParams:
             raise ValueError(
                 f"LinkParams.com must lie in [0, length={self.length}] m, got {self.com!r}"
             )
-        if not (math.isfinite(self.damping) and self.damping >= 0.0):
-            raise ValueError(f"LinkParams.damping must be finite and >= 0, got {self.damping!r}")
+        for name in ("damping", "coulomb"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"LinkParams.{name} must be finite and >= 0, got {value!r}")
 
 
 #: Table 1, link 1 of the nominal (assumed) model.
@@ -90,10 +96,15 @@ class RobotParams:
     link1: LinkParams = TABLE1_NOMINAL_LINK1  # the link whose gripper holds the bar
     link2: LinkParams = TABLE1_LINK2  # the swinging link
     gravity: float = 9.80665  # [m/s^2] (SPEC §2)
+    coulomb_velocity: float = 0.05  # [rad/s] v_c of the Coulomb friction's tanh smoothing
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.gravity) and self.gravity >= 0.0):
             raise ValueError(f"RobotParams.gravity must be finite and >= 0, got {self.gravity!r}")
+        if not (math.isfinite(self.coulomb_velocity) and self.coulomb_velocity > 0.0):
+            raise ValueError(
+                f"RobotParams.coulomb_velocity must be finite and > 0, got {self.coulomb_velocity!r}"
+            )
 
     def flipped(self, damping: str = "per_link") -> RobotParams:
         """The flipped model: hang from the other link's gripper (SPEC §2.2).
@@ -107,12 +118,12 @@ class RobotParams:
         if damping not in DAMPING_MODES:
             raise ValueError(f"damping must be one of {DAMPING_MODES}, got {damping!r}")
         a, b = self.link1, self.link2
-        new1 = LinkParams(b.mass, b.inertia, b.length, b.length - b.com, b.damping)
-        new2 = LinkParams(a.mass, a.inertia, a.length, a.length - a.com, a.damping)
-        if damping == "per_joint":
-            new1 = replace(new1, damping=a.damping)
-            new2 = replace(new2, damping=b.damping)
-        return RobotParams(link1=new1, link2=new2, gravity=self.gravity)
+        new1 = replace(b, com=b.length - b.com)
+        new2 = replace(a, com=a.length - a.com)
+        if damping == "per_joint":  # the joint friction (viscous and Coulomb) stays with the joint
+            new1 = replace(new1, damping=a.damping, coulomb=a.coulomb)
+            new2 = replace(new2, damping=b.damping, coulomb=b.coulomb)
+        return replace(self, link1=new1, link2=new2)
 
 
 @dataclass(frozen=True)
@@ -138,9 +149,17 @@ class MaccepaParams:
 
 @dataclass(frozen=True)
 class ServoParams:
-    """Critically damped second-order servo dynamics, eq. (4)/(22)."""
+    """Critically damped second-order servo dynamics, eq. (4)/(22), optionally load-dependent.
+
+    With ``load_sensitivity`` γ ≠ 0 each servo slows down under load, in the spirit of the
+    paper's footnote 7 ("the speed of the motor dynamics (4) is indeed a function of the
+    overall load"): ``α_i(x) = α_i / (1 + γ_i ℓ_i(x)²)`` with the load torques
+    ``ℓ_1 = τ`` (the equilibrium servo holds the MACCEPA lever against the spring's torque)
+    and ``ℓ_2 = r_d F`` (the pretension drum against the spring tension); see docs/plant.md.
+    """
 
     bandwidth: tuple[float, float] = (20.0, 25.0)  # [rad/s] alpha = diag(a1, a2)
+    load_sensitivity: tuple[float, float] = (0.0, 0.0)  # [1/(N m)^2] γ; 0: load-independent
 
     def __post_init__(self) -> None:
         if len(self.bandwidth) != 2 or not all(
@@ -148,6 +167,13 @@ class ServoParams:
         ):
             raise ValueError(
                 f"ServoParams.bandwidth must be two positive numbers, got {self.bandwidth!r}"
+            )
+        if len(self.load_sensitivity) != 2 or not all(
+            math.isfinite(g) and g >= 0.0 for g in self.load_sensitivity
+        ):
+            raise ValueError(
+                "ServoParams.load_sensitivity must be two finite numbers >= 0, got "
+                f"{self.load_sensitivity!r}"
             )
 
 
@@ -220,6 +246,10 @@ class BrachiatorParams:
             m.drum_radius,
         )
         p[[P_A1, P_A2]] = s.bandwidth
+        p[[P_CF1, P_CF2]] = r.link1.coulomb, r.link2.coulomb
+        p[P_VC] = r.coulomb_velocity
+        p[[P_LS1, P_LS2]] = s.load_sensitivity
+        p[[P_TE1, P_TE2]] = 0.0
         p.setflags(write=False)
         return p
 

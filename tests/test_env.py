@@ -272,7 +272,9 @@ BAD_KWARGS = [
     ({"mass_change": float("nan")}, ValueError, "finite"),
     ({"mass_change": "0.1"}, TypeError, r"mass_change must be a real number, got '0\.1' \(str\)"),
     ({"mass_change": True}, TypeError, r"mass_change .* got True \(bool\)"),
-    ({"mass_change": None}, TypeError, r"got None \(NoneType\)"),
+    ({"plant": 3}, TypeError, r"plant must be a Plant, a spec dict.*got int"),
+    ({"plant": {"link1.inertia": 0.0}}, ValueError, r"'link1\.inertia': must be > 0"),
+    ({"plant": {"base": "nominal"}, "mass_change": -0.1}, ValueError, "put 'mass_change' inside"),
     # bars
     ({"bars": ()}, ValueError, re.escape("got ()")),
     ({"bars": (0.4, 1.0)}, ValueError, re.escape("(0.4, 1.0)")),

@@ -1,0 +1,375 @@
+"""The plant as a value (brachiation_env.plant): specs, new physical effects, env effects.
+
+References: the Coulomb and servo-load terms against their formulas (docs/plant.md) evaluated
+with the numpy rigid-body functions of brachiation_env.dynamics (independent of the compiled
+kernel), Jacobians against central differences, the env effects against the undisturbed env
+fed the commands/torques the effect describes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import brachiation_env  # noqa: F401  (registers the ids)
+from brachiation_env import _kernels
+from brachiation_env import dynamics as dyn
+from brachiation_env.constants import ENV_ID, NOMINAL_ENV_ID
+from brachiation_env.env import BrachiationEnv
+from brachiation_env.hybrid import target_posture
+from brachiation_env.params import P_TE1, P_TE2, nominal_params, true_params
+from brachiation_env.plant import SPEC_KEYS, Plant, resolve_plant
+
+FRICTION_SERVO = {
+    "link1.coulomb": 0.05,
+    "link2.coulomb": 0.08,
+    "coulomb_velocity": 0.1,
+    "servo.load_sensitivity": [0.7, 3.0],
+}
+
+
+def _states(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    x = rng.normal(size=(n, 8))
+    x[:, 2:4] *= 0.2  # include velocities inside and outside the tanh's knee (v_c = 0.1)
+    return x, rng.uniform(-1.5, 1.5, size=(n, 2))
+
+
+# --- the spec ---------------------------------------------------------------------------------
+
+
+def test_spec_round_trip_through_json(tmp_path):
+    spec = {
+        "base": "nominal", "link1.damping": 0.06, "maccepa.spring_constant": 700.0,
+        "servo.bandwidth": [14, 17.5], "delay_steps": 1, "scale": {"link2.mass": 1.1},
+        "sensor_noise": [1e-3] * 8, "perturbation.count": 2, "perturbation.amplitude": [0.1, 0.3],
+        "drift": [{"key": "link1.coulomb", "schedule": "linear", "rate": 0.05}],
+    }  # fmt: skip
+    plant = Plant.from_spec(spec)
+    assert plant.params.robot.link2.mass == pytest.approx(0.527 * 1.1, rel=1e-15)
+    assert plant.params.servo.bandwidth == (14.0, 17.5)
+    path = tmp_path / "plant.json"
+    plant.to_json(path)
+    assert Plant.from_json(path) == plant
+    resolved = json.loads(path.read_text())
+    assert set(resolved) == set(SPEC_KEYS) | {"drift"}
+    # a run record's config.plant_spec re-makes the plant
+    rec = tmp_path / "results.json"
+    rec.write_text(json.dumps({"config": {"plant_spec": resolved}}))
+    assert resolve_plant(str(rec)) == plant
+
+
+def test_bases_and_mass_change_shorthand():
+    assert Plant.from_spec({}).params == nominal_params()
+    assert Plant.from_spec({"base": "true"}).params == true_params()
+    assert Plant.from_spec({"mass_change": -0.15}).params == true_params(-0.15)
+    assert resolve_plant("true") == Plant.true() and resolve_plant("nominal") == Plant.nominal()
+    assert resolve_plant('{"link1.coulomb": 0.02}').params.robot.link1.coulomb == 0.02
+
+
+@pytest.mark.parametrize(
+    ("spec", "match"),
+    [
+        ({"link1.inertia": 0.0}, r"'link1\.inertia': must be > 0"),
+        ({"maccepa.pin_displacement": 0.03}, r"'maccepa\.pin_displacement': must exceed"),
+        ({"command_noise": [0.1, -0.1]}, r"'command_noise': must be >= 0"),
+        ({"link1.mass ": 1.0}, r"unknown plant spec key"),
+        ({"servo.bandwidth": 20.0}, r"'servo\.bandwidth': must be a list of 2"),
+        ({"link2.damping": "0.1"}, r"'link2\.damping': must be a real number"),
+        ({"delay_steps": 0.5}, r"'delay_steps': must be an int"),
+        ({"base": "real"}, r"'base': must be one of"),
+        ({"scale": {"link1.mass": -1}}, r"'scale\.link1\.mass': must be a finite factor"),
+        ({"scale": {"link1.inertia": 0.0}}, r"'link1\.inertia': must be > 0"),
+        ({"link1.com": 0.5}, r"'link1\.com': must lie in \[0, link1\.length"),
+        ({"perturbation.amplitude": [0.3, 0.1]}, r"min <= max"),
+        ({"drift": [{"key": "delay_steps"}]}, r"'drift\[0\]\.key': must be a physical key"),
+        ({"drift": [{"key": "gravity", "schedule": "sudden"}]}, r"schedule': must be one of"),
+        ({"mass_change": -0.99}, r"'mass_change'.*must exceed -0\.95896"),
+    ],
+)
+def test_bad_specs_name_the_key(spec, match):
+    with pytest.raises(ValueError, match=match):
+        Plant.from_spec(spec)
+
+
+def test_resolve_plant_refuses_other_types_and_missing_files(tmp_path):
+    with pytest.raises(TypeError, match="plant must be"):
+        resolve_plant(1.5)
+    with pytest.raises(ValueError, match="no file"):
+        resolve_plant(str(tmp_path / "nope.json"))
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        resolve_plant(str(bad))
+
+
+# --- the new physical terms ---------------------------------------------------------------------
+
+
+def test_coulomb_friction_matches_its_formula():
+    """f(c) − f(0) = M⁻¹ [−c1 tanh(q̇1/v_c), −c2 tanh(q̇2/v_c)] in the joint rows, 0 elsewhere."""
+    base = nominal_params()
+    plant = Plant.from_spec({"link1.coulomb": 0.05, "link2.coulomb": 0.08, "coulomb_velocity": 0.1})
+    x, u = _states(np.random.default_rng(1), 64)
+    diff = dyn.f(x, u, plant.params) - dyn.f(x, u, base)
+    m = dyn.mass_matrix(x[:, :2], base.robot)
+    tau = np.stack([-0.05 * np.tanh(x[:, 2] / 0.1), -0.08 * np.tanh(x[:, 3] / 0.1)], axis=1)
+    expect = np.linalg.solve(m, tau[:, :, None])[:, :, 0]
+    np.testing.assert_allclose(diff[:, 2:4], expect, rtol=1e-9, atol=1e-12)
+    assert np.all(diff[:, [0, 1, 4, 5, 6, 7]] == 0.0)
+
+
+def test_load_dependent_servo_matches_its_formula():
+    """Servo rows with α_i / (1 + γ_i ℓ_i²), ℓ1 = τ, ℓ2 = r_d F (docs/plant.md)."""
+    plant = Plant.from_spec({"servo.load_sensitivity": [0.7, 3.0]})
+    p = plant.params
+    x, u = _states(np.random.default_rng(2), 64)
+    f = dyn.f(x, u, p)
+    tau = dyn.maccepa_torque(x, p.maccepa)
+    load2 = p.maccepa.drum_radius * dyn.spring_tension(x, p.maccepa)
+    a1 = 20.0 / (1 + 0.7 * tau**2)
+    a2 = 25.0 / (1 + 3.0 * load2**2)
+    np.testing.assert_allclose(
+        f[:, 6], -(a1**2) * (x[:, 4] - u[:, 0]) - 2 * a1 * x[:, 6], rtol=1e-12
+    )
+    np.testing.assert_allclose(
+        f[:, 7], -(a2**2) * (x[:, 5] - u[:, 1]) - 2 * a2 * x[:, 7], rtol=1e-12
+    )
+    np.testing.assert_array_equal(f[:, :6], dyn.f(x, u, nominal_params())[:, :6])
+
+
+@pytest.mark.parametrize("subsystem", [1, 2])
+def test_jacobians_of_the_new_terms_match_finite_differences(subsystem):
+    p = Plant.from_spec(FRICTION_SERVO).params.subsystem(subsystem)
+    x, u = _states(np.random.default_rng(3), 16)
+    _, fx, fu = dyn.linearize(x, u, p)
+    eps = 1e-6
+    for i in range(8):
+        e = np.zeros(8)
+        e[i] = eps
+        num = (dyn.f(x + e, u, p) - dyn.f(x - e, u, p)) / (2 * eps)
+        np.testing.assert_allclose(fx[:, :, i], num, rtol=1e-6, atol=1e-6 * (1 + np.abs(num).max()))
+    for i in range(2):
+        e = np.zeros(2)
+        e[i] = eps
+        num = (dyn.f(x, u + e, p) - dyn.f(x, u - e, p)) / (2 * eps)
+        np.testing.assert_allclose(fu[:, :, i], num, rtol=1e-6, atol=1e-6)
+
+
+def test_coulomb_friction_travels_with_the_link_in_the_flipped_model():
+    r = Plant.from_spec({"link1.coulomb": 0.05, "link2.coulomb": 0.08}).params.robot
+    per_link, per_joint = r.flipped("per_link"), r.flipped("per_joint")
+    assert (per_link.link1.coulomb, per_link.link2.coulomb) == (0.08, 0.05)
+    assert (per_joint.link1.coulomb, per_joint.link2.coulomb) == (0.05, 0.08)
+
+
+def test_friction_dissipates_energy():
+    """With Coulomb friction only (no viscous damping, motors at rest), E never increases."""
+    spec = {
+        "link1.damping": 0.0,
+        "link2.damping": 0.0,
+        "link1.coulomb": 0.05,
+        "link2.coulomb": 0.05,
+    }
+    p = Plant.from_spec(spec).params
+    x = np.array([0.8, -0.5, 0.0, 0.0, 0.0, 0.3, 0.0, 0.0])
+    u = x[4:6].copy()
+    energies = [float(dyn.energy(x, p))]
+    out = np.empty(8)
+    for _ in range(300):
+        _kernels.rk4_step(x, u, p.packed, 0.01, 4, out)
+        x = out.copy()
+        energies.append(float(dyn.energy(x, p)))
+    assert np.all(np.diff(energies) <= 1e-9)
+    assert energies[-1] < energies[0] - 0.05  # friction took out a visible share (≈ 3.3 J swing)
+
+
+# --- the env's effects ---------------------------------------------------------------------------
+
+
+def _actions(env: BrachiationEnv, n: int, seed: int = 0) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [
+        env.command_to_action(rng.uniform(env._u_low, env._u_low + env._u_span)) for _ in range(n)
+    ]
+
+
+@pytest.mark.parametrize("delay", [1, 3])
+def test_delay_applies_each_command_d_steps_later(delay):
+    """The delayed env equals the undelayed env fed [hold]*d + the commands shifted by d."""
+    delayed = BrachiationEnv(plant={"delay_steps": delay})
+    plain = BrachiationEnv(plant="nominal")
+    start = np.array([0.2, -0.4, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # hold (0, 0) is exact as an action
+    delayed.reset(seed=0, options={"state": start})
+    plain.reset(seed=0, options={"state": start})
+    acts = _actions(delayed, 40)
+    hold = plain.command_to_action(start[4:6])
+    shifted = [hold] * delay + acts[:-delay]
+    for a, b in zip(acts, shifted, strict=True):
+        _, _, _, _, info = delayed.step(a)
+        plain.step(b)
+        np.testing.assert_array_equal(delayed.state, plain.state)
+        np.testing.assert_allclose(info["applied_command"], plain.action_to_command(b), atol=1e-6)
+
+
+def test_pending_commands_keep_their_physical_meaning_across_a_grasp():
+    env = BrachiationEnv(plant={"delay_steps": 2}, grasp="auto")
+    env.reset(seed=0, options={"phase": 0})
+    env._pending[0][:] = (0.3, 0.2)
+    env._pending[1][:] = (-0.1, 0.4)
+    # put the gripper on the bar at rest: the next step grasps
+    x = np.zeros(8)
+    x[:2] = target_posture(env.phases[0].interval, env.subsystem_params.robot)
+    env.state = x
+    _, _, _, _, info = env.step(env.command_to_action(np.zeros(2)))
+    assert info["grasp"] == "success"
+    np.testing.assert_allclose(info["applied_command"], (0.3, 0.2))
+    np.testing.assert_allclose(env._pending[0], (0.1, 0.4))  # u1 flips sign with qm1 (SPEC §5.2)
+
+
+def test_command_noise_statistics_and_reproducibility():
+    spec = {"command_noise": [0.1, 0.05]}
+    env = BrachiationEnv(plant=spec)
+    env.reset(seed=3, options={"state": np.array([0, 0, 0, 0, 0, 0.7, 0, 0.0])})
+    cmd = np.array([0.0, 0.7])  # inside the box: clipping does not bias the noise
+    diffs = np.array(
+        [env.step(env.command_to_action(cmd))[4]["applied_command"] - cmd for _ in range(2000)]
+    )
+    np.testing.assert_allclose(diffs.std(axis=0), (0.1, 0.05), rtol=0.06)
+    np.testing.assert_allclose(diffs.mean(axis=0), 0.0, atol=0.01)
+    a, b = BrachiationEnv(plant=spec), BrachiationEnv(plant=spec)
+    for e in (a, b):
+        e.reset(seed=7)
+        for act in _actions(e, 20):
+            e.step(act)
+    np.testing.assert_array_equal(a.state, b.state)
+
+
+def test_sensor_noise_is_on_the_observation_only():
+    sigma = np.array([1e-3, 2e-3, 1e-2, 1e-2, 1e-3, 1e-3, 1e-2, 1e-2])
+    noisy = BrachiationEnv(plant={"sensor_noise": sigma.tolist()})
+    plain = BrachiationEnv(plant="nominal")
+    obs, _ = noisy.reset(seed=0)
+    plain.reset(seed=0)
+    errs = []
+    for a in _actions(noisy, 1500):
+        obs, *_ = noisy.step(a)
+        plain.step(a)
+        np.testing.assert_array_equal(noisy.state, plain.state)  # the plant is not disturbed
+        errs.append(obs[:8] - noisy.state)
+    np.testing.assert_allclose(np.std(errs, axis=0), sigma, rtol=0.08)
+
+
+def test_torque_pulses_act_as_their_impulse():
+    """Each step equals the kernel step with the pulse torque averaged over the step."""
+    env = BrachiationEnv(plant={"perturbation.count": 3, "perturbation.width": 0.035,
+                                "perturbation.amplitude": [0.2, 0.4]})  # fmt: skip
+    env.reset(seed=5)
+    pulses = env._pulses.copy()
+    assert pulses.shape == (3, 4)
+    assert np.all((np.abs(pulses[:, 2:]) >= 0.2) & (np.abs(pulses[:, 2:]) <= 0.4))
+    impulse = np.zeros(2)
+    p0 = env.subsystem_params.packed
+    for a in _actions(env, 300):
+        x = env.state.copy()
+        t = env.time
+        ov = np.clip(
+            np.minimum(pulses[:, 0] + 0.035, t + 0.01) - np.maximum(pulses[:, 0], t), 0, None
+        )
+        te = (ov / 0.01) @ pulses[:, 2:]
+        impulse += te * 0.01
+        p = p0.copy()
+        p[P_TE1], p[P_TE2] = te
+        want = np.empty(8)
+        _kernels.rk4_step(x, env.action_to_command(a), p, 0.01, 2, want)
+        env.step(a)
+        np.testing.assert_array_equal(env.state, want)
+    inside = (pulses[:, 0] + 0.035) <= 3.0
+    np.testing.assert_allclose(impulse, (0.035 * pulses[inside, 2:]).sum(axis=0), rtol=1e-12)
+
+
+def test_drift_is_computed_from_the_base_value_never_compounded():
+    spec = {"link1.coulomb": 0.02, "drift": [{"key": "link1.coulomb", "rate": 0.05}]}
+    env = BrachiationEnv(plant=spec)
+    values = []
+    for _ in range(6):
+        env.reset(seed=0)
+        values.append(env.subsystem_params.robot.link1.coulomb)
+    np.testing.assert_allclose(values, [0.02 * (1 + 0.05 * e) for e in range(6)], rtol=1e-15)
+    env.reset(options={"episode": 20})
+    assert env.subsystem_params.robot.link1.coulomb == pytest.approx(0.04, rel=1e-15)
+    assert env.plant.params.robot.link1.coulomb == 0.02  # the base is untouched
+    cyc = BrachiationEnv(
+        plant={"drift": {"key": "gravity", "schedule": "cyclic", "rate": 0.1, "period": 4}}
+    )
+    cyc.reset(options={"episode": 1})
+    assert cyc.subsystem_params.robot.gravity == pytest.approx(9.80665 * 1.1, rel=1e-12)
+
+
+def test_random_walk_drift_is_seeded():
+    spec = {"drift": [{"key": "link2.mass", "schedule": "random_walk", "rate": 0.02}]}
+    runs = []
+    for _ in range(2):
+        env = BrachiationEnv(plant=spec)
+        env.reset(seed=11)
+        runs.append([env.reset()[1] and env.subsystem_params.robot.link2.mass for _ in range(5)])
+    assert runs[0] == runs[1]
+    assert len(set(runs[0])) == 5
+
+
+# --- gym.make and the registered ids ---------------------------------------------------------
+
+
+def test_gym_make_takes_a_plant_in_every_form(tmp_path):
+    spec = {"link1.coulomb": 0.03}
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps(spec))
+    plants = [
+        gym.make(ENV_ID, plant=v).unwrapped.plant
+        for v in (spec, str(path), Plant.from_spec(spec), json.dumps(spec))
+    ]
+    assert all(p == plants[0] for p in plants)
+    assert gym.make(ENV_ID).unwrapped.params == true_params()
+    assert gym.make(NOMINAL_ENV_ID).unwrapped.params == nominal_params()
+    assert gym.make(ENV_ID, mass_change=-0.2).unwrapped.params == true_params(-0.2)
+
+
+def test_table1_plants_step_as_before():
+    """The rigid-body plants take the kernel's Table-1 path (no effect state is used)."""
+    env = gym.make(ENV_ID).unwrapped
+    env.reset(seed=0)
+    x = env.state.copy()
+    a = env.command_to_action(np.array([0.5, 0.2]))
+    want = np.empty(8)
+    _kernels.rk4_step(x, env.action_to_command(a), true_params().packed, 0.01, 2, want)
+    _, _, _, _, info = env.step(a)
+    np.testing.assert_array_equal(env.state, want)
+    assert "applied_command" not in info
+
+
+def test_friction_is_in_the_stability_rule():
+    """A stiff Coulomb knee (large c / v_c) is refused at the default step like a fast servo."""
+    with pytest.raises(ValueError, match="unstable"):
+        BrachiationEnv(plant={"link2.coulomb": 1.0, "coulomb_velocity": 0.005}, substeps=1)
+    assert math.isfinite(BrachiationEnv(plant={"link2.coulomb": 0.05}).dt)
+
+
+def test_planner_model_of_a_plant_is_the_env_step():
+    """The planner's dynamics built from the plant's params step exactly as the env does."""
+    from agents.brachiation.problem import BrachiatorDynamics
+
+    plant = Plant.from_spec(FRICTION_SERVO)
+    env = BrachiationEnv(plant=plant, substeps=1)
+    env.reset(seed=0)
+    model = BrachiatorDynamics(plant.params.subsystem(1))
+    for a in _actions(env, 50):
+        x = env.state.copy()
+        env.step(a)
+        np.testing.assert_array_equal(
+            model.step(x[None], env.action_to_command(a)[None], 0.01, "rk4")[0], env.state
+        )
+    assert replace(plant, delay_steps=0).is_rigid_body
