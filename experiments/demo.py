@@ -20,8 +20,10 @@ import numpy as np
 
 from brachiation_env.constants import ENV_ID, MAX_EPISODE_STEPS
 from brachiation_env.env import ENV_DEFAULTS
+from brachiation_env.plant import Plant
 
 from .options import (
+    add_plant_argument,
     check_env_id,
     check_positive_finite,
     check_positive_int,
@@ -44,6 +46,7 @@ class DemoConfig:
 
     Attributes:
         env: Registered env id.
+        plant: The plant (a :class:`brachiation_env.plant.Plant`; ``None``: the env id's own).
         seconds: Rollout length [s], in ``(0, MAX_SECONDS]``.
         frames: Snapshots in the PNG strip (≥ 1).
         seed: Seed of ``env.reset``, in ``[0, 2**32)``.
@@ -52,6 +55,7 @@ class DemoConfig:
     """
 
     env: str = ENV_ID
+    plant: Plant | None = None
     seconds: float = 3.0
     frames: int = 8
     seed: int = 0
@@ -73,6 +77,7 @@ class DemoConfig:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``brachiation demo`` (``--seed``/``--out``/``--overwrite`` come from the CLI)."""
     parser.add_argument("--env", type=env_id_arg, default=ENV_ID, help="registered env id")
+    add_plant_argument(parser, "the plant to roll out (default: the env id's own)")
     parser.add_argument(
         "--seconds",
         type=float,
@@ -84,7 +89,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def from_args(args: argparse.Namespace) -> DemoConfig:
     """The config of the parsed arguments (``ValueError`` if invalid)."""
-    return DemoConfig(env=args.env, seconds=args.seconds, seed=args.seed, gif=not args.no_gif)
+    return DemoConfig(
+        env=args.env, plant=args.plant, seconds=args.seconds, seed=args.seed, gif=not args.no_gif
+    )
 
 
 def run(config: DemoConfig, out: Path) -> dict[str, Any]:
@@ -100,7 +107,8 @@ def run(config: DemoConfig, out: Path) -> dict[str, Any]:
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    env = gym.make(config.env, render_mode="rgb_array")
+    kwargs: dict[str, Any] = {} if config.plant is None else {"plant": config.plant}
+    env = gym.make(config.env, render_mode="rgb_array", **kwargs)
     obs, info = env.reset(seed=config.seed)
     dt = float(env.unwrapped.dt)  # type: ignore[attr-defined]
     n = max(1, int(round(config.seconds / dt)))
@@ -141,7 +149,10 @@ def run(config: DemoConfig, out: Path) -> dict[str, Any]:
             out / "demo.gif", save_all=True, append_images=images[1:], duration=40, loop=0
         )
     result = {
-        "config": asdict(config),
+        "config": {
+            **{k: v for k, v in asdict(config).items() if k != "plant"},
+            "plant_spec": env.unwrapped.plant.spec(),  # type: ignore[attr-defined]
+        },
         "return": total,
         "steps": k,
         "end": end,

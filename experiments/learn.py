@@ -53,7 +53,9 @@ from agents.control.feedback import FeedbackPlan
 from agents.learning.ilqgld import run_episode
 from brachiation_env.constants import DEFAULT_MASS_CHANGE, ENV_ID
 from brachiation_env.hybrid import DEFAULT_BARS, task_phases
+from brachiation_env.plant import PLANT_BASES, Plant, resolve_plant
 
+from .options import add_plant_argument
 from .records import write_json, write_npz
 
 __all__ = ["HELP", "LEARN_TASKS", "LearnConfig", "add_arguments", "from_args", "run", "run_learn"]
@@ -82,33 +84,43 @@ class LearnConfig:
 
     Attributes:
         task: One of :data:`LEARN_TASKS`.
-        mass_change: Δm of the true plant [kg].
+        mass_change: Δm of the true plant [kg], shorthand for ``plant={"mass_change": Δm}``
+            (``None``: the plant as given).
         seed: Seed of the noise and the artificial targets.
         settings: The recipe's knobs (:class:`LearningSettings`).
         evaluate: Record the nMSE on the true optimum (plans once on the true model; evaluation only).
         progress: Show a progress bar.
-        plant: Env id of the true plant.
+        plant: The plant learned on (:class:`brachiation_env.plant.Plant`, or anything
+            :func:`brachiation_env.plant.resolve_plant` takes; resolved on construction).
+        env_id: Env id the plant runs in.
         movement: Knobs of the multi-phase continuation (task ``multi`` only).
         figures: Write the figures (and run the nominal reference episodes they show).
     """
 
     task: str = "brachiation-1"
-    mass_change: float = DEFAULT_MASS_CHANGE
+    mass_change: float | None = None
     seed: int = 0
     settings: LearningSettings = field(default_factory=LearningSettings)
     evaluate: bool = True
     progress: bool = True
-    plant: str = ENV_ID
+    plant: Any = "true"
+    env_id: str = ENV_ID
     movement: MovementSettings = field(default_factory=MovementSettings)
     figures: bool = True
 
     def __post_init__(self) -> None:
         if self.task not in LEARN_TASKS:
             raise ValueError(f"task must be one of {tuple(LEARN_TASKS)}, got {self.task!r}")
-        if not (isinstance(self.mass_change, (int, float)) and math.isfinite(self.mass_change)):
-            raise ValueError(f"mass_change must be a finite number [kg], got {self.mass_change!r}")
-        if not -0.5 < float(self.mass_change) < 1.0:
-            raise ValueError(f"mass_change must be in (-0.5, 1.0) kg, got {self.mass_change!r}")
+        if self.mass_change is not None:
+            dm = self.mass_change
+            if not (isinstance(dm, (int, float)) and math.isfinite(dm)):
+                raise ValueError(f"mass_change must be a finite number [kg], got {dm!r}")
+            if not -0.5 < float(dm) < 1.0:
+                raise ValueError(f"mass_change must be in (-0.5, 1.0) kg, got {dm!r}")
+            if not (isinstance(self.plant, str) and self.plant in PLANT_BASES):
+                raise ValueError("give either mass_change or a plant spec, not both")
+            object.__setattr__(self, "plant", Plant.true(float(dm)))
+        object.__setattr__(self, "plant", resolve_plant(self.plant))
         if (
             isinstance(self.seed, bool)
             or not isinstance(self.seed, (int, np.integer))
@@ -127,11 +139,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--task", choices=tuple(LEARN_TASKS), default="brachiation-1", help="what to learn"
     )
+    add_plant_argument(parser, "the plant learned on")
     parser.add_argument(
         "--mass-change",
         type=float,
-        default=DEFAULT_MASS_CHANGE,
-        help=f"Δm of the true plant [kg] (default {DEFAULT_MASS_CHANGE:g})",
+        default=None,
+        help=f"Δm of link 1 [kg], shorthand for --plant '{{\"mass_change\": KG}}' (default: "
+        f"the plant's; Table 1's true plant is {DEFAULT_MASS_CHANGE:g})",
     )
     parser.add_argument(
         "--max-episodes", type=int, default=None, help="cap on iLQG-LD episodes per phase"
@@ -161,9 +175,12 @@ def from_args(args: argparse.Namespace) -> LearnConfig:
                 f"--trust-weight must be a finite number >= 0, got {args.trust_weight}"
             )
         s = dataclasses.replace(s, loop=dataclasses.replace(s.loop, trust_weight=args.trust_weight))
+    plant = "true" if args.plant is None else args.plant
+    if args.mass_change is not None and args.plant is not None:
+        raise ValueError("give either --mass-change or --plant, not both")
     return LearnConfig(
         task=args.task, mass_change=args.mass_change, seed=args.seed, settings=s,
-        evaluate=not args.no_evaluate,
+        evaluate=not args.no_evaluate, plant=plant,
     )  # fmt: skip
 
 
@@ -277,14 +294,14 @@ def run_learn(cfg: LearnConfig, out: Path) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     bars = DEFAULT_BARS
-    env = gym.make(cfg.plant, mass_change=cfg.mass_change, bars=bars)
+    env = gym.make(cfg.env_id, plant=cfg.plant, bars=bars)
     movement = cfg.movement if cfg.task == "multi" else None
     agent = ILQGLDAgent(env, cfg.phases, cfg.settings, seed=cfg.seed, movement=movement)
     opts: dict[int, TrueOptimum] = {}
     if cfg.evaluate:
         for j in cfg.phases:
             opts[j] = true_optimum(
-                j, cfg.mass_change, bars, settings=cfg.settings, n_steps=agent.horizon(j)
+                j, cfg.plant, bars, settings=cfg.settings, n_steps=agent.horizon(j)
             )
     bar = tqdm(desc=f"iLQG-LD {cfg.task}", unit=" episode", disable=not cfg.progress)
 
@@ -364,7 +381,8 @@ def run_learn(cfg: LearnConfig, out: Path) -> dict[str, Any]:
         write_npz(out / "trajectory.npz", **{k: np.concatenate(v) for k, v in arrays.items()})
     summary = {
         "config": {
-            "task": cfg.task, "mass_change": cfg.mass_change, "plant": cfg.plant,
+            "task": cfg.task, "mass_change": cfg.mass_change, "env_id": cfg.env_id,
+            "plant_spec": cfg.plant.spec(),
             "seed": cfg.seed, "version": _version(),
             "settings": dataclasses.asdict(cfg.settings), "evaluate": cfg.evaluate,
             "movement_settings": None if movement is None else dataclasses.asdict(movement),
@@ -386,9 +404,9 @@ def run_learn(cfg: LearnConfig, out: Path) -> dict[str, Any]:
 
 
 def _figures(cfg, agent, refs, records, movement_ex, out: Path) -> None:
-    from brachiation_env.params import true_params
-
     from . import learn_plots
+
+    label = _plant_label(cfg)
 
     learn_plots.learning_curves(records, out / "learning.png")
     for j in cfg.phases:
@@ -398,16 +416,25 @@ def _figures(cfg, agent, refs, records, movement_ex, out: Path) -> None:
         learn_plots.phase_portraits(
             j, refs[j].x if j in refs else None, eps, final,
             None if res.best is None else res.best.law.x[0], out / f"phase{j}.png",
-            f"phase {j}: Δm = {cfg.mass_change:+.2f} kg — nominal plan vs iLQG-LD on the true plant",
+            f"phase {j}: {label} — nominal plan vs iLQG-LD on the true plant",
         )  # fmt: skip
     if movement_ex is not None and agent.movement_result is not None:
         res = agent.movement_result.best.result
-        params = true_params(cfg.mass_change)
+        params = cfg.plant.params
         learn_plots.movement_figure(
             res.x, res.dt, movement_ex, agent.bars, params, out / "movement.png",
             "multi-phase movement: planned on the learned models vs executed on the true plant",
         )  # fmt: skip
         learn_plots.movement_gif(movement_ex, agent.bars, params, out / "movement.gif")
+
+
+def _plant_label(cfg: LearnConfig) -> str:
+    """A short name of the plant for figure titles."""
+    if cfg.mass_change is not None:
+        return f"Δm = {cfg.mass_change:+.2f} kg"
+    if cfg.plant == Plant.true():
+        return "Δm = -0.15 kg"
+    return "plant spec"
 
 
 def _print(phases, final_nmse, movement) -> None:

@@ -17,6 +17,7 @@ import numpy as np
 
 from agents.control.checks import positive_int
 from brachiation_env.constants import ENV_IDS
+from brachiation_env.plant import Plant, resolve_plant
 
 __all__ = [
     "SEED_BOUND",
@@ -29,6 +30,8 @@ __all__ = [
     "check_positive_finite",
     "check_positive_int",
     "literal_choices",
+    "plant_arg",
+    "add_plant_argument",
 ]
 
 #: Seeds are integers in ``[0, SEED_BOUND)`` (what ``np.random.SeedSequence`` and
@@ -99,3 +102,24 @@ def check_positive_finite(name: str, value: Any) -> None:
 def check_positive_int(name: str, value: Any, optional: bool = False) -> None:
     """``ValueError`` unless ``value`` is an int >= 1 (or ``None`` when ``optional``)."""
     positive_int(name, value, optional)
+
+
+def plant_arg(text: str) -> Plant:
+    """``argparse`` type of ``--plant``: ``true``, ``nominal``, a JSON file or inline JSON."""
+    try:
+        return resolve_plant(text)
+    except (TypeError, ValueError) as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def add_plant_argument(parser: argparse.ArgumentParser, what: str = "the plant to run on") -> None:
+    """The ``--plant`` option every command that runs a plant has."""
+    parser.add_argument(
+        "--plant",
+        type=plant_arg,
+        default=None,
+        metavar="SPEC",
+        help=f"{what}: 'true' (Table 1's right column, the default), 'nominal', a JSON spec "
+        'file (dotted keys, e.g. {"link1.coulomb": 0.03}; a run\'s results.json re-makes its '
+        "plant) or inline JSON",
+    )

@@ -28,9 +28,16 @@ from agents.control.feedback import FeedbackPlan
 from agents.control.ilqr import ILQRResult
 from brachiation_env.constants import DEFAULT_MASS_CHANGE, ENV_ID, MODEL_NAMES, ModelName
 from brachiation_env.hybrid import DEFAULT_BARS, task_phases
-from brachiation_env.params import BrachiatorParams, nominal_params, true_params
+from brachiation_env.params import BrachiatorParams, nominal_params
+from brachiation_env.plant import PLANT_BASES, Plant, resolve_plant
 
-from .options import check_choice, check_positive_int, check_seed, literal_choices
+from .options import (
+    add_plant_argument,
+    check_choice,
+    check_positive_int,
+    check_seed,
+    literal_choices,
+)
 from .records import TRAJECTORY_SCHEMA, write_json, write_npz
 
 __all__ = [
@@ -52,9 +59,9 @@ class PlanConfig:
     """Configuration of one ``brachiation plan`` run."""
 
     task: Task = "multi"
-    plan_model: ModelName = "true"  # model the planner uses
-    plant: ModelName = "true"  # env the plan runs on
-    mass_change: float = DEFAULT_MASS_CHANGE  # Δm of the true plant [kg]
+    plan_model: ModelName = "true"  # "true": the plant's own model (the oracle); "nominal"
+    plant: Any = "true"  # the plant the plan runs on (resolved to a Plant on construction)
+    mass_change: float | None = None  # Δm [kg]: shorthand for plant={"mass_change": Δm}
     temporal: bool = True  # optimise the durations (eq. 20)
     seed: int = 0  # of env.reset, in [0, 2**32)
     phase: int | None = None  # which brachiation for task="brachiation" (None: 1); else None
@@ -71,9 +78,13 @@ class PlanConfig:
         if self.workers is not None:
             check_positive_int("workers", self.workers)
         check_choice("plan_model", self.plan_model, MODEL_NAMES)
-        check_choice("plant", self.plant, MODEL_NAMES)
         check_choice("task", self.task, TASKS)
-        true_params(self.mass_change)  # ValueError if Δm is not finite or not physical
+        if self.mass_change is not None:
+            if not (isinstance(self.plant, str) and self.plant in PLANT_BASES):
+                raise ValueError("give either mass_change or a plant spec, not both")
+            # ValueError if Δm is not finite or not physical
+            object.__setattr__(self, "plant", Plant.true(self.mass_change))
+        object.__setattr__(self, "plant", resolve_plant(self.plant))
         check_seed(self.seed)
         if self.task != "brachiation":
             if self.phase is not None:
@@ -94,8 +105,8 @@ class PlanConfig:
             )
 
     def model_params(self, which: str) -> BrachiatorParams:
-        """Parameters of the ``"true"`` or ``"nominal"`` model."""
-        return true_params(self.mass_change) if which == "true" else nominal_params()
+        """Parameters of the plant's own model (``"true"``) or the ``"nominal"`` one."""
+        return self.plant.params if which == "true" else nominal_params()
 
     @property
     def phase_indices(self) -> list[int]:
@@ -172,12 +183,7 @@ def run_plan(cfg: PlanConfig, out: Path) -> PlanOutcome:
         print(f"warning: {w.message}")
     plan_time = time.perf_counter() - t0
     problem, result = plan.problem, plan.result
-    env = gym.make(
-        ENV_ID,
-        mass_change=cfg.mass_change if cfg.plant == "true" else 0.0,
-        bars=cfg.bars,
-        **cfg.env_kwargs,
-    )
+    env = gym.make(ENV_ID, plant=cfg.plant, bars=cfg.bars, **cfg.env_kwargs)
     law = FeedbackPlan.from_result(result, problem.u_min, problem.u_max)
     first = cfg.phase_indices[0]
     execution = execute_plan(env, law, seed=cfg.seed, options={"phase": first})
@@ -218,7 +224,7 @@ def summarise(outcome: PlanOutcome, plan_time: float) -> dict[str, Any]:
             }
         )
     out: dict[str, Any] = {
-        "config": asdict(cfg),
+        "config": _config_record(cfg),
         "phases": phases,
         "J_total": float(res.cost),
         "J_terms": res.cost_terms,
@@ -310,6 +316,13 @@ def _phase_terms(terms: dict[str, float], j: int, switch: int) -> dict[str, floa
     return out
 
 
+def _config_record(cfg: PlanConfig) -> dict[str, Any]:
+    """``asdict(cfg)`` with the plant as its resolved spec (``config.plant_spec``)."""
+    record = {k: v for k, v in asdict(cfg).items() if k != "plant"}
+    record["plant_spec"] = cfg.plant.spec()
+    return record
+
+
 def write_trajectory(path: Path, outcome: PlanOutcome) -> None:
     """``trajectory.npz``: the executed samples and the plan, as :data:`TRAJECTORY_SCHEMA` says."""
     ex, res = outcome.execution, outcome.result
@@ -386,11 +399,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``brachiation plan`` (``--seed``/``--out``/``--overwrite`` come from the CLI)."""
     models = literal_choices(ModelName)
     parser.add_argument(
-        "--plan-model", choices=models, default=PlanConfig.plan_model, help="model to plan with"
+        "--plan-model",
+        choices=models,
+        default=PlanConfig.plan_model,
+        help="model to plan with: the plant's own (true, the oracle) or the nominal one",
     )
-    parser.add_argument(
-        "--plant", choices=models, default=PlanConfig.plant, help="env to execute on"
-    )
+    add_plant_argument(parser, "the plant to execute on")
     parser.add_argument(
         "--task",
         choices=literal_choices(Task),
@@ -406,8 +420,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--mass-change",
         type=float,
-        default=DEFAULT_MASS_CHANGE,
-        help=f"Δm of the true plant [kg] (default {DEFAULT_MASS_CHANGE:g})",
+        default=None,
+        help=f"Δm of link 1 [kg], shorthand for --plant '{{\"mass_change\": KG}}' (default: "
+        f"the plant's; Table 1's true plant is {DEFAULT_MASS_CHANGE:g})",
     )
     parser.add_argument("--no-temporal", action="store_true", help="keep the initial durations")
     parser.add_argument(
@@ -436,7 +451,7 @@ def from_args(args: argparse.Namespace) -> PlanConfig:
         env_kwargs={"reseat": not args.no_reseat},
         task=args.task,
         plan_model=args.plan_model,
-        plant=args.plant,
+        plant="true" if args.plant is None else args.plant,
         mass_change=args.mass_change,
         temporal=not args.no_temporal,
         seed=args.seed,

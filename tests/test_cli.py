@@ -23,6 +23,7 @@ from brachiation_env.constants import DEFAULT_MASS_CHANGE, ENV_ID
 from brachiation_env.dynamics import gripper_position
 from brachiation_env.hybrid import DEFAULT_BARS, gripper_to_bar, task_phases
 from brachiation_env.params import true_params
+from brachiation_env.plant import Plant
 from experiments import demo, plan
 from experiments.cli import COMMANDS, build_parser, main
 from experiments.options import SEED_BOUND
@@ -54,8 +55,8 @@ def test_help(argv, capsys):
 def test_plan_defaults_are_unchanged():
     """Defaults of the first release, now taken from brachiation_env.constants."""
     args = build_parser().parse_args(["plan"])
-    assert (args.task, args.plan_model, args.plant) == ("multi", "true", "true")
-    assert args.mass_change == DEFAULT_MASS_CHANGE == -0.15
+    assert (args.task, args.plan_model, args.plant) == ("multi", "true", None)
+    assert args.mass_change is None  # the plant's own: Table 1's true plant, Δm −0.15
     assert args.phase is None and not args.no_temporal and not args.no_reseat
     assert args.out == "runs/plan" and args.seed is None and not args.overwrite
     cfg = plan.from_args(dict_args(args, seed=0))
@@ -63,6 +64,8 @@ def test_plan_defaults_are_unchanged():
         cfg == PlanConfig(seed=0, env_kwargs={"reseat": True})
         and cfg.phase is None
         and cfg.phase_indices == [0, 1, 2]
+        and cfg.plant == Plant.true()
+        and cfg.plant.params == true_params(DEFAULT_MASS_CHANGE)
     )
     brach = PlanConfig(task="brachiation")
     assert brach.phase == 1 and brach.phase_indices == [1]  # the documented default phase
@@ -91,7 +94,15 @@ MISTAKES = [
     (["plan", "--task", "multi", "--phase", "2"], "phase is only used by task 'brachiation'"),
     (["plan", "--phase", "1"], "phase is only used by task 'brachiation'"),
     (["plan", "--task", "walk"], "argument --task: invalid choice: 'walk'"),
-    (["plan", "--plant", "truee"], "argument --plant: invalid choice: 'truee'"),
+    (
+        ["plan", "--plant", "truee"],
+        "argument --plant: plant must be 'true', 'nominal', inline JSON or a JSON file; no file 'truee'",
+    ),
+    (
+        ["learn", "--plant", '{"link1.inertia": -1}'],
+        "argument --plant: plant spec key 'link1.inertia': must be > 0",
+    ),
+    (["plan", "--plant", "nominal", "--mass-change", "-0.1"], "either mass_change or a plant spec"),
     (["plan", "--plan-model", "learned"], "argument --plan-model: invalid choice"),
     (["plan", "--sed", "1"], "unrecognized arguments: --sed 1"),
     (["plan", "--out", ""], "--out must be a folder path, got an empty string"),

@@ -62,7 +62,8 @@ from agents.learning.ilqgld import (
 from agents.learning.lwpr import LWPR
 from brachiation_env import _kernels
 from brachiation_env.hybrid import DEFAULT_BARS, PHASE_KINDS, task_phases
-from brachiation_env.params import BrachiatorParams, nominal_params, true_params
+from brachiation_env.params import BrachiatorParams, nominal_params
+from brachiation_env.plant import Plant
 
 __all__ = [
     "LearningSettings",
@@ -489,6 +490,11 @@ def _true_step(x: np.ndarray, u: np.ndarray, sub: BrachiatorParams, dt: float, s
     return out
 
 
+def _plant_of(plant: Plant | float) -> Plant:
+    """``plant``, or the plant of a mass change Δm [kg] (shorthand of ``{"mass_change": Δm}``)."""
+    return plant if isinstance(plant, Plant) else Plant.true(plant)
+
+
 @dataclass
 class TrueOptimum:
     """The true-model optimum of a phase and the exact residual targets along it (evaluation)."""
@@ -502,7 +508,7 @@ class TrueOptimum:
 
 @functools.lru_cache(maxsize=32)
 def _optimum(
-    mass_change: float | None,
+    params: BrachiatorParams | None,
     phase: int,
     bars: tuple[float, ...],
     task: TaskSettings,
@@ -511,37 +517,40 @@ def _optimum(
 ) -> ILQRResult:
     """The multi-start optimum of ``phase`` at the real target, on a model.
 
-    The true model with ``mass_change``, or the nominal one (``None``). Cached per process:
-    every sweep run of a phase shares the nominal one; callers must not modify it.
+    The model of ``params`` (a plant's rigid-body model), or the nominal one (``None``).
+    Cached per process: every sweep run of a phase shares the nominal one; callers must not
+    modify it.
     """
-    params = nominal_params() if mass_change is None else true_params(mass_change)
+    params = nominal_params() if params is None else params
     prob = phase_problem(params, phase, bars, task, n_steps=n_steps)
     return plan_phase(params, phase, bars, task, planner, problem=prob).result
 
 
 def true_optimum(
     phase: int,
-    mass_change: float,
+    plant: Plant | float,
     bars: Sequence[float] = DEFAULT_BARS,
     task: TaskSettings | None = None,
     settings: LearningSettings | None = None,
     env_substeps: int = 2,
     n_steps: int | None = None,
 ) -> TrueOptimum:
-    """The true-model optimum of ``phase`` and the exact residual targets along it.
+    """The true-model optimum of ``phase`` (the oracle) and the exact residual targets along it.
 
-    Plans on the **true** model (evaluation only, as the paper's nMSE) and computes the exact
-    step-residual targets of the plant (RK4 with ``env_substeps``) along the optimum.
+    Plans on the **plant's own** rigid-body model (evaluation only, as the paper's nMSE; a
+    float is a mass change Δm, the paper's plants) and computes the exact step-residual
+    targets of the plant (RK4 with ``env_substeps``) along the optimum. Effects outside the
+    rigid-body model (delay, noise, pulses, drift) are not in this model.
     """
     task = task or TaskSettings()
     s = settings or LearningSettings()
-    tp = true_params(mass_change)
+    tp = _plant_of(plant).params
     sub = _sub_params(tp, phase, bars, task)
     prob = phase_problem(tp, phase, bars, task, n_steps=n_steps)
     if s.optimum_planner is None:
         res = BrachiationPlanner(phase, bars, task, s, n_steps=n_steps)._cold(prob)
     else:
-        res = _optimum(mass_change, phase, tuple(bars), task, s.optimum_planner, n_steps)
+        res = _optimum(tp, phase, tuple(bars), task, s.optimum_planner, n_steps)
     comp = make_composite(phase, bars, task, s)
     x, u = res.x[0][:-1], res.u[0]
     dt = float(res.dt[0])
