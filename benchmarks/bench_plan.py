@@ -81,7 +81,7 @@ def composite_iteration(params, n_iter: int, n_fields: int = 150, passes: int = 
     line search per rollout (540 knots) compares the models' cost per step.
     """
     from agents.brachiation.learning import LearningSettings, make_composite
-    from agents.learning import _lwpr_kernels
+    from agents.learning import _lwpr_common
     from brachiation_env.params import nominal_params
 
     task = TaskSettings()
@@ -108,7 +108,7 @@ def composite_iteration(params, n_iter: int, n_fields: int = 150, passes: int = 
         out = []
         for ph in problem.phases:
             m = ph.dynamics.residual
-            trusted = [int(m._rf_int[d, : m.num_rfs[d], _lwpr_kernels.TRUST].sum()) for d in (0, 1)]
+            trusted = [int(m._rf_int[d, : m.num_rfs[d], _lwpr_common.TRUST].sum()) for d in (0, 1)]
             out.append(f"{m.num_rfs.tolist()}/{trusted}")
         return ", ".join(out)
 

@@ -231,6 +231,86 @@ def test_projections_are_added_in_10d(dyn_model):
     assert min(nreg) >= 2 and max(nreg) > 2 and max(nreg) <= 10
 
 
+# ----------------------------------------------------------------------------- forgetting
+FORGET_D = 0.5  # wide: on [-1, 1] every activation is >= exp(-1) > w_gen, so one field only
+
+
+def _one_field(lam: float) -> LWPR:
+    """1-D model whose first sample creates its only field; λ constant, metric fixed."""
+    return LWPR(1, 1, init_D=FORGET_D, w_gen=0.1, update_D=False, init_lambda=lam, final_lambda=lam)
+
+
+def forgotten_mean(lam: float, w: np.ndarray, v: np.ndarray) -> tuple[float, float]:
+    """(Σ_k λ^(N-1-k) w_k v_k / S, S) with S = Σ_k λ^(N-1-k) w_k, over samples k = 0..N-1.
+
+    The closed form of a field's forgotten statistics, unrolled from ``_update_rf`` step 1 in
+    agents/learning/_lwpr_update.py: with a = λ sum_w, mean <- (a mean + w v) / (a + w) and
+    sum_w <- λ sum_w + w, so a + w is the new sum_w and sum_w · mean is a forgotten sum
+    (n_data <- λ n_data + 1, step 7, is the same with w = v = 1). Sample 0 creates the field
+    (``_add_rf``: centre and mean_x x_0, beta0 y_0, var_x 0) with sum_w = n_data = 1e-10
+    (INIT_SUM) instead of updating it, so callers pass w_0 = 1e-10.
+    """
+    f = lam ** np.arange(len(w) - 1, -1, -1.0)
+    S = float(f @ w)
+    return float(f @ (w * v)) / S, S
+
+
+def test_forgetting_weights_a_fields_statistics_exponentially():
+    from agents.learning import _lwpr_common as _c
+
+    lam = 0.6  # > 0.5: n_data -> 1 / (1 - λ) must pass 2 n_in for the field to be trusted
+    rng = np.random.default_rng(7)
+    x, y = rng.uniform(-1.0, 1.0, 40), rng.normal(0.0, 1.0, 40)
+    m = _one_field(lam)
+    m.update(x[:, None], y[:, None])
+    assert m.num_rfs.tolist() == [1]
+    w = np.exp(-0.5 * FORGET_D * (x - x[0]) ** 2)  # activation at the centre x_0, D fixed
+    w[0] = 1e-10
+    beta0, sum_w = forgotten_mean(lam, w, y)
+    mean_x, _ = forgotten_mean(lam, w, x)
+    ones = np.ones(len(x))
+    _, n_data = forgotten_mean(lam, np.r_[1e-10, ones[1:]], ones)  # a forgotten count
+    # var_x: the same recursion on (x_k - mean_x just after sample k)^2, starting from 0
+    dev2 = [(x[k] - forgotten_mean(lam, w[: k + 1], x[: k + 1])[0]) ** 2 for k in range(len(x))]
+    var_x, _ = forgotten_mean(lam, w, np.array(dev2))
+    vec, scal = m._rf_vec[0, 0], m._rf_scal[0, 0]
+    got = dict(
+        beta0=scal[_c.BETA0], sum_w=vec[_c.SUM_W, 0], n_data=vec[_c.N_DATA, 0],
+        mean_x=vec[_c.MEAN_X, 0], var_x=vec[_c.VAR_X, 0],
+    )  # fmt: skip
+    ref = dict(beta0=beta0, sum_w=sum_w, n_data=n_data, mean_x=mean_x, var_x=var_x)
+    for key in ref:
+        np.testing.assert_allclose(got[key], ref[key], rtol=1e-10, err_msg=key)
+    # the numbers (seed 7): forgetting moves them far from the plain weighted averages
+    np.testing.assert_allclose([beta0, mean_x, sum_w], [-0.13403, -0.26232, 2.10627], atol=1e-5)
+    assert abs(beta0 - w @ y / w.sum()) > 0.15 and abs(mean_x - w @ x / w.sum()) > 0.2
+    # the prediction at the field's mean input is its offset beta0 (the local slope drops out)
+    np.testing.assert_allclose(m.predict([mean_x]), [beta0], rtol=1e-10)
+
+
+@pytest.mark.parametrize("lam", [0.6, 0.99999])
+def test_forgetting_follows_a_change_of_target(lam):
+    """Target 0 for 50 samples, then 1, all at the field's centre (w = 1): the prediction is
+    the forgotten mean of the targets, ~1 - λ^j j updates after the change."""
+    n = 50
+    m = _one_field(lam)
+    m.update(np.zeros((n, 1)), np.zeros((n, 1)))
+    pred = []
+    for _ in range(n):
+        m.update([0.0], [1.0])
+        pred.append(m.predict([0.0])[0])
+    y = np.r_[np.zeros(n), np.ones(n)]
+    w = np.r_[1e-10, np.ones(2 * n - 1)]
+    ref = [forgotten_mean(lam, w[: n + j], y[: n + j])[0] for j in range(1, n + 1)]
+    np.testing.assert_allclose(pred, ref, rtol=1e-9)
+    if lam == 0.6:  # follows the new target within a few updates
+        np.testing.assert_allclose(pred[:3], [0.4, 0.64, 0.784], atol=1e-9)
+        assert pred[4] > 0.92 and pred[9] > 0.99 and pred[-1] > 1.0 - 1e-9
+    else:  # remembers (almost) everything: the average of the whole stream
+        assert abs(pred[-1] - n / (2 * n - 1)) < 1e-3
+        assert pred[4] < 0.1 and pred[9] < 0.2  # 5 / 54 and 10 / 59
+
+
 # ----------------------------------------------------------------------------- Jacobian
 def _activations(m: LWPR, d: int, x: np.ndarray) -> np.ndarray:
     """Activations of all RFs of output d at raw input x (Gaussian kernel)."""
@@ -330,9 +410,10 @@ def test_batched_predict_equals_one_by_one(dyn_model, cutoff):
 @pytest.mark.parametrize("cutoff", [0.0, CUTOFF])
 def test_prediction_tables_equal_the_rf_arrays(options, cutoff):
     """predict/predict_J read the prediction tables (trustworthy RFs, structure of arrays);
-    reference: the kernel over the RF arrays themselves (_lwpr_kernels.predict_batch, modes 0
+    reference: the kernel over the RF arrays themselves (_lwpr_predict.predict_batch, modes 0
     and 2), bit for bit, also for full metrics and the BiSquare kernel."""
-    from agents.learning import _lwpr_kernels as _k
+    from agents.learning import _lwpr_common as _c
+    from agents.learning import _lwpr_predict as _p
 
     X, y = cross_stream(2000, seed=3)
     m = LWPR(2, 1, **{**CROSS_SETTINGS, **options})
@@ -340,7 +421,7 @@ def test_prediction_tables_equal_the_rf_arrays(options, cutoff):
     G = cross_grid()[0][::7]
     ref_y, ref_J = np.empty((len(G), 1)), np.empty((len(G), 1, 2))
     for mode, out_J in ((0, np.empty((0, 1, 2))), (2, ref_J)):
-        _k.predict_batch(
+        _p.predict_batch(
             G, m.norm_in, m.norm_out, m._rf_mat, m._rf_vec, m._rf_scal, m._rf_int, m._num_rfs,
             1 if options.get("kernel") == "BiSquare" else 0, cutoff, mode,
             ref_y, np.empty((0, 1)), out_J,
@@ -352,27 +433,27 @@ def test_prediction_tables_equal_the_rf_arrays(options, cutoff):
     np.testing.assert_array_equal(J, ref_J)
     assert np.count_nonzero(J) > len(G)  # the Jacobians are not trivially zero
     if options.get("diag_only") is False:
-        assert m._rf_int[0, : m.num_rfs[0], _k.FULL].all()
+        assert m._rf_int[0, : m.num_rfs[0], _c.FULL].all()
 
 
 def test_activation_window_predicts_as_the_full_scan():
     """With >= WINDOW_MIN_RFS trustworthy fields the tables predict through the activation
     window (a binary search on the key input's sorted centres, active fields summed in field
-    order); reference: the kernel over the RF arrays (_lwpr_kernels.predict_batch), bit for
+    order); reference: the kernel over the RF arrays (_lwpr_predict.predict_batch), bit for
     bit, at the cutoff (window) and at cutoff 0 (no window: every field is active)."""
-    from agents.learning import _lwpr_kernels as _k
+    from agents.learning import _lwpr_predict as _p
 
     X, y = cross_stream(4000, seed=4)
     m = LWPR(2, 1, **{**CROSS_SETTINGS, "init_D": np.diag([4000.0, 400.0])})
     m.update(X, y)
     m.update(X, y)
     tabs = m._prediction_tables()
-    assert tabs[0][0] >= _k.WINDOW_MIN_RFS, tabs[0]
+    assert tabs[0][0] >= _p.WINDOW_MIN_RFS, tabs[0]
     assert tabs[6][0, 0] == 0  # the key input: the narrow one, where the centres spread most
     G = np.concatenate([cross_grid()[0][::3], X[:300]])
     for cutoff in (CUTOFF, 0.0):
         ref_y, ref_J = np.empty((len(G), 1)), np.empty((len(G), 1, 2))
-        _k.predict_batch(
+        _p.predict_batch(
             G, m.norm_in, m.norm_out, m._rf_mat, m._rf_vec, m._rf_scal, m._rf_int, m._num_rfs,
             0, cutoff, 2, ref_y, np.empty((0, 1)), ref_J,
         )  # fmt: skip

@@ -7,7 +7,7 @@ The composite step of :class:`agents.learning.composite.StepResidualDynamics` is
 with F̃ the nominal model's discrete step and ŷ an LWPR prediction. These kernels fuse the
 feedback law (:func:`agents.control._kernels.feedback_law`), the caller's compiled nominal step
 and LWPR's per-point prediction from its prediction tables
-(:func:`agents.learning._lwpr_kernels.predict_tab_point`) into one call per phase of the line
+(:func:`agents.learning._lwpr_predict.predict_tab_point`) into one call per phase of the line
 search, so no Python runs per knot. The nominal step arrives as a first-class function
 (:data:`STEP_FN`, a numba dispatcher converted to a function pointer) with the contract
 
@@ -19,8 +19,8 @@ have explicit signatures: every array argument is C-contiguous, writeable float6
 index arrays), as :class:`agents.learning.composite.StepResidualDynamics` passes them.
 
 numba's on-disk cache does not notice changes to the kernels called from other modules: after
-editing :mod:`agents.learning._lwpr_kernels`, delete ``agents/learning/__pycache__/
-_composite_kernels.*`` so the fused kernel is rebuilt.
+editing :mod:`agents.learning._lwpr_predict` or :mod:`agents.learning._lwpr_common`, delete
+``agents/learning/__pycache__/_composite_kernels.*`` so the fused kernel is rebuilt.
 """
 
 from __future__ import annotations
@@ -30,7 +30,8 @@ from numba import njit, types
 
 from agents.control._kernels import feedback_law
 
-from . import _lwpr_kernels as _lk
+from . import _lwpr_common as _lc
+from . import _lwpr_predict as _lp
 
 _f8, _i8, _b1 = types.float64, types.int64, types.boolean
 _F1, _F2, _F3, _F4 = (types.Array(_f8, d, "C") for d in (1, 2, 3, 4))
@@ -96,7 +97,7 @@ def rollout_feedback(
     Shapes: ``x0`` (na, n), ``uff`` (N, na, m), ``xbar`` (N + 1, n), ``gains`` (N, m, n);
     ``inputs`` (n_in,) indexes z = (x; u; f̃(x, u)[features]) (``f_fn`` is f̃ with the
     parameters ``p``, see :data:`F_FN`); the LWPR prediction tables as
-    :func:`agents.learning._lwpr_kernels.predict_tab_point`; writes ``X`` (N + 1, na, n) and
+    :func:`agents.learning._lwpr_predict.predict_tab_point`; writes ``X`` (N + 1, na, n) and
     ``U`` (N, na, m).
     """
     n_steps, na, m = uff.shape
@@ -110,7 +111,7 @@ def rollout_feedback(
     jac = np.empty((0, n_in))
     zfull = np.empty(n + m + features.shape[0])
     fbuf = np.empty(n)
-    kmax = _lk._kmax(tab_n)
+    kmax = _lp._kmax(tab_n)
     qs = np.empty(kmax)
     act_t = np.empty(kmax, np.int64)
     act_w = np.empty(kmax)
@@ -118,7 +119,7 @@ def rollout_feedback(
     act_y = np.empty(kmax)
     xt = np.empty(n_in)
     g = np.empty(n_in)
-    qmax = _lk.q_limit(cutoff, kernel)
+    qmax = _lc.q_limit(cutoff, kernel)
     for a in range(na):
         for j in range(n):
             X[0, a, j] = x0[a, j]
@@ -129,7 +130,7 @@ def rollout_feedback(
             for j in range(n_in):
                 zq[j] = zfull[inputs[j]] / norm_in[j]
             step_fn(X[k, a], U[k, a], p, dt, substeps, rk4, X[k + 1, a], scratch, dummy)
-            _lk.predict_tab_point(
+            _lp.predict_tab_point(
                 zq, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order,
                 tab_key, kernel, cutoff, qmax, False, y, jac, qs, act_t, act_w, act_dw, act_y,
                 xt, g,
@@ -168,13 +169,13 @@ def residual_jacobians(
 
     Shapes: ``x`` (N, n), ``u`` (N, m), ``A``/``A_out`` (N, n, n), ``B``/``B_out`` (N, n, m),
     ``d_dt``/``d_dt_out`` (N, n); the LWPR tables as
-    :func:`agents.learning._lwpr_kernels.predict_tab_point`.
+    :func:`agents.learning._lwpr_predict.predict_tab_point`.
     """
     N, n = x.shape
     m = u.shape[1]
     n_in = inputs.shape[0]
     n_out = Pm.shape[1]
-    kmax = _lk._kmax(tab_n)
+    kmax = _lp._kmax(tab_n)
     qs = np.empty(kmax)
     act_t = np.empty(kmax, np.int64)
     act_w = np.empty(kmax)
@@ -182,7 +183,7 @@ def residual_jacobians(
     act_y = np.empty(kmax)
     xt = np.empty(n_in)
     g = np.empty(n_in)
-    qmax = _lk.q_limit(cutoff, kernel)
+    qmax = _lc.q_limit(cutoff, kernel)
     zfull = np.empty(n + m + features.shape[0])
     fbuf = np.empty(n)
     fx = np.zeros((n, n))  # f_fn writes the same (structurally nonzero) entries every call
@@ -195,7 +196,7 @@ def residual_jacobians(
         _fill_z(x[i], u[i], f_fn, p, features, zfull, fbuf, fx, fu, True)
         for j in range(n_in):
             zq[j] = zfull[inputs[j]] / norm_in[j]
-        _lk.predict_tab_point(
+        _lp.predict_tab_point(
             zq, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order,
             tab_key, kernel, cutoff, qmax, True, y, J, qs, act_t, act_w, act_dw, act_y, xt, g,
         )  # fmt: skip

@@ -34,7 +34,9 @@ from typing import Any, Generic, TypeVar
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from . import _lwpr_kernels as _k
+from . import _lwpr_common as _c
+from . import _lwpr_predict as _p
+from . import _lwpr_update as _u
 
 Array = NDArray[np.float64]
 
@@ -50,7 +52,7 @@ KERNELS: dict[str, int] = {"Gaussian": 0, "BiSquare": 1}
 _MIN_CAPACITY = 16
 
 #: The prediction tables (tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order, tab_key) of
-#: :func:`agents.learning._lwpr_kernels.build_tables`.
+#: :func:`agents.learning._lwpr_predict.build_tables`.
 _Tables = tuple[
     NDArray[np.int64], Array, Array, Array, Array, NDArray[np.int64], NDArray[np.int64], Array
 ]  # the last two: the activation window (tab_order, tab_key)
@@ -209,7 +211,7 @@ class LWPR:
     norm_out = _Norm("Output normalisation (n_out,) (default 1).", "n_out")
     init_alpha = _Alpha("Initial learning rates of M, (n_in, n_in) (scalar accepted; 50).")
 
-    _tables: _Tables | None  # see _lwpr_kernels.build_tables
+    _tables: _Tables | None  # see _lwpr_predict.build_tables
 
     #: Names accepted as keyword arguments (and saved with the model).
     HYPERPARAMETERS: tuple[str, ...] = (
@@ -362,24 +364,24 @@ class LWPR:
     def rf_center(self, dim: int, n: int) -> Array:
         """Centre of RF ``n`` of output ``dim`` in raw input units, ``(n_in,)``."""
         self._check_rf(dim, n)
-        return self._rf_vec[dim, n, _k.C] * self._hp["norm_in"]
+        return self._rf_vec[dim, n, _c.C] * self._hp["norm_in"]
 
     def rf_D(self, dim: int, n: int) -> Array:
         """Distance metric of RF ``n`` of output ``dim`` (normalised inputs), ``(n_in, n_in)``."""
         self._check_rf(dim, n)
-        return self._rf_mat[dim, n, _k.D].copy()
+        return self._rf_mat[dim, n, _c.D].copy()
 
     def rf_nreg(self, dim: int, n: int) -> int:
         """Number of PLS projections of RF ``n`` of output ``dim``."""
         self._check_rf(dim, n)
-        return int(self._rf_int[dim, n, _k.NREG])
+        return int(self._rf_int[dim, n, _c.NREG])
 
     def kernel_state(self) -> tuple[Any, ...]:
         """The arrays the compiled prediction reads, for fused kernels (private layout).
 
         Returns ``(norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order,
         tab_key, kernel_id)``,
-        the prediction tables as :func:`agents.learning._lwpr_kernels.predict_tab_point` takes
+        the prediction tables as :func:`agents.learning._lwpr_predict.predict_tab_point` takes
         them (built from the RF arrays once per model change, returned without copying).
         Valid until the next :meth:`update`.
         """
@@ -389,7 +391,7 @@ class LWPR:
     def _prediction_tables(self) -> _Tables:
         """The trustworthy RFs in contiguous tables (built once per model change)."""
         if self._tables is None:
-            self._tables = _k.build_tables(
+            self._tables = _p.build_tables(
                 self._rf_mat, self._rf_vec, self._rf_scal, self._rf_int, self._num_rfs
             )
         return self._tables
@@ -403,10 +405,10 @@ class LWPR:
     # --------------------------------------------------------------------------- storage
     def _allocate(self, cap: int) -> None:
         n, m = self.n_in, self.n_out
-        self._rf_mat = np.zeros((m, cap, _k.N_MAT, n, n))
-        self._rf_vec = np.zeros((m, cap, _k.N_VEC, n))
-        self._rf_scal = np.zeros((m, cap, _k.N_SCAL))
-        self._rf_int = np.zeros((m, cap, _k.N_INT), np.int64)
+        self._rf_mat = np.zeros((m, cap, _c.N_MAT, n, n))
+        self._rf_vec = np.zeros((m, cap, _c.N_VEC, n))
+        self._rf_scal = np.zeros((m, cap, _c.N_SCAL))
+        self._rf_int = np.zeros((m, cap, _c.N_INT), np.int64)
         self._tables = None  # prediction tables; None: stale
 
     def _grow(self) -> None:
@@ -419,22 +421,22 @@ class LWPR:
 
     def _hp_vector(self) -> Array:
         if self._hp_vec is None:
-            hp = np.zeros(_k.N_HP)
+            hp = np.zeros(_u.N_HP)
             g = self._hp
-            hp[_k.HP_W_GEN] = g["w_gen"]
-            hp[_k.HP_W_PRUNE] = g["w_prune"]
-            hp[_k.HP_PENALTY] = g["penalty"]
-            hp[_k.HP_META] = g["meta"]
-            hp[_k.HP_META_RATE] = g["meta_rate"]
-            hp[_k.HP_DIAG_ONLY] = g["diag_only"]
-            hp[_k.HP_UPDATE_D] = g["update_D"]
-            hp[_k.HP_INIT_LAMBDA] = g["init_lambda"]
-            hp[_k.HP_FINAL_LAMBDA] = g["final_lambda"]
-            hp[_k.HP_TAU_LAMBDA] = g["tau_lambda"]
-            hp[_k.HP_INIT_S2] = g["init_S2"]
-            hp[_k.HP_ADD_THRESHOLD] = g["add_threshold"]
-            hp[_k.HP_KERNEL] = KERNELS[g["kernel"]]
-            hp[_k.HP_INIT_FULL] = float(np.count_nonzero(np.triu(g["init_M"], 1)) > 0)
+            hp[_u.HP_W_GEN] = g["w_gen"]
+            hp[_u.HP_W_PRUNE] = g["w_prune"]
+            hp[_u.HP_PENALTY] = g["penalty"]
+            hp[_u.HP_META] = g["meta"]
+            hp[_u.HP_META_RATE] = g["meta_rate"]
+            hp[_u.HP_DIAG_ONLY] = g["diag_only"]
+            hp[_u.HP_UPDATE_D] = g["update_D"]
+            hp[_u.HP_INIT_LAMBDA] = g["init_lambda"]
+            hp[_u.HP_FINAL_LAMBDA] = g["final_lambda"]
+            hp[_u.HP_TAU_LAMBDA] = g["tau_lambda"]
+            hp[_u.HP_INIT_S2] = g["init_S2"]
+            hp[_u.HP_ADD_THRESHOLD] = g["add_threshold"]
+            hp[_u.HP_KERNEL] = KERNELS[g["kernel"]]
+            hp[_u.HP_INIT_FULL] = float(np.count_nonzero(np.triu(g["init_M"], 1)) > 0)
             self._hp_vec = hp
         return self._hp_vec
 
@@ -509,7 +511,7 @@ class LWPR:
         self._tables = None
         i = 0
         while i < X.shape[0]:
-            i = _k.update_batch(
+            i = _u.update_batch(
                 X, Y, i, g["norm_in"], g["norm_out"], self._rf_mat, self._rf_vec,
                 self._rf_scal, self._rf_int, self._num_rfs, self._n_pruned, self._stats,
                 self._n_data, hp, g["init_M"], g["init_D"], g["init_alpha"], yp,
@@ -528,12 +530,12 @@ class LWPR:
         J = np.empty((N if mode == 2 else 0, self.n_out, self.n_in))
         g = self._hp
         if mode == 1:
-            _k.predict_batch(
+            _p.predict_batch(
                 X, g["norm_in"], g["norm_out"], self._rf_mat, self._rf_vec, self._rf_scal,
                 self._rf_int, self._num_rfs, KERNELS[g["kernel"]], cutoff, mode, y, conf, J,
             )  # fmt: skip
         else:
-            _k.predict_tab_batch(
+            _p.predict_tab_batch(
                 X, g["norm_in"], g["norm_out"], *self._prediction_tables(),
                 KERNELS[g["kernel"]], cutoff, mode == 2, y, J,
             )  # fmt: skip
