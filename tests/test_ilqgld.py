@@ -586,5 +586,10 @@ def test_true_optimum_is_the_multi_start_optimum():
     opt = true_optimum(1, -0.15)
     assert opt.cost <= 20.80, opt.cost
     assert opt.distance_m <= 5e-4, opt.distance_m
-    assert opt.x.shape == (220, 8) and opt.y.shape == (220, 2)
+    # the residual rows of the recipe: joint and servo accelerations (2, 3, 6, 7)
+    assert opt.x.shape == (220, 8) and opt.y.shape == (220, 4)
     assert np.all(np.isfinite(opt.y))
+    # a mass error leaves the servo equations undisturbed: their targets are only the step's
+    # integration error (the plant's RK4 at 2 substeps against the planner's 1; servo
+    # accelerations ~1e3 rad/s², measured ≤ 0.15 rad/s² here), the joint rows' are the mass error
+    assert np.abs(opt.y[:, 2:]).max() < 0.3 and np.abs(opt.y[:, :2]).max() > 1.0

@@ -86,6 +86,17 @@ NORM_IN = (1.0, 5.0, 8.0, 12.0, math.pi, math.pi / 2, 30.0, 30.0, math.pi, math.
 #: (their ranges in the learning runs' data: 69-78 and 197-199).
 NORM_FEATURES = (80.0, 200.0)
 
+#: The recipe for any plant (docs/plant.md): the residual covers every row a discrepancy of
+#: the rigid body or the servos reaches (joint and servo accelerations), their angle rows
+#: coupled by Δt²/2; its inputs are all of z = (x; u; ã), so nothing presupposes the
+#: discrepancy: narrow fields along q (the coefficients of ã are trigonometric in q), q̇
+#: (Coriolis, friction), wide along the servo states, the commands and ã, in which the mass
+#: and the servo errors are linear.
+RESIDUAL_ROWS = (2, 3, 6, 7)
+COUPLED_ROWS = (0, 1, 4, 5)
+RESIDUAL_INPUTS = tuple(range(12))
+RESIDUAL_INIT_D = (1000.0, 5000.0, 50.0, 10.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 3.0, 1.5)
+
 
 def _default_ilqgld() -> ILQGLDSettings:
     return ILQGLDSettings(
@@ -251,11 +262,11 @@ class LearningSettings:
 
     loop: ILQGLDSettings = field(default_factory=_default_ilqgld)
     target_box: tuple[float, float] = (0.03, 0.02)
-    rows: tuple[int, ...] = (2, 3)
-    coupled_rows: tuple[int, ...] | None = (0, 1)
+    rows: tuple[int, ...] = RESIDUAL_ROWS
+    coupled_rows: tuple[int, ...] | None = COUPLED_ROWS
     features: tuple[int, ...] = (2, 3)
-    inputs: tuple[int, ...] = (0, 1, 2, 3, 10, 11)
-    init_D: float | tuple[float, ...] = (1000.0, 5000.0, 50.0, 10.0, 3.0, 1.5)
+    inputs: tuple[int, ...] = RESIDUAL_INPUTS
+    init_D: float | tuple[float, ...] = RESIDUAL_INIT_D
     w_gen: float = 0.2
     init_alpha: float = 50.0
     penalty: float = 1e-6
@@ -424,10 +435,14 @@ class BrachiationPlanner:
             prob = dataclasses.replace(prob, phases=(ph,))
         if isinstance(warm, ILQRResult) and warm.u[0].shape[0] == prob.n_steps[0]:
             res = solve(prob, warm, self.settings.ilqr, self.callback)
-            if self.settings.cold_restarts:
+            if self.settings.cold_restarts or not math.isfinite(res.cost):
                 cold = self._cold(prob)
-                if cold.cost < res.cost:
+                if cold.cost < res.cost or not math.isfinite(res.cost):
                     res = cold
+            if not math.isfinite(res.cost):
+                # the model's rollout diverges from every start (far from its data): run the
+                # previous plan again, whose episode teaches the model where it is wrong
+                res = warm
         else:
             res = self._cold(prob)
         return self._planned(res)

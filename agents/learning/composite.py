@@ -42,7 +42,10 @@ def nmse(y: Array, y_hat: Array) -> float:
 
     Returns:
         The nMSE averaged over the r outputs (an output with zero target variance uses the
-        mean square of its targets, or 1, as σ²).
+        mean square of its targets as σ²). An output whose targets are all zero carries no
+        signal: it is left out of the average unless every output is such (then σ² = 1), so
+        a residual with rows a plant does not disturb (e.g. the servo rows under a mass
+        error) does not dilute the nMSE of the rows it does.
     """
     y = np.atleast_2d(np.asarray(y, dtype=float))
     y_hat = np.atleast_2d(np.asarray(y_hat, dtype=float))
@@ -52,8 +55,10 @@ def nmse(y: Array, y_hat: Array) -> float:
         )
     var = np.var(y, axis=0)
     ms = np.mean(y * y, axis=0)
-    var = np.where(var > 0, var, np.where(ms > 0, ms, 1.0))
-    return float(np.mean(np.mean((y - y_hat) ** 2, axis=0) / var))
+    signal = ms > 0
+    var = np.where(var > 0, var, np.where(signal, ms, 1.0))
+    per_output = np.mean((y - y_hat) ** 2, axis=0) / var
+    return float(np.mean(per_output[signal] if signal.any() else per_output))
 
 
 class ResidualDynamics:
@@ -335,7 +340,15 @@ class StepResidualDynamics(ResidualDynamics):
         check_integrator(integrator)
         xb, ub, single = self._batch(x, u)
         out = self._nominal_step(xb, ub, dt, integrator)
-        out = out + self.residual.predict(self._zb(xb, ub), self.cutoff) @ self._map(dt).T
+        z = self._zb(xb, ub)
+        ok = np.isfinite(z).all(axis=1)
+        if ok.all():
+            pred = self.residual.predict(z, self.cutoff)
+        else:  # a diverged rollout stays non-finite (the solver rejects it), it does not raise
+            pred = np.full((z.shape[0], len(self.rows)), np.nan)
+            if ok.any():
+                pred[ok] = self.residual.predict(z[ok], self.cutoff)
+        out = out + pred @ self._map(dt).T
         return out[0] if single else out
 
     def discrete_jacobians(

@@ -1,0 +1,180 @@
+"""Beyond the paper: iLQG-LD against other discrepancies than the mass change (docs/plant.md).
+
+For each kind of discrepancy the paper names (and the mass change it measures), at three
+magnitudes, one phase is run three ways on the same plant: the nominal-model plan (the
+paper's starting point), the plan on the plant's own rigid-body model (the oracle, the
+ceiling), and iLQG-LD with the one recipe of :class:`agents.brachiation.learning.LearningSettings`
+(same settings for every plant). Each row: the three grasp misses, iLQG-LD's episodes to
+ε_T and to the 2-mm goal, its env steps and its nMSE on the oracle's trajectory.
+
+``python -m experiments.discrepancies --task brachiation-1 --out runs/disc`` writes
+``results.json`` (one record per row, with the resolved ``plant_spec``) and ``table.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+#: Kind -> (small, the paper's scale, large) plant specs, each on the nominal model. The
+#: "paper's scale" of the kinds the paper only names is the size at which the nominal plan
+#: misses by tens of mm on the first brachiation (the mass change's 57 mm).
+KINDS: dict[str, tuple[dict[str, Any], dict[str, Any], dict[str, Any]]] = {
+    "mass": ({"mass_change": -0.05}, {"mass_change": -0.15}, {"mass_change": 0.30}),
+    "maccepa B": (
+        {"scale": {"maccepa.lever_length": 1.1}},
+        {"scale": {"maccepa.lever_length": 1.2}},
+        {"scale": {"maccepa.lever_length": 1.4}},
+    ),
+    "servo bandwidth": (
+        {"scale": {"servo.bandwidth": 0.9}},
+        {"scale": {"servo.bandwidth": 0.7}},
+        {"scale": {"servo.bandwidth": 0.5}},
+    ),
+    "servo load": (
+        {"servo.load_sensitivity": [0.1, 0.4]},
+        {"servo.load_sensitivity": [0.5, 2.0]},
+        {"servo.load_sensitivity": [2.0, 8.0]},
+    ),
+    "viscous damping": (
+        {"scale": {"link1.damping": 2.0, "link2.damping": 2.0}},
+        {"scale": {"link1.damping": 3.0, "link2.damping": 3.0}},
+        {"scale": {"link1.damping": 5.0, "link2.damping": 5.0}},
+    ),
+    "coulomb friction": (
+        {"link1.coulomb": 0.005, "link2.coulomb": 0.005},
+        {"link1.coulomb": 0.02, "link2.coulomb": 0.02},
+        {"link1.coulomb": 0.05, "link2.coulomb": 0.05},
+    ),
+    "sensor noise": (
+        {"sensor_noise": [1e-4] * 4 + [1e-4] * 4},
+        {"sensor_noise": [1e-3] * 8},
+        {"sensor_noise": [3e-3] * 8},
+    ),
+    "command delay": ({"delay_steps": 1}, {"delay_steps": 2}, {"delay_steps": 4}),
+}
+MAGNITUDES = ("small", "paper", "large")
+TASK_PHASE = {"swing-up": 0, "brachiation-1": 1, "brachiation-2": 2}
+
+
+def _first(errors: Sequence[float], bound: float) -> int | None:
+    return next((i + 1 for i, e in enumerate(errors) if e <= bound), None)
+
+
+def discrepancy_row(spec: dict[str, Any], phase: int, seed: int = 0) -> dict[str, Any]:
+    """Nominal plan, oracle and iLQG-LD on the plant of ``spec`` for one phase (one row)."""
+    import gymnasium as gym
+
+    import brachiation_env  # noqa: F401 (registers the ids)
+    from agents.brachiation.learning import (
+        BrachiationInterface,
+        BrachiationPlanner,
+        ILQGLDAgent,
+        LearningSettings,
+        true_optimum,
+    )
+    from agents.learning.ilqgld import run_episode
+    from brachiation_env.constants import ENV_ID
+    from brachiation_env.plant import Plant
+
+    t0 = time.perf_counter()
+    plant = Plant.from_spec(spec)
+    s = LearningSettings()
+    env = gym.make(ENV_ID, plant=plant)
+    agent = ILQGLDAgent(env, (phase,), s, seed=seed)
+    n = agent.horizon(phase)
+    planner = BrachiationPlanner(phase, agent.bars, agent.task, s, n_steps=n)
+    iface = BrachiationInterface(env, phase)
+    nominal = run_episode(env, planner.nominal_plan(), iface)
+    opt = true_optimum(phase, plant, agent.bars, agent.task, s, n_steps=n)
+    from agents.brachiation.learning import _optimum
+
+    oracle_res = _optimum(plant.params, phase, agent.bars, agent.task, s.optimum_planner, n)
+    oracle = run_episode(env, planner._planned(oracle_res), iface)
+    agent.learn(evaluate={phase: opt})
+    res = agent.results[phase].result
+    eps = [e for e in res.episodes if e.kind == "ilqg-ld"]
+    errs = [e.final_distance_m for e in eps]
+    return {
+        "phase": phase,
+        "seed": seed,
+        "plant_spec": plant.spec(),
+        "nominal_miss_m": nominal.error,
+        "oracle_miss_m": oracle.error,
+        "oracle_planned_miss_m": opt.distance_m,
+        "ilqgld_miss_m": res.best_error,
+        "ilqgld_errors_m": errs,
+        "episodes": len(eps),
+        "episodes_to_eps_T": _first(errs, 0.04),
+        "episodes_to_goal": _first(errs, 0.002),
+        "env_steps": res.env_steps,
+        "nmse_oracle_trajectory": eps[-1].eval_nmse if eps else math.nan,
+        "wall_time_s": time.perf_counter() - t0,
+    }
+
+
+def _mm(v: float | None) -> str:
+    return "—" if v is None or not math.isfinite(v) else f"{1e3 * v:.2f}"
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    """The markdown table of the rows (misses in mm)."""
+    lines = [
+        "| kind | magnitude | seed | nominal plan [mm] | oracle [mm] | iLQG-LD [mm] | "
+        "episodes to ε_T / 2 mm | env steps | nMSE on the oracle's trajectory |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['kind']} | {r['magnitude']} | {r['seed']} | {_mm(r['nominal_miss_m'])} | "
+            f"{_mm(r['oracle_miss_m'])} | {_mm(r['ilqgld_miss_m'])} | "
+            f"{r['episodes_to_eps_T'] or '—'} / {r['episodes_to_goal'] or '—'} | "
+            f"{r['env_steps']} | {r['nmse_oracle_trajectory']:.1e} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the grid (``--kinds``, ``--magnitudes``, ``--seeds``) and write the folder ``--out``."""
+    from tqdm import tqdm
+
+    from .records import check_out, run_folder, write_json
+
+    parser = argparse.ArgumentParser(prog="python -m experiments.discrepancies")
+    parser.add_argument("--task", choices=tuple(TASK_PHASE), default="brachiation-1")
+    parser.add_argument("--kinds", default=",".join(KINDS), help="comma-separated kinds")
+    parser.add_argument("--magnitudes", default=",".join(MAGNITUDES))
+    parser.add_argument("--seeds", default="0", help="comma-separated seeds")
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--overwrite", action="store_true")
+    args = parser.parse_args(argv)
+    kinds = args.kinds.split(",")
+    mags = args.magnitudes.split(",")
+    bad = [k for k in kinds if k not in KINDS] + [m for m in mags if m not in MAGNITUDES]
+    if bad:
+        parser.error(f"unknown kind(s)/magnitude(s) {bad}; allowed {list(KINDS)}, {MAGNITUDES}")
+    try:
+        seeds = [int(s) for s in args.seeds.split(",")]
+        check_out(args.out, args.overwrite)
+    except ValueError as err:
+        parser.error(str(err))
+    jobs = [(k, m, s) for k in kinds for m in mags for s in seeds]
+    rows = []
+    with run_folder(args.out, args.overwrite) as tmp:
+        for kind, mag, seed in tqdm(jobs, desc=f"discrepancies {args.task}", unit=" plant"):
+            spec = KINDS[kind][MAGNITUDES.index(mag)]
+            row = discrepancy_row(spec, TASK_PHASE[args.task], seed)
+            rows.append({"kind": kind, "magnitude": mag, "spec": spec, **row})
+            print(table(rows[-1:]).splitlines()[-1], flush=True)
+        write_json(tmp / "results.json", {"task": args.task, "rows": rows})
+        (tmp / "table.md").write_text(table(rows))
+    print(table(rows))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
