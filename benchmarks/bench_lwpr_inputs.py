@@ -32,7 +32,12 @@ import time
 
 import numpy as np
 
+#: The joint-acceleration model alone (the recipe's rows 2, 3 without the servo model and the
+#: command history): the study is about that model's inputs.
+JOINT_ONLY = dict(rows=(2, 3), coupled_rows=(0, 1), command_history=0, servo_rows=())
+
 PREVIOUS = dict(
+    **JOINT_ONLY,
     features=(),
     inputs=(0, 1, 2, 3, 4, 5),
     init_D=(60.0, 6000.0, 200.0, 200.0, 600.0, 20.0),
@@ -71,7 +76,7 @@ def study(phase: int, passes: int, mass_change: float, seed: int) -> None:
     from agents.brachiation.learning import LearningSettings, make_composite, true_optimum
     from agents.learning.composite import nmse
 
-    s = LearningSettings()
+    s = LearningSettings(**JOINT_ONLY)  # type: ignore[arg-type]
     t0 = time.perf_counter()
     Z6, Y, steps = loop_data(phase, mass_change, seed)
     print(

@@ -18,7 +18,6 @@ Run::
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 import warnings
 
@@ -81,35 +80,43 @@ def composite_iteration(params, n_iter: int, n_fields: int = 150, passes: int = 
     line search per rollout (540 knots) compares the models' cost per step.
     """
     from agents.brachiation.learning import LearningSettings, make_composite
+    from agents.brachiation.movement import movement_problem
     from agents.learning import _lwpr_common
     from brachiation_env.params import nominal_params
 
     task = TaskSettings()
     nominal = multi_phase_problem(nominal_params(), settings=task)
     rng = np.random.default_rng(0)
-    phases = []
+    comps = []
     data = []
-    for j, ph in enumerate(nominal.phases):
+    for j in range(nominal.n_phases):
         comp = make_composite(j, settings=LearningSettings(init_D=30.0))
         x = rng.normal(0, [0.6, 1.0, 2.0, 4.0, 0.8, 0.4, 5.0, 5.0], (6000, 8))
         u = np.column_stack([rng.uniform(-1.5, 1.5, 6000), rng.uniform(0, 1.5, 6000)])
         xn = _true_step(x, u, j)
-        y = comp.targets(x, u, xn, task.dt, task.integrator)
+        n_hist = (comp.n_x - 8) // 2  # the recipe's kept commands (random here)
+        past = np.column_stack([rng.uniform(-1.5, 1.5, 6000) for _ in range(2 * n_hist)])
+        xa, xna = np.hstack([x, past]), np.hstack([xn, past[:, 2:], u])
+        y = comp.targets(xa, u, xna, task.dt, task.integrator)
         comp.residual.norm_out = y.std(axis=0)
         k = 0
         while comp.residual.num_rfs.min() < n_fields and k < 6000:
-            comp.residual.update(comp.z(x[k : k + 20], u[k : k + 20]), y[k : k + 20])
+            comp.residual.update(comp.z(xa[k : k + 20], u[k : k + 20]), y[k : k + 20])
             k += 20
-        data.append((comp.z(x[:k], u[:k]), y[:k]))
-        phases.append(dataclasses.replace(ph, dynamics=comp))
-    problem = dataclasses.replace(nominal, phases=tuple(phases))
+        data.append((comp.z(xa[:k], u[:k]), y[:k]))
+        comps.append(comp)
+    problem = movement_problem(comps, task=task)
 
     def fields() -> str:
         out = []
         for ph in problem.phases:
-            m = ph.dynamics.residual
-            trusted = [int(m._rf_int[d, : m.num_rfs[d], _lwpr_common.TRUST].sum()) for d in (0, 1)]
-            out.append(f"{m.num_rfs.tolist()}/{trusted}")
+            res = ph.dynamics.residual
+            for m in getattr(res, "models", [res]):
+                trusted = [
+                    int(m._rf_int[d, : m.num_rfs[d], _lwpr_common.TRUST].sum())
+                    for d in range(int(m.n_out))
+                ]
+                out.append(f"{m.num_rfs.tolist()}/{trusted}")
         return ", ".join(out)
 
     rows = [("nominal model", time_iterations(nominal, n_iter))]
@@ -147,15 +154,19 @@ def trained_composite_iteration(models: str, n_iter: int) -> None:
     from pathlib import Path
 
     from agents.brachiation.learning import make_composite
+    from agents.brachiation.movement import movement_problem
     from agents.learning.lwpr import LWPR
     from brachiation_env.params import nominal_params
 
     nominal = multi_phase_problem(nominal_params(), settings=TaskSettings())
-    phases = []
-    for j, ph in enumerate(nominal.phases):
-        lw = LWPR.load(Path(models) / f"lwpr_phase{j}.npz")
-        phases.append(dataclasses.replace(ph, dynamics=make_composite(j, lwpr=lw)))
-    problem = dataclasses.replace(nominal, phases=tuple(phases))
+    comps = []
+    for j in range(nominal.n_phases):
+        f = Path(models) / f"lwpr_phase{j}.npz"
+        parts = [LWPR.load(f)]
+        while (g := f.with_name(f"{f.stem}.part{len(parts)}{f.suffix}")).exists():
+            parts.append(LWPR.load(g))
+        comps.append(make_composite(j, lwpr=parts if len(parts) > 1 else parts[0]))
+    problem = movement_problem(comps, task=TaskSettings())
     fields = [ph.dynamics.residual.num_rfs.tolist() for ph in problem.phases]
     t_nom = time_iterations(nominal, n_iter)
     t_comp = time_iterations(problem, n_iter)

@@ -18,6 +18,7 @@ import numpy as np
 from numba import njit
 
 from .params import (
+    N_PACKED,
     P_A1,
     P_A2,
     P_B,
@@ -275,3 +276,51 @@ def step_batch(x, u, p, dt, substeps, rk4, out):  # pragma: no cover - compiled
     dummy = np.empty((0, 0))
     for n in range(x.shape[0]):
         step_into(x[n], u[n], p, dt, substeps, rk4, out[n], scratch, dummy)
+
+
+#: Entry after the packed parameters of the history kernels below: the delay d (as a float)
+#: of the command that drives the step, 0 for the current command (the history only carried).
+P_HIST_DELAY = N_PACKED
+
+
+@njit(**_JIT, inline="always")
+def _applied(x, u, p, a):  # pragma: no cover - compiled
+    """The command ``a`` that drives a history state's step: ``u`` or ``u_{k-d}``."""
+    d = int(p[P_HIST_DELAY])
+    if d == 0:
+        a[0], a[1] = u[0], u[1]
+    else:
+        i = x.shape[0] - 2 * d
+        a[0], a[1] = x[i], x[i + 1]
+
+
+@njit(**_JIT)
+def step_hist_into(x, u, p, dt, substeps, rk4, out, scratch, dummy):  # pragma: no cover - compiled
+    """:func:`step_into` on ``x = (state (8), u_{k-h}, ..., u_{k-1})``; the history shifts in u.
+
+    The compiled :class:`agents.control.history.CommandHistory` (delay ``p[P_HIST_DELAY]``).
+    """
+    a = np.empty(2)
+    _applied(x, u, p, a)
+    step_into(x[:8], a, p, dt, substeps, rk4, out[:8], scratch, dummy)
+    n = x.shape[0]
+    for i in range(8, n - 2):
+        out[i] = x[i + 2]
+    out[n - 2], out[n - 1] = u[0], u[1]
+
+
+@njit(**_JIT)
+def eval_state_hist(x, u, p, fout, fx, fu, jac):  # pragma: no cover - compiled
+    """:func:`eval_state` on a history state: zero rate of the history rows."""
+    a = np.empty(2)
+    _applied(x, u, p, a)
+    eval_state(x[:8], a, p, fout[:8], fx[:8, :8], fu[:8, :], jac)
+    n = x.shape[0]
+    for i in range(8, n):
+        fout[i] = 0.0
+    d = int(p[P_HIST_DELAY])
+    if jac and d != 0:
+        j = n - 2 * d
+        for i in range(8):
+            fx[i, j], fx[i, j + 1] = fu[i, 0], fu[i, 1]
+            fu[i, 0] = fu[i, 1] = 0.0

@@ -41,19 +41,25 @@ KINDS: dict[str, tuple[dict[str, Any], dict[str, Any], dict[str, Any]]] = {
         {"servo.load_sensitivity": [2.0, 8.0]},
     ),
     "viscous damping": (
+        {"scale": {"link1.damping": 1.25, "link2.damping": 1.25}},
+        {"scale": {"link1.damping": 1.5, "link2.damping": 1.5}},
         {"scale": {"link1.damping": 2.0, "link2.damping": 2.0}},
-        {"scale": {"link1.damping": 3.0, "link2.damping": 3.0}},
-        {"scale": {"link1.damping": 5.0, "link2.damping": 5.0}},
     ),
     "coulomb friction": (
         {"link1.coulomb": 0.005, "link2.coulomb": 0.005},
         {"link1.coulomb": 0.02, "link2.coulomb": 0.02},
         {"link1.coulomb": 0.05, "link2.coulomb": 0.05},
     ),
+    # the noise kinds on the paper's plant: learning its mass error through noisy data
     "sensor noise": (
-        {"sensor_noise": [1e-4] * 4 + [1e-4] * 4},
-        {"sensor_noise": [1e-3] * 8},
-        {"sensor_noise": [3e-3] * 8},
+        {"base": "true", "sensor_noise": [1e-4] * 8},
+        {"base": "true", "sensor_noise": [1e-3] * 8},
+        {"base": "true", "sensor_noise": [3e-3] * 8},
+    ),
+    "command noise": (
+        {"base": "true", "command_noise": [0.01, 0.005]},
+        {"base": "true", "command_noise": [0.03, 0.015]},
+        {"base": "true", "command_noise": [0.1, 0.05]},
     ),
     "command delay": ({"delay_steps": 1}, {"delay_steps": 2}, {"delay_steps": 4}),
 }
@@ -71,11 +77,14 @@ def discrepancy_row(spec: dict[str, Any], phase: int, seed: int = 0) -> dict[str
 
     import brachiation_env  # noqa: F401 (registers the ids)
     from agents.brachiation.learning import (
+        SERVO_ROWS,
         BrachiationInterface,
         BrachiationPlanner,
         ILQGLDAgent,
         LearningSettings,
+        oracle_plan,
         true_optimum,
+        true_optimum_nmse,
     )
     from agents.learning.ilqgld import run_episode
     from brachiation_env.constants import ENV_ID
@@ -88,13 +97,12 @@ def discrepancy_row(spec: dict[str, Any], phase: int, seed: int = 0) -> dict[str
     agent = ILQGLDAgent(env, (phase,), s, seed=seed)
     n = agent.horizon(phase)
     planner = BrachiationPlanner(phase, agent.bars, agent.task, s, n_steps=n)
-    iface = BrachiationInterface(env, phase)
+    iface = BrachiationInterface(env, phase, s.command_history)
     nominal = run_episode(env, planner.nominal_plan(), iface)
     opt = true_optimum(phase, plant, agent.bars, agent.task, s, n_steps=n)
-    from agents.brachiation.learning import _optimum
-
-    oracle_res = _optimum(plant.params, phase, agent.bars, agent.task, s.optimum_planner, n)
-    oracle = run_episode(env, planner._planned(oracle_res), iface)
+    oracle_res = oracle_plan(phase, plant, agent.bars, agent.task, s, n)
+    oracle_iface = BrachiationInterface(env, phase, plant.delay_steps)
+    oracle = run_episode(env, planner._planned(oracle_res), oracle_iface)
     agent.learn(evaluate={phase: opt})
     res = agent.results[phase].result
     eps = [e for e in res.episodes if e.kind == "ilqg-ld"]
@@ -113,8 +121,83 @@ def discrepancy_row(spec: dict[str, Any], phase: int, seed: int = 0) -> dict[str
         "episodes_to_goal": _first(errs, 0.002),
         "env_steps": res.env_steps,
         "nmse_oracle_trajectory": eps[-1].eval_nmse if eps else math.nan,
+        "nmse_servo_rows": true_optimum_nmse(agent.results[phase].composite, opt, SERVO_ROWS),
         "wall_time_s": time.perf_counter() - t0,
     }
+
+
+#: Joint friction rising 5 % per episode from 0.02 N m (1.95x after 19 episodes).
+DRIFT_SPEC: dict[str, Any] = {
+    "link1.coulomb": 0.02,
+    "link2.coulomb": 0.02,
+    "drift": [
+        {"key": "link1.coulomb", "schedule": "linear", "rate": 0.05},
+        {"key": "link2.coulomb", "schedule": "linear", "rate": 0.05},
+    ],
+}
+
+
+def drift_run(phase: int = 1, seed: int = 0, episodes: int = 20) -> dict[str, Any]:
+    """iLQG-LD on a plant that drifts between its episodes (LWPR's forgetting follows it).
+
+    Pre-training runs on episode 0's plant; iLQG-LD episode k (1, 2, ...) runs on the plant of
+    drift episode k (``reset(options={"episode": k})``), and the loop goes on for ``episodes``
+    episodes whatever their errors (the recipe otherwise: same settings as every plant).
+    Beside each episode: the miss of the plan on that episode's own model (the oracle).
+    """
+    import dataclasses
+
+    import gymnasium as gym
+
+    import brachiation_env  # noqa: F401 (registers the ids)
+    from agents.brachiation.learning import (
+        BrachiationInterface,
+        BrachiationPlanner,
+        LearningSettings,
+        learn_phase,
+        oracle_plan,
+    )
+    from agents.learning.ilqgld import run_episode
+    from brachiation_env.constants import ENV_ID
+    from brachiation_env.plant import Plant
+
+    plant = Plant.from_spec(DRIFT_SPEC)
+    s = LearningSettings()
+    loop = dataclasses.replace(s.loop, max_episodes=episodes, goal=0.0, patience=episodes)
+    s = dataclasses.replace(
+        s, loop=loop, min_episodes_by_kind=(("brachiation", episodes), ("swing-up", episodes))
+    )
+    env = gym.make(ENV_ID, plant=plant)
+    counter = {"episode": 0}
+
+    class DriftInterface(BrachiationInterface):
+        def reset_options(self) -> dict[str, Any]:
+            return {**super().reset_options(), "episode": counter["episode"]}
+
+    def callback(rec: Any) -> None:
+        if rec.kind == "ilqg-ld":
+            counter["episode"] += 1
+
+    iface = DriftInterface(env, phase, s.command_history)
+    pl = learn_phase(env, phase, settings=s, seed=seed + phase, callback=callback, interface=iface)
+    eps = [e for e in pl.result.episodes if e.kind == "ilqg-ld"]
+    rows = []
+    planner = BrachiationPlanner(phase, settings=s)
+    for k, e in enumerate(eps, start=1):
+        p_k = plant.at_episode(k)
+        row = {
+            "episode": k,
+            "coulomb_Nm": p_k.params.robot.link1.coulomb,
+            "ilqgld_miss_m": e.final_distance_m,
+        }
+        if k in (1, episodes // 2, episodes):
+            oracle_env = gym.make(ENV_ID, plant=dataclasses.replace(p_k, drift=()))
+            res = oracle_plan(phase, dataclasses.replace(p_k, drift=()), settings=s)
+            row["oracle_miss_m"] = run_episode(
+                oracle_env, planner._planned(res), BrachiationInterface(oracle_env, phase, 0)
+            ).error
+        rows.append(row)
+    return {"plant_spec": plant.spec(), "episodes": rows, "env_steps": pl.result.env_steps}
 
 
 def _mm(v: float | None) -> str:
@@ -125,7 +208,7 @@ def table(rows: list[dict[str, Any]]) -> str:
     """The markdown table of the rows (misses in mm)."""
     lines = [
         "| kind | magnitude | seed | nominal plan [mm] | oracle [mm] | iLQG-LD [mm] | "
-        "episodes to ε_T / 2 mm | env steps | nMSE on the oracle's trajectory |",
+        "episodes to ε_T / 2 mm | env steps | nMSE on the oracle's trajectory: joint / servo rows |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
@@ -133,7 +216,7 @@ def table(rows: list[dict[str, Any]]) -> str:
             f"| {r['kind']} | {r['magnitude']} | {r['seed']} | {_mm(r['nominal_miss_m'])} | "
             f"{_mm(r['oracle_miss_m'])} | {_mm(r['ilqgld_miss_m'])} | "
             f"{r['episodes_to_eps_T'] or '—'} / {r['episodes_to_goal'] or '—'} | "
-            f"{r['env_steps']} | {r['nmse_oracle_trajectory']:.1e} |"
+            f"{r['env_steps']} | {r['nmse_oracle_trajectory']:.1e} / {r['nmse_servo_rows']:.1e} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -151,6 +234,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seeds", default="0", help="comma-separated seeds")
     parser.add_argument("--out", required=True)
     parser.add_argument("--overwrite", action="store_true")
+    parser.add_argument(
+        "--drift", action="store_true", help="run the drift experiment (DRIFT_SPEC) instead"
+    )
     args = parser.parse_args(argv)
     kinds = args.kinds.split(",")
     mags = args.magnitudes.split(",")
@@ -162,6 +248,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         check_out(args.out, args.overwrite)
     except ValueError as err:
         parser.error(str(err))
+    if args.drift:
+        with run_folder(args.out, args.overwrite) as tmp:
+            out = drift_run(TASK_PHASE[args.task], seeds[0])
+            write_json(tmp / "results.json", {"task": args.task, **out})
+        for r in out["episodes"]:
+            print(r)
+        return 0
     jobs = [(k, m, s) for k in kinds for m in mags for s in seeds]
     rows = []
     with run_folder(args.out, args.overwrite) as tmp:

@@ -5,7 +5,8 @@ horizon). ``--task multi`` learns each phase on its own at the movement's horizo
 the whole movement on the learned models (temporal optimisation) and continues iLQG-LD on the
 movement until every grasp holds (:mod:`agents.brachiation.movement`).
 
-Writes into ``OUT``: ``results.json`` (config, phases, ``final_distance_m``, ``final_nmse``,
+Writes into ``OUT``: ``results.json`` (config, phases, ``final_distance_m``, ``final_nmse``
+(the joint-acceleration rows, the paper's outputs; ``final_nmse_servo_rows`` the servo rows),
 ``movement``, ``episodes``), ``trajectory.npz`` (the final executed rollout: ``t, x, u,
 phase``), the LWPR models ``lwpr_phase{j}.npz``, the saved agent ``agent/``
 (:class:`ILQGLDAgent`) and the figures of :mod:`experiments.learn_plots`: ``learning.png``
@@ -40,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from agents.brachiation.learning import (
+    SERVO_ROWS,
     BrachiationInterface,
     BrachiationPlanner,
     ILQGLDAgent,
@@ -205,7 +207,9 @@ def _nominal_references(env: Any, agent: ILQGLDAgent, cfg: LearnConfig) -> dict[
                 j, agent.bars, agent.task, cfg.settings, n_steps=agent.horizon(j)
             )
             planned = planner.nominal_plan()
-        refs[j] = run_episode(env, planned, BrachiationInterface(env, j))
+        refs[j] = run_episode(
+            env, planned, BrachiationInterface(env, j, cfg.settings.command_history)
+        )
     return refs
 
 
@@ -329,7 +333,7 @@ def run_learn(cfg: LearnConfig, out: Path) -> dict[str, Any]:
         movement_ex = execute_plan(env, law, seed=cfg.seed, options={"phase": 0})
         for g in movement_ex.grasps:
             executed[g.phase] = (g.distance, g.success)
-        for k, v in (("t", movement_ex.t), ("x", movement_ex.x), ("u", movement_ex.u),
+        for k, v in (("t", movement_ex.t), ("x", movement_ex.x[:, :8]), ("u", movement_ex.u),
                      ("phase", movement_ex.phase)):  # fmt: skip
             arrays[k].append(v)
     else:
@@ -343,19 +347,21 @@ def run_learn(cfg: LearnConfig, out: Path) -> dict[str, Any]:
                 (ex.grasps[0].distance, ex.grasps[0].success) if ex.grasps else (None, None)
             )
             arrays["t"].append(ex.t + t_off)
-            arrays["x"].append(ex.x)
+            arrays["x"].append(ex.x[:, :8])
             arrays["u"].append(ex.u)
             arrays["phase"].append(ex.phase + j)
             t_off = float(arrays["t"][-1][-1])
 
     phases, worst = [], 0.0
-    final_nmse: dict[str, float] = {}
+    final_nmse: dict[str, float] = {}  # the joint-acceleration rows (the paper's outputs)
+    final_nmse_servo: dict[str, float] = {}
     for j in cfg.phases:
         pl = agent.results[j]
         dist, grasped = executed.get(j, (None, None))
         worst = max(worst, math.inf if dist is None else dist)
         if j in opts:
             final_nmse[str(j)] = true_optimum_nmse(pl.composite, opts[j])
+            final_nmse_servo[str(j)] = true_optimum_nmse(pl.composite, opts[j], SERVO_ROWS)
         best = pl.result.best
         phases.append(
             {
@@ -390,6 +396,7 @@ def run_learn(cfg: LearnConfig, out: Path) -> dict[str, Any]:
         "phases": phases,
         "final_distance_m": worst,
         "final_nmse": final_nmse,
+        "final_nmse_servo_rows": final_nmse_servo,
         "movement": None if movement_ex is None else _movement_summary(agent, movement_ex),
         "env_steps": int(sum(r["env_steps"] for r in records)),
         "reference_env_steps": int(sum(r.env_steps for r in refs.values())),

@@ -28,6 +28,7 @@ import numpy as np
 import pytest
 from helpers import central_diff, random_commands, random_states, swing_residual_lwpr, swing_samples
 
+from agents.brachiation.learning import COMMAND_HISTORY
 from agents.brachiation.problem import (
     BrachiationRunningCost,
     BrachiatorDynamics,
@@ -42,6 +43,7 @@ from agents.control.costs import (
     SumRunningCost,
 )
 from agents.control.discretisation import INTEGRATORS, discrete_jacobians, discrete_step
+from agents.control.history import CommandHistory
 from agents.control.models import FiniteDiffDynamics, LinearDynamics
 from agents.control.ocp import IdentityTransition, LinearTransition
 from agents.control.types import Dynamics, PointCost, RunningCost, Transition
@@ -79,6 +81,30 @@ def _brachiator(rng):
 
 def _swing(rng):
     return swing_samples(rng, N)
+
+
+def _with_history(sample, n_hist):
+    """States of ``sample`` with ``n_hist`` kept commands appended (CommandHistory's layout)."""
+
+    def out(rng):
+        x, u = sample(rng)
+        return np.hstack([x, np.hstack([random_commands(rng, N) for _ in range(n_hist)])]), u
+
+    return out
+
+
+def _recipe_composite():
+    """The learning recipe's model: history of commands, joint + servo LWPR stack, trained."""
+    from agents.brachiation.learning import make_composite
+
+    comp = make_composite(1)
+    gen = np.random.default_rng(4)
+    x, u = _with_history(_swing, comp.n_x // 2 - 4)(gen)
+    y = np.column_stack([np.sin(x[:, 0]), x[:, 2] * x[:, 1], 0.3 * x[:, 4] - u[:, 0], x[:, 6]])
+    comp.residual.norm_out = y.std(axis=0)
+    comp.residual.update(comp.z(x, u), y)
+    comp.cutoff = 0.0
+    return comp
 
 
 @dataclass(frozen=True)
@@ -134,11 +160,21 @@ DYNAMICS = {
     ),
     "step-residual-untrained": Case(lambda: _step_residual(LWPR(10, 2)), _swing),
     "step-residual-trained": Case(lambda: _step_residual(swing_residual_lwpr()), _swing),
+    "command-history-2": Case(
+        lambda: CommandHistory(BrachiatorDynamics(nominal_params().subsystem(1)), 2, 0),
+        _with_history(_brachiator, 2),
+    ),
+    "command-history-delay-2": Case(
+        lambda: CommandHistory(BrachiatorDynamics(nominal_params().subsystem(1)), 3, 2),
+        _with_history(_brachiator, 3),
+    ),
+    "recipe-composite-stack": Case(_recipe_composite, _with_history(_swing, COMMAND_HISTORY)),
 }
 DYN_IDS = list(DYNAMICS)
 
 #: Classes the cases above instantiate (checked against the source tree).
 COVERED_DYNAMICS = {
+    "CommandHistory",
     "LinearDynamics",
     "FiniteDiffDynamics",
     "BrachiatorDynamics",

@@ -462,8 +462,9 @@ def test_brachiation_planner_trust_region_pulls_the_plan_to_the_anchor():
     data = run_episode(env, nominal, BrachiationInterface(env, 1))
     scales = np.asarray(LearningSettings().trust_scales)
 
-    def distance(p):
-        return float(np.sqrt(np.mean(((p.law.x[0][:-1] - data.x[:-1]) / scales) ** 2)))
+    def distance(p):  # over the robot's state (the kept commands are the plan's own)
+        d = (p.law.x[0][:-1, :8] - data.x[:-1, :8]) / scales
+        return float(np.sqrt(np.mean(d**2)))
 
     anchored = bp.plan(None, None, nominal.warm, TrustRegion(data.x, data.u, 100.0))
     assert distance(nominal) == pytest.approx(0.049, abs=0.005)
@@ -581,15 +582,112 @@ def test_true_optimum_is_the_multi_start_optimum():
     on a capped cold solve: first brachiation (2.2 s, Δm −0.15) J ≤ 20.80, grasp ≤ 0.5 mm
     (reference: the independent solver's J = 20.79, grasp 0.23 mm, issue 8); the recipe's old
     cold solve stopped at the 24.5 optimum."""
-    from agents.brachiation.learning import true_optimum
+    from agents.brachiation.learning import LearningSettings, true_optimum
 
     opt = true_optimum(1, -0.15)
     assert opt.cost <= 20.80, opt.cost
     assert opt.distance_m <= 5e-4, opt.distance_m
     # the residual rows of the recipe: joint and servo accelerations (2, 3, 6, 7)
-    assert opt.x.shape == (220, 8) and opt.y.shape == (220, 4)
+    # the learner's layout: the state with the kept commands
+    h = LearningSettings().command_history
+    assert opt.x.shape == (220, 8 + 2 * h) and opt.y.shape == (220, 4)
     assert np.all(np.isfinite(opt.y))
     # a mass error leaves the servo equations undisturbed: their targets are only the step's
     # integration error (the plant's RK4 at 2 substeps against the planner's 1; servo
     # accelerations ~1e3 rad/s², measured ≤ 0.15 rad/s² here), the joint rows' are the mass error
     assert np.abs(opt.y[:, 2:]).max() < 0.3 and np.abs(opt.y[:, :2]).max() > 1.0
+
+
+# --- a servo-like lag: the generic loop learns an actuator error without the robot -------------
+
+LAG_NOMINAL, LAG_TRUE = 0.05, 0.15  # [s] time constant of the torque actuator: model / plant
+
+
+class LagPendulum:
+    """The pendulum driven through a first-order actuator ``τ̇ = (u − τ)/T``; x = (θ, θ̇, τ)."""
+
+    n_x, n_u = 3, 1
+
+    def __init__(self, lag: float) -> None:
+        self.lag = lag
+
+    def f(self, x, u):
+        return np.stack(
+            [
+                x[:, 1],
+                -9.81 * np.sin(x[:, 0]) - 0.1 * x[:, 1] + x[:, 2],
+                (u[:, 0] - x[:, 2]) / self.lag,
+            ],
+            axis=1,
+        )
+
+    def linearize(self, x, u):
+        n = x.shape[0]
+        fx = np.zeros((n, 3, 3))
+        fx[:, 0, 1] = 1.0
+        fx[:, 1, 0] = -9.81 * np.cos(x[:, 0])
+        fx[:, 1, 1] = -0.1
+        fx[:, 1, 2] = 1.0
+        fx[:, 2, 2] = -1.0 / self.lag
+        fu = np.zeros((n, 3, 1))
+        fu[:, 2, 0] = 1.0 / self.lag
+        return self.f(x, u), fx, fu
+
+    def f_x(self, x, u):
+        return self.linearize(x, u)[1]
+
+    def f_u(self, x, u):
+        return self.linearize(x, u)[2]
+
+
+class LagPendulumEnv(PendulumEnv):
+    """The plant: the actuator three times slower than the model's (RK4, 2 substeps)."""
+
+    def __init__(self):
+        super().__init__()
+        self.observation_space = spaces.Box(-np.inf, np.inf, (3,), np.float64)
+        self._step = rk4(LagPendulum(LAG_TRUE).f, DT, substeps=2)
+        self.state = np.zeros(3)
+
+    def reset(self, *, seed=None, options=None):
+        gym.Env.reset(self, seed=seed)
+        self.state = np.zeros(3)
+        return self.state.copy(), {}
+
+
+LAG_ENV = "test_ilqgld/LagPendulum-v0"
+if LAG_ENV not in gym.registry:
+    gym.register(id=LAG_ENV, entry_point=LagPendulumEnv)
+
+
+class LagPlanner(PendulumPlanner):
+    """The pendulum planner on the 3-state model (the actuator state free at the end)."""
+
+    def __init__(self):
+        self.nominal = LagPendulum(LAG_NOMINAL)
+
+    def problem(self, model, target):
+        ph = Phase(model, QuadraticRunningCost(np.zeros((3, 3)), [0.01]), N, DT, integrator="rk4")
+        term = QuadraticPointCost(np.diag([1000.0, 10.0, 0.0]), [target, 0.0, 0.0])
+        return HybridProblem([ph], [], term, [0.0, 0.0, 0.0], u_min=[-U_MAX], u_max=[U_MAX])
+
+
+def test_loop_learns_a_servo_like_lag():
+    """An actuator 3x slower than modelled: the nominal plan misses by 0.054 rad; iLQG-LD
+    with the residual on the velocity and actuator rows and inputs (x; u) reaches 5e-3 rad
+    (the plan on the plant's own model reaches 1.2e-4, asserted first)."""
+    oracle = LagPlanner()
+    oracle.nominal = LagPendulum(LAG_TRUE)
+    assert run_episode(gym.make(LAG_ENV), oracle.plan(None, None, None), Interface()).error < 1e-2
+    planner = LagPlanner()
+    nominal = run_episode(gym.make(LAG_ENV), planner.plan(None, None, None), Interface())
+    assert nominal.error > 0.05, nominal.error
+    lw = LWPR(4, 2, init_D=10.0, w_gen=0.2, init_alpha=50.0, norm_in=[np.pi, 8.0, U_MAX, U_MAX])
+    comp = StepResidualDynamics(LagPendulum(LAG_NOMINAL), lw, rows=(1, 2), coupled_rows=(0, -1))
+    learner = ResidualLearner(comp, "rk4", seed=0, norm_out_from_data=True)
+    s = ILQGLDSettings(
+        n_pretrain=3, n_noisy=3, command_noise=(0.3,), eps_T=0.05, eps_M=0.05, max_episodes=6,
+        patience=1, goal=0.005, seed=3,
+    )  # fmt: skip
+    res = run_ilqgld(gym.make(LAG_ENV), planner, learner, Interface(), s)
+    assert res.best_error <= 0.005, [e.final_distance_m for e in res.episodes]

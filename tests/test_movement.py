@@ -59,7 +59,10 @@ def test_movement_problem_plans_each_phase_on_its_model():
     assert [s.name for s in prob.switches] == [s.name for s in nominal.switches]
     for a, b in zip(prob.switches, nominal.switches, strict=True):
         np.testing.assert_array_equal(a.via_cost.y_target, b.via_cost.y_target)
-    np.testing.assert_array_equal(prob.x0, nominal.x0)
+    # the recipe's models keep the last commands: the start is the nominal one, then the
+    # command that holds its servos (0, 0) once per kept command
+    h = (comps[0].n_x - 8) // 2
+    np.testing.assert_array_equal(prob.x0, np.concatenate([nominal.x0, np.zeros(2 * h)]))
     for ph, nom in zip(prob.phases, nominal.phases, strict=True):
         assert ph.dynamics.nominal.params == nom.dynamics.params
     with pytest.raises(ValueError, match="need 3 phase models, got 2"):

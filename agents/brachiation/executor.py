@@ -26,8 +26,10 @@ from typing import Any
 
 import numpy as np
 
+from agents.brachiation.problem import COMMAND_AT_GRASP, hold_command
 from agents.control.feedback import FeedbackPlan
 from agents.control.types import Array
+from brachiation_env.dynamics import N_X
 
 __all__ = ["GraspEvent", "Execution", "execute_plan"]
 
@@ -101,30 +103,46 @@ def execute_plan(
 
     Returns:
         The executed rollout. A missed grasp ends the run (``completed=False``).
+
+    A law whose state is longer than the robot's 8 entries keeps the last commands given
+    (oldest first, :mod:`agents.control.history`): the executor appends them to the observed
+    state (at the start, the command that holds the start state's servos; across a grasp,
+    mapped into the new subsystem's coordinates as the env maps its pending commands), and
+    ``Execution.x`` holds those states.
     """
     gen = np.random.default_rng(rng)
     noise = None if command_noise is None else np.asarray(command_noise, dtype=np.float64)
     if noise is not None and (noise.shape != (plan.n_u,) or not np.all(np.isfinite(noise))):
         raise ValueError(f"command_noise must be {plan.n_u} finite floats, got {command_noise!r}")
     base = env.unwrapped
-    n_x = plan.n_x
+    n_x = N_X
+    n_hist = (plan.n_x - N_X) // plan.n_u
     obs, info = env.reset(seed=seed, options=options)
+    box = base.params.box
+    past = np.tile(hold_command(base.state, box.low, box.high), (n_hist, 1))
+
+    def state(y: np.ndarray) -> np.ndarray:
+        return np.concatenate([np.asarray(y[:n_x], dtype=np.float64), past.ravel()])
+
     dt_env = float(base.dt)
     steps_per_phase = [max(1, int(round(d / dt_env))) for d in plan.durations]
     nan_u = np.full(plan.n_u, np.nan)
-    ts, xs, us, phases = [0.0], [np.array(obs[:n_x], dtype=np.float64)], [], [0]
+    ts, xs, us, phases = [0.0], [state(obs)], [], [0]
     rewards: list[float] = []
     grasps: list[GraspEvent] = []
     terms: dict[str, float] = {}
     j, k_phase, t = 0, 0, 0.0
     completed = False
     while True:
-        x = np.asarray(obs[:n_x], dtype=np.float64)
+        x = state(obs)
         u = plan.command(j, k_phase * dt_env, x, feedback)
         if noise is not None:
             u = np.clip(u + noise * gen.standard_normal(u.shape), plan.u_min, plan.u_max)
         grasp_now = k_phase + 1 >= steps_per_phase[j]
-        obs, reward, terminated, truncated, info = env.step(base.command_to_action(u, grasp_now))
+        action = base.command_to_action(u, grasp_now)
+        obs, reward, terminated, truncated, info = env.step(action)
+        if n_hist:  # the command the env applies (after the action's float32 rounding)
+            past = np.vstack([past[1:], base.action_to_command(action)[None]])
         t += dt_env
         k_phase += 1
         us.append(u)
@@ -132,12 +150,15 @@ def execute_plan(
         for name, v in info.get("cost_terms", {}).items():
             terms[name] = terms.get(name, 0.0) + float(v)
         event = info.get("grasp", "none")
-        x_new = np.array(obs[:n_x], dtype=np.float64)
+        x_new = state(obs)
         if grasp_now or event == "success":
             dist = float(info.get("grasp_distance", info.get("distance_to_bar", math.nan)))
             success = event == "success"
             switched = success and "pre_grasp_state" in info
-            x_pre = np.array(info["pre_grasp_state"], dtype=np.float64) if switched else x_new
+            x_pre = state(info["pre_grasp_state"]) if switched else x_new
+            if switched and n_hist:  # the kept commands in the new subsystem's coordinates
+                past = past @ COMMAND_AT_GRASP.T
+                x_new = state(obs)
             ts.append(t)
             xs.append(x_pre)
             phases.append(j)

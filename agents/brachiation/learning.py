@@ -40,11 +40,13 @@ from agents.brachiation.planning import PlannerSettings, final_distances, plan_p
 from agents.brachiation.problem import (
     BrachiatorDynamics,
     TaskSettings,
+    hold_command,
     initial_controls,
     phase_problem,
     swing_up_controls,
 )
 from agents.control.feedback import FeedbackPlan
+from agents.control.history import CommandHistory, with_command_history
 from agents.control.ilqr import ILQRResult, ILQRSettings, solve
 from agents.control.multistart import MultiStartSettings
 from agents.control.ocp import HybridProblem
@@ -60,6 +62,7 @@ from agents.learning.ilqgld import (
     run_ilqgld,
 )
 from agents.learning.lwpr import LWPR
+from agents.learning.stack import ResidualStack
 from brachiation_env import _kernels
 from brachiation_env.hybrid import DEFAULT_BARS, PHASE_KINDS, task_phases
 from brachiation_env.params import BrachiatorParams, nominal_params
@@ -75,6 +78,9 @@ __all__ = [
     "make_composite",
     "true_optimum",
     "true_optimum_nmse",
+    "oracle_plan",
+    "PAPER_ROWS",
+    "SERVO_ROWS",
     "TrueOptimum",
     "ILQGLDAgent",
 ]
@@ -92,10 +98,26 @@ NORM_FEATURES = (80.0, 200.0)
 #: discrepancy: narrow fields along q (the coefficients of ã are trigonometric in q), q̇
 #: (Coriolis, friction), wide along the servo states, the commands and ã, in which the mass
 #: and the servo errors are linear.
+#: The recipe for any plant (docs/plant.md): the residual covers every row a discrepancy of
+#: the rigid body or the servos reaches, the joint and the servo accelerations (their angle
+#: rows coupled by Δt²/2), with one LWPR model per group of rows, each on the inputs those
+#: rows depend on (:class:`agents.learning.stack.ResidualStack`): the joint accelerations on
+#: (q, q̇, ã), as for the paper's mass error; the servo accelerations on (q2, qm, q̇m, the
+#: last ``COMMAND_HISTORY`` commands, u), in which servo-speed, servo-load and delay errors
+#: live. The state keeps the last commands, so a plant that applies a command up to that many
+#: steps late is a function of the servo model's inputs.
 RESIDUAL_ROWS = (2, 3, 6, 7)
 COUPLED_ROWS = (0, 1, 4, 5)
-RESIDUAL_INPUTS = tuple(range(12))
-RESIDUAL_INIT_D = (1000.0, 5000.0, 50.0, 10.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 3.0, 1.5)
+SERVO_ROWS = (6, 7)
+COMMAND_HISTORY = 4
+#: Servo model inputs, indices into z = (x; u; ã) (the kept commands are added after qm̈'s
+#: inputs), and their initial metric: moderately narrow along (q2, qm) where the spring's
+#: load acts, wide along the servo velocities and the commands, in which the servo errors
+#: are linear.
+SERVO_INPUTS = (1, 4, 5, 6, 7, 8, 9)
+SERVO_INIT_D = (5.0, 5.0, 5.0, 1.0, 1.0, 1.0, 1.0)
+#: init_D along each kept command.
+HISTORY_D = 1.0
 
 
 def _default_ilqgld() -> ILQGLDSettings:
@@ -265,8 +287,8 @@ class LearningSettings:
     rows: tuple[int, ...] = RESIDUAL_ROWS
     coupled_rows: tuple[int, ...] | None = COUPLED_ROWS
     features: tuple[int, ...] = (2, 3)
-    inputs: tuple[int, ...] = RESIDUAL_INPUTS
-    init_D: float | tuple[float, ...] = RESIDUAL_INIT_D
+    inputs: tuple[int, ...] = (0, 1, 2, 3, 10, 11)
+    init_D: float | tuple[float, ...] = (1000.0, 5000.0, 50.0, 10.0, 3.0, 1.5)
     w_gen: float = 0.2
     init_alpha: float = 50.0
     penalty: float = 1e-6
@@ -294,6 +316,10 @@ class LearningSettings:
     trust_scales: tuple[float, ...] = NORM_IN[:8]
     trust_phases: tuple[str, ...] = ("swing-up", "brachiation")
     min_episodes_by_kind: tuple[tuple[str, int], ...] = (("swing-up", 8), ("brachiation", 4))
+    command_history: int = COMMAND_HISTORY
+    servo_rows: tuple[int, ...] = SERVO_ROWS
+    servo_inputs: tuple[int, ...] = SERVO_INPUTS
+    servo_init_D: tuple[float, ...] = SERVO_INIT_D
 
     def __post_init__(self) -> None:
         bad = [k for k in self.trust_phases if k not in PHASE_KINDS]
@@ -310,6 +336,9 @@ class LearningSettings:
                 f"{PHASE_KINDS}, got {self.min_episodes_by_kind!r}"
             )
         object.__setattr__(self, "min_episodes_by_kind", pairs)
+        h = self.command_history
+        if isinstance(h, bool) or not isinstance(h, int) or not 0 <= h <= 8:
+            raise ValueError(f"command_history must be an int in [0, 8], got {h!r}")
         sc = np.asarray(self.trust_scales, dtype=float)
         if sc.shape != (8,) or not np.all(np.isfinite(sc) & (sc > 0)):
             raise ValueError(f"trust_scales must be 8 finite scales > 0, got {self.trust_scales!r}")
@@ -327,26 +356,70 @@ def make_composite(
     bars: Sequence[float] = DEFAULT_BARS,
     task: TaskSettings | None = None,
     settings: LearningSettings | None = None,
-    lwpr: LWPR | None = None,
+    lwpr: LWPR | ResidualStack | list[LWPR] | None = None,
 ) -> StepResidualDynamics:
-    """Nominal dynamics of ``phase``'s subsystem + a (new or given) LWPR residual, fused rollout."""
+    """Nominal dynamics of ``phase``'s subsystem + a (new or given) LWPR residual, fused rollout.
+
+    The residual: one LWPR on ``settings.inputs`` for ``settings.rows``, or (rows in
+    ``settings.servo_rows``) a :class:`ResidualStack` of the joint and the servo model (module
+    constants); a given residual keeps its models and gets this layout's inputs.
+    """
     task = task or TaskSettings()
     s = settings or LearningSettings()
     sub = _sub_params(nominal_params(), phase, bars, task)
-    nom = BrachiatorDynamics(sub)
-    if lwpr is None:
-        d = np.asarray(s.init_D, dtype=float)
-        init_D = np.diag(np.broadcast_to(d, (len(s.inputs),)).copy()) if d.ndim else float(d)
-        lwpr = LWPR(
-            len(s.inputs), len(s.rows), init_D=init_D, w_gen=s.w_gen, init_alpha=s.init_alpha,
-            penalty=s.penalty, diag_only=s.diag_only, init_lambda=s.init_lambda,
-            final_lambda=s.final_lambda, add_threshold=s.add_threshold, update_D=s.update_D,
-            norm_in=np.asarray(s.norm_in, dtype=float)[list(s.inputs)],
-        )  # fmt: skip
+    nom: Any = BrachiatorDynamics(sub)
+    step_fn, f_fn, packed = _kernels.step_into, _kernels.eval_state, sub.packed
+    if s.command_history:  # the state keeps the last commands (agents.control.history)
+        nom = CommandHistory(nom, s.command_history, 0)
+        step_fn, f_fn = _kernels.step_hist_into, _kernels.eval_state_hist
+        packed = np.append(packed, 0.0)  # P_HIST_DELAY: the current command drives the step
+    h = s.command_history
+    n_xa = 8 + 2 * h
+
+    def z_index(i: int) -> int:  # an index of z = (x; u; ã) in z = (x; kept commands; u; ã)
+        return i if i < 8 else i + 2 * h
+
+    joint_rows = tuple(r for r in s.rows if r not in s.servo_rows)
+    servo_rows = tuple(r for r in s.rows if r in s.servo_rows)
+    residual: Any = lwpr
+    if residual is None:
+        norm = np.asarray(s.norm_in, dtype=float)
+        joint = _lwpr(s, s.init_D, norm[list(s.inputs)], len(joint_rows))
+        if not servo_rows:
+            residual = joint
+        else:
+            hist_norm = np.tile(norm[8:10], h)
+            servo_norm = np.concatenate([norm[list(s.servo_inputs)][:5], hist_norm, norm[[8, 9]]])
+            servo_D = tuple(s.servo_init_D[:5]) + (HISTORY_D,) * (2 * h) + tuple(s.servo_init_D[5:])
+            residual = [joint, _lwpr(s, servo_D, servo_norm, len(servo_rows))]
+    n_z = n_xa + 2 + len(s.features)
+    if isinstance(residual, (list, ResidualStack)):  # the blocks' inputs in this layout
+        servo_ix = [z_index(i) for i in s.servo_inputs[:5]] + list(range(8, n_xa))
+        servo_ix += [z_index(i) for i in s.servo_inputs[5:]]
+        models = residual.models if isinstance(residual, ResidualStack) else residual
+        residual = ResidualStack(models, [[z_index(i) for i in s.inputs], servo_ix])
+        inputs: tuple[int, ...] = tuple(range(n_z))
+        rows = joint_rows + servo_rows
+    else:
+        inputs, rows = tuple(z_index(i) for i in s.inputs), tuple(s.rows)
+    coupled = None if s.coupled_rows is None else tuple(
+        dict(zip(s.rows, s.coupled_rows, strict=True))[r] for r in rows
+    )  # fmt: skip
     return StepResidualDynamics(
-        nom, lwpr, rows=s.rows, coupled_rows=s.coupled_rows, inputs=s.inputs, cutoff=s.cutoff,
-        compiled_step=CompiledStep(_kernels.step_into, sub.packed, f_fn=_kernels.eval_state),
-        features=s.features,
+        nom, residual, rows=rows, coupled_rows=coupled, inputs=inputs, cutoff=s.cutoff,
+        compiled_step=CompiledStep(step_fn, packed, f_fn=f_fn), features=s.features,
+    )  # fmt: skip
+
+
+def _lwpr(s: LearningSettings, init_D: Any, norm_in: Any, n_out: int) -> LWPR:
+    """A fresh LWPR model with the recipe's settings."""
+    d = np.asarray(init_D, dtype=float)
+    n_in = len(norm_in)
+    D = np.diag(np.broadcast_to(d, (n_in,)).copy()) if d.ndim else float(d)
+    return LWPR(
+        n_in, n_out, init_D=D, w_gen=s.w_gen, init_alpha=s.init_alpha, penalty=s.penalty,
+        diag_only=s.diag_only, init_lambda=s.init_lambda, final_lambda=s.final_lambda,
+        add_threshold=s.add_threshold, update_D=s.update_D, norm_in=np.asarray(norm_in, float),
     )  # fmt: skip
 
 
@@ -381,6 +454,10 @@ class BrachiationPlanner:
             nominal_params(), self.phase, self.bars, self.task,
             target_offset=(0.0, 0.0) if target is None else tuple(target), n_steps=self.n_steps,
         )  # fmt: skip
+        if self.settings.command_history:
+            hold = hold_command(prob.x0, prob.u_min, prob.u_max)
+            past = np.tile(hold, (self.settings.command_history, 1))
+            return with_command_history(prob, past, dynamics=None if model is None else [model])
         if model is None:
             return prob
         ph = dataclasses.replace(prob.phases[0], dynamics=model)
@@ -410,6 +487,8 @@ class BrachiationPlanner:
         res = _optimum(
             None, self.phase, self.bars, self.task, self.settings.optimum_planner, self.n_steps
         )
+        if self.settings.command_history:  # the same optimum on the state with the history
+            res = solve(self.problem(None, None), res, self.settings.ilqr, self.callback)
         return self._planned(res)
 
     def plan(
@@ -428,9 +507,8 @@ class BrachiationPlanner:
         if trust is not None and trust.weight > 0:
             ph = prob.phases[0]
             ref = np.asarray(trust.x, dtype=float)[: ph.n_steps]
-            proximal = ProximalRunningCost(
-                ph.running_cost, ref, trust.weight, self.settings.trust_scales, ph.n_steps
-            )
+            scales = tuple(self.settings.trust_scales) + NORM_IN[8:10] * ((ref.shape[1] - 8) // 2)
+            proximal = ProximalRunningCost(ph.running_cost, ref, trust.weight, scales, ph.n_steps)
             ph = dataclasses.replace(ph, running_cost=proximal)
             prob = dataclasses.replace(prob, phases=(ph,))
         if isinstance(warm, ILQRResult) and warm.u[0].shape[0] == prob.n_steps[0]:
@@ -473,25 +551,40 @@ class BrachiationInterface:
     Env contract (see :mod:`agents.brachiation.executor`): the observation starts with the
     state; ``command_to_action`` maps commands; the last step commands the grasp; the error is
     the env's ``grasp_distance``; after a successful grasp the state is ``pre_grasp_state``.
+
+    With ``history`` (``LearningSettings.command_history``) the state also holds the previous
+    command the env was given (at the first step: :func:`hold_command` of the phase's start,
+    what the planner's problem starts from too).
     """
 
-    def __init__(self, env: Any, phase: int) -> None:
+    def __init__(self, env: Any, phase: int, history: int = COMMAND_HISTORY) -> None:
         self.base = env.unwrapped
         self.phase = int(phase)
+        self.history = int(history)
+        self._past = np.zeros((self.history, 2))  # the last commands given, oldest first
 
     def reset_options(self) -> dict[str, Any]:
         """Start the phase at its nominal start."""
+        if self.history:
+            box = self.base.params.box
+            hold = hold_command(self.base.default_start_state(self.phase), box.low, box.high)
+            self._past = np.tile(hold, (self.history, 1))
         return {"phase": self.phase}
 
     def state(self, obs: Any, info: dict[str, Any]) -> np.ndarray:
-        """The 8-dim state in the phase's own frame."""
+        """The 8-dim state in the phase's own frame (then the last commands, with history)."""
         if "pre_grasp_state" in info:
-            return np.asarray(info["pre_grasp_state"], dtype=float)
-        return np.asarray(obs[:8], dtype=float)
+            x = np.asarray(info["pre_grasp_state"], dtype=float)
+        else:
+            x = np.asarray(obs[:8], dtype=float)
+        return np.concatenate([x, self._past.ravel()]) if self.history else x
 
     def action(self, u: np.ndarray, last: bool) -> np.ndarray:
         """The env action; grasp on the last step."""
-        return self.base.command_to_action(u, last)
+        a = self.base.command_to_action(u, last)
+        if self.history:  # the command the env applies (after the action's float32 rounding)
+            self._past = np.vstack([self._past[1:], self.base.action_to_command(a)[None]])
+        return a
 
     def error(self, obs: Any, info: dict[str, Any]) -> float:
         """Gripper-to-bar distance at the commanded grasp [m]."""
@@ -541,6 +634,39 @@ def _optimum(
     return plan_phase(params, phase, bars, task, planner, problem=prob).result
 
 
+def oracle_plan(
+    phase: int,
+    plant: Plant | float,
+    bars: Sequence[float] = DEFAULT_BARS,
+    task: TaskSettings | None = None,
+    settings: LearningSettings | None = None,
+    n_steps: int | None = None,
+) -> ILQRResult:
+    """The plan on the plant's own model (the oracle): the ceiling a learner is measured against.
+
+    The multi-start optimum on the plant's rigid-body model; for a plant with a command delay
+    of d steps, that optimum re-solved on the model whose state keeps the d pending commands
+    (:class:`agents.control.history.CommandHistory` with delay d; its law's state is
+    ``(x, u_{k-d}, ..., u_{k-1})``, warm-started from the rigid optimum's commands given d
+    steps earlier). Noise, pulses and drift are not in any model.
+    """
+    task = task or TaskSettings()
+    s = settings or LearningSettings()
+    pl = _plant_of(plant)
+    prob = phase_problem(pl.params, phase, bars, task, n_steps=n_steps)
+    if s.optimum_planner is None:
+        res = BrachiationPlanner(phase, bars, task, s, n_steps=n_steps)._cold(prob)
+    else:
+        res = _optimum(pl.params, phase, tuple(bars), task, s.optimum_planner, n_steps)
+    d = pl.delay_steps
+    if d:
+        hold = hold_command(prob.x0, prob.u_min, prob.u_max)
+        lifted = with_command_history(prob, np.tile(hold, (d, 1)), delay=d)
+        u = res.u[0]
+        res = solve(lifted, [np.concatenate([u[d:], np.repeat(u[-1:], d, axis=0)])], s.ilqr)
+    return res
+
+
 def true_optimum(
     phase: int,
     plant: Plant | float,
@@ -550,32 +676,54 @@ def true_optimum(
     env_substeps: int = 2,
     n_steps: int | None = None,
 ) -> TrueOptimum:
-    """The true-model optimum of ``phase`` (the oracle) and the exact residual targets along it.
+    """The oracle's trajectory of ``phase`` and the exact residual targets along it.
 
-    Plans on the **plant's own** rigid-body model (evaluation only, as the paper's nMSE; a
-    float is a mass change Δm, the paper's plants) and computes the exact step-residual
-    targets of the plant (RK4 with ``env_substeps``) along the optimum. Effects outside the
-    rigid-body model (delay, noise, pulses, drift) are not in this model.
+    :func:`oracle_plan` (evaluation only, as the paper's nMSE on the true optimum; a float is
+    a mass change Δm, the paper's plants), then the exact step-residual targets of the plant
+    (RK4 with ``env_substeps``, the applied command delayed as the plant delays it) in the
+    learner's layout: the state with the previous command when ``settings.command_history``.
     """
     task = task or TaskSettings()
     s = settings or LearningSettings()
-    tp = _plant_of(plant).params
-    sub = _sub_params(tp, phase, bars, task)
-    prob = phase_problem(tp, phase, bars, task, n_steps=n_steps)
-    if s.optimum_planner is None:
-        res = BrachiationPlanner(phase, bars, task, s, n_steps=n_steps)._cold(prob)
-    else:
-        res = _optimum(tp, phase, tuple(bars), task, s.optimum_planner, n_steps)
+    pl = _plant_of(plant)
+    sub = _sub_params(pl.params, phase, bars, task)
+    res = oracle_plan(phase, pl, bars, task, s, n_steps)
     comp = make_composite(phase, bars, task, s)
-    x, u = res.x[0][:-1], res.u[0]
+    xs, u = res.x[0][:-1], res.u[0]
+    x = np.ascontiguousarray(xs[:, :8])
+    applied = u if pl.delay_steps == 0 else np.ascontiguousarray(xs[:, 8:10])
     dt = float(res.dt[0])
-    y = comp.targets(x, u, _true_step(x, u, sub, dt, env_substeps), dt, task.integrator)
-    return TrueOptimum(x, u, y, final_distances(prob, res)[0], float(res.cost))
+    x_next = _true_step(x, applied, sub, dt, env_substeps)
+    h = s.command_history
+    if h:  # the learner's state: the last h commands given (the hold command before the start)
+        prob = res.problem
+        hold = hold_command(prob.x0, prob.u_min, prob.u_max)
+        given = np.vstack([np.tile(hold, (h, 1)), u])  # given[i + h] = u_i
+        past = np.hstack([given[i : i + len(u)] for i in range(h)])  # u_{k-h}..u_{k-1}
+        x = np.hstack([x, past])
+        x_next = np.hstack([x_next, past[:, 2:], u])
+    y = comp.targets(x, u, x_next, dt, task.integrator)
+    return TrueOptimum(x, u, y, final_distances(res.problem, res)[0], float(res.cost))
 
 
-def true_optimum_nmse(composite: StepResidualDynamics, opt: TrueOptimum) -> float:
-    """nMSE of the residual's prediction against the exact residual on the true optimum."""
-    return nmse(opt.y, composite.residual.predict(composite.z(opt.x, opt.u), composite.cutoff))
+#: The state rows whose nMSE is the paper's (§4.1: the two joint accelerations the model
+#: learns there); the servo rows' is recorded apart (``true_optimum_nmse(..., SERVO_ROWS)``).
+PAPER_ROWS = (2, 3)
+
+
+def true_optimum_nmse(
+    composite: StepResidualDynamics, opt: TrueOptimum, rows: Sequence[int] = PAPER_ROWS
+) -> float:
+    """nMSE of the residual's prediction against the exact residual on the true optimum.
+
+    Over the outputs of the state ``rows`` (default the joint accelerations, the paper's
+    outputs, so the number compares with §4.1's and with models that learn only those).
+    """
+    pick = [o for o, r in enumerate(composite.rows) if r in tuple(rows)]
+    if not pick:
+        return math.nan
+    y_hat = composite.residual.predict(composite.z(opt.x, opt.u), composite.cutoff)
+    return nmse(opt.y[:, pick], y_hat[:, pick])
 
 
 @dataclass
@@ -618,8 +766,13 @@ def learn_phase(
     callback: Callable[[EpisodeRecord], Any] | None = None,
     seed: int = 0,
     n_steps: int | None = None,
+    interface: BrachiationInterface | None = None,
 ) -> PhaseLearning:
-    """Algorithm 2 on one phase of the brachiator (env: the true plant; ``n_steps``: knots)."""
+    """Algorithm 2 on one phase of the brachiator (env: the true plant; ``n_steps``: knots).
+
+    ``interface``: how the loop meets the env (default :class:`BrachiationInterface` with the
+    recipe's command history), e.g. one that sets reset options of its own.
+    """
     t0 = time.perf_counter()
     task = task or TaskSettings()
     s = settings or LearningSettings()
@@ -630,7 +783,8 @@ def learn_phase(
         comp, task.integrator, replay=s.replay, seed=seed, norm_out_from_data=True
     )
     bp = BrachiationPlanner(phase, bars, task, s, n_steps=n_steps)
-    interface = BrachiationInterface(env, phase)
+    if interface is None:
+        interface = BrachiationInterface(env, phase, s.command_history)
     evaluator = None if evaluate is None else (lambda: true_optimum_nmse(comp, evaluate))
     nominal = bp.nominal_plan() if s.warm_from_nominal else None
     warm = None if nominal is None else nominal.warm
@@ -681,7 +835,7 @@ class ILQGLDAgent:
         self.bars = (
             tuple(getattr(env.unwrapped, "bars", DEFAULT_BARS)) if env is not None else DEFAULT_BARS
         )
-        self.models: dict[int, LWPR] = {}
+        self.models: dict[int, LWPR | ResidualStack] = {}
         self.laws: dict[int, FeedbackPlan] = {}
         self.results: dict[int, PhaseLearning] = {}
         self.movement_result: MovementLearning | None = None
@@ -760,10 +914,12 @@ class ILQGLDAgent:
         episode_start: Any = None,
         deterministic: bool = True,
     ) -> tuple[np.ndarray, Any]:
-        """The action of the learned feedback law; ``state = (phase, k)`` is the law's clock.
+        """The action of the learned feedback law; ``state = (phase, k, past)`` is its clock.
 
         The phase is read from the observation's ``phase_fraction``; ``k`` restarts at 0 on
         ``episode_start`` or a phase change; the grasp is commanded at the law's last knot.
+        ``past``: the commands given before (a law whose state keeps the previous command;
+        at a restart, the command that holds the observed servo positions).
         """
         obs = np.asarray(observation, dtype=float)
         n_ph = len(self.bars)
@@ -775,9 +931,19 @@ class ILQGLDAgent:
             raise ValueError(
                 f"no learned law for phase {phase}; learned phases: {sorted(self.laws)}"
             )
-        u = law.command(0, k * float(law.dt[0]), obs[:8])
-        last = k + 1 >= law.u[0].shape[0]
-        return self.env.unwrapped.command_to_action(u, last), (phase, k + 1)
+        base = self.env.unwrapped
+        n_hist = (law.n_x - 8) // 2  # a law on the state with the last commands (oldest first)
+        if restart or len(state) < 3:
+            box = base.params.box
+            past = np.tile(hold_command(obs[:8], box.low, box.high), (n_hist, 1))
+        else:
+            past = np.asarray(state[2], dtype=float).reshape(n_hist, 2)
+        x = np.concatenate([obs[:8], past.ravel()])
+        u = law.command(0, k * float(law.dt[0]), x)
+        action = base.command_to_action(u, k + 1 >= law.u[0].shape[0])
+        if n_hist:
+            past = np.vstack([past[1:], base.action_to_command(action)[None]])
+        return action, (phase, k + 1, past)
 
     def save(self, path: str | Path) -> None:
         """A directory: ``lwpr_phase{j}.npz`` (LWPR format), ``law_phase{j}.npz``, ``agent.json``."""
@@ -818,7 +984,14 @@ class ILQGLDAgent:
         for j in agent.phases:
             f = path / f"lwpr_phase{j}.npz"
             if f.exists():
-                agent.models[j] = LWPR.load(f)
+                parts = [LWPR.load(f)]
+                while (g := f.with_name(f"{f.stem}.part{len(parts)}{f.suffix}")).exists():
+                    parts.append(LWPR.load(g))
+                agent.models[j] = (
+                    parts[0] if len(parts) == 1 else make_composite(
+                        j, agent.bars, agent.task, agent.settings, lwpr=parts
+                    ).residual
+                )  # fmt: skip
             f = path / f"law_phase{j}.npz"
             if f.exists():
                 with np.load(f) as d:

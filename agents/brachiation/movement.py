@@ -36,8 +36,14 @@ import numpy as np
 
 from agents.brachiation.executor import Execution, execute_plan
 from agents.brachiation.planning import Plan, PlannerSettings, final_distances, optimise_plan
-from agents.brachiation.problem import TaskSettings, multi_phase_problem
+from agents.brachiation.problem import (
+    COMMAND_AT_GRASP,
+    TaskSettings,
+    hold_command,
+    multi_phase_problem,
+)
 from agents.control.feedback import FeedbackPlan
+from agents.control.history import with_command_history
 from agents.control.ilqr import ILQRSettings, solve
 from agents.control.ocp import HybridProblem
 from agents.control.temporal import TemporalSettings
@@ -184,6 +190,13 @@ def movement_problem(
     prob = multi_phase_problem(nominal_params(), bars, task)
     if len(composites) != prob.n_phases:
         raise ValueError(f"need {prob.n_phases} phase models, got {len(composites)}")
+    n_hist = (int(composites[0].n_x) - prob.n_x) // prob.n_u
+    if n_hist:  # models whose state keeps the last commands (LearningSettings.command_history)
+        hold = hold_command(prob.x0, prob.u_min, prob.u_max)
+        return with_command_history(
+            prob, np.tile(hold, (n_hist, 1)), dynamics=list(composites),
+            command_map=COMMAND_AT_GRASP,
+        )  # fmt: skip
     phases = tuple(
         dataclasses.replace(ph, dynamics=c) for ph, c in zip(prob.phases, composites, strict=True)
     )

@@ -208,7 +208,8 @@ def final_distances(problem: HybridProblem, result: ILQRResult) -> list[float]:
         cost = problem.switches[j].via_cost if j < problem.n_phases - 1 else problem.terminal_cost
         interval = float(cast(GripperTargetCost, cost).y_target[0])
         robot = cast(BrachiatorDynamics, ph.dynamics).params.robot
-        out.append(float(gripper_to_bar(result.x[j][-1], interval, robot)))
+        # the robot's state is the first 8 entries (a model may append a command history)
+        out.append(float(gripper_to_bar(result.x[j][-1][:8], interval, robot)))
     return out
 
 

@@ -60,7 +60,26 @@ __all__ = [
     "initial_controls",
     "swing_up_controls",
     "phase_kinds",
+    "COMMAND_AT_GRASP",
+    "hold_command",
 ]
+
+#: A command in the next subsystem's coordinates after a grasp: u1 changes sign with qm1,
+#: u2 is kept (SPEC §5.2; the env maps its pending commands the same way).
+COMMAND_AT_GRASP = np.diag([-1.0, 1.0])
+
+
+def hold_command(x0: ArrayLike, u_min: ArrayLike | None, u_max: ArrayLike | None) -> Array:
+    """The command that holds a state's servos where they are, ``clip((qm1, qm2), box)``.
+
+    What a delayed plant applies before the first command arrives (docs/plant.md), and the
+    "previous command" of a phase's first knot for models that keep one.
+    """
+    x = np.asarray(x0, dtype=float)
+    lo = -np.inf if u_min is None else np.asarray(u_min, dtype=float)
+    hi = np.inf if u_max is None else np.asarray(u_max, dtype=float)
+    return np.clip(x[4:6], lo, hi)
+
 
 #: What a plan covers: the swing-up, one brachiation or the whole movement (the CLI's ``--task``).
 Task = Literal["swing-up", "brachiation", "multi"]

@@ -69,12 +69,46 @@ def _fill_z(x, u, f_fn, p, features, zfull, fbuf, fx, fu, jac):  # pragma: no co
             zfull[n + m + j] = fbuf[features[j]]
 
 
+#: The argument types of one LWPR model's prediction tables (``LWPR.kernel_state()``), then
+#: the indices into z of its inputs, the state rows of its outputs and their coupled rows.
+_MODEL = (_F1, _F1, _I1, _F3, _F3, _F3, _F4, _I2, _I2, _F3, _i8, _I1, _I1, _I1)
+
+
+@njit(inline="always")
+def _predict(zfull, model, jacobian, y, J, zq, ws):  # pragma: no cover - compiled
+    """One model's prediction (and Jacobian) at ``zfull[inputs]`` into ``y`` (and ``J``)."""
+    norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order, tab_key = model[
+        :10
+    ]
+    kernel, inputs, r = model[10], model[11], model[12].shape[0]
+    cutoff, qmax, qs, act_t, act_w, act_dw, act_y, xt, g = ws
+    ni = inputs.shape[0]
+    for j in range(ni):
+        zq[j] = zfull[inputs[j]] / norm_in[j]
+    _lp.predict_tab_point(
+        zq[:ni], norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order,
+        tab_key, kernel, cutoff, qmax, jacobian, y[:r], J[: r if jacobian else 0, :ni], qs,
+        act_t, act_w, act_dw, act_y, xt[:ni], g[:ni],
+    )  # fmt: skip
+
+
+@njit(inline="always")
+def _workspace(model_a, model_b, cutoff):  # pragma: no cover - compiled
+    """Buffers of :func:`_predict` large enough for both models."""
+    kmax = max(_lp._kmax(model_a[2]), _lp._kmax(model_b[2]), 1)
+    n_in = max(model_a[11].shape[0], model_b[11].shape[0], 1)
+    kernel = model_a[10]
+    return (
+        cutoff, _lc.q_limit(cutoff, kernel), np.empty(kmax), np.empty(kmax, np.int64),
+        np.empty(kmax), np.empty(kmax), np.empty(kmax), np.empty(n_in), np.empty(n_in),
+    )  # fmt: skip
+
+
 @njit(
     types.void(
         STEP_FN, _F1, _i8, _F2, _F3, _F2, _F3, _F1, _F1, _f8, _b1,
-        F_FN, _I1,
-        _I1, _I1, _I1, _f8,
-        _F1, _F1, _I1, _F3, _F3, _F3, _F4, _I2, _I2, _F3, _i8, _f8,
+        F_FN, _I1, _f8,
+        types.Tuple(_MODEL), types.Tuple(_MODEL), _f8,
         _F3, _F3,
     ),
     cache=True,
@@ -82,44 +116,32 @@ def _fill_z(x, u, f_fn, p, features, zfull, fbuf, fx, fu, jac):  # pragma: no co
 )  # fmt: skip
 def rollout_feedback(
     step_fn, p, substeps, x0, uff, xbar, gains, umin, umax, dt, rk4,
-    f_fn, features,
-    inputs, rows, coupled, coupling,
-    norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order, tab_key,
-    kernel, cutoff,
+    f_fn, features, coupling,
+    model_a, model_b, cutoff,
     X, U,
 ):  # fmt: skip  # pragma: no cover - compiled
     """Closed-loop rollout of a batch of feedback laws through the composite step.
 
     ``u_k = clip(uff_k + L_k (x_k − x̄_k))``, then ``x_{k+1} = F̃(x_k, u_k) + Δt P ŷ(z_k)``:
-    output o of ŷ is added (× Δt) to state row ``rows[o]`` and, if ``coupled[o] >= 0``,
-    (× coupling Δt²) to row ``coupled[o]``.
+    output o of each model's ŷ is added (× Δt) to its state row ``rows[o]`` and, if
+    ``coupled[o] >= 0``, (× coupling Δt²) to row ``coupled[o]``. Two models (``model_b`` with
+    no outputs when there is one): each is ``LWPR.kernel_state()`` followed by its ``inputs``
+    (into z = (x; u; f̃(x, u)[features]), ``f_fn`` is f̃ with the parameters ``p``, see
+    :data:`F_FN`), ``rows`` and ``coupled``.
 
     Shapes: ``x0`` (na, n), ``uff`` (N, na, m), ``xbar`` (N + 1, n), ``gains`` (N, m, n);
-    ``inputs`` (n_in,) indexes z = (x; u; f̃(x, u)[features]) (``f_fn`` is f̃ with the
-    parameters ``p``, see :data:`F_FN`); the LWPR prediction tables as
-    :func:`agents.learning._lwpr_predict.predict_tab_point`; writes ``X`` (N + 1, na, n) and
-    ``U`` (N, na, m).
+    writes ``X`` (N + 1, na, n) and ``U`` (N, na, m).
     """
     n_steps, na, m = uff.shape
     n = x0.shape[1]
-    n_in = inputs.shape[0]
-    n_out = rows.shape[0]
     scratch = np.empty((5, n))
     dummy = np.empty((0, 0))
-    zq = np.empty(n_in)
-    y = np.empty(n_out)
-    jac = np.empty((0, n_in))
     zfull = np.empty(n + m + features.shape[0])
     fbuf = np.empty(n)
-    kmax = _lp._kmax(tab_n)
-    qs = np.empty(kmax)
-    act_t = np.empty(kmax, np.int64)
-    act_w = np.empty(kmax)
-    act_dw = np.empty(kmax)
-    act_y = np.empty(kmax)
-    xt = np.empty(n_in)
-    g = np.empty(n_in)
-    qmax = _lc.q_limit(cutoff, kernel)
+    ws = _workspace(model_a, model_b, cutoff)
+    zq = np.empty(ws[7].shape[0])
+    y = np.empty(max(model_a[12].shape[0], model_b[12].shape[0], 1))
+    jac = np.empty((0, zq.shape[0]))
     for a in range(na):
         for j in range(n):
             X[0, a, j] = x0[a, j]
@@ -127,92 +149,84 @@ def rollout_feedback(
         for a in range(na):
             feedback_law(uff[k, a], gains[k], X[k, a], xbar[k], umin, umax, U[k, a])
             _fill_z(X[k, a], U[k, a], f_fn, p, features, zfull, fbuf, dummy, dummy, False)
-            for j in range(n_in):
-                zq[j] = zfull[inputs[j]] / norm_in[j]
             step_fn(X[k, a], U[k, a], p, dt, substeps, rk4, X[k + 1, a], scratch, dummy)
-            _lp.predict_tab_point(
-                zq, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order,
-                tab_key, kernel, cutoff, qmax, False, y, jac, qs, act_t, act_w, act_dw, act_y,
-                xt, g,
-            )  # fmt: skip
-            for o in range(n_out):
-                X[k + 1, a, rows[o]] += dt * y[o]
-                if coupled[o] >= 0:
-                    X[k + 1, a, coupled[o]] += coupling * dt * dt * y[o]
+            for model in (model_a, model_b):
+                rows, coupled = model[12], model[13]
+                if rows.shape[0] == 0:
+                    continue
+                _predict(zfull, model, False, y, jac, zq, ws)
+                for o in range(rows.shape[0]):
+                    X[k + 1, a, rows[o]] += dt * y[o]
+                    if coupled[o] >= 0:
+                        X[k + 1, a, coupled[o]] += coupling * dt * dt * y[o]
 
 
 @njit(
     types.void(
-        _F2, _F2, _I1, _F2, _F2,
+        _F2, _F2, _F2, _F2,
         F_FN, _F1, _I1,
-        _F1, _F1, _I1, _F3, _F3, _F3, _F4, _I2, _I2, _F3, _i8, _f8,
+        types.Tuple(_MODEL), types.Tuple(_MODEL), _f8,
         _F2, _F3, _F3, _F2, _F3, _F3,
     ),
     cache=True,
     nogil=True,
 )  # fmt: skip
 def residual_jacobians(
-    x, u, inputs, Pm, Q,
+    x, u, Pm, Q,
     f_fn, p, features,
-    norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order, tab_key,
-    kernel, cutoff,
+    model_a, model_b, cutoff,
     d_dt, A, B, d_dt_out, A_out, B_out,
 ):  # fmt: skip  # pragma: no cover - compiled
     """The residual's part of the composite step's Jacobians (eqs. 12, 14-15), every knot.
 
-    With the LWPR prediction ŷ and Jacobian J = ∂ŷ/∂z at z = (x; u)[inputs] (scattered into
-    the columns jz of (x; u), a feature input f̃_i through the chain rule ``J ∂f̃_i/∂(x; u)``
-    with ``f_fn``, ``p``, ``features`` as :func:`rollout_feedback`):
-    ``A_out = A + Pm jz[:, :n]``, ``B_out = B + Pm jz[:, n:]``,
-    ``d_dt_out = d_dt + Q ŷ`` (``Pm`` = P(Δt), ``Q`` = P1 + 2Δt P2, both (n, r)), each entry
-    summed over the outputs in order from 0.0, as the einsum / matmul it replaces.
+    With each model's prediction ŷ and Jacobian J = ∂ŷ/∂z at z[inputs] (scattered into the
+    columns jz of (x; u), a feature input f̃_i through the chain rule ``J ∂f̃_i/∂(x; u)`` with
+    ``f_fn``, ``p``, ``features``; models as :func:`rollout_feedback`, their outputs stacked
+    in order, a then b): ``A_out = A + Pm jz[:, :n]``, ``B_out = B + Pm jz[:, n:]``,
+    ``d_dt_out = d_dt + Q ŷ`` (``Pm`` = P(Δt), ``Q`` = P1 + 2Δt P2, both (n, r) over the
+    stacked outputs), each entry summed over the outputs in order from 0.0, as the einsum /
+    matmul it replaces.
 
     Shapes: ``x`` (N, n), ``u`` (N, m), ``A``/``A_out`` (N, n, n), ``B``/``B_out`` (N, n, m),
-    ``d_dt``/``d_dt_out`` (N, n); the LWPR tables as
-    :func:`agents.learning._lwpr_predict.predict_tab_point`.
+    ``d_dt``/``d_dt_out`` (N, n).
     """
     N, n = x.shape
     m = u.shape[1]
-    n_in = inputs.shape[0]
     n_out = Pm.shape[1]
-    kmax = _lp._kmax(tab_n)
-    qs = np.empty(kmax)
-    act_t = np.empty(kmax, np.int64)
-    act_w = np.empty(kmax)
-    act_dw = np.empty(kmax)
-    act_y = np.empty(kmax)
-    xt = np.empty(n_in)
-    g = np.empty(n_in)
-    qmax = _lc.q_limit(cutoff, kernel)
+    ws = _workspace(model_a, model_b, cutoff)
+    zq = np.empty(ws[7].shape[0])
     zfull = np.empty(n + m + features.shape[0])
     fbuf = np.empty(n)
     fx = np.zeros((n, n))  # f_fn writes the same (structurally nonzero) entries every call
     fu = np.zeros((n, m))
-    zq = np.empty(n_in)
+    r_max = max(model_a[12].shape[0], model_b[12].shape[0], 1)
+    yb = np.empty(r_max)
+    Jb = np.empty((r_max, zq.shape[0]))
     y = np.empty(n_out)
-    J = np.empty((n_out, n_in))
     jz = np.zeros((n_out, n + m))
     for i in range(N):
         _fill_z(x[i], u[i], f_fn, p, features, zfull, fbuf, fx, fu, True)
-        for j in range(n_in):
-            zq[j] = zfull[inputs[j]] / norm_in[j]
-        _lp.predict_tab_point(
-            zq, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order,
-            tab_key, kernel, cutoff, qmax, True, y, J, qs, act_t, act_w, act_dw, act_y, xt, g,
-        )  # fmt: skip
-        for o in range(n_out):
-            for j in range(n + m):
-                jz[o, j] = 0.0
-            for j in range(n_in):
-                c = inputs[j]
-                if c < n + m:
-                    jz[o, c] += J[o, j]
-                else:  # a feature f̃_r: d f̃_r / d(x; u)
-                    r = features[c - n - m]
-                    for jj in range(n):
-                        jz[o, jj] += J[o, j] * fx[r, jj]
-                    for jj in range(m):
-                        jz[o, n + jj] += J[o, j] * fu[r, jj]
+        o0 = 0
+        for model in (model_a, model_b):
+            inputs, r = model[11], model[12].shape[0]
+            if r == 0:
+                continue
+            _predict(zfull, model, True, yb, Jb, zq, ws)
+            for o in range(r):
+                y[o0 + o] = yb[o]
+                for j in range(n + m):
+                    jz[o0 + o, j] = 0.0
+                for j in range(inputs.shape[0]):
+                    c = inputs[j]
+                    if c < n + m:
+                        jz[o0 + o, c] += Jb[o, j]
+                    else:  # a feature f̃_r: d f̃_r / d(x; u)
+                        fr = features[c - n - m]
+                        for jj in range(n):
+                            jz[o0 + o, jj] += Jb[o, j] * fx[fr, jj]
+                        for jj in range(m):
+                            jz[o0 + o, n + jj] += Jb[o, j] * fu[fr, jj]
+            o0 += r
         for r in range(n):
             s = 0.0
             for o in range(n_out):

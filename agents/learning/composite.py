@@ -190,6 +190,15 @@ class ResidualDynamics:
         return self.linearize(x, u)[2]
 
 
+#: The fused kernels' empty second model (no outputs; the tables are never read).
+_NO_MODEL = (
+    np.zeros(0), np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 0, 0)), np.zeros((0, 0, 0)),
+    np.zeros((0, 0, 0)), np.zeros((0, 0, 0, 0)), np.zeros((0, 0), np.int64),
+    np.zeros((0, 0), np.int64), np.zeros((0, 0, 0)), 0, np.zeros(0, np.int64),
+    np.zeros(0, np.int64), np.zeros(0, np.int64),
+)  # fmt: skip
+
+
 def _writable(a: Any) -> Array:
     """``a`` as a C-contiguous, writeable float64 array (the compiled kernels' argument type)."""
     a = np.ascontiguousarray(a, dtype=np.float64)
@@ -302,6 +311,32 @@ class StepResidualDynamics(ResidualDynamics):
             return None
         return cs.f_fn, cs.params
 
+    def _kernel_models(self) -> tuple[tuple[Any, ...], tuple[Any, ...]] | None:
+        """The residual as the fused kernels' two models, or ``None`` if it is not LWPR.
+
+        Each model: its ``kernel_state()``, its inputs into z = (x; u; f̃[features]), its
+        state rows and their coupled rows. One LWPR fills the first slot, a
+        :class:`agents.learning.stack.ResidualStack` of up to two LWPR models both (an
+        unused slot has no outputs).
+        """
+        res = self.residual
+        if hasattr(res, "kernel_states"):
+            states = res.kernel_states()
+            if states is None or len(states) > 2:
+                return None
+            models = [
+                (*st, np.ascontiguousarray(self._inputs[ix]), self._rows[sl], self._coupled[sl])
+                for st, ix, sl in zip(states, res.inputs, res.outputs, strict=True)
+            ]
+        else:
+            state = getattr(res, "kernel_state", None)
+            if state is None:
+                return None
+            models = [(*state(), self._inputs, self._rows, self._coupled)]
+        while len(models) < 2:
+            models.append(_NO_MODEL)
+        return models[0], models[1]
+
     def _map(self, dt: float) -> Array:
         """``P(Δt) = Δt P1 + Δt² P2`` ``(n_x, r)``: state change per unit residual."""
         return dt * self._P1 + dt * dt * self._P2
@@ -363,10 +398,10 @@ class StepResidualDynamics(ResidualDynamics):
         xb, ub, _ = self._batch(x, u)
         d_dt, A, B = discrete_jacobians(self.nominal, xb, ub, dt, integrator)
         Pm = self._map(dt)
-        state = getattr(self.residual, "kernel_state", None)
+        models = self._kernel_models()
         fused = self._fused_f()
         if (
-            state is not None and fused is not None
+            models is not None and fused is not None
             and np.isfinite(xb).all() and np.isfinite(ub).all()
         ):  # fmt: skip
             # LWPR: one compiled call for its predict_J and the chain rule below (the same
@@ -375,8 +410,8 @@ class StepResidualDynamics(ResidualDynamics):
 
             out = (np.empty(d_dt.shape), np.empty(A.shape), np.empty(B.shape))
             args = (
-                _writable(xb), _writable(ub), self._inputs, Pm, self._P1 + 2.0 * dt * self._P2,
-                *fused, self._features, *state(), self.cutoff,
+                _writable(xb), _writable(ub), Pm, self._P1 + 2.0 * dt * self._P2,
+                *fused, self._features, *models, self.cutoff,
                 _writable(d_dt), _writable(A), _writable(B), *out,
             )  # fmt: skip
             _ck2.residual_jacobians(*args)
@@ -415,16 +450,16 @@ class StepResidualDynamics(ResidualDynamics):
         x0, uff, xbar, gains, u_min, u_max = (
             _writable(a) for a in (x0, uff, xbar, gains, u_min, u_max)
         )
-        state = getattr(self.residual, "kernel_state", None)
+        models = self._kernel_models()
         cs = self.compiled_step
         fused = self._fused_f()
-        if cs is not None and state is not None and fused is not None:
+        if cs is not None and models is not None and fused is not None:
             from . import _composite_kernels as _ck2
 
             args = (
                 cs.fn, cs.params, cs.substeps, x0, uff, xbar, gains, u_min, u_max, float(dt),
-                check_integrator(integrator) == "rk4", fused[0], self._features,
-                self._inputs, self._rows, self._coupled, 0.5, *state(), self.cutoff, X, U,
+                check_integrator(integrator) == "rk4", fused[0], self._features, 0.5,
+                *models, self.cutoff, X, U,
             )  # fmt: skip
             _ck2.rollout_feedback(*args)
             return X, U
