@@ -25,7 +25,16 @@ from agents.baselines.tasks import TASK_NAMES
 from agents.baselines.train import BaselineConfig
 from brachiation_env.constants import MODEL_NAMES
 
-from .options import check_choice, check_positive_int, check_seed, seed_arg
+from .options import (
+    BRACHIATION_TASKS,
+    check_choice,
+    check_positive_int,
+    check_seed,
+    plant_arg,
+    seed_arg,
+    split_task,
+    warn_deprecated_task,
+)
 from .records import to_jsonable, write_json
 
 __all__ = ["HELP", "BaselineRun", "add_arguments", "from_args", "run", "run_job"]
@@ -67,10 +76,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--algo", nargs="+", choices=ALGO_NAMES, default=["sac"], help="algorithm(s) (default sac)"
     )
     parser.add_argument(
-        "--task", nargs="+", choices=TASK_NAMES, default=["brachiation"], help="task(s)"
+        "--task",
+        nargs="+",
+        choices=(*TASK_NAMES, *BRACHIATION_TASKS),
+        default=["brachiation-1"],
+        help="task(s); brachiation-N: the lone brachiation of phase N",
     )
     parser.add_argument(
-        "--phase", type=int, default=1, help="brachiation phase for --task brachiation (default 1)"
+        "--phase", type=int, default=None, help="deprecated: use --task brachiation-N"
     )
     parser.add_argument(
         "--timesteps",
@@ -87,7 +100,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="several seeds (a sweep); replaces --seed",
     )
     parser.add_argument(
-        "--plant", choices=MODEL_NAMES, default="true", help="env to train on (default true)"
+        "--plant",
+        type=_plant_or_model,
+        default="true",
+        metavar="SPEC",
+        help="env to train on: 'true' (default), 'nominal' (the model, for --from-nominal), a "
+        "JSON plant spec file, a run's results.json or inline JSON",
     )
     parser.add_argument(
         "--from-nominal",
@@ -123,6 +141,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--progress", action="store_true", help="progress bar (single run)")
 
 
+def _plant_or_model(text: str) -> Any:
+    """``--plant``: a model name (``true``/``nominal``) as is, else a resolved plant."""
+    return text if text in MODEL_NAMES else plant_arg(text)
+
+
 def _overrides(items: list[str]) -> dict[str, Any]:
     import yaml
 
@@ -140,16 +163,18 @@ def from_args(args: argparse.Namespace) -> BaselineRun:
     seeds = list(args.seeds) if args.seeds else [args.seed]
     overrides = _overrides(args.hyperparams)
     runs = []
-    for task in args.task:
+    for name in args.task:
+        task, phase = split_task(name, args.phase)
         for algo in args.algo:
             for seed in seeds:
                 cfg = BaselineConfig(
                     algo=algo,
                     task=task,
-                    phase=args.phase,
+                    phase=1 if phase is None else phase,
                     seed=seed,
                     timesteps=args.timesteps,
-                    model=args.plant,
+                    model=args.plant if isinstance(args.plant, str) else "true",
+                    plant=None if isinstance(args.plant, str) else args.plant.spec(),
                     mass_change=args.mass_change,
                     helpers=not args.no_helpers,
                     eval_freq=args.eval_freq,
@@ -163,7 +188,9 @@ def from_args(args: argparse.Namespace) -> BaselineRun:
                     src = _nominal_source(Path(args.from_nominal), cfg)
                     cfg = replace(cfg, from_nominal=str(src))
                 runs.append(cfg)
-    return BaselineRun(tuple(runs), args.workers, args.backend, args.ray_address)
+    run = BaselineRun(tuple(runs), args.workers, args.backend, args.ray_address)
+    warn_deprecated_task(list(args.task), "baseline")
+    return run
 
 
 def _nominal_source(path: Path, cfg: BaselineConfig) -> Path:

@@ -32,7 +32,13 @@ __all__ = [
     "literal_choices",
     "plant_arg",
     "add_plant_argument",
+    "BRACHIATION_TASKS",
+    "split_task",
+    "warn_deprecated_task",
 ]
+
+#: The lone brachiations by name, the one spelling of a task across the commands.
+BRACHIATION_TASKS = ("brachiation-1", "brachiation-2")
 
 #: Seeds are integers in ``[0, SEED_BOUND)`` (what ``np.random.SeedSequence`` and
 #: ``gymnasium``'s ``reset(seed=...)`` both accept, and what fits a uint32 record).
@@ -123,3 +129,29 @@ def add_plant_argument(parser: argparse.ArgumentParser, what: str = "the plant t
         'file (dotted keys, e.g. {"link1.coulomb": 0.03}; a run\'s results.json re-makes its '
         "plant) or inline JSON",
     )
+
+
+def split_task(task: str, phase: int | None) -> tuple[str, int | None]:
+    """``(task, phase)`` of a ``--task`` value: ``brachiation-N`` is the brachiation of phase N.
+
+    One spelling everywhere (``learn``, ``plan`` and ``baseline`` take ``brachiation-N``); the
+    older ``--task brachiation --phase N`` still works (:func:`warn_deprecated_task`).
+    """
+    if task in BRACHIATION_TASKS:
+        n = int(task.rsplit("-", 1)[1])
+        if phase is not None and phase != n:
+            raise ValueError(f"--task {task} is phase {n}; --phase {phase} contradicts it")
+        return "brachiation", n
+    return task, phase
+
+
+def warn_deprecated_task(tasks: list[str] | str, command: str) -> None:
+    """Say on stderr that ``--task brachiation [--phase N]`` is deprecated (after the checks)."""
+    import sys
+
+    if "brachiation" in ([tasks] if isinstance(tasks, str) else tasks):
+        print(
+            f"brachiation {command}: --task brachiation [--phase N] is deprecated; use "
+            "--task brachiation-N (e.g. brachiation-1)",
+            file=sys.stderr,
+        )

@@ -32,11 +32,14 @@ from brachiation_env.params import BrachiatorParams, nominal_params
 from brachiation_env.plant import PLANT_BASES, Plant, resolve_plant
 
 from .options import (
+    BRACHIATION_TASKS,
     add_plant_argument,
     check_choice,
     check_positive_int,
     check_seed,
     literal_choices,
+    split_task,
+    warn_deprecated_task,
 )
 from .records import TRAJECTORY_SCHEMA, write_json, write_npz
 
@@ -407,9 +410,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_plant_argument(parser, "the plant to execute on")
     parser.add_argument(
         "--task",
-        choices=literal_choices(Task),
+        choices=(*literal_choices(Task), *BRACHIATION_TASKS),
         default=PlanConfig.task,
-        help="what to plan (default multi)",
+        help="what to plan (default multi); brachiation-N: the lone brachiation of phase N",
     )
     parser.add_argument(
         "--phase",
@@ -446,19 +449,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def from_args(args: argparse.Namespace) -> PlanConfig:
     """The config of the parsed arguments (``ValueError`` if invalid)."""
-    return PlanConfig(
+    task, phase = split_task(args.task, args.phase)
+    config = PlanConfig(
         settings=TaskSettings(reseat=not args.no_reseat),
         env_kwargs={"reseat": not args.no_reseat},
-        task=args.task,
+        task=task,  # type: ignore[arg-type]  # checked by PlanConfig
         plan_model=args.plan_model,
         plant="true" if args.plant is None else args.plant,
         mass_change=args.mass_change,
         temporal=not args.no_temporal,
         seed=args.seed,
-        phase=args.phase,
+        phase=phase,
         starts=args.starts,
         workers=args.workers,
     )
+    warn_deprecated_task(args.task, "plan")
+    return config
 
 
 def run(config: PlanConfig, out: Path) -> PlanOutcome:

@@ -16,11 +16,13 @@ Experiments (Δm = −0.15 kg unless named):
 * ``dm-0.20`` / ``dm+0.30``: the first brachiation with Δm = −0.20 / +0.30 kg (Fig. 7);
 * ``sweep/<phase><Δm>``: Δm from −0.40 to +0.60 kg in 0.05-kg steps on every phase, each
   run stopping as soon as its grasp is within ε_T (recovered) or after the episode cap; the
-  widest Δm interval recovered in all phases (``sweep.png``).
+  widest Δm interval recovered in all phases (``sweep.png``);
+* ``beyond/<kind>``: beyond the paper, the first brachiation on a plant of every other kind of
+  discrepancy at the paper's scale (:data:`experiments.discrepancies.KINDS`), same recipe.
 
-``--quick`` (≤ 2 minutes, a test runs it): a reduced budget — 1 artificial target × 2 noisy
-runs, ≤ 2 iLQG-LD episodes, no true-optimum evaluation — on the first brachiation and a
-two-point sweep on it.
+``--quick`` (a few minutes, a test runs it): a reduced budget — 1 artificial target × 2 noisy
+runs, ≤ 2 iLQG-LD episodes, no true-optimum evaluation — on the first brachiation, a
+two-point sweep on it and one plant per kind beyond the paper.
 
 Command-module contract of :mod:`experiments.cli`: ``HELP``, :func:`add_arguments`,
 :func:`from_args`, :func:`run`.
@@ -77,8 +79,9 @@ class Experiment:
 
     name: str
     task: str
-    mass_change: float
+    mass_change: float | None
     budget: str = "full"  # "full" | "sweep" | "quick" | "quick-sweep"
+    plant: str | None = None  # a plant spec as JSON (beyond the paper), else Δm's plant
 
 
 def _main_experiments() -> tuple[Experiment, ...]:
@@ -91,6 +94,19 @@ def _main_experiments() -> tuple[Experiment, ...]:
         Experiment("dm-0.20", "brachiation-1", -0.20),
         Experiment("dm+0.30", "brachiation-1", 0.30),
     )
+
+
+def _beyond(budget: str) -> tuple[Experiment, ...]:
+    """The first brachiation on each kind of discrepancy at the paper's scale."""
+    import json
+
+    from .discrepancies import KINDS
+
+    return tuple(
+        Experiment(f"beyond/{kind.replace(' ', '-')}", "brachiation-1", None, budget,
+                   json.dumps(specs[1], sort_keys=True))
+        for kind, specs in KINDS.items()
+    )  # fmt: skip
 
 
 def _sweep(tasks: tuple[str, ...], dms: tuple[float, ...], budget: str) -> tuple[Experiment, ...]:
@@ -124,10 +140,14 @@ class ReproduceConfig:
     def experiments(self) -> tuple[Experiment, ...]:
         """The experiments run, longest first (so the workers stay busy)."""
         if self.quick:
-            return (Experiment("brachiation-1", "brachiation-1", DEFAULT_MASS_CHANGE, "quick"),) + (
-                _sweep(("brachiation-1",), (-0.40, 0.60), "quick-sweep")
+            return (
+                (Experiment("brachiation-1", "brachiation-1", DEFAULT_MASS_CHANGE, "quick"),)
+                + _sweep(("brachiation-1",), (-0.40, 0.60), "quick-sweep")
+                + _beyond("quick")
             )
-        return _main_experiments() + _sweep(SWEEP_TASKS, SWEEP_MASS_CHANGES, "sweep")
+        return (
+            _main_experiments() + _beyond("full") + _sweep(SWEEP_TASKS, SWEEP_MASS_CHANGES, "sweep")
+        )
 
     def learn_config(self, exp: Experiment) -> LearnConfig:
         """The ``learn`` run of an experiment."""
@@ -142,9 +162,12 @@ class ReproduceConfig:
             s = dataclasses.replace(
                 s, loop=dataclasses.replace(s.loop, goal=s.loop.eps_T), min_episodes_by_kind=()
             )
+        import json
+
         return LearnConfig(
             task=exp.task, mass_change=exp.mass_change, seed=self.seed, settings=s,
             evaluate=exp.budget == "full", progress=False, figures=exp.budget != "sweep",
+            plant="true" if exp.plant is None else json.loads(exp.plant),
         )  # fmt: skip
 
 
@@ -322,6 +345,42 @@ def _mm(v: Any) -> str:
     return "—" if v is None else f"{1e3 * float(v):.2f} mm"
 
 
+def _beyond_section(
+    config: ReproduceConfig, results: dict[str, dict[str, Any]], learn_cmd: Any
+) -> str:
+    """The report's "Beyond the paper" table (empty when none of its experiments ran)."""
+    body = ""
+    beyond = [e for e in config.experiments if e.name.startswith("beyond/") and e.name in results]
+    if beyond:
+        body += (
+            "\n## Beyond the paper: other discrepancies (first brachiation, the paper's scale)\n\n"
+            "The same recipe on a plant of each kind (nominal model + that discrepancy; the noise "
+            "kinds on the paper's true plant). Oracle: the plan on the plant's own model "
+            "(planned miss). Goal: iLQG-LD ≤ 2 mm where the oracle is within 2 mm, else ≤ 1.5 × "
+            "the oracle + 1 mm; ≤ 5 episodes to ε_T.\n\n"
+            "| kind | plant spec | nominal plan [mm] | oracle [mm] | iLQG-LD [mm] | episodes "
+            "(first within ε_T / 2 mm) | env steps | nMSE joint / servo rows | command |\n"
+            "|---|---|---|---|---|---|---|---|---|\n"
+        )
+        for e in beyond:
+            r = results[e.name]
+            ph = r["phases"][0]
+            servo = r.get("final_nmse_servo_rows", {}).get("1")
+            joint = r.get("final_nmse", {}).get("1")
+            nm = (
+                "—"
+                if joint is None
+                else f"{joint:.1e} / {'—' if servo is None else f'{servo:.1e}'}"
+            )
+            body += (
+                f"| {e.name[7:]} | `{e.plant}` | {_mm(ph.get('nominal_plan_distance_m'))} | "
+                f"{_mm(ph.get('true_optimum_distance_m'))} | {_mm(r['final_distance_m'])} | "
+                f"{ph['ilqgld_episodes']} ({_first_success(r)} / {_first_success(r, GOAL_M)}) | "
+                f"{r['env_steps']} | {nm} | {learn_cmd(e.name)} |\n"
+            )
+    return body
+
+
 def report(
     config: ReproduceConfig, results: dict[str, dict[str, Any]], sweep: dict[str, Any] | None = None
 ) -> str:
@@ -334,6 +393,8 @@ def report(
 
     def learn_cmd(name: str) -> str:
         e = by_name.get(name) or next(x for x in _main_experiments() if x.name == name)
+        if e.plant is not None:
+            return f"`brachiation learn --task {e.task} --plant '{e.plant}' --seed {config.seed}`"
         return f"`brachiation learn --task {e.task} --mass-change {e.mass_change:g} --seed {config.seed}`"
 
     rows = [
@@ -430,6 +491,7 @@ def report(
         "iLQG-LD episodes); multi/ also movement.png (Fig. 6) and movement.gif.\n\n"
     )
     body = head + "\n".join(rows) + "\n"
+    body += _beyond_section(config, results, learn_cmd)
     if sweep["rows"]:
         body += "\n## Range sweep (recovered: a grasp within ε_T = 40 mm)\n\n"
         body += "| Δm [kg] | " + " | ".join(sweep["tasks"]) + " |\n"

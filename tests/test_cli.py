@@ -88,6 +88,7 @@ MISTAKES = [
     (["plan", "--mass-change=-inf"], "mass_change must be finite, got -inf"),  # "=": argparse
     (["plan", "--mass-change", "-2"], "mass_change=-2.0 kg"),
     (["plan", "--task", "brachiation", "--phase", "5"], "phase must be in [1, 2]"),
+    (["plan", "--task", "brachiation-2", "--phase", "1"], "is phase 2; --phase 1 contradicts it"),
     (["plan", "--task", "brachiation", "--phase", "0"], "phase must be in [1, 2]"),
     (["plan", "--task", "brachiation", "--phase", "-1"], "phase must be in [1, 2]"),
     (["plan", "--task", "swing-up", "--phase", "1"], "phase is only used by task 'brachiation'"),
@@ -431,3 +432,20 @@ def test_rerun_without_overwrite_keeps_the_run(brachiation_run, capsys):
     code, _, err = run_cli(capsys, "plan", "--task", "brachiation", "--out", str(out))
     assert code == 2 and "is not empty; pass --overwrite" in err
     assert (out / "results.json").read_bytes() == before
+
+
+def test_one_task_spelling_and_the_deprecated_one(capsys):
+    """``--task brachiation-N`` everywhere; ``--task brachiation --phase N`` still works with a
+    deprecation message on stderr (after the options were checked)."""
+    new = plan.from_args(
+        dict_args(build_parser().parse_args(["plan", "--task", "brachiation-2"]), seed=0)
+    )
+    assert (new.task, new.phase) == ("brachiation", 2)
+    assert "deprecated" not in capsys.readouterr().err
+    args = build_parser().parse_args(["plan", "--task", "brachiation", "--phase", "2"])
+    old = plan.from_args(dict_args(args, seed=0))
+    assert old == new
+    assert (
+        "--task brachiation [--phase N] is deprecated; use --task brachiation-N"
+        in capsys.readouterr().err
+    )

@@ -231,10 +231,17 @@ def test_reproduce_quick_report_and_resume(tmp_path):
         "brachiation error after learning, first", "brachiation error after learning, second",
         "swing-up error after learning", "Δm −0.20", "Δm +0.30", "final nMSE on the true optimum",
         "iLQG-LD episodes", "widest Δm range", "Fig. 6", "stick-figure GIF", "env steps",
-        "## Range sweep",
+        "## Range sweep", "## Beyond the paper", "`brachiation learn --task brachiation-1 --plant",
     ):  # fmt: skip
         assert row in report, row
-    assert set(res) == {"brachiation-1", "sweep/brachiation-1-0.40", "sweep/brachiation-1+0.60"}
+    from experiments.discrepancies import KINDS
+
+    beyond = {f"beyond/{k.replace(' ', '-')}" for k in KINDS}
+    assert (
+        set(res)
+        == {"brachiation-1", "sweep/brachiation-1-0.40", "sweep/brachiation-1+0.60"} | beyond
+    )
+    assert all(res[b]["config"]["plant_spec"]["delay_steps"] == 2 for b in beyond if "delay" in b)
     assert (out / "sweep.png").exists()
     r = res["brachiation-1"]
     assert r["env_steps"] == sum(e["env_steps"] for e in r["episodes"])

@@ -1,6 +1,6 @@
 """Tests of agents.learning.lwpr (LWPR: locally weighted projection regression).
 
-Reference numbers come from the issue (#4) / ``LWPR_NOTES.md``: the reference C library
+Reference numbers come from the issue (#4) and the reference C library (docs/lwpr.md)
 (ipab-slmc/lwpr 1.2.6) reaches nMSE 0.070 / 0.036 / 0.024 / 0.018 on the cross function after
 1k / 5k / 20k / 100k updates with 42 / 54 / 57 / 57 receptive fields (demo settings).
 The goal is within 10 % of those nMSE values with at most 1.3x the fields.
@@ -119,7 +119,7 @@ def dyn_model() -> tuple[LWPR, np.ndarray, np.ndarray]:
 
 # ----------------------------------------------------------------------------- defaults
 def test_defaults_follow_reference():
-    """Defaults of lwpr_init_model (LWPR_NOTES.md §2)."""
+    """Defaults of lwpr_init_model (the reference library's lwpr_init_model, docs/lwpr.md)."""
     m = LWPR(3, 2)
     np.testing.assert_array_equal(m.init_D, 25.0 * np.eye(3))
     np.testing.assert_array_equal(m.init_M, 5.0 * np.eye(3))

@@ -373,3 +373,22 @@ def test_planner_model_of_a_plant_is_the_env_step():
             model.step(x[None], env.action_to_command(a)[None], 0.01, "rk4")[0], env.state
         )
     assert replace(plant, delay_steps=0).is_rigid_body
+
+
+def test_baseline_trains_on_a_plant_spec():
+    """``brachiation baseline --plant SPEC``: the config holds the resolved spec and the task env
+    runs that plant (a mass change with it is refused)."""
+    from agents.baselines.tasks import make_task_env, task_spec
+    from experiments import baseline
+    from experiments.cli import build_parser
+
+    args = build_parser().parse_args(
+        ["baseline", "--plant", '{"link1.coulomb": 0.03}', "--task", "brachiation-1", "--seed", "0"]
+    )
+    run = baseline.from_args(args)
+    cfg = run.runs[0]
+    assert cfg.model == "true" and cfg.plant == Plant.from_spec({"link1.coulomb": 0.03}).spec()
+    env = make_task_env(task_spec("brachiation", 1), plant=cfg.plant)
+    assert env.unwrapped.plant == Plant.from_spec({"link1.coulomb": 0.03})
+    with pytest.raises(ValueError, match="plant spec replaces"):
+        make_task_env(task_spec("brachiation", 1), mass_change=-0.1, plant=cfg.plant)

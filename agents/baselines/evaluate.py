@@ -57,6 +57,7 @@ class AgentSpec:
         mass_change: Δm [kg] of the true plant, ``None`` for the registered one.
         env_wrapper: Helper wrappers (zoo-style list, see :mod:`agents.baselines.wrappers`).
         normalize: ``VecNormalize`` keyword arguments, ``None`` if not used.
+        plant: The resolved plant spec of the true env (``None``: ``model`` and Δm).
     """
 
     algo: str
@@ -65,6 +66,7 @@ class AgentSpec:
     mass_change: float | None = None
     env_wrapper: list[Any] = field(default_factory=list)
     normalize: dict[str, Any] | None = None
+    plant: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict."""
@@ -82,6 +84,7 @@ class AgentSpec:
             mass_change=d.get("mass_change"),
             env_wrapper=list(d.get("env_wrapper", [])),
             normalize=d.get("normalize"),
+            plant=d.get("plant"),
         )
 
 
@@ -107,10 +110,11 @@ def make_vec_env(
         raise ValueError(f"vec_env must be 'dummy' or 'subproc', got {vec_env!r}")
     plant = spec.model if model is None else model
     mass = spec.mass_change if plant == "true" else None
+    spec_plant = spec.plant if plant == "true" else None
     fns: list[Callable[[], Any]] = []
     for i in range(n_envs):
         path = None if monitor_dir is None else str(Path(monitor_dir) / f"env{i}")
-        fns.append(_EnvFactory(spec.task, plant, mass, path, spec.env_wrapper))
+        fns.append(_EnvFactory(spec.task, plant, mass, path, spec.env_wrapper, spec_plant))
     cls = DummyVecEnv if vec_env == "dummy" else SubprocVecEnv
     return cls(fns)
 
@@ -124,13 +128,15 @@ class _EnvFactory:
     mass_change: float | None
     monitor_file: str | None
     wrappers: list[Any]
+    plant: dict[str, Any] | None = None
 
     def __call__(self) -> Any:
         import brachiation_env  # noqa: F401 (registers the ids in a fresh process)
 
         return make_task_env(
-            self.task, self.model, self.mass_change, self.monitor_file, list(self.wrappers)
-        )
+            self.task, self.model, self.mass_change, self.monitor_file, list(self.wrappers),
+            self.plant,
+        )  # fmt: skip
 
 
 @dataclass(frozen=True)

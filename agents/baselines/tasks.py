@@ -201,6 +201,7 @@ def make_task_env(
     mass_change: float | None = None,
     monitor_file: str | None = None,
     wrappers: list[Any] | None = None,
+    plant: dict[str, Any] | None = None,
 ) -> gym.Env:
     """The task's env: registered id → :class:`TaskEpisode` → SB3 ``Monitor`` → helper wrappers.
 
@@ -213,6 +214,7 @@ def make_task_env(
         mass_change: Δm [kg] of the true plant (default: the registered one).
         monitor_file: Path prefix of the Monitor CSV (``None``: no file).
         wrappers: Helper wrappers as accepted by :func:`agents.baselines.wrappers.apply_wrappers`.
+        plant: A plant spec (:mod:`brachiation_env.plant`) for the true env instead of Δm.
     """
     from stable_baselines3.common.monitor import Monitor
 
@@ -223,6 +225,10 @@ def make_task_env(
         if model != "true":
             raise ValueError("mass_change applies to the true plant only (model='true')")
         kwargs["mass_change"] = float(mass_change)
+    if plant is not None:
+        if model != "true" or mass_change is not None:
+            raise ValueError("a plant spec replaces model='true' and its mass_change; give one")
+        kwargs["plant"] = dict(plant)
     env: gym.Env = TaskEpisode(gym.make(env_id(model), **kwargs), task)
     env = Monitor(env, monitor_file, info_keywords=EPISODE_KEYS)
     return apply_wrappers(env, wrappers or [], task)

@@ -68,6 +68,8 @@ class BaselineConfig:
         timesteps: Training env steps; ``None`` takes the YAML's ``n_timesteps``.
         model: Plant to train on, ``"true"`` or ``"nominal"``.
         mass_change: Δm [kg] of the true plant; ``None`` for the registered −0.15 kg.
+        plant: A resolved plant spec (:meth:`brachiation_env.plant.Plant.spec`) to train on
+            instead (``model`` "true", no ``mass_change``).
         helpers: Use the YAML's ``env_wrapper`` and ``normalize`` (``False``: the env as is).
         from_nominal: Run folder of an agent trained on the nominal model to fine-tune on the
             true plant (only true-plant steps are counted).
@@ -87,6 +89,7 @@ class BaselineConfig:
     timesteps: int | None = None
     model: str = "true"
     mass_change: float | None = None
+    plant: dict[str, Any] | None = None
     helpers: bool = True
     from_nominal: str | None = None
     eval_freq: int | None = None
@@ -110,6 +113,8 @@ class BaselineConfig:
                 raise ValueError(f"{name} must be None or an int >= 1, got {v!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
+        if self.plant is not None and (self.model != "true" or self.mass_change is not None):
+            raise ValueError("a plant spec is the true plant: use model='true', no mass_change")
         if self.from_nominal is not None and self.model != "true":
             raise ValueError("from_nominal fine-tunes on the true plant; use model='true'")
         if self.vec_env not in VEC_ENVS:
@@ -445,7 +450,7 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
                 f"nominal model on {task.label}, got {src.spec.algo} on {src.spec.model} / "
                 f"{src.spec.task.label}"
             )
-        spec = replace(src.spec, model="true", mass_change=config.mass_change)
+        spec = replace(src.spec, model="true", mass_change=config.mass_change, plant=config.plant)
         pretraining = _pretraining_record(Path(config.from_nominal))
         src.env.close()
     else:
@@ -461,6 +466,7 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
             config.mass_change if config.model == "true" else None,
             wrappers,
             _normalize_kwargs(hp.get("normalize")),
+            config.plant,
         )
     timesteps = int(config.timesteps or float(hp["n_timesteps"]))
     n_envs = int(hp.get("n_envs", 1))

@@ -20,7 +20,7 @@ array          shape                                           fields (index con
 =============  ==============================================  =================================
 
 All RF quantities live in *normalised* coordinates (x / norm_in, y / norm_out). Equation
-references ("§3.x") are to ``LWPR_NOTES.md`` (the reference library's update step); the paper
+references ("§3.x") follow the reference library's update step (docs/lwpr.md); the paper
 is Vijayakumar, D'Souza & Schaal (2005), Neural Computation 17.
 
 numba's on-disk cache does not notice changes to the kernels called from other modules: after

@@ -69,7 +69,7 @@ HP_KERNEL = 12  # 0 Gaussian, 1 BiSquare
 HP_INIT_FULL = 13  # 1 if init_M has off-diagonal entries
 N_HP = 14
 
-# Hard-coded constants of the reference library (LWPR_NOTES.md §2).
+# Hard-coded constants of the reference library (the reference library's lwpr_init_model, docs/lwpr.md).
 W_UPDATE_MIN = 0.001  # RFs are updated only if w > this
 TEMPLATE_FRACTION = 0.1  # template RF needs w > this * w_gen
 MIN_NORM2 = 1e-24  # u_r renormalised only if ||SXresYres_r||^2 > this
