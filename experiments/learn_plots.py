@@ -154,7 +154,7 @@ def movement_figure(
         for qi, c in ((0, "C0"), (1, "C1")):
             axes[0].plot(t, xs[:, qi], color=c, lw=4, alpha=0.3,
                          label=f"q{qi + 1} planned" if j == 0 else None)  # fmt: skip
-        g = _world(xs, np.full(len(xs), j), bars, params)
+        g = _world(xs[:, :8], np.full(len(xs), j), bars, params)
         axes[1].plot(*g.T, color="0.6", lw=4, alpha=0.5, label="planned" if j == 0 else None)
         t0 = float(t[-1])
     ex = executed
@@ -162,7 +162,7 @@ def movement_figure(
         axes[0].plot(ex.t, ex.x[:, qi], color=c, lw=1.2, label=f"q{qi + 1} executed")
     for g in ex.grasps:
         axes[0].axvline(g.time, color="g" if g.success else "r", lw=0.8, ls=":")
-    ge = _world(ex.x, ex.phase, bars, params)
+    ge = _world(ex.x[:, :8], ex.phase, bars, params)
     for j in np.unique(ex.phase):  # one line per phase: the free gripper changes at a grasp
         m = ex.phase == j
         axes[1].plot(
@@ -201,7 +201,7 @@ def movement_gif(
         ax.clear()
         j = int(ex.phase[i])
         sub = params.subsystem(specs[j].subsystem)
-        draw_robot(ax, ex.x[i], sub, pos[j], specs[j].subsystem)
+        draw_robot(ax, ex.x[i, :8], sub, pos[j], specs[j].subsystem)
         ax.plot(pos, np.zeros_like(pos), "ks", ms=8)
         ax.set_xlim(pos[0] - 0.6, pos[-1] + 0.6)
         ax.set_ylim(-1.0, 0.3)

@@ -22,6 +22,7 @@ from agents.brachiation.planning import (
     final_distances,
     plan_multi,
     plan_phase,
+    with_delay,
 )
 from agents.brachiation.problem import TASKS, Task, TaskSettings
 from agents.control.feedback import FeedbackPlan
@@ -184,6 +185,8 @@ def run_plan(cfg: PlanConfig, out: Path) -> PlanOutcome:
         plan = plan_task(cfg)
     for w in caught:
         print(f"warning: {w.message}")
+    if cfg.plan_model == "true" and cfg.plant.delay_steps:  # the oracle of a delayed plant
+        plan = with_delay(plan, cfg.plant.delay_steps, cfg.planner.ilqr)
     plan_time = time.perf_counter() - t0
     problem, result = plan.problem, plan.result
     env = gym.make(ENV_ID, plant=cfg.plant, bars=cfg.bars, **cfg.env_kwargs)
@@ -338,7 +341,7 @@ def write_trajectory(path: Path, outcome: PlanOutcome) -> None:
         path,
         TRAJECTORY_SCHEMA,
         t=ex.t,
-        x=ex.x,
+        x=ex.x[:, :8],  # the robot's state (a delayed plant's law also keeps its commands)
         u=ex.u,
         phase=ex.phase + first,
         reward=reward,
@@ -346,7 +349,7 @@ def write_trajectory(path: Path, outcome: PlanOutcome) -> None:
         grasp_success=np.array([g.success for g in ex.grasps], dtype=bool),
         grasp_distance=np.array([g.distance for g in ex.grasps], dtype=np.float64),
         plan_t=np.concatenate(res.t),
-        plan_x=np.concatenate(res.x),
+        plan_x=np.concatenate(res.x)[:, :8],
         plan_u=np.concatenate([np.vstack([u, nan_u]) for u in res.u]),
         plan_phase=np.concatenate([np.full(len(x), first + j) for j, x in enumerate(res.x)]),
         plan_dt=np.asarray(res.dt),

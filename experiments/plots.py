@@ -60,10 +60,10 @@ def phase_plot(outcome: Any, path: Path) -> None:
             ax.plot(
                 ex.x[m, qi], ex.x[m, dqi], color=colors[local], lw=1.5, label=f"executed, phase {j}"
             )
-        g_plan = _world_gripper(outcome, xs, np.full(len(xs), j))
+        g_plan = _world_gripper(outcome, xs[:, :8], np.full(len(xs), j))
         axes[2].plot(*g_plan.T, color="0.6", lw=4, alpha=0.6)
         if m.any():
-            g_ex = _world_gripper(outcome, ex.x[m], np.full(int(m.sum()), j))
+            g_ex = _world_gripper(outcome, ex.x[m, :8], np.full(int(m.sum()), j))
             axes[2].plot(*g_ex.T, color=colors[local], lw=1.5)
     bars = bar_positions(cfg.bars)
     axes[2].plot(bars, np.zeros_like(bars), "ks", ms=7)
@@ -110,7 +110,7 @@ def stick_figure(outcome: Any, path: Path, every: float | None = None) -> None:
         spec = task_phases(cfg.bars)[j]
         draw_robot(
             ax,
-            ex.x[i],
+            ex.x[i, :8],
             params,
             bars[j],
             spec.subsystem,

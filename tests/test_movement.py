@@ -127,7 +127,10 @@ def test_sweep_grid_is_the_issues():
     np.testing.assert_allclose(np.diff(SWEEP_MASS_CHANGES), 0.05, atol=1e-12)
     assert SWEEP_TASKS == ("swing-up", "brachiation-1", "brachiation-2")
     names = [e.name for e in ReproduceConfig().experiments]
-    assert len(names) == len(set(names)) == 6 + 63
+    from experiments.discrepancies import KINDS
+
+    # 6 experiments of the paper, one per kind beyond it, the 63-run sweep
+    assert len(names) == len(set(names)) == 6 + len(KINDS) + 63
 
 
 @pytest.mark.slow

@@ -200,6 +200,33 @@ class Plan:
         return final_distances(self.problem, self.result)
 
 
+def with_delay(plan: Plan, delay: int, settings: ILQRSettings | None = None) -> Plan:
+    """``plan`` re-solved for a plant that applies each command ``delay`` control periods late.
+
+    The problem lifted onto the state with the ``delay`` pending commands
+    (:func:`agents.control.history.with_command_history`, the history mapped into each new
+    subsystem's coordinates at a grasp, as the env maps its pending commands; the commands
+    before the start hold the start state's servos), warm-started from the plan's commands
+    given ``delay`` knots earlier within each phase, at the plan's durations. The result's law
+    acts on ``(x, u_{k-d}, ..., u_{k-1})`` (the executor builds that state).
+    """
+    from agents.control.history import with_command_history
+
+    from .problem import COMMAND_AT_GRASP, hold_command
+
+    prob = plan.problem
+    hold = hold_command(prob.x0, prob.u_min, prob.u_max)
+    lifted = with_command_history(
+        prob, np.tile(hold, (delay, 1)), delay=delay, command_map=COMMAND_AT_GRASP
+    )
+    warm = [
+        np.concatenate([u[delay:], np.repeat(u[-1:], min(delay, len(u)), axis=0)])[: len(u)]
+        for u in plan.result.u
+    ]
+    res = solve(lifted, warm, settings or PlannerSettings().ilqr)
+    return dataclasses.replace(plan, problem=lifted, result=res)
+
+
 def final_distances(problem: HybridProblem, result: ILQRResult) -> list[float]:
     """Gripper-to-bar distance at the end of each phase of a brachiation plan [m]."""
     out = []
