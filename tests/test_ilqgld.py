@@ -211,9 +211,8 @@ def test_brachiation_agent_learn_predict_save_load(tmp_path):
     a1, _ = agent.predict(obs)
     a2, _ = loaded.predict(obs)
     np.testing.assert_array_equal(a1, a2)
-    np.testing.assert_array_equal(
-        loaded.models[1].predict(np.zeros(6)), agent.models[1].predict(np.zeros(6))
-    )
+    z0 = np.zeros(agent.results[1].composite.residual.n_z)  # one point of the model's inputs
+    np.testing.assert_array_equal(loaded.models[1].predict(z0), agent.models[1].predict(z0))
 
 
 @pytest.mark.slow

@@ -166,7 +166,8 @@ def test_learn_multi_runs_the_movement_and_the_agent_replays_it(tmp_path):
     assert set(np.unique(traj["phase"])) <= {0, 1, 2}
     for f in ("learning.png", "phase0.png", "movement.png", "movement.gif"):
         assert (tmp_path / f).stat().st_size > 1000, f
-    agent = ILQGLDAgent.load(tmp_path / "agent", gym.make(r["config"]["plant"]))
+    env = gym.make(r["config"]["env_id"], plant=r["config"]["plant_spec"])
+    agent = ILQGLDAgent.load(tmp_path / "agent", env)
     env = agent.env
     obs, _ = env.reset(options={"phase": 0})
     state, start, dists = None, True, []

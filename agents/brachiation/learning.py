@@ -38,6 +38,7 @@ from agents.brachiation.movement import (
 )
 from agents.brachiation.planning import PlannerSettings, final_distances, plan_phase
 from agents.brachiation.problem import (
+    COMMAND_AT_GRASP,
     BrachiatorDynamics,
     TaskSettings,
     hold_command,
@@ -177,13 +178,15 @@ class LearningSettings:
             (60 mm) → 8, +0.40 none (72 mm) → 5, +0.45 6 → 7, +0.50 none (129 mm) → 5; the
             first episode is unchanged (no anchor yet), so the points recovered there are.
         target_box: Artificial targets: bar position perturbed uniformly by ±(dx, dy) [m].
-        rows: State rows the residual corrects (paper: the 2 joint accelerations).
-        coupled_rows: Angle rows coupled by Δt²/2 (see StepResidualDynamics).
+        rows: State rows the residual corrects: the joint and the servo accelerations (2, 3,
+            6, 7; the paper: the 2 joint accelerations). Why, measured: docs/plant.md.
+        coupled_rows: Per row, the angle row coupled by Δt²/2 (see StepResidualDynamics).
         features: Rows of the nominal model's f̃(x, u) appended to z as extra inputs
             (:class:`agents.learning.composite.ResidualDynamics`): default ``(2, 3)``, the
             nominal joint accelerations ã, so z = (x; u; ã) has 12 entries. ``()``: the
             paper's z = (x; u).
-        inputs: Indices into z of LWPR's inputs. Default ``(0, 1, 2, 3, 10, 11)`` = (q, q̇, ã).
+        inputs: Indices into z = (x; u; ã) of the joint-acceleration model's inputs. Default
+            ``(0, 1, 2, 3, 10, 11)`` = (q, q̇, ã).
             A mass error gives the exact residual ``(M_t⁻¹M̃ − I) ã + c(q, q̇)`` (linear in ã
             with coefficients of q; c quadratic in q̇; tested in
             ``tests/test_composite.py::test_mass_error_is_linear_in_the_nominal_acceleration``),
@@ -271,6 +274,15 @@ class LearningSettings:
             pumping movement covers far more states; its nMSE after episodes 4 / 8, seeds 1
             and 2 (``--seed``): 1.4e-4 / 5.7e-5 and 1.3e-4 / 2.1e-5 (below 1e-4 from episode
             7 and 5); grasp errors 0.49 → 0.39 and 0.42 → 0.39 mm; +1,600 env steps (+7 %).
+        command_history: Commands kept in the planner's state (0-8; default 4,
+            :data:`COMMAND_HISTORY`): a plant that applies a command up to that many control
+            periods late is a function of the servo model's inputs (docs/plant.md).
+        servo_rows: The rows learned by the second LWPR model (the servo accelerations; ``()``:
+            one model for every row, on ``inputs``).
+        servo_inputs: Its inputs, indices into z = (x; u; ã), before the kept commands are
+            added after the first five (default (q2, qm1, qm2, q̇m1, q̇m2; u1, u2)).
+        servo_init_D: Its initial metric per entry of ``servo_inputs`` (the kept commands get
+            :data:`HISTORY_D`).
         trust_phases: Phase kinds (``"swing-up"``, ``"brachiation"``) whose loop uses the
             trust region (``loop.trust_*``); the others plan as the paper (``trust_weight``
             0). Default: both kinds. With the doubled LWPR metric and ``min_episodes`` the
@@ -918,13 +930,15 @@ class ILQGLDAgent:
 
         The phase is read from the observation's ``phase_fraction``; ``k`` restarts at 0 on
         ``episode_start`` or a phase change; the grasp is commanded at the law's last knot.
-        ``past``: the commands given before (a law whose state keeps the previous command;
-        at a restart, the command that holds the observed servo positions).
+        ``past``: the commands given before (a law whose state keeps the last commands; at an
+        episode's start, the command that holds the observed servo positions; across a grasp,
+        mapped into the new subsystem's coordinates as the executor and the env do).
         """
         obs = np.asarray(observation, dtype=float)
         n_ph = len(self.bars)
         phase = int(round(float(obs[10]) * max(1, n_ph - 1)))
-        restart = state is None or bool(np.any(episode_start)) or state[0] != phase
+        new_episode = state is None or bool(np.any(episode_start))
+        restart = new_episode or state[0] != phase
         k = 0 if restart else int(state[1])
         law = self.laws.get(phase)
         if law is None:
@@ -933,11 +947,13 @@ class ILQGLDAgent:
             )
         base = self.env.unwrapped
         n_hist = (law.n_x - 8) // 2  # a law on the state with the last commands (oldest first)
-        if restart or len(state) < 3:
+        if new_episode or len(state) < 3 or np.size(state[2]) != 2 * n_hist:
             box = base.params.box
             past = np.tile(hold_command(obs[:8], box.low, box.high), (n_hist, 1))
         else:
             past = np.asarray(state[2], dtype=float).reshape(n_hist, 2)
+            if restart:  # a grasp: the kept commands in the new subsystem's coordinates
+                past = past @ COMMAND_AT_GRASP.T
         x = np.concatenate([obs[:8], past.ravel()])
         u = law.command(0, k * float(law.dt[0]), x)
         action = base.command_to_action(u, k + 1 >= law.u[0].shape[0])

@@ -9,9 +9,9 @@ makes it one again (the standard augmentation of a delayed system)::
     p' = (p_2, ..., p_h, u_k)
 
 :class:`CommandHistory` is that discrete model around any :class:`agents.control.types.Dynamics`
-with a discrete step; :func:`with_command_history` lifts a single-phase problem onto it (the
-costs see only the original state and the command; the initial history is the command given
-before the phase). With ``d = 0`` the history is carried but unused: a learned residual on top
+with a discrete step; :func:`with_command_history` lifts a hybrid problem onto it (the costs
+see only the original state and the command; the initial history is the commands given before
+the first phase; at a switch each kept command is mapped into the next phase's coordinates). With ``d = 0`` the history is carried but unused: a learned residual on top
 (:class:`agents.learning.composite.StepResidualDynamics`) may take it as an input, so a delayed
 plant's error becomes a function of its inputs. Knows no robot.
 """

@@ -49,15 +49,18 @@ class ResidualStack:
         self.n_z = int(max(int(ix.max()) for ix in self.inputs)) + 1
 
     def predict(self, Z: Array, cutoff: float = 0.001) -> Array:
-        """``(N, n_out)``: each model's block from its inputs."""
+        """``(N, n_out)`` (``(n_out,)`` for one point ``(n_z,)``): each model's block."""
         Z = np.asarray(Z, dtype=float)
-        return np.concatenate(
+        single = Z.ndim == 1
+        Zb = np.atleast_2d(Z)
+        Y = np.concatenate(
             [
-                m.predict(np.ascontiguousarray(Z[:, ix]), cutoff)
+                np.atleast_2d(m.predict(np.ascontiguousarray(Zb[:, ix]), cutoff))
                 for m, ix in zip(self.models, self.inputs, strict=True)
             ],
             axis=1,
         )
+        return Y[0] if single else Y
 
     def predict_J(self, Z: Array, cutoff: float = 0.001) -> tuple[Array, Array]:
         """``(Y (N, n_out), J (N, n_out, n_z))``, each block's Jacobian in its input columns."""
