@@ -98,6 +98,7 @@ def discrepancy_row(spec: dict[str, Any], phase: int, seed: int = 0) -> dict[str
     n = agent.horizon(phase)
     planner = BrachiationPlanner(phase, agent.bars, agent.task, s, n_steps=n)
     iface = BrachiationInterface(env, phase, s.command_history)
+    env.reset(seed=seed)  # the plant's noise from here on (reset()s without a seed continue it)
     nominal = run_episode(env, planner.nominal_plan(), iface)
     opt = true_optimum(phase, plant, agent.bars, agent.task, s, n_steps=n)
     oracle_res = oracle_plan(phase, plant, agent.bars, agent.task, s, n)

@@ -697,3 +697,18 @@ def test_loop_learns_a_servo_like_lag():
     )  # fmt: skip
     res = run_ilqgld(gym.make(LAG_ENV), planner, learner, Interface(), s)
     assert res.best_error <= 0.005, [e.final_distance_m for e in res.episodes]
+
+
+def test_loop_seeds_the_plants_randomness_once():
+    """``run_ilqgld`` seeds the plant with ``settings.seed`` before any episode (a noisy plant's
+    draws then follow from the seed), and every later reset continues that generator."""
+    seeds = []
+
+    class Recording(PendulumEnv):
+        def reset(self, *, seed=None, options=None):
+            seeds.append(seed)
+            return super().reset(seed=seed, options=options)
+
+    s = ILQGLDSettings(n_pretrain=1, n_noisy=1, command_noise=(0.3,), max_episodes=1, seed=7)
+    run_ilqgld(Recording(), PendulumPlanner(), make_learner(), Interface(), s)
+    assert seeds[0] == 7 and all(x is None for x in seeds[1:]) and len(seeds) > 2

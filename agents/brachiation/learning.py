@@ -399,15 +399,21 @@ def make_composite(
         joint = _lwpr(s, s.init_D, norm[list(s.inputs)], len(joint_rows))
         if not servo_rows:
             residual = joint
-        else:
-            hist_norm = np.tile(norm[8:10], h)
-            servo_norm = np.concatenate([norm[list(s.servo_inputs)][:5], hist_norm, norm[[8, 9]]])
-            servo_D = tuple(s.servo_init_D[:5]) + (HISTORY_D,) * (2 * h) + tuple(s.servo_init_D[5:])
+        else:  # the servo model: its state inputs, the kept commands, then its other inputs
+            n_state = sum(1 for i in s.servo_inputs if i < 8)
+            norm_s = norm[list(s.servo_inputs)]
+            servo_norm = np.concatenate(
+                [norm_s[:n_state], np.tile(norm[8:10], h), norm_s[n_state:]]
+            )
+            servo_D = (
+                tuple(s.servo_init_D[:n_state]) + (HISTORY_D,) * (2 * h)
+                + tuple(s.servo_init_D[n_state:])
+            )  # fmt: skip
             residual = [joint, _lwpr(s, servo_D, servo_norm, len(servo_rows))]
     n_z = n_xa + 2 + len(s.features)
     if isinstance(residual, (list, ResidualStack)):  # the blocks' inputs in this layout
-        servo_ix = [z_index(i) for i in s.servo_inputs[:5]] + list(range(8, n_xa))
-        servo_ix += [z_index(i) for i in s.servo_inputs[5:]]
+        servo_ix = [z_index(i) for i in s.servo_inputs if i < 8] + list(range(8, n_xa))
+        servo_ix += [z_index(i) for i in s.servo_inputs if i >= 8]
         models = residual.models if isinstance(residual, ResidualStack) else residual
         residual = ResidualStack(models, [[z_index(i) for i in s.inputs], servo_ix])
         inputs: tuple[int, ...] = tuple(range(n_z))

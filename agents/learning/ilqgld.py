@@ -648,6 +648,9 @@ def run_ilqgld(
     """
     s = settings or ILQGLDSettings()
     rng = np.random.default_rng(s.seed)
+    # seed the plant's own randomness (noise, pulses, drift) once: the episodes' reset()s,
+    # which pass no seed, continue its generator, so a run is reproducible from s.seed
+    env.reset(seed=s.seed)
     episodes: list[EpisodeRecord] = []
 
     def record(kind, planned, data, model_err, ev, t0, target=None, noisy=False, keep=False):
