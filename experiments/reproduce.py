@@ -375,7 +375,8 @@ def _beyond_section(
             body += (
                 f"| {e.name[7:]} | `{e.plant}` | {_mm(ph.get('nominal_plan_distance_m'))} | "
                 f"{_mm(ph.get('true_optimum_distance_m'))} | {_mm(r['final_distance_m'])} | "
-                f"{ph['ilqgld_episodes']} ({_first_success(r)} / {_first_success(r, GOAL_M)}) | "
+                f"{ph['ilqgld_episodes']} ({_first_success(r) or '—'} / "
+                f"{_first_success(r, GOAL_M) or '—'}) | "
                 f"{r['env_steps']} | {nm} | {learn_cmd(e.name)} |\n"
             )
     return body
