@@ -299,8 +299,10 @@ def step_hist_into(x, u, p, dt, substeps, rk4, out, scratch, dummy):  # pragma: 
     """:func:`step_into` on ``x = (state (8), u_{k-h}, ..., u_{k-1})``; the history shifts in u.
 
     The compiled :class:`agents.control.history.CommandHistory` (delay ``p[P_HIST_DELAY]``).
+    ``scratch`` is (5, len(x)); the step of the 8 states uses its first 8 columns, so the applied
+    command sits in row 4's next two (no allocation per call).
     """
-    a = np.empty(2)
+    a = scratch[4, 8:10]
     _applied(x, u, p, a)
     step_into(x[:8], a, p, dt, substeps, rk4, out[:8], scratch, dummy)
     n = x.shape[0]
@@ -311,8 +313,12 @@ def step_hist_into(x, u, p, dt, substeps, rk4, out, scratch, dummy):  # pragma: 
 
 @njit(**_JIT)
 def eval_state_hist(x, u, p, fout, fx, fu, jac):  # pragma: no cover - compiled
-    """:func:`eval_state` on a history state: zero rate of the history rows."""
-    a = np.empty(2)
+    """:func:`eval_state` on a history state: zero rate of the history rows.
+
+    The applied command is held in ``fout[8:10]`` (not written by the 8-state evaluation, zeroed
+    after it), so nothing is allocated per call.
+    """
+    a = fout[8:10]
     _applied(x, u, p, a)
     eval_state(x[:8], a, p, fout[:8], fx[:8, :8], fu[:8, :], jac)
     n = x.shape[0]

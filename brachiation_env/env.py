@@ -384,6 +384,7 @@ class BrachiationEnv(gym.Env):
         self._walk: dict[str, float] = {d.key: 0.0 for d in self.plant.drift}
         self._pending: deque[np.ndarray] = deque()
         self._pulses = np.zeros((0, 4))  # rows: start [s], width [s], torque 1, torque 2 [N m]
+        self._rigid = self.plant.is_rigid_body  # no effect to apply per step (Table 1's path)
         self._sensor_std = np.asarray(self.plant.sensor_noise, dtype=float)
         self._command_std = np.asarray(self.plant.command_noise, dtype=float)
 
@@ -634,7 +635,7 @@ class BrachiationEnv(gym.Env):
         u = self.action_to_command(a)
         params = self.subsystem_params
         x = self.state
-        rigid = self.plant.is_rigid_body
+        rigid = self._rigid
         u_act = u if rigid else self._applied_command(u)
         new = self._integrate(x, u_act, params)
         self.time += self.dt

@@ -13,7 +13,7 @@ the task's first phase and reports what the comparison scores at the episode's e
 
 A lone brachiation needs the bars cut after its own bar: with the env's three default bars,
 grasping the 0.42-m bar is an intermediate grasp, the env moves on to the next phase and charges
-the terminal cost against the 0.46-m bar (``/work/shared/RL_NOTES.md``). The horizons give the
+the terminal cost against the 0.46-m bar (docs/baselines.md). The horizons give the
 agent a little more time than the planner's (the agent decides when to grasp).
 
 Grasps are actions (``grasp="commanded"``, the env's default): ``action[2] > 0`` closes the free

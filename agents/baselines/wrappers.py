@@ -2,7 +2,7 @@
 
 Every comparison scores the env's own return (``−J``), which SB3's ``Monitor`` records *inside*
 these wrappers (:func:`agents.baselines.tasks.make_task_env`). The helpers only change what
-the learner sees, each against one difficulty measured in ``/work/shared/RL_NOTES.md``:
+the learner sees, each against one difficulty measured in docs/baselines.md:
 
 | name | flag in ``env_wrapper`` | what the learner sees |
 |---|---|---|

@@ -36,7 +36,13 @@ from agents.brachiation.movement import (
     MovementSettings,
     learn_movement,
 )
-from agents.brachiation.planning import PlannerSettings, final_distances, plan_phase
+from agents.brachiation.planning import (
+    Plan,
+    PlannerSettings,
+    final_distances,
+    plan_phase,
+    with_delay,
+)
 from agents.brachiation.problem import (
     COMMAND_AT_GRASP,
     BrachiatorDynamics,
@@ -676,12 +682,8 @@ def oracle_plan(
         res = BrachiationPlanner(phase, bars, task, s, n_steps=n_steps)._cold(prob)
     else:
         res = _optimum(pl.params, phase, tuple(bars), task, s.optimum_planner, n_steps)
-    d = pl.delay_steps
-    if d:
-        hold = hold_command(prob.x0, prob.u_min, prob.u_max)
-        lifted = with_command_history(prob, np.tile(hold, (d, 1)), delay=d)
-        u = res.u[0]
-        res = solve(lifted, [np.concatenate([u[d:], np.repeat(u[-1:], d, axis=0)])], s.ilqr)
+    if pl.delay_steps:
+        res = with_delay(Plan(prob, res), pl.delay_steps, s.ilqr).result
     return res
 
 

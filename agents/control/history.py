@@ -160,53 +160,54 @@ class CommandHistory:
         return self.linearize(x, u)[2]
 
 
-class HistoryRunningCost:
-    """A running cost of ``(x, u)`` evaluated on ``x_a = (x, history)`` (zero derivatives in it)."""
+def _pad(a: Any, n: int, axes: int = 1) -> Array:
+    """``a`` zero-padded to size ``n`` along its last ``axes`` axes (a derivative in x → x_a)."""
+    a = np.asarray(a, dtype=float)
+    out = np.zeros((*a.shape[: a.ndim - axes], *(n,) * axes))
+    index: tuple[Any, ...] = (Ellipsis,) + tuple(slice(0, k) for k in a.shape[a.ndim - axes :])
+    out[index] = a
+    return out
+
+
+class _OnBaseState:
+    """A cost or map of ``x`` used on ``x_a = (x, history)``: delegates the rest to ``base``."""
 
     def __init__(self, base: Any, n_base: int, n_x: int) -> None:
         self.base, self.n_base, self.n_x = base, int(n_base), int(n_x)
 
     def __getattr__(self, name: str) -> Any:
-        """Other attributes are the base cost's."""
-        if name == "base" or name.startswith("__"):
-            raise AttributeError(name)
-        return getattr(self.base, name)
-
-    def h(self, x: Array, u: Array) -> Array:
-        """``h(x, u)``."""
-        return self.base.h(np.ascontiguousarray(np.asarray(x)[..., : self.n_base]), u)
-
-    def h_terms(self, x: Array, u: Array) -> dict[str, Array]:
-        """The base cost's named terms."""
-        return self.base.h_terms(np.ascontiguousarray(np.asarray(x)[..., : self.n_base]), u)
-
-    def h_derivatives(self, x: Array, u: Array) -> RunningCostDerivatives:
-        """The base derivatives, zero-padded over the history."""
-        d = self.base.h_derivatives(np.ascontiguousarray(np.asarray(x)[..., : self.n_base]), u)
-        nb, n = self.n_base, self.n_x
-        hx = np.zeros((*d.h_x.shape[:-1], n))
-        hx[..., :nb] = d.h_x
-        hxx = np.zeros((*d.h_xx.shape[:-2], n, n))
-        hxx[..., :nb, :nb] = d.h_xx
-        hux = np.zeros((*d.h_ux.shape[:-1], n))
-        hux[..., :nb] = d.h_ux
-        return RunningCostDerivatives(hx, d.h_u, hxx, hux, d.h_uu)
-
-
-class HistoryPointCost:
-    """A point cost of ``x`` evaluated on ``x_a = (x, history)`` (zero derivatives in it)."""
-
-    def __init__(self, base: Any, n_base: int, n_x: int) -> None:
-        self.base, self.n_base, self.n_x = base, int(n_base), int(n_x)
-
-    def __getattr__(self, name: str) -> Any:
-        """Other attributes (e.g. a target) are the base cost's."""
+        """Other attributes (e.g. a target) are the base's."""
         if name == "base" or name.startswith("__"):
             raise AttributeError(name)
         return getattr(self.base, name)
 
     def _x(self, x: Array) -> Array:
+        """The base state, the first ``n_base`` entries."""
         return np.ascontiguousarray(np.asarray(x, dtype=float)[..., : self.n_base])
+
+
+class HistoryRunningCost(_OnBaseState):
+    """A running cost of ``(x, u)`` evaluated on ``x_a = (x, history)`` (zero derivatives in it)."""
+
+    def h(self, x: Array, u: Array) -> Array:
+        """``h(x, u)``."""
+        return self.base.h(self._x(x), u)
+
+    def h_terms(self, x: Array, u: Array) -> dict[str, Array]:
+        """The base cost's named terms."""
+        return self.base.h_terms(self._x(x), u)
+
+    def h_derivatives(self, x: Array, u: Array) -> RunningCostDerivatives:
+        """The base derivatives, zero-padded over the history."""
+        d = self.base.h_derivatives(self._x(x), u)
+        n = self.n_x
+        return RunningCostDerivatives(
+            _pad(d.h_x, n), d.h_u, _pad(d.h_xx, n, 2), _pad(d.h_ux, n), d.h_uu
+        )
+
+
+class HistoryPointCost(_OnBaseState):
+    """A point cost of ``x`` evaluated on ``x_a = (x, history)`` (zero derivatives in it)."""
 
     def phi(self, x: Array) -> Any:
         """``φ(x)``."""
@@ -218,51 +219,40 @@ class HistoryPointCost:
 
     def phi_x(self, x: Array) -> Array:
         """Gradient, zero over the history."""
-        g = np.asarray(self.base.phi_x(self._x(x)))
-        out = np.zeros((*g.shape[:-1], self.n_x))
-        out[..., : self.n_base] = g
-        return out
+        return _pad(self.base.phi_x(self._x(x)), self.n_x)
 
     def phi_xx(self, x: Array) -> Array:
         """Hessian, zero over the history."""
-        H = np.asarray(self.base.phi_xx(self._x(x)))
-        out = np.zeros((*H.shape[:-2], self.n_x, self.n_x))
-        out[..., : self.n_base, : self.n_base] = H
-        return out
+        return _pad(self.base.phi_xx(self._x(x)), self.n_x, 2)
 
     def phi_derivatives(self, x: Array) -> tuple[Array, Array]:
-        """``(φ_x, φ_xx)``."""
-        return self.phi_x(x), self.phi_xx(x)
+        """``(φ_x, φ_xx)``, from the base's one-evaluation hook when it has one."""
+        hook = getattr(self.base, "phi_derivatives", None)
+        if hook is None:
+            return self.phi_x(x), self.phi_xx(x)
+        g, H = hook(self._x(x))
+        return _pad(g, self.n_x), _pad(H, self.n_x, 2)
 
 
-class HistoryTransition:
+class HistoryTransition(_OnBaseState):
     """A switch's ``Δ`` on ``x_a``: ``(Δ(x), p M^T)``, each kept command mapped by ``M``."""
 
     def __init__(self, base: Any, n_base: int, n_hist: int, command_map: Array) -> None:
-        self.base, self.n_base, self.n_hist = base, int(n_base), int(n_hist)
         self.M = np.asarray(command_map, dtype=float)
-
-    def __getattr__(self, name: str) -> Any:
-        """Other attributes are the base transition's."""
-        if name == "base" or name.startswith("__"):
-            raise AttributeError(name)
-        return getattr(self.base, name)
+        self.n_hist = int(n_hist)
+        super().__init__(base, n_base, int(n_base) + self.n_hist * self.M.shape[0])
 
     def Delta(self, x: Array) -> Array:  # noqa: N802 (paper's symbol)
         """``(Δ(x), p_1 M^T, ..., p_h M^T)``."""
         xa = np.asarray(x, dtype=float)
         m = self.M.shape[0]
         hist = xa[..., self.n_base :].reshape(*xa.shape[:-1], self.n_hist, m) @ self.M.T
-        head = np.asarray(self.base.Delta(np.ascontiguousarray(xa[..., : self.n_base])))
+        head = np.asarray(self.base.Delta(self._x(xa)))
         return np.concatenate([head, hist.reshape(*xa.shape[:-1], -1)], axis=-1)
 
     def Gamma(self, x: Array) -> Array:  # noqa: N802 (paper's symbol)
         """``blockdiag(Γ, I_h ⊗ M)``."""
-        xa = np.asarray(x, dtype=float)
-        G = np.asarray(self.base.Gamma(np.ascontiguousarray(xa[..., : self.n_base])))
-        n = self.n_base + self.n_hist * self.M.shape[0]
-        out = np.zeros((*G.shape[:-2], n, n))
-        out[..., : self.n_base, : self.n_base] = G
+        out = _pad(self.base.Gamma(self._x(x)), self.n_x, 2)
         out[..., self.n_base :, self.n_base :] = np.kron(np.eye(self.n_hist), self.M)
         return out
 
