@@ -20,13 +20,14 @@ from pathlib import Path
 from typing import Any
 
 from agents.baselines.evaluate import ALGO_NAMES, VEC_ENVS
-from agents.baselines.sweep import BACKENDS, run_sweep
 from agents.baselines.tasks import TASK_NAMES
 from agents.baselines.train import BaselineConfig
+from agents.jobs import BACKENDS, check_backend, run_jobs
 from brachiation_env.constants import MODEL_NAMES
 
 from .options import (
     BRACHIATION_TASKS,
+    add_backend_arguments,
     check_choice,
     check_positive_int,
     check_seed,
@@ -65,6 +66,7 @@ class BaselineRun:
         if len(set(labels)) != len(labels):
             raise ValueError(f"runs must differ in task, algorithm or seed, got {labels}")
         check_choice("backend", self.backend, BACKENDS)
+        check_backend(self.backend, self.ray_address)
         check_positive_int("workers", self.workers, optional=True)
         for r in self.runs:
             check_seed(r.seed)
@@ -134,10 +136,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--workers", type=int, default=None, help="parallel runs of a sweep (default: CPU count)"
     )
-    parser.add_argument("--backend", choices=BACKENDS, default="local", help="sweep backend")
-    parser.add_argument(
-        "--ray-address", default=None, help="Ray cluster address (default: start a local one)"
-    )
+    add_backend_arguments(parser)
     parser.add_argument("--progress", action="store_true", help="progress bar (single run)")
 
 
@@ -241,9 +240,9 @@ def run(config: BaselineRun, out: Path) -> list[dict[str, Any]]:
     out = Path(out)
     single = len(config.runs) == 1
     if single:
-        outcomes = [run_sweep(run_job, config.runs, workers=1)[0]]
+        outcomes = [run_jobs(run_job, config.runs, workers=1)[0]]
     else:
-        outcomes = run_sweep(
+        outcomes = run_jobs(
             run_job, config.runs, config.backend, config.workers, config.ray_address
         )
     failed = [o for o in outcomes if not o.ok]

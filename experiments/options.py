@@ -155,3 +155,18 @@ def warn_deprecated_task(tasks: list[str] | str, command: str) -> None:
             "--task brachiation-N (e.g. brachiation-1)",
             file=sys.stderr,
         )
+
+
+def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--backend {local,ray}`` and ``--ray-address ADDR`` of the one job runner (:mod:`agents.jobs`)."""
+    from agents.jobs import BACKENDS
+
+    parser.add_argument(
+        "--backend", choices=BACKENDS, default="local",
+        help="job runner: local processes (default) or a Ray cluster (the `ray` extra)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--ray-address", default=None,
+        help="Ray cluster to join, e.g. auto or HOST:6379 (default: start a local one); "
+        "needs --backend ray",
+    )  # fmt: skip

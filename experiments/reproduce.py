@@ -3,8 +3,9 @@
 Each experiment is a ``brachiation learn`` run (:func:`experiments.learn.run_learn`) in its own
 sub-folder of ``OUT``, written all-or-nothing (a temporary sibling renamed into place when it
 finished), so an interrupted run resumes where it stopped: finished experiment folders are
-kept and skipped. Independent experiments run in ``--workers`` processes (default: one per
-core); each is seeded on its own, so the results do not depend on the worker count.
+kept and skipped. Independent experiments are jobs of the one job runner (:mod:`agents.jobs`):
+``--workers`` local processes (default: one per core) or a Ray cluster (``--backend ray``);
+each is seeded on its own, so the results depend on neither the backend nor the worker count.
 ``OUT/report.md`` puts each paper number beside ours with the command that produced it.
 
 Experiments (Δm = −0.15 kg unless named):
@@ -43,11 +44,12 @@ from typing import Any
 import numpy as np
 
 from agents.brachiation.learning import LearningSettings
+from agents.jobs import JobOutcome, check_backend, run_jobs
 from brachiation_env.constants import DEFAULT_MASS_CHANGE
 from brachiation_env.hybrid import GRASP_TOLERANCE
 
 from .learn import LearnConfig, run_learn
-from .options import check_positive_int
+from .options import add_backend_arguments, check_positive_int
 from .records import read_json
 
 __all__ = [
@@ -123,6 +125,8 @@ class ReproduceConfig:
         workers: Processes running experiments side by side (``None``: one per core).
         progress: Show a progress bar.
         partial: Where finished experiments survive an interruption (default: the output).
+        backend: Job runner backend (:mod:`agents.jobs`): ``"local"`` or ``"ray"``.
+        ray_address: Ray cluster to join (``None``: a local Ray instance).
     """
 
     quick: bool = False
@@ -130,11 +134,14 @@ class ReproduceConfig:
     workers: int | None = None
     progress: bool = True
     partial: Path | None = None
+    backend: str = "local"
+    ray_address: str | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
         check_positive_int("workers", self.workers, optional=True)
+        check_backend(self.backend, self.ray_address)
 
     @property
     def experiments(self) -> tuple[Experiment, ...]:
@@ -177,6 +184,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--workers", type=int, default=None, help="experiments run side by side (default: cores)"
     )
+    add_backend_arguments(parser)
 
 
 def from_args(args: argparse.Namespace) -> ReproduceConfig:
@@ -186,7 +194,8 @@ def from_args(args: argparse.Namespace) -> ReproduceConfig:
     check_positive_int("--workers", workers, optional=True)
     return ReproduceConfig(
         quick=bool(args.quick), seed=args.seed, workers=workers,
-        partial=out.with_name(out.name + ".partial"),
+        partial=out.with_name(out.name + ".partial"), backend=args.backend,
+        ray_address=args.ray_address,
     )  # fmt: skip
 
 
@@ -211,15 +220,21 @@ def _run_one(job: tuple[ReproduceConfig, Experiment, Path]) -> str:
 def _run_all(cfg: ReproduceConfig, jobs: list[Experiment], partial: Path) -> None:
     from tqdm import tqdm
 
-    from agents.control.multistart import parallel_map
-
     bar = tqdm(total=len(jobs), desc="reproduce", unit=" experiment", disable=not cfg.progress)
 
-    def done() -> None:
+    def done(_i: int, _outcome: JobOutcome) -> None:
         bar.update(1)
 
-    parallel_map(_run_one, [(cfg, e, partial) for e in jobs], cfg.workers, done)
+    outcomes = run_jobs(
+        _run_one, [(cfg, e, partial) for e in jobs], cfg.backend,
+        None if cfg.workers is None else min(cfg.workers, max(1, len(jobs))),
+        cfg.ray_address, done,
+    )  # fmt: skip
     bar.close()
+    failed = [o for o in outcomes if not o.ok]
+    if failed:
+        msg = "\n".join(f"{o.job[1].name}:\n{o.error}" for o in failed)
+        raise RuntimeError(f"{len(failed)} of {len(outcomes)} experiments failed:\n{msg}")
 
 
 def run(config: ReproduceConfig, out: Path) -> dict[str, Any]:

@@ -21,7 +21,7 @@ pytest.importorskip("yaml")
 
 import brachiation_env
 from agents.baselines.evaluate import load_agent
-from agents.baselines.sweep import ray_available, run_sweep
+from agents.jobs import ray_available, run_jobs
 from agents.baselines.tasks import GRASP_TOLERANCE_M, PAPER_BARS, make_task_env, task_spec
 from agents.baselines.train import load_hyperparams
 from agents.baselines.wrappers import PotentialShaping
@@ -287,21 +287,21 @@ def test_local_sweep_matches_single_runs(tiny_sweep, tiny_runs):
     assert [p["J"] for p in s0["curve"]] == [p["J"] for p in ref["curve"]]
 
 
-def test_run_sweep_local_and_errors():
+def test_run_jobs_local_and_errors():
     """Results in job order from two spawned workers; a failing job is reported, not raised."""
-    out = run_sweep(math.factorial, [3, 4, 5], workers=2)
+    out = run_jobs(math.factorial, [3, 4, 5], workers=2)
     assert [o.result for o in out] == [6, 24, 120]
-    bad = run_sweep(math.sqrt, [4.0, -1.0], workers=1)
+    bad = run_jobs(math.sqrt, [4.0, -1.0], workers=1)
     assert bad[0].result == 2.0 and not bad[1].ok and "ValueError" in bad[1].error
     with pytest.raises(ValueError, match="backend"):
-        run_sweep(math.factorial, [1], backend="slurm")
+        run_jobs(math.factorial, [1], backend="slurm")
 
 
 @pytest.mark.skipif(not ray_available(), reason="ray is not installed (optional extra)")
 def test_ray_sweep_matches_local(tiny_runs):
     """The same SAC job on a local Ray instance gives the in-process run's result."""
     config = baseline.from_args(_parse(_tiny_argv("sac", 0)))
-    out = run_sweep(baseline.run_job, config.runs, backend="ray", workers=1)
+    out = run_jobs(baseline.run_job, config.runs, backend="ray", workers=1)
     assert out[0].ok, out[0].error
     ref = read_json(tiny_runs["sac"] / "results.json")
     assert out[0].result["results"]["final"]["J"] == ref["final"]["J"]
