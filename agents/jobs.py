@@ -8,8 +8,10 @@ and knows nothing of what it computes:
 * ``backend="local"`` (default): a ``ProcessPoolExecutor`` of ``spawn``-ed interpreters (one
   BLAS/torch thread each); ``workers=1`` runs the jobs in this process, one after the other.
 * ``backend="ray"``: the same jobs as Ray tasks (``pip install 'brachiation-ilqgld[ray]'``);
-  ``ray_address=None`` starts a local Ray instance of ``workers`` CPUs, ``"auto"`` or
-  ``"host:6379"`` / ``"ray://host:10001"`` joins an existing cluster.
+  ``ray_address=None`` starts a local Ray instance of ``workers`` CPUs (its workers import
+  from this process's ``sys.path``, as spawned workers do), ``"auto"`` or ``"host:6379"`` /
+  ``"ray://host:10001"`` joins an existing cluster (whose workers must import the package
+  and the job's function: install it there).
 
 Outcomes come back in job order whatever the backend, the worker count or the order in which
 jobs finish; ``on_done(i, outcome)`` is called in this process as each job finishes (progress
@@ -185,7 +187,12 @@ def _run_ray(
     started = False
     if not ray.is_initialized():
         if address is None:
-            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+            # a local instance imports what this process imports (as spawned workers do)
+            path = os.pathsep.join(p for p in sys.path if p)
+            ray.init(
+                num_cpus=workers, include_dashboard=False, log_to_driver=False,
+                runtime_env={"env_vars": {"PYTHONPATH": path}},
+            )  # fmt: skip
         else:
             ray.init(address=address, log_to_driver=False)
         started = True

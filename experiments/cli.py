@@ -46,7 +46,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import NoReturn
 
-from . import baseline, compare, demo, learn, plan, reproduce
+from . import baseline, compare, demo, learn, plan, reproduce, robustness
 from .options import draw_seed, seed_arg
 from .records import OutputFolderError, run_folder
 
@@ -60,6 +60,7 @@ COMMANDS: dict[str, ModuleType] = {
     "reproduce": reproduce,
     "baseline": baseline,
     "compare": compare,
+    "robustness": robustness,
 }
 
 #: Exit code of a user mistake (argparse's convention).

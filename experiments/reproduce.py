@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.brachiation.learning import LearningSettings
+from agents.brachiation.learning import LearningSettings, quick_settings
 from agents.jobs import JobOutcome, check_backend, run_jobs
 from brachiation_env.constants import DEFAULT_MASS_CHANGE
 from brachiation_env.hybrid import GRASP_TOLERANCE
@@ -160,10 +160,7 @@ class ReproduceConfig:
         """The ``learn`` run of an experiment."""
         s = LearningSettings()
         if exp.budget in ("quick", "quick-sweep"):
-            s = dataclasses.replace(
-                s, loop=dataclasses.replace(s.loop, n_pretrain=1, n_noisy=2, max_episodes=2),
-                pretrain_passes=3, episode_passes=2, min_episodes_by_kind=(),
-            )  # fmt: skip
+            s = quick_settings(s)
         if exp.budget in ("sweep", "quick-sweep"):
             # recovered = within ε_T: stop at the first such episode
             s = dataclasses.replace(

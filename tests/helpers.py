@@ -23,6 +23,7 @@ __all__ = [
     "true_swing_rollouts",
     "swing_residual_lwpr",
     "Pendulum",
+    "GraspAtController",
 ]
 
 #: Input scales of z = (x; u) of the brachiator for LWPR's ``norm_in`` (SPEC §10's per-input
@@ -180,3 +181,46 @@ class Pendulum:
     def f_u(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """``(N, 2, 1)``."""
         return self.linearize(x, u)[2]
+
+
+class GraspAtController:
+    """A user-registered robustness controller (module level: worker processes import it).
+
+    Holds the command that keeps the start's servos where they are and commands the grasp
+    after ``steps`` steps: it never reaches the bar, so every episode fails, cheaply and
+    deterministically (what the benchmark's plumbing tests need).
+    """
+
+    name = "grasp_at"
+    learns = False
+
+    def __init__(self, steps: int = 20) -> None:
+        self.steps = int(steps)
+
+    def prepare(self, task, plant, seed):
+        from agents.brachiation.controllers import Prepared
+
+        return Prepared(_GraspAtPolicy(self.steps), 0, {"steps": self.steps})
+
+
+class _GraspAtPolicy:
+    def __init__(self, steps: int) -> None:
+        self.steps = steps
+
+    def run_episode(self, env, seed, options):
+        from agents.brachiation.controllers import EpisodeOutcome
+        from agents.brachiation.problem import hold_command
+
+        base = env.unwrapped
+        obs, info = env.reset(seed=seed, options=options)
+        box = base.params.box
+        u = hold_command(obs[:8], box.low, box.high)
+        J, grasps = 0.0, []
+        for k in range(self.steps):
+            obs, r, term, trunc, info = env.step(base.command_to_action(u, k == self.steps - 1))
+            J -= float(r)
+            if "grasp_distance" in info:
+                grasps.append(float(info["grasp_distance"]))
+            if term or trunc:
+                break
+        return EpisodeOutcome(grasps, False, J, k + 1)

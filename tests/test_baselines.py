@@ -21,10 +21,10 @@ pytest.importorskip("yaml")
 
 import brachiation_env
 from agents.baselines.evaluate import load_agent
-from agents.jobs import ray_available, run_jobs
 from agents.baselines.tasks import GRASP_TOLERANCE_M, PAPER_BARS, make_task_env, task_spec
 from agents.baselines.train import load_hyperparams
 from agents.baselines.wrappers import PotentialShaping
+from agents.jobs import ray_available, run_jobs
 from experiments import baseline
 from experiments.cli import main as cli_main
 from experiments.records import read_json

@@ -362,6 +362,20 @@ class LearningSettings:
             raise ValueError(f"trust_scales must be 8 finite scales > 0, got {self.trust_scales!r}")
 
 
+def quick_settings(settings: LearningSettings | None = None) -> LearningSettings:
+    """The reduced budget of the quick runs (``reproduce --quick``, ``robustness --quick``).
+
+    One artificial target × 2 noisy runs of pre-training (3 passes over its data), at most 2
+    iLQG-LD episodes (2 passes each), no minimum number of episodes per kind: minutes become
+    seconds, at the price of the error reached (a smoke test of the recipe, not its result).
+    """
+    s = settings or LearningSettings()
+    loop = dataclasses.replace(s.loop, n_pretrain=1, n_noisy=2, max_episodes=2)
+    return dataclasses.replace(
+        s, loop=loop, pretrain_passes=3, episode_passes=2, min_episodes_by_kind=()
+    )
+
+
 def _sub_params(
     params: BrachiatorParams, phase: int, bars: Sequence[float], task: TaskSettings
 ) -> BrachiatorParams:

@@ -1,0 +1,288 @@
+"""The robustness benchmark: scoring by hand, the grid, the jobs, resume, backends, the CLI.
+
+References: the scores of :mod:`agents.benchmark` are checked against cases computed by hand
+(double_pendulum's rules: fraction of successes; noise criteria by the > 50 % rule per
+level); the grid against its documented ranges (docs/robustness.md).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from helpers import GraspAtController
+
+from agents.benchmark import CriterionScore, criterion_score, failing_levels, score_records
+from agents.brachiation import controllers as C
+from agents.brachiation.robustness import (
+    MODEL_PARAMETERS,
+    REPEATED,
+    criteria,
+    episode_seed,
+    run_job,
+)
+from agents.jobs import ray_available, run_jobs
+from brachiation_env.plant import Plant
+from experiments import robustness as R
+from experiments.cli import main
+
+# ---- scoring (hand-computed) --------------------------------------------------------------
+
+
+def test_plain_score_is_the_fraction_of_successes():
+    s = criterion_score([(0.75, True), (1.0, True), (1.25, False), (1.25, True)], repeated=False)
+    assert s == CriterionScore(0.75, 4, 3)
+
+
+def test_repeated_score_needs_more_than_half_per_level():
+    """5 of 10 does not pass a level, 6 of 10 does: levels passed 1 of 2."""
+    pairs = [(1e-3, i < 6) for i in range(10)] + [(2e-3, i < 5) for i in range(10)]
+    assert criterion_score(pairs, repeated=True) == CriterionScore(0.5, 20, 2)
+    with pytest.raises(ValueError, match="at least one"):
+        criterion_score([], repeated=True)
+
+
+def test_overall_is_the_mean_of_the_criteria_and_strict_key():
+    recs = [
+        {"controller": "a", "criterion": "model", "level": 1.0, "success": True, "s5": False},
+        {"controller": "a", "criterion": "model", "level": 1.1, "success": False, "s5": False},
+        {"controller": "a", "criterion": "delay", "level": 0, "success": True, "s5": True},
+        {"controller": "b", "criterion": "delay", "level": 0, "success": False, "s5": False},
+    ]
+    s = score_records(recs)
+    assert s["a"]["model"].score == 0.5 and s["a"]["delay"].score == 1.0
+    assert s["a"]["overall"] == pytest.approx(0.75) and s["b"]["overall"] == 0.0
+    strict = score_records(recs, success_key="s5")
+    assert strict["a"]["overall"] == pytest.approx(0.5)
+    assert failing_levels(recs, "a", "model") == [(None, 1.1)]
+
+
+# ---- the grid -----------------------------------------------------------------------------
+
+
+def test_grid_counts_and_ranges():
+    full = criteria(quick=False)
+    model = [p for p in full if p.criterion == "model"]
+    assert len(MODEL_PARAMETERS) == 14 and len(model) == 16 * 5
+    assert sorted({p.level for p in model if p.parameter == "link1.mass"}) == [
+        0.75, 0.875, 1.0, 1.125, 1.25,
+    ]  # fmt: skip
+    assert max(p.level for p in model if p.parameter == "link2.coulomb") == 0.05
+    noise = [p for p in full if p.criterion in REPEATED]
+    assert len(noise) == 10 and all(len(p.episodes) == 10 for p in noise)
+    assert [p.level for p in full if p.criterion == "delay"] == [0, 1, 2, 3, 4]
+    assert min(p.level for p in full if p.criterion == "servo response") == 0.5
+    assert [len(p.episodes) for p in full if p.criterion == "perturbations"] == [20]
+    assert [p.criterion for p in full].count("drift") == 1
+    quick = criteria(quick=True)
+    assert len([p for p in quick if p.criterion == "model"]) == 16 * 3
+    assert "drift" not in {p.criterion for p in quick}
+    assert "drift" not in {p.criterion for p in criteria(quick=False, learners=False)}
+    for p in full:  # every spec is a valid plant on the nominal model
+        Plant.from_spec({"base": "nominal", **p.spec})
+
+
+def test_servo_parameter_scales_one_entry():
+    p = next(q for q in criteria() if q.parameter == "servo2.bandwidth" and q.level == 0.75)
+    assert Plant.from_spec(p.spec).params.servo.bandwidth == pytest.approx((20.0, 18.75))
+
+
+def test_episode_seeds_depend_on_seed_and_repetition_only():
+    assert episode_seed(0, 3) == episode_seed(0, 3)
+    assert len({episode_seed(0, r) for r in range(10)}) == 10
+    assert episode_seed(0, 0) != episode_seed(1, 0)
+
+
+def test_equal_plants_are_one_job():
+    """The nominal point of every parameter (and delay 0, servo ×1) is one job."""
+    cfg = R.RobustnessConfig(controllers=("nominal",), quick=True, progress=False)
+    jobs, rows = R.plan_jobs(cfg)
+    nominal = json.dumps(Plant.from_spec({"base": "nominal"}).spec(), sort_keys=True)
+    shared = [k for _, p, k in rows if jobs[k].spec == nominal and p.criterion != "perturbations"]
+    assert len(shared) == 16 + 2 and len(set(shared)) == 1
+    assert len(jobs) == len({k for *_, k in rows})
+
+
+# ---- controllers --------------------------------------------------------------------------
+
+
+@pytest.fixture
+def registered():
+    C.register_controller("grasp_at", lambda arg: GraspAtController(int(arg or 20)))
+    yield
+    C.CONTROLLERS.pop("grasp_at", None)
+
+
+def test_make_controller_errors(tmp_path):
+    with pytest.raises(ValueError, match="unknown controller 'pid'"):
+        C.make_controller("pid")
+    with pytest.raises(ValueError, match="sb3:PATH"):
+        C.make_controller(f"sb3:{tmp_path}")
+    with pytest.raises(ValueError, match="identifier"):
+        C.register_controller("a b", lambda a: None)
+    with pytest.raises(TypeError, match="callable"):
+        C.register_controller("ab", 3)
+
+
+def test_nominal_controller_on_its_own_plant_meets_the_goal():
+    """The nominal law on the nominal plant: the plan's own miss (< 2 mm, docs/robustness.md)."""
+    job = R.RobustnessJob(
+        C.NominalController(), "brachiation-1",
+        json.dumps(Plant.from_spec({"base": "nominal"}).spec(), sort_keys=True),
+        ((episode_seed(0, 0), 0),), 0,
+    )  # fmt: skip
+    out = run_job(job)
+    (ep,) = out["episodes"]
+    assert ep["grasped"] and len(ep["grasp_distances_m"]) == 1
+    assert ep["grasp_distances_m"][0] < 0.002
+    assert ep["env_steps"] == 220 and out["train_env_steps"] == 0
+
+
+# ---- the run: end to end, resume, workers, backends ---------------------------------------
+
+
+def _tiny(monkeypatch, n: int = 4) -> None:
+    """A grid of the first ``n`` model plants and one noise level of 10 repetitions."""
+    grid = criteria(quick=True)
+    noise = next(p for p in grid if p.criterion == "sensor noise")
+    small = grid[:n] + [noise]
+    monkeypatch.setattr(R.RobustnessConfig, "grid", lambda self, ctrl: small)
+
+
+def _run(tmp_path: Path, name: str, **kw) -> dict:
+    cfg = R.RobustnessConfig(
+        controllers=("grasp_at",), quick=True, progress=False,
+        partial=tmp_path / f"{name}.partial", **kw,
+    )  # fmt: skip
+    out = tmp_path / name
+    out.mkdir()
+    return R.run(cfg, out)
+
+
+def test_tiny_grid_end_to_end(tmp_path, monkeypatch, registered):
+    _tiny(monkeypatch)
+    res = _run(tmp_path, "a", workers=1)
+    out = tmp_path / "a"
+    assert {"report.md", "results.json", "scores.png", "sweeps.png"} <= {
+        p.name for p in out.iterdir()
+    }
+    assert not (tmp_path / "a.partial").exists()  # removed once the report is written
+    assert len(res["runs"]) == 4 + 10
+    rec = res["runs"][0]
+    assert set(rec) >= {"controller", "criterion", "level", "plant_spec", "seed",
+                        "grasp_distances_m", "success", "J", "env_steps"}  # fmt: skip
+    assert rec["env_steps"] == 20 and not rec["success"]
+    assert res["scores"]["grasp_at"]["overall"] == 0.0
+    assert res["scores"]["grasp_at"]["sensor noise"] == {"score": 0.0, "runs": 10, "levels": 1}
+    assert "| grasp_at |" in (out / "report.md").read_text()
+
+
+def test_resume_redoes_only_unfinished_jobs(tmp_path, monkeypatch, registered):
+    _tiny(monkeypatch)
+    calls = {"n": 0}
+    real = R.run_job
+
+    def interrupted(job):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(job)
+
+    monkeypatch.setattr(R, "run_job", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        _run(tmp_path, "a", workers=1)
+    assert len(list((tmp_path / "a.partial" / "jobs").glob("*.json"))) == 2
+    calls["n"] = 10  # no more interruptions; count the jobs redone
+    shutil.rmtree(tmp_path / "a")
+    res = _run(tmp_path, "a", workers=1)
+    assert calls["n"] == 10 + 3  # 5 jobs, 2 kept
+    monkeypatch.setattr(R, "run_job", real)
+    ref = _run(tmp_path, "b", workers=1)
+    assert res["runs"] == ref["runs"]
+
+
+def test_partial_of_other_arguments_is_not_reused(tmp_path, monkeypatch, registered, capsys):
+    _tiny(monkeypatch)
+    part = tmp_path / "a.partial"
+    (part / "jobs").mkdir(parents=True)
+    (part / "config.json").write_text(json.dumps({"seed": 99}))
+    (part / "jobs" / "deadbeef.json").write_text("{")
+    _run(tmp_path, "a", workers=1)
+    assert "starting afresh" in capsys.readouterr().out
+
+
+def test_results_do_not_depend_on_worker_count(tmp_path, monkeypatch, registered):
+    """workers=1 (in process) and workers=2 (spawned) give the same records bit for bit."""
+    _tiny(monkeypatch, n=3)
+    a = _run(tmp_path, "a", workers=1)
+    b = _run(tmp_path, "b", workers=2)
+    assert a["runs"] == b["runs"] and a["scores"] == b["scores"]
+
+
+@pytest.mark.skipif(not ray_available(), reason="ray is not installed (the `ray` extra)")
+def test_ray_local_instance_matches_local(tmp_path, monkeypatch, registered):
+    _tiny(monkeypatch, n=2)
+    a = _run(tmp_path, "a", workers=1)
+    b = _run(tmp_path, "b", workers=2, backend="ray")
+    assert a["runs"] == b["runs"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.skipif(not ray_available(), reason="ray is not installed (the `ray` extra)")
+def test_ray_cluster_cli_matches_local_backend(tmp_path):
+    """``ray start --head`` in a subprocess, ``robustness --quick`` on it = the local backend."""
+    ray_bin = Path(sys.executable).with_name("ray")
+    port = _free_port()
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    start = [str(ray_bin), "start", "--head", f"--port={port}", "--num-cpus=2",
+             "--include-dashboard=false", "--disable-usage-stats"]  # fmt: skip
+    subprocess.run(start, check=True, env=env, capture_output=True, timeout=180)
+    try:
+        argv = ["robustness", "--quick", "--controllers", "nominal", "--seed", "3"]
+        assert main([*argv, "--out", str(tmp_path / "local"), "--workers", "2"]) == 0
+        assert main([*argv, "--out", str(tmp_path / "ray"), "--backend", "ray",
+                     "--ray-address", f"127.0.0.1:{port}"]) == 0  # fmt: skip
+    finally:
+        subprocess.run([str(ray_bin), "stop", "--force"], env=env, capture_output=True, timeout=120)
+    a = json.loads((tmp_path / "local" / "results.json").read_text())
+    b = json.loads((tmp_path / "ray" / "results.json").read_text())
+    assert a["runs"] == b["runs"] and a["scores"] == b["scores"]
+
+
+def test_run_jobs_on_done_sees_every_job_once():
+    seen = []
+    out = run_jobs(abs, [-1, -2, -3], workers=1, on_done=lambda i, o: seen.append((i, o.result)))
+    assert seen == [(0, 1), (1, 2), (2, 3)] and [o.result for o in out] == [1, 2, 3]
+
+
+# ---- CLI ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["--task", "walk"], "task must be one of"),
+        (["--controllers", "nominal,pid"], "unknown controller 'pid'"),
+        (["--controllers", "nominal,nominal"], "lists one twice"),
+        (["--controllers", ""], "at least one controller"),
+        (["--workers", "0"], "workers"),
+        (["--ray-address", "auto"], "needs --backend ray"),
+    ],
+)
+def test_cli_refuses_bad_options_before_work(tmp_path, capsys, argv, match):
+    out = tmp_path / "out"
+    assert main(["robustness", *argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert match in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
