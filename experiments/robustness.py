@@ -34,7 +34,13 @@ from pathlib import Path
 from typing import Any
 
 from agents.benchmark import CriterionScore, failing_levels, score_records
-from agents.brachiation.controllers import TASKS, Controller, ILQGLDController, make_controller
+from agents.brachiation.controllers import (
+    TASKS,
+    Controller,
+    ILQGLDController,
+    OracleController,
+    make_controller,
+)
 from agents.brachiation.learning import quick_settings
 from agents.brachiation.robustness import (
     CRITERIA,
@@ -101,15 +107,22 @@ class RobustnessConfig:
         check_backend(self.backend, self.ray_address)
 
     def controller_objects(self) -> list[Controller]:
-        """The controllers, built (``quick``: iLQG-LD on :func:`quick_settings`' budget)."""
+        """The controllers, built.
+
+        ``quick``: iLQG-LD on :func:`quick_settings`' budget, the oracle warm-started from the
+        nominal optimum (one solve per plant instead of a multi-start).
+        """
         out = [make_controller(c) for c in self.controllers]
-        if self.quick:
-            out = [
-                dataclasses.replace(c, settings=quick_settings())
-                if isinstance(c, ILQGLDController) else c
-                for c in out
-            ]  # fmt: skip
-        return out
+        if not self.quick:
+            return out
+        quick: list[Controller] = []
+        for c in out:
+            if isinstance(c, ILQGLDController):
+                c = dataclasses.replace(c, settings=quick_settings())
+            elif isinstance(c, OracleController):
+                c = dataclasses.replace(c, warm=True)
+            quick.append(c)
+        return quick
 
     def grid(self, controller: Controller) -> list[ScoredPlant]:
         """The scored plants of ``controller`` (drift: learners on a lone phase only)."""

@@ -426,3 +426,24 @@ def test_learn_row_counts_only_episodes_aimed_at_the_bar():
     assert row["steps_to_first_success"] == 880.0
     assert row["first_success_episodes"] == [4]
     assert row["true_plant_steps"] == [880]
+
+
+# --- the robustness benchmark's sb3 controller ------------------------------------------------
+
+
+def test_sb3_controller_replays_the_saved_agent(tiny_runs):
+    """``sb3:PATH`` on the plant the agent was saved with gives its own evaluation's J."""
+    from agents.brachiation.controllers import TASKS, make_controller
+    from brachiation_env.plant import Plant
+
+    path = tiny_runs["sac"]
+    ctrl = make_controller(f"sb3:{path}")
+    task = TASKS["brachiation-1"]
+    plant = Plant.from_spec({"base": "true"})
+    prepared = ctrl.prepare(task, plant, 0)
+    out = prepared.policy.run_episode(task.make_env(plant), 0, task.reset_options(0))
+    ref = load_agent(path).evaluate(1)
+    assert out.J == pytest.approx(ref.J, rel=1e-9)
+    assert out.env_steps == ref.env_steps and out.grasped == bool(ref.success_rate)
+    with pytest.raises(ValueError, match="not 'swing-up'"):
+        ctrl.prepare(TASKS["swing-up"], plant, 0)

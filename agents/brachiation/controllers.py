@@ -14,6 +14,8 @@ Built in (:data:`CONTROLLERS`):
   paper's starting point); planned once per task and process.
 * ``oracle``: the same planner on the plant's own rigid-body model (with its delay line, if
   any): the ceiling of a model-based controller. Noise, pulses and drift are in no model.
+  ``OracleController(warm=True)`` (``robustness --quick``) re-solves the nominal optimum on the
+  plant's model instead (one iLQR solve, no multi-start).
 * ``ilqgld``: :class:`agents.brachiation.learning.ILQGLDAgent` learns on the plant within the
   recipe's episode budget, then its best feedback law runs the scored episodes (on a drifting
   plant: it learns through episode ``drift_episodes`` and the law planned last runs).
@@ -179,8 +181,8 @@ def _rigid(plant: Plant) -> Plant:
     return dataclasses.replace(plant.at_episode(0), drift=())
 
 
-def _model_law(task: BenchmarkTask, plant: Plant) -> tuple[FeedbackPlan, float]:
-    """The multi-start iLQR optimum on ``plant``'s model (with its delay line) and its J."""
+def _model_law(task: BenchmarkTask, plant: Plant) -> tuple[FeedbackPlan, float, Any]:
+    """The multi-start iLQR optimum on ``plant``'s model (with its delay line): law, J, result."""
     from agents.brachiation.learning import oracle_plan
     from agents.brachiation.planning import PlannerSettings, plan_multi, with_delay
 
@@ -193,11 +195,11 @@ def _model_law(task: BenchmarkTask, plant: Plant) -> tuple[FeedbackPlan, float]:
         if plant.delay_steps:
             plan = with_delay(plan, plant.delay_steps)
         res = plan.result
-    return FeedbackPlan.from_result(res), float(res.cost)
+    return FeedbackPlan.from_result(res), float(res.cost), res
 
 
 @functools.lru_cache(maxsize=8)
-def _nominal_law(task: BenchmarkTask) -> tuple[FeedbackPlan, float]:
+def _nominal_law(task: BenchmarkTask) -> tuple[FeedbackPlan, float, Any]:
     return _model_law(task, Plant.from_spec({"base": "nominal"}))
 
 
@@ -208,18 +210,43 @@ class NominalController(Controller):
 
     def prepare(self, task: BenchmarkTask, plant: Plant, seed: int) -> Prepared:
         """The nominal plan (the plant is not looked at)."""
-        law, cost = _nominal_law(task)
+        law, cost, _ = _nominal_law(task)
         return Prepared(LawPolicy(law), 0, {"planned_J": cost})
 
 
-class OracleController(Controller):
-    """iLQR on the plant's own rigid-body model (and delay line): the ceiling."""
+def _warm_law(task: BenchmarkTask, plant: Plant) -> tuple[FeedbackPlan, float]:
+    """The nominal optimum re-solved on ``plant``'s model (one iLQR solve, not a multi-start)."""
+    from agents.brachiation.learning import LearningSettings
+    from agents.brachiation.planning import Plan, with_delay
+    from agents.brachiation.problem import TaskSettings, phase_problem
+    from agents.control.ilqr import solve
 
-    name = "oracle"
+    if len(task.phases) > 1:
+        return _model_law(task, plant)[:2]
+    ilqr = LearningSettings().ilqr
+    nominal = _nominal_law(task)[2]
+    prob = phase_problem(plant.params, task.start_phase, task.bars, TaskSettings())
+    res = solve(prob, nominal, ilqr)
+    if plant.delay_steps:
+        res = with_delay(Plan(prob, res), plant.delay_steps, ilqr).result
+    return FeedbackPlan.from_result(res), float(res.cost)
+
+
+@dataclass
+class OracleController(Controller):
+    """iLQR on the plant's own rigid-body model (and delay line): the ceiling.
+
+    Attributes:
+        warm: Re-solve the nominal optimum on the plant's model (one solve; ``--quick``)
+            instead of the multi-start on it.
+    """
+
+    warm: bool = False
+    name: str = "oracle"
 
     def prepare(self, task: BenchmarkTask, plant: Plant, seed: int) -> Prepared:
         """The plan on ``plant``'s model (a drifting plant: its episode-0 value)."""
-        law, cost = _model_law(task, _rigid(plant))
+        law, cost = (_warm_law if self.warm else _model_law)(task, _rigid(plant))[:2]
         return Prepared(LawPolicy(law), 0, {"planned_J": cost})
 
 
@@ -256,7 +283,7 @@ class ILQGLDController(Controller):
         if multi:
             assert agent.movement_result is not None
             law = FeedbackPlan.from_result(agent.movement_result.best.result)
-            info = {"movement_episodes": len(agent.movement_result.episodes)}
+            info: dict[str, Any] = {"movement_episodes": len(agent.movement_result.episodes)}
         else:
             j = task.start_phase
             law = agent.laws[j]
@@ -296,24 +323,36 @@ class ILQGLDController(Controller):
         )
 
 
-@dataclass
 class _SB3Policy:
-    """A saved SB3 agent on its own task env (helpers and frozen ``VecNormalize``)."""
+    """A saved SB3 agent on its own task env (helpers and frozen ``VecNormalize``).
 
-    path: str
+    The agent is loaded at the first episode and its env built once per plant.
+    """
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+        self._loaded: Any = None
+        self._venv: Any = None
+        self._plant: Any = None
+
+    def _env_for(self, plant: Plant) -> Any:
+        from agents.baselines.evaluate import load_agent, make_vec_env
+
+        if self._loaded is None:
+            self._loaded = load_agent(self.path)
+        if self._venv is None or self._plant != plant:
+            if self._venv is not None:
+                self._venv.close()
+            spec = dataclasses.replace(self._loaded.spec, model="true", plant=plant.spec())
+            self._venv, self._plant = make_vec_env(spec, 1), plant
+        return self._venv
 
     def run_episode(self, env: Any, seed: int, options: dict[str, Any]) -> EpisodeOutcome:
         """One deterministic episode; ``env`` gives the plant (the agent's wrappers go around)."""
         from stable_baselines3.common.vec_env import VecNormalize
 
-        from agents.baselines.evaluate import load_agent, make_vec_env
-
-        loaded = load_agent(self.path)
-        spec = dataclasses.replace(loaded.spec, model="true", plant=env.unwrapped.plant.spec())
-        venv = make_vec_env(spec, 1)
-        norm = None
-        if isinstance(loaded.env, VecNormalize):
-            norm = loaded.env
+        venv = self._env_for(env.unwrapped.plant)
+        norm = self._loaded.env if isinstance(self._loaded.env, VecNormalize) else None
         venv.seed(seed)
         venv.set_options({k: v for k, v in options.items() if k != "phase"})
         obs = venv.reset()
@@ -321,11 +360,11 @@ class _SB3Policy:
         J, steps, ok = 0.0, 0, False
         while True:
             o = norm.normalize_obs(obs) if norm is not None else obs
-            action, _ = loaded.model.predict(o, deterministic=True)
+            action, _ = self._loaded.model.predict(o, deterministic=True)
             obs, reward, done, infos = venv.step(action)
             info = infos[0]
             steps += 1
-            J -= float(reward[0]) if norm is None else float(venv.get_original_reward()[0])
+            J -= float(reward[0])  # the helpers' reward; the Monitor's return replaces it below
             if "grasp_distance" in info:
                 grasps.append(float(info["grasp_distance"]))
             if done[0]:
@@ -333,7 +372,6 @@ class _SB3Policy:
                 if "episode" in info:
                     J = -float(info["episode"]["r"])
                 break
-        venv.close()
         return EpisodeOutcome(grasps, ok, _finite(J), steps)
 
 

@@ -113,6 +113,7 @@ def criteria(quick: bool = False, learners: bool = True) -> list[ScoredPlant]:
     out: list[ScoredPlant] = []
     for label, key, entry in MODEL_PARAMETERS:
         for f in _factors(quick):
+            spec: dict[str, Any]
             if entry is None:
                 spec = {key: float(_NOMINAL[key]) * f}
             else:
@@ -182,9 +183,12 @@ class RobustnessJob:
     @property
     def key(self) -> str:
         """A stable name of the job (controller, task, plant, episodes, seed)."""
+        import dataclasses
         import hashlib
 
-        text = json.dumps([self.controller.name, self.task, self.spec, self.episodes, self.seed])
+        c = self.controller  # a dataclass controller: its settings are part of its identity
+        ident = repr(c) if dataclasses.is_dataclass(c) else getattr(c, "name", type(c).__name__)
+        text = json.dumps([ident, self.task, self.spec, self.episodes, self.seed])
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
