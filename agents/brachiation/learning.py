@@ -1006,37 +1006,109 @@ class ILQGLDAgent:
 
     @classmethod
     def load(cls, path: str | Path, env: Any = None) -> ILQGLDAgent:
-        """Read a directory written by :meth:`save`."""
+        """Read a directory written by :meth:`save`, checking every file before use.
+
+        ``agent.json`` (phases: distinct task phases of the bars; bars: increasing positive
+        intervals; seed and counts: non-negative ints; settings: what the dataclasses accept),
+        the LWPR models (:meth:`LWPR.load`'s checks) and the laws (real, finite, shapes
+        consistent with each other, the state of the phase's model, the box of the env).
+
+        Raises:
+            ArtifactError: (a ``ValueError``) naming the file, the entry and what was expected.
+        """
+        from agents.artifacts import ArtifactError, NpzReader, read_json_file
+
         path = Path(path)
-        meta = json.loads((path / "agent.json").read_text())
-        s = dict(meta["settings"])
-        s.pop("ilqr", None)  # solver settings: the defaults (not round-tripped)
-        loop = ILQGLDSettings(**{k: _tuples(v) for k, v in s.pop("loop").items()})
-        s = {k: _tuples(v) for k, v in s.items()}
+        if not path.is_dir():
+            raise ArtifactError(f"agent folder {str(path)!r} does not exist or is not a folder")
+        meta_file = path / "agent.json"
+        meta = read_json_file(meta_file, "agent file")
+        where = f"agent file {str(meta_file)!r}"
+        bars = _checked_bars(meta.get("bars"), where)
+        n_task = len(task_phases(bars))
+        phases = meta.get("phases")
+        if (
+            not isinstance(phases, list) or not phases
+            or not all(isinstance(j, int) and not isinstance(j, bool) for j in phases)
+            or not all(0 <= j < n_task for j in phases) or len(set(phases)) != len(phases)
+        ):  # fmt: skip
+            raise ArtifactError(
+                f"{where}: 'phases' must be distinct ints in [0, {n_task - 1}], got {phases!r}"
+            )
+        for key in ("seed", "num_timesteps"):
+            v = meta.get(key)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ArtifactError(f"{where}: {key!r} must be an int >= 0, got {v!r}")
+        try:
+            s = dict(meta["settings"])
+            s.pop("ilqr", None)  # solver settings: the defaults (not round-tripped)
+            loop = ILQGLDSettings(**{k: _tuples(v) for k, v in s.pop("loop").items()})
+            s = {k: _tuples(v) for k, v in s.items()}
+            settings = LearningSettings(loop=loop, **s)
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            raise ArtifactError(f"{where}: 'settings' are not valid settings: {e}") from None
         agent = cls(
-            env, meta["phases"], LearningSettings(loop=loop, **s), seed=meta["seed"],
+            env, phases, settings, seed=meta["seed"],
             movement=MovementSettings() if meta.get("movement") else None,
         )  # fmt: skip
-        agent.bars = tuple(meta["bars"])
+        agent.bars = bars
         agent.num_timesteps = int(meta["num_timesteps"])
+        box = nominal_params().box
         for j in agent.phases:
             f = path / f"lwpr_phase{j}.npz"
             if f.exists():
                 parts = [LWPR.load(f)]
                 while (g := f.with_name(f"{f.stem}.part{len(parts)}{f.suffix}")).exists():
                     parts.append(LWPR.load(g))
-                agent.models[j] = (
-                    parts[0] if len(parts) == 1 else make_composite(
-                        j, agent.bars, agent.task, agent.settings, lwpr=parts
-                    ).residual
-                )  # fmt: skip
+                try:
+                    agent.models[j] = (
+                        parts[0] if len(parts) == 1 else make_composite(
+                            j, agent.bars, agent.task, agent.settings, lwpr=parts
+                        ).residual
+                    )  # fmt: skip
+                except ValueError as e:
+                    raise ArtifactError(
+                        f"LWPR models {str(f)!r} do not fit phase {j}: {e}"
+                    ) from None
             f = path / f"law_phase{j}.npz"
             if f.exists():
-                with np.load(f) as d:
-                    agent.laws[j] = FeedbackPlan(
-                        [d["x"]], [d["u"]], [d["L"]], d["dt"], d["u_min"], d["u_max"]
+                with NpzReader(f, "feedback law") as d:
+                    u = d.array("u", "f")
+                    if u.ndim != 2 or u.shape[0] < 1 or u.shape[1] != 2:
+                        raise ArtifactError(f"feedback law {str(f)!r}: 'u' must be (N >= 1, 2)")
+                    n = u.shape[0]
+                    x = d.array("x", "f")
+                    if x.ndim != 2 or x.shape[0] != n + 1 or x.shape[1] < 8 or x.shape[1] % 2:
+                        raise ArtifactError(
+                            f"feedback law {str(f)!r}: 'x' must be ({n + 1}, 8 + 2h), got {x.shape}"
+                        )
+                    L = d.array("L", "f", (n, 2, x.shape[1]))
+                    dt = d.array("dt", "f", (1,))
+                    lo, hi = d.array("u_min", "f", (2,)), d.array("u_max", "f", (2,))
+                if (
+                    not (dt[0] > 0 and np.all(lo <= hi))
+                    or np.any(lo < box.low - 1e-9)
+                    or np.any(hi > box.high + 1e-9)
+                ):
+                    raise ArtifactError(
+                        f"feedback law {str(f)!r}: dt must be > 0 and u_min <= u_max inside the "
+                        f"command box {box.low.tolist()}..{box.high.tolist()}"
                     )
+                agent.laws[j] = FeedbackPlan([x], [u], [L], dt, lo, hi)
         return agent
+
+
+def _checked_bars(bars: Any, where: str) -> tuple[float, ...]:
+    """``bars`` of an agent file: a non-empty list of finite positive floats."""
+    from agents.artifacts import ArtifactError
+
+    ok = isinstance(bars, list) and 0 < len(bars) <= 64 and all(
+        isinstance(b, (int, float)) and not isinstance(b, bool) and math.isfinite(b) and b > 0
+        for b in bars
+    )  # fmt: skip
+    if not ok:
+        raise ArtifactError(f"{where}: 'bars' must be finite positive numbers, got {bars!r}")
+    return tuple(float(b) for b in bars)
 
 
 def _tuples(v: Any) -> Any:

@@ -168,6 +168,48 @@ def _real_array(name: str, value: Any) -> Array:
 # ------------------------------------------------------------------------------------------
 # the model
 # ------------------------------------------------------------------------------------------
+
+#: Bounds of a model file's declared sizes (a file claiming more is refused unread).
+_MAX_DIM = 1000
+_MAX_RFS = 1_000_000
+
+
+def _check_metric(D: np.ndarray, where: str) -> None:
+    """Every ``D[k]`` symmetric positive definite (what the kernels' distances rely on)."""
+    if D.size and not np.allclose(D, np.swapaxes(D, -1, -2), rtol=1e-10, atol=1e-12):
+        raise _artifact_error(f"{where}: a distance metric D is not symmetric")
+    for k in range(D.shape[0]):
+        try:
+            np.linalg.cholesky(D[k])
+        except np.linalg.LinAlgError:
+            raise _artifact_error(
+                f"{where}: distance metric D of receptive field {k} is not positive definite"
+            ) from None
+
+
+def _check_rfs(model: LWPR, d: int, K: int, where: str) -> None:
+    """The per-field invariants of output ``d``'s ``K`` receptive fields."""
+    ints = dict(zip(model._RF_INT_FIELDS, np.moveaxis(model._rf_int[d, :K], -1, 0), strict=True))
+    n_reg = ints["nReg"]
+    if np.any((n_reg < 1) | (n_reg > model.n_in)):
+        raise _artifact_error(f"{where}: nReg must be in [1, {model.n_in}], got {n_reg.tolist()}")
+    for flag in ("trustworthy", "full", "slope_ok"):
+        if np.any((ints[flag] != 0) & (ints[flag] != 1)):
+            raise _artifact_error(f"{where}: {flag} must be 0 or 1")
+    vec = dict(zip(model._RF_VEC_FIELDS, np.moveaxis(model._rf_vec[d, :K], -2, 0), strict=True))
+    for name in ("var_x", "sum_w", "n_data"):
+        if np.any(vec[name] < 0):
+            raise _artifact_error(f"{where}: {name} must be >= 0")
+    i_D = model._RF_MAT_FIELDS.index("D")
+    _check_metric(model._rf_mat[d, :K, i_D], where)
+
+
+def _artifact_error(msg: str) -> ValueError:
+    from agents.artifacts import ArtifactError
+
+    return ArtifactError(msg)
+
+
 class LWPR:
     """Incremental LWPR model with ``n_in`` inputs and ``n_out`` outputs.
 
@@ -629,52 +671,77 @@ class LWPR:
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> LWPR:
-        """Read a model written by :meth:`save`.
+        """Read a model written by :meth:`save`, checking every member first.
+
+        Every member is checked (:class:`agents.artifacts.NpzReader`: declared sizes bounded,
+        no pickles, real dtypes, exact shapes from ``n_in``/``n_out``/``num_rfs``, finite) and
+        so are the invariants the compiled kernels rely on: ``1 ≤ nReg ≤ n_in``, flags 0/1,
+        variances ≥ 0, every distance metric D symmetric positive definite. Nothing reaches a
+        kernel unchecked.
 
         Raises:
-            ValueError: Not an LWPR file or an unsupported format version.
+            ArtifactError: (a ``ValueError``) naming the file, the member and what was expected.
         """
-        with np.load(path, allow_pickle=False) as f:
-            if "format" not in f or str(f["format"]) != _FORMAT_TAG:
-                raise ValueError(f"{os.fspath(path)!r} is not an {_FORMAT_TAG} file")
-            version = int(f["format_version"])
+        from agents.artifacts import ArtifactError, NpzReader
+
+        with NpzReader(path, "LWPR model") as f:
+            where = f"LWPR model {os.fspath(path)!r}"
+            if "format" not in f or f.scalar("format", "U") != _FORMAT_TAG:
+                raise ArtifactError(f"{where} is not an {_FORMAT_TAG} file (member 'format')")
+            version = f.scalar("format_version", "i")
             if version != FORMAT_VERSION:
-                raise ValueError(
-                    f"unsupported format_version {version}; this code reads {FORMAT_VERSION}"
+                raise ArtifactError(
+                    f"{where}: unsupported format_version {version}; this code reads "
+                    f"{FORMAT_VERSION}"
                 )
-            n_in, n_out = int(f["n_in"]), int(f["n_out"])
+            n_in = f.scalar("n_in", "i", 1, _MAX_DIM)
+            n_out = f.scalar("n_out", "i", 1, _MAX_DIM)
             hp: dict[str, Any] = {}
+            shapes = {"init_alpha": (n_in, n_in), "norm_in": (n_in,), "norm_out": (n_out,)}
             for name in cls.HYPERPARAMETERS:
                 if name == "init_D":
                     continue  # restored verbatim below, together with init_M
-                v = f[f"hp.{name}"]
+                key = f"hp.{name}"
                 if name == "kernel":
-                    hp[name] = str(v)
+                    hp[name] = f.scalar(key, "U")
                 elif name in ("meta", "diag_only", "update_D"):
-                    hp[name] = bool(v)
-                elif v.ndim == 0:
-                    hp[name] = float(v)
+                    hp[name] = bool(f.scalar(key, "b", 0, 1))
+                elif name in shapes:
+                    hp[name] = f.array(key, "f", shapes[name])
                 else:
-                    hp[name] = v
-            model = cls(n_in, n_out, **hp)
-            model._hp["init_M"] = f["init_M"].copy()  # exactly as saved
-            model._hp["init_D"] = f["hp.init_D"].copy()
+                    hp[name] = f.scalar(key, "f")
+            try:
+                model = cls(n_in, n_out, **hp)
+            except (TypeError, ValueError) as e:
+                raise ArtifactError(f"{where}: a hyperparameter is out of range: {e}") from None
+            init_M = f.array("init_M", "f", (n_in, n_in))
+            init_D = f.array("hp.init_D", "f", (n_in, n_in))
+            _check_metric(init_D[None], f"{where}, member 'hp.init_D'")
+            model._hp["init_M"] = init_M.copy()  # exactly as saved
+            model._hp["init_D"] = init_D.copy()
             model._hp_vec = None
-            model._n_data[:] = f["n_data"]
-            model._stats[0] = f["mean_x"]
-            model._stats[1] = f["var_x"]
-            K = [int(f[f"sub{d}.num_rfs"]) for d in range(n_out)]
+            model._n_data[:] = f.array("n_data", "i", model._n_data.shape)
+            mean_x = f.array("mean_x", "f", (n_in,))
+            var_x = f.array("var_x", "f", (n_in,))
+            if np.any(model._n_data < 0) or np.any(var_x < 0):
+                raise ArtifactError(f"{where}: n_data and var_x must be >= 0")
+            model._stats[0] = mean_x
+            model._stats[1] = var_x
+            K = [f.scalar(f"sub{d}.num_rfs", "i", 0, _MAX_RFS) for d in range(n_out)]
             cap = _MIN_CAPACITY
             while cap < max(K):
                 cap *= 2
             model._allocate(cap)
+            dims = {"mat": (n_in, n_in), "vec": (n_in,), "scal": (), "int": ()}
             for d in range(n_out):
                 p = f"sub{d}."
                 model._num_rfs[d] = K[d]
-                model._n_pruned[d] = int(f[p + "n_pruned"])
-                for arr, fields in model._rf_tables():
+                model._n_pruned[d] = f.scalar(p + "n_pruned", "i", 0)
+                for (arr, fields), dim in zip(model._rf_tables(), dims.values(), strict=True):
+                    kind = "i" if arr.dtype.kind == "i" else "f"
                     for i, name in enumerate(fields):
-                        arr[d, : K[d], i] = f[p + name]
+                        arr[d, : K[d], i] = f.array(p + name, kind, (K[d], *dim))
+                _check_rfs(model, d, K[d], f"{where}, output {d}")
         model._tables = None  # (also reset by _allocate; the arrays were written after it)
         return model
 

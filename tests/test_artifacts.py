@@ -1,0 +1,271 @@
+"""Every kind of corrupt file the loaders meet: one clear error, no crash, no hang, bounded memory.
+
+The corruptions are those a crafted or damaged file carries (truncated, empty, not a zip,
+missing member, pickled object member, complex dtype, broadcastable mis-shapes, NaN/inf,
+negative and huge counts, projections beyond the inputs, a metric that is not positive
+definite, a zip bomb); each must give an :class:`agents.artifacts.ArtifactError` (a
+``ValueError``) naming the file and what was wrong, before any compiled kernel sees the data.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents.artifacts import ArtifactError, NpzReader, read_json_file
+from agents.learning.lwpr import LWPR
+
+# ---- a real model and a rewriter ----------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def model_file(tmp_path_factory) -> Path:
+    """An LWPR model (3 inputs, 2 outputs, 300 updates, seed 0) saved by ``LWPR.save``."""
+    rng = np.random.default_rng(0)
+    m = LWPR(3, 2, init_D=np.eye(3) * 5)
+    X = rng.normal(size=(300, 3))
+    Y = np.c_[np.sin(X[:, 0]), X[:, 1] * X[:, 2]]
+    for x, y in zip(X, Y, strict=True):
+        m.update(x, y)
+    path = tmp_path_factory.mktemp("lwpr") / "model.npz"
+    m.save(path)
+    return path
+
+
+def _members(path: Path) -> dict[str, np.ndarray]:
+    with np.load(path, allow_pickle=False) as f:
+        return {k: f[k] for k in f.files}
+
+
+def _rewrite(src: Path, dst: Path, **changes: object) -> Path:
+    """``src`` with members replaced (a value), removed (``None``) or added."""
+    arrays = _members(src)
+    for k, v in changes.items():
+        k = k.replace("__", ".")
+        if v is None:
+            arrays.pop(k)
+        else:
+            arrays[k] = v  # type: ignore[assignment]
+    with open(dst, "wb") as fh:
+        np.savez(fh, **arrays)
+    return dst
+
+
+def test_round_trip_is_exact(model_file):
+    m = LWPR.load(model_file)
+    x = np.array([0.1, -0.2, 0.3])
+    assert m.num_rfs.tolist() == [int(v) for v in m.num_rfs]
+    LWPR.load(model_file).predict(x)  # the kernels accept what the checks accept
+    assert np.array_equal(m.predict(x), LWPR.load(model_file).predict(x))
+
+
+def _nreg(path: Path, value: int) -> np.ndarray:
+    a = _members(path)["sub0.nReg"].copy()
+    a[0] = value
+    return a
+
+
+def _field(path: Path, name: str, index: tuple, value: float) -> np.ndarray:
+    a = _members(path)[name].astype(float).copy()
+    a[index] = value
+    return a
+
+
+CASES = {
+    "projections beyond the inputs (the segfault)": (
+        lambda p: {"sub0__nReg": _nreg(p, 10**6)}, "nReg must be in"),
+    "zero projections": (lambda p: {"sub0__nReg": _nreg(p, 0)}, "nReg must be in"),
+    "NaN centre": (lambda p: {"sub0__c": _field(p, "sub0.c", (0, 0), np.nan)}, "finite"),
+    "infinite slope": (lambda p: {"sub1__slope": _field(p, "sub1.slope", (2, 1), np.inf)}, "finite"),
+    "metric not positive definite": (
+        lambda p: {"sub0__D": _field(p, "sub0.D", (0, 0, 0), -1.0)}, "positive definite"),
+    "metric not symmetric": (
+        lambda p: {"sub0__D": _field(p, "sub0.D", (0, 0, 1), 3.0)}, "not symmetric"),
+    "negative count": (lambda p: {"sub0__num_rfs": np.array(-1)}, "must be in"),
+    "count of 10**12": (lambda p: {"sub0__num_rfs": np.array(10**12)}, "must be in"),
+    "count above the arrays": (lambda p: {"sub0__num_rfs": np.array(52)}, "shape"),
+    "broadcastable mis-shape": (lambda p: {"sub0__c": _members(p)["sub0.c"][:1]}, "shape"),
+    "complex dtype": (
+        lambda p: {"sub0__U": _members(p)["sub0.U"].astype(complex)}, "real floats"),
+    "missing member": (lambda p: {"sub1__P": None}, "missing"),
+    "flag not 0/1": (lambda p: {"sub0__full": _members(p)["sub0.full"] * 0 + 7}, "0 or 1"),
+    "negative variance": (
+        lambda p: {"var_x": _members(p)["var_x"] * 0 - 1.0}, ">= 0"),
+    "bad hyperparameter": (lambda p: {"hp__w_gen": np.array(-3.0)}, "hyperparameter"),
+    "text where a number is": (lambda p: {"n_in": np.array("abc")}, "integers"),
+    "not an LWPR file": (lambda p: {"format": np.array("something")}, "is not an"),
+    "other format version": (lambda p: {"format_version": np.array(99)}, "format_version"),
+    "huge declared dimension": (lambda p: {"n_in": np.array(10**9)}, "must be in"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_corrupt_member_is_refused(model_file, tmp_path, case):
+    make, match = CASES[case]
+    bad = _rewrite(model_file, tmp_path / "bad.npz", **make(model_file))
+    with pytest.raises(ArtifactError, match=match) as err:
+        LWPR.load(bad)
+    assert str(bad) in str(err.value)
+
+
+def test_pickled_object_member_is_refused_without_running_it(model_file, tmp_path):
+    arrays = _members(model_file)
+    arrays["sub0.c"] = np.array([object()], dtype=object)
+    bad = tmp_path / "pickle.npz"
+    with open(bad, "wb") as fh:
+        np.savez(fh, **arrays)  # allow_pickle on save: an object member holds a pickle
+    with pytest.raises(ArtifactError, match="cannot be read"):
+        LWPR.load(bad)
+
+
+@pytest.mark.parametrize("how", ["truncated", "empty", "not a zip", "missing", "folder"])
+def test_damaged_files_are_refused(model_file, tmp_path, how):
+    path = tmp_path / "m.npz"
+    data = model_file.read_bytes()
+    if how == "truncated":
+        path.write_bytes(data[: len(data) // 2])
+    elif how == "empty":
+        path.write_bytes(b"")
+    elif how == "not a zip":
+        path.write_text("hello")
+    elif how == "folder":
+        path.mkdir()
+    with pytest.raises(ArtifactError):
+        LWPR.load(path)
+
+
+def test_zip_bomb_is_refused_before_inflating(tmp_path):
+    """A member declaring 300 MB (compressed to a few hundred kB) is refused unread."""
+    bomb = tmp_path / "bomb.npz"
+    header = io.BytesIO()
+    n = 300 * 2**20 // 8
+    np.lib.format.write_array_header_1_0(
+        header, {"descr": "<f8", "fortran_order": False, "shape": (n,)}
+    )
+    chunk = bytes(2**20)
+    with zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as z:
+        with z.open("format.npy", "w", force_zip64=True) as fh:
+            fh.write(header.getvalue())
+            for _ in range(300):
+                fh.write(chunk)
+    assert bomb.stat().st_size < 2 * 2**20
+    with pytest.raises(ArtifactError, match="declares"):
+        LWPR.load(bomb)
+
+
+def test_non_npy_member_is_refused(tmp_path):
+    path = tmp_path / "x.npz"
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("payload.pkl", b"cos\nsystem\n(S'echo hi'\ntR.")
+    with pytest.raises(ArtifactError, match="not .npy"):
+        NpzReader(path)
+
+
+def test_read_json_file_errors(tmp_path):
+    p = tmp_path / "a.json"
+    p.write_text("{")
+    with pytest.raises(ArtifactError, match="not valid JSON"):
+        read_json_file(p)
+    p.write_text("[1]")
+    with pytest.raises(ArtifactError, match="JSON dict"):
+        read_json_file(p)
+    with pytest.raises(ArtifactError, match="does not exist"):
+        read_json_file(tmp_path / "none.json")
+
+
+# ---- the agent folder ---------------------------------------------------------------------
+
+
+@pytest.fixture
+def agent_dir(tmp_path, model_file) -> Path:
+    """An agent folder: a phase-1 LWPR model and a feedback law (16-dim state, zero gains)."""
+    import gymnasium as gym
+
+    import brachiation_env  # noqa: F401
+    from agents.brachiation.learning import ILQGLDAgent
+    from agents.control.feedback import FeedbackPlan
+    from brachiation_env.constants import ENV_ID
+
+    env = gym.make(ENV_ID)
+    agent = ILQGLDAgent(env, (1,))
+    agent.models[1] = LWPR.load(model_file)
+    box = env.unwrapped.params.box
+    n = 5
+    agent.laws[1] = FeedbackPlan(
+        [np.zeros((n + 1, 16))], [np.zeros((n, 2)) + box.high / 2], [np.zeros((n, 2, 16))],
+        [0.01], box.low, box.high,
+    )  # fmt: skip
+    agent.save(tmp_path / "agent")
+    return tmp_path / "agent"
+
+
+def test_agent_round_trip(agent_dir):
+    from agents.brachiation.learning import ILQGLDAgent
+
+    a = ILQGLDAgent.load(agent_dir)
+    assert a.phases == (1,) and a.laws[1].u[0].shape == (5, 2)
+
+
+def _edit_meta(folder: Path, **changes: object) -> None:
+    meta = json.loads((folder / "agent.json").read_text())
+    meta.update(changes)
+    (folder / "agent.json").write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        ({"phases": [1.7]}, "'phases' must be"),
+        ({"phases": [7]}, "'phases' must be"),
+        ({"phases": []}, "'phases' must be"),
+        ({"bars": "abc"}, "'bars' must be"),
+        ({"bars": [0.4, None]}, "'bars' must be"),
+        ({"seed": -1}, "'seed' must be"),
+        ({"num_timesteps": "x"}, "'num_timesteps' must be"),
+        ({"settings": {"loop": {"n_pretrain": -5}}}, "'settings'"),
+        ({"settings": 3}, "'settings'"),
+    ],
+)
+def test_agent_meta_is_checked(agent_dir, change, match):
+    from agents.brachiation.learning import ILQGLDAgent
+
+    _edit_meta(agent_dir, **change)
+    with pytest.raises(ArtifactError, match=match):
+        ILQGLDAgent.load(agent_dir)
+
+
+def test_agent_meta_nan_bars_and_malformed_json(agent_dir):
+    from agents.brachiation.learning import ILQGLDAgent
+
+    text = (agent_dir / "agent.json").read_text().replace('"bars": [', '"bars": [NaN, ', 1)
+    (agent_dir / "agent.json").write_text(text)
+    with pytest.raises(ArtifactError, match="'bars' must be"):
+        ILQGLDAgent.load(agent_dir)
+    (agent_dir / "agent.json").write_text("{")
+    with pytest.raises(ArtifactError, match="not valid JSON"):
+        ILQGLDAgent.load(agent_dir)
+
+
+@pytest.mark.parametrize(
+    "member, value, match",
+    [
+        ("L", np.zeros((5, 2, 8)), "shape"),
+        ("x", np.zeros((3, 16)), "'x' must be"),
+        ("u", np.full((5, 2), np.nan), "finite"),
+        ("dt", np.array([-0.01]), "dt must be > 0"),
+        ("u_max", np.array([9.0, 9.0]), "command box"),
+        ("u", np.zeros((5, 2), dtype=complex), "real floats"),
+    ],
+)
+def test_agent_law_is_checked(agent_dir, member, value, match):
+    from agents.brachiation.learning import ILQGLDAgent
+
+    law = agent_dir / "law_phase1.npz"
+    _rewrite(law, law, **{member: value})
+    with pytest.raises(ArtifactError, match=match):
+        ILQGLDAgent.load(agent_dir)
