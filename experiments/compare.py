@@ -28,10 +28,11 @@ from typing import Any
 
 import numpy as np
 
+from agents.artifacts import read_json_file
 from brachiation_env.hybrid import GRASP_TOLERANCE
 
-from .options import check_seed
-from .records import read_json, write_json
+from .options import check_inputs_apart, check_seed
+from .records import write_json
 
 __all__ = ["HELP", "CompareConfig", "add_arguments", "from_args", "run", "collect_rows"]
 
@@ -67,6 +68,18 @@ class CompareConfig:
         if not (self.runs or self.plan or self.learn or self.run_plan):
             raise ValueError("nothing to compare: give --runs, --plan, --learn or --run-plan")
         check_seed(self.seed)
+        check_inputs_apart(None, self._inputs())
+        for name, (what, ok) in _FOLDER_KINDS.items():
+            for d in getattr(self, name):
+                recs = _records((d,))
+                if not any(ok(r) for r in recs):
+                    found = sorted({_kind_of(r) for r in recs}) or ["no results.json"]
+                    raise ValueError(
+                        f"--{name} {d!r} holds no {what} record (found: {', '.join(found)})"
+                    )
+
+    def _inputs(self) -> dict[str, list[str]]:
+        return {f"--{n}": list(getattr(self, n)) for n in ("runs", "plan", "learn")}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -82,20 +95,51 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def from_args(args: argparse.Namespace) -> CompareConfig:
-    """The config of the parsed arguments (``ValueError`` if invalid)."""
-    return CompareConfig(
+    """The config of the parsed arguments (``ValueError`` if invalid, e.g. ``--out`` an input)."""
+    config = CompareConfig(
         tuple(args.runs), tuple(args.plan), tuple(args.learn), args.run_plan, args.seed
     )
+    check_inputs_apart(getattr(args, "out", None), config._inputs())
+    return config
 
 
 # --- reading records --------------------------------------------------------------------------
 
 
+def _is_plan(r: dict[str, Any]) -> bool:
+    return "phases" in r and isinstance(r.get("config"), dict) and "plan_model" in r["config"]
+
+
+def _is_learn(r: dict[str, Any]) -> bool:
+    return isinstance(r.get("episodes"), list) and bool(_learn_episodes(r))
+
+
+#: Option → (what its folders must hold, the test of a record).
+_FOLDER_KINDS: dict[str, tuple[str, Any]] = {
+    "runs": ("`brachiation baseline`", lambda r: r.get("kind") == "baseline"),
+    "plan": ("`brachiation plan`", _is_plan),
+    "learn": ("`brachiation learn`", _is_learn),
+}
+
+
+def _kind_of(r: dict[str, Any]) -> str:
+    if isinstance(r.get("kind"), str):
+        return f"a {r['kind']!r} record"
+    if _is_plan(r):
+        return "a plan record"
+    return "a learn record" if _is_learn(r) else "an unknown record"
+
+
 def _records(folders: tuple[str, ...] | list[Path], kind: str | None = None) -> list[dict]:
+    """Every ``results.json`` below the folders (``kind``: only records of that kind).
+
+    Raises:
+        ValueError: A malformed ``results.json`` (naming it).
+    """
     out = []
     for d in folders:
         for path in sorted(Path(d).rglob("results.json")):
-            rec = read_json(path)
+            rec = read_json_file(path, "results file")
             if kind is None or rec.get("kind") == kind:
                 rec["_path"] = str(path.parent)
                 out.append(rec)

@@ -35,6 +35,8 @@ __all__ = [
     "BRACHIATION_TASKS",
     "split_task",
     "warn_deprecated_task",
+    "add_backend_arguments",
+    "check_inputs_apart",
 ]
 
 #: The lone brachiations by name, the one spelling of a task across the commands.
@@ -170,3 +172,37 @@ def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
         help="Ray cluster to join, e.g. auto or HOST:6379 (default: start a local one); "
         "needs --backend ray",
     )  # fmt: skip
+
+
+def check_inputs_apart(out: str | None, inputs: dict[str, list[str]]) -> None:
+    """Inputs are never outputs: no input folder twice, nested in another, or overlapping ``out``.
+
+    Args:
+        out: The run's ``--out`` (``None``: only the inputs among themselves).
+        inputs: Option name (e.g. ``"--runs"``) → the folders given to it.
+
+    Raises:
+        ValueError: ``--out`` is, contains or lies inside an input (``--overwrite`` would
+            destroy it), or one folder is given twice or inside another (it would count twice).
+    """
+    from pathlib import Path
+
+    flat = [(opt, Path(d).resolve()) for opt, ds in inputs.items() for d in ds]
+    for i, (oa, a) in enumerate(flat):
+        for ob, b in flat[i + 1 :]:
+            if a == b:
+                raise ValueError(f"{oa} and {ob} both name {str(a)!r}; give each folder once")
+            if a in b.parents or b in a.parents:
+                inner, outer = (b, a) if a in b.parents else (a, b)
+                raise ValueError(
+                    f"{str(inner)!r} lies inside {str(outer)!r} (both inputs): it would count twice"
+                )
+    if out is None:
+        return
+    o = Path(out).resolve()
+    for opt, a in flat:
+        if o == a or a in o.parents or o in a.parents:
+            rel = "is" if o == a else ("lies inside" if a in o.parents else "contains")
+            raise ValueError(
+                f"--out {str(out)!r} {rel} the {opt} input {str(a)!r}; write the output elsewhere"
+            )

@@ -50,7 +50,7 @@ from brachiation_env.hybrid import GRASP_TOLERANCE
 
 from .learn import LearnConfig, run_learn
 from .options import add_backend_arguments, check_positive_int
-from .records import read_json
+from .records import read_json, write_json
 
 __all__ = [
     "HELP",
@@ -127,6 +127,7 @@ class ReproduceConfig:
         partial: Where finished experiments survive an interruption (default: the output).
         backend: Job runner backend (:mod:`agents.jobs`): ``"local"`` or ``"ray"``.
         ray_address: Ray cluster to join (``None``: a local Ray instance).
+        fresh: Discard a partial folder of another run instead of refusing it (``--overwrite``).
     """
 
     quick: bool = False
@@ -136,12 +137,48 @@ class ReproduceConfig:
     partial: Path | None = None
     backend: str = "local"
     ray_address: str | None = None
+    fresh: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
         check_positive_int("workers", self.workers, optional=True)
         check_backend(self.backend, self.ray_address)
+
+    def identity(self) -> dict[str, Any]:
+        """What a resumed partial folder must match: seed, quick/full, package version."""
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            v = version("brachiation-ilqgld")
+        except PackageNotFoundError:  # a source tree without an install
+            v = "unknown"
+        return {"seed": self.seed, "quick": self.quick, "version": v}
+
+    def check_partial(self) -> None:
+        """Refuse a partial folder left by another run (seed, quick, version) unless ``fresh``.
+
+        Raises:
+            ValueError: The partial folder is a file, or holds another run's experiments.
+        """
+        p = self.partial
+        if p is None or not (p.exists() or p.is_symlink()):
+            return
+        if not p.is_dir():
+            raise ValueError(f"{str(p)!r} (the resume folder of --out) exists and is not a folder")
+        if self.fresh:
+            return
+        meta = p / "reproduce.json"
+        try:
+            old = read_json(meta)
+        except (OSError, ValueError):
+            old = None
+        if old != self.identity():
+            have = "no record of its run" if old is None else f"{old}"
+            raise ValueError(
+                f"{str(p)!r} holds experiments of another run ({have}; this run: "
+                f"{self.identity()}); pass --overwrite to start afresh"
+            )
 
     @property
     def experiments(self) -> tuple[Experiment, ...]:
@@ -189,11 +226,13 @@ def from_args(args: argparse.Namespace) -> ReproduceConfig:
     out = Path(getattr(args, "out", None) or "runs/reproduce")
     workers = getattr(args, "workers", None)
     check_positive_int("--workers", workers, optional=True)
-    return ReproduceConfig(
+    config = ReproduceConfig(
         quick=bool(args.quick), seed=args.seed, workers=workers,
         partial=out.with_name(out.name + ".partial"), backend=args.backend,
-        ray_address=args.ray_address,
+        ray_address=args.ray_address, fresh=bool(getattr(args, "overwrite", False)),
     )  # fmt: skip
+    config.check_partial()
+    return config
 
 
 def _run_one(job: tuple[ReproduceConfig, Experiment, Path]) -> str:
@@ -247,9 +286,19 @@ def run(config: ReproduceConfig, out: Path) -> dict[str, Any]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     partial = out if config.partial is None else Path(config.partial)
+    config.check_partial()
+    if config.fresh and partial != out and partial.exists():
+        shutil.rmtree(partial)
     partial.mkdir(parents=True, exist_ok=True)
+    if partial != out:
+        write_json(partial / "reproduce.json", config.identity())
     exps = config.experiments
-    pending = [e for e in exps if not (partial / e.name / "results.json").exists()]
+    pending = [e for e in exps if not _finished(partial / e.name)]
+    for e in exps:
+        if e not in pending or not (partial / e.name).exists():
+            continue
+        print(f"reproduce: {e.name} in {str(partial)!r} is incomplete or corrupt; redoing it")
+        shutil.rmtree(partial / e.name)
     _run_all(config, pending, partial)
     results: dict[str, dict[str, Any]] = {}
     for e in exps:
@@ -265,6 +314,14 @@ def run(config: ReproduceConfig, out: Path) -> dict[str, Any]:
     if partial != out:
         shutil.rmtree(partial, ignore_errors=True)
     return results
+
+
+def _finished(folder: Path) -> bool:
+    """An experiment folder whose ``results.json`` reads back as a record."""
+    try:
+        return isinstance(read_json(folder / "results.json"), dict)
+    except (OSError, ValueError):
+        return False
 
 
 # ---- the range sweep --------------------------------------------------------------------

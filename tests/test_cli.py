@@ -449,3 +449,92 @@ def test_one_task_spelling_and_the_deprecated_one(capsys):
         "--task brachiation [--phase N] is deprecated; use --task brachiation-N"
         in capsys.readouterr().err
     )
+
+
+# --- inputs are never outputs (compare) -------------------------------------------------------
+
+
+def _fake_run(folder, record):
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "results.json").write_text(json.dumps(record))
+    return str(folder)
+
+
+@pytest.mark.parametrize(
+    "case, match",
+    [
+        ("out is an input", "is the --runs input"),
+        ("out inside an input", "lies inside the --runs input"),
+        ("out contains an input", "contains the --runs input"),
+        ("same folder twice", "give each folder once"),
+        ("folder and its child", "would count twice"),
+        ("plan folder as --runs", "holds no `brachiation baseline` record"),
+        ("baseline folder as --learn", "holds no `brachiation learn` record"),
+        ("empty folder", "no results.json"),
+        ("malformed results.json", "not valid JSON"),
+    ],
+)
+def test_compare_refuses_bad_inputs_before_work(tmp_path, capsys, case, match):
+    runs = _fake_run(tmp_path / "rl", {"kind": "baseline"})
+    plan = _fake_run(tmp_path / "plan", {"phases": [], "config": {"plan_model": "nominal"}})
+    out = str(tmp_path / "cmp")
+    argv = {
+        "out is an input": ["--runs", runs, "--out", runs, "--overwrite"],
+        "out inside an input": ["--runs", runs, "--out", f"{runs}/sub"],
+        "out contains an input": ["--runs", runs, "--out", str(tmp_path)],
+        "same folder twice": ["--runs", runs, runs, "--out", out],
+        "folder and its child": ["--runs", str(tmp_path), runs, "--out", out],
+        "plan folder as --runs": ["--runs", plan, "--out", out],
+        "baseline folder as --learn": ["--learn", runs, "--out", out],
+        "empty folder": ["--runs", str(Path(runs).parent / "empty"), "--out", out],
+        "malformed results.json": ["--runs", runs, "--out", out],
+    }[case]
+    if case == "empty folder":
+        (tmp_path / "empty").mkdir()
+    if case == "malformed results.json":
+        (tmp_path / "rl" / "results.json").write_text("{")
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    assert main(["compare", *argv]) == 2
+    err = capsys.readouterr().err
+    assert match in err and len(err.strip().splitlines()) == 1
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before  # nothing written or lost
+
+
+# --- reproduce resumes only what matches ------------------------------------------------------
+
+
+def _partial(tmp_path, identity):
+    part = tmp_path / "rep.partial"
+    (part / "brachiation-1").mkdir(parents=True)
+    (part / "brachiation-1" / "results.json").write_text("{}")
+    if identity is not None:
+        (part / "reproduce.json").write_text(json.dumps(identity))
+    return part
+
+
+@pytest.mark.parametrize("identity", [None, {"seed": 1, "quick": True}, "quick-vs-full"])
+def test_reproduce_refuses_another_runs_partial(tmp_path, capsys, identity):
+    from experiments.reproduce import ReproduceConfig
+
+    if identity == "quick-vs-full":
+        identity = ReproduceConfig(quick=False, seed=0).identity()
+    _partial(tmp_path, identity)
+    argv = ["reproduce", "--quick", "--seed", "0", "--out", str(tmp_path / "rep")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "holds experiments of another run" in err and "--overwrite" in err
+    assert (tmp_path / "rep.partial" / "brachiation-1" / "results.json").exists()  # kept
+
+
+def test_reproduce_partial_checks(tmp_path, capsys):
+    from experiments.reproduce import ReproduceConfig, _finished
+
+    part = _partial(tmp_path, ReproduceConfig(quick=True, seed=0).identity())
+    ReproduceConfig(quick=True, seed=0, partial=part).check_partial()  # the same run: resumed
+    ReproduceConfig(quick=True, seed=5, partial=part, fresh=True).check_partial()  # --overwrite
+    (part / "brachiation-1" / "results.json").write_text('{"trunc')
+    assert not _finished(part / "brachiation-1")  # a corrupt result is redone
+    shutil_file = tmp_path / "file.partial"
+    shutil_file.write_text("x")
+    with pytest.raises(ValueError, match="is not a folder"):
+        ReproduceConfig(quick=True, partial=shutil_file).check_partial()

@@ -249,6 +249,9 @@ def test_reproduce_quick_report_and_resume(tmp_path):
     import shutil
 
     shutil.copytree(out, tmp_path / "rep.partial")
+    from experiments.records import write_json
+
+    write_json(tmp_path / "rep.partial" / "reproduce.json", cfg.identity())  # as the run left it
     stamp = (tmp_path / "rep.partial" / "brachiation-1" / "results.json").read_text()
     shutil.rmtree(out)
     res2 = run(cfg, out)  # resumes: reuses the finished experiment instead of re-running it
