@@ -32,19 +32,30 @@ A run
 Errors
     Every user mistake (bad option value, invalid config, unusable ``--out``) prints one line
     ``brachiation <command>: error: <message>`` on stderr and returns exit code 2 before any
-    work, creating nothing. Ctrl-C returns 130. Other exceptions are bugs and propagate with
-    their traceback.
+    work, creating nothing. Ctrl-C returns 130 and SIGTERM 143, after the run's worker
+    processes are stopped and ``--out`` is left as it was. A full disk or a read-only file
+    system met during the run is one line ``cannot write ...`` and exit code 1. Other
+    exceptions are bugs and propagate with their traceback.
+
+Faults
+    ``--out`` is locked (``<out>.lock`` with the pid) for the run: a second run into the same
+    folder is refused up front; a lock left by a killed run is taken over and the temporary
+    folders it left are removed. ``--out`` may not be the working folder, above it, or a mount
+    point, and an existing ``--out`` must be renameable (probed before the work).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import errno
+import signal
 import sys
 from collections.abc import Sequence
 from contextlib import ExitStack
 from pathlib import Path
 from types import ModuleType
-from typing import NoReturn
+from typing import Any, NoReturn
 
 from . import baseline, compare, demo, learn, plan, reproduce, robustness
 from .options import draw_seed, seed_arg
@@ -67,6 +78,27 @@ COMMANDS: dict[str, ModuleType] = {
 EXIT_USAGE = 2
 #: Exit code after Ctrl-C (128 + SIGINT).
 EXIT_INTERRUPTED = 130
+#: Exit code after SIGTERM (128 + SIGTERM).
+EXIT_TERMINATED = 143
+#: Exit code of a fault of the machine (a full disk, a read-only file system).
+EXIT_FAULT = 1
+_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM}
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the run is so that it unwinds as after Ctrl-C."""
+
+
+def _terminate_as_interrupt() -> Any:
+    """Make SIGTERM unwind the run like Ctrl-C (workers stopped, ``--out`` untouched)."""
+
+    def handler(signum: int, frame: object) -> None:
+        raise Terminated
+
+    try:
+        return signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread: leave SIGTERM as it is
+        return signal.getsignal(signal.SIGTERM)
 
 
 class UsageError(Exception):
@@ -138,6 +170,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as e:  # the config's validation (a TypeError would be a bug here)
         return _error(UsageError(prog, str(e)))
     out = Path(args.out)
+    previous = _terminate_as_interrupt()
     try:
         with ExitStack() as stack:
             try:
@@ -146,11 +179,22 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return _error(UsageError(prog, str(e)))
             print(f"seed: {args.seed}")
             command.run(config, tmp)
-    except KeyboardInterrupt:
-        print(f"{prog}: interrupted; {str(out)!r} left as it was", file=sys.stderr)
-        return EXIT_INTERRUPTED
+    except KeyboardInterrupt as e:
+        how = "terminated" if isinstance(e, Terminated) else "interrupted"
+        print(f"{prog}: {how}; {str(out)!r} left as it was", file=sys.stderr)
+        return EXIT_TERMINATED if isinstance(e, Terminated) else EXIT_INTERRUPTED
     except OutputFolderError as e:  # --out was filled by someone else while the run worked
         return _error(UsageError(prog, str(e)))
+    except OSError as e:
+        if e.errno not in _WRITE_ERRNOS:
+            raise
+        where = f" ({e.filename})" if e.filename else ""
+        print(f"{prog}: error: cannot write{where}: {e.strerror}; {str(out)!r} left as it "
+              "was", file=sys.stderr)  # fmt: skip
+        return EXIT_FAULT
+    finally:
+        with contextlib.suppress(ValueError, TypeError):  # not the main thread / a C handler
+            signal.signal(signal.SIGTERM, previous)
     files = sorted(p.name for p in out.iterdir())
     print(f"wrote {out}: {', '.join(files)}")
     return 0

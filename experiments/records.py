@@ -89,6 +89,17 @@ def check_out(out: str | os.PathLike[str], overwrite: bool = False) -> Path:
     if not str(out).strip():
         raise OutputFolderError("--out must be a folder path, got an empty string")
     path = Path(out)
+    resolved = path.resolve()
+    cwd = Path.cwd().resolve()
+    if path.name in ("", ".", "..") or resolved == cwd or resolved in cwd.parents:
+        raise OutputFolderError(
+            f"--out {str(path)!r} is the working folder or above it; name a folder to write"
+        )
+    if resolved.exists() and os.path.ismount(resolved):
+        raise OutputFolderError(
+            f"--out {str(path)!r} is a mount point, which cannot be replaced by a rename; "
+            "name a folder inside it"
+        )
     if path.exists() or path.is_symlink():
         if not path.is_dir():
             raise OutputFolderError(f"--out {str(path)!r} exists and is not a folder")
@@ -156,22 +167,111 @@ def run_folder(out: str | os.PathLike[str], overwrite: bool = False) -> Iterator
         created = _make_parents(path.parent)
     except OSError as e:
         raise OutputFolderError(f"cannot create {str(path.parent)!r}: {e.strerror or e}") from e
-    tmp = _unique_sibling(path, "tmp")
     try:
-        tmp.mkdir()  # mode 0o777 & ~umask
-    except OSError as e:
-        _remove_empty(created)
-        raise OutputFolderError(f"cannot write to {str(path.parent)!r}: {e.strerror or e}") from e
-    try:
-        yield tmp
+        lock = _acquire_lock(path)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
         _remove_empty(created)
         raise
     try:
-        _commit(tmp, path, overwrite)
-    except OutputFolderError as e:  # the finished run is not thrown away
-        raise OutputFolderError(f"{e}; the finished run is in {str(tmp)!r}") from None
+        _probe_rename(path)
+        tmp = _unique_sibling(path, "tmp")
+        try:
+            tmp.mkdir()  # mode 0o777 & ~umask
+        except OSError as e:
+            raise OutputFolderError(
+                f"cannot write to {str(path.parent)!r}: {e.strerror or e}"
+            ) from e
+        try:
+            yield tmp
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        try:
+            _commit(tmp, path, overwrite)
+        except OutputFolderError as e:  # the finished run is not thrown away
+            raise OutputFolderError(f"{e}; the finished run is in {str(tmp)!r}") from None
+        except OSError as e:
+            raise OutputFolderError(
+                f"cannot rename the finished run into {str(path)!r}: {e.strerror or e}; "
+                f"it is in {str(tmp)!r}"
+            ) from None
+    except BaseException:
+        with contextlib.suppress(OSError):
+            lock.unlink()
+        _remove_empty(created)
+        raise
+    with contextlib.suppress(OSError):
+        lock.unlink()
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, someone else's
+        return True
+    return True
+
+
+def _acquire_lock(path: Path) -> Path:
+    """``<out>.lock`` holding this process's pid; a live owner's lock refuses the run.
+
+    A lock whose process is gone (a run killed with SIGKILL) is taken over, and the temporary
+    folders that run left beside ``out`` are removed (said once).
+    """
+    lock = path.with_name(f"{path.name}.lock")
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            try:
+                pid = int(lock.read_text().strip() or "0")
+            except (OSError, ValueError):
+                pid = 0
+            if pid > 0 and pid != os.getpid() and _pid_alive(pid):
+                raise OutputFolderError(
+                    f"another run (pid {pid}) is writing --out {str(path)!r}; wait for it or "
+                    f"remove {str(lock)!r} if that process is not one of ours"
+                ) from None
+            with contextlib.suppress(OSError):
+                lock.unlink()
+            continue
+        except OSError as e:
+            raise OutputFolderError(
+                f"cannot write to {str(path.parent)!r}: {e.strerror or e}"
+            ) from e
+        with os.fdopen(fd, "w") as fh:
+            fh.write(str(os.getpid()))
+        stale = sorted(path.parent.glob(f"{glob_escape(path.name)}.tmp-*"))
+        if stale:
+            print(f"removing {len(stale)} stale temporary folder(s) of an interrupted run: "
+                  + ", ".join(repr(str(p)) for p in stale))  # fmt: skip
+            for p in stale:
+                shutil.rmtree(p, ignore_errors=True)
+        return lock
+    raise OutputFolderError(f"cannot take the lock {str(lock)!r}")
+
+
+def glob_escape(name: str) -> str:
+    """``name`` with glob's special characters escaped."""
+    import glob
+
+    return glob.escape(name)
+
+
+def _probe_rename(path: Path) -> None:
+    """An existing ``out`` must be renameable (it is renamed aside at the end), else refuse now."""
+    if not (path.exists() and path.is_dir()) or path.is_symlink():
+        return
+    probe = _unique_sibling(path, "probe")
+    try:
+        os.rename(path, probe)
+    except OSError as e:
+        raise OutputFolderError(
+            f"--out {str(path)!r} cannot be replaced (renaming it fails: {e.strerror or e})"
+        ) from None
+    os.rename(probe, path)
 
 
 def _commit(tmp: Path, path: Path, overwrite: bool) -> None:

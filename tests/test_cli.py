@@ -185,7 +185,10 @@ def test_unwritable_location_is_a_user_mistake(workdir, capsys):
         pytest.skip("needs Linux sysfs")
     code, out, err = run_cli(capsys, "plan", "--out", "/sys/brachiation-test-run")
     assert code == 2 and out == ""
-    assert err == "brachiation plan: error: cannot write to '/sys': Operation not permitted\n"
+    assert err in (  # the lock file is the first thing made there (EACCES or EPERM)
+        "brachiation plan: error: cannot write to '/sys': Permission denied\n",
+        "brachiation plan: error: cannot write to '/sys': Operation not permitted\n",
+    )
 
 
 # ----------------------------------------------------------------------------- the contract
@@ -538,3 +541,67 @@ def test_reproduce_partial_checks(tmp_path, capsys):
     shutil_file.write_text("x")
     with pytest.raises(ValueError, match="is not a folder"):
         ReproduceConfig(quick=True, partial=shutil_file).check_partial()
+
+
+# --- faults: locks, stale folders, unrenameable targets, SIGTERM ------------------------------
+
+
+@pytest.mark.parametrize("out", [".", "..", "/", "/proc"])
+def test_out_that_cannot_be_renamed_is_refused_before_work(workdir, capsys, out):
+    code, stdout, err = run_cli(capsys, "plan", "--out", out, "--overwrite")
+    assert code == 2 and stdout == ""
+    assert "working folder or above it" in err or "mount point" in err
+
+
+def test_second_run_into_one_out_is_refused(workdir, capsys):
+    lock = Path("runs/x.lock")
+    lock.parent.mkdir(parents=True)
+    lock.write_text(str(os.getppid()))  # a live process that is not this one
+    code, _, err = run_cli(capsys, "plan", "--out", "runs/x")
+    assert code == 2 and "another run (pid" in err
+    assert lock.exists() and not Path("runs/x").exists()
+
+
+def test_stale_lock_and_temporary_folders_are_cleaned(workdir, capsys):
+    import subprocess
+
+    from experiments.records import run_folder
+
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    Path("runs").mkdir()
+    Path("runs/x.lock").write_text(str(dead.pid))
+    Path("runs/x.tmp-deadbeef").mkdir()
+    (Path("runs/x.tmp-deadbeef") / "half.json").write_text("{")
+    with run_folder("runs/x") as tmp:
+        (tmp / "a.txt").write_text("done")
+    assert "stale temporary folder" in capsys.readouterr().out
+    assert sorted(p.name for p in Path("runs").iterdir()) == ["x"]
+
+
+def test_sigterm_stops_the_workers_and_leaves_out(tmp_path):
+    """SIGTERM of the main process: exit 143, no worker alive a second later, no --out."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "r"
+    cmd = [sys.executable, "-m", "experiments", "robustness", "--quick", "--controllers",
+           "nominal,oracle", "--workers", "2", "--seed", "0", "--out", str(out)]  # fmt: skip
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    deadline = time.time() + 120
+    while time.time() < deadline and not list(tmp_path.glob("r.partial/jobs/*.json")):
+        time.sleep(0.5)  # until the workers have started and finished a job
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert "terminated" in err
+    time.sleep(1.0)
+    ps = subprocess.run(["ps", "-o", "pid=,stat=", "-g", str(proc.pid)], capture_output=True,
+                        text=True).stdout.split("\n")  # fmt: skip
+    alive = [line for line in ps if line.strip() and "Z" not in line.split()[1]]
+    assert alive == []  # nothing of the run's process group runs (an unreaped zombie may wait)
+    assert not out.exists() and not list(tmp_path.glob("r.tmp-*"))
+    assert not (tmp_path / "r.lock").exists()
