@@ -62,6 +62,8 @@ OBS_NAMES = (
     "bar_dy",  # next bar minus free gripper, y [m]
     "phase_fraction",  # phase index / max(1, number of phases - 1)
 )
+#: Upper bound of ``substeps`` (one ``step`` must return in bounded time).
+MAX_SUBSTEPS = 10_000
 #: Keyword arguments of :class:`BrachiationEnv` and their defaults (documented in the class).
 ENV_DEFAULTS: dict[str, Any] = {
     "plant": "true",
@@ -229,7 +231,7 @@ class BrachiationEnv(gym.Env):
     | bars | list/tuple/1-D array of reals | (0.40, 0.42, 0.46) | bar intervals [m] in (0, l1 + l2): swing-up target, then each brachiation |
     | dt | real | 0.01 | control interval [s] (zero-order hold), in (0, 0.1] |
     | integrator | str | "rk4" | plant integrator: "rk4" or "euler" |
-    | substeps | int | 2 | integrator substeps per control interval, >= 1 |
+    | substeps | int | 2 | integrator substeps per control interval, in [1, 10000] |
     | grasp | str | "commanded" | "commanded" (action[2] > 0) or "auto" (whenever within ε_T) |
     | reseat | bool | True | re-seat to the ideal posture at a successful grasp (footnote 6) |
     | damping | str | "per_link" | joint damping in the flipped model (SPEC §2.2): "per_link" or "per_joint" |
@@ -316,8 +318,11 @@ class BrachiationEnv(gym.Env):
             raise TypeError(
                 f"substeps must be an int >= 1, got {substeps!r} ({type(substeps).__name__})"
             )
-        if substeps < 1:
-            raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
+        if not 1 <= substeps <= MAX_SUBSTEPS:
+            raise ValueError(
+                f"substeps must be an integer in [1, {MAX_SUBSTEPS}] (one step must return), "
+                f"got {substeps!r}"
+            )
         self.substeps = int(substeps)
         self.grasp_mode = _choice("grasp", cfg["grasp"], GRASP_MODES)
         if not isinstance(cfg["reseat"], (bool, np.bool_)):
@@ -521,6 +526,8 @@ class BrachiationEnv(gym.Env):
         if options.get("state") is None:
             state = self.default_start_state(int(phase))
         else:
+            if np.iscomplexobj(options["state"]):
+                raise ValueError(f"options['state'] must be real, got {options['state']!r}")
             state = np.array(options["state"], dtype=np.float64)
             if state.shape != (N_X,) or not np.all(np.isfinite(state)):
                 raise ValueError(
@@ -614,6 +621,17 @@ class BrachiationEnv(gym.Env):
             _kernels.euler_step(x, u, packed, self.dt, self.substeps, new)
         return new
 
+    def _checked_action(self, action: Any) -> np.ndarray:
+        """``action`` as float64 of the action space's shape, real and finite (else ValueError)."""
+        if np.iscomplexobj(action):
+            raise ValueError(f"action must be real, got a complex array {action!r}")
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != self.action_space.shape:
+            raise ValueError(f"action must have shape {self.action_space.shape}, got {a.shape}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"action must be finite, got {action!r}")
+        return a
+
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Advance one control interval; see the class docstring for rewards and grasping.
 
@@ -627,11 +645,7 @@ class BrachiationEnv(gym.Env):
                 "step() called after the episode terminated with 'state bound' (the "
                 "integration diverged); call reset() first"
             )
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != self.action_space.shape:
-            raise ValueError(f"action must have shape {self.action_space.shape}, got {a.shape}")
-        if not np.isfinite(a).all():
-            raise ValueError(f"action must be finite, got {action!r}")
+        a = self._checked_action(action)
         u = self.action_to_command(a)
         params = self.subsystem_params
         x = self.state

@@ -21,7 +21,7 @@ from typing import Any
 
 from agents.baselines.evaluate import ALGO_NAMES, VEC_ENVS
 from agents.baselines.tasks import TASK_NAMES
-from agents.baselines.train import BaselineConfig
+from agents.baselines.train import BaselineConfig, check_hyperparams, load_hyperparams
 from agents.jobs import BACKENDS, check_backend, run_jobs
 from brachiation_env.constants import MODEL_NAMES
 
@@ -153,7 +153,11 @@ def _overrides(items: list[str]) -> dict[str, Any]:
         key, sep, value = item.partition("=")
         if not sep or not key:
             raise ValueError(f"--hyperparams entries must be KEY=VALUE, got {item!r}")
-        out[key] = yaml.safe_load(value)
+        try:
+            out[key] = yaml.safe_load(value)  # the safe loader: no tags, no objects
+        except yaml.YAMLError as e:
+            msg = " ".join(str(e).split())
+            raise ValueError(f"--hyperparams {item!r}: VALUE is not plain YAML ({msg})") from None
     return out
 
 
@@ -164,6 +168,11 @@ def from_args(args: argparse.Namespace) -> BaselineRun:
     runs = []
     for name in args.task:
         task, phase = split_task(name, args.phase)
+        if task != "brachiation" and phase is not None:
+            raise ValueError(f"--phase {phase} applies to a brachiation task, not to {name!r}")
+        for algo in args.algo:  # the hyperparameters as the run will see them, checked now
+            hp = load_hyperparams(algo, task, args.config)
+            check_hyperparams(algo, {**hp, **overrides})
         for algo in args.algo:
             for seed in seeds:
                 cfg = BaselineConfig(

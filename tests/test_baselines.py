@@ -447,3 +447,35 @@ def test_sb3_controller_replays_the_saved_agent(tiny_runs):
     assert out.env_steps == ref.env_steps and out.grasped == bool(ref.success_rate)
     with pytest.raises(ValueError, match="not 'swing-up'"):
         ctrl.prepare(TASKS["swing-up"], plant, 0)
+
+
+# --- every baseline option checked before work ------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["--n-eval-episodes", "0"], "n_eval_episodes must be an int >= 1"),
+        (["--mass-change", "nan"], "mass_change must be finite"),
+        (["--plant", "nominal", "--mass-change", "0.1"], "would be ignored"),
+        (["--hyperparams", "n_timesteps=abc"], "n_timesteps must be a number >= 1"),
+        (["--hyperparams", "batch_sizes=64"], "unknown sac hyperparameter"),
+        (["--hyperparams", "gamma=!!python/object:os.system x"], "not plain YAML"),
+        (["--hyperparams", "novalue"], "KEY=VALUE"),
+        (["--hyperparams", "learning_rate=lin_abc"], "lin_<number>"),
+        (["--config", "missing.yaml"], "is not a file"),
+        (["--config", "BAD_YAML"], "not readable YAML"),
+        (["--task", "swing-up", "--phase", "2"], "applies to a brachiation task"),
+        (["--ray-address", "auto"], "needs --backend ray"),
+    ],
+)
+def test_baseline_refuses_bad_options_before_work(tmp_path, capsys, argv, match):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("sac: [unclosed\n")
+    argv = [str(bad) if a == "BAD_YAML" else a for a in argv]
+    out = tmp_path / "out"
+    code = cli_main(["baseline", "--algo", "sac", *argv, "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert match in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()

@@ -1386,3 +1386,20 @@ def test_docstring_arguments_table_lists_every_keyword():
     table = doc[doc.index("## Arguments") : doc.index("## Version History")]
     rows = {line.split("|")[1].strip() for line in table.splitlines() if line.startswith("    | ")}
     assert set(ENV_DEFAULTS) <= rows, sorted(set(ENV_DEFAULTS) - rows)
+
+
+def test_substeps_are_bounded_and_complex_input_is_refused():
+    """``substeps=10**12`` would never return from ``step``: refused; complex input is not cast."""
+    import gymnasium as gym
+
+    from brachiation_env.constants import ENV_ID
+    from brachiation_env.env import MAX_SUBSTEPS
+
+    with pytest.raises(ValueError, match=r"substeps must be an integer in \[1, 10000\]"):
+        gym.make(ENV_ID, substeps=10**12)
+    env = gym.make(ENV_ID, substeps=MAX_SUBSTEPS)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action must be real"):
+        env.step(np.array([0.1 + 1j, 0.0, -1.0]))
+    with pytest.raises(ValueError, match="must be real"):
+        env.reset(options={"state": np.zeros(8, dtype=complex)})

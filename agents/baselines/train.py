@@ -48,6 +48,7 @@ __all__ = [
     "BaselineResult",
     "CurvePoint",
     "load_hyperparams",
+    "check_hyperparams",
     "config_path",
     "train",
     "package_versions",
@@ -115,6 +116,22 @@ class BaselineConfig:
             raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
         if self.plant is not None and (self.model != "true" or self.mass_change is not None):
             raise ValueError("a plant spec is the true plant: use model='true', no mass_change")
+        if self.mass_change is not None:
+            if self.model != "true":
+                raise ValueError(
+                    f"mass_change {self.mass_change!r} changes the true plant; with model "
+                    f"{self.model!r} it would be ignored"
+                )
+            from brachiation_env.params import true_params
+
+            true_params(self.mass_change)  # ValueError/TypeError naming the allowed range
+        n = self.n_eval_episodes
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"n_eval_episodes must be an int >= 1, got {n!r}")
+        if self.task != "brachiation" and self.phase != 1:
+            raise ValueError(
+                f"phase {self.phase!r} applies to a brachiation task, not to {self.task!r}"
+            )
         if self.from_nominal is not None and self.model != "true":
             raise ValueError("from_nominal fine-tunes on the true plant; use model='true'")
         if self.vec_env not in VEC_ENVS:
@@ -142,14 +159,93 @@ def config_path(task: TaskSpec | str) -> Path:
 
 
 def load_hyperparams(algo: str, task: str, path: str | Path | None = None) -> dict[str, Any]:
-    """The zoo-style hyperparameter entry of ``algo`` in a task's YAML (a fresh dict)."""
+    """The zoo-style hyperparameter entry of ``algo`` in a task's YAML (a fresh dict).
+
+    Read with YAML's safe loader (no tags, no objects).
+
+    Raises:
+        ValueError: A missing, unreadable or malformed file, or no entry for ``algo``.
+    """
     import yaml
 
     file = Path(path) if path is not None else config_path(task)
-    data = yaml.safe_load(file.read_text())
+    if not file.is_file():
+        raise ValueError(f"--config {str(file)!r} is not a file")
+    try:
+        data = yaml.safe_load(file.read_text())
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
+        msg = " ".join(str(e).split())
+        raise ValueError(f"--config {str(file)!r} is not readable YAML: {msg}") from None
     if not isinstance(data, dict) or algo not in data:
-        raise ValueError(f"{file} has no entry for {algo!r} (entries: {sorted(data or {})})")
+        entries = sorted(data) if isinstance(data, dict) else []
+        raise ValueError(f"{file} has no entry for {algo!r} (entries: {entries})")
+    if not isinstance(data[algo], dict):
+        raise ValueError(f"{file}: the entry {algo!r} must be a mapping, got {data[algo]!r}")
     return copy.deepcopy(data[algo])
+
+
+def check_hyperparams(algo: str, hp: dict[str, Any]) -> None:
+    """Refuse a zoo entry SB3 would reject only after the work started.
+
+    The zoo keys (``n_timesteps`` a number >= 1, ``n_envs`` an int >= 1, ``normalize`` a bool
+    or mapping, ``env_wrapper`` known wrappers, ``eval_freq`` an int >= 1), TD3's noise keys,
+    the schedules, and every other key against the algorithm's signature.
+
+    Raises:
+        ValueError: Naming the key, its value and what is allowed.
+    """
+    import inspect
+
+    from .evaluate import algo_class
+
+    def positive(key: str, integer: bool) -> None:
+        v = hp.get(key)
+        if v is None:
+            return
+        try:
+            num = float(v)
+        except (TypeError, ValueError):
+            num = math.nan
+        if (
+            isinstance(v, bool)
+            or not math.isfinite(num)
+            or num < 1
+            or (integer and num != int(num))
+        ):
+            kind = "an int" if integer else "a number"
+            raise ValueError(f"hyperparameter {key} must be {kind} >= 1, got {v!r}")
+
+    positive("n_timesteps", False)
+    positive("n_envs", True)
+    positive("eval_freq", True)
+    _normalize_kwargs(hp.get("normalize"))
+    wrapper_names(hp.get("env_wrapper") or [])
+    if hp.get("noise_type") not in (None, "normal", "ornstein-uhlenbeck"):
+        raise ValueError(
+            f"noise_type must be 'normal' or 'ornstein-uhlenbeck', got {hp['noise_type']!r}"
+        )
+    if "noise_std" in hp:
+        v = hp["noise_std"]
+        if (
+            isinstance(v, bool)
+            or not isinstance(v, (int, float))
+            or not (math.isfinite(v) and v >= 0)
+        ):
+            raise ValueError(f"noise_std must be a finite number >= 0, got {v!r}")
+    for key in ("learning_rate", "clip_range"):
+        v = hp.get(key)
+        if isinstance(v, str):
+            try:
+                _schedule(v).__call__(1.0)
+            except (ValueError, AttributeError):
+                raise ValueError(f"{key} must be a number or lin_<number>, got {v!r}") from None
+    allowed = set(inspect.signature(algo_class(algo).__init__).parameters) - {"self", "env"}
+    unknown = sorted(set(hp) - set(_ZOO_KEYS) - {"noise_type", "noise_std"} - allowed)
+    if unknown:
+        raise ValueError(
+            f"unknown {algo} hyperparameter(s) {unknown}; allowed: the zoo keys {list(_ZOO_KEYS)}"
+            f" and {algo.upper()}'s arguments {sorted(allowed)}"
+        )
 
 
 class LinearSchedule:
