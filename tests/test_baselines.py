@@ -479,3 +479,81 @@ def test_baseline_refuses_bad_options_before_work(tmp_path, capsys, argv, match)
     assert code == 2, err
     assert match in err and len(err.strip().splitlines()) == 1
     assert not out.exists()
+
+
+# --- loading a policy never runs code ---------------------------------------------------------
+
+
+class _Payload:
+    """Unpickling this writes a marker file (what an attacker's pickle would do)."""
+
+    def __init__(self, marker: str) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (Path(self.marker).write_text, ("pwned",))
+
+
+def _poison(agent_dir: Path, marker: Path) -> None:
+    """Put a pickle payload into ``model.zip``'s data and into ``vecnormalize.pkl``."""
+    import base64
+    import pickle
+    import zipfile
+
+    payload = base64.b64encode(pickle.dumps(_Payload(str(marker)))).decode()
+    src = agent_dir / "model.zip"
+    with zipfile.ZipFile(src) as z:
+        members = {n: z.read(n) for n in z.namelist()}
+    data = json.loads(members["data"])
+    data["policy_class"] = {":type:": "<class 'type'>", ":serialized:": payload}
+    members["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(src, "w") as z:
+        for n, b in members.items():
+            z.writestr(n, b)
+    (agent_dir / "vecnormalize.pkl").write_bytes(pickle.dumps(_Payload(str(marker))))
+
+
+@pytest.mark.parametrize("algo", ["sac", "ppo"])
+def test_load_agent_never_unpickles(tiny_runs, tmp_path, algo):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_runs[algo], run)
+    ref = load_agent(tiny_runs[algo]).evaluate(1)
+    marker = tmp_path / "marker"
+    _poison(run / "agent", marker)
+    loaded = load_agent(run)
+    assert loaded.evaluate(1).J == ref.J  # the same policy, from its tensors alone
+    assert not marker.exists()  # no payload ran
+    import contextlib
+
+    from agents.baselines.evaluate import algo_class
+
+    with contextlib.suppress(Exception):  # the control: SB3's own loader runs the payload
+        algo_class(algo).load(str(run / "agent" / "model.zip"), device="cpu")
+    assert marker.read_text() == "pwned"
+
+
+def test_load_agent_refuses_foreign_members_and_old_format(tiny_runs, tmp_path):
+    import shutil
+    import zipfile
+
+    from agents.artifacts import ArtifactError
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_runs["td3"], run)
+    meta = json.loads((run / "agent" / "agent.json").read_text())
+    hp = meta.pop("hyperparams")
+    (run / "agent" / "agent.json").write_text(json.dumps(meta))
+    with pytest.raises(ArtifactError, match="without its hyperparameters"):
+        load_agent(run)
+    meta["hyperparams"] = {**hp, "not_an_arg": 1}
+    (run / "agent" / "agent.json").write_text(json.dumps(meta))
+    with pytest.raises(ArtifactError, match="unknown td3 hyperparameter"):
+        load_agent(run)
+    meta["hyperparams"] = hp
+    (run / "agent" / "agent.json").write_text(json.dumps(meta))
+    with zipfile.ZipFile(run / "agent" / "model.zip", "a") as z:
+        z.writestr("evil.pkl", b"x")
+    with pytest.raises(ArtifactError, match="unexpected members"):
+        load_agent(run)

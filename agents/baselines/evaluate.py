@@ -1,14 +1,14 @@
 """Evaluate and reload trained SB3 agents on their task, scored by the env's own cost J.
 
-A saved agent is a folder with ``model.zip`` (SB3), ``vecnormalize.pkl`` (SB3's
-``VecNormalize`` statistics, when the agent was trained with them) and ``agent.json`` (what
-the env around it was: task, plant, helper wrappers), written by
-:func:`agents.baselines.train.train`.
+A saved agent is a folder with ``model.zip`` (SB3), ``vecnormalize.npz`` (the ``VecNormalize``
+statistics, when the agent was trained with them; ``vecnormalize.pkl`` beside it is SB3's own
+pickle, written for SB3 users and never read here) and ``agent.json`` (what the env around it
+was: task, plant, helper wrappers, and the hyperparameters the algorithm is rebuilt from),
+written by :func:`agents.baselines.train.train`. :func:`load_agent` never unpickles.
 """
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -26,6 +26,9 @@ __all__ = [
     "make_vec_env",
     "evaluate_agent",
     "load_agent",
+    "rebuild_model",
+    "save_normalization",
+    "load_normalization",
     "ALGO_NAMES",
     "VEC_ENVS",
     "algo_class",
@@ -244,34 +247,156 @@ class LoadedAgent:
     env: Any
     spec: AgentSpec
     path: Path
+    hyperparams: dict[str, Any] = field(default_factory=dict)
 
     def evaluate(self, n_episodes: int = 1) -> Evaluation:
         """Deterministic evaluation on the env the agent was saved with."""
         return evaluate_agent(self.model, self.env, n_episodes)
 
 
-def load_agent(path: str | Path, model: str | None = None) -> LoadedAgent:
-    """Load ``model.zip`` (+ ``vecnormalize.pkl``) from a run folder, with a fresh eval env.
+#: Members SB3's ``model.zip`` may hold; only the ``.pth`` tensors are read (weights only).
+_ZIP_MEMBERS = ("data", "_stable_baselines3_version", "system_info.txt", "pytorch_variables.pth")
+
+
+def load_agent(
+    path: str | Path, model: str | None = None, training: bool = False, seed: int | None = None
+) -> LoadedAgent:
+    """Load a saved agent without unpickling anything, with a fresh env.
+
+    SB3's own ``load`` unpickles the ``:serialized:`` entries of ``model.zip`` and
+    ``VecNormalize.load`` a pickle: a crafted file runs code. Here the algorithm is rebuilt from
+    the hyperparameters in ``agent.json`` (JSON) and the env, then only the network tensors are
+    read from ``model.zip`` (``torch.load(weights_only=True)``, SB3's ``set_parameters``); the
+    normalisation statistics come from ``vecnormalize.npz`` through the checked reader.
 
     Args:
         path: The run folder (``brachiation baseline --out``) or its ``agent`` subfolder.
         model: Plant to evaluate on (``"true"``/``"nominal"``); default the one it trained on.
+        training: Keep the statistics updating and the reward normalised (fine-tuning).
+        seed: Seed of the rebuilt algorithm (fine-tuning).
 
     Raises:
         FileNotFoundError: No ``agent.json``/``model.zip`` in the folder.
+        ArtifactError: A malformed ``agent.json`` or statistics file, a zip with unexpected
+            members, tensors that do not fit the rebuilt networks, or an agent saved without
+            its hyperparameters (an older format: its pickles are not read).
     """
-    from stable_baselines3.common.vec_env import VecNormalize
+    from agents.artifacts import ArtifactError, read_json_file
+
+    from .train import check_hyperparams
 
     path = Path(path)
     if not (path / "agent.json").exists() and (path / "agent" / "agent.json").exists():
         path = path / "agent"
     if not (path / "agent.json").exists() or not (path / "model.zip").exists():
         raise FileNotFoundError(f"{path} holds no saved agent (agent.json and model.zip)")
-    spec = AgentSpec.from_dict(json.loads((path / "agent.json").read_text()))
+    meta = read_json_file(path / "agent.json", "agent file")
+    where = f"agent file {str(path / 'agent.json')!r}"
+    try:
+        spec = AgentSpec.from_dict(meta)
+        hp = dict(meta["hyperparams"])
+        check_hyperparams(spec.algo, hp)
+    except KeyError as e:
+        raise ArtifactError(
+            f"{where} lacks {e}; an agent saved without its hyperparameters (older format) is "
+            "not loaded, since SB3's own loader would unpickle its files"
+        ) from None
+    except (TypeError, ValueError) as e:
+        raise ArtifactError(f"{where} is not a valid agent: {e}") from None
+    _check_zip(path / "model.zip")
     venv = make_vec_env(spec, 1, model=model)
     if spec.normalize is not None:
-        venv = VecNormalize.load(str(path / "vecnormalize.pkl"), venv)
-        venv.training = False
-        venv.norm_reward = False
-    agent = algo_class(spec.algo).load(str(path / "model.zip"), env=venv, device="cpu")
-    return LoadedAgent(agent, venv, spec, path)
+        venv = load_normalization(path / "vecnormalize.npz", venv, training)
+    agent = rebuild_model(path, spec.algo, hp, venv, training, seed)
+    return LoadedAgent(agent, venv, spec, path, hp)
+
+
+def rebuild_model(
+    path: Path, algo: str, hp: dict[str, Any], venv: Any, training: bool, seed: int | None
+) -> Any:
+    """The algorithm built from ``hp`` on ``venv``, its tensors read from ``path/model.zip``."""
+    from agents.artifacts import ArtifactError
+
+    from .train import algo_kwargs
+
+    n_actions = int(venv.action_space.shape[0])
+    cls = algo_class(algo)
+    kw = algo_kwargs(algo, hp, n_actions)
+    import inspect
+
+    if not training and "buffer_size" in inspect.signature(cls.__init__).parameters:
+        kw["buffer_size"] = 1  # evaluation only: no replay memory
+    model = cls(hp.get("policy", "MlpPolicy"), venv, device="cpu", seed=seed, **kw)
+    try:
+        model.set_parameters(str(path / "model.zip"), exact_match=True, device="cpu")
+    except (RuntimeError, ValueError, KeyError) as e:
+        msg = " ".join(str(e).split())[:300]
+        raise ArtifactError(
+            f"{str(path / 'model.zip')!r} does not fit the {algo} networks of its agent.json: {msg}"
+        ) from None
+    return model
+
+
+def _check_zip(path: Path) -> None:
+    """``model.zip``: a zip whose members are SB3's (tensors are then read weights-only)."""
+    import zipfile
+
+    from agents.artifacts import MAX_BYTES, ArtifactError
+
+    if not zipfile.is_zipfile(path):
+        raise ArtifactError(f"{str(path)!r} is not an SB3 model (zip) file")
+    with zipfile.ZipFile(path) as z:
+        infos = z.infolist()
+    bad = [
+        i.filename for i in infos if not (i.filename in _ZIP_MEMBERS or i.filename.endswith(".pth"))
+    ]
+    if bad:
+        raise ArtifactError(f"{str(path)!r} holds unexpected members {bad}")
+    if sum(i.file_size for i in infos) > MAX_BYTES:
+        raise ArtifactError(f"{str(path)!r} declares more than {MAX_BYTES} uncompressed bytes")
+
+
+#: ``vecnormalize.npz``: the statistics of SB3's ``VecNormalize`` without its pickle.
+_NORM_SCALARS = ("clip_obs", "clip_reward", "gamma", "epsilon")
+
+
+def save_normalization(venv: Any, path: Path) -> None:
+    """Write a ``VecNormalize``'s statistics and settings to ``path`` (``.npz``, no pickle)."""
+    scalars: dict[str, Any] = {k: np.array(float(getattr(venv, k))) for k in _NORM_SCALARS}
+    np.savez(
+        path,
+        format=np.array("agents.baselines.vecnormalize"), format_version=np.array(1),
+        obs_mean=venv.obs_rms.mean, obs_var=venv.obs_rms.var, obs_count=np.array(venv.obs_rms.count),
+        ret_mean=np.asarray(venv.ret_rms.mean, dtype=float).reshape(()),
+        ret_var=np.asarray(venv.ret_rms.var, dtype=float).reshape(()),
+        ret_count=np.array(venv.ret_rms.count),
+        norm_obs=np.array(bool(venv.norm_obs)), norm_reward=np.array(bool(venv.norm_reward)),
+        **scalars,
+    )  # fmt: skip
+
+
+def load_normalization(path: Path, venv: Any, training: bool = False) -> Any:
+    """``venv`` wrapped in a ``VecNormalize`` with the statistics of ``path`` (checked)."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from agents.artifacts import ArtifactError, NpzReader
+
+    n_obs = int(np.prod(venv.observation_space.shape))
+    with NpzReader(path, "normalisation statistics") as f:
+        if f.scalar("format", "U") != "agents.baselines.vecnormalize":
+            raise ArtifactError(f"{str(path)!r} is not a normalisation statistics file")
+        obs_mean = f.array("obs_mean", "f", (n_obs,))
+        obs_var = f.array("obs_var", "f", (n_obs,))
+        counts = [f.scalar(k, "f", 0.0) for k in ("obs_count", "ret_count")]
+        ret = [f.array(k, "f", ()) for k in ("ret_mean", "ret_var")]
+        flags = [bool(f.scalar(k, "b", 0, 1)) for k in ("norm_obs", "norm_reward")]
+        scal = {k: f.scalar(k, "f", 0.0) for k in _NORM_SCALARS}
+    if np.any(obs_var < 0) or ret[1] < 0 or not 0 < scal["gamma"] <= 1 or scal["epsilon"] <= 0:
+        raise ArtifactError(f"{str(path)!r}: variances must be >= 0, gamma in (0, 1], epsilon > 0")
+    vn = VecNormalize(venv, training=training, norm_obs=flags[0], norm_reward=flags[1], **scal)
+    rms: Any = vn.obs_rms  # a RunningMeanStd for a Box observation space
+    rms.mean, rms.var, rms.count = obs_mean, obs_var, counts[0]
+    vn.ret_rms.mean, vn.ret_rms.var, vn.ret_rms.count = ret[0], ret[1], counts[1]
+    if not training:
+        vn.norm_reward = False
+    return vn

@@ -37,7 +37,10 @@ from .evaluate import (
     algo_class,
     evaluate_agent,
     load_agent,
+    load_normalization,
     make_vec_env,
+    rebuild_model,
+    save_normalization,
     summarise_episodes,
 )
 from .tasks import TASK_NAMES, TaskSpec, task_spec
@@ -572,8 +575,7 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
     eval_env = make_vec_env(spec, 1)
     if spec.normalize is not None:
         if config.from_nominal is not None:
-            venv = VecNormalize.load(str(Path(src.path) / "vecnormalize.pkl"), venv)
-            venv.training = True
+            venv = load_normalization(Path(src.path) / "vecnormalize.npz", venv, training=True)
         else:
             venv = VecNormalize(venv, gamma=float(hp.get("gamma", 0.99)), **spec.normalize)
         eval_env = VecNormalize(
@@ -581,9 +583,9 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
         )
     cls = algo_class(config.algo)
     n_actions = int(venv.action_space.shape[0])
-    if config.from_nominal is not None:
-        model = cls.load(
-            str(Path(src.path) / "model.zip"), env=venv, device="cpu", seed=config.seed
+    if config.from_nominal is not None:  # rebuilt from JSON and tensors (no unpickling)
+        model = rebuild_model(
+            Path(src.path), config.algo, src.hyperparams, venv, training=True, seed=config.seed
         )
         if hasattr(model, "learning_starts"):
             model.learning_starts = 0  # the replay buffer starts empty: act with the policy
@@ -611,10 +613,12 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
         agent_dir.mkdir(exist_ok=True)
         model.save(str(agent_dir / "model.zip"))
         if spec.normalize is not None:
-            venv.save(str(agent_dir / "vecnormalize.pkl"))
+            venv.save(str(agent_dir / "vecnormalize.pkl"))  # SB3's pickle, for SB3 users
+            save_normalization(venv, agent_dir / "vecnormalize.npz")  # what load_agent reads
         import json
 
-        (agent_dir / "agent.json").write_text(json.dumps(spec.to_dict(), indent=2))
+        meta = {**spec.to_dict(), "hyperparams": _jsonable_hp(hp)}
+        (agent_dir / "agent.json").write_text(json.dumps(meta, indent=2))
         venv.close()
         eval_env.close()
     finally:
@@ -634,6 +638,16 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
         pretraining=pretraining,
         versions=package_versions(),
     )
+
+
+def _jsonable_hp(hp: dict[str, Any]) -> dict[str, Any]:
+    """The zoo entry as JSON (schedules and tuples as the YAML spells them)."""
+    out: dict[str, Any] = {}
+    for k, v in hp.items():
+        out[k] = (
+            repr(v) if isinstance(v, LinearSchedule) else (list(v) if isinstance(v, tuple) else v)
+        )
+    return out
 
 
 def _with_gamma(wrappers: list[Any], gamma: float) -> list[Any]:
