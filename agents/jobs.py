@@ -17,7 +17,7 @@ Outcomes come back in job order whatever the backend, the worker count or the or
 jobs finish; ``on_done(i, outcome)`` is called in this process as each job finishes (progress
 bars, resumable records). A job's exception is captured in its :class:`JobOutcome` (with the
 traceback text) rather than stopping the others. Ctrl-C cancels the queued jobs and stops the
-workers before re-raising.
+workers before re-raising; on Linux a local worker also dies when its main process is killed.
 """
 
 from __future__ import annotations
@@ -77,12 +77,32 @@ def check_backend(backend: str, ray_address: str | None = None) -> None:
 
 
 def _init_worker() -> None:
-    """One thread per worker for BLAS and torch (set before either is imported)."""
+    """One thread per worker for BLAS and torch; the worker dies with its parent.
+
+    On Linux the worker asks the kernel for SIGTERM when the process that started it dies
+    (``prctl(PR_SET_PDEATHSIG)``), so no worker outlives a main process killed with SIGKILL.
+    """
     os.environ["OMP_NUM_THREADS"] = "1"
     os.environ["MKL_NUM_THREADS"] = "1"
     torch = sys.modules.get("torch")
     if torch is not None:
         torch.set_num_threads(1)
+    _die_with_parent()
+
+
+def _die_with_parent() -> None:
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):  # best effort: no prctl here
+        return
+    if os.getppid() == 1:  # the parent died before the call: follow it now
+        os._exit(1)
 
 
 def _guarded(fn: Callable[[Any], Any], job: Any) -> JobOutcome:

@@ -38,6 +38,8 @@ HELP = "short rollout of the env saved as a PNG strip and a GIF"
 
 #: Longest rollout [s]: the registered episode length (``MAX_EPISODE_STEPS`` env steps).
 MAX_SECONDS = MAX_EPISODE_STEPS * ENV_DEFAULTS["dt"]
+#: Shortest rollout [s]: one control period of the env.
+MIN_SECONDS: float = ENV_DEFAULTS["dt"]
 
 
 @dataclass(frozen=True)
@@ -47,7 +49,7 @@ class DemoConfig:
     Attributes:
         env: Registered env id.
         plant: The plant (a :class:`brachiation_env.plant.Plant`; ``None``: the env id's own).
-        seconds: Rollout length [s], in ``(0, MAX_SECONDS]``.
+        seconds: Rollout length [s], in ``[MIN_SECONDS, MAX_SECONDS]``.
         frames: Snapshots in the PNG strip (≥ 1).
         seed: Seed of ``env.reset``, in ``[0, 2**32)``.
         gif: Also write ``demo.gif`` (25 frames/s).
@@ -65,10 +67,10 @@ class DemoConfig:
     def __post_init__(self) -> None:
         check_env_id(self.env)
         check_positive_finite("seconds", self.seconds)
-        if self.seconds > MAX_SECONDS:
+        if not MIN_SECONDS <= self.seconds <= MAX_SECONDS:
             raise ValueError(
-                f"seconds must be at most {MAX_SECONDS:g} (the registered episode length), "
-                f"got {self.seconds!r}"
+                f"seconds must be in [{MIN_SECONDS:g}, {MAX_SECONDS:g}] (one control period to "
+                f"the registered episode length), got {self.seconds!r}"
             )
         check_positive_int("frames", self.frames)
         check_seed(self.seed)
@@ -82,7 +84,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--seconds",
         type=float,
         default=DemoConfig.seconds,
-        help=f"rollout length [s] in (0, {MAX_SECONDS:g}] (default {DemoConfig.seconds:g})",
+        help=f"rollout length [s] in [{MIN_SECONDS:g}, {MAX_SECONDS:g}] (default {DemoConfig.seconds:g})",
     )
     parser.add_argument("--no-gif", action="store_true", help="only write the PNG strip")
 

@@ -114,7 +114,8 @@ MISTAKES = [
     (["demo", "--seconds", "inf"], "seconds must be a finite number > 0, got inf"),
     (["demo", "--seconds", "-1"], "seconds must be a finite number > 0, got -1.0"),
     (["demo", "--seconds", "0"], "seconds must be a finite number > 0, got 0.0"),
-    (["demo", "--seconds", "11"], "seconds must be at most 10 (the registered episode length)"),
+    (["demo", "--seconds", "11"], "seconds must be in [0.01, 10] (one control period to"),
+    (["demo", "--seconds", "1e-320"], "seconds must be"),
     (["demo", "--seed", "-3"], f"{SEED_MSG}, got '-3'"),
     (
         ["demo", "--env", "brachiation_env/VSABrachiatr-v0"],

@@ -286,3 +286,38 @@ def test_cli_refuses_bad_options_before_work(tmp_path, capsys, argv, match):
     err = capsys.readouterr().err
     assert match in err and len(err.strip().splitlines()) == 1
     assert not out.exists()
+
+
+def test_local_workers_die_with_a_killed_main_process(tmp_path):
+    """SIGKILL of the process running ``run_jobs``: its workers are gone a moment later."""
+    import signal
+    import time
+
+    script = tmp_path / "main.py"
+    script.write_text(
+        "import time\nfrom agents.jobs import run_jobs\n"
+        "if __name__ == '__main__':\n    run_jobs(time.sleep, [60] * 4, workers=2)\n"
+    )
+    proc = subprocess.Popen([sys.executable, str(script)], start_new_session=True)
+    deadline = time.time() + 60
+    workers: list[str] = []
+    while time.time() < deadline and len(workers) < 2:
+        time.sleep(0.5)
+        ps = subprocess.run(["ps", "-ww", "-o", "pid=,args=", "-g", str(proc.pid)],
+                            capture_output=True, text=True).stdout  # fmt: skip
+        workers = [ln.split()[0] for ln in ps.splitlines() if "spawn_main" in ln]
+    if len(workers) != 2:
+        proc.kill()
+        pytest.fail(f"the workers did not start: {workers}")
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    time.sleep(2.0)
+    alive = []
+    for pid in workers:
+        try:
+            with open(f"/proc/{pid}/stat") as fh:
+                if fh.read().split()[2] != "Z":
+                    alive.append(pid)
+        except FileNotFoundError:
+            pass
+    assert alive == []
