@@ -386,7 +386,7 @@ def _figures(result: dict[str, Any], out: Path) -> None:
     ax.set_xticks(np.arange(len(crits) + 1) + 0.4 - w / 2, crits + ["overall"], rotation=20)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("score at ε_T")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="lower left", framealpha=0.9)
     ax.set_title(f"Robustness scores, {result['config']['task']}")
     fig.tight_layout()
     fig.savefig(out / "scores.png", dpi=120)
