@@ -20,7 +20,9 @@ Built in (:data:`CONTROLLERS`):
   recipe's episode budget, then its best feedback law runs the scored episodes (on a drifting
   plant: it learns through episode ``drift_episodes`` and the law planned last runs).
 * ``sb3:PATH``: a saved Stable-Baselines3 agent (``brachiation baseline --out PATH``) on its own
-  task env with the plant; its ``VecNormalize`` statistics frozen.
+  task env with the plant; its ``VecNormalize`` statistics frozen. Its grasp is an action it
+  may give at every step, and by the env's rules a missed grasp does not end its episode: it
+  is scored on the env's own success (every phase grasped within ε_T) and the grasps that held.
 """
 
 from __future__ import annotations
@@ -365,10 +367,11 @@ class _SB3Policy:
             info = infos[0]
             steps += 1
             J -= float(reward[0])  # the helpers' reward; the Monitor's return replaces it below
-            if "grasp_distance" in info:
-                grasps.append(float(info["grasp_distance"]))
             if done[0]:
+                # the env's rules: a missed grasp does not end the episode (a policy may command
+                # one at every step); scored on the grasps that held (TaskEpisode's record)
                 ok = bool(info.get("is_success", False))
+                grasps = [float(d) for d in info.get("grasp_distances_m", [])]
                 if "episode" in info:
                     J = -float(info["episode"]["r"])
                 break
