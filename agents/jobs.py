@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from multiprocessing import get_context
 from typing import Any
 
-__all__ = ["BACKENDS", "JobOutcome", "run_jobs", "ray_available", "check_backend"]
+__all__ = ["BACKENDS", "JobOutcome", "run_jobs", "ray_available", "check_backend", "raise_os_error"]
 
 #: Backends of :func:`run_jobs`.
 BACKENDS: tuple[str, ...] = ("local", "ray")
@@ -46,11 +46,23 @@ class JobOutcome:
     job: Any
     result: Any = None
     error: str | None = None
+    os_error: tuple[int, str, str | None] | None = None  # (errno, strerror, filename) of an OSError
 
     @property
     def ok(self) -> bool:
         """Whether the job returned."""
         return self.error is None
+
+
+def raise_os_error(outcomes: Sequence[JobOutcome]) -> None:
+    """Re-raise the first job's ``OSError`` here (a full disk in a worker is the caller's fault too).
+
+    Lets the command report it as one line, as it does an ``OSError`` of its own process.
+    """
+    for o in outcomes:
+        if o.os_error is not None:
+            code, msg, filename = o.os_error
+            raise OSError(code, msg, filename)
 
 
 def ray_available() -> bool:
@@ -108,6 +120,9 @@ def _die_with_parent() -> None:
 def _guarded(fn: Callable[[Any], Any], job: Any) -> JobOutcome:
     try:
         return JobOutcome(job, fn(job))
+    except OSError as e:
+        info = (int(e.errno or 0), str(e.strerror), None if e.filename is None else str(e.filename))
+        return JobOutcome(job, error=traceback.format_exc(), os_error=info if e.errno else None)
     except Exception:
         return JobOutcome(job, error=traceback.format_exc())
 

@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from agents.brachiation.learning import LearningSettings, quick_settings
-from agents.jobs import JobOutcome, check_backend, run_jobs
+from agents.jobs import JobOutcome, check_backend, raise_os_error, run_jobs
 from brachiation_env.constants import DEFAULT_MASS_CHANGE
 from brachiation_env.hybrid import GRASP_TOLERANCE
 
@@ -268,6 +268,7 @@ def _run_all(cfg: ReproduceConfig, jobs: list[Experiment], partial: Path) -> Non
     )  # fmt: skip
     bar.close()
     failed = [o for o in outcomes if not o.ok]
+    raise_os_error(failed)  # e.g. a full disk: one line from the CLI
     if failed:
         msg = "\n".join(f"{o.job[1].name}:\n{o.error}" for o in failed)
         raise RuntimeError(f"{len(failed)} of {len(outcomes)} experiments failed:\n{msg}")

@@ -52,7 +52,7 @@ from agents.brachiation.robustness import (
     episode_seed,
     run_job,
 )
-from agents.jobs import JobOutcome, check_backend, run_jobs
+from agents.jobs import JobOutcome, check_backend, raise_os_error, run_jobs
 from brachiation_env.hybrid import GRASP_TOLERANCE
 from brachiation_env.plant import Plant
 
@@ -261,9 +261,12 @@ def run(config: RobustnessConfig, out: Path) -> dict[str, Any]:
         unit=" job", disable=not config.progress,
     )  # fmt: skip
     failures: list[str] = []
+    failed: list[JobOutcome] = []
 
     def finished(i: int, o: JobOutcome) -> None:
         key = pending[i]
+        if not o.ok:
+            failed.append(o)
         if o.ok:
             done[key] = o.result
             if partial is not None:
@@ -277,6 +280,7 @@ def run(config: RobustnessConfig, out: Path) -> dict[str, Any]:
         run_job, [jobs[k] for k in pending], config.backend, workers, config.ray_address, finished
     )
     bar.close()
+    raise_os_error(failed)  # e.g. a full disk in a worker: one line from the CLI
     if failures:
         raise RuntimeError(f"{len(failures)} robustness jobs failed:\n" + "\n".join(failures))
     runs = _records(config, rows, done)

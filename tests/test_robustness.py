@@ -321,3 +321,33 @@ def test_local_workers_die_with_a_killed_main_process(tmp_path):
         except FileNotFoundError:
             pass
     assert alive == []
+
+
+def _disk_full(_job):
+    import errno
+
+    raise OSError(errno.ENOSPC, "No space left on device", "/data/x.json")
+
+
+def test_a_workers_full_disk_reaches_the_caller_as_os_error():
+    from agents.jobs import raise_os_error
+
+    out = run_jobs(_disk_full, [1], workers=1)
+    assert not out[0].ok and out[0].os_error == (28, "No space left on device", "/data/x.json")
+    with pytest.raises(OSError, match="No space left") as err:
+        raise_os_error(out)
+    assert err.value.errno == 28
+    raise_os_error(run_jobs(abs, [-1], workers=1))  # no error: nothing raised
+
+
+def test_robustness_run_reports_a_workers_os_error_as_one_line(tmp_path, monkeypatch, capsys):
+    """A worker's full disk ends ``robustness`` with one line and exit 1, ``--out`` absent."""
+    monkeypatch.setattr(R, "run_job", _disk_full)
+    monkeypatch.setattr(R.RobustnessConfig, "grid", lambda self, c: criteria(quick=True)[:1])
+    out = tmp_path / "r"
+    code = main(["robustness", "--quick", "--controllers", "nominal", "--workers", "1",
+                 "--out", str(out)])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 1 and "cannot write (/data/x.json): No space left on device" in err
+    assert [ln for ln in err.splitlines() if "error:" in ln] == [err.strip().splitlines()[-1]]
+    assert not out.exists()  # (the other stderr lines are the progress bar)
