@@ -100,6 +100,7 @@ INFO_KEYS = (
     "grasp",
     "cost_terms",
     "terminal_cost",
+    "is_success",
 )
 #: Keys that a ``step``'s ``info`` holds only in the situations the class docstring names.
 CONDITIONAL_INFO_KEYS = (
@@ -193,6 +194,11 @@ class BrachiationEnv(gym.Env):
     this undefined) keep integrating and keep returning finite values: a grasp of the last
     bar or a step past the time limit adds ``−φ`` again.
 
+    Every step's ``info["is_success"]`` says whether it ended the episode with the last bar
+    grasped (within ``grasp_tolerance``): at the episode's end it is the task's success, which
+    SB3's and rl-zoo3's success-rate logging read. ``metadata["render_fps"]`` is ``1 / dt``,
+    so recorded videos play in real time.
+
     ## Info
     ``reset`` and every ``step`` return the keys ``INFO_KEYS``:
 
@@ -206,6 +212,7 @@ class BrachiationEnv(gym.Env):
     | grasp | "none", "missed" or "success" (this step; "none" after reset) |
     | cost_terms | this step's cost terms (``{}`` after reset); reward = −their sum |
     | terminal_cost | φ against the current target at the current state (what truncation now would add) |
+    | is_success | this step ended the episode with the last bar grasped (``False`` after reset) |
 
     and, only when it applies (``CONDITIONAL_INFO_KEYS``): ``grasp_distance`` [m] (a grasp
     attempt), ``pre_grasp_state`` (an intermediate grasp: ``x(T_j⁻)`` in the old bar's
@@ -364,6 +371,8 @@ class BrachiationEnv(gym.Env):
         if render_mode is not None:
             render_mode = _choice("render_mode", render_mode, tuple(self.metadata["render_modes"]))
         self.render_mode = render_mode
+        # videos play in real time: one frame per control period
+        self.metadata = {**type(self).metadata, "render_fps": int(round(1.0 / self.dt))}
 
         self.phases: tuple[PhaseSpec, ...] = task_phases(self.bars)
         self._sub_params = {i: self.params.subsystem(i, self.damping) for i in (1, 2)}
@@ -490,6 +499,7 @@ class BrachiationEnv(gym.Env):
             "distance_to_bar": dist,
             "grasp": "none",
             "cost_terms": {},
+            "is_success": False,
         }
 
     # --- Gymnasium API --------------------------------------------------------------------
@@ -710,6 +720,8 @@ class BrachiationEnv(gym.Env):
             for k, v in terminal.items():
                 cost[f"terminal_{k}"] = v
         info["cost_terms"] = cost
+        # SB3's and the zoo's success-rate logging read it at the episode's end
+        info["is_success"] = bool(terminated)  # the last bar grasped (within grasp_tolerance)
         reward = -sum(cost.values())
         if self.render_mode == "human":
             self.render()
@@ -730,6 +742,7 @@ class BrachiationEnv(gym.Env):
         info["termination"] = "state bound"
         info["diverged_state"] = new
         info["cost_terms"] = {"divergence": DIVERGENCE_PENALTY}
+        info["is_success"] = False
         return self._obs(), -DIVERGENCE_PENALTY, True, False, info
 
     def render(self) -> np.ndarray | None:

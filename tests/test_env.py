@@ -1403,3 +1403,35 @@ def test_substeps_are_bounded_and_complex_input_is_refused():
         env.step(np.array([0.1 + 1j, 0.0, -1.0]))
     with pytest.raises(ValueError, match="must be real"):
         env.reset(options={"state": np.zeros(8, dtype=complex)})
+
+
+def test_is_success_and_render_fps_follow_the_episode_and_dt():
+    """``is_success`` is True exactly on the step that grasps the last bar; fps = 1 / dt."""
+    import gymnasium as gym
+
+    from brachiation_env.constants import ENV_ID
+
+    env = gym.make(ENV_ID, bars=(0.40,), grasp="auto")
+    assert env.metadata["render_fps"] == 100
+    assert gym.make(ENV_ID, dt=0.02).metadata["render_fps"] == 50
+    env.reset(seed=0)
+    _, _, term, trunc, info = env.step(env.action_space.sample() * 0)
+    assert info["is_success"] is False and not term
+    # a start at the bar: the automatic grasp holds at once and ends the episode
+    base = env.unwrapped
+    x = base.default_start_state(0)
+    found = None
+    for q1 in np.linspace(-np.pi, np.pi, 181):
+        for q2 in np.linspace(-np.pi, np.pi, 91):
+            s = x.copy()
+            s[0], s[1] = q1, q2
+            rx, ry = base._gripper(s)
+            if np.hypot(rx - 0.40, ry) < 0.02:
+                found = s
+                break
+        if found is not None:
+            break
+    assert found is not None
+    env.reset(seed=0, options={"state": found})
+    _, _, term, _, info = env.step(np.zeros(env.action_space.shape))
+    assert term and info["termination"] == "last bar grasped" and info["is_success"] is True
