@@ -6,7 +6,12 @@ module is imported only by ``gymnasium.make``):
 * ``brachiation_env/VSABrachiator-v0``: the *true* plant (link 1 lighter by 0.15 kg,
   Table 1's right column; ``plant=`` a :class:`brachiation_env.plant.Plant` or its spec, or
   ``mass_change``, overrides it);
-* ``brachiation_env/VSABrachiatorNominal-v0``: the *nominal* model (Table 1, left columns).
+* ``brachiation_env/VSABrachiatorNominal-v0``: the *nominal* model (Table 1, left columns);
+
+and one id per task on the true plant (:data:`TASK_ENV_IDS`: ``...SwingUp-v0``,
+``...Brachiation1-v0``, ``...Brachiation2-v0``, ``...Multi-v0``), whose bars, start phase and
+horizon make ``gymnasium.make(id)`` alone the task for every episode (``reset`` without
+options, autoreset of the vector envs, rl-zoo3).
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from .constants import (
     MAX_EPISODE_STEPS,
     MODEL_NAMES,
     NOMINAL_ENV_ID,
+    TASK_ENV_IDS,
 )
 from .params import (
     BrachiatorParams,
@@ -40,6 +46,7 @@ __all__ = [
     "MAX_EPISODE_STEPS",
     "MODEL_NAMES",
     "NOMINAL_ENV_ID",
+    "TASK_ENV_IDS",
     "BrachiatorParams",
     "Plant",
     "resolve_plant",
@@ -66,3 +73,11 @@ if NOMINAL_ENV_ID not in gym.registry:
         max_episode_steps=MAX_EPISODE_STEPS,
         kwargs={"plant": "nominal"},
     )
+for _id, _task in TASK_ENV_IDS.items():
+    if _id not in gym.registry:
+        gym.register(
+            id=_id,
+            entry_point="brachiation_env.env:BrachiationEnv",
+            max_episode_steps=int(round(_task["time_limit"] / 0.01)),  # at the default dt
+            kwargs={"plant": "true", **_task},
+        )

@@ -78,6 +78,7 @@ ENV_DEFAULTS: dict[str, Any] = {
     "cost_weights": None,
     "grasp_tolerance": GRASP_TOLERANCE,
     "time_limit": None,
+    "start_phase": 0,
     "render_mode": None,
 }
 #: Steps per episode when ``time_limit`` is not given; equals the registered ``max_episode_steps``.
@@ -245,6 +246,7 @@ class BrachiationEnv(gym.Env):
     | cost_weights | CostWeights, dict or None | CostWeights() | weights of the composite cost (SPEC §7) |
     | grasp_tolerance | real | 0.04 | ε_T [m], > 0 |
     | time_limit | real or None | None (1000 steps) | episode length [s], >= dt |
+    | start_phase | int | 0 | phase every ``reset`` starts in unless ``options["phase"]`` says otherwise (so autoreset keeps the task) |
     | render_mode | str or None | None | "human" (pyplot window) or "rgb_array" (matplotlib without pyplot) |
 
     ``dt`` and ``substeps`` must give a stable substep ``h = dt / substeps``:
@@ -316,6 +318,14 @@ class BrachiationEnv(gym.Env):
         if not bars or not all(math.isfinite(b) and 0.0 < b < reach for b in bars):
             raise ValueError(f"bars must be non-empty intervals in (0, {reach}) m, got {bars!r}")
         self.bars = bars
+        start = cfg["start_phase"]
+        if isinstance(start, (bool, np.bool_)) or not isinstance(start, (int, np.integer)):
+            raise TypeError(f"start_phase must be an int, got {start!r} ({type(start).__name__})")
+        if not 0 <= start < len(bars):
+            raise ValueError(
+                f"start_phase must be in [0, {len(bars) - 1}] for bars {bars}, got {start!r}"
+            )
+        self.start_phase = int(start)
         self.dt = _real("dt", cfg["dt"])
         if not (math.isfinite(self.dt) and 0.0 < self.dt <= 0.1):
             raise ValueError(f"dt must be in (0, 0.1] s, got {cfg['dt']!r}")
@@ -524,7 +534,7 @@ class BrachiationEnv(gym.Env):
         episode = options.get("episode", self.episode + 1)
         if isinstance(episode, bool) or not isinstance(episode, (int, np.integer)) or episode < 0:
             raise ValueError(f"options['episode'] must be an int >= 0, got {episode!r}")
-        phase = options.get("phase", 0)
+        phase = options.get("phase", self.start_phase)
         if (
             isinstance(phase, bool)
             or not isinstance(phase, (int, np.integer))

@@ -1435,3 +1435,35 @@ def test_is_success_and_render_fps_follow_the_episode_and_dt():
     env.reset(seed=0, options={"state": found})
     _, _, term, _, info = env.step(np.zeros(env.action_space.shape))
     assert term and info["termination"] == "last bar grasped" and info["is_success"] is True
+
+
+def test_task_ids_define_the_task_for_every_episode():
+    """``gymnasium.make(id)`` alone: bars, start phase and horizon hold across resets and the
+    vector env's autoreset (the start phase is no longer lost after the first episode)."""
+    import gymnasium as gym
+
+    from brachiation_env.constants import TASK_ENV_IDS
+
+    for env_id, task in TASK_ENV_IDS.items():
+        env = gym.make(env_id)
+        base = env.unwrapped
+        assert base.bars == task["bars"] and env.spec.max_episode_steps == round(
+            task["time_limit"] / 0.01
+        )
+        for seed in (0, 1):
+            env.reset(seed=seed)
+            assert base.phase == task["start_phase"]
+    venv = gym.make_vec("brachiation_env/VSABrachiatorBrachiation1-v0", num_envs=2,
+                        vectorization_mode="sync")  # fmt: skip
+    venv.reset(seed=0)
+    starts = 0
+    for _ in range(260):  # past one 250-step episode: every sub-env autoresets once
+        _, _, term, trunc, _ = venv.step(np.tile([0.0, -1.0, -1.0], (2, 1)).astype(np.float32))
+        assert all(e.unwrapped.phase in (1, 2) for e in venv.envs)  # in the task's phases
+        starts += int(np.sum(term | trunc))
+    assert starts == 2
+    assert all(e.unwrapped.phase == 1 for e in venv.envs)  # restarted in phase 1, not 0
+    with pytest.raises(ValueError, match=r"start_phase must be in \[0, 0\]"):
+        gym.make("brachiation_env/VSABrachiator-v0", bars=(0.40,), start_phase=1)
+    with pytest.raises(TypeError, match="start_phase must be an int"):
+        gym.make("brachiation_env/VSABrachiator-v0", start_phase=1.0)
