@@ -56,7 +56,7 @@ from agents.jobs import JobOutcome, check_backend, raise_os_error, run_jobs
 from brachiation_env.hybrid import GRASP_TOLERANCE
 from brachiation_env.plant import Plant
 
-from .options import add_backend_arguments, check_positive_int, check_seed
+from .options import add_backend_arguments, check_inputs_apart, check_positive_int, check_seed
 from .records import read_json, write_json
 
 __all__ = ["HELP", "RobustnessConfig", "add_arguments", "from_args", "run", "report"]
@@ -156,6 +156,8 @@ def from_args(args: argparse.Namespace) -> RobustnessConfig:
     """The config of the parsed arguments."""
     out = Path(getattr(args, "out", None) or "runs/robustness")
     controllers = tuple(c.strip() for c in str(args.controllers).split(",") if c.strip())
+    sb3 = [c.partition(":")[2] for c in controllers if c.startswith("sb3:")]
+    check_inputs_apart(str(out), {"--controllers sb3:": sb3})
     return RobustnessConfig(
         task=args.task, controllers=controllers, quick=bool(args.quick), seed=args.seed,
         workers=args.workers, backend=args.backend, ray_address=args.ray_address,

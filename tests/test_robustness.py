@@ -278,14 +278,19 @@ def test_run_jobs_on_done_sees_every_job_once():
         (["--controllers", ""], "at least one controller"),
         (["--workers", "0"], "workers"),
         (["--ray-address", "auto"], "needs --backend ray"),
+        (["--controllers", "sb3:OUT/agent"], "write the output elsewhere"),
     ],
 )
 def test_cli_refuses_bad_options_before_work(tmp_path, capsys, argv, match):
     out = tmp_path / "out"
+    (out / "agent").mkdir(parents=True)
+    (out / "agent" / "agent.json").write_text("{}")
+    argv = [a.replace("OUT", str(out)) for a in argv]
+    out = tmp_path / "out"
     assert main(["robustness", *argv, "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert match in err and len(err.strip().splitlines()) == 1
-    assert not out.exists()
+    assert sorted(p.name for p in out.iterdir()) == ["agent"]  # nothing written
 
 
 def test_local_workers_die_with_a_killed_main_process(tmp_path):
