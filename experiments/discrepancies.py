@@ -127,24 +127,14 @@ def discrepancy_row(spec: dict[str, Any], phase: int, seed: int = 0) -> dict[str
     }
 
 
-#: Joint friction rising 5 % per episode from 0.02 N m (1.95x after 19 episodes).
-DRIFT_SPEC: dict[str, Any] = {
-    "link1.coulomb": 0.02,
-    "link2.coulomb": 0.02,
-    "drift": [
-        {"key": "link1.coulomb", "schedule": "linear", "rate": 0.05},
-        {"key": "link2.coulomb", "schedule": "linear", "rate": 0.05},
-    ],
-}
-
-
 def drift_run(phase: int = 1, seed: int = 0, episodes: int = 20) -> dict[str, Any]:
     """iLQG-LD on a plant that drifts between its episodes (LWPR's forgetting follows it).
 
-    Pre-training runs on episode 0's plant; iLQG-LD episode k (1, 2, ...) runs on the plant of
-    drift episode k (``reset(options={"episode": k})``), and the loop goes on for ``episodes``
-    episodes whatever their errors (the recipe otherwise: same settings as every plant).
-    Beside each episode: the miss of the plan on that episode's own model (the oracle).
+    The loop of :func:`agents.brachiation.learning.learn_drifting`: iLQG-LD episode k
+    (1, 2, ...) runs on drift episode k − 1's plant, for ``episodes`` episodes whatever their
+    errors (the recipe otherwise: same settings as every plant). Each row k reports the
+    plant of drift episode k and, at three rows, the miss of the plan on that plant's own
+    model (the oracle), i.e. one drift step ahead of the plant episode k ran on.
     """
     import dataclasses
 
@@ -155,32 +145,18 @@ def drift_run(phase: int = 1, seed: int = 0, episodes: int = 20) -> dict[str, An
         BrachiationInterface,
         BrachiationPlanner,
         LearningSettings,
-        learn_phase,
+        learn_drifting,
         oracle_plan,
     )
+    from agents.brachiation.robustness import DRIFT_SPEC
     from agents.learning.ilqgld import run_episode
     from brachiation_env.constants import ENV_ID
     from brachiation_env.plant import Plant
 
     plant = Plant.from_spec(DRIFT_SPEC)
     s = LearningSettings()
-    loop = dataclasses.replace(s.loop, max_episodes=episodes, goal=0.0, patience=episodes)
-    s = dataclasses.replace(
-        s, loop=loop, min_episodes_by_kind=(("brachiation", episodes), ("swing-up", episodes))
-    )
     env = gym.make(ENV_ID, plant=plant)
-    counter = {"episode": 0}
-
-    class DriftInterface(BrachiationInterface):
-        def reset_options(self) -> dict[str, Any]:
-            return {**super().reset_options(), "episode": counter["episode"]}
-
-    def callback(rec: Any) -> None:
-        if rec.kind == "ilqg-ld":
-            counter["episode"] += 1
-
-    iface = DriftInterface(env, phase, s.command_history)
-    pl = learn_phase(env, phase, settings=s, seed=seed + phase, callback=callback, interface=iface)
+    pl = learn_drifting(env, phase, settings=s, seed=seed, episodes=episodes)
     eps = [e for e in pl.result.episodes if e.kind == "ilqg-ld"]
     rows = []
     planner = BrachiationPlanner(phase, settings=s)
@@ -236,7 +212,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", required=True)
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument(
-        "--drift", action="store_true", help="run the drift experiment (DRIFT_SPEC) instead"
+        "--drift",
+        action="store_true",
+        help="run the drift experiment (robustness.DRIFT_SPEC) instead",
     )
     args = parser.parse_args(argv)
     kinds = args.kinds.split(",")

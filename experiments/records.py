@@ -16,6 +16,7 @@ folders under the usual umask 022), like any file a shell command creates.
 from __future__ import annotations
 
 import contextlib
+import glob
 import json
 import math
 import os
@@ -243,7 +244,7 @@ def _acquire_lock(path: Path) -> Path:
             ) from e
         with os.fdopen(fd, "w") as fh:
             fh.write(str(os.getpid()))
-        stale = sorted(path.parent.glob(f"{glob_escape(path.name)}.tmp-*"))
+        stale = sorted(path.parent.glob(f"{glob.escape(path.name)}.tmp-*"))
         if stale:
             print(f"removing {len(stale)} stale temporary folder(s) of an interrupted run: "
                   + ", ".join(repr(str(p)) for p in stale))  # fmt: skip
@@ -251,13 +252,6 @@ def _acquire_lock(path: Path) -> Path:
                 shutil.rmtree(p, ignore_errors=True)
         return lock
     raise OutputFolderError(f"cannot take the lock {str(lock)!r}")
-
-
-def glob_escape(name: str) -> str:
-    """``name`` with glob's special characters escaped."""
-    import glob
-
-    return glob.escape(name)
 
 
 def _probe_rename(path: Path) -> None:

@@ -262,19 +262,16 @@ def run(config: RobustnessConfig, out: Path) -> dict[str, Any]:
         total=len(jobs), initial=len(jobs) - len(pending), desc=f"robustness {config.task}",
         unit=" job", disable=not config.progress,
     )  # fmt: skip
-    failures: list[str] = []
     failed: list[JobOutcome] = []
 
     def finished(i: int, o: JobOutcome) -> None:
         key = pending[i]
-        if not o.ok:
-            failed.append(o)
         if o.ok:
             done[key] = o.result
             if partial is not None:
                 write_json(Path(partial) / "jobs" / f"{key}.json", o.result)
         else:
-            failures.append(f"{jobs[key].controller.name} on {jobs[key].spec}:\n{o.error}")
+            failed.append(o)
         bar.update(1)
 
     workers = None if config.workers is None else min(config.workers, max(1, len(pending)))
@@ -283,8 +280,9 @@ def run(config: RobustnessConfig, out: Path) -> dict[str, Any]:
     )
     bar.close()
     raise_os_error(failed)  # e.g. a full disk in a worker: one line from the CLI
-    if failures:
-        raise RuntimeError(f"{len(failures)} robustness jobs failed:\n" + "\n".join(failures))
+    if failed:
+        msg = "\n".join(f"{o.job.controller.name} on {o.job.spec}:\n{o.error}" for o in failed)
+        raise RuntimeError(f"{len(failed)} robustness jobs failed:\n{msg}")
     runs = _records(config, rows, done)
     scores = score_records(runs, REPEATED)
     strict = score_records(runs, REPEATED, success_key="success_5mm")

@@ -24,6 +24,7 @@ __all__ = [
     "swing_residual_lwpr",
     "Pendulum",
     "GraspAtController",
+    "session_processes",
 ]
 
 #: Input scales of z = (x; u) of the brachiator for LWPR's ``norm_in`` (SPEC §10's per-input
@@ -224,3 +225,22 @@ class _GraspAtPolicy:
             if term or trunc:
                 break
         return EpisodeOutcome(grasps, False, J, k + 1)
+
+
+def session_processes(sid: int) -> list[tuple[int, str]]:
+    """``(pid, command line)`` of every process of session ``sid`` still running (no zombies).
+
+    For the fault tests: a run started with ``start_new_session=True`` owns session ``sid`` =
+    its pid, and its workers inherit it (an unreaped zombie may linger; it does not run).
+    """
+    import subprocess
+
+    out = subprocess.run(
+        ["ps", "-ww", "-o", "pid=,stat=,args=", "-g", str(sid)], capture_output=True, text=True
+    ).stdout
+    rows = []
+    for line in out.splitlines():
+        parts = line.split(None, 2)
+        if len(parts) >= 2 and "Z" not in parts[1]:
+            rows.append((int(parts[0]), parts[2] if len(parts) > 2 else ""))
+    return rows

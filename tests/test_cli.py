@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import session_processes
 
 from brachiation_env.constants import DEFAULT_MASS_CHANGE, ENV_ID
 from brachiation_env.dynamics import gripper_position
@@ -600,9 +601,6 @@ def test_sigterm_stops_the_workers_and_leaves_out(tmp_path):
     assert proc.returncode == 143, err
     assert "terminated" in err
     time.sleep(1.0)
-    ps = subprocess.run(["ps", "-o", "pid=,stat=", "-g", str(proc.pid)], capture_output=True,
-                        text=True).stdout.split("\n")  # fmt: skip
-    alive = [line for line in ps if line.strip() and "Z" not in line.split()[1]]
-    assert alive == []  # nothing of the run's process group runs (an unreaped zombie may wait)
+    assert session_processes(proc.pid) == []  # nothing of the run's session runs
     assert not out.exists() and not list(tmp_path.glob("r.tmp-*"))
     assert not (tmp_path / "r.lock").exists()

@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from helpers import GraspAtController
+from helpers import GraspAtController, session_processes
 
 from agents.benchmark import CriterionScore, criterion_score, failing_levels, score_records
 from agents.brachiation import controllers as C
@@ -308,24 +308,14 @@ def test_local_workers_die_with_a_killed_main_process(tmp_path):
     workers: list[str] = []
     while time.time() < deadline and len(workers) < 2:
         time.sleep(0.5)
-        ps = subprocess.run(["ps", "-ww", "-o", "pid=,args=", "-g", str(proc.pid)],
-                            capture_output=True, text=True).stdout  # fmt: skip
-        workers = [ln.split()[0] for ln in ps.splitlines() if "spawn_main" in ln]
+        workers = [pid for pid, args in session_processes(proc.pid) if "spawn_main" in args]
     if len(workers) != 2:
         proc.kill()
         pytest.fail(f"the workers did not start: {workers}")
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     time.sleep(2.0)
-    alive = []
-    for pid in workers:
-        try:
-            with open(f"/proc/{pid}/stat") as fh:
-                if fh.read().split()[2] != "Z":
-                    alive.append(pid)
-        except FileNotFoundError:
-            pass
-    assert alive == []
+    assert [pid for pid, _ in session_processes(proc.pid) if pid in workers] == []
 
 
 def _disk_full(_job):
@@ -356,3 +346,21 @@ def test_robustness_run_reports_a_workers_os_error_as_one_line(tmp_path, monkeyp
     assert code == 1 and "cannot write (/data/x.json): No space left on device" in err
     assert [ln for ln in err.splitlines() if "error:" in ln] == [err.strip().splitlines()[-1]]
     assert not out.exists()  # (the other stderr lines are the progress bar)
+
+
+def test_ilqgld_on_a_drifting_plant_runs_its_episodes_on_each_episodes_plant():
+    """The drift criterion's learner (quick budget, 2 episodes): iLQG-LD episode k runs on drift
+    episode k − 1's plant (the env's episode index counts them), then the last plan is scored."""
+    from agents.brachiation.learning import learn_drifting, quick_settings
+    from agents.brachiation.robustness import DRIFT_SPEC
+
+    task = C.TASKS["brachiation-1"]
+    plant = Plant.from_spec(DRIFT_SPEC)
+    env = task.make_env(plant)
+    pl = learn_drifting(env, 1, task.bars, quick_settings(), seed=0, episodes=2)
+    assert pl.result.n_ilqgld == 2
+    assert env.unwrapped.episode == 1  # the last iLQG-LD episode ran on drift episode 1
+    assert env.unwrapped.episode_plant.params.robot.link1.coulomb == pytest.approx(0.021)
+    ctrl = C.ILQGLDController(settings=R.quick_settings(), drift_episodes=2)
+    prepared = ctrl.prepare(task, plant, 0)
+    assert prepared.info == {"ilqgld_episodes": 2} and prepared.train_env_steps > 0

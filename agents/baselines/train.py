@@ -239,7 +239,7 @@ def check_hyperparams(algo: str, hp: dict[str, Any]) -> None:
         v = hp.get(key)
         if isinstance(v, str):
             try:
-                _schedule(v).__call__(1.0)
+                _schedule(v)(1.0)
             except (ValueError, AttributeError):
                 raise ValueError(f"{key} must be a number or lin_<number>, got {v!r}") from None
     allowed = set(inspect.signature(algo_class(algo).__init__).parameters) - {"self", "env"}

@@ -183,26 +183,44 @@ def _rigid(plant: Plant) -> Plant:
     return dataclasses.replace(plant.at_episode(0), drift=())
 
 
-def _model_law(task: BenchmarkTask, plant: Plant) -> tuple[FeedbackPlan, float, Any]:
-    """The multi-start iLQR optimum on ``plant``'s model (with its delay line): law, J, result."""
+def _model_optimum(task: BenchmarkTask, plant: Plant) -> Any:
+    """The multi-start iLQR optimum on ``plant``'s model (with its delay line)."""
     from agents.brachiation.learning import oracle_plan
     from agents.brachiation.planning import PlannerSettings, plan_multi, with_delay
 
     if len(task.phases) == 1:
-        res = oracle_plan(task.start_phase, plant, task.bars)
-    else:
-        plan = plan_multi(
-            plant.params, task.bars, settings=PlannerSettings(), compare_singles=False
-        )
-        if plant.delay_steps:
-            plan = with_delay(plan, plant.delay_steps)
-        res = plan.result
-    return FeedbackPlan.from_result(res), float(res.cost), res
+        return oracle_plan(task.start_phase, plant, task.bars)
+    plan = plan_multi(plant.params, task.bars, settings=PlannerSettings(), compare_singles=False)
+    if plant.delay_steps:
+        plan = with_delay(plan, plant.delay_steps)
+    return plan.result
 
 
 @functools.lru_cache(maxsize=8)
-def _nominal_law(task: BenchmarkTask) -> tuple[FeedbackPlan, float, Any]:
-    return _model_law(task, Plant.from_spec({"base": "nominal"}))
+def _nominal_optimum(task: BenchmarkTask) -> Any:
+    return _model_optimum(task, Plant.from_spec({"base": "nominal"}))
+
+
+def _warm_optimum(task: BenchmarkTask, plant: Plant) -> Any:
+    """The nominal optimum re-solved on ``plant``'s model (one iLQR solve, not a multi-start)."""
+    from agents.brachiation.learning import LearningSettings
+    from agents.brachiation.planning import Plan, with_delay
+    from agents.brachiation.problem import TaskSettings, phase_problem
+    from agents.control.ilqr import solve
+
+    if len(task.phases) > 1:
+        return _model_optimum(task, plant)
+    ilqr = LearningSettings().ilqr
+    prob = phase_problem(plant.params, task.start_phase, task.bars, TaskSettings())
+    res = solve(prob, _nominal_optimum(task), ilqr)
+    if plant.delay_steps:
+        res = with_delay(Plan(prob, res), plant.delay_steps, ilqr).result
+    return res
+
+
+def _prepared(res: Any) -> Prepared:
+    """The feedback law of an iLQR result, its planned J recorded."""
+    return Prepared(LawPolicy(FeedbackPlan.from_result(res)), 0, {"planned_J": float(res.cost)})
 
 
 class NominalController(Controller):
@@ -212,26 +230,7 @@ class NominalController(Controller):
 
     def prepare(self, task: BenchmarkTask, plant: Plant, seed: int) -> Prepared:
         """The nominal plan (the plant is not looked at)."""
-        law, cost, _ = _nominal_law(task)
-        return Prepared(LawPolicy(law), 0, {"planned_J": cost})
-
-
-def _warm_law(task: BenchmarkTask, plant: Plant) -> tuple[FeedbackPlan, float]:
-    """The nominal optimum re-solved on ``plant``'s model (one iLQR solve, not a multi-start)."""
-    from agents.brachiation.learning import LearningSettings
-    from agents.brachiation.planning import Plan, with_delay
-    from agents.brachiation.problem import TaskSettings, phase_problem
-    from agents.control.ilqr import solve
-
-    if len(task.phases) > 1:
-        return _model_law(task, plant)[:2]
-    ilqr = LearningSettings().ilqr
-    nominal = _nominal_law(task)[2]
-    prob = phase_problem(plant.params, task.start_phase, task.bars, TaskSettings())
-    res = solve(prob, nominal, ilqr)
-    if plant.delay_steps:
-        res = with_delay(Plan(prob, res), plant.delay_steps, ilqr).result
-    return FeedbackPlan.from_result(res), float(res.cost)
+        return _prepared(_nominal_optimum(task))
 
 
 @dataclass
@@ -248,8 +247,7 @@ class OracleController(Controller):
 
     def prepare(self, task: BenchmarkTask, plant: Plant, seed: int) -> Prepared:
         """The plan on ``plant``'s model (a drifting plant: its episode-0 value)."""
-        law, cost = (_warm_law if self.warm else _model_law)(task, _rigid(plant))[:2]
-        return Prepared(LawPolicy(law), 0, {"planned_J": cost})
+        return _prepared((_warm_optimum if self.warm else _model_optimum)(task, _rigid(plant)))
 
 
 @dataclass
@@ -294,30 +292,11 @@ class ILQGLDController(Controller):
         return Prepared(LawPolicy(law), int(agent.num_timesteps), info)
 
     def _drifting(self, task: BenchmarkTask, env: Any, s: Any, seed: int) -> Prepared:
-        from agents.brachiation.learning import BrachiationInterface, learn_phase
+        from agents.brachiation.learning import learn_drifting
 
         if len(task.phases) > 1:
             raise ValueError("the drift criterion runs on a lone phase, not on 'multi'")
-        n = self.drift_episodes
-        loop = dataclasses.replace(s.loop, max_episodes=n, goal=0.0, patience=n)
-        s = dataclasses.replace(
-            s, loop=loop, min_episodes_by_kind=(("brachiation", n), ("swing-up", n))
-        )
-        counter = {"episode": 0}
-
-        class DriftInterface(BrachiationInterface):
-            def reset_options(self) -> dict[str, Any]:
-                return {**super().reset_options(), "episode": counter["episode"]}
-
-        def callback(rec: Any) -> None:
-            if rec.kind == "ilqg-ld":
-                counter["episode"] += 1
-
-        j = task.start_phase
-        iface = DriftInterface(env, j, s.command_history)
-        pl = learn_phase(
-            env, j, task.bars, settings=s, seed=seed + j, callback=callback, interface=iface
-        )
+        pl = learn_drifting(env, task.start_phase, task.bars, s, seed, self.drift_episodes)
         last = pl.result.last if pl.result.last is not None else pl.result.best
         assert last is not None
         return Prepared(

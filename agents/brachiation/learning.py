@@ -829,6 +829,42 @@ def learn_phase(
     return PhaseLearning(phase, comp, res, time.perf_counter() - t0, learner, nominal)
 
 
+def learn_drifting(
+    env: Any,
+    phase: int,
+    bars: Sequence[float] = DEFAULT_BARS,
+    settings: LearningSettings | None = None,
+    seed: int = 0,
+    episodes: int = 20,
+) -> PhaseLearning:
+    """Algorithm 2 on a plant that drifts between episodes, for ``episodes`` iLQG-LD episodes.
+
+    Pre-training and the first iLQG-LD episode run on drift episode 0's plant, iLQG-LD
+    episode k (1, 2, ...) on drift episode k − 1's (``reset(options={"episode": k - 1})``;
+    the index advances after each iLQG-LD episode). The loop goes on whatever the errors
+    (goal 0, patience and minimum ``episodes``), so LWPR's forgetting follows the plant; the
+    recipe is otherwise ``settings``.
+    """
+    s = settings or LearningSettings()
+    loop = dataclasses.replace(s.loop, max_episodes=episodes, goal=0.0, patience=episodes)
+    kinds = tuple((k, episodes) for k in ("brachiation", "swing-up"))
+    s = dataclasses.replace(s, loop=loop, min_episodes_by_kind=kinds)
+    counter = {"episode": 0}
+
+    class DriftInterface(BrachiationInterface):
+        def reset_options(self) -> dict[str, Any]:
+            return {**super().reset_options(), "episode": counter["episode"]}
+
+    def callback(rec: EpisodeRecord) -> None:
+        if rec.kind == "ilqg-ld":
+            counter["episode"] += 1
+
+    iface = DriftInterface(env, phase, s.command_history)
+    return learn_phase(
+        env, phase, bars, settings=s, seed=seed + phase, callback=callback, interface=iface
+    )
+
+
 class ILQGLDAgent:
     """iLQG-LD as an SB3-shaped agent: ``learn`` / ``predict`` / ``save`` / ``load``.
 

@@ -27,6 +27,8 @@ parameter) are run once.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 import time
 from dataclasses import dataclass
@@ -73,6 +75,7 @@ MODEL_PARAMETERS: tuple[tuple[str, str, int | None], ...] = tuple(
 )
 _COULOMB = ("link1.coulomb", "link2.coulomb")
 REPETITIONS = 10
+#: Joint friction rising 5 % per episode from 0.02 N m (1.95x after 19 episodes).
 DRIFT_SPEC: dict[str, Any] = {
     "link1.coulomb": 0.02,
     "link2.coulomb": 0.02,
@@ -81,7 +84,7 @@ DRIFT_SPEC: dict[str, Any] = {
         {"key": "link2.coulomb", "schedule": "linear", "rate": 0.05},
     ],
 }
-#: The drift criterion's scored episodes (after the learner's 20).
+#: The drift criterion's scored episodes (the learner's 20 ran on drift episodes 0-19).
 DRIFT_SCORED = (21, 22, 23)
 
 
@@ -183,9 +186,6 @@ class RobustnessJob:
     @property
     def key(self) -> str:
         """A stable name of the job (controller, task, plant, episodes, seed)."""
-        import dataclasses
-        import hashlib
-
         c = self.controller  # a dataclass controller: its settings are part of its identity
         ident = repr(c) if dataclasses.is_dataclass(c) else getattr(c, "name", type(c).__name__)
         text = json.dumps([ident, self.task, self.spec, self.episodes, self.seed])
