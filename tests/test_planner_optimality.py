@@ -217,10 +217,15 @@ def _pid_after(seconds: float) -> int:
 
 
 def test_background_pool_runs_a_job_here_when_no_worker_has_taken_it():
-    """One worker busy for 2 s (and one job already handed to its queue): a third job asked
-    for meanwhile runs in this process instead of waiting; the first ran in the worker."""
+    """One worker busy for 2 s and its call queue full: a job asked for meanwhile runs in this
+    process instead of waiting; the first ran in the worker.
+
+    ``ProcessPoolExecutor`` hands a worker up to ``max_workers + 1`` jobs ahead; two fillers
+    keep that queue full whether or not the worker has taken the busy job yet (with one
+    filler the late job could be queued once the worker took the busy one: a race)."""
     with BackgroundPool(1) as pool:
         busy = pool.submit(_pid_after, 2.0)
+        pool.submit(_pid_after, 0.0)
         pool.submit(_pid_after, 0.0)
         time.sleep(0.2)
         late = pool.submit(_pid_after, 0.0)
