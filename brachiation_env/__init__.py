@@ -11,7 +11,9 @@ module is imported only by ``gymnasium.make``):
 and one id per task on the true plant (:data:`TASK_ENV_IDS`: ``...SwingUp-v0``,
 ``...Brachiation1-v0``, ``...Brachiation2-v0``, ``...Multi-v0``), whose bars, start phase and
 horizon make ``gymnasium.make(id)`` alone the task for every episode (``reset`` without
-options, autoreset of the vector envs, rl-zoo3).
+options, autoreset of the vector envs, rl-zoo3). Every id has a vector entry point:
+``gymnasium.make_vec(id, num_envs=N)`` returns the batched
+:class:`brachiation_env.vector.BrachiationVectorEnv` (one compiled step for all N).
 """
 
 from __future__ import annotations
@@ -59,10 +61,14 @@ __all__ = [
     "true_params",
 ]
 
+#: The natively batched env (:mod:`brachiation_env.vector`) behind ``gymnasium.make_vec``.
+VECTOR_ENTRY_POINT = "brachiation_env.vector:BrachiationVectorEnv"
+
 if ENV_ID not in gym.registry:
     gym.register(
         id=ENV_ID,
         entry_point="brachiation_env.env:BrachiationEnv",
+        vector_entry_point=VECTOR_ENTRY_POINT,
         max_episode_steps=MAX_EPISODE_STEPS,
         kwargs={"plant": "true"},
     )
@@ -70,6 +76,7 @@ if NOMINAL_ENV_ID not in gym.registry:
     gym.register(
         id=NOMINAL_ENV_ID,
         entry_point="brachiation_env.env:BrachiationEnv",
+        vector_entry_point=VECTOR_ENTRY_POINT,
         max_episode_steps=MAX_EPISODE_STEPS,
         kwargs={"plant": "nominal"},
     )
@@ -78,6 +85,7 @@ for _id, _task in TASK_ENV_IDS.items():
         gym.register(
             id=_id,
             entry_point="brachiation_env.env:BrachiationEnv",
+            vector_entry_point=VECTOR_ENTRY_POINT,
             max_episode_steps=int(round(_task["time_limit"] / 0.01)),  # at the default dt
             kwargs={"plant": "true", **_task},
         )

@@ -121,6 +121,19 @@ def _real(name: str, value: Any) -> float:
     return float(value)
 
 
+def _distance(dx: float, dy: float) -> float:
+    """``√(dx² + dy²)``: the batched env's kernel computes it the same way (``math.hypot``
+    rounds differently from the compiled code), so both envs report the same bits."""
+    return math.sqrt(dx * dx + dy * dy)
+
+
+def _state_norm(x: np.ndarray) -> float:
+    """``‖x‖₂`` of the 8-dim state, summed left to right like the batched env's kernel
+    (Python floats: no numpy temporaries, no overflow warning; NaN and inf propagate)."""
+    a, b, c, d, e, f, g, h = x.tolist()
+    return math.sqrt(a * a + b * b + c * c + d * d + e * e + f * f + g * g + h * h)
+
+
 def _choice(name: str, value: Any, allowed: tuple[str, ...]) -> str:
     """``value`` if it is one of the strings ``allowed``."""
     if not isinstance(value, str):
@@ -568,7 +581,7 @@ class BrachiationEnv(gym.Env):
         self._diverged = False
         self._start_effects(state)
         rx, ry = self._gripper(self.state)
-        info = self._info(rx, ry, math.hypot(rx - self.phase_spec.interval, ry))
+        info = self._info(rx, ry, _distance(rx - self.phase_spec.interval, ry))
         info["terminal_cost"] = sum(
             self._target_cost(self.state, self.cost_weights.terminal).values()
         )
@@ -674,8 +687,7 @@ class BrachiationEnv(gym.Env):
         new = self._integrate(x, u_act, params)
         self.time += self.dt
         self.steps += 1
-        # one cheap check (no numpy temporaries, no overflow warning): false for NaN and inf too
-        if not math.hypot(*new.tolist()) <= STATE_BOUND:
+        if not _state_norm(new) <= STATE_BOUND:  # false for NaN and inf too
             return self._diverge(new)
 
         w = self.cost_weights
@@ -686,7 +698,7 @@ class BrachiationEnv(gym.Env):
         self.state = new
         terminated = truncated = False
         rx, ry = self._gripper(new)
-        dist = math.hypot(rx - self.phase_spec.interval, ry)
+        dist = _distance(rx - self.phase_spec.interval, ry)
         info = self._info(rx, ry, dist)
         if not rigid:
             info["applied_command"] = u_act
@@ -717,7 +729,7 @@ class BrachiationEnv(gym.Env):
                         subsystem=self.phase_spec.subsystem,
                         gripper_position=np.array([rx, ry]),
                         gripper_world=np.array([self.held_bar_x + rx, ry]),
-                        distance_to_bar=math.hypot(rx - self.phase_spec.interval, ry),
+                        distance_to_bar=_distance(rx - self.phase_spec.interval, ry),
                     )
             else:
                 info["grasp"] = "missed"
@@ -745,7 +757,7 @@ class BrachiationEnv(gym.Env):
         """
         self._diverged = True
         rx, ry = self._gripper(self.state)
-        info = self._info(rx, ry, math.hypot(rx - self.phase_spec.interval, ry))
+        info = self._info(rx, ry, _distance(rx - self.phase_spec.interval, ry))
         info["terminal_cost"] = sum(
             self._target_cost(self.state, self.cost_weights.terminal).values()
         )

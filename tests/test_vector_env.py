@@ -1,0 +1,262 @@
+"""The batched vector env (brachiation_env.vector) against N single envs stepped one by one.
+
+Reference: Gymnasium's own ``SyncVectorEnv`` over ``gymnasium.make(id)`` (``make_vec(...,
+"sync")``), stepped with the same actions. Equality is exact (``np.array_equal``: every value
+bit for bit, ``-0.0 == 0.0``), on observations, rewards, flags and, with ``info="full"``, every
+info entry; episodes include grasps that succeed and miss, the last grasp, truncations, the
+state-bound termination, autoresets and plants with every effect.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.vector import AutoresetMode
+
+import brachiation_env
+from brachiation_env.hybrid import target_posture, transition
+from brachiation_env.params import true_params
+from brachiation_env.vector import LEAN_INFO_KEYS, BrachiationVectorEnv
+
+B1 = "brachiation_env/VSABrachiatorBrachiation1-v0"
+MULTI = "brachiation_env/VSABrachiatorMulti-v0"
+EFFECTS = {
+    "base": "true",
+    "delay_steps": 2,
+    "command_noise": [0.05, 0.05],
+    "sensor_noise": [0.01] * 8,
+    "perturbation.count": 3,
+    "perturbation.width": 0.05,
+    "perturbation.amplitude": [0.2, 1.0],
+}
+DRIFT = {"base": "true", "drift": [{"key": "link1.damping", "schedule": "random_walk", "rate": 0.05}]}
+
+
+def info_equal(a, b) -> bool:
+    """Vector infos equal entry by entry (nested dicts, object arrays, masks)."""
+    if isinstance(a, dict) or isinstance(b, dict):
+        return (
+            isinstance(a, dict)
+            and isinstance(b, dict)
+            and set(a) == set(b)
+            and all(info_equal(a[k], b[k]) for k in a)
+        )
+    a, b = np.asarray(a), np.asarray(b)
+    if a.dtype == object or b.dtype == object:
+        return a.shape == b.shape and all(
+            info_equal(x, y) if isinstance(x, (dict, np.ndarray)) else x == y
+            for x, y in zip(a.ravel(), b.ravel())
+        )
+    return a.shape == b.shape and np.array_equal(a, b)
+
+
+def pair(env_id, n, mode=AutoresetMode.NEXT_STEP, **kwargs):
+    vec = gym.make_vec(
+        env_id, num_envs=n, vectorization_mode="vector_entry_point", info="full",
+        autoreset_mode=mode, **kwargs,
+    )  # fmt: skip
+    sync = gym.make_vec(
+        env_id, num_envs=n, vectorization_mode="sync", vector_kwargs={"autoreset_mode": mode}, **kwargs
+    )
+    return vec, sync
+
+
+def random_actions(rng, n, n_act, grasp_p=0.05):
+    a = rng.uniform(-1, 1, (n, n_act)).astype(np.float32)
+    if n_act == 3:
+        a[:, 2] = np.where(rng.random(n) < grasp_p, 1.0, -1.0)
+    return a
+
+
+def run_both(vec, sync, actions, check_info=True):
+    """Step both with every action; assert equality; return the number of episode ends."""
+    ends = 0
+    for a in actions:
+        r1, r2 = vec.step(a), sync.step(a)
+        for x, y, what in zip(r1[:4], r2[:4], ("obs", "reward", "terminated", "truncated")):
+            assert x.dtype == y.dtype and np.array_equal(x, y), what
+        if check_info:
+            assert info_equal(r1[4], r2[4])
+        ends += int((r1[2] | r1[3]).sum())
+    return ends
+
+
+@pytest.mark.parametrize(
+    "env_id, kwargs, steps",
+    [
+        (B1, {}, 800),  # 250-step episodes: truncations and autoresets
+        (brachiation_env.ENV_ID, {"grasp": "auto", "time_limit": 1.0}, 600),
+        (MULTI, {"grasp": "auto", "integrator": "euler", "substeps": 4, "time_limit": 2.0}, 400),
+        (B1, {"plant": EFFECTS}, 600),  # delay, both noises, pulses: per-row draws
+        (B1, {"plant": DRIFT, "time_limit": 0.5}, 300),  # drift: parameters change per reset
+        (B1, {"plant": {"base": "nominal", "link1.coulomb": 0.02, "servo.load_sensitivity": [0.2, 0.1]}}, 300),
+    ],
+)
+def test_random_episodes_equal_sync_vector_env(env_id, kwargs, steps):
+    vec, sync = pair(env_id, 4, **kwargs)
+    o1, i1 = vec.reset(seed=7)
+    o2, i2 = sync.reset(seed=7)
+    assert np.array_equal(o1, o2) and info_equal(i1, i2)
+    rng = np.random.default_rng(0)
+    actions = [random_actions(rng, 4, vec.single_action_space.shape[0]) for _ in range(steps)]
+    assert run_both(vec, sync, actions) > 0
+
+
+def near_target_state(phase: int, bars=(0.40, 0.42, 0.46)) -> np.ndarray:
+    """A state of ``phase`` whose free gripper is 1 mm short of its target bar, at rest."""
+    sub = true_params().subsystem(1 if phase % 2 == 0 else 2)
+    x = np.zeros(8)
+    x[:2] = target_posture(bars[phase] - 0.001, sub.robot)
+    return x
+
+
+@pytest.mark.parametrize("reseat", [True, False])
+def test_grasps_transitions_and_the_last_grasp_equal_sync(reseat):
+    """Every row grasps its bar on the first step (Δ and the phase swap), later the last bar."""
+    vec, sync = pair(MULTI, 3, reseat=reseat)
+    opts = {"phase": 1, "state": near_target_state(1)}
+    assert np.array_equal(vec.reset(seed=1, options=opts)[0], sync.reset(seed=1, options=opts)[0])
+    grasp = np.array([[0.0, 0.0, 1.0]] * 3, dtype=np.float32)
+    r1, r2 = vec.step(grasp), sync.step(grasp)
+    assert (r1[4]["grasp"] == "success").all() and (r1[4]["phase"] == 2).all()
+    assert info_equal(r1[4], r2[4]) and np.array_equal(r1[0], r2[0])
+    # the post-grasp state is Δ of the (re-seated) pre-grasp state
+    pre = r1[4]["pre_grasp_state"][0]
+    if reseat:
+        pre = pre.copy()
+        pre[:2] = target_posture(0.42, true_params().subsystem(2).robot)
+    assert np.array_equal(vec.unwrapped._state[0], transition(pre))
+    opts = {"phase": 2, "state": near_target_state(2)}
+    vec.reset(options=opts, seed=3), sync.reset(options=opts, seed=3)
+    r1, r2 = vec.step(grasp), sync.step(grasp)
+    assert r1[2].all() and r1[4]["is_success"].all()
+    assert (r1[4]["termination"] == "last bar grasped").all() and info_equal(r1[4], r2[4])
+    rng = np.random.default_rng(2)
+    run_both(vec, sync, [random_actions(rng, 3, 3, 0.3) for _ in range(50)])  # autoreset, misses
+
+
+def test_state_bound_termination_equals_sync():
+    """A start state at ‖x‖ = 999.9 leaves the bound in one step (test_env's case)."""
+    x0 = np.zeros(8)
+    x0[0], x0[2] = 999.1, 40.0
+    vec, sync = pair(B1, 2)
+    vec.reset(options={"state": x0}), sync.reset(options={"state": x0})
+    a = np.zeros((2, 3), dtype=np.float32)
+    r1, r2 = vec.step(a), sync.step(a)
+    assert r1[2].all() and np.array_equal(r1[1], [-1e6, -1e6])
+    assert (r1[4]["termination"] == "state bound").all() and info_equal(r1[4], r2[4])
+    assert np.array_equal(r1[0][:, :8], np.tile(x0, (2, 1)))  # the pre-step state is kept
+    run_both(vec, sync, [a] * 3)  # the next step resets (no RuntimeError)
+
+
+@pytest.mark.parametrize("mode", [AutoresetMode.SAME_STEP, AutoresetMode.DISABLED])
+def test_other_autoreset_modes_equal_sync(mode):
+    vec, sync = pair(B1, 3, mode, time_limit=0.2)
+    vec.reset(seed=0), sync.reset(seed=0)
+    rng = np.random.default_rng(1)
+    for t in range(70):
+        a = random_actions(rng, 3, 3)
+        r1, r2 = vec.step(a), sync.step(a)
+        for x, y in zip(r1[:4], r2[:4]):
+            assert np.array_equal(x, y)
+        if mode == AutoresetMode.SAME_STEP:
+            if "final_obs" in r2[4]:
+                assert np.array_equal(r1[4]["_final_obs"], r2[4]["_final_obs"])
+                for i in np.flatnonzero(r2[4]["_final_obs"]):
+                    assert np.array_equal(r1[4]["final_obs"][i], r2[4]["final_obs"][i])
+                assert info_equal(r1[4]["final_info"], r2[4]["final_info"])
+        elif (r1[2] | r1[3]).any():
+            mask = r1[2] | r1[3]
+            with pytest.raises(RuntimeError, match="Disabled"):
+                vec.step(a)
+            o1, _ = vec.reset(options={"reset_mask": mask})
+            o2, _ = sync.reset(options={"reset_mask": mask})
+            assert np.array_equal(o1, o2)
+
+
+def test_next_step_autoreset_semantics():
+    """Gymnasium 1.x: the step after an end returns the reset observation, reward 0, no flags."""
+    vec = gym.make_vec(B1, num_envs=2, time_limit=0.05)  # 5 steps; default mode: ours
+    assert isinstance(vec, BrachiationVectorEnv) and vec.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
+    obs0, _ = vec.reset(seed=0)
+    a = np.zeros((2, 3), dtype=np.float32)
+    for _ in range(4):
+        assert not vec.step(a)[3].any()
+    assert vec.step(a)[3].all()
+    obs, reward, term, trunc, info = vec.step(a)
+    assert np.array_equal(obs, obs0) and np.array_equal(reward, [0.0, 0.0])
+    assert not term.any() and not trunc.any() and (info["phase"] == 1).all()
+
+
+def test_time_limit_from_make_vec_truncates_like_the_wrapper():
+    """``max_episode_steps`` below the env's own count cuts without φ, as TimeLimit does."""
+    vec, sync = pair(B1, 2, max_episode_steps=30)
+    vec.reset(seed=0), sync.reset(seed=0)
+    rng = np.random.default_rng(0)
+    acts = [random_actions(rng, 2, 3, 0.0) for _ in range(65)]
+    assert run_both(vec, sync, acts) == 4  # two episodes of 30 steps per row
+
+
+def test_seeding_per_sub_env_and_reset_mask():
+    vec = gym.make_vec(B1, num_envs=3, plant=EFFECTS)
+    singles = [gym.make(B1, plant=EFFECTS) for _ in range(3)]
+    obs, _ = vec.reset(seed=[5, None, 9])
+    assert np.array_equal(obs[0], singles[0].reset(seed=5)[0])
+    assert np.array_equal(obs[2], singles[2].reset(seed=9)[0])
+    obs2, _ = vec.reset(seed=11)  # 11, 12, 13
+    assert np.array_equal(obs2[1], singles[1].reset(seed=12)[0])
+    mask = np.array([False, True, False])
+    obs3, info = vec.reset(seed=20, options={"reset_mask": mask})
+    assert np.array_equal(obs3[0], obs2[0]) and np.array_equal(info["_phase"], mask)
+    assert np.array_equal(obs3[1], singles[1].reset(seed=21)[0])
+
+
+def test_lean_info_keys_and_masks():
+    vec = gym.make_vec(MULTI, num_envs=2)
+    _, info = vec.reset(seed=0, options={"phase": 1, "state": near_target_state(1)})
+    assert set(info) == {k for k in LEAN_INFO_KEYS if k != "grasp_distance"} | {
+        f"_{k}" for k in LEAN_INFO_KEYS if k != "grasp_distance"
+    }
+    _, _, _, _, info = vec.step(np.array([[0, 0, 1.0], [0, 0, -1.0]], dtype=np.float32))
+    assert np.array_equal(info["_grasp_distance"], [True, False])
+    assert 0.0 < info["grasp_distance"][0] < 0.04 and np.array_equal(info["phase"], [2, 1])
+    assert info["is_success"].dtype == np.bool_ and not info["is_success"].any()
+
+
+def test_bad_input_is_refused_and_changes_nothing():
+    vec = gym.make_vec(B1, num_envs=2)
+    with pytest.raises(RuntimeError, match="reset"):
+        vec.step(np.zeros((2, 3)))
+    vec.reset(seed=0)
+    state = vec.unwrapped._state.copy()
+    with pytest.raises(ValueError, match=r"rows \[1\]"):
+        vec.step(np.array([[0, 0, 0], [np.nan, 0, 0]]))
+    with pytest.raises(ValueError, match="shape"):
+        vec.step(np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="real"):
+        vec.step(np.zeros((2, 3), dtype=complex))
+    assert np.array_equal(vec.unwrapped._state, state)
+    with pytest.raises(ValueError, match="num_envs"):
+        BrachiationVectorEnv(0)
+    with pytest.raises(TypeError, match="num_envs"):
+        BrachiationVectorEnv(2.0)
+    with pytest.raises(ValueError, match="info must be one of"):
+        BrachiationVectorEnv(2, info="verbose")
+    with pytest.raises(ValueError, match="autoreset_mode"):
+        BrachiationVectorEnv(2, autoreset_mode="Sometimes")
+    with pytest.raises(TypeError, match="unrecognized keyword"):
+        BrachiationVectorEnv(2, sub_steps=3)
+    with pytest.raises(ValueError, match="reset_mask"):
+        vec.reset(options={"reset_mask": [True, False]})
+    with pytest.raises(ValueError, match="seed"):
+        vec.reset(seed=[1, 2, 3])
+
+
+def test_render_returns_one_frame_per_sub_env():
+    vec = gym.make_vec(B1, num_envs=2, render_mode="rgb_array")
+    vec.reset(seed=0)
+    vec.step(np.zeros((2, 3), dtype=np.float32))
+    frames = vec.render()
+    assert len(frames) == 2 and frames[0].ndim == 3 and frames[0].shape[2] == 3
+    vec.close()
