@@ -10,7 +10,11 @@ Measures, in one run:
    random actions pre-drawn from a seeded rng, reset when an episode ends, several
    repetitions after a warm-up (goal: at least as fast as Acrobot);
 3. batched ``dynamics.linearize`` (f + f_x + f_u) for 500 states: µs per call, median of many
-   (goal: < 1 ms), and single-state ``dynamics.f``.
+   (goal: < 1 ms), and single-state ``dynamics.f``;
+4. vector envs: sub-env steps per second for N = 1, 8, 64, 256 of the batched
+   ``gymnasium.make_vec(ENV_ID, N)`` (:mod:`brachiation_env.vector`, lean and full info)
+   against ``make_vec(..., "sync")`` of the same env, ``Acrobot-v1`` and ``Pendulum-v1``, in
+   the same run (goal: at least 10x Acrobot's sync rate at N = 64).
 
 Run::
 
@@ -115,6 +119,56 @@ def env_us_per_step(env_id: str, n_steps: int, reps: int, warmup: int) -> tuple[
     return times, resets
 
 
+VECTOR_SIZES = (1, 8, 64, 256)
+GOAL_VECTOR_RATIO = 10.0
+
+
+def vector_rate(env_id: str, n: int, mode: str, n_steps: int, reps: int, **kwargs) -> float:
+    """Sub-env steps per second of ``make_vec(env_id, n, mode)``: median over ``reps`` timings."""
+    import gymnasium as gym
+
+    env = gym.make_vec(env_id, num_envs=n, vectorization_mode=mode, **kwargs)
+    env.action_space.seed(SEED)
+    actions = [env.action_space.sample() for _ in range(64)]
+    env.reset(seed=SEED)
+    for a in actions[:16]:  # warm-up (numba dispatch, first autoresets)
+        env.step(a)
+    rates = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        for k in range(n_steps):
+            env.step(actions[k % 64])
+        rates.append(n_steps * n / (time.perf_counter() - t0))
+    env.close()
+    return statistics.median(rates)
+
+
+def vector_table(quick: bool) -> dict[int, dict[str, float]]:
+    """Print and return steps/s per N for the batched env and the sync references."""
+    import brachiation_env
+
+    env_id = brachiation_env.ENV_ID
+    budget, reps = (20_000, 3) if quick else (200_000, 5)
+    cases = {
+        "batched (lean info)": (env_id, "vector_entry_point", {}),
+        "batched (full info)": (env_id, "vector_entry_point", {"info": "full"}),
+        "VSABrachiator sync": (env_id, "sync", {}),
+        "Acrobot-v1 sync": ("Acrobot-v1", "sync", {}),
+        "Pendulum-v1 sync": ("Pendulum-v1", "sync", {}),
+    }
+    out: dict[int, dict[str, float]] = {}
+    print(f"  {'N':>4s} " + " ".join(f"{name:>20s}" for name in cases))
+    for n in VECTOR_SIZES:
+        row = {}
+        for name, (eid, mode, kw) in cases.items():
+            # the sync envs are ~30x slower: fewer steps for the same wall time
+            steps = max(20, budget // n // (1 if mode == "vector_entry_point" else 20))
+            row[name] = vector_rate(eid, n, mode, steps, reps, **kw)
+        out[n] = row
+        print(f"  {n:4d} " + " ".join(f"{v:14.0f} st/s" for v in row.values()))
+    return out
+
+
 def per_call_us(fn, n_calls: int, reps: int) -> list[float]:
     """µs per call of ``fn()``: ``reps`` timings, each averaged over ``n_calls`` calls."""
     out = []
@@ -213,6 +267,17 @@ def main(argv: list[str] | None = None) -> int:
     )
     ls = per_call_us(lambda: dynamics.linearize(x1, u1, params), f_calls, f_reps)
     print(f"  linearize, single state:           median {statistics.median(ls):7.2f} µs/call")
+
+    print("\n== vector envs: sub-env steps per second, random actions, autoreset included ==")
+    table = vector_table(args.quick)
+    at64 = table[64]
+    ratio = at64["batched (lean info)"] / at64["Acrobot-v1 sync"]
+    verdict = "goal met" if ratio >= GOAL_VECTOR_RATIO else "goal NOT met"
+    print(
+        f"  N = 64: batched / Acrobot-v1 sync = {ratio:.1f}x, batched / VSABrachiator sync = "
+        f"{at64['batched (lean info)'] / at64['VSABrachiator sync']:.1f}x "
+        f"({verdict}: at least {GOAL_VECTOR_RATIO:g}x Acrobot)"
+    )
     return 0
 
 

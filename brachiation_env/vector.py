@@ -153,6 +153,16 @@ class BrachiationVectorEnv(VectorEnv):
         for i in range(n):
             self._load_params(i)
 
+    @property
+    def episode_steps(self) -> np.ndarray:
+        """Steps of each row since its reset (a copy)."""
+        return self._steps.copy()
+
+    @property
+    def max_steps(self) -> int:
+        """The env's own episode length in steps (its truncation adds φ)."""
+        return self.envs[0].max_steps
+
     # --- rows <-> sub-envs ----------------------------------------------------------------
 
     def _load_params(self, i: int) -> None:

@@ -131,7 +131,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--eval-freq", type=int, default=None, help="env steps between evaluations")
     parser.add_argument("--n-eval-episodes", type=int, default=1, help="episodes per evaluation")
-    parser.add_argument("--vec-env", choices=VEC_ENVS, default="dummy", help="training VecEnv")
+    parser.add_argument(
+        "--vec-env", choices=VEC_ENVS, default="batched",
+        help="training VecEnv (batched: one compiled step for all envs, the same numbers as dummy)",
+    )  # fmt: skip
     parser.add_argument("--config", default=None, help="YAML hyperparameter file (zoo format)")
     parser.add_argument(
         "--workers", type=int, default=None, help="parallel runs of a sweep (default: CPU count)"

@@ -557,3 +557,18 @@ def test_load_agent_refuses_foreign_members_and_old_format(tiny_runs, tmp_path):
         z.writestr("evil.pkl", b"x")
     with pytest.raises(ArtifactError, match="unexpected members"):
         load_agent(run)
+
+
+@pytest.mark.parametrize("algo", ["ppo", "sac"])
+def test_batched_and_dummy_vec_envs_train_the_same_agent(algo, tiny_runs, tmp_path):
+    """The default training VecEnv ("batched") gives the numbers of SB3's DummyVecEnv: the same
+    evaluation curve and the same final weights, bit for bit (same seed, one torch thread)."""
+    _run_command([*_tiny_argv(algo), "--vec-env", "dummy"], tmp_path / "dummy")
+    batched, dummy = read_json(tiny_runs[algo] / "results.json"), read_json(tmp_path / "dummy" / "results.json")
+    assert batched["config"]["vec_env"] == "batched" and dummy["config"]["vec_env"] == "dummy"
+    assert [(p["env_steps"], p["J"]) for p in batched["curve"]] == [
+        (p["env_steps"], p["J"]) for p in dummy["curve"]
+    ]
+    a, b = load_agent(tiny_runs[algo]), load_agent(tmp_path / "dummy")
+    for x, y in zip(a.model.policy.state_dict().values(), b.model.policy.state_dict().values()):
+        assert np.array_equal(x.numpy(), y.numpy())

@@ -260,3 +260,103 @@ def test_render_returns_one_frame_per_sub_env():
     frames = vec.render()
     assert len(frames) == 2 and frames[0].ndim == 3 and frames[0].shape[2] == 3
     vec.close()
+
+
+# --- the SB3 adapter (agents.baselines.vec_env) -------------------------------------------
+
+HELPERS = ["time_observation", {"potential_shaping": {"gamma": 0.99}}, "horizon_termination"]
+
+
+def sb3_pair(task, n, wrappers, plant=None, tmp_path=None):
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from agents.baselines.evaluate import _EnvFactory
+    from agents.baselines.vec_env import BatchedTaskVecEnv
+
+    mon = None if tmp_path is None else tmp_path / "batched"
+    if mon is not None:
+        mon.mkdir()
+        (tmp_path / "dummy").mkdir()
+    dummy = DummyVecEnv(
+        [
+            _EnvFactory(task, "true", None, None if tmp_path is None else str(tmp_path / "dummy" / f"env{i}"), wrappers, plant)
+            for i in range(n)
+        ]
+    )  # fmt: skip
+    batched = BatchedTaskVecEnv(task, n, {"plant": plant or "true"}, wrappers, mon)
+    return dummy, batched
+
+
+@pytest.mark.parametrize("wrappers", [[], HELPERS])
+@pytest.mark.parametrize("task_name, phase", [("brachiation", 1), ("multi", 1)])
+def test_sb3_adapter_equals_dummy_vec_env(task_name, phase, wrappers, tmp_path):
+    """Reference: SB3's DummyVecEnv over make_task_env (TaskEpisode, Monitor, the helpers)."""
+    from agents.baselines.tasks import task_spec
+
+    task = task_spec(task_name, phase, time_limit=0.3)
+    dummy, batched = sb3_pair(task, 3, wrappers, tmp_path=tmp_path)
+    for v in (dummy, batched):
+        v.seed(4)
+    assert np.array_equal(dummy.reset(), batched.reset())
+    assert batched.observation_space == dummy.observation_space
+    rng = np.random.default_rng(0)
+    ends = 0
+    for t in range(200):
+        a = random_actions(rng, 3, 3, 0.1)
+        o1, r1, d1, i1 = dummy.step(a)
+        o2, r2, d2, i2 = batched.step(a)
+        assert np.array_equal(o1, o2) and r1.dtype == r2.dtype and np.array_equal(r1, r2)
+        assert np.array_equal(d1, d2)
+        for x, y in zip(i1, i2):
+            assert x["TimeLimit.truncated"] == y["TimeLimit.truncated"]
+            if "terminal_observation" in x:
+                ends += 1
+                assert np.array_equal(x["terminal_observation"], y["terminal_observation"])
+                for k in ("is_success", "final_distance_m", "min_distance_m", "phases_grasped", "grasp_distances_m"):
+                    assert x[k] == y[k], k
+                ex, ey = dict(x["episode"]), dict(y["episode"])
+                ex.pop("t"), ey.pop("t")
+                assert ex == ey
+    assert ends >= 3 * 6
+    dummy.close(), batched.close()
+    rows = lambda p: [line.split(",")[:2] for line in p.read_text().splitlines()[2:]]  # noqa: E731
+    for i in range(3):
+        assert rows(tmp_path / "dummy" / f"env{i}.monitor.csv") == rows(tmp_path / "batched" / f"env{i}.monitor.csv")
+
+
+def test_sb3_adapter_with_a_grasp_and_a_plant_spec():
+    """Rows start 1 mm from the bar (set_options): the grasp, success and its distance."""
+    from agents.baselines.tasks import task_spec
+
+    task = task_spec("brachiation", 1, time_limit=0.3)
+    dummy, batched = sb3_pair(task, 2, HELPERS, plant={"base": "true", "link1.coulomb": 0.01})
+    for v in (dummy, batched):
+        v.seed(0)
+        v.set_options({"state": near_target_state(1)})
+    assert np.array_equal(dummy.reset(), batched.reset())
+    a = np.array([[0, 0, 1.0], [0, 0, -1.0]], dtype=np.float32)
+    o1, r1, d1, i1 = dummy.step(a)
+    o2, r2, d2, i2 = batched.step(a)
+    assert np.array_equal(d1, [True, False]) and np.array_equal(d2, d1)
+    assert np.array_equal(o1, o2) and np.array_equal(r1, r2)
+    assert i2[0]["is_success"] and i2[0]["grasp_distances_m"] == i1[0]["grasp_distances_m"]
+    assert 0 < i2[0]["grasp_distances_m"][0] < 0.04
+
+
+def test_sb3_adapter_meets_the_vec_env_contract_and_trains():
+    """SB3's VecEnv API (VecMonitor/VecNormalize wrap it) and a short PPO run on it."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+
+    from agents.baselines.tasks import task_spec
+    from agents.baselines.vec_env import BatchedTaskVecEnv
+
+    venv = BatchedTaskVecEnv(task_spec("brachiation", 1), 4, {}, HELPERS)
+    assert isinstance(venv, VecEnv) and venv.num_envs == 4
+    assert venv.get_attr("dt") == [0.01] * 4 and venv.env_is_wrapped(object) == [False] * 4
+    norm = VecNormalize(venv)
+    model = PPO("MlpPolicy", norm, n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu")
+    model.learn(512)
+    assert model.num_timesteps == 512
+    obs = norm.reset()
+    assert obs.shape == (4, 12) and np.isfinite(obs).all()

@@ -35,8 +35,10 @@ __all__ = [
 ]
 
 ALGO_NAMES: tuple[str, ...] = ("ppo", "sac", "td3")
-#: SB3 ``VecEnv`` kinds of :func:`make_vec_env`: ``DummyVecEnv`` or ``SubprocVecEnv``.
-VEC_ENVS: tuple[str, ...] = ("dummy", "subproc")
+#: SB3 ``VecEnv`` kinds of :func:`make_vec_env`: ``DummyVecEnv``, ``SubprocVecEnv`` or the
+#: batched :class:`agents.baselines.vec_env.BatchedTaskVecEnv` (the same numbers, one
+#: compiled step for all rows).
+VEC_ENVS: tuple[str, ...] = ("dummy", "subproc", "batched")
 
 
 def algo_class(algo: str) -> Any:
@@ -105,15 +107,27 @@ def make_vec_env(
         n_envs: Number of env copies.
         model: Plant override (``"true"``/``"nominal"``); default ``spec.model``.
         monitor_dir: Folder of the Monitor CSVs (``None``: not written).
-        vec_env: ``"dummy"`` (one process) or ``"subproc"`` (one process per env).
+        vec_env: ``"dummy"`` (one process), ``"subproc"`` (one process per env) or
+            ``"batched"`` (one vector env, :mod:`agents.baselines.vec_env`).
     """
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     if vec_env not in VEC_ENVS:
-        raise ValueError(f"vec_env must be 'dummy' or 'subproc', got {vec_env!r}")
+        raise ValueError(f"vec_env must be one of {VEC_ENVS}, got {vec_env!r}")
     plant = spec.model if model is None else model
     mass = spec.mass_change if plant == "true" else None
     spec_plant = spec.plant if plant == "true" else None
+    if vec_env == "batched":
+        from .tasks import env_id
+        from .vec_env import BatchedTaskVecEnv
+
+        kwargs: dict[str, Any] = {"plant": "nominal" if plant == "nominal" else "true"}
+        if mass is not None:
+            kwargs["mass_change"] = float(mass)
+        if spec_plant is not None:
+            kwargs = {"plant": dict(spec_plant)}
+        env_id(plant)  # ValueError for an unknown model
+        return BatchedTaskVecEnv(spec.task, n_envs, kwargs, spec.env_wrapper, monitor_dir)
     fns: list[Callable[[], Any]] = []
     for i in range(n_envs):
         path = None if monitor_dir is None else str(Path(monitor_dir) / f"env{i}")

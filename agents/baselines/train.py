@@ -79,7 +79,9 @@ class BaselineConfig:
             true plant (only true-plant steps are counted).
         eval_freq: Env steps between evaluations; ``None`` takes the YAML's ``eval_freq``.
         n_eval_episodes: Episodes per evaluation (deterministic env and policy: 1 suffices).
-        vec_env: ``"dummy"`` or ``"subproc"`` for the training envs.
+        vec_env: The training envs: ``"batched"`` (one compiled step for all rows, the
+            same numbers as ``"dummy"``; 1.4x PPO's training rate at 8 envs,
+            ``benchmarks/bench_sb3.py``), ``"dummy"`` or ``"subproc"``.
         config_file: YAML file to read instead of the shipped one for the task.
         overrides: Hyperparameters replacing the YAML's (zoo keys or the algorithm's).
         torch_threads: ``torch.set_num_threads`` for this run.
@@ -98,7 +100,7 @@ class BaselineConfig:
     from_nominal: str | None = None
     eval_freq: int | None = None
     n_eval_episodes: int = 1
-    vec_env: str = "dummy"
+    vec_env: str = "batched"
     config_file: str | None = None
     overrides: dict[str, Any] = field(default_factory=dict)
     torch_threads: int = 1
@@ -138,7 +140,7 @@ class BaselineConfig:
         if self.from_nominal is not None and self.model != "true":
             raise ValueError("from_nominal fine-tunes on the true plant; use model='true'")
         if self.vec_env not in VEC_ENVS:
-            raise ValueError(f"vec_env must be 'dummy' or 'subproc', got {self.vec_env!r}")
+            raise ValueError(f"vec_env must be one of {VEC_ENVS}, got {self.vec_env!r}")
 
     @property
     def task_spec(self) -> TaskSpec:
