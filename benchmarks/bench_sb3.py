@@ -160,7 +160,9 @@ def main() -> None:
         "ppo_train_steps_per_s": {},
         "ppo_env_share": {},
     }
-    print(f"{'env':<26} {'setup':<12} {'random steps/s':>15} {'PPO train steps/s':>18} {'env share':>10}")
+    print(
+        f"{'env':<26} {'setup':<12} {'random steps/s':>15} {'PPO train steps/s':>18} {'env share':>10}"
+    )
     for name, fac in envs.items():
         for kind, n in setups:
             if kind == "batched" and not isinstance(fac, _Brachiation):

@@ -115,7 +115,9 @@ def vector_step(  # pragma: no cover - compiled
             rx, ry = _gripper(x, l1, l2)
             dx = rx - intervals[j]
             post[n, 0], post[n, 1], post[n, 2] = rx, ry, math.sqrt(dx * dx + ry * ry)
-            tp, tv = _target(x, l1, l2, intervals[j], weights[3], weights[4], weights[5], weights[6])
+            tp, tv = _target(
+                x, l1, l2, intervals[j], weights[3], weights[4], weights[5], weights[6]
+            )
             terminal_cost[n] = tp + tv
             reward[n] = -1e6
             terminated[n] = True
@@ -137,11 +139,29 @@ def vector_step(  # pragma: no cover - compiled
                 if dist <= tol:
                     if j == n_phases - 1:
                         code[n] = LAST_GRASPED
-                        gp, gv = _target(new, l1, l2, intervals[j], weights[3], weights[4], weights[5], weights[6])
+                        gp, gv = _target(
+                            new,
+                            l1,
+                            l2,
+                            intervals[j],
+                            weights[3],
+                            weights[4],
+                            weights[5],
+                            weights[6],
+                        )
                         terminated[n] = True
                     else:
                         code[n] = GRASPED
-                        gp, gv = _target(new, l1, l2, intervals[j], weights[7], weights[8], weights[9], weights[10])
+                        gp, gv = _target(
+                            new,
+                            l1,
+                            l2,
+                            intervals[j],
+                            weights[7],
+                            weights[8],
+                            weights[9],
+                            weights[10],
+                        )
                         if do_reseat:
                             new[0], new[1] = reseat_q[n, j, 0], reseat_q[n, j, 1]
                         # the transition Δ (hybrid.transition): Γ x, then q1 − π
@@ -166,7 +186,9 @@ def vector_step(  # pragma: no cover - compiled
                 else:
                     code[n] = MISSED
             post[n, 0], post[n, 1], post[n, 2] = rx, ry, dist
-            tp, tv = _target(state[n], l1, l2, intervals[j], weights[3], weights[4], weights[5], weights[6])
+            tp, tv = _target(
+                state[n], l1, l2, intervals[j], weights[3], weights[4], weights[5], weights[6]
+            )
             terminal_cost[n] = tp + tv
             if not terminated[n] and steps[n] >= max_steps:
                 truncated[n] = True

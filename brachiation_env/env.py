@@ -122,14 +122,18 @@ def _real(name: str, value: Any) -> float:
 
 
 def _distance(dx: float, dy: float) -> float:
-    """``√(dx² + dy²)``: the batched env's kernel computes it the same way (``math.hypot``
-    rounds differently from the compiled code), so both envs report the same bits."""
+    """``√(dx² + dy²)``, as the batched env's kernel computes it.
+
+    ``math.hypot`` rounds differently from the compiled code; so both envs agree bit for bit.
+    """
     return math.sqrt(dx * dx + dy * dy)
 
 
 def _state_norm(x: np.ndarray) -> float:
-    """``‖x‖₂`` of the 8-dim state, summed left to right like the batched env's kernel
-    (Python floats: no numpy temporaries, no overflow warning; NaN and inf propagate)."""
+    """``‖x‖₂`` of the 8-dim state, summed left to right like the batched env's kernel.
+
+    Python floats: no numpy temporaries, no overflow warning; NaN and inf propagate.
+    """
     a, b, c, d, e, f, g, h = x.tolist()
     return math.sqrt(a * a + b * b + c * c + d * d + e * e + f * f + g * g + h * h)
 

@@ -88,13 +88,17 @@ class BrachiationVectorEnv(VectorEnv):
                 )
             autoreset_mode = AutoresetMode(autoreset_mode)
         elif not isinstance(autoreset_mode, AutoresetMode):
-            raise TypeError(f"autoreset_mode must be a str or AutoresetMode, got {autoreset_mode!r}")
+            raise TypeError(
+                f"autoreset_mode must be a str or AutoresetMode, got {autoreset_mode!r}"
+            )
         if max_episode_steps is not None and (
             isinstance(max_episode_steps, (bool, np.bool_))
             or not isinstance(max_episode_steps, (int, np.integer))
             or max_episode_steps < 1
         ):
-            raise ValueError(f"max_episode_steps must be an int >= 1 or None, got {max_episode_steps!r}")
+            raise ValueError(
+                f"max_episode_steps must be an int >= 1 or None, got {max_episode_steps!r}"
+            )
         self.envs = [BrachiationEnv(**env_kwargs) for _ in range(int(num_envs))]
         env = self.envs[0]
         self.num_envs = int(num_envs)
@@ -108,7 +112,9 @@ class BrachiationVectorEnv(VectorEnv):
         self.observation_space = batch_space(env.observation_space, self.num_envs)
         self.action_space = batch_space(env.action_space, self.num_envs)
         #: Steps after which the TimeLimit truncates (without φ), or the env's own count.
-        self.time_limit_steps = env.max_steps if max_episode_steps is None else int(max_episode_steps)
+        self.time_limit_steps = (
+            env.max_steps if max_episode_steps is None else int(max_episode_steps)
+        )
         self._effects = not env.plant.is_rigid_body
         n, k = self.num_envs, len(env.phases)
         self._intervals = np.array([p.interval for p in env.phases])
@@ -217,7 +223,9 @@ class BrachiationVectorEnv(VectorEnv):
         if mask is None:
             mask = np.ones(self.num_envs, dtype=np.bool_)
         elif not (
-            isinstance(mask, np.ndarray) and mask.dtype == np.bool_ and mask.shape == (self.num_envs,)
+            isinstance(mask, np.ndarray)
+            and mask.dtype == np.bool_
+            and mask.shape == (self.num_envs,)
         ):
             raise ValueError(
                 f"options['reset_mask'] must be a bool numpy array of shape ({self.num_envs},), "
@@ -283,7 +291,7 @@ class BrachiationVectorEnv(VectorEnv):
         if self._effects:
             u_act = u.copy()
             self._torque[:] = 0.0
-            for i in np.flatnonzero(active):
+            for i in map(int, np.flatnonzero(active)):
                 env = self.envs[i]
                 applied[i] = env._applied_command(u[i].copy())
                 u_act[i] = applied[i]
@@ -300,30 +308,32 @@ class BrachiationVectorEnv(VectorEnv):
         self._truncations |= active & (self._steps >= self.time_limit_steps)
         pre_grasp: dict[int, np.ndarray] = {}
         if self._effects:
-            for i in np.flatnonzero(active):
+            for i in map(int, np.flatnonzero(active)):
                 env = self.envs[i]
                 if self._code[i] == vk.GRASPED:
                     pre_grasp[i] = env._observed(self._pre[i].copy())  # old bar's frame
                     for pending in env._pending:  # the same physical commands, new frame
                         pending[0] = -pending[0]
                 self._obs[i, :N_X] = env._observed(self._state[i])
-        for i in np.flatnonzero(active & (self._code == vk.DIVERGED)):
+        for i in map(int, np.flatnonzero(active & (self._code == vk.DIVERGED))):
             self.envs[i]._diverged = True  # (cleared by its reset)
         infos = self._step_infos(active, applied, pre_grasp)
         ended = active & (self._terminations | self._truncations)
         obs = self._obs.copy()
         terminated, truncated = self._terminations & active, self._truncations & active
         if next_step:
-            for i in np.flatnonzero(resetting):
+            for i in map(int, np.flatnonzero(resetting)):
                 o, info = self._reset_row(int(i), None, None)
                 obs[i] = self._obs[i] = o
                 self._rewards[i] = 0.0
                 infos = self._add_info(infos, self._row_info(info), int(i))
             self._autoreset = ended
         elif self.autoreset_mode == AutoresetMode.SAME_STEP:
-            for i in np.flatnonzero(ended):
+            for i in map(int, np.flatnonzero(ended)):
                 final_info = self._final_info(infos, int(i))
-                infos = self._add_info(infos, {"final_obs": obs[i].copy(), "final_info": final_info}, int(i))
+                infos = self._add_info(
+                    infos, {"final_obs": obs[i].copy(), "final_info": final_info}, int(i)
+                )
                 o, info = self._reset_row(int(i), None, None)
                 obs[i] = self._obs[i] = o
                 infos = self._overwrite_info(infos, self._row_info(info), int(i))
@@ -338,7 +348,9 @@ class BrachiationVectorEnv(VectorEnv):
         if self.info_mode == "full":
             infos: dict[str, Any] = {}
             for i in np.flatnonzero(active):
-                infos = self._add_info(infos, self._full_row_info(int(i), applied, pre_grasp), int(i))
+                infos = self._add_info(
+                    infos, self._full_row_info(int(i), applied, pre_grasp), int(i)
+                )
             return infos
         attempted = active & (self._code != vk.NO_GRASP) & (self._code != vk.DIVERGED)
         success = active & (self._code == vk.LAST_GRASPED)
@@ -352,7 +364,10 @@ class BrachiationVectorEnv(VectorEnv):
             "is_success": success,
             "_is_success": active.copy(),
             **(
-                {"grasp_distance": np.where(attempted, self._grasp_dist, 0.0), "_grasp_distance": attempted}
+                {
+                    "grasp_distance": np.where(attempted, self._grasp_dist, 0.0),
+                    "_grasp_distance": attempted,
+                }
                 if attempted.any()
                 else {}
             ),
@@ -413,7 +428,9 @@ class BrachiationVectorEnv(VectorEnv):
                 out[key] = value[i]
         return out
 
-    def _overwrite_info(self, infos: dict[str, Any], info: dict[str, Any], i: int) -> dict[str, Any]:
+    def _overwrite_info(
+        self, infos: dict[str, Any], info: dict[str, Any], i: int
+    ) -> dict[str, Any]:
         """``infos`` with row ``i``'s entries replaced by ``info`` (a reset's, SameStep)."""
         self._clear_row(infos, i)
         return self._add_info(infos, info, i)

@@ -173,16 +173,30 @@ def test_potential_does_not_jump_at_a_grasp():
     assert rest == pytest.approx([0.82 + 0.88, 0.88, 0.0])
 
 
-def test_shipped_configs_parse():
-    for task in ("swing-up", "brachiation", "multi"):
-        for algo in ("ppo", "sac", "td3"):
-            hp = load_hyperparams(algo, task)
-            assert float(hp["n_timesteps"]) >= 2e4
-            assert hp["env_wrapper"] == [
+def test_shipped_configs_are_zoo_files_keyed_by_task_id():
+    """One file per algorithm, one entry per registered task id, wrappers as importable paths
+    (what rl-baselines3-zoo's ``-conf`` reads); both brachiations share one entry (<<)."""
+    from agents.baselines.tasks import task_env_id
+    from agents.baselines.wrappers import WRAPPER_PATHS, wrapper_names
+
+    for algo in ("ppo", "sac", "td3"):
+        for task, phase in (("swing-up", 1), ("brachiation", 1), ("brachiation", 2), ("multi", 1)):
+            spec = task_spec(task, phase)
+            assert task_env_id(spec) in brachiation_env.TASK_ENV_IDS
+            hp = load_hyperparams(algo, spec)
+            assert float(hp["n_timesteps"]) >= 2e4 and "eval_freq" not in hp
+            assert all(
+                w in WRAPPER_PATHS
+                for w in [next(iter(e)) if isinstance(e, dict) else e for e in hp["env_wrapper"]]
+            )
+            assert wrapper_names(hp["env_wrapper"]) == [
                 "time_observation",
                 "potential_shaping",
                 "horizon_termination",
             ]
+        assert load_hyperparams(algo, task_spec("brachiation", 2)) == load_hyperparams(
+            algo, "brachiation"
+        )
 
 
 # --- training through the command ------------------------------------------------------------
@@ -564,11 +578,16 @@ def test_batched_and_dummy_vec_envs_train_the_same_agent(algo, tiny_runs, tmp_pa
     """The default training VecEnv ("batched") gives the numbers of SB3's DummyVecEnv: the same
     evaluation curve and the same final weights, bit for bit (same seed, one torch thread)."""
     _run_command([*_tiny_argv(algo), "--vec-env", "dummy"], tmp_path / "dummy")
-    batched, dummy = read_json(tiny_runs[algo] / "results.json"), read_json(tmp_path / "dummy" / "results.json")
+    batched, dummy = (
+        read_json(tiny_runs[algo] / "results.json"),
+        read_json(tmp_path / "dummy" / "results.json"),
+    )
     assert batched["config"]["vec_env"] == "batched" and dummy["config"]["vec_env"] == "dummy"
     assert [(p["env_steps"], p["J"]) for p in batched["curve"]] == [
         (p["env_steps"], p["J"]) for p in dummy["curve"]
     ]
     a, b = load_agent(tiny_runs[algo]), load_agent(tmp_path / "dummy")
-    for x, y in zip(a.model.policy.state_dict().values(), b.model.policy.state_dict().values()):
+    for x, y in zip(
+        a.model.policy.state_dict().values(), b.model.policy.state_dict().values(), strict=True
+    ):
         assert np.array_equal(x.numpy(), y.numpy())

@@ -30,7 +30,10 @@ EFFECTS = {
     "perturbation.width": 0.05,
     "perturbation.amplitude": [0.2, 1.0],
 }
-DRIFT = {"base": "true", "drift": [{"key": "link1.damping", "schedule": "random_walk", "rate": 0.05}]}
+DRIFT = {
+    "base": "true",
+    "drift": [{"key": "link1.damping", "schedule": "random_walk", "rate": 0.05}],
+}
 
 
 def info_equal(a, b) -> bool:
@@ -46,7 +49,7 @@ def info_equal(a, b) -> bool:
     if a.dtype == object or b.dtype == object:
         return a.shape == b.shape and all(
             info_equal(x, y) if isinstance(x, (dict, np.ndarray)) else x == y
-            for x, y in zip(a.ravel(), b.ravel())
+            for x, y in zip(a.ravel(), b.ravel(), strict=True)
         )
     return a.shape == b.shape and np.array_equal(a, b)
 
@@ -57,7 +60,11 @@ def pair(env_id, n, mode=AutoresetMode.NEXT_STEP, **kwargs):
         autoreset_mode=mode, **kwargs,
     )  # fmt: skip
     sync = gym.make_vec(
-        env_id, num_envs=n, vectorization_mode="sync", vector_kwargs={"autoreset_mode": mode}, **kwargs
+        env_id,
+        num_envs=n,
+        vectorization_mode="sync",
+        vector_kwargs={"autoreset_mode": mode},
+        **kwargs,
     )
     return vec, sync
 
@@ -74,7 +81,9 @@ def run_both(vec, sync, actions, check_info=True):
     ends = 0
     for a in actions:
         r1, r2 = vec.step(a), sync.step(a)
-        for x, y, what in zip(r1[:4], r2[:4], ("obs", "reward", "terminated", "truncated")):
+        for x, y, what in zip(
+            r1[:4], r2[:4], ("obs", "reward", "terminated", "truncated"), strict=True
+        ):
             assert x.dtype == y.dtype and np.array_equal(x, y), what
         if check_info:
             assert info_equal(r1[4], r2[4])
@@ -90,7 +99,17 @@ def run_both(vec, sync, actions, check_info=True):
         (MULTI, {"grasp": "auto", "integrator": "euler", "substeps": 4, "time_limit": 2.0}, 400),
         (B1, {"plant": EFFECTS}, 600),  # delay, both noises, pulses: per-row draws
         (B1, {"plant": DRIFT, "time_limit": 0.5}, 300),  # drift: parameters change per reset
-        (B1, {"plant": {"base": "nominal", "link1.coulomb": 0.02, "servo.load_sensitivity": [0.2, 0.1]}}, 300),
+        (
+            B1,
+            {
+                "plant": {
+                    "base": "nominal",
+                    "link1.coulomb": 0.02,
+                    "servo.load_sensitivity": [0.2, 0.1],
+                }
+            },
+            300,
+        ),
     ],
 )
 def test_random_episodes_equal_sync_vector_env(env_id, kwargs, steps):
@@ -155,10 +174,10 @@ def test_other_autoreset_modes_equal_sync(mode):
     vec, sync = pair(B1, 3, mode, time_limit=0.2)
     vec.reset(seed=0), sync.reset(seed=0)
     rng = np.random.default_rng(1)
-    for t in range(70):
+    for _ in range(70):
         a = random_actions(rng, 3, 3)
         r1, r2 = vec.step(a), sync.step(a)
-        for x, y in zip(r1[:4], r2[:4]):
+        for x, y in zip(r1[:4], r2[:4], strict=True):
             assert np.array_equal(x, y)
         if mode == AutoresetMode.SAME_STEP:
             if "final_obs" in r2[4]:
@@ -178,7 +197,10 @@ def test_other_autoreset_modes_equal_sync(mode):
 def test_next_step_autoreset_semantics():
     """Gymnasium 1.x: the step after an end returns the reset observation, reward 0, no flags."""
     vec = gym.make_vec(B1, num_envs=2, time_limit=0.05)  # 5 steps; default mode: ours
-    assert isinstance(vec, BrachiationVectorEnv) and vec.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
+    assert (
+        isinstance(vec, BrachiationVectorEnv)
+        and vec.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
+    )
     obs0, _ = vec.reset(seed=0)
     a = np.zeros((2, 3), dtype=np.float32)
     for _ in range(4):
@@ -301,18 +323,24 @@ def test_sb3_adapter_equals_dummy_vec_env(task_name, phase, wrappers, tmp_path):
     assert batched.observation_space == dummy.observation_space
     rng = np.random.default_rng(0)
     ends = 0
-    for t in range(200):
+    for _ in range(200):
         a = random_actions(rng, 3, 3, 0.1)
         o1, r1, d1, i1 = dummy.step(a)
         o2, r2, d2, i2 = batched.step(a)
         assert np.array_equal(o1, o2) and r1.dtype == r2.dtype and np.array_equal(r1, r2)
         assert np.array_equal(d1, d2)
-        for x, y in zip(i1, i2):
+        for x, y in zip(i1, i2, strict=True):
             assert x["TimeLimit.truncated"] == y["TimeLimit.truncated"]
             if "terminal_observation" in x:
                 ends += 1
                 assert np.array_equal(x["terminal_observation"], y["terminal_observation"])
-                for k in ("is_success", "final_distance_m", "min_distance_m", "phases_grasped", "grasp_distances_m"):
+                for k in (
+                    "is_success",
+                    "final_distance_m",
+                    "min_distance_m",
+                    "phases_grasped",
+                    "grasp_distances_m",
+                ):
                     assert x[k] == y[k], k
                 ex, ey = dict(x["episode"]), dict(y["episode"])
                 ex.pop("t"), ey.pop("t")
@@ -321,7 +349,9 @@ def test_sb3_adapter_equals_dummy_vec_env(task_name, phase, wrappers, tmp_path):
     dummy.close(), batched.close()
     rows = lambda p: [line.split(",")[:2] for line in p.read_text().splitlines()[2:]]  # noqa: E731
     for i in range(3):
-        assert rows(tmp_path / "dummy" / f"env{i}.monitor.csv") == rows(tmp_path / "batched" / f"env{i}.monitor.csv")
+        assert rows(tmp_path / "dummy" / f"env{i}.monitor.csv") == rows(
+            tmp_path / "batched" / f"env{i}.monitor.csv"
+        )
 
 
 def test_sb3_adapter_with_a_grasp_and_a_plant_spec():

@@ -136,6 +136,17 @@ def task_spec(name: str, phase: int = 1, time_limit: float | None = None) -> Tas
     return TaskSpec(name, phase, PAPER_BARS[: phase + 1], limit)
 
 
+def task_env_id(task: TaskSpec) -> str:
+    """The registered task id of ``task``'s movement (``brachiation_env.TASK_ENV_IDS``).
+
+    It keys the task's entry in the zoo-format configs, whatever the task's horizon.
+    """
+    suffix = {"swing-up": "SwingUp", "multi": "Multi"}.get(
+        task.name, f"Brachiation{task.first_phase}"
+    )
+    return f"brachiation_env/VSABrachiator{suffix}-v0"
+
+
 def env_id(model: str) -> str:
     """Registered id of the ``"true"`` plant or the ``"nominal"`` model."""
     if model not in C.MODEL_NAMES:

@@ -1,9 +1,10 @@
 """Train PPO, SAC or TD3 (stable-baselines3 as published) on a brachiation task.
 
-Hyperparameters come from per-task YAML files in ``agents/baselines/configs/`` in the
-rl-baselines3-zoo format (one entry per algorithm: ``n_timesteps``, ``policy``, ``n_envs``,
-``normalize``, ``env_wrapper``, TD3's ``noise_type``/``noise_std``, ``lin_<x>`` schedules, then
-the algorithm's own keyword arguments). Each file says which zoo entries it started from.
+Hyperparameters come from ``agents/baselines/configs/<algo>.yml``, files in rl-baselines3-zoo's
+own format that the zoo runs as they are: one entry per registered task id (``n_timesteps``,
+``policy``, ``n_envs``, ``normalize``, ``env_wrapper`` as importable paths, TD3's
+``noise_type``/``noise_std``, ``lin_<x>`` schedules, then the algorithm's own keyword
+arguments). Their origins: docs/baselines.md.
 
 :func:`train` writes into a run folder: ``agent/`` (``model.zip``, ``vecnormalize.pkl``,
 ``agent.json``), ``monitor/`` (SB3 ``Monitor`` CSVs of the training episodes), ``logs/``
@@ -43,8 +44,8 @@ from .evaluate import (
     save_normalization,
     summarise_episodes,
 )
-from .tasks import TASK_NAMES, TaskSpec, task_spec
-from .wrappers import wrapper_names
+from .tasks import TASK_NAMES, TaskSpec, task_env_id, task_spec
+from .wrappers import _entries, wrapper_names
 
 __all__ = [
     "BaselineConfig",
@@ -77,7 +78,8 @@ class BaselineConfig:
         helpers: Use the YAML's ``env_wrapper`` and ``normalize`` (``False``: the env as is).
         from_nominal: Run folder of an agent trained on the nominal model to fine-tune on the
             true plant (only true-plant steps are counted).
-        eval_freq: Env steps between evaluations; ``None`` takes the YAML's ``eval_freq``.
+        eval_freq: Env steps between evaluations; ``None``: an ``eval_freq`` override, else
+            ``timesteps // 20`` (not a zoo key: the zoo's files do not carry it).
         n_eval_episodes: Episodes per evaluation (deterministic env and policy: 1 suffices).
         vec_env: The training envs: ``"batched"`` (one compiled step for all rows, the
             same numbers as ``"dummy"``; 1.4x PPO's training rate at 8 envs,
@@ -155,25 +157,30 @@ class BaselineConfig:
         return f"{self.task_spec.label}-{self.algo}{tag}-s{self.seed}"
 
 
-def config_path(task: TaskSpec | str) -> Path:
-    """The shipped YAML of a task (``configs/<task>.yaml``; both brachiations share one)."""
-    name = task.name if isinstance(task, TaskSpec) else task
-    if name not in TASK_NAMES:
-        raise ValueError(f"task must be one of {TASK_NAMES}, got {name!r}")
-    return Path(str(resources.files("agents.baselines").joinpath(f"configs/{name}.yaml")))
+def config_path(algo: str) -> Path:
+    """The shipped zoo-format file of ``algo`` (``configs/<algo>.yml``, keyed by task id)."""
+    if algo not in ALGO_NAMES:
+        raise ValueError(f"algo must be one of {ALGO_NAMES}, got {algo!r}")
+    return Path(str(resources.files("agents.baselines").joinpath(f"configs/{algo}.yml")))
 
 
-def load_hyperparams(algo: str, task: str, path: str | Path | None = None) -> dict[str, Any]:
-    """The zoo-style hyperparameter entry of ``algo`` in a task's YAML (a fresh dict).
+def load_hyperparams(
+    algo: str, task: TaskSpec | str, path: str | Path | None = None
+) -> dict[str, Any]:
+    """The hyperparameters of ``algo`` on ``task`` from a zoo-format file, as a fresh dict.
 
-    Read with YAML's safe loader (no tags, no objects).
+    The entry of the task's id in the shipped ``configs/<algo>.yml`` (or ``path``).
+    Read with YAML's safe loader (no tags, no objects); ``<<`` merge keys resolved. A task
+    given by name is its first brachiation for ``"brachiation"``.
 
     Raises:
-        ValueError: A missing, unreadable or malformed file, or no entry for ``algo``.
+        ValueError: A missing, unreadable or malformed file, or no entry for the task's id.
     """
     import yaml
 
-    file = Path(path) if path is not None else config_path(task)
+    spec = task if isinstance(task, TaskSpec) else task_spec(task, 1)
+    key = task_env_id(spec)
+    file = Path(path) if path is not None else config_path(algo)
     if not file.is_file():
         raise ValueError(f"--config {str(file)!r} is not a file")
     try:
@@ -181,12 +188,15 @@ def load_hyperparams(algo: str, task: str, path: str | Path | None = None) -> di
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
         msg = " ".join(str(e).split())
         raise ValueError(f"--config {str(file)!r} is not readable YAML: {msg}") from None
-    if not isinstance(data, dict) or algo not in data:
-        entries = sorted(data) if isinstance(data, dict) else []
-        raise ValueError(f"{file} has no entry for {algo!r} (entries: {entries})")
-    if not isinstance(data[algo], dict):
-        raise ValueError(f"{file}: the entry {algo!r} must be a mapping, got {data[algo]!r}")
-    return copy.deepcopy(data[algo])
+    if not isinstance(data, dict) or key not in data:
+        entries = sorted(map(str, data)) if isinstance(data, dict) else []
+        raise ValueError(
+            f"{file} has no entry for the task id {key!r} (a zoo-format file for {algo}, keyed "
+            f"by env id; entries: {entries})"
+        )
+    if not isinstance(data[key], dict):
+        raise ValueError(f"{file}: the entry {key!r} must be a mapping, got {data[key]!r}")
+    return copy.deepcopy(data[key])
 
 
 def check_hyperparams(algo: str, hp: dict[str, Any]) -> None:
@@ -541,7 +551,7 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
     (out / "curve.csv").unlink(missing_ok=True)
     task = config.task_spec
     pretraining = None
-    hp = load_hyperparams(config.algo, config.task, config.config_file)
+    hp = load_hyperparams(config.algo, config.task_spec, config.config_file)
     hp.update(config.overrides)
     if config.from_nominal is not None:
         src = load_agent(config.from_nominal)
@@ -571,7 +581,8 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
         )
     timesteps = int(config.timesteps or float(hp["n_timesteps"]))
     n_envs = int(hp.get("n_envs", 1))
-    eval_freq = int(config.eval_freq or hp.get("eval_freq", max(1, timesteps // 10)))
+    # eval_freq is not a zoo key: --eval-freq, an override, or 20 evaluations per run
+    eval_freq = int(config.eval_freq or hp.get("eval_freq", max(1, timesteps // 20)))
 
     venv = make_vec_env(spec, n_envs, monitor_dir=out / "monitor", vec_env=config.vec_env)
     eval_env = make_vec_env(spec, 1)
@@ -653,15 +664,12 @@ def _jsonable_hp(hp: dict[str, Any]) -> dict[str, Any]:
 
 
 def _with_gamma(wrappers: list[Any], gamma: float) -> list[Any]:
+    """The helpers as ``{flag name: kwargs}``, the shaping's γ the learner's (policy invariance)."""
     out: list[Any] = []
-    for item in wrappers:
-        if item == "potential_shaping":
-            item = {"potential_shaping": {"gamma": gamma}}
-        elif isinstance(item, dict) and "potential_shaping" in item:
-            kwargs = dict(item["potential_shaping"] or {})
-            kwargs.setdefault("gamma", gamma)
-            item = {"potential_shaping": kwargs}
-        out.append(item)
+    for name, kwargs in _entries(wrappers):
+        if name == "potential_shaping":
+            kwargs = {**kwargs, "gamma": gamma}
+        out.append({name: kwargs} if kwargs else name)
     return out
 
 

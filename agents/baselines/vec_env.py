@@ -66,12 +66,16 @@ class BatchedTaskVecEnv(VecEnv):
                 self._time_obs = int(kwargs.pop("max_steps", task.max_steps))
                 assert isinstance(obs_space, spaces.Box)
                 obs_space = spaces.Box(
-                    np.append(obs_space.low, 0.0), np.append(obs_space.high, 1.0), dtype=obs_space.dtype
+                    np.append(obs_space.low, 0.0),
+                    np.append(obs_space.high, 1.0),
+                    dtype=obs_space.dtype,
                 )
             elif name == "potential_shaping":
                 gamma, scale = float(kwargs.pop("gamma")), float(kwargs.pop("scale", 1000.0))
                 if not (0.0 < gamma <= 1.0) or not (np.isfinite(scale) and scale > 0.0):
-                    raise ValueError(f"potential_shaping needs gamma in (0, 1], scale > 0, got {gamma}, {scale}")
+                    raise ValueError(
+                        f"potential_shaping needs gamma in (0, 1], scale > 0, got {gamma}, {scale}"
+                    )
                 self._shaping = (gamma, scale)
             else:
                 self._horizon = True
@@ -131,7 +135,9 @@ class BatchedTaskVecEnv(VecEnv):
         groups: dict[str, np.ndarray] = {}
         for i in np.flatnonzero(rows):
             opts = {"phase": self.task.first_phase, **(self._options[i] or {})}
-            groups.setdefault(repr(sorted(opts.items())), np.zeros(self.num_envs, np.bool_))[i] = True
+            groups.setdefault(repr(sorted(opts.items())), np.zeros(self.num_envs, np.bool_))[i] = (
+                True
+            )
         obs = None
         for mask in groups.values():
             i0 = int(np.flatnonzero(mask)[0])
@@ -150,9 +156,11 @@ class BatchedTaskVecEnv(VecEnv):
         return self._observe(obs)
 
     def step_async(self, actions: np.ndarray) -> None:
+        """Remember the actions for :meth:`step_wait`."""
         self._actions = actions
 
     def step_wait(self):
+        """Step every row; ended rows report their episode and start the next one (SB3 API)."""
         obs, reward, terminated, truncated, info = self.venv.step(self._actions)
         own_limit = truncated & (self.venv.episode_steps >= self.venv.max_steps) & ~terminated
         self._steps += 1
@@ -163,10 +171,12 @@ class BatchedTaskVecEnv(VecEnv):
         for i in np.flatnonzero(grasped):
             self._grasps[i].append(float(info["grasp_distance"][i]))
         self._last = np.where(grasped, d, np.where(np.isfinite(d), d, self._last))
-        self._min = np.where(grasped, d, np.where(np.isfinite(d), np.minimum(self._min, d), self._min))
+        self._min = np.where(
+            grasped, d, np.where(np.isfinite(d), np.minimum(self._min, d), self._min)
+        )
         r = reward
-        for i in range(self.num_envs):
-            self._rewards[i].append(float(r[i]))
+        for row, rewards in enumerate(self._rewards):
+            rewards.append(float(r[row]))
         done = terminated | truncated
         if self._shaping is not None:
             gamma = self._shaping[0]
@@ -176,7 +186,10 @@ class BatchedTaskVecEnv(VecEnv):
         if self._horizon:
             terminated, truncated = terminated | own_limit, truncated & ~own_limit
         obs = self._observe(obs)
-        infos: list[dict[str, Any]] = [{"TimeLimit.truncated": bool(truncated[i] and not terminated[i])} for i in range(self.num_envs)]
+        infos: list[dict[str, Any]] = [
+            {"TimeLimit.truncated": bool(truncated[i] and not terminated[i])}
+            for i in range(self.num_envs)
+        ]
         if done.any():
             for i in np.flatnonzero(done):
                 infos[i].update(self._episode_info(int(i)))
@@ -197,7 +210,11 @@ class BatchedTaskVecEnv(VecEnv):
             "grasp_distances_m": list(grasps),
         }
         rewards = self._rewards[i]
-        ep = {"r": round(sum(rewards), 6), "l": len(rewards), "t": round(time.time() - self._t_start, 6)}
+        ep: dict[str, Any] = {
+            "r": round(sum(rewards), 6),
+            "l": len(rewards),
+            "t": round(time.time() - self._t_start, 6),
+        }
         ep.update({k: out[k] for k in EPISODE_KEYS})
         if self._writers is not None:
             self._writers[i].write_row(ep)
@@ -205,27 +222,35 @@ class BatchedTaskVecEnv(VecEnv):
         return out
 
     def close(self) -> None:
+        """Close the vector env and the Monitor files."""
         self.venv.close()
         if self._writers is not None:
             for w in self._writers:
                 w.close()
 
     def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+        """An attribute of each sub-env."""
         return [getattr(self.venv.envs[i], attr_name) for i in self._get_indices(indices)]
 
     def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+        """Set an attribute of each sub-env."""
         for i in self._get_indices(indices):
             setattr(self.venv.envs[i], attr_name, value)
 
-    def env_method(self, method_name: str, *method_args: Any, indices: Any = None, **method_kwargs: Any) -> list[Any]:
+    def env_method(
+        self, method_name: str, *method_args: Any, indices: Any = None, **method_kwargs: Any
+    ) -> list[Any]:
+        """Call a method of each sub-env."""
         return [
             getattr(self.venv.envs[i], method_name)(*method_args, **method_kwargs)
             for i in self._get_indices(indices)
         ]
 
     def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
+        """No sub-env is wrapped (the helpers are computed row-wise)."""
         return [False for _ in self._get_indices(indices)]
 
     def get_images(self) -> Sequence[np.ndarray | None]:
+        """Each sub-env's frame (``render_mode='rgb_array'``)."""
         frames = self.venv.render()
         return list(frames) if frames is not None else [None] * self.num_envs

@@ -28,6 +28,7 @@ __all__ = [
     "PotentialShaping",
     "HorizonTermination",
     "WRAPPERS",
+    "WRAPPER_PATHS",
     "apply_wrappers",
     "wrapper_names",
 ]
@@ -38,11 +39,14 @@ class TimeObservation(gym.Wrapper):
 
     Args:
         env: The env.
-        max_steps: Steps T / dt of the task's episode (the env's ``time_limit`` / ``dt``).
+        max_steps: Steps T / dt of the task's episode; ``None``: the env's own
+            (``env.unwrapped.max_steps``, i.e. ``time_limit`` / ``dt``).
     """
 
-    def __init__(self, env: gym.Env, max_steps: int) -> None:
+    def __init__(self, env: gym.Env, max_steps: int | None = None) -> None:
         super().__init__(env)
+        if max_steps is None:
+            max_steps = int(env.unwrapped.max_steps)  # type: ignore[attr-defined]
         if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
             raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}")
         self.max_steps = max_steps
@@ -80,20 +84,28 @@ class PotentialShaping(gym.Wrapper):
 
     Args:
         env: The env.
-        task: The task (its bars and first phase).
-        gamma: The learner's discount factor γ.
+        task: The task (its bars); ``None``: the env's own bars (``env.unwrapped.bars``).
+        gamma: The learner's discount factor γ (required).
         scale: Potential per metre [cost units / m].
     """
 
-    def __init__(self, env: gym.Env, task: TaskSpec, gamma: float, scale: float = 1000.0) -> None:
+    def __init__(
+        self,
+        env: gym.Env,
+        task: TaskSpec | None = None,
+        gamma: float | None = None,
+        scale: float = 1000.0,
+    ) -> None:
         super().__init__(env)
+        if gamma is None:
+            raise ValueError("PotentialShaping needs gamma, the learner's discount factor")
         if not (0.0 < gamma <= 1.0):
             raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
         if not (np.isfinite(scale) and scale > 0.0):
             raise ValueError(f"scale must be > 0, got {scale!r}")
         self.gamma = float(gamma)
         self.scale = float(scale)
-        b = task.bars
+        b = tuple(env.unwrapped.bars) if task is None else task.bars  # type: ignore[attr-defined]
         # distance still to cover after phase j's bar, [m]
         self._rest = [sum(b[k - 1] + b[k] for k in range(j + 1, len(b))) for j in range(len(b))]
         self._phi = 0.0
@@ -139,7 +151,14 @@ WRAPPERS: dict[str, type[gym.Wrapper]] = {
 }
 
 
+#: Importable path (what rl-baselines3-zoo's ``env_wrapper`` names) → flag name.
+WRAPPER_PATHS: dict[str, str] = {
+    f"{__name__}.{cls.__name__}": name for name, cls in WRAPPERS.items()
+}
+
+
 def _entries(spec: list[Any]) -> list[tuple[str, dict[str, Any]]]:
+    """``(flag name, kwargs)`` of each entry: a flag name or importable path, or ``{it: kwargs}``."""
     out = []
     for item in spec:
         kwargs: dict[str, Any]
@@ -152,8 +171,12 @@ def _entries(spec: list[Any]) -> list[tuple[str, dict[str, Any]]]:
             raise ValueError(
                 f"env_wrapper entries must be a name or {{name: kwargs}}, got {item!r}"
             )
+        name = WRAPPER_PATHS.get(name, name)
         if name not in WRAPPERS:
-            raise ValueError(f"unknown wrapper {name!r}; known: {sorted(WRAPPERS)}")
+            raise ValueError(
+                f"unknown wrapper {name!r}; known: {sorted(WRAPPERS)} or their paths "
+                f"{sorted(WRAPPER_PATHS)}"
+            )
         out.append((name, kwargs))
     return out
 
