@@ -31,6 +31,7 @@ import numpy as np
 from agents.artifacts import read_json_file
 from brachiation_env.hybrid import GRASP_TOLERANCE
 
+from .curves import band, censored_median, steps_to
 from .options import check_inputs_apart, check_seed
 from .records import write_json
 
@@ -40,6 +41,12 @@ HELP = "table and plots of the RL baselines beside nominal-model iLQR and iLQG-L
 
 #: ε_T [m] (SEED §4.1): a grasp succeeds within it (the env's grasp tolerance).
 EPS_T = GRASP_TOLERANCE
+#: The goal of the precise grasp [m]: iLQG-LD's 2 mm (the paper's reported accuracy).
+GOAL_M = 0.002
+#: The thresholds of the sample-efficiency table.
+THRESHOLDS: dict[str, float] = {"eps_T": EPS_T, "goal": GOAL_M}
+#: Evaluations in a row within a threshold for a stable success.
+STABLE_EVALS = 3
 
 
 @dataclass(frozen=True)
@@ -153,19 +160,6 @@ def _task_label(task: str, phase: int | None) -> str:
     return f"brachiation{phase or 1}" if task == "brachiation" else task
 
 
-def censored_median(values: list[float | int | None]) -> float | None:
-    """Median over seeds where ``None`` (no success within the budget) counts as +∞.
-
-    ``None`` if that median is +∞ (half or more of the seeds never succeeded).
-    """
-    if not values:
-        return None
-    v = sorted(math.inf if x is None else float(x) for x in values)
-    n = len(v)
-    m = v[n // 2] if n % 2 else 0.5 * (v[n // 2 - 1] + v[n // 2])
-    return None if math.isinf(m) else m
-
-
 def _mean_std(values: list[float]) -> tuple[float, float] | None:
     v = [x for x in values if x is not None and math.isfinite(x)]
     if not v:
@@ -215,9 +209,38 @@ def baseline_rows(records: list[dict]) -> list[dict[str, Any]]:
                 "steps_to_first_success": censored_median(first_steps),
                 "wall_time_s": _mean_std([r["wall_time_s"] for r in rs]),
                 "curves": [r["curve"] for r in rs],
+                "thresholds": {
+                    name: _rl_threshold([r["curve"] for r in rs], thr)
+                    for name, thr in THRESHOLDS.items()
+                },
             }
         )
     return rows
+
+
+def _grasp_miss(p: dict[str, Any]) -> float:
+    """An evaluation's miss for the thresholds: its final distance if it grasped, else +∞."""
+    d = p.get("final_distance_m")
+    if d is None or not p.get("success_rate", 0.0) >= 1.0:
+        return math.inf
+    return float(d)
+
+
+def _rl_threshold(curves: list[list[dict[str, Any]]], thr: float) -> dict[str, Any]:
+    """Per seed: steps to the first evaluation within ``thr`` and to a stable success.
+
+    Stable: the :data:`STABLE_EVALS`-th evaluation in a row within ``thr``. With the censored
+    medians over the seeds.
+    """
+    pts = [[(int(p["env_steps"]), _grasp_miss(p)) for p in c] for c in curves]
+    first = [steps_to(c, thr) for c in pts]
+    stable = [steps_to(c, thr, STABLE_EVALS) for c in pts]
+    return {
+        "first": first,
+        "stable": stable,
+        "first_median": censored_median(first),
+        "stable_median": censored_median(stable),
+    }
 
 
 def _first_eval_success(curve: list[dict[str, Any]]) -> int | None:
@@ -305,8 +328,20 @@ def learn_row(rec: dict[str, Any]) -> dict[str, Any]:
     J = None if best is None else float(best["J_env"])
     wall = rec.get("wall_time_s")
     task = cfg.get("task", "brachiation")
+    pre = sum(int(e.get("env_steps", 0)) for e in episodes if e.get("kind") == "pre-training")
     return {
         "method": "iLQG-LD",
+        "pretraining_steps": pre,
+        "thresholds": {
+            name: {"first": [t[0]], "stable": [t[1]], "first_median": t[0], "stable_median": t[1]}
+            for name, thr in THRESHOLDS.items()
+            for t in [_learn_threshold(episodes, phases, final, thr)]
+        },
+        "J_curve": [
+            (c["env_steps"], float(e["J_env"]))
+            for c, e in zip(curve, episodes, strict=True)
+            if e.get("kind") != "pre-training" and e.get("J_env") is not None
+        ],
         "task": _task_label(task, phases[0] if phases else None),
         "kind": "learn",
         "seeds": [cfg.get("seed")],
@@ -321,6 +356,38 @@ def learn_row(rec: dict[str, Any]) -> dict[str, Any]:
         "wall_time_s": None if wall is None else (float(wall), 0.0),
         "curves": [curve],
     }
+
+
+def _learn_threshold(
+    episodes: list[dict[str, Any]], phases: list[int], final: float | None, thr: float
+) -> tuple[float | None, float | None]:
+    """True-plant steps (pre-training included) to iLQG-LD's first and stable success.
+
+    First: the end of the first episode after which every phase of the task has had an episode
+    aimed at the real bar (not pre-training) within ``thr``. Stable: the end of the first
+    episode after which every phase's latest aimed episode stays within ``thr`` through the
+    last episode, and the final rollout (the law iLQG-LD ends with) is within ``thr``.
+    """
+    steps = 0
+    latest: dict[str, float] = {}
+    first = stable = None
+    for e in episodes:
+        steps += int(e.get("env_steps", 0))
+        if e.get("kind") == "pre-training":
+            continue
+        d = _per_phase(e.get("final_distance_m"), e.get("phase"))
+        latest.update(d)
+        needed = {str(j) for j in phases} or set(latest)
+        ok = bool(needed) and needed <= set(latest) and all(latest[k] <= thr for k in needed)
+        if ok and first is None:
+            first = float(steps)
+        if ok and stable is None:
+            stable = float(steps)
+        elif not ok:
+            stable = None
+    if final is None or final > thr:
+        stable = None
+    return first, stable
 
 
 def missing_row(method: str, task: str, why: str) -> dict[str, Any]:
@@ -483,44 +550,153 @@ def markdown_table(rows: list[dict[str, Any]], eff: dict[str, Any]) -> str:
     return text + ("\n" + "\n".join(notes) + "\n" if notes else "")
 
 
+def sample_efficiency(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per task and method: steps to the first and to a stable success, ratios to iLQG-LD.
+
+    Within ε_T and within the 2-mm goal, censored medians over seeds of true-plant steps.
+
+    iLQG-LD's seeds (one row per ``--learn`` record) are pooled per task. A ratio is ``None``
+    when iLQG-LD has no finite median; a method whose median is "> budget" gets the lower bound
+    budget ÷ iLQG-LD's steps (``"bound": "lower"``).
+    """
+    out: dict[str, Any] = {}
+    for task in sorted({r["task"] for r in rows if r["kind"] != "missing"}):
+        learn = [r for r in rows if r["task"] == task and r["kind"] == "learn"]
+        ref: dict[str, dict[str, float | None]] = {}
+        for name in THRESHOLDS:
+            ref[name] = {
+                k: censored_median([x for r in learn for x in r["thresholds"][name][k]])
+                for k in ("first", "stable")
+            }
+        methods: dict[str, Any] = {}
+        if learn:
+            methods["iLQG-LD"] = {
+                "seeds": len(learn),
+                "budget": max(max(r["true_plant_steps"]) for r in learn),
+                **{
+                    name: {**ref[name], "ratio_first": 1.0, "ratio_stable": 1.0}
+                    for name in THRESHOLDS
+                },
+            }
+        for r in rows:
+            if r["task"] != task or r["kind"] != "rl":
+                continue
+            budget = max(r["true_plant_steps"])
+            entry: dict[str, Any] = {"seeds": len(r["seeds"]), "budget": budget}
+            for name in THRESHOLDS:
+                t = r["thresholds"][name]
+                e: dict[str, Any] = {"first": t["first_median"], "stable": t["stable_median"]}
+                for k in ("first", "stable"):
+                    il = ref[name][k]
+                    if il is None or il <= 0:
+                        e[f"ratio_{k}"], e[f"bound_{k}"] = None, None
+                    elif e[k] is None:
+                        e[f"ratio_{k}"], e[f"bound_{k}"] = budget / il, "lower"
+                    else:
+                        e[f"ratio_{k}"], e[f"bound_{k}"] = e[k] / il, None
+                entry[name] = e
+            methods[r["method"]] = entry
+        out[task] = methods
+    return out
+
+
+def _fmt_eff(e: dict[str, Any], k: str, budget: int) -> str:
+    steps = e.get(k)
+    head = f"> {budget:,}" if steps is None else f"{steps:,.0f}"
+    ratio = e.get(f"ratio_{k}")
+    if ratio is None:
+        return head
+    return f"{head} ({'> ' if e.get(f'bound_{k}') == 'lower' else ''}{ratio:.3g}×)"
+
+
+def efficiency_table(eff: dict[str, Any]) -> str:
+    """The sample-efficiency table (markdown): steps to first / stable success, both thresholds."""
+    head = (
+        "| task | method | seeds | budget (true-plant steps) | first within ε_T | stable within ε_T "
+        f"| first within {GOAL_M * 1e3:g} mm | stable within {GOAL_M * 1e3:g} mm |\n"
+        "|---|---|---|---|---|---|---|---|\n"
+    )
+    lines = []
+    for task, methods in eff.items():
+        for method, m in methods.items():
+            cells = [
+                _fmt_eff(m[name], k, m["budget"])
+                for name in THRESHOLDS
+                for k in ("first", "stable")
+            ]
+            lines.append(
+                f"| {task} | {method} | {m['seeds']} | {m['budget']:,} | "
+                + " | ".join(cells)
+                + " |"
+            )
+    notes = (
+        f"\nMedians over seeds of true-plant env steps (pre-training included); a seed that never got "
+        f'there counts as +∞ ("> budget" when the median is +∞). In brackets: ÷ iLQG-LD\'s median. '
+        f"Stable: {STABLE_EVALS} evaluations in a row (RL), the learned law staying within to the end "
+        "(iLQG-LD).\n"
+    )
+    return head + "\n".join(lines) + "\n" + notes
+
+
+def _rl_points(curve: list[dict[str, Any]], key: str) -> list[tuple[float, float]]:
+    return [
+        (max(1.0, float(p["env_steps"])), float(p[key]))
+        for p in curve
+        if p.get(key) is not None and math.isfinite(float(p[key]))
+    ]
+
+
 def plot_curves(rows: list[dict[str, Any]], path: Path) -> None:
-    """Evaluation distance vs true-plant env steps per method (mean over seeds), log-log."""
+    """Learning curves: final distance and J against true-plant env steps, log-log.
+
+    Median and IQR over seeds per RL method, iLQG-LD's episodes on the same axes (pre-training
+    shaded), the ε_T and 2-mm lines drawn.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     tasks = sorted({r["task"] for r in rows if r["kind"] != "missing"}) or ["brachiation1"]
-    fig, axes = plt.subplots(1, len(tasks), figsize=(6 * len(tasks), 4), squeeze=False)
-    for ax, task in zip(axes[0], tasks, strict=True):
+    fig, axes = plt.subplots(2, len(tasks), figsize=(6.5 * len(tasks), 8), squeeze=False)
+    for col, task in enumerate(tasks):
+        ax_d, ax_j = axes[0][col], axes[1][col]
         for r in rows:
-            if r["task"] != task or r["kind"] not in ("rl", "learn"):
+            if r["task"] != task:
                 continue
-            for i, curve in enumerate(r["curves"]):
-                x = [max(1, p["env_steps"]) for p in curve if p.get("final_distance_m") is not None]
-                y = [p["final_distance_m"] for p in curve if p.get("final_distance_m") is not None]
-                if x:
-                    ax.plot(
-                        x,
-                        y,
-                        marker="." if r["kind"] == "learn" else None,
-                        ls="--" if "as is" in r["method"] else "-",
-                        alpha=0.8,
-                        label=r["method"] if i == 0 else None,
-                        color=None if i == 0 else ax.lines[-1].get_color(),
+            if r["kind"] == "rl":
+                for ax, key in ((ax_d, "final_distance_m"), (ax_j, "J")):
+                    curves = [c for c in (_rl_points(c, key) for c in r["curves"]) if c]
+                    if not curves:
+                        continue
+                    b = band(curves)
+                    (line,) = ax.plot(
+                        b.steps, b.median, label=f"{r['method']} ({len(curves)} seeds)"
                     )
-        for r in rows:
-            if r["task"] == task and r["kind"] == "plan" and r["final_distance_m"] is not None:
-                ax.axhline(r["final_distance_m"][0], ls=":", color="k", label=r["method"])
-        ax.axhline(EPS_T, ls="--", color="r", label="ε_T = 0.04 m")
-        ax.set(
-            xscale="log",
-            yscale="log",
-            xlabel="true-plant env steps",
-            title=task,
-            ylabel="gripper-to-bar distance at the end [m]",
+                    ax.fill_between(b.steps, b.q25, b.q75, color=line.get_color(), alpha=0.2)
+            elif r["kind"] == "learn":
+                pts = [(max(1.0, float(p["env_steps"])), float(p["final_distance_m"]))
+                       for p in r["curves"][0] if p.get("final_distance_m") is not None]  # fmt: skip
+                if pts:
+                    ax_d.plot(*zip(*pts, strict=True), "k.-", alpha=0.7, ms=4,
+                              label=f"iLQG-LD (seed {r['seeds'][0]})")  # fmt: skip
+                if r.get("J_curve"):
+                    ax_j.plot(*zip(*r["J_curve"], strict=True), "k.-", alpha=0.7, ms=4,
+                              label=f"iLQG-LD (seed {r['seeds'][0]})")  # fmt: skip
+                if r.get("pretraining_steps"):
+                    for ax in (ax_d, ax_j):
+                        ax.axvspan(1, r["pretraining_steps"], color="0.85", alpha=0.3, lw=0)
+            elif r["kind"] == "plan" and r["final_distance_m"] is not None:
+                ax_d.axhline(r["final_distance_m"][0], ls=":", color="k", label=r["method"])
+        ax_d.axhline(EPS_T, ls="--", color="r", label="ε_T = 0.04 m")
+        ax_d.axhline(GOAL_M, ls="--", color="g", label=f"goal {GOAL_M * 1e3:g} mm")
+        ax_d.set(xscale="log", yscale="log", title=f"{task} (grey: iLQG-LD pre-training)",
+                 ylabel="final gripper-to-bar distance [m]")  # fmt: skip
+        ax_j.set(
+            xscale="log", yscale="log", xlabel="true-plant env steps", ylabel="J (minus the return)"
         )
-        ax.legend(fontsize=8)
+        for ax in (ax_d, ax_j):
+            ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -542,14 +718,17 @@ def run(config: CompareConfig, out: Path) -> dict[str, Any]:
         plan_dirs = [target]
     rows = collect_rows(config, plan_dirs)
     eff = efficiency(rows)
-    table = markdown_table(rows, eff)
+    sample = sample_efficiency(rows)
+    table = markdown_table(rows, eff) + "\n" + efficiency_table(sample)
     (out / "table.md").write_text(table)
     record = {
         "kind": "compare",
         "config": {**config.__dict__},
         "eps_T_m": EPS_T,
+        "goal_m": GOAL_M,
         "rows": [{k: v for k, v in r.items() if k != "curves"} for r in rows],
         "efficiency": eff,
+        "sample_efficiency": sample,
     }
     write_json(out / "results.json", record)
     plot_curves(rows, out / "learning_curves.png")

@@ -1,0 +1,120 @@
+"""Learning-curve aggregation and the sample-efficiency numbers of ``brachiation compare``.
+
+Every expected number below is computed by hand in the comments (numpy's default linear
+percentiles: with two values a <= b, the 25th percentile is a + 0.25 (b - a)).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from experiments import compare
+from experiments.curves import band, censored_median, steps_to
+
+
+def test_band_holds_each_curve_and_takes_median_and_iqr():
+    a = [(0, 1.0), (10, 0.5), (20, 0.1)]
+    b = [(0, 2.0), (15, 0.2)]
+    c = [(10, 3.0)]  # starts later: no value at step 0
+    r = band([a, b])
+    assert r.steps.tolist() == [0, 10, 15, 20]
+    # held values: a = 1, .5, .5, .1; b = 2, 2, .2, .2
+    assert r.median == pytest.approx([1.5, 1.25, 0.35, 0.15])
+    assert r.q25 == pytest.approx([1.25, 0.875, 0.275, 0.125])
+    assert r.q75 == pytest.approx([1.75, 1.625, 0.425, 0.175])
+    r3 = band([a, b, c])
+    assert r3.n.tolist() == [2, 3, 3, 3] and r3.median[0] == pytest.approx(1.5)
+    assert r3.median[1] == pytest.approx(2.0)  # median of .5, 2, 3
+    with pytest.raises(ValueError, match="ascending"):
+        band([[(10, 1.0), (5, 1.0)]])
+    with pytest.raises(ValueError, match="at least one"):
+        band([])
+
+
+def test_steps_to_first_and_stable():
+    c = [(0, 0.1), (5, 0.03), (10, 0.05), (15, 0.01), (20, 0.02), (25, 0.03)]
+    assert steps_to(c, 0.04) == 5
+    assert steps_to(c, 0.04, 3) == 25  # 15, 20, 25 in a row: known at 25
+    assert steps_to(c, 0.02) == 15 and steps_to(c, 0.02, 3) is None
+    assert steps_to([(0, math.inf), (1, math.nan)], 1.0) is None
+    with pytest.raises(ValueError, match="consecutive"):
+        steps_to(c, 0.04, 0)
+
+
+def test_censored_median():
+    assert censored_median([100, None, 300]) == 300  # sorted 100, 300, inf
+    assert censored_median([100, None]) is None  # (100 + inf) / 2
+    assert censored_median([100, 200]) == 150 and censored_median([]) is None
+
+
+def _point(steps, dist, grasped=True):
+    return {
+        "env_steps": steps,
+        "final_distance_m": dist,
+        "success_rate": 1.0 if grasped else 0.0,
+        "J": 10.0,
+    }
+
+
+def test_rl_threshold_counts_only_grasping_evaluations():
+    curves = [
+        [
+            _point(0, 0.5, False),
+            _point(100, 0.03),
+            _point(200, 0.001),
+            _point(300, 0.001),
+            _point(400, 0.0015),
+        ],
+        [
+            _point(0, 0.001, False),
+            _point(100, 0.05, False),
+            _point(200, 0.02),
+        ],  # 1 mm without a grasp
+    ]
+    eps = compare._rl_threshold(curves, 0.04)
+    assert eps["first"] == [100.0, 200.0] and eps["stable"] == [300.0, None]
+    assert eps["first_median"] == 150.0 and eps["stable_median"] is None
+    goal = compare._rl_threshold(curves, 0.002)
+    assert goal["first"] == [200.0, None] and goal["stable"] == [400.0, None]
+
+
+def test_learn_threshold_pretraining_counts_steps_but_not_success():
+    eps = [
+        {"kind": "pre-training", "env_steps": 1000, "final_distance_m": 0.001, "phase": 1},
+        {"kind": "ilqg-ld", "env_steps": 250, "final_distance_m": 0.03, "phase": 1},
+        {"kind": "ilqg-ld", "env_steps": 250, "final_distance_m": 0.001, "phase": 1},
+        {"kind": "ilqg-ld", "env_steps": 250, "final_distance_m": 0.0015, "phase": 1},
+    ]
+    assert compare._learn_threshold(eps, [1], 0.0015, 0.04) == (1250.0, 1250.0)
+    assert compare._learn_threshold(eps, [1], 0.0015, 0.002) == (1500.0, 1500.0)
+    assert compare._learn_threshold(eps, [1], 0.003, 0.002) == (1500.0, None)  # final misses
+
+
+def test_sample_efficiency_ratios_and_bounds():
+    def rl(method, first, stable, budget):
+        return {
+            "method": method, "task": "b1", "kind": "rl", "seeds": [0, 1],
+            "true_plant_steps": [budget, budget],
+            "thresholds": {n: {"first_median": first[n], "stable_median": stable[n]} for n in ("eps_T", "goal")},
+        }  # fmt: skip
+
+    learn = [
+        {"method": "iLQG-LD", "task": "b1", "kind": "learn", "seeds": [s], "true_plant_steps": [2000],
+         "thresholds": {"eps_T": {"first": [f], "stable": [f]}, "goal": {"first": [g], "stable": [g]}}}
+        for s, f, g in ((0, 1000, 1500), (1, 1200, 1700), (2, 1100, None))
+    ]  # fmt: skip
+    rows = [*learn, rl("PPO", {"eps_T": 4e5, "goal": None}, {"eps_T": 6e5, "goal": None}, 10**7)]
+    eff = compare.sample_efficiency(rows)["b1"]
+    assert eff["iLQG-LD"]["eps_T"]["first"] == 1100 and eff["iLQG-LD"]["goal"]["first"] == 1700
+    ppo = eff["PPO"]
+    assert ppo["eps_T"]["ratio_first"] == pytest.approx(4e5 / 1100)
+    assert (
+        ppo["goal"]["ratio_first"] == pytest.approx(1e7 / 1700)
+        and ppo["goal"]["bound_first"] == "lower"
+    )
+    text = compare.efficiency_table(compare.sample_efficiency(rows))
+    assert "> 10,000,000 (> 5.88e+03×)" in text and "400,000 (364×)" in text
+    assert np.isfinite(ppo["eps_T"]["ratio_stable"])
