@@ -8,12 +8,19 @@ seed, hyperparameters and package versions), the saved agent ``OUT/agent/`` (``m
 ``OUT/<task>-<algo>-s<seed>/`` and ``OUT/sweep.json``, run in parallel worker processes
 (``--workers``; ``--backend ray`` hands them to Ray).
 
+Each run writes a checkpoint every ``--checkpoint-freq`` env steps (default: a tenth of its
+budget) into ``OUT.partial/<label>/`` (:mod:`agents.baselines.checkpoint`); the same command
+after an interruption resumes every run from its last checkpoint (a checkpoint of other
+settings is refused; ``--overwrite`` discards it). ``OUT.partial`` is removed when all runs
+finished. With ``--backend ray`` on several machines the folder must be on a shared file system.
+
 Command-module contract: :func:`add_arguments`, :func:`from_args`, :func:`run`.
 """
 
 from __future__ import annotations
 
 import argparse
+import shutil
 import tempfile
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -58,6 +65,8 @@ class BaselineRun:
     workers: int | None = None
     backend: str = "local"
     ray_address: str | None = None
+    partial: str | None = None
+    fresh: bool = False
 
     def __post_init__(self) -> None:
         if not self.runs:
@@ -139,6 +148,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--workers", type=int, default=None, help="parallel runs of a sweep (default: CPU count)"
     )
+    parser.add_argument(
+        "--checkpoint-freq", type=int, default=None, metavar="STEPS",
+        help="env steps between checkpoints in OUT.partial/ (default: a tenth of the budget; "
+        "0: none); the same command resumes an interrupted run",
+    )  # fmt: skip
     add_backend_arguments(parser)
     parser.add_argument("--progress", action="store_true", help="progress bar (single run)")
 
@@ -199,9 +213,44 @@ def from_args(args: argparse.Namespace) -> BaselineRun:
                     src = _nominal_source(Path(args.from_nominal), cfg)
                     cfg = replace(cfg, from_nominal=str(src))
                 runs.append(cfg)
-    run = BaselineRun(tuple(runs), args.workers, args.backend, args.ray_address)
+    partial, fresh = None, bool(getattr(args, "overwrite", False))
+    freq = args.checkpoint_freq
+    if freq is not None and (isinstance(freq, bool) or freq < 0):
+        raise ValueError(f"--checkpoint-freq must be an int >= 0 (0: no checkpoints), got {freq!r}")
+    if getattr(args, "out", None) is not None and freq != 0:
+        out = Path(args.out).absolute()
+        partial = out.with_name(out.name + ".partial")
+        if (partial.exists() or partial.is_symlink()) and not partial.is_dir():
+            raise ValueError(f"{str(partial)!r} (the checkpoint folder of --out) is not a folder")
+        runs = [
+            replace(c, checkpoint_dir=str(partial / c.label), checkpoint_freq=freq) for c in runs
+        ]
+        if not fresh:
+            for c in runs:
+                _check_checkpoint(c, overrides)
+    run = BaselineRun(
+        tuple(runs), args.workers, args.backend, args.ray_address,
+        None if partial is None else str(partial), fresh,
+    )  # fmt: skip
     warn_deprecated_task(list(args.task), "baseline")
     return run
+
+
+def _check_checkpoint(cfg: BaselineConfig, overrides: dict[str, Any]) -> None:
+    """Refuse a checkpoint of another run in ``cfg``'s checkpoint folder (before any work)."""
+    from agents.baselines.checkpoint import read_state
+    from agents.baselines.train import run_identity
+
+    assert cfg.checkpoint_dir is not None
+    state = read_state(Path(cfg.checkpoint_dir))
+    if state is None:
+        return
+    hp = {**load_hyperparams(cfg.algo, cfg.task_spec, cfg.config_file), **overrides}
+    if state["identity"] != run_identity(cfg, hp):
+        raise ValueError(
+            f"{cfg.checkpoint_dir!r} holds a checkpoint of another run (other settings); pass "
+            "--overwrite to start afresh"
+        )
 
 
 def _nominal_source(path: Path, cfg: BaselineConfig) -> Path:
@@ -250,6 +299,8 @@ def run(config: BaselineRun, out: Path) -> list[dict[str, Any]]:
         RuntimeError: Some run failed (the others' records are not written either).
     """
     out = Path(out)
+    if config.partial is not None and config.fresh:
+        shutil.rmtree(config.partial, ignore_errors=True)
     single = len(config.runs) == 1
     if single:
         outcomes = [run_jobs(run_job, config.runs, workers=1)[0]]
@@ -276,6 +327,8 @@ def run(config: BaselineRun, out: Path) -> list[dict[str, Any]]:
                 "configs": [asdict(c) for c in config.runs],
             },
         )
+    if config.partial is not None:
+        shutil.rmtree(config.partial, ignore_errors=True)  # every run finished
     print_table(results)
     return results
 

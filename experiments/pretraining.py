@@ -528,6 +528,9 @@ def _run(args: argparse.Namespace, tmp: Path, argv: Sequence[str]) -> dict[str, 
     from experiments.records import write_json
 
     t0 = time.perf_counter()
+    versions = (
+        _versions()
+    )  # at the start: the code this process imports, not an edit made meanwhile
     deadline = None if args.time_budget is None else time.time() + 60.0 * args.time_budget
     jobs = [
         Job(s, j, seed, args.quick, deadline)
@@ -583,7 +586,7 @@ def _run(args: argparse.Namespace, tmp: Path, argv: Sequence[str]) -> dict[str, 
             },
         },  # fmt: skip
         "command": " ".join([PROG, *argv]),
-        "versions": _versions(),
+        "versions": versions,
         "jobs": len(jobs),
         "jobs_ok": len(ok),
         "job_wall_time_s": float(sum(r.get("job_wall_time_s", 0.0) for r in ok)),

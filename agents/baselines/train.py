@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import json
 import math
 import platform
 import time
@@ -88,6 +89,10 @@ class BaselineConfig:
         overrides: Hyperparameters replacing the YAML's (zoo keys or the algorithm's).
         torch_threads: ``torch.set_num_threads`` for this run.
         progress: Show a progress bar.
+        checkpoint_dir: Folder of this run's checkpoint (:mod:`agents.baselines.checkpoint`):
+            written every ``checkpoint_freq`` env steps, and resumed from when it holds one of
+            this run (``None``: no checkpoints).
+        checkpoint_freq: Env steps between checkpoints; ``None``: a tenth of the budget.
     """
 
     algo: str = "sac"
@@ -107,6 +112,8 @@ class BaselineConfig:
     overrides: dict[str, Any] = field(default_factory=dict)
     torch_threads: int = 1
     progress: bool = False
+    checkpoint_dir: str | None = None
+    checkpoint_freq: int | None = None
 
     def __post_init__(self) -> None:
         if self.algo not in ALGO_NAMES:
@@ -115,7 +122,7 @@ class BaselineConfig:
             raise ValueError(f"task must be one of {TASK_NAMES}, got {self.task!r}")
         if self.model not in MODEL_NAMES:
             raise ValueError(f"model must be 'true' or 'nominal', got {self.model!r}")
-        for name in ("timesteps", "eval_freq"):
+        for name in ("timesteps", "eval_freq", "checkpoint_freq"):
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
                 raise ValueError(f"{name} must be None or an int >= 1, got {v!r}")
@@ -155,6 +162,16 @@ class BaselineConfig:
         tag = "" if self.helpers else "-plain"
         tag += "-ft" if self.from_nominal else ("-nominal" if self.model == "nominal" else "")
         return f"{self.task_spec.label}-{self.algo}{tag}-s{self.seed}"
+
+
+#: Fields of a config that do not change a run's numbers (left out of its identity).
+_VOLATILE = ("progress", "torch_threads", "vec_env", "checkpoint_dir", "checkpoint_freq")
+
+
+def run_identity(config: BaselineConfig, hp: dict[str, Any]) -> dict[str, Any]:
+    """What a checkpoint must match to be resumed: the config and the resolved hyperparameters."""
+    cfg = {k: v for k, v in asdict(config).items() if k not in _VOLATILE}
+    return json.loads(json.dumps({"config": cfg, "hyperparams": _jsonable_hp(hp)}, default=str))
 
 
 def config_path(algo: str) -> Path:
@@ -390,6 +407,7 @@ class BaselineResult:
     wall_time_s: float
     pretraining: dict[str, Any] | None
     versions: dict[str, str]
+    resumed_at: list[int] = field(default_factory=list)  # env steps of each resumed sitting
 
     @property
     def method(self) -> str:
@@ -428,6 +446,7 @@ class BaselineResult:
             "train_steps_per_s": self.timesteps / self.wall_time_s if self.wall_time_s > 0 else 0.0,
             "pretraining": self.pretraining,
             "versions": self.versions,
+            "resumed_at": list(self.resumed_at),
         }
 
 
@@ -452,6 +471,7 @@ def _curve_callback(eval_env: Any, eval_freq: int, n_eval: int, curve_file: Path
             self.first_success: dict[str, Any] | None = None
             self.best_distance = math.inf
             self.eval_steps = 0
+            self.resumed_at: list[int] = []
             self._stats: list[dict[str, Any]] = []
             self._t0 = t0
 
@@ -459,6 +479,33 @@ def _curve_callback(eval_env: Any, eval_freq: int, n_eval: int, curve_file: Path
             super()._log_success_callback(locals_, globals_)
             if locals_["done"] and "episode" in locals_["info"]:
                 self._stats.append(_episode_record(locals_["info"]))
+
+        def state(self) -> dict[str, Any]:
+            """What a checkpoint keeps of this callback (JSON)."""
+            return {
+                "curve": [asdict(p) for p in self.curve],
+                "episodes": self.episodes,
+                "successes": self.successes,
+                "first_success": self.first_success,
+                "best_distance": None if math.isinf(self.best_distance) else self.best_distance,
+                "eval_steps": self.eval_steps,
+                "elapsed_s": time.perf_counter() - self._t0,
+                "n_calls": self.n_calls,
+                "num_timesteps": int(self.model.num_timesteps),
+                "resumed_at": list(self.resumed_at),
+            }
+
+        def restore(self, st: dict[str, Any]) -> None:
+            """Continue from a checkpoint's :meth:`state`."""
+            self.curve = [CurvePoint(**p) for p in st["curve"]]
+            self.episodes, self.successes = int(st["episodes"]), int(st["successes"])
+            self.first_success = st["first_success"]
+            bd = st["best_distance"]
+            self.best_distance = math.inf if bd is None else float(bd)
+            self.eval_steps = int(st["eval_steps"])
+            self._t0 = time.perf_counter() - float(st["elapsed_s"])
+            self.n_calls = int(st["n_calls"])
+            self.resumed_at = [*st.get("resumed_at", []), int(self.model.num_timesteps)]
 
         def add_point(self, ev: Evaluation) -> None:
             self.eval_steps += ev.env_steps
@@ -512,6 +559,31 @@ def _curve_callback(eval_env: Any, eval_freq: int, n_eval: int, curve_file: Path
     return CurveCallback()
 
 
+def _checkpoint_callback(
+    folder: Path, freq: int, identity: dict[str, Any], curve: Any, run_dir: Path
+):
+    """Write a checkpoint at the start of the first rollout after every ``freq`` env steps."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from .checkpoint import save_checkpoint
+
+    class Checkpoints(BaseCallback):
+        def _on_training_start(self) -> None:
+            self.next_at = (self.num_timesteps // freq + 1) * freq
+
+        def _on_rollout_start(self) -> None:
+            # after the last update, before collecting: nothing of a rollout is lost
+            if self.num_timesteps >= self.next_at:
+                venv = self.model.get_vec_normalize_env() or self.training_env
+                save_checkpoint(folder, self.model, venv, identity, curve.state(), run_dir)
+                self.next_at = (self.num_timesteps // freq + 1) * freq
+
+        def _on_step(self) -> bool:
+            return True
+
+    return Checkpoints()
+
+
 def _progress_callback(total: int):
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm import tqdm
@@ -545,6 +617,8 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
     from stable_baselines3.common.logger import configure
     from stable_baselines3.common.vec_env import VecNormalize
 
+    from .checkpoint import load_checkpoint, read_state, restore_files
+
     torch.set_num_threads(config.torch_threads)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -553,6 +627,17 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
     pretraining = None
     hp = load_hyperparams(config.algo, config.task_spec, config.config_file)
     hp.update(config.overrides)
+    identity = run_identity(config, hp)
+    ckpt = None if config.checkpoint_dir is None else Path(config.checkpoint_dir)
+    resume = None if ckpt is None else read_state(ckpt)
+    if resume is not None and resume["identity"] != identity:
+        raise ValueError(
+            f"checkpoint {str(ckpt)!r} belongs to another run (config or hyperparameters differ); "
+            "remove it to start this one afresh"
+        )
+    if resume is not None:
+        assert ckpt is not None
+        restore_files(ckpt, out, int(resume["callback"]["num_timesteps"]))
     if config.from_nominal is not None:
         src = load_agent(config.from_nominal)
         if src.spec.model != "nominal" or src.spec.task != task or src.spec.algo != config.algo:
@@ -587,7 +672,9 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
     venv = make_vec_env(spec, n_envs, monitor_dir=out / "monitor", vec_env=config.vec_env)
     eval_env = make_vec_env(spec, 1)
     if spec.normalize is not None:
-        if config.from_nominal is not None:
+        if resume is not None and ckpt is not None and (ckpt / "vecnormalize.npz").exists():
+            venv = load_normalization(ckpt / "vecnormalize.npz", venv, training=True)
+        elif config.from_nominal is not None:
             venv = load_normalization(Path(src.path) / "vecnormalize.npz", venv, training=True)
         else:
             venv = VecNormalize(venv, gamma=float(hp.get("gamma", 0.99)), **spec.normalize)
@@ -605,6 +692,8 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
     else:
         kw = algo_kwargs(config.algo, hp, n_actions)
         model = cls(hp.get("policy", "MlpPolicy"), venv, seed=config.seed, device="cpu", **kw)
+    if resume is not None and ckpt is not None:
+        load_checkpoint(ckpt, model)
     logger = configure(str(out / "logs"), ["csv"])
     model.set_logger(logger)
     try:
@@ -613,12 +702,21 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
             eval_env, max(1, eval_freq // n_envs), config.n_eval_episodes, out / "curve.csv", t0
         )
         cb.init_callback(model)
-        cb.add_point(_evaluate_now(model, venv, eval_env, config.n_eval_episodes))  # step 0
+        if resume is None:
+            cb.add_point(_evaluate_now(model, venv, eval_env, config.n_eval_episodes))  # step 0
+        else:
+            cb.restore(resume["callback"])
         callbacks = [cb] + ([_progress_callback(timesteps)] if config.progress else [])
+        if ckpt is not None:
+            freq = config.checkpoint_freq or max(1, timesteps // 10)
+            callbacks.append(_checkpoint_callback(ckpt, freq, identity, cb, out))
+        done = int(model.num_timesteps)
         model.learn(
-            total_timesteps=timesteps, callback=CallbackList(callbacks), reset_num_timesteps=True
+            total_timesteps=max(0, timesteps - done),
+            callback=CallbackList(callbacks),
+            reset_num_timesteps=resume is None,
         )
-        wall = time.perf_counter() - t0
+        wall = time.perf_counter() - cb._t0
         final = _evaluate_now(model, venv, eval_env, config.n_eval_episodes)
         cb.add_point(final)
 
@@ -628,8 +726,6 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
         if spec.normalize is not None:
             venv.save(str(agent_dir / "vecnormalize.pkl"))  # SB3's pickle, for SB3 users
             save_normalization(venv, agent_dir / "vecnormalize.npz")  # what load_agent reads
-        import json
-
         meta = {**spec.to_dict(), "hyperparams": _jsonable_hp(hp)}
         (agent_dir / "agent.json").write_text(json.dumps(meta, indent=2))
         venv.close()
@@ -650,6 +746,7 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
         wall_time_s=wall,
         pretraining=pretraining,
         versions=package_versions(),
+        resumed_at=cb.resumed_at,
     )
 
 

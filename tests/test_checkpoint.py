@@ -1,0 +1,109 @@
+"""Checkpoint and resume of a baseline training run (agents.baselines.checkpoint).
+
+Reference: the same run without interruption. Up to the checkpoint both runs are the same
+computation (same seed), so their curves agree there exactly; the resumed run then continues
+from the checkpoint's tensors, counters, replay buffer and normalisation to the same budget.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from agents.artifacts import NpzReader
+from agents.baselines import checkpoint as ckpt_mod
+from agents.baselines.train import BaselineConfig, train
+
+TINY = {
+    "ppo": {
+        "n_envs": 2,
+        "n_steps": 64,
+        "batch_size": 64,
+        "n_epochs": 1,
+        "policy_kwargs": {"net_arch": [16]},
+    },
+    "sac": {"learning_starts": 50, "batch_size": 32, "policy_kwargs": {"net_arch": [16, 16]}},
+}
+
+
+class _KilledError(Exception):
+    """Stands for the process being killed right after a checkpoint."""
+
+
+def _interrupt_after_first_checkpoint(monkeypatch):
+    real = ckpt_mod.save_checkpoint
+    seen = []
+
+    def save_then_stop(folder, model, *args, **kwargs):
+        real(folder, model, *args, **kwargs)
+        seen.append(int(model.num_timesteps))
+        raise _KilledError
+
+    monkeypatch.setattr(ckpt_mod, "save_checkpoint", save_then_stop)
+    return seen
+
+
+@pytest.mark.parametrize("algo", ["ppo", "sac"])
+def test_an_interrupted_run_resumes_from_its_checkpoint(algo, tmp_path, monkeypatch):
+    cfg = BaselineConfig(
+        algo=algo, timesteps=640, eval_freq=128, overrides=TINY[algo],
+        checkpoint_dir=str(tmp_path / "ckpt"), checkpoint_freq=256,
+    )  # fmt: skip
+    full = train(replace(cfg, checkpoint_dir=None), tmp_path / "full")
+    seen = _interrupt_after_first_checkpoint(monkeypatch)
+    with pytest.raises(_KilledError):
+        train(cfg, tmp_path / "sitting1")
+    at = seen[0]
+    assert 256 <= at < 640 and (tmp_path / "ckpt" / "state.json").is_file()
+    if algo == "sac":  # the replay buffer is in the checkpoint
+        with NpzReader(tmp_path / "ckpt" / "state.npz", "state", 2**30) as f:
+            assert f.scalar("buffer_pos", "i") == at
+    monkeypatch.undo()
+    resumed = train(cfg, tmp_path / "sitting2")
+    assert resumed.timesteps == full.timesteps == 640 and resumed.resumed_at == [at]
+    steps = [p.env_steps for p in resumed.curve]
+    assert steps == [p.env_steps for p in full.curve] and steps.count(0) == 1
+    before = [p.J for p in full.curve if p.env_steps <= at]
+    assert [p.J for p in resumed.curve if p.env_steps <= at] == before  # the same computation
+    assert (tmp_path / "sitting2" / "monitor" / f"until-{at}").is_dir()
+    assert resumed.to_dict()["resumed_at"] == [at] and np.isfinite(resumed.final.J)
+
+
+def test_a_checkpoint_of_another_run_is_refused(tmp_path, monkeypatch):
+    cfg = BaselineConfig(
+        algo="ppo", timesteps=384, eval_freq=128, overrides=TINY["ppo"],
+        checkpoint_dir=str(tmp_path / "ckpt"), checkpoint_freq=128,
+    )  # fmt: skip
+    _interrupt_after_first_checkpoint(monkeypatch)
+    with pytest.raises(_KilledError):
+        train(cfg, tmp_path / "a")
+    monkeypatch.undo()
+    with pytest.raises(ValueError, match="belongs to another run"):
+        train(replace(cfg, seed=1), tmp_path / "b")
+
+
+def test_the_command_resumes_from_out_partial_and_removes_it(tmp_path, monkeypatch, capsys):
+    """``brachiation baseline`` twice with the same arguments: the second run resumes."""
+    from experiments.cli import main as cli_main
+    from experiments.records import read_json
+
+    out = tmp_path / "run"
+    argv = [
+        "baseline", "--algo", "ppo", "--seed", "0", "--timesteps", "384", "--eval-freq", "128",
+        "--checkpoint-freq", "128", "--hyperparams", "n_envs=2", "n_steps=64", "batch_size=64",
+        "n_epochs=1", "policy_kwargs={net_arch: [16]}", "--out", str(out),
+    ]  # fmt: skip
+    seen = _interrupt_after_first_checkpoint(monkeypatch)
+    with pytest.raises(RuntimeError, match="_KilledError"):  # the run's failure, reported
+        cli_main(argv)
+    partial = tmp_path / "run.partial"
+    assert not out.exists() and (partial / "brachiation1-ppo-s0" / "state.json").is_file()
+    monkeypatch.undo()
+    # the same run with another budget into the same --out is refused before any work
+    other = [a if a != "384" else "512" for a in argv]
+    assert cli_main(other) == 2 and "holds a checkpoint of another run" in capsys.readouterr().err
+    assert cli_main(argv) == 0
+    res = read_json(out / "results.json")
+    assert res["resumed_at"] == seen and res["timesteps"] == 384 and not partial.exists()
