@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from agents.brachiation.learning import (
+    RECIPES,
     SERVO_ROWS,
     BrachiationInterface,
     BrachiationPlanner,
@@ -150,6 +151,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         f"the plant's; Table 1's true plant is {DEFAULT_MASS_CHANGE:g})",
     )
     parser.add_argument(
+        "--recipe", choices=tuple(RECIPES), default="paper",
+        help="paper: Algorithm 2 with its pre-training (5 targets x 11 runs; the reproduction "
+        "default); lean: no pre-training (the same goal in ~5 %% of the true-plant steps, "
+        "docs/learning.md)",
+    )  # fmt: skip
+    parser.add_argument(
         "--max-episodes", type=int, default=None, help="cap on iLQG-LD episodes per phase"
     )
     parser.add_argument(
@@ -166,7 +173,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def from_args(args: argparse.Namespace) -> LearnConfig:
     """The config of the parsed arguments (``ValueError`` if invalid)."""
-    s = LearningSettings()
+    s = RECIPES[getattr(args, "recipe", "paper")]()
     if getattr(args, "max_episodes", None) is not None:
         if args.max_episodes < 1:
             raise ValueError(f"--max-episodes must be >= 1, got {args.max_episodes}")

@@ -165,3 +165,28 @@ def test_quick_run_end_to_end(tmp_path):
     assert res["versions"]["numpy"] and res["summary"][0]["n"] == 1
     report = (out / "report.md").read_text()
     assert "| one-clean |" in report and "1 first brachiation" in report
+
+
+def test_the_lean_recipe_reaches_the_goal_without_pretraining(tmp_path):
+    """``brachiation learn --recipe lean``: no pre-training, the 2-mm goal on the first
+    brachiation. Reference: the ablation (``python -m experiments.pretraining``, setting
+    ``none``, seeds 0-2): 4 iLQG-LD episodes, 880 true-plant steps, 0.21 mm."""
+    from experiments import learn
+    from experiments.cli import main as cli_main
+    from experiments.records import read_json
+
+    parser = __import__("argparse").ArgumentParser()
+    learn.add_arguments(parser)
+    parser.add_argument("--seed", type=int, default=0)
+    cfg = learn.from_args(parser.parse_args(["--recipe", "lean"]))
+    assert cfg.settings.loop.n_pretrain == 0
+    out = tmp_path / "lean"
+    assert (
+        cli_main(["learn", "--recipe", "lean", "--seed", "0", "--no-evaluate", "--out", str(out)])
+        == 0
+    )
+    res = read_json(out / "results.json")
+    assert res["config"]["settings"]["loop"]["n_pretrain"] == 0
+    assert not [e for e in res["episodes"] if e["kind"] == "pre-training"]
+    assert sum(e["env_steps"] for e in res["episodes"]) <= 1100  # 880 in the ablation
+    assert res["final_distance_m"] <= 0.002

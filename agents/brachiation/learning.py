@@ -362,6 +362,26 @@ class LearningSettings:
             raise ValueError(f"trust_scales must be 8 finite scales > 0, got {self.trust_scales!r}")
 
 
+def lean_settings(settings: LearningSettings | None = None) -> LearningSettings:
+    """The recipe without Algorithm 2's pre-training (``brachiation learn --recipe lean``).
+
+    The first episode runs the nominal plan on the plant, and learning starts from its data.
+    Measured on every phase, seeds 0-2 (``python -m experiments.pretraining``, docs/learning.md):
+    the 2-mm goal after 440 / 660 / 1,200 true-plant steps (first brachiation, second, swing-up)
+    against the paper recipe's 12,320 / 12,320 / 22,800, final misses 0.21 / 0.19 / 0.30 mm
+    against 0.19 / 0.12 / 0.36 mm. The paper's recipe stays the reproduction default.
+    """
+    s = settings or LearningSettings()
+    return dataclasses.replace(s, loop=dataclasses.replace(s.loop, n_pretrain=0))
+
+
+#: Named recipes of ``brachiation learn --recipe``: name → a function making its settings.
+RECIPES: dict[str, Callable[[], LearningSettings]] = {
+    "paper": LearningSettings,
+    "lean": lean_settings,
+}
+
+
 def quick_settings(settings: LearningSettings | None = None) -> LearningSettings:
     """The reduced budget of the quick runs (``reproduce --quick``, ``robustness --quick``).
 
