@@ -43,6 +43,18 @@ TINY = {
         160,
         320,
     ),
+    # TQC (sb3-contrib): SAC's settings (its config is SAC's), the same 40 x 8 steps.
+    "tqc": (
+        [
+            "learning_starts=100",
+            "batch_size=32",
+            "buffer_size=2000",
+            "policy_kwargs={log_std_init: -3, net_arch: [16, 16], n_quantiles: 5}",
+        ],
+        320,
+        160,
+        320,
+    ),
     # TD3 trains after every episode (train_freq [1, episode]): two whole 250-step episodes.
     "td3": (
         ["learning_starts=100", "batch_size=32", "policy_kwargs={net_arch: [16, 16]}"],
@@ -179,7 +191,7 @@ def test_shipped_configs_are_zoo_files_keyed_by_task_id():
     from agents.baselines.tasks import task_env_id
     from agents.baselines.wrappers import WRAPPER_PATHS, wrapper_names
 
-    for algo in ("ppo", "sac", "td3"):
+    for algo in ("ppo", "sac", "td3", "tqc"):
         for task, phase in (("swing-up", 1), ("brachiation", 1), ("brachiation", 2), ("multi", 1)):
             spec = task_spec(task, phase)
             assert task_env_id(spec) in brachiation_env.TASK_ENV_IDS
@@ -214,7 +226,7 @@ def test_tiny_training_run(algo, tiny_runs):
     steps = [p["env_steps"] for p in res["curve"]]
     assert steps[0] == 0 and steps[-1] == expected_steps and steps == sorted(steps)
     # finished 250-step episodes: SAC 320 steps -> 1, TD3 500 -> 2, PPO 2 envs x 128 -> 0
-    assert res["train_episodes"] == {"sac": 1, "td3": 2, "ppo": 0}[algo]
+    assert res["train_episodes"] == {"sac": 1, "tqc": 1, "td3": 2, "ppo": 0}[algo]
     for name in ("model.zip", "agent.json"):
         assert (tiny_runs[algo] / "agent" / name).exists()
     assert (tiny_runs[algo] / "agent" / "vecnormalize.pkl").exists()  # normalize: helpers on

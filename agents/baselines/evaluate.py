@@ -34,7 +34,7 @@ __all__ = [
     "algo_class",
 ]
 
-ALGO_NAMES: tuple[str, ...] = ("ppo", "sac", "td3")
+ALGO_NAMES: tuple[str, ...] = ("ppo", "sac", "td3", "tqc")
 #: SB3 ``VecEnv`` kinds of :func:`make_vec_env`: ``DummyVecEnv``, ``SubprocVecEnv`` or the
 #: batched :class:`agents.baselines.vec_env.BatchedTaskVecEnv` (the same numbers, one
 #: compiled step for all rows).
@@ -42,9 +42,19 @@ VEC_ENVS: tuple[str, ...] = ("dummy", "subproc", "batched")
 
 
 def algo_class(algo: str) -> Any:
-    """The stable-baselines3 class of ``"ppo"``, ``"sac"`` or ``"td3"``."""
+    """The class of ``"ppo"``, ``"sac"``, ``"td3"`` (stable-baselines3) or ``"tqc"`` (sb3-contrib).
+
+    Raises:
+        ValueError: An unknown name, or ``"tqc"`` without sb3-contrib (the ``rl`` extra).
+    """
     from stable_baselines3 import PPO, SAC, TD3
 
+    if algo == "tqc":
+        try:
+            from sb3_contrib import TQC
+        except ImportError:
+            raise ValueError("algo 'tqc' needs sb3-contrib: pip install -e '.[rl]'") from None
+        return TQC
     classes = {"ppo": PPO, "sac": SAC, "td3": TD3}
     if algo not in classes:
         raise ValueError(f"algo must be one of {ALGO_NAMES}, got {algo!r}")
@@ -56,7 +66,7 @@ class AgentSpec:
     """Everything needed to rebuild the env a saved agent acts in (``agent.json``).
 
     Attributes:
-        algo: ``"ppo"``, ``"sac"`` or ``"td3"``.
+        algo: One of :data:`ALGO_NAMES`.
         task: The task.
         model: Plant the agent was (last) trained on, ``"true"`` or ``"nominal"``.
         mass_change: Δm [kg] of the true plant, ``None`` for the registered one.

@@ -67,7 +67,7 @@ class BaselineConfig:
     """One training run (``brachiation baseline``).
 
     Attributes:
-        algo: ``"ppo"``, ``"sac"`` or ``"td3"``.
+        algo: One of :data:`agents.baselines.evaluate.ALGO_NAMES` (``"tqc"``: sb3-contrib).
         task: ``"swing-up"``, ``"brachiation"`` or ``"multi"``.
         phase: Which brachiation (1 or 2) for ``task="brachiation"``.
         seed: Seed of the policy, SB3's RNGs and the envs.
