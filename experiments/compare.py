@@ -329,8 +329,10 @@ def learn_row(rec: dict[str, Any]) -> dict[str, Any]:
     wall = rec.get("wall_time_s")
     task = cfg.get("task", "brachiation")
     pre = sum(int(e.get("env_steps", 0)) for e in episodes if e.get("kind") == "pre-training")
+    loop = ((cfg.get("settings") or {}).get("loop") or {}) if isinstance(cfg, dict) else {}
+    lean = loop.get("n_pretrain") == 0  # brachiation learn --recipe lean
     return {
-        "method": "iLQG-LD",
+        "method": "iLQG-LD (lean: no pre-training)" if lean else "iLQG-LD",
         "pretraining_steps": pre,
         "thresholds": {
             name: {"first": [t[0]], "stable": [t[1]], "first_median": t[0], "stable_median": t[1]}
@@ -412,7 +414,7 @@ def collect_rows(config: CompareConfig, plan_dirs: list[Path]) -> list[dict[str,
                     f"no plan folder (brachiation plan --plan-model nominal --task ... ) for {task}",
                 )
             )
-        if not any(r["method"] == "iLQG-LD" and r["task"] == task for r in rows):
+        if not any(r["method"].startswith("iLQG-LD") and r["task"] == task for r in rows):
             rows.append(missing_row("iLQG-LD", task, f"no brachiation learn folder for {task}"))
     return rows
 
@@ -554,50 +556,70 @@ def sample_efficiency(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """Per task and method: steps to the first and to a stable success, ratios to iLQG-LD.
 
     Within ε_T and within the 2-mm goal, censored medians over seeds of true-plant steps.
-
-    iLQG-LD's seeds (one row per ``--learn`` record) are pooled per task. A ratio is ``None``
-    when iLQG-LD has no finite median; a method whose median is "> budget" gets the lower bound
-    budget ÷ iLQG-LD's steps (``"bound": "lower"``).
+    iLQG-LD's seeds (one row per ``--learn`` record) are pooled per task and recipe; the ratio's
+    reference is the iLQG-LD recipe with the fewest steps at that threshold (both methods at
+    their best measured settings; ``"reference"`` names it). A ratio is ``None`` when no
+    iLQG-LD recipe has a finite median; a method whose median is "> budget" gets the lower
+    bound budget ÷ iLQG-LD's steps (``"bound": "lower"``).
     """
     out: dict[str, Any] = {}
     for task in sorted({r["task"] for r in rows if r["kind"] != "missing"}):
-        learn = [r for r in rows if r["task"] == task and r["kind"] == "learn"]
-        ref: dict[str, dict[str, float | None]] = {}
-        for name in THRESHOLDS:
-            ref[name] = {
-                k: censored_median([x for r in learn for x in r["thresholds"][name][k]])
-                for k in ("first", "stable")
-            }
         methods: dict[str, Any] = {}
-        if learn:
-            methods["iLQG-LD"] = {
+        groups: dict[str, list[dict[str, Any]]] = {}
+        for r in rows:
+            if r["task"] == task and r["kind"] == "learn":
+                groups.setdefault(r["method"], []).append(r)
+        for method, learn in groups.items():
+            entry: dict[str, Any] = {
                 "seeds": len(learn),
                 "budget": max(max(r["true_plant_steps"]) for r in learn),
-                **{
-                    name: {**ref[name], "ratio_first": 1.0, "ratio_stable": 1.0}
-                    for name in THRESHOLDS
-                },
             }
+            for name in THRESHOLDS:
+                entry[name] = {
+                    k: censored_median([x for r in learn for x in r["thresholds"][name][k]])
+                    for k in ("first", "stable")
+                }
+            methods[method] = entry
+        ref = _best_ilqgld(methods)
         for r in rows:
             if r["task"] != task or r["kind"] != "rl":
                 continue
             budget = max(r["true_plant_steps"])
-            entry: dict[str, Any] = {"seeds": len(r["seeds"]), "budget": budget}
+            entry = {"seeds": len(r["seeds"]), "budget": budget}
             for name in THRESHOLDS:
                 t = r["thresholds"][name]
-                e: dict[str, Any] = {"first": t["first_median"], "stable": t["stable_median"]}
-                for k in ("first", "stable"):
-                    il = ref[name][k]
-                    if il is None or il <= 0:
-                        e[f"ratio_{k}"], e[f"bound_{k}"] = None, None
-                    elif e[k] is None:
-                        e[f"ratio_{k}"], e[f"bound_{k}"] = budget / il, "lower"
-                    else:
-                        e[f"ratio_{k}"], e[f"bound_{k}"] = e[k] / il, None
-                entry[name] = e
+                entry[name] = {"first": t["first_median"], "stable": t["stable_median"]}
             methods[r["method"]] = entry
+        for m in methods.values():
+            _add_ratios(m, ref)
         out[task] = methods
     return out
+
+
+def _best_ilqgld(methods: dict[str, Any]) -> dict[str, dict[str, tuple[Any, Any]]]:
+    """Per threshold and kind: (fewest steps, recipe) over the iLQG-LD recipes in ``methods``."""
+    ref: dict[str, dict[str, tuple[Any, Any]]] = {}
+    for name in THRESHOLDS:
+        ref[name] = {}
+        for k in ("first", "stable"):
+            cands = [(m[name][k], meth) for meth, m in methods.items() if m[name][k] is not None]
+            ref[name][k] = min(cands) if cands else (None, None)
+    return ref
+
+
+def _add_ratios(m: dict[str, Any], ref: dict[str, dict[str, tuple[Any, Any]]]) -> None:
+    """A method's ratios to the reference (a lower bound when it never got there)."""
+    for name in THRESHOLDS:
+        e = m[name]
+        for k in ("first", "stable"):
+            il, which = ref[name][k]
+            e[f"reference_{k}"] = which
+            if il is None or il <= 0:
+                e[f"ratio_{k}"], e[f"bound_{k}"] = None, None
+            elif e[k] is None:
+                e[f"ratio_{k}"], e[f"bound_{k}"] = m["budget"] / il, "lower"
+            else:
+                e[f"ratio_{k}"], e[f"bound_{k}"] = e[k] / il, None
 
 
 def _fmt_eff(e: dict[str, Any], k: str, budget: int) -> str:
@@ -631,7 +653,8 @@ def efficiency_table(eff: dict[str, Any]) -> str:
             )
     notes = (
         f"\nMedians over seeds of true-plant env steps (pre-training included); a seed that never got "
-        f'there counts as +∞ ("> budget" when the median is +∞). In brackets: ÷ iLQG-LD\'s median. '
+        f'there counts as +∞ ("> budget" when the median is +∞). In brackets: ÷ the median of the iLQG-LD recipe '
+        "with the fewest steps at that threshold. "
         f"Stable: {STABLE_EVALS} evaluations in a row (RL), the learned law staying within to the end "
         "(iLQG-LD).\n"
     )

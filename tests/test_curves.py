@@ -118,3 +118,10 @@ def test_sample_efficiency_ratios_and_bounds():
     text = compare.efficiency_table(compare.sample_efficiency(rows))
     assert "> 10,000,000 (> 5.88e+03×)" in text and "400,000 (364×)" in text
     assert np.isfinite(ppo["eps_T"]["ratio_stable"])
+    # a second recipe with fewer steps becomes the reference (both at their best)
+    lean = {**learn[0], "method": "iLQG-LD (lean: no pre-training)",
+            "thresholds": {"eps_T": {"first": [400], "stable": [400]}, "goal": {"first": [500], "stable": [500]}}}  # fmt: skip
+    eff2 = compare.sample_efficiency([*rows, lean])["b1"]
+    assert eff2["PPO"]["eps_T"]["ratio_first"] == pytest.approx(4e5 / 400)
+    assert eff2["PPO"]["eps_T"]["reference_first"] == "iLQG-LD (lean: no pre-training)"
+    assert eff2["iLQG-LD"]["goal"]["ratio_first"] == pytest.approx(1700 / 500)
