@@ -316,7 +316,14 @@ def learn_row(rec: dict[str, Any]) -> dict[str, Any]:
             if v <= EPS_T and aimed:
                 hit.setdefault(k, i)
         worst = max(d.values()) if d else None
-        curve.append({"env_steps": steps, "episodes": i + 1, "final_distance_m": worst})
+        curve.append(
+            {
+                "env_steps": steps,
+                "episodes": i + 1,
+                "final_distance_m": worst,
+                "kind": e.get("kind"),
+            }
+        )
         needed = {str(j) for j in phases} or set(d)
         if first is None and needed and needed <= set(hit):
             first = (steps, i + 1)
@@ -669,11 +676,59 @@ def _rl_points(curve: list[dict[str, Any]], key: str) -> list[tuple[float, float
     ]
 
 
+def _plot_ilqgld(ax_d: Any, ax_j: Any, learn: list[dict[str, Any]]) -> None:
+    """iLQG-LD per recipe: median and IQR over seeds of each episode's miss and J.
+
+    Pre-training rollouts as hollow markers, iLQG-LD episodes filled.
+    """
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for r in learn:
+        groups.setdefault(r["method"], []).append(r)
+    styles = iter(("k", "tab:purple", "tab:brown", "tab:olive"))
+    for method, rs in groups.items():
+        color = next(styles, "k")
+        curves = [[p for p in r["curves"][0] if p.get("final_distance_m") is not None] for r in rs]
+        curves = [c for c in curves if c]
+        if curves:
+            b = band(
+                [
+                    [(max(1.0, float(p["env_steps"])), float(p["final_distance_m"])) for p in c]
+                    for c in curves
+                ]
+            )
+            ax_d.plot(
+                b.steps, b.median, "-", color=color, lw=1.2, label=f"{method} ({len(curves)} seeds)"
+            )
+            ax_d.fill_between(b.steps, b.q25, b.q75, color=color, alpha=0.15)
+            pre = {
+                max(1.0, float(p["env_steps"]))
+                for c in curves
+                for p in c
+                if p.get("kind") == "pre-training"
+            }
+            hollow = np.isin(b.steps, sorted(pre))
+            ax_d.plot(b.steps[hollow], b.median[hollow], "o", mfc="none", color=color, ms=3)
+            ax_d.plot(b.steps[~hollow], b.median[~hollow], "o", color=color, ms=4)
+        js = [r["J_curve"] for r in rs if r.get("J_curve")]
+        if js:
+            b = band([[(max(1.0, float(x)), float(y)) for x, y in c] for c in js])
+            ax_j.plot(
+                b.steps,
+                b.median,
+                "o-",
+                color=color,
+                ms=4,
+                lw=1.2,
+                label=f"{method} ({len(js)} seeds)",
+            )
+            ax_j.fill_between(b.steps, b.q25, b.q75, color=color, alpha=0.15)
+
+
 def plot_curves(rows: list[dict[str, Any]], path: Path) -> None:
     """Learning curves: final distance and J against true-plant env steps, log-log.
 
-    Median and IQR over seeds per RL method, iLQG-LD's episodes on the same axes (pre-training
-    shaded), the ε_T and 2-mm lines drawn.
+    Median and IQR over seeds per method (RL evaluations, iLQG-LD episodes with its pre-training
+    rollouts hollow), the ε_T and 2-mm lines drawn.
     """
     import matplotlib
 
@@ -697,23 +752,12 @@ def plot_curves(rows: list[dict[str, Any]], path: Path) -> None:
                         b.steps, b.median, label=f"{r['method']} ({len(curves)} seeds)"
                     )
                     ax.fill_between(b.steps, b.q25, b.q75, color=line.get_color(), alpha=0.2)
-            elif r["kind"] == "learn":
-                pts = [(max(1.0, float(p["env_steps"])), float(p["final_distance_m"]))
-                       for p in r["curves"][0] if p.get("final_distance_m") is not None]  # fmt: skip
-                if pts:
-                    ax_d.plot(*zip(*pts, strict=True), "k.-", alpha=0.7, ms=4,
-                              label=f"iLQG-LD (seed {r['seeds'][0]})")  # fmt: skip
-                if r.get("J_curve"):
-                    ax_j.plot(*zip(*r["J_curve"], strict=True), "k.-", alpha=0.7, ms=4,
-                              label=f"iLQG-LD (seed {r['seeds'][0]})")  # fmt: skip
-                if r.get("pretraining_steps"):
-                    for ax in (ax_d, ax_j):
-                        ax.axvspan(1, r["pretraining_steps"], color="0.85", alpha=0.3, lw=0)
             elif r["kind"] == "plan" and r["final_distance_m"] is not None:
                 ax_d.axhline(r["final_distance_m"][0], ls=":", color="k", label=r["method"])
+        _plot_ilqgld(ax_d, ax_j, [r for r in rows if r["task"] == task and r["kind"] == "learn"])
         ax_d.axhline(EPS_T, ls="--", color="r", label="ε_T = 0.04 m")
         ax_d.axhline(GOAL_M, ls="--", color="g", label=f"goal {GOAL_M * 1e3:g} mm")
-        ax_d.set(xscale="log", yscale="log", title=f"{task} (grey: iLQG-LD pre-training)",
+        ax_d.set(xscale="log", yscale="log", title=f"{task} (hollow markers: iLQG-LD pre-training)",
                  ylabel="final gripper-to-bar distance [m]")  # fmt: skip
         ax_j.set(
             xscale="log", yscale="log", xlabel="true-plant env steps", ylabel="J (minus the return)"
