@@ -715,3 +715,22 @@ def test_loop_seeds_the_plants_randomness_once():
     s = ILQGLDSettings(n_pretrain=1, n_noisy=1, command_noise=(0.3,), max_episodes=1, seed=7)
     run_ilqgld(Recording(), PendulumPlanner(), make_learner(), Interface(), s)
     assert seeds[0] == 7 and all(x is None for x in seeds[1:]) and len(seeds) > 2
+
+
+def test_without_pretraining_the_first_training_add_sets_norm_out():
+    """A run without pre-training (``--recipe lean``) trains first in :meth:`add`: norm_out is
+    then set from the targets stored so far (reference: numpy's std), once; an ``add`` with
+    ``passes=0`` (pre-training's) leaves it to ``train_all``."""
+    gen = np.random.default_rng(6)
+    x = gen.uniform(-1.0, 1.0, (40, 2))
+    u = gen.uniform(-U_MAX, U_MAX, (40, 1))
+    xn = rk4(HeavyPendulum().f, DT, substeps=2)(x, u)
+    learner = ResidualLearner(make_learner().composite, "rk4", norm_out_from_data=True)
+    learner.add(x[:20], u[:20], xn[:20], DT, passes=0)
+    np.testing.assert_array_equal(learner.lwpr.norm_out, [1.0])  # not trained yet
+    learner.add(x[20:30], u[20:30], xn[20:30], DT, passes=2)
+    want = learner.data()[1].std(axis=0)
+    assert want[0] > 0.1
+    np.testing.assert_allclose(learner.lwpr.norm_out, want, rtol=1e-12)
+    learner.add(x[30:], u[30:], xn[30:], DT, passes=2)
+    np.testing.assert_allclose(learner.lwpr.norm_out, want, rtol=1e-12)  # set once

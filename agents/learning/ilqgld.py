@@ -369,7 +369,9 @@ class ResidualLearner:
             random (0: only the new data).
         seed: Seed of the shuffling.
         norm_out_from_data: Set the residual's ``norm_out`` to the std of the stored targets
-            (floored at 1e-6) at the first :meth:`train_all` with more than one transition.
+            (floored at 1e-6) when it is first trained on more than one transition: at the
+            first :meth:`train_all` (after pre-training), or at the first :meth:`add` that
+            trains (a run without pre-training).
     """
 
     def __init__(
@@ -410,6 +412,10 @@ class ResidualLearner:
         old_z, old_y = self.data()
         self._Z.append(z)
         self._Y.append(y)
+        if self._set_norm_out and int(passes) > 0 and old_y.shape[0] + y.shape[0] > 1:
+            # no pre-training set it (train_all): the std of the first data trained on
+            self.lwpr.norm_out = np.maximum(np.concatenate([old_y, y]).std(axis=0), 1e-6)
+            self._set_norm_out = False
         for _ in range(int(passes)):
             zs, ys = z, y
             if self.replay and old_z.shape[0]:
