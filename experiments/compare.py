@@ -245,7 +245,8 @@ def _rl_threshold(curves: list[list[dict[str, Any]]], thr: float) -> dict[str, A
 
 def _first_eval_success(curve: list[dict[str, Any]]) -> int | None:
     """Training steps before the first evaluation in which the deterministic policy succeeded."""
-    return next((int(p["env_steps"]) for p in curve if p["success_rate"] >= 1.0), None)
+    step = steps_to([(int(p["env_steps"]), _grasp_miss(p)) for p in curve], EPS_T)
+    return None if step is None else int(step)
 
 
 def plan_row(rec: dict[str, Any]) -> dict[str, Any]:

@@ -20,6 +20,7 @@ import dataclasses
 import math
 import platform
 import signal
+import statistics
 import subprocess
 import sys
 import time
@@ -27,6 +28,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NoReturn
+
+from . import curves
 
 __all__ = [
     "SETTINGS",
@@ -124,31 +127,24 @@ def summarise_episodes(
 def censored_median(values: Sequence[float | None], budget: float) -> tuple[float | None, float]:
     """Median over runs where ``None`` means "not reached within ``budget``" (value > budget).
 
-    Returns ``(median, bound)``: ``median`` is ``None`` when the median run did not reach it,
-    and then the median is known only to exceed ``bound``: ``budget`` (odd count, or both
-    middle runs censored), ``(v + budget) / 2`` (even count, lower middle ``v`` reached).
+    Returns ``(median, bound)``: ``median`` (:func:`experiments.curves.censored_median`) is
+    ``None`` when the median run did not reach it, and then the median is known only to exceed
+    ``bound``: ``budget`` (odd count, or both middle runs censored), ``(v + budget) / 2`` (even
+    count, lower middle ``v`` reached).
     """
     if not values:
         return None, math.nan
+    med = curves.censored_median(values)
     key = sorted((math.inf if v is None else float(v)) for v in values)
     n = len(key)
-    if n % 2:
-        mid = key[n // 2]
-        return (None, float(budget)) if math.isinf(mid) else (mid, float(budget))
-    lo, hi = key[n // 2 - 1], key[n // 2]
-    if math.isinf(lo):
-        return None, float(budget)
-    if math.isinf(hi):
-        return None, (lo + float(budget)) / 2
-    return (lo + hi) / 2, float(budget)
+    if med is None and n % 2 == 0 and not math.isinf(key[n // 2 - 1]):
+        return None, (key[n // 2 - 1] + float(budget)) / 2
+    return med, float(budget)
 
 
 def _median(values: Sequence[float | None]) -> float | None:
-    v = sorted(float(x) for x in values if x is not None and math.isfinite(x))
-    if not v:
-        return None
-    n = len(v)
-    return v[n // 2] if n % 2 else (v[n // 2 - 1] + v[n // 2]) / 2
+    v = [float(x) for x in values if x is not None and math.isfinite(x)]
+    return statistics.median(v) if v else None
 
 
 def aggregate(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
