@@ -144,7 +144,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--vec-env", choices=VEC_ENVS, default="batched",
         help="training VecEnv (batched: one compiled step for all envs, the same numbers as dummy)",
     )  # fmt: skip
-    parser.add_argument("--config", default=None, help="YAML hyperparameter file (zoo format)")
+    parser.add_argument(
+        "--config", default=None,
+        help="YAML hyperparameter file (zoo format), or 'tuned' for the shipped tuned one",
+    )  # fmt: skip
     parser.add_argument(
         "--workers", type=int, default=None, help="parallel runs of a sweep (default: CPU count)"
     )

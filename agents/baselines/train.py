@@ -85,7 +85,8 @@ class BaselineConfig:
         vec_env: The training envs: ``"batched"`` (one compiled step for all rows, the
             same numbers as ``"dummy"``; 1.4x PPO's training rate at 8 envs,
             ``benchmarks/bench_sb3.py``), ``"dummy"`` or ``"subproc"``.
-        config_file: YAML file to read instead of the shipped one for the task.
+        config_file: YAML file to read instead of the shipped one for the task, or
+            :data:`TUNED` for the shipped tuned one (the method is then tagged "tuned").
         overrides: Hyperparameters replacing the YAML's (zoo keys or the algorithm's).
         torch_threads: ``torch.set_num_threads`` for this run.
         progress: Show a progress bar.
@@ -174,11 +175,20 @@ def run_identity(config: BaselineConfig, hp: dict[str, Any]) -> dict[str, Any]:
     return json.loads(json.dumps({"config": cfg, "hyperparams": _jsonable_hp(hp)}, default=str))
 
 
-def config_path(algo: str) -> Path:
-    """The shipped zoo-format file of ``algo`` (``configs/<algo>.yml``, keyed by task id)."""
+#: ``config_file`` naming the shipped tuned hyperparameters (``configs/tuned/<algo>.yml``).
+TUNED = "tuned"
+
+
+def config_path(algo: str, tuned: bool = False) -> Path:
+    """The shipped zoo-format file of ``algo``, keyed by task id.
+
+    ``configs/<algo>.yml`` (the zoo-derived defaults), or with ``tuned`` the entries an Optuna
+    search on the task chose (``configs/tuned/<algo>.yml``; docs/baselines.md, "Tuning").
+    """
     if algo not in ALGO_NAMES:
         raise ValueError(f"algo must be one of {ALGO_NAMES}, got {algo!r}")
-    return Path(str(resources.files("agents.baselines").joinpath(f"configs/{algo}.yml")))
+    sub = f"configs/tuned/{algo}.yml" if tuned else f"configs/{algo}.yml"
+    return Path(str(resources.files("agents.baselines").joinpath(sub)))
 
 
 def load_hyperparams(
@@ -186,7 +196,8 @@ def load_hyperparams(
 ) -> dict[str, Any]:
     """The hyperparameters of ``algo`` on ``task`` from a zoo-format file, as a fresh dict.
 
-    The entry of the task's id in the shipped ``configs/<algo>.yml`` (or ``path``).
+    The entry of the task's id in the shipped ``configs/<algo>.yml`` (or ``path``; ``"tuned"``
+    for the shipped ``configs/tuned/<algo>.yml``).
     Read with YAML's safe loader (no tags, no objects); ``<<`` merge keys resolved. A task
     given by name is its first brachiation for ``"brachiation"``.
 
@@ -197,7 +208,12 @@ def load_hyperparams(
 
     spec = task if isinstance(task, TaskSpec) else task_spec(task, 1)
     key = task_env_id(spec)
-    file = Path(path) if path is not None else config_path(algo)
+    if path == TUNED:
+        file = config_path(algo, tuned=True)
+        if not file.is_file():
+            raise ValueError(f"--config tuned: no tuned hyperparameters ship for {algo}")
+    else:
+        file = Path(path) if path is not None else config_path(algo)
     if not file.is_file():
         raise ValueError(f"--config {str(file)!r} is not a file")
     try:
@@ -413,6 +429,10 @@ class BaselineResult:
     def method(self) -> str:
         """Method label: ``"SAC"``, ``"SAC (env as is)"``, ``"SAC (nominal → true)"``, ..."""
         tags = [] if self.config.helpers else ["env as is"]
+        if self.config.config_file == TUNED:
+            tags.append("tuned")
+        elif self.config.config_file is not None:
+            tags.append(f"config {Path(self.config.config_file).name}")
         if self.config.from_nominal is not None:
             tags.append("nominal → true")
         elif self.config.model == "nominal":
