@@ -31,6 +31,8 @@ from dataclasses import dataclass
 from multiprocessing import get_context
 from typing import Any
 
+from agents.control.multistart import stop_pool
+
 __all__ = ["BACKENDS", "JobOutcome", "run_jobs", "ray_available", "check_backend", "raise_os_error"]
 
 #: Backends of :func:`run_jobs`.
@@ -197,12 +199,7 @@ def _run_local(
                     on_done(i, results[i])  # type: ignore[arg-type]
     except BaseException:
         # Ctrl-C (or a failing on_done): no queued job starts, no worker outlives the call
-        procs = list(getattr(pool, "_processes", {}).values())  # CPython's pool keeps them here
-        pool.shutdown(wait=False, cancel_futures=True)
-        for p in procs:
-            p.terminate()
-        for p in procs:
-            p.join(1.0)
+        stop_pool(pool)
         raise
     pool.shutdown(wait=True)
     return results  # type: ignore[return-value]

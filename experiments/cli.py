@@ -150,6 +150,28 @@ def _error(err: UsageError) -> int:
     return EXIT_USAGE
 
 
+def _interrupt_in(err: BaseException) -> KeyboardInterrupt | None:
+    """The Ctrl-C or SIGTERM behind ``err``, if any.
+
+    A signal handler that raises while numba's dispatcher is inside a call comes back as
+    ``SystemError: ... returned a result with an exception set``, the interrupt as its context.
+    """
+    seen: set[int] = set()
+    e: BaseException | None = err
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None
+
+
+def _interrupted(prog: str, out: Path, e: KeyboardInterrupt) -> int:
+    how = "terminated" if isinstance(e, Terminated) else "interrupted"
+    print(f"{prog}: {how}; {str(out)!r} left as it was", file=sys.stderr)
+    return EXIT_TERMINATED if isinstance(e, Terminated) else EXIT_INTERRUPTED
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``brachiation`` console script; returns the exit code."""
     parser = build_parser()
@@ -180,9 +202,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"seed: {args.seed}")
             command.run(config, tmp)
     except KeyboardInterrupt as e:
-        how = "terminated" if isinstance(e, Terminated) else "interrupted"
-        print(f"{prog}: {how}; {str(out)!r} left as it was", file=sys.stderr)
-        return EXIT_TERMINATED if isinstance(e, Terminated) else EXIT_INTERRUPTED
+        return _interrupted(prog, out, e)
+    except SystemError as e:  # the interrupt raised while a compiled kernel held the call
+        interrupt = _interrupt_in(e)
+        if interrupt is None:
+            raise
+        return _interrupted(prog, out, interrupt)
     except OutputFolderError as e:  # --out was filled by someone else while the run worked
         return _error(UsageError(prog, str(e)))
     except OSError as e:

@@ -604,3 +604,51 @@ def test_sigterm_stops_the_workers_and_leaves_out(tmp_path):
     assert session_processes(proc.pid) == []  # nothing of the run's session runs
     assert not out.exists() and not list(tmp_path.glob("r.tmp-*"))
     assert not (tmp_path / "r.lock").exists()
+
+
+def test_sigterm_during_a_multistart_plan_ends_it_at_once(tmp_path):
+    """SIGTERM while multi-start iLQR solves in worker processes: exit 143 within seconds.
+
+    Before: leaving the pool waited for every queued solve (near the mass bound, minutes), and
+    a signal raised inside a numba call surfaced as ``SystemError`` with a traceback.
+    """
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "p"
+    cmd = [sys.executable, "-m", "experiments", "plan", "--mass-change", "-0.95896",
+           "--seed", "0", "--out", str(out)]  # fmt: skip
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env)  # fmt: skip
+    assert proc.stdout is not None and proc.stdout.readline().startswith("seed:")
+    time.sleep(3.0)  # the handler is set; the first multi-start solves are queued in workers
+    assert proc.poll() is None, "the plan ended before the signal"
+    sent = time.time()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    waited = time.time() - sent
+    assert proc.returncode == 143, err[-2000:]
+    assert "terminated" in err and "Traceback" not in err
+    assert waited < 6.0, f"{waited:.1f} s from SIGTERM to exit"  # 9-15 s before
+    time.sleep(1.0)
+    assert session_processes(proc.pid) == []
+    assert not out.exists() and not list(tmp_path.glob("p.tmp-*"))
+
+
+def test_an_interrupt_wrapped_by_numba_is_still_an_interrupt():
+    """numba's dispatcher turns a signal handler's exception into ``SystemError`` (the
+    interrupt as its context); the CLI must find it there and exit 143, not print a traceback."""
+    from experiments.cli import Terminated, _interrupt_in
+
+    try:
+        try:
+            raise Terminated
+        except Terminated:
+            raise SystemError("CPUDispatcher(<function k>) returned a result with an exception set")  # noqa: B904
+    except SystemError as e:
+        wrapped = e
+    assert isinstance(_interrupt_in(wrapped), Terminated)
+    assert _interrupt_in(SystemError("a real bug")) is None

@@ -29,6 +29,7 @@ from .types import Array
 
 __all__ = [
     "MultiStartSettings",
+    "stop_pool",
     "MultiStartResult",
     "mid_box_controls",
     "random_controls",
@@ -183,6 +184,21 @@ def kept_starts(
     return order
 
 
+def stop_pool(pool: ProcessPoolExecutor) -> None:
+    """End a process pool now: queued jobs cancelled, running workers terminated.
+
+    What leaving a pool on an exception must do (Ctrl-C, SIGTERM): ``shutdown(wait=True)``
+    would first finish every running job, and without ``cancel_futures`` every queued one,
+    which near a hard problem is minutes of work nobody waits for.
+    """
+    procs = list((getattr(pool, "_processes", None) or {}).values())  # CPython keeps them here
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        p.terminate()
+    for p in procs:
+        p.join(1.0)
+
+
 def _map(fn, jobs: list, workers: int, on_done: Callable[[], None] | None) -> list:
     if not jobs:
         return []
@@ -193,13 +209,18 @@ def _map(fn, jobs: list, workers: int, on_done: Callable[[], None] | None) -> li
             if on_done is not None:
                 on_done()
         return out
-    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=_mp_context()) as ex:
+    ex = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=_mp_context())
+    try:
         futures = [ex.submit(fn, job) for job in jobs]
         for f in as_completed(futures):  # progress as jobs finish; results in job order below
             f.result()
             if on_done is not None:
                 on_done()
-        return [f.result() for f in futures]
+    except BaseException:
+        stop_pool(ex)
+        raise
+    ex.shutdown(wait=True)
+    return [f.result() for f in futures]
 
 
 def solve_multistart(
@@ -360,9 +381,12 @@ class BackgroundPool:
     def __enter__(self) -> BackgroundPool:
         return self
 
-    def __exit__(self, *exc: object) -> None:
+    def __exit__(self, exc_type: object, *exc: object) -> None:
         if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
+            if exc_type is None:
+                self._pool.shutdown(wait=True, cancel_futures=True)
+            else:  # an error or an interrupt: no running job is waited for
+                stop_pool(self._pool)
             self._pool = None
 
 
