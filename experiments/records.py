@@ -183,6 +183,7 @@ def run_folder(out: str | os.PathLike[str], overwrite: bool = False) -> Iterator
                 f"cannot write to {str(path.parent)!r}: {e.strerror or e}"
             ) from e
         try:
+            _check_free_space(tmp)
             yield tmp
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -252,6 +253,23 @@ def _acquire_lock(path: Path) -> Path:
                 shutil.rmtree(p, ignore_errors=True)
         return lock
     raise OutputFolderError(f"cannot take the lock {str(lock)!r}")
+
+
+#: Free space a run needs on its target's file system; a run folder is 0.5-4 MB (a plan, a
+#: compare, a 1e7-step PPO run), so less than this is a full disk known before any work.
+MIN_FREE_BYTES = 16 * 2**20
+
+
+def _check_free_space(folder: Path) -> None:
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:  # no statvfs here: the write will tell
+        return
+    if free < MIN_FREE_BYTES:
+        raise OutputFolderError(
+            f"only {free / 2**20:.1f} MiB free on the file system of {str(folder.parent)!r}; "
+            f"a run needs at least {MIN_FREE_BYTES // 2**20} MiB"
+        )
 
 
 def _probe_rename(path: Path) -> None:

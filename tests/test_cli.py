@@ -652,3 +652,68 @@ def test_an_interrupt_wrapped_by_numba_is_still_an_interrupt():
         wrapped = e
     assert isinstance(_interrupt_in(wrapped), Terminated)
     assert _interrupt_in(SystemError("a real bug")) is None
+
+
+@pytest.fixture
+def mount_tmpfs(tmp_path):
+    """Mount a tmpfs with the given options at a new folder (skip where mounting is not
+    permitted: it needs root with CAP_SYS_ADMIN); unmounted at teardown."""
+    import subprocess
+
+    mounted: list[Path] = []
+
+    def mount(name: str, options: str) -> Path:
+        point = tmp_path / name
+        point.mkdir()
+        res = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(point)],
+                             capture_output=True, text=True)  # fmt: skip
+        if res.returncode != 0:
+            pytest.skip(f"cannot mount a tmpfs here: {res.stderr.strip()}")
+        mounted.append(point)
+        return point
+
+    yield mount
+    for point in reversed(mounted):
+        subprocess.run(["umount", str(point)], capture_output=True)
+
+
+def test_read_only_full_and_mount_point_targets_are_refused_before_work(
+    workdir, capsys, mount_tmpfs
+):
+    """Real file systems, not mocks: a read-only mount, a mount point, a disk with 60 of 64 kB
+    used; each is one line and exit 2 before any work (``workdir`` fails a started run)."""
+    ro = mount_tmpfs("ro", "ro,size=1m")
+    code, _, err = run_cli(capsys, "plan", "--out", str(ro / "x"))
+    assert code == 2 and "Read-only file system" in err and err.count("\n") == 1
+    code, _, err = run_cli(capsys, "plan", "--out", str(ro), "--overwrite")
+    assert code == 2 and "is a mount point" in err
+    full = mount_tmpfs("full_disk", "size=64k")
+    (full / "fill").write_bytes(b"\0" * 60 * 1024)
+    code, _, err = run_cli(capsys, "plan", "--out", str(full / "x"))
+    assert code == 2 and "MiB free on the file system" in err and err.count("\n") == 1
+    assert sorted(p.name for p in full.iterdir()) == ["fill"]  # no tmp, no lock left
+
+
+def test_immutable_targets_are_refused_before_work(workdir, capsys, tmp_path):
+    """``chattr +i`` (root, ext4/xfs/overlay): a folder nothing can be created in, and an
+    existing run that cannot be renamed aside for --overwrite."""
+    import shutil
+    import subprocess
+
+    if shutil.which("chattr") is None:
+        pytest.skip("no chattr here")
+    frozen, run = tmp_path / "frozen", tmp_path / "run"
+    frozen.mkdir()
+    run.mkdir()
+    (run / "results.json").write_text("{}")
+    res = subprocess.run(["chattr", "+i", str(frozen), str(run)], capture_output=True, text=True)
+    if res.returncode != 0:
+        pytest.skip(f"cannot set the immutable flag here: {res.stderr.strip()}")
+    try:
+        code, _, err = run_cli(capsys, "plan", "--out", str(frozen / "x"))
+        assert code == 2 and "Operation not permitted" in err
+        code, _, err = run_cli(capsys, "plan", "--out", str(run), "--overwrite")
+        assert code == 2 and "cannot be replaced" in err
+        assert (run / "results.json").read_text() == "{}"
+    finally:
+        subprocess.run(["chattr", "-i", str(frozen), str(run)], capture_output=True)
