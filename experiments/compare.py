@@ -170,6 +170,9 @@ def _mean_std(values: list[float]) -> tuple[float, float] | None:
 def baseline_rows(records: list[dict]) -> list[dict[str, Any]]:
     """One row per (method, task, budget) pooling the seeds of ``brachiation baseline`` records.
 
+    A method run at several budgets on one task is labelled ``"PPO @ 300,000 steps"`` per
+    budget, so tables, ratios and curves keep them apart.
+
     Agents trained on the nominal model (``--plant nominal``, the pre-training of a fine-tuned
     run) are left out: they were evaluated on the nominal model, not on the true plant.
     """
@@ -178,9 +181,14 @@ def baseline_rows(records: list[dict]) -> list[dict[str, Any]]:
         if r["agent"]["model"] != "true":
             continue
         groups.setdefault((r["method"], r["task"], int(r["timesteps"])), []).append(r)
+    budgets: dict[tuple[str, str], int] = {}
+    for method, task, _ in groups:
+        budgets[method, task] = budgets.get((method, task), 0) + 1
     rows = []
-    for (method, task, _), rs in sorted(groups.items()):
+    for (method, task, timesteps), rs in sorted(groups.items()):
         rs = sorted(rs, key=lambda r: r["config"]["seed"])
+        if budgets[method, task] > 1:  # one method at several budgets: one label each
+            method = f"{method} @ {timesteps:,} steps"
         firsts = [r["first_success"] for r in rs]
         first_steps = [None if f is None else f["env_steps"] for f in firsts]
         rows.append(

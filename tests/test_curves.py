@@ -125,3 +125,30 @@ def test_sample_efficiency_ratios_and_bounds():
     assert eff2["PPO"]["eps_T"]["ratio_first"] == pytest.approx(4e5 / 400)
     assert eff2["PPO"]["eps_T"]["reference_first"] == "iLQG-LD (lean: no pre-training)"
     assert eff2["iLQG-LD"]["goal"]["ratio_first"] == pytest.approx(1700 / 500)
+
+
+def test_one_method_at_two_budgets_gets_one_row_and_label_each():
+    """PPO run at 3e5 and at 1e7 steps must not pool as seeds nor overwrite each other."""
+
+    def rec(seed, budget, dist):
+        curve = [{"env_steps": s, "success_rate": 1.0, "final_distance_m": dist, "J": 1.0}
+                 for s in (0, budget)]  # fmt: skip
+        return {
+            "method": "PPO", "task": "brachiation1", "timesteps": budget, "agent": {"model": "true"},
+            "config": {"seed": seed}, "true_plant_steps": budget, "first_success": None,
+            "pretraining": None, "best_train_distance_m": None, "wall_time_s": 1.0, "curve": curve,
+            "final": {"success_rate": 1.0, "final_distance_m": dist, "min_distance_m": dist, "J": 1.0},
+        }  # fmt: skip
+
+    rows = compare.baseline_rows(
+        [rec(0, 300_000, 0.03), rec(1, 300_000, 0.03), rec(0, 10**7, 0.001)]
+    )
+    assert [(r["method"], r["seeds"]) for r in rows] == [
+        ("PPO @ 300,000 steps", [0, 1]),
+        ("PPO @ 10,000,000 steps", [0]),
+    ]
+    eff = compare.sample_efficiency(rows)["brachiation1"]
+    assert eff["PPO @ 10,000,000 steps"]["goal"]["first"] == 0  # 1 mm at its first evaluation
+    assert eff["PPO @ 300,000 steps"]["goal"]["first"] is None  # never within 2 mm
+    single = compare.baseline_rows([rec(0, 300_000, 0.03)])
+    assert [r["method"] for r in single] == ["PPO"]  # one budget: the plain label
