@@ -246,7 +246,7 @@ def export(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     header = (
         f"# {args.algo.upper()} on {env_id}, tuned with rl-baselines3-zoo's Optuna search\n"
         f"# (study {args.study!r}: {len(rows)} trials x {args.trial_timesteps:,} env steps, "
-        f"{states.get('COMPLETE', 0)} complete, {states.get('PRUNED', 0)} pruned; best trial "
+        f"{', '.join(f'{n} {k.lower()}' for k, n in sorted(states.items()))}; best trial "
         f"{best.number}, mean evaluation return {best.value:.6g}).\n"
         "# Written by `python -m experiments.tuning`; the search's record: study.json and\n"
         '# trials.csv beside the export (docs/baselines.md, "Tuning").\n'

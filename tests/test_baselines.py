@@ -211,6 +211,36 @@ def test_shipped_configs_are_zoo_files_keyed_by_task_id():
         )
 
 
+def test_the_tuned_configs_are_read_by_name_and_tag_the_method(tmp_path):
+    """``config_file="tuned"`` reads the shipped ``configs/tuned/<algo>.yml`` (Optuna's pick,
+    docs/baselines.md "Tuning"); any other file tags the method with its name, so compare
+    never pools runs of different hyperparameters."""
+    from agents.baselines.train import (
+        TUNED,
+        BaselineConfig,
+        BaselineResult,
+        check_hyperparams,
+        config_path,
+    )
+
+    tuned = config_path("ppo", tuned=True)
+    assert tuned.parent.name == "tuned" and tuned.is_file()
+    hp = load_hyperparams("ppo", "brachiation", TUNED)
+    check_hyperparams("ppo", hp)
+    assert hp != load_hyperparams("ppo", "brachiation")
+    with pytest.raises(ValueError, match="no tuned hyperparameters ship for td3"):
+        load_hyperparams("td3", "brachiation", TUNED)
+
+    def method(**kw):  # the label of a result of this config (the property, on a stand-in)
+        from types import SimpleNamespace
+
+        return BaselineResult.method.fget(SimpleNamespace(config=BaselineConfig("ppo", **kw)))
+
+    assert method() == "PPO"
+    assert method(config_file=TUNED) == "PPO (tuned)"
+    assert method(config_file=str(tmp_path / "mine.yml")) == "PPO (config mine.yml)"
+
+
 # --- training through the command ------------------------------------------------------------
 
 
