@@ -459,7 +459,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def parse(argv: Sequence[str] | None) -> argparse.Namespace:
     """Parse and check every argument; nothing is computed or written (``UsageError``)."""
-    from experiments.records import OutputFolderError, check_out
+    from experiments.records import OutputFolderError, check_new_out
 
     args = build_parser().parse_args(argv)
     bad = [s for s in args.settings if s not in SETTINGS]
@@ -479,11 +479,8 @@ def parse(argv: Sequence[str] | None) -> argparse.Namespace:
         math.isfinite(args.time_budget) and args.time_budget > 0
     ):
         raise UsageError(f"--time-budget must be a number of minutes > 0, got {args.time_budget}")
-    out = Path(args.out)
-    if out.exists() or out.is_symlink():
-        raise UsageError(f"--out {str(out)!r} exists; name a new folder")
     try:
-        check_out(out)
+        check_new_out(args.out)
     except OutputFolderError as e:
         raise UsageError(str(e)) from None
     return args

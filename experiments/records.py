@@ -32,6 +32,7 @@ __all__ = [
     "TRAJECTORY_SCHEMA",
     "OutputFolderError",
     "check_out",
+    "check_new_out",
     "run_folder",
     "to_jsonable",
     "write_json",
@@ -114,6 +115,18 @@ def check_out(out: str | os.PathLike[str], overwrite: bool = False) -> Path:
                 raise OutputFolderError(f"--out {str(path)!r} lies below {str(parent)!r}, a file")
             break
     return path
+
+
+def check_new_out(out: str | os.PathLike[str]) -> Path:
+    """:func:`check_out` for a script that writes only new folders: ``out`` must not exist.
+
+    Raises:
+        OutputFolderError: If ``out`` exists (or is a dangling link), or :func:`check_out` does.
+    """
+    path = Path(out)
+    if path.exists() or path.is_symlink():
+        raise OutputFolderError(f"--out {str(path)!r} exists; name a new folder")
+    return check_out(path)
 
 
 def _unique_sibling(path: Path, tag: str) -> Path:

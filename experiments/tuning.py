@@ -286,7 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def parse(argv: Sequence[str] | None) -> argparse.Namespace:
     """Parse and check every argument; nothing is read or written (``UsageError``)."""
-    from experiments.records import OutputFolderError, check_out
+    from experiments.records import OutputFolderError, check_new_out
 
     args = build_parser().parse_args(argv)
     if args.trial_timesteps < 1:
@@ -295,11 +295,8 @@ def parse(argv: Sequence[str] | None) -> argparse.Namespace:
         db = Path(args.storage[len("sqlite:///") :])
         if not db.is_file():  # optuna would create an empty database
             raise UsageError(f"--storage {args.storage!r}: no file {str(db)!r}")
-    out = Path(args.out)
-    if out.exists() or out.is_symlink():
-        raise UsageError(f"--out {str(out)!r} exists; name a new folder")
     try:
-        check_out(out)
+        check_new_out(args.out)
     except OutputFolderError as e:
         raise UsageError(str(e)) from None
     return args
