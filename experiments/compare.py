@@ -440,8 +440,9 @@ def efficiency(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
     "Best RL" is the RL row (any algorithm, with or without helpers, fine-tuned or not) with
     the fewest true-plant steps to its first successful training episode, as the median over
-    its seeds with a seed that never succeeded counted as +∞ (:func:`censored_median`). If no
-    RL row has a finite median, the ratio is a lower bound: the largest RL budget ÷ iLQG-LD's
+    its seeds with a seed that never succeeded counted as +∞ (:func:`censored_median`); the
+    iLQG-LD reference is likewise the recipe with the fewest (both at their best). If no RL
+    row has a finite median, the ratio is a lower bound: the largest RL budget ÷ iLQG-LD's
     steps.
     """
     out: dict[str, Any] = {}
@@ -466,8 +467,14 @@ def efficiency(rows: list[dict[str, Any]]) -> dict[str, Any]:
         elif rl:
             budget = max(max(r["true_plant_steps"]) for r in rl)
             entry["rl_best"] = {"method": None, "steps": None, "no_success_within": budget}
-        if lr and lr[0]["steps_to_first_success"] is not None:
-            n = lr[0]["steps_to_first_success"]
+        recipes: dict[str, list[Any]] = {}
+        for r in lr:  # one row per seed: pooled per recipe, the recipe with the fewest steps
+            recipes.setdefault(r["method"], []).append(r["steps_to_first_success"])
+        medians = {m: censored_median(v) for m, v in recipes.items()}
+        finite = {m: v for m, v in medians.items() if v is not None}
+        if finite:
+            entry["ilqgld_method"] = min(finite, key=finite.__getitem__)
+            n = finite[entry["ilqgld_method"]]
             entry["ilqgld_steps"] = n
             if entry["rl_best"] and entry["rl_best"]["steps"] is not None:
                 entry["ratio"] = entry["rl_best"]["steps"] / n
@@ -556,14 +563,14 @@ def markdown_table(rows: list[dict[str, Any]], eff: dict[str, Any]) -> str:
         elif e["bound"] == "lower":
             notes.append(
                 f"- {task}: sample-efficiency ratio > {e['ratio']:.0f} (no RL method's median seed succeeded within "
-                f"{e['rl_best']['no_success_within']:,} true-plant steps; iLQG-LD: {e['ilqgld_steps']:,.0f})"
+                f"{e['rl_best']['no_success_within']:,} true-plant steps; {e['ilqgld_method']}: {e['ilqgld_steps']:,.0f})"
             )
         elif e["ratio"] is not None:
             notes.append(
                 f"- {task}: sample-efficiency ratio {e['ratio']:.1f} ({e['rl_best']['method']} "
                 f"{e['rl_best']['steps']:,.0f} (median over seeds; {e['rl_best']['seeds']} succeeded) "
-                f"÷ iLQG-LD {e['ilqgld_steps']:,.0f} true-plant steps to the first "
-                "success)"
+                f"÷ {e['ilqgld_method']} {e['ilqgld_steps']:,.0f} true-plant steps to the "
+                "first success)"
             )
     return text + ("\n" + "\n".join(notes) + "\n" if notes else "")
 

@@ -449,6 +449,12 @@ def test_efficiency_ratio_uses_the_best_rl_row():
     assert e["rl_best"] == {"method": "PPO", "steps": 3000.0, "seeds": "2/3"}
     e = efficiency([rows[1], learn])["b1"]  # no median success: bound from the 50,000 budget
     assert e["ratio"] == 500.0 and e["bound"] == "lower"
+    # the iLQG-LD reference is its recipe with the fewest steps (median over its seeds), not
+    # the first --learn record: lean seeds 40, 60 -> 50; 3,000 / 50 = 60
+    lean = [{**learn, "method": "iLQG-LD (lean)", "steps_to_first_success": v} for v in (40, 60)]
+    e = efficiency([learn, *lean, rows[0]])["b1"]
+    assert e["ilqgld_method"] == "iLQG-LD (lean)" and e["ilqgld_steps"] == 50.0
+    assert e["ratio"] == 60.0
 
 
 def test_learn_row_counts_only_episodes_aimed_at_the_bar():
