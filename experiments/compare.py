@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -181,9 +182,7 @@ def baseline_rows(records: list[dict]) -> list[dict[str, Any]]:
         if r["agent"]["model"] != "true":
             continue
         groups.setdefault((r["method"], r["task"], int(r["timesteps"])), []).append(r)
-    budgets: dict[tuple[str, str], int] = {}
-    for method, task, _ in groups:
-        budgets[method, task] = budgets.get((method, task), 0) + 1
+    budgets = Counter((method, task) for method, task, _ in groups)
     rows = []
     for (method, task, timesteps), rs in sorted(groups.items()):
         rs = sorted(rs, key=lambda r: r["config"]["seed"])

@@ -177,19 +177,6 @@ def _plot(rows: list[dict[str, Any]], maximize: bool, title: str, path: Path) ->
     plt.close(fig)
 
 
-def _versions() -> dict[str, str | None]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out: dict[str, str | None] = {}
-    for pkg in ("brachiation-ilqgld", "rl_zoo3", "optuna", "stable-baselines3", "sb3-contrib",
-                "torch", "gymnasium", "numpy"):  # fmt: skip
-        try:
-            out[pkg] = version(pkg)
-        except PackageNotFoundError:
-            out[pkg] = None
-    return out
-
-
 def export(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     """Read the study, write the four files into ``tmp``; returns the record."""
     import gymnasium as gym
@@ -199,7 +186,7 @@ def export(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
 
     import brachiation_env  # noqa: F401  (registers the ids)
     from agents.baselines.tasks import task_env_id, task_spec
-    from agents.baselines.train import load_hyperparams
+    from agents.baselines.train import load_hyperparams, package_versions
 
     name, phase = args.task, 1
     if args.task.startswith("brachiation-"):
@@ -221,7 +208,6 @@ def export(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     env.close()
     hp = zoo_hyperparams(args.algo, best.params, n_actions, int(base.get("n_envs", 1)))
     entry = yaml_entry(base, hp)
-    entry["n_timesteps"] = float(base.get("n_timesteps", args.trial_timesteps))
     rows = _trials(study)
     states: dict[str, int] = {}
     for r in rows:
@@ -241,7 +227,7 @@ def export(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
             "user_attrs": best.user_attrs,
         },
         "search_command": args.command,
-        "versions": _versions(),
+        "versions": package_versions(("rl_zoo3", "optuna", "sb3-contrib")),
     }
     header = (
         f"# {args.algo.upper()} on {env_id}, tuned with rl-baselines3-zoo's Optuna search\n"

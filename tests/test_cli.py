@@ -632,7 +632,7 @@ def test_sigterm_during_a_multistart_plan_ends_it_at_once(tmp_path):
     waited = time.time() - sent
     assert proc.returncode == 143, err[-2000:]
     assert "terminated" in err and "Traceback" not in err
-    assert waited < 6.0, f"{waited:.1f} s from SIGTERM to exit"  # 9-15 s before
+    assert waited < 6.0, f"{waited:.1f} s from SIGTERM to exit"  # 9-28 s before
     time.sleep(1.0)
     assert session_processes(proc.pid) == []
     assert not out.exists() and not list(tmp_path.glob("p.tmp-*"))
@@ -665,8 +665,11 @@ def mount_tmpfs(tmp_path):
     def mount(name: str, options: str) -> Path:
         point = tmp_path / name
         point.mkdir()
-        res = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(point)],
-                             capture_output=True, text=True)  # fmt: skip
+        try:
+            res = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(point)],
+                                 capture_output=True, text=True)  # fmt: skip
+        except FileNotFoundError:
+            pytest.skip("no mount command here")
         if res.returncode != 0:
             pytest.skip(f"cannot mount a tmpfs here: {res.stderr.strip()}")
         mounted.append(point)

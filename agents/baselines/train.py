@@ -21,6 +21,7 @@ import json
 import math
 import platform
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from importlib import metadata, resources
 from pathlib import Path
@@ -370,10 +371,10 @@ def _normalize_kwargs(value: Any) -> dict[str, Any] | None:
     raise ValueError(f"normalize must be a bool or a mapping, got {value!r}")
 
 
-def package_versions() -> dict[str, str]:
-    """Versions of Python and the packages a run depends on."""
+def package_versions(extra: Sequence[str] = ()) -> dict[str, str]:
+    """Versions of Python and the packages a run depends on (and of ``extra`` packages)."""
     out = {"python": platform.python_version()}
-    for pkg in ("brachiation-ilqgld", "stable-baselines3", "torch", "gymnasium", "numpy"):
+    for pkg in ("brachiation-ilqgld", "stable-baselines3", "torch", "gymnasium", "numpy", *extra):
         try:
             out[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
