@@ -116,6 +116,7 @@ def discrepancy_row(spec: dict[str, Any], phase: int, seed: int = 0) -> dict[str
         "oracle_miss_m": oracle.error,
         "oracle_planned_miss_m": opt.distance_m,
         "ilqgld_miss_m": res.best_error,
+        "fell_back": res.fell_back,  # the miss is the nominal plan's fallback episode
         "ilqgld_errors_m": errs,
         "episodes": len(eps),
         "episodes_to_eps_T": _first(errs, 0.04),
@@ -191,7 +192,8 @@ def table(rows: list[dict[str, Any]]) -> str:
     for r in rows:
         lines.append(
             f"| {r['kind']} | {r['magnitude']} | {r['seed']} | {_mm(r['nominal_miss_m'])} | "
-            f"{_mm(r['oracle_miss_m'])} | {_mm(r['ilqgld_miss_m'])} | "
+            f"{_mm(r['oracle_miss_m'])} | {_mm(r['ilqgld_miss_m'])}"
+            f"{' (nominal law kept)' if r.get('fell_back') else ''} | "
             f"{r['episodes_to_eps_T'] or '—'} / {r['episodes_to_goal'] or '—'} | "
             f"{r['env_steps']} | {r['nmse_oracle_trajectory']:.1e} / {r['nmse_servo_rows']:.1e} |"
         )

@@ -14,7 +14,9 @@ phase``), the LWPR models ``lwpr_phase{j}.npz``, the saved agent ``agent/``
 ``movement.gif``.
 
 ``episodes`` has one record per true-plant episode (one ``reset``), in order: ``kind``
-("pre-training" / "ilqg-ld" / "multi-phase"), ``phase`` (``null`` for a multi-phase episode),
+("pre-training" / "ilqg-ld" / "fallback" / "multi-phase"; a fallback episode is the nominal
+plan run once after a phase that missed the 2-mm goal, ``fell_back`` per phase: it beat the
+learned laws and is the phase's law), ``phase`` (``null`` for a multi-phase episode),
 ``env_steps``, ``final_distance_m`` (per phase: ``{phase: distance}``, ``null`` for a phase the
 run did not reach), ``nmse`` (per phase: one-step prediction nMSE on the episode before
 training, and the nMSE on the true optimum after it), ``J`` and ``J_terms`` (planned),
@@ -380,7 +382,8 @@ def run_learn(cfg: LearnConfig, out: Path) -> dict[str, Any]:
                 "nominal_plan_distance_m": refs[j].error if j in refs else None,
                 "true_optimum_distance_m": opts[j].distance_m if j in opts else None,
                 "ilqgld_episodes": pl.result.n_ilqgld, "converged": pl.result.converged,
-                "stop_reason": pl.result.reason, "env_steps": pl.result.env_steps,
+                "stop_reason": pl.result.reason, "fell_back": pl.result.fell_back,
+                "env_steps": pl.result.env_steps,
                 "receptive_fields": [int(k) for k in pl.composite.residual.num_rfs],
                 "cost_J": None if best is None else best.cost,
                 "executed_cost_J": None if pl.result.best_data is None else -pl.result.best_data.reward,
@@ -459,6 +462,7 @@ def _print(phases, final_nmse, movement) -> None:
             f"{p['env_steps']} env steps, final distance "
             f"{'-' if dist is None else f'{dist * 1e3:.2f} mm'}"
             + (f", nMSE {final_nmse[str(p['phase'])]:.2e}" if str(p["phase"]) in final_nmse else "")
+            + (" (no learned law beat the nominal plan: kept it)" if p.get("fell_back") else "")
         )
     if movement is not None:
         print(

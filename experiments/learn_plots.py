@@ -23,7 +23,10 @@ from brachiation_env.params import BrachiatorParams
 
 __all__ = ["learning_curves", "phase_portraits", "movement_figure", "movement_gif"]
 
-_KIND_STYLE = {"pre-training": ("0.6", "."), "ilqg-ld": ("C0", "o"), "multi-phase": ("C3", "s")}
+_KIND_STYLE = {
+    "pre-training": ("0.6", "."), "ilqg-ld": ("C0", "o"), "fallback": ("C1", "x"),
+    "multi-phase": ("C3", "s"),
+}  # fmt: skip
 
 
 def _plt():

@@ -734,3 +734,70 @@ def test_without_pretraining_the_first_training_add_sets_norm_out():
     np.testing.assert_allclose(learner.lwpr.norm_out, want, rtol=1e-12)
     learner.add(x[30:], u[30:], xn[30:], DT, passes=2)
     np.testing.assert_allclose(learner.lwpr.norm_out, want, rtol=1e-12)  # set once
+
+
+class WrongLearner:
+    """A learner whose model never improves: a pendulum with half the gravity (its plans
+    swing far past the target on the heavy plant: 1.79 rad, measured)."""
+
+    def __init__(self):
+        self.n = 0
+
+    def model(self):
+        return Pendulum(g=5.0)
+
+    def add(self, x, u, x_next, dt, passes):
+        self.n += x.shape[0]
+
+    def prediction_nmse(self, x, u, x_next, dt):
+        return 1.0
+
+    def n_rfs(self):
+        return [0]
+
+
+@pytest.mark.parametrize("fallback", [False, True])
+def test_fallback_hands_back_the_reference_law_when_learning_made_things_worse(fallback):
+    """``fallback``: a loop that ends above ``goal`` runs the reference (nominal) law once
+    and keeps it if it did better. Here the learned plans miss by 1.79 rad, the nominal plan
+    by 0.28 rad (the nominal miss of ``test_nominal_plan_misses_on_the_heavy_plant``)."""
+    env, planner = gym.make(ENV), PendulumPlanner()
+    nominal = planner.plan(None, None, None)
+    s = ILQGLDSettings(
+        n_pretrain=1, n_noisy=1, command_noise=(0.3,), eps_T=0.05, max_episodes=2, goal=0.01,
+        fallback=fallback, seed=0,
+    )  # fmt: skip
+    res = run_ilqgld(env, planner, WrongLearner(), Interface(), s, reference=nominal)
+    kinds = [e.kind for e in res.episodes]
+    learned = [e.final_distance_m for e in res.episodes if e.kind == "ilqg-ld"]
+    assert min(learned) > 1.0, learned
+    assert res.n_ilqgld == 2 and res.reason == "max_episodes"
+    if not fallback:
+        assert "fallback" not in kinds and not res.fell_back
+        assert res.best_error == min(learned) and res.best is not nominal
+        return
+    assert kinds[-1] == "fallback" and kinds.count("fallback") == 1
+    fb = res.episodes[-1]
+    assert 0.1 < fb.final_distance_m < 0.5, fb.final_distance_m
+    assert res.fell_back and res.best is nominal
+    assert res.best_error == fb.final_distance_m
+    assert res.best_data is not None and res.best_data.error == fb.final_distance_m
+    assert res.env_steps == N * len(res.episodes)  # the fallback episode is counted
+
+
+def test_fallback_runs_nothing_after_the_goal_and_keeps_a_better_learned_law():
+    """Met goal: no fallback episode. Missed goal (goal 0) with learned laws better than the
+    reference: the reference runs once and the learned best stays."""
+    env, planner = gym.make(ENV), PendulumPlanner()
+    nominal = planner.plan(None, None, None)
+    base = dict(n_pretrain=3, n_noisy=3, command_noise=(0.3,), eps_T=0.05, eps_M=0.05, seed=3)
+    s = ILQGLDSettings(**base, max_episodes=6, patience=1, goal=0.01, fallback=True)
+    res = run_ilqgld(env, planner, make_learner(), Interface(), s, reference=nominal)
+    assert res.reason == "goal" and "fallback" not in [e.kind for e in res.episodes]
+    s = ILQGLDSettings(**base, max_episodes=3, patience=5, goal=0.0, fallback=True)
+    res = run_ilqgld(env, planner, make_learner(), Interface(), s, reference=nominal)
+    kinds = [e.kind for e in res.episodes]
+    assert res.reason == "max_episodes" and kinds[-1] == "fallback"
+    learned = [e.final_distance_m for e in res.episodes if e.kind == "ilqg-ld"]
+    assert res.episodes[-1].final_distance_m > 0.1 > 0.01 > min(learned)
+    assert not res.fell_back and res.best_error == min(learned) and res.best is not nominal

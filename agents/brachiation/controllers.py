@@ -17,8 +17,9 @@ Built in (:data:`CONTROLLERS`):
   ``OracleController(warm=True)`` (``robustness --quick``) re-solves the nominal optimum on the
   plant's model instead (one iLQR solve, no multi-start).
 * ``ilqgld``: :class:`agents.brachiation.learning.ILQGLDAgent` learns on the plant within the
-  recipe's episode budget, then its best feedback law runs the scored episodes (on a drifting
-  plant: it learns through episode ``drift_episodes`` and the law planned last runs).
+  recipe's episode budget, then its best feedback law runs the scored episodes (the nominal
+  law when the recipe's fallback episode beat every learned one; on a drifting plant: it
+  learns through episode ``drift_episodes`` and the law planned last runs).
 * ``sb3:PATH``: a saved Stable-Baselines3 agent (``brachiation baseline --out PATH``) on its own
   task env with the plant; its ``VecNormalize`` statistics frozen. Its grasp is an action it
   may give at every step, and by the env's rules a missed grasp does not end its episode: it
@@ -288,7 +289,10 @@ class ILQGLDController(Controller):
             j = task.start_phase
             law = agent.laws[j]
             r = agent.results[j].result
-            info = {"ilqgld_episodes": r.n_ilqgld, "best_error_m": _finite(r.best_error)}
+            info = {
+                "ilqgld_episodes": r.n_ilqgld, "best_error_m": _finite(r.best_error),
+                "fell_back": bool(r.fell_back),
+            }  # fmt: skip
         return Prepared(LawPolicy(law), int(agent.num_timesteps), info)
 
     def _drifting(self, task: BenchmarkTask, env: Any, s: Any, seed: int) -> Prepared:

@@ -132,6 +132,7 @@ def _default_ilqgld() -> ILQGLDSettings:
         n_pretrain=5, n_noisy=10, command_noise=(0.1, 0.05), eps_T=0.04, eps_M=0.05,
         max_episodes=8, patience=2, goal=0.002, n_explore=0, pretrain_warm=True,
         trust_weight=1.0, trust_shrink=0.5, trust_grow=4.0, trust_bounds=(1.0, 1e3),
+        fallback=True,
     )  # fmt: skip
 
 
@@ -183,6 +184,10 @@ class LearningSettings:
             6, −0.25 5 → 6, +0.10 2 → 4, +0.25 none (47 mm) → 4, +0.30 7 → 7, +0.35 none
             (60 mm) → 8, +0.40 none (72 mm) → 5, +0.45 6 → 7, +0.50 none (129 mm) → 5; the
             first episode is unchanged (no anchor yet), so the points recovered there are.
+            **Fallback** on: a phase whose loop ends above the 2-mm goal runs the nominal
+            real-target plan once more and keeps it if it did better (one episode more; a
+            phase that met the goal is unchanged). Why: under sensor noise of std ≥ 1e-2 the
+            learned laws missed by more than the nominal law (docs/robustness.md).
         target_box: Artificial targets: bar position perturbed uniformly by ±(dx, dy) [m].
         rows: State rows the residual corrects: the joint and the servo accelerations (2, 3,
             6, 7; the paper: the 2 joint accelerations). Why, measured: docs/plant.md.
@@ -845,6 +850,7 @@ def learn_phase(
     res = run_ilqgld(
         env, bp, learner, interface, loop, pretrain_passes=s.pretrain_passes,
         episode_passes=s.episode_passes, evaluator=evaluator, callback=callback, warm=warm,
+        reference=nominal,
     )  # fmt: skip
     return PhaseLearning(phase, comp, res, time.perf_counter() - t0, learner, nominal)
 
@@ -862,11 +868,14 @@ def learn_drifting(
     Pre-training and the first iLQG-LD episode run on drift episode 0's plant, iLQG-LD
     episode k (1, 2, ...) on drift episode k − 1's (``reset(options={"episode": k - 1})``;
     the index advances after each iLQG-LD episode). The loop goes on whatever the errors
-    (goal 0, patience and minimum ``episodes``), so LWPR's forgetting follows the plant; the
-    recipe is otherwise ``settings``.
+    (goal 0, patience and minimum ``episodes``; no fallback episode: the last plan is what
+    follows the plant), so LWPR's forgetting follows the plant; the recipe is otherwise
+    ``settings``.
     """
     s = settings or LearningSettings()
-    loop = dataclasses.replace(s.loop, max_episodes=episodes, goal=0.0, patience=episodes)
+    loop = dataclasses.replace(
+        s.loop, max_episodes=episodes, goal=0.0, patience=episodes, fallback=False
+    )
     kinds = tuple((k, episodes) for k in ("brachiation", "swing-up"))
     s = dataclasses.replace(s, loop=loop, min_episodes_by_kind=kinds)
     counter = {"episode": 0}

@@ -33,6 +33,13 @@ region's radius does: after an episode that improved on the best, the anchor mov
 after one that did not, the anchor stays at the best episode, the re-plan restarts from the
 best plan and ``ρ`` grows by ``trust_grow`` (a smaller step), within ``trust_bounds``.
 
+**Fallback** (``fallback``; not in the paper): a loop that ends without an episode within
+``goal`` runs the ``reference`` law it started from (the nominal plan) once more and keeps it
+if it did better. Learning can make things worse where the data cannot teach the model what
+it needs, e.g. under sensor noise, whose one-step differences are larger than the residual to
+be learned (docs/robustness.md); the loop then hands back the law it began with, not a worse
+one. A loop that met ``goal`` runs nothing more.
+
 The model error is measured from plant data only: the nMSE of the composite model's one-step
 prediction on the transitions of the episode just run, *before* training on them (how well the
 model predicted the trajectory its plan produced). An ``evaluator`` (e.g. the nMSE on the true
@@ -71,7 +78,7 @@ __all__ = [
     "ProximalRunningCost",
 ]
 
-KINDS = ("pre-training", "ilqg-ld", "multi-phase")
+KINDS = ("pre-training", "ilqg-ld", "fallback", "multi-phase")
 
 
 @dataclass(frozen=True)
@@ -111,6 +118,11 @@ class ILQGLDSettings:
             region).
         trust_grow: Factor on ρ after an episode without a new best (> 1 to narrow it).
         trust_bounds: ``(ρ_min, ρ_max)`` clamp of the adapted weight.
+        fallback: When the loop ends without an episode within ``goal``, run the law it
+            started from (``run_ilqgld``'s ``reference``, e.g. the nominal model's plan for
+            the real target) once on the plant and keep it as the best law if its error is
+            smaller, so the loop never hands back a law worse than the one it began with
+            (not in the paper; :func:`run_ilqgld`).
         seed: Seed of the noise and target sampling.
     """
 
@@ -132,6 +144,7 @@ class ILQGLDSettings:
     trust_shrink: float = 0.5
     trust_grow: float = 4.0
     trust_bounds: tuple[float, float] = (1e-3, 1e3)
+    fallback: bool = False
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -491,13 +504,16 @@ class ILQGLDResult:
 
     Attributes:
         episodes: Every true-plant episode in order.
-        best: The law whose iLQG-LD episode had the smallest error (``None`` if none ran).
+        best: The law whose iLQG-LD episode had the smallest error (``None`` if none ran), or
+            the ``reference`` law if its fallback episode did better (``fell_back``).
         best_error: Its error [m].
         best_data: Its executed rollout.
         last: The last planned law.
         converged: ε_T and ε_M were met at some episode.
         n_ilqgld: iLQG-LD episodes run.
         reason: Why the loop stopped.
+        fell_back: The ``reference`` law's fallback episode beat every iLQG-LD episode, so
+            ``best`` is that law.
     """
 
     episodes: list[EpisodeRecord]
@@ -508,6 +524,7 @@ class ILQGLDResult:
     converged: bool
     n_ilqgld: int
     reason: str
+    fell_back: bool = False
 
     @property
     def env_steps(self) -> int:
@@ -633,6 +650,7 @@ def run_ilqgld(
     evaluator: Callable[[], float] | None = None,
     callback: Callable[[EpisodeRecord], Any] | None = None,
     warm: Any = None,
+    reference: PlannedLaw | None = None,
 ) -> ILQGLDResult:
     """Algorithm 2 on one phase: pre-training, then iLQG-LD episodes (module docstring).
 
@@ -648,6 +666,9 @@ def run_ilqgld(
         callback: Called with each :class:`EpisodeRecord`.
         warm: Warm start of the first composite-model plan (default: the nominal real-target
             plan), and of the pre-training plans if ``settings.pretrain_warm``.
+        reference: The law the loop starts from (e.g. the nominal real-target plan): with
+            ``settings.fallback``, run once after a loop that missed ``goal`` and kept if it
+            did better (module docstring).
 
     Returns:
         An :class:`ILQGLDResult`.
@@ -722,6 +743,15 @@ def run_ilqgld(
         if stop is not None:
             reason = stop
             break
+
+    # ---- 3. fallback: never end below the law the loop started from ----------------------
+    best_error, fell_back = rule.best_error, False
+    if s.fallback and reference is not None and not best_error <= s.goal:
+        t0 = time.perf_counter()
+        data = run_episode(env, reference, interface, None, rng)
+        record("fallback", reference, data, math.nan, math.nan, t0, keep=True)
+        if data.error < best_error:
+            best, best_data, best_error, fell_back = reference, data, data.error, True
     return ILQGLDResult(
-        episodes, best, rule.best_error, best_data, last, rule.converged, n_ilqgld, reason
+        episodes, best, best_error, best_data, last, rule.converged, n_ilqgld, reason, fell_back
     )
