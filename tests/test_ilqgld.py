@@ -196,8 +196,11 @@ def test_brachiation_agent_learn_predict_save_load(tmp_path):
     env = gym.make(ENV_ID)
     agent = ILQGLDAgent(env, (1,), s, seed=0).learn()
     res = agent.results[1].result
-    assert [e.kind for e in res.episodes] == ["pre-training"] * 2 + ["ilqg-ld"]
-    assert agent.num_timesteps == res.env_steps == 3 * 220
+    # the one iLQG-LD episode ends above the 2-mm goal (3.6 mm, measured), so the recipe's
+    # fallback runs the nominal plan once more
+    assert [e.kind for e in res.episodes] == ["pre-training"] * 2 + ["ilqg-ld", "fallback"]
+    assert res.best_error > 0.002
+    assert agent.num_timesteps == res.env_steps == 4 * 220
     obs, _ = env.reset(options={"phase": 1})
     state, start, info = None, True, {}
     for _ in range(220):
@@ -801,3 +804,25 @@ def test_fallback_runs_nothing_after_the_goal_and_keeps_a_better_learned_law():
     learned = [e.final_distance_m for e in res.episodes if e.kind == "ilqg-ld"]
     assert res.episodes[-1].final_distance_m > 0.1 > 0.01 > min(learned)
     assert not res.fell_back and res.best_error == min(learned) and res.best is not nominal
+
+
+def test_brachiation_recipe_falls_back_to_the_nominal_plan_under_sensor_noise():
+    """The recipe's fallback on the robot: with sensor noise of std 0.03 on every state entry,
+    the quick budget's learned plans miss the first brachiation's bar by 189 and 143 mm
+    (measured, seed 0: the residual is learned from one-step differences of noisy states),
+    the nominal plan by 3.4 mm; the phase hands back the nominal plan."""
+    import brachiation_env  # noqa: F401
+    from agents.brachiation.learning import learn_phase, quick_settings
+
+    env = gym.make(
+        "brachiation_env/VSABrachiatorBrachiation1-v0",
+        plant={"base": "nominal", "sensor_noise": [0.03] * 8},
+    )
+    pl = learn_phase(env, 1, settings=quick_settings(), seed=0)
+    res = pl.result
+    kinds = [e.kind for e in res.episodes]
+    assert kinds == ["pre-training"] * 3 + ["ilqg-ld"] * 2 + ["fallback"]
+    learned = [e.final_distance_m for e in res.episodes if e.kind == "ilqg-ld"]
+    assert min(learned) > 0.1, learned  # 189, 143 mm
+    assert res.fell_back and res.best is pl.nominal
+    assert res.best_error == res.episodes[-1].final_distance_m < 0.01  # 3.4 mm
