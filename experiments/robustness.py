@@ -232,6 +232,7 @@ def _records(
                     "episode": ep["episode"], "grasp_distances_m": d, "success": ok,
                     "success_5mm": ok and max(d) <= STRICT_M, "J": ep["J"],
                     "env_steps": ep["env_steps"], "train_env_steps": res["train_env_steps"],
+                    "controller_info": res.get("info", {}),
                 }
             )  # fmt: skip
     return runs

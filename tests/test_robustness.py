@@ -178,6 +178,7 @@ def test_tiny_grid_end_to_end(tmp_path, monkeypatch, registered):
     assert set(rec) >= {"controller", "criterion", "level", "plant_spec", "seed",
                         "grasp_distances_m", "success", "J", "env_steps"}  # fmt: skip
     assert rec["env_steps"] == 20 and not rec["success"]
+    assert rec["controller_info"] == {"steps": 20}  # what the controller's prepare reported
     assert res["scores"]["grasp_at"]["overall"] == 0.0
     assert res["scores"]["grasp_at"]["sensor noise"] == {"score": 0.0, "runs": 10, "levels": 1}
     assert "| grasp_at |" in (out / "report.md").read_text()
