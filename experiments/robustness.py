@@ -373,6 +373,13 @@ def report(result: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _label(controller: str) -> str:
+    """A controller's name in a figure: ``sb3:PATH`` shortened to the run folder's last two parts."""
+    if not controller.startswith("sb3:"):
+        return controller
+    return "sb3:" + "/".join(Path(controller[4:]).parts[-2:])
+
+
 def _figures(result: dict[str, Any], out: Path) -> None:
     import matplotlib
 
@@ -387,7 +394,7 @@ def _figures(result: dict[str, Any], out: Path) -> None:
     for i, k in enumerate(ctrls):
         vals = [result["scores"][k].get(c, {"score": np.nan})["score"] for c in crits]
         ax.bar(np.arange(len(crits) + 1) + i * w, vals + [result["scores"][k]["overall"]], w,
-               label=k)  # fmt: skip
+               label=_label(k))  # fmt: skip
     ax.set_xticks(np.arange(len(crits) + 1) + 0.4 - w / 2, crits + ["overall"], rotation=20)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("score at ε_T")
@@ -411,7 +418,7 @@ def _figures(result: dict[str, Any], out: Path) -> None:
             lv = [r["level"] for r in rs]
             miss = [1e3 * max(r["grasp_distances_m"] or [math.inf]) for r in rs]
             miss = [min(m, 1e3) for m in miss]
-            ax.semilogy(lv, miss, "o-", ms=3, label=k)
+            ax.semilogy(lv, miss, "o-", ms=3, label=_label(k))
         ax.axhline(1e3 * result["eps_T_m"], color="k", lw=0.8, ls="--")
         ax.axhline(1e3 * result["strict_m"], color="grey", lw=0.8, ls=":")
         ax.set_title(p, fontsize=9)

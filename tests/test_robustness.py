@@ -365,3 +365,13 @@ def test_ilqgld_on_a_drifting_plant_runs_its_episodes_on_each_episodes_plant():
     ctrl = C.ILQGLDController(settings=R.quick_settings(), drift_episodes=2)
     prepared = ctrl.prepare(task, plant, 0)
     assert prepared.info == {"ilqgld_episodes": 2} and prepared.train_env_steps > 0
+
+
+def test_figures_label_a_saved_agent_by_its_run_folder_not_the_machines_path():
+    """``sb3:PATH`` appears in figures as its last two path parts (a README figure must not
+    carry the machine's folders); other controllers keep their names."""
+    assert R._label("sb3:/home/me/runs/rl-nominal/brachiation1-ppo-nominal-s0") == (
+        "sb3:rl-nominal/brachiation1-ppo-nominal-s0"
+    )
+    assert R._label("sb3:runs/x") == "sb3:runs/x"
+    assert R._label("ilqgld") == "ilqgld"
