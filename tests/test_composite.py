@@ -34,13 +34,15 @@ def _true_step(x, u, substeps=2):
 class Oracle:
     """The exact residual of the plant's step, (F_true − F̃)[rows]/Δt, as a residual model."""
 
-    def __init__(self, comp_rows, inputs_all=True):
+    def __init__(self, comp_rows, inputs_all=True, integrator="rk4"):
         self.rows = np.array(comp_rows)
         self.nom = BrachiatorDynamics(nominal_params().subsystem(SUB))
+        self.integrator = integrator
 
     def predict(self, z, cutoff=0.0):
         x, u = np.ascontiguousarray(z[:, :8]), np.ascontiguousarray(z[:, 8:])
-        return (_true_step(x, u) - self.nom.step(x, u, DT, "rk4"))[:, self.rows] / DT
+        nominal = self.nom.step(x, u, DT, self.integrator)
+        return (_true_step(x, u) - nominal)[:, self.rows] / DT
 
 
 def _nominal():
@@ -89,14 +91,28 @@ def test_exact_residual_gives_the_true_step():
         np.testing.assert_allclose(full.step(x[i], ui, DT, "rk4"), obs[:8], rtol=0, atol=1e-12)
 
 
-def test_targets_recover_the_exact_residual():
+@pytest.mark.parametrize("integrator", ["rk4", "euler"])
+def test_targets_recover_the_exact_residual(integrator):
+    """For every integrator the planner offers: the learning targets of the plant's steps are
+    the exact residual against *that* integrator's nominal step, and the composite step with
+    that residual (all rows) is the plant's step. The two nominal steps differ by far more
+    than the tolerance (checked), so targets computed with the wrong integrator fail here."""
     rng = np.random.default_rng(3)
     x, u = _samples(rng, 100)
-    comp = StepResidualDynamics(_nominal(), Oracle((2, 3)))
+    true = _true_step(x, u)
+    comp = StepResidualDynamics(_nominal(), Oracle((2, 3), integrator=integrator))
     np.testing.assert_allclose(
-        comp.targets(x, u, _true_step(x, u), DT, "rk4"), Oracle((2, 3)).predict(comp.z(x, u)),
-        rtol=0, atol=1e-12,
+        comp.targets(x, u, true, DT, integrator),
+        Oracle((2, 3), integrator=integrator).predict(comp.z(x, u)), rtol=0, atol=1e-12,
     )  # fmt: skip
+    full = StepResidualDynamics(
+        _nominal(), Oracle(range(8), integrator=integrator), rows=range(8), coupled_rows=None
+    )
+    y = full.targets(x, u, true, DT, integrator)
+    np.testing.assert_allclose(y, full.residual.predict(full.z(x, u)), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(full.step(x, u, DT, integrator), true, rtol=0, atol=1e-12)
+    gap = np.abs(_nominal().step(x, u, DT, "rk4") - _nominal().step(x, u, DT, "euler")).max()
+    assert gap > 1e-4, gap
 
 
 def _trained(seed, norm_in, f_fn=None, **composite):

@@ -164,6 +164,38 @@ def test_lq_single_phase_matches_riccati(rng):
         x = A @ x + B @ res.u[0][k]
 
 
+def test_lq_predicted_decrease_equals_the_actual_decrease(rng):
+    """The quadratic model's predicted decrease is the stopping rule's first condition and the
+    line search's yardstick. On an LQ problem the model is exact: from any start, the full
+    step's prediction −(dV₁ + dV₂) equals the actual J(ū) − J(ū + l) (the exact optimum, so
+    also J(ū) − J*), the first step is accepted at α = 1 with actual / predicted = 1, and at the
+    optimum nothing is predicted. Tolerances: round-off of sums over 50 knots."""
+    n_x, n_u, N, dt = 4, 2, 50, 0.02
+    Ac, Bc = random_lq(rng, n_x, n_u)
+    Q, R, Qf = spd(rng, n_x), spd(rng, n_u, 0.1), spd(rng, n_x, 10.0)
+    ph = Phase(LinearDynamics(Ac, Bc), QuadraticRunningCost(Q, R), N, dt)
+    problem = HybridProblem([ph], [], QuadraticPointCost(Qf), rng.normal(size=n_x))
+    u0 = rng.normal(size=(N, n_u))
+    start = rollout(problem, u0).trajectory(0)
+    bp = backward_pass(linearize(problem, start), u0, problem.u_min, problem.u_max, 0.0)
+    predicted = -(bp.dV[0] + bp.dV[1])
+    stepped = rollout(problem, u0, start.x, bp.l, bp.L, [1.0]).trajectory(0)
+    actual = start.cost - stepped.cost
+    assert predicted > 0
+    assert predicted == pytest.approx(actual, rel=1e-9)
+    # at the exact LQ step l = −Q_uu⁻¹Q_u, dV₁ = −Σ Q_uᵀQ_uu⁻¹Q_u and dV₂ = −dV₁/2: a model
+    # without the ½ on dV₂ would predict 0 above; a flipped sign, a negative decrease.
+    # Half the step: the model's α dV₁ + α² dV₂ at α = ½ is exact too.
+    half = rollout(problem, u0, start.x, bp.l, bp.L, [0.5]).trajectory(0)
+    assert -(0.5 * bp.dV[0] + 0.25 * bp.dV[1]) == pytest.approx(start.cost - half.cost, rel=1e-9)
+    res = solve(problem, u0, settings=EXACT_LQ)
+    first = res.history[0]
+    assert first.accepted and first.alpha == 1.0
+    assert first.improvement / first.expected == pytest.approx(1.0, rel=1e-9)
+    assert first.expected_full == pytest.approx(start.cost - res.cost, rel=1e-9)
+    assert abs(res.history[-1].expected_full) <= 1e-9 * (1 + abs(res.cost))
+
+
 def test_two_phase_lq_matches_least_squares(rng):
     """The switch update S⁻ = ΓᵀS⁺Γ + ψ_xx, s⁻ = Γᵀs⁺ + ψ_x gives the exact LQ optimum."""
     problem = two_phase_lq(rng)
