@@ -33,12 +33,25 @@ from typing import Any
 
 from agents.control.multistart import stop_pool
 
-__all__ = ["BACKENDS", "JobOutcome", "run_jobs", "ray_available", "check_backend", "raise_os_error"]
+__all__ = [
+    "BACKENDS",
+    "JobOutcome",
+    "ClusterError",
+    "run_jobs",
+    "ray_available",
+    "check_backend",
+    "probe_cluster",
+    "raise_os_error",
+]
 
 #: Backends of :func:`run_jobs`.
 BACKENDS: tuple[str, ...] = ("local", "ray")
 
 RAY_HINT = "backend 'ray' needs Ray: pip install 'brachiation-ilqgld[ray]' (or pip install ray)"
+
+
+class ClusterError(RuntimeError):
+    """The Ray cluster of ``--ray-address`` could not be joined (nothing ran on it)."""
 
 
 @dataclass(frozen=True)
@@ -88,6 +101,44 @@ def check_backend(backend: str, ray_address: str | None = None) -> None:
         raise ValueError(RAY_HINT)
     if ray_address is not None and backend != "ray":
         raise ValueError(f"--ray-address {ray_address!r} needs --backend ray (got {backend!r})")
+    if ray_address is not None:
+        _check_address(ray_address)
+
+
+def probe_cluster(address: str, timeout_s: float = 5.0) -> None:
+    """:class:`ClusterError` unless ``HOST:PORT`` accepts a TCP connection within ``timeout_s``.
+
+    Ray itself retries an unreachable address for minutes; ``auto`` is left to Ray.
+    """
+    import socket
+
+    if address == "auto":
+        return
+    rest = address[len("ray://") :] if address.startswith("ray://") else address
+    host, _, port = rest.rpartition(":")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            pass
+    except OSError as err:
+        raise ClusterError(
+            f"cannot join the Ray cluster at {address!r}: no answer on {host}:{port} ({err})"
+        ) from None
+
+
+def _check_address(address: str) -> None:
+    """``auto``, ``HOST:PORT`` or ``ray://HOST:PORT`` with a port in [1, 65535] (Ray's forms)."""
+    text = str(address)
+    rest = text[len("ray://") :] if text.startswith("ray://") else text
+    host, sep, port = rest.rpartition(":")
+    ok = text == "auto" or (
+        bool(sep) and bool(host) and port.isdigit() and 1 <= int(port) <= 65535
+        and not any(c.isspace() for c in host)
+    )  # fmt: skip
+    if not ok:
+        raise ValueError(
+            f"--ray-address must be 'auto', HOST:PORT or ray://HOST:PORT (port 1-65535), "
+            f"got {address!r}"
+        )
 
 
 def _init_worker() -> None:
@@ -226,7 +277,11 @@ def _run_ray(
                 runtime_env={"env_vars": {"PYTHONPATH": path}},
             )  # fmt: skip
         else:
-            ray.init(address=address, log_to_driver=False)
+            probe_cluster(address)
+            try:
+                ray.init(address=address, log_to_driver=False)
+            except (ConnectionError, RuntimeError, ValueError, TimeoutError) as err:
+                raise ClusterError(f"cannot join the Ray cluster at {address!r}: {err}") from err
         started = True
     refs: list[Any] = []
     try:

@@ -36,8 +36,9 @@ from .options import (
     BRACHIATION_TASKS,
     add_backend_arguments,
     check_choice,
-    check_positive_int,
+    check_cluster,
     check_seed,
+    check_workers,
     plant_arg,
     seed_arg,
     split_task,
@@ -76,7 +77,7 @@ class BaselineRun:
             raise ValueError(f"runs must differ in task, algorithm or seed, got {labels}")
         check_choice("backend", self.backend, BACKENDS)
         check_backend(self.backend, self.ray_address)
-        check_positive_int("workers", self.workers, optional=True)
+        check_workers(self.workers, self.backend)
         for r in self.runs:
             check_seed(r.seed)
 
@@ -235,6 +236,7 @@ def from_args(args: argparse.Namespace) -> BaselineRun:
         tuple(runs), args.workers, args.backend, args.ray_address,
         None if partial is None else str(partial), fresh,
     )  # fmt: skip
+    check_cluster(run.backend, run.ray_address)
     warn_deprecated_task(list(args.task), "baseline")
     return run
 

@@ -57,6 +57,8 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any, NoReturn
 
+from agents.jobs import ClusterError
+
 from . import baseline, compare, demo, learn, plan, reproduce, robustness
 from .options import draw_seed, seed_arg
 from .records import OutputFolderError, run_folder
@@ -210,6 +212,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _interrupted(prog, out, interrupt)
     except OutputFolderError as e:  # --out was filled by someone else while the run worked
         return _error(UsageError(prog, str(e)))
+    except ClusterError as e:  # --ray-address names no reachable cluster
+        print(f"{prog}: error: {e}; {str(out)!r} left as it was", file=sys.stderr)
+        return EXIT_FAULT
     except OSError as e:
         if e.errno not in _WRITE_ERRNOS:
             raise

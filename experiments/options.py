@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import difflib
 import math
+import os
 import secrets
 from typing import Any, get_args
 
@@ -110,6 +111,43 @@ def check_positive_finite(name: str, value: Any) -> None:
 def check_positive_int(name: str, value: Any, optional: bool = False) -> None:
     """``ValueError`` unless ``value`` is an int >= 1 (or ``None`` when ``optional``)."""
     positive_int(name, value, optional)
+
+
+def max_local_workers() -> int:
+    """The most local worker processes a command starts: the machine's CPUs, at least 8.
+
+    More processes than cores only contend for them, and each holds its own compiled
+    kernels and libraries (~0.2-0.5 GB); a Ray cluster (``--backend ray``) has no such bound.
+    """
+    return max(os.cpu_count() or 1, 8)
+
+
+def check_workers(
+    workers: Any, backend: str = "local", name: str = "workers", ray_hint: bool = True
+) -> None:
+    """``ValueError`` unless ``workers`` is ``None`` or an int in [1, max_local_workers()].
+
+    The upper bound holds on the local backend only (a Ray cluster has its own CPUs).
+    """
+    positive_int(name, workers, optional=True)
+    top = max_local_workers()
+    if backend == "local" and workers is not None and workers > top:
+        hint = "; use --backend ray for a cluster" if ray_hint else ""
+        raise ValueError(
+            f"{name} must be at most {top} on the local backend (this machine's CPUs, at "
+            f"least 8), got {workers}{hint}"
+        )
+
+
+def check_cluster(backend: str, ray_address: str | None) -> None:
+    """``ValueError`` if ``--ray-address`` names no reachable Ray cluster (probed before work)."""
+    from agents.jobs import ClusterError, probe_cluster
+
+    if backend == "ray" and ray_address is not None:
+        try:
+            probe_cluster(ray_address)
+        except ClusterError as err:
+            raise ValueError(str(err)) from None
 
 
 def plant_arg(text: str) -> Plant:

@@ -38,6 +38,7 @@ from .options import (
     check_choice,
     check_positive_int,
     check_seed,
+    check_workers,
     literal_choices,
     split_task,
     warn_deprecated_task,
@@ -79,8 +80,7 @@ class PlanConfig:
 
     def __post_init__(self) -> None:
         check_positive_int("starts", self.starts)
-        if self.workers is not None:
-            check_positive_int("workers", self.workers)
+        check_workers(self.workers, ray_hint=False)
         check_choice("plan_model", self.plan_model, MODEL_NAMES)
         check_choice("task", self.task, TASKS)
         if self.mass_change is not None:

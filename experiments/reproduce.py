@@ -49,7 +49,7 @@ from brachiation_env.constants import DEFAULT_MASS_CHANGE
 from brachiation_env.hybrid import GRASP_TOLERANCE
 
 from .learn import LearnConfig, run_learn
-from .options import add_backend_arguments, check_positive_int
+from .options import add_backend_arguments, check_cluster, check_workers
 from .records import read_json, write_json
 
 __all__ = [
@@ -142,8 +142,8 @@ class ReproduceConfig:
     def __post_init__(self) -> None:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
-        check_positive_int("workers", self.workers, optional=True)
         check_backend(self.backend, self.ray_address)
+        check_workers(self.workers, self.backend)
 
     def identity(self) -> dict[str, Any]:
         """What a resumed partial folder must match: seed, quick/full, package version."""
@@ -225,13 +225,14 @@ def from_args(args: argparse.Namespace) -> ReproduceConfig:
     """The config of the parsed arguments."""
     out = Path(getattr(args, "out", None) or "runs/reproduce")
     workers = getattr(args, "workers", None)
-    check_positive_int("--workers", workers, optional=True)
+    check_workers(workers, getattr(args, "backend", "local"), "--workers")
     config = ReproduceConfig(
         quick=bool(args.quick), seed=args.seed, workers=workers,
         partial=out.with_name(out.name + ".partial"), backend=args.backend,
         ray_address=args.ray_address, fresh=bool(getattr(args, "overwrite", False)),
     )  # fmt: skip
     config.check_partial()
+    check_cluster(config.backend, config.ray_address)
     return config
 
 

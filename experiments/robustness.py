@@ -39,6 +39,7 @@ from agents.brachiation.controllers import (
     Controller,
     ILQGLDController,
     OracleController,
+    SB3Controller,
     make_controller,
 )
 from agents.brachiation.learning import quick_settings
@@ -56,7 +57,13 @@ from agents.jobs import JobOutcome, check_backend, raise_os_error, run_jobs
 from brachiation_env.hybrid import GRASP_TOLERANCE
 from brachiation_env.plant import Plant
 
-from .options import add_backend_arguments, check_inputs_apart, check_positive_int, check_seed
+from .options import (
+    add_backend_arguments,
+    check_cluster,
+    check_inputs_apart,
+    check_seed,
+    check_workers,
+)
 from .records import read_json, write_json
 
 __all__ = ["HELP", "RobustnessConfig", "add_arguments", "from_args", "run", "report"]
@@ -101,10 +108,12 @@ class RobustnessConfig:
         if len(set(self.controllers)) != len(self.controllers):
             raise ValueError(f"--controllers lists one twice: {list(self.controllers)}")
         for c in self.controllers:
-            make_controller(c)  # ValueError naming an unknown one
+            ctrl = make_controller(c)  # ValueError naming an unknown one
+            if isinstance(ctrl, SB3Controller):
+                ctrl.check_task(self.task)  # a saved agent of another task: refused up front
         check_seed(self.seed)
-        check_positive_int("workers", self.workers, optional=True)
         check_backend(self.backend, self.ray_address)
+        check_workers(self.workers, self.backend)
 
     def controller_objects(self) -> list[Controller]:
         """The controllers, built.
@@ -155,14 +164,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def from_args(args: argparse.Namespace) -> RobustnessConfig:
     """The config of the parsed arguments."""
     out = Path(getattr(args, "out", None) or "runs/robustness")
-    controllers = tuple(c.strip() for c in str(args.controllers).split(",") if c.strip())
+    text = str(args.controllers)
+    controllers = tuple(c.strip() for c in text.split(","))
+    if text.strip() and not all(controllers):
+        raise ValueError(f"--controllers has an empty entry: {text!r} (names separated by commas)")
+    controllers = tuple(c for c in controllers if c)
+    config = RobustnessConfig(
+        task=args.task,
+        controllers=controllers,
+        quick=bool(args.quick),
+        seed=args.seed,
+        workers=args.workers,
+        backend=args.backend,
+        ray_address=args.ray_address,
+        partial=out.with_name(out.name + ".partial"),
+    )  # fmt: skip  (validates the controllers before their folders are compared with --out)
     sb3 = [c.partition(":")[2] for c in controllers if c.startswith("sb3:")]
     check_inputs_apart(str(out), {"--controllers sb3:": sb3})
-    return RobustnessConfig(
-        task=args.task, controllers=controllers, quick=bool(args.quick), seed=args.seed,
-        workers=args.workers, backend=args.backend, ray_address=args.ray_address,
-        partial=out.with_name(out.name + ".partial"),
-    )  # fmt: skip
+    check_cluster(config.backend, config.ray_address)
+    return config
 
 
 # ---- jobs ---------------------------------------------------------------------------------

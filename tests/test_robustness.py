@@ -27,7 +27,7 @@ from agents.brachiation.robustness import (
     episode_seed,
     run_job,
 )
-from agents.jobs import ray_available, run_jobs
+from agents.jobs import ClusterError, ray_available, run_jobs
 from brachiation_env.plant import Plant
 from experiments import robustness as R
 from experiments.cli import main
@@ -280,18 +280,53 @@ def test_run_jobs_on_done_sees_every_job_once():
         (["--workers", "0"], "workers"),
         (["--ray-address", "auto"], "needs --backend ray"),
         (["--controllers", "sb3:OUT/agent"], "write the output elsewhere"),
+        (["--controllers", "sb3:"], "sb3:PATH needs a folder"),
+        (["--controllers", "ilqgld:fast"], "controller 'ilqgld' takes no argument"),
+        (["--controllers", "nominal:x"], "controller 'nominal' takes no argument"),
+        (["--controllers", "nominal,,oracle"], "empty entry"),
+        (["--controllers", "nominal,"], "empty entry"),
+        (["--task", "multi", "--controllers", "sb3:OUT/agent"], "is for task 'brachiation-1'"),
+        (["--workers", "100000"], "at most"),
+        (["--backend", "ray", "--ray-address", ""], "--ray-address must be"),
+        (["--backend", "ray", "--ray-address", "headnode"], "--ray-address must be"),
+        (["--backend", "ray", "--ray-address", "h:70000"], "--ray-address must be"),
     ],
 )
 def test_cli_refuses_bad_options_before_work(tmp_path, capsys, argv, match):
+    if "--backend" in argv and not ray_available():
+        pytest.skip("the ray extra is not installed (its absence is refused first)")
     out = tmp_path / "out"
     (out / "agent").mkdir(parents=True)
-    (out / "agent" / "agent.json").write_text("{}")
+    (out / "agent" / "agent.json").write_text(
+        json.dumps({"task": {"name": "brachiation", "first_phase": 1}, "algo": "ppo"})
+    )
     argv = [a.replace("OUT", str(out)) for a in argv]
     out = tmp_path / "out"
     assert main(["robustness", *argv, "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert match in err and len(err.strip().splitlines()) == 1
     assert sorted(p.name for p in out.iterdir()) == ["agent"]  # nothing written
+
+
+def test_an_unreachable_ray_cluster_is_refused_before_work(tmp_path, capsys):
+    """``--ray-address`` of a port nothing listens on: refused within seconds before any work
+    (Ray itself retries for minutes), one line, exit 2, no ``--out``; a Python caller that
+    reaches the runner gets :class:`agents.jobs.ClusterError`."""
+    if not ray_available():
+        pytest.skip("the ray extra is not installed")
+    with socket.socket() as s:  # a free port, closed again: nothing listens there
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "out"
+    argv = ["robustness", "--quick", "--controllers", "nominal", "--backend", "ray",
+            "--ray-address", f"127.0.0.1:{port}", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot join the Ray cluster" in err[0], err
+    assert f"127.0.0.1:{port}" in err[0]
+    assert not out.exists() and not out.with_name("out.partial").exists()
+    with pytest.raises(ClusterError, match="no answer"):
+        run_jobs(abs, [1], backend="ray", ray_address=f"127.0.0.1:{port}")
 
 
 def test_local_workers_die_with_a_killed_main_process(tmp_path):

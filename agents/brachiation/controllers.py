@@ -368,28 +368,50 @@ class SB3Controller(Controller):
     path: str = ""
     name: str = "sb3"
 
-    def prepare(self, task: BenchmarkTask, plant: Plant, seed: int) -> Prepared:
-        """Check the agent is one of ``task``'s; its policy runs on the plant."""
-        import json
+    def _meta(self) -> tuple[Path, dict[str, Any], str]:
+        """The agent's folder, its ``agent.json`` and its task's name (a key of :data:`TASKS`)."""
+        from agents.artifacts import read_json_file
 
         folder = Path(self.path)
         if not (folder / "agent.json").exists() and (folder / "agent" / "agent.json").exists():
             folder = folder / "agent"
-        meta = json.loads((folder / "agent.json").read_text())
-        t = meta["task"]
-        label = t["name"] if t["name"] != "brachiation" else f"brachiation-{t['first_phase']}"
-        if label != task.name:
-            raise ValueError(
-                f"the SB3 agent in {self.path!r} is for task {label!r}, not {task.name!r}"
-            )
-        return Prepared(_SB3Policy(str(folder)), 0, {"algo": meta["algo"]})
+        meta = read_json_file(folder / "agent.json")
+        try:
+            t = meta["task"]
+            label = t["name"] if t["name"] != "brachiation" else f"brachiation-{t['first_phase']}"
+        except (KeyError, TypeError):
+            raise ValueError(f"{folder / 'agent.json'} names no task of an SB3 agent") from None
+        return folder, meta, str(label)
+
+    def check_task(self, task: str) -> None:
+        """``ValueError`` unless the saved agent was trained for ``task`` (before any work)."""
+        label = self._meta()[2]
+        if label != task:
+            raise ValueError(f"the SB3 agent in {self.path!r} is for task {label!r}, not {task!r}")
+
+    def prepare(self, task: BenchmarkTask, plant: Plant, seed: int) -> Prepared:
+        """Check the agent is one of ``task``'s; its policy runs on the plant."""
+        self.check_task(task.name)
+        folder, meta, _ = self._meta()
+        return Prepared(_SB3Policy(str(folder)), 0, {"algo": meta.get("algo")})
+
+
+def _without_argument(name: str, make: Callable[[], Controller]) -> Callable[[str], Controller]:
+    """The factory of a built-in controller that takes no ``:arg`` (one given is refused)."""
+
+    def factory(arg: str) -> Controller:
+        if arg:
+            raise ValueError(f"controller {name!r} takes no argument, got {name + ':' + arg!r}")
+        return make()
+
+    return factory
 
 
 #: Controller name → factory of one argument (the text after ``name:``, ``""`` if none).
 CONTROLLERS: dict[str, Callable[[str], Controller]] = {
-    "nominal": lambda _arg: NominalController(),
-    "oracle": lambda _arg: OracleController(),
-    "ilqgld": lambda _arg: ILQGLDController(),
+    "nominal": _without_argument("nominal", NominalController),
+    "oracle": _without_argument("oracle", OracleController),
+    "ilqgld": _without_argument("ilqgld", ILQGLDController),
     "sb3": lambda arg: SB3Controller(path=arg, name=f"sb3:{arg}"),
 }
 
@@ -411,8 +433,8 @@ def make_controller(text: str) -> Controller:
     """The controller of ``"name"`` or ``"name:arg"`` (e.g. ``sb3:runs/baseline``).
 
     Raises:
-        ValueError: Unknown name (with the known ones), or ``sb3`` without a folder holding a
-            saved agent.
+        ValueError: Unknown name (with the known ones), an argument to a built-in that takes
+            none, or ``sb3`` without a folder holding a saved agent.
     """
     name, _, arg = str(text).partition(":")
     if name not in CONTROLLERS:
