@@ -259,17 +259,33 @@ def _check_checkpoint(cfg: BaselineConfig, overrides: dict[str, Any]) -> None:
 
 
 def _nominal_source(path: Path, cfg: BaselineConfig) -> Path:
-    """The nominal-model run folder for ``cfg`` inside ``path`` (a run or a sweep folder)."""
-    if (path / "agent" / "agent.json").exists():
-        return path
+    """The nominal-model run folder for ``cfg`` inside ``path`` (a run or a sweep folder).
+
+    Checked before any work: a saved SB3 agent (``agent/agent.json`` and ``agent/model.zip``)
+    of ``cfg``'s algorithm, trained on the nominal model.
+    """
+    from agents.artifacts import read_json_file
+
+    def saved(folder: Path) -> bool:
+        return (folder / "agent" / "agent.json").exists() and (
+            folder / "agent" / "model.zip"
+        ).exists()
+
     nominal = replace(cfg, model="nominal", from_nominal=None)
-    candidate = path / nominal.label
-    if (candidate / "agent" / "agent.json").exists():
-        return candidate
-    raise ValueError(
-        f"--from-nominal {path}: neither a run folder (agent/agent.json) nor a sweep folder "
-        f"holding {nominal.label}/"
-    )
+    source = path if saved(path) else path / nominal.label
+    if not saved(source):
+        raise ValueError(
+            f"--from-nominal {path}: neither a run folder of `brachiation baseline` "
+            f"(agent/agent.json and agent/model.zip) nor a sweep folder holding {nominal.label}/"
+        )
+    meta = read_json_file(source / "agent" / "agent.json", "agent file")
+    if meta.get("algo") != cfg.algo or meta.get("model") != "nominal":
+        raise ValueError(
+            f"--from-nominal {source}: an agent of algo {meta.get('algo')!r} trained on the "
+            f"{meta.get('model')!r} plant; fine-tuning {cfg.algo!r} needs one of {cfg.algo!r} "
+            "trained with --plant nominal"
+        )
+    return source
 
 
 def run_job(cfg: BaselineConfig) -> dict[str, Any]:

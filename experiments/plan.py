@@ -59,6 +59,11 @@ __all__ = [
 HELP = "hybrid iLQR (+ temporal optimisation), executed on an env"
 
 
+#: The most initial command sequences per phase problem ``--starts`` accepts (the default is
+#: ``PlannerSettings.n_starts``; each start is one solve of up to the solver's iteration cap).
+MAX_STARTS = 1000
+
+
 @dataclass(frozen=True)
 class PlanConfig:
     """Configuration of one ``brachiation plan`` run."""
@@ -80,6 +85,8 @@ class PlanConfig:
 
     def __post_init__(self) -> None:
         check_positive_int("starts", self.starts)
+        if self.starts > MAX_STARTS:  # each start is a solve of up to the solver's cap
+            raise ValueError(f"starts must be at most {MAX_STARTS}, got {self.starts}")
         check_workers(self.workers, ray_hint=False)
         check_choice("plan_model", self.plan_model, MODEL_NAMES)
         check_choice("task", self.task, TASKS)

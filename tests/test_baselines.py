@@ -409,7 +409,7 @@ def test_compare_table(tiny_sweep, tiny_runs, tmp_path):
     assert "| iLQG-LD | brachiation1 | 1,100 | yes | 10.0 | 20.0 | 880 | 4 | — | 12 |" in table
 
 
-def test_fine_tune_from_nominal_counts_true_plant_steps_only(tmp_path):
+def test_fine_tune_from_nominal_counts_true_plant_steps_only(tmp_path, capsys):
     """Adaptation: a tiny SAC agent trained on the nominal model, fine-tuned on the true plant.
     The record counts the 320 fine-tuning steps as true-plant steps and keeps the nominal ones
     apart; the fine-tuned agent acts in the true plant and its first evaluation (step 0) is the
@@ -426,6 +426,23 @@ def test_fine_tune_from_nominal_counts_true_plant_steps_only(tmp_path):
     zero_shot = load_agent(tmp_path / "nominal", model="true").evaluate(1)
     assert ft["curve"][0]["J"] == zero_shot.J != nominal["final"]["J"]
     assert load_agent(tmp_path / "ft").spec.model == "true"
+    # refused before any work, one line, exit 2: a true-plant agent (not trained with --plant
+    # nominal), an agent of another algorithm, a folder without an SB3 agent (e.g. iLQG-LD's)
+    wrong = [
+        (["--from-nominal", str(tmp_path / "ft")], "trained on the 'true' plant"),
+        ([*_tiny_argv("ppo")[2:], "--algo", "ppo", "--from-nominal", str(tmp_path / "nominal")],
+         "an agent of algo 'sac'"),
+    ]  # fmt: skip
+    (tmp_path / "ilqgld" / "agent").mkdir(parents=True)
+    (tmp_path / "ilqgld" / "agent" / "agent.json").write_text("{}")
+    wrong.append((["--from-nominal", str(tmp_path / "ilqgld")], "agent/model.zip"))
+    for extra, match in wrong:
+        argv = [*_tiny_argv("sac"), *extra] if extra[0] == "--from-nominal" else extra
+        capsys.readouterr()
+        assert cli_main(["baseline", *argv, "--out", str(tmp_path / "bad")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and match in err[0], err
+        assert not (tmp_path / "bad").exists()
 
 
 def test_efficiency_ratio_uses_the_best_rl_row():
