@@ -197,8 +197,12 @@ def export(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     try:
         study = optuna.load_study(study_name=args.study, storage=args.storage)
-    except (KeyError, ValueError, RuntimeError) as e:  # optuna: no such study / storage
-        raise UsageError(f"cannot load study {args.study!r} from {args.storage!r}: {e}") from None
+    except Exception as e:  # an untrusted storage: no study, not a database, a URL of a
+        # driver not installed, a malformed URL (optuna, sqlalchemy, the driver all raise)
+        first = (str(e).strip().splitlines() or [""])[0][:200]
+        raise UsageError(
+            f"cannot load study {args.study!r} from {args.storage!r}: {type(e).__name__}: {first}"
+        ) from None
     done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     if not done:
         raise UsageError(f"study {args.study!r} has no complete trial")

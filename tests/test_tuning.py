@@ -142,6 +142,17 @@ def test_usage_errors_exit_2_and_write_nothing(tmp_path):
     )  # fmt: skip
     assert res.returncode == 2 and "cannot load study 'other'" in res.stderr
     assert not (tmp_path / "o").exists()
+    # an untrusted storage: a file that is no database, a driver not installed, no URL at all
+    (tmp_path / "junk.db").write_bytes(b"not a database" * 100)
+    for bad, what in [
+        (f"sqlite:///{tmp_path / 'junk.db'}", "DatabaseError"),
+        ("mysql://host/db", "ImportError"),
+        (str(tmp_path / "junk.db"), "ArgumentError"),
+    ]:
+        res = _export("--storage", bad, *base, "--out", str(tmp_path / "o"), cwd=tmp_path)
+        assert res.returncode == 2 and "cannot load study 's'" in res.stderr, res.stderr
+        assert what in res.stderr and res.stderr.count("\n") == 1, res.stderr
+        assert not (tmp_path / "o").exists()
     (tmp_path / "o").mkdir()
     res = _export("--storage", storage, *base, "--out", str(tmp_path / "o"), cwd=tmp_path)
     assert res.returncode == 2 and "exists" in res.stderr
