@@ -114,8 +114,7 @@ def probe_cluster(address: str, timeout_s: float = 5.0) -> None:
 
     if address == "auto":
         return
-    rest = address[len("ray://") :] if address.startswith("ray://") else address
-    host, _, port = rest.rpartition(":")
+    host, _, port = _host_port(address)
     try:
         with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
             pass
@@ -125,11 +124,16 @@ def probe_cluster(address: str, timeout_s: float = 5.0) -> None:
         ) from None
 
 
+def _host_port(address: str) -> tuple[str, str, str]:
+    """``(host, ":", port)`` of ``HOST:PORT`` or ``ray://HOST:PORT`` (``sep`` empty if none)."""
+    rest = address[len("ray://") :] if address.startswith("ray://") else address
+    return rest.rpartition(":")
+
+
 def _check_address(address: str) -> None:
     """``auto``, ``HOST:PORT`` or ``ray://HOST:PORT`` with a port in [1, 65535] (Ray's forms)."""
     text = str(address)
-    rest = text[len("ray://") :] if text.startswith("ray://") else text
-    host, sep, port = rest.rpartition(":")
+    host, sep, port = _host_port(text)
     ok = text == "auto" or (
         bool(sep) and bool(host) and port.isdigit() and 1 <= int(port) <= 65535
         and not any(c.isspace() for c in host)

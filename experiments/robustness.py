@@ -169,16 +169,12 @@ def from_args(args: argparse.Namespace) -> RobustnessConfig:
     if text.strip() and not all(controllers):
         raise ValueError(f"--controllers has an empty entry: {text!r} (names separated by commas)")
     controllers = tuple(c for c in controllers if c)
+    # the config validates the controllers before their folders are compared with --out
     config = RobustnessConfig(
-        task=args.task,
-        controllers=controllers,
-        quick=bool(args.quick),
-        seed=args.seed,
-        workers=args.workers,
-        backend=args.backend,
-        ray_address=args.ray_address,
+        task=args.task, controllers=controllers, quick=bool(args.quick), seed=args.seed,
+        workers=args.workers, backend=args.backend, ray_address=args.ray_address,
         partial=out.with_name(out.name + ".partial"),
-    )  # fmt: skip  (validates the controllers before their folders are compared with --out)
+    )  # fmt: skip
     sb3 = [c.partition(":")[2] for c in controllers if c.startswith("sb3:")]
     check_inputs_apart(str(out), {"--controllers sb3:": sb3})
     check_cluster(config.backend, config.ray_address)
