@@ -225,7 +225,6 @@ def from_args(args: argparse.Namespace) -> ReproduceConfig:
     """The config of the parsed arguments."""
     out = Path(getattr(args, "out", None) or "runs/reproduce")
     workers = getattr(args, "workers", None)
-    check_workers(workers, getattr(args, "backend", "local"), "--workers")
     config = ReproduceConfig(
         quick=bool(args.quick), seed=args.seed, workers=workers,
         partial=out.with_name(out.name + ".partial"), backend=args.backend,

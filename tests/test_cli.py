@@ -83,7 +83,7 @@ SEED_MSG = "argument --seed: must be an integer in [0, 2**32)"
 MISTAKES = [
     (["plan", "--starts", "100000"], "starts must be at most 1000, got 100000"),
     (["plan", "--workers", "100000"], "workers must be at most"),
-    (["reproduce", "--workers", "100000"], "--workers must be at most"),
+    (["reproduce", "--workers", "100000"], "workers must be at most"),
     (["baseline", "--workers", "100000"], "workers must be at most"),
     (["plan", "--seed", "-1"], f"{SEED_MSG}, got '-1'"),
     (["plan", "--seed", str(2**32)], f"{SEED_MSG}, got '4294967296'"),

@@ -383,16 +383,19 @@ class SB3Controller(Controller):
             raise ValueError(f"{folder / 'agent.json'} names no task of an SB3 agent") from None
         return folder, meta, str(label)
 
-    def check_task(self, task: str) -> None:
-        """``ValueError`` unless the saved agent was trained for ``task`` (before any work)."""
-        label = self._meta()[2]
+    def check_task(self, task: str) -> tuple[Path, dict[str, Any]]:
+        """``ValueError`` unless the saved agent was trained for ``task`` (before any work).
+
+        Returns its folder and ``agent.json``.
+        """
+        folder, meta, label = self._meta()
         if label != task:
             raise ValueError(f"the SB3 agent in {self.path!r} is for task {label!r}, not {task!r}")
+        return folder, meta
 
     def prepare(self, task: BenchmarkTask, plant: Plant, seed: int) -> Prepared:
         """Check the agent is one of ``task``'s; its policy runs on the plant."""
-        self.check_task(task.name)
-        folder, meta, _ = self._meta()
+        folder, meta = self.check_task(task.name)
         return Prepared(_SB3Policy(str(folder)), 0, {"algo": meta.get("algo")})
 
 
