@@ -435,6 +435,12 @@ class BrachiationEnv(gym.Env):
         """Refuse a substep ``h = dt / substeps`` beyond :func:`integrators.max_stable_substep`."""
         h = self.dt / self.substeps
         h_max = min(max_stable_substep(p, self.integrator) for p in self._sub_params.values())
+        if h_max == 0.0:
+            raise ValueError(
+                "the plant's dynamics are not finite at the suspended posture (a parameter "
+                "beyond float64's range?); allowed: parameters whose linearisation is finite, "
+                f"got the nominal plant with {self.plant.differences()}"
+            )
         if h > h_max:
             bound = STABILITY_MARGIN * STEP_LIMIT[self.integrator]
             omega = bound / h_max

@@ -123,13 +123,19 @@ def stiffest_rate(params: BrachiatorParams) -> float:
     The larger servo bandwidth ``max(α1, α2)`` (eq. 4, double eigenvalue −α) and the largest
     ``|λ|`` of the joint block ``∂(dq, ddq)/∂(q, dq)`` at the suspended posture (at rest,
     motors at (0, 0) and at full pretension (0, π/2), where the MACCEPA is stiffest).
+    ``inf`` where that linearisation is not finite (parameters beyond float64's range, e.g. a
+    mass of 1e300 kg), so no substep is stable.
     """
     rate = max(params.servo.bandwidth)
     for qm2 in (0.0, 0.5 * math.pi):
         x = np.zeros(8)
         x[5] = qm2
-        _, fx, _ = linearize(x, np.array([0.0, qm2]), params)
-        rate = max(rate, float(np.abs(np.linalg.eigvals(fx[:4, :4])).max()))
+        with np.errstate(all="ignore"):
+            _, fx, _ = linearize(x, np.array([0.0, qm2]), params)
+        block = fx[:4, :4]
+        if not np.all(np.isfinite(block)):
+            return math.inf
+        rate = max(rate, float(np.abs(np.linalg.eigvals(block)).max()))
     return rate
 
 

@@ -282,6 +282,11 @@ class Plant:
         ]
         return out
 
+    def differences(self, base: Plant | None = None) -> dict[str, Any]:
+        """The entries of :meth:`spec` that differ from ``base``'s (default: the nominal plant)."""
+        ref = (base or Plant.nominal()).spec()
+        return {k: v for k, v in self.spec().items() if ref.get(k) != v}
+
     def to_json(self, path: str | Path) -> None:
         """Write :meth:`spec` as JSON."""
         Path(path).write_text(json.dumps(self.spec(), indent=2))
@@ -446,6 +451,16 @@ def load_plant_spec(path: str | Path) -> dict[str, Any]:
     return data
 
 
+def _json_kind(text: str) -> str | None:
+    """The JSON type of ``text`` (``"array"``, ``"number"``, ...), ``None`` if not JSON."""
+    try:
+        value = json.loads(text)
+    except (json.JSONDecodeError, RecursionError):
+        return None
+    names = {list: "array", dict: "object", str: "string", bool: "boolean", type(None): "null"}
+    return names.get(type(value), "number")
+
+
 def resolve_plant(value: Any) -> Plant:
     """A :class:`Plant` from what a user passes.
 
@@ -467,6 +482,11 @@ def resolve_plant(value: Any) -> Plant:
                 raise ValueError(f"inline plant spec is not valid JSON: {err}") from None
             return Plant.from_spec(spec)
         if not Path(text).is_file():
+            kind = _json_kind(text)
+            if kind is not None:  # JSON, but not an object: say so rather than "no file '[]'"
+                raise ValueError(
+                    f"an inline plant spec must be a JSON object {{...}}, got JSON {kind} {text!r}"
+                )
             raise ValueError(
                 f"plant must be 'true', 'nominal', inline JSON or a JSON file; no file {text!r}"
             )

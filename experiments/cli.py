@@ -23,7 +23,8 @@ Options every command gets from the CLI (do not add them in ``add_arguments``)
     ``--overwrite``.
 
 A run
-    parse → ``from_args`` (all validation) → check ``--out`` → print the seed →
+    parse → check ``--out``'s name → ``from_args`` (all validation) → lock and probe ``--out`` →
+    print the seed →
     ``with records.run_folder(out, overwrite) as tmp: run(config, tmp)`` → print the files
     written. ``--out`` therefore appears complete or not at all: a failed or interrupted run
     leaves an existing ``--out`` untouched and no temporary folder behind
@@ -61,7 +62,7 @@ from agents.jobs import ClusterError
 
 from . import baseline, compare, demo, learn, plan, reproduce, robustness
 from .options import draw_seed, seed_arg
-from .records import OutputFolderError, run_folder
+from .records import OutputFolderError, check_out_name, run_folder
 
 __all__ = ["main", "build_parser", "COMMANDS", "UsageError"]
 
@@ -190,6 +191,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.seed is None:
         args.seed = draw_seed()
     try:
+        check_out_name(args.out)  # first: from_args derives paths from --out
         config = command.from_args(args)
     except ValueError as e:  # the config's validation (a TypeError would be a bug here)
         return _error(UsageError(prog, str(e)))

@@ -65,6 +65,9 @@ from .records import write_json, write_npz
 
 __all__ = ["HELP", "LEARN_TASKS", "LearnConfig", "add_arguments", "from_args", "run", "run_learn"]
 
+#: Largest ``--max-episodes``: each episode is a plan and a rollout (seconds to a minute), and
+#: the loop stops at its goal long before (docs/learning.md).
+MAX_EPISODES = 1000
 HELP = "iLQG-LD: learn the plant's dynamics through the env and re-plan (Algorithm 2)"
 
 #: Tasks of ``brachiation learn`` and the phases each learns.
@@ -177,8 +180,10 @@ def from_args(args: argparse.Namespace) -> LearnConfig:
     """The config of the parsed arguments (``ValueError`` if invalid)."""
     s = RECIPES[getattr(args, "recipe", "paper")]()
     if getattr(args, "max_episodes", None) is not None:
-        if args.max_episodes < 1:
-            raise ValueError(f"--max-episodes must be >= 1, got {args.max_episodes}")
+        if not 1 <= args.max_episodes <= MAX_EPISODES:
+            raise ValueError(
+                f"--max-episodes must be in [1, {MAX_EPISODES}], got {args.max_episodes}"
+            )
         s = dataclasses.replace(s, loop=dataclasses.replace(s.loop, max_episodes=args.max_episodes))
     if getattr(args, "trust_weight", None) is not None:
         if not (math.isfinite(args.trust_weight) and args.trust_weight >= 0):

@@ -151,11 +151,19 @@ def check_cluster(backend: str, ray_address: str | None) -> None:
 
 
 def plant_arg(text: str) -> Plant:
-    """``argparse`` type of ``--plant``: ``true``, ``nominal``, a JSON file or inline JSON."""
+    """``argparse`` type of ``--plant``: ``true``, ``nominal``, a JSON file or inline JSON.
+
+    Also builds the env on it once (its integration-stability and finiteness checks), so a
+    plant the env would refuse is refused before any work.
+    """
+    from brachiation_env.env import BrachiationEnv
+
     try:
-        return resolve_plant(text)
+        plant = resolve_plant(text)
+        BrachiationEnv(plant=plant).close()
     except (TypeError, ValueError) as err:
         raise argparse.ArgumentTypeError(str(err)) from None
+    return plant
 
 
 def add_plant_argument(parser: argparse.ArgumentParser, what: str = "the plant to run on") -> None:

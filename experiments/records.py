@@ -88,15 +88,8 @@ def check_out(out: str | os.PathLike[str], overwrite: bool = False) -> Path:
         OutputFolderError: If ``out`` is empty, names an existing non-folder, is a non-empty
             folder without ``overwrite``, or lies below a file.
     """
-    if not str(out).strip():
-        raise OutputFolderError("--out must be a folder path, got an empty string")
-    path = Path(out)
+    path = check_out_name(out)
     resolved = path.resolve()
-    cwd = Path.cwd().resolve()
-    if path.name in ("", ".", "..") or resolved == cwd or resolved in cwd.parents:
-        raise OutputFolderError(
-            f"--out {str(path)!r} is the working folder or above it; name a folder to write"
-        )
     if resolved.exists() and os.path.ismount(resolved):
         raise OutputFolderError(
             f"--out {str(path)!r} is a mount point, which cannot be replaced by a rename; "
@@ -114,6 +107,25 @@ def check_out(out: str | os.PathLike[str], overwrite: bool = False) -> Path:
             if not parent.is_dir():
                 raise OutputFolderError(f"--out {str(path)!r} lies below {str(parent)!r}, a file")
             break
+    return path
+
+
+def check_out_name(out: str | os.PathLike[str]) -> Path:
+    """The part of :func:`check_out` that needs only the name: not empty, not the working
+    folder or above it (what every path derived from ``--out``, e.g. ``<out>.partial``, needs).
+
+    Raises:
+        OutputFolderError: Naming the value.
+    """
+    if not str(out).strip():
+        raise OutputFolderError("--out must be a folder path, got an empty string")
+    path = Path(out)
+    resolved = path.resolve()
+    cwd = Path.cwd().resolve()
+    if path.name in ("", ".", "..") or resolved == cwd or resolved in cwd.parents:
+        raise OutputFolderError(
+            f"--out {str(path)!r} is the working folder or above it; name a folder to write"
+        )
     return path
 
 

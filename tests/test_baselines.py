@@ -534,10 +534,10 @@ def test_sb3_controller_replays_the_saved_agent(tiny_runs):
 @pytest.mark.parametrize(
     "argv, match",
     [
-        (["--n-eval-episodes", "0"], "n_eval_episodes must be an int >= 1"),
+        (["--n-eval-episodes", "0"], "n_eval_episodes must be an int in [1, 1000]"),
         (["--mass-change", "nan"], "mass_change must be finite"),
         (["--plant", "nominal", "--mass-change", "0.1"], "would be ignored"),
-        (["--hyperparams", "n_timesteps=abc"], "n_timesteps must be a number >= 1"),
+        (["--hyperparams", "n_timesteps=abc"], "n_timesteps must be a number in [1, 1e+09]"),
         (["--hyperparams", "batch_sizes=64"], "unknown sac hyperparameter"),
         (["--hyperparams", "gamma=!!python/object:os.system x"], "not plain YAML"),
         (["--hyperparams", "novalue"], "KEY=VALUE"),

@@ -131,7 +131,39 @@ MISTAKES = [
     (["learnn"], "argument COMMAND: invalid choice: 'learnn'"),
     (["learn", "--mass-change", "nan"], "mass_change must be a finite number [kg], got nan"),
     (["learn", "--task", "walk"], "argument --task: invalid choice: 'walk'"),
-    (["learn", "--max-episodes", "0"], "--max-episodes must be >= 1, got 0"),
+    (["learn", "--max-episodes", "0"], "--max-episodes must be in [1, 1000], got 0"),
+    (
+        ["learn", "--max-episodes", "100000000"],
+        "--max-episodes must be in [1, 1000], got 100000000",
+    ),
+    (
+        ["learn", "--plant", '{"link1.mass": 1e300}'],
+        "argument --plant: the plant's dynamics are not finite at the suspended posture",
+    ),
+    (
+        ["plan", "--plant", '{"servo.bandwidth": [1e6, 1e6]}'],
+        "argument --plant: dt/substeps = 0.01/2 = 0.005 s per substep is unstable",
+    ),
+    (["demo", "--plant", "[]"], "an inline plant spec must be a JSON object {...}, got JSON array"),
+    (["baseline", "--out", "/"], "--out '/' is the working folder or above it"),
+    (["baseline", "--timesteps", str(10**14)], "timesteps must be at most 1e+09 env steps"),
+    (["baseline", "--n-eval-episodes", "100000"], "n_eval_episodes must be an int in [1, 1000]"),
+    (
+        ["baseline", "--hyperparams", "learning_rate=-1"],
+        "hyperparameter learning_rate must be a number > 0, got -1",
+    ),
+    (
+        ["baseline", "--hyperparams", "batch_size=0"],
+        "hyperparameter batch_size must be an int >= 1",
+    ),
+    (
+        ["baseline", "--algo", "ppo", "--hyperparams", "gamma=1.5"],
+        "hyperparameter gamma must be a number in [0, 1], got 1.5",
+    ),
+    (
+        ["baseline", "--hyperparams", "n_timesteps=1e12"],
+        "hyperparameter n_timesteps must be a number in [1, 1e+09]",
+    ),
 ]
 
 

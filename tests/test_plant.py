@@ -22,6 +22,7 @@ from brachiation_env import dynamics as dyn
 from brachiation_env.constants import ENV_ID, NOMINAL_ENV_ID
 from brachiation_env.env import BrachiationEnv
 from brachiation_env.hybrid import target_posture
+from brachiation_env.integrators import stiffest_rate
 from brachiation_env.params import P_TE1, P_TE2, nominal_params, true_params
 from brachiation_env.plant import SPEC_KEYS, Plant, resolve_plant
 
@@ -105,6 +106,9 @@ def test_resolve_plant_refuses_other_types_and_missing_files(tmp_path):
     bad.write_text("{not json")
     with pytest.raises(ValueError, match="not valid JSON"):
         resolve_plant(str(bad))
+    for text, kind in (("[]", "array"), ("null", "null"), ("3", "number")):
+        with pytest.raises(ValueError, match=f"must be a JSON object {{...}}, got JSON {kind}"):
+            resolve_plant(text)
 
 
 # --- the new physical terms ---------------------------------------------------------------------
@@ -356,6 +360,16 @@ def test_friction_is_in_the_stability_rule():
     with pytest.raises(ValueError, match="unstable"):
         BrachiationEnv(plant={"link2.coulomb": 1.0, "coulomb_velocity": 0.005}, substeps=1)
     assert math.isfinite(BrachiationEnv(plant={"link2.coulomb": 0.05}).dt)
+
+
+@pytest.mark.parametrize("key", ["link1.mass", "link2.inertia", "link1.length"])
+def test_a_plant_beyond_float_range_is_refused_by_name(key):
+    """Finite, positive and still too large: M(q) overflows to inf (a LinAlgError deep in the
+    stability rule before); the env names the differing key instead."""
+    plant = Plant.from_spec({key: 1e300})
+    assert stiffest_rate(plant.params) == math.inf
+    with pytest.raises(ValueError, match=rf"not finite .* with \{{'{key}': 1e\+300\}}"):
+        BrachiationEnv(plant=plant)
 
 
 def test_planner_model_of_a_plant_is_the_env_step():

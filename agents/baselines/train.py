@@ -60,6 +60,11 @@ __all__ = [
     "package_versions",
 ]
 
+#: Largest training budget, evaluation interval or checkpoint interval [env steps] a config
+#: accepts (PPO's 1e9 steps take about three days on one core here: docs/baselines.md).
+MAX_TIMESTEPS = 10**9
+#: Largest number of evaluation episodes per evaluation (each is a full episode).
+MAX_EVAL_EPISODES = 1000
 _ZOO_KEYS = ("n_timesteps", "policy", "n_envs", "normalize", "env_wrapper", "eval_freq")
 
 
@@ -128,6 +133,11 @@ class BaselineConfig:
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
                 raise ValueError(f"{name} must be None or an int >= 1, got {v!r}")
+            if v is not None and v > MAX_TIMESTEPS:
+                raise ValueError(
+                    f"{name} must be at most {MAX_TIMESTEPS:.0e} env steps (days of training "
+                    f"on one core even for PPO), got {v!r}"
+                )
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
         if self.plant is not None and (self.model != "true" or self.mass_change is not None):
@@ -142,8 +152,10 @@ class BaselineConfig:
 
             true_params(self.mass_change)  # ValueError/TypeError naming the allowed range
         n = self.n_eval_episodes
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise ValueError(f"n_eval_episodes must be an int >= 1, got {n!r}")
+        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_EVAL_EPISODES:
+            raise ValueError(
+                f"n_eval_episodes must be an int in [1, {MAX_EVAL_EPISODES}], got {n!r}"
+            )
         if self.task != "brachiation" and self.phase != 1:
             raise ValueError(
                 f"phase {self.phase!r} applies to a brachiation task, not to {self.task!r}"
@@ -233,6 +245,66 @@ def load_hyperparams(
     return copy.deepcopy(data[key])
 
 
+#: Ranges of the numeric SB3 arguments a wrong value would let run wrongly or fail only in
+#: training: ``key: (integer, low, high, low open, accepted words)``; a ``lin_<x>`` schedule
+#: (learning_rate, clip_range) is checked on its initial value.
+_RANGES: dict[str, tuple[bool, float, float, bool, tuple[str, ...]]] = {
+    "learning_rate": (False, 0.0, math.inf, True, ()),
+    "clip_range": (False, 0.0, math.inf, True, ()),
+    "batch_size": (True, 1, math.inf, False, ()),
+    "n_steps": (True, 1, math.inf, False, ()),
+    "n_epochs": (True, 1, math.inf, False, ()),
+    "gamma": (False, 0.0, 1.0, False, ()),
+    "gae_lambda": (False, 0.0, 1.0, False, ()),
+    "tau": (False, 0.0, 1.0, True, ()),
+    "buffer_size": (True, 1, math.inf, False, ()),
+    "learning_starts": (True, 0, math.inf, False, ()),
+    "gradient_steps": (True, -1, math.inf, False, ()),  # -1: as many as env steps
+    "policy_delay": (True, 1, math.inf, False, ()),
+    "target_policy_noise": (False, 0.0, math.inf, False, ()),
+    "target_noise_clip": (False, 0.0, math.inf, False, ()),
+    "ent_coef": (False, 0.0, math.inf, False, ("auto",)),  # also "auto_<x>"
+    "vf_coef": (False, 0.0, math.inf, False, ()),
+    "max_grad_norm": (False, 0.0, math.inf, True, ()),
+    "target_update_interval": (True, 1, math.inf, False, ()),
+    "top_quantiles_to_drop_per_net": (True, 0, math.inf, False, ()),
+}
+
+
+def _check_range(
+    key: str, v: Any, integer: bool, low: float, high: float, low_open: bool,
+    words: tuple[str, ...],
+) -> None:  # fmt: skip
+    """``ValueError`` unless ``v`` is a number in the range (or an accepted word/schedule)."""
+    raw = v
+    if isinstance(v, str):
+        if any(v == w or v.startswith(f"{w}_") for w in words):
+            return
+        if v.startswith("lin_"):
+            try:
+                v = float(v[4:])
+            except ValueError:
+                pass
+    number = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+    ok = (
+        number
+        and (v > low if low_open else v >= low)
+        and v <= high
+        and (not integer or v == int(v))
+        and not (key == "gradient_steps" and v == 0)
+    )
+    if not ok:
+        kind = "an int" if integer else "a number"
+        if key == "gradient_steps":
+            span = ">= 1, or -1"
+        elif high < math.inf:
+            span = f"in {'(' if low_open else '['}{low:g}, {high:g}]"
+        else:
+            span = f"{'>' if low_open else '>='} {low:g}"
+        extra = f" (or {', '.join(map(repr, words))})" if words else ""
+        raise ValueError(f"hyperparameter {key} must be {kind} {span}{extra}, got {raw!r}")
+
+
 def check_hyperparams(algo: str, hp: dict[str, Any]) -> None:
     """Refuse a zoo entry SB3 would reject only after the work started.
 
@@ -258,11 +330,13 @@ def check_hyperparams(algo: str, hp: dict[str, Any]) -> None:
         if (
             isinstance(v, bool)
             or not math.isfinite(num)
-            or num < 1
+            or not 1 <= num <= MAX_TIMESTEPS
             or (integer and num != int(num))
         ):
             kind = "an int" if integer else "a number"
-            raise ValueError(f"hyperparameter {key} must be {kind} >= 1, got {v!r}")
+            raise ValueError(
+                f"hyperparameter {key} must be {kind} in [1, {MAX_TIMESTEPS:.0e}], got {v!r}"
+            )
 
     positive("n_timesteps", False)
     positive("n_envs", True)
@@ -288,6 +362,9 @@ def check_hyperparams(algo: str, hp: dict[str, Any]) -> None:
                 _schedule(v)(1.0)
             except (ValueError, AttributeError):
                 raise ValueError(f"{key} must be a number or lin_<number>, got {v!r}") from None
+    for key, (integer, low, high, low_open, words) in _RANGES.items():
+        if key in hp:
+            _check_range(key, hp[key], integer, low, high, low_open, words)
     allowed = set(inspect.signature(algo_class(algo).__init__).parameters) - {"self", "env"}
     unknown = sorted(set(hp) - set(_ZOO_KEYS) - {"noise_type", "noise_std"} - allowed)
     if unknown:
