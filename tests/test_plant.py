@@ -367,7 +367,7 @@ def test_a_plant_beyond_float_range_is_refused_by_name(key):
     """Finite, positive and still too large: M(q) overflows to inf (a LinAlgError deep in the
     stability rule before); the env names the differing key instead."""
     plant = Plant.from_spec({key: 1e300})
-    assert stiffest_rate(plant.params) == math.inf
+    assert max(stiffest_rate(plant.params.subsystem(i)) for i in (1, 2)) == math.inf
     with pytest.raises(ValueError, match=rf"not finite .* with \{{'{key}': 1e\+300\}}"):
         BrachiationEnv(plant=plant)
 
