@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ArtifactError", "NpzReader", "read_json_file", "MAX_BYTES"]
+__all__ = ["ArtifactError", "NpzReader", "read_json_file", "decode_dataclass", "MAX_BYTES"]
 
 #: Default bound on a file's (uncompressed) size [bytes].
 MAX_BYTES = 256 * 2**20
@@ -171,3 +171,129 @@ class NpzReader:
         if kind != "U" and ((lo is not None and value < lo) or (hi is not None and value > hi)):
             raise ArtifactError(f"{self._where(name)} must be in [{lo}, {hi}], got {value}")
         return value
+
+
+#: Longest sequence :func:`decode_dataclass` accepts for a ``tuple[X, ...]`` field.
+MAX_SEQUENCE = 10_000
+
+
+def decode_dataclass(cls: type, data: Any, where: str, skip: Sequence[str] = ()) -> Any:
+    """An instance of the dataclass ``cls`` from parsed JSON, every field checked by its type.
+
+    Reads what ``dataclasses.asdict`` wrote through ``json``: each field's value must fit its
+    annotation (``bool``; ``int``, not a bool; ``float``, a finite number unless the field's
+    default is not finite; ``str``; ``None`` where the annotation allows it; ``tuple[X, ...]``
+    (at most :data:`MAX_SEQUENCE` entries) and ``tuple[X, Y]`` from lists; nested dataclasses
+    from objects). Unknown keys are refused, missing ones keep their defaults, ``skip`` names
+    top-level fields left at their defaults. The class's own ``__post_init__`` then checks
+    the values.
+
+    Raises:
+        ArtifactError: Naming ``where``, the field's dotted path and what it must be.
+    """
+    return _Decoder(where, tuple(skip)).dataclass(cls, data, "")
+
+
+class _Decoder:
+    """The steps of :func:`decode_dataclass`, one per kind of annotation."""
+
+    def __init__(self, where: str, skip: tuple[str, ...]) -> None:
+        self.where, self.skip = where, skip
+
+    def fail(self, path: str, expected: str, value: Any) -> ArtifactError:
+        return ArtifactError(f"{self.where}: {path!r} must be {expected}, got {value!r}"[:600])
+
+    def dataclass(self, klass: type, d: Any, prefix: str) -> Any:
+        import dataclasses
+        import typing
+
+        if not isinstance(d, dict):
+            raise self.fail(prefix or klass.__name__, f"an object ({klass.__name__})", d)
+        hints = typing.get_type_hints(klass)
+        fields = {f.name: f for f in dataclasses.fields(klass)}
+        unknown = sorted(set(d) - set(fields))
+        if unknown:
+            raise self.fail(
+                prefix or klass.__name__, f"an object with keys of {sorted(fields)}", unknown
+            )
+        kwargs = {}
+        for name, f in fields.items():
+            if name not in d or (not prefix and name in self.skip):
+                continue
+            default = (
+                f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+            )
+            kwargs[name] = self.value(hints[name], d[name], f"{prefix}.{name}".lstrip("."), default)
+        try:
+            return klass(**kwargs)
+        except (TypeError, ValueError) as e:
+            raise ArtifactError(f"{self.where}: {prefix or klass.__name__}: {e}"[:600]) from None
+
+    def value(self, tp: Any, v: Any, path: str, default: Any) -> Any:
+        import dataclasses
+        import types
+        import typing
+
+        origin = typing.get_origin(tp)
+        if origin in (typing.Union, types.UnionType):
+            return self.union(typing.get_args(tp), v, path, default)
+        if dataclasses.is_dataclass(tp):
+            return self.dataclass(tp, v, path)  # type: ignore[arg-type]
+        if origin is tuple:
+            return self.tuple(typing.get_args(tp), v, path, tp)
+        if tp in (bool, int, float, str):
+            return self.scalar(tp, v, path, default)
+        raise self.fail(path, f"a value of a known type (not {tp!r})", v)
+
+    def union(self, args: tuple[Any, ...], v: Any, path: str, default: Any) -> Any:
+        if v is None and type(None) in args:
+            return None
+        options = [a for a in args if a is not type(None)]
+        errors = []
+        for a in options:
+            try:
+                return self.value(a, v, path, default)
+            except ArtifactError as e:
+                errors.append(e)
+        if len(options) == 1:  # X | None: X's own message (e.g. a nested field's)
+            raise errors[0]
+        raise self.fail(path, " or ".join(map(_type_name, args)), v)
+
+    def tuple(self, args: tuple[Any, ...], v: Any, path: str, tp: Any) -> tuple[Any, ...]:
+        if not isinstance(v, (list, tuple)):
+            raise self.fail(path, f"a list ({_type_name(tp)})", v)
+        if len(args) == 2 and args[1] is Ellipsis:
+            if len(v) > MAX_SEQUENCE:
+                raise self.fail(path, f"at most {MAX_SEQUENCE} entries", f"{len(v)} entries")
+            args = (args[0],) * len(v)
+        elif len(v) != len(args):
+            raise self.fail(path, f"{len(args)} entries ({_type_name(tp)})", v)
+        return tuple(
+            self.value(a, x, f"{path}[{i}]", None)
+            for i, (a, x) in enumerate(zip(args, v, strict=True))
+        )
+
+    def scalar(self, tp: type, v: Any, path: str, default: Any) -> Any:
+        import math
+
+        if tp is bool or isinstance(v, bool):
+            if tp is not bool or not isinstance(v, bool):
+                raise self.fail(path, "true or false" if tp is bool else f"a {tp.__name__}", v)
+            return v
+        if tp is str:
+            if not isinstance(v, str):
+                raise self.fail(path, "a string", v)
+            return v
+        if tp is int:
+            if not isinstance(v, int):
+                raise self.fail(path, "an integer", v)
+            return v
+        if not isinstance(v, (int, float)):
+            raise self.fail(path, "a number", v)
+        if not math.isfinite(v) and (not isinstance(default, float) or math.isfinite(default)):
+            raise self.fail(path, "a finite number", v)
+        return float(v)
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")

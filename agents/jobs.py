@@ -232,12 +232,31 @@ def run_jobs(
     return _run_local(fn, jobs, n, on_done)
 
 
+#: The one warning of the resource tracker silenced (see :func:`_quiet_resource_tracker`).
+_TRACKER_WARNING = "ignore:resource_tracker:UserWarning"
+
+
+def _quiet_resource_tracker() -> None:
+    """Silence the resource tracker's "leaked semaphore objects" warning, only that one.
+
+    Workers stopped on Ctrl-C or SIGTERM cannot release the semaphores they made (their own
+    pools, torch); the tracker that the spawned processes share removes them when the run
+    ends, which is what should happen, and warns about it below the CLI's one line. The
+    tracker is a process of its own started at the first pool, so it reads the filter from
+    ``PYTHONWARNINGS``.
+    """
+    current = os.environ.get("PYTHONWARNINGS", "")
+    if _TRACKER_WARNING not in current:
+        os.environ["PYTHONWARNINGS"] = ",".join(filter(None, (current, _TRACKER_WARNING)))
+
+
 def _run_local(
     fn: Callable[[Any], Any],
     jobs: list[Any],
     workers: int,
     on_done: Callable[[int, JobOutcome], None] | None,
 ) -> list[JobOutcome]:
+    _quiet_resource_tracker()
     pool = ProcessPoolExecutor(
         max_workers=workers, mp_context=get_context("spawn"), initializer=_init_worker
     )

@@ -332,8 +332,10 @@ def run_learn(cfg: LearnConfig, out: Path) -> dict[str, Any]:
         bar.set_postfix(movement=f"{e.worst * 1e3:.1f}mm", refresh=False)
 
     specs = task_phases(bars)
-    agent.learn(callback=callback, evaluate=opts, movement_callback=movement_callback)
-    bar.close()
+    try:  # closed before the CLI's one line on an interrupt, not when the process ends
+        agent.learn(callback=callback, evaluate=opts, movement_callback=movement_callback)
+    finally:
+        bar.close()
     refs = _nominal_references(env, agent, cfg) if cfg.figures else {}
     records = _phase_records(agent)
     records += _movement_records(agent, len(records))

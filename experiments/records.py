@@ -111,8 +111,10 @@ def check_out(out: str | os.PathLike[str], overwrite: bool = False) -> Path:
 
 
 def check_out_name(out: str | os.PathLike[str]) -> Path:
-    """The part of :func:`check_out` that needs only the name: not empty, not the working
-    folder or above it (what every path derived from ``--out``, e.g. ``<out>.partial``, needs).
+    """The name part of :func:`check_out`: not empty, not the working folder or above it.
+
+    What every path derived from ``--out`` (e.g. ``<out>.partial``) needs, so the CLI checks
+    it before the commands' ``from_args``.
 
     Raises:
         OutputFolderError: Naming the value.

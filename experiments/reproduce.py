@@ -261,12 +261,14 @@ def _run_all(cfg: ReproduceConfig, jobs: list[Experiment], partial: Path) -> Non
     def done(_i: int, _outcome: JobOutcome) -> None:
         bar.update(1)
 
-    outcomes = run_jobs(
-        _run_one, [(cfg, e, partial) for e in jobs], cfg.backend,
-        None if cfg.workers is None else min(cfg.workers, max(1, len(jobs))),
-        cfg.ray_address, done,
-    )  # fmt: skip
-    bar.close()
+    try:  # closed before the CLI's one line on an interrupt, not when the process ends
+        outcomes = run_jobs(
+            _run_one, [(cfg, e, partial) for e in jobs], cfg.backend,
+            None if cfg.workers is None else min(cfg.workers, max(1, len(jobs))),
+            cfg.ray_address, done,
+        )  # fmt: skip
+    finally:
+        bar.close()
     failed = [o for o in outcomes if not o.ok]
     raise_os_error(failed)  # e.g. a full disk: one line from the CLI
     if failed:

@@ -292,10 +292,13 @@ def run(config: RobustnessConfig, out: Path) -> dict[str, Any]:
         bar.update(1)
 
     workers = None if config.workers is None else min(config.workers, max(1, len(pending)))
-    run_jobs(
-        run_job, [jobs[k] for k in pending], config.backend, workers, config.ray_address, finished
-    )
-    bar.close()
+    try:  # closed before the CLI's one line on an interrupt, not when the process ends
+        run_jobs(
+            run_job, [jobs[k] for k in pending], config.backend, workers, config.ray_address,
+            finished,
+        )  # fmt: skip
+    finally:
+        bar.close()
     raise_os_error(failed)  # e.g. a full disk in a worker: one line from the CLI
     if failed:
         msg = "\n".join(f"{o.job.controller.name} on {o.job.spec}:\n{o.error}" for o in failed)

@@ -101,6 +101,11 @@ CASES = {
     "not an LWPR file": (lambda p: {"format": np.array("something")}, "is not an"),
     "other format version": (lambda p: {"format_version": np.array(99)}, "format_version"),
     "huge declared dimension": (lambda p: {"n_in": np.array(10**9)}, "must be in"),
+    # from tests/test_fuzz_files.py: a division by zero in update, non-finite predictions
+    "zero forgetting factor": (
+        lambda p: {"sub0__lambda": _field(p, "sub0.lambda", (0, 0), 0.0)}, "forgetting factors"),
+    "huge projection": (
+        lambda p: {"sub0__U": _field(p, "sub0.U", (0, 0, 0), 1e300)}, "U has values beyond"),
 }  # fmt: skip
 
 
@@ -236,6 +241,56 @@ def test_agent_meta_is_checked(agent_dir, change, match):
 
     _edit_meta(agent_dir, **change)
     with pytest.raises(ArtifactError, match=match):
+        ILQGLDAgent.load(agent_dir)
+
+
+@pytest.mark.parametrize(
+    "path, value, match",
+    [  # from a fuzz of every agent.json leaf: these raised TypeError/OverflowError, or loaded
+        # and indexed past the residual's arrays (docs/robustness.md "Hostile input")
+        (("rows",), -1, r"'rows' must be a list"),
+        (("rows",), [99], r"rows must be distinct ints in \[0, 7\]"),
+        (("servo_rows",), None, r"'servo_rows' must be a list"),
+        (("features",), True, r"'features' must be a list"),
+        (("inputs",), [1e300], r"'inputs\[0\]' must be an integer"),
+        (("inputs",), [0, 30], r"inputs must be distinct ints in \[0, 11\]"),
+        (("servo_inputs",), "abc", r"'servo_inputs' must be a list"),
+        (("cutoff",), [], r"'cutoff' must be a number"),
+        (("norm_in",), [1.0, 2.0], r"norm_in must be 12 finite scales"),
+        (("init_D",), [-1.0], r"init_D must be one or 6 finite metrics > 0"),
+        (("loop", "fallback"), "abc", r"'loop.fallback' must be true or false"),
+        (("loop", "seed"), 1.5, r"'loop.seed' must be an integer"),
+        (("optimum_planner",), 3, r"'optimum_planner' must be an object \(PlannerSettings\)"),
+        (("init_D",), "x", r"'init_D' must be float or tuple"),
+        (("optimum_planner", "multistart", "keep"), "x", r"'optimum_planner.multistart.keep'"),
+        (("unknown_key",), 1, r"an object with keys of"),
+    ],
+)
+def test_agent_settings_are_decoded_by_type(agent_dir, path, value, match):
+    from agents.brachiation.learning import ILQGLDAgent
+
+    meta = json.loads((agent_dir / "agent.json").read_text())
+    node = meta["settings"]
+    for key in path[:-1]:
+        node = node[key]
+    node[path[-1]] = value
+    (agent_dir / "agent.json").write_text(json.dumps(meta))
+    with pytest.raises(ArtifactError, match=match):
+        ILQGLDAgent.load(agent_dir)
+
+
+def test_agent_for_other_bars_is_refused_with_an_env(agent_dir):
+    import gymnasium as gym
+
+    from agents.brachiation.learning import ILQGLDAgent
+    from brachiation_env.constants import ENV_ID
+
+    _edit_meta(agent_dir, bars=[0.3, 0.35, 0.4])
+    ILQGLDAgent.load(agent_dir)  # without an env: its own bars
+    with pytest.raises(ArtifactError, match=r"learned for the bars \[0.3, 0.35, 0.4\]"):
+        ILQGLDAgent.load(agent_dir, env=gym.make(ENV_ID))
+    _edit_meta(agent_dir, movement=0)
+    with pytest.raises(ArtifactError, match="'movement' must be true or false"):
         ILQGLDAgent.load(agent_dir)
 
 

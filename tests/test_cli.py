@@ -636,6 +636,7 @@ def test_sigterm_stops_the_workers_and_leaves_out(tmp_path):
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 143, err
     assert "terminated" in err
+    assert "leaked" not in err  # the resource tracker's warning about the stopped workers
     time.sleep(1.0)
     assert session_processes(proc.pid) == []  # nothing of the run's session runs
     assert not out.exists() and not list(tmp_path.glob("r.tmp-*"))

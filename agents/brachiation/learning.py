@@ -365,6 +365,57 @@ class LearningSettings:
         sc = np.asarray(self.trust_scales, dtype=float)
         if sc.shape != (8,) or not np.all(np.isfinite(sc) & (sc > 0)):
             raise ValueError(f"trust_scales must be 8 finite scales > 0, got {self.trust_scales!r}")
+        self._check_layout()
+
+    def _check_layout(self) -> None:
+        """The residual's layout: rows of the 8-state, inputs of z = (x; u; ã), their scales.
+
+        What :func:`make_composite` indexes with (compiled kernels do not bounds-check).
+        """
+        n_f = _index_tuple("features", self.features, 8)
+        n_z = 10 + len(n_f)
+        rows = _index_tuple("rows", self.rows, 8, empty=False)
+        _index_tuple("servo_rows", self.servo_rows, 8)
+        if self.coupled_rows is not None:
+            coupled = _index_tuple("coupled_rows", self.coupled_rows, 8, distinct=False)
+            if len(coupled) != len(rows):
+                raise ValueError(
+                    f"coupled_rows must pair with rows {rows}, got {self.coupled_rows!r}"
+                )
+        inputs = _index_tuple("inputs", self.inputs, n_z, empty=False)
+        servo = _index_tuple("servo_inputs", self.servo_inputs, n_z)
+        norm = np.asarray(self.norm_in, dtype=float)
+        if norm.shape != (n_z,) or not np.all(np.isfinite(norm) & (norm > 0)):
+            raise ValueError(
+                f"norm_in must be {n_z} finite scales > 0 (z = (x; u; ã)), got {self.norm_in!r}"
+            )
+        for name, d, n in (
+            ("init_D", self.init_D, len(inputs)),
+            ("servo_init_D", self.servo_init_D, len(servo)),
+        ):
+            a = np.asarray(d, dtype=float)
+            if a.shape not in ((), (n,)) or not np.all(np.isfinite(a) & (a > 0)):
+                raise ValueError(f"{name} must be one or {n} finite metrics > 0, got {d!r}")
+
+
+def _index_tuple(
+    name: str, value: Any, n: int, empty: bool = True, distinct: bool = True
+) -> tuple[int, ...]:
+    """``value`` as a tuple of ints in ``[0, n)`` (distinct; non-empty unless ``empty``)."""
+    try:
+        ix = tuple(value)
+    except TypeError:
+        ix = None
+    if (
+        ix is None
+        or (not empty and not ix)
+        or not all(isinstance(i, (int, np.integer)) and not isinstance(i, bool) for i in ix)
+        or not all(0 <= i < n for i in ix)
+        or (distinct and len(set(ix)) != len(ix))
+    ):
+        what = "distinct " if distinct else ""
+        raise ValueError(f"{name} must be {what}ints in [0, {n - 1}], got {value!r}")
+    return tuple(int(i) for i in ix)
 
 
 def lean_settings(settings: LearningSettings | None = None) -> LearningSettings:
@@ -1081,7 +1132,7 @@ class ILQGLDAgent:
         Raises:
             ArtifactError: (a ``ValueError``) naming the file, the entry and what was expected.
         """
-        from agents.artifacts import ArtifactError, NpzReader, read_json_file
+        from agents.artifacts import ArtifactError, NpzReader, decode_dataclass, read_json_file
 
         path = Path(path)
         if not path.is_dir():
@@ -1104,14 +1155,20 @@ class ILQGLDAgent:
             v = meta.get(key)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ArtifactError(f"{where}: {key!r} must be an int >= 0, got {v!r}")
-        try:
-            s = dict(meta["settings"])
-            s.pop("ilqr", None)  # solver settings: the defaults (not round-tripped)
-            loop = ILQGLDSettings(**{k: _tuples(v) for k, v in s.pop("loop").items()})
-            s = {k: _tuples(v) for k, v in s.items()}
-            settings = LearningSettings(loop=loop, **s)
-        except (KeyError, TypeError, ValueError, AttributeError) as e:
-            raise ArtifactError(f"{where}: 'settings' are not valid settings: {e}") from None
+        if not isinstance(meta.get("movement", False), bool):
+            raise ArtifactError(
+                f"{where}: 'movement' must be true or false, got {meta['movement']!r}"
+            )
+        # every field by its type, then LearningSettings' own checks; the solver settings are
+        # the defaults (not round-tripped)
+        settings = decode_dataclass(
+            LearningSettings, meta.get("settings"), f"{where}, 'settings'", skip=("ilqr",)
+        )
+        if env is not None and tuple(getattr(env.unwrapped, "bars", bars)) != bars:
+            raise ArtifactError(
+                f"{where}: the agent was learned for the bars {list(bars)}; the env given has "
+                f"{list(env.unwrapped.bars)}"
+            )
         agent = cls(
             env, phases, settings, seed=meta["seed"],
             movement=MovementSettings() if meta.get("movement") else None,
@@ -1174,10 +1231,6 @@ def _checked_bars(bars: Any, where: str) -> tuple[float, ...]:
     if not ok:
         raise ArtifactError(f"{where}: 'bars' must be finite positive numbers, got {bars!r}")
     return tuple(float(b) for b in bars)
-
-
-def _tuples(v: Any) -> Any:
-    return tuple(_tuples(a) for a in v) if isinstance(v, list) else v
 
 
 def _jsonable(obj: Any) -> Any:

@@ -172,6 +172,10 @@ def _real_array(name: str, value: Any) -> Array:
 #: Bounds of a model file's declared sizes (a file claiming more is refused unread).
 _MAX_DIM = 1000
 _MAX_RFS = 1_000_000
+#: Largest magnitude of a receptive field's statistic in a model file: a learned model's are
+#: many orders below (sums of weights and squares over its data), and a product of up to four
+#: of them, as the prediction and its Jacobian form, stays finite.
+_MAX_MAGNITUDE = 1e75
 
 
 def _check_metric(D: np.ndarray, where: str) -> None:
@@ -200,6 +204,21 @@ def _check_rfs(model: LWPR, d: int, K: int, where: str) -> None:
     for name in ("var_x", "sum_w", "n_data"):
         if np.any(vec[name] < 0):
             raise _artifact_error(f"{where}: {name} must be >= 0")
+    # the forgetting factors of a field's projections divide its statistics (a projection
+    # added later is initialised by the kernel)
+    active = np.arange(model.n_in)[None, :] < n_reg[:, None]
+    lam = vec["lambda"][active]
+    if np.any((lam <= 0) | (lam > 1)):
+        raise _artifact_error(
+            f"{where}: lambda (forgetting factors) of the projections must be in (0, 1]"
+        )
+    for table, fields in model._rf_tables()[:3]:  # the float tables, fields on axis 2
+        for i, name in enumerate(fields):
+            if np.any(np.abs(table[d, :K, i]) > _MAX_MAGNITUDE):
+                raise _artifact_error(
+                    f"{where}: {name} has values beyond ±{_MAX_MAGNITUDE:g} (products of "
+                    "up to four such stay finite in the kernels)"
+                )
     i_D = model._RF_MAT_FIELDS.index("D")
     _check_metric(model._rf_mat[d, :K, i_D], where)
 
