@@ -247,7 +247,7 @@ def test_agent_meta_is_checked(agent_dir, change, match):
 @pytest.mark.parametrize(
     "path, value, match",
     [  # from a fuzz of every agent.json leaf: these raised TypeError/OverflowError, or loaded
-        # and indexed past the residual's arrays (docs/robustness.md "Hostile input")
+        # and indexed past the residual's arrays (docs/untrusted_input.md)
         (("rows",), -1, r"'rows' must be a list"),
         (("rows",), [99], r"rows must be distinct ints in \[0, 7\]"),
         (("servo_rows",), None, r"'servo_rows' must be a list"),

@@ -4,8 +4,8 @@ child process (a crash is seen, not suffered).
 A case passes if loading raises a ``ValueError`` or if the loaded object works: an LWPR model
 predicts finite values and Jacobians and takes an update; an agent runs 30 control steps on
 the env with finite actions and its models predict finite values. A crash, a hang, another
-exception, or a non-finite number is a defect. Counts measured are in docs/robustness.md
-("Hostile input"). Slow (minutes): ``pytest -m slow tests/test_fuzz_files.py``.
+exception, or a non-finite number is a defect. The counts measured are in
+docs/untrusted_input.md. Slow (about 40 s): ``pytest -m slow -s tests/test_fuzz_files.py``.
 """
 
 from __future__ import annotations
