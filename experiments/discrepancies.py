@@ -3,7 +3,7 @@
 For each kind of discrepancy the paper names (and the mass change it measures), at three
 magnitudes, one phase is run three ways on the same plant: the nominal-model plan (the
 paper's starting point), the plan on the plant's own rigid-body model (the oracle, the
-ceiling), and iLQG-LD with the one recipe of :class:`agents.brachiation.learning.LearningSettings`
+ceiling), and iLQG-LD with the one recipe of :class:`agents.brachiation.recipe.LearningSettings`
 (same settings for every plant). Each row: the three grasp misses, iLQG-LD's episodes to
 ε_T and to the 2-mm goal, its env steps and its nMSE on the oracle's trajectory.
 
