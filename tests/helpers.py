@@ -25,6 +25,7 @@ __all__ = [
     "Pendulum",
     "GraspAtController",
     "session_processes",
+    "phase1_agent",
 ]
 
 #: Input scales of z = (x; u) of the brachiator for LWPR's ``norm_in`` (SPEC §10's per-input
@@ -244,3 +245,27 @@ def session_processes(sid: int) -> list[tuple[int, str]]:
         if len(parts) >= 2 and "Z" not in parts[1]:
             rows.append((int(parts[0]), parts[2] if len(parts) > 2 else ""))
     return rows
+
+
+def phase1_agent(n_knots: int = 5, model=None):
+    """An :class:`~agents.brachiation.learning.ILQGLDAgent` of the first brachiation on the
+    true env: a constant feedback law of ``n_knots`` (16-dim state, zero gains), optionally
+    with ``model`` as its LWPR residual (what the file tests save and corrupt)."""
+    import gymnasium as gym
+
+    import brachiation_env  # noqa: F401  (registers the ids)
+    from agents.brachiation.learning import ILQGLDAgent
+    from agents.control.feedback import FeedbackPlan
+    from brachiation_env.constants import ENV_ID
+
+    env = gym.make(ENV_ID)
+    agent = ILQGLDAgent(env, (1,))
+    if model is not None:
+        agent.models[1] = model
+    box = env.unwrapped.params.box
+    n = n_knots
+    agent.laws[1] = FeedbackPlan(
+        [np.zeros((n + 1, 16))], [np.zeros((n, 2)) + box.high / 2], [np.zeros((n, 2, 16))],
+        [0.01], box.low, box.high,
+    )  # fmt: skip
+    return agent

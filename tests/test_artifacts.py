@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import phase1_agent
 
 from agents.artifacts import ArtifactError, NpzReader, read_json_file
 from agents.learning.lwpr import LWPR
@@ -189,22 +190,7 @@ def test_read_json_file_errors(tmp_path):
 @pytest.fixture
 def agent_dir(tmp_path, model_file) -> Path:
     """An agent folder: a phase-1 LWPR model and a feedback law (16-dim state, zero gains)."""
-    import gymnasium as gym
-
-    import brachiation_env  # noqa: F401
-    from agents.brachiation.learning import ILQGLDAgent
-    from agents.control.feedback import FeedbackPlan
-    from brachiation_env.constants import ENV_ID
-
-    env = gym.make(ENV_ID)
-    agent = ILQGLDAgent(env, (1,))
-    agent.models[1] = LWPR.load(model_file)
-    box = env.unwrapped.params.box
-    n = 5
-    agent.laws[1] = FeedbackPlan(
-        [np.zeros((n + 1, 16))], [np.zeros((n, 2)) + box.high / 2], [np.zeros((n, 2, 16))],
-        [0.01], box.low, box.high,
-    )  # fmt: skip
+    agent = phase1_agent(5, LWPR.load(model_file))
     agent.save(tmp_path / "agent")
     return tmp_path / "agent"
 

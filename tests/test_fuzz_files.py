@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import phase1_agent
 
 from agents.learning.lwpr import LWPR
 
@@ -154,21 +155,7 @@ def test_every_member_of_an_lwpr_file_corrupted(tmp_path):
 
 
 def test_every_leaf_of_an_agent_file_corrupted(tmp_path):
-    import gymnasium as gym
-
-    import brachiation_env  # noqa: F401
-    from agents.brachiation.learning import ILQGLDAgent, LearningSettings
-    from agents.control.feedback import FeedbackPlan
-    from brachiation_env.constants import ENV_ID
-
-    env = gym.make(ENV_ID)
-    agent = ILQGLDAgent(env, (1,), LearningSettings())
-    box = env.unwrapped.params.box
-    n = 20
-    agent.laws[1] = FeedbackPlan(
-        [np.zeros((n + 1, 16))], [np.zeros((n, 2)) + box.high / 2], [np.zeros((n, 2, 16))],
-        [0.01], box.low, box.high,
-    )  # fmt: skip
+    agent = phase1_agent(20)
     agent.save(tmp_path / "agent")
     meta = json.loads((tmp_path / "agent" / "agent.json").read_text())
 
