@@ -42,6 +42,10 @@ VECTOR_INFO_MODES = ("lean", "full")
 LEAN_INFO_KEYS = ("phase", "distance_to_bar", "terminal_cost", "is_success", "grasp_distance")
 #: Gymnasium 1.x autoreset modes, by their values.
 AUTORESET_MODES = tuple(m.value for m in AutoresetMode)
+#: Most sub-envs of one vector env: each builds a full env (measured: 10,000 in 3 s and
+#: ~100 MB), so 10**9 would never finish; the batched step pays off from a few dozen
+#: (docs/vector_env.md).
+MAX_NUM_ENVS = 100_000
 _GRASP_WORDS = ("none", "missed", "success", "success")
 
 
@@ -77,8 +81,8 @@ class BrachiationVectorEnv(VectorEnv):
     ) -> None:
         if isinstance(num_envs, (bool, np.bool_)) or not isinstance(num_envs, (int, np.integer)):
             raise TypeError(f"num_envs must be an int >= 1, got {num_envs!r}")
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs!r}")
+        if not 1 <= num_envs <= MAX_NUM_ENVS:
+            raise ValueError(f"num_envs must be in [1, {MAX_NUM_ENVS}], got {num_envs!r}")
         if info not in VECTOR_INFO_MODES:
             raise ValueError(f"info must be one of {VECTOR_INFO_MODES}, got {info!r}")
         if isinstance(autoreset_mode, str):

@@ -261,6 +261,8 @@ def test_bad_input_is_refused_and_changes_nothing():
     assert np.array_equal(vec.unwrapped._state, state)
     with pytest.raises(ValueError, match="num_envs"):
         BrachiationVectorEnv(0)
+    with pytest.raises(ValueError, match=r"num_envs must be in \[1, 100000\], got 1000000000"):
+        BrachiationVectorEnv(10**9)  # refused at once (it never finished building before)
     with pytest.raises(TypeError, match="num_envs"):
         BrachiationVectorEnv(2.0)
     with pytest.raises(ValueError, match="info must be one of"):
