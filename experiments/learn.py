@@ -174,6 +174,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="initial weight ρ of the trust region between episodes (0: off; default: the "
         "recipe's, LearningSettings.loop.trust_weight)",
     )
+    parser.add_argument(
+        "--cold-restarts", action="store_true",
+        help="also re-plan every iLQG-LD episode from the cold guesses and keep the cheaper "
+        "plan (LearningSettings.cold_restarts; about twice the planning time; docs/plant.md)",
+    )  # fmt: skip
 
 
 def from_args(args: argparse.Namespace) -> LearnConfig:
@@ -191,6 +196,8 @@ def from_args(args: argparse.Namespace) -> LearnConfig:
                 f"--trust-weight must be a finite number >= 0, got {args.trust_weight}"
             )
         s = dataclasses.replace(s, loop=dataclasses.replace(s.loop, trust_weight=args.trust_weight))
+    if getattr(args, "cold_restarts", False):
+        s = dataclasses.replace(s, cold_restarts=True)
     plant = "true" if args.plant is None else args.plant
     if args.mass_change is not None and args.plant is not None:
         raise ValueError("give either --mass-change or --plant, not both")

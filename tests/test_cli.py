@@ -74,6 +74,22 @@ def test_plan_defaults_are_unchanged():
     assert (args.env, args.seconds, args.no_gif, args.out) == (ENV_ID, 3.0, False, "runs/demo")
 
 
+def test_learn_options_set_the_recipe():
+    """--recipe, --max-episodes, --trust-weight and --cold-restarts change only their knobs."""
+    from agents.brachiation.learning import LearningSettings, lean_settings
+    from experiments import learn
+
+    argv = ["learn", "--recipe", "lean", "--max-episodes", "3", "--trust-weight", "0"]
+    cfg = learn.from_args(dict_args(build_parser().parse_args([*argv, "--cold-restarts"]), seed=0))
+    s = cfg.settings
+    assert (s.cold_restarts, s.loop.n_pretrain, s.loop.max_episodes) == (True, 0, 3)
+    assert s.loop.trust_weight == 0.0
+    default = learn.from_args(dict_args(build_parser().parse_args(["learn"]), seed=0)).settings
+    assert default == LearningSettings() and not default.cold_restarts
+    lean = learn.from_args(dict_args(build_parser().parse_args(argv[:3]), seed=0)).settings
+    assert lean == lean_settings()
+
+
 def dict_args(args, **changes):
     return types.SimpleNamespace(**{**vars(args), **changes})
 
