@@ -700,6 +700,23 @@ def _progress_callback(total: int):
     return Progress()
 
 
+def _learn(model: Any, steps: int, callbacks: list[Any], fresh: bool) -> None:
+    """``model.learn`` with ``callbacks``, closing a progress bar on an interrupt too.
+
+    So the bar ends before the CLI's one line instead of being redrawn after it.
+    """
+    from stable_baselines3.common.callbacks import CallbackList
+
+    try:
+        model.learn(
+            total_timesteps=steps, callback=CallbackList(callbacks), reset_num_timesteps=fresh
+        )
+    finally:
+        for c in callbacks:
+            if getattr(c, "bar", None) is not None:
+                c.bar.close()
+
+
 def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
     """Train, evaluate and save one agent into the folder ``out`` (see the module docstring).
 
@@ -711,7 +728,6 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
         The run's measurements; ``result.to_dict()`` is the ``results.json`` record.
     """
     import torch
-    from stable_baselines3.common.callbacks import CallbackList
     from stable_baselines3.common.logger import configure
     from stable_baselines3.common.vec_env import VecNormalize
 
@@ -808,12 +824,7 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
         if ckpt is not None:
             freq = config.checkpoint_freq or max(1, timesteps // 10)
             callbacks.append(_checkpoint_callback(ckpt, freq, identity, cb, out))
-        done = int(model.num_timesteps)
-        model.learn(
-            total_timesteps=max(0, timesteps - done),
-            callback=CallbackList(callbacks),
-            reset_num_timesteps=resume is None,
-        )
+        _learn(model, max(0, timesteps - int(model.num_timesteps)), callbacks, resume is None)
         wall = time.perf_counter() - cb._t0
         final = _evaluate_now(model, venv, eval_env, config.n_eval_episodes)
         cb.add_point(final)
