@@ -107,3 +107,43 @@ def test_the_command_resumes_from_out_partial_and_removes_it(tmp_path, monkeypat
     assert cli_main(argv) == 0
     res = read_json(out / "results.json")
     assert res["resumed_at"] == seen and res["timesteps"] == 384 and not partial.exists()
+
+
+def test_a_diverging_learner_is_a_result_not_a_crash(tmp_path, monkeypatch):
+    """SAC's log-std turned NaN on one seed of the first brachiation at ~2e5 steps (torch's
+    Normal then raised in SB3's training step). Here the weights are poisoned at the first
+    training step from the 300th env step on (the config trains every 8 steps): the run ends there, records where, keeps the curve up to its last evaluation
+    (which becomes the final one) and saves no agent; an error with finite weights still
+    propagates."""
+    import torch
+    from stable_baselines3 import SAC
+
+    real = SAC.train
+
+    def poisoned(self, *args, **kwargs):
+        if self.num_timesteps >= 300:
+            with torch.no_grad():
+                next(self.actor.parameters()).fill_(float("nan"))
+            raise ValueError("Expected parameter scale ... but found invalid values")
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(SAC, "train", poisoned)
+    cfg = BaselineConfig(algo="sac", timesteps=640, eval_freq=128, overrides=TINY["sac"])
+    res = train(cfg, tmp_path / "run")
+    rec = res.to_dict()
+    at = rec["diverged"]["at_step"]
+    assert at == res.timesteps and 300 <= at < 300 + 8  # the first training step from 300 on
+    assert rec["diverged"]["last_evaluation_at_step"] == 256 == res.curve[-1].env_steps
+    assert rec["diverged"]["error"].startswith("Expected parameter scale")
+    assert [p.env_steps for p in res.curve] == [0, 128, 256]
+    assert res.final.J == res.curve[-1].J and res.final.per_episode == []
+    assert not (tmp_path / "run" / "agent").exists()
+
+    def failing(self, *args, **kwargs):  # a bug, not a divergence: the weights are finite
+        raise ValueError("something else")
+
+    monkeypatch.setattr(SAC, "train", failing)
+    with pytest.raises(ValueError, match="something else"):
+        train(replace(cfg, timesteps=200), tmp_path / "run2")
+    monkeypatch.undo()
+    assert train(replace(cfg, timesteps=128), tmp_path / "ok").to_dict()["diverged"] is None

@@ -502,6 +502,9 @@ class BaselineResult:
     pretraining: dict[str, Any] | None
     versions: dict[str, str]
     resumed_at: list[int] = field(default_factory=list)  # env steps of each resumed sitting
+    #: ``None``, or where the learner's weights became non-finite (``at_step``, ``error``,
+    #: ``last_evaluation_at_step``): training ended there, ``final`` is the last evaluation.
+    diverged: dict[str, Any] | None = None
 
     @property
     def method(self) -> str:
@@ -545,6 +548,7 @@ class BaselineResult:
             "pretraining": self.pretraining,
             "versions": self.versions,
             "resumed_at": list(self.resumed_at),
+            "diverged": self.diverged,
         }
 
 
@@ -700,10 +704,13 @@ def _progress_callback(total: int):
     return Progress()
 
 
-def _learn(model: Any, steps: int, callbacks: list[Any], fresh: bool) -> None:
-    """``model.learn`` with ``callbacks``, closing a progress bar on an interrupt too.
+def _learn(model: Any, steps: int, callbacks: list[Any], fresh: bool) -> dict[str, Any] | None:
+    """``model.learn`` with ``callbacks``; ``None``, or the divergence that ended it.
 
-    So the bar ends before the CLI's one line instead of being redrawn after it.
+    A learner whose weights became non-finite (SAC's log-std turned NaN on one seed of the
+    first brachiation: docs/baselines.md) raises inside SB3; that is a result of the run, not
+    a fault: ``{"at_step": env steps, "error": the message's first line}``. Any other error
+    propagates. A progress bar is closed on an interrupt too, before the CLI's one line.
     """
     from stable_baselines3.common.callbacks import CallbackList
 
@@ -711,10 +718,26 @@ def _learn(model: Any, steps: int, callbacks: list[Any], fresh: bool) -> None:
         model.learn(
             total_timesteps=steps, callback=CallbackList(callbacks), reset_num_timesteps=fresh
         )
+    except (ValueError, RuntimeError) as e:
+        if _weights_finite(model):
+            raise
+        return {"at_step": int(model.num_timesteps), "error": str(e).splitlines()[0][:300]}
     finally:
         for c in callbacks:
             if getattr(c, "bar", None) is not None:
                 c.bar.close()
+    return None
+
+
+def _weights_finite(model: Any) -> bool:
+    """Whether every parameter of the model's policy (and SAC's entropy coefficient) is finite."""
+    import torch
+
+    tensors = list(model.policy.parameters())
+    log_ent = getattr(model, "log_ent_coef", None)
+    if isinstance(log_ent, torch.Tensor):
+        tensors.append(log_ent)
+    return all(bool(torch.isfinite(t).all()) for t in tensors)
 
 
 def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
@@ -824,19 +847,18 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
         if ckpt is not None:
             freq = config.checkpoint_freq or max(1, timesteps // 10)
             callbacks.append(_checkpoint_callback(ckpt, freq, identity, cb, out))
-        _learn(model, max(0, timesteps - int(model.num_timesteps)), callbacks, resume is None)
+        diverged = _learn(
+            model, max(0, timesteps - int(model.num_timesteps)), callbacks, resume is None
+        )
         wall = time.perf_counter() - cb._t0
+        if diverged is not None:  # the last evaluation stands; no agent to save
+            venv.close()
+            eval_env.close()
+            return _diverged_result(config, hp, spec, model, cb, wall, pretraining, diverged)
         final = _evaluate_now(model, venv, eval_env, config.n_eval_episodes)
         cb.add_point(final)
 
-        agent_dir = out / "agent"
-        agent_dir.mkdir(exist_ok=True)
-        model.save(str(agent_dir / "model.zip"))
-        if spec.normalize is not None:
-            venv.save(str(agent_dir / "vecnormalize.pkl"))  # SB3's pickle, for SB3 users
-            save_normalization(venv, agent_dir / "vecnormalize.npz")  # what load_agent reads
-        meta = {**spec.to_dict(), "hyperparams": _jsonable_hp(hp)}
-        (agent_dir / "agent.json").write_text(json.dumps(meta, indent=2))
+        _save_agent(out / "agent", model, venv, spec, hp)
         venv.close()
         eval_env.close()
     finally:
@@ -857,6 +879,49 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
         versions=package_versions(),
         resumed_at=cb.resumed_at,
     )
+
+
+def _save_agent(
+    agent_dir: Path, model: Any, venv: Any, spec: AgentSpec, hp: dict[str, Any]
+) -> None:
+    """Write the agent folder that :func:`load_agent` rebuilds the agent from.
+
+    SB3's ``model.zip``, the normalisation (the ``.npz`` read back, SB3's ``.pkl`` for SB3
+    users) and ``agent.json``.
+    """
+    agent_dir.mkdir(exist_ok=True)
+    model.save(str(agent_dir / "model.zip"))
+    if spec.normalize is not None:
+        venv.save(str(agent_dir / "vecnormalize.pkl"))  # SB3's pickle, for SB3 users
+        save_normalization(venv, agent_dir / "vecnormalize.npz")  # what load_agent reads
+    meta = {**spec.to_dict(), "hyperparams": _jsonable_hp(hp)}
+    (agent_dir / "agent.json").write_text(json.dumps(meta, indent=2))
+
+
+def _diverged_result(
+    config: BaselineConfig, hp: dict[str, Any], spec: AgentSpec, model: Any, cb: Any,
+    wall: float, pretraining: dict[str, Any] | None, diverged: dict[str, Any],
+) -> BaselineResult:  # fmt: skip
+    """The record of a run whose learner diverged.
+
+    Its curve up to then, the last evaluation as its final one (``per_episode`` empty: not
+    run again), and ``diverged`` set.
+    """
+    last = cb.curve[-1]
+    final = Evaluation(
+        episodes=config.n_eval_episodes, success_rate=last.success_rate,
+        final_distance_m=last.final_distance_m, min_distance_m=last.min_distance_m, J=last.J,
+        env_steps=0, per_episode=[],
+    )  # fmt: skip
+    return BaselineResult(
+        config=config, hyperparams=dict(hp), agent=spec, timesteps=int(model.num_timesteps),
+        curve=cb.curve, final=final, train_episodes=cb.episodes,
+        first_success=cb.first_success,
+        best_train_distance_m=cb.best_distance if math.isfinite(cb.best_distance) else None,
+        eval_env_steps=cb.eval_steps, wall_time_s=wall, pretraining=pretraining,
+        versions=package_versions(), resumed_at=cb.resumed_at,
+        diverged={**diverged, "last_evaluation_at_step": int(last.env_steps)},
+    )  # fmt: skip
 
 
 def _jsonable_hp(hp: dict[str, Any]) -> dict[str, Any]:
