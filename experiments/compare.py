@@ -181,7 +181,7 @@ def baseline_rows(records: list[dict]) -> list[dict[str, Any]]:
     for r in records:  # seeds of one method, task and budget form a row
         if r["agent"]["model"] != "true":
             continue
-        groups.setdefault((r["method"], r["task"], int(r["timesteps"])), []).append(r)
+        groups.setdefault((r["method"], r["task"], _budget(r)), []).append(r)
     budgets = Counter((method, task) for method, task, _ in groups)
     rows = []
     for (method, task, timesteps), rs in sorted(groups.items()):
@@ -216,6 +216,8 @@ def baseline_rows(records: list[dict]) -> list[dict[str, Any]]:
                 "steps_to_first_success": censored_median(first_steps),
                 "wall_time_s": _mean_std([r["wall_time_s"] for r in rs]),
                 "curves": [r["curve"] for r in rs],
+                # env steps where a seed's learner diverged (its run ended there), else None
+                "diverged_at": [(r.get("diverged") or {}).get("at_step") for r in rs],
                 "thresholds": {
                     name: _rl_threshold([r["curve"] for r in rs], thr)
                     for name, thr in THRESHOLDS.items()
@@ -223,6 +225,18 @@ def baseline_rows(records: list[dict]) -> list[dict[str, Any]]:
             }
         )
     return rows
+
+
+def _budget(r: dict[str, Any]) -> int:
+    """A baseline record's budget: the env steps it trained.
+
+    For a run whose learner diverged (``diverged``), the steps it was given, so its seed
+    pools with the others.
+    """
+    if not r.get("diverged"):
+        return int(r["timesteps"])
+    given = r["config"].get("timesteps") or r["hyperparams"].get("n_timesteps")
+    return int(float(given)) if given is not None else int(r["timesteps"])
 
 
 def _grasp_miss(p: dict[str, Any]) -> float:
@@ -553,7 +567,14 @@ def markdown_table(rows: list[dict[str, Any]], eff: dict[str, Any]) -> str:
             f"{_fmt_ms(r['wall_time_s'], 1.0, 0)} |"
         )
     text = head + "\n".join(lines) + "\n"
-    notes = []
+    notes = [
+        f"- {r['method']} ({r['task']}): seed {seed} diverged at {at:,} steps (non-finite "
+        "weights; its run ends there, its last evaluation is its final one)"
+        for r in rows
+        if r["kind"] == "rl"
+        for seed, at in zip(r["seeds"], r.get("diverged_at") or [], strict=False)
+        if at is not None
+    ]
     for task, e in eff.items():
         if e["ilqgld_steps"] is None:
             notes.append(

@@ -152,3 +152,30 @@ def test_one_method_at_two_budgets_gets_one_row_and_label_each():
     assert eff["PPO @ 300,000 steps"]["goal"]["first"] is None  # never within 2 mm
     single = compare.baseline_rows([rec(0, 300_000, 0.03)])
     assert [r["method"] for r in single] == ["PPO"]  # one budget: the plain label
+
+
+def test_a_diverged_seed_pools_with_its_budget_and_is_noted():
+    """SAC seed 2 of the first brachiation diverged at 500,064 of its 1e6 steps: it stays a
+    seed of "SAC" (the budget it was given), not a row "SAC @ 500,064 steps", and the table
+    says where it ended."""
+
+    def rec(seed, steps, diverged=None):
+        curve = [{"env_steps": s, "success_rate": 0.0, "final_distance_m": 0.05, "J": 9.0}
+                 for s in (0, steps)]  # fmt: skip
+        return {
+            "method": "SAC", "task": "brachiation1", "timesteps": steps,
+            "agent": {"model": "true"}, "config": {"seed": seed, "timesteps": 1_000_000},
+            "hyperparams": {}, "true_plant_steps": steps, "first_success": None,
+            "pretraining": None, "best_train_distance_m": None, "wall_time_s": 1.0,
+            "curve": curve, "diverged": diverged,
+            "final": {"success_rate": 0.0, "final_distance_m": 0.05, "min_distance_m": 0.05, "J": 9.0},
+        }  # fmt: skip
+
+    rows = compare.baseline_rows(
+        [rec(0, 1_000_000), rec(1, 1_000_000), rec(2, 500_064, {"at_step": 500_064})]
+    )
+    assert [(r["method"], r["seeds"], r["diverged_at"]) for r in rows] == [
+        ("SAC", [0, 1, 2], [None, None, 500_064])
+    ]
+    text = compare.markdown_table(rows, {})
+    assert "- SAC (brachiation1): seed 2 diverged at 500,064 steps" in text
