@@ -671,7 +671,9 @@ def _fmt_eff(e: dict[str, Any], k: str, budget: int) -> str:
     ratio = e.get(f"ratio_{k}")
     if ratio is None:
         return head
-    return f"{head} ({'> ' if e.get(f'bound_{k}') == 'lower' else ''}{ratio:.3g}×)"
+    # three significant digits, as integers with separators from 1,000 on (2,270×, not 2.27e+03×)
+    text = f"{float(f'{ratio:.3g}'):,.0f}" if ratio >= 1000 else f"{ratio:.3g}"
+    return f"{head} ({'> ' if e.get(f'bound_{k}') == 'lower' else ''}{text}×)"
 
 
 def efficiency_table(eff: dict[str, Any]) -> str:

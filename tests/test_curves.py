@@ -116,7 +116,7 @@ def test_sample_efficiency_ratios_and_bounds():
         and ppo["goal"]["bound_first"] == "lower"
     )
     text = compare.efficiency_table(compare.sample_efficiency(rows))
-    assert "> 10,000,000 (> 5.88e+03×)" in text and "400,000 (364×)" in text
+    assert "> 10,000,000 (> 5,880×)" in text and "400,000 (364×)" in text
     assert np.isfinite(ppo["eps_T"]["ratio_stable"])
     # a second recipe with fewer steps becomes the reference (both at their best)
     lean = {**learn[0], "method": "iLQG-LD (lean: no pre-training)",
