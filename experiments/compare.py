@@ -228,14 +228,16 @@ def baseline_rows(records: list[dict]) -> list[dict[str, Any]]:
 
 
 def _budget(r: dict[str, Any]) -> int:
-    """A baseline record's budget: the env steps it trained.
+    """A baseline record's budget: the env steps it was given, not those it trained.
 
-    For a run whose learner diverged (``diverged``), the steps it was given, so its seed
-    pools with the others.
+    ``--timesteps``, else the YAML's ``n_timesteps``, else the steps trained. Not the steps
+    trained first: TD3 trains per episode and SB3 rounds up to whole rollouts, so
+    seeds of one budget end a few steps apart (1,000,156 and 1,000,248), and a run whose
+    learner diverged (``diverged``) ends early; each still pools with its budget's seeds.
     """
-    if not r.get("diverged"):
-        return int(r["timesteps"])
-    given = r["config"].get("timesteps") or r["hyperparams"].get("n_timesteps")
+    given = (r.get("config") or {}).get("timesteps") or (r.get("hyperparams") or {}).get(
+        "n_timesteps"
+    )
     return int(float(given)) if given is not None else int(r["timesteps"])
 
 

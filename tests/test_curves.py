@@ -155,9 +155,9 @@ def test_one_method_at_two_budgets_gets_one_row_and_label_each():
 
 
 def test_a_diverged_seed_pools_with_its_budget_and_is_noted():
-    """SAC seed 2 of the first brachiation diverged at 500,064 of its 1e6 steps: it stays a
-    seed of "SAC" (the budget it was given), not a row "SAC @ 500,064 steps", and the table
-    says where it ended."""
+    """SAC seed 2 of the first brachiation diverged at 500,064 of its 1e6 steps, and a seed
+    trained per episode ends at 1,000,248: both stay seeds of "SAC" (the budget they were
+    given), not rows "SAC @ 500,064 steps", and the table says where the diverged one ended."""
 
     def rec(seed, steps, diverged=None):
         curve = [{"env_steps": s, "success_rate": 0.0, "final_distance_m": 0.05, "J": 9.0}
@@ -171,8 +171,8 @@ def test_a_diverged_seed_pools_with_its_budget_and_is_noted():
             "final": {"success_rate": 0.0, "final_distance_m": 0.05, "min_distance_m": 0.05, "J": 9.0},
         }  # fmt: skip
 
-    rows = compare.baseline_rows(
-        [rec(0, 1_000_000), rec(1, 1_000_000), rec(2, 500_064, {"at_step": 500_064})]
+    rows = compare.baseline_rows(  # seed 1 trained per episode and ended a few steps late
+        [rec(0, 1_000_000), rec(1, 1_000_248), rec(2, 500_064, {"at_step": 500_064})]
     )
     assert [(r["method"], r["seeds"], r["diverged_at"]) for r in rows] == [
         ("SAC", [0, 1, 2], [None, None, 500_064])
