@@ -166,7 +166,7 @@ MISTAKES = [
     (["baseline", "--n-eval-episodes", "100000"], "n_eval_episodes must be an int in [1, 1000]"),
     (
         ["baseline", "--hyperparams", "learning_rate=-1"],
-        "hyperparameter learning_rate must be a number > 0, got -1",
+        "hyperparameter learning_rate must be a number > 0 (or lin_<number>), got -1",
     ),
     (
         ["baseline", "--hyperparams", "batch_size=0"],

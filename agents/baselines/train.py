@@ -25,7 +25,7 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from importlib import metadata, resources
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -245,72 +245,92 @@ def load_hyperparams(
     return copy.deepcopy(data[key])
 
 
-#: Ranges of the numeric SB3 arguments a wrong value would let run wrongly or fail only in
-#: training: ``key: (integer, low, high, low open, accepted words)``; a ``lin_<x>`` schedule
-#: (learning_rate, clip_range) is checked on its initial value.
-_RANGES: dict[str, tuple[bool, float, float, bool, tuple[str, ...]]] = {
-    "learning_rate": (False, 0.0, math.inf, True, ()),
-    "clip_range": (False, 0.0, math.inf, True, ()),
-    "batch_size": (True, 1, math.inf, False, ()),
-    "n_steps": (True, 1, math.inf, False, ()),
-    "n_epochs": (True, 1, math.inf, False, ()),
-    "gamma": (False, 0.0, 1.0, False, ()),
-    "gae_lambda": (False, 0.0, 1.0, False, ()),
-    "tau": (False, 0.0, 1.0, True, ()),
-    "buffer_size": (True, 1, math.inf, False, ()),
-    "learning_starts": (True, 0, math.inf, False, ()),
-    "gradient_steps": (True, -1, math.inf, False, ()),  # -1: as many as env steps
-    "policy_delay": (True, 1, math.inf, False, ()),
-    "target_policy_noise": (False, 0.0, math.inf, False, ()),
-    "target_noise_clip": (False, 0.0, math.inf, False, ()),
-    "ent_coef": (False, 0.0, math.inf, False, ("auto",)),  # also "auto_<x>"
-    "vf_coef": (False, 0.0, math.inf, False, ()),
-    "max_grad_norm": (False, 0.0, math.inf, True, ()),
-    "target_update_interval": (True, 1, math.inf, False, ()),
-    "top_quantiles_to_drop_per_net": (True, 0, math.inf, False, ()),
+class _Range(NamedTuple):
+    """What a numeric hyperparameter accepts.
+
+    A number (an int if ``integer``) in ``[low, high]`` (``(low, high]`` if ``low_open``), or
+    one of ``words`` (also ``<word>_<x>``). ``text``: ``"lin"`` also takes the zoo's
+    ``lin_<x>`` schedule (checked on ``x``), ``"number"`` numeric text (the zoo keys this
+    module parses with ``float``).
+    """
+
+    integer: bool
+    low: float
+    high: float = math.inf
+    low_open: bool = False
+    words: tuple[str, ...] = ()
+    text: str = ""
+
+
+#: Ranges of the numeric zoo keys and SB3 arguments whose wrong values would run wrongly or
+#: fail only in training.
+_RANGES: dict[str, _Range] = {
+    "n_timesteps": _Range(False, 1, MAX_TIMESTEPS, text="number"),
+    "n_envs": _Range(True, 1, MAX_TIMESTEPS, text="number"),
+    "eval_freq": _Range(True, 1, MAX_TIMESTEPS, text="number"),
+    "noise_std": _Range(False, 0.0),
+    "learning_rate": _Range(False, 0.0, low_open=True, text="lin"),
+    "clip_range": _Range(False, 0.0, low_open=True, text="lin"),
+    "batch_size": _Range(True, 1),
+    "n_steps": _Range(True, 1),
+    "n_epochs": _Range(True, 1),
+    "gamma": _Range(False, 0.0, 1.0),
+    "gae_lambda": _Range(False, 0.0, 1.0),
+    "tau": _Range(False, 0.0, 1.0, low_open=True),
+    "buffer_size": _Range(True, 1),
+    "learning_starts": _Range(True, 0),
+    "gradient_steps": _Range(True, -1),  # -1: as many as env steps (0 refused below)
+    "policy_delay": _Range(True, 1),
+    "target_policy_noise": _Range(False, 0.0),
+    "target_noise_clip": _Range(False, 0.0),
+    "ent_coef": _Range(False, 0.0, words=("auto",)),  # also "auto_<x>"
+    "vf_coef": _Range(False, 0.0),
+    "max_grad_norm": _Range(False, 0.0, low_open=True),
+    "target_update_interval": _Range(True, 1),
+    "top_quantiles_to_drop_per_net": _Range(True, 0),
 }
 
 
-def _check_range(
-    key: str, v: Any, integer: bool, low: float, high: float, low_open: bool,
-    words: tuple[str, ...],
-) -> None:  # fmt: skip
-    """``ValueError`` unless ``v`` is a number in the range (or an accepted word/schedule)."""
+def _check_range(key: str, v: Any, r: _Range) -> None:
+    """``ValueError`` unless ``v`` is what ``r`` accepts for the hyperparameter ``key``."""
     raw = v
     if isinstance(v, str):
-        if any(v == w or v.startswith(f"{w}_") for w in words):
+        if any(v == w or v.startswith(f"{w}_") for w in r.words):
             return
-        if v.startswith("lin_"):
-            try:
-                v = float(v[4:])
-            except ValueError:
-                pass
+        text = (
+            v[4:] if r.text == "lin" and v.startswith("lin_") else v if r.text == "number" else None
+        )
+        try:
+            v = float(text) if text is not None else v
+        except ValueError:
+            pass
     number = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
     ok = (
         number
-        and (v > low if low_open else v >= low)
-        and v <= high
-        and (not integer or v == int(v))
+        and (v > r.low if r.low_open else v >= r.low)
+        and v <= r.high
+        and (not r.integer or v == int(v))
         and not (key == "gradient_steps" and v == 0)
     )
     if not ok:
-        kind = "an int" if integer else "a number"
+        kind = "an int" if r.integer else "a number"
         if key == "gradient_steps":
             span = ">= 1, or -1"
-        elif high < math.inf:
-            span = f"in {'(' if low_open else '['}{low:g}, {high:g}]"
+        elif r.high < math.inf:
+            span = f"in {'(' if r.low_open else '['}{r.low:g}, {r.high:g}]"
         else:
-            span = f"{'>' if low_open else '>='} {low:g}"
-        extra = f" (or {', '.join(map(repr, words))})" if words else ""
+            span = f"{'>' if r.low_open else '>='} {r.low:g}"
+        options = [repr(w) for w in r.words] + (["lin_<number>"] if r.text == "lin" else [])
+        extra = f" (or {', '.join(options)})" if options else ""
         raise ValueError(f"hyperparameter {key} must be {kind} {span}{extra}, got {raw!r}")
 
 
 def check_hyperparams(algo: str, hp: dict[str, Any]) -> None:
     """Refuse a zoo entry SB3 would reject only after the work started.
 
-    The zoo keys (``n_timesteps`` a number >= 1, ``n_envs`` an int >= 1, ``normalize`` a bool
-    or mapping, ``env_wrapper`` known wrappers, ``eval_freq`` an int >= 1), TD3's noise keys,
-    the schedules, and every other key against the algorithm's signature.
+    The numeric zoo keys and SB3 arguments against their ranges (:data:`_RANGES`, schedules
+    included), ``normalize`` a bool or mapping, ``env_wrapper`` known wrappers, TD3's noise
+    type, and every other key against the algorithm's signature.
 
     Raises:
         ValueError: Naming the key, its value and what is allowed.
@@ -319,52 +339,15 @@ def check_hyperparams(algo: str, hp: dict[str, Any]) -> None:
 
     from .evaluate import algo_class
 
-    def positive(key: str, integer: bool) -> None:
-        v = hp.get(key)
-        if v is None:
-            return
-        try:
-            num = float(v)
-        except (TypeError, ValueError):
-            num = math.nan
-        if (
-            isinstance(v, bool)
-            or not math.isfinite(num)
-            or not 1 <= num <= MAX_TIMESTEPS
-            or (integer and num != int(num))
-        ):
-            kind = "an int" if integer else "a number"
-            raise ValueError(
-                f"hyperparameter {key} must be {kind} in [1, {MAX_TIMESTEPS:.0e}], got {v!r}"
-            )
-
-    positive("n_timesteps", False)
-    positive("n_envs", True)
-    positive("eval_freq", True)
     _normalize_kwargs(hp.get("normalize"))
     wrapper_names(hp.get("env_wrapper") or [])
     if hp.get("noise_type") not in (None, "normal", "ornstein-uhlenbeck"):
         raise ValueError(
             f"noise_type must be 'normal' or 'ornstein-uhlenbeck', got {hp['noise_type']!r}"
         )
-    if "noise_std" in hp:
-        v = hp["noise_std"]
-        if (
-            isinstance(v, bool)
-            or not isinstance(v, (int, float))
-            or not (math.isfinite(v) and v >= 0)
-        ):
-            raise ValueError(f"noise_std must be a finite number >= 0, got {v!r}")
-    for key in ("learning_rate", "clip_range"):
-        v = hp.get(key)
-        if isinstance(v, str):
-            try:
-                _schedule(v)(1.0)
-            except (ValueError, AttributeError):
-                raise ValueError(f"{key} must be a number or lin_<number>, got {v!r}") from None
-    for key, (integer, low, high, low_open, words) in _RANGES.items():
+    for key, r in _RANGES.items():
         if key in hp:
-            _check_range(key, hp[key], integer, low, high, low_open, words)
+            _check_range(key, hp[key], r)
     allowed = set(inspect.signature(algo_class(algo).__init__).parameters) - {"self", "env"}
     unknown = sorted(set(hp) - set(_ZOO_KEYS) - {"noise_type", "noise_std"} - allowed)
     if unknown:
@@ -851,14 +834,13 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
             model, max(0, timesteps - int(model.num_timesteps)), callbacks, resume is None
         )
         wall = time.perf_counter() - cb._t0
-        if diverged is not None:  # the last evaluation stands; no agent to save
-            venv.close()
-            eval_env.close()
-            return _diverged_result(config, hp, spec, model, cb, wall, pretraining, diverged)
-        final = _evaluate_now(model, venv, eval_env, config.n_eval_episodes)
-        cb.add_point(final)
-
-        _save_agent(out / "agent", model, venv, spec, hp)
+        if diverged is None:
+            final = _evaluate_now(model, venv, eval_env, config.n_eval_episodes)
+            cb.add_point(final)
+            _save_agent(out / "agent", model, venv, spec, hp)
+        else:  # the last evaluation stands; no agent to save
+            final = _last_evaluation(cb.curve[-1], config.n_eval_episodes)
+            diverged["last_evaluation_at_step"] = int(cb.curve[-1].env_steps)
         venv.close()
         eval_env.close()
     finally:
@@ -878,6 +860,7 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
         pretraining=pretraining,
         versions=package_versions(),
         resumed_at=cb.resumed_at,
+        diverged=diverged,
     )
 
 
@@ -898,29 +881,15 @@ def _save_agent(
     (agent_dir / "agent.json").write_text(json.dumps(meta, indent=2))
 
 
-def _diverged_result(
-    config: BaselineConfig, hp: dict[str, Any], spec: AgentSpec, model: Any, cb: Any,
-    wall: float, pretraining: dict[str, Any] | None, diverged: dict[str, Any],
-) -> BaselineResult:  # fmt: skip
-    """The record of a run whose learner diverged.
+def _last_evaluation(point: CurvePoint, episodes: int) -> Evaluation:
+    """The curve's last evaluation as the final one of a run whose learner diverged.
 
-    Its curve up to then, the last evaluation as its final one (``per_episode`` empty: not
-    run again), and ``diverged`` set.
+    ``per_episode`` is empty: the episodes are not run again.
     """
-    last = cb.curve[-1]
-    final = Evaluation(
-        episodes=config.n_eval_episodes, success_rate=last.success_rate,
-        final_distance_m=last.final_distance_m, min_distance_m=last.min_distance_m, J=last.J,
-        env_steps=0, per_episode=[],
-    )  # fmt: skip
-    return BaselineResult(
-        config=config, hyperparams=dict(hp), agent=spec, timesteps=int(model.num_timesteps),
-        curve=cb.curve, final=final, train_episodes=cb.episodes,
-        first_success=cb.first_success,
-        best_train_distance_m=cb.best_distance if math.isfinite(cb.best_distance) else None,
-        eval_env_steps=cb.eval_steps, wall_time_s=wall, pretraining=pretraining,
-        versions=package_versions(), resumed_at=cb.resumed_at,
-        diverged={**diverged, "last_evaluation_at_step": int(last.env_steps)},
+    return Evaluation(
+        episodes=episodes, success_rate=point.success_rate,
+        final_distance_m=point.final_distance_m, min_distance_m=point.min_distance_m,
+        J=point.J, env_steps=0, per_episode=[],
     )  # fmt: skip
 
 

@@ -96,6 +96,16 @@ def _default_temporal() -> TemporalSettings:
     return TemporalSettings(max_outer=10, initial_step=0.01, tol_rel=1e-3, warn=False)
 
 
+#: (frequency [Hz], u2 [rad]) of the swing-up's square-wave pumping guesses, the planner's
+#: and the learning recipe's.
+SWING_UP_STARTS: tuple[tuple[float, float], ...] = (
+    (0.60, math.pi / 4),
+    (0.65, math.pi / 4),
+    (0.70, 0.0),
+    (0.60, 0.0),
+)
+
+
 @dataclass(frozen=True)
 class PlannerSettings:
     """Knobs of the planning recipe (shipped values; see the README for how they were chosen).
@@ -130,12 +140,7 @@ class PlannerSettings:
     n_starts: int = 6
     multistart: MultiStartSettings = field(default_factory=MultiStartSettings)
     seed: int = 0
-    swing_up_starts: tuple[tuple[float, float], ...] = (
-        (0.60, math.pi / 4),
-        (0.65, math.pi / 4),
-        (0.70, 0.0),
-        (0.60, 0.0),
-    )
+    swing_up_starts: tuple[tuple[float, float], ...] = SWING_UP_STARTS
     duration_search: bool = True
     brachiation_durations: tuple[float, ...] = (0.5, 0.7, 1.0, 1.4, 1.9, 2.6)
     search_iter: int = 600

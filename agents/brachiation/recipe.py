@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.brachiation.planning import PlannerSettings
+from agents.brachiation.planning import SWING_UP_STARTS, PlannerSettings
 from agents.brachiation.problem import BrachiatorDynamics, TaskSettings
 from agents.control.history import CommandHistory
 from agents.control.ilqr import ILQRSettings
@@ -276,12 +276,7 @@ class LearningSettings:
     cutoff: float = 0.001
     optimise_time: bool = False
     ilqr: ILQRSettings = field(default_factory=_default_solver)
-    swing_up_starts: tuple[tuple[float, float], ...] = (
-        (0.60, math.pi / 4),
-        (0.65, math.pi / 4),
-        (0.70, 0.0),
-        (0.60, 0.0),
-    )
+    swing_up_starts: tuple[tuple[float, float], ...] = SWING_UP_STARTS
     cold_restarts: bool = False
     warm_from_nominal: bool = True
     optimum_planner: PlannerSettings | None = field(default_factory=_default_optimum_planner)
