@@ -122,6 +122,9 @@ def discrepancy_row(spec: dict[str, Any], phase: int, seed: int = 0) -> dict[str
         "episodes_to_eps_T": _first(errs, 0.04),
         "episodes_to_goal": _first(errs, 0.002),
         "env_steps": res.env_steps,
+        # re-plans also made from the cold guesses (recipe.cold_restart_distance), and won
+        "cold_restarts": sum(bool(e.info.get("cold_restart")) for e in eps),
+        "cold_won": sum(bool(e.info.get("cold_won")) for e in eps),
         "nmse_oracle_trajectory": eps[-1].eval_nmse if eps else math.nan,
         "nmse_servo_rows": true_optimum_nmse(agent.results[phase].composite, opt, SERVO_ROWS),
         "wall_time_s": time.perf_counter() - t0,

@@ -246,6 +246,8 @@ def _phase_records(agent: ILQGLDAgent) -> list[dict[str, Any]]:
                     "nmse": {str(j): {"one_step": e.model_nmse, "true_optimum": e.eval_nmse}},
                     "J": e.J, "J_terms": e.J_terms, "J_env": e.J_env, "noisy": e.noisy,
                     "switching_times_s": e.info.get("switching_times_s"),
+                    "cold_restart": e.info.get("cold_restart"),
+                    "cold_won": e.info.get("cold_won"),
                     "receptive_fields": {str(j): e.receptive_fields},
                     "target_offset_m": e.target, "wall_time_s": e.wall_time_s,
                 }

@@ -183,8 +183,9 @@ class BrachiationPlanner:
     ) -> PlannedLaw:  # fmt: skip
         """Plan cold from the initial guesses, or warm from a previous :class:`ILQRResult`.
 
-        Warm: the previous result re-solved on the new model (also cold when
-        ``settings.cold_restarts``; the cheaper J is kept). ``trust``: add the proximal term
+        Warm: the previous result re-solved on the new model, and also cold when
+        :meth:`_restart_cold` says so (the cheaper J is kept; ``info["cold_restart"]``,
+        ``info["cold_won"]``). ``trust``: add the proximal term
         of :class:`ProximalRunningCost` to the cost (anchored at ``trust.x``'s knots, scales
         ``settings.trust_scales``); the reported J and terms exclude it (its value is in
         ``info["trust_cost"]``).
@@ -197,19 +198,37 @@ class BrachiationPlanner:
             proximal = ProximalRunningCost(ph.running_cost, ref, trust.weight, scales, ph.n_steps)
             ph = dataclasses.replace(ph, running_cost=proximal)
             prob = dataclasses.replace(prob, phases=(ph,))
+        restart = {"cold_restart": False, "cold_won": False}
         if isinstance(warm, ILQRResult) and warm.u[0].shape[0] == prob.n_steps[0]:
             res = solve(prob, warm, self.settings.ilqr, self.callback)
-            if self.settings.cold_restarts or not math.isfinite(res.cost):
+            if self._restart_cold(res, learned=model is not None):
+                restart["cold_restart"] = True
                 cold = self._cold(prob)
                 if cold.cost < res.cost or not math.isfinite(res.cost):
-                    res = cold
+                    res, restart["cold_won"] = cold, True
             if not math.isfinite(res.cost):
                 # the model's rollout diverges from every start (far from its data): run the
                 # previous plan again, whose episode teaches the model where it is wrong
                 res = warm
         else:
             res = self._cold(prob)
-        return self._planned(res)
+        planned = self._planned(res)
+        planned.info.update(restart)
+        return planned
+
+    def _restart_cold(self, warm_res: ILQRResult, learned: bool) -> bool:
+        """Whether to re-plan from the cold guesses too (docs/plant.md, "cold restarts").
+
+        Always with ``settings.cold_restarts`` or a non-finite J; on a learned model also when
+        the warm re-plan's own grasp distance exceeds ``settings.cold_restart_distance``: a
+        plan that misses on the model it was made on is stuck in a basin that misses.
+        """
+        if self.settings.cold_restarts or not math.isfinite(warm_res.cost):
+            return True
+        limit = self.settings.cold_restart_distance
+        if not learned or limit is None:
+            return False
+        return bool(final_distances(warm_res.problem, warm_res)[0] > limit)
 
     def _planned(self, res: ILQRResult) -> PlannedLaw:
         """The loop's view of a solve: its feedback law, J without the trust term, distance."""

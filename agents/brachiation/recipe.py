@@ -198,8 +198,13 @@ class LearningSettings:
         ilqr: Solver settings of every plan (λ0 = 1e-3 as the planning recipe, the solver's
             stopping rule, at most 200 iterations).
         swing_up_starts: (frequency [Hz], u2 [rad]) of the swing-up's pumping guesses.
-        cold_restarts: Also re-plan each iLQG-LD episode from the cold guesses, keep the
-            cheaper plan (off: warm start only).
+        cold_restarts: Also re-plan every iLQG-LD episode from the cold guesses, keep the
+            cheaper plan (off: only as ``cold_restart_distance`` says).
+        cold_restart_distance: Re-plan an iLQG-LD episode from the cold guesses too (the
+            cheaper plan kept) when the warm-started re-plan misses the bar by more than this
+            on its own model [m] (default ε_T, 0.04; ``None``: never). Such a plan is stuck in
+            a basin that misses: swing-up, servo bandwidth −30 %, warm re-plans planned
+            85-89 mm in every episode, executed 88.8-89.1 mm (seeds 0-2); docs/plant.md.
         warm_from_nominal: Warm-start the first composite-model plan from the nominal
             model's real-target plan (whose neighbourhood the pre-training data covers);
             ``False``: from the cold guesses. Measured (seed 0, Δm −0.15, ≤ 8 episodes, each
@@ -278,6 +283,7 @@ class LearningSettings:
     ilqr: ILQRSettings = field(default_factory=_default_solver)
     swing_up_starts: tuple[tuple[float, float], ...] = SWING_UP_STARTS
     cold_restarts: bool = False
+    cold_restart_distance: float | None = 0.04
     warm_from_nominal: bool = True
     optimum_planner: PlannerSettings | None = field(default_factory=_default_optimum_planner)
     trust_scales: tuple[float, ...] = NORM_IN[:8]
@@ -306,6 +312,13 @@ class LearningSettings:
         h = self.command_history
         if isinstance(h, bool) or not isinstance(h, int) or not 0 <= h <= 8:
             raise ValueError(f"command_history must be an int in [0, 8], got {h!r}")
+        d = self.cold_restart_distance
+        if d is not None and not (
+            isinstance(d, (int, float)) and not isinstance(d, bool) and math.isfinite(d) and d >= 0
+        ):
+            raise ValueError(
+                f"cold_restart_distance must be None or a finite float >= 0 [m], got {d!r}"
+            )
         sc = np.asarray(self.trust_scales, dtype=float)
         if sc.shape != (8,) or not np.all(np.isfinite(sc) & (sc > 0)):
             raise ValueError(f"trust_scales must be 8 finite scales > 0, got {self.trust_scales!r}")
