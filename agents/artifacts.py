@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import os
+import stat
 import zipfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -28,7 +29,10 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ArtifactError", "NpzReader", "read_json_file", "decode_dataclass", "MAX_BYTES"]
+__all__ = [
+    "ArtifactError", "NpzReader", "read_json_file", "decode_dataclass", "probe", "shown",
+    "MAX_BYTES",
+]  # fmt: skip
 
 #: Default bound on a file's (uncompressed) size [bytes].
 MAX_BYTES = 256 * 2**20
@@ -38,11 +42,41 @@ class ArtifactError(ValueError):
     """A file the package reads is not what it must be (names file, member, expectation)."""
 
 
+#: Characters of a user's path an error message shows.
+_SHOWN = 120
+
+
+def shown(path: Any) -> str:
+    """``repr`` of a path for an error message, cut to its first :data:`_SHOWN` characters."""
+    s = str(path)
+    return repr(s) if len(s) <= _SHOWN else f"{s[:_SHOWN]!r}... ({len(s)} characters)"
+
+
+def probe(path: Any) -> str:
+    """What is at ``path``: ``"file"``, ``"dir"``, ``"missing"`` or ``"other"`` (links followed).
+
+    ``ArtifactError`` if it cannot be looked at: a name longer than the file system allows, a
+    folder without search permission, a link loop, a NUL character (``Path.exists`` raises
+    those on Python 3.11 instead of answering).
+    """
+    try:
+        st = os.stat(path)
+    except (FileNotFoundError, NotADirectoryError):
+        return "missing"
+    except (OSError, ValueError) as e:  # ValueError: an embedded NUL
+        why = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
+        raise ArtifactError(f"cannot look at {shown(path)}: {why}") from None
+    if stat.S_ISDIR(st.st_mode):
+        return "dir"
+    return "file" if stat.S_ISREG(st.st_mode) else "other"
+
+
 def _check_file(path: Path, what: str, max_bytes: int) -> None:
-    if not path.exists():
-        raise ArtifactError(f"{what} {str(path)!r} does not exist")
-    if not path.is_file():
-        raise ArtifactError(f"{what} {str(path)!r} is not a regular file")
+    kind = probe(path)
+    if kind == "missing":
+        raise ArtifactError(f"{what} {shown(path)} does not exist")
+    if kind != "file":
+        raise ArtifactError(f"{what} {shown(path)} is not a regular file")
     size = path.stat().st_size
     if size > max_bytes:
         raise ArtifactError(f"{what} {str(path)!r} has {size} bytes; at most {max_bytes} allowed")

@@ -481,7 +481,12 @@ def resolve_plant(value: Any) -> Plant:
             except json.JSONDecodeError as err:
                 raise ValueError(f"inline plant spec is not valid JSON: {err}") from None
             return Plant.from_spec(spec)
-        if not Path(text).is_file():
+        try:
+            is_file = Path(text).is_file()
+        except (OSError, ValueError) as e:  # a name too long, no permission, a NUL
+            why = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
+            raise ValueError(f"plant: cannot look at the file {text[:120]!r}: {why}") from None
+        if not is_file:
             kind = _json_kind(text)
             if kind is not None:  # JSON, but not an object: say so rather than "no file '[]'"
                 raise ValueError(

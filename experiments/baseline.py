@@ -264,12 +264,14 @@ def _nominal_source(path: Path, cfg: BaselineConfig) -> Path:
     Checked before any work: a saved SB3 agent (``agent/agent.json`` and ``agent/model.zip``)
     of ``cfg``'s algorithm, trained on the nominal model.
     """
-    from agents.artifacts import read_json_file
+    from agents.artifacts import probe, read_json_file
 
     def saved(folder: Path) -> bool:
-        return (folder / "agent" / "agent.json").exists() and (
-            folder / "agent" / "model.zip"
-        ).exists()
+        return (
+            probe(folder / "agent" / "agent.json")
+            == probe(folder / "agent" / "model.zip")
+            == "file"
+        )
 
     nominal = replace(cfg, model="nominal", from_nominal=None)
     source = path if saved(path) else path / nominal.label

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.artifacts import read_json_file
+from agents.artifacts import probe, read_json_file, shown
 from brachiation_env.hybrid import GRASP_TOLERANCE
 
 from .curves import band, censored_median, steps_to
@@ -71,8 +71,8 @@ class CompareConfig:
     def __post_init__(self) -> None:
         for name in ("runs", "plan", "learn"):
             for d in getattr(self, name):
-                if not Path(d).is_dir():
-                    raise ValueError(f"--{name} {d!r} is not a folder")
+                if probe(d) != "dir":
+                    raise ValueError(f"--{name} {shown(d)} is not a folder")
         if not (self.runs or self.plan or self.learn or self.run_plan):
             raise ValueError("nothing to compare: give --runs, --plan, --learn or --run-plan")
         check_seed(self.seed)

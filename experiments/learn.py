@@ -171,13 +171,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--trust-weight",
         type=float,
         default=None,
-        help="initial weight ρ of the trust region between episodes (0: off; default: the "
-        "recipe's, LearningSettings.loop.trust_weight)",
+        help="initial weight ρ of the trust region between episodes (0: off, else within the "
+        "recipe's trust_bounds, [1, 1000]; default: LearningSettings.loop.trust_weight, 1)",
     )
     parser.add_argument(
         "--cold-restarts", action="store_true",
         help="also re-plan every iLQG-LD episode from the cold guesses and keep the cheaper "
-        "plan (LearningSettings.cold_restarts; about twice the planning time; docs/plant.md)",
+        "plan (LearningSettings.cold_restarts; by default only a re-plan that misses by more "
+        "than ε_T on its own model is; about twice the planning time; docs/plant.md)",
     )  # fmt: skip
 
 
@@ -191,9 +192,11 @@ def from_args(args: argparse.Namespace) -> LearnConfig:
             )
         s = dataclasses.replace(s, loop=dataclasses.replace(s.loop, max_episodes=args.max_episodes))
     if getattr(args, "trust_weight", None) is not None:
-        if not (math.isfinite(args.trust_weight) and args.trust_weight >= 0):
+        lo, hi = s.loop.trust_bounds  # ρ adapts within them, so it starts there (or is off)
+        if not (args.trust_weight == 0 or lo <= args.trust_weight <= hi):
             raise ValueError(
-                f"--trust-weight must be a finite number >= 0, got {args.trust_weight}"
+                f"--trust-weight must be 0 (off) or in [{lo:g}, {hi:g}] (the recipe's "
+                f"trust_bounds), got {args.trust_weight}"
             )
         s = dataclasses.replace(s, loop=dataclasses.replace(s.loop, trust_weight=args.trust_weight))
     if getattr(args, "cold_restarts", False):

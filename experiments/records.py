@@ -110,6 +110,21 @@ def check_out(out: str | os.PathLike[str], overwrite: bool = False) -> Path:
     return path
 
 
+#: Bytes a sibling of ``--out`` adds to its name (``<out>.tmp-XXXXXXXX``, ``.partial``, ``.lock``).
+_SIBLING_SUFFIX = 24
+
+
+def _name_limits(path: Path) -> tuple[int, int]:
+    """(NAME_MAX, PATH_MAX) of the file system ``path`` would be made on (255, 4096 if unknown)."""
+    parent = path.absolute().parent
+    while not os.path.isdir(parent) and parent != parent.parent:
+        parent = parent.parent
+    try:
+        return os.pathconf(parent, "PC_NAME_MAX"), os.pathconf(parent, "PC_PATH_MAX")
+    except (OSError, ValueError):
+        return 255, 4096
+
+
 def check_out_name(out: str | os.PathLike[str]) -> Path:
     """The name part of :func:`check_out`: not empty, not the working folder or above it.
 
@@ -121,7 +136,18 @@ def check_out_name(out: str | os.PathLike[str]) -> Path:
     """
     if not str(out).strip():
         raise OutputFolderError("--out must be a folder path, got an empty string")
+    if "\x00" in str(out):
+        raise OutputFolderError(f"--out must not hold a NUL character, got {str(out)[:120]!r}")
     path = Path(out)
+    name_max, path_max = _name_limits(path)
+    longest = max(len(os.fsencode(p)) for p in path.parts)
+    if longest > name_max - _SIBLING_SUFFIX or len(os.fsencode(path.absolute())) > path_max - 64:
+        raise OutputFolderError(
+            f"--out {str(path)[:120]!r}{'...' if len(str(path)) > 120 else ''} is too long: "
+            f"each name at most "
+            f"{name_max - _SIBLING_SUFFIX} bytes (the file system's {name_max}, less room for "
+            f"'.partial' and '.tmp-*' siblings) and the whole path under {path_max - 64}"
+        )
     resolved = path.resolve()
     cwd = Path.cwd().resolve()
     if path.name in ("", ".", "..") or resolved == cwd or resolved in cwd.parents:

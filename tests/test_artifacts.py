@@ -310,3 +310,23 @@ def test_agent_law_is_checked(agent_dir, member, value, match):
     _rewrite(law, law, **{member: value})
     with pytest.raises(ArtifactError, match=match):
         ILQGLDAgent.load(agent_dir)
+
+
+def test_probe_answers_or_names_the_path(tmp_path):
+    """``probe``: what is at a path, or one ``ArtifactError`` where Python 3.11's
+    ``Path.exists`` raises (a name longer than NAME_MAX, a NUL); messages cut long paths."""
+    from agents.artifacts import ArtifactError, probe, shown
+
+    (tmp_path / "f").write_text("x")
+    assert [probe(tmp_path / n) for n in ("f", "missing", "f/below")] == [
+        "file", "missing", "missing"
+    ]  # fmt: skip
+    assert probe(tmp_path) == "dir" and probe("/dev/null") == "other"
+    long = tmp_path / ("x" * 5000)
+    with pytest.raises(
+        ArtifactError, match=r"cannot look at .*\(\d+ characters\): File name too long"
+    ):
+        probe(long)
+    with pytest.raises(ArtifactError, match="cannot look at 'a\\\\x00b'"):
+        probe("a\x00b")
+    assert shown("abc") == "'abc'" and len(shown(long)) < 160

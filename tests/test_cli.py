@@ -97,6 +97,13 @@ def dict_args(args, **changes):
 # ----------------------------------------------------------------------------- user mistakes
 SEED_MSG = "argument --seed: must be an integer in [0, 2**32)"
 MISTAKES = [
+    (["plan", "--out", "x" * 5000], "is too long: each name at most"),
+    (["plan", "--out", "d/" * 3000], "is too long: each name at most"),
+    (["plan", "--out", "a\x00b"], "--out must not hold a NUL character"),
+    (["baseline", "--config", "x" * 5000], "cannot look at 'xxx"),
+    (["baseline", "--plant", "x" * 5000], "plant: cannot look at the file"),
+    (["learn", "--trust-weight", "1e20"], "--trust-weight must be 0 (off) or in [1, 1000]"),
+    (["learn", "--trust-weight", "0.5"], "--trust-weight must be 0 (off) or in [1, 1000]"),
     (["plan", "--starts", "100000"], "starts must be at most 1000, got 100000"),
     (["plan", "--workers", "100000"], "workers must be at most"),
     (["reproduce", "--workers", "100000"], "workers must be at most"),
@@ -201,7 +208,7 @@ def workdir(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize(
-    "argv, message", MISTAKES, ids=[" ".join(a) or "(none)" for a, _ in MISTAKES]
+    "argv, message", MISTAKES, ids=[" ".join(a)[:80] or "(none)" for a, _ in MISTAKES]
 )
 def test_user_mistake_is_one_line_exit_2_nothing_created(workdir, capsys, argv, message):
     before = _listing(workdir)

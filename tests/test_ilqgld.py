@@ -826,3 +826,35 @@ def test_brachiation_recipe_falls_back_to_the_nominal_plan_under_sensor_noise():
     assert min(learned) > 0.1, learned  # 189, 143 mm
     assert res.fell_back and res.best is pl.nominal
     assert res.best_error == res.episodes[-1].final_distance_m < 0.01  # 3.4 mm
+
+
+def test_cold_restart_where_the_warm_replan_misses_on_its_model():
+    """``LearningSettings.cold_restart_distance``: a re-plan on a learned model is also made
+    from the cold guesses when the warm-started one misses the bar on that model by more than
+    the distance, and the cheaper J is kept (``None``: never; pre-training plans on the
+    nominal model: never); the choice is in the plan's info. 5-iteration solves keep it
+    fast: their plans miss by far more than 0 m, so distance 0 always triggers."""
+    import dataclasses
+
+    from agents.brachiation.learning import BrachiationPlanner, LearningSettings, make_composite
+    from agents.control.ilqr import ILQRSettings
+
+    base = dataclasses.replace(LearningSettings(), ilqr=ILQRSettings(max_iter=5, warn=False))
+    first = BrachiationPlanner(1, settings=base).plan(None, None, None)
+    model = make_composite(1, settings=base)  # an empty residual: the nominal model
+    never = BrachiationPlanner(1, settings=dataclasses.replace(base, cold_restart_distance=None))
+    warm_only = never.plan(model, None, first.warm)
+    cold = never._cold(never.problem(model, None))
+    assert warm_only.info == {**warm_only.info, "cold_restart": False, "cold_won": False}
+    assert warm_only.predicted_error > 0.0 and cold.cost != warm_only.cost
+    always = BrachiationPlanner(1, settings=dataclasses.replace(base, cold_restart_distance=0.0))
+    p = always.plan(model, None, first.warm)
+    assert p.info["cold_restart"] is True
+    assert p.info["cold_won"] is bool(cold.cost < warm_only.cost)
+    assert p.cost == pytest.approx(min(cold.cost, warm_only.cost), rel=1e-12)
+    pre = always.plan(None, None, first.warm)  # pre-training: on the nominal model
+    assert pre.info["cold_restart"] is False
+    for bad in (-0.01, math.nan, math.inf, True, "0.04"):
+        with pytest.raises(ValueError, match="cold_restart_distance"):
+            LearningSettings(cold_restart_distance=bad)
+    assert LearningSettings().cold_restart_distance == LearningSettings().loop.eps_T == 0.04

@@ -406,3 +406,18 @@ def test_baseline_trains_on_a_plant_spec():
     assert env.unwrapped.plant == Plant.from_spec({"link1.coulomb": 0.03})
     with pytest.raises(ValueError, match="plant spec replaces"):
         make_task_env(task_spec("brachiation", 1), mass_change=-0.1, plant=cfg.plant)
+
+
+def test_plant_path_that_cannot_be_looked_at_is_a_value_error():
+    """A 5000-character or NUL-holding ``plant`` is refused as a ValueError, not an OSError."""
+    import gymnasium as gym
+
+    from brachiation_env.constants import ENV_ID
+    from brachiation_env.plant import resolve_plant
+
+    with pytest.raises(ValueError, match="plant: cannot look at the file"):
+        resolve_plant("x" * 5000)
+    with pytest.raises(ValueError, match="no file 'a\\\\x00b'"):
+        resolve_plant("a\x00b")
+    with pytest.raises(ValueError, match="File name too long"):
+        gym.make(ENV_ID, plant="x" * 5000)

@@ -305,14 +305,14 @@ def load_agent(
             members, tensors that do not fit the rebuilt networks, or an agent saved without
             its hyperparameters (an older format: its pickles are not read).
     """
-    from agents.artifacts import ArtifactError, read_json_file
+    from agents.artifacts import ArtifactError, probe, read_json_file
 
     from .train import check_hyperparams
 
     path = Path(path)
-    if not (path / "agent.json").exists() and (path / "agent" / "agent.json").exists():
+    if probe(path / "agent.json") != "file" and probe(path / "agent" / "agent.json") == "file":
         path = path / "agent"
-    if not (path / "agent.json").exists() or not (path / "model.zip").exists():
+    if probe(path / "agent.json") != "file" or probe(path / "model.zip") != "file":
         raise FileNotFoundError(f"{path} holds no saved agent (agent.json and model.zip)")
     meta = read_json_file(path / "agent.json", "agent file")
     where = f"agent file {str(path / 'agent.json')!r}"

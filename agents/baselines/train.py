@@ -29,6 +29,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from agents.artifacts import probe, shown
 from brachiation_env.constants import MODEL_NAMES
 
 from .evaluate import (
@@ -227,8 +228,8 @@ def load_hyperparams(
             raise ValueError(f"--config tuned: no tuned hyperparameters ship for {algo}")
     else:
         file = Path(path) if path is not None else config_path(algo)
-    if not file.is_file():
-        raise ValueError(f"--config {str(file)!r} is not a file")
+    if probe(file) != "file":
+        raise ValueError(f"--config {shown(file)} is not a file")
     try:
         data = yaml.safe_load(file.read_text())
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:

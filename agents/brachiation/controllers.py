@@ -39,6 +39,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from agents.artifacts import probe, shown
 from agents.brachiation.executor import execute_plan
 from agents.control.feedback import FeedbackPlan
 from brachiation_env.plant import Plant
@@ -373,7 +374,10 @@ class SB3Controller(Controller):
         from agents.artifacts import read_json_file
 
         folder = Path(self.path)
-        if not (folder / "agent.json").exists() and (folder / "agent" / "agent.json").exists():
+        if (
+            probe(folder / "agent.json") != "file"
+            and probe(folder / "agent" / "agent.json") == "file"
+        ):
             folder = folder / "agent"
         meta = read_json_file(folder / "agent.json")
         try:
@@ -444,8 +448,11 @@ def make_controller(text: str) -> Controller:
         raise ValueError(f"unknown controller {text!r}; known: {sorted(CONTROLLERS)} (or sb3:PATH)")
     if name == "sb3":
         folder = Path(arg)
-        if not arg or not (
-            (folder / "agent.json").exists() or (folder / "agent" / "agent.json").exists()
+        if not arg or "file" not in (
+            probe(folder / "agent.json"),
+            probe(folder / "agent" / "agent.json"),
         ):
-            raise ValueError(f"sb3:PATH needs a folder of `brachiation baseline`, got {text!r}")
+            raise ValueError(
+                f"sb3:PATH needs a folder of `brachiation baseline`, got {shown(text)}"
+            )
     return CONTROLLERS[name](arg)

@@ -171,6 +171,12 @@ class ILQGLDSettings:
                 f"got {self.trust_bounds!r}"
             )
         object.__setattr__(self, "trust_bounds", (float(lo_hi[0]), float(lo_hi[1])))
+        if self.trust_weight != 0 and not lo_hi[0] <= self.trust_weight <= lo_hi[1]:
+            # ρ adapts within the bounds, so it must start there (or be 0: off)
+            raise ValueError(
+                f"trust_weight must be 0 (off) or within trust_bounds {self.trust_bounds}, "
+                f"got {self.trust_weight!r}"
+            )
         for name in ("command_noise", "explore_noise"):
             v = getattr(self, name)
             if v is not None:
