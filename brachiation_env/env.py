@@ -6,6 +6,7 @@ A thin shell over :mod:`brachiation_env.dynamics` (physics), :mod:`brachiation_e
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from numbers import Real
@@ -81,6 +82,11 @@ ENV_DEFAULTS: dict[str, Any] = {
     "start_phase": 0,
     "render_mode": None,
 }
+#: Shortest control interval [s] (10 kHz; an episode's step count and ``render_fps`` stay
+#: finite integers).
+MIN_DT = 1e-4
+#: Longest episode [s] (an hour of robot time: at most 3.6e7 steps at ``MIN_DT``).
+MAX_TIME_LIMIT = 3600.0
 #: Steps per episode when ``time_limit`` is not given; equals the registered ``max_episode_steps``.
 DEFAULT_MAX_STEPS = MAX_EPISODE_STEPS
 #: Bound on the Euclidean norm of the 8-dim state (rad, rad/s): a step whose new state has
@@ -254,7 +260,7 @@ class BrachiationEnv(gym.Env):
     | plant | Plant, dict, str or path | "true" (``VSABrachiator-v0``), "nominal" (``...Nominal-v0``) | the plant (:mod:`brachiation_env.plant`): a ``Plant``, a spec dict of dotted keys, ``"true"``/``"nominal"``, inline JSON or a JSON file (a spec or a run's ``results.json``) |
     | mass_change | real or None | None | shorthand for the plant ``{"mass_change": Δm}``: Δm [kg] at the elbow end of link 1, > −0.95896 kg (``params.min_mass_change``); only with a named ``plant`` |
     | bars | list/tuple/1-D array of reals | (0.40, 0.42, 0.46) | bar intervals [m] in (0, l1 + l2): swing-up target, then each brachiation |
-    | dt | real | 0.01 | control interval [s] (zero-order hold), in (0, 0.1] |
+    | dt | real | 0.01 | control interval [s] (zero-order hold), in [1e-4, 0.1] |
     | integrator | str | "rk4" | plant integrator: "rk4" or "euler" |
     | substeps | int | 2 | integrator substeps per control interval, in [1, 10000] |
     | grasp | str | "commanded" | "commanded" (action[2] > 0) or "auto" (whenever within ε_T) |
@@ -262,7 +268,7 @@ class BrachiationEnv(gym.Env):
     | damping | str | "per_link" | joint damping in the flipped model (SPEC §2.2): "per_link" or "per_joint" |
     | cost_weights | CostWeights, dict or None | CostWeights() | weights of the composite cost (SPEC §7) |
     | grasp_tolerance | real | 0.04 | ε_T [m], > 0 |
-    | time_limit | real or None | None (1000 steps) | episode length [s], >= dt |
+    | time_limit | real or None | None (1000 steps) | episode length [s], in [dt, 3600] |
     | start_phase | int | 0 | phase every ``reset`` starts in unless ``options["phase"]`` says otherwise (so autoreset keeps the task) |
     | render_mode | str or None | None | "human" (pyplot window) or "rgb_array" (matplotlib without pyplot) |
 
@@ -344,8 +350,8 @@ class BrachiationEnv(gym.Env):
             )
         self.start_phase = int(start)
         self.dt = _real("dt", cfg["dt"])
-        if not (math.isfinite(self.dt) and 0.0 < self.dt <= 0.1):
-            raise ValueError(f"dt must be in (0, 0.1] s, got {cfg['dt']!r}")
+        if not (math.isfinite(self.dt) and MIN_DT <= self.dt <= 0.1):
+            raise ValueError(f"dt must be in [{MIN_DT:g}, 0.1] s, got {cfg['dt']!r}")
         self.integrator = _choice("integrator", cfg["integrator"], INTEGRATORS)
         substeps = cfg["substeps"]
         if isinstance(substeps, (bool, np.bool_)) or not isinstance(substeps, (int, np.integer)):
@@ -369,6 +375,14 @@ class BrachiationEnv(gym.Env):
         if weights is None:
             weights = CostWeights()
         elif isinstance(weights, dict):
+            unknown = sorted(
+                set(map(str, weights)) - {f.name for f in dataclasses.fields(CostWeights)}
+            )
+            if unknown:
+                raise TypeError(
+                    f"cost_weights: unknown key(s) {unknown}; allowed: "
+                    f"{[f.name for f in dataclasses.fields(CostWeights)]}"
+                )
             weights = CostWeights(**weights)
         elif not isinstance(weights, CostWeights):
             raise TypeError(
@@ -382,9 +396,10 @@ class BrachiationEnv(gym.Env):
             self.max_steps = DEFAULT_MAX_STEPS
         else:
             limit = _real("time_limit", cfg["time_limit"])
-            if not (math.isfinite(limit) and limit >= self.dt):
+            if not (math.isfinite(limit) and self.dt <= limit <= MAX_TIME_LIMIT):
                 raise ValueError(
-                    f"time_limit must be >= dt = {self.dt} s, got {cfg['time_limit']!r}"
+                    f"time_limit must be in [dt, {MAX_TIME_LIMIT:g}] s = [{self.dt}, "
+                    f"{MAX_TIME_LIMIT:g}] s, got {cfg['time_limit']!r}"
                 )
             self.max_steps = int(round(limit / self.dt))
             if self.max_steps > DEFAULT_MAX_STEPS:

@@ -286,7 +286,10 @@ BAD_KWARGS = [
     # dt
     ({"dt": 0.0}, ValueError, "dt must be"),
     ({"dt": float("inf")}, ValueError, "dt must be"),
-    ({"dt": 0.2}, ValueError, r"dt must be in \(0, 0\.1\] s, got 0\.2"),
+    ({"dt": 0.2}, ValueError, r"dt must be in \[0\.0001, 0\.1\] s, got 0\.2"),
+    ({"dt": 1e-320}, ValueError, r"dt must be in \[0\.0001, 0\.1\] s, got 1e-320"),
+    ({"time_limit": 1e300}, ValueError, r"time_limit must be in \[dt, 3600\] s"),
+    ({"cost_weights": {"a": 1}}, TypeError, r"cost_weights: unknown key\(s\) \[.a.\]"),
     ({"dt": "0.01"}, TypeError, r"dt must be a real number, got '0\.01' \(str\)"),
     ({"dt": True}, TypeError, r"dt .* got True \(bool\)"),
     # integrator
@@ -1165,7 +1168,9 @@ def test_refused_settings_diverge(integrator, h):
     integrators' limits (Euler: h·25 = 2.0, 2.5; RK4: h·25 = 2.875, 3.0 > 2.785, outside the
     env's dt range) every random-action rollout leaves ‖x‖ ≤ 1e3 within 1000 steps. (RK4
     substeps in (0.0557, 0.1] s are refused by the margin but do not diverge.)"""
-    with pytest.raises(ValueError, match=r"per substep is unstable|dt must be in \(0, 0\.1\]"):
+    with pytest.raises(
+        ValueError, match=r"per substep is unstable|dt must be in \[0\.0001, 0\.1\]"
+    ):
         BrachiationEnv(integrator=integrator, dt=h, substeps=1)
     p = sub_params(ENV_IDS[0], 1)
     for seed in range(4):
