@@ -181,6 +181,13 @@ def drift_run(phase: int = 1, seed: int = 0, episodes: int = 20) -> dict[str, An
     return {"plant_spec": plant.spec(), "episodes": rows, "env_steps": pl.result.env_steps}
 
 
+def _row_job(job: tuple[str, str, int, int]) -> dict[str, Any]:
+    """One row of the grid (a job of :func:`agents.jobs.run_jobs`): (kind, magnitude, phase, seed)."""
+    kind, mag, phase, seed = job
+    spec = KINDS[kind][MAGNITUDES.index(mag)]
+    return {"kind": kind, "magnitude": mag, "spec": spec, **discrepancy_row(spec, phase, seed)}
+
+
 def _mm(v: float | None) -> str:
     return "—" if v is None or not math.isfinite(v) else f"{1e3 * v:.2f}"
 
@@ -207,6 +214,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the grid (``--kinds``, ``--magnitudes``, ``--seeds``) and write the folder ``--out``."""
     from tqdm import tqdm
 
+    from agents.jobs import JobOutcome, run_jobs
+
+    from .options import check_workers
     from .records import check_out, run_folder, write_json
 
     parser = argparse.ArgumentParser(prog="python -m experiments.discrepancies")
@@ -214,6 +224,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--kinds", default=",".join(KINDS), help="comma-separated kinds")
     parser.add_argument("--magnitudes", default=",".join(MAGNITUDES))
     parser.add_argument("--seeds", default="0", help="comma-separated seeds")
+    parser.add_argument(
+        "--workers", type=int, default=1,
+        help="rows run in parallel processes (agents.jobs; each row's result is the same)",
+    )  # fmt: skip
     parser.add_argument("--out", required=True)
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument(
@@ -229,6 +243,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"unknown kind(s)/magnitude(s) {bad}; allowed {list(KINDS)}, {MAGNITUDES}")
     try:
         seeds = [int(s) for s in args.seeds.split(",")]
+        check_workers(args.workers, ray_hint=False)
         check_out(args.out, args.overwrite)
     except ValueError as err:
         parser.error(str(err))
@@ -239,14 +254,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         for r in out["episodes"]:
             print(r)
         return 0
-    jobs = [(k, m, s) for k in kinds for m in mags for s in seeds]
-    rows = []
+    jobs = [(k, m, TASK_PHASE[args.task], s) for k in kinds for m in mags for s in seeds]
     with run_folder(args.out, args.overwrite) as tmp:
-        for kind, mag, seed in tqdm(jobs, desc=f"discrepancies {args.task}", unit=" plant"):
-            spec = KINDS[kind][MAGNITUDES.index(mag)]
-            row = discrepancy_row(spec, TASK_PHASE[args.task], seed)
-            rows.append({"kind": kind, "magnitude": mag, "spec": spec, **row})
-            print(table(rows[-1:]).splitlines()[-1], flush=True)
+        bar = tqdm(total=len(jobs), desc=f"discrepancies {args.task}", unit=" plant")
+
+        def done(i: int, outcome: JobOutcome) -> None:
+            bar.update(1)
+            if outcome.ok:
+                tqdm.write(table([outcome.result]).splitlines()[-1])
+            else:
+                tqdm.write(f"{jobs[i]} failed:\n{outcome.error}")
+
+        outcomes = run_jobs(_row_job, jobs, "local", min(args.workers, len(jobs)), on_done=done)
+        bar.close()
+        failed = [o for o in outcomes if not o.ok]
+        if failed:
+            raise RuntimeError(f"{len(failed)} of {len(jobs)} rows failed:\n{failed[0].error}")
+        rows = [o.result for o in outcomes]  # job order, whatever the finishing order
         write_json(tmp / "results.json", {"task": args.task, "rows": rows})
         (tmp / "table.md").write_text(table(rows))
     print(table(rows))
