@@ -830,8 +830,8 @@ def test_brachiation_recipe_falls_back_to_the_nominal_plan_under_sensor_noise():
 
 def test_cold_restart_where_the_warm_replan_misses_on_its_model():
     """``LearningSettings.cold_restart_distance``: a re-plan on a learned model is also made
-    from the cold guesses when the warm-started one misses the bar on that model by more than
-    the distance, and the cheaper J is kept (``None``: never; pre-training plans on the
+    from the cold guesses when the warm-started one and the plan it started from both miss the
+    bar on their models by more than the distance, and the cheaper J is kept (``None``: never; pre-training plans on the
     nominal model: never); the choice is in the plan's info. 5-iteration solves keep it
     fast: their plans miss by far more than 0 m, so distance 0 always triggers."""
     import dataclasses
@@ -854,6 +854,13 @@ def test_cold_restart_where_the_warm_replan_misses_on_its_model():
     assert p.cost == pytest.approx(min(cold.cost, warm_only.cost), rel=1e-12)
     pre = always.plan(None, None, first.warm)  # pre-training: on the nominal model
     assert pre.info["cold_restart"] is False
+    # both the re-plan and the plan it starts from must miss by more than the distance
+    d_start, d_new = first.predicted_error, warm_only.predicted_error
+    assert d_start != d_new
+    for limit, restarted in (((d_start + d_new) / 2, False), (min(d_start, d_new) / 2, True)):
+        s = dataclasses.replace(base, cold_restart_distance=limit)
+        p = BrachiationPlanner(1, settings=s).plan(model, None, first.warm)
+        assert p.info["cold_restart"] is restarted, (limit, d_start, d_new)
     for bad in (-0.01, math.nan, math.inf, True, "0.04"):
         with pytest.raises(ValueError, match="cold_restart_distance"):
             LearningSettings(cold_restart_distance=bad)

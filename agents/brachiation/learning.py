@@ -201,7 +201,7 @@ class BrachiationPlanner:
         restart = {"cold_restart": False, "cold_won": False}
         if isinstance(warm, ILQRResult) and warm.u[0].shape[0] == prob.n_steps[0]:
             res = solve(prob, warm, self.settings.ilqr, self.callback)
-            if self._restart_cold(res, learned=model is not None):
+            if self._restart_cold(res, warm, learned=model is not None):
                 restart["cold_restart"] = True
                 cold = self._cold(prob)
                 if cold.cost < res.cost or not math.isfinite(res.cost):
@@ -216,19 +216,26 @@ class BrachiationPlanner:
         planned.info.update(restart)
         return planned
 
-    def _restart_cold(self, warm_res: ILQRResult, learned: bool) -> bool:
+    def _restart_cold(self, res: ILQRResult, warm: ILQRResult, learned: bool) -> bool:
         """Whether to re-plan from the cold guesses too (docs/plant.md, "cold restarts").
 
-        Always with ``settings.cold_restarts`` or a non-finite J; on a learned model also when
-        the warm re-plan's own grasp distance exceeds ``settings.cold_restart_distance``: a
-        plan that misses on the model it was made on is stuck in a basin that misses.
+        Always with ``settings.cold_restarts`` or a non-finite J. On a learned model also when
+        the warm re-plan ``res`` *and* the plan it started from, ``warm``, each miss the bar on
+        their own model by more than ``settings.cold_restart_distance``: the model has seen an
+        episode of that basin and still plans a miss there, so the basin is stuck. (A first
+        re-plan from the nominal plan, near the pre-training data, is not restarted: a cold
+        plan far from the data that the model wrongly believes won the swing-up with the
+        load-dependent servo and missed by 21 mm instead of 3.2; docs/plant.md.)
         """
-        if self.settings.cold_restarts or not math.isfinite(warm_res.cost):
+        if self.settings.cold_restarts or not math.isfinite(res.cost):
             return True
         limit = self.settings.cold_restart_distance
         if not learned or limit is None:
             return False
-        return bool(final_distances(warm_res.problem, warm_res)[0] > limit)
+        return bool(
+            final_distances(res.problem, res)[0] > limit
+            and final_distances(warm.problem, warm)[0] > limit
+        )
 
     def _planned(self, res: ILQRResult) -> PlannedLaw:
         """The loop's view of a solve: its feedback law, J without the trust term, distance."""

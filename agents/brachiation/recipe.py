@@ -201,10 +201,11 @@ class LearningSettings:
         cold_restarts: Also re-plan every iLQG-LD episode from the cold guesses, keep the
             cheaper plan (off: only as ``cold_restart_distance`` says).
         cold_restart_distance: Re-plan an iLQG-LD episode from the cold guesses too (the
-            cheaper plan kept) when the warm-started re-plan misses the bar by more than this
-            on its own model [m] (default ε_T, 0.04; ``None``: never). Such a plan is stuck in
-            a basin that misses: swing-up, servo bandwidth −30 %, warm re-plans planned
-            85-89 mm in every episode, executed 88.8-89.1 mm (seeds 0-2); docs/plant.md.
+            cheaper plan kept) when the warm-started re-plan and the plan it started from both
+            miss the bar by more than this on their own models [m] (default ε_T, 0.04;
+            ``None``: never): that basin is stuck. Swing-up, servo bandwidth −30 %: warm
+            re-plans planned 85-89 mm in every episode, executed 88.8-89.1 mm (seeds 0-2);
+            docs/plant.md.
         warm_from_nominal: Warm-start the first composite-model plan from the nominal
             model's real-target plan (whose neighbourhood the pre-training data covers);
             ``False``: from the cold guesses. Measured (seed 0, Δm −0.15, ≤ 8 episodes, each
