@@ -140,7 +140,7 @@ def check_out_name(out: str | os.PathLike[str]) -> Path:
         raise OutputFolderError(f"--out must not hold a NUL character, got {str(out)[:120]!r}")
     path = Path(out)
     name_max, path_max = _name_limits(path)
-    longest = max(len(os.fsencode(p)) for p in path.parts)
+    longest = max((len(os.fsencode(p)) for p in path.parts), default=0)
     if longest > name_max - _SIBLING_SUFFIX or len(os.fsencode(path.absolute())) > path_max - 64:
         raise OutputFolderError(
             f"--out {str(path)[:120]!r}{'...' if len(str(path)) > 120 else ''} is too long: "

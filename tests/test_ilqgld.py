@@ -508,8 +508,9 @@ def test_learn_cli_trust_weight_option():
     assert config().settings.loop.trust_weight == default
     assert config("--trust-weight", "0").settings.loop.trust_weight == 0.0
     assert config("--trust-weight", "2.5").settings.loop.trust_weight == 2.5
-    for bad in ("-1", "nan"):
-        with pytest.raises(ValueError, match="--trust-weight must be a finite number >= 0"):
+    assert config("--trust-weight", "1000").settings.loop.trust_weight == 1000.0
+    for bad in ("-1", "nan", "inf", "0.5", "1e-320", "1000.5"):  # outside {0} ∪ trust_bounds
+        with pytest.raises(ValueError, match=r"--trust-weight must be 0 \(off\) or in \[1, 1000\]"):
             config("--trust-weight", bad)
 
 
