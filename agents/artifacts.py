@@ -79,7 +79,7 @@ def _check_file(path: Path, what: str, max_bytes: int) -> None:
         raise ArtifactError(f"{what} {shown(path)} is not a regular file")
     size = path.stat().st_size
     if size > max_bytes:
-        raise ArtifactError(f"{what} {str(path)!r} has {size} bytes; at most {max_bytes} allowed")
+        raise ArtifactError(f"{what} {shown(path)} has {size} bytes; at most {max_bytes} allowed")
 
 
 def read_json_file(

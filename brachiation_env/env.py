@@ -375,14 +375,10 @@ class BrachiationEnv(gym.Env):
         if weights is None:
             weights = CostWeights()
         elif isinstance(weights, dict):
-            unknown = sorted(
-                set(map(str, weights)) - {f.name for f in dataclasses.fields(CostWeights)}
-            )
+            allowed = [f.name for f in dataclasses.fields(CostWeights)]
+            unknown = sorted(set(map(str, weights)) - set(allowed))
             if unknown:
-                raise TypeError(
-                    f"cost_weights: unknown key(s) {unknown}; allowed: "
-                    f"{[f.name for f in dataclasses.fields(CostWeights)]}"
-                )
+                raise TypeError(f"cost_weights: unknown key(s) {unknown}; allowed: {allowed}")
             weights = CostWeights(**weights)
         elif not isinstance(weights, CostWeights):
             raise TypeError(

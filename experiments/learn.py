@@ -177,8 +177,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--cold-restarts", action="store_true",
         help="also re-plan every iLQG-LD episode from the cold guesses and keep the cheaper "
-        "plan (LearningSettings.cold_restarts; by default only a re-plan that misses by more "
-        "than ε_T on its own model is; about twice the planning time; docs/plant.md)",
+        "plan (LearningSettings.cold_restarts; by default only where the re-plan and the plan it "
+        "started from both miss by more than ε_T on their models; docs/plant.md)",
     )  # fmt: skip
 
 
@@ -192,13 +192,11 @@ def from_args(args: argparse.Namespace) -> LearnConfig:
             )
         s = dataclasses.replace(s, loop=dataclasses.replace(s.loop, max_episodes=args.max_episodes))
     if getattr(args, "trust_weight", None) is not None:
-        lo, hi = s.loop.trust_bounds  # ρ adapts within them, so it starts there (or is off)
-        if not (args.trust_weight == 0 or lo <= args.trust_weight <= hi):
-            raise ValueError(
-                f"--trust-weight must be 0 (off) or in [{lo:g}, {hi:g}] (the recipe's "
-                f"trust_bounds), got {args.trust_weight}"
-            )
-        s = dataclasses.replace(s, loop=dataclasses.replace(s.loop, trust_weight=args.trust_weight))
+        try:  # ILQGLDSettings checks it (finite, 0 or within its trust_bounds)
+            loop = dataclasses.replace(s.loop, trust_weight=args.trust_weight)
+        except ValueError as e:
+            raise ValueError(f"--trust-weight: {e}") from None
+        s = dataclasses.replace(s, loop=loop)
     if getattr(args, "cold_restarts", False):
         s = dataclasses.replace(s, cold_restarts=True)
     plant = "true" if args.plant is None else args.plant

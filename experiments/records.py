@@ -28,6 +28,8 @@ from typing import IO, Any
 
 import numpy as np
 
+from agents.artifacts import shown
+
 __all__ = [
     "TRAJECTORY_SCHEMA",
     "OutputFolderError",
@@ -137,16 +139,15 @@ def check_out_name(out: str | os.PathLike[str]) -> Path:
     if not str(out).strip():
         raise OutputFolderError("--out must be a folder path, got an empty string")
     if "\x00" in str(out):
-        raise OutputFolderError(f"--out must not hold a NUL character, got {str(out)[:120]!r}")
+        raise OutputFolderError(f"--out must not hold a NUL character, got {shown(out)}")
     path = Path(out)
     name_max, path_max = _name_limits(path)
     longest = max((len(os.fsencode(p)) for p in path.parts), default=0)
     if longest > name_max - _SIBLING_SUFFIX or len(os.fsencode(path.absolute())) > path_max - 64:
         raise OutputFolderError(
-            f"--out {str(path)[:120]!r}{'...' if len(str(path)) > 120 else ''} is too long: "
-            f"each name at most "
-            f"{name_max - _SIBLING_SUFFIX} bytes (the file system's {name_max}, less room for "
-            f"'.partial' and '.tmp-*' siblings) and the whole path under {path_max - 64}"
+            f"--out {shown(path)} is too long: each name at most {name_max - _SIBLING_SUFFIX} "
+            f"bytes (the file system's {name_max}, less room for '.partial' and '.tmp-*' "
+            f"siblings) and the whole path under {path_max - 64}"
         )
     resolved = path.resolve()
     cwd = Path.cwd().resolve()

@@ -102,8 +102,16 @@ MISTAKES = [
     (["plan", "--out", "a\x00b"], "--out must not hold a NUL character"),
     (["baseline", "--config", "x" * 5000], "cannot look at 'xxx"),
     (["baseline", "--plant", "x" * 5000], "plant: cannot look at the file"),
-    (["learn", "--trust-weight", "1e20"], "--trust-weight must be 0 (off) or in [1, 1000]"),
-    (["learn", "--trust-weight", "0.5"], "--trust-weight must be 0 (off) or in [1, 1000]"),
+    (
+        ["learn", "--trust-weight", "1e20"],
+        "--trust-weight: trust_weight must be 0 (off) or "
+        "within trust_bounds (1.0, 1000.0), got 1e+20",
+    ),
+    (
+        ["learn", "--trust-weight", "0.5"],
+        "--trust-weight: trust_weight must be 0 (off) or "
+        "within trust_bounds (1.0, 1000.0), got 0.5",
+    ),
     (["plan", "--starts", "100000"], "starts must be at most 1000, got 100000"),
     (["plan", "--workers", "100000"], "workers must be at most"),
     (["reproduce", "--workers", "100000"], "workers must be at most"),

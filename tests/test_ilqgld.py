@@ -510,7 +510,11 @@ def test_learn_cli_trust_weight_option():
     assert config("--trust-weight", "2.5").settings.loop.trust_weight == 2.5
     assert config("--trust-weight", "1000").settings.loop.trust_weight == 1000.0
     for bad in ("-1", "nan", "inf", "0.5", "1e-320", "1000.5"):  # outside {0} ∪ trust_bounds
-        with pytest.raises(ValueError, match=r"--trust-weight must be 0 \(off\) or in \[1, 1000\]"):
+        with pytest.raises(
+            ValueError,
+            match=r"--trust-weight: trust_weight must be (a finite number >= 0|0 \(off\) or "
+            r"within trust_bounds \(1\.0, 1000\.0\))",
+        ):
             config("--trust-weight", bad)
 
 

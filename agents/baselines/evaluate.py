@@ -26,6 +26,7 @@ __all__ = [
     "make_vec_env",
     "evaluate_agent",
     "load_agent",
+    "agent_folder",
     "rebuild_model",
     "save_normalization",
     "load_normalization",
@@ -282,6 +283,20 @@ class LoadedAgent:
 _ZIP_MEMBERS = ("data", "_stable_baselines3_version", "system_info.txt", "pytorch_variables.pth")
 
 
+def agent_folder(path: str | Path) -> Path:
+    """The folder holding a saved agent's ``agent.json``: ``path`` or its ``agent/``.
+
+    ``path`` may be the agent folder or the run folder of ``brachiation baseline``. Looked at through :func:`agents.artifacts.probe` (a name that cannot be looked at is a
+    ``ValueError``); the folder is returned whether or not it holds a saved agent.
+    """
+    from agents.artifacts import probe
+
+    path = Path(path)
+    if probe(path / "agent.json") != "file" and probe(path / "agent" / "agent.json") == "file":
+        return path / "agent"
+    return path
+
+
 def load_agent(
     path: str | Path, model: str | None = None, training: bool = False, seed: int | None = None
 ) -> LoadedAgent:
@@ -309,9 +324,7 @@ def load_agent(
 
     from .train import check_hyperparams
 
-    path = Path(path)
-    if probe(path / "agent.json") != "file" and probe(path / "agent" / "agent.json") == "file":
-        path = path / "agent"
+    path = agent_folder(path)
     if probe(path / "agent.json") != "file" or probe(path / "model.zip") != "file":
         raise FileNotFoundError(f"{path} holds no saved agent (agent.json and model.zip)")
     meta = read_json_file(path / "agent.json", "agent file")

@@ -40,6 +40,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from agents.artifacts import probe, shown
+from agents.baselines.evaluate import agent_folder
 from agents.brachiation.executor import execute_plan
 from agents.control.feedback import FeedbackPlan
 from brachiation_env.plant import Plant
@@ -373,12 +374,7 @@ class SB3Controller(Controller):
         """The agent's folder, its ``agent.json`` and its task's name (a key of :data:`TASKS`)."""
         from agents.artifacts import read_json_file
 
-        folder = Path(self.path)
-        if (
-            probe(folder / "agent.json") != "file"
-            and probe(folder / "agent" / "agent.json") == "file"
-        ):
-            folder = folder / "agent"
+        folder = agent_folder(self.path)
         meta = read_json_file(folder / "agent.json")
         try:
             t = meta["task"]
@@ -447,11 +443,7 @@ def make_controller(text: str) -> Controller:
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {text!r}; known: {sorted(CONTROLLERS)} (or sb3:PATH)")
     if name == "sb3":
-        folder = Path(arg)
-        if not arg or "file" not in (
-            probe(folder / "agent.json"),
-            probe(folder / "agent" / "agent.json"),
-        ):
+        if not arg or probe(agent_folder(arg) / "agent.json") != "file":
             raise ValueError(
                 f"sb3:PATH needs a folder of `brachiation baseline`, got {shown(text)}"
             )
