@@ -207,6 +207,33 @@ def test_fused_rollout_equals_the_python_loop(trained):
     _assert_same_rollout(comp, slow, _rollout_args(x, np.random.default_rng(5)))
 
 
+def test_function_address_is_the_dispatcher_looked_up_once(trained):
+    """The kernels' step by address (``FunctionAddress``) rolls out what the dispatcher passed
+    directly rolls out, bit for bit; a pickled copy carries the dispatcher, not the address
+    (which means nothing in another process), and finds the same address again here."""
+    import pickle
+
+    from agents.learning import _composite_kernels as ck
+
+    comp, x, _ = trained
+    cs = comp.compiled_step
+    assert isinstance(cs.fn_arg, ck.FunctionAddress)
+    addr = cs.fn_arg.__wrapper_address__()
+    assert addr > 0 and cs.fn_arg.__wrapper_address__() == addr
+    copy = pickle.loads(pickle.dumps(cs.fn_arg))
+    assert copy._addr is None and copy.fn is cs.fn_arg.fn
+    assert copy.__wrapper_address__() == addr
+    args = _rollout_args(x, np.random.default_rng(6))
+    X, U = comp.rollout_feedback(*args)
+    cs.fn_arg = cs.fn  # the dispatcher itself: numba looks it up per call
+    try:
+        X2, U2 = comp.rollout_feedback(*args)
+    finally:
+        cs.fn_arg = ck.FunctionAddress(cs.fn, ck.STEP_FN)
+    np.testing.assert_array_equal(X, X2)
+    np.testing.assert_array_equal(U, U2)
+
+
 def test_nmse_and_validation():
     y = np.array([[0.0], [1.0], [2.0]])
     assert nmse(y, y) == 0.0

@@ -50,6 +50,42 @@ STEP_FN = types.FunctionType(types.void(_F1, _F1, _F1, _f8, _i8, _b1, _F1, _F2, 
 F_FN = types.FunctionType(types.void(_F1, _F1, _F1, _F1, _F2, _F2, _b1))
 
 
+class FunctionAddress(types.WrapperAddressProtocol):
+    """A compiled function passed to the kernels by its address, looked up once.
+
+    numba accepts a dispatcher for a :data:`STEP_FN` / :data:`F_FN` argument, but looks up its
+    compiled entry point on every call (~40 µs per call of a kernel here, three calls per
+    rollout of the brachiator's three phases). This object implements numba's wrapper-address
+    protocol with the address found once (numba's own lookup,
+    ``numba.experimental.function_type._get_wrapper_address``); the dispatcher stays
+    referenced, so its compiled code stays loaded. Pickling keeps only the dispatcher: an
+    address means nothing in another process.
+
+    Args:
+        fn: The numba dispatcher.
+        fn_type: Its type, :data:`STEP_FN` or :data:`F_FN`.
+    """
+
+    def __init__(self, fn: object, fn_type: types.FunctionType) -> None:
+        self.fn, self.fn_type = fn, fn_type
+        self._addr: int | None = None
+
+    def __wrapper_address__(self) -> int:
+        """The address of the compiled function's wrapper (numba's protocol)."""
+        if self._addr is None:
+            from numba.experimental.function_type import _get_wrapper_address
+
+            self._addr = int(_get_wrapper_address(self.fn, self.fn_type.signature))
+        return self._addr
+
+    def signature(self) -> object:
+        """The function's numba signature (numba's protocol)."""
+        return self.fn_type.signature
+
+    def __getstate__(self) -> dict[str, object]:
+        return {"fn": self.fn, "fn_type": self.fn_type, "_addr": None}
+
+
 @njit(types.void(_F1, _F1, _F1, _F1, _F2, _F2, _b1), cache=True, nogil=True)
 def no_f(x, u, p, fout, fx, fu, jac):  # pragma: no cover - compiled
     """The :data:`F_FN` of a composite model without feature inputs (never called)."""
@@ -75,32 +111,34 @@ _MODEL = (_F1, _F1, _I1, _F3, _F3, _F3, _F4, _I2, _I2, _F3, _i8, _I1, _I1, _I1)
 
 
 @njit(inline="always")
-def _predict(zfull, model, jacobian, y, J, zq, ws):  # pragma: no cover - compiled
-    """One model's prediction (and Jacobian) at ``zfull[inputs]`` into ``y`` (and ``J``)."""
-    norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order, tab_key = model[
-        :10
-    ]
-    kernel, inputs, r = model[10], model[11], model[12].shape[0]
-    cutoff, qmax, qs, act_t, act_w, act_dw, act_y, xt, g = ws
-    ni = inputs.shape[0]
-    for j in range(ni):
+def _predict(
+    zfull, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order,
+    tab_key, kernel, inputs, cutoff, qmax, jacobian, y, J, zq, qs, act_t, act_w, act_dw,
+    act_y, xt, g,
+):  # fmt: skip  # pragma: no cover - compiled
+    """One model's prediction (and Jacobian) at ``zfull[inputs]`` into ``y`` (and ``J``).
+
+    The model arrives unpacked and every buffer at its size (``zq``, ``xt``, ``g``: the
+    model's inputs; ``y``: its outputs; ``J``: (outputs, inputs), or (0, inputs) without the
+    Jacobian): a tuple built, or an array sliced, per knot costs a reference-count increment
+    and decrement per array, which once took a third of a rollout (docs/plant.md, "Costs").
+    """
+    for j in range(inputs.shape[0]):
         zq[j] = zfull[inputs[j]] / norm_in[j]
     _lp.predict_tab_point(
-        zq[:ni], norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order,
-        tab_key, kernel, cutoff, qmax, jacobian, y[:r], J[: r if jacobian else 0, :ni], qs,
-        act_t, act_w, act_dw, act_y, xt[:ni], g[:ni],
+        zq, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order,
+        tab_key, kernel, cutoff, qmax, jacobian, y, J, qs, act_t, act_w, act_dw, act_y, xt, g,
     )  # fmt: skip
 
 
 @njit(inline="always")
 def _workspace(model_a, model_b, cutoff):  # pragma: no cover - compiled
-    """Buffers of :func:`_predict` large enough for both models."""
+    """The activation buffers of :func:`_predict`, large enough for both models, and q_max."""
     kmax = max(_lp._kmax(model_a[2]), _lp._kmax(model_b[2]), 1)
-    n_in = max(model_a[11].shape[0], model_b[11].shape[0], 1)
-    kernel = model_a[10]
+    qmax = _lc.q_limit(cutoff, model_a[10])
     return (
-        cutoff, _lc.q_limit(cutoff, kernel), np.empty(kmax), np.empty(kmax, np.int64),
-        np.empty(kmax), np.empty(kmax), np.empty(kmax), np.empty(n_in), np.empty(n_in),
+        qmax, np.empty(kmax), np.empty(kmax, np.int64), np.empty(kmax), np.empty(kmax),
+        np.empty(kmax),
     )  # fmt: skip
 
 
@@ -138,27 +176,67 @@ def rollout_feedback(
     dummy = np.empty((0, 0))
     zfull = np.empty(n + m + features.shape[0])
     fbuf = np.empty(n)
-    ws = _workspace(model_a, model_b, cutoff)
-    zq = np.empty(ws[7].shape[0])
-    y = np.empty(max(model_a[12].shape[0], model_b[12].shape[0], 1))
-    jac = np.empty((0, zq.shape[0]))
+    qmax, qs, act_t, act_w, act_dw, act_y = _workspace(model_a, model_b, cutoff)
+    # the models unpacked once (module doc of _predict: no tuple or view per knot)
+    a_ni, a_no, a_tn, a_tc, a_td, a_tl, a_tD, a_tf, a_to, a_tk, a_k, a_in, a_rows, a_cp = model_a
+    b_ni, b_no, b_tn, b_tc, b_td, b_tl, b_tD, b_tf, b_to, b_tk, b_k, b_in, b_rows, b_cp = model_b
+    ra, rb = a_rows.shape[0], b_rows.shape[0]
+    na_in, nb_in = a_in.shape[0], b_in.shape[0]
+    zqa, xta, ga, ya = np.empty(na_in), np.empty(na_in), np.empty(na_in), np.empty(ra)
+    zqb, xtb, gb, yb = np.empty(nb_in), np.empty(nb_in), np.empty(nb_in), np.empty(rb)
+    Ja, Jb = np.empty((0, na_in)), np.empty((0, nb_in))
+    cdt = coupling * dt * dt
     for a in range(na):
         for j in range(n):
             X[0, a, j] = x0[a, j]
     for k in range(n_steps):
         for a in range(na):
-            feedback_law(uff[k, a], gains[k], X[k, a], xbar[k], umin, umax, U[k, a])
-            _fill_z(X[k, a], U[k, a], f_fn, p, features, zfull, fbuf, dummy, dummy, False)
-            step_fn(X[k, a], U[k, a], p, dt, substeps, rk4, X[k + 1, a], scratch, dummy)
-            for model in (model_a, model_b):
-                rows, coupled = model[12], model[13]
-                if rows.shape[0] == 0:
-                    continue
-                _predict(zfull, model, False, y, jac, zq, ws)
-                for o in range(rows.shape[0]):
-                    X[k + 1, a, rows[o]] += dt * y[o]
-                    if coupled[o] >= 0:
-                        X[k + 1, a, coupled[o]] += coupling * dt * dt * y[o]
+            xk, uk, xn = X[k, a], U[k, a], X[k + 1, a]
+            feedback_law(uff[k, a], gains[k], xk, xbar[k], umin, umax, uk)
+            _fill_z(xk, uk, f_fn, p, features, zfull, fbuf, dummy, dummy, False)
+            step_fn(xk, uk, p, dt, substeps, rk4, xn, scratch, dummy)
+            if ra:
+                _predict(
+                    zfull, a_ni, a_no, a_tn, a_tc, a_td, a_tl, a_tD, a_tf, a_to, a_tk, a_k,
+                    a_in, cutoff, qmax, False, ya, Ja, zqa, qs, act_t, act_w, act_dw, act_y,
+                    xta, ga,
+                )  # fmt: skip
+                for o in range(ra):
+                    xn[a_rows[o]] += dt * ya[o]
+                    if a_cp[o] >= 0:
+                        xn[a_cp[o]] += cdt * ya[o]
+            if rb:
+                _predict(
+                    zfull, b_ni, b_no, b_tn, b_tc, b_td, b_tl, b_tD, b_tf, b_to, b_tk, b_k,
+                    b_in, cutoff, qmax, False, yb, Jb, zqb, qs, act_t, act_w, act_dw, act_y,
+                    xtb, gb,
+                )  # fmt: skip
+                for o in range(rb):
+                    xn[b_rows[o]] += dt * yb[o]
+                    if b_cp[o] >= 0:
+                        xn[b_cp[o]] += cdt * yb[o]
+
+
+@njit(inline="always")
+def _scatter(o0, ym, Jm, inputs, features, fx, fu, n, m, y, jz):  # pragma: no cover - compiled
+    """A model's outputs into ``y[o0:]`` and its Jacobian into the columns of (x; u) of ``jz``.
+
+    A feature input f̃_r enters through the chain rule ``J ∂f̃_r/∂(x; u)`` (``fx``, ``fu``).
+    """
+    for o in range(ym.shape[0]):
+        y[o0 + o] = ym[o]
+        for j in range(n + m):
+            jz[o0 + o, j] = 0.0
+        for j in range(inputs.shape[0]):
+            c = inputs[j]
+            if c < n + m:
+                jz[o0 + o, c] += Jm[o, j]
+            else:  # a feature f̃_r: d f̃_r / d(x; u)
+                fr = features[c - n - m]
+                for jj in range(n):
+                    jz[o0 + o, jj] += Jm[o, j] * fx[fr, jj]
+                for jj in range(m):
+                    jz[o0 + o, n + jj] += Jm[o, j] * fu[fr, jj]
 
 
 @njit(
@@ -193,40 +271,38 @@ def residual_jacobians(
     N, n = x.shape
     m = u.shape[1]
     n_out = Pm.shape[1]
-    ws = _workspace(model_a, model_b, cutoff)
-    zq = np.empty(ws[7].shape[0])
+    qmax, qs, act_t, act_w, act_dw, act_y = _workspace(model_a, model_b, cutoff)
     zfull = np.empty(n + m + features.shape[0])
     fbuf = np.empty(n)
     fx = np.zeros((n, n))  # f_fn writes the same (structurally nonzero) entries every call
     fu = np.zeros((n, m))
-    r_max = max(model_a[12].shape[0], model_b[12].shape[0], 1)
-    yb = np.empty(r_max)
-    Jb = np.empty((r_max, zq.shape[0]))
+    # the models unpacked once, each with buffers of its size (see _predict)
+    a_ni, a_no, a_tn, a_tc, a_td, a_tl, a_tD, a_tf, a_to, a_tk, a_k, a_in, a_rows, _ = model_a
+    b_ni, b_no, b_tn, b_tc, b_td, b_tl, b_tD, b_tf, b_to, b_tk, b_k, b_in, b_rows, _ = model_b
+    ra, rb = a_rows.shape[0], b_rows.shape[0]
+    na_in, nb_in = a_in.shape[0], b_in.shape[0]
+    zqa, xta, ga, ya, Ja = (
+        np.empty(na_in), np.empty(na_in), np.empty(na_in), np.empty(ra), np.empty((ra, na_in))
+    )  # fmt: skip
+    zqb, xtb, gb, yb, Jb = (
+        np.empty(nb_in), np.empty(nb_in), np.empty(nb_in), np.empty(rb), np.empty((rb, nb_in))
+    )  # fmt: skip
     y = np.empty(n_out)
     jz = np.zeros((n_out, n + m))
     for i in range(N):
         _fill_z(x[i], u[i], f_fn, p, features, zfull, fbuf, fx, fu, True)
-        o0 = 0
-        for model in (model_a, model_b):
-            inputs, r = model[11], model[12].shape[0]
-            if r == 0:
-                continue
-            _predict(zfull, model, True, yb, Jb, zq, ws)
-            for o in range(r):
-                y[o0 + o] = yb[o]
-                for j in range(n + m):
-                    jz[o0 + o, j] = 0.0
-                for j in range(inputs.shape[0]):
-                    c = inputs[j]
-                    if c < n + m:
-                        jz[o0 + o, c] += Jb[o, j]
-                    else:  # a feature f̃_r: d f̃_r / d(x; u)
-                        fr = features[c - n - m]
-                        for jj in range(n):
-                            jz[o0 + o, jj] += Jb[o, j] * fx[fr, jj]
-                        for jj in range(m):
-                            jz[o0 + o, n + jj] += Jb[o, j] * fu[fr, jj]
-            o0 += r
+        if ra:
+            _predict(
+                zfull, a_ni, a_no, a_tn, a_tc, a_td, a_tl, a_tD, a_tf, a_to, a_tk, a_k, a_in,
+                cutoff, qmax, True, ya, Ja, zqa, qs, act_t, act_w, act_dw, act_y, xta, ga,
+            )  # fmt: skip
+            _scatter(0, ya, Ja, a_in, features, fx, fu, n, m, y, jz)
+        if rb:
+            _predict(
+                zfull, b_ni, b_no, b_tn, b_tc, b_td, b_tl, b_tD, b_tf, b_to, b_tk, b_k, b_in,
+                cutoff, qmax, True, yb, Jb, zqb, qs, act_t, act_w, act_dw, act_y, xtb, gb,
+            )  # fmt: skip
+            _scatter(ra, yb, Jb, b_in, features, fx, fu, n, m, y, jz)
         for r in range(n):
             s = 0.0
             for o in range(n_out):

@@ -199,6 +199,18 @@ _NO_MODEL = (
 )  # fmt: skip
 
 
+_NO_F: list[Any] = []
+
+
+def _no_f_arg() -> Any:
+    """The kernels' ``f_fn`` argument of a model without feature inputs (made once, lazily)."""
+    if not _NO_F:
+        from . import _composite_kernels as _ck2
+
+        _NO_F.append(_ck2.FunctionAddress(_ck2.no_f, _ck2.F_FN))
+    return _NO_F[0]
+
+
 def _writable(a: Any) -> Array:
     """``a`` as a C-contiguous, writeable float64 array (the compiled kernels' argument type)."""
     a = np.ascontiguousarray(a, dtype=np.float64)
@@ -223,10 +235,15 @@ class CompiledStep:
     """
 
     def __init__(self, fn: Any, params: Array, substeps: int = 1, f_fn: Any = None) -> None:
+        from . import _composite_kernels as _ck2
+
         self.fn = fn
         self.params = _writable(params)
         self.substeps = int(substeps)
         self.f_fn = f_fn
+        # the kernels' arguments: the functions by address (_ck2.FunctionAddress, looked up once)
+        self.fn_arg = _ck2.FunctionAddress(fn, _ck2.STEP_FN)
+        self.f_fn_arg = None if f_fn is None else _ck2.FunctionAddress(f_fn, _ck2.F_FN)
 
 
 class StepResidualDynamics(ResidualDynamics):
@@ -302,14 +319,12 @@ class StepResidualDynamics(ResidualDynamics):
     # ------------------------------------------------------------------ helpers
     def _fused_f(self) -> tuple[Any, Array] | None:
         """``(f_fn, p)`` for the fused kernels, or ``None`` if features need an f̃ they lack."""
-        from . import _composite_kernels as _ck2
-
         cs = self.compiled_step
         if not self._uses_f:
-            return _ck2.no_f, np.zeros(0) if cs is None else cs.params
-        if cs is None or cs.f_fn is None:
+            return _no_f_arg(), np.zeros(0) if cs is None else cs.params
+        if cs is None or cs.f_fn_arg is None:
             return None
-        return cs.f_fn, cs.params
+        return cs.f_fn_arg, cs.params
 
     def _kernel_models(self) -> tuple[tuple[Any, ...], tuple[Any, ...]] | None:
         """The residual as the fused kernels' two models, or ``None`` if it is not LWPR.
@@ -457,7 +472,7 @@ class StepResidualDynamics(ResidualDynamics):
             from . import _composite_kernels as _ck2
 
             args = (
-                cs.fn, cs.params, cs.substeps, x0, uff, xbar, gains, u_min, u_max, float(dt),
+                cs.fn_arg, cs.params, cs.substeps, x0, uff, xbar, gains, u_min, u_max, float(dt),
                 check_integrator(integrator) == "rk4", fused[0], self._features, 0.5,
                 *models, self.cutoff, X, U,
             )  # fmt: skip
