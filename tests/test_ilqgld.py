@@ -813,9 +813,10 @@ def test_fallback_runs_nothing_after_the_goal_and_keeps_a_better_learned_law():
 
 def test_brachiation_recipe_falls_back_to_the_nominal_plan_under_sensor_noise():
     """The recipe's fallback on the robot: with sensor noise of std 0.03 on every state entry,
-    the quick budget's learned plans miss the first brachiation's bar by 189 and 143 mm
-    (measured, seed 0: the residual is learned from one-step differences of noisy states),
-    the nominal plan by 3.4 mm; the phase hands back the nominal plan."""
+    the quick budget's learned plans miss the first brachiation's bar by 70 and 146 mm
+    (measured, seed 0: the residual is learned from one-step differences of noisy states;
+    189 and 143 mm with the earlier servo metric 5 along (q2, qm)), the nominal plan by
+    3.4 mm; the phase hands back the nominal plan."""
     import brachiation_env  # noqa: F401
     from agents.brachiation.learning import learn_phase, quick_settings
 
@@ -828,7 +829,7 @@ def test_brachiation_recipe_falls_back_to_the_nominal_plan_under_sensor_noise():
     kinds = [e.kind for e in res.episodes]
     assert kinds == ["pre-training"] * 3 + ["ilqg-ld"] * 2 + ["fallback"]
     learned = [e.final_distance_m for e in res.episodes if e.kind == "ilqg-ld"]
-    assert min(learned) > 0.1, learned  # 189, 143 mm
+    assert min(learned) > 0.05, learned  # 70, 146 mm
     assert res.fell_back and res.best is pl.nominal
     assert res.best_error == res.episodes[-1].final_distance_m < 0.01  # 3.4 mm
 

@@ -67,11 +67,13 @@ COUPLED_ROWS = (0, 1, 4, 5)
 SERVO_ROWS = (6, 7)
 COMMAND_HISTORY = 4
 #: Servo model inputs, indices into z = (x; u; ã) (the kept commands are added after qm̈'s
-#: inputs), and their initial metric: moderately narrow along (q2, qm) where the spring's
-#: load acts, wide along the servo velocities and the commands, in which the servo errors
-#: are linear.
+#: inputs), and their initial metric: narrow along (q2, qm), of which the spring's torque and
+#: tension (the servos' load) are functions, wide along the servo velocities and the
+#: commands, in which the servo errors are linear. 20 along (q2, qm) rather than 5: fields
+#: that wide did not resolve a load-dependent servo speed (docs/plant.md, "The servo model's
+#: metric").
 SERVO_INPUTS = (1, 4, 5, 6, 7, 8, 9)
-SERVO_INIT_D = (5.0, 5.0, 5.0, 1.0, 1.0, 1.0, 1.0)
+SERVO_INIT_D = (20.0, 20.0, 20.0, 1.0, 1.0, 1.0, 1.0)
 #: init_D along each kept command.
 HISTORY_D = 1.0
 
