@@ -232,6 +232,8 @@ def step_into(x, u, p, dt, substeps, rk4, out, scratch, dummy):  # pragma: no co
     """One RK4 (``rk4``) or explicit-Euler step of one state into ``out``, zero-order-hold u.
 
     ``scratch`` is a caller-provided (5, 8) work array, so nothing is allocated per step.
+    With one substep, ``scratch[0]`` holds f(x, u) afterwards, as :func:`eval_state` computes it
+    (the first stage; the learned model's fused rollout reads its features from there).
     """
     h = dt / substeps
     n = x.shape[0]

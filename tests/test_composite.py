@@ -207,6 +207,39 @@ def test_fused_rollout_equals_the_python_loop(trained):
     _assert_same_rollout(comp, slow, _rollout_args(x, np.random.default_rng(5)))
 
 
+@pytest.mark.parametrize("integrator", ["rk4", "euler"])
+def test_features_from_the_steps_first_stage(trained_features, integrator):
+    """``CompiledStep(f_in_scratch=True)``: the fused rollout reads the feature inputs from the
+    step's first stage instead of evaluating f̃ again, and rolls out the same, bit for bit (the
+    brachiator's step leaves f̃(x, u) there with one substep); with two substeps the flag is
+    ignored (the first stage of the last substep is not f̃(x, u))."""
+    comp, x, _ = trained_features
+    args = list(_rollout_args(x, np.random.default_rng(9)))
+    args[-1] = integrator
+    X, U = comp.rollout_feedback(*args)
+    for substeps in (1, 2):
+        cs = CompiledStep(
+            _kernels.step_into, comp.nominal._packed, substeps=substeps, f_fn=_kernels.eval_state,
+            f_in_scratch=True,
+        )  # fmt: skip
+        other = StepResidualDynamics(
+            comp.nominal, comp.residual, inputs=FEATURE_INPUTS, features=FEATURES,
+            compiled_step=cs,
+        )  # fmt: skip
+        ref = comp if substeps == 1 else StepResidualDynamics(
+            comp.nominal, comp.residual, inputs=FEATURE_INPUTS, features=FEATURES,
+            compiled_step=CompiledStep(
+                _kernels.step_into, comp.nominal._packed, substeps=2, f_fn=_kernels.eval_state
+            ),
+        )  # fmt: skip
+        X1, U1 = other.rollout_feedback(*args)
+        X2, U2 = ref.rollout_feedback(*args)
+        np.testing.assert_array_equal(X1, X2)
+        np.testing.assert_array_equal(U1, U2)
+        if substeps == 1:
+            np.testing.assert_array_equal(X1, X)
+
+
 def test_function_address_is_the_dispatcher_looked_up_once(trained):
     """The kernels' step by address (``FunctionAddress``) rolls out what the dispatcher passed
     directly rolls out, bit for bit; a pickled copy carries the dispatcher, not the address

@@ -481,7 +481,8 @@ def make_composite(
     )  # fmt: skip
     return StepResidualDynamics(
         nom, residual, rows=rows, coupled_rows=coupled, inputs=inputs, cutoff=s.cutoff,
-        compiled_step=CompiledStep(step_fn, packed, f_fn=f_fn), features=s.features,
+        compiled_step=CompiledStep(step_fn, packed, f_fn=f_fn, f_in_scratch=True),
+        features=s.features,
     )  # fmt: skip
 
 

@@ -14,7 +14,10 @@ search, so no Python runs per knot. The nominal step arrives as a first-class fu
     step_fn(x (n,), u (m,), p (packed params), dt, substeps, rk4, out (n,), scratch (5, n),
             dummy (0, 0))
 
-(e.g. :func:`brachiation_env._kernels.step_into`), so this module knows no robot. The kernels
+(e.g. :func:`brachiation_env._kernels.step_into`), so this module knows no robot. A step
+that leaves f̃(x, u) in ``scratch[0]`` (RK4's and Euler's first stage of one substep, as
+``f_fn`` computes it) can say so (``f_in_scratch``): the rollout then takes the residual's
+feature inputs from there instead of evaluating ``f_fn`` once more per knot. The kernels
 have explicit signatures: every array argument is C-contiguous, writeable float64 (int64 for
 index arrays), as :class:`agents.learning.composite.StepResidualDynamics` passes them.
 
@@ -105,6 +108,18 @@ def _fill_z(x, u, f_fn, p, features, zfull, fbuf, fx, fu, jac):  # pragma: no co
             zfull[n + m + j] = fbuf[features[j]]
 
 
+@njit(inline="always")
+def _fill_z_from(x, u, f, features, zfull):  # pragma: no cover - compiled
+    """``zfull = (x; u; f[features])`` with f̃(x, u) already in ``f``."""
+    n, m = x.shape[0], u.shape[0]
+    for j in range(n):
+        zfull[j] = x[j]
+    for j in range(m):
+        zfull[n + j] = u[j]
+    for j in range(features.shape[0]):
+        zfull[n + m + j] = f[features[j]]
+
+
 #: The argument types of one LWPR model's prediction tables (``LWPR.kernel_state()``), then
 #: the indices into z of its inputs, the state rows of its outputs and their coupled rows.
 _MODEL = (_F1, _F1, _I1, _F3, _F3, _F3, _F4, _I2, _I2, _F3, _i8, _I1, _I1, _I1)
@@ -145,7 +160,7 @@ def _workspace(model_a, model_b, cutoff):  # pragma: no cover - compiled
 @njit(
     types.void(
         STEP_FN, _F1, _i8, _F2, _F3, _F2, _F3, _F1, _F1, _f8, _b1,
-        F_FN, _I1, _f8,
+        F_FN, _b1, _I1, _f8,
         types.Tuple(_MODEL), types.Tuple(_MODEL), _f8,
         _F3, _F3,
     ),
@@ -154,7 +169,7 @@ def _workspace(model_a, model_b, cutoff):  # pragma: no cover - compiled
 )  # fmt: skip
 def rollout_feedback(
     step_fn, p, substeps, x0, uff, xbar, gains, umin, umax, dt, rk4,
-    f_fn, features, coupling,
+    f_fn, f_in_scratch, features, coupling,
     model_a, model_b, cutoff,
     X, U,
 ):  # fmt: skip  # pragma: no cover - compiled
@@ -165,7 +180,8 @@ def rollout_feedback(
     ``coupled[o] >= 0``, (× coupling Δt²) to row ``coupled[o]``. Two models (``model_b`` with
     no outputs when there is one): each is ``LWPR.kernel_state()`` followed by its ``inputs``
     (into z = (x; u; f̃(x, u)[features]), ``f_fn`` is f̃ with the parameters ``p``, see
-    :data:`F_FN`), ``rows`` and ``coupled``.
+    :data:`F_FN`; with ``f_in_scratch`` the step's ``scratch[0]`` instead, module doc), ``rows``
+    and ``coupled``.
 
     Shapes: ``x0`` (na, n), ``uff`` (N, na, m), ``xbar`` (N + 1, n), ``gains`` (N, m, n);
     writes ``X`` (N + 1, na, n) and ``U`` (N, na, m).
@@ -193,8 +209,12 @@ def rollout_feedback(
         for a in range(na):
             xk, uk, xn = X[k, a], U[k, a], X[k + 1, a]
             feedback_law(uff[k, a], gains[k], xk, xbar[k], umin, umax, uk)
-            _fill_z(xk, uk, f_fn, p, features, zfull, fbuf, dummy, dummy, False)
-            step_fn(xk, uk, p, dt, substeps, rk4, xn, scratch, dummy)
+            if f_in_scratch:  # the step's first stage is f̃(x, u): the features from there
+                step_fn(xk, uk, p, dt, substeps, rk4, xn, scratch, dummy)
+                _fill_z_from(xk, uk, scratch[0], features, zfull)
+            else:
+                _fill_z(xk, uk, f_fn, p, features, zfull, fbuf, dummy, dummy, False)
+                step_fn(xk, uk, p, dt, substeps, rk4, xn, scratch, dummy)
             if ra:
                 _predict(
                     zfull, a_ni, a_no, a_tn, a_tc, a_td, a_tl, a_tD, a_tf, a_to, a_tk, a_k,

@@ -232,15 +232,23 @@ class CompiledStep:
             zero-initialised ``fx`` (n, n), ``fu`` (n, m) (e.g.
             :func:`brachiation_env._kernels.eval_state`). Needed by the fused kernels only
             when the residual takes features of f̃ (``inputs`` beyond (x; u)).
+        f_in_scratch: ``fn`` with one substep leaves f̃(x, u), as ``f_fn`` computes it, in
+            ``scratch[0]`` (its first RK4 / Euler stage): the fused rollout then takes the
+            features from there and saves one evaluation of f̃ per knot (~9 % of a rollout
+            on the brachiator). Ignored with more substeps.
     """
 
-    def __init__(self, fn: Any, params: Array, substeps: int = 1, f_fn: Any = None) -> None:
+    def __init__(
+        self, fn: Any, params: Array, substeps: int = 1, f_fn: Any = None,
+        f_in_scratch: bool = False,
+    ) -> None:  # fmt: skip
         from . import _composite_kernels as _ck2
 
         self.fn = fn
         self.params = _writable(params)
         self.substeps = int(substeps)
         self.f_fn = f_fn
+        self.f_in_scratch = bool(f_in_scratch)
         # the kernels' arguments: the functions by address (_ck2.FunctionAddress, looked up once)
         self.fn_arg = _ck2.FunctionAddress(fn, _ck2.STEP_FN)
         self.f_fn_arg = None if f_fn is None else _ck2.FunctionAddress(f_fn, _ck2.F_FN)
@@ -473,7 +481,8 @@ class StepResidualDynamics(ResidualDynamics):
 
             args = (
                 cs.fn_arg, cs.params, cs.substeps, x0, uff, xbar, gains, u_min, u_max, float(dt),
-                check_integrator(integrator) == "rk4", fused[0], self._features, 0.5,
+                check_integrator(integrator) == "rk4", fused[0],
+                cs.f_in_scratch and self._uses_f and cs.substeps == 1, self._features, 0.5,
                 *models, self.cutoff, X, U,
             )  # fmt: skip
             _ck2.rollout_feedback(*args)
