@@ -147,6 +147,24 @@ def _predict(
 
 
 @njit(inline="always")
+def _correct(
+    xn, zfull, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order,
+    tab_key, kernel, inputs, rows, coupled, cutoff, qmax, dt, cdt, y, J, zq, qs, act_t, act_w,
+    act_dw, act_y, xt, g,
+):  # fmt: skip  # pragma: no cover - compiled
+    """One model's correction of the next state: ``Δt ŷ`` on its rows, ``cdt ŷ`` on the coupled."""
+    _predict(
+        zfull, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order,
+        tab_key, kernel, inputs, cutoff, qmax, False, y, J, zq, qs, act_t, act_w, act_dw, act_y,
+        xt, g,
+    )  # fmt: skip
+    for o in range(rows.shape[0]):
+        xn[rows[o]] += dt * y[o]
+        if coupled[o] >= 0:
+            xn[coupled[o]] += cdt * y[o]
+
+
+@njit(inline="always")
 def _workspace(model_a, model_b, cutoff):  # pragma: no cover - compiled
     """The activation buffers of :func:`_predict`, large enough for both models, and q_max."""
     kmax = max(_lp._kmax(model_a[2]), _lp._kmax(model_b[2]), 1)
@@ -216,25 +234,17 @@ def rollout_feedback(
                 _fill_z(xk, uk, f_fn, p, features, zfull, fbuf, dummy, dummy, False)
                 step_fn(xk, uk, p, dt, substeps, rk4, xn, scratch, dummy)
             if ra:
-                _predict(
-                    zfull, a_ni, a_no, a_tn, a_tc, a_td, a_tl, a_tD, a_tf, a_to, a_tk, a_k,
-                    a_in, cutoff, qmax, False, ya, Ja, zqa, qs, act_t, act_w, act_dw, act_y,
-                    xta, ga,
+                _correct(
+                    xn, zfull, a_ni, a_no, a_tn, a_tc, a_td, a_tl, a_tD, a_tf, a_to, a_tk, a_k,
+                    a_in, a_rows, a_cp, cutoff, qmax, dt, cdt, ya, Ja, zqa, qs, act_t, act_w,
+                    act_dw, act_y, xta, ga,
                 )  # fmt: skip
-                for o in range(ra):
-                    xn[a_rows[o]] += dt * ya[o]
-                    if a_cp[o] >= 0:
-                        xn[a_cp[o]] += cdt * ya[o]
             if rb:
-                _predict(
-                    zfull, b_ni, b_no, b_tn, b_tc, b_td, b_tl, b_tD, b_tf, b_to, b_tk, b_k,
-                    b_in, cutoff, qmax, False, yb, Jb, zqb, qs, act_t, act_w, act_dw, act_y,
-                    xtb, gb,
+                _correct(
+                    xn, zfull, b_ni, b_no, b_tn, b_tc, b_td, b_tl, b_tD, b_tf, b_to, b_tk, b_k,
+                    b_in, b_rows, b_cp, cutoff, qmax, dt, cdt, yb, Jb, zqb, qs, act_t, act_w,
+                    act_dw, act_y, xtb, gb,
                 )  # fmt: skip
-                for o in range(rb):
-                    xn[b_rows[o]] += dt * yb[o]
-                    if b_cp[o] >= 0:
-                        xn[b_cp[o]] += cdt * yb[o]
 
 
 @njit(inline="always")
