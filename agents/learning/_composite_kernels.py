@@ -95,20 +95,6 @@ def no_f(x, u, p, fout, fx, fu, jac):  # pragma: no cover - compiled
 
 
 @njit(inline="always")
-def _fill_z(x, u, f_fn, p, features, zfull, fbuf, fx, fu, jac):  # pragma: no cover - compiled
-    """``zfull = (x; u; f̃(x, u)[features])``; f̃ (and its Jacobian if ``jac``) into the buffers."""
-    n, m = x.shape[0], u.shape[0]
-    for j in range(n):
-        zfull[j] = x[j]
-    for j in range(m):
-        zfull[n + j] = u[j]
-    if features.shape[0]:
-        f_fn(x, u, p, fbuf, fx, fu, jac)
-        for j in range(features.shape[0]):
-            zfull[n + m + j] = fbuf[features[j]]
-
-
-@njit(inline="always")
 def _fill_z_from(x, u, f, features, zfull):  # pragma: no cover - compiled
     """``zfull = (x; u; f[features])`` with f̃(x, u) already in ``f``."""
     n, m = x.shape[0], u.shape[0]
@@ -118,6 +104,14 @@ def _fill_z_from(x, u, f, features, zfull):  # pragma: no cover - compiled
         zfull[n + j] = u[j]
     for j in range(features.shape[0]):
         zfull[n + m + j] = f[features[j]]
+
+
+@njit(inline="always")
+def _fill_z(x, u, f_fn, p, features, zfull, fbuf, fx, fu, jac):  # pragma: no cover - compiled
+    """``zfull = (x; u; f̃(x, u)[features])``; f̃ (and its Jacobian if ``jac``) into the buffers."""
+    if features.shape[0]:
+        f_fn(x, u, p, fbuf, fx, fu, jac)
+    _fill_z_from(x, u, fbuf, features, zfull)
 
 
 #: The argument types of one LWPR model's prediction tables (``LWPR.kernel_state()``), then
@@ -162,6 +156,18 @@ def _correct(
         xn[rows[o]] += dt * y[o]
         if coupled[o] >= 0:
             xn[coupled[o]] += cdt * y[o]
+
+
+@njit(inline="always")
+def _buffers(inputs, rows, jacobian):  # pragma: no cover - compiled
+    """One model's buffers of :func:`_predict`, each at the model's size.
+
+    ``zq``, ``xt``, ``g``: its inputs; ``y``: its outputs; ``J``: (outputs, inputs), or
+    (0, inputs) without the Jacobian.
+    """
+    ni, r = inputs.shape[0], rows.shape[0]
+    J = np.empty((r if jacobian else 0, ni))
+    return np.empty(ni), np.empty(ni), np.empty(ni), np.empty(r), J
 
 
 @njit(inline="always")
@@ -215,10 +221,8 @@ def rollout_feedback(
     a_ni, a_no, a_tn, a_tc, a_td, a_tl, a_tD, a_tf, a_to, a_tk, a_k, a_in, a_rows, a_cp = model_a
     b_ni, b_no, b_tn, b_tc, b_td, b_tl, b_tD, b_tf, b_to, b_tk, b_k, b_in, b_rows, b_cp = model_b
     ra, rb = a_rows.shape[0], b_rows.shape[0]
-    na_in, nb_in = a_in.shape[0], b_in.shape[0]
-    zqa, xta, ga, ya = np.empty(na_in), np.empty(na_in), np.empty(na_in), np.empty(ra)
-    zqb, xtb, gb, yb = np.empty(nb_in), np.empty(nb_in), np.empty(nb_in), np.empty(rb)
-    Ja, Jb = np.empty((0, na_in)), np.empty((0, nb_in))
+    zqa, xta, ga, ya, Ja = _buffers(a_in, a_rows, False)
+    zqb, xtb, gb, yb, Jb = _buffers(b_in, b_rows, False)
     cdt = coupling * dt * dt
     for a in range(na):
         for j in range(n):
@@ -310,13 +314,8 @@ def residual_jacobians(
     a_ni, a_no, a_tn, a_tc, a_td, a_tl, a_tD, a_tf, a_to, a_tk, a_k, a_in, a_rows, _ = model_a
     b_ni, b_no, b_tn, b_tc, b_td, b_tl, b_tD, b_tf, b_to, b_tk, b_k, b_in, b_rows, _ = model_b
     ra, rb = a_rows.shape[0], b_rows.shape[0]
-    na_in, nb_in = a_in.shape[0], b_in.shape[0]
-    zqa, xta, ga, ya, Ja = (
-        np.empty(na_in), np.empty(na_in), np.empty(na_in), np.empty(ra), np.empty((ra, na_in))
-    )  # fmt: skip
-    zqb, xtb, gb, yb, Jb = (
-        np.empty(nb_in), np.empty(nb_in), np.empty(nb_in), np.empty(rb), np.empty((rb, nb_in))
-    )  # fmt: skip
+    zqa, xta, ga, ya, Ja = _buffers(a_in, a_rows, True)
+    zqb, xtb, gb, yb, Jb = _buffers(b_in, b_rows, True)
     y = np.empty(n_out)
     jz = np.zeros((n_out, n + m))
     for i in range(N):

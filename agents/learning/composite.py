@@ -21,6 +21,7 @@ Two forms:
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from typing import Any
 
@@ -199,16 +200,12 @@ _NO_MODEL = (
 )  # fmt: skip
 
 
-_NO_F: list[Any] = []
-
-
+@functools.cache
 def _no_f_arg() -> Any:
     """The kernels' ``f_fn`` argument of a model without feature inputs (made once, lazily)."""
-    if not _NO_F:
-        from . import _composite_kernels as _ck2
+    from . import _composite_kernels as _ck2
 
-        _NO_F.append(_ck2.FunctionAddress(_ck2.no_f, _ck2.F_FN))
-    return _NO_F[0]
+    return _ck2.FunctionAddress(_ck2.no_f, _ck2.F_FN)
 
 
 def _writable(a: Any) -> Array:
@@ -235,7 +232,8 @@ class CompiledStep:
         f_in_scratch: ``fn`` with one substep leaves f̃(x, u), as ``f_fn`` computes it, in
             ``scratch[0]`` (its first RK4 / Euler stage): the fused rollout then takes the
             features from there and saves one evaluation of f̃ per knot (~9 % of a rollout
-            on the brachiator). Ignored with more substeps.
+            on the brachiator). With more substeps it is set False (the first stage of the
+            last substep is not f̃(x, u)).
     """
 
     def __init__(
@@ -248,7 +246,7 @@ class CompiledStep:
         self.params = _writable(params)
         self.substeps = int(substeps)
         self.f_fn = f_fn
-        self.f_in_scratch = bool(f_in_scratch)
+        self.f_in_scratch = bool(f_in_scratch) and self.substeps == 1
         # the kernels' arguments: the functions by address (_ck2.FunctionAddress, looked up once)
         self.fn_arg = _ck2.FunctionAddress(fn, _ck2.STEP_FN)
         self.f_fn_arg = None if f_fn is None else _ck2.FunctionAddress(f_fn, _ck2.F_FN)
@@ -482,7 +480,7 @@ class StepResidualDynamics(ResidualDynamics):
             args = (
                 cs.fn_arg, cs.params, cs.substeps, x0, uff, xbar, gains, u_min, u_max, float(dt),
                 check_integrator(integrator) == "rk4", fused[0],
-                cs.f_in_scratch and self._uses_f and cs.substeps == 1, self._features, 0.5,
+                cs.f_in_scratch and self._uses_f, self._features, 0.5,
                 *models, self.cutoff, X, U,
             )  # fmt: skip
             _ck2.rollout_feedback(*args)
