@@ -203,7 +203,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 tmp = stack.enter_context(run_folder(args.out, args.overwrite))
             except OutputFolderError as e:  # e.g. a read-only location
                 return _error(UsageError(prog, str(e)))
-            print(f"seed: {args.seed}")
+            seeds = getattr(args, "seeds", None)  # a sweep's own seeds replace --seed
+            print(f"seeds: {' '.join(map(str, seeds))}" if seeds else f"seed: {args.seed}")
             command.run(config, tmp)
     except KeyboardInterrupt as e:
         return _interrupted(prog, out, e)

@@ -289,6 +289,19 @@ def _stub(calls: list, interrupt: bool = False) -> types.SimpleNamespace:
     )
 
 
+def test_a_sweep_prints_its_own_seeds(tmp_path, capsys, monkeypatch):
+    """A command with ``--seeds`` prints those, not a drawn ``--seed`` it never uses."""
+    stub = _stub([])
+    plain = stub.add_arguments
+    stub.add_arguments = lambda p: (plain(p), p.add_argument("--seeds", type=int, nargs="+"))
+    monkeypatch.setitem(COMMANDS, "stub", stub)
+    out = tmp_path / "r"
+    code, stdout, _ = run_cli(capsys, "stub", "--seeds", "0", "2", "--out", str(out))
+    assert code == 0 and stdout == f"seeds: 0 2\nwrote {out}: n.txt\n"
+    code, stdout, _ = run_cli(capsys, "stub", "--seed", "4", "--out", str(tmp_path / "s"))
+    assert code == 0 and stdout.startswith("seed: 4\n")
+
+
 def test_a_command_plugs_in_with_one_registration(tmp_path, capsys, monkeypatch):
     calls: list = []
     monkeypatch.setitem(COMMANDS, "stub", _stub(calls))
