@@ -71,8 +71,16 @@ def _first(errors: Sequence[float], bound: float) -> int | None:
     return next((i + 1 for i, e in enumerate(errors) if e <= bound), None)
 
 
-def discrepancy_row(spec: dict[str, Any], phase: int, seed: int = 0) -> dict[str, Any]:
-    """Nominal plan, oracle and iLQG-LD on the plant of ``spec`` for one phase (one row)."""
+def discrepancy_row(
+    spec: dict[str, Any], phase: int, seed: int = 0, max_episodes: int | None = None
+) -> dict[str, Any]:
+    """Nominal plan, oracle and iLQG-LD on the plant of ``spec`` for one phase (one row).
+
+    ``max_episodes`` replaces the recipe's cap on iLQG-LD episodes (its 8), as ``brachiation
+    learn --max-episodes`` does; every other setting stays the recipe's.
+    """
+    import dataclasses
+
     import gymnasium as gym
 
     import brachiation_env  # noqa: F401 (registers the ids)
@@ -93,6 +101,8 @@ def discrepancy_row(spec: dict[str, Any], phase: int, seed: int = 0) -> dict[str
     t0 = time.perf_counter()
     plant = Plant.from_spec(spec)
     s = LearningSettings()
+    if max_episodes is not None:
+        s = dataclasses.replace(s, loop=dataclasses.replace(s.loop, max_episodes=max_episodes))
     env = gym.make(ENV_ID, plant=plant)
     agent = ILQGLDAgent(env, (phase,), s, seed=seed)
     n = agent.horizon(phase)
@@ -122,6 +132,7 @@ def discrepancy_row(spec: dict[str, Any], phase: int, seed: int = 0) -> dict[str
         "episodes_to_eps_T": _first(errs, 0.04),
         "episodes_to_goal": _first(errs, 0.002),
         "env_steps": res.env_steps,
+        "max_episodes": s.loop.max_episodes,
         # re-plans also made from the cold guesses (recipe.cold_restart_distance), and won
         "cold_restarts": sum(bool(e.info.get("cold_restart")) for e in eps),
         "cold_won": sum(bool(e.info.get("cold_won")) for e in eps),
@@ -181,11 +192,15 @@ def drift_run(phase: int = 1, seed: int = 0, episodes: int = 20) -> dict[str, An
     return {"plant_spec": plant.spec(), "episodes": rows, "env_steps": pl.result.env_steps}
 
 
-def _row_job(job: tuple[str, str, int, int]) -> dict[str, Any]:
-    """One row of the grid (a job of :func:`agents.jobs.run_jobs`): (kind, magnitude, phase, seed)."""
-    kind, mag, phase, seed = job
+def _row_job(job: tuple[str, str, int, int, int | None]) -> dict[str, Any]:
+    """One row of the grid (a job of :func:`agents.jobs.run_jobs`).
+
+    The job is (kind, magnitude, phase, seed, max_episodes).
+    """
+    kind, mag, phase, seed, max_episodes = job
     spec = KINDS[kind][MAGNITUDES.index(mag)]
-    return {"kind": kind, "magnitude": mag, "spec": spec, **discrepancy_row(spec, phase, seed)}
+    row = discrepancy_row(spec, phase, seed, max_episodes)
+    return {"kind": kind, "magnitude": mag, "spec": spec, **row}
 
 
 def _mm(v: float | None) -> str:
@@ -216,6 +231,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from agents.jobs import JobOutcome, run_jobs
 
+    from .learn import MAX_EPISODES
     from .options import check_workers
     from .records import check_out, run_folder, write_json
 
@@ -227,6 +243,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--workers", type=int, default=1,
         help="rows run in parallel processes (agents.jobs; each row's result is the same)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--max-episodes", type=int, default=None, metavar="N",
+        help="cap on iLQG-LD episodes per row (default: the recipe's, 8)",
     )  # fmt: skip
     parser.add_argument("--out", required=True)
     parser.add_argument("--overwrite", action="store_true")
@@ -244,6 +264,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         seeds = [int(s) for s in args.seeds.split(",")]
         check_workers(args.workers, ray_hint=False)
+        if args.max_episodes is not None and not 1 <= args.max_episodes <= MAX_EPISODES:
+            raise ValueError(
+                f"--max-episodes must be in [1, {MAX_EPISODES}], got {args.max_episodes}"
+            )
         check_out(args.out, args.overwrite)
     except ValueError as err:
         parser.error(str(err))
@@ -254,7 +278,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         for r in out["episodes"]:
             print(r)
         return 0
-    jobs = [(k, m, TASK_PHASE[args.task], s) for k in kinds for m in mags for s in seeds]
+    phase = TASK_PHASE[args.task]
+    jobs = [(k, m, phase, s, args.max_episodes) for k in kinds for m in mags for s in seeds]
     with run_folder(args.out, args.overwrite) as tmp:
         bar = tqdm(total=len(jobs), desc=f"discrepancies {args.task}", unit=" plant")
 

@@ -10,8 +10,9 @@ import pytest
 from experiments import discrepancies
 
 
-def _fake_row(spec, phase, seed):
+def _fake_row(spec, phase, seed, max_episodes=None):
     return {
+        "max_episodes": 8 if max_episodes is None else max_episodes,
         "phase": phase, "seed": seed, "plant_spec": spec, "nominal_miss_m": 0.05,
         "oracle_miss_m": 0.0003, "ilqgld_miss_m": 0.0002, "fell_back": False,
         "episodes_to_eps_T": 1, "episodes_to_goal": 2, "env_steps": 12980,
@@ -33,6 +34,16 @@ def test_grid_rows_in_job_order_and_files(tmp_path, monkeypatch, capsys):
     table = (out / "table.md").read_text().splitlines()
     assert len(table) == 2 + 8 and "| mass | small | 0 | 50.00 | 0.30 | 0.20 |" in table[2]
     assert not math.isnan(rows[0]["nominal_miss_m"])
+    assert {r["max_episodes"] for r in rows} == {8}  # the recipe's cap unless given
+
+
+def test_max_episodes_reaches_every_row(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(discrepancies, "discrepancy_row", _fake_row)
+    out = tmp_path / "d"
+    argv = ["--kinds", "servo load", "--magnitudes", "paper,large", "--max-episodes", "16"]
+    assert discrepancies.main([*argv, "--out", str(out)]) == 0
+    rows = json.loads((out / "results.json").read_text())["rows"]
+    assert [r["max_episodes"] for r in rows] == [16, 16]
 
 
 @pytest.mark.parametrize(
@@ -42,6 +53,7 @@ def test_grid_rows_in_job_order_and_files(tmp_path, monkeypatch, capsys):
         (["--magnitudes", "huge"], "unknown kind(s)/magnitude(s) ['huge']"),
         (["--workers", "0"], "workers must be"),
         (["--seeds", "a"], "invalid literal"),
+        (["--max-episodes", "0"], "--max-episodes must be in [1, 1000], got 0"),
     ],
 )
 def test_mistakes_exit_2_before_work(tmp_path, monkeypatch, capsys, argv, message):
