@@ -60,6 +60,10 @@ class BaselineRun:
         workers: Parallel runs of a sweep (``None``: the CPU count).
         backend: ``"local"`` (spawned processes) or ``"ray"``.
         ray_address: Ray cluster to connect to (``None``: start a local instance).
+        partial: Checkpoint folder of the invocation (``OUT.partial``), if it checkpoints.
+        fresh: Start afresh (``--overwrite``): the checkpoints in ``partial`` are discarded.
+        progress: A sweep's bar over its finished runs (a single run's bar over its env
+            steps is its config's ``progress``).
     """
 
     runs: tuple[BaselineConfig, ...]
@@ -68,6 +72,7 @@ class BaselineRun:
     ray_address: str | None = None
     partial: str | None = None
     fresh: bool = False
+    progress: bool = False
 
     def __post_init__(self) -> None:
         if not self.runs:
@@ -158,7 +163,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "0: none); the same command resumes an interrupted run",
     )  # fmt: skip
     add_backend_arguments(parser)
-    parser.add_argument("--progress", action="store_true", help="progress bar (single run)")
+    parser.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="progress bar: a single run's env steps, a sweep's finished runs (default: on)",
+    )
 
 
 def _plant_or_model(text: str) -> Any:
@@ -185,6 +195,7 @@ def _overrides(items: list[str]) -> dict[str, Any]:
 def from_args(args: argparse.Namespace) -> BaselineRun:
     """The config of the parsed arguments (``ValueError`` if invalid)."""
     seeds = list(args.seeds) if args.seeds else [args.seed]
+    single = len(args.task) * len(args.algo) * len(seeds) == 1  # a sweep's bar counts runs
     overrides = _overrides(args.hyperparams)
     runs = []
     for name in args.task:
@@ -211,7 +222,7 @@ def from_args(args: argparse.Namespace) -> BaselineRun:
                     vec_env=args.vec_env,
                     config_file=args.config,
                     overrides=overrides,
-                    progress=args.progress,
+                    progress=args.progress and single,
                 )
                 if args.from_nominal is not None:
                     src = _nominal_source(Path(args.from_nominal), cfg)
@@ -234,7 +245,7 @@ def from_args(args: argparse.Namespace) -> BaselineRun:
                 _check_checkpoint(c, overrides)
     run = BaselineRun(
         tuple(runs), args.workers, args.backend, args.ray_address,
-        None if partial is None else str(partial), fresh,
+        None if partial is None else str(partial), fresh, args.progress and not single,
     )  # fmt: skip
     check_cluster(run.backend, run.ray_address)
     warn_deprecated_task(list(args.task), "baseline")
@@ -328,9 +339,21 @@ def run(config: BaselineRun, out: Path) -> list[dict[str, Any]]:
     if single:
         outcomes = [run_jobs(run_job, config.runs, workers=1)[0]]
     else:
-        outcomes = run_jobs(
-            run_job, config.runs, config.backend, config.workers, config.ray_address
+        from tqdm import tqdm
+
+        def done(i: int, outcome: Any) -> None:
+            bar.update(1)
+
+        bar = tqdm(
+            total=len(config.runs), desc="baseline sweep", unit=" run", disable=not config.progress
         )
+        try:
+            outcomes = run_jobs(
+                run_job, config.runs, config.backend, config.workers, config.ray_address,
+                on_done=done,
+            )  # fmt: skip
+        finally:
+            bar.close()
     failed = [o for o in outcomes if not o.ok]
     if failed:
         msg = "\n".join(f"{o.job.label}:\n{o.error}" for o in failed)

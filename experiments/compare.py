@@ -15,7 +15,9 @@ Reads finished run folders and writes ``table.md`` (the markdown table), ``resul
 Per method and task: success within ε_T = 0.04 m, final gripper distance, J (minus the env's
 return), true-plant env steps and episodes until the first success, wall time; and the
 sample-efficiency ratio (the best RL method's true-plant steps to first success ÷ iLQG-LD's),
-a lower bound when no RL run succeeded within its budget.
+a lower bound when no RL run succeeded within its budget. Per RL seed, the budget check: the
+median final distance in each third of the budget and whether the last third is flat, still
+falling or rising (:func:`budget_table`).
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ import numpy as np
 from agents.artifacts import probe, read_json_file, shown
 from brachiation_env.hybrid import GRASP_TOLERANCE
 
-from .curves import band, censored_median, steps_to
+from .curves import FLAT_FACTOR, band, censored_median, steps_to, thirds, trend
 from .options import check_inputs_apart, check_seed
 from .records import write_json
 
@@ -222,9 +224,18 @@ def baseline_rows(records: list[dict]) -> list[dict[str, Any]]:
                     name: _rl_threshold([r["curve"] for r in rs], thr)
                     for name, thr in THRESHOLDS.items()
                 },
+                # the budget check: median final distance per third of the budget, per seed
+                "budget": timesteps,
+                "thirds_m": [_distance_thirds(r["curve"], timesteps) for r in rs],
+                "last_third": [trend(_distance_thirds(r["curve"], timesteps)) for r in rs],
             }
         )
     return rows
+
+
+def _distance_thirds(curve: list[dict[str, Any]], budget: int) -> tuple[float | None, ...]:
+    """Median final gripper distance [m] of the evaluations in each third of the budget."""
+    return thirds([(int(p["env_steps"]), p.get("final_distance_m")) for p in curve], budget)
 
 
 def _budget(r: dict[str, Any]) -> int:
@@ -708,6 +719,40 @@ def efficiency_table(eff: dict[str, Any]) -> str:
     return head + "\n".join(lines) + "\n" + notes
 
 
+def budget_table(rows: list[dict[str, Any]]) -> str:
+    """The budget check, one line per RL seed: is its curve flat over the last third?
+
+    The median final gripper distance over the evaluations in each third of the budget
+    (:func:`experiments.curves.thirds`) and the verdict of :func:`experiments.curves.trend`:
+    flat (the last third within a factor 1.25 of the middle one), still falling (the budget
+    was too short to say where it would end), or rising (it got worse). Empty without RL rows.
+    """
+    rl = [r for r in rows if r["kind"] == "rl"]
+    if not rl:
+        return ""
+    lines = [
+        "",
+        "Budget check: median final distance [mm] over the evaluations in each third of the "
+        f"budget; flat: the last third within ×{FLAT_FACTOR} of the middle one",
+        "",
+        "| task | method | seed | budget | 1st third | 2nd third | last third | last third is |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in sorted(rl, key=lambda r: (r["task"], r["method"])):
+        budget = r["budget"]
+        for seed, m, v, at in zip(
+            r["seeds"], r["thirds_m"], r["last_third"], r["diverged_at"], strict=True
+        ):
+            cells = " | ".join("—" if x is None else f"{1e3 * x:.1f}" for x in m)
+            verdict = v or "—"
+            if at is not None:
+                verdict += f" (diverged at {at:,})"
+            lines.append(
+                f"| {r['task']} | {r['method']} | {seed} | {budget:,} | {cells} | {verdict} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
 def _rl_points(curve: list[dict[str, Any]], key: str) -> list[tuple[float, float]]:
     return [
         (max(1.0, float(p["env_steps"])), float(p[key]))
@@ -826,7 +871,7 @@ def run(config: CompareConfig, out: Path) -> dict[str, Any]:
     rows = collect_rows(config, plan_dirs)
     eff = efficiency(rows)
     sample = sample_efficiency(rows)
-    table = markdown_table(rows, eff) + "\n" + efficiency_table(sample)
+    table = markdown_table(rows, eff) + "\n" + efficiency_table(sample) + budget_table(rows)
     (out / "table.md").write_text(table)
     record = {
         "kind": "compare",

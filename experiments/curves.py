@@ -11,6 +11,9 @@ evaluation (an RL evaluation, an iLQG-LD episode). Used by ``brachiation compare
   the stability is known).
 * :func:`censored_median` is the median over seeds with a seed that never got there counted as
   +∞, ``None`` when that median is +∞ (reported as "> budget").
+* :func:`thirds` and :func:`trend` are the budget check: the median value over the evaluations
+  in each third of the budget, and whether the last third is flat against the middle one
+  (within a factor :data:`FLAT_FACTOR`), still falling, or rising again.
 """
 
 from __future__ import annotations
@@ -21,9 +24,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Band", "band", "steps_to", "censored_median"]
+__all__ = ["Band", "band", "steps_to", "censored_median", "thirds", "trend", "FLAT_FACTOR"]
 
 Curve = Sequence[tuple[float, float]]
+
+#: The last third of a budget is flat if its median is within this factor of the middle
+#: third's (either way): a learning curve that still falls by more than 20 % over a third of
+#: its budget was stopped too early; one that rises by more got worse.
+FLAT_FACTOR = 1.25
 
 
 @dataclass(frozen=True)
@@ -98,3 +106,44 @@ def censored_median(values: Sequence[float | int | None]) -> float | None:
     n = len(v)
     m = v[n // 2] if n % 2 else 0.5 * (v[n // 2 - 1] + v[n // 2])
     return None if math.isinf(m) else m
+
+
+def thirds(
+    curve: Sequence[tuple[float, float | None]], budget: float
+) -> tuple[float | None, float | None, float | None]:
+    """The median value over the evaluations in each third of ``budget`` env steps.
+
+    The thirds are (0, B/3], (B/3, 2B/3] and (2B/3, ∞): the evaluation before any training
+    (step 0) is in none, one past the budget (a learner that rounds up to whole rollouts) in
+    the last. ``None`` for a third without an evaluation (a run that ended early).
+
+    Raises:
+        ValueError: for a budget that is not a positive finite number.
+    """
+    if not (math.isfinite(budget) and budget > 0):
+        raise ValueError(f"budget must be a positive number of env steps, got {budget!r}")
+    bins: list[list[float]] = [[], [], []]
+    for step, value in curve:
+        if step > 0 and value is not None and math.isfinite(value):
+            bins[min(2, math.ceil(3.0 * step / budget) - 1)].append(float(value))
+    m0, m1, m2 = (float(np.median(b)) if b else None for b in bins)
+    return m0, m1, m2
+
+
+def trend(medians: Sequence[float | None]) -> str | None:
+    """``"flat"``, ``"falling"`` or ``"rising"``: the last third's median against the middle's.
+
+    Flat within a factor :data:`FLAT_FACTOR` either way; ``None`` if either third has no
+    evaluation (or the middle's median is 0 while the last's is not).
+    """
+    if len(medians) != 3:
+        raise ValueError(f"trend needs the three thirds' medians, got {list(medians)!r}")
+    mid, last = medians[1], medians[2]
+    if mid is None or last is None:
+        return None
+    if mid == last:
+        return "flat"
+    if mid == 0.0:
+        return None
+    r = last / mid
+    return "falling" if r < 1.0 / FLAT_FACTOR else "rising" if r > FLAT_FACTOR else "flat"

@@ -305,6 +305,16 @@ def test_same_seed_same_first_evaluation(tiny_runs, tiny_sweep, tmp_path):
     assert other["curve"][1]["J"] != ref["curve"][1]["J"]
 
 
+def test_progress_bar_of_a_run_or_of_a_sweep():
+    """On by default: a single run's bar counts env steps, a sweep's counts finished runs."""
+    one = baseline.from_args(_parse(["--seed", "0"]))
+    assert one.runs[0].progress and not one.progress
+    sweep = baseline.from_args(_parse(["--seeds", "0", "1"]))
+    assert sweep.progress and not any(c.progress for c in sweep.runs)
+    off = baseline.from_args(_parse(["--seeds", "0", "1", "--no-progress"]))
+    assert not off.progress and not any(c.progress for c in off.runs)
+
+
 def test_from_args_rejects_bad_values():
     with pytest.raises(ValueError, match="KEY=VALUE"):
         baseline.from_args(_parse(["--hyperparams", "n_steps"]))

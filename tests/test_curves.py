@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from experiments import compare
-from experiments.curves import band, censored_median, steps_to
+from experiments.curves import FLAT_FACTOR, band, censored_median, steps_to, thirds, trend
 
 
 def test_band_holds_each_curve_and_takes_median_and_iqr():
@@ -179,3 +179,52 @@ def test_a_diverged_seed_pools_with_its_budget_and_is_noted():
     ]
     text = compare.markdown_table(rows, {})
     assert "- SAC (brachiation1): seed 2 diverged at 500,064 steps" in text
+
+
+def test_thirds_of_a_budget_and_their_trend():
+    # budget 90: thirds (0, 30], (30, 60], (60, inf); step 0 (before training) is in none
+    c = [(0, 9.0), (10, 4.0), (20, 2.0), (30, 3.0), (40, 1.0), (60, 0.5), (70, 0.45), (95, 0.4)]
+    m = thirds(c, 90)
+    # medians: (4, 2, 3) -> 3; (1, 0.5) -> 0.75; (0.45, 0.4, past the budget) -> 0.425
+    assert m == pytest.approx((3.0, 0.75, 0.425))
+    assert trend(m) == "falling"  # 0.425 / 0.75 = 0.567 < 1 / 1.25
+    assert trend((5.0, 1.0, 1.0 / FLAT_FACTOR)) == "flat"  # the band's edge is flat
+    assert trend((5.0, 1.0, 0.79)) == "falling" and trend((5.0, 1.0, 1.26)) == "rising"
+    assert trend((5.0, 0.0, 0.0)) == "flat" and trend((5.0, 0.0, 1.0)) is None
+    # a run that ended in its middle third (a diverged learner): no last third, no verdict
+    short = thirds([(0, 1.0), (20, 0.8), (50, 0.6)], 90)
+    assert short == (0.8, 0.6, None) and trend(short) is None
+    assert thirds([(10, math.nan), (40, 1.0)], 90) == (None, 1.0, None)  # NaN skipped
+    with pytest.raises(ValueError, match="budget"):
+        thirds(c, 0)
+    with pytest.raises(ValueError, match="three"):
+        trend((1.0, 2.0))
+
+
+def _baseline_record(seed: int, curve: list[dict], diverged: int | None = None) -> dict:
+    last = curve[-1]
+    return {
+        "kind": "baseline", "method": "SAC", "task": "brachiation1", "agent": {"model": "true"},
+        "config": {"seed": seed, "timesteps": 90}, "timesteps": int(last["env_steps"]),
+        "true_plant_steps": int(last["env_steps"]), "pretraining": None,
+        "first_success": None, "best_train_distance_m": None, "wall_time_s": 1.0,
+        "final": {"success_rate": 0.0, "final_distance_m": last["final_distance_m"],
+                  "min_distance_m": last["final_distance_m"], "J": 10.0},
+        "curve": curve, "diverged": None if diverged is None else {"at_step": diverged},
+    }  # fmt: skip
+
+
+def test_compare_budget_check_per_seed():
+    """``compare``'s budget table: per-third medians in mm and the verdict, per seed."""
+    falling = [_point(s, d, False) for s, d in ((0, 0.9), (30, 0.3), (60, 0.1), (90, 0.05))]
+    flat = [_point(s, d, False) for s, d in ((0, 0.9), (30, 0.3), (60, 0.1), (90, 0.11))]
+    short = [_point(s, d, False) for s, d in ((0, 0.9), (30, 0.3), (45, 0.2))]
+    recs = [_baseline_record(0, falling), _baseline_record(1, flat), _baseline_record(2, short, 47)]
+    (row,) = compare.baseline_rows(recs)
+    assert row["budget"] == 90 and row["last_third"] == ["falling", "flat", None]
+    assert row["thirds_m"][0] == pytest.approx((0.3, 0.1, 0.05))  # one evaluation per third
+    table = compare.budget_table([row]).splitlines()
+    assert "| brachiation1 | SAC | 0 | 90 | 300.0 | 100.0 | 50.0 | falling |" in table
+    assert "| brachiation1 | SAC | 1 | 90 | 300.0 | 100.0 | 110.0 | flat |" in table
+    assert "| brachiation1 | SAC | 2 | 90 | 300.0 | 200.0 | — | — (diverged at 47) |" in table
+    assert compare.budget_table([]) == ""

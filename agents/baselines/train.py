@@ -670,13 +670,14 @@ def _checkpoint_callback(
     return Checkpoints()
 
 
-def _progress_callback(total: int):
+def _progress_callback(total: int, initial: int = 0):
+    """A tqdm bar over the run's env steps, from ``initial`` (a resumed run's step)."""
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm import tqdm
 
     class Progress(BaseCallback):
         def _on_training_start(self) -> None:
-            self.bar = tqdm(total=total, unit=" steps", mininterval=1.0)
+            self.bar = tqdm(total=total, initial=initial, unit=" steps", mininterval=1.0)
 
         def _on_step(self) -> bool:
             self.bar.update(self.training_env.num_envs)
@@ -827,7 +828,8 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
             cb.add_point(_evaluate_now(model, venv, eval_env, config.n_eval_episodes))  # step 0
         else:
             cb.restore(resume["callback"])
-        callbacks = [cb] + ([_progress_callback(timesteps)] if config.progress else [])
+        bar = [_progress_callback(timesteps, int(model.num_timesteps))] if config.progress else []
+        callbacks = [cb, *bar]
         if ckpt is not None:
             freq = config.checkpoint_freq or max(1, timesteps // 10)
             callbacks.append(_checkpoint_callback(ckpt, freq, identity, cb, out))
