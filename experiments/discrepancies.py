@@ -72,12 +72,17 @@ def _first(errors: Sequence[float], bound: float) -> int | None:
 
 
 def discrepancy_row(
-    spec: dict[str, Any], phase: int, seed: int = 0, max_episodes: int | None = None
+    spec: dict[str, Any],
+    phase: int,
+    seed: int = 0,
+    max_episodes: int | None = None,
+    recipe: str = "paper",
 ) -> dict[str, Any]:
     """Nominal plan, oracle and iLQG-LD on the plant of ``spec`` for one phase (one row).
 
-    ``max_episodes`` replaces the recipe's cap on iLQG-LD episodes (its 8), as ``brachiation
-    learn --max-episodes`` does; every other setting stays the recipe's.
+    ``recipe``: a named recipe of :data:`agents.brachiation.recipe.RECIPES` (default the
+    shipped one, ``"paper"``). ``max_episodes`` replaces its cap on iLQG-LD episodes (8), as
+    ``brachiation learn --max-episodes`` does; every other setting stays the recipe's.
     """
     import dataclasses
 
@@ -89,7 +94,6 @@ def discrepancy_row(
         BrachiationInterface,
         BrachiationPlanner,
         ILQGLDAgent,
-        LearningSettings,
         oracle_plan,
         true_optimum,
         true_optimum_nmse,
@@ -100,7 +104,9 @@ def discrepancy_row(
 
     t0 = time.perf_counter()
     plant = Plant.from_spec(spec)
-    s = LearningSettings()
+    from agents.brachiation.recipe import RECIPES
+
+    s = RECIPES[recipe]()
     if max_episodes is not None:
         s = dataclasses.replace(s, loop=dataclasses.replace(s.loop, max_episodes=max_episodes))
     env = gym.make(ENV_ID, plant=plant)
@@ -133,6 +139,7 @@ def discrepancy_row(
         "episodes_to_goal": _first(errs, 0.002),
         "env_steps": res.env_steps,
         "max_episodes": s.loop.max_episodes,
+        "recipe": recipe,
         # re-plans also made from the cold guesses (recipe.cold_restart_distance), and won
         "cold_restarts": sum(bool(e.info.get("cold_restart")) for e in eps),
         "cold_won": sum(bool(e.info.get("cold_won")) for e in eps),
@@ -192,14 +199,14 @@ def drift_run(phase: int = 1, seed: int = 0, episodes: int = 20) -> dict[str, An
     return {"plant_spec": plant.spec(), "episodes": rows, "env_steps": pl.result.env_steps}
 
 
-def _row_job(job: tuple[str, str, int, int, int | None]) -> dict[str, Any]:
+def _row_job(job: tuple[str, str, int, int, int | None, str]) -> dict[str, Any]:
     """One row of the grid (a job of :func:`agents.jobs.run_jobs`).
 
-    The job is (kind, magnitude, phase, seed, max_episodes).
+    The job is (kind, magnitude, phase, seed, max_episodes, recipe).
     """
-    kind, mag, phase, seed, max_episodes = job
+    kind, mag, phase, seed, max_episodes, recipe = job
     spec = KINDS[kind][MAGNITUDES.index(mag)]
-    row = discrepancy_row(spec, phase, seed, max_episodes)
+    row = discrepancy_row(spec, phase, seed, max_episodes, recipe)
     return {"kind": kind, "magnitude": mag, "spec": spec, **row}
 
 
@@ -229,6 +236,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the grid (``--kinds``, ``--magnitudes``, ``--seeds``) and write the folder ``--out``."""
     from tqdm import tqdm
 
+    from agents.brachiation.recipe import RECIPES
     from agents.jobs import JobOutcome, run_jobs
 
     from .learn import MAX_EPISODES
@@ -247,6 +255,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--max-episodes", type=int, default=None, metavar="N",
         help="cap on iLQG-LD episodes per row (default: the recipe's, 8)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--recipe", choices=tuple(RECIPES), default="paper",
+        help="the learning recipe (agents.brachiation.recipe.RECIPES; default: the shipped one)",
     )  # fmt: skip
     parser.add_argument("--out", required=True)
     parser.add_argument("--overwrite", action="store_true")
@@ -279,7 +291,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(r)
         return 0
     phase = TASK_PHASE[args.task]
-    jobs = [(k, m, phase, s, args.max_episodes) for k in kinds for m in mags for s in seeds]
+    jobs = [
+        (k, m, phase, s, args.max_episodes, args.recipe) for k in kinds for m in mags for s in seeds
+    ]
     with run_folder(args.out, args.overwrite) as tmp:
         bar = tqdm(total=len(jobs), desc=f"discrepancies {args.task}", unit=" plant")
 

@@ -10,9 +10,9 @@ import pytest
 from experiments import discrepancies
 
 
-def _fake_row(spec, phase, seed, max_episodes=None):
+def _fake_row(spec, phase, seed, max_episodes=None, recipe="paper"):
     return {
-        "max_episodes": 8 if max_episodes is None else max_episodes,
+        "max_episodes": 8 if max_episodes is None else max_episodes, "recipe": recipe,
         "phase": phase, "seed": seed, "plant_spec": spec, "nominal_miss_m": 0.05,
         "oracle_miss_m": 0.0003, "ilqgld_miss_m": 0.0002, "fell_back": False,
         "episodes_to_eps_T": 1, "episodes_to_goal": 2, "env_steps": 12980,
@@ -41,9 +41,9 @@ def test_max_episodes_reaches_every_row(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(discrepancies, "discrepancy_row", _fake_row)
     out = tmp_path / "d"
     argv = ["--kinds", "servo load", "--magnitudes", "paper,large", "--max-episodes", "16"]
-    assert discrepancies.main([*argv, "--out", str(out)]) == 0
+    assert discrepancies.main([*argv, "--recipe", "servo-loads", "--out", str(out)]) == 0
     rows = json.loads((out / "results.json").read_text())["rows"]
-    assert [r["max_episodes"] for r in rows] == [16, 16]
+    assert [(r["max_episodes"], r["recipe"]) for r in rows] == [(16, "servo-loads")] * 2
 
 
 @pytest.mark.parametrize(
@@ -54,6 +54,7 @@ def test_max_episodes_reaches_every_row(tmp_path, monkeypatch, capsys):
         (["--workers", "0"], "workers must be"),
         (["--seeds", "a"], "invalid literal"),
         (["--max-episodes", "0"], "--max-episodes must be in [1, 1000], got 0"),
+        (["--recipe", "fast"], "invalid choice: 'fast'"),
     ],
 )
 def test_mistakes_exit_2_before_work(tmp_path, monkeypatch, capsys, argv, message):

@@ -12,6 +12,8 @@
   trial rollout); the same formulas, in the same order, as
   :func:`brachiation_env.costs.running_cost_terms` and
   :func:`brachiation_env.costs.target_cost_terms` (tested against them).
+* :func:`eval_state_loads`, :func:`eval_state_hist_loads` and :func:`loads_batch`: the
+  feature model (f̃; τ; r_d F) of :mod:`agents.brachiation.features` for the fused kernels.
 """
 
 from __future__ import annotations
@@ -20,7 +22,8 @@ import numpy as np
 from numba import njit
 
 from agents.control._kernels import feedback_law, rk4_chain
-from brachiation_env._kernels import eval_state, maccepa_of, step_into
+from brachiation_env._kernels import eval_state, eval_state_hist, maccepa, maccepa_of, step_into
+from brachiation_env.params import P_KAPPA, P_RD
 
 _JIT = {"cache": True, "nogil": True}
 
@@ -187,3 +190,45 @@ def target_cost_derivatives_into(x, y_target, q, l1, l2, grad, hess):  # pragma:
                 for k in range(4):
                     acc += jy[k, a] * q[k] * jy[k, b]
                 hess[i, a, b] = 2 * acc
+
+
+@njit(**_JIT, inline="always")
+def _append_loads(x, p, fout, fx, jac, n):  # pragma: no cover - compiled
+    """``fout[n] = τ``, ``fout[n + 1] = r_d F`` at x and, if ``jac``, their rows of ``fx``.
+
+    ``∂τ/∂(q2, qm1, qm2) = (−K, K, ∂τ/∂qm2)``, ``∂F/∂(q2, qm1, qm2) = (−∂F/∂φ, ∂F/∂φ, κ r_d)``
+    (SPEC §3; φ = qm1 − q2); no command enters, so ``fu``'s rows stay zero.
+    """
+    tau, stiff, tension, dtau_dqm2, df_dphi, _ = maccepa(x[1], x[4], x[5], p)
+    rd = p[P_RD]
+    fout[n] = tau
+    fout[n + 1] = rd * tension
+    if jac:
+        fx[n, 1] = -stiff
+        fx[n, 4] = stiff
+        fx[n, 5] = dtau_dqm2
+        fx[n + 1, 1] = -rd * df_dphi
+        fx[n + 1, 4] = rd * df_dphi
+        fx[n + 1, 5] = rd * p[P_KAPPA] * rd
+
+
+@njit(**_JIT)
+def eval_state_loads(x, u, p, fout, fx, fu, jac):  # pragma: no cover - compiled
+    """:func:`brachiation_env._kernels.eval_state`, then the loads in ``fout[8:10]`` (and ``fx``)."""
+    eval_state(x, u, p, fout[:8], fx[:8], fu[:8], jac)
+    _append_loads(x, p, fout, fx, jac, 8)
+
+
+@njit(**_JIT)
+def eval_state_hist_loads(x, u, p, fout, fx, fu, jac):  # pragma: no cover - compiled
+    """:func:`brachiation_env._kernels.eval_state_hist` (n = len(x)), then the loads at n, n + 1."""
+    n = x.shape[0]
+    eval_state_hist(x, u, p, fout[:n], fx[:n], fu[:n], jac)
+    _append_loads(x, p, fout, fx, jac, n)
+
+
+@njit(**_JIT)
+def loads_batch(x, p, out, dout, jac):  # pragma: no cover - compiled
+    """:func:`_append_loads` for a batch: ``out`` (N, 2), ``dout`` (N, 2, n) zero-initialised."""
+    for i in range(x.shape[0]):
+        _append_loads(x[i], p, out[i], dout[i], jac, 0)

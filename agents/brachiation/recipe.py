@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from agents.brachiation import features as _features
 from agents.brachiation.planning import SWING_UP_STARTS, PlannerSettings
 from agents.brachiation.problem import BrachiatorDynamics, TaskSettings
 from agents.control.history import CommandHistory
@@ -36,6 +37,7 @@ __all__ = [
     "RECIPES",
     "lean_settings",
     "quick_settings",
+    "servo_loads_settings",
     "make_composite",
     "SERVO_ROWS",
     "COMMAND_HISTORY",
@@ -76,6 +78,13 @@ SERVO_INPUTS = (1, 4, 5, 6, 7, 8, 9)
 SERVO_INIT_D = (20.0, 20.0, 20.0, 1.0, 1.0, 1.0, 1.0)
 #: init_D along each kept command.
 HISTORY_D = 1.0
+#: The servo loads (τ, r_d F) as servo-model inputs (``LearningSettings.servo_loads``): their
+#: scales [N m] (about 3 std of the first brachiation's data: τ in ±1.2, r_d F in 0-0.55)
+#: and their initial metric, with (q2, qm) then wide (:data:`LOADS_SERVO_INIT_D`); an offline
+#: fit on a load-dependent servo's data: docs/plant.md ("The servo model's inputs").
+NORM_LOADS = (2.0, 0.4)
+SERVO_LOAD_D = 100.0
+LOADS_SERVO_INIT_D = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
 
 
 def _default_ilqgld() -> ILQGLDSettings:
@@ -251,6 +260,12 @@ class LearningSettings:
             added after the first five (default (q2, qm1, qm2, q̇m1, q̇m2; u1, u2)).
         servo_init_D: Its initial metric per entry of ``servo_inputs`` (the kept commands get
             :data:`HISTORY_D`).
+        servo_loads: The nominal servo loads (τ, r_d F) as two more servo-model inputs
+            (:class:`agents.brachiation.features.ServoLoads`), after its others, scaled by
+            :data:`NORM_LOADS`, metric ``servo_load_D``. Off in the shipped recipe; the
+            candidate recipe ``"servo-loads"`` (:data:`RECIPES`) turns it on with (q2, qm)
+            wide. Why and what it measured: docs/plant.md ("The servo model's inputs").
+        servo_load_D: init_D along each load (with ``servo_loads``).
         trust_phases: Phase kinds (``"swing-up"``, ``"brachiation"``) whose loop uses the
             trust region (``loop.trust_*``); the others plan as the paper (``trust_weight``
             0). Default: both kinds. With the doubled LWPR metric and ``min_episodes`` the
@@ -296,6 +311,8 @@ class LearningSettings:
     servo_rows: tuple[int, ...] = SERVO_ROWS
     servo_inputs: tuple[int, ...] = SERVO_INPUTS
     servo_init_D: tuple[float, ...] = SERVO_INIT_D
+    servo_loads: bool = False
+    servo_load_D: float = SERVO_LOAD_D
 
     def __post_init__(self) -> None:
         bad = [k for k in self.trust_phases if k not in PHASE_KINDS]
@@ -322,6 +339,15 @@ class LearningSettings:
             raise ValueError(
                 f"cold_restart_distance must be None or a finite float >= 0 [m], got {d!r}"
             )
+        dl = self.servo_load_D
+        if (
+            isinstance(dl, bool)
+            or not isinstance(dl, (int, float))
+            or not (math.isfinite(dl) and dl > 0)
+        ):
+            raise ValueError(f"servo_load_D must be a finite metric > 0, got {dl!r}")
+        if self.servo_loads and not self.servo_rows:
+            raise ValueError("servo_loads needs a servo model (servo_rows), got servo_rows=()")
         sc = np.asarray(self.trust_scales, dtype=float)
         if sc.shape != (8,) or not np.all(np.isfinite(sc) & (sc > 0)):
             raise ValueError(f"trust_scales must be 8 finite scales > 0, got {self.trust_scales!r}")
@@ -391,10 +417,23 @@ def lean_settings(settings: LearningSettings | None = None) -> LearningSettings:
     return dataclasses.replace(s, loop=dataclasses.replace(s.loop, n_pretrain=0))
 
 
+def servo_loads_settings(settings: LearningSettings | None = None) -> LearningSettings:
+    """The candidate recipe with the servo loads among the servo model's inputs.
+
+    ``servo_loads`` on, the servo model's metric wide along (q2, qm) (the loads carry what it
+    resolved there) and :data:`SERVO_LOAD_D` along the loads; everything else the shipped
+    recipe's. Not the default: measured on the load-dependent servo's rows, not yet on every
+    table (docs/plant.md, "The servo model's inputs").
+    """
+    s = settings or LearningSettings()
+    return dataclasses.replace(s, servo_loads=True, servo_init_D=LOADS_SERVO_INIT_D)
+
+
 #: Named recipes of ``brachiation learn --recipe``: name → a function making its settings.
 RECIPES: dict[str, Callable[[], LearningSettings]] = {
     "paper": LearningSettings,
     "lean": lean_settings,
+    "servo-loads": servo_loads_settings,
 }
 
 
@@ -437,12 +476,20 @@ def make_composite(
     sub = _sub_params(nominal_params(), phase, bars, task)
     nom: Any = BrachiatorDynamics(sub)
     step_fn, f_fn, packed = _kernels.step_into, _kernels.eval_state, sub.packed
+    if s.servo_loads:
+        f_fn = _features.eval_state_loads
     if s.command_history:  # the state keeps the last commands (agents.control.history)
         nom = CommandHistory(nom, s.command_history, 0)
         step_fn, f_fn = _kernels.step_hist_into, _kernels.eval_state_hist
+        if s.servo_loads:
+            f_fn = _features.eval_state_hist_loads
         packed = np.append(packed, 0.0)  # P_HIST_DELAY: the current command drives the step
     h = s.command_history
     n_xa = 8 + 2 * h
+    features, feature_model = s.features, None
+    if s.servo_loads:  # the loads: rows n_xa, n_xa + 1 of the feature model (f̃; τ; r_d F)
+        features = s.features + (n_xa, n_xa + 1)
+        feature_model = _features.ServoLoads(nom, sub.packed)
 
     def z_index(i: int) -> int:  # an index of z = (x; u; ã) in z = (x; kept commands; u; ã)
         return i if i < 8 else i + 2 * h
@@ -465,11 +512,16 @@ def make_composite(
                 tuple(s.servo_init_D[:n_state]) + (HISTORY_D,) * (2 * h)
                 + tuple(s.servo_init_D[n_state:])
             )  # fmt: skip
+            if s.servo_loads:
+                servo_norm = np.concatenate([servo_norm, NORM_LOADS])
+                servo_D = servo_D + (float(s.servo_load_D),) * 2
             residual = [joint, _lwpr(s, servo_D, servo_norm, len(servo_rows))]
-    n_z = n_xa + 2 + len(s.features)
+    n_z = n_xa + 2 + len(features)
     if isinstance(residual, (list, ResidualStack)):  # the blocks' inputs in this layout
         servo_ix = [z_index(i) for i in s.servo_inputs if i < 8] + list(range(8, n_xa))
         servo_ix += [z_index(i) for i in s.servo_inputs if i >= 8]
+        if s.servo_loads:  # the last two entries of z
+            servo_ix += [n_z - 2, n_z - 1]
         models = residual.models if isinstance(residual, ResidualStack) else residual
         residual = ResidualStack(models, [[z_index(i) for i in s.inputs], servo_ix])
         inputs: tuple[int, ...] = tuple(range(n_z))
@@ -482,7 +534,7 @@ def make_composite(
     return StepResidualDynamics(
         nom, residual, rows=rows, coupled_rows=coupled, inputs=inputs, cutoff=s.cutoff,
         compiled_step=CompiledStep(step_fn, packed, f_fn=f_fn, f_in_scratch=True),
-        features=s.features,
+        features=features, feature_model=feature_model,
     )  # fmt: skip
 
 

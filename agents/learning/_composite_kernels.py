@@ -49,7 +49,9 @@ STEP_FN = types.FunctionType(types.void(_F1, _F1, _F1, _f8, _i8, _b1, _F1, _F2, 
 #: The nominal continuous model's type: ``f_fn(x, u, p, fout, fx, fu, jac)`` writes f̃(x, u)
 #: into ``fout`` and, if ``jac``, its nonzero Jacobian entries into the zero-initialised ``fx``
 #: (n, n) and ``fu`` (n, m) (e.g. :func:`brachiation_env._kernels.eval_state`). Used for the
-#: residual's feature inputs f̃(x, u)[features]; :func:`no_f` when there are none.
+#: residual's feature inputs f̃(x, u)[features]; :func:`no_f` when there are none. A feature
+#: model longer than f̃ (features beyond row n − 1) writes its n_f rows: the kernels size
+#: ``fout``, ``fx`` and ``fu`` by the largest feature index.
 F_FN = types.FunctionType(types.void(_F1, _F1, _F1, _F1, _F2, _F2, _b1))
 
 
@@ -104,6 +106,15 @@ def _fill_z_from(x, u, f, features, zfull):  # pragma: no cover - compiled
         zfull[n + j] = u[j]
     for j in range(features.shape[0]):
         zfull[n + m + j] = f[features[j]]
+
+
+@njit(inline="always")
+def _n_f(n, features):  # pragma: no cover - compiled
+    """Rows of ``f_fn``'s output: n, or more when the features index a longer feature model."""
+    nf = n
+    for j in range(features.shape[0]):
+        nf = max(nf, features[j] + 1)
+    return nf
 
 
 @njit(inline="always")
@@ -215,7 +226,7 @@ def rollout_feedback(
     scratch = np.empty((5, n))
     dummy = np.empty((0, 0))
     zfull = np.empty(n + m + features.shape[0])
-    fbuf = np.empty(n)
+    fbuf = np.empty(_n_f(n, features))
     qmax, qs, act_t, act_w, act_dw, act_y = _workspace(model_a, model_b, cutoff)
     # the models unpacked once (module doc of _predict: no tuple or view per knot)
     a_ni, a_no, a_tn, a_tc, a_td, a_tl, a_tD, a_tf, a_to, a_tk, a_k, a_in, a_rows, a_cp = model_a
@@ -307,9 +318,10 @@ def residual_jacobians(
     n_out = Pm.shape[1]
     qmax, qs, act_t, act_w, act_dw, act_y = _workspace(model_a, model_b, cutoff)
     zfull = np.empty(n + m + features.shape[0])
-    fbuf = np.empty(n)
-    fx = np.zeros((n, n))  # f_fn writes the same (structurally nonzero) entries every call
-    fu = np.zeros((n, m))
+    nf = _n_f(n, features)
+    fbuf = np.empty(nf)
+    fx = np.zeros((nf, n))  # f_fn writes the same (structurally nonzero) entries every call
+    fu = np.zeros((nf, m))
     # the models unpacked once, each with buffers of its size (see _predict)
     a_ni, a_no, a_tn, a_tc, a_td, a_tl, a_tD, a_tf, a_to, a_tk, a_k, a_in, a_rows, _ = model_a
     b_ni, b_no, b_tn, b_tc, b_td, b_tl, b_tD, b_tf, b_to, b_tk, b_k, b_in, b_rows, _ = model_b

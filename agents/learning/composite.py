@@ -89,6 +89,11 @@ class ResidualDynamics:
             ``n_x + n_u`` of (x; u)).
         features: Rows of the nominal ``f̃(x, u)`` appended to z (default none: the paper's
             z = (x; u)); their Jacobians enter by the chain rule through ``f̃_x``, ``f̃_u``.
+        feature_model: Where the features come from, if not ``f̃`` itself: a model of the
+            same state whose ``f(x, u)`` ``(N, n_f)`` is f̃ followed by ``n_f − n_x`` further
+            known functions of (x, u) (e.g. the brachiator's servo loads), with ``n_f`` and
+            ``linearize(x, u)`` -> ``(f, f_x (N, n_f, n_x), f_u (N, n_f, n_u))``; ``features``
+            then index its ``n_f`` rows. Default: the nominal model (``n_f = n_x``).
     """
 
     def __init__(
@@ -99,6 +104,7 @@ class ResidualDynamics:
         cutoff: float = 0.001,
         inputs: Sequence[int] | None = None,
         features: Sequence[int] = (),
+        feature_model: Any = None,
     ) -> None:
         self.nominal = nominal
         self.residual = residual
@@ -106,9 +112,16 @@ class ResidualDynamics:
         self.rows = tuple(int(r) for r in rows)
         if not self.rows or not all(0 <= r < self.n_x for r in self.rows):
             raise ValueError(f"rows must index the state (0..{self.n_x - 1}), got {rows!r}")
+        self.feature_model = nominal if feature_model is None else feature_model
+        self.n_f = int(getattr(self.feature_model, "n_f", self.n_x))
+        if self.n_f < self.n_x:
+            raise ValueError(f"feature_model.n_f must be >= n_x = {self.n_x}, got {self.n_f}")
         self.features = tuple(int(r) for r in features)
-        if not all(0 <= r < self.n_x for r in self.features):
-            raise ValueError(f"features must be rows of f̃ (0..{self.n_x - 1}), got {features!r}")
+        if not all(0 <= r < self.n_f for r in self.features):
+            raise ValueError(
+                f"features must be rows of the feature model's f (0..{self.n_f - 1}), "
+                f"got {features!r}"
+            )
         n_xu = self.n_x + self.n_u
         n_z = n_xu + len(self.features)
         self.inputs = tuple(range(n_xu)) if inputs is None else tuple(int(i) for i in inputs)
@@ -125,6 +138,9 @@ class ResidualDynamics:
         self._features = np.array(self.features, dtype=np.int64)
         # the features the inputs actually use (f̃ is evaluated only then)
         self._uses_f = any(i >= n_xu for i in self.inputs)
+        # every feature a row of f̃ itself (then the nominal's own f serves, and a step's
+        # first stage holds them: CompiledStep.f_in_scratch)
+        self._features_in_f = all(r < self.n_x for r in self.features)
 
     def _batch(self, x: Array, u: Array) -> tuple[Array, Array, bool]:
         x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
@@ -135,10 +151,13 @@ class ResidualDynamics:
         return np.ascontiguousarray(xb), np.ascontiguousarray(ub), single
 
     def _zb(self, xb: Array, ub: Array, f: Array | None = None) -> Array:
-        """:meth:`z` of arrays already through :meth:`_batch` (``f``: f̃(xb, ub) if known)."""
+        """:meth:`z` of arrays already through :meth:`_batch`.
+
+        ``f``: the feature model's f(xb, ub) if known.
+        """
         parts = [xb, ub]
         if self._uses_f:
-            f = np.asarray(self.nominal.f(xb, ub) if f is None else f, dtype=float)
+            f = np.asarray(self.feature_model.f(xb, ub) if f is None else f, dtype=float)
             parts.append(f[:, self._features])
         return np.ascontiguousarray(np.concatenate(parts, axis=1)[:, self._inputs])
 
@@ -151,7 +170,7 @@ class ResidualDynamics:
         """The residual's Jacobian ``(N, r, n_in)`` as ``∂/∂(x; u)``, ``(N, r, n_x + n_u)``.
 
         Scattered into the columns of (x; u), plus the feature columns by the chain rule through
-        the nominal ``fx`` = f̃_x, ``fu`` = f̃_u ``(N, n_x, ·)`` (needed when features are used).
+        the feature model's ``fx``, ``fu`` ``(N, n_f, ·)`` (needed when features are used).
         """
         n_xu = self.n_x + self.n_u
         jz = np.zeros((J.shape[0], len(self.rows), n_xu + len(self.features)))
@@ -166,15 +185,19 @@ class ResidualDynamics:
         """``f̃ + f̄``."""
         xb, ub, single = self._batch(x, u)
         out = np.array(self.nominal.f(xb, ub), dtype=float)
-        out[:, self._rows] += self.residual.predict(self._zb(xb, ub, out), self.cutoff)
+        f = out if self.feature_model is self.nominal else None
+        out[:, self._rows] += self.residual.predict(self._zb(xb, ub, f), self.cutoff)
         return out[0] if single else out
 
     def linearize(self, x: Array, u: Array) -> tuple[Array, Array, Array]:
         """``(f, f_x, f_u)`` of the composite model."""
         xb, ub, single = self._batch(x, u)
         f, fx, fu = (np.array(a, dtype=float) for a in self.nominal.linearize(xb, ub))
-        y, J = self.residual.predict_J(self._zb(xb, ub, f), self.cutoff)
-        jz = self._jz(J, fx, fu)
+        fe, fxe, fue = f, fx, fu
+        if self._uses_f and self.feature_model is not self.nominal:
+            fe, fxe, fue = (np.asarray(a, float) for a in self.feature_model.linearize(xb, ub))
+        y, J = self.residual.predict_J(self._zb(xb, ub, fe), self.cutoff)
+        jz = self._jz(J, fxe, fue)
         f[:, self._rows] += y
         fx[:, self._rows, :] += jz[:, :, : self.n_x]
         fu[:, self._rows, :] += jz[:, :, self.n_x :]
@@ -228,7 +251,9 @@ class CompiledStep:
             f̃(x, u) into ``fout`` and, if ``jac``, its nonzero Jacobian entries into the
             zero-initialised ``fx`` (n, n), ``fu`` (n, m) (e.g.
             :func:`brachiation_env._kernels.eval_state`). Needed by the fused kernels only
-            when the residual takes features of f̃ (``inputs`` beyond (x; u)).
+            when the residual takes features of f̃ (``inputs`` beyond (x; u)). With a
+            ``feature_model`` of ``n_f`` rows it computes that model's f: ``fout`` (n_f,),
+            ``fx`` (n_f, n), ``fu`` (n_f, m).
         f_in_scratch: ``fn`` with one substep leaves f̃(x, u), as ``f_fn`` computes it, in
             ``scratch[0]`` (its first RK4 / Euler stage): the fused rollout then takes the
             features from there and saves one evaluation of f̃ per knot (~9 % of a rollout
@@ -282,6 +307,8 @@ class StepResidualDynamics(ResidualDynamics):
             features, its ``f_fn`` too, else the rollout runs knot by knot).
         features: Rows of the nominal ``f̃(x, u)`` appended to z (see
             :class:`ResidualDynamics`).
+        feature_model: The features' model if not f̃ (see :class:`ResidualDynamics`); the
+            ``compiled_step``'s ``f_fn`` must then compute it.
     """
 
     def __init__(
@@ -294,8 +321,9 @@ class StepResidualDynamics(ResidualDynamics):
         cutoff: float = 0.001,
         compiled_step: CompiledStep | None = None,
         features: Sequence[int] = (),
+        feature_model: Any = None,
     ) -> None:
-        super().__init__(nominal, residual, rows, cutoff, inputs, features)
+        super().__init__(nominal, residual, rows, cutoff, inputs, features, feature_model)
         if coupled_rows is None:
             coupled = (-1,) * len(self.rows)
         else:
@@ -439,7 +467,7 @@ class StepResidualDynamics(ResidualDynamics):
             return out
         fx = fu = None
         if self._uses_f:
-            _, fx, fu = (np.asarray(a, dtype=float) for a in self.nominal.linearize(xb, ub))
+            _, fx, fu = (np.asarray(a, float) for a in self.feature_model.linearize(xb, ub))
         y, J = self.residual.predict_J(self._zb(xb, ub), self.cutoff)
         jz = self._jz(J, fx, fu)
         A = A + np.einsum("ir,nrj->nij", Pm, jz[:, :, : self.n_x])
@@ -480,7 +508,7 @@ class StepResidualDynamics(ResidualDynamics):
             args = (
                 cs.fn_arg, cs.params, cs.substeps, x0, uff, xbar, gains, u_min, u_max, float(dt),
                 check_integrator(integrator) == "rk4", fused[0],
-                cs.f_in_scratch and self._uses_f, self._features, 0.5,
+                cs.f_in_scratch and self._uses_f and self._features_in_f, self._features, 0.5,
                 *models, self.cutoff, X, U,
             )  # fmt: skip
             _ck2.rollout_feedback(*args)
