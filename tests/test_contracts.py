@@ -35,6 +35,7 @@ from agents.brachiation.problem import (
     GraspTransition,
     GripperTargetCost,
 )
+from agents.brachiation.recipe import servo_loads_settings
 from agents.control import _kernels as control_kernels
 from agents.control.costs import (
     QuadraticPointCost,
@@ -93,11 +94,11 @@ def _with_history(sample, n_hist):
     return out
 
 
-def _recipe_composite():
+def _recipe_composite(settings=None):
     """The learning recipe's model: history of commands, joint + servo LWPR stack, trained."""
     from agents.brachiation.learning import make_composite
 
-    comp = make_composite(1)
+    comp = make_composite(1, settings=settings)
     gen = np.random.default_rng(4)
     x, u = _with_history(_swing, comp.n_x // 2 - 4)(gen)
     y = np.column_stack([np.sin(x[:, 0]), x[:, 2] * x[:, 1], 0.3 * x[:, 4] - u[:, 0], x[:, 6]])
@@ -169,6 +170,9 @@ DYNAMICS = {
         _with_history(_brachiator, 3),
     ),
     "recipe-composite-stack": Case(_recipe_composite, _with_history(_swing, COMMAND_HISTORY)),
+    "recipe-composite-servo-loads": Case(
+        lambda: _recipe_composite(servo_loads_settings()), _with_history(_swing, COMMAND_HISTORY)
+    ),
 }
 DYN_IDS = list(DYNAMICS)
 
@@ -343,9 +347,14 @@ def _classes_with_methods(methods: set[str]) -> set[str]:
     return found
 
 
+#: Feature models (``ResidualDynamics(feature_model=...)``): ``f`` and ``linearize`` of f̃ and
+#: further rows, not a Dynamics (their f has n_f > n_x entries); tests/test_features.py.
+FEATURE_MODELS = {"ServoLoads"}
+
+
 def test_every_dynamics_implementation_is_covered():
     """Every class in agents/ and brachiation_env/ defining ``f`` and ``linearize`` has a case."""
-    assert _classes_with_methods({"f", "linearize"}) == COVERED_DYNAMICS
+    assert _classes_with_methods({"f", "linearize"}) == COVERED_DYNAMICS | FEATURE_MODELS
 
 
 # --- costs and transitions -------------------------------------------------------------------
