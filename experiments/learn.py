@@ -159,7 +159,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--recipe", choices=tuple(RECIPES), default="paper",
         help="paper: Algorithm 2 with its pre-training (5 targets x 11 runs; the reproduction "
         "default); lean: no pre-training (the same goal in ~5 %% of the true-plant steps, "
-        "docs/learning.md)",
+        "docs/learning.md); servo-loads: the paper's with the servo loads among the servo "
+        "model's inputs (a candidate, docs/plant.md)",
     )  # fmt: skip
     parser.add_argument(
         "--max-episodes", type=int, default=None, help="cap on iLQG-LD episodes per phase"
