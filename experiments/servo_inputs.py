@@ -13,7 +13,7 @@ trajectory (the plant's own optimum; held-out: the loop never ran it) and on its
 
     python -m experiments.servo_inputs --out runs/servo-inputs [--magnitude large] [--seed 0]
 
-writes ``results.json`` and ``table.md`` (what docs/plant.md, "The servo model's inputs",
+writes ``results.json`` and ``table.md`` (what docs/plant.md, "The servo loads as inputs",
 shows).
 """
 

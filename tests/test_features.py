@@ -174,3 +174,22 @@ def test_the_shipped_recipe_has_no_loads_and_the_candidate_is_named():
         LearningSettings(servo_load_D=0.0)
     with pytest.raises(ValueError, match="servo_loads needs a servo model"):
         LearningSettings(servo_loads=True, servo_rows=(), rows=(2, 3), coupled_rows=(0, 1))
+
+
+def test_feature_model_validation(comp):
+    from agents.learning.composite import StepResidualDynamics
+    from agents.learning.lwpr import LWPR
+
+    class Short:
+        n_f = 4
+
+    nom = comp.nominal
+    with pytest.raises(ValueError, match="feature_model.n_f must be >= n_x = 16, got 4"):
+        StepResidualDynamics(nom, LWPR(18, 2), feature_model=Short())
+    with pytest.raises(
+        ValueError, match=r"features must be rows of the feature model's f \(0..17\)"
+    ):
+        StepResidualDynamics(
+            nom, LWPR(19, 2), features=(18,), inputs=tuple(range(19)),
+            feature_model=comp.feature_model,
+        )  # fmt: skip

@@ -81,7 +81,7 @@ HISTORY_D = 1.0
 #: The servo loads (τ, r_d F) as servo-model inputs (``LearningSettings.servo_loads``): their
 #: scales [N m] (about 3 std of the first brachiation's data: τ in ±1.2, r_d F in 0-0.55)
 #: and their initial metric, with (q2, qm) then wide (:data:`LOADS_SERVO_INIT_D`); an offline
-#: fit on a load-dependent servo's data: docs/plant.md ("The servo model's inputs").
+#: fit on a load-dependent servo's data: docs/plant.md ("The servo loads as inputs").
 NORM_LOADS = (2.0, 0.4)
 SERVO_LOAD_D = 100.0
 LOADS_SERVO_INIT_D = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
@@ -264,7 +264,7 @@ class LearningSettings:
             (:class:`agents.brachiation.features.ServoLoads`), after its others, scaled by
             :data:`NORM_LOADS`, metric ``servo_load_D``. Off in the shipped recipe; the
             candidate recipe ``"servo-loads"`` (:data:`RECIPES`) turns it on with (q2, qm)
-            wide. Why and what it measured: docs/plant.md ("The servo model's inputs").
+            wide. Why and what it measured: docs/plant.md ("The servo loads as inputs").
         servo_load_D: init_D along each load (with ``servo_loads``).
         trust_phases: Phase kinds (``"swing-up"``, ``"brachiation"``) whose loop uses the
             trust region (``loop.trust_*``); the others plan as the paper (``trust_weight``
@@ -423,7 +423,7 @@ def servo_loads_settings(settings: LearningSettings | None = None) -> LearningSe
     ``servo_loads`` on, the servo model's metric wide along (q2, qm) (the loads carry what it
     resolved there) and :data:`SERVO_LOAD_D` along the loads; everything else the shipped
     recipe's. Not the default: measured on the load-dependent servo's rows, not yet on every
-    table (docs/plant.md, "The servo model's inputs").
+    table (docs/plant.md, "The servo loads as inputs").
     """
     s = settings or LearningSettings()
     return dataclasses.replace(s, servo_loads=True, servo_init_D=LOADS_SERVO_INIT_D)
