@@ -422,8 +422,10 @@ def servo_loads_settings(settings: LearningSettings | None = None) -> LearningSe
 
     ``servo_loads`` on, the servo model's metric wide along (q2, qm) (the loads carry what it
     resolved there) and :data:`SERVO_LOAD_D` along the loads; everything else the shipped
-    recipe's. Not the default: measured on the load-dependent servo's rows, not yet on every
-    table (docs/plant.md, "The servo loads as inputs").
+    recipe's. Not the default: it meets the goal on four of the first brachiation's five
+    load-dependent-servo rows (one with the shipped recipe) but loses the swing-up at seeds 1
+    and 2, where its servo model extrapolates absurdly (docs/plant.md, "The servo loads as
+    inputs").
     """
     s = settings or LearningSettings()
     return dataclasses.replace(s, servo_loads=True, servo_init_D=LOADS_SERVO_INIT_D)
