@@ -269,3 +269,20 @@ def phase1_agent(n_knots: int = 5, model=None):
         [0.01], box.low, box.high,
     )  # fmt: skip
     return agent
+
+
+class NoKernels:
+    """A residual model behind its public ``predict``/``predict_J`` only.
+
+    The composite model then takes its NumPy / knot-by-knot paths, the reference of the fused
+    compiled ones.
+    """
+
+    def __init__(self, model):
+        self.model = model
+
+    def predict(self, z, cutoff=0.0):
+        return self.model.predict(z, cutoff)
+
+    def predict_J(self, z, cutoff=0.0):
+        return self.model.predict_J(z, cutoff)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
-from helpers import NORM_IN, central_diff
+from helpers import NORM_IN, NoKernels, central_diff
 from helpers import swing_samples as _samples
 
 import brachiation_env  # noqa: F401 (registers the ids)
@@ -153,25 +153,12 @@ def test_discrete_jacobians_match_finite_differences(trained):
     _assert_step_jacobians(comp, xs, us, A, B)
 
 
-class _NoKernels:
-    """The LWPR behind its public predict/predict_J only (no compiled fast paths)."""
-
-    def __init__(self, lwpr):
-        self.lwpr = lwpr
-
-    def predict(self, z, cutoff=0.0):
-        return self.lwpr.predict(z, cutoff)
-
-    def predict_J(self, z, cutoff=0.0):
-        return self.lwpr.predict_J(z, cutoff)
-
-
 @pytest.mark.parametrize("integrator", ["rk4", "euler"])
 def test_fused_jacobians_equal_the_numpy_chain_rule(trained, integrator):
     """discrete_jacobians' compiled path (LWPR predict_J and the chain rule in one call) gives
     the numbers of the NumPy path (predict_J, then einsum / matmul) bit for bit."""
     comp, x, u = trained
-    slow = StepResidualDynamics(comp.nominal, _NoKernels(comp.residual))
+    slow = StepResidualDynamics(comp.nominal, NoKernels(comp.residual))
     fast = comp.discrete_jacobians(x[:200], u[:200], DT, integrator)
     ref = slow.discrete_jacobians(x[:200], u[:200], DT, integrator)
     nominal = discrete_jacobians(comp.nominal, x[:200], u[:200], DT, integrator)
@@ -353,7 +340,7 @@ def test_feature_jacobians_match_finite_differences(trained_features, fused):
     differences of :meth:`step` (cutoff 0), on the compiled path and the NumPy path."""
     comp, x, u = trained_features
     comp = StepResidualDynamics(
-        comp.nominal, comp.residual if fused else _NoKernels(comp.residual), cutoff=0.0,
+        comp.nominal, comp.residual if fused else NoKernels(comp.residual), cutoff=0.0,
         inputs=FEATURE_INPUTS, features=FEATURES, compiled_step=comp.compiled_step,
     )  # fmt: skip
     xs, us = x[:5], u[:5]
@@ -368,7 +355,7 @@ def test_feature_paths_agree(trained_features):
     composite without ``f_fn`` falls back to the loop."""
     comp, x, u = trained_features
     slow = StepResidualDynamics(
-        comp.nominal, _NoKernels(comp.residual), inputs=FEATURE_INPUTS, features=FEATURES
+        comp.nominal, NoKernels(comp.residual), inputs=FEATURE_INPUTS, features=FEATURES
     )
     for got, want in zip(
         comp.discrete_jacobians(x[:200], u[:200], DT, "rk4"),

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers import central_diff
+from helpers import NoKernels, central_diff
 
 from agents.brachiation import _kernels as bk
 from agents.brachiation.features import N_LOADS, ServoLoads, servo_loads
@@ -108,19 +108,6 @@ def _trained(comp, seed=3, n=1500):
     return x, u
 
 
-class _Python:
-    """The residual behind its public predict/predict_J only (no fused kernels)."""
-
-    def __init__(self, res):
-        self.res = res
-
-    def predict(self, z, cutoff=0.0):
-        return self.res.predict(z, cutoff)
-
-    def predict_J(self, z, cutoff=0.0):
-        return self.res.predict_J(z, cutoff)
-
-
 def test_fused_paths_equal_the_python_paths_with_loads():
     """With the loads among the servo model's inputs: the fused Jacobians equal the NumPy chain
     rule through the feature model, the fused rollout the knot-by-knot loop, and A, B the
@@ -131,7 +118,7 @@ def test_fused_paths_equal_the_python_paths_with_loads():
     x, u = _trained(comp)
     assert comp.residual.models[1].num_rfs.min() > 1  # the servo model learned something
     slow = StepResidualDynamics(
-        comp.nominal, _Python(comp.residual), rows=comp.rows, coupled_rows=comp.coupled_rows,
+        comp.nominal, NoKernels(comp.residual), rows=comp.rows, coupled_rows=comp.coupled_rows,
         inputs=comp.inputs, cutoff=comp.cutoff, features=comp.features,
         feature_model=comp.feature_model,
     )  # fmt: skip
