@@ -190,6 +190,7 @@ def baseline_rows(records: list[dict]) -> list[dict[str, Any]]:
         rs = sorted(rs, key=lambda r: r["config"]["seed"])
         if budgets[method, task] > 1:  # one method at several budgets: one label each
             method = f"{method} @ {timesteps:,} steps"
+        thirds_m = [_distance_thirds(r["curve"], timesteps) for r in rs]
         firsts = [r["first_success"] for r in rs]
         first_steps = [None if f is None else f["env_steps"] for f in firsts]
         rows.append(
@@ -226,8 +227,8 @@ def baseline_rows(records: list[dict]) -> list[dict[str, Any]]:
                 },
                 # the budget check: median final distance per third of the budget, per seed
                 "budget": timesteps,
-                "thirds_m": [_distance_thirds(r["curve"], timesteps) for r in rs],
-                "last_third": [trend(_distance_thirds(r["curve"], timesteps)) for r in rs],
+                "thirds_m": thirds_m,
+                "last_third": [trend(m) for m in thirds_m],
             }
         )
     return rows

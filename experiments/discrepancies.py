@@ -14,6 +14,7 @@ ceiling), and iLQG-LD with the one recipe of :class:`agents.brachiation.recipe.L
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
@@ -84,8 +85,6 @@ def discrepancy_row(
     shipped one, ``"paper"``). ``max_episodes`` replaces its cap on iLQG-LD episodes (8), as
     ``brachiation learn --max-episodes`` does; every other setting stays the recipe's.
     """
-    import dataclasses
-
     import gymnasium as gym
 
     import brachiation_env  # noqa: F401 (registers the ids)

@@ -48,7 +48,7 @@ def study(magnitude: str, phase: int, seed: int, passes: int = 20) -> dict[str, 
     import brachiation_env  # noqa: F401 (registers the ids)
     from agents.brachiation.features import servo_loads
     from agents.brachiation.learning import ILQGLDAgent, LearningSettings, true_optimum
-    from agents.brachiation.recipe import HISTORY_D, NORM_LOADS, _lwpr, _sub_params
+    from agents.brachiation.recipe import NORM_LOADS, _lwpr, _sub_params
     from agents.learning.composite import nmse
     from brachiation_env.constants import ENV_ID
     from brachiation_env.params import nominal_params
@@ -74,8 +74,9 @@ def study(magnitude: str, phase: int, seed: int, passes: int = 20) -> dict[str, 
     Y, Yo = Y[:, cols], Yo[:, cols]
     packed = _sub_params(nominal_params(), phase, agent.bars, agent.task).packed
     L, Lo = servo_loads(Z[:, :8], packed), servo_loads(Zo[:, :8], packed)
-    n_hist = len(servo_in) - 7  # (q2, qm1, qm2, dqm1, dqm2), the kept commands, (u1, u2)
     norm = np.asarray(servo.norm_in, dtype=float)
+    # the recipe's metric (q2, qm1, qm2, dqm1, dqm2, the kept commands, u1, u2): its model's
+    init = np.diag(np.asarray(servo.init_D, dtype=float)).copy()
     rows = [
         {
             "label": "in the loop (the recipe)",
@@ -85,8 +86,8 @@ def study(magnitude: str, phase: int, seed: int, passes: int = 20) -> dict[str, 
         }
     ]
     for label, loads, dq, dl in variants():
-        sd = s.servo_init_D  # (q2, qm1, qm2, dqm1, dqm2, u1, u2)
-        D = np.array([dq] * 3 + list(sd[3:5]) + [HISTORY_D] * n_hist + list(sd[5:]))
+        D = init.copy()
+        D[:3] = dq  # along (q2, qm1, qm2)
         zt, ze, nrm = Z[:, servo_in], Zo[:, servo_in], norm
         if loads:
             assert dl is not None

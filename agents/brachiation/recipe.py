@@ -477,15 +477,18 @@ def make_composite(
     s = settings or LearningSettings()
     sub = _sub_params(nominal_params(), phase, bars, task)
     nom: Any = BrachiatorDynamics(sub)
-    step_fn, f_fn, packed = _kernels.step_into, _kernels.eval_state, sub.packed
-    if s.servo_loads:
-        f_fn = _features.eval_state_loads
+    step_fn, packed = _kernels.step_into, sub.packed
     if s.command_history:  # the state keeps the last commands (agents.control.history)
         nom = CommandHistory(nom, s.command_history, 0)
-        step_fn, f_fn = _kernels.step_hist_into, _kernels.eval_state_hist
-        if s.servo_loads:
-            f_fn = _features.eval_state_hist_loads
+        step_fn = _kernels.step_hist_into
         packed = np.append(packed, 0.0)  # P_HIST_DELAY: the current command drives the step
+    # the compiled f of the features' model, by (kept commands, servo loads)
+    f_fn = {
+        (False, False): _kernels.eval_state,
+        (True, False): _kernels.eval_state_hist,
+        (False, True): _features.eval_state_loads,
+        (True, True): _features.eval_state_hist_loads,
+    }[(bool(s.command_history), s.servo_loads)]
     h = s.command_history
     n_xa = 8 + 2 * h
     features, feature_model = s.features, None

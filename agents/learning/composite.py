@@ -93,7 +93,8 @@ class ResidualDynamics:
             same state whose ``f(x, u)`` ``(N, n_f)`` is f̃ followed by ``n_f − n_x`` further
             known functions of (x, u) (e.g. the brachiator's servo loads), with ``n_f`` and
             ``linearize(x, u)`` -> ``(f, f_x (N, n_f, n_x), f_u (N, n_f, n_u))``; ``features``
-            then index its ``n_f`` rows. Default: the nominal model (``n_f = n_x``).
+            then index its ``n_f`` rows, and its first ``n_x`` rows stand for f̃ (evaluated
+            once for both). Default: the nominal model (``n_f = n_x``).
     """
 
     def __init__(
@@ -142,6 +143,13 @@ class ResidualDynamics:
         # first stage holds them: CompiledStep.f_in_scratch)
         self._features_in_f = all(r < self.n_x for r in self.features)
 
+    def _f_source(self) -> Any:
+        """The model f̃ is evaluated from: the feature model if features are used, else f̃.
+
+        The feature model's first n_x rows are f̃, so one evaluation gives both.
+        """
+        return self.feature_model if self._uses_f else self.nominal
+
     def _batch(self, x: Array, u: Array) -> tuple[Array, Array, bool]:
         x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
         single = x.ndim == 1
@@ -184,20 +192,19 @@ class ResidualDynamics:
     def f(self, x: Array, u: Array) -> Array:
         """``f̃ + f̄``."""
         xb, ub, single = self._batch(x, u)
-        out = np.array(self.nominal.f(xb, ub), dtype=float)
-        f = out if self.feature_model is self.nominal else None
-        out[:, self._rows] += self.residual.predict(self._zb(xb, ub, f), self.cutoff)
+        fe = np.array(self._f_source().f(xb, ub), dtype=float)
+        out = fe if fe.shape[1] == self.n_x else fe[:, : self.n_x].copy()
+        out[:, self._rows] += self.residual.predict(self._zb(xb, ub, fe), self.cutoff)
         return out[0] if single else out
 
     def linearize(self, x: Array, u: Array) -> tuple[Array, Array, Array]:
         """``(f, f_x, f_u)`` of the composite model."""
         xb, ub, single = self._batch(x, u)
-        f, fx, fu = (np.array(a, dtype=float) for a in self.nominal.linearize(xb, ub))
-        fe, fxe, fue = f, fx, fu
-        if self._uses_f and self.feature_model is not self.nominal:
-            fe, fxe, fue = (np.asarray(a, float) for a in self.feature_model.linearize(xb, ub))
+        fe, fxe, fue = (np.array(a, dtype=float) for a in self._f_source().linearize(xb, ub))
         y, J = self.residual.predict_J(self._zb(xb, ub, fe), self.cutoff)
         jz = self._jz(J, fxe, fue)
+        n = self.n_x  # the feature model's first n_x rows are f̃ and its Jacobian
+        f, fx, fu = fe[:, :n], fxe[:, :n], fue[:, :n]
         f[:, self._rows] += y
         fx[:, self._rows, :] += jz[:, :, : self.n_x]
         fu[:, self._rows, :] += jz[:, :, self.n_x :]
