@@ -464,6 +464,43 @@ def test_activation_window_predicts_as_the_full_scan():
     assert np.count_nonzero(J) > len(G)
 
 
+@pytest.mark.parametrize(
+    ("update_D", "window"), [(False, False), (True, False), (False, True)]
+)  # fmt: skip
+def test_outputs_sharing_their_fields_predict_as_the_rf_arrays(update_D, window):
+    """Outputs whose fields are the same (no metric adaptation: every output places its fields
+    at the same points with the same metric) share one activation scan (``tab_same``); with
+    adapted metrics each output scans its own (the windowed case without sharing:
+    test_activation_window_predicts_as_the_full_scan). Reference: the kernel over the RF arrays
+    (_lwpr_predict.predict_batch, modes 0 and 2), bit for bit, for three different outputs,
+    through the full scan and through the activation window."""
+    from agents.learning import _lwpr_predict as _p
+
+    X, y = cross_stream(4000 if window else 2000, seed=6)
+    Y = np.column_stack([y[:, 0], X[:, 0] - 2.0 * y[:, 0], 0.5 * y[:, 0] ** 2])
+    init_D = np.diag([4000.0, 400.0]) if window else 50.0
+    m = LWPR(2, 3, **{**CROSS_SETTINGS, "init_D": init_D, "update_D": update_D})
+    m.update(X, Y)
+    m.update(X, Y)
+    tabs = m._prediction_tables()
+    assert tabs[8].tolist() == ([0, 0, 0] if update_D else [0, 1, 1])  # tab_same
+    assert (tabs[0] >= _p.WINDOW_MIN_RFS).all() == window, tabs[0]
+    G = np.concatenate([cross_grid()[0][::5], X[:200]])
+    for cutoff in (CUTOFF, 0.0):
+        ref_y, ref_J = np.empty((len(G), 3)), np.empty((len(G), 3, 2))
+        _p.predict_batch(
+            G, m.norm_in, m.norm_out, m._rf_mat, m._rf_vec, m._rf_scal, m._rf_int, m._num_rfs,
+            0, cutoff, 2, ref_y, np.empty((0, 3)), ref_J,
+        )  # fmt: skip
+        yj, J = m.predict_J(G, cutoff)
+        np.testing.assert_array_equal(yj, ref_y)
+        np.testing.assert_array_equal(J, ref_J)
+        np.testing.assert_array_equal(m.predict(G, cutoff), ref_y)
+    # the outputs differ, so a shared scan that mixed up their local models would show
+    assert np.abs(ref_y[:, 1] - ref_y[:, 0]).max() > 0.1
+    assert np.abs(J[:, 2] - J[:, 0]).max() > 0.1
+
+
 def test_determinism():
     X, y = cross_stream(1500, seed=5)
     a = LWPR(2, 1, **CROSS_SETTINGS)

@@ -127,14 +127,14 @@ def _fill_z(x, u, f_fn, p, features, zfull, fbuf, fx, fu, jac):  # pragma: no co
 
 #: The argument types of one LWPR model's prediction tables (``LWPR.kernel_state()``), then
 #: the indices into z of its inputs, the state rows of its outputs and their coupled rows.
-_MODEL = (_F1, _F1, _I1, _F3, _F3, _F3, _F4, _I2, _I2, _F3, _i8, _I1, _I1, _I1)
+_MODEL = (_F1, _F1, _I1, _F3, _F3, _F3, _F4, _I2, _I2, _F3, _I1, _F3, _i8, _I1, _I1, _I1)
 
 
 @njit(inline="always")
 def _predict(
     zfull, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order,
-    tab_key, kernel, inputs, cutoff, qmax, jacobian, y, J, zq, qs, act_t, act_w, act_dw,
-    act_y, xt, g,
+    tab_key, tab_same, tab_lt, kernel, inputs, cutoff, qmax, jacobian, y, J, zq, qs, act_t,
+    act_w, act_dw, act_y, xt, g,
 ):  # fmt: skip  # pragma: no cover - compiled
     """One model's prediction (and Jacobian) at ``zfull[inputs]`` into ``y`` (and ``J``).
 
@@ -147,22 +147,18 @@ def _predict(
         zq[j] = zfull[inputs[j]] / norm_in[j]
     _lp.predict_tab_point(
         zq, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order,
-        tab_key, kernel, cutoff, qmax, jacobian, y, J, qs, act_t, act_w, act_dw, act_y, xt, g,
+        tab_key, tab_same, tab_lt, kernel, cutoff, qmax, jacobian, y, J, qs, act_t, act_w, act_dw,
+        act_y, xt, g,
     )  # fmt: skip
 
 
 @njit(inline="always")
-def _correct(
-    xn, zfull, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order,
-    tab_key, kernel, inputs, rows, coupled, cutoff, qmax, dt, cdt, y, J, zq, qs, act_t, act_w,
-    act_dw, act_y, xt, g,
-):  # fmt: skip  # pragma: no cover - compiled
-    """One model's correction of the next state: ``Δt ŷ`` on its rows, ``cdt ŷ`` on the coupled."""
-    _predict(
-        zfull, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order,
-        tab_key, kernel, inputs, cutoff, qmax, False, y, J, zq, qs, act_t, act_w, act_dw, act_y,
-        xt, g,
-    )  # fmt: skip
+def _correct(xn, y, rows, coupled, dt, cdt):  # pragma: no cover - compiled
+    """One model's correction of the next state: ``Δt ŷ`` on its rows, ``cdt ŷ`` on the coupled.
+
+    (Apart from :func:`_predict`: a call of more than 30 arguments compiles to one with
+    ``*args``, which numba cannot inline.)
+    """
     for o in range(rows.shape[0]):
         xn[rows[o]] += dt * y[o]
         if coupled[o] >= 0:
@@ -185,7 +181,7 @@ def _buffers(inputs, rows, jacobian):  # pragma: no cover - compiled
 def _workspace(model_a, model_b, cutoff):  # pragma: no cover - compiled
     """The activation buffers of :func:`_predict`, large enough for both models, and q_max."""
     kmax = max(_lp._kmax(model_a[2]), _lp._kmax(model_b[2]), 1)
-    qmax = _lc.q_limit(cutoff, model_a[10])
+    qmax = _lc.q_limit(cutoff, model_a[12])
     return (
         qmax, np.empty(kmax), np.empty(kmax, np.int64), np.empty(kmax), np.empty(kmax),
         np.empty(kmax),
@@ -229,8 +225,14 @@ def rollout_feedback(
     fbuf = np.empty(_n_f(n, features))
     qmax, qs, act_t, act_w, act_dw, act_y = _workspace(model_a, model_b, cutoff)
     # the models unpacked once (module doc of _predict: no tuple or view per knot)
-    a_ni, a_no, a_tn, a_tc, a_td, a_tl, a_tD, a_tf, a_to, a_tk, a_k, a_in, a_rows, a_cp = model_a
-    b_ni, b_no, b_tn, b_tc, b_td, b_tl, b_tD, b_tf, b_to, b_tk, b_k, b_in, b_rows, b_cp = model_b
+    (
+        a_ni, a_no, a_tn, a_tc, a_td, a_tl, a_tD, a_tf, a_to,
+        a_tk, a_ts, a_tt, a_k, a_in, a_rows, a_cp,
+    ) = model_a  # fmt: skip
+    (
+        b_ni, b_no, b_tn, b_tc, b_td, b_tl, b_tD, b_tf, b_to,
+        b_tk, b_ts, b_tt, b_k, b_in, b_rows, b_cp,
+    ) = model_b  # fmt: skip
     ra, rb = a_rows.shape[0], b_rows.shape[0]
     zqa, xta, ga, ya, Ja = _buffers(a_in, a_rows, False)
     zqb, xtb, gb, yb, Jb = _buffers(b_in, b_rows, False)
@@ -249,17 +251,19 @@ def rollout_feedback(
                 _fill_z(xk, uk, f_fn, p, features, zfull, fbuf, dummy, dummy, False)
                 step_fn(xk, uk, p, dt, substeps, rk4, xn, scratch, dummy)
             if ra:
-                _correct(
-                    xn, zfull, a_ni, a_no, a_tn, a_tc, a_td, a_tl, a_tD, a_tf, a_to, a_tk, a_k,
-                    a_in, a_rows, a_cp, cutoff, qmax, dt, cdt, ya, Ja, zqa, qs, act_t, act_w,
+                _predict(
+                    zfull, a_ni, a_no, a_tn, a_tc, a_td, a_tl, a_tD, a_tf, a_to, a_tk,
+                    a_ts, a_tt, a_k, a_in, cutoff, qmax, False, ya, Ja, zqa, qs, act_t, act_w,
                     act_dw, act_y, xta, ga,
                 )  # fmt: skip
+                _correct(xn, ya, a_rows, a_cp, dt, cdt)
             if rb:
-                _correct(
-                    xn, zfull, b_ni, b_no, b_tn, b_tc, b_td, b_tl, b_tD, b_tf, b_to, b_tk, b_k,
-                    b_in, b_rows, b_cp, cutoff, qmax, dt, cdt, yb, Jb, zqb, qs, act_t, act_w,
+                _predict(
+                    zfull, b_ni, b_no, b_tn, b_tc, b_td, b_tl, b_tD, b_tf, b_to, b_tk,
+                    b_ts, b_tt, b_k, b_in, cutoff, qmax, False, yb, Jb, zqb, qs, act_t, act_w,
                     act_dw, act_y, xtb, gb,
                 )  # fmt: skip
+                _correct(xn, yb, b_rows, b_cp, dt, cdt)
 
 
 @njit(inline="always")
@@ -323,8 +327,14 @@ def residual_jacobians(
     fx = np.zeros((nf, n))  # f_fn writes the same (structurally nonzero) entries every call
     fu = np.zeros((nf, m))
     # the models unpacked once, each with buffers of its size (see _predict)
-    a_ni, a_no, a_tn, a_tc, a_td, a_tl, a_tD, a_tf, a_to, a_tk, a_k, a_in, a_rows, _ = model_a
-    b_ni, b_no, b_tn, b_tc, b_td, b_tl, b_tD, b_tf, b_to, b_tk, b_k, b_in, b_rows, _ = model_b
+    (
+        a_ni, a_no, a_tn, a_tc, a_td, a_tl, a_tD, a_tf, a_to,
+        a_tk, a_ts, a_tt, a_k, a_in, a_rows, _,
+    ) = model_a  # fmt: skip
+    (
+        b_ni, b_no, b_tn, b_tc, b_td, b_tl, b_tD, b_tf, b_to,
+        b_tk, b_ts, b_tt, b_k, b_in, b_rows, _,
+    ) = model_b  # fmt: skip
     ra, rb = a_rows.shape[0], b_rows.shape[0]
     zqa, xta, ga, ya, Ja = _buffers(a_in, a_rows, True)
     zqb, xtb, gb, yb, Jb = _buffers(b_in, b_rows, True)
@@ -334,13 +344,13 @@ def residual_jacobians(
         _fill_z(x[i], u[i], f_fn, p, features, zfull, fbuf, fx, fu, True)
         if ra:
             _predict(
-                zfull, a_ni, a_no, a_tn, a_tc, a_td, a_tl, a_tD, a_tf, a_to, a_tk, a_k, a_in,
+                zfull, a_ni, a_no, a_tn, a_tc, a_td, a_tl, a_tD, a_tf, a_to, a_tk, a_ts, a_tt, a_k, a_in,
                 cutoff, qmax, True, ya, Ja, zqa, qs, act_t, act_w, act_dw, act_y, xta, ga,
             )  # fmt: skip
             _scatter(0, ya, Ja, a_in, features, fx, fu, n, m, y, jz)
         if rb:
             _predict(
-                zfull, b_ni, b_no, b_tn, b_tc, b_td, b_tl, b_tD, b_tf, b_to, b_tk, b_k, b_in,
+                zfull, b_ni, b_no, b_tn, b_tc, b_td, b_tl, b_tD, b_tf, b_to, b_tk, b_ts, b_tt, b_k, b_in,
                 cutoff, qmax, True, yb, Jb, zqb, qs, act_t, act_w, act_dw, act_y, xtb, gb,
             )  # fmt: skip
             _scatter(ra, yb, Jb, b_in, features, fx, fu, n, m, y, jz)

@@ -231,6 +231,11 @@ def predict_batch(
 #   tab_key  (n_out, T + 1, 2 n)        [d, 0, 0]: min over RFs of D_{j*j*}; then, in that
 #                                       sorted order, each RF's centre (n) and diagonal of D
 #                                       (n), contiguous, so the window is read sequentially
+#   tab_same (n_out,) int               1 if output d has output d − 1's RFs (the same centres,
+#                                       metrics and trust: every table above but tab_lin
+#                                       equal), so d reuses d − 1's activations
+#   tab_lt   (n_out, 2 n + 1, T)        tab_lin transposed (t contiguous): the local models of
+#                                       all RFs at once, vectorised, where most are active
 # The window: q >= D_{j*j*} (x_{j*} − c_{j*})² for a diagonal metric, so only RFs with
 # |x_{j*} − c_{j*}| <= sqrt(qmax / min D_{j*j*}) can be active; a binary search in tab_key
 # finds them (j* is the input where the centres spread most in units of that half-width: on
@@ -284,7 +289,35 @@ def build_tables(rf_mat, rf_vec, rf_scal, rf_int, num_rfs):
                 f += 1
             t += 1
     tab_order, tab_key = _window_tables(tab_n, tab_c, tab_d, n_full)
-    return tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order, tab_key
+    tab_same = _same_tables(tab_n, tab_c, tab_d, tab_D, tab_full, tab_order, tab_key)
+    tab_lt = np.zeros((n_out, 2 * n + 1, T))
+    for d in range(n_out):
+        for t in range(tab_n[d]):
+            for i in range(2 * n + 1):
+                tab_lt[d, i, t] = tab_lin[d, t, i]
+    return tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order, tab_key, tab_same, tab_lt
+
+
+@njit(cache=True)
+def _same_tables(tab_n, tab_c, tab_d, tab_D, tab_full, tab_order, tab_key):
+    """``tab_same`` (see the layout above): 1 where output d's RFs are output d − 1's.
+
+    Compares every table the activations read (centres, metrics, window), element by element.
+    """
+    n_out = tab_n.shape[0]
+    same = np.zeros(n_out, np.int64)
+    for d in range(1, n_out):
+        if (
+            tab_n[d] == tab_n[d - 1]
+            and np.array_equal(tab_c[d], tab_c[d - 1])
+            and np.array_equal(tab_d[d], tab_d[d - 1])
+            and np.array_equal(tab_D[d], tab_D[d - 1])
+            and np.array_equal(tab_full[d], tab_full[d - 1])
+            and np.array_equal(tab_order[d], tab_order[d - 1])
+            and np.array_equal(tab_key[d], tab_key[d - 1])
+        ):
+            same[d] = 1
+    return same
 
 
 @njit(cache=True)
@@ -382,9 +415,22 @@ def _predict_tail(
 
 
 @njit(cache=True, inline="always")
+def _local_models(d, x, tab_lt, T, ys):
+    """``ys[t]`` = beta0 + slope · (x − mean_x) of every RF t < T of output d (tab_lt)."""
+    n = x.shape[0]
+    for t in range(T):
+        ys[t] = tab_lt[d, TAB_BETA0, t]
+    for j in range(n):
+        xj = x[j]
+        for t in range(T):
+            ys[t] += tab_lt[d, TAB_SLOPE + j, t] * (xj - tab_lt[d, TAB_SLOPE + n + j, t])
+
+
+@njit(cache=True, inline="always")
 def predict_tab_point(
     x, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order, tab_key,
-    kernel, cutoff, qmax, jac, out_y, out_J, qs, act_t, act_w, act_dw, act_y, xt, g,
+    tab_same, tab_lt, kernel, cutoff, qmax, jac, out_y, out_J, qs, act_t, act_w, act_dw, act_y,
+    xt, g,
 ):  # fmt: skip
     """Prediction (and Jacobian if ``jac``) at one normalised point x from the tables.
 
@@ -399,10 +445,42 @@ def predict_tab_point(
     :func:`_quad`. The tables are indexed element by element: an array view costs a
     reference-count increment and decrement, which once dominated the scan. An output with an
     activation window (``tab_order[d, 0] >= 0``, see the table layout) scans only the RFs
-    inside it, with the same q per RF and the same sums in RF order.
+    inside it, with the same q per RF and the same sums in RF order. An output with the
+    previous output's RFs (``tab_same``, e.g. every output of a model whose metrics are not
+    learned) reuses that output's activations and only evaluates its own local models. Where
+    at least half the RFs are candidates, their local models are evaluated for all RFs at
+    once (:func:`_local_models`: a vectorised loop over t instead of one dot product per RF,
+    whose additions wait on each other; the same additions per RF, in the same order).
     """
     n = x.shape[0]
+    cnt = 0
     for d in range(tab_n.shape[0]):
+        if tab_same[d]:
+            # output d − 1's RFs: its activations act_*[:cnt] hold for d, only the local
+            # models differ; the sums run over the same RFs in the same order
+            W = 0.0
+            S = 0.0
+            every = 2 * cnt >= tab_n[d]
+            if every:
+                _local_models(d, x, tab_lt, tab_n[d], act_y)
+            for a in range(cnt):
+                t = act_t[a]
+                if every:
+                    yk = act_y[t]  # t >= a: compacting in place reads ahead of the writes
+                else:
+                    yk = tab_lin[d, t, TAB_BETA0]
+                    for j in range(n):
+                        yk += tab_lin[d, t, TAB_SLOPE + j] * (
+                            x[j] - tab_lin[d, t, TAB_SLOPE + n + j]
+                        )
+                act_y[a] = yk
+                W += act_w[a]
+                S += act_w[a] * yk
+            _predict_tail(
+                d, x, norm_in, norm_out, tab_c, tab_d, tab_lin, tab_D, tab_full, jac, out_y,
+                out_J, act_t, act_w, act_dw, act_y, xt, g, cnt, W, S,
+            )  # fmt: skip
+            continue
         T = tab_n[d]
         j0 = tab_order[d, 0]
         hw = math.sqrt(qmax / tab_key[d, 0, 0]) if j0 >= 0 else math.inf
@@ -468,6 +546,9 @@ def predict_tab_point(
         for t in range(T):
             act_t[nc] = t
             nc += (qs[t] <= qmax) | (tab_full[d, t] >= 0)
+        every = 2 * nc >= T
+        if every:
+            _local_models(d, x, tab_lt, T, act_y)
         cnt = 0
         W = 0.0
         S = 0.0
@@ -484,9 +565,14 @@ def predict_tab_point(
                 q = qs[t]
             w, dwdq, _ = _kernel(q, kernel)
             if w > cutoff:
-                yk = tab_lin[d, t, TAB_BETA0]
-                for j in range(n):
-                    yk += tab_lin[d, t, TAB_SLOPE + j] * (x[j] - tab_lin[d, t, TAB_SLOPE + n + j])
+                if every:
+                    yk = act_y[t]  # t >= cnt: compacting in place reads ahead of the writes
+                else:
+                    yk = tab_lin[d, t, TAB_BETA0]
+                    for j in range(n):
+                        yk += tab_lin[d, t, TAB_SLOPE + j] * (
+                            x[j] - tab_lin[d, t, TAB_SLOPE + n + j]
+                        )
                 act_t[cnt] = t
                 act_w[cnt] = w
                 act_dw[cnt] = dwdq
@@ -503,7 +589,7 @@ def predict_tab_point(
 @njit(cache=True)
 def predict_tab_batch(
     X, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order, tab_key,
-    kernel, cutoff, jac, out_y, out_J,
+    tab_same, tab_lt, kernel, cutoff, jac, out_y, out_J,
 ):  # fmt: skip
     """:func:`predict_batch` modes 0 (``jac`` False) and 2 (True) from the prediction tables."""
     N, n = X.shape
@@ -523,6 +609,7 @@ def predict_tab_batch(
             x[j] = X[i, j] / norm_in[j]
         predict_tab_point(
             x, norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order,
-            tab_key, kernel, cutoff, qmax, jac, out_y[i], out_J[i] if jac else dummy, qs, act_t,
+            tab_key, tab_same, tab_lt, kernel, cutoff, qmax, jac, out_y[i],
+            out_J[i] if jac else dummy, qs, act_t,
             act_w, act_dw, act_y, xt, g,
         )  # fmt: skip

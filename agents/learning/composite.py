@@ -225,8 +225,8 @@ class ResidualDynamics:
 _NO_MODEL = (
     np.zeros(0), np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 0, 0)), np.zeros((0, 0, 0)),
     np.zeros((0, 0, 0)), np.zeros((0, 0, 0, 0)), np.zeros((0, 0), np.int64),
-    np.zeros((0, 0), np.int64), np.zeros((0, 0, 0)), 0, np.zeros(0, np.int64),
-    np.zeros(0, np.int64), np.zeros(0, np.int64),
+    np.zeros((0, 0), np.int64), np.zeros((0, 0, 0)), np.zeros(0, np.int64), np.zeros((0, 0, 0)),
+    0, np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64),
 )  # fmt: skip
 
 

@@ -51,11 +51,13 @@ KERNELS: dict[str, int] = {"Gaussian": 0, "BiSquare": 1}
 
 _MIN_CAPACITY = 16
 
-#: The prediction tables (tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order, tab_key) of
-#: :func:`agents.learning._lwpr_predict.build_tables`.
+#: The prediction tables (tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order, tab_key,
+#: tab_same, tab_lt) of :func:`agents.learning._lwpr_predict.build_tables`: tab_order and
+#: tab_key are the activation window, tab_same marks outputs sharing their RFs.
 _Tables = tuple[
-    NDArray[np.int64], Array, Array, Array, Array, NDArray[np.int64], NDArray[np.int64], Array
-]  # the last two: the activation window (tab_order, tab_key)
+    NDArray[np.int64], Array, Array, Array, Array, NDArray[np.int64], NDArray[np.int64], Array,
+    NDArray[np.int64], Array,
+]  # fmt: skip
 
 T = TypeVar("T")
 
@@ -441,7 +443,7 @@ class LWPR:
         """The arrays the compiled prediction reads, for fused kernels (private layout).
 
         Returns ``(norm_in, norm_out, tab_n, tab_c, tab_d, tab_lin, tab_D, tab_full, tab_order,
-        tab_key, kernel_id)``,
+        tab_key, tab_same, tab_lt, kernel_id)``,
         the prediction tables as :func:`agents.learning._lwpr_predict.predict_tab_point` takes
         them (built from the RF arrays once per model change, returned without copying).
         Valid until the next :meth:`update`.
