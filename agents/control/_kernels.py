@@ -244,6 +244,63 @@ def box_qp_into(
     return result, nf, n_iter
 
 
+@njit(inline="always")
+def _row_times(V, a, A, out):  # pragma: no cover - compiled
+    """``out[a, b] = Σ_c V[a, c] A[c, b]`` for every column b.
+
+    Four columns at a time in four independent sums (each still over c in order from 0.0, as
+    one dot product per entry): one sum per entry waits on its own previous addition.
+    """
+    n, nb = A.shape
+    b = 0
+    while b + 4 <= nb:
+        t0 = t1 = t2 = t3 = 0.0
+        for c in range(n):
+            v = V[a, c]
+            t0 += v * A[c, b]
+            t1 += v * A[c, b + 1]
+            t2 += v * A[c, b + 2]
+            t3 += v * A[c, b + 3]
+        out[a, b], out[a, b + 1], out[a, b + 2], out[a, b + 3] = t0, t1, t2, t3
+        b += 4
+    while b < nb:
+        t = 0.0
+        for c in range(n):
+            t += V[a, c] * A[c, b]
+        out[a, b] = t
+        b += 1
+
+
+@njit(inline="always")
+def _col_times(A, a, VA, h, k, out, b0, mirror):  # pragma: no cover - compiled
+    """``out[a, b] = h[k, a, b] + Σ_c A[c, a] VA[c, b]`` for b >= b0 (and ``out[b, a]`` if mirror).
+
+    Four columns at a time, each sum over c in order from h (see :func:`_row_times`).
+    """
+    n, nb = VA.shape
+    b = b0
+    while b + 4 <= nb:
+        t0, t1, t2, t3 = h[k, a, b], h[k, a, b + 1], h[k, a, b + 2], h[k, a, b + 3]
+        for c in range(n):
+            v = A[c, a]
+            t0 += v * VA[c, b]
+            t1 += v * VA[c, b + 1]
+            t2 += v * VA[c, b + 2]
+            t3 += v * VA[c, b + 3]
+        out[a, b], out[a, b + 1], out[a, b + 2], out[a, b + 3] = t0, t1, t2, t3
+        if mirror:
+            out[b, a], out[b + 1, a], out[b + 2, a], out[b + 3, a] = t0, t1, t2, t3
+        b += 4
+    while b < nb:
+        t = h[k, a, b]
+        for c in range(n):
+            t += A[c, a] * VA[c, b]
+        out[a, b] = t
+        if mirror:
+            out[b, a] = t
+        b += 1
+
+
 @njit(**_JIT)
 def backward_kernel(
     A,
@@ -338,35 +395,23 @@ def backward_kernel(
                 for b in range(n):
                     t += Bk[b, a] * Vx[b]
                 Qu[a] = t
+            # V_xx A, V_xx B; Q_xx = h_xx + Aᵀ(V_xx A), Q_uu, Q_ux = h_ux + Bᵀ(V_xx A)
             for a in range(n):
-                for b in range(n):
-                    t = 0.0
-                    for c in range(n):
-                        t += Vxx[a, c] * Ak[c, b]
-                    VA[a, b] = t
+                _row_times(Vxx, a, Ak, VA)
                 for b in range(m):
                     t = 0.0
                     for c in range(n):
                         t += Vxx[a, c] * Bk[c, b]
                     VB[a, b] = t
             for a in range(n):
-                for b in range(a, n):
-                    t = hxx[k, a, b]
-                    for c in range(n):
-                        t += Ak[c, a] * VA[c, b]
-                    Qxx[a, b] = t
-                    Qxx[b, a] = t
+                _col_times(Ak, a, VA, hxx, k, Qxx, a, True)
             for a in range(m):
                 for b in range(m):
                     t = huu[k, a, b]
                     for c in range(n):
                         t += Bk[c, a] * VB[c, b]
                     Quu[a, b] = t
-                for b in range(n):
-                    t = hux[k, a, b]
-                    for c in range(n):
-                        t += Bk[c, a] * VA[c, b]
-                    Qux[a, b] = t
+                _col_times(Bk, a, VA, hux, k, Qux, 0, False)
             # Levenberg–Marquardt regularisation
             for a in range(m):
                 for b in range(m):
