@@ -154,11 +154,12 @@ def _plot(rows: list[dict[str, Any]], maximize: bool, title: str, path: Path) ->
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.4, 3.6))
-    best, xs, ys = None, [], []
+    best, xs, ys, values = None, [], [], []
     for r in rows:
         v = r["value"]
         if v is None or not math.isfinite(v):
             continue
+        values.append(abs(v))
         marker = "o" if r["state"] == "COMPLETE" else "x"
         ax.plot(r["number"], v, marker, color="C0" if marker == "o" else "C1", ms=4)
         if r["state"] == "COMPLETE":
@@ -168,7 +169,9 @@ def _plot(rows: list[dict[str, Any]], maximize: bool, title: str, path: Path) ->
     ax.step(xs, ys, where="post", color="k", lw=1.2, label="best so far")
     ax.plot([], [], "o", color="C0", ms=4, label="complete")
     ax.plot([], [], "x", color="C1", ms=4, label="pruned (last report)")
-    ax.set_yscale("symlog")
+    if values and max(values) > 10.0 * max(min(values), 1.0):
+        ax.set_yscale("symlog")  # objectives over decades (PPO's: −86 … −56,000)
+    # within one decade symlog would show no tick at all: linear
     ax.set(xlabel="trial", ylabel="objective (mean evaluation return)", title=title)
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
