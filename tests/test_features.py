@@ -163,6 +163,19 @@ def test_the_shipped_recipe_has_no_loads_and_the_candidate_is_named():
         LearningSettings(servo_loads=True, servo_rows=(), rows=(2, 3), coupled_rows=(0, 1))
 
 
+def test_the_ridge_candidate_sets_the_servo_models_prior_only():
+    """``servo-loads-ridge``: servo-loads with init_S2 = 1 on the servo model, the joint model
+    and the shipped recipe at LWPR's default 1e-10 (docs/plant.md, "A ridge prior")."""
+    s = RECIPES["servo-loads-ridge"]()
+    assert s.servo_loads and s.servo_init_S2 == 1.0
+    joint, servo = make_composite(PHASE, settings=s).residual.models
+    assert (joint.init_S2, servo.init_S2) == (1e-10, 1.0)
+    assert [m.init_S2 for m in make_composite(PHASE).residual.models] == [1e-10, 1e-10]
+    for bad in (-1.0, float("nan"), float("inf"), True, "1"):
+        with pytest.raises(ValueError, match="servo_init_S2 must be a finite float >= 0"):
+            LearningSettings(servo_init_S2=bad)
+
+
 def test_feature_model_validation(comp):
     from agents.learning.composite import StepResidualDynamics
     from agents.learning.lwpr import LWPR

@@ -38,6 +38,7 @@ __all__ = [
     "lean_settings",
     "quick_settings",
     "servo_loads_settings",
+    "servo_loads_ridge_settings",
     "make_composite",
     "SERVO_ROWS",
     "COMMAND_HISTORY",
@@ -266,6 +267,9 @@ class LearningSettings:
             candidate recipe ``"servo-loads"`` (:data:`RECIPES`) turns it on with (q2, qm)
             wide. Why and what it measured: docs/plant.md ("The servo loads as inputs").
         servo_load_D: init_D along each load (with ``servo_loads``).
+        servo_init_S2: The servo model's LWPR ``init_S2``, each projection's initial Σ w s²:
+            a ridge prior on its regressions (1e-10, LWPR's default: none). The candidate
+            ``"servo-loads-ridge"`` sets 1 (docs/plant.md, "A ridge prior").
         trust_phases: Phase kinds (``"swing-up"``, ``"brachiation"``) whose loop uses the
             trust region (``loop.trust_*``); the others plan as the paper (``trust_weight``
             0). Default: both kinds. With the doubled LWPR metric and ``min_episodes`` the
@@ -313,6 +317,7 @@ class LearningSettings:
     servo_init_D: tuple[float, ...] = SERVO_INIT_D
     servo_loads: bool = False
     servo_load_D: float = SERVO_LOAD_D
+    servo_init_S2: float = 1e-10
 
     def __post_init__(self) -> None:
         bad = [k for k in self.trust_phases if k not in PHASE_KINDS]
@@ -346,6 +351,13 @@ class LearningSettings:
             or not (math.isfinite(dl) and dl > 0)
         ):
             raise ValueError(f"servo_load_D must be a finite metric > 0, got {dl!r}")
+        s2 = self.servo_init_S2
+        if (
+            isinstance(s2, bool)
+            or not isinstance(s2, (int, float))
+            or not (math.isfinite(s2) and s2 >= 0)
+        ):
+            raise ValueError(f"servo_init_S2 must be a finite float >= 0, got {s2!r}")
         if self.servo_loads and not self.servo_rows:
             raise ValueError("servo_loads needs a servo model (servo_rows), got servo_rows=()")
         sc = np.asarray(self.trust_scales, dtype=float)
@@ -431,11 +443,23 @@ def servo_loads_settings(settings: LearningSettings | None = None) -> LearningSe
     return dataclasses.replace(s, servo_loads=True, servo_init_D=LOADS_SERVO_INIT_D)
 
 
+def servo_loads_ridge_settings(settings: LearningSettings | None = None) -> LearningSettings:
+    """:func:`servo_loads_settings` with a ridge prior (``servo_init_S2`` 1) on its servo model.
+
+    Not the default: it removes the servo model's outliers and recovers the first
+    brachiation's largest load-dependent servo, but misses three swing-up rows, one of which
+    the shipped recipe meets (docs/plant.md, "A ridge prior on the servo model's
+    regressions").
+    """
+    return dataclasses.replace(servo_loads_settings(settings), servo_init_S2=1.0)
+
+
 #: Named recipes of ``brachiation learn --recipe``: name → a function making its settings.
 RECIPES: dict[str, Callable[[], LearningSettings]] = {
     "paper": LearningSettings,
     "lean": lean_settings,
     "servo-loads": servo_loads_settings,
+    "servo-loads-ridge": servo_loads_ridge_settings,
 }
 
 
@@ -520,7 +544,9 @@ def make_composite(
             if s.servo_loads:
                 servo_norm = np.concatenate([servo_norm, NORM_LOADS])
                 servo_D = servo_D + (float(s.servo_load_D),) * 2
-            residual = [joint, _lwpr(s, servo_D, servo_norm, len(servo_rows))]
+            servo = _lwpr(s, servo_D, servo_norm, len(servo_rows))
+            servo.init_S2 = float(s.servo_init_S2)
+            residual = [joint, servo]
     n_z = n_xa + 2 + len(features)
     if isinstance(residual, (list, ResidualStack)):  # the blocks' inputs in this layout
         servo_ix = [z_index(i) for i in s.servo_inputs if i < 8] + list(range(8, n_xa))
