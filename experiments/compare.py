@@ -116,6 +116,11 @@ def from_args(args: argparse.Namespace) -> CompareConfig:
 # --- reading records --------------------------------------------------------------------------
 
 
+def _seeds(n: int) -> str:
+    """``"1 seed"``, ``"3 seeds"``: a legend's count."""
+    return f"{n} seed" if n == 1 else f"{n} seeds"
+
+
 def _is_plan(r: dict[str, Any]) -> bool:
     return "phases" in r and isinstance(r.get("config"), dict) and "plan_model" in r["config"]
 
@@ -783,7 +788,12 @@ def _plot_ilqgld(ax_d: Any, ax_j: Any, learn: list[dict[str, Any]]) -> None:
                 ]
             )
             ax_d.plot(
-                b.steps, b.median, "-", color=color, lw=1.2, label=f"{method} ({len(curves)} seeds)"
+                b.steps,
+                b.median,
+                "-",
+                color=color,
+                lw=1.2,
+                label=f"{method} ({_seeds(len(curves))})",
             )
             ax_d.fill_between(b.steps, b.q25, b.q75, color=color, alpha=0.15)
             pre = {
@@ -805,7 +815,7 @@ def _plot_ilqgld(ax_d: Any, ax_j: Any, learn: list[dict[str, Any]]) -> None:
                 color=color,
                 ms=4,
                 lw=1.2,
-                label=f"{method} ({len(js)} seeds)",
+                label=f"{method} ({_seeds(len(js))})",
             )
             ax_j.fill_between(b.steps, b.q25, b.q75, color=color, alpha=0.15)
 
