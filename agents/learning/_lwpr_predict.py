@@ -415,6 +415,16 @@ def _predict_tail(
 
 
 @njit(cache=True, inline="always")
+def _local_model(d, t, x, tab_lin):
+    """beta0 + slope · (x − mean_x) of RF t of output d (tab_lin), summed over j in order."""
+    n = x.shape[0]
+    yk = tab_lin[d, t, TAB_BETA0]
+    for j in range(n):
+        yk += tab_lin[d, t, TAB_SLOPE + j] * (x[j] - tab_lin[d, t, TAB_SLOPE + n + j])
+    return yk
+
+
+@njit(cache=True, inline="always")
 def _local_models(d, x, tab_lt, T, ys):
     """``ys[t]`` = beta0 + slope · (x − mean_x) of every RF t < T of output d (tab_lt)."""
     n = x.shape[0]
@@ -465,14 +475,8 @@ def predict_tab_point(
                 _local_models(d, x, tab_lt, tab_n[d], act_y)
             for a in range(cnt):
                 t = act_t[a]
-                if every:
-                    yk = act_y[t]  # t >= a: compacting in place reads ahead of the writes
-                else:
-                    yk = tab_lin[d, t, TAB_BETA0]
-                    for j in range(n):
-                        yk += tab_lin[d, t, TAB_SLOPE + j] * (
-                            x[j] - tab_lin[d, t, TAB_SLOPE + n + j]
-                        )
+                # t >= a: compacting in place reads ahead of the writes
+                yk = act_y[t] if every else _local_model(d, t, x, tab_lin)
                 act_y[a] = yk
                 W += act_w[a]
                 S += act_w[a] * yk
@@ -505,11 +509,7 @@ def predict_tab_point(
                 t = tab_order[d, a]
                 w, dwdq, _ = _kernel(q, kernel)
                 if w > cutoff:
-                    yk = tab_lin[d, t, TAB_BETA0]
-                    for j in range(n):
-                        yk += tab_lin[d, t, TAB_SLOPE + j] * (
-                            x[j] - tab_lin[d, t, TAB_SLOPE + n + j]
-                        )
+                    yk = _local_model(d, t, x, tab_lin)
                     # insert in RF order (few are active), so the sums run as the scan's
                     i = cnt
                     while i > 0 and act_t[i - 1] > t:
@@ -565,14 +565,8 @@ def predict_tab_point(
                 q = qs[t]
             w, dwdq, _ = _kernel(q, kernel)
             if w > cutoff:
-                if every:
-                    yk = act_y[t]  # t >= cnt: compacting in place reads ahead of the writes
-                else:
-                    yk = tab_lin[d, t, TAB_BETA0]
-                    for j in range(n):
-                        yk += tab_lin[d, t, TAB_SLOPE + j] * (
-                            x[j] - tab_lin[d, t, TAB_SLOPE + n + j]
-                        )
+                # t >= cnt: compacting in place reads ahead of the writes
+                yk = act_y[t] if every else _local_model(d, t, x, tab_lin)
                 act_t[cnt] = t
                 act_w[cnt] = w
                 act_dw[cnt] = dwdq
