@@ -160,7 +160,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="paper: Algorithm 2 with its pre-training (5 targets x 11 runs; the reproduction "
         "default); lean: no pre-training (the same goal in ~5 %% of the true-plant steps, "
         "docs/learning.md); servo-loads: the paper's with the servo loads among the servo "
-        "model's inputs (a candidate, docs/plant.md)",
+        "model's inputs (a candidate, docs/plant.md); servo-loads-ridge: that with a ridge "
+        "prior on the servo model (a candidate)",
     )  # fmt: skip
     parser.add_argument(
         "--max-episodes", type=int, default=None, help="cap on iLQG-LD episodes per phase"
