@@ -106,6 +106,11 @@ def _default_optimum_planner() -> PlannerSettings:
     return PlannerSettings(optimise_time=False, multistart=MultiStartSettings(workers=1))
 
 
+def _real(v: Any) -> bool:
+    """A finite real number (an int or a float, not a bool)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 @dataclass(frozen=True)
 class LearningSettings:
     """Knobs of the brachiation recipe (defaults and why).
@@ -338,25 +343,15 @@ class LearningSettings:
         if isinstance(h, bool) or not isinstance(h, int) or not 0 <= h <= 8:
             raise ValueError(f"command_history must be an int in [0, 8], got {h!r}")
         d = self.cold_restart_distance
-        if d is not None and not (
-            isinstance(d, (int, float)) and not isinstance(d, bool) and math.isfinite(d) and d >= 0
-        ):
+        if d is not None and not (_real(d) and d >= 0):
             raise ValueError(
                 f"cold_restart_distance must be None or a finite float >= 0 [m], got {d!r}"
             )
         dl = self.servo_load_D
-        if (
-            isinstance(dl, bool)
-            or not isinstance(dl, (int, float))
-            or not (math.isfinite(dl) and dl > 0)
-        ):
+        if not (_real(dl) and dl > 0):
             raise ValueError(f"servo_load_D must be a finite metric > 0, got {dl!r}")
         s2 = self.servo_init_S2
-        if (
-            isinstance(s2, bool)
-            or not isinstance(s2, (int, float))
-            or not (math.isfinite(s2) and s2 >= 0)
-        ):
+        if not (_real(s2) and s2 >= 0):
             raise ValueError(f"servo_init_S2 must be a finite float >= 0, got {s2!r}")
         if self.servo_loads and not self.servo_rows:
             raise ValueError("servo_loads needs a servo model (servo_rows), got servo_rows=()")
@@ -544,8 +539,7 @@ def make_composite(
             if s.servo_loads:
                 servo_norm = np.concatenate([servo_norm, NORM_LOADS])
                 servo_D = servo_D + (float(s.servo_load_D),) * 2
-            servo = _lwpr(s, servo_D, servo_norm, len(servo_rows))
-            servo.init_S2 = float(s.servo_init_S2)
+            servo = _lwpr(s, servo_D, servo_norm, len(servo_rows), s.servo_init_S2)
             residual = [joint, servo]
     n_z = n_xa + 2 + len(features)
     if isinstance(residual, (list, ResidualStack)):  # the blocks' inputs in this layout
@@ -569,8 +563,10 @@ def make_composite(
     )  # fmt: skip
 
 
-def _lwpr(s: LearningSettings, init_D: Any, norm_in: Any, n_out: int) -> LWPR:
-    """A fresh LWPR model with the recipe's settings."""
+def _lwpr(
+    s: LearningSettings, init_D: Any, norm_in: Any, n_out: int, init_S2: float = 1e-10
+) -> LWPR:
+    """A fresh LWPR model with the recipe's settings (``init_S2``: LWPR's default, no prior)."""
     d = np.asarray(init_D, dtype=float)
     n_in = len(norm_in)
     D = np.diag(np.broadcast_to(d, (n_in,)).copy()) if d.ndim else float(d)
@@ -578,4 +574,5 @@ def _lwpr(s: LearningSettings, init_D: Any, norm_in: Any, n_out: int) -> LWPR:
         n_in, n_out, init_D=D, w_gen=s.w_gen, init_alpha=s.init_alpha, penalty=s.penalty,
         diag_only=s.diag_only, init_lambda=s.init_lambda, final_lambda=s.final_lambda,
         add_threshold=s.add_threshold, update_D=s.update_D, norm_in=np.asarray(norm_in, float),
+        init_S2=float(init_S2),
     )  # fmt: skip

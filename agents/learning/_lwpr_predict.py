@@ -289,7 +289,7 @@ def build_tables(rf_mat, rf_vec, rf_scal, rf_int, num_rfs):
                 f += 1
             t += 1
     tab_order, tab_key = _window_tables(tab_n, tab_c, tab_d, n_full)
-    tab_same = _same_tables(tab_n, tab_c, tab_d, tab_D, tab_full, tab_order, tab_key)
+    tab_same = _same_tables(tab_n, tab_c, tab_d, tab_D, tab_full)
     tab_lt = np.zeros((n_out, 2 * n + 1, T))
     for d in range(n_out):
         for t in range(tab_n[d]):
@@ -299,10 +299,11 @@ def build_tables(rf_mat, rf_vec, rf_scal, rf_int, num_rfs):
 
 
 @njit(cache=True)
-def _same_tables(tab_n, tab_c, tab_d, tab_D, tab_full, tab_order, tab_key):
+def _same_tables(tab_n, tab_c, tab_d, tab_D, tab_full):
     """``tab_same`` (see the layout above): 1 where output d's RFs are output d − 1's.
 
-    Compares every table the activations read (centres, metrics, window), element by element.
+    Compares the centres and metrics element by element; the window tables are a function of
+    these per output (:func:`_window_tables`), so they are then equal too.
     """
     n_out = tab_n.shape[0]
     same = np.zeros(n_out, np.int64)
@@ -313,8 +314,6 @@ def _same_tables(tab_n, tab_c, tab_d, tab_D, tab_full, tab_order, tab_key):
             and np.array_equal(tab_d[d], tab_d[d - 1])
             and np.array_equal(tab_D[d], tab_D[d - 1])
             and np.array_equal(tab_full[d], tab_full[d - 1])
-            and np.array_equal(tab_order[d], tab_order[d - 1])
-            and np.array_equal(tab_key[d], tab_key[d - 1])
         ):
             same[d] = 1
     return same
