@@ -340,6 +340,16 @@ def residual_jacobians(
     zqb, xtb, gb, yb, Jb = _buffers(b_in, b_rows, True)
     y = np.empty(n_out)
     jz = np.zeros((n_out, n + m))
+    # per state row r, the outputs o with Pm[r, o] or Q[r, o] nonzero (each output moves two
+    # rows, its velocity and its coupled angle): the sums below skip the others, which adds
+    # nothing to a sum from 0.0 of finite terms, so the numbers are the dense sums' bit for bit
+    nzo = np.empty((n, n_out), np.int64)
+    cnt = np.zeros(n, np.int64)
+    for r in range(n):
+        for o in range(n_out):
+            if Pm[r, o] != 0.0 or Q[r, o] != 0.0:
+                nzo[r, cnt[r]] = o
+                cnt[r] += 1
     for i in range(N):
         _fill_z(x[i], u[i], f_fn, p, features, zfull, fbuf, fx, fu, True)
         if ra:
@@ -356,12 +366,14 @@ def residual_jacobians(
             _scatter(ra, yb, Jb, b_in, features, fx, fu, n, m, y, jz)
         for r in range(n):
             s = 0.0
-            for o in range(n_out):
+            for a in range(cnt[r]):
+                o = nzo[r, a]
                 s += y[o] * Q[r, o]
             d_dt_out[i, r] = d_dt[i, r] + s
             for j in range(n + m):
                 s = 0.0
-                for o in range(n_out):
+                for a in range(cnt[r]):
+                    o = nzo[r, a]
                     s += Pm[r, o] * jz[o, j]
                 if j < n:
                     A_out[i, r, j] = A[i, r, j] + s
