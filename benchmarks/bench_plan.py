@@ -64,6 +64,29 @@ def time_iterations(problem, n_iter: int) -> dict[str, float]:
     return med
 
 
+def paired_iterations(
+    nominal, problem, n_iter: int, rounds: int = 5
+) -> tuple[dict[str, float], dict[str, float], list[float]]:
+    """:func:`time_iterations` of ``nominal`` and ``problem`` alternately, ``rounds`` times.
+
+    Returns the median over rounds of each time of either problem and the ratio of the
+    totals per round. Why: this VM's speed drifts by up to 1.5x within a minute, so a ratio
+    of two timings taken one after the other measured the drift as much as the models (one
+    sequential pair: 2.43x, the next 3.63x, with the same code).
+    """
+    t_nom: list[dict[str, float]] = []
+    t_comp: list[dict[str, float]] = []
+    for _ in range(rounds):
+        t_nom.append(time_iterations(nominal, n_iter))
+        t_comp.append(time_iterations(problem, n_iter))
+
+    def median(ts: list[dict[str, float]]) -> dict[str, float]:
+        return {k: float(np.median([t[k] for t in ts])) for k in ts[0]}
+
+    ratios = [c["total"] / n["total"] for n, c in zip(t_nom, t_comp, strict=True)]
+    return median(t_nom), median(t_comp), ratios
+
+
 def composite_iteration(params, n_iter: int, n_fields: int = 150, passes: int = 3) -> None:
     """One iteration on the composite model beside the nominal one, shipped 540-knot problem.
 
@@ -168,17 +191,20 @@ def trained_composite_iteration(models: str, n_iter: int) -> None:
         comps.append(make_composite(j, lwpr=parts if len(parts) > 1 else parts[0]))
     problem = movement_problem(comps, task=TaskSettings())
     fields = [ph.dynamics.residual.num_rfs.tolist() for ph in problem.phases]
-    t_nom = time_iterations(nominal, n_iter)
-    t_comp = time_iterations(problem, n_iter)
+    t_nom, t_comp, ratios = paired_iterations(nominal, problem, n_iter)
     print()
     print(f"composite model with the trained models of {models} (receptive fields {fields}):")
+    print(f"  medians over {len(ratios)} alternating rounds:")
     for name, t in (("nominal model", t_nom), ("composite model", t_comp)):
         print(
             f"  {name:<18} linearize {t['t_linearize']:.2f} backward {t['t_backward']:.2f} "
             f"line search {t['t_line_search']:.2f} total {t['total']:.2f} ms, "
             f"{t['rollouts']:.1f} rollouts, {t['t_line_search'] / max(t['rollouts'], 1.0):.2f} ms/rollout"
         )
-    print(f"  ratio composite / nominal: {t_comp['total'] / t_nom['total']:.2f} (goal <= 3)")
+    print(
+        f"  ratio composite / nominal: {float(np.median(ratios)):.2f} (median; per round "
+        f"{', '.join(f'{r:.2f}' for r in ratios)}; goal <= 3)"
+    )
 
 
 def _true_step(x, u, phase):
