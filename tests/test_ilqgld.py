@@ -19,7 +19,7 @@ from agents.control.discretisation import rk4
 from agents.control.feedback import FeedbackPlan
 from agents.control.ilqr import ILQRSettings, solve
 from agents.control.ocp import HybridProblem, Phase
-from agents.learning.composite import StepResidualDynamics
+from agents.learning.composite import StepResidualDynamics, nmse
 from agents.learning.ilqgld import (
     ILQGLDSettings,
     PlannedLaw,
@@ -146,6 +146,18 @@ def test_loop_converges_with_a_mass_error():
     assert res.env_steps == sum(e.env_steps for e in res.episodes) == N * len(res.episodes)
     assert res.converged
     assert res.best_error <= 0.01, [e.final_distance_m for e in res.episodes]
+    # each iLQG-LD episode keeps its plan's states and the model's one-step predictions before
+    # training: the plan's end is the planner's predicted miss, the predictions' nMSE the
+    # recorded one (both computed another way by the loop)
+    for e in res.episodes:
+        if e.kind == "pre-training":
+            assert e.plan_trajectory is None and e.one_step is None
+            continue
+        assert e.plan_trajectory.shape == e.trajectory.shape == (N + 1, 2)
+        assert abs(e.plan_trajectory[-1, 0] - THETA_T) == e.planned_distance_m
+        y, y_hat = e.one_step
+        assert y.shape == y_hat.shape == (N, 1)
+        assert nmse(y, y_hat) == e.model_nmse
 
 
 def test_learning_shrinks_one_step_prediction_error():

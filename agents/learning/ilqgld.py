@@ -375,6 +375,10 @@ class Learner(Protocol):
         """Receptive fields per output."""
         ...
 
+    # Optional: ``one_step(x, u, x_next, dt) -> (targets, predictions)``, both (N, rows): the
+    # current model's one-step prediction of the learned rows and what it should have been;
+    # recorded per iLQG-LD episode (:attr:`EpisodeRecord.one_step`) when present.
+
 
 class ResidualLearner:
     """LWPR residual of the discrete step (:class:`StepResidualDynamics`) as a :class:`Learner`.
@@ -455,8 +459,12 @@ class ResidualLearner:
 
     def prediction_nmse(self, x: Array, u: Array, x_next: Array, dt: float) -> float:
         """nMSE of the residual's prediction of the step targets (learned rows)."""
+        return nmse(*self.one_step(x, u, x_next, dt))
+
+    def one_step(self, x: Array, u: Array, x_next: Array, dt: float) -> tuple[Array, Array]:
+        """``(targets, predictions)`` of the learned rows, ``(N, rows)`` each."""
         y = self.composite.targets(x, u, x_next, dt, self.integrator)
-        return nmse(y, self.lwpr.predict(self.composite.z(x, u), self.composite.cutoff))
+        return y, self.lwpr.predict(self.composite.z(x, u), self.composite.cutoff)
 
     def n_rfs(self) -> list[int]:
         """Receptive fields per output."""
@@ -502,6 +510,12 @@ class EpisodeRecord:
     target: Any = None
     info: dict[str, Any] = field(default_factory=dict)
     trajectory: Array | None = None  # executed states (iLQG-LD episodes only; Fig. 5)
+    # the law's planned states x̄ of its (first) phase, beside ``trajectory``
+    plan_trajectory: Array | None = None
+    # (targets, predictions) of the learned rows along this episode's transitions, by the
+    # model that planned it (before training on them; iLQG-LD episodes, if the learner has
+    # ``one_step``): where the model was wrong, e.g. before the run left its plan
+    one_step: tuple[Array, Array] | None = None
 
 
 @dataclass
@@ -686,7 +700,10 @@ def run_ilqgld(
     env.reset(seed=s.seed)
     episodes: list[EpisodeRecord] = []
 
-    def record(kind, planned, data, model_err, ev, t0, target=None, noisy=False, keep=False):
+    def record(
+        kind, planned, data, model_err, ev, t0, target=None, noisy=False, keep=False,
+        one_step=None,
+    ):  # fmt: skip
         rec = EpisodeRecord(
             index=len(episodes), kind=kind, env_steps=data.env_steps,
             final_distance_m=data.error, planned_distance_m=planned.predicted_error,
@@ -694,6 +711,8 @@ def run_ilqgld(
             model_nmse=model_err, eval_nmse=ev, receptive_fields=learner.n_rfs(),
             wall_time_s=time.perf_counter() - t0, target=target, info=dict(planned.info),
             trajectory=data.x.copy() if keep else None,
+            plan_trajectory=np.array(planned.law.x[0], dtype=float) if keep else None,
+            one_step=one_step,
         )  # fmt: skip
         episodes.append(rec)
         if callback is not None:
@@ -728,9 +747,14 @@ def run_ilqgld(
         n_ilqgld += 1
         x, u, xn = _finite(data.x, data.u)
         model_err = learner.prediction_nmse(x, u, xn, planned.dt) if x.shape[0] else math.inf
+        hook = getattr(learner, "one_step", None)  # optional (Learner)
+        one_step = hook(x, u, xn, planned.dt) if hook is not None and x.shape[0] else None
         learner.add(x, u, xn, planned.dt, passes=episode_passes)
         ev = float(evaluator()) if evaluator is not None else math.nan
-        record("ilqg-ld", planned, data, model_err, ev, t0, None, s.explore_noise is not None, True)
+        record(
+            "ilqg-ld", planned, data, model_err, ev, t0, None, s.explore_noise is not None, True,
+            one_step,
+        )  # fmt: skip
         for _ in range(s.n_explore):
             t1 = time.perf_counter()
             extra = run_episode(env, planned, interface, s.command_noise, rng)
