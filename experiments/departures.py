@@ -32,21 +32,24 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["departure", "window_errors", "episode_rows", "study", "table", "main"]
+__all__ = ["angle_gap", "departure", "window_errors", "episode_rows", "study", "table", "main"]
 
 #: Joint angles of the brachiator's state (q1, q2): the entries compared with the plan.
 ANGLES = (0, 1)
 
 
-def departure(x: np.ndarray, x_plan: np.ndarray, threshold: float) -> int | None:
-    """The first knot where an executed joint angle is more than ``threshold`` from the plan's.
+def angle_gap(x: np.ndarray, x_plan: np.ndarray) -> np.ndarray:
+    """Per knot, the largest gap between an executed and a planned joint angle [rad].
 
-    ``x`` (N + 1, n) executed, ``x_plan`` (N + 1, n) planned (compared over their common
-    length); ``None``: never.
+    ``x`` (N + 1, n) executed, ``x_plan`` (N + 1, n) planned, over their common length.
     """
     n = min(len(x), len(x_plan))
-    gap = np.abs(x[:n, ANGLES] - x_plan[:n, ANGLES]).max(axis=1)
-    hit = np.flatnonzero(gap > threshold)
+    return np.abs(x[:n, ANGLES] - x_plan[:n, ANGLES]).max(axis=1)
+
+
+def departure(x: np.ndarray, x_plan: np.ndarray, threshold: float) -> int | None:
+    """The first knot where :func:`angle_gap` exceeds ``threshold`` (``None``: never)."""
+    hit = np.flatnonzero(angle_gap(x, x_plan) > threshold)
     return int(hit[0]) if hit.size else None
 
 
@@ -86,10 +89,7 @@ def episode_rows(episodes: Sequence[Any], threshold: float, window: int) -> list
                 "planned_distance_m": e.planned_distance_m, "final_distance_m": e.final_distance_m,
                 "J_planned": e.J, "departs_at": k, "knots": len(e.plan_trajectory) - 1,
                 "one_step_error_window": before, "one_step_error_earlier": earlier,
-                "gap": np.abs(
-                    e.trajectory[: len(e.plan_trajectory), ANGLES]
-                    - e.plan_trajectory[: len(e.trajectory), ANGLES]
-                ).max(axis=1).tolist(),
+                "gap": angle_gap(e.trajectory, e.plan_trajectory).tolist(),
             }
         )  # fmt: skip
     return rows
