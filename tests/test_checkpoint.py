@@ -149,3 +149,24 @@ def test_a_diverging_learner_is_a_result_not_a_crash(tmp_path, monkeypatch):
         train(replace(cfg, timesteps=200), tmp_path / "run2")
     monkeypatch.undo()
     assert train(replace(cfg, timesteps=128), tmp_path / "ok").to_dict()["diverged"] is None
+
+
+def test_resuming_twice_from_one_checkpoint_gives_the_same_run(tmp_path, monkeypatch):
+    """A resumed run is not the uninterrupted one (the RNGs and the episodes in progress are
+    not restored), but it is reproducible: two resumptions from copies of the same checkpoint
+    give the same curve to the last digit."""
+    import shutil
+
+    cfg = BaselineConfig(
+        algo="sac", timesteps=640, eval_freq=128, overrides=TINY["sac"],
+        checkpoint_dir=str(tmp_path / "ckpt"), checkpoint_freq=256,
+    )  # fmt: skip
+    _interrupt_after_first_checkpoint(monkeypatch)
+    with pytest.raises(_KilledError):
+        train(cfg, tmp_path / "sitting1")
+    monkeypatch.undo()
+    shutil.copytree(tmp_path / "ckpt", tmp_path / "copy")
+    a = train(cfg, tmp_path / "a")
+    b = train(replace(cfg, checkpoint_dir=str(tmp_path / "copy")), tmp_path / "b")
+    assert a.resumed_at == b.resumed_at and len(a.curve) == 6
+    assert [(p.env_steps, p.J) for p in a.curve] == [(p.env_steps, p.J) for p in b.curve]
