@@ -883,3 +883,19 @@ def test_cold_restart_where_the_warm_replan_misses_on_its_model():
         with pytest.raises(ValueError, match="cold_restart_distance"):
             LearningSettings(cold_restart_distance=bad)
     assert LearningSettings().cold_restart_distance == LearningSettings().loop.eps_T == 0.04
+
+
+def test_the_planned_cost_without_the_trust_term_survives_its_cancellation():
+    """J without the trust term: J − term where that keeps its digits (the same number as
+    before), the other terms' sum where the term dominates J. Measured on a swing-up re-plan
+    far from the data: J = 1.3296e35, almost all trust term, gave J 0.0 against the other
+    terms' 100,337."""
+    from agents.brachiation.learning import cost_without
+
+    others = {"effort": 0.0012337, "tension": 49.291157, "position": 100288.00282}
+    big = 1.3296300958881454e35
+    assert big + sum(others.values()) - big == 0.0  # the cancellation itself
+    assert cost_without(big + sum(others.values()), big, others) == pytest.approx(100337.2952)
+    normal = {"effort": 0.0014, "tension": 20.94, "position": 0.028}
+    J = 2.8587 + sum(normal.values())
+    assert cost_without(J, 2.8587, normal) == J - 2.8587  # bit for bit as before

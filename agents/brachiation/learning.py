@@ -94,6 +94,7 @@ from brachiation_env.plant import Plant
 __all__ = [
     "LearningSettings",
     "BrachiationPlanner",
+    "cost_without",
     "BrachiationInterface",
     "PhaseLearning",
     "learn_phase",
@@ -107,6 +108,18 @@ __all__ = [
     "TrueOptimum",
     "ILQGLDAgent",
 ]
+
+
+def cost_without(cost: float, term: float, others: dict[str, float]) -> float:
+    """J without one of its terms: ``cost − term``, or the sum of the ``others`` where that cancels.
+
+    Where the term dominates J the difference keeps none of the rest's digits (measured: a
+    swing-up re-plan on a learned model far from its data, trust term 1.3e35 in J, reported
+    J 0.0 against the other terms' 100,337); elsewhere it is kept as it was computed.
+    """
+    diff = float(cost) - float(term)
+    rest = math.fsum(others.values())
+    return diff if math.isclose(diff, rest, rel_tol=1e-9, abs_tol=1e-12) else rest
 
 
 class BrachiationPlanner:
@@ -248,7 +261,7 @@ class BrachiationPlanner:
         cost = float(res.cost)
         if "phase0.trust" in terms:
             info["trust_cost"] = terms.pop("phase0.trust")
-            cost -= info["trust_cost"]
+            cost = cost_without(cost, info["trust_cost"], terms)
         return PlannedLaw(law, cost, terms, float(dist), res, info)
 
     def sample_target(self, rng: np.random.Generator) -> tuple[float, float]:
