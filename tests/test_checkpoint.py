@@ -45,6 +45,15 @@ def _interrupt_after_first_checkpoint(monkeypatch):
     return seen
 
 
+def _first_sitting(cfg, run_dir, monkeypatch):
+    """Train ``cfg`` until its first checkpoint is written, then stop: its env step."""
+    seen = _interrupt_after_first_checkpoint(monkeypatch)
+    with pytest.raises(_KilledError):
+        train(cfg, run_dir)
+    monkeypatch.undo()
+    return seen[0]
+
+
 @pytest.mark.parametrize("algo", ["ppo", "sac"])
 def test_an_interrupted_run_resumes_from_its_checkpoint(algo, tmp_path, monkeypatch):
     cfg = BaselineConfig(
@@ -52,15 +61,11 @@ def test_an_interrupted_run_resumes_from_its_checkpoint(algo, tmp_path, monkeypa
         checkpoint_dir=str(tmp_path / "ckpt"), checkpoint_freq=256,
     )  # fmt: skip
     full = train(replace(cfg, checkpoint_dir=None), tmp_path / "full")
-    seen = _interrupt_after_first_checkpoint(monkeypatch)
-    with pytest.raises(_KilledError):
-        train(cfg, tmp_path / "sitting1")
-    at = seen[0]
+    at = _first_sitting(cfg, tmp_path / "sitting1", monkeypatch)
     assert 256 <= at < 640 and (tmp_path / "ckpt" / "state.json").is_file()
     if algo == "sac":  # the replay buffer is in the checkpoint
         with NpzReader(tmp_path / "ckpt" / "state.npz", "state", 2**30) as f:
             assert f.scalar("buffer_pos", "i") == at
-    monkeypatch.undo()
     resumed = train(cfg, tmp_path / "sitting2")
     assert resumed.timesteps == full.timesteps == 640 and resumed.resumed_at == [at]
     steps = [p.env_steps for p in resumed.curve]
@@ -76,10 +81,7 @@ def test_a_checkpoint_of_another_run_is_refused(tmp_path, monkeypatch):
         algo="ppo", timesteps=384, eval_freq=128, overrides=TINY["ppo"],
         checkpoint_dir=str(tmp_path / "ckpt"), checkpoint_freq=128,
     )  # fmt: skip
-    _interrupt_after_first_checkpoint(monkeypatch)
-    with pytest.raises(_KilledError):
-        train(cfg, tmp_path / "a")
-    monkeypatch.undo()
+    _first_sitting(cfg, tmp_path / "a", monkeypatch)
     with pytest.raises(ValueError, match="belongs to another run"):
         train(replace(cfg, seed=1), tmp_path / "b")
 
@@ -161,10 +163,7 @@ def test_resuming_twice_from_one_checkpoint_gives_the_same_run(tmp_path, monkeyp
         algo="sac", timesteps=640, eval_freq=128, overrides=TINY["sac"],
         checkpoint_dir=str(tmp_path / "ckpt"), checkpoint_freq=256,
     )  # fmt: skip
-    _interrupt_after_first_checkpoint(monkeypatch)
-    with pytest.raises(_KilledError):
-        train(cfg, tmp_path / "sitting1")
-    monkeypatch.undo()
+    _first_sitting(cfg, tmp_path / "sitting1", monkeypatch)
     shutil.copytree(tmp_path / "ckpt", tmp_path / "copy")
     a = train(cfg, tmp_path / "a")
     b = train(replace(cfg, checkpoint_dir=str(tmp_path / "copy")), tmp_path / "b")

@@ -147,8 +147,8 @@ def test_loop_converges_with_a_mass_error():
     assert res.converged
     assert res.best_error <= 0.01, [e.final_distance_m for e in res.episodes]
     # each iLQG-LD episode keeps its plan's states and the model's one-step predictions before
-    # training: the plan's end is the planner's predicted miss, the predictions' nMSE the
-    # recorded one (both computed another way by the loop)
+    # training: the plan's end is the planner's predicted miss (computed another way by the
+    # planner), the predictions' nMSE the recorded one
     for e in res.episodes:
         if e.kind == "pre-training":
             assert e.plan_trajectory is None and e.one_step is None

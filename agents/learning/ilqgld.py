@@ -377,7 +377,8 @@ class Learner(Protocol):
 
     # Optional: ``one_step(x, u, x_next, dt) -> (targets, predictions)``, both (N, rows): the
     # current model's one-step prediction of the learned rows and what it should have been;
-    # recorded per iLQG-LD episode (:attr:`EpisodeRecord.one_step`) when present.
+    # when present, recorded per iLQG-LD episode (:attr:`EpisodeRecord.one_step`), and the
+    # episode's one-step nMSE is that of these (``prediction_nmse``'s number, predicted once).
 
 
 class ResidualLearner:
@@ -469,6 +470,19 @@ class ResidualLearner:
     def n_rfs(self) -> list[int]:
         """Receptive fields per output."""
         return [int(k) for k in self.lwpr.num_rfs]
+
+
+def _one_step(
+    learner: Learner, x: Array, u: Array, x_next: Array, dt: float
+) -> tuple[tuple[Array, Array] | None, float]:
+    """``(one_step or None, one-step nMSE)`` of an episode's transitions (``inf`` if none)."""
+    if not x.shape[0]:
+        return None, math.inf
+    hook = getattr(learner, "one_step", None)  # optional (Learner)
+    if hook is None:
+        return None, learner.prediction_nmse(x, u, x_next, dt)
+    pair = hook(x, u, x_next, dt)
+    return pair, nmse(*pair)
 
 
 @dataclass
@@ -746,9 +760,7 @@ def run_ilqgld(
         data = run_episode(env, planned, interface, s.explore_noise, rng)
         n_ilqgld += 1
         x, u, xn = _finite(data.x, data.u)
-        model_err = learner.prediction_nmse(x, u, xn, planned.dt) if x.shape[0] else math.inf
-        hook = getattr(learner, "one_step", None)  # optional (Learner)
-        one_step = hook(x, u, xn, planned.dt) if hook is not None and x.shape[0] else None
+        one_step, model_err = _one_step(learner, x, u, xn, planned.dt)
         learner.add(x, u, xn, planned.dt, passes=episode_passes)
         ev = float(evaluator()) if evaluator is not None else math.nan
         record(
