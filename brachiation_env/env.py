@@ -33,6 +33,7 @@ from .hybrid import (
 from .integrators import INTEGRATORS, STABILITY_MARGIN, STEP_LIMIT, max_stable_substep
 from .params import DAMPING_MODES, P_TE1, P_TE2, TABLE1_MASS_CHANGE, BrachiatorParams
 from .plant import PLANT_BASES, Plant, resolve_plant
+from .snapshots import check_keys, generator_from_state, snapshot_array, snapshot_float
 
 if TYPE_CHECKING:
     from .render import Renderer
@@ -96,6 +97,10 @@ DEFAULT_MAX_STEPS = MAX_EPISODE_STEPS
 STATE_BOUND = 1e3
 #: The reward of a step that leaves the state bound, exactly ``−DIVERGENCE_PENALTY``.
 DIVERGENCE_PENALTY = 1e6
+#: Keys of :meth:`BrachiationEnv.snapshot`.
+_SNAPSHOT_KEYS = (
+    "state", "phase", "time", "steps", "episode", "diverged", "walk", "pending", "pulses", "rng",
+)  # fmt: skip
 #: Keys of ``info`` after every ``reset`` and ``step`` (see the class docstring).
 INFO_KEYS = (
     "phase",
@@ -817,3 +822,72 @@ class BrachiationEnv(gym.Env):
         state = self.__dict__.copy()
         state["_renderer"] = None  # figures do not pickle
         return state
+
+    # --- snapshots (exact resume of a training run) ---------------------------------------
+
+    def snapshot(self) -> dict[str, Any]:
+        """Everything a later ``step``/``reset`` depends on beyond the constructor's arguments.
+
+        Plain data (lists, floats, ints, bools, the RNG's ``bit_generator.state``): an env
+        built with the same arguments and given it by :meth:`restore` continues bit for bit.
+        """
+        return {
+            "state": self.state.tolist(),
+            "phase": int(self.phase),
+            "time": float(self.time),
+            "steps": int(self.steps),
+            "episode": int(self.episode),
+            "diverged": bool(self._diverged),
+            "walk": {k: float(v) for k, v in self._walk.items()},
+            "pending": [p.tolist() for p in self._pending],
+            "pulses": self._pulses.tolist(),
+            "rng": None if self._np_random is None else self._np_random.bit_generator.state,
+        }
+
+    def restore(self, snap: dict[str, Any]) -> None:
+        """Continue from :meth:`snapshot` (taken from an env with the same arguments).
+
+        Raises:
+            ValueError: a snapshot whose keys, shapes or values do not fit this env.
+        """
+        check_keys(snap, _SNAPSHOT_KEYS, "an env snapshot")
+        state = snapshot_array(snap, "state", (N_X,))
+        # before the first reset the delay line and the pulses are empty
+        rows = {k: len(v) if isinstance(v, list) else -1 for k, v in snap.items()}
+        n_pend = self.plant.delay_steps if rows["pending"] else 0
+        pending = snapshot_array(snap, "pending", (n_pend, 2))
+        pulses = snapshot_array(
+            snap, "pulses", (self.plant.perturbation.count * (rows["pulses"] > 0), 4)
+        )
+        if not isinstance(snap["walk"], dict) or set(snap["walk"]) != set(self._walk):
+            raise ValueError(f"snapshot['walk'] must have the keys {sorted(self._walk)}")
+        walk = {k: snapshot_float(snap["walk"], k) for k in self._walk}
+        phase, steps, episode = (snap[k] for k in ("phase", "steps", "episode"))
+        for k, v, lo, hi in (
+            ("phase", phase, 0, len(self.phases) - 1),
+            ("steps", steps, 0, self.max_steps),
+            ("episode", episode, -1, None),
+        ):
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, int)
+                or v < lo
+                or (hi is not None and v > hi)
+            ):
+                raise ValueError(f"snapshot[{k!r}] must be an int in [{lo}, {hi}], got {v!r}")
+        if not isinstance(snap["diverged"], bool):
+            raise ValueError(f"snapshot['diverged'] must be a bool, got {snap['diverged']!r}")
+        rng = None if snap["rng"] is None else generator_from_state(snap["rng"])
+        self._np_random = rng
+        self.state, self.phase, self.steps = state, phase, steps
+        self.time = snapshot_float(snap, "time")
+        self._diverged = snap["diverged"]
+        self._walk = walk
+        self.episode = episode
+        if self.plant.drift and episode >= 0:
+            self.episode_plant = self.plant.at_episode(episode, self._walk)
+            self._sub_params = {
+                i: self.episode_plant.params.subsystem(i, self.damping) for i in (1, 2)
+            }
+        self._pending = deque(row.copy() for row in pending)
+        self._pulses = pulses

@@ -30,6 +30,7 @@ from .dynamics import N_X
 from .env import DIVERGENCE_PENALTY, OBS_NAMES, STATE_BOUND, BrachiationEnv
 from .hybrid import target_posture
 from .params import N_PACKED
+from .snapshots import check_keys, snapshot_array
 
 __all__ = ["BrachiationVectorEnv", "VECTOR_INFO_MODES", "LEAN_INFO_KEYS", "AUTORESET_MODES"]
 
@@ -47,6 +48,8 @@ AUTORESET_MODES = tuple(m.value for m in AutoresetMode)
 #: (docs/vector_env.md).
 MAX_NUM_ENVS = 100_000
 _GRASP_WORDS = ("none", "missed", "success", "success")
+#: Per-row arrays a snapshot keeps (``_<name>``); the others are rewritten by every step.
+_ROW_ARRAYS = ("state", "phase", "steps", "time", "obs", "terminations", "truncations", "autoreset")
 
 
 class BrachiationVectorEnv(VectorEnv):
@@ -449,6 +452,48 @@ class BrachiationVectorEnv(VectorEnv):
                 self._clear_row(value, i)
             else:
                 value[i] = None if value.dtype == object else 0
+
+    # --- snapshots ------------------------------------------------------------------------
+
+    def snapshot(self) -> dict[str, Any]:
+        """The rows' state and each sub-env's :meth:`~BrachiationEnv.snapshot` (plain data).
+
+        A vector env built with the same arguments and given it by :meth:`restore` continues
+        bit for bit (``tests/test_resume.py``).
+        """
+        return {
+            "envs": [env.snapshot() for env in self.envs],
+            "rows": {name: getattr(self, f"_{name}").tolist() for name in _ROW_ARRAYS},
+            "was_reset": bool(self._was_reset),
+        }
+
+    def restore(self, snap: dict[str, Any]) -> None:
+        """Continue from :meth:`snapshot` (taken from a vector env with the same arguments).
+
+        Raises:
+            ValueError: a snapshot that does not fit (keys, number of rows, shapes, values).
+        """
+        check_keys(snap, ("envs", "rows", "was_reset"), "a vector env snapshot")
+        envs, rows = snap["envs"], snap["rows"]
+        if not isinstance(envs, list) or len(envs) != self.num_envs:
+            raise ValueError(f"snapshot['envs'] must list {self.num_envs} env snapshots")
+        check_keys(rows, _ROW_ARRAYS, "snapshot['rows']")
+        if not isinstance(snap["was_reset"], bool):
+            raise ValueError(f"snapshot['was_reset'] must be a bool, got {snap['was_reset']!r}")
+        arrays = {}
+        for name in _ROW_ARRAYS:
+            old = getattr(self, f"_{name}")
+            a = snapshot_array(rows, name, old.shape, finite=name != "obs")
+            if old.dtype != np.float64 and not np.array_equal(a.astype(old.dtype), a):
+                raise ValueError(f"snapshot['rows'][{name!r}] must hold {old.dtype} values")
+            arrays[name] = a.astype(old.dtype)
+        for env, s in zip(self.envs, envs, strict=True):
+            env.restore(s)
+        for name, a in arrays.items():
+            getattr(self, f"_{name}")[...] = a
+        self._was_reset = snap["was_reset"]
+        for i in range(self.num_envs):
+            self._load_params(i)
 
     # --- rendering and cleanup ------------------------------------------------------------
 

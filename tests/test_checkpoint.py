@@ -2,7 +2,8 @@
 
 Reference: the same run without interruption. Up to the checkpoint both runs are the same
 computation (same seed), so their curves agree there exactly; the resumed run then continues
-from the checkpoint's tensors, counters, replay buffer and normalisation to the same budget.
+from the checkpoint's tensors, counters, replay buffer and normalisation to the same budget
+(and, with the checkpoint's resume state, is the uninterrupted run: tests/test_resume.py).
 """
 
 from __future__ import annotations
@@ -154,9 +155,8 @@ def test_a_diverging_learner_is_a_result_not_a_crash(tmp_path, monkeypatch):
 
 
 def test_resuming_twice_from_one_checkpoint_gives_the_same_run(tmp_path, monkeypatch):
-    """A resumed run is not the uninterrupted one (the RNGs and the episodes in progress are
-    not restored), but it is reproducible: two resumptions from copies of the same checkpoint
-    give the same curve to the last digit."""
+    """Two resumptions from copies of the same checkpoint give the same curve to the last
+    digit (that they also equal the uninterrupted run: tests/test_resume.py)."""
     import shutil
 
     cfg = BaselineConfig(

@@ -9,12 +9,13 @@ A checkpoint folder (written whole: into a temporary sibling, then renamed) hold
 * ``vecnormalize.npz``: the running normalisation statistics (when the run normalises);
 * ``state.json``: the run's identity (its config and resolved hyperparameters: a checkpoint of
   another run is refused) and the learning curve's callback state;
+* ``resume.json``: the episodes in progress, the random number generators and the rest that
+  makes the resumed run the uninterrupted one bit for bit (:mod:`agents.baselines.resume`);
 * ``files/``: the run folder's files so far (curve, Monitor CSVs, SB3's log).
 
-What a resumed run does not restore: the random number generators and the state of the
-episodes in progress (each env starts a new episode). Its results after the checkpoint are
-therefore those of a run continued from that point, not bit for bit those of an
-uninterrupted run (docs/baselines.md).
+A checkpoint without ``resume.json`` (written by an earlier release, or of a run with a part
+:mod:`agents.baselines.resume` does not know) resumes as a run continued from that point: each
+env starts a new episode and the generators are those of a fresh start (docs/baselines.md).
 """
 
 from __future__ import annotations
@@ -28,7 +29,10 @@ import numpy as np
 
 from agents.artifacts import ArtifactError, NpzReader
 
-__all__ = ["save_checkpoint", "load_checkpoint", "restore_files", "read_state", "CHECKPOINT_FORMAT"]
+__all__ = [
+    "save_checkpoint", "load_checkpoint", "restore_files", "read_state", "read_resume",
+    "CHECKPOINT_FORMAT",
+]  # fmt: skip
 
 CHECKPOINT_FORMAT = "agents.baselines.checkpoint"
 #: Bound on a checkpoint's ``state.npz`` (a replay buffer of 1e6 transitions is ~0.2 GB).
@@ -47,8 +51,13 @@ def save_checkpoint(
     identity: dict[str, Any],
     callback: dict[str, Any],
     run_dir: Path,
+    resume: dict[str, Any] | None = None,
 ) -> None:
-    """Write the checkpoint of ``model`` (trained on ``venv``) into ``folder`` (replacing it)."""
+    """Write the checkpoint of ``model`` (trained on ``venv``) into ``folder`` (replacing it).
+
+    ``resume``: :func:`agents.baselines.resume.capture`'s state (``None``: none, the run then
+    resumes as a continued one).
+    """
     from stable_baselines3.common.vec_env import VecNormalize
 
     from .evaluate import save_normalization
@@ -79,6 +88,8 @@ def save_checkpoint(
     (tmp / "state.json").write_text(
         json.dumps({"format": CHECKPOINT_FORMAT, "identity": identity, "callback": callback})
     )
+    if resume is not None:
+        (tmp / "resume.json").write_text(json.dumps(resume, allow_nan=False))
     shutil.copytree(run_dir, tmp / "files")
     old = folder.with_name(folder.name + ".old")
     shutil.rmtree(old, ignore_errors=True)
@@ -103,6 +114,20 @@ def read_state(folder: Path) -> dict[str, Any] | None:
     if state.get("format") != CHECKPOINT_FORMAT or not isinstance(state.get("identity"), dict):
         raise ArtifactError(f"{str(path)!r} is not a training checkpoint's state")
     return state
+
+
+def read_resume(folder: Path) -> dict[str, Any] | None:
+    """The checkpoint's ``resume.json`` (:mod:`agents.baselines.resume`), ``None`` if none.
+
+    Raises:
+        ArtifactError: a file that is not valid JSON (its content is checked when applied).
+    """
+    from agents.artifacts import read_json_file
+
+    path = Path(folder) / "resume.json"
+    if not path.is_file():
+        return None
+    return read_json_file(path, "checkpoint resume state")
 
 
 def restore_files(folder: Path, run_dir: Path, steps: int) -> None:

@@ -30,6 +30,7 @@ from typing import Any, Literal, get_args
 import gymnasium as gym
 
 import brachiation_env.constants as C
+from brachiation_env.snapshots import check_keys, snapshot_float
 
 __all__ = [
     "TaskName",
@@ -204,6 +205,19 @@ class TaskEpisode(gym.Wrapper):
             info["phases_grasped"] = len(self._grasps)
             info["grasp_distances_m"] = list(self._grasps)
         return obs, reward, terminated, truncated, info
+
+    def snapshot(self) -> dict[str, Any]:
+        """The episode's statistics so far (exact resume: ``agents.baselines.resume``)."""
+        return {"min": self._min, "last": self._last, "grasps": list(self._grasps)}
+
+    def restore(self, snap: dict[str, Any]) -> None:
+        """Continue from :meth:`snapshot`."""
+        check_keys(snap, ("min", "last", "grasps"), "a TaskEpisode snapshot")
+        grasps = snap["grasps"]
+        if not isinstance(grasps, list):
+            raise ValueError(f"snapshot['grasps'] must be a list of numbers, got {grasps!r}")
+        self._grasps = [snapshot_float({"grasps": g}, "grasps") for g in grasps]
+        self._min, self._last = snapshot_float(snap, "min"), snapshot_float(snap, "last")
 
 
 def make_task_env(

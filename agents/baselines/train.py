@@ -29,7 +29,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from agents.artifacts import probe, shown
+from agents.artifacts import ArtifactError, probe, shown
 from brachiation_env.constants import MODEL_NAMES
 
 from .evaluate import (
@@ -66,6 +66,9 @@ __all__ = [
 MAX_TIMESTEPS = 10**9
 #: Largest number of evaluation episodes per evaluation (each is a full episode).
 MAX_EVAL_EPISODES = 1000
+#: The evaluation env's seed is the run's plus this (its draws, e.g. a noisy plant's, repeat;
+#: apart from the training envs', which are seeded from the run's seed up).
+EVAL_SEED_OFFSET = 1_000_000
 _ZOO_KEYS = ("n_timesteps", "policy", "n_envs", "normalize", "env_wrapper", "eval_freq")
 
 
@@ -486,6 +489,9 @@ class BaselineResult:
     pretraining: dict[str, Any] | None
     versions: dict[str, str]
     resumed_at: list[int] = field(default_factory=list)  # env steps of each resumed sitting
+    #: Per resumed sitting: whether it resumed exactly (the checkpoint had the episodes in
+    #: progress and the RNGs, :mod:`agents.baselines.resume`) or as a continued run.
+    resumed_exactly: list[bool] = field(default_factory=list)
     #: ``None``, or where the learner's weights became non-finite (``at_step``, ``error``,
     #: ``last_evaluation_at_step``): training ended there, ``final`` is the last evaluation.
     diverged: dict[str, Any] | None = None
@@ -532,6 +538,7 @@ class BaselineResult:
             "pretraining": self.pretraining,
             "versions": self.versions,
             "resumed_at": list(self.resumed_at),
+            "resumed_exactly": list(self.resumed_exactly),
             "diverged": self.diverged,
         }
 
@@ -558,6 +565,7 @@ def _curve_callback(eval_env: Any, eval_freq: int, n_eval: int, curve_file: Path
             self.best_distance = math.inf
             self.eval_steps = 0
             self.resumed_at: list[int] = []
+            self.resumed_exactly: list[bool] = []
             self._stats: list[dict[str, Any]] = []
             self._t0 = t0
 
@@ -579,10 +587,11 @@ def _curve_callback(eval_env: Any, eval_freq: int, n_eval: int, curve_file: Path
                 "n_calls": self.n_calls,
                 "num_timesteps": int(self.model.num_timesteps),
                 "resumed_at": list(self.resumed_at),
+                "resumed_exactly": list(self.resumed_exactly),
             }
 
-        def restore(self, st: dict[str, Any]) -> None:
-            """Continue from a checkpoint's :meth:`state`."""
+        def restore(self, st: dict[str, Any], exact: bool) -> None:
+            """Continue from a checkpoint's :meth:`state` (``exact``: with its resume state)."""
             self.curve = [CurvePoint(**p) for p in st["curve"]]
             self.episodes, self.successes = int(st["episodes"]), int(st["successes"])
             self.first_success = st["first_success"]
@@ -592,6 +601,8 @@ def _curve_callback(eval_env: Any, eval_freq: int, n_eval: int, curve_file: Path
             self._t0 = time.perf_counter() - float(st["elapsed_s"])
             self.n_calls = int(st["n_calls"])
             self.resumed_at = [*st.get("resumed_at", []), int(self.model.num_timesteps)]
+            earlier = st.get("resumed_exactly", [False] * (len(self.resumed_at) - 1))
+            self.resumed_exactly = [*map(bool, earlier), exact]
 
         def add_point(self, ev: Evaluation) -> None:
             self.eval_steps += ev.env_steps
@@ -646,11 +657,16 @@ def _curve_callback(eval_env: Any, eval_freq: int, n_eval: int, curve_file: Path
 
 
 def _checkpoint_callback(
-    folder: Path, freq: int, identity: dict[str, Any], curve: Any, run_dir: Path
+    folder: Path, freq: int, identity: dict[str, Any], curve: Any, run_dir: Path, eval_env: Any
 ):
-    """Write a checkpoint at the start of the first rollout after every ``freq`` env steps."""
+    """Write a checkpoint at the start of the first rollout after every ``freq`` env steps.
+
+    With the resume state (:func:`agents.baselines.resume.capture`) where the run's parts
+    allow it, so that resuming from it continues the uninterrupted run bit for bit.
+    """
     from stable_baselines3.common.callbacks import BaseCallback
 
+    from . import resume
     from .checkpoint import save_checkpoint
 
     class Checkpoints(BaseCallback):
@@ -661,13 +677,42 @@ def _checkpoint_callback(
             # after the last update, before collecting: nothing of a rollout is lost
             if self.num_timesteps >= self.next_at:
                 venv = self.model.get_vec_normalize_env() or self.training_env
-                save_checkpoint(folder, self.model, venv, identity, curve.state(), run_dir)
+                try:
+                    exact: dict[str, Any] | None = resume.capture(self.model, eval_env)
+                except resume.NotResumableError:
+                    exact = None
+                save_checkpoint(folder, self.model, venv, identity, curve.state(), run_dir, exact)
                 self.next_at = (self.num_timesteps // freq + 1) * freq
 
         def _on_step(self) -> bool:
             return True
 
     return Checkpoints()
+
+
+def _exact_resume_callback(state: dict[str, Any], eval_env: Any):
+    """Apply a checkpoint's resume state at the resumed run's first rollout start.
+
+    There SB3 has just drawn the rollout's gSDE matrices, as it had before the checkpoint was
+    written; :func:`agents.baselines.resume.apply` puts back the checkpoint's (and the rest).
+    """
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from .resume import apply
+
+    class ExactResume(BaseCallback):
+        def _on_training_start(self) -> None:
+            self.pending = True
+
+        def _on_rollout_start(self) -> None:
+            if self.pending:
+                apply(self.model, eval_env, state)
+                self.pending = False
+
+        def _on_step(self) -> bool:
+            return True
+
+    return ExactResume()
 
 
 def _progress_callback(total: int, initial: int = 0):
@@ -739,7 +784,7 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
     from stable_baselines3.common.logger import configure
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from .checkpoint import load_checkpoint, read_state, restore_files
+    from .checkpoint import read_state, restore_files
 
     torch.set_num_threads(config.torch_threads)
     out = Path(out)
@@ -793,6 +838,7 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
 
     venv = make_vec_env(spec, n_envs, monitor_dir=out / "monitor", vec_env=config.vec_env)
     eval_env = make_vec_env(spec, 1)
+    eval_env.seed(config.seed + EVAL_SEED_OFFSET)  # a noisy plant's evaluations repeat too
     if spec.normalize is not None:
         if resume is not None and ckpt is not None and (ckpt / "vecnormalize.npz").exists():
             venv = load_normalization(ckpt / "vecnormalize.npz", venv, training=True)
@@ -814,8 +860,9 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
     else:
         kw = algo_kwargs(config.algo, hp, n_actions)
         model = cls(hp.get("policy", "MlpPolicy"), venv, seed=config.seed, device="cpu", **kw)
+    exact = None
     if resume is not None and ckpt is not None:
-        load_checkpoint(ckpt, model)
+        exact = _load_checkpoint(ckpt, model)
     logger = configure(str(out / "logs"), ["csv"])
     model.set_logger(logger)
     try:
@@ -827,12 +874,14 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
         if resume is None:
             cb.add_point(_evaluate_now(model, venv, eval_env, config.n_eval_episodes))  # step 0
         else:
-            cb.restore(resume["callback"])
+            cb.restore(resume["callback"], exact is not None)
         bar = [_progress_callback(timesteps, int(model.num_timesteps))] if config.progress else []
-        callbacks = [cb, *bar]
+        # the resume state first: it must be back before any other callback sees the rollout
+        first = [] if exact is None else [_exact_resume_callback(exact, eval_env)]
+        callbacks = [*first, cb, *bar]
         if ckpt is not None:
             freq = config.checkpoint_freq or max(1, timesteps // 10)
-            callbacks.append(_checkpoint_callback(ckpt, freq, identity, cb, out))
+            callbacks.append(_checkpoint_callback(ckpt, freq, identity, cb, out, eval_env))
         diverged = _learn(
             model, max(0, timesteps - int(model.num_timesteps)), callbacks, resume is None
         )
@@ -863,8 +912,29 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
         pretraining=pretraining,
         versions=package_versions(),
         resumed_at=cb.resumed_at,
+        resumed_exactly=cb.resumed_exactly,
         diverged=diverged,
     )
+
+
+def _load_checkpoint(ckpt: Path, model: Any) -> dict[str, Any] | None:
+    """Restore ``model`` from the checkpoint ``ckpt``; its resume state, if it has one.
+
+    With a resume state the model gets the checkpoint's last observation here, so ``learn``
+    starts from the episodes in progress; the rest is applied at the first rollout start
+    (:func:`_exact_resume_callback`).
+    """
+    from .checkpoint import load_checkpoint, read_resume
+    from .resume import set_last_obs
+
+    load_checkpoint(ckpt, model)
+    exact = read_resume(ckpt)
+    if exact is not None:
+        try:
+            set_last_obs(model, exact)
+        except (ValueError, KeyError, TypeError) as e:
+            raise ArtifactError(f"checkpoint {str(ckpt)!r}: resume state: {e}") from None
+    return exact
 
 
 def _save_agent(

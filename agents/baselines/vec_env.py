@@ -22,6 +22,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
+from brachiation_env.snapshots import check_keys, snapshot_array
 from brachiation_env.vector import BrachiationVectorEnv
 
 from .tasks import EPISODE_KEYS, TaskSpec
@@ -220,6 +221,56 @@ class BatchedTaskVecEnv(VecEnv):
             self._writers[i].write_row(ep)
         out["episode"] = ep
         return out
+
+    def snapshot(self) -> dict[str, Any]:
+        """The rows' episodes in progress: the vector env's snapshot and the helpers' state.
+
+        Plain data; :meth:`restore` on a ``BatchedTaskVecEnv`` of the same arguments continues
+        bit for bit (exact resume: :mod:`agents.baselines.resume`).
+        """
+        return {
+            "venv": self.venv.snapshot(),
+            "phi": self._phi.tolist(),
+            "steps": self._steps.tolist(),
+            "last": self._last.tolist(),
+            "min": self._min.tolist(),
+            "rewards": [list(r) for r in self._rewards],
+            "grasps": [list(g) for g in self._grasps],
+            "seeds": list(self._seeds),
+            "options": list(self._options),
+        }
+
+    def restore(self, snap: dict[str, Any]) -> None:
+        """Continue from :meth:`snapshot`.
+
+        Raises:
+            ValueError: a snapshot that does not fit this vector env.
+        """
+        keys = ("venv", "phi", "steps", "last", "min", "rewards", "grasps", "seeds", "options")
+        check_keys(snap, keys, "a BatchedTaskVecEnv snapshot")
+        n = self.num_envs
+        arrays = {k: snapshot_array(snap, k, (n,), finite=False) for k in ("phi", "last", "min")}
+        steps = snapshot_array(snap, "steps", (n,))
+        lists = {}
+        for k in ("rewards", "grasps", "seeds", "options"):
+            if not isinstance(snap[k], list) or len(snap[k]) != n:
+                raise ValueError(f"snapshot[{k!r}] must be a list of {n} entries")
+        for k in ("rewards", "grasps"):
+            rows = snap[k]
+            if not all(isinstance(r, list) for r in rows):
+                raise ValueError(f"snapshot[{k!r}] must be {n} lists of numbers")
+            lists[k] = [snapshot_array({k: r}, k, (len(r),)).tolist() for r in rows]
+        for s in snap["seeds"]:
+            if s is not None and (isinstance(s, bool) or not isinstance(s, int)):
+                raise ValueError(f"snapshot['seeds'] must hold ints or None, got {s!r}")
+        if not all(o is None or isinstance(o, dict) for o in snap["options"]):
+            raise ValueError("snapshot['options'] must hold dicts or None")
+        self.venv.restore(snap["venv"])
+        self._phi, self._last, self._min = arrays["phi"], arrays["last"], arrays["min"]
+        self._steps = steps.astype(np.int64)
+        self._rewards, self._grasps = lists["rewards"], lists["grasps"]
+        self._seeds = list(snap["seeds"])
+        self._options = [{} if o is None else dict(o) for o in snap["options"]]
 
     def close(self) -> None:
         """Close the vector env and the Monitor files."""

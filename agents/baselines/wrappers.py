@@ -21,6 +21,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from brachiation_env.snapshots import check_keys, snapshot_float
+
 from .tasks import TaskSpec
 
 __all__ = [
@@ -71,6 +73,18 @@ class TimeObservation(gym.Wrapper):
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._steps += 1
         return self._obs(obs), reward, terminated, truncated, info
+
+    def snapshot(self) -> dict[str, Any]:
+        """The steps of the episode in progress (exact resume: ``agents.baselines.resume``)."""
+        return {"steps": self._steps}
+
+    def restore(self, snap: dict[str, Any]) -> None:
+        """Continue from :meth:`snapshot`."""
+        check_keys(snap, ("steps",), "a TimeObservation snapshot")
+        steps = snap["steps"]
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+            raise ValueError(f"snapshot['steps'] must be an int >= 0, got {steps!r}")
+        self._steps = steps
 
 
 class PotentialShaping(gym.Wrapper):
@@ -131,6 +145,15 @@ class PotentialShaping(gym.Wrapper):
         info["shaping"] = shaped - float(reward)
         return obs, shaped, terminated, truncated, info
 
+    def snapshot(self) -> dict[str, Any]:
+        """Φ of the current state (exact resume: ``agents.baselines.resume``)."""
+        return {"phi": self._phi}
+
+    def restore(self, snap: dict[str, Any]) -> None:
+        """Continue from :meth:`snapshot`."""
+        check_keys(snap, ("phi",), "a PotentialShaping snapshot")
+        self._phi = snapshot_float(snap, "phi")
+
 
 class HorizonTermination(gym.Wrapper):
     """Report the env's own time-limit end (``info["truncation"] == "time limit"``) as terminated."""
@@ -141,6 +164,14 @@ class HorizonTermination(gym.Wrapper):
         if truncated and info.get("truncation") == "time limit":
             terminated, truncated = True, False
         return obs, reward, terminated, truncated, info
+
+    def snapshot(self) -> dict[str, Any]:
+        """Nothing: the wrapper keeps no state."""
+        return {}
+
+    def restore(self, snap: dict[str, Any]) -> None:
+        """Continue from :meth:`snapshot`."""
+        check_keys(snap, (), "a HorizonTermination snapshot")
 
 
 #: Flag name → wrapper class.

@@ -1,0 +1,250 @@
+"""Exact resume (agents.baselines.resume): a run resumed from a checkpoint is the whole run.
+
+Reference: the same run without interruption, same seed. With the checkpoint's resume state
+(the episodes in progress, the RNGs, gSDE's matrices) the resumed run must equal it exactly,
+every evaluation of the curve and the training episodes, for every learner and both VecEnvs;
+without it (an earlier release's checkpoint) the same runs differ after the checkpoint, which
+shows the comparison can fail. The env snapshots under it are checked on their own against
+the env stepped on without interruption.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from test_checkpoint import TINY, _first_sitting
+
+import brachiation_env
+from agents.artifacts import ArtifactError
+from agents.baselines import checkpoint as ckpt_mod
+from agents.baselines import resume
+from agents.baselines.train import BaselineConfig, train
+from brachiation_env.vector import BrachiationVectorEnv
+
+B1 = "brachiation_env/VSABrachiatorBrachiation1-v0"
+#: Every effect that draws from an env's RNG or keeps state across steps and episodes.
+NOISY = {
+    "base": "true",
+    "sensor_noise": [1e-3] * 8,
+    "command_noise": [0.01, 0.01],
+    "delay_steps": 2,
+    "perturbation.count": 2,
+    "perturbation.width": 0.05,
+    "perturbation.amplitude": [0.1, 0.3],
+    "drift": [{"key": "link1.damping", "schedule": "random_walk", "rate": 0.05}],
+}
+OFF_POLICY = {"learning_starts": 50, "batch_size": 32, "policy_kwargs": {"net_arch": [16, 16]}}
+SETTINGS = {**TINY, "td3": OFF_POLICY, "tqc": OFF_POLICY}
+
+
+def _curve(res):
+    return [
+        (p.env_steps, p.J, p.final_distance_m, p.episodes, p.train_successes) for p in res.curve
+    ]
+
+
+def _outcome(res):
+    return (_curve(res), res.final.J, res.train_episodes, res.first_success,
+            res.best_train_distance_m)  # fmt: skip
+
+
+def _interrupted(cfg, tmp_path, monkeypatch):
+    """The run, stopped at its first checkpoint and resumed: (first sitting's step, result)."""
+    at = _first_sitting(cfg, tmp_path / "sitting1", monkeypatch)
+    return at, train(cfg, tmp_path / "sitting2")
+
+
+@pytest.mark.parametrize(
+    "algo, vec_env",
+    [("ppo", "batched"), ("ppo", "dummy"), ("sac", "batched"), ("sac", "dummy"),
+     ("td3", "batched"), ("tqc", "batched")],
+)  # fmt: skip
+def test_a_resumed_run_is_the_uninterrupted_run(algo, vec_env, tmp_path, monkeypatch):
+    cfg = BaselineConfig(
+        algo=algo, timesteps=640, eval_freq=128, overrides=SETTINGS[algo], vec_env=vec_env,
+        checkpoint_dir=str(tmp_path / "ckpt"), checkpoint_freq=256,
+    )  # fmt: skip
+    full = train(replace(cfg, checkpoint_dir=None), tmp_path / "full")
+    at, resumed = _interrupted(cfg, tmp_path, monkeypatch)
+    assert 256 <= at < full.timesteps and resumed.resumed_at == [at]
+    assert resumed.resumed_exactly == [True] and resumed.to_dict()["resumed_exactly"] == [True]
+    assert max(p.env_steps for p in full.curve) > at  # evaluations after the checkpoint
+    assert _outcome(resumed) == _outcome(full)
+
+
+def test_without_the_resume_state_the_run_is_a_continued_one(tmp_path, monkeypatch):
+    """An earlier release's checkpoint (no resume.json) still resumes, but not exactly: the
+    curve after the checkpoint differs (SAC, the run of the test above)."""
+    cfg = BaselineConfig(
+        algo="sac", timesteps=640, eval_freq=128, overrides=SETTINGS["sac"],
+        checkpoint_dir=str(tmp_path / "ckpt"), checkpoint_freq=256,
+    )  # fmt: skip
+    full = train(replace(cfg, checkpoint_dir=None), tmp_path / "full")
+    at = _first_sitting(cfg, tmp_path / "sitting1", monkeypatch)
+    (tmp_path / "ckpt" / "resume.json").unlink()
+    resumed = train(cfg, tmp_path / "sitting2")
+    assert resumed.resumed_exactly == [False]
+    before = [c for c in _curve(full) if c[0] <= at]
+    assert [c for c in _curve(resumed) if c[0] <= at] == before
+    assert _curve(resumed) != _curve(full)
+
+
+@pytest.mark.parametrize("vec_env", ["batched", "dummy"])
+def test_a_noisy_drifting_plant_repeats_and_resumes_exactly(vec_env, tmp_path, monkeypatch):
+    """Sensor and command noise, a delay line, torque pulses and a random-walk drift: two
+    uninterrupted runs are equal (the evaluation env is seeded from the run's seed), and the
+    resumed run equals them (the envs' RNGs, delay lines, pulses and walks are restored)."""
+    cfg = BaselineConfig(
+        algo="sac", timesteps=640, eval_freq=128, overrides=SETTINGS["sac"], vec_env=vec_env,
+        plant=NOISY, checkpoint_dir=str(tmp_path / "ckpt"), checkpoint_freq=256,
+    )  # fmt: skip
+    a = train(replace(cfg, checkpoint_dir=None), tmp_path / "a")
+    b = train(replace(cfg, checkpoint_dir=None), tmp_path / "b")
+    assert _outcome(a) == _outcome(b)
+    _, resumed = _interrupted(cfg, tmp_path, monkeypatch)
+    assert resumed.resumed_exactly == [True] and _outcome(resumed) == _outcome(a)
+
+
+def test_a_resume_state_that_does_not_fit_is_refused(tmp_path, monkeypatch):
+    cfg = BaselineConfig(
+        algo="sac", timesteps=640, eval_freq=128, overrides=SETTINGS["sac"],
+        checkpoint_dir=str(tmp_path / "ckpt"), checkpoint_freq=256,
+    )  # fmt: skip
+    _first_sitting(cfg, tmp_path / "sitting1", monkeypatch)
+    path = tmp_path / "ckpt" / "resume.json"
+    good = json.loads(path.read_text())
+    for broken, match in [
+        ({**good, "train_env": {**good["train_env"], "kind": "dummy"}}, "normalize VecEnv"),
+        ({**good, "num_timesteps": good["num_timesteps"] + 1}, "at step"),
+        ({**good, "rng": {**good["rng"], "torch": None}}, "torch's RNG state"),
+        ({**good, "last_obs": {**good["last_obs"], "shape": [3]}}, "last_obs"),
+    ]:
+        path.write_text(json.dumps(broken))
+        with pytest.raises(ArtifactError, match=match):
+            train(cfg, tmp_path / "again")
+    path.write_text("{not json")
+    with pytest.raises(ArtifactError, match="not valid JSON"):
+        train(cfg, tmp_path / "again")
+
+
+def test_an_unknown_wrapper_leaves_the_checkpoint_without_resume_state(tmp_path):
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    class Unknown(gym.Wrapper):
+        pass
+
+    venv = DummyVecEnv([lambda: Unknown(gym.make(B1))])
+    model = SAC("MlpPolicy", venv, seed=0, device="cpu", **{"learning_starts": 10})
+    model._last_obs = venv.reset()
+    with pytest.raises(resume.NotResumableError, match="Unknown"):
+        resume.capture(model, venv)
+    seen = {}
+    real = ckpt_mod.save_checkpoint
+
+    def keep(folder, model, venv, identity, callback, run_dir, exact=None):
+        seen["exact"] = exact
+        real(folder, model, venv, identity, callback, run_dir, exact)
+
+    ckpt_mod.save_checkpoint = keep
+    try:
+        from agents.baselines.train import _checkpoint_callback
+
+        cb = _checkpoint_callback(tmp_path / "c", 1, {}, _NoCurve(), tmp_path / "run", venv)
+        (tmp_path / "run").mkdir()
+        cb.init_callback(model)
+        cb.on_training_start({}, {})
+        model.num_timesteps = cb.num_timesteps = 5
+        cb.on_rollout_start()
+    finally:
+        ckpt_mod.save_checkpoint = real
+    assert seen == {"exact": None} and not (tmp_path / "c" / "resume.json").exists()
+    assert (tmp_path / "c" / "state.json").is_file()
+
+
+class _NoCurve:
+    def state(self):
+        return {}
+
+
+def test_the_json_codec_keeps_every_float_exactly():
+    values = [0.1, -0.0, 1e-320, 2.0**-1074, 1.7976931348623157e308, float("inf"), -np.inf]
+    back = resume.decode(json.loads(json.dumps(resume.encode({"v": values}), allow_nan=False)))
+    assert [float.hex(v) for v in back["v"]] == [float.hex(float(v)) for v in values]
+    assert np.isnan(resume.decode(resume.encode(float("nan"))))
+
+
+# --- the env snapshots under it ------------------------------------------------------------
+
+
+def _through_json(snap):
+    return resume.decode(json.loads(json.dumps(resume.encode(snap), allow_nan=False)))
+
+
+@pytest.mark.parametrize("plant", [None, NOISY])
+def test_an_env_restored_from_its_snapshot_steps_on_bit_for_bit(plant):
+    """Two envs: one steps on, the other is built afresh and restored from the first's
+    snapshot mid-episode; both then take the same actions through resets (drift and pulses
+    are drawn again at each) and must agree in every observation, reward and flag."""
+    kwargs = {"time_limit": 0.5} if plant is None else {"plant": plant, "time_limit": 0.5}
+    a = gym.make(B1, **kwargs).unwrapped
+    a.reset(seed=3)
+    rng = np.random.default_rng(0)
+    for _ in range(17):
+        a.step(rng.uniform(-1, 1, a.action_space.shape))
+    b = gym.make(B1, **kwargs).unwrapped
+    b.restore(_through_json(a.snapshot()))
+    resets = 0
+    for _ in range(200):
+        act = rng.uniform(-1, 1, a.action_space.shape)
+        ra, rb = a.step(act), b.step(act)
+        assert np.array_equal(ra[0], rb[0]) and ra[1:4] == rb[1:4]
+        if ra[2] or ra[3]:
+            oa, ob = a.reset()[0], b.reset()[0]
+            assert np.array_equal(oa, ob)
+            resets += 1
+    assert resets >= 3 and a.episode == b.episode
+    if plant is not None:
+        assert a.episode_plant == b.episode_plant != a.plant  # drifted alike
+
+
+def test_a_vector_env_restored_from_its_snapshot_steps_on_bit_for_bit():
+    make = lambda: BrachiationVectorEnv(3, plant=NOISY, time_limit=0.3, **{"grasp": "auto"})  # noqa: E731
+    a = make()
+    a.reset(seed=[1, 2, 3])
+    rng = np.random.default_rng(1)
+    for _ in range(11):
+        a.step(rng.uniform(-1, 1, a.action_space.shape))
+    b = make()
+    b.restore(_through_json(a.snapshot()))
+    for _ in range(120):
+        act = rng.uniform(-1, 1, a.action_space.shape)
+        ra, rb = a.step(act), b.step(act)
+        for x, y in zip(ra[:4], rb[:4], strict=True):
+            assert np.array_equal(x, y)
+
+
+def test_a_snapshot_that_does_not_fit_is_refused_and_changes_nothing():
+    env = gym.make(B1, plant=NOISY).unwrapped
+    env.reset(seed=0)
+    good = env.snapshot()
+    before = json.dumps(good)
+    for broken, match in [
+        ({k: v for k, v in good.items() if k != "rng"}, "has the keys"),
+        ({**good, "state": [0.0] * 7}, "shape"),
+        ({**good, "state": [float("nan")] * 8}, "finite"),
+        ({**good, "phase": 5}, "phase"),
+        ({**good, "steps": -1}, "steps"),
+        ({**good, "pending": [[0.0, 0.0]]}, "pending"),
+        ({**good, "walk": {"link2.mass": 0.0}}, "walk"),
+        ({**good, "rng": {"bit_generator": "Evil"}}, "bit_generator"),
+        ({**good, "rng": {**good["rng"], "state": "x"}}, "PCG64"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            env.restore(broken)
+        assert json.dumps(env.snapshot()) == before
+    assert brachiation_env.ENV_ID  # the package registered its ids
