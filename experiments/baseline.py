@@ -253,14 +253,19 @@ def from_args(args: argparse.Namespace) -> BaselineRun:
 
 
 def _check_checkpoint(cfg: BaselineConfig, overrides: dict[str, Any]) -> None:
-    """Refuse a checkpoint of another run in ``cfg``'s checkpoint folder (before any work)."""
-    from agents.baselines.checkpoint import read_state
+    """Refuse a checkpoint of another run in ``cfg``'s checkpoint folder (before any work).
+
+    Its resume state must be valid JSON here; whether it fits the run is checked when the
+    run has built its model (:func:`agents.baselines.resume.apply`).
+    """
+    from agents.baselines.checkpoint import read_resume, read_state
     from agents.baselines.train import run_identity
 
     assert cfg.checkpoint_dir is not None
     state = read_state(Path(cfg.checkpoint_dir))
     if state is None:
         return
+    read_resume(Path(cfg.checkpoint_dir))
     hp = {**load_hyperparams(cfg.algo, cfg.task_spec, cfg.config_file), **overrides}
     if state["identity"] != run_identity(cfg, hp):
         raise ValueError(

@@ -122,6 +122,9 @@ def test_a_resume_state_that_does_not_fit_is_refused(tmp_path, monkeypatch):
         ({**good, "num_timesteps": good["num_timesteps"] + 1}, "at step"),
         ({**good, "rng": {**good["rng"], "torch": None}}, "torch's RNG state"),
         ({**good, "last_obs": {**good["last_obs"], "shape": [3]}}, "last_obs"),
+        ({**good, "rng": {**good["rng"], "python": [3, [1, 2], None]}}, "state vector"),
+        (_with_monitor(good, {"rewards": ["x"]}), "Monitor.rewards must be of kind"),
+        ({**good, "ep_info_buffer": [{"r": "x"}]}, "episode buffers"),
     ]:
         path.write_text(json.dumps(broken))
         with pytest.raises(ArtifactError, match=match):
@@ -129,6 +132,41 @@ def test_a_resume_state_that_does_not_fit_is_refused(tmp_path, monkeypatch):
     path.write_text("{not json")
     with pytest.raises(ArtifactError, match="not valid JSON"):
         train(cfg, tmp_path / "again")
+
+
+def test_the_command_refuses_a_resume_state_that_is_not_json_before_any_work(
+    tmp_path, monkeypatch, capsys
+):
+    from test_checkpoint import _interrupt_after_first_checkpoint
+
+    from experiments.cli import main as cli_main
+
+    out = tmp_path / "run"
+    argv = [
+        "baseline", "--algo", "ppo", "--seed", "0", "--timesteps", "384", "--eval-freq", "128",
+        "--checkpoint-freq", "128", "--hyperparams", "n_envs=2", "n_steps=64", "batch_size=64",
+        "n_epochs=1", "policy_kwargs={net_arch: [16]}", "--out", str(out),
+    ]  # fmt: skip
+    _interrupt_after_first_checkpoint(monkeypatch)
+    with pytest.raises(RuntimeError, match="_KilledError"):
+        cli_main(argv)
+    monkeypatch.undo()
+    state = tmp_path / "run.partial" / "brachiation1-ppo-s0" / "resume.json"
+    assert json.loads(state.read_text())["format"] == resume.RESUME_FORMAT
+    state.write_text("[1, 2")
+    capsys.readouterr()
+    assert cli_main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not valid JSON" in err[0] and not out.exists()
+
+
+def _with_monitor(good, change):
+    """``good`` with ``change`` in the evaluation env's Monitor (a DummyVecEnv's wrappers)."""
+    st = json.loads(json.dumps(good))
+    layers = st["eval_env"]["inner"]["envs"][0]
+    monitor = next(lay for lay in layers if lay["class"].endswith("Monitor"))
+    monitor["state"].update(change)
+    return st
 
 
 def test_an_unknown_wrapper_leaves_the_checkpoint_without_resume_state(tmp_path):

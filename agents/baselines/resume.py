@@ -37,18 +37,20 @@ __all__ = ["NotResumableError", "capture", "apply", "encode", "decode", "RESUME_
 RESUME_FORMAT = "agents.baselines.resume/1"
 #: Array dtypes a snapshot may name.
 _DTYPES = ("float32", "float64", "bool", "int64", "uint8", "uint32")
-#: Third-party wrappers' state, by class: the attributes a step or reset reads later.
-_WRAPPER_ATTRS: dict[str, tuple[str, ...]] = {
-    "stable_baselines3.common.monitor.Monitor": (
-        "rewards", "needs_reset", "episode_returns", "episode_lengths", "episode_times",
-        "total_steps",
-    ),
-    "gymnasium.wrappers.common.TimeLimit": ("_elapsed_steps",),
-    "gymnasium.wrappers.common.OrderEnforcing": ("_has_reset",),
+#: Third-party wrappers' state, by class: the attributes a step or reset reads later, and
+#: their kinds ("bool", "int", "int?": an int or None, "numbers": a list of numbers).
+_WRAPPER_ATTRS: dict[str, dict[str, str]] = {
+    "stable_baselines3.common.monitor.Monitor": {
+        "rewards": "numbers", "needs_reset": "bool", "episode_returns": "numbers",
+        "episode_lengths": "numbers", "episode_times": "numbers", "total_steps": "int",
+    },
+    "gymnasium.wrappers.common.TimeLimit": {"_elapsed_steps": "int?"},
+    "gymnasium.wrappers.common.OrderEnforcing": {"_has_reset": "bool"},
     # its checks only warn; the data-reuse check compares objects it does not keep here
-    "gymnasium.wrappers.common.PassiveEnvChecker": (
-        "checked_reset", "checked_step", "checked_render", "checked_data_reuse",
-    ),
+    "gymnasium.wrappers.common.PassiveEnvChecker": {
+        "checked_reset": "bool", "checked_step": "bool", "checked_render": "bool",
+        "checked_data_reuse": "bool",
+    },
 }  # fmt: skip
 
 
@@ -130,17 +132,30 @@ def _restore_layer(env: Any, state: Any) -> None:
         return
     attrs = _WRAPPER_ATTRS[_qualname(env)]
     check_keys(state, attrs, f"the state of {_qualname(env)}")
+    for a, kind in attrs.items():  # checked first: nothing is set from a state that does not fit
+        if not _is_kind(state[a], kind):
+            raise ValueError(f"{_qualname(env)}.{a} must be of kind {kind!r}, got {state[a]!r}")
     for a in attrs:
-        old = getattr(env, a)
         new = state[a]
-        if isinstance(old, bool) != isinstance(new, bool) or isinstance(old, list) != isinstance(
-            new, list
-        ):
-            raise ValueError(f"{_qualname(env)}.{a} must be like {old!r}, got {new!r}")
         setattr(env, a, list(new) if isinstance(new, list) else new)
     if hasattr(env, "_previous_data"):  # PassiveEnvChecker: the reuse check needs the objects
         env._previous_data = None
         env.checked_data_reuse = env.checked_data_reuse or env.checked_step
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _is_kind(v: Any, kind: str) -> bool:
+    """Whether ``v`` is of ``kind`` (see :data:`_WRAPPER_ATTRS`)."""
+    if kind == "bool":
+        return isinstance(v, bool)
+    if kind in ("int", "int?"):
+        if v is None:
+            return kind == "int?"
+        return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+    return isinstance(v, list) and all(_is_number(e) for e in v)
 
 
 def _chain(env: Any) -> list[Any]:
@@ -310,11 +325,6 @@ def _plain(obj: Any) -> Any:
     return obj
 
 
-def set_last_obs(model: Any, state: dict[str, Any]) -> None:
-    """Give ``model`` the checkpoint's last observation (so ``learn`` does not reset the envs)."""
-    model._last_obs = _from_array(decode(state["last_obs"]), "last_obs")
-
-
 def apply(model: Any, eval_env: Any, state: dict[str, Any]) -> None:
     """Put :func:`capture`'s ``state`` back into ``model``, its envs and the RNGs.
 
@@ -323,7 +333,7 @@ def apply(model: Any, eval_env: Any, state: dict[str, Any]) -> None:
     """
     try:
         _apply(model, eval_env, decode(state))
-    except (ValueError, TypeError, KeyError, IndexError, AttributeError) as e:
+    except (ValueError, TypeError, KeyError, IndexError, AttributeError, RuntimeError) as e:
         msg = " ".join(str(e).split())[:300]
         raise ArtifactError(f"the checkpoint's resume state does not fit the run: {msg}") from None
 
@@ -342,13 +352,26 @@ def _apply(model: Any, eval_env: Any, st: dict[str, Any]) -> None:
         )
     rng = st["rng"]
     check_keys(rng, ("python", "numpy", "torch", "action_space"), "the RNG state")
+    # every generator state is tried on a scratch generator before anything is set
     version, py_state, gauss = rng["python"]
-    py = (int(version), tuple(int(v) for v in py_state), gauss)
-    np_rng = np.random.RandomState()
-    np_rng.set_state(rng["numpy"])  # validates it
+    if not (isinstance(py_state, list) and all(isinstance(v, int) for v in py_state)):
+        raise ValueError("Python's RNG state must list ints")
+    py = (int(version), tuple(py_state), gauss if gauss is None else float(gauss))
+    random.Random().setstate(py)
+    np.random.RandomState().set_state(rng["numpy"])
     torch_state = _from_array(rng["torch"], "torch's RNG state")
     if torch_state is None or torch_state.dtype != np.uint8:
         raise ValueError("torch's RNG state must be uint8 bytes")
+    torch.Generator().set_state(torch.from_numpy(torch_state))
+    infos, successes = st["ep_info_buffer"], st["ep_success_buffer"]
+    if not (
+        isinstance(infos, list)
+        and all(isinstance(e, dict) and _is_number(e.get("r")) and _is_number(e.get("l"))
+                for e in infos)
+        and isinstance(successes, list)
+        and all(isinstance(v, bool) for v in successes)
+    ):  # fmt: skip
+        raise ValueError("the episode buffers must be Monitor episodes (r, l) and success flags")
     space_rng = None if rng["action_space"] is None else generator_from_state(rng["action_space"])
     last = {k: _from_array(st[k], k) for k in keys[4:7]}
     dists = _sde_dists(model)
@@ -369,10 +392,10 @@ def _apply(model: Any, eval_env: Any, st: dict[str, Any]) -> None:
                 setattr(dist, name, torch.as_tensor(m))
     if model.ep_info_buffer is not None:
         model.ep_info_buffer.clear()
-        model.ep_info_buffer.extend(st["ep_info_buffer"])
+        model.ep_info_buffer.extend(infos)
     if model.ep_success_buffer is not None:
         model.ep_success_buffer.clear()
-        model.ep_success_buffer.extend(st["ep_success_buffer"])
+        model.ep_success_buffer.extend(successes)
     random.setstate(py)
     np.random.set_state(rng["numpy"])
     torch.set_rng_state(torch.from_numpy(torch_state))

@@ -216,8 +216,9 @@ class TaskEpisode(gym.Wrapper):
         grasps = snap["grasps"]
         if not isinstance(grasps, list):
             raise ValueError(f"snapshot['grasps'] must be a list of numbers, got {grasps!r}")
-        self._grasps = [snapshot_float({"grasps": g}, "grasps") for g in grasps]
-        self._min, self._last = snapshot_float(snap, "min"), snapshot_float(snap, "last")
+        new = [snapshot_float({"grasps": g}, "grasps") for g in grasps]
+        lo, last = snapshot_float(snap, "min"), snapshot_float(snap, "last")
+        self._grasps, self._min, self._last = new, lo, last
 
 
 def make_task_env(

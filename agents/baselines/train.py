@@ -29,7 +29,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from agents.artifacts import ArtifactError, probe, shown
+from agents.artifacts import probe, shown
 from brachiation_env.constants import MODEL_NAMES
 
 from .evaluate import (
@@ -862,7 +862,7 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
         model = cls(hp.get("policy", "MlpPolicy"), venv, seed=config.seed, device="cpu", **kw)
     exact = None
     if resume is not None and ckpt is not None:
-        exact = _load_checkpoint(ckpt, model)
+        exact = _load_checkpoint(ckpt, model, eval_env)
     logger = configure(str(out / "logs"), ["csv"])
     model.set_logger(logger)
     try:
@@ -917,23 +917,24 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
     )
 
 
-def _load_checkpoint(ckpt: Path, model: Any) -> dict[str, Any] | None:
+def _load_checkpoint(ckpt: Path, model: Any, eval_env: Any) -> dict[str, Any] | None:
     """Restore ``model`` from the checkpoint ``ckpt``; its resume state, if it has one.
 
-    With a resume state the model gets the checkpoint's last observation here, so ``learn``
-    starts from the episodes in progress; the rest is applied at the first rollout start
-    (:func:`_exact_resume_callback`).
+    The resume state is applied here already, before any training: a state that does not fit
+    is refused before any work, and ``learn`` starts from the episodes in progress (the
+    model has the last observation). It is applied once more at the first rollout start
+    (:func:`_exact_resume_callback`), after SB3's draws there.
+
+    Raises:
+        ArtifactError: a checkpoint or resume state that does not fit the run.
     """
     from .checkpoint import load_checkpoint, read_resume
-    from .resume import set_last_obs
+    from .resume import apply
 
     load_checkpoint(ckpt, model)
     exact = read_resume(ckpt)
     if exact is not None:
-        try:
-            set_last_obs(model, exact)
-        except (ValueError, KeyError, TypeError) as e:
-            raise ArtifactError(f"checkpoint {str(ckpt)!r}: resume state: {e}") from None
+        apply(model, eval_env, exact)
     return exact
 
 
