@@ -13,9 +13,11 @@ learner has learned; an uninterrupted run also carries on with
   action noise), torch's (policy sampling), the action space's (warm-up actions), and the gSDE
   exploration matrices, which SB3 draws at a rollout's start, just before the checkpoint.
 
-:func:`capture` takes all of it at a rollout's start, where checkpoints are written;
-:func:`apply` puts it back at the resumed run's first rollout start, after SB3 has drawn that
-rollout's gSDE matrices again (they are overwritten). Everything is plain JSON (floats exact by
+:func:`capture` takes all of it at a rollout's start, where checkpoints are written.
+:func:`apply` puts it back twice: when the resumed run has built its model (so a state that
+does not fit is refused before any training, and ``learn`` starts from the episodes in
+progress), and at its first rollout start, after SB3 has drawn that rollout's gSDE matrices
+and before anything else reads them or the generators. Everything is plain JSON (floats exact by
 ``repr``, the non-finite ones as ``{"float": "inf"}``): a checkpoint never unpickles. A VecEnv,
 wrapper or action noise this module does not know raises :class:`NotResumableError`; the
 checkpoint is then written without it and resumes as a continued run (docs/baselines.md).
@@ -228,6 +230,10 @@ def _restore_vec(venv: Any, st: Any, what: str) -> None:
         for k in ("seeds", "options"):
             if not isinstance(st[k], list) or len(st[k]) != venv.num_envs:
                 raise ValueError(f"{what}: {k} of {venv.num_envs} envs")
+        if not all(isinstance(o, dict) for o in st["options"]) or not all(
+            s is None or _is_kind(s, "int") for s in st["seeds"]
+        ):
+            raise ValueError(f"{what}: seeds must be ints or None, options dicts")
         venv._seeds, venv._options = list(st["seeds"]), list(st["options"])
 
 
@@ -338,6 +344,53 @@ def apply(model: Any, eval_env: Any, state: dict[str, Any]) -> None:
         raise ArtifactError(f"the checkpoint's resume state does not fit the run: {msg}") from None
 
 
+def _checked_rngs(rng: Any) -> tuple[Any, Any, np.ndarray, np.random.Generator | None]:
+    """The generators' states, each tried on a scratch generator (nothing is set here)."""
+    import torch
+
+    check_keys(rng, ("python", "numpy", "torch", "action_space"), "the RNG state")
+    version, py_state, gauss = rng["python"]
+    if not (isinstance(py_state, list) and all(isinstance(v, int) for v in py_state)):
+        raise ValueError("Python's RNG state must list ints")
+    py = (int(version), tuple(py_state), gauss if gauss is None else float(gauss))
+    random.Random().setstate(py)
+    np.random.RandomState().set_state(rng["numpy"])
+    torch_state = _from_array(rng["torch"], "torch's RNG state")
+    if torch_state is None or torch_state.dtype != np.uint8:
+        raise ValueError("torch's RNG state must be uint8 bytes")
+    torch.Generator().set_state(torch.from_numpy(torch_state))
+    space = None if rng["action_space"] is None else generator_from_state(rng["action_space"])
+    return py, rng["numpy"], torch_state, space
+
+
+def _checked_last(model: Any, st: dict[str, Any]) -> dict[str, np.ndarray | None]:
+    """The last observation (also unnormalised) and episode starts, of the envs' shapes."""
+    n_envs, obs_shape = model.get_env().num_envs, tuple(model.observation_space.shape)
+    shapes = {"last_obs": (n_envs, *obs_shape), "last_original_obs": (n_envs, *obs_shape),
+              "last_episode_starts": (n_envs,)}  # fmt: skip
+    last = {k: _from_array(st[k], k) for k in shapes}
+    for k, shape in shapes.items():
+        a = last[k]
+        if a is not None and a.shape != shape:
+            raise ValueError(f"{k} must have shape {shape}, got {a.shape}")
+    if last["last_obs"] is None:
+        raise ValueError("last_obs is missing")
+    return last
+
+
+def _checked_buffers(st: dict[str, Any]) -> tuple[list[Any], list[bool]]:
+    infos, successes = st["ep_info_buffer"], st["ep_success_buffer"]
+    if not (
+        isinstance(infos, list)
+        and all(isinstance(e, dict) and _is_number(e.get("r")) and _is_number(e.get("l"))
+                for e in infos)
+        and isinstance(successes, list)
+        and all(isinstance(v, bool) for v in successes)
+    ):  # fmt: skip
+        raise ValueError("the episode buffers must be Monitor episodes (r, l) and success flags")
+    return infos, successes
+
+
 def _apply(model: Any, eval_env: Any, st: dict[str, Any]) -> None:
     import torch
 
@@ -350,30 +403,9 @@ def _apply(model: Any, eval_env: Any, st: dict[str, Any]) -> None:
             f"a {RESUME_FORMAT} state at step {int(model.num_timesteps)}, got "
             f"{st['format']!r} at {st['num_timesteps']!r}"
         )
-    rng = st["rng"]
-    check_keys(rng, ("python", "numpy", "torch", "action_space"), "the RNG state")
-    # every generator state is tried on a scratch generator before anything is set
-    version, py_state, gauss = rng["python"]
-    if not (isinstance(py_state, list) and all(isinstance(v, int) for v in py_state)):
-        raise ValueError("Python's RNG state must list ints")
-    py = (int(version), tuple(py_state), gauss if gauss is None else float(gauss))
-    random.Random().setstate(py)
-    np.random.RandomState().set_state(rng["numpy"])
-    torch_state = _from_array(rng["torch"], "torch's RNG state")
-    if torch_state is None or torch_state.dtype != np.uint8:
-        raise ValueError("torch's RNG state must be uint8 bytes")
-    torch.Generator().set_state(torch.from_numpy(torch_state))
-    infos, successes = st["ep_info_buffer"], st["ep_success_buffer"]
-    if not (
-        isinstance(infos, list)
-        and all(isinstance(e, dict) and _is_number(e.get("r")) and _is_number(e.get("l"))
-                for e in infos)
-        and isinstance(successes, list)
-        and all(isinstance(v, bool) for v in successes)
-    ):  # fmt: skip
-        raise ValueError("the episode buffers must be Monitor episodes (r, l) and success flags")
-    space_rng = None if rng["action_space"] is None else generator_from_state(rng["action_space"])
-    last = {k: _from_array(st[k], k) for k in keys[4:7]}
+    py, np_state, torch_state, space_rng = _checked_rngs(st["rng"])
+    infos, successes = _checked_buffers(st)
+    last = _checked_last(model, st)
     dists = _sde_dists(model)
     if not isinstance(st["sde"], list) or len(st["sde"]) != len(dists):
         raise ValueError(f"gSDE: {len(dists)} distributions' matrices")
@@ -390,14 +422,12 @@ def _apply(model: Any, eval_env: Any, st: dict[str, Any]) -> None:
         for name, m in zip(("exploration_mat", "exploration_matrices"), pair, strict=True):
             if m is not None:
                 setattr(dist, name, torch.as_tensor(m))
-    if model.ep_info_buffer is not None:
-        model.ep_info_buffer.clear()
-        model.ep_info_buffer.extend(infos)
-    if model.ep_success_buffer is not None:
-        model.ep_success_buffer.clear()
-        model.ep_success_buffer.extend(successes)
+    for buffer, entries in ((model.ep_info_buffer, infos), (model.ep_success_buffer, successes)):
+        if buffer is not None:  # None until SB3's learn() creates it
+            buffer.clear()
+            buffer.extend(entries)
     random.setstate(py)
-    np.random.set_state(rng["numpy"])
+    np.random.set_state(np_state)
     torch.set_rng_state(torch.from_numpy(torch_state))
     if space_rng is not None:
         model.action_space._np_random = space_rng
