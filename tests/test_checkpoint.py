@@ -46,6 +46,15 @@ def _interrupt_after_first_checkpoint(monkeypatch):
     return seen
 
 
+def _ppo_argv(out):
+    """``brachiation baseline`` of a 384-step PPO run checkpointed every 128 steps into ``out``."""
+    return [
+        "baseline", "--algo", "ppo", "--seed", "0", "--timesteps", "384", "--eval-freq", "128",
+        "--checkpoint-freq", "128", "--hyperparams", "n_envs=2", "n_steps=64", "batch_size=64",
+        "n_epochs=1", "policy_kwargs={net_arch: [16]}", "--out", str(out),
+    ]  # fmt: skip
+
+
 def _first_sitting(cfg, run_dir, monkeypatch):
     """Train ``cfg`` until its first checkpoint is written, then stop: its env step."""
     seen = _interrupt_after_first_checkpoint(monkeypatch)
@@ -93,11 +102,7 @@ def test_the_command_resumes_from_out_partial_and_removes_it(tmp_path, monkeypat
     from experiments.records import read_json
 
     out = tmp_path / "run"
-    argv = [
-        "baseline", "--algo", "ppo", "--seed", "0", "--timesteps", "384", "--eval-freq", "128",
-        "--checkpoint-freq", "128", "--hyperparams", "n_envs=2", "n_steps=64", "batch_size=64",
-        "n_epochs=1", "policy_kwargs={net_arch: [16]}", "--out", str(out),
-    ]  # fmt: skip
+    argv = _ppo_argv(out)
     seen = _interrupt_after_first_checkpoint(monkeypatch)
     with pytest.raises(RuntimeError, match="_KilledError"):  # the run's failure, reported
         cli_main(argv)

@@ -41,6 +41,14 @@ OFF_POLICY = {"learning_starts": 50, "batch_size": 32, "policy_kwargs": {"net_ar
 SETTINGS = {**TINY, "td3": OFF_POLICY, "tqc": OFF_POLICY}
 
 
+def _config(algo, tmp_path, **kwargs):
+    """A 640-step run of ``algo`` with a checkpoint every 256 steps into ``tmp_path/ckpt``."""
+    return BaselineConfig(
+        algo=algo, timesteps=640, eval_freq=128, overrides=SETTINGS[algo],
+        checkpoint_dir=str(tmp_path / "ckpt"), checkpoint_freq=256, **kwargs,
+    )  # fmt: skip
+
+
 def _curve(res):
     return [
         (p.env_steps, p.J, p.final_distance_m, p.episodes, p.train_successes) for p in res.curve
@@ -64,10 +72,7 @@ def _interrupted(cfg, tmp_path, monkeypatch):
      ("td3", "batched"), ("tqc", "batched")],
 )  # fmt: skip
 def test_a_resumed_run_is_the_uninterrupted_run(algo, vec_env, tmp_path, monkeypatch):
-    cfg = BaselineConfig(
-        algo=algo, timesteps=640, eval_freq=128, overrides=SETTINGS[algo], vec_env=vec_env,
-        checkpoint_dir=str(tmp_path / "ckpt"), checkpoint_freq=256,
-    )  # fmt: skip
+    cfg = _config(algo, tmp_path, vec_env=vec_env)
     full = train(replace(cfg, checkpoint_dir=None), tmp_path / "full")
     at, resumed = _interrupted(cfg, tmp_path, monkeypatch)
     assert 256 <= at < full.timesteps and resumed.resumed_at == [at]
@@ -79,10 +84,7 @@ def test_a_resumed_run_is_the_uninterrupted_run(algo, vec_env, tmp_path, monkeyp
 def test_without_the_resume_state_the_run_is_a_continued_one(tmp_path, monkeypatch):
     """An earlier release's checkpoint (no resume.json) still resumes, but not exactly: the
     curve after the checkpoint differs (SAC, the run of the test above)."""
-    cfg = BaselineConfig(
-        algo="sac", timesteps=640, eval_freq=128, overrides=SETTINGS["sac"],
-        checkpoint_dir=str(tmp_path / "ckpt"), checkpoint_freq=256,
-    )  # fmt: skip
+    cfg = _config("sac", tmp_path)
     full = train(replace(cfg, checkpoint_dir=None), tmp_path / "full")
     at = _first_sitting(cfg, tmp_path / "sitting1", monkeypatch)
     (tmp_path / "ckpt" / "resume.json").unlink()
@@ -98,10 +100,7 @@ def test_a_noisy_drifting_plant_repeats_and_resumes_exactly(vec_env, tmp_path, m
     """Sensor and command noise, a delay line, torque pulses and a random-walk drift: two
     uninterrupted runs are equal (the evaluation env is seeded from the run's seed), and the
     resumed run equals them (the envs' RNGs, delay lines, pulses and walks are restored)."""
-    cfg = BaselineConfig(
-        algo="sac", timesteps=640, eval_freq=128, overrides=SETTINGS["sac"], vec_env=vec_env,
-        plant=NOISY, checkpoint_dir=str(tmp_path / "ckpt"), checkpoint_freq=256,
-    )  # fmt: skip
+    cfg = _config("sac", tmp_path, vec_env=vec_env, plant=NOISY)
     a = train(replace(cfg, checkpoint_dir=None), tmp_path / "a")
     b = train(replace(cfg, checkpoint_dir=None), tmp_path / "b")
     assert _outcome(a) == _outcome(b)
@@ -110,10 +109,7 @@ def test_a_noisy_drifting_plant_repeats_and_resumes_exactly(vec_env, tmp_path, m
 
 
 def test_a_resume_state_that_does_not_fit_is_refused(tmp_path, monkeypatch):
-    cfg = BaselineConfig(
-        algo="sac", timesteps=640, eval_freq=128, overrides=SETTINGS["sac"],
-        checkpoint_dir=str(tmp_path / "ckpt"), checkpoint_freq=256,
-    )  # fmt: skip
+    cfg = _config("sac", tmp_path)
     _first_sitting(cfg, tmp_path / "sitting1", monkeypatch)
     path = tmp_path / "ckpt" / "resume.json"
     good = json.loads(path.read_text())
@@ -137,16 +133,12 @@ def test_a_resume_state_that_does_not_fit_is_refused(tmp_path, monkeypatch):
 def test_the_command_refuses_a_resume_state_that_is_not_json_before_any_work(
     tmp_path, monkeypatch, capsys
 ):
-    from test_checkpoint import _interrupt_after_first_checkpoint
+    from test_checkpoint import _interrupt_after_first_checkpoint, _ppo_argv
 
     from experiments.cli import main as cli_main
 
     out = tmp_path / "run"
-    argv = [
-        "baseline", "--algo", "ppo", "--seed", "0", "--timesteps", "384", "--eval-freq", "128",
-        "--checkpoint-freq", "128", "--hyperparams", "n_envs=2", "n_steps=64", "batch_size=64",
-        "n_epochs=1", "policy_kwargs={net_arch: [16]}", "--out", str(out),
-    ]  # fmt: skip
+    argv = _ppo_argv(out)
     _interrupt_after_first_checkpoint(monkeypatch)
     with pytest.raises(RuntimeError, match="_KilledError"):
         cli_main(argv)
