@@ -852,6 +852,8 @@ class BrachiationEnv(gym.Env):
         """
         check_keys(snap, _SNAPSHOT_KEYS, "an env snapshot")
         state = snapshot_array(snap, "state", (N_X,))
+        if not math.hypot(*state.tolist()) <= STATE_BOUND:
+            raise ValueError(f"snapshot['state'] must have a norm <= {STATE_BOUND:g}")
         # before the first reset the delay line and the pulses are empty
         rows = {k: len(v) if isinstance(v, list) else -1 for k, v in snap.items()}
         n_pend = self.plant.delay_steps if rows["pending"] else 0
@@ -877,10 +879,13 @@ class BrachiationEnv(gym.Env):
                 raise ValueError(f"snapshot[{k!r}] must be an int in [{lo}, {hi}], got {v!r}")
         if not isinstance(snap["diverged"], bool):
             raise ValueError(f"snapshot['diverged'] must be a bool, got {snap['diverged']!r}")
+        time = snapshot_float(snap, "time")
+        if not (math.isfinite(time) and time >= 0.0):
+            raise ValueError(f"snapshot['time'] must be a finite number >= 0, got {time!r}")
         rng = None if snap["rng"] is None else generator_from_state(snap["rng"])
         self._np_random = rng
         self.state, self.phase, self.steps = state, phase, steps
-        self.time = snapshot_float(snap, "time")
+        self.time = time
         self._diverged = snap["diverged"]
         self._walk = walk
         self.episode = episode

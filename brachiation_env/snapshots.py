@@ -29,9 +29,9 @@ def check_keys(snap: Any, keys: Iterable[str], what: str) -> None:
 
 
 def snapshot_float(snap: dict[str, Any], key: str) -> float:
-    """``snap[key]`` as a float (an int or float; not a bool)."""
+    """``snap[key]`` as a float (an int or float, ±inf allowed; not a bool, not NaN)."""
     v = snap[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v):
         raise ValueError(f"snapshot[{key!r}] must be a number, got {v!r}")
     return float(v)
 

@@ -483,12 +483,29 @@ class BrachiationVectorEnv(VectorEnv):
         arrays = {}
         for name in _ROW_ARRAYS:
             old = getattr(self, f"_{name}")
-            a = snapshot_array(rows, name, old.shape, finite=name != "obs")
+            a = snapshot_array(rows, name, old.shape)
             if old.dtype != np.float64 and not np.array_equal(a.astype(old.dtype), a):
                 raise ValueError(f"snapshot['rows'][{name!r}] must hold {old.dtype} values")
             arrays[name] = a.astype(old.dtype)
-        for env, s in zip(self.envs, envs, strict=True):
-            env.restore(s)
+        # the compiled step indexes with the phase and trusts the bounds (docs: untrusted input)
+        for name, lo, hi in (("phase", 0, len(self._intervals) - 1),
+                             ("steps", 0, self.time_limit_steps), ("time", 0.0, np.inf)):  # fmt: skip
+            a = arrays[name]
+            if not ((a >= lo) & (a <= hi)).all():
+                raise ValueError(
+                    f"snapshot['rows'][{name!r}] must be in [{lo}, {hi}], got {a.tolist()}"
+                )
+        norms = np.sqrt((arrays["state"] ** 2).sum(axis=1))
+        if not (norms <= STATE_BOUND).all():
+            raise ValueError(f"snapshot['rows']['state'] must have norms <= {STATE_BOUND:g}")
+        backup = [env.snapshot() for env in self.envs]
+        try:
+            for env, s in zip(self.envs, envs, strict=True):
+                env.restore(s)
+        except ValueError:
+            for env, s in zip(self.envs, backup, strict=True):  # a bad snapshot changes nothing
+                env.restore(s)
+            raise
         for name, a in arrays.items():
             getattr(self, f"_{name}")[...] = a
         self._was_reset = snap["was_reset"]

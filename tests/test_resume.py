@@ -11,6 +11,7 @@ the env stepped on without interruption.
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import replace
 
 import gymnasium as gym
@@ -121,6 +122,8 @@ def test_a_resume_state_that_does_not_fit_is_refused(tmp_path, monkeypatch):
         ({**good, "rng": {**good["rng"], "python": [3, [1, 2], None]}}, "state vector"),
         (_with_monitor(good, {"rewards": ["x"]}), "Monitor.rewards must be of kind"),
         ({**good, "ep_info_buffer": [{"r": "x"}]}, "episode buffers"),
+        ({**good, "last_obs": {**good["last_obs"], "data": [None] * 13}}, "last_obs"),
+        (_nan_obs(good), "last_obs: data must be finite"),
     ]:
         path.write_text(json.dumps(broken))
         with pytest.raises(ArtifactError, match=match):
@@ -150,6 +153,12 @@ def test_the_command_refuses_a_resume_state_that_is_not_json_before_any_work(
     assert cli_main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not valid JSON" in err[0] and not out.exists()
+
+
+def _nan_obs(good):
+    st = json.loads(json.dumps(good))
+    st["last_obs"]["data"][0] = float("nan")
+    return st
 
 
 def _with_monitor(good, change):
@@ -278,3 +287,84 @@ def test_a_snapshot_that_does_not_fit_is_refused_and_changes_nothing():
             env.restore(broken)
         assert json.dumps(env.snapshot()) == before
     assert brachiation_env.ENV_ID  # the package registered its ids
+
+
+def test_a_vector_snapshot_out_of_range_is_refused_and_changes_nothing():
+    """The compiled step indexes arrays with the rows' phases and trusts the bounds, so a
+    snapshot's rows are checked (phase, steps, time, the state's norm) before anything is set."""
+    env = BrachiationVectorEnv(2, plant=NOISY)
+    env.reset(seed=[4, 5])
+    env.step(np.zeros(env.action_space.shape))
+    good = _through_json(env.snapshot())
+    before = json.dumps(resume.encode(env.snapshot()))
+
+    def rows(**change):
+        return {**good, "rows": {**good["rows"], **change}}
+
+    for broken, match in [
+        (rows(phase=[0, 7]), "'phase'.* must be in"),
+        (rows(phase=[-1, 0]), "'phase'.* must be in"),
+        (rows(steps=[-3, 1]), "'steps'.* must be in"),
+        (rows(time=[-0.5, 0.0]), "'time'.* must be in"),
+        (rows(state=[[1e4] * 8, [0.0] * 8]), "norms"),
+        (rows(terminations=[0.5, 0.0]), "bool"),
+        ({**good, "envs": [good["envs"][0], {**good["envs"][1], "steps": -1}]}, "steps"),
+        ({**good, "envs": good["envs"][:1]}, "2 env snapshots"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            env.restore(broken)
+        assert json.dumps(resume.encode(env.snapshot())) == before
+
+
+@pytest.mark.slow
+def test_every_kind_of_leaf_of_a_resume_state_corrupted(tmp_path, monkeypatch):
+    """Leaves of a real resume state (sampled over its parts) each replaced by the values of
+    ``tests/test_fuzz_files.py``: the resumed run is refused with an ``ArtifactError`` before
+    any training, or it trains to its budget with finite numbers. Slow (about a minute)."""
+    import math
+
+    from test_fuzz_files import JSON_VALUES
+
+    cfg = _config("sac", tmp_path)
+    _first_sitting(cfg, tmp_path / "sitting1", monkeypatch)
+    pristine = tmp_path / "pristine"
+    shutil.copytree(tmp_path / "ckpt", pristine)  # a resumed run writes new checkpoints
+    path = tmp_path / "ckpt" / "resume.json"
+    good = json.loads(path.read_text())
+    leaves = []
+
+    def walk(node, where):
+        if isinstance(node, dict):
+            for k, v in node.items():
+                walk(v, (*where, k))
+        elif isinstance(node, list) and node:
+            walk(node[0], (*where, 0))  # the first entry of each list stands for the others
+            if len(node) > 1:
+                walk(node[-1], (*where, len(node) - 1))
+        else:
+            leaves.append(where)
+
+    walk(good, ())
+    rng = np.random.default_rng(0)
+    picked = [leaves[i] for i in rng.choice(len(leaves), size=min(40, len(leaves)), replace=False)]
+    outcomes = {"refused": 0, "trained": 0}
+    for where in picked:
+        value = JSON_VALUES[int(rng.integers(len(JSON_VALUES)))]
+        st = json.loads(json.dumps(good))
+        node = st
+        for k in where[:-1]:
+            node = node[k]
+        node[where[-1]] = value
+        shutil.rmtree(tmp_path / "ckpt")
+        shutil.copytree(pristine, tmp_path / "ckpt")
+        path.write_text(json.dumps(st))
+        shutil.rmtree(tmp_path / "again", ignore_errors=True)
+        try:
+            res = train(cfg, tmp_path / "again")
+        except ArtifactError:
+            outcomes["refused"] += 1
+            continue
+        assert all(math.isfinite(p.J) for p in res.curve), (where, value)
+        outcomes["trained"] += 1
+    print(f"\n{len(leaves)} leaves, {len(picked)} corrupted: {outcomes}")
+    assert sum(outcomes.values()) == len(picked) and outcomes["refused"] > 0

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from agents.artifacts import ArtifactError
-from brachiation_env.snapshots import check_keys, generator_from_state
+from brachiation_env.snapshots import check_keys, generator_from_state, snapshot_array
 
 __all__ = ["NotResumableError", "capture", "apply", "encode", "decode", "RESUME_FORMAT"]
 
@@ -107,9 +107,12 @@ def _from_array(d: Any, what: str) -> np.ndarray | None:
     if not isinstance(data, list) or len(data) != math.prod(shape):
         raise ValueError(f"{what}: data must be a list of {math.prod(shape)} numbers")
     try:
-        return np.array(data, dtype=d["dtype"]).reshape(shape)
+        a = np.array(data, dtype=d["dtype"]).reshape(shape)
     except (TypeError, ValueError, OverflowError):
         raise ValueError(f"{what}: data must be {d['dtype']} numbers") from None
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
+        raise ValueError(f"{what}: data must be finite")
+    return a
 
 
 # --- envs --------------------------------------------------------------------------------
@@ -207,9 +210,7 @@ def _restore_vec(venv: Any, st: Any, what: str) -> None:
         raise ValueError(f"{what}: a {expected} VecEnv's state, got {kind!r}")
     if kind == "normalize":
         check_keys(st, ("kind", "returns", "inner"), what)
-        returns = np.array(st["returns"], dtype=np.float64)
-        if returns.shape != venv.returns.shape:
-            raise ValueError(f"{what}: returns of shape {venv.returns.shape}")
+        returns = snapshot_array(st, "returns", venv.returns.shape)
         _restore_vec(venv.venv, st["inner"], what)
         venv.returns = returns
     elif kind == "batched":

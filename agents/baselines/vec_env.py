@@ -249,8 +249,10 @@ class BatchedTaskVecEnv(VecEnv):
         keys = ("venv", "phi", "steps", "last", "min", "rewards", "grasps", "seeds", "options")
         check_keys(snap, keys, "a BatchedTaskVecEnv snapshot")
         n = self.num_envs
-        arrays = {k: snapshot_array(snap, k, (n,), finite=False) for k in ("phi", "last", "min")}
+        arrays = {k: snapshot_array(snap, k, (n,)) for k in ("phi", "last", "min")}
         steps = snapshot_array(snap, "steps", (n,))
+        if not (steps >= 0).all() or not np.array_equal(steps, np.round(steps)):
+            raise ValueError(f"snapshot['steps'] must be ints >= 0, got {steps.tolist()}")
         lists = {}
         for k in ("rewards", "grasps", "seeds", "options"):
             if not isinstance(snap[k], list) or len(snap[k]) != n:
