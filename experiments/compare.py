@@ -1,11 +1,12 @@
 """``brachiation compare``: RL baselines beside the nominal-model iLQR plan and iLQG-LD.
 
-Reads finished run folders and writes ``table.md`` (the markdown table), ``results.json``
+Reads run folders and writes ``table.md`` (the markdown table), ``results.json``
 (the same rows as numbers) and ``learning_curves.png``:
 
 * ``--runs DIR ...``: ``brachiation baseline`` folders (single runs or sweeps; every
-  ``results.json`` with ``"kind": "baseline"`` below them). Seeds of one method and task are
-  pooled: mean ± standard deviation over seeds.
+  ``results.json`` with ``"kind": "baseline"`` below them, and every run in progress: the
+  checkpoints in an ``OUT.partial`` folder, as far as they got). Seeds of one method and task
+  are pooled: mean ± standard deviation over seeds.
 * ``--plan DIR ...``: ``brachiation plan --plan-model nominal --task brachiation --phase 1``
   folders (``--run-plan`` computes that plan instead, with :mod:`experiments.plan`).
 * ``--learn DIR ...``: ``brachiation learn`` folders (iLQG-LD; ``results.json`` with
@@ -158,6 +159,34 @@ def _records(folders: tuple[str, ...] | list[Path], kind: str | None = None) -> 
             if kind is None or rec.get("kind") == kind:
                 rec["_path"] = str(path.parent)
                 out.append(rec)
+        if kind in (None, "baseline"):
+            out += _in_progress(Path(d))
+    return out
+
+
+def _in_progress(folder: Path) -> list[dict]:
+    """The runs in progress below ``folder``, as records.
+
+    A ``brachiation baseline`` run's checkpoints (``OUT.partial/<label>/state.json``) through
+    :func:`agents.baselines.train.checkpoint_record`.
+
+    Raises:
+        ValueError: a malformed checkpoint state (naming it).
+    """
+    from agents.baselines.checkpoint import read_state
+    from agents.baselines.train import checkpoint_record
+
+    out = []
+    for path in sorted(folder.rglob("state.json")):
+        ckpt = path.parent
+        if ckpt.name.endswith((".writing", ".old")) or (ckpt / "results.json").exists():
+            continue  # a checkpoint being replaced, or (not written so) a finished run
+        state = read_state(ckpt)
+        if state is None:
+            continue
+        rec = checkpoint_record(state, str(ckpt))
+        rec["_path"] = str(ckpt)
+        out.append(rec)
     return out
 
 
@@ -188,7 +217,11 @@ def baseline_rows(records: list[dict]) -> list[dict[str, Any]]:
     for r in records:  # seeds of one method, task and budget form a row
         if r["agent"]["model"] != "true":
             continue
-        groups.setdefault((r["method"], r["task"], _budget(r)), []).append(r)
+        method = r["method"]
+        if r.get("in_progress"):  # a checkpoint: its steps so far stand for the budget
+            ip = r["in_progress"]
+            method = f"{method} (in progress: {ip['env_steps']:,} of {ip['budget']:,} steps)"
+        groups.setdefault((method, r["task"], _budget(r)), []).append(r)
     budgets = Counter((method, task) for method, task, _ in groups)
     rows = []
     for (method, task, timesteps), rs in sorted(groups.items()):

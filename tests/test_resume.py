@@ -368,3 +368,27 @@ def test_every_kind_of_leaf_of_a_resume_state_corrupted(tmp_path, monkeypatch):
         outcomes["trained"] += 1
     print(f"\n{len(leaves)} leaves, {len(picked)} corrupted: {outcomes}")
     assert sum(outcomes.values()) == len(picked) and outcomes["refused"] > 0
+
+
+def test_compare_shows_a_run_in_progress_from_its_checkpoint(tmp_path, monkeypatch):
+    """``brachiation compare --runs OUT.partial``: each checkpoint is a row labelled with its
+    progress, whose curve is the checkpoint's (the uninterrupted run's up to that step) and
+    whose budget is the steps so far; a checkpoint being replaced is skipped."""
+    from experiments import compare
+
+    cfg = _config("sac", tmp_path)
+    full = train(replace(cfg, checkpoint_dir=None), tmp_path / "full")
+    partial = tmp_path / "run.partial" / cfg.label
+    at = _first_sitting(replace(cfg, checkpoint_dir=str(partial)), tmp_path / "s1", monkeypatch)
+    shutil.copytree(partial, partial.with_name(partial.name + ".writing"))
+    recs = compare._records([tmp_path / "run.partial"], "baseline")
+    assert len(recs) == 1 and recs[0]["in_progress"] == {"env_steps": at, "budget": 640}
+    (row,) = compare.baseline_rows(recs)
+    assert row["method"] == f"SAC (in progress: {at:,} of 640 steps)" and row["budget"] == at
+    assert row["true_plant_steps"] == [at] and row["seeds"] == [0]
+    before = [(p.env_steps, p.J) for p in full.curve if p.env_steps <= at]
+    assert [(p["env_steps"], p["J"]) for p in row["curves"][0]] == before
+    assert row["final_distance_m"][0] == full.curve[len(before) - 1].final_distance_m
+    (partial / "state.json").write_text('{"format": "agents.baselines.checkpoint"}')
+    with pytest.raises(ValueError, match="not a training checkpoint"):
+        compare._records([tmp_path / "run.partial"], "baseline")

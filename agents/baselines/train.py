@@ -53,6 +53,8 @@ from .wrappers import _entries, wrapper_names
 __all__ = [
     "BaselineConfig",
     "BaselineResult",
+    "checkpoint_record",
+    "method_label",
     "CurvePoint",
     "load_hyperparams",
     "check_hyperparams",
@@ -471,6 +473,68 @@ class CurvePoint:
     wall_time_s: float
 
 
+def method_label(config: BaselineConfig) -> str:
+    """A run's method label: ``"SAC"``, ``"SAC (env as is)"``, ``"SAC (nominal → true)"``, ..."""
+    tags = [] if config.helpers else ["env as is"]
+    if config.config_file == TUNED:
+        tags.append("tuned")
+    elif config.config_file is not None:
+        tags.append(f"config {Path(config.config_file).name}")
+    if config.from_nominal is not None:
+        tags.append("nominal → true")
+    elif config.model == "nominal":
+        tags.append("nominal model")
+    return config.algo.upper() + (f" ({', '.join(tags)})" if tags else "")
+
+
+def checkpoint_record(state: dict[str, Any], path: str) -> dict[str, Any]:
+    """A run in progress as a ``results.json``-like record, from its checkpoint's ``state.json``.
+
+    What ``brachiation compare`` reads of a finished run, up to the checkpoint: the curve, the
+    training episodes and successes, the last evaluation as the final one, and
+    ``in_progress`` (env steps so far and the budget). The env steps so far stand for the
+    budget (``config.timesteps``), so a threshold it has not reached reads "> steps so far".
+
+    Raises:
+        ValueError: a state whose config or callback entries do not fit.
+    """
+    ident, cb = state["identity"], state["callback"]
+    try:
+        config = BaselineConfig(**ident["config"])
+        curve = [asdict(CurvePoint(**p)) for p in cb["curve"]]
+        steps = int(cb["num_timesteps"])
+    except (TypeError, KeyError) as e:
+        raise ValueError(
+            f"checkpoint {path!r}: its state does not fit a baseline run: {e}"
+        ) from None
+    if not curve:
+        raise ValueError(f"checkpoint {path!r} has no evaluation yet")
+    last = curve[-1]
+    budget = int(config.timesteps or float(ident["hyperparams"]["n_timesteps"]))
+    return {
+        "kind": "baseline",
+        "label": config.label,
+        "method": method_label(config),
+        "algo": config.algo,
+        "task": config.task_spec.label,
+        "config": {**asdict(config), "timesteps": steps},
+        "hyperparams": ident["hyperparams"],
+        "agent": {"model": config.model},
+        "timesteps": steps,
+        "true_plant_steps": steps if config.model == "true" else 0,
+        "train_episodes": int(cb["episodes"]),
+        "first_success": cb["first_success"],
+        "best_train_distance_m": cb["best_distance"],
+        "final": {k: last[k] for k in ("success_rate", "final_distance_m", "min_distance_m", "J")},
+        "curve": curve,
+        "wall_time_s": float(cb["elapsed_s"]),
+        "pretraining": None,
+        "resumed_at": list(cb.get("resumed_at", [])),
+        "diverged": None,
+        "in_progress": {"env_steps": steps, "budget": budget},
+    }
+
+
 @dataclass
 class BaselineResult:
     """Everything a run measured (``results.json``)."""
@@ -499,16 +563,7 @@ class BaselineResult:
     @property
     def method(self) -> str:
         """Method label: ``"SAC"``, ``"SAC (env as is)"``, ``"SAC (nominal → true)"``, ..."""
-        tags = [] if self.config.helpers else ["env as is"]
-        if self.config.config_file == TUNED:
-            tags.append("tuned")
-        elif self.config.config_file is not None:
-            tags.append(f"config {Path(self.config.config_file).name}")
-        if self.config.from_nominal is not None:
-            tags.append("nominal → true")
-        elif self.config.model == "nominal":
-            tags.append("nominal model")
-        return self.config.algo.upper() + (f" ({', '.join(tags)})" if tags else "")
+        return method_label(self.config)
 
     def to_dict(self) -> dict[str, Any]:
         """The ``results.json`` record."""
