@@ -82,6 +82,16 @@ def test_a_resumed_run_is_the_uninterrupted_run(algo, vec_env, tmp_path, monkeyp
     assert _outcome(resumed) == _outcome(full)
 
 
+@pytest.mark.parametrize("vec_env", ["batched", "dummy"])
+def test_a_resumed_run_without_helpers_is_the_uninterrupted_run(vec_env, tmp_path, monkeypatch):
+    """The env as is (no wrappers, no ``VecNormalize``: the learner's observations are the
+    env's own); TD3, whose action noise draws from NumPy's global generator."""
+    cfg = _config("td3", tmp_path, vec_env=vec_env, helpers=False)
+    full = train(replace(cfg, checkpoint_dir=None), tmp_path / "full")
+    _, resumed = _interrupted(cfg, tmp_path, monkeypatch)
+    assert resumed.resumed_exactly == [True] and _outcome(resumed) == _outcome(full)
+
+
 def test_without_the_resume_state_the_run_is_a_continued_one(tmp_path, monkeypatch):
     """An earlier release's checkpoint (no resume.json) still resumes, but not exactly: the
     curve after the checkpoint differs (SAC, the run of the test above)."""
