@@ -883,16 +883,21 @@ class BrachiationEnv(gym.Env):
         if not (math.isfinite(time) and time >= 0.0):
             raise ValueError(f"snapshot['time'] must be a finite number >= 0, got {time!r}")
         rng = None if snap["rng"] is None else generator_from_state(snap["rng"])
+        episode_plant, sub = self.episode_plant, self._sub_params
+        if self.plant.drift and episode >= 0:  # the episode's drifted plant, checked as at reset
+            episode_plant = self.plant.at_episode(episode, walk)
+            sub = {i: episode_plant.params.subsystem(i, self.damping) for i in (1, 2)}
+            before, self._sub_params = self._sub_params, sub
+            try:
+                self._check_stability()
+            finally:
+                self._sub_params = before
         self._np_random = rng
         self.state, self.phase, self.steps = state, phase, steps
         self.time = time
         self._diverged = snap["diverged"]
         self._walk = walk
         self.episode = episode
-        if self.plant.drift and episode >= 0:
-            self.episode_plant = self.plant.at_episode(episode, self._walk)
-            self._sub_params = {
-                i: self.episode_plant.params.subsystem(i, self.damping) for i in (1, 2)
-            }
+        self.episode_plant, self._sub_params = episode_plant, sub
         self._pending = deque(row.copy() for row in pending)
         self._pulses = pulses

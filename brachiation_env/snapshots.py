@@ -36,21 +36,18 @@ def snapshot_float(snap: dict[str, Any], key: str) -> float:
     return float(v)
 
 
-def snapshot_array(
-    snap: dict[str, Any], key: str, shape: tuple[int, ...], finite: bool = True
-) -> np.ndarray:
-    """``snap[key]`` (nested lists of numbers) as a float64 array of ``shape``."""
+def snapshot_array(snap: dict[str, Any], key: str, shape: tuple[int, ...]) -> np.ndarray:
+    """``snap[key]`` (nested lists of finite numbers) as a float64 array of ``shape``."""
     v = snap[key]
     try:
         a = np.array(v, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise ValueError(f"snapshot[{key!r}] must be numbers of shape {shape}") from None
     if a.size == 0 and math.prod(shape) == 0:
         return np.zeros(shape)
-    if a.shape != shape or (finite and not np.isfinite(a).all()):
+    if a.shape != shape or not np.isfinite(a).all():
         raise ValueError(
-            f"snapshot[{key!r}] must be {'finite ' if finite else ''}numbers of shape {shape}, "
-            f"got shape {a.shape}"
+            f"snapshot[{key!r}] must be finite numbers of shape {shape}, got shape {a.shape}"
         )
     return a
 

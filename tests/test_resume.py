@@ -290,6 +290,8 @@ def test_a_snapshot_that_does_not_fit_is_refused_and_changes_nothing():
         ({**good, "steps": -1}, "steps"),
         ({**good, "pending": [[0.0, 0.0]]}, "pending"),
         ({**good, "walk": {"link2.mass": 0.0}}, "walk"),
+        ({**good, "walk": {"link1.damping": -1e3}}, "out of its range"),  # as at a reset
+        ({**good, "walk": {"link1.damping": 1e5}}, "unstable"),
         ({**good, "rng": {"bit_generator": "Evil"}}, "bit_generator"),
         ({**good, "rng": {**good["rng"], "state": "x"}}, "PCG64"),
     ]:
