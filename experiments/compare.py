@@ -179,8 +179,8 @@ def _in_progress(folder: Path) -> list[dict]:
     out = []
     for path in sorted(folder.rglob("state.json")):
         ckpt = path.parent
-        if ckpt.name.endswith((".writing", ".old")) or (ckpt / "results.json").exists():
-            continue  # a checkpoint being replaced, or (not written so) a finished run
+        if ckpt.name.endswith((".writing", ".old")) or not (ckpt / "model.zip").is_file():
+            continue  # a checkpoint being replaced, or not a checkpoint's folder
         state = read_state(ckpt)
         if state is None:
             continue
