@@ -503,7 +503,7 @@ def checkpoint_record(state: dict[str, Any], path: str) -> dict[str, Any]:
         config = BaselineConfig(**ident["config"])
         curve = [asdict(CurvePoint(**p)) for p in cb["curve"]]
         steps = int(cb["num_timesteps"])
-    except (TypeError, KeyError) as e:
+    except (TypeError, KeyError, ValueError) as e:
         raise ValueError(
             f"checkpoint {path!r}: its state does not fit a baseline run: {e}"
         ) from None
