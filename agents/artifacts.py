@@ -93,6 +93,8 @@ def read_json_file(
         data = json.loads(p.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ArtifactError(f"{what} {str(p)!r} is not valid JSON: {e}") from None
+    except RecursionError:
+        raise ArtifactError(f"{what} {str(p)!r} is nested too deeply to be read") from None
     if not isinstance(data, kind):
         raise ArtifactError(
             f"{what} {str(p)!r} must hold a JSON {kind.__name__}, got {type(data).__name__}"

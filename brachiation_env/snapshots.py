@@ -14,7 +14,9 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["check_keys", "generator_from_state", "snapshot_array", "snapshot_float"]
+__all__ = [
+    "check_keys", "generator_from_state", "is_finite_number", "snapshot_array", "snapshot_float",
+]  # fmt: skip
 
 #: numpy bit generators a snapshot may name.
 BIT_GENERATORS = ("PCG64", "PCG64DXSM", "MT19937", "Philox", "SFC64")
@@ -29,11 +31,21 @@ def check_keys(snap: Any, keys: Iterable[str], what: str) -> None:
 
 
 def snapshot_float(snap: dict[str, Any], key: str) -> float:
-    """``snap[key]`` as a float (an int or float, ±inf allowed; not a bool, not NaN)."""
+    """``snap[key]`` as a float: a finite int or float (not a bool)."""
     v = snap[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v):
-        raise ValueError(f"snapshot[{key!r}] must be a number, got {v!r}")
+    if not is_finite_number(v):
+        raise ValueError(f"snapshot[{key!r}] must be a finite number, got {v!r}")
     return float(v)
+
+
+def is_finite_number(v: Any) -> bool:
+    """A finite int or float (not a bool; an int beyond float's range is not)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:
+        return False
 
 
 def snapshot_array(snap: dict[str, Any], key: str, shape: tuple[int, ...]) -> np.ndarray:

@@ -92,6 +92,58 @@ def test_a_resumed_run_without_helpers_is_the_uninterrupted_run(vec_env, tmp_pat
     assert resumed.resumed_exactly == [True] and _outcome(resumed) == _outcome(full)
 
 
+@pytest.mark.parametrize(
+    "algo, overrides, vec_env",
+    [
+        # SB3 vectorizes the OU noise over the envs in learn(), after the first apply
+        ("td3", {"noise_type": "ornstein-uhlenbeck", "n_envs": 2, "train_freq": [1, "step"]},
+         "batched"),
+        ("td3", {"n_envs": 2, "train_freq": [1, "step"], "gradient_steps": -1}, "batched"),
+        ("sac", {"n_envs": 2, "gradient_steps": -1, "sde_sample_freq": 3,
+                 "learning_rate": "lin_0.001"}, "dummy"),
+    ],
+)  # fmt: skip
+def test_several_envs_noise_and_schedules_resume_exactly(
+    algo, overrides, vec_env, tmp_path, monkeypatch
+):
+    """Configurations found by an independent review of the module: several training envs
+    (vectorized action noise, per-env gSDE matrices), Ornstein-Uhlenbeck noise, all gradient
+    steps per rollout, gSDE resampled within a rollout, a linear learning-rate schedule.
+    SB3's own ``evaluations.npz`` is the uninterrupted run's too."""
+    cfg = replace(
+        _config(algo, tmp_path, vec_env=vec_env), overrides={**SETTINGS[algo], **overrides}
+    )
+    full = train(replace(cfg, checkpoint_dir=None), tmp_path / "full")
+    _, resumed = _interrupted(cfg, tmp_path, monkeypatch)
+    assert resumed.resumed_exactly == [True] and _outcome(resumed) == _outcome(full)
+    a, b = (
+        np.load(tmp_path / "full" / "evaluations.npz"),
+        np.load(tmp_path / "sitting2" / "evaluations.npz"),
+    )
+    assert a["timesteps"].tolist() == b["timesteps"].tolist() and len(a["timesteps"]) >= 4
+    assert np.array_equal(a["results"], b["results"])
+
+
+def test_a_run_resumed_twice_is_the_uninterrupted_run(tmp_path, monkeypatch):
+    cfg = replace(_config("sac", tmp_path), checkpoint_freq=192)
+    full = train(replace(cfg, checkpoint_dir=None), tmp_path / "full")
+    a = _first_sitting(cfg, tmp_path / "s1", monkeypatch)
+    b = _first_sitting(cfg, tmp_path / "s2", monkeypatch)
+    resumed = train(cfg, tmp_path / "s3")
+    assert resumed.resumed_at == [a, b] and a < b and resumed.resumed_exactly == [True, True]
+    assert _outcome(resumed) == _outcome(full)
+
+
+def test_another_vec_env_resumes_as_a_continued_run(tmp_path, monkeypatch):
+    """``--vec-env`` is not part of a run's identity (the same numbers), so a run may resume on
+    another VecEnv: the resume state, taken of the other one, is left aside with a warning."""
+    cfg = _config("sac", tmp_path, vec_env="dummy")
+    _first_sitting(cfg, tmp_path / "s1", monkeypatch)
+    with pytest.warns(UserWarning, match="other training envs"):
+        resumed = train(replace(cfg, vec_env="batched"), tmp_path / "s2")
+    assert resumed.resumed_exactly == [False] and resumed.timesteps == 640
+
+
 def test_without_the_resume_state_the_run_is_a_continued_one(tmp_path, monkeypatch):
     """An earlier release's checkpoint (no resume.json) still resumes, but not exactly: the
     curve after the checkpoint differs (SAC, the run of the test above)."""
@@ -125,7 +177,8 @@ def test_a_resume_state_that_does_not_fit_is_refused(tmp_path, monkeypatch):
     path = tmp_path / "ckpt" / "resume.json"
     good = json.loads(path.read_text())
     for broken, match in [
-        ({**good, "train_env": {**good["train_env"], "kind": "dummy"}}, "normalize VecEnv"),
+        ({**good, "train_env": {**good["train_env"], "returns": [0.0, 0.0]}}, "'returns'"),
+        (_changed(good, ["eval_env", "kind"], "batched"), "a normalize VecEnv's state"),
         ({**good, "num_timesteps": good["num_timesteps"] + 1}, "at step"),
         ({**good, "rng": {**good["rng"], "torch": None}}, "torch's RNG state"),
         ({**good, "last_obs": {**good["last_obs"], "shape": [3]}}, "last_obs"),
@@ -134,6 +187,19 @@ def test_a_resume_state_that_does_not_fit_is_refused(tmp_path, monkeypatch):
         ({**good, "ep_info_buffer": [{"r": "x"}]}, "episode buffers"),
         ({**good, "last_obs": {**good["last_obs"], "data": [None] * 13}}, "last_obs"),
         (_nan_obs(good), "last_obs: data must be finite"),
+        # found by an independent review: values that passed the checks, then failed mid-run
+        (_changed(good, ["rng", "python", 1, 0], 2**64), "fit the run"),
+        (_changed(good, ["rng", "numpy", "gauss"], 10**400), "fit the run"),
+        (_with_monitor(good, {"needs_reset": True}), "must be reset"),
+        (_with_monitor(good, {"rewards": [{"float": "nan"}]}), "Monitor.rewards"),
+        (
+            _changed(good, ["sde", 0, 0], {"dtype": "float32", "shape": [1, 1], "data": [0.5]}),
+            "exploration_mat must be float32 of shape",
+        ),
+        (
+            _changed(good, ["train_env", "inner", "snapshot", "venv", "was_reset"], False),
+            "must be reset",
+        ),
     ]:
         path.write_text(json.dumps(broken))
         with pytest.raises(ArtifactError, match=match):
@@ -141,6 +207,25 @@ def test_a_resume_state_that_does_not_fit_is_refused(tmp_path, monkeypatch):
     path.write_text("{not json")
     with pytest.raises(ArtifactError, match="not valid JSON"):
         train(cfg, tmp_path / "again")
+    path.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(ArtifactError, match="nested too deeply"):
+        train(cfg, tmp_path / "again")
+    state = tmp_path / "ckpt" / "state.json"
+    st = json.loads(state.read_text())
+    del st["callback"]["elapsed_s"]
+    state.write_text(json.dumps(st))
+    path.write_text(json.dumps(good))
+    with pytest.raises(ArtifactError, match="state.json does not fit"):
+        train(cfg, tmp_path / "again")
+
+
+def _changed(good, where, value):
+    st = json.loads(json.dumps(good))
+    node = st
+    for k in where[:-1]:
+        node = node[k]
+    node[where[-1]] = value
+    return st
 
 
 def test_the_command_refuses_a_resume_state_that_is_not_json_before_any_work(
@@ -326,6 +411,58 @@ def test_a_vector_snapshot_out_of_range_is_refused_and_changes_nothing():
         with pytest.raises(ValueError, match=match):
             env.restore(broken)
         assert json.dumps(resume.encode(env.snapshot())) == before
+
+
+def test_a_wrapper_state_that_is_not_finite_is_refused(tmp_path, monkeypatch):
+    """A DummyVecEnv's wrapper layers (the batched env checks its own rows)."""
+    cfg = _config("sac", tmp_path, vec_env="dummy")
+    _first_sitting(cfg, tmp_path / "s1", monkeypatch)
+    path = tmp_path / "ckpt" / "resume.json"
+    st = json.loads(path.read_text())
+    layers = st["train_env"]["inner"]["envs"][0]
+    next(lay for lay in layers if lay["class"].endswith("PotentialShaping"))["state"]["phi"] = {
+        "float": "inf"
+    }
+    path.write_text(json.dumps(st))
+    with pytest.raises(ArtifactError, match="'phi'.* finite"):
+        train(cfg, tmp_path / "s2")
+
+
+@pytest.mark.parametrize(
+    "where, value",
+    [
+        (("callback", "num_timesteps"), float("inf")),
+        (("callback", "episodes"), "many"),
+        (("callback", "episodes"), None),
+        (("callback", "elapsed_s"), KeyError),
+        (("callback", "resumed_at"), 5),
+        (("callback",), KeyError),
+        (("identity", "hyperparams"), KeyError),
+        (("callback", "curve", 0, "J"), float("nan")),
+    ],
+)
+def test_compare_refuses_a_malformed_checkpoint_state_naming_it(where, value):
+    """Found by the same review: each raised another error than the ValueError promised."""
+    from agents.baselines.train import checkpoint_record, run_identity
+
+    point = {"env_steps": 0, "episodes": 0, "train_successes": 0, "success_rate": 0.0,
+             "final_distance_m": 0.3, "min_distance_m": 0.1, "J": 100.0, "wall_time_s": 1.0}  # fmt: skip
+    st = {
+        "identity": run_identity(BaselineConfig(algo="sac", timesteps=640), {"n_timesteps": 640}),
+        "callback": {"curve": [point], "episodes": 0, "successes": 0, "first_success": None,
+                     "best_distance": None, "eval_steps": 0, "elapsed_s": 1.0, "n_calls": 0,
+                     "num_timesteps": 256, "resumed_at": []},
+    }  # fmt: skip
+    assert checkpoint_record(st, "ckpt")["in_progress"] == {"env_steps": 256, "budget": 640}
+    node = st
+    for k in where[:-1]:
+        node = node[k]
+    if value is KeyError:
+        del node[where[-1]]
+    else:
+        node[where[-1]] = value
+    with pytest.raises(ValueError, match="checkpoint 'ckpt': its state does not fit"):
+        checkpoint_record(st, "ckpt")
 
 
 @pytest.mark.slow

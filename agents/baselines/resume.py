@@ -32,21 +32,26 @@ from typing import Any
 import numpy as np
 
 from agents.artifacts import ArtifactError
-from brachiation_env.snapshots import check_keys, generator_from_state, snapshot_array
+from brachiation_env.snapshots import (
+    check_keys,
+    generator_from_state,
+    is_finite_number,
+    snapshot_array,
+)
 
-__all__ = ["NotResumableError", "capture", "apply", "encode", "decode", "RESUME_FORMAT"]
+__all__ = ["NotResumableError", "capture", "apply", "fits", "encode", "decode", "RESUME_FORMAT"]
 
 RESUME_FORMAT = "agents.baselines.resume/1"
 #: Array dtypes a snapshot may name.
 _DTYPES = ("float32", "float64", "bool", "int64", "uint8", "uint32")
 #: Third-party wrappers' state, by class: the attributes a step or reset reads later, and
-#: their kinds ("bool", "int", "int?": an int or None, "numbers": a list of numbers).
+#: their kinds ("bool", "int": an int >= 0, "numbers": a list of finite numbers).
 _WRAPPER_ATTRS: dict[str, dict[str, str]] = {
     "stable_baselines3.common.monitor.Monitor": {
         "rewards": "numbers", "needs_reset": "bool", "episode_returns": "numbers",
         "episode_lengths": "numbers", "episode_times": "numbers", "total_steps": "int",
     },
-    "gymnasium.wrappers.common.TimeLimit": {"_elapsed_steps": "int?"},
+    "gymnasium.wrappers.common.TimeLimit": {"_elapsed_steps": "int"},
     "gymnasium.wrappers.common.OrderEnforcing": {"_has_reset": "bool"},
     # its checks only warn; the data-reuse check compares objects it does not keep here
     "gymnasium.wrappers.common.PassiveEnvChecker": {
@@ -148,17 +153,14 @@ def _restore_layer(env: Any, state: Any) -> None:
         env.checked_data_reuse = env.checked_data_reuse or env.checked_step
 
 
-def _is_number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
+_is_number = is_finite_number
 
 
 def _is_kind(v: Any, kind: str) -> bool:
     """Whether ``v`` is of ``kind`` (see :data:`_WRAPPER_ATTRS`)."""
     if kind == "bool":
         return isinstance(v, bool)
-    if kind in ("int", "int?"):
-        if v is None:
-            return kind == "int?"
+    if kind == "int":
         return isinstance(v, int) and not isinstance(v, bool) and v >= 0
     return isinstance(v, list) and all(_is_number(e) for e in v)
 
@@ -238,6 +240,60 @@ def _restore_vec(venv: Any, st: Any, what: str) -> None:
         venv._seeds, venv._options = list(st["seeds"]), list(st["options"])
 
 
+def _check_steppable(venv: Any, what: str) -> None:
+    """``ValueError`` unless every env can take the next step (as at any rollout's start).
+
+    A VecEnv resets an env whose episode ended, so at a rollout's start no env needs a reset:
+    a restored state that says otherwise would fail at the first step.
+    """
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from .vec_env import BatchedTaskVecEnv
+
+    if isinstance(venv, VecNormalize):
+        _check_steppable(venv.venv, what)
+    elif isinstance(venv, BatchedTaskVecEnv):
+        v = venv.venv
+        if not v._was_reset or v._autoreset.any() or any(e._diverged for e in v.envs):
+            raise ValueError(f"{what}: a row that must be reset before its next step")
+    elif isinstance(venv, DummyVecEnv):
+        for env in venv.envs:
+            for layer in _chain(env):
+                if (
+                    getattr(layer, "needs_reset", False) is True  # SB3's Monitor
+                    or getattr(layer, "_has_reset", True) is False  # OrderEnforcing
+                    or getattr(layer, "_diverged", False) is True  # the env
+                ):
+                    raise ValueError(f"{what}: an env that must be reset before its next step")
+
+
+def kinds(venv: Any) -> list[str]:
+    """The VecEnv's layers by kind (``"normalize"``, ``"batched"``, ``"dummy"``, or the class)."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from .vec_env import BatchedTaskVecEnv
+
+    if isinstance(venv, VecNormalize):
+        return ["normalize", *kinds(venv.venv)]
+    if isinstance(venv, BatchedTaskVecEnv):
+        return ["batched"]
+    return ["dummy"] if isinstance(venv, DummyVecEnv) else [_qualname(venv)]
+
+
+def fits(model: Any, state: dict[str, Any]) -> bool:
+    """Whether ``state`` was taken of training envs of the model's kind.
+
+    The VecEnv is not part of a run's identity (``--vec-env`` gives the same numbers), so a
+    run may resume on another one; its checkpoint's resume state then does not apply, and
+    the run resumes as a continued one.
+    """
+    got, node = [], state.get("train_env") if isinstance(state, dict) else None
+    while isinstance(node, dict) and isinstance(node.get("kind"), str):
+        got.append(node["kind"])
+        node = node.get("inner")
+    return got == kinds(model.get_env())
+
+
 # --- the learner -------------------------------------------------------------------------
 
 
@@ -271,6 +327,12 @@ def _restore_noise(noise: Any, st: Any) -> None:
     from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise, VectorizedActionNoise
 
     if type(noise) is OrnsteinUhlenbeckActionNoise:
+        if isinstance(st, list):  # before learn(): SB3 vectorizes it over the envs there
+            for s in st:  # (so only checked here; set at the first rollout start)
+                prev = _from_array(s, "the action noise's state")
+                if prev is None or prev.shape != noise.noise_prev.shape:
+                    raise ValueError("the action noise's state does not fit")
+            return
         prev = _from_array(st, "the action noise's state")
         if prev is None or prev.shape != noise.noise_prev.shape:
             raise ValueError("the action noise's state does not fit")
@@ -340,7 +402,10 @@ def apply(model: Any, eval_env: Any, state: dict[str, Any]) -> None:
     """
     try:
         _apply(model, eval_env, decode(state))
-    except (ValueError, TypeError, KeyError, IndexError, AttributeError, RuntimeError) as e:
+    except (
+        ValueError, TypeError, KeyError, IndexError, AttributeError, RuntimeError, OverflowError,
+        RecursionError,
+    ) as e:  # fmt: skip
         msg = " ".join(str(e).split())[:300]
         raise ArtifactError(f"the checkpoint's resume state does not fit the run: {msg}") from None
 
@@ -411,8 +476,20 @@ def _apply(model: Any, eval_env: Any, st: dict[str, Any]) -> None:
     if not isinstance(st["sde"], list) or len(st["sde"]) != len(dists):
         raise ValueError(f"gSDE: {len(dists)} distributions' matrices")
     mats = [[_from_array(m, "a gSDE matrix") for m in pair] for pair in st["sde"]]
+    n_envs = model.get_env().num_envs
+    for dist, pair in zip(dists, mats, strict=True):
+        for name, m in zip(("exploration_mat", "exploration_matrices"), pair, strict=True):
+            old = getattr(dist, name, None)
+            if m is None or old is None:
+                continue
+            # the matrices are drawn per env at each rollout (SB3 draws one batch at its start)
+            want = tuple(old.shape) if name == "exploration_mat" else (n_envs, *old.shape[1:])
+            if m.dtype.name != "float32" or m.shape != want:
+                raise ValueError(f"gSDE's {name} must be float32 of shape {want}, got {m.shape}")
     _restore_vec(model.get_env(), st["train_env"], "the training envs")
     _restore_vec(eval_env, st["eval_env"], "the evaluation env")
+    _check_steppable(model.get_env(), "the training envs")
+    _check_steppable(eval_env, "the evaluation env")
     _restore_noise(getattr(model, "action_noise", None), st["action_noise"])
     model._last_obs = last["last_obs"]
     if last["last_original_obs"] is not None:

@@ -21,6 +21,7 @@ import json
 import math
 import platform
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from importlib import metadata, resources
@@ -29,7 +30,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from agents.artifacts import probe, shown
+from agents.artifacts import ArtifactError, probe, shown
 from brachiation_env.constants import MODEL_NAMES
 
 from .evaluate import (
@@ -496,21 +497,59 @@ def checkpoint_record(state: dict[str, Any], path: str) -> dict[str, Any]:
     budget (``config.timesteps``), so a threshold it has not reached reads "> steps so far".
 
     Raises:
-        ValueError: a state whose config or callback entries do not fit.
+        ValueError: a state whose config or callback entries do not fit (naming ``path``).
     """
-    ident, cb = state["identity"], state["callback"]
     try:
-        config = BaselineConfig(**ident["config"])
-        curve = [asdict(CurvePoint(**p)) for p in cb["curve"]]
-        steps = int(cb["num_timesteps"])
-    except (TypeError, KeyError, ValueError) as e:
+        return _checkpoint_record(state)
+    except (TypeError, KeyError, ValueError, OverflowError, AttributeError, IndexError) as e:
+        msg = " ".join(str(e).split())[:300]
         raise ValueError(
-            f"checkpoint {path!r}: its state does not fit a baseline run: {e}"
+            f"checkpoint {path!r}: its state does not fit a baseline run: {msg}"
         ) from None
-    if not curve:
-        raise ValueError(f"checkpoint {path!r} has no evaluation yet")
+
+
+def _checked_count(v: Any, what: str) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+        raise ValueError(f"{what} must be an int >= 0, got {v!r}")
+    return v
+
+
+def _checked_curve(points: Any) -> list[dict[str, Any]]:
+    """A state's curve points, each with :class:`CurvePoint`'s fields of the right kinds."""
+    from brachiation_env.snapshots import is_finite_number
+
+    if not isinstance(points, list) or not points:
+        raise ValueError("the curve must list at least one evaluation")
+    out = []
+    for p in points:
+        point = asdict(CurvePoint(**p))
+        for k in ("env_steps", "episodes", "train_successes"):
+            _checked_count(point[k], f"a curve point's {k}")
+        for k in ("success_rate", "final_distance_m", "min_distance_m", "J", "wall_time_s"):
+            if not is_finite_number(point[k]):
+                raise ValueError(f"a curve point's {k} must be a finite number, got {point[k]!r}")
+        out.append(point)
+    return out
+
+
+def _checkpoint_record(state: dict[str, Any]) -> dict[str, Any]:
+    from brachiation_env.snapshots import is_finite_number
+
+    ident, cb = state["identity"], state["callback"]
+    config = BaselineConfig(**ident["config"])
+    curve = _checked_curve(cb["curve"])
+    steps = _checked_count(cb["num_timesteps"], "num_timesteps")
+    episodes = _checked_count(cb["episodes"], "episodes")
+    resumed = [_checked_count(v, "resumed_at") for v in cb.get("resumed_at", [])]
+    elapsed, best = cb["elapsed_s"], cb["best_distance"]
+    if not is_finite_number(elapsed) or not (best is None or is_finite_number(best)):
+        raise ValueError("elapsed_s and best_distance must be finite numbers")
+    first = cb["first_success"]
+    if first is not None:
+        _checked_count(first["env_steps"], "first_success's env_steps")
+        _checked_count(first["episodes"], "first_success's episodes")
+    budget = config.timesteps or int(float(ident["hyperparams"]["n_timesteps"]))
     last = curve[-1]
-    budget = int(config.timesteps or float(ident["hyperparams"]["n_timesteps"]))
     return {
         "kind": "baseline",
         "label": config.label,
@@ -522,16 +561,16 @@ def checkpoint_record(state: dict[str, Any], path: str) -> dict[str, Any]:
         "agent": {"model": config.model},
         "timesteps": steps,
         "true_plant_steps": steps if config.model == "true" else 0,
-        "train_episodes": int(cb["episodes"]),
-        "first_success": cb["first_success"],
-        "best_train_distance_m": cb["best_distance"],
+        "train_episodes": episodes,
+        "first_success": first,
+        "best_train_distance_m": best,
         "final": {k: last[k] for k in ("success_rate", "final_distance_m", "min_distance_m", "J")},
         "curve": curve,
-        "wall_time_s": float(cb["elapsed_s"]),
+        "wall_time_s": float(elapsed),
         "pretraining": None,
-        "resumed_at": list(cb.get("resumed_at", [])),
+        "resumed_at": resumed,
         "diverged": None,
-        "in_progress": {"env_steps": steps, "budget": budget},
+        "in_progress": {"env_steps": steps, "budget": int(budget)},
     }
 
 
@@ -643,6 +682,15 @@ def _curve_callback(eval_env: Any, eval_freq: int, n_eval: int, curve_file: Path
                 "num_timesteps": int(self.model.num_timesteps),
                 "resumed_at": list(self.resumed_at),
                 "resumed_exactly": list(self.resumed_exactly),
+                # SB3's own record of the evaluations (evaluations.npz is rewritten from it)
+                "evaluations": {
+                    "timesteps": [int(t) for t in self.evaluations_timesteps],
+                    "results": [[float(r) for r in rs] for rs in self.evaluations_results],
+                    "ep_lengths": [[int(n) for n in ns] for ns in self.evaluations_length],
+                    "successes": [[bool(b) for b in bs] for bs in self.evaluations_successes],
+                    "best_mean_reward": _finite_or_none(self.best_mean_reward),
+                    "last_mean_reward": _finite_or_none(self.last_mean_reward),
+                },
             }
 
         def restore(self, st: dict[str, Any], exact: bool) -> None:
@@ -658,6 +706,8 @@ def _curve_callback(eval_env: Any, eval_freq: int, n_eval: int, curve_file: Path
             self.resumed_at = [*st.get("resumed_at", []), int(self.model.num_timesteps)]
             earlier = st.get("resumed_exactly", [False] * (len(self.resumed_at) - 1))
             self.resumed_exactly = [*map(bool, earlier), exact]
+            if st.get("evaluations") is not None:  # absent in earlier releases' checkpoints
+                _restore_evaluations(self, st["evaluations"])
 
         def add_point(self, ev: Evaluation) -> None:
             self.eval_steps += ev.env_steps
@@ -709,6 +759,21 @@ def _curve_callback(eval_env: Any, eval_freq: int, n_eval: int, curve_file: Path
             return keep
 
     return CurveCallback()
+
+
+def _restore_evaluations(cb: Any, ev: dict[str, Any]) -> None:
+    """Give an ``EvalCallback`` the evaluations a checkpoint kept (``evaluations.npz``'s)."""
+    cb.evaluations_timesteps = [int(t) for t in ev["timesteps"]]
+    cb.evaluations_results = [[float(r) for r in rs] for rs in ev["results"]]
+    cb.evaluations_length = [[int(n) for n in ns] for ns in ev["ep_lengths"]]
+    cb.evaluations_successes = [[bool(b) for b in bs] for bs in ev["successes"]]
+    for name in ("best_mean_reward", "last_mean_reward"):
+        v = ev[name]
+        setattr(cb, name, -math.inf if v is None else float(v))
+
+
+def _finite_or_none(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
 
 
 def _checkpoint_callback(
@@ -929,7 +994,7 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
         if resume is None:
             cb.add_point(_evaluate_now(model, venv, eval_env, config.n_eval_episodes))  # step 0
         else:
-            cb.restore(resume["callback"], exact is not None)
+            _restore_curve(cb, resume["callback"], exact is not None, ckpt)
         bar = [_progress_callback(timesteps, int(model.num_timesteps))] if config.progress else []
         # the resume state first: it must be back before any other callback sees the rollout
         first = [] if exact is None else [_exact_resume_callback(exact, eval_env)]
@@ -972,6 +1037,17 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
     )
 
 
+def _restore_curve(cb: Any, state: dict[str, Any], exact: bool, ckpt: Path | None) -> None:
+    """The curve callback continued from a checkpoint's state (``ArtifactError`` if unfit)."""
+    try:
+        cb.restore(state, exact)
+    except (KeyError, TypeError, ValueError, OverflowError, AttributeError) as e:
+        msg = " ".join(repr(e).split())[:300]
+        raise ArtifactError(
+            f"checkpoint {str(ckpt)!r}: its state.json does not fit the run: {msg}"
+        ) from None
+
+
 def _load_checkpoint(ckpt: Path, model: Any, eval_env: Any) -> dict[str, Any] | None:
     """Restore ``model`` from the checkpoint ``ckpt``; its resume state, if it has one.
 
@@ -984,10 +1060,17 @@ def _load_checkpoint(ckpt: Path, model: Any, eval_env: Any) -> dict[str, Any] | 
         ArtifactError: a checkpoint or resume state that does not fit the run.
     """
     from .checkpoint import load_checkpoint, read_resume
-    from .resume import apply
+    from .resume import apply, fits
 
     load_checkpoint(ckpt, model)
     exact = read_resume(ckpt)
+    if exact is not None and not fits(model, exact):
+        warnings.warn(
+            f"checkpoint {str(ckpt)!r} was written with other training envs (--vec-env); "
+            "the run resumes from it as a continued run, not exactly",
+            stacklevel=2,
+        )
+        return None
     if exact is not None:
         apply(model, eval_env, exact)
     return exact
