@@ -98,7 +98,8 @@ def test_a_resumed_run_without_helpers_is_the_uninterrupted_run(vec_env, tmp_pat
         # SB3 vectorizes the OU noise over the envs in learn(), after the first apply
         ("td3", {"noise_type": "ornstein-uhlenbeck", "n_envs": 2, "train_freq": [1, "step"]},
          "batched"),
-        ("td3", {"n_envs": 2, "train_freq": [1, "step"], "gradient_steps": -1}, "batched"),
+        pytest.param("td3", {"n_envs": 2, "train_freq": [1, "step"], "gradient_steps": -1},
+                     "batched", marks=pytest.mark.slow),
         ("sac", {"n_envs": 2, "gradient_steps": -1, "sde_sample_freq": 3,
                  "learning_rate": "lin_0.001"}, "dummy"),
     ],
@@ -158,7 +159,7 @@ def test_without_the_resume_state_the_run_is_a_continued_one(tmp_path, monkeypat
     assert _curve(resumed) != _curve(full)
 
 
-@pytest.mark.parametrize("vec_env", ["batched", "dummy"])
+@pytest.mark.parametrize("vec_env", ["batched", pytest.param("dummy", marks=pytest.mark.slow)])
 def test_a_noisy_drifting_plant_repeats_and_resumes_exactly(vec_env, tmp_path, monkeypatch):
     """Sensor and command noise, a delay line, torque pulses and a random-walk drift: two
     uninterrupted runs are equal (the evaluation env is seeded from the run's seed), and the
