@@ -340,6 +340,7 @@ def run(config: BaselineRun, out: Path) -> list[dict[str, Any]]:
     out = Path(out)
     if config.partial is not None and config.fresh:
         shutil.rmtree(config.partial, ignore_errors=True)
+    _announce_resumes(config)
     single = len(config.runs) == 1
     if single:
         outcomes = [run_jobs(run_job, config.runs, workers=1)[0]]
@@ -382,6 +383,24 @@ def run(config: BaselineRun, out: Path) -> list[dict[str, Any]]:
         shutil.rmtree(config.partial, ignore_errors=True)  # every run finished
     print_table(results)
     return results
+
+
+def _announce_resumes(config: BaselineRun) -> None:
+    """One line per run that resumes from a checkpoint: where, and whether exactly."""
+    from agents.baselines.checkpoint import read_state
+
+    for c in config.runs:
+        folder = None if c.checkpoint_dir is None else Path(c.checkpoint_dir)
+        state = None if folder is None else read_state(folder)
+        if folder is None or state is None:
+            continue
+        steps = int(state["callback"]["num_timesteps"])
+        how = (
+            "exactly (episodes in progress and generators restored)"
+            if (folder / "resume.json").is_file()
+            else "as a continued run (the checkpoint has no resume state)"
+        )
+        print(f"{c.label}: resumes from its checkpoint at {steps:,} env steps, {how}")
 
 
 def print_table(results: list[dict[str, Any]]) -> None:

@@ -113,8 +113,13 @@ def test_the_command_resumes_from_out_partial_and_removes_it(tmp_path, monkeypat
     other = [a if a != "384" else "512" for a in argv]
     assert cli_main(other) == 2 and "holds a checkpoint of another run" in capsys.readouterr().err
     assert cli_main(argv) == 0
-    bar = capsys.readouterr().err  # the progress bar (on by default) starts at the checkpoint
+    printed = capsys.readouterr()
+    bar = printed.err  # the progress bar (on by default) starts at the checkpoint
     assert f" {seen[0]}/384 " in bar and " 0/384 " not in bar
+    assert (
+        f"brachiation1-ppo-s0: resumes from its checkpoint at {seen[0]:,} env steps, exactly"
+        in printed.out
+    )
     res = read_json(out / "results.json")
     assert res["resumed_at"] == seen and res["timesteps"] == 384 and not partial.exists()
 
