@@ -259,12 +259,13 @@ def _check_checkpoint(cfg: BaselineConfig, overrides: dict[str, Any]) -> None:
     run has built its model (:func:`agents.baselines.resume.apply`).
     """
     from agents.baselines.checkpoint import read_resume, read_state
-    from agents.baselines.train import run_identity
+    from agents.baselines.train import checkpoint_record, run_identity
 
     assert cfg.checkpoint_dir is not None
     state = read_state(Path(cfg.checkpoint_dir))
     if state is None:
         return
+    checkpoint_record(state, cfg.checkpoint_dir)  # its callback state is checked here too
     read_resume(Path(cfg.checkpoint_dir))
     hp = {**load_hyperparams(cfg.algo, cfg.task_spec, cfg.config_file), **overrides}
     if state["identity"] != run_identity(cfg, hp):

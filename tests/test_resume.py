@@ -249,6 +249,15 @@ def test_the_command_refuses_a_resume_state_that_is_not_json_before_any_work(
     assert cli_main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not valid JSON" in err[0] and not out.exists()
+    # the checkpoint's state.json is checked before any work too
+    state.unlink()
+    st_path = state.with_name("state.json")
+    st = json.loads(st_path.read_text())
+    st["callback"]["num_timesteps"] = "many"
+    st_path.write_text(json.dumps(st))
+    assert cli_main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "its state does not fit" in err[0] and not out.exists()
 
 
 def _nan_obs(good):
