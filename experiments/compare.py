@@ -878,7 +878,7 @@ def plot_curves(rows: list[dict[str, Any]], path: Path) -> None:
                         continue
                     b = band(curves)
                     (line,) = ax.plot(
-                        b.steps, b.median, label=f"{r['method']} ({len(curves)} seeds)"
+                        b.steps, b.median, label=f"{r['method']} ({_seeds(len(curves))})"
                     )
                     ax.fill_between(b.steps, b.q25, b.q75, color=line.get_color(), alpha=0.2)
             elif r["kind"] == "plan" and r["final_distance_m"] is not None:
