@@ -125,6 +125,38 @@ def test_several_envs_noise_and_schedules_resume_exactly(
     assert np.array_equal(a["results"], b["results"])
 
 
+def test_a_checkpoint_in_the_warm_up_resumes_exactly(tmp_path, monkeypatch):
+    """SAC's first ``learning_starts`` actions are the action space's random samples: a
+    checkpoint within them must restore the action space's generator (a mutation pass that
+    dropped it was caught only by this test)."""
+    cfg = replace(_config("sac", tmp_path), overrides={**SETTINGS["sac"], "learning_starts": 400})
+    full = train(replace(cfg, checkpoint_dir=None), tmp_path / "full")
+    at, resumed = _interrupted(cfg, tmp_path, monkeypatch)
+    assert at < 400 and resumed.resumed_exactly == [True] and _outcome(resumed) == _outcome(full)
+
+
+def test_capture_and_apply_restore_every_generator():
+    """Python's ``random`` is not drawn by SB3's learners here (a mutation that drops its
+    restore passes the run tests), so its round trip is checked directly, with the others."""
+    import random
+
+    import torch
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from agents.baselines.tasks import make_task_env, task_spec
+
+    venv = DummyVecEnv([lambda: make_task_env(task_spec("brachiation", 1))])
+    model = SAC("MlpPolicy", venv, seed=0, device="cpu", learning_starts=10)
+    model._last_obs = venv.reset()
+    state = resume.capture(model, venv)
+    draws = lambda: (random.random(), np.random.random(), torch.rand(1).item(),  # noqa: E731
+                     model.action_space.sample().tolist())  # fmt: skip
+    first = draws()
+    resume.apply(model, venv, state)
+    assert draws() == first
+
+
 def test_a_run_resumed_twice_is_the_uninterrupted_run(tmp_path, monkeypatch):
     cfg = replace(_config("sac", tmp_path), checkpoint_freq=192)
     full = train(replace(cfg, checkpoint_dir=None), tmp_path / "full")
