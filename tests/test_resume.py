@@ -61,6 +61,22 @@ def _outcome(res):
             res.best_train_distance_m)  # fmt: skip
 
 
+def _monitor_rows(run_dir):
+    """Every training episode of a run's Monitor CSVs (the earlier sittings' first), per env
+    file, without the wall-clock column ``t``: (r, l, the task's episode keys)."""
+    import csv
+
+    rows: dict[str, list[tuple]] = {}
+    root = run_dir / "monitor"
+    sittings = sorted(root.glob("until-*"), key=lambda p: int(p.name.split("-")[1]))
+    for folder in [*sittings, root]:
+        for f in sorted(folder.glob("*.monitor.csv")):
+            lines = f.read_text().splitlines()[1:]  # the first line is Monitor's JSON header
+            for rec in csv.DictReader(lines):
+                rows.setdefault(f.name, []).append(tuple(v for k, v in rec.items() if k != "t"))
+    return rows
+
+
 def _interrupted(cfg, tmp_path, monkeypatch):
     """The run, stopped at its first checkpoint and resumed: (first sitting's step, result)."""
     at = _first_sitting(cfg, tmp_path / "sitting1", monkeypatch)
@@ -80,6 +96,11 @@ def test_a_resumed_run_is_the_uninterrupted_run(algo, vec_env, tmp_path, monkeyp
     assert resumed.resumed_exactly == [True] and resumed.to_dict()["resumed_exactly"] == [True]
     assert max(p.env_steps for p in full.curve) > at  # evaluations after the checkpoint
     assert _outcome(resumed) == _outcome(full)
+    # every training episode's return and statistics, the one across the checkpoint included
+    episodes = _monitor_rows(tmp_path / "full")
+    assert (
+        _monitor_rows(tmp_path / "sitting2") == episodes and sum(map(len, episodes.values())) >= 2
+    )
 
 
 @pytest.mark.parametrize("vec_env", ["batched", "dummy"])
@@ -202,6 +223,7 @@ def test_a_noisy_drifting_plant_repeats_and_resumes_exactly(vec_env, tmp_path, m
     assert _outcome(a) == _outcome(b)
     _, resumed = _interrupted(cfg, tmp_path, monkeypatch)
     assert resumed.resumed_exactly == [True] and _outcome(resumed) == _outcome(a)
+    assert _monitor_rows(tmp_path / "sitting2") == _monitor_rows(tmp_path / "a")
 
 
 def test_a_resume_state_that_does_not_fit_is_refused(tmp_path, monkeypatch):
