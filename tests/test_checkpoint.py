@@ -64,7 +64,7 @@ def _first_sitting(cfg, run_dir, monkeypatch):
     return seen[0]
 
 
-@pytest.mark.parametrize("algo", ["ppo", "sac"])
+@pytest.mark.parametrize("algo", ["sac"])  # PPO and the others: tests/test_resume.py
 def test_an_interrupted_run_resumes_from_its_checkpoint(algo, tmp_path, monkeypatch):
     cfg = BaselineConfig(
         algo=algo, timesteps=640, eval_freq=128, overrides=TINY[algo],
@@ -164,9 +164,11 @@ def test_a_diverging_learner_is_a_result_not_a_crash(tmp_path, monkeypatch):
     assert train(replace(cfg, timesteps=128), tmp_path / "ok").to_dict()["diverged"] is None
 
 
-def test_resuming_twice_from_one_checkpoint_gives_the_same_run(tmp_path, monkeypatch):
-    """Two resumptions from copies of the same checkpoint give the same curve to the last
-    digit (that they also equal the uninterrupted run: tests/test_resume.py)."""
+def test_a_continued_run_is_reproducible(tmp_path, monkeypatch):
+    """A checkpoint without its resume state (an earlier release's) resumes as a continued
+    run, not the uninterrupted one; still, two resumptions from copies of it give the same
+    curve to the last digit (that an exact resume is the uninterrupted run:
+    tests/test_resume.py)."""
     import shutil
 
     cfg = BaselineConfig(
@@ -174,8 +176,10 @@ def test_resuming_twice_from_one_checkpoint_gives_the_same_run(tmp_path, monkeyp
         checkpoint_dir=str(tmp_path / "ckpt"), checkpoint_freq=256,
     )  # fmt: skip
     _first_sitting(cfg, tmp_path / "sitting1", monkeypatch)
+    (tmp_path / "ckpt" / "resume.json").unlink()
     shutil.copytree(tmp_path / "ckpt", tmp_path / "copy")
     a = train(cfg, tmp_path / "a")
     b = train(replace(cfg, checkpoint_dir=str(tmp_path / "copy")), tmp_path / "b")
     assert a.resumed_at == b.resumed_at and len(a.curve) == 6
+    assert a.resumed_exactly == b.resumed_exactly == [False]
     assert [(p.env_steps, p.J) for p in a.curve] == [(p.env_steps, p.J) for p in b.curve]

@@ -103,7 +103,7 @@ def test_a_resumed_run_is_the_uninterrupted_run(algo, vec_env, tmp_path, monkeyp
     )
 
 
-@pytest.mark.parametrize("vec_env", ["batched", "dummy"])
+@pytest.mark.parametrize("vec_env", ["batched", pytest.param("dummy", marks=pytest.mark.slow)])
 def test_a_resumed_run_without_helpers_is_the_uninterrupted_run(vec_env, tmp_path, monkeypatch):
     """The env as is (no wrappers, no ``VecNormalize``: the learner's observations are the
     env's own); TD3, whose action noise draws from NumPy's global generator."""
@@ -121,8 +121,8 @@ def test_a_resumed_run_without_helpers_is_the_uninterrupted_run(vec_env, tmp_pat
          "batched"),
         pytest.param("td3", {"n_envs": 2, "train_freq": [1, "step"], "gradient_steps": -1},
                      "batched", marks=pytest.mark.slow),
-        ("sac", {"n_envs": 2, "gradient_steps": -1, "sde_sample_freq": 3,
-                 "learning_rate": "lin_0.001"}, "dummy"),
+        pytest.param("sac", {"n_envs": 2, "gradient_steps": -1, "sde_sample_freq": 3,
+                             "learning_rate": "lin_0.001"}, "dummy", marks=pytest.mark.slow),
     ],
 )  # fmt: skip
 def test_several_envs_noise_and_schedules_resume_exactly(
