@@ -855,12 +855,10 @@ class BrachiationEnv(gym.Env):
         if not math.hypot(*state.tolist()) <= STATE_BOUND:
             raise ValueError(f"snapshot['state'] must have a norm <= {STATE_BOUND:g}")
         # before the first reset the delay line and the pulses are empty
-        rows = {k: len(v) if isinstance(v, list) else -1 for k, v in snap.items()}
-        n_pend = self.plant.delay_steps if rows["pending"] else 0
+        n_pend = self.plant.delay_steps if snap["pending"] else 0
         pending = snapshot_array(snap, "pending", (n_pend, 2))
-        pulses = snapshot_array(
-            snap, "pulses", (self.plant.perturbation.count * (rows["pulses"] > 0), 4)
-        )
+        n_pulses = self.plant.perturbation.count if snap["pulses"] else 0
+        pulses = snapshot_array(snap, "pulses", (n_pulses, 4))
         if not isinstance(snap["walk"], dict) or set(snap["walk"]) != set(self._walk):
             raise ValueError(f"snapshot['walk'] must have the keys {sorted(self._walk)}")
         walk = {k: snapshot_float(snap["walk"], k) for k in self._walk}
@@ -880,7 +878,7 @@ class BrachiationEnv(gym.Env):
         if not isinstance(snap["diverged"], bool):
             raise ValueError(f"snapshot['diverged'] must be a bool, got {snap['diverged']!r}")
         time = snapshot_float(snap, "time")
-        if not (math.isfinite(time) and time >= 0.0):
+        if time < 0.0:
             raise ValueError(f"snapshot['time'] must be a finite number >= 0, got {time!r}")
         rng = None if snap["rng"] is None else generator_from_state(snap["rng"])
         episode_plant, sub = self.episode_plant, self._sub_params

@@ -15,7 +15,8 @@ from typing import Any
 import numpy as np
 
 __all__ = [
-    "check_keys", "generator_from_state", "is_finite_number", "snapshot_array", "snapshot_float",
+    "check_keys", "finite_float", "generator_from_state", "is_finite_number", "snapshot_array",
+    "snapshot_float",
 ]  # fmt: skip
 
 #: numpy bit generators a snapshot may name.
@@ -32,9 +33,13 @@ def check_keys(snap: Any, keys: Iterable[str], what: str) -> None:
 
 def snapshot_float(snap: dict[str, Any], key: str) -> float:
     """``snap[key]`` as a float: a finite int or float (not a bool)."""
-    v = snap[key]
+    return finite_float(snap[key], f"snapshot[{key!r}]")
+
+
+def finite_float(v: Any, what: str) -> float:
+    """``v`` as a float if it is a finite int or float (not a bool), else ``ValueError``."""
     if not is_finite_number(v):
-        raise ValueError(f"snapshot[{key!r}] must be a finite number, got {v!r}")
+        raise ValueError(f"{what} must be a finite number, got {v!r}")
     return float(v)
 
 

@@ -153,16 +153,13 @@ def _restore_layer(env: Any, state: Any) -> None:
         env.checked_data_reuse = env.checked_data_reuse or env.checked_step
 
 
-_is_number = is_finite_number
-
-
 def _is_kind(v: Any, kind: str) -> bool:
     """Whether ``v`` is of ``kind`` (see :data:`_WRAPPER_ATTRS`)."""
     if kind == "bool":
         return isinstance(v, bool)
     if kind == "int":
         return isinstance(v, int) and not isinstance(v, bool) and v >= 0
-    return isinstance(v, list) and all(_is_number(e) for e in v)
+    return isinstance(v, list) and all(is_finite_number(e) for e in v)
 
 
 def _chain(env: Any) -> list[Any]:
@@ -174,20 +171,30 @@ def _chain(env: Any) -> list[Any]:
     return layers
 
 
-def _vec_state(venv: Any) -> dict[str, Any]:
+def _kind(venv: Any) -> str | None:
+    """``"normalize"``, ``"batched"``, ``"dummy"``: a VecEnv this module knows; else ``None``."""
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     from .vec_env import BatchedTaskVecEnv
 
-    if isinstance(venv, VecNormalize):
+    for cls, kind in ((VecNormalize, "normalize"), (BatchedTaskVecEnv, "batched"),
+                      (DummyVecEnv, "dummy")):  # fmt: skip
+        if isinstance(venv, cls):
+            return kind
+    return None
+
+
+def _vec_state(venv: Any) -> dict[str, Any]:
+    kind = _kind(venv)
+    if kind == "normalize":
         return {
             "kind": "normalize",
             "returns": venv.returns.tolist(),
             "inner": _vec_state(venv.venv),
         }
-    if isinstance(venv, BatchedTaskVecEnv):
+    if kind == "batched":
         return {"kind": "batched", "snapshot": venv.snapshot()}
-    if isinstance(venv, DummyVecEnv):
+    if kind == "dummy":
         envs = [
             [{"class": _qualname(layer), "state": _layer_state(layer)} for layer in _chain(e)]
             for e in venv.envs
@@ -198,16 +205,8 @@ def _vec_state(venv: Any) -> dict[str, Any]:
 
 
 def _restore_vec(venv: Any, st: Any, what: str) -> None:
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
-
-    from .vec_env import BatchedTaskVecEnv
-
     kind = st.get("kind") if isinstance(st, dict) else None
-    expected = (
-        "normalize" if isinstance(venv, VecNormalize)
-        else "batched" if isinstance(venv, BatchedTaskVecEnv)
-        else "dummy" if isinstance(venv, DummyVecEnv) else None
-    )  # fmt: skip
+    expected = _kind(venv)
     if kind != expected:
         raise ValueError(f"{what}: a {expected} VecEnv's state, got {kind!r}")
     if kind == "normalize":
@@ -246,17 +245,14 @@ def _check_steppable(venv: Any, what: str) -> None:
     A VecEnv resets an env whose episode ended, so at a rollout's start no env needs a reset:
     a restored state that says otherwise would fail at the first step.
     """
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
-
-    from .vec_env import BatchedTaskVecEnv
-
-    if isinstance(venv, VecNormalize):
+    kind = _kind(venv)
+    if kind == "normalize":
         _check_steppable(venv.venv, what)
-    elif isinstance(venv, BatchedTaskVecEnv):
+    elif kind == "batched":
         v = venv.venv
         if not v._was_reset or v._autoreset.any() or any(e._diverged for e in v.envs):
             raise ValueError(f"{what}: a row that must be reset before its next step")
-    elif isinstance(venv, DummyVecEnv):
+    elif kind == "dummy":
         for env in venv.envs:
             for layer in _chain(env):
                 if (
@@ -267,17 +263,12 @@ def _check_steppable(venv: Any, what: str) -> None:
                     raise ValueError(f"{what}: an env that must be reset before its next step")
 
 
-def kinds(venv: Any) -> list[str]:
-    """The VecEnv's layers by kind (``"normalize"``, ``"batched"``, ``"dummy"``, or the class)."""
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
-
-    from .vec_env import BatchedTaskVecEnv
-
-    if isinstance(venv, VecNormalize):
-        return ["normalize", *kinds(venv.venv)]
-    if isinstance(venv, BatchedTaskVecEnv):
-        return ["batched"]
-    return ["dummy"] if isinstance(venv, DummyVecEnv) else [_qualname(venv)]
+def _kinds(venv: Any) -> list[str]:
+    """The VecEnv's layers by :func:`_kind` (the class where it knows none)."""
+    kind = _kind(venv)
+    if kind == "normalize":
+        return ["normalize", *_kinds(venv.venv)]
+    return [kind or _qualname(venv)]
 
 
 def fits(model: Any, state: dict[str, Any]) -> bool:
@@ -291,7 +282,7 @@ def fits(model: Any, state: dict[str, Any]) -> bool:
     while isinstance(node, dict) and isinstance(node.get("kind"), str):
         got.append(node["kind"])
         node = node.get("inner")
-    return got == kinds(model.get_env())
+    return got == _kinds(model.get_env())
 
 
 # --- the learner -------------------------------------------------------------------------
@@ -448,7 +439,7 @@ def _checked_buffers(st: dict[str, Any]) -> tuple[list[Any], list[bool]]:
     infos, successes = st["ep_info_buffer"], st["ep_success_buffer"]
     if not (
         isinstance(infos, list)
-        and all(isinstance(e, dict) and _is_number(e.get("r")) and _is_number(e.get("l"))
+        and all(isinstance(e, dict) and is_finite_number(e.get("r")) and is_finite_number(e.get("l"))
                 for e in infos)
         and isinstance(successes, list)
         and all(isinstance(v, bool) for v in successes)

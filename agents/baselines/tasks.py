@@ -30,7 +30,7 @@ from typing import Any, Literal, get_args
 import gymnasium as gym
 
 import brachiation_env.constants as C
-from brachiation_env.snapshots import check_keys, snapshot_float
+from brachiation_env.snapshots import check_keys, finite_float, snapshot_float
 
 __all__ = [
     "TaskName",
@@ -216,7 +216,7 @@ class TaskEpisode(gym.Wrapper):
         grasps = snap["grasps"]
         if not isinstance(grasps, list):
             raise ValueError(f"snapshot['grasps'] must be a list of numbers, got {grasps!r}")
-        new = [snapshot_float({"grasps": g}, "grasps") for g in grasps]
+        new = [finite_float(g, "snapshot['grasps']") for g in grasps]
         lo, last = snapshot_float(snap, "min"), snapshot_float(snap, "last")
         self._grasps, self._min, self._last = new, lo, last
 

@@ -1013,9 +1013,9 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
         else:  # the last evaluation stands; no agent to save
             final = _last_evaluation(cb.curve[-1], config.n_eval_episodes)
             diverged["last_evaluation_at_step"] = int(cb.curve[-1].env_steps)
+    finally:  # also when training is interrupted: the Monitor CSVs and SB3's log get closed
         venv.close()
         eval_env.close()
-    finally:
         logger.close()  # SB3 leaves progress.csv open otherwise
     return BaselineResult(
         config=config,

@@ -22,7 +22,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
-from brachiation_env.snapshots import check_keys, snapshot_array
+from brachiation_env.snapshots import check_keys, finite_float, snapshot_array
 from brachiation_env.vector import BrachiationVectorEnv
 
 from .tasks import EPISODE_KEYS, TaskSpec
@@ -261,7 +261,7 @@ class BatchedTaskVecEnv(VecEnv):
             rows = snap[k]
             if not all(isinstance(r, list) for r in rows):
                 raise ValueError(f"snapshot[{k!r}] must be {n} lists of numbers")
-            lists[k] = [snapshot_array({k: r}, k, (len(r),)).tolist() for r in rows]
+            lists[k] = [[finite_float(v, f"snapshot[{k!r}]") for v in r] for r in rows]
         for s in snap["seeds"]:
             if s is not None and (isinstance(s, bool) or not isinstance(s, int)):
                 raise ValueError(f"snapshot['seeds'] must hold ints or None, got {s!r}")
