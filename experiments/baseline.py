@@ -26,9 +26,10 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from agents.baselines.config import BaselineConfig
 from agents.baselines.evaluate import ALGO_NAMES, VEC_ENVS
+from agents.baselines.hyperparams import check_hyperparams, load_hyperparams
 from agents.baselines.tasks import TASK_NAMES
-from agents.baselines.train import BaselineConfig, check_hyperparams, load_hyperparams
 from agents.jobs import BACKENDS, check_backend, run_jobs
 from brachiation_env.constants import MODEL_NAMES
 
@@ -259,7 +260,8 @@ def _check_checkpoint(cfg: BaselineConfig, overrides: dict[str, Any]) -> None:
     run has built its model (:func:`agents.baselines.resume.apply`).
     """
     from agents.baselines.checkpoint import read_resume, read_state
-    from agents.baselines.train import checkpoint_record, run_identity
+    from agents.baselines.config import run_identity
+    from agents.baselines.records import checkpoint_record
 
     assert cfg.checkpoint_dir is not None
     state = read_state(Path(cfg.checkpoint_dir))

@@ -168,13 +168,13 @@ def _in_progress(folder: Path) -> list[dict]:
     """The runs in progress below ``folder``, as records.
 
     A ``brachiation baseline`` run's checkpoints (``OUT.partial/<label>/state.json``) through
-    :func:`agents.baselines.train.checkpoint_record`.
+    :func:`agents.baselines.records.checkpoint_record`.
 
     Raises:
         ValueError: a malformed checkpoint state (naming it).
     """
     from agents.baselines.checkpoint import read_state
-    from agents.baselines.train import checkpoint_record
+    from agents.baselines.records import checkpoint_record
 
     out = []
     for path in sorted(folder.rglob("state.json")):

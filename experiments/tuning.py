@@ -188,8 +188,9 @@ def export(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     import yaml
 
     import brachiation_env  # noqa: F401  (registers the ids)
+    from agents.baselines.hyperparams import load_hyperparams
+    from agents.baselines.records import package_versions
     from agents.baselines.tasks import task_env_id, task_spec
-    from agents.baselines.train import load_hyperparams, package_versions
 
     name, phase = args.task, 1
     if args.task.startswith("brachiation-"):

@@ -21,8 +21,8 @@ pytest.importorskip("yaml")
 
 import brachiation_env
 from agents.baselines.evaluate import load_agent
+from agents.baselines.hyperparams import load_hyperparams
 from agents.baselines.tasks import GRASP_TOLERANCE_M, PAPER_BARS, make_task_env, task_spec
-from agents.baselines.train import load_hyperparams
 from agents.baselines.wrappers import PotentialShaping
 from agents.jobs import ray_available, run_jobs
 from experiments import baseline
@@ -215,13 +215,9 @@ def test_the_tuned_configs_are_read_by_name_and_tag_the_method(tmp_path):
     """``config_file="tuned"`` reads the shipped ``configs/tuned/<algo>.yml`` (Optuna's pick,
     docs/baselines.md "Tuning"); any other file tags the method with its name, so compare
     never pools runs of different hyperparameters."""
-    from agents.baselines.train import (
-        TUNED,
-        BaselineConfig,
-        BaselineResult,
-        check_hyperparams,
-        config_path,
-    )
+    from agents.baselines.config import BaselineConfig
+    from agents.baselines.hyperparams import TUNED, check_hyperparams, config_path
+    from agents.baselines.records import BaselineResult
 
     tuned = config_path("ppo", tuned=True)
     assert tuned.parent.name == "tuned" and tuned.is_file()

@@ -231,6 +231,7 @@ def test_a_resume_state_that_does_not_fit_is_refused(tmp_path, monkeypatch):
     _first_sitting(cfg, tmp_path / "sitting1", monkeypatch)
     path = tmp_path / "ckpt" / "resume.json"
     good = json.loads(path.read_text())
+    opened = _record_closes(monkeypatch)
     for broken, match in [
         ({**good, "train_env": {**good["train_env"], "returns": [0.0, 0.0]}}, "'returns'"),
         (_changed(good, ["eval_env", "kind"], "batched"), "a normalize VecEnv's state"),
@@ -259,6 +260,9 @@ def test_a_resume_state_that_does_not_fit_is_refused(tmp_path, monkeypatch):
         path.write_text(json.dumps(broken))
         with pytest.raises(ArtifactError, match=match):
             train(cfg, tmp_path / "again")
+        # the refused run closed its training and evaluation envs (the Monitor CSVs)
+        assert len(opened) == 2 and all(opened), (match, opened)
+        opened.clear()
     path.write_text("{not json")
     with pytest.raises(ArtifactError, match="not valid JSON"):
         train(cfg, tmp_path / "again")
@@ -272,6 +276,29 @@ def test_a_resume_state_that_does_not_fit_is_refused(tmp_path, monkeypatch):
     path.write_text(json.dumps(good))
     with pytest.raises(ArtifactError, match="state.json does not fit"):
         train(cfg, tmp_path / "again")
+
+
+def _record_closes(monkeypatch):
+    """Every VecEnv ``train`` makes from now on, as a list (one per env) of its ``close`` calls."""
+    import agents.baselines.train as train_mod
+
+    opened: list[list[bool]] = []
+    make = train_mod.make_vec_env
+
+    def recording(*args, **kwargs):
+        env, closes = make(*args, **kwargs), []
+        close = env.close
+
+        def counted():
+            closes.append(True)
+            close()
+
+        env.close = counted
+        opened.append(closes)
+        return env
+
+    monkeypatch.setattr(train_mod, "make_vec_env", recording)
+    return opened
 
 
 def _changed(good, where, value):
@@ -350,9 +377,9 @@ def test_an_unknown_wrapper_leaves_the_checkpoint_without_resume_state(tmp_path)
 
     ckpt_mod.save_checkpoint = keep
     try:
-        from agents.baselines.train import _checkpoint_callback
+        from agents.baselines.callbacks import checkpoint_callback
 
-        cb = _checkpoint_callback(tmp_path / "c", 1, {}, _NoCurve(), tmp_path / "run", venv)
+        cb = checkpoint_callback(tmp_path / "c", 1, {}, _NoCurve(), tmp_path / "run", venv)
         (tmp_path / "run").mkdir()
         cb.init_callback(model)
         cb.on_training_start({}, {})
@@ -507,7 +534,8 @@ def test_a_wrapper_state_that_is_not_finite_is_refused(tmp_path, monkeypatch):
 )
 def test_compare_refuses_a_malformed_checkpoint_state_naming_it(where, value):
     """Found by the same review: each raised another error than the ValueError promised."""
-    from agents.baselines.train import checkpoint_record, run_identity
+    from agents.baselines.config import run_identity
+    from agents.baselines.records import checkpoint_record
 
     point = {"env_steps": 0, "episodes": 0, "train_successes": 0, "success_rate": 0.0,
              "final_distance_m": 0.3, "min_distance_m": 0.1, "J": 100.0, "wall_time_s": 1.0}  # fmt: skip

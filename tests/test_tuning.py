@@ -83,7 +83,7 @@ def test_the_best_ppo_trial_becomes_the_zoo_entry_the_zoo_would_train(tmp_path):
         "--trial-timesteps", "1000", "--out", str(out), "--command", "the search", cwd=tmp_path,
     )  # fmt: skip
     assert res.returncode == 0, res.stderr
-    from agents.baselines.train import algo_kwargs, check_hyperparams, load_hyperparams
+    from agents.baselines.hyperparams import algo_kwargs, check_hyperparams, load_hyperparams
 
     hp = load_hyperparams("ppo", "brachiation", out / "ppo.yml")
     assert hp["batch_size"] == 2**7 and hp["n_steps"] == 2**9
@@ -116,7 +116,7 @@ def test_td3_action_noise_is_written_as_noise_type_and_std(tmp_path):
         "--trial-timesteps", "10", "--out", str(out), cwd=tmp_path,
     )  # fmt: skip
     assert res.returncode == 0, res.stderr
-    from agents.baselines.train import check_hyperparams, load_hyperparams
+    from agents.baselines.hyperparams import check_hyperparams, load_hyperparams
 
     hp = load_hyperparams("td3", "swing-up", out / "td3.yml")
     assert hp["noise_type"] == "normal" and hp["noise_std"] == 0.25

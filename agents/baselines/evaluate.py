@@ -322,7 +322,7 @@ def load_agent(
     """
     from agents.artifacts import ArtifactError, probe, read_json_file
 
-    from .train import check_hyperparams
+    from .hyperparams import check_hyperparams
 
     path = agent_folder(path)
     if probe(path / "agent.json") != "file" or probe(path / "model.zip") != "file":
@@ -354,7 +354,7 @@ def rebuild_model(
     """The algorithm built from ``hp`` on ``venv``, its tensors read from ``path/model.zip``."""
     from agents.artifacts import ArtifactError
 
-    from .train import algo_kwargs
+    from .hyperparams import algo_kwargs
 
     n_actions = int(venv.action_space.shape[0])
     cls = algo_class(algo)
