@@ -58,11 +58,11 @@ def _positive_tuple(value: tuple[float, ...], n: int, name: str) -> tuple[float,
 
 @dataclass(frozen=True)
 class CostWeights:
-    """Weights of the composite cost (SPEC §7, [UNVERIFIED] there; position weight raised).
+    """Weights of the composite cost (SPEC §7: no source gives them; the position weight raised).
 
-    SPEC §7 suggests QT = diag(1e4, 1e4, 10, 10). With it the exact-model multi-phase plan
+    The first guess, QT = diag(1e4, 1e4, 10, 10), left the exact-model multi-phase plan's
     grasps 6 / 5 / 2 mm from the bars; the paper reports 2 mm. The shipped position weight
-    1e5 gives 0.8 / 0.7 / 0.2 mm at a total J of 27.4 (vs 25.9), see the README.
+    1e5 gives 0.4 / 0.6 / 0.2 mm at J 25.84 (README, "Results"; SPEC §7).
 
     Attributes:
         effort: diag(R1) on (u1, u2) [1/(rad² s)]; u is a position command, so a regulariser.

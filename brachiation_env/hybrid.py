@@ -37,7 +37,7 @@ __all__ = [
 
 Array = NDArray[np.float64]
 
-#: Bar intervals of the paper's task (SEED §4): swing-up to 0.40 m, then 0.42 m and 0.46 m.
+#: Bar intervals of the paper's task (paper §4): swing-up to 0.40 m, then 0.42 m and 0.46 m.
 DEFAULT_BARS = (0.40, 0.42, 0.46)
 #: ε_T, the grasp tolerance on the gripper-to-bar distance [m]: the paper's target threshold
 #: (Sect. 4.1, 0.040 m), used as the grasp condition in footnote 6 (Sect. 4.2); SPEC §5.2, §6.

@@ -128,7 +128,7 @@ def test_paper_bars_are_the_env_defaults():
 
 def test_grasp_tolerance_is_the_envs():
     """``agents.baselines`` may not import ``brachiation_env.hybrid``: its ε_T copy is pinned here
-    to the env's grasp tolerance (0.04 m, SEED §4.1) and the env's default ``grasp_tolerance``."""
+    to the env's grasp tolerance (0.04 m, paper §4.1) and the env's default ``grasp_tolerance``."""
     from brachiation_env.hybrid import GRASP_TOLERANCE
 
     assert GRASP_TOLERANCE_M == GRASP_TOLERANCE == 0.04
@@ -455,7 +455,7 @@ def test_efficiency_ratio_uses_the_best_rl_row():
     """Best RL row = fewest steps to its first training success, median over seeds with a seed
     that never succeeded counted as +∞: PPO (1,000, 3,000, never) → 3,000; SAC (500, never,
     never) → never, although its one success came first. 3,000 ÷ iLQG-LD's 100 steps = 30."""
-    from experiments.compare import censored_median, efficiency
+    from experiments.compare_rows import censored_median, efficiency
 
     def rl(method, firsts):
         return {"method": method, "task": "b1", "kind": "rl", "first_success_steps": firsts,
@@ -485,7 +485,7 @@ def test_learn_row_counts_only_episodes_aimed_at_the_bar():
     the method's success (measured: the first pre-training rollout of `brachiation learn
     --task brachiation-1 --seed 0` ended 11.9 mm from the bar); the first iLQG-LD episode within
     ε_T is, and the steps before it (pre-training included) are what it cost."""
-    from experiments.compare import learn_row
+    from experiments.compare_rows import learn_row
 
     eps = [
         {"kind": "pre-training", "phase": 1, "env_steps": 220, "final_distance_m": {"1": 0.012}},

@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from experiments import compare
+from experiments import compare_report, compare_rows
 from experiments.curves import FLAT_FACTOR, band, censored_median, steps_to, thirds, trend
 
 
@@ -74,10 +74,10 @@ def test_rl_threshold_counts_only_grasping_evaluations():
             _point(200, 0.02),
         ],  # 1 mm without a grasp
     ]
-    eps = compare._rl_threshold(curves, 0.04)
+    eps = compare_rows._rl_threshold(curves, 0.04)
     assert eps["first"] == [100.0, 200.0] and eps["stable"] == [300.0, None]
     assert eps["first_median"] == 150.0 and eps["stable_median"] is None
-    goal = compare._rl_threshold(curves, 0.002)
+    goal = compare_rows._rl_threshold(curves, 0.002)
     assert goal["first"] == [200.0, None] and goal["stable"] == [400.0, None]
 
 
@@ -88,9 +88,9 @@ def test_learn_threshold_pretraining_counts_steps_but_not_success():
         {"kind": "ilqg-ld", "env_steps": 250, "final_distance_m": 0.001, "phase": 1},
         {"kind": "ilqg-ld", "env_steps": 250, "final_distance_m": 0.0015, "phase": 1},
     ]
-    assert compare._learn_threshold(eps, [1], 0.0015, 0.04) == (1250.0, 1250.0)
-    assert compare._learn_threshold(eps, [1], 0.0015, 0.002) == (1500.0, 1500.0)
-    assert compare._learn_threshold(eps, [1], 0.003, 0.002) == (1500.0, None)  # final misses
+    assert compare_rows._learn_threshold(eps, [1], 0.0015, 0.04) == (1250.0, 1250.0)
+    assert compare_rows._learn_threshold(eps, [1], 0.0015, 0.002) == (1500.0, 1500.0)
+    assert compare_rows._learn_threshold(eps, [1], 0.003, 0.002) == (1500.0, None)  # final misses
 
 
 def test_sample_efficiency_ratios_and_bounds():
@@ -107,7 +107,7 @@ def test_sample_efficiency_ratios_and_bounds():
         for s, f, g in ((0, 1000, 1500), (1, 1200, 1700), (2, 1100, None))
     ]  # fmt: skip
     rows = [*learn, rl("PPO", {"eps_T": 4e5, "goal": None}, {"eps_T": 6e5, "goal": None}, 10**7)]
-    eff = compare.sample_efficiency(rows)["b1"]
+    eff = compare_rows.sample_efficiency(rows)["b1"]
     assert eff["iLQG-LD"]["eps_T"]["first"] == 1100 and eff["iLQG-LD"]["goal"]["first"] == 1700
     ppo = eff["PPO"]
     assert ppo["eps_T"]["ratio_first"] == pytest.approx(4e5 / 1100)
@@ -115,13 +115,13 @@ def test_sample_efficiency_ratios_and_bounds():
         ppo["goal"]["ratio_first"] == pytest.approx(1e7 / 1700)
         and ppo["goal"]["bound_first"] == "lower"
     )
-    text = compare.efficiency_table(compare.sample_efficiency(rows))
+    text = compare_report.efficiency_table(compare_rows.sample_efficiency(rows))
     assert "> 10,000,000 (> 5,880×)" in text and "400,000 (364×)" in text
     assert np.isfinite(ppo["eps_T"]["ratio_stable"])
     # a second recipe with fewer steps becomes the reference (both at their best)
     lean = {**learn[0], "method": "iLQG-LD (lean: no pre-training)",
             "thresholds": {"eps_T": {"first": [400], "stable": [400]}, "goal": {"first": [500], "stable": [500]}}}  # fmt: skip
-    eff2 = compare.sample_efficiency([*rows, lean])["b1"]
+    eff2 = compare_rows.sample_efficiency([*rows, lean])["b1"]
     assert eff2["PPO"]["eps_T"]["ratio_first"] == pytest.approx(4e5 / 400)
     assert eff2["PPO"]["eps_T"]["reference_first"] == "iLQG-LD (lean: no pre-training)"
     assert eff2["iLQG-LD"]["goal"]["ratio_first"] == pytest.approx(1700 / 500)
@@ -140,17 +140,17 @@ def test_one_method_at_two_budgets_gets_one_row_and_label_each():
             "final": {"success_rate": 1.0, "final_distance_m": dist, "min_distance_m": dist, "J": 1.0},
         }  # fmt: skip
 
-    rows = compare.baseline_rows(
+    rows = compare_rows.baseline_rows(
         [rec(0, 300_000, 0.03), rec(1, 300_000, 0.03), rec(0, 10**7, 0.001)]
     )
     assert [(r["method"], r["seeds"]) for r in rows] == [
         ("PPO @ 300,000 steps", [0, 1]),
         ("PPO @ 10,000,000 steps", [0]),
     ]
-    eff = compare.sample_efficiency(rows)["brachiation1"]
+    eff = compare_rows.sample_efficiency(rows)["brachiation1"]
     assert eff["PPO @ 10,000,000 steps"]["goal"]["first"] == 0  # 1 mm at its first evaluation
     assert eff["PPO @ 300,000 steps"]["goal"]["first"] is None  # never within 2 mm
-    single = compare.baseline_rows([rec(0, 300_000, 0.03)])
+    single = compare_rows.baseline_rows([rec(0, 300_000, 0.03)])
     assert [r["method"] for r in single] == ["PPO"]  # one budget: the plain label
 
 
@@ -171,13 +171,13 @@ def test_a_diverged_seed_pools_with_its_budget_and_is_noted():
             "final": {"success_rate": 0.0, "final_distance_m": 0.05, "min_distance_m": 0.05, "J": 9.0},
         }  # fmt: skip
 
-    rows = compare.baseline_rows(  # seed 1 trained per episode and ended a few steps late
+    rows = compare_rows.baseline_rows(  # seed 1 trained per episode and ended a few steps late
         [rec(0, 1_000_000), rec(1, 1_000_248), rec(2, 500_064, {"at_step": 500_064})]
     )
     assert [(r["method"], r["seeds"], r["diverged_at"]) for r in rows] == [
         ("SAC", [0, 1, 2], [None, None, 500_064])
     ]
-    text = compare.markdown_table(rows, {})
+    text = compare_report.markdown_table(rows, {})
     assert "- SAC (brachiation1): seed 2 diverged at 500,064 steps" in text
 
 
@@ -220,11 +220,11 @@ def test_compare_budget_check_per_seed():
     flat = [_point(s, d, False) for s, d in ((0, 0.9), (30, 0.3), (60, 0.1), (90, 0.11))]
     short = [_point(s, d, False) for s, d in ((0, 0.9), (30, 0.3), (45, 0.2))]
     recs = [_baseline_record(0, falling), _baseline_record(1, flat), _baseline_record(2, short, 47)]
-    (row,) = compare.baseline_rows(recs)
+    (row,) = compare_rows.baseline_rows(recs)
     assert row["budget"] == 90 and row["last_third"] == ["falling", "flat", None]
     assert row["thirds_m"][0] == pytest.approx((0.3, 0.1, 0.05))  # one evaluation per third
-    table = compare.budget_table([row]).splitlines()
+    table = compare_report.budget_table([row]).splitlines()
     assert "| brachiation1 | SAC | 0 | 90 | 300.0 | 100.0 | 50.0 | falling |" in table
     assert "| brachiation1 | SAC | 1 | 90 | 300.0 | 100.0 | 110.0 | flat |" in table
     assert "| brachiation1 | SAC | 2 | 90 | 300.0 | 200.0 | — | — (diverged at 47) |" in table
-    assert compare.budget_table([]) == ""
+    assert compare_report.budget_table([]) == ""

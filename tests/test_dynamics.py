@@ -87,7 +87,7 @@ def test_maccepa_derivatives(rng):
 
 
 def test_maccepa_magnitudes():
-    """SPEC §3 [DERIVED]: K(φ=0) = κBC r_d qm2/(C−B) ≤ 0.478 N m/rad; F ∈ [0, 38] N; max |τ|."""
+    """SPEC §3 (derived there): K(φ=0) = κBC r_d qm2/(C−B) ≤ 0.478 N m/rad; F ∈ [0, 38] N; max |τ|."""
     mac = nominal_params().maccepa
     x = np.zeros(8)
     x[5] = np.pi / 2
@@ -179,7 +179,7 @@ def test_table1_true_column_exact():
 
 @pytest.mark.parametrize(
     "dm, mass, com, inertia",
-    [  # SPEC §2.1 [DERIVED] values (3-4 significant digits)
+    [  # SPEC §2.1 values (derived there) (3-4 significant digits)
         (-0.200, 1.190, 0.3455, 0.0275),
         (+0.300, 1.690, 0.3794, 0.0321),
     ],

@@ -944,7 +944,7 @@ def test_truncation_at_time_limit_adds_phi(env_id):
         float(phi["velocity"]), rel=1e-12
     )
     assert reward == pytest.approx(-sum(info["cost_terms"].values()), rel=1e-15)
-    assert reward < -1e3  # φ of a gripper ~1 m from the bar with QT = 1e4 (SPEC §7)
+    assert reward < -1e3  # φ of a gripper ~1 m from the bar, QT = diag(1e5, 1e5, 10, 10) (SPEC §7)
     assert u.time == pytest.approx(0.05)
 
 

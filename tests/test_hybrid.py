@@ -288,7 +288,7 @@ def test_bar_positions():
 
 
 def test_constants():
-    assert hybrid.GRASP_TOLERANCE == 0.04  # ε_T, SEED §4.1
+    assert hybrid.GRASP_TOLERANCE == 0.04  # ε_T, paper §4.1
     assert hybrid.DEFAULT_BARS == (0.40, 0.42, 0.46)
 
 

@@ -89,9 +89,10 @@ def test_planner_gradient_on_the_learned_model_matches_central_differences():
 class _OnInputs:
     """A residual model of ``z[:, inputs]`` as a residual of the full ``z = (x; u)``.
 
-    The mass error enters the joint accelerations only through (q, dq, qm) (SPEC §10; the same
-    choice as ``agents.brachiation.learning``), so the LWPR learns on those 6 inputs; its
-    Jacobian is scattered back into the 10 columns ``ResidualDynamics`` splits (eqs. 14-15).
+    The mass error enters the joint accelerations only through (q, dq, qm) (SPEC §10), so the
+    LWPR learns on those 6 inputs; its Jacobian is scattered back into the 10 columns
+    ``ResidualDynamics`` splits (eqs. 14-15). (The shipped recipe's joint model takes
+    (q, dq, ã) instead: :mod:`agents.brachiation.recipe`.)
     """
 
     def __init__(self, model: LWPR, inputs=(0, 1, 2, 3, 4, 5), n_z: int = 10) -> None:

@@ -615,7 +615,7 @@ def test_compare_shows_a_run_in_progress_from_its_checkpoint(tmp_path, monkeypat
     """``brachiation compare --runs OUT.partial``: each checkpoint is a row labelled with its
     progress, whose curve is the checkpoint's (the uninterrupted run's up to that step) and
     whose budget is the steps so far; a checkpoint being replaced is skipped."""
-    from experiments import compare
+    from experiments import compare, compare_rows
 
     cfg = _config("sac", tmp_path)
     full = train(replace(cfg, checkpoint_dir=None), tmp_path / "full")
@@ -624,7 +624,7 @@ def test_compare_shows_a_run_in_progress_from_its_checkpoint(tmp_path, monkeypat
     shutil.copytree(partial, partial.with_name(partial.name + ".writing"))
     recs = compare._records([tmp_path / "run.partial"], "baseline")
     assert len(recs) == 1 and recs[0]["in_progress"] == {"env_steps": at, "budget": 640}
-    (row,) = compare.baseline_rows(recs)
+    (row,) = compare_rows.baseline_rows(recs)
     assert row["method"] == f"SAC (in progress: {at:,} of 640 steps)" and row["budget"] == at
     assert row["true_plant_steps"] == [at] and row["seeds"] == [0]
     before = [(p.env_steps, p.J) for p in full.curve if p.env_steps <= at]

@@ -47,9 +47,9 @@ __all__ = [
 
 TaskName = Literal["swing-up", "brachiation", "multi"]
 TASK_NAMES: tuple[str, ...] = get_args(TaskName)
-#: The env's default ``bars`` (``BrachiationEnv`` docstring, Arguments table; SEED §4).
+#: The env's default ``bars`` (``BrachiationEnv`` docstring, Arguments table; paper §4).
 PAPER_BARS: tuple[float, ...] = (0.40, 0.42, 0.46)
-#: ε_T [m], the env's default ``grasp_tolerance`` (SEED §4.1).
+#: ε_T [m], the env's default ``grasp_tolerance`` (paper §4.1).
 GRASP_TOLERANCE_M = 0.04
 #: Scalar episode statistics :class:`TaskEpisode` puts into the last step's ``info`` (and
 #: SB3's ``Monitor`` writes to its CSV).

@@ -5,9 +5,11 @@ Puts the generic loop of :mod:`agents.learning.ilqgld` on the brachiation env:
 * **plant**: the true env (``brachiation_env.constants.ENV_ID``), only ``reset``/``step``; a phase
   runs on its own from its nominal start (``reset(options={"phase": j})``) and ends with the
   commanded grasp; its error is the env's ``grasp_distance``;
-* **model**: nominal Table-1 dynamics + an LWPR residual of the planner's RK4 step on the joint
-  accelerations (:class:`agents.learning.composite.StepResidualDynamics`, 2 outputs as the
-  paper, angle rows coupled by Δt²/2), with the fused compiled rollout;
+* **model**: nominal Table-1 dynamics + an LWPR residual of the planner's RK4 step
+  (:class:`agents.learning.composite.StepResidualDynamics`, built by
+  :func:`agents.brachiation.recipe.make_composite`): the joint and the servo accelerations
+  (rows 2, 3, 6, 7; the paper's 2 joint rows are the narrower case), angle rows coupled by
+  Δt²/2, the last commands kept in the planner's state, with the fused compiled rollout;
 * **planner**: the planning recipe of :mod:`agents.brachiation.planning` at a fixed horizon
   (temporal optimisation off by default), warm-started from the previous plan;
 * **agent**: :class:`ILQGLDAgent`, shaped like a Stable-Baselines3 model (``learn``,

@@ -382,9 +382,9 @@ class TaskSettings:
 
     Attributes:
         dt: Nominal step Δt⁰ of every phase [s] (SPEC §9).
-        swing_up_steps: Knots N_0 of the swing-up (4.0 s at Δt⁰ = 0.01 s; SPEC §9 guessed
-            3.0 s, which with RK4 physics lands in poor local minima from every pumping guess
-            tried: best 0.0038 m but typically 0.06-0.08 m; 4.0 s reaches 0.0037 m at J 15.9).
+        swing_up_steps: Knots N_0 of the swing-up (4.0 s at Δt⁰ = 0.01 s; the 3.0 s first
+            guessed lands in poor local minima with RK4 physics, SPEC §9; at 4.0 s the lone
+            swing-up grasps within 0.4 mm at J 16.01, README "Results").
         brachiation_steps: Knots N_j of each brachiation *within the multi-phase movement*
             (0.7 s: the swing carries the momentum of the previous phase).
         single_brachiation_steps: Knots of a brachiation planned *on its own*, from rest at

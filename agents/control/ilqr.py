@@ -6,18 +6,23 @@ Solves the problem of :class:`agents.control.ocp.HybridProblem`,
 
 by iterating the steps below, each a module-level function that can be tested on its own:
 
-* :func:`rollout` — nonlinear hybrid rollout (explicit Euler, Δ at the switches) with the
-  feedback law ``u = clip(ū + α l + L (x − x̄))``; several α at once as a batch.
-* :func:`linearize` — ``A = I + Δt f_x``, ``B = Δt f_u`` (eq. 12), ``Γ`` at the switches
-  (eq. 13), cost derivatives times Δt (eq. 16); one batched call per phase.
+* :func:`rollout` — nonlinear hybrid rollout (each phase's integrator: RK4 by default,
+  explicit Euler as eq. 12; Δ at the switches) with the feedback law
+  ``u = clip(ū + α l + L (x − x̄))``; several α at once as a batch.
+* :func:`linearize` — the discrete step's Jacobians ``A``, ``B`` (Euler: ``A = I + Δt f_x``,
+  ``B = Δt f_u``, eq. 12; RK4: the chain rule through its stages,
+  :mod:`agents.control.discretisation`), ``Γ`` at the switches (eq. 13), cost derivatives
+  times Δt (eq. 16); one batched call per phase.
 * :func:`backward_pass` — Riccati recursion for ``v = ½ δxᵀ S δx + δxᵀ s`` (eq. 17) with the
   switch update ``S⁻ = ΓᵀS⁺Γ + ψ_xx``, ``s⁻ = Γᵀs⁺ + ψ_x`` (from eqs. 11, 16, 17); the control
   step ``δu = l + L δx`` (eq. 18) from a box-constrained QP per knot (projected Newton,
   Tassa, Mansard & Todorov, ICRA 2014), feedback only on the free dimensions;
   Levenberg–Marquardt regularisation. A numba kernel.
-* :func:`line_search` — all candidate step sizes α in one batched rollout; the largest α
-  whose actual/expected improvement ratio exceeds ``z_min`` is accepted (Tassa's iLQG rule).
-* :func:`converged` — the stopping rules (cost change, gradient norm).
+* :func:`line_search` — the candidate step sizes α in small batched rollouts, starting near
+  the last accepted one; the largest α of a batch whose actual/expected improvement ratio
+  exceeds ``z_min`` is accepted (Tassa's iLQG rule).
+* :func:`converged` — the stopping rule (the expected decrease of the full step, the
+  projected gradient, the regulariser at its floor).
 
 :func:`solve` composes them with Tassa's regularisation schedule and returns an
 :class:`ILQRResult`. Internally controls and gains are stacked over all phases,
