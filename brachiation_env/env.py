@@ -616,13 +616,18 @@ class BrachiationEnv(gym.Env):
         return self._obs(), info
 
     def _start_episode(self, episode: int) -> None:
-        """Apply the drift schedules for ``episode`` (computed from the base plant)."""
+        """Apply the drift schedules for ``episode`` (computed from the base plant).
+
+        The random walk steps at every reset after the first, before its value is computed:
+        the first reset has the base value (docs/plant.md).
+        """
+        if self.episode >= 0:
+            for d in self.plant.drift:
+                if d.schedule == "random_walk":
+                    self._walk[d.key] += float(self.np_random.standard_normal())
         self.episode = episode
         if not self.plant.drift:
             return
-        for d in self.plant.drift:
-            if d.schedule == "random_walk":
-                self._walk[d.key] += float(self.np_random.standard_normal())
         self.episode_plant = self.plant.at_episode(episode, self._walk)
         self._sub_params = {i: self.episode_plant.params.subsystem(i, self.damping) for i in (1, 2)}
         self._check_stability()

@@ -140,8 +140,10 @@ class Drift:
 
     * ``"constant"``: ``v0``;
     * ``"linear"``: ``v0 (1 + rate e)``;
-    * ``"random_walk"``: ``v0 (1 + rate Σ_{i<e} ξ_i)``, ξ_i ~ N(0, 1) drawn from the env's
-      ``np_random`` at each reset (the walk's increments, not the value, accumulate);
+    * ``"random_walk"``: ``v0 (1 + rate Σ_{i<n} ξ_i)`` at the env's n-th reset (n = 0 for the
+      first, which has ``v0``), ξ_i ~ N(0, 1) drawn from the env's ``np_random`` at reset
+      i + 1 (the walk's increments, not the value, accumulate; it steps once per reset,
+      whatever ``episode`` a reset is given);
     * ``"cyclic"``: ``v0 (1 + rate sin(2π e / period))``.
 
     Attributes:
@@ -429,6 +431,8 @@ def _drifts(raw: Any) -> tuple[Drift, ...]:
             raise _spec_error(f"{name}.rate", "must be finite", rate)
         if not (math.isfinite(period) and period > 0):
             raise _spec_error(f"{name}.period", "must be > 0 episodes", period)
+        if any(o.key == key for o in out):
+            raise _spec_error(f"{name}.key", "is drifted twice; one schedule per key", key)
         out.append(Drift(str(key), str(schedule), rate, period))
     return tuple(out)
 

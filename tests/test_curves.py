@@ -201,6 +201,83 @@ def test_thirds_of_a_budget_and_their_trend():
         trend((1.0, 2.0))
 
 
+def test_trend_is_flat_at_both_edges_of_the_factor():
+    """Flat "within a factor FLAT_FACTOR either way": last / middle = 1.25 exactly (2.5 / 2) is
+    flat like 1 / 1.25 (2 / 2.5); just beyond either edge it is not."""
+    assert FLAT_FACTOR == 1.25
+    assert trend((9.0, 2.0, 2.5)) == "flat" and trend((9.0, 2.5, 2.0)) == "flat"
+    assert trend((9.0, 2.0, 2.5 + 1e-9)) == "rising"
+    assert trend((9.0, 2.5, 2.0 - 1e-9)) == "falling"
+
+
+def test_rl_threshold_needs_every_episode_of_an_evaluation_to_grasp():
+    """An evaluation counts toward a threshold only if it grasped (``success_rate`` 1): one whose
+    episodes grasped half the time (0.5) is a miss even at 1 mm, so the first step within 2 mm
+    is the next evaluation's, 200, and no three evaluations in a row are within it."""
+    half = {**_point(100, 0.001), "success_rate": 0.5}
+    curve = [_point(0, 0.5, False), half, _point(200, 0.001), _point(300, 0.001)]
+    goal = compare_rows._rl_threshold([curve], 0.002)
+    assert goal["first"] == [200.0] and goal["stable"] == [None]
+    assert compare_rows._first_eval_success(curve) == 200
+
+
+def test_learn_stable_success_restarts_after_a_miss():
+    """Stable: the end of the first episode after which every later episode stays within the
+    threshold. Episodes of 250 steps at 1, 50, 1, 1.5 mm (ends at 250, 500, 750, 1000 steps):
+    within 2 mm first at 250, but the miss at 500 restarts the stable count, which is 750."""
+    eps = [
+        {"kind": "ilqg-ld", "env_steps": 250, "final_distance_m": d, "phase": 1}
+        for d in (0.001, 0.05, 0.001, 0.0015)
+    ]
+    assert compare_rows._learn_threshold(eps, [1], 0.0015, 0.002) == (250.0, 750.0)
+    # the two-phase case: phase 2's miss at 500 restarts it too, although phase 1 stays within
+    two = [
+        {"kind": "ilqg-ld", "env_steps": 250, "final_distance_m": {"1": 0.001, "2": d2}}
+        for d2 in (0.001, 0.05, 0.001, 0.001)
+    ]
+    assert compare_rows._learn_threshold(two, [1, 2], 0.001, 0.002) == (250.0, 750.0)
+
+
+def _learn_rows(method, seeds):
+    """iLQG-LD rows, one per seed: (true-plant steps, {threshold: (first, stable)})."""
+    return [
+        {"method": method, "task": "b1", "kind": "learn", "seeds": [i], "true_plant_steps": [steps],
+         "thresholds": {n: {"first": [f], "stable": [s]} for n, (f, s) in t.items()}}
+        for i, (steps, t) in enumerate(seeds)
+    ]  # fmt: skip
+
+
+def test_sample_efficiency_references_per_kind_and_a_recipes_budget():
+    """The reference is the recipe with the fewest steps per threshold *and* kind: recipe A
+    reaches ε_T first at 1,000 but stably only at 5,000; recipe B first at 2,000, stably at
+    3,000. PPO (first 4e5, stable 6e5): 4e5 / 1,000 = 400 against A, 6e5 / 3,000 = 200 against
+    B. A recipe that did not reach 2 mm in most seeds gets the lower bound from the largest
+    budget of its seeds: B's seeds ran 1,500, 2,500 and 2,000 steps, so 2,500 / 500 (A) = 5."""
+    a = _learn_rows("A", [(6000, {"eps_T": (1000, 5000), "goal": (500, 5500)})] * 3)
+    b = _learn_rows(
+        "B",
+        [
+            (1500, {"eps_T": (2000, 3000), "goal": (None, None)}),
+            (2500, {"eps_T": (2000, 3000), "goal": (None, None)}),
+            (2000, {"eps_T": (2000, 3000), "goal": (1800, 1800)}),
+        ],
+    )
+    ppo = {
+        "method": "PPO", "task": "b1", "kind": "rl", "seeds": [0], "true_plant_steps": [10**6],
+        "thresholds": {"eps_T": {"first_median": 4e5, "stable_median": 6e5},
+                       "goal": {"first_median": None, "stable_median": None}},
+    }  # fmt: skip
+    eff = compare_rows.sample_efficiency([*a, *b, ppo])["b1"]
+    e = eff["PPO"]["eps_T"]
+    assert e["reference_first"] == "A" and e["ratio_first"] == pytest.approx(400.0, rel=1e-12)
+    assert e["reference_stable"] == "B" and e["ratio_stable"] == pytest.approx(200.0, rel=1e-12)
+    assert eff["B"]["budget"] == 2500
+    g = eff["B"]["goal"]
+    assert g["first"] is None and g["bound_first"] == "lower"
+    assert g["reference_first"] == "A" and g["ratio_first"] == pytest.approx(5.0, rel=1e-12)
+    assert eff["A"]["eps_T"]["ratio_stable"] == pytest.approx(5000 / 3000, rel=1e-12)
+
+
 def _baseline_record(seed: int, curve: list[dict], diverged: int | None = None) -> dict:
     last = curve[-1]
     return {

@@ -8,6 +8,7 @@ fed the commands/torques the effect describes.
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 from dataclasses import replace
@@ -97,6 +98,36 @@ def test_bad_specs_name_the_key(spec, match):
         Plant.from_spec(spec)
 
 
+def test_scale_applies_to_the_absolute_value_of_its_key():
+    """docs/plant.md's resolution order: absolute keys, then ``scale`` on the resolved value, so
+    an absolute key and a scale of the same key combine (0.06 · 2 = 0.12; (14, 17.5) · 0.5)."""
+    spec = {
+        "link1.damping": 0.06,
+        "servo.bandwidth": [14.0, 17.5],
+        "scale": {"link1.damping": 2.0, "servo.bandwidth": 0.5},
+    }
+    p = Plant.from_spec(spec).params
+    assert p.robot.link1.damping == pytest.approx(0.12, rel=1e-15)
+    assert p.servo.bandwidth == pytest.approx((7.0, 8.75), rel=1e-15)
+
+
+@pytest.mark.parametrize(
+    ("key", "edge", "beyond"),
+    [
+        ("delay_steps", 50, 51),  # an int in [0, 50]
+        ("perturbation.count", 1000, 1001),  # an int in [0, 1000]
+        ("delay_steps", 0, -1),
+        ("link1.damping", 0.0, -1e-12),  # >= 0
+    ],
+)
+def test_range_edges_of_the_spec_table_are_allowed(key, edge, beyond):
+    """The closed ends of docs/plant.md's "allowed" column are accepted, one step past is not."""
+    plant = Plant.from_spec({key: edge})
+    assert plant.spec()[key] == edge
+    with pytest.raises(ValueError, match=rf"'{key}': must be"):
+        Plant.from_spec({key: beyond})
+
+
 def test_resolve_plant_refuses_other_types_and_missing_files(tmp_path):
     with pytest.raises(TypeError, match="plant must be"):
         resolve_plant(1.5)
@@ -144,6 +175,25 @@ def test_load_dependent_servo_matches_its_formula():
         f[:, 7], -(a2**2) * (x[:, 5] - u[:, 1]) - 2 * a2 * x[:, 7], rtol=1e-12
     )
     np.testing.assert_array_equal(f[:, :6], dyn.f(x, u, nominal_params())[:, :6])
+
+
+def test_external_torques_enter_each_joints_equation():
+    """The pulses' torques are added to b like the friction (docs/plant.md):
+    f(τ_e) − f(0) = M⁻¹ [τ_e1, τ_e2] in the joint rows, 0 elsewhere (M from the numpy
+    ``dynamics.mass_matrix``, independent of the kernel), in both subsystems."""
+    for sub in (1, 2):
+        params = true_params().subsystem(sub)
+        x, u = _states(np.random.default_rng(4), 32)
+        base = np.empty((32, 8))
+        pushed = np.empty((32, 8))
+        _kernels.f_batch(x, u, params.packed, base)
+        p = params.packed.copy()
+        p[P_TE1], p[P_TE2] = 0.3, -0.7
+        _kernels.f_batch(x, u, p, pushed)
+        m = dyn.mass_matrix(x[:, :2], params.robot)
+        expect = np.linalg.solve(m, np.broadcast_to([0.3, -0.7], (32, 2))[:, :, None])[:, :, 0]
+        np.testing.assert_allclose(pushed[:, 2:4] - base[:, 2:4], expect, rtol=1e-9, atol=1e-12)
+        assert np.all(pushed[:, [0, 1, 4, 5, 6, 7]] == base[:, [0, 1, 4, 5, 6, 7]])
 
 
 @pytest.mark.parametrize("subsystem", [1, 2])
@@ -235,6 +285,55 @@ def test_pending_commands_keep_their_physical_meaning_across_a_grasp():
     np.testing.assert_allclose(env._pending[0], (0.1, 0.4))  # u1 flips sign with qm1 (SPEC §5.2)
 
 
+def test_delay_holds_the_start_servo_positions_over_the_first_d_steps():
+    """docs/plant.md: over the first d steps ``clip((qm1, qm2), box)`` acts (the servos stay where
+    they are, whatever their velocities), then the first command given. Here qm2 = −0.3 lies
+    below the box's u2 >= 0, so the hold command is (0.4, 0.0)."""
+    env = BrachiationEnv(plant={"delay_steps": 2})
+    start = np.array([0.2, -0.4, 0.0, 0.0, 0.4, -0.3, 1.5, -2.0])
+    env.reset(seed=0, options={"state": start})
+    acts = _actions(env, 3)
+    applied = [env.step(a)[4]["applied_command"] for a in acts]
+    np.testing.assert_allclose(applied[:2], [(0.4, 0.0), (0.4, 0.0)], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(applied[2], env.action_to_command(acts[0]), rtol=0, atol=1e-15)
+
+
+def test_command_noise_is_drawn_after_the_delay_line():
+    """docs/plant.md: the applied command is ``clip(u_(k−d) + σ_u ⊙ ξ_k, box)``, ξ_k drawn from
+    the env's ``np_random`` at every step, the hold command of the first d steps included.
+    Reference: a copy of the env's generator after reset, drawn once per step."""
+    sigma = np.array([0.05, 0.02])
+    env = BrachiationEnv(plant={"delay_steps": 2, "command_noise": sigma.tolist()})
+    start = np.array([0.0, 0.0, 0.0, 0.0, 0.3, 0.6, 0.0, 0.0])
+    env.reset(seed=4, options={"state": start})
+    rng = copy.deepcopy(env.np_random)
+    low, high = env.params.box.low, env.params.box.high
+    acts = _actions(env, 8)
+    given = [start[4:6]] * 2 + [env.action_to_command(a) for a in acts]
+    for k, a in enumerate(acts):
+        applied = env.step(a)[4]["applied_command"]
+        want = np.clip(given[k] + sigma * rng.standard_normal(2), low, high)
+        np.testing.assert_allclose(applied, want, rtol=0, atol=1e-15)
+
+
+def test_noisy_command_is_clipped_to_the_box():
+    """``clip(u + σ_u ⊙ ξ, box)`` at the box's corner (π/2, 0): about half the draws leave the
+    box and are clipped to its edge. Reference: a copy of the env's generator after reset."""
+    sigma = np.array([0.2, 0.2])
+    env = BrachiationEnv(plant={"command_noise": sigma.tolist()})
+    env.reset(seed=2)
+    rng = copy.deepcopy(env.np_random)
+    low, high = env.params.box.low, env.params.box.high
+    a = env.command_to_action(np.array([high[0], low[1]]))
+    u = env.action_to_command(a)
+    applied = np.array([env.step(a)[4]["applied_command"] for _ in range(200)])
+    want = np.array([np.clip(u + sigma * rng.standard_normal(2), low, high) for _ in range(200)])
+    np.testing.assert_allclose(applied, want, rtol=0, atol=1e-15)
+    assert np.all((applied >= low) & (applied <= high))
+    at_edge = np.sum(np.isclose(applied, [high[0], low[1]], rtol=0, atol=1e-15), axis=0)
+    assert np.all((at_edge > 70) & (at_edge < 130))  # 100 expected per entry (binomial sd 7)
+
+
 def test_command_noise_statistics_and_reproducibility():
     spec = {"command_noise": [0.1, 0.05]}
     env = BrachiationEnv(plant=spec)
@@ -266,6 +365,46 @@ def test_sensor_noise_is_on_the_observation_only():
         np.testing.assert_array_equal(noisy.state, plain.state)  # the plant is not disturbed
         errs.append(obs[:8] - noisy.state)
     np.testing.assert_allclose(np.std(errs, axis=0), sigma, rtol=0.08)
+
+
+def test_sensor_noise_on_the_pre_grasp_state_then_on_the_observation():
+    """docs/plant.md: ``info["pre_grasp_state"]`` and ``obs[:8]`` are ``x + σ_x ⊙ ξ``, ξ from the
+    env's ``np_random`` (the pre-grasp state's draw first, then the observation's); the plant
+    itself is not disturbed. Reference: the noiseless env stepped alike, and a copy of the noisy
+    env's generator after reset."""
+    sigma = np.array([1e-2, 2e-2, 3e-2, 4e-2, 1e-2, 1e-2, 5e-2, 5e-2])
+    noisy = BrachiationEnv(plant={"sensor_noise": sigma.tolist()}, grasp="auto")
+    plain = BrachiationEnv(plant="nominal", grasp="auto")
+    x = np.zeros(8)
+    x[:2] = target_posture(plain.phases[0].interval, plain.subsystem_params.robot)
+    for e in (noisy, plain):
+        e.reset(seed=0, options={"state": x})
+    rng = copy.deepcopy(noisy.np_random)
+    a = noisy.command_to_action(np.zeros(2))
+    obs, _, _, _, info = noisy.step(a)
+    _, _, _, _, ref = plain.step(a)
+    assert info["grasp"] == ref["grasp"] == "success" and noisy.phase == 1
+    np.testing.assert_array_equal(noisy.state, plain.state)
+    want_pre = ref["pre_grasp_state"] + sigma * rng.standard_normal(8)
+    np.testing.assert_allclose(info["pre_grasp_state"], want_pre, rtol=0, atol=1e-12)
+    want_obs = plain.state + sigma * rng.standard_normal(8)
+    np.testing.assert_allclose(obs[:8], want_obs, rtol=0, atol=1e-12)
+
+
+def test_pulse_starts_lie_in_zero_to_the_limit_minus_the_width():
+    """docs/plant.md: starts uniform in ``[0, T_limit − width]``, so every pulse ends within the
+    episode; |τ| uniform in ``[min, max]`` with either sign. 1000 pulses of 1.5 s in a 2-s
+    episode: starts in [0, 0.5], the largest within 0.01 of 0.5 (a miss has probability
+    0.98^1000 ≈ 2e-9), the smallest within 0.01 of 0."""
+    spec = {"perturbation.count": 1000, "perturbation.width": 1.5,
+            "perturbation.amplitude": [0.1, 0.3]}  # fmt: skip
+    env = BrachiationEnv(plant=spec, time_limit=2.0)
+    env.reset(seed=9)
+    start, width, tau = env._pulses[:, 0], env._pulses[:, 1], env._pulses[:, 2:]
+    assert np.all(width == 1.5) and np.all((start >= 0.0) & (start + width <= 2.0))
+    assert start.max() > 0.49 and start.min() < 0.01
+    assert np.all((np.abs(tau) >= 0.1) & (np.abs(tau) <= 0.3))
+    assert 900 < np.sum(tau > 0) < 1100  # signs: 1000 of the 2000 expected positive (sd 22)
 
 
 def test_torque_pulses_act_as_their_impulse():
@@ -312,6 +451,51 @@ def test_drift_is_computed_from_the_base_value_never_compounded():
     )
     cyc.reset(options={"episode": 1})
     assert cyc.subsystem_params.robot.gravity == pytest.approx(9.80665 * 1.1, rel=1e-12)
+
+
+def test_drifted_plant_keeps_per_joint_friction_in_subsystem_2():
+    """With ``damping="per_joint"`` the friction stays with the joint in the flipped model
+    (docs/plant.md), also in a drifted episode: episode 1 of a linear drift of rate 0.5 has
+    c1 = 0.05 · 1.5 = 0.075 on joint 1 of subsystem 2, c2 = 0.08 on joint 2, and Table 1's
+    viscous d1, d2 likewise."""
+    spec = {"link1.coulomb": 0.05, "link2.coulomb": 0.08,
+            "drift": [{"key": "link1.coulomb", "schedule": "linear", "rate": 0.5}]}  # fmt: skip
+    env = BrachiationEnv(plant=spec, damping="per_joint")
+    env.reset(seed=0, options={"episode": 1, "phase": 1})
+    assert env.phase_spec.subsystem == 2
+    r2 = env.subsystem_params.robot
+    assert r2.link1.coulomb == pytest.approx(0.075, rel=1e-15) and r2.link2.coulomb == 0.08
+    nominal = nominal_params().robot
+    assert (r2.link1.damping, r2.link2.damping) == (nominal.link1.damping, nominal.link2.damping)
+
+
+def test_random_walk_starts_at_the_base_value_and_steps_once_per_reset():
+    """docs/plant.md: the n-th reset has ``v0 (1 + rate Σ_{i<n} ξ_i)``, ξ_i the normal drawn
+    from the env's ``np_random`` at reset i + 1 (the only draw of a reset without noise or
+    pulses), so the first reset has ``v0`` exactly; the walk ignores the ``episode`` option.
+    The reference replays Gymnasium's seeding of ``reset(seed=11)``."""
+    from gymnasium.utils import seeding
+
+    rate, v0 = 0.02, 0.527
+    env = BrachiationEnv(plant={"drift": [{"key": "link2.mass", "schedule": "random_walk",
+                                           "rate": rate}]})  # fmt: skip
+    xi = seeding.np_random(11)[0].standard_normal(5)
+    env.reset(seed=11)
+    assert env.subsystem_params.robot.link2.mass == v0  # the base value, exactly
+    walk = 0.0
+    for n in range(1, 5):
+        walk += float(xi[n - 1])
+        env.reset(options={"episode": 20})
+        assert env.subsystem_params.robot.link2.mass == pytest.approx(
+            v0 * (1.0 + rate * walk), rel=1e-15
+        ), n
+
+
+def test_a_key_drifted_twice_is_refused():
+    spec = {"drift": [{"key": "link1.damping", "rate": 0.1},
+                      {"key": "link1.damping", "schedule": "cyclic", "rate": 0.2}]}  # fmt: skip
+    with pytest.raises(ValueError, match=r"drift\[1\]\.key.*drifted twice"):
+        BrachiationEnv(plant=spec)
 
 
 def test_random_walk_drift_is_seeded():

@@ -155,6 +155,26 @@ def test_grasps_transitions_and_the_last_grasp_equal_sync(reseat):
     run_both(vec, sync, [random_actions(rng, 3, 3, 0.3) for _ in range(50)])  # autoreset, misses
 
 
+def test_a_grasp_under_delay_and_noise_equals_sync():
+    """At a grasp the pending commands keep their physical meaning (u1 flips sign, docs/plant.md)
+    and the pre-grasp state's sensor noise is drawn before the observation's, in the batched env
+    as in the single env: the grasp step and the steps its flipped commands drive are equal."""
+    plant = {"base": "true", "delay_steps": 2, "command_noise": [0.02, 0.02],
+             "sensor_noise": [0.01] * 8}  # fmt: skip
+    vec, sync = pair(MULTI, 3, plant=plant)
+    opts = {"phase": 1, "state": near_target_state(1)}
+    o1, _ = vec.reset(seed=5, options=opts)
+    o2, _ = sync.reset(seed=5, options=opts)
+    assert np.array_equal(o1, o2)
+    # u1 = π/4 ≠ 0: the command pending at the grasp changes when its sign flips
+    grasp = np.array([[0.5, 0.8, 1.0]] * 3, dtype=np.float32)
+    r1, r2 = vec.step(grasp), sync.step(grasp)
+    assert (r1[4]["grasp"] == "success").all() and (r1[4]["phase"] == 2).all()
+    assert info_equal(r1[4], r2[4]) and np.array_equal(r1[0], r2[0])
+    rng = np.random.default_rng(3)
+    run_both(vec, sync, [random_actions(rng, 3, 3, 0.0) for _ in range(4)])
+
+
 def test_state_bound_termination_equals_sync():
     """A start state at ‖x‖ = 999.9 leaves the bound in one step (test_env's case)."""
     x0 = np.zeros(8)
