@@ -411,7 +411,7 @@ def _drifts(raw: Any) -> tuple[Drift, ...]:
         raw = [raw]
     if not isinstance(raw, (list, tuple)):
         raise _spec_error("drift", "must be a list of {key, schedule, rate, period} dicts", raw)
-    out = []
+    out: list[Drift] = []
     for i, d in enumerate(raw):
         name = f"drift[{i}]"
         if not isinstance(d, Mapping):
