@@ -1,9 +1,12 @@
-"""Shared fixtures: the one seeded ``rng`` and the parameter sets of both subsystems.
+"""Shared fixtures: the one seeded ``rng``, the parameter sets of both subsystems, ``ray_lock``.
 
 Helpers (central differences, random states, the test pendulum) live in ``helpers.py``.
 """
 
 from __future__ import annotations
+
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -28,3 +31,24 @@ def any_params(request):
     model, sub = request.param.split("-")
     base = nominal_params() if model == "nominal" else true_params()
     return base.subsystem(int(sub))
+
+
+@pytest.fixture
+def ray_lock():
+    """Hold a machine-wide lock for a test that starts Ray: one such test at a time.
+
+    ``ray stop --force`` (the cluster test's cleanup) ends every Ray process of the machine,
+    so a local Ray instance of a test running beside it in another pytest-xdist worker (or
+    another checkout's run) died with it (a ``NodeDiedError`` under ``-n 2``).
+    """
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no lock (run the Ray tests in one process there)
+        yield
+        return
+    with open(Path(tempfile.gettempdir()) / "brachiation-ilqgld-ray-tests.lock", "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)

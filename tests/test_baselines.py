@@ -158,6 +158,84 @@ def test_task_start_distance_and_time_limit_end():
     assert info["min_distance_m"] <= info["final_distance_m"]
 
 
+def _near_bar_state(phase: int) -> np.ndarray:
+    """A state of ``phase`` (paper bars) whose free gripper is 1 mm short of its bar, at rest."""
+    from brachiation_env.hybrid import target_posture
+    from brachiation_env.params import true_params
+
+    x = np.zeros(8)
+    x[:2] = target_posture(PAPER_BARS[phase] - 0.001, true_params().subsystem(phase % 2 + 1).robot)
+    return x
+
+
+_GRASP = np.array([0.0, 0.0, 1.0], dtype=np.float32)
+_NO_GRASP = np.array([0.0, -1.0, -1.0], dtype=np.float32)
+
+
+def test_one_grasp_of_three_is_no_success_and_min_distance_restarts_at_the_grasp():
+    """``multi`` (3 phases) grasps its first bar at step 1, then never again (0.1 s = 10 steps):
+    not a success, 1 phase grasped; ``min_distance_m`` is the closest approach to the bar of the
+    phase it ended in (TaskEpisode's docstring), computed here from the steps' own infos."""
+    task = task_spec("multi", time_limit=0.1)
+    env = make_task_env(task)
+    env.reset(seed=0, options={"state": _near_bar_state(0)})
+    _, _, term, trunc, info = env.step(_GRASP)
+    assert info["grasp"] == "success" and info["phase"] == 1 and not (term or trunc)
+    first, later = info["grasp_distance"], [info["distance_to_bar"]]
+    while not (term or trunc):
+        _, _, term, trunc, info = env.step(_NO_GRASP)
+        later.append(info["distance_to_bar"])
+    assert len(later) == 10 and info["truncation"] == "time limit"
+    assert info["is_success"] is False and info["phases_grasped"] == 1
+    assert info["grasp_distances_m"] == [first] and 0 < first < GRASP_TOLERANCE_M
+    assert info["final_distance_m"] == later[-1]
+    assert info["min_distance_m"] == min(later) and min(later) > 0.5  # phase 1's bar, ~0.82 m
+
+
+def test_a_new_episode_forgets_the_last_episodes_grasps():
+    """Episode 1 grasps the bar (success); episode 2 in the same env never grasps: its own
+    statistics (0 phases grasped, no success, no grasp distances)."""
+    env = make_task_env(task_spec("brachiation", 1, time_limit=0.05))
+    env.reset(seed=0, options={"state": _near_bar_state(1)})
+    *_, term, _, info = env.step(_GRASP)
+    assert term and info["is_success"] is True and info["phases_grasped"] == 1
+    assert info["final_distance_m"] == info["min_distance_m"] == info["grasp_distances_m"][0]
+    env.reset(seed=0)
+    for _ in range(5):
+        *_, term, trunc, info = env.step(_NO_GRASP)
+    assert trunc and info["is_success"] is False
+    assert info["phases_grasped"] == 0 and info["grasp_distances_m"] == []
+
+
+def test_a_horizon_that_is_not_a_whole_float_quotient_rounds_to_its_steps():
+    """0.29 s / 0.01 s is 28.999999999999996 in floating point: 29 steps, the env's own count
+    (``int(round(time_limit / dt))``), so the time entry is k / 29 and reaches 1 at the end."""
+    assert 0.29 / 0.01 < 29  # what makes the rounding matter
+    task = task_spec("brachiation", 1, time_limit=0.29)
+    env = make_task_env(task, wrappers=["time_observation"])
+    assert task.max_steps == env.unwrapped.max_steps == 29
+    env.reset(seed=0)
+    for k in range(1, 30):
+        obs, _, term, trunc, info = env.step(_NO_GRASP)
+        assert obs[-1] == pytest.approx(k / 29, rel=1e-6)
+    assert trunc and info["truncation"] == "time limit"
+
+
+def test_horizon_termination_converts_only_the_envs_own_time_limit():
+    """The env's time limit (``info["truncation"] == "time limit"``) becomes a termination; a
+    Gymnasium ``TimeLimit`` cut (here 3 steps, before the env's 5) stays a truncation."""
+    from agents.baselines.wrappers import HorizonTermination
+
+    own = HorizonTermination(gym.make(brachiation_env.ENV_ID, time_limit=0.03))
+    cut = HorizonTermination(gym.make(brachiation_env.ENV_ID, time_limit=0.05, max_episode_steps=3))
+    for env, ends in ((own, (True, False)), (cut, (False, True))):
+        env.reset(seed=0)
+        for _ in range(3):
+            _, _, term, trunc, info = env.step(_NO_GRASP)
+        assert (term, trunc) == ends
+    assert "truncation" not in info  # the cut is Gymnasium's, not the env's
+
+
 @pytest.mark.parametrize("gamma", [1.0, 0.99])
 def test_potential_shaping_changes_every_return_by_minus_phi0(gamma, rng):
     """Ng et al. (1999): with Φ(end) = 0, Σ γᵗ r'ₜ = Σ γᵗ rₜ − Φ(s₀) for any action sequence;
@@ -183,6 +261,22 @@ def test_potential_does_not_jump_at_a_grasp():
     env = PotentialShaping(make_task_env(task), task, gamma=1.0)
     rest = env._rest
     assert rest == pytest.approx([0.82 + 0.88, 0.88, 0.0])
+
+
+def test_potential_at_an_intermediate_grasp_is_the_next_phases_not_zero():
+    """Only the episode's end has Φ = 0: a grasp of the first of three bars shapes by
+    γΦ(s′) − Φ(s) with Φ = −1000 · (d + rest) on each side (rest 1.70 m before, 0.88 m after,
+    the later phases' b_{k−1} + b_k); Φ itself does not jump (< 10 of its ~1700: the re-seated
+    start is b₀ + b₁ = 0.82 m from the next bar), so γ = 0.99 shapes by about −0.01 Φ."""
+    task = task_spec("multi", time_limit=0.1)
+    env = PotentialShaping(make_task_env(task), task, gamma=0.99, scale=1000.0)
+    _, info0 = env.reset(seed=0, options={"state": _near_bar_state(0)})
+    *_, term, trunc, info = env.step(_GRASP)
+    assert info["grasp"] == "success" and info["phase"] == 1 and not (term or trunc)
+    phi0 = -1000.0 * (info0["distance_to_bar"] + (0.40 + 0.42) + (0.42 + 0.46))
+    phi1 = -1000.0 * (info["distance_to_bar"] + (0.42 + 0.46))
+    assert info["shaping"] == pytest.approx(0.99 * phi1 - phi0, rel=1e-9)
+    assert abs(phi1 - phi0) < 10.0
 
 
 def test_shipped_configs_are_zoo_files_keyed_by_task_id():
@@ -360,7 +454,7 @@ def test_run_jobs_local_and_errors():
 
 
 @pytest.mark.skipif(not ray_available(), reason="ray is not installed (optional extra)")
-def test_ray_sweep_matches_local(tiny_runs):
+def test_ray_sweep_matches_local(tiny_runs, ray_lock):
     """The same SAC job on a local Ray instance gives the in-process run's result."""
     config = baseline.from_args(_parse(_tiny_argv("sac", 0)))
     out = run_jobs(baseline.run_job, config.runs, backend="ray", workers=1)

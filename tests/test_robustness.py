@@ -8,6 +8,7 @@ level); the grid against its documented ranges (docs/robustness.md).
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import socket
@@ -63,6 +64,23 @@ def test_overall_is_the_mean_of_the_criteria_and_strict_key():
     assert failing_levels(recs, "a", "model") == [(None, 1.1)]
 
 
+def test_failing_levels_of_a_repeated_and_a_many_episode_criterion():
+    """Hand-computed: a noise level fails by the > 50 % rule (5 of 10 fails, 6 of 10 passes);
+    a plain criterion's level is listed when any of its episodes failed (1 of 20 pulses)."""
+
+    def rec(criterion, parameter, level, ok):
+        return {"controller": "a", "criterion": criterion, "parameter": parameter,
+                "level": level, "success": ok}  # fmt: skip
+
+    recs = [rec("sensor noise", "sensor_noise", 1e-3, i < 6) for i in range(10)]
+    recs += [rec("sensor noise", "sensor_noise", 3e-2, i < 5) for i in range(10)]
+    recs += [rec("perturbations", "perturbation", 2, i != 7) for i in range(20)]
+    recs += [rec("delay", "delay_steps", 0, True)]
+    assert failing_levels(recs, "a", "sensor noise", repeated=True) == [("sensor_noise", 3e-2)]
+    assert failing_levels(recs, "a", "perturbations") == [("perturbation", 2)]
+    assert failing_levels(recs, "a", "delay") == []
+
+
 # ---- the grid -----------------------------------------------------------------------------
 
 
@@ -91,6 +109,26 @@ def test_grid_counts_and_ranges():
 def test_servo_parameter_scales_one_entry():
     p = next(q for q in criteria() if q.parameter == "servo2.bandwidth" and q.level == 0.75)
     assert Plant.from_spec(p.spec).params.servo.bandwidth == pytest.approx((20.0, 18.75))
+
+
+def test_drift_is_scored_on_drift_episodes_21_to_23():
+    """docs/robustness.md: the learner's 20 iLQG-LD episodes ran on drift episodes 0-19; the
+    drift criterion scores drift episodes 21, 22 and 23 (repetitions 0, 1, 2)."""
+    (drift,) = [p for p in criteria() if p.criterion == "drift"]
+    assert drift.episodes == ((0, 21), (1, 22), (2, 23))
+
+
+def test_each_repetition_of_a_job_has_its_own_reset_seed():
+    """docs/robustness.md: a scored episode's reset seed depends only on ``--seed`` and its
+    repetition index: the 10 noise repetitions get episode_seed(seed, 0..9) (not one seed for
+    all), the drift episodes episode_seed(seed, 0..2) with their drift episode indices."""
+    cfg = R.RobustnessConfig(controllers=("ilqgld",), seed=3, progress=False)
+    jobs, rows = R.plan_jobs(cfg)
+    by = {p.criterion: jobs[k] for _, p, k in rows}
+    noise = by["sensor noise"]
+    assert noise.episodes == tuple((episode_seed(3, r), 0) for r in range(10))
+    assert len({s for s, _ in noise.episodes}) == 10 and noise.seed == 3
+    assert by["drift"].episodes == tuple((episode_seed(3, r), 21 + r) for r in range(3))
 
 
 def test_episode_seeds_depend_on_seed_and_repetition_only():
@@ -184,6 +222,32 @@ def test_tiny_grid_end_to_end(tmp_path, monkeypatch, registered):
     assert "| grasp_at |" in (out / "report.md").read_text()
 
 
+def _graded_run_job(job):
+    """Every episode grasps within ε_T; a noise job (10 repetitions) at 1 mm in repetitions 0-5
+    and 10 mm in 6-9, any other plant exactly at the 5-mm bound."""
+    many = len(job.episodes) == 10
+    eps = [
+        {"seed": s, "episode": e, "grasped": True, "J": 1.0, "env_steps": 1,
+         "grasp_distances_m": [(0.001 if r < 6 else 0.010) if many else 0.005]}
+        for r, (s, e) in enumerate(job.episodes)
+    ]  # fmt: skip
+    return {"episodes": eps, "train_env_steps": 0, "info": {}, "plant_spec": {}, "wall_time_s": 0.0}
+
+
+def test_strict_scores_keep_the_repeated_rule_and_the_5mm_bound(tmp_path, monkeypatch, registered):
+    """Hand-computed from :func:`_graded_run_job`: at 5 mm the noise level passes (6 of 10
+    repetitions within 5 mm is more than half: score 1, not the plain fraction 0.6) and a grasp
+    exactly at 5 mm is within it (docs/robustness.md: "every grasp within 5 mm")."""
+    _tiny(monkeypatch)
+    monkeypatch.setattr(R, "run_job", _graded_run_job)
+    res = _run(tmp_path, "a", workers=1)
+    assert [r["success_5mm"] for r in res["runs"][:4]] == [True] * 4
+    strict = res["scores_5mm"]["grasp_at"]
+    assert strict["sensor noise"] == {"score": 1.0, "runs": 10, "levels": 1}
+    assert strict["model"] == {"score": 1.0, "runs": 4, "levels": 3}
+    assert strict["overall"] == 1.0 and res["scores"]["grasp_at"]["overall"] == 1.0
+
+
 def test_resume_redoes_only_unfinished_jobs(tmp_path, monkeypatch, registered):
     _tiny(monkeypatch)
     calls = {"n": 0}
@@ -227,7 +291,7 @@ def test_results_do_not_depend_on_worker_count(tmp_path, monkeypatch, registered
 
 
 @pytest.mark.skipif(not ray_available(), reason="ray is not installed (the `ray` extra)")
-def test_ray_local_instance_matches_local(tmp_path, monkeypatch, registered):
+def test_ray_local_instance_matches_local(tmp_path, monkeypatch, registered, ray_lock):
     _tiny(monkeypatch, n=2)
     a = _run(tmp_path, "a", workers=1)
     b = _run(tmp_path, "b", workers=2, backend="ray")
@@ -241,7 +305,7 @@ def _free_port() -> int:
 
 
 @pytest.mark.skipif(not ray_available(), reason="ray is not installed (the `ray` extra)")
-def test_ray_cluster_cli_matches_local_backend(tmp_path):
+def test_ray_cluster_cli_matches_local_backend(tmp_path, ray_lock):
     """``ray start --head`` in a subprocess, ``robustness --quick`` on it = the local backend."""
     ray_bin = Path(sys.executable).with_name("ray")
     port = _free_port()
@@ -265,6 +329,26 @@ def test_run_jobs_on_done_sees_every_job_once():
     seen = []
     out = run_jobs(abs, [-1, -2, -3], workers=1, on_done=lambda i, o: seen.append((i, o.result)))
     assert seen == [(0, 1), (1, 2), (2, 3)] and [o.result for o in out] == [1, 2, 3]
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_failed_job_is_an_outcome_at_its_index_with_its_job(workers):
+    """math.sqrt(-1) raises: its outcome is at index 1 with its job and the traceback text,
+    ``on_done`` sees it too (in process and from spawned workers), the others still return."""
+    seen = {}
+    out = run_jobs(math.sqrt, [4.0, -1.0, 9.0], workers=workers, on_done=seen.__setitem__)
+    assert [o.job for o in out] == [4.0, -1.0, 9.0]
+    assert [o.result for o in out] == [2.0, None, 3.0]
+    assert [o.ok for o in out] == [True, False, True]
+    assert "ValueError: math domain error" in out[1].error
+    assert sorted(seen) == [0, 1, 2] and seen[1].job == -1.0 and not seen[1].ok
+
+
+@pytest.mark.parametrize("workers", [0, -1, True, 1.5])
+def test_run_jobs_refuses_workers_that_are_not_an_int_of_at_least_one(workers):
+    """Its docstring: ``ValueError`` for ``workers < 1`` (named, before anything starts)."""
+    with pytest.raises(ValueError, match="workers must be an int >= 1"):
+        run_jobs(abs, [-1], workers=workers)
 
 
 # ---- CLI ----------------------------------------------------------------------------------
