@@ -25,6 +25,7 @@ falling or rising (:func:`experiments.compare_report.budget_table`). The rows:
 from __future__ import annotations
 
 import argparse
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -139,6 +140,17 @@ def _kind_of(r: dict[str, Any]) -> str:
     return "a learn record" if _is_learn(r) else "an unknown record"
 
 
+def _files_named(folder: Path, name: str) -> list[Path]:
+    """Every file called ``name`` below ``folder``, sorted.
+
+    ``os.walk`` skips folders it cannot list or that vanish while it walks (``rglob`` raised
+    ``FileNotFoundError`` for one removed mid-walk, e.g. another run's temporary folder under
+    ``--runs /``).
+    """
+    found = [Path(root) / name for root, _, files in os.walk(folder) if name in files]
+    return sorted(found)
+
+
 def _records(folders: tuple[str, ...] | list[Path], kind: str | None = None) -> list[dict]:
     """Every ``results.json`` below the folders (``kind``: only records of that kind).
 
@@ -147,7 +159,9 @@ def _records(folders: tuple[str, ...] | list[Path], kind: str | None = None) -> 
     """
     out = []
     for d in folders:
-        for path in sorted(Path(d).rglob("results.json")):
+        for path in _files_named(Path(d), "results.json"):
+            if not path.is_file():
+                continue  # removed since the walk listed it (a folder others write into)
             rec = read_json_file(path, "results file")
             if kind is None or rec.get("kind") == kind:
                 rec["_path"] = str(path.parent)
@@ -170,7 +184,7 @@ def _in_progress(folder: Path) -> list[dict]:
     from agents.baselines.records import checkpoint_record
 
     out = []
-    for path in sorted(folder.rglob("state.json")):
+    for path in _files_named(folder, "state.json"):
         ckpt = path.parent
         if ckpt.name.endswith((".writing", ".old")) or not (ckpt / "model.zip").is_file():
             continue  # a checkpoint being replaced, or not a checkpoint's folder
