@@ -1,4 +1,4 @@
-"""``brachiation baseline``: train PPO / SAC / TD3 (stable-baselines3) on a task, evaluate, save.
+"""``brachiation baseline``: train PPO / SAC / TD3 (stable-baselines3) or TQC (sb3-contrib), evaluate, save.
 
 One algorithm × task × seed writes ``OUT/results.json`` (learning curve: env steps and episodes
 vs success rate, final gripper distance and J; first training success; wall time; config with
@@ -49,7 +49,10 @@ from .records import to_jsonable, write_json
 
 __all__ = ["HELP", "BaselineRun", "add_arguments", "from_args", "run", "run_job"]
 
-HELP = "train PPO / SAC / TD3 (stable-baselines3) on a task; evaluate, save (sweeps in parallel)"
+HELP = (
+    "train PPO / SAC / TD3 (stable-baselines3) or TQC (sb3-contrib) on a task; evaluate, save "
+    "(sweeps in parallel)"
+)
 
 
 @dataclass(frozen=True)
