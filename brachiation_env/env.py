@@ -870,7 +870,7 @@ class BrachiationEnv(gym.Env):
         phase, steps, episode = (snap[k] for k in ("phase", "steps", "episode"))
         for k, v, lo, hi in (
             ("phase", phase, 0, len(self.phases) - 1),
-            ("steps", steps, 0, self.max_steps),
+            ("steps", steps, 0, None),  # past max_steps too: stepping on is allowed
             ("episode", episode, -1, None),
         ):
             if (

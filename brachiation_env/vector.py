@@ -432,7 +432,8 @@ class BrachiationVectorEnv(VectorEnv):
             if isinstance(value, dict):
                 out[key] = self._final_info(value, i)
             elif mask is not None and mask[i]:
-                out[key] = value[i]
+                v = value[i]  # a bool as the single env's (a numpy bool makes an object array)
+                out[key] = bool(v) if isinstance(v, np.bool_) else v
         return out
 
     def _overwrite_info(
@@ -443,8 +444,12 @@ class BrachiationVectorEnv(VectorEnv):
         return self._add_info(infos, info, i)
 
     def _clear_row(self, infos: dict[str, Any], i: int) -> None:
-        """Unset row ``i`` in every entry of ``infos`` (as if it had not reported)."""
-        for key, value in infos.items():
+        """Unset row ``i`` in every entry of ``infos`` (as if it had not reported).
+
+        An entry that no other row reports is removed, key and mask, as ``SyncVectorEnv``
+        never adds it.
+        """
+        for key, value in list(infos.items()):
             if key.startswith("_") or key in ("final_obs", "final_info"):
                 continue
             infos[f"_{key}"][i] = False
@@ -452,6 +457,8 @@ class BrachiationVectorEnv(VectorEnv):
                 self._clear_row(value, i)
             else:
                 value[i] = None if value.dtype == object else 0
+            if not infos[f"_{key}"].any():
+                del infos[key], infos[f"_{key}"]
 
     # --- snapshots ------------------------------------------------------------------------
 

@@ -286,3 +286,15 @@ class NoKernels:
 
     def predict_J(self, z, cutoff=0.0):
         return self.model.predict_J(z, cutoff)
+
+
+def near_target_state(phase: int, short: float = 0.001, bars=(0.40, 0.42, 0.46)) -> np.ndarray:
+    """A state of ``phase`` at rest whose free gripper is ``short`` m short of its target bar
+    (the true plant's subsystem of the phase; the registered bars)."""
+    from brachiation_env.hybrid import target_posture
+    from brachiation_env.params import true_params
+
+    sub = true_params().subsystem(1 if phase % 2 == 0 else 2)
+    x = np.zeros(8)
+    x[:2] = target_posture(bars[phase] - short, sub.robot)
+    return x

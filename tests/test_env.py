@@ -17,11 +17,13 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+from helpers import near_target_state
 
 import brachiation_env
 from agents.control import discretisation
 from brachiation_env import costs, dynamics, hybrid, integrators
 from brachiation_env.costs import CostWeights
+from brachiation_env.dynamics import gripper_position
 from brachiation_env.env import (
     CONDITIONAL_INFO_KEYS,
     DIVERGENCE_PENALTY,
@@ -37,6 +39,9 @@ from brachiation_env.params import (
     min_mass_change,
     true_params,
 )
+from brachiation_env.vector import BrachiationVectorEnv
+
+ZERO3 = np.zeros(3)
 
 ENV_IDS = [brachiation_env.ENV_ID, brachiation_env.NOMINAL_ENV_ID]
 ENV_ID_NAMES = ["true", "nominal"]
@@ -1472,3 +1477,99 @@ def test_task_ids_define_the_task_for_every_episode():
         gym.make("brachiation_env/VSABrachiator-v0", bars=(0.40,), start_phase=1)
     with pytest.raises(TypeError, match="start_phase must be an int"):
         gym.make("brachiation_env/VSABrachiator-v0", start_phase=1.0)
+
+
+# --- env: horizon, render_fps, reset options ---------------------------------------------
+
+
+@pytest.mark.parametrize("limit, steps", [(0.3, 30), (0.07, 7), (0.29, 29)])
+def test_time_limit_rounds_to_the_nearest_step(limit, steps):
+    """Mutant: ``int(limit / dt)`` (floor) instead of ``round``: 0.29 / 0.01 is
+    28.999999999999996 in float64, so the floor loses a step. Reference: hand count,
+    ``limit / dt`` rounded (0.29 s at 10 ms = 29 steps), and the truncation comes exactly
+    at that step, not one earlier or later."""
+    if limit == 0.29:
+        assert limit / 0.01 < steps  # 28.999999999999996: the quotient a floor cuts to 28
+    env = BrachiationEnv(time_limit=limit)
+    assert env.max_steps == steps
+    assert env.time_limit == pytest.approx(limit, abs=1e-12)
+    env.reset(seed=0)
+    for k in range(1, steps + 1):
+        _, _, term, trunc, info = env.step(ZERO3)
+        assert not term
+        assert trunc == (k == steps), k
+    assert info["truncation"] == "time limit"
+
+
+@pytest.mark.parametrize("dt, fps", [(0.0015, 667), (0.007, 143), (0.03, 33), (0.01, 100)])
+def test_render_fps_is_one_over_dt_rounded_to_nearest(dt, fps):
+    """Mutant: ``int(1 / dt)`` (truncation). Reference: 1 / 0.0015 = 666.67 -> 667,
+    1 / 0.007 = 142.86 -> 143 (hand-computed), 1 / 0.03 = 33.3 -> 33."""
+    env = BrachiationEnv(dt=dt)
+    assert env.metadata["render_fps"] == fps
+    assert abs(env.metadata["render_fps"] - 1.0 / dt) <= 0.5
+    assert BrachiationEnv.metadata["render_fps"] == 50  # the class default is not touched
+
+
+# --- env: the grasp condition ----------------------------------------------------------
+
+
+def _distance_after_one_step(**kwargs) -> float:
+    """Distance to the target after one step from ``near_target_state(1)`` without a grasp."""
+    env = BrachiationEnv(**kwargs)
+    env.reset(seed=0, options={"phase": 1, "state": near_target_state(1)})
+    _, _, _, _, info = env.step(np.array([0.0, 0.0, -1.0]))
+    assert info["grasp"] == "none" and info["phase"] == 1
+    return info["distance_to_bar"]
+
+
+def test_a_grasp_exactly_at_the_tolerance_succeeds_in_both_envs():
+    """A grasp "within ε_T" includes ε_T. Mutant: ``dist < tol`` (env). Reference: the
+    distance the same step reports without a grasp (deterministic: same start, same
+    physics; checked against ``dynamics.gripper_position``), then an env whose tolerance is
+    exactly that distance must grasp, one ulp less must miss; the vector env (its compiled
+    ``dist <= tol``) agrees with the single env."""
+    d = _distance_after_one_step()
+    # an independent check of the reported distance: the kinematics of dynamics.py
+    env = BrachiationEnv()
+    env.reset(options={"phase": 1, "state": near_target_state(1)})
+    env.step(np.array([0.0, 0.0, -1.0]))
+    r = gripper_position(env.state[:2], true_params().subsystem(2).robot)
+    assert d == pytest.approx(math.hypot(r[0] - 0.42, r[1]), abs=1e-12)
+    assert 0.0005 < d < 0.01  # about 1 mm short of the bar after one 10-ms step from rest
+    grasp = np.array([0.0, 0.0, 1.0])
+    for tol, word in [(d, "success"), (float(np.nextafter(d, 0.0)), "missed")]:
+        single = BrachiationEnv(grasp_tolerance=tol)
+        single.reset(options={"phase": 1, "state": near_target_state(1)})
+        _, _, _, _, info = single.step(grasp)
+        assert info["grasp"] == word and info["grasp_distance"] == d
+        assert info["phase"] == (2 if word == "success" else 1)
+        vec = BrachiationVectorEnv(2, info="full", grasp_tolerance=tol)
+        vec.reset(options={"phase": 1, "state": near_target_state(1)})
+        _, _, _, _, vinfo = vec.step(np.tile(grasp, (2, 1)))
+        assert list(vinfo["grasp"]) == [word, word]
+        assert np.array_equal(vinfo["phase"], [info["phase"]] * 2)
+
+
+# --- env: the episode option -------------------------------------------------------------
+
+
+def test_the_episode_option_sets_the_drift_and_refuses_negative_episodes():
+    """Mutant: ``options["episode"] < 0`` accepted (a drift from before the first episode).
+    Reference: the linear schedule of docs/plant.md, ``v0 (1 + rate e)``, by hand: the base
+    damping 0.03 N m s at rate 0.5 is 0.03 * 3 = 0.09 in episode 4."""
+    drift = {"base": "true", "drift": [{"key": "link1.damping", "schedule": "linear", "rate": 0.5}]}
+    env = BrachiationEnv(plant=drift)
+    env.reset(seed=0, options={"episode": 4})
+    assert env.episode == 4
+    assert env.episode_plant.params.robot.link1.damping == pytest.approx(0.09, rel=1e-12)
+    env.reset()
+    assert env.episode == 5
+    assert env.episode_plant.params.robot.link1.damping == pytest.approx(0.105, rel=1e-12)
+    for bad in (-1, -3, True, 1.0):
+        with pytest.raises(ValueError, match="episode"):
+            env.reset(options={"episode": bad})
+    assert env.episode == 5  # a refused reset changes nothing
+    vec = BrachiationVectorEnv(2, plant=drift)
+    with pytest.raises(ValueError, match="episode"):
+        vec.reset(options={"episode": -1})

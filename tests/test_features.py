@@ -13,6 +13,7 @@ from helpers import NoKernels, central_diff
 
 from agents.brachiation import _kernels as bk
 from agents.brachiation.features import N_LOADS, ServoLoads, servo_loads
+from agents.brachiation.problem import BrachiatorDynamics
 from agents.brachiation.recipe import (
     RECIPES,
     LearningSettings,
@@ -193,3 +194,24 @@ def test_feature_model_validation(comp):
             nom, LWPR(19, 2), features=(18,), inputs=tuple(range(19)),
             feature_model=comp.feature_model,
         )  # fmt: skip
+
+
+# --------------------------------------------------------------------------- servo loads
+
+
+def test_servo_loads_linearize_accepts_a_single_state():
+    """One state ``(n_x,)``: the same numbers as row 0 of the batch, the load rows against
+    central differences."""
+    nominal = BrachiatorDynamics(nominal_params().subsystem(2))
+    fm = ServoLoads(nominal, nominal_params().subsystem(2).packed)
+    rng = np.random.default_rng(40)
+    x = rng.normal(size=8) * 0.4
+    x[5] = abs(x[5])
+    u = np.array([0.2, 0.6])
+    f, fx, fu = fm.linearize(x, u)
+    fb, fxb, fub = fm.linearize(x[None], u[None])
+    np.testing.assert_array_equal(f, fb)
+    np.testing.assert_array_equal(fx, fxb)
+    np.testing.assert_array_equal(fu, fub)
+    fd = central_diff(lambda xi: fm.f(xi[None], u[None])[0, 8:], x)
+    np.testing.assert_allclose(fx[0, 8:], fd, rtol=1e-6, atol=1e-8)

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers import Pendulum
+from helpers import Pendulum, central_diff
 
 from agents.brachiation.learning import LearningSettings, make_composite, oracle_plan
 from agents.brachiation.problem import BrachiatorDynamics, hold_command
 from agents.control.costs import QuadraticPointCost, QuadraticRunningCost
-from agents.control.history import CommandHistory, with_command_history
+from agents.control.history import CommandHistory, HistoryTransition, with_command_history
 from agents.control.ocp import HybridProblem, Phase
 from agents.learning.lwpr import LWPR
 from agents.learning.stack import ResidualStack
@@ -178,3 +178,90 @@ def test_stack_save_load_round_trip(tmp_path):
     np.testing.assert_array_equal(
         again.residual.predict(comp.z(x, u)), comp.residual.predict(comp.z(x, u))
     )
+
+
+# --------------------------------------------------------------------------- command history
+
+
+def _history_states(rng, model, n=4):
+    return rng.normal(size=(n, model.n_x)) * 0.4, rng.normal(size=(n, model.n_u)) * 0.5
+
+
+@pytest.mark.parametrize(("n_hist", "delay"), [(1, 0), (3, 2), (2, 2)])
+def test_history_continuous_model_drives_the_inner_model_with_the_delayed_command(n_hist, delay):
+    """``f`` and ``linearize`` of the history model: the inner ``f`` at the applied command
+    ``u`` (d = 0) or the kept ``p_{h-d+1}`` (taken here by hand from x), zero rate of the
+    history; ``f_x``, ``f_u`` against central differences of ``f``."""
+    inner = BrachiatorDynamics(nominal_params())
+    m = CommandHistory(inner, n_hist, delay)
+    x, u = _history_states(np.random.default_rng(10 + n_hist + delay), m)
+    i = 8 + 2 * (n_hist - delay)
+    applied = u if delay == 0 else x[:, i : i + 2]
+    f = m.f(x, u)
+    np.testing.assert_array_equal(f[:, :8], inner.f(x[:, :8], applied))
+    np.testing.assert_array_equal(f[:, 8:], 0.0)
+    F, Fx, Fu = m.linearize(x, u)
+    np.testing.assert_array_equal(F, f)
+    for r in range(x.shape[0]):
+        fd_x = central_diff(lambda xi, r=r: m.f(xi, u[r]), x[r])
+        fd_u = central_diff(lambda ui, r=r: m.f(x[r], ui), u[r])
+        # central differences of a smooth f at eps 1e-6: ~1e-9 absolute here (helpers doc)
+        np.testing.assert_allclose(Fx[r], fd_x, rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(Fu[r], fd_u, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize(("n_hist", "delay"), [(1, 0), (2, 1)])
+def test_history_time_derivative_matches_central_differences_in_dt(n_hist, delay):
+    """``∂x_a'/∂Δt`` (the temporal gradient's input): the inner state's rows equal central
+    differences of :meth:`step` in Δt, the history's rows are zero (the shift has no Δt)."""
+    m = CommandHistory(BrachiatorDynamics(nominal_params()), n_hist, delay)
+    x, u = _history_states(np.random.default_rng(20 + n_hist), m)
+    d_dt, _, _ = m.discrete_jacobians(x, u, 0.01, "rk4")
+    eps = 1e-6
+    fd = (m.step(x, u, 0.01 + eps, "rk4") - m.step(x, u, 0.01 - eps, "rk4")) / (2 * eps)
+    assert np.abs(fd[:, :8]).max() > 1.0  # the check is not vacuous
+    np.testing.assert_allclose(d_dt, fd, rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(d_dt[:, 8:], 0.0)
+
+
+def test_history_rejects_a_delay_beyond_the_kept_commands():
+    """``delay`` must lie in ``[0, n_hist]`` (a delay d needs the command of d steps ago)."""
+    inner = BrachiatorDynamics(nominal_params())
+    for n_hist, delay in ((2, 3), (1, 2), (2, -1), (2, True)):
+        with pytest.raises(ValueError, match="delay must be an int"):
+            CommandHistory(inner, n_hist, delay)
+    with pytest.raises(ValueError, match="n_hist must be an int"):
+        CommandHistory(inner, 0, 0)
+
+
+def test_history_step_broadcasts_one_command_over_a_batch_of_two():
+    """A single command with a batch of states is used for every state (two states is the
+    smallest batch; each row must equal the step of that state alone)."""
+    m = CommandHistory(BrachiatorDynamics(nominal_params()), 2, 1)
+    x, u = _history_states(np.random.default_rng(30), m, n=2)
+    out = m.step(x, u[0], 0.01, "rk4")
+    for r in range(2):
+        np.testing.assert_array_equal(out[r], m.step(x[r], u[0], 0.01, "rk4"))
+    np.testing.assert_array_equal(out[:, -2:], np.tile(u[0], (2, 1)))
+
+
+class _Mirror:
+    """A switch of a two-dimensional state: ``Δ(x) = (x_1, −x_0)``."""
+
+    def Delta(self, x):  # noqa: N802 (paper's symbol)
+        x = np.asarray(x, dtype=float)
+        return np.stack([x[..., 1], -x[..., 0]], axis=-1)
+
+    def Gamma(self, x):  # noqa: N802 (paper's symbol)
+        return np.array([[0.0, 1.0], [-1.0, 0.0]])
+
+
+def test_history_transition_maps_each_kept_command_by_a_non_symmetric_map():
+    """Two kept two-entry commands through ``M = [[1, 2], [0, −1]]`` (not symmetric, so M and
+    Mᵀ differ): ``Δ`` by hand, ``Γ`` against central differences of ``Δ``."""
+    M = np.array([[1.0, 2.0], [0.0, -1.0]])
+    tr = HistoryTransition(_Mirror(), 2, 2, M)
+    x = np.array([0.3, -0.2, 1.0, 0.5, -0.4, 0.25])
+    # head (x_1, −x_0); p_1 = (1, 0.5) → (1 + 1, −0.5); p_2 = (−0.4, 0.25) → (0.1, −0.25)
+    np.testing.assert_allclose(tr.Delta(x), [-0.2, -0.3, 2.0, -0.5, 0.1, -0.25], rtol=1e-15)
+    np.testing.assert_allclose(tr.Gamma(x), central_diff(tr.Delta, x), rtol=1e-8, atol=1e-9)

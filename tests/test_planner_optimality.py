@@ -12,10 +12,13 @@ from __future__ import annotations
 import math
 import os
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+import agents.control.durations as durations_mod
+import agents.control.multistart as multistart_mod
 from agents.brachiation.problem import (
     TaskSettings,
     initial_controls,
@@ -37,8 +40,12 @@ from agents.control.multistart import (
     BackgroundPool,
     MultiStartSettings,
     _solve_one,
+    finish_multistart,
+    kept_starts,
     mid_box_controls,
     random_controls,
+    resolve_workers,
+    screen_multistart,
     solve_multistart,
 )
 from agents.control.ocp import HybridProblem, Phase
@@ -275,3 +282,166 @@ def test_multistart_rejects_bad_settings():
         MultiStartSettings(workers=0)
     with pytest.raises(ValueError, match="at least one"):
         solve_multistart(_oscillator(10), [])
+
+
+# --------------------------------------------------------------------------- duration search
+
+
+def _oscillator(n_steps: int, dt: float = 0.02) -> HybridProblem:
+    """The damped oscillator of test_planner_optimality (LQ: ẍ = −π²x − 0.1πẋ + u, from x = 1
+    to x = −1 at rest; effort weight 1, terminal weight 1e3, |u| ≤ 20)."""
+    w, z = math.pi, 0.05
+    dyn = LinearDynamics([[0.0, 1.0], [-w * w, -2 * z * w]], [[0.0], [1.0]])
+    ph = Phase(dyn, QuadraticRunningCost(np.zeros((2, 2)), [1.0]), n_steps, dt, integrator="rk4")
+    term = QuadraticPointCost(np.diag([1e3, 1e3]), [-1.0, 0.0])
+    return HybridProblem([ph], [], term, [1.0, 0.0], u_min=[-20.0], u_max=[20.0])
+
+
+def test_with_durations_rounds_to_the_nearest_knot_and_keeps_one():
+    """0.29 / 0.01 is 28.999999999999996 in floating point: the knot count is 29 (nearest),
+    not 28 (truncated); a duration shorter than half a step still gets one knot."""
+    assert 0.29 / 0.01 < 29  # the hand-checked rounding case
+    pr = _oscillator(10)
+    assert with_durations(pr, [0.29], 0.01).n_steps == (29,)
+    assert with_durations(pr, [0.004], 0.01).n_steps == (1,)
+
+
+def test_resample_controls_holds_the_knot_containing_each_new_centre():
+    """Knot k of the new grid takes the old knot containing its centre (k + ½) N / N_new:
+    8 → 4 knots: centres 1, 3, 5, 7; 3 → 2 knots: centres 0.75, 2.25 → knots 0, 2."""
+    np.testing.assert_array_equal(resample_controls(np.arange(8.0)[:, None], 4)[:, 0], [1, 3, 5, 7])
+    np.testing.assert_array_equal(resample_controls(np.arange(3.0)[:, None], 2)[:, 0], [0, 2])
+
+
+def _capture_jobs(monkeypatch):
+    """Record the jobs handed to the duration search's point solver."""
+    seen: list = []
+    real = durations_mod._solve_points
+
+    def spy(jobs, *args):
+        seen.extend(jobs)
+        return real(jobs, *args)
+
+    monkeypatch.setattr(durations_mod, "_solve_points", spy)
+    return seen
+
+
+def test_duration_search_warm_starts_from_the_lower_cost_candidate(monkeypatch):
+    """A point's warm start is the lower open-loop J of the resampled best commands and the
+    alternative sequence (both rolled out here): a good alternative (the optimum at 1.0 s) is
+    taken at 1.0 s, a bad one (a full-box push) is not."""
+    s = ILQRSettings(max_iter=3, warn=False)
+    start = solve(_oscillator(145), settings=s)  # 2.9 s
+    good = solve(_oscillator(50), settings=ILQRSettings(max_iter=50, warn=False)).u[0]
+    for alt, want_alt in ((good, True), (np.full((50, 1), 20.0), False)):
+        seen = _capture_jobs(monkeypatch)
+        search_durations(start, {0: (1.0,)}, 0.02, s, alternatives={0: alt}, workers=1)
+        ((pr, u0, _),) = seen
+        resampled = resample_controls(start.u[0], 50)
+        j_res = float(rollout(pr, [resampled]).cost[0])
+        j_alt = float(rollout(pr, [resample_controls(alt, 50)]).cost[0])
+        assert (j_alt < j_res) == want_alt
+        np.testing.assert_array_equal(u0[0], resample_controls(alt, 50) if want_alt else resampled)
+
+
+def test_duration_search_solves_each_knot_count_once():
+    """Grid (2.9, 1.0, 1.0, 2.0) s at Δt = 0.02 s: 145 knots is the start (not solved again),
+    50 appears twice (solved once), 100 once: two solves, three rows."""
+    s = ILQRSettings(max_iter=5, warn=False)
+    start = solve(_oscillator(145), settings=s)
+    calls: list[int] = []
+    out = search_durations(
+        start, {0: (2.9, 1.0, 1.0, 2.0)}, 0.02, s, workers=1, on_solve=lambda: calls.append(1)
+    )
+    assert len(calls) == 2
+    np.testing.assert_allclose(out.durations[:, 0], [2.9, 1.0, 2.0], rtol=1e-12)
+
+
+def test_duration_search_screening_budget():
+    """Successive halving on the oscillator (λ starts at 1 and shrinks by 1.6 per accepted
+    step, so the solves hit a small cap): a point continued after ``screen_iter = 2`` gets the
+    remaining ``max_iter − 2 = 4`` iterations, not ``max_iter`` more; ``screen_iter ≥ max_iter``
+    solves every point once in full; points that converge while screened are not continued."""
+    s = ILQRSettings(max_iter=6, warn=False)
+    start = solve(_oscillator(145), settings=s)
+    grid = (1.0, 2.0)
+    calls: list[int] = []
+    out = search_durations(
+        start, {0: grid}, 0.02, s, workers=1, on_solve=lambda: calls.append(1), screen_iter=2
+    )
+    assert out.result.status == 2 and out.result.nit == 4
+    assert len(calls) == 2 + 1
+    calls.clear()
+    same = search_durations(
+        start, {0: grid}, 0.02, s, workers=1, on_solve=lambda: calls.append(1), screen_iter=6
+    )
+    full = search_durations(start, {0: grid}, 0.02, s, workers=1)
+    assert len(calls) == 2
+    np.testing.assert_array_equal(same.costs, full.costs)
+    calls.clear()
+    loose = search_durations(
+        start, {0: grid}, 0.02, ILQRSettings(max_iter=200, warn=False), workers=1,
+        on_solve=lambda: calls.append(1), screen_iter=100,
+    )  # fmt: skip
+    assert loose.result.status in (0, 1) and loose.result.nit <= 100  # converged when screened
+    assert len(calls) == 2
+
+
+# --------------------------------------------------------------------------- multi-start
+
+
+def _r(cost, status=2):
+    return SimpleNamespace(cost=cost, status=status)
+
+
+def test_kept_starts_order_ties_failures_and_the_keep_within_limit():
+    """Hand-computed: lowest J first, ties by index, a NaN J ranks as a failure (last); the
+    keep_within limit is ``keep_within · max(J_best, 0)`` (a negative best keeps J ≤ 0)."""
+    assert kept_starts([_r(2.0), _r(1.0), _r(1.0)], 1) == [1]
+    assert kept_starts([_r(3.0), _r(1.0), _r(1.0), _r(math.nan), _r(2.0)], 3) == [1, 2, 4]
+    assert kept_starts([_r(math.nan), _r(2.0), _r(1.0)], 2) == [2, 1]
+    assert kept_starts([_r(-1.0), _r(-0.5), _r(5.0)], 3, keep_within=2.0) == [0, 1]
+    assert kept_starts([_r(1.0), _r(2.0), _r(2.5)], 3, keep_within=2.0) == [0, 1]
+
+
+def test_finish_multistart_continues_only_capped_starts_and_picks_the_best_final(monkeypatch):
+    """Stub solver (continuation J by hand): screened J 1.0, 1.1 (both at the cap) and 1.2
+    (converged); only the two capped starts are continued, to 0.9 and 0.5; the winner is
+    start 1, the best *final* J, not start 0, the best screened J."""
+    firsts = [_r(1.0), _r(1.1), _r(1.2, status=0)]
+    after = {id(firsts[0]): 0.9, id(firsts[1]): 0.5}
+    continued: list = []
+
+    def stub(jobs, workers=None, on_done=None):
+        continued.extend(u0 for _, u0, _ in jobs)
+        return [_r(after[id(u0)], status=0) for _, u0, _ in jobs]
+
+    monkeypatch.setattr(multistart_mod, "solve_many", stub)
+    ms = MultiStartSettings(screen_iter=5, keep=3, keep_within=None, workers=1)
+    (out,) = finish_multistart([(None, firsts)], [firsts], ILQRSettings(warn=False), ms)
+    assert continued == firsts[:2]
+    assert out.index == 1 and out.best.cost == 0.5
+    np.testing.assert_array_equal(out.final_costs, [0.9, 0.5, 1.2])
+    assert out.results[2] is firsts[2]
+
+
+def test_screening_never_exceeds_the_solvers_own_budget(monkeypatch):
+    """The screening budget is ``min(screen_iter, max_iter)`` (300 against 3 here)."""
+    seen: list = []
+
+    def stub(jobs, workers=None, on_done=None):
+        seen.extend(jobs)
+        return [_r(1.0) for _ in jobs]
+
+    monkeypatch.setattr(multistart_mod, "solve_many", stub)
+    screen_multistart(
+        [(None, [0, 1])], ILQRSettings(max_iter=3), MultiStartSettings(screen_iter=300, workers=1)
+    )
+    assert [(job[2].max_iter, job[2].warn) for job in seen] == [(3, False), (3, False)]
+
+
+def test_resolve_workers_rejects_a_bool():
+    assert resolve_workers(2) == 2
+    for bad in (True, False, 0, 1.5):
+        with pytest.raises(ValueError, match="workers"):
+            resolve_workers(bad)

@@ -24,7 +24,10 @@ from agents.artifacts import ArtifactError
 from agents.baselines import checkpoint as ckpt_mod
 from agents.baselines import resume
 from agents.baselines.train import BaselineConfig, train
+from brachiation_env.env import DIVERGENCE_PENALTY, BrachiationEnv
 from brachiation_env.vector import BrachiationVectorEnv
+
+ZERO3 = np.zeros(3)
 
 B1 = "brachiation_env/VSABrachiatorBrachiation1-v0"
 #: Every effect that draws from an env's RNG or keeps state across steps and episodes.
@@ -633,3 +636,75 @@ def test_compare_shows_a_run_in_progress_from_its_checkpoint(tmp_path, monkeypat
     (partial / "state.json").write_text('{"format": "agents.baselines.checkpoint"}')
     with pytest.raises(ValueError, match="not a training checkpoint"):
         compare._records([tmp_path / "run.partial"], "baseline")
+
+
+# --- snapshots ---------------------------------------------------------------------------
+
+
+def test_a_snapshot_after_the_state_bound_restores_the_ended_episode():
+    """Mutant: ``restore`` drops the ``diverged`` flag. Reference: the env that took the
+    snapshot, which refuses a further step (RuntimeError) until reset; so must the restored."""
+    x0 = np.zeros(8)
+    x0[0], x0[2] = 999.1, 40.0  # ‖x0‖ = 999.9: one step leaves the bound (test_env's case)
+    a = BrachiationEnv()
+    a.reset(seed=0, options={"state": x0})
+    _, r, term, trunc, info = a.step(ZERO3)
+    assert (r, term, trunc, info["termination"]) == (
+        -DIVERGENCE_PENALTY,
+        True,
+        False,
+        "state bound",
+    )
+    b = BrachiationEnv()
+    b.restore(a.snapshot())
+    for env in (a, b):
+        with pytest.raises(RuntimeError, match="state bound"):
+            env.step(ZERO3)
+    assert np.array_equal(a.reset(seed=1)[0], b.reset(seed=1)[0])
+    assert np.array_equal(a.step(ZERO3)[0], b.step(ZERO3)[0])
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        ({"state": []}, "shape"),  # an empty list is no 8-vector
+        ({"time": True}, "time"),  # a bool is no number (though True == 1)
+        ({"steps": True}, "steps"),
+        ({"extra": 0}, "has the keys"),  # a key the env does not know
+    ],
+)
+def test_a_snapshot_with_a_wrong_leaf_is_refused_and_changes_nothing(change, match):
+    """Mutants of ``snapshots``: empty arrays accepted for any shape, bools taken as
+    numbers, extra keys accepted. Reference: the env's snapshot before the failed restore."""
+    env = BrachiationEnv(time_limit=0.5)
+    env.reset(seed=2)
+    env.step(np.array([0.3, -0.2, -1.0]))
+    good = env.snapshot()
+    with pytest.raises(ValueError, match=match):
+        env.restore({**good, **change})
+    assert env.snapshot() == good
+
+
+def test_a_snapshot_past_the_time_limit_restores():
+    """Stepping past the env's own limit is allowed (## Episode End: further steps keep
+    integrating), so its snapshot must restore. Defect (fixed): ``restore`` bounded
+    ``steps`` by ``max_steps`` and refused it. Reference: the env that took the snapshot;
+    the restored one continues bit for bit (another truncation with −φ every step)."""
+    a = BrachiationEnv(time_limit=0.03)
+    a.reset(seed=0)
+    for k in range(1, 6):
+        _, _, _, trunc, _ = a.step(ZERO3)
+        assert trunc == (k >= 3)
+    assert a.steps == 5
+    b = BrachiationEnv(time_limit=0.03)
+    b.restore(a.snapshot())
+    assert b.steps == 5 and b.time == a.time
+    for _ in range(3):
+        ra, rb = a.step(np.array([0.5, 0.5, -1.0])), b.step(np.array([0.5, 0.5, -1.0]))
+        assert np.array_equal(ra[0], rb[0]) and ra[1:4] == rb[1:4] and ra[3]
+        assert (
+            ra[4]["cost_terms"] == rb[4]["cost_terms"]
+            and "terminal_position" in ra[4]["cost_terms"]
+        )
+    with pytest.raises(ValueError, match="steps"):
+        b.restore({**a.snapshot(), "steps": -1})

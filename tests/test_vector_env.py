@@ -13,11 +13,16 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.vector import AutoresetMode
+from helpers import near_target_state
 
 import brachiation_env
+from brachiation_env.dynamics import gripper_position
+from brachiation_env.env import BrachiationEnv
 from brachiation_env.hybrid import target_posture, transition
 from brachiation_env.params import true_params
 from brachiation_env.vector import LEAN_INFO_KEYS, BrachiationVectorEnv
+
+ZERO3 = np.zeros(3)
 
 B1 = "brachiation_env/VSABrachiatorBrachiation1-v0"
 MULTI = "brachiation_env/VSABrachiatorMulti-v0"
@@ -120,14 +125,6 @@ def test_random_episodes_equal_sync_vector_env(env_id, kwargs, steps):
     rng = np.random.default_rng(0)
     actions = [random_actions(rng, 4, vec.single_action_space.shape[0]) for _ in range(steps)]
     assert run_both(vec, sync, actions) > 0
-
-
-def near_target_state(phase: int, bars=(0.40, 0.42, 0.46)) -> np.ndarray:
-    """A state of ``phase`` whose free gripper is 1 mm short of its target bar, at rest."""
-    sub = true_params().subsystem(1 if phase % 2 == 0 else 2)
-    x = np.zeros(8)
-    x[:2] = target_posture(bars[phase] - 0.001, sub.robot)
-    return x
 
 
 @pytest.mark.parametrize("reseat", [True, False])
@@ -412,3 +409,252 @@ def test_sb3_adapter_meets_the_vec_env_contract_and_trains():
     assert model.num_timesteps == 512
     obs = norm.reset()
     assert obs.shape == (4, 12) and np.isfinite(obs).all()
+
+
+# --- vector env: returned arrays are the caller's --------------------------------------
+
+
+LEAN = ("phase", "distance_to_bar", "terminal_cost", "is_success")
+
+
+@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP])
+def test_vector_results_kept_by_the_caller_equal_single_envs_later(mode):
+    """Missing copies: returned obs, flags or info arrays that alias the env's buffers change
+    at the next step. Every result of a run is kept (no copy) and compared at the end with
+    the single envs stepped alongside (the reference, bit for bit), through a grasp (phase
+    1 -> 2), truncations and autoresets (back to phase 0), so the phases change too."""
+    n, steps = 2, 14
+    opts = {"phase": 1, "state": near_target_state(1)}
+    vec = BrachiationVectorEnv(n, autoreset_mode=mode, time_limit=0.05)
+    singles = [BrachiationEnv(time_limit=0.05) for _ in range(n)]
+    kept = [vec.reset(seed=3, options=opts)]
+    first = [s.reset(seed=3 + i, options=opts) for i, s in enumerate(singles)]
+    rng = np.random.default_rng(4)
+    ref = []
+    done = [False] * n
+    for k in range(steps):
+        a = rng.uniform(-1, 1, (n, 3))
+        a[:, 2] = 1.0 if k == 0 else -1.0  # both rows grasp the 0.42 m bar at the first step
+        kept.append(vec.step(a))
+        rows = []
+        for i, s in enumerate(singles):
+            if done[i] and mode == AutoresetMode.NEXT_STEP:
+                o, info = s.reset()
+                rows.append((o, 0.0, False, False, info))
+                done[i] = False
+                continue
+            o, r, te, tr, info = s.step(a[i])
+            if (te or tr) and mode == AutoresetMode.SAME_STEP:
+                o, info = s.reset()
+            done[i] = te or tr
+            rows.append((o, r, te, tr, info))
+        ref.append(rows)
+    assert np.array_equal(kept[0][0], np.stack([f[0] for f in first]))
+    for key in LEAN:
+        assert np.array_equal(kept[0][1][key], [f[1][key] for f in first])
+    phases = []
+    for (obs, rew, term, trunc, info), rows in zip(kept[1:], ref, strict=True):
+        assert np.array_equal(obs, np.stack([r[0] for r in rows]))
+        assert np.array_equal(rew, [r[1] for r in rows])
+        assert np.array_equal(term, [r[2] for r in rows])
+        assert np.array_equal(trunc, [r[3] for r in rows])
+        for key in LEAN:
+            assert np.array_equal(info[key], [r[4][key] for r in rows]), key
+        phases.append(info["phase"][0])
+    assert phases[0] == 2 and 0 in phases  # the grasp, then the autoreset to phase 0
+    assert sum(int(r[3].sum()) for r in kept[1:]) == 2 * n  # 5-step episodes: 2 ends per row
+
+
+def test_the_lean_is_success_is_false_at_the_state_bound():
+    """Mutant: the lean ``is_success`` taken from ``terminations`` (a "state bound" end
+    would count as a success). Reference: the single env's ``info["is_success"]`` (False at
+    the state bound, True only at the last grasp)."""
+    x0 = np.zeros(8)
+    x0[0], x0[2] = 999.1, 40.0  # one step leaves ‖x‖ <= 1e3
+    vec = BrachiationVectorEnv(2)
+    vec.reset(options={"state": x0})
+    single = BrachiationEnv()
+    single.reset(options={"state": x0})
+    _, r, term, _, info = vec.step(np.zeros((2, 3)))
+    _, r1, term1, _, info1 = single.step(ZERO3)
+    assert term1 and info1["termination"] == "state bound" and info1["is_success"] is False
+    assert np.array_equal(r, [r1, r1]) and term.all()
+    assert info["is_success"].dtype == np.bool_
+    assert np.array_equal(info["is_success"], [False, False])
+    # and the last grasp is a success in both (phase 2 grasps the 0.46 m bar)
+    opts = {"phase": 2, "state": near_target_state(2)}
+    vec.reset(options=opts)
+    single.reset(options=opts)
+    _, _, term, _, info = vec.step(np.tile([0.0, 0.0, 1.0], (2, 1)))
+    _, _, term1, _, info1 = single.step(np.array([0.0, 0.0, 1.0]))
+    assert term1 and info1["is_success"] is True
+    assert np.array_equal(info["is_success"], [True, True]) and term.all()
+
+
+def test_a_vector_env_restored_under_drift_uses_the_drifted_parameters():
+    """Mutant: ``restore`` does not reload the rows' parameters from the restored sub-envs.
+    Under a drifting plant a later episode's parameters differ from the base plant's, so a
+    vector env built afresh and restored mid-episode must step with the drifted ones.
+    Reference: the vector env that took the snapshot, stepped on (bit for bit)."""
+    drift = {"base": "true", "drift": [{"key": "link1.damping", "schedule": "linear", "rate": 0.5}]}
+    make = lambda: BrachiationVectorEnv(2, plant=drift, time_limit=0.05)  # noqa: E731
+    a = make()
+    a.reset(seed=[1, 2])
+    rng = np.random.default_rng(5)
+    for _ in range(8):  # one 5-step episode, its autoreset (episode 1: drifted), 2 steps in it
+        a.step(rng.uniform(-1, 1, a.action_space.shape))
+    assert [e.episode for e in a.envs] == [1, 1]
+    assert a.envs[0].episode_plant != a.envs[0].plant  # the drift changed the parameters
+    b = make()
+    b.restore(a.snapshot())
+    for _ in range(2):
+        act = rng.uniform(-1, 1, a.action_space.shape)
+        ra, rb = a.step(act), b.step(act)
+        for x, y in zip(ra[:4], rb[:4], strict=True):
+            assert np.array_equal(x, y)
+
+
+# --- unequal link lengths: the subsystems' geometry differs ------------------------------
+
+#: A plant whose links differ in length (0.46 m and 0.38 m): subsystem 2 swaps them, so a
+#: posture computed with the wrong subsystem's robot puts the gripper off the bar.
+UNEQUAL = {"base": "true", "link2.length": 0.38}
+
+
+def test_default_start_states_hold_the_previous_bar_with_unequal_links():
+    """Mutant: the default start state of a phase computed with the current subsystem's
+    robot instead of the previous phase's. Reference: geometry — at the nominal start of
+    phase j the free gripper holds the bar just left, ``bars[j-1]`` m behind the held bar
+    (kinematics of ``dynamics.gripper_position`` with the subsystem's own link lengths)."""
+    bars = (0.40, 0.42, 0.46)
+    env = BrachiationEnv(plant=UNEQUAL)
+    assert [env._sub_params[i].robot.link1.length for i in (1, 2)] == [0.46, 0.38]
+    for phase in (2, 1, 2):  # from phase 0, 2 and 1: the previous phase's subsystem differs
+        obs, info = env.reset(options={"phase": phase})
+        robot = env._sub_params[env.phases[phase].subsystem].robot
+        r = gripper_position(env.state[:2], robot)
+        assert r[0] == pytest.approx(-bars[phase - 1], abs=1e-12)
+        assert r[1] == pytest.approx(0.0, abs=1e-12)
+        assert obs[8] == pytest.approx(bars[phase] + bars[phase - 1], abs=1e-12)
+        assert info["distance_to_bar"] == pytest.approx(bars[phase] + bars[phase - 1], abs=1e-12)
+        assert np.array_equal(env.state[2:], np.zeros(6))  # at rest, motors at zero
+
+
+def _unequal_near_target(phase: int, bars=(0.40, 0.42, 0.46)) -> np.ndarray:
+    env = BrachiationEnv(plant=UNEQUAL)
+    x = np.zeros(8)
+    x[:2] = target_posture(bars[phase] - 0.001, env._sub_params[env.phases[phase].subsystem].robot)
+    return x
+
+
+@pytest.mark.parametrize("reseat", [True, False])
+def test_the_vector_env_with_unequal_links_equals_single_envs_through_a_grasp(reseat):
+    """Mutants of the batched grasp: the re-seat posture of the wrong subsystem, the link
+    lengths of the old subsystem after Δ. Reference: the single env (bit for bit), and the
+    geometry: right after a re-seated grasp the free gripper is on the bar just left."""
+    opts = {"phase": 1, "state": _unequal_near_target(1)}
+    vec = BrachiationVectorEnv(2, info="full", plant=UNEQUAL, reseat=reseat)
+    singles = [BrachiationEnv(plant=UNEQUAL, reseat=reseat) for _ in range(2)]
+    o, _ = vec.reset(seed=0, options=opts)
+    assert np.array_equal(
+        o, np.stack([s.reset(seed=i, options=opts)[0] for i, s in enumerate(singles)])
+    )
+    rng = np.random.default_rng(6)
+    for k in range(7):
+        a = np.array([[0.1, 0.4, 1.0], [-0.3, 0.6, 1.0]]) if k == 0 else rng.uniform(-1, 1, (2, 3))
+        if k:
+            a[:, 2] = -1.0
+        obs, rew, term, trunc, info = vec.step(a)
+        for i, s in enumerate(singles):
+            o1, r1, te1, tr1, i1 = s.step(a[i])
+            assert np.array_equal(obs[i], o1) and rew[i] == r1 and (term[i], trunc[i]) == (te1, tr1)
+            for key in ("phase", "distance_to_bar", "terminal_cost", "grasp", "is_success"):
+                assert info[key][i] == i1[key], (k, key)
+            assert np.array_equal(info["gripper_position"][i], i1["gripper_position"])
+            assert {c: info["cost_terms"][c][i] for c in i1["cost_terms"]} == i1["cost_terms"]
+            assert not (te1 or tr1)  # no episode ends in these 7 steps
+        if k == 0:
+            assert list(info["grasp"]) == ["success"] * 2 and np.array_equal(info["phase"], [2, 2])
+            if reseat:  # the gripper that let go is exactly on the 0.42 m bar behind
+                assert np.allclose(info["gripper_position"], [[-0.42, 0.0]] * 2, atol=1e-12)
+            assert np.allclose(info["distance_to_bar"], 0.42 + 0.46, atol=0.01)
+
+
+# --- vector env: reset mask and restore bounds --------------------------------------------
+
+
+def test_an_empty_reset_mask_and_an_out_of_range_phase_are_refused():
+    """Mutants: the all-False ``reset_mask`` accepted (a reset that resets nothing), the
+    restored phase bound off by one (``phase == len(bars)`` would index past the compiled
+    step's arrays). Reference: the single env refuses phase 3 of 3 bars the same way."""
+    vec = BrachiationVectorEnv(2)
+    vec.reset(seed=0)
+    with pytest.raises(ValueError, match="at least one True"):
+        vec.reset(options={"reset_mask": np.zeros(2, dtype=np.bool_)})
+    good = vec.snapshot()
+    bad = {**good, "rows": {**good["rows"], "phase": [0, 3]}}
+    with pytest.raises(ValueError, match="'phase'"):
+        vec.restore(bad)
+    assert vec.snapshot() == good
+    single = BrachiationEnv()
+    single.reset(seed=0)
+    with pytest.raises(ValueError, match="phase"):
+        single.restore({**single.snapshot(), "phase": 3})
+    vec.restore({**good, "rows": {**good["rows"], "phase": [0, 2]}})  # the last phase is fine
+    assert np.array_equal(vec.snapshot()["rows"]["phase"], [0, 2])
+
+
+# --- vector env: SameStep infos as SyncVectorEnv merges them ------------------------------
+
+
+def _info_equal(a, b) -> bool:
+    """Vector infos equal entry by entry (nested dicts, object arrays, masks), bit for bit."""
+    if isinstance(a, dict) or isinstance(b, dict):
+        return (
+            isinstance(a, dict)
+            and isinstance(b, dict)
+            and set(a) == set(b)
+            and all(_info_equal(a[k], b[k]) for k in a)
+        )
+    a, b = np.asarray(a), np.asarray(b)
+    if a.dtype == object or b.dtype == object:
+        return a.shape == b.shape and all(
+            _info_equal(x, y) if isinstance(x, (dict, np.ndarray)) else x == y
+            for x, y in zip(a.ravel(), b.ravel(), strict=True)
+        )
+    return a.shape == b.shape and np.array_equal(a, b)
+
+
+def test_same_step_infos_of_ended_rows_are_their_reset_infos_as_in_sync_vector_env():
+    """Mutant: in ``SameStep`` the ending step's entries (``termination``, ``truncation``,
+    cost terms, ``grasp_distance``) are not cleared before the row's reset info is added.
+    Reference: Gymnasium's ``SyncVectorEnv`` over single envs, whose row info after an
+    autoreset is the reset's info only (the step's goes to ``final_info``).
+
+    Defect (fixed): a key that only ended rows reported stayed in the info with an all-False
+    mask (``SyncVectorEnv`` never adds it), and ``final_info`` turned ``is_success`` into an
+    object array (``None`` for the rows that did not end) instead of a bool array."""
+    mode = AutoresetMode.SAME_STEP
+    vec = BrachiationVectorEnv(2, info="full", autoreset_mode=mode, time_limit=0.05)
+    sync = gym.vector.SyncVectorEnv(
+        [lambda: BrachiationEnv(time_limit=0.05) for _ in range(2)], autoreset_mode=mode
+    )
+    opts = {"phase": 2, "state": near_target_state(2)}
+    o1, i1 = vec.reset(seed=0, options=opts)
+    o2, i2 = sync.reset(seed=0, options=opts)
+    assert np.array_equal(o1, o2) and _info_equal(i1, i2)
+    rng = np.random.default_rng(7)
+    ends = 0
+    for k in range(7):
+        a = rng.uniform(-1, 1, (2, 3))
+        a[:, 2] = -1.0
+        if k == 0:
+            a[0] = [0.0, 0.0, 1.0]  # row 0 grasps the last bar: terminated at once
+        r1, r2 = vec.step(a), sync.step(a)
+        for x, y in zip(r1[:4], r2[:4], strict=True):
+            assert np.array_equal(x, y)
+        if k == 0:
+            assert r1[2][0] and r1[4]["final_info"]["is_success"][0]
+        assert _info_equal(r1[4], r2[4]), k
+        ends += int((r1[2] | r1[3]).sum())
+    assert ends >= 3  # the last grasp, then truncations after 5 steps
