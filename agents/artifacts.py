@@ -213,6 +213,9 @@ class NpzReader:
 MAX_SEQUENCE = 10_000
 
 
+_KIND_NAMES = {bool: "true or false", int: "an int"}  # what a scalar field must be
+
+
 def decode_dataclass(cls: type, data: Any, where: str, skip: Sequence[str] = ()) -> Any:
     """An instance of the dataclass ``cls`` from parsed JSON, every field checked by its type.
 
@@ -314,7 +317,7 @@ class _Decoder:
 
         if tp is bool or isinstance(v, bool):
             if tp is not bool or not isinstance(v, bool):
-                raise self.fail(path, "true or false" if tp is bool else f"a {tp.__name__}", v)
+                raise self.fail(path, _KIND_NAMES.get(tp, f"a {tp.__name__}"), v)
             return v
         if tp is str:
             if not isinstance(v, str):

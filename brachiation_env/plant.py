@@ -420,7 +420,7 @@ def _drifts(raw: Any) -> tuple[Drift, ...]:
         if bad:
             raise _spec_error(name, "allowed fields: key, schedule, rate, period", bad)
         key = d.get("key")
-        if key not in _PHYSICAL:
+        if not isinstance(key, str) or key not in _PHYSICAL:
             raise _spec_error(f"{name}.key", f"must be a physical key {sorted(_PHYSICAL)}", key)
         schedule = d.get("schedule", "linear")
         if schedule not in DRIFT_SCHEDULES:
@@ -446,6 +446,11 @@ def load_plant_spec(path: str | Path) -> dict[str, Any]:
         raise ValueError(f"cannot read plant spec file {str(path)!r}: {err}") from None
     except json.JSONDecodeError as err:
         raise ValueError(f"plant spec file {str(path)!r} is not valid JSON: {err}") from None
+    except RecursionError:  # deeper than the decoder recurses: no spec is nested like that
+        raise ValueError(
+            f"plant spec file {str(path)!r} is nested too deeply to be read; a spec is a JSON "
+            "object of dotted keys"
+        ) from None
     if isinstance(data, dict) and isinstance(data.get("config"), dict):
         if "plant_spec" not in data["config"]:
             raise ValueError(f"run record {str(path)!r} has no config.plant_spec")
@@ -484,6 +489,11 @@ def resolve_plant(value: Any) -> Plant:
                 spec = json.loads(text)
             except json.JSONDecodeError as err:
                 raise ValueError(f"inline plant spec is not valid JSON: {err}") from None
+            except RecursionError:
+                raise ValueError(
+                    f"inline plant spec {text[:120]!r}... ({len(text)} characters) is nested "
+                    "too deeply to be read; a spec is a JSON object of dotted keys"
+                ) from None
             return Plant.from_spec(spec)
         try:
             is_file = Path(text).is_file()

@@ -9,8 +9,10 @@ definite, a zip bomb); each must give an :class:`agents.artifacts.ArtifactError`
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
+import math
 import zipfile
 from pathlib import Path
 
@@ -330,3 +332,151 @@ def test_probe_answers_or_names_the_path(tmp_path):
     with pytest.raises(ArtifactError, match="cannot look at 'a\\\\x00b'"):
         probe("a\x00b")
     assert shown("abc") == "'abc'" and len(shown(long)) < 160
+
+
+# --- the reader's documented bounds, kinds, shapes and finiteness (mutation pass)
+
+
+def _npz(path: Path, **arrays: np.ndarray) -> Path:
+    with open(path, "wb") as fh:
+        np.savez(fh, **arrays)
+    return path
+
+
+def test_file_of_exactly_max_bytes_is_read_one_byte_more_is_refused(tmp_path):
+    p = tmp_path / "a.json"
+    p.write_text('{"a": 1}')  # 8 bytes
+    assert read_json_file(p, max_bytes=8) == {"a": 1}
+    with pytest.raises(ArtifactError, match="has 8 bytes; at most 7 allowed"):
+        read_json_file(p, max_bytes=7)
+
+
+def test_json_file_not_utf8_or_nested_too_deeply_is_one_artifact_error(tmp_path):
+    p = tmp_path / "a.json"
+    p.write_bytes(b'{"a": "\xff"}')  # 0xff starts no UTF-8 sequence
+    with pytest.raises(ArtifactError, match="is not valid JSON"):
+        read_json_file(p)
+    p.write_text("[" * 5000 + "]" * 5000)  # deeper than the decoder's recursion limit
+    with pytest.raises(ArtifactError, match="nested too deeply"):
+        read_json_file(p)
+
+
+def test_a_device_is_not_a_regular_file():
+    """``/dev/null`` exists but is a character device (a FIFO would block the read)."""
+    with pytest.raises(ArtifactError, match="'/dev/null' is not a regular file"):
+        read_json_file("/dev/null")
+    with pytest.raises(ArtifactError, match="'/dev/null' is not a regular file"):
+        NpzReader("/dev/null")
+
+
+def test_member_kinds_follow_the_documented_rule(tmp_path):
+    """Integers where floats are asked (converted to float64), booleans where integers are
+    (converted to int64); booleans are no floats, floats no integers (no silent truncation)."""
+    p = _npz(
+        tmp_path / "k.npz",
+        i=np.array([1, -2], dtype=np.int32),
+        b=np.array([True, False]),
+        u=np.array([7], dtype=np.uint8),
+        f=np.array([2.7, 0.5]),
+    )
+    with NpzReader(p) as r:
+        a = r.array("i", "f")
+        assert a.dtype == np.float64 and a.tolist() == [1.0, -2.0]
+        b = r.array("b", "i")
+        assert b.dtype == np.int64 and b.tolist() == [1, 0]
+        u = r.array("u", "i")
+        assert u.dtype == np.int64 and u.tolist() == [7]
+        with pytest.raises(ArtifactError, match="member 'b' must hold real floats, got dtype bool"):
+            r.array("b", "f")
+        with pytest.raises(ArtifactError, match="member 'f' must hold integers, got dtype float64"):
+            r.array("f", "i")
+
+
+def test_member_shape_is_exact(tmp_path):
+    p = _npz(tmp_path / "s.npz", a=np.zeros((2, 3)), s=np.array(1.0))
+    with NpzReader(p) as r:
+        assert r.array("a", shape=(2, 3)).shape == (2, 3)
+        with pytest.raises(ArtifactError, match=r"must have shape \(3, 2\), got \(2, 3\)"):
+            r.array("a", shape=(3, 2))  # same size and ndim, transposed
+        with pytest.raises(ArtifactError, match=r"must have shape \(1,\), got \(\)"):
+            r.array("s", shape=(1,))
+
+
+@pytest.mark.parametrize("bad", [np.inf, -np.inf, np.nan])
+def test_member_with_any_nonfinite_value_is_refused(tmp_path, bad):
+    p = _npz(tmp_path / "n.npz", a=np.array([1.0, bad]))
+    with NpzReader(p) as r:
+        with pytest.raises(ArtifactError, match="member 'a' must be finite, got NaN or inf"):
+            r.array("a")
+        kept = r.array("a", finite=False)  # where NaN/inf are allowed they are kept as written
+        assert kept[0] == 1.0 and (np.isnan(kept[1]) if np.isnan(bad) else kept[1] == bad)
+
+
+def test_scalar_bounds_are_inclusive(tmp_path):
+    """``scalar(lo, hi)`` accepts the closed interval ``[lo, hi]``."""
+    p = _npz(tmp_path / "b.npz", lo=np.array(0), hi=np.array(5), over=np.array(6),
+             under=np.array(-1), x=np.array(0.25))  # fmt: skip
+    with NpzReader(p) as r:
+        assert r.scalar("lo", "i", 0, 5) == 0 and r.scalar("hi", "i", 0, 5) == 5
+        assert r.scalar("x", "f", 0.25, 0.25) == 0.25
+        with pytest.raises(ArtifactError, match=r"must be in \[0, 5\], got 6"):
+            r.scalar("over", "i", 0, 5)
+        with pytest.raises(ArtifactError, match=r"must be in \[0, 5\], got -1"):
+            r.scalar("under", "i", 0, 5)
+
+
+# --- decode_dataclass: each annotation's documented rule (mutation pass)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Inner:
+    gain: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class _Record:
+    n: int = 0
+    flag: bool = False
+    scale: float = 1.0
+    limit: float = math.inf  # a non-finite default: inf is a legitimate value here
+    pair: tuple[float, float] = (0.0, 1.0)
+    values: tuple[float, ...] = ()
+    inner: _Inner = dataclasses.field(default_factory=_Inner)
+
+    def __post_init__(self) -> None:
+        if self.n > 100:
+            raise TypeError(f"n must be at most 100, got {self.n}")
+
+
+def test_decode_dataclass_reads_every_annotation():
+    from agents.artifacts import MAX_SEQUENCE, decode_dataclass
+
+    data = {"n": 3, "flag": True, "scale": 2, "limit": math.inf, "pair": [1, 2.5],
+            "values": [0.5] * MAX_SEQUENCE, "inner": {"gain": 3.0}}  # fmt: skip
+    got = decode_dataclass(_Record, data, "rec.json")
+    assert got == _Record(3, True, 2.0, math.inf, (1.0, 2.5), (0.5,) * MAX_SEQUENCE, _Inner(3.0))
+    assert type(got.scale) is float
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        ({"n": True}, r"'n' must be an int, got True"),  # JSON true is no integer
+        ({"n": 1.5}, r"'n' must be an integer, got 1.5"),
+        ({"flag": 1}, r"'flag' must be true or false, got 1"),
+        ({"scale": math.inf}, r"'scale' must be a finite number, got inf"),
+        ({"scale": math.nan}, r"'scale' must be a finite number, got nan"),
+        ({"values": [1.0, math.inf]}, r"'values\[1\]' must be a finite number, got inf"),
+        ({"inner": {"gain": -math.inf}}, r"'inner.gain' must be a finite number, got -inf"),
+        ({"pair": [1.0, 2.0, 3.0]}, r"'pair' must be 2 entries"),
+        ({"pair": [1.0]}, r"'pair' must be 2 entries"),
+        ({"values": [0.0] * 10_001}, r"'values' must be at most 10000 entries"),
+        ({"nn": 1}, r"must be an object with keys of"),
+        ({"n": 101}, r"rec.json: _Record: n must be at most 100, got 101"),  # a TypeError
+    ],
+)
+def test_decode_dataclass_refuses_by_the_annotation(change, match):
+    from agents.artifacts import decode_dataclass
+
+    with pytest.raises(ArtifactError, match=match):
+        decode_dataclass(_Record, change, "rec.json")

@@ -801,3 +801,78 @@ def test_immutable_targets_are_refused_before_work(workdir, capsys, tmp_path):
         assert (run / "results.json").read_text() == "{}"
     finally:
         subprocess.run(["chattr", "-i", str(frozen), str(run)], capture_output=True)
+
+
+# --- the shared argument checks at their documented bounds (mutation pass)
+
+
+def test_check_seed_takes_ints_and_numpy_ints_not_bools():
+    from experiments.options import check_seed
+
+    assert check_seed(np.int64(5)) == 5 and type(check_seed(np.uint32(2**32 - 1))) is int
+    assert check_seed(0) == 0 and check_seed(SEED_BOUND - 1) == 2**32 - 1
+    for bad in (True, False, 1.0, "3", None):
+        with pytest.raises(TypeError, match=r"seed must be an int in \[0, 2\*\*32\), got"):
+            check_seed(bad)
+    for bad in (-1, SEED_BOUND, np.int64(-1)):
+        with pytest.raises(ValueError, match=r"seed must be an int in \[0, 2\*\*32\)"):
+            check_seed(bad)
+
+
+def test_check_positive_finite_refuses_bools():
+    from experiments.options import check_positive_finite
+
+    check_positive_finite("seconds", np.float32(0.5))
+    check_positive_finite("seconds", 1)
+    with pytest.raises(TypeError, match="seconds must be a finite number > 0, got True"):
+        check_positive_finite("seconds", True)
+
+
+def test_workers_bound_is_the_cpus_but_at_least_8():
+    """Documented: up to the machine's CPUs, at least 8, on the local backend; Ray: no bound."""
+    from experiments.options import check_workers, max_local_workers
+
+    top = max_local_workers()
+    assert top >= 8 and top >= (os.cpu_count() or 1)
+    for ok in (1, 8, top):
+        check_workers(ok)
+    with pytest.raises(ValueError, match=f"workers must be at most {top} on the local backend"):
+        check_workers(top + 1)
+    check_workers(top + 1, backend="ray")
+
+
+def test_plant_spec_refused_deep_inside_is_a_user_mistake(workdir, capsys):
+    """A --plant file holding a JSON array, a spec nested deeper than a JSON decoder recurses
+    (file or inline), a list as a drift key (it had raised "unhashable type"): one line naming
+    the cause, exit 2, like every other bad plant."""
+    Path("list.json").write_text("[1, 2]")
+    Path("deep.json").write_text("[" * 5000 + "]" * 5000)
+    deep_inline = '{"a":' * 5000 + "1" + "}" * 5000
+    for spec, message in [
+        ("list.json", "plant spec file 'list.json' must hold a JSON object"),
+        ("deep.json", "is nested too deeply"),
+        (deep_inline, "is nested too deeply"),
+        ('{"drift": [{"key": []}]}', "plant spec key 'drift[0].key': must be a physical key"),
+    ]:
+        before = _listing(workdir)
+        code, out, err = run_cli(capsys, "demo", "--plant", spec, "--out", "o1")
+        assert code == 2 and out == "", err[-300:]
+        assert err.count("\n") == 1 and err.startswith(
+            "brachiation demo: error: argument --plant: "
+        )
+        assert message in err and len(err) < 700, err[-300:]
+        assert _listing(workdir) == before
+
+
+def test_inputs_apart_whichever_order_they_come_in(tmp_path):
+    from experiments.options import check_inputs_apart
+
+    parent, child = tmp_path / "runs", tmp_path / "runs" / "a"
+    for order in ([str(parent), str(child)], [str(child), str(parent)]):
+        with pytest.raises(ValueError, match=f"{str(child)!r} lies inside {str(parent)!r}"):
+            check_inputs_apart(None, {"--runs": order})
+    with pytest.raises(ValueError, match="--runs and --learn both name"):
+        check_inputs_apart(None, {"--runs": [str(child)], "--learn": [str(child)]})
+    check_inputs_apart(
+        str(tmp_path / "out"), {"--runs": [str(child)], "--learn": [str(parent / "b")]}
+    )

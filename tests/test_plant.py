@@ -89,6 +89,7 @@ def test_bases_and_mass_change_shorthand():
         ({"link1.com": 0.5}, r"'link1\.com': must lie in \[0, link1\.length"),
         ({"perturbation.amplitude": [0.3, 0.1]}, r"min <= max"),
         ({"drift": [{"key": "delay_steps"}]}, r"'drift\[0\]\.key': must be a physical key"),
+        ({"drift": [{"key": ["link1.mass"]}]}, r"'drift\[0\]\.key': must be a physical key"),
         ({"drift": [{"key": "gravity", "schedule": "sudden"}]}, r"schedule': must be one of"),
         ({"mass_change": -0.99}, r"'mass_change'.*must exceed -0\.95896"),
     ],
@@ -605,3 +606,19 @@ def test_plant_path_that_cannot_be_looked_at_is_a_value_error():
         resolve_plant("a\x00b")
     with pytest.raises(ValueError, match="File name too long"):
         gym.make(ENV_ID, plant="x" * 5000)
+
+
+def test_a_spec_nested_deeper_than_json_recurses_is_a_value_error(tmp_path):
+    """JSON nested deeper than Python's decoder recurses (inline or in a file) is refused as a
+    ValueError naming the cause, like any other bad spec (it raised RecursionError), also
+    through ``gym.make``; no spec is nested more than a few levels."""
+    import gymnasium as gym
+
+    deep_file = tmp_path / "deep.json"
+    deep_file.write_text("[" * 5000 + "]" * 5000)
+    deep_inline = '{"a":' * 5000 + "1" + "}" * 5000
+    for value in (str(deep_file), deep_inline):
+        with pytest.raises(ValueError, match="is nested too deeply to be read"):
+            resolve_plant(value)
+    with pytest.raises(ValueError, match="is nested too deeply to be read"):
+        gym.make("brachiation_env/VSABrachiator-v0", plant=str(deep_file))

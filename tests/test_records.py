@@ -237,3 +237,141 @@ def test_unwritable_location_even_for_root():
         with run_folder("/sys/brachiation-test-run"):
             raise AssertionError("the block must not run")
     assert not Path("/sys/brachiation-test-run").exists()
+
+
+# --- --out checks at their documented bounds (mutation pass)
+
+
+def test_overwrite_never_replaces_a_file(tmp_path):
+    """``--overwrite`` replaces a finished *folder*; a file named by ``--out`` is kept."""
+    f = tmp_path / "notes.txt"
+    f.write_text("mine")
+    with pytest.raises(OutputFolderError, match="exists and is not a folder"):
+        check_out(f, overwrite=True)
+    with pytest.raises(OutputFolderError, match="exists and is not a folder"):
+        with run_folder(f, overwrite=True):
+            raise AssertionError("the block must not run")
+    assert f.read_text() == "mine" and _siblings(tmp_path) == ["notes.txt"]
+
+
+def test_name_length_leaves_room_for_the_siblings(tmp_path):
+    """Each name at most NAME_MAX - 24 bytes (room for ``.tmp-XXXXXXXX``, ``.partial``,
+    ``.lock``); that longest name works end to end, one byte more is refused."""
+    name_max = os.pathconf(tmp_path, "PC_NAME_MAX")
+    ok, long = tmp_path / ("r" * (name_max - 24)), tmp_path / ("r" * (name_max - 23))
+    with pytest.raises(OutputFolderError, match=f"each name at most {name_max - 24} bytes"):
+        check_out(long)
+    with run_folder(ok) as tmp:
+        assert len(tmp.name) == name_max - 24 + len(".tmp-") + 8 <= name_max
+        (tmp / "f.txt").write_text("x")
+    assert _siblings(tmp_path) == [ok.name]
+
+
+def test_out_above_the_working_folder_is_refused(tmp_path, monkeypatch):
+    """An absolute or relative ancestor of the working folder (``--overwrite`` would rename
+    the folder the user works in away)."""
+    work = tmp_path / "a" / "b"
+    work.mkdir(parents=True)
+    (work / "keep.txt").write_text("keep")
+    monkeypatch.chdir(work)
+    for out in (tmp_path / "a", tmp_path, "../../a", work):
+        with pytest.raises(OutputFolderError, match="is the working folder or above it"):
+            with run_folder(out, overwrite=True):
+                raise AssertionError("the block must not run")
+    assert (work / "keep.txt").read_text() == "keep" and _siblings(tmp_path) == ["a"]
+
+
+# --- the lock and stale siblings (mutation pass)
+
+
+@pytest.mark.parametrize("content", ["own pid", "", "not a pid\n"])
+def test_lock_of_no_live_other_process_is_taken_over(tmp_path, content):
+    """A lock holding this process's pid (a killed run's pid reused, as in a container where
+    every run is the same pid), nothing (killed between creating and writing it) or garbage
+    belongs to no live run: it is taken over, and removed at the end."""
+    out = tmp_path / "run"
+    (tmp_path / "run.lock").write_text(str(os.getpid()) if content == "own pid" else content)
+    with run_folder(out) as tmp:
+        assert (tmp_path / "run.lock").read_text() == str(os.getpid())
+        (tmp / "f.txt").write_text("x")
+    assert _siblings(tmp_path) == ["run"] and _siblings(out) == ["f.txt"]
+
+
+def test_stale_cleanup_removes_only_temporary_folders(tmp_path, capsys):
+    """After a killed run only ``<out>.tmp-*`` go; a resumable ``<out>.partial`` and the
+    user's ``<out>2`` / ``<out>.tmp`` stay."""
+    for name in ("run.tmp-deadbeef", "run.partial", "run2", "run.tmp"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "f.json").write_text("{}")
+    (tmp_path / "run.lock").write_text("0")
+    with run_folder(tmp_path / "run") as tmp:
+        (tmp / "a.txt").write_text("done")
+    assert "removing 1 stale temporary folder(s)" in capsys.readouterr().out
+    assert _siblings(tmp_path) == ["run", "run.partial", "run.tmp", "run2"]
+    assert all((tmp_path / n / "f.json").exists() for n in ("run.partial", "run2", "run.tmp"))
+
+
+def test_interrupt_while_taking_the_lock_removes_the_parents_it_created(tmp_path, monkeypatch):
+    import experiments.records as records
+
+    def interrupted(path):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(records, "_acquire_lock", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        with run_folder(tmp_path / "a" / "b" / "run"):
+            raise AssertionError("the block must not run")
+    assert _siblings(tmp_path) == []
+
+
+def test_failed_final_rename_restores_the_old_run(tmp_path, monkeypatch):
+    """``--overwrite``: if the new folder cannot be renamed into place, the old run is put
+    back and the finished one is kept where the message says."""
+    out = _old_run(tmp_path)
+    real = os.rename
+
+    def rename(src, dst):
+        if Path(src).name.startswith("run.tmp-") and Path(dst) == out:
+            raise OSError(28, "No space left on device")
+        real(src, dst)
+
+    monkeypatch.setattr(os, "rename", rename)
+    with pytest.raises(OutputFolderError, match="cannot rename the finished run.*it is in") as e:
+        with run_folder(out, overwrite=True) as tmp:
+            (tmp / "new.txt").write_text("new")
+    monkeypatch.undo()
+    assert _siblings(out) == ["old.txt"] and (out / "old.txt").read_text() == "old"
+    assert str(tmp) in str(e.value) and _siblings(tmp) == ["new.txt"]
+    assert _siblings(tmp_path) == sorted(["run", tmp.name])  # no .old-*, no .lock
+
+
+# --- records: numpy scalars, failed writes, extra arrays (mutation pass)
+
+
+def test_numpy_scalars_become_json_numbers(tmp_path):
+    data = {"i": np.int64(3), "u": np.uint8(7), "f": np.float32(0.5), "b": np.bool_(False),
+            "inf": np.float64("-inf")}  # fmt: skip
+    path = write_json(tmp_path / "r.json", data)
+    assert json.loads(path.read_text()) == {"i": 3, "u": 7, "f": 0.5, "b": False, "inf": None}
+    assert path.read_text().count("null") == 1
+
+
+def test_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path, monkeypatch):
+    path = write_npz(tmp_path / "r.npz", t=np.arange(3.0))
+    before = path.read_bytes()
+
+    def disk_full(fh, **arrays):
+        fh.write(b"PK\x03\x04 half a zip")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(np, "savez", disk_full)
+    with pytest.raises(OSError, match="No space left"):
+        write_npz(path, t=np.arange(5.0))
+    assert path.read_bytes() == before and _siblings(tmp_path) == ["r.npz"]
+
+
+def test_npz_schema_refuses_an_undocumented_extra_array(tmp_path):
+    full = {k: np.zeros(1) for k in TRAJECTORY_SCHEMA}
+    with pytest.raises(ValueError, match=r"missing \[\], undocumented \['extra'\]"):
+        write_npz(tmp_path / "bad.npz", TRAJECTORY_SCHEMA, **full, extra=np.zeros(1))
+    assert not (tmp_path / "bad.npz").exists()
