@@ -215,3 +215,49 @@ def test_servo_loads_linearize_accepts_a_single_state():
     np.testing.assert_array_equal(fu, fub)
     fd = central_diff(lambda xi: fm.f(xi[None], u[None])[0, 8:], x)
     np.testing.assert_allclose(fx[0, 8:], fd, rtol=1e-6, atol=1e-8)
+
+
+# --- the loads' columns and metric in the servo model (recipe servo-loads)
+
+
+def test_servo_model_reads_tau_then_drum_load_with_their_scales_and_metric():
+    """The servo model's last two inputs are (τ, r_d F) in that order, against brachiation_env's
+    NumPy formulas, scaled by NORM_LOADS (τ's 2 N m, r_d F's 0.4 N m) with the metric of
+    ``servo_load_D`` (a value other than the default reaches the model)."""
+    from agents.brachiation.recipe import NORM_LOADS
+
+    s = servo_loads_settings(LearningSettings(servo_load_D=37.0))
+    c = make_composite(PHASE, settings=s)
+    x, u = _states(np.random.default_rng(5), 30)
+    Z = c.z(x, u)[:, c.residual.inputs[1]]
+    mac = nominal_params().subsystem(2).maccepa
+    np.testing.assert_allclose(Z[:, -2], dynamics.maccepa_torque(x[:, :8], mac), rtol=1e-13)
+    np.testing.assert_allclose(
+        Z[:, -1], mac.drum_radius * dynamics.spring_tension(x[:, :8], mac), rtol=1e-13
+    )
+    servo = c.residual.models[1]
+    np.testing.assert_array_equal(servo.norm_in[-2:], NORM_LOADS)
+    np.testing.assert_array_equal(np.diag(servo.init_D)[-2:], [37.0, 37.0])
+    assert NORM_LOADS[0] != NORM_LOADS[1]  # a swap of the two would show
+
+
+# --- the compiled f of the shipped recipe (no loads)
+
+
+@pytest.mark.parametrize("history", [4, 0])
+def test_compiled_feature_function_without_loads_writes_the_whole_model(history):
+    """Without the loads the fused kernels' f_fn (eval_state_hist with the kept commands,
+    eval_state without) writes every row of the nominal model's f and its Jacobians, bit for
+    bit (f's buffer starts as NaN, so a row left unwritten shows; the Jacobians' start at zero,
+    as the kernels' contract: they write the non-zero entries)."""
+    c = make_composite(PHASE, settings=LearningSettings(command_history=history))
+    assert c.compiled_step.f_fn is (_kernels.eval_state_hist if history else _kernels.eval_state)
+    n = c.n_x
+    x, u = _states(np.random.default_rng(6), 4, n)
+    f, fx, fu = c.nominal.linearize(x, u)
+    for i in range(4):
+        fout, jx, ju = np.full(n, np.nan), np.zeros((n, n)), np.zeros((n, 2))
+        c.compiled_step.f_fn(x[i], u[i], c.compiled_step.params, fout, jx, ju, True)
+        np.testing.assert_array_equal(fout, f[i])
+        np.testing.assert_array_equal(jx, fx[i])
+        np.testing.assert_array_equal(ju, fu[i])

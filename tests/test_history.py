@@ -7,6 +7,8 @@ the fused kernels.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from helpers import Pendulum, central_diff
@@ -265,3 +267,195 @@ def test_history_transition_maps_each_kept_command_by_a_non_symmetric_map():
     # head (x_1, −x_0); p_1 = (1, 0.5) → (1 + 1, −0.5); p_2 = (−0.4, 0.25) → (0.1, −0.25)
     np.testing.assert_allclose(tr.Delta(x), [-0.2, -0.3, 2.0, -0.5, 0.1, -0.25], rtol=1e-15)
     np.testing.assert_allclose(tr.Gamma(x), central_diff(tr.Delta, x), rtol=1e-8, atol=1e-9)
+
+
+# --- residual stack: validation, block order, training, norm_out, num_rfs, kernel states
+
+
+class _PlainModel:
+    """A duck-typed stack model: ``y = Z @ W`` (no kernel_state), its norm_out a plain attribute."""
+
+    def __init__(self, W, rfs):
+        self.W = np.asarray(W, dtype=float)
+        self.n_in, self.n_out = self.W.shape
+        self.norm_out = np.ones(self.n_out)
+        self.num_rfs = np.asarray(rfs)
+
+    def predict(self, Z, cutoff=0.001):
+        return np.asarray(Z) @ self.W
+
+    def predict_J(self, Z, cutoff=0.001):
+        return self.predict(Z), np.broadcast_to(self.W.T, (len(Z), *self.W.T.shape)).copy()
+
+
+def test_stack_rejects_mismatched_models_and_inputs():
+    with pytest.raises(ValueError, match="need one input set per model, got 0 and 0"):
+        ResidualStack([], [])
+    with pytest.raises(ValueError, match="need one input set per model, got 1 and 2"):
+        ResidualStack([LWPR(2, 1)], [[0, 1], [2]])
+    with pytest.raises(ValueError, match=r"a model has n_in 3, its inputs \[0, 1\]"):
+        ResidualStack([LWPR(3, 1)], [[0, 1]])
+
+
+def test_stack_trains_each_model_on_its_inputs_and_its_block_like_a_lone_model():
+    """Reference: each model trained alone on ``(Z[:, inputs_i], Y[:, block_i])`` (the same
+    LWPR settings and data) predicts exactly what the stack's block predicts; the blocks
+    have different targets, so a model trained on the other block's rows differs."""
+    rng = np.random.default_rng(7)
+    Z = rng.uniform(-1, 1, (300, 5))
+    Y = np.column_stack([np.sin(2 * Z[:, 0]), Z[:, 3] ** 2, -Z[:, 4] + 0.5 * Z[:, 1]])
+    ins, blocks = [[0, 2], [1, 3, 4]], [slice(0, 1), slice(1, 3)]
+
+    def fresh():
+        return [LWPR(2, 1, init_D=4.0), LWPR(3, 2, init_D=4.0)]
+
+    stack = ResidualStack(fresh(), ins)
+    assert stack.n_out == 3 and stack.n_z == 5 and stack.outputs == blocks
+    lone = fresh()
+    for m, ix, sl in zip(lone, ins, blocks, strict=True):
+        m.update(np.ascontiguousarray(Z[:, ix]), np.ascontiguousarray(Y[:, sl]))
+    stack.update(Z, Y)
+    Zt = rng.uniform(-1, 1, (20, 5))
+    for cutoff in (0.0, 0.001):  # LWPR's default cutoff is 0, the stack's 0.001
+        ref = np.hstack(
+            [
+                m.predict(np.ascontiguousarray(Zt[:, ix]), cutoff)
+                for m, ix in zip(lone, ins, strict=True)
+            ]
+        )
+        np.testing.assert_array_equal(stack.predict(Zt, cutoff), ref)
+        np.testing.assert_array_equal(stack.predict(Zt[3], cutoff), ref[3])
+    np.testing.assert_array_equal(stack.num_rfs, np.concatenate([m.num_rfs for m in lone]))
+    assert stack.num_rfs.tolist() != stack.num_rfs[::-1].tolist()  # the order is checked
+
+
+def test_stack_norm_out_blocks_are_copies_in_model_order():
+    a, b = _PlainModel(np.ones((2, 1)), [3]), _PlainModel(np.ones((3, 2)), [5, 6])
+    stack = ResidualStack([a, b], [[0, 1], [0, 2, 3]])
+    value = np.array([2.0, 3.0, 4.0])
+    stack.norm_out = value
+    value[:] = -1.0  # the caller's array changes later: the models keep what they were given
+    np.testing.assert_array_equal(a.norm_out, [2.0])
+    np.testing.assert_array_equal(b.norm_out, [3.0, 4.0])
+    np.testing.assert_array_equal(stack.norm_out, [2.0, 3.0, 4.0])
+    stack.norm_out = 0.5  # a scalar reaches every block
+    np.testing.assert_array_equal(stack.norm_out, [0.5, 0.5, 0.5])
+    np.testing.assert_array_equal(stack.num_rfs, [3, 5, 6])
+
+
+def test_stack_uses_the_python_path_if_one_model_has_no_kernel_state():
+    """The fused kernels need every model's state: one plain model makes it ``None``; and
+    ``predict_J`` passes the cutoff on (an LWPR's activations below it are dropped)."""
+    lw = LWPR(2, 1, init_D=1.0)
+    rng = np.random.default_rng(3)
+    Z = rng.uniform(-1, 1, (200, 3))
+    lw.update(np.ascontiguousarray(Z[:, :2]), np.sin(Z[:, :1]))
+    stack = ResidualStack([lw, _PlainModel(np.ones((1, 1)), [1])], [[0, 1], [2]])
+    assert stack.kernel_states() is None
+    assert len(ResidualStack([lw], [[0, 1]]).kernel_states()) == 1
+    Zt = np.array([[3.0, 3.0, 0.0], [0.1, -0.2, 1.0]])  # the first point far from the data
+    for cutoff in (0.0, 0.5):
+        Y, J = stack.predict_J(Zt, cutoff)
+        y_ref, j_ref = lw.predict_J(np.ascontiguousarray(Zt[:, :2]), cutoff)
+        np.testing.assert_array_equal(Y[:, :1], y_ref)
+        np.testing.assert_array_equal(J[:, :1, :2], j_ref)
+        np.testing.assert_array_equal(J[:, :1, 2], 0.0)
+    assert not np.array_equal(lw.predict_J(Zt[:, :2], 0.0)[0], lw.predict_J(Zt[:, :2], 0.5)[0])
+
+
+# --- the recipe's residual layout (agents.brachiation.recipe.make_composite)
+
+
+def test_recipe_stack_reads_the_documented_quantities_with_their_scales():
+    """Each model's input columns of z hold the quantities LearningSettings documents, against
+    x, u and the nominal f̃ itself: the joint model (q, q̇, ã), the servo model (q2, qm, q̇m, the
+    4 kept commands, u); each column's LWPR scale is that quantity's (NORM_IN, a kept command
+    the command's); rows (2, 3 | 6, 7) with their angle rows (0, 1 | 4, 5)."""
+    from agents.brachiation.recipe import NORM_FEATURES, NORM_IN
+
+    comp = make_composite(1)
+    rng = np.random.default_rng(11)
+    x = rng.normal(size=(5, comp.n_x)) * 0.4
+    u = rng.uniform(-1.0, 1.0, size=(5, 2))
+    Z = comp.z(x, u)
+    joint_ix, servo_ix = comp.residual.inputs
+    a = comp.nominal.f(x, u)[:, 2:4]
+    np.testing.assert_array_equal(Z[:, joint_ix], np.hstack([x[:, :4], a]))
+    np.testing.assert_array_equal(Z[:, servo_ix], np.hstack([x[:, [1, 4, 5, 6, 7]], x[:, 8:], u]))
+    joint, servo = comp.residual.models
+    scales = np.array(NORM_IN + NORM_FEATURES)
+    np.testing.assert_array_equal(joint.norm_in, scales[[0, 1, 2, 3, 10, 11]])
+    np.testing.assert_array_equal(
+        servo.norm_in, np.concatenate([scales[[1, 4, 5, 6, 7]], np.tile(scales[8:10], 5)])
+    )
+    assert scales[8] != scales[10]  # a kept command scaled as ã would be seen
+    assert comp.rows == (2, 3, 6, 7) and comp.coupled_rows == (0, 1, 4, 5)
+    assert [m.n_out for m in comp.residual.models] == [2, 2]
+
+
+def test_recipe_maps_each_row_to_its_own_coupled_row_in_any_order():
+    """Rows listed servo first: the composite keeps the joint model's rows first, each row
+    with the angle row the settings pair it with (6→4, 2→0, ...)."""
+    s = LearningSettings(rows=(6, 7, 2, 3), coupled_rows=(4, 5, 0, 1))
+    comp = make_composite(1, settings=s)
+    assert comp.rows == (2, 3, 6, 7) and comp.coupled_rows == (0, 1, 4, 5)
+
+
+def test_recipe_models_get_the_documented_lwpr_settings():
+    """The LWPR settings LearningSettings documents (SPEC §10 and docs/learning.md: w_gen 0.2,
+    λ 0.99 → 0.99, add_threshold 1.5, a fixed metric) reach both models, and the servo model's
+    initial metric is SERVO_INIT_D with HISTORY_D along each kept command."""
+    from agents.brachiation.recipe import HISTORY_D, SERVO_INIT_D
+
+    comp = make_composite(1)
+    for m in comp.residual.models:
+        assert (m.w_gen, m.init_lambda, m.final_lambda, m.add_threshold) == (0.2, 0.99, 0.99, 1.5)
+        assert m.update_D is False and m.penalty == 1e-6 and m.diag_only is True
+    joint, servo = comp.residual.models
+    np.testing.assert_array_equal(np.diag(joint.init_D), [1000.0, 5000.0, 50.0, 10.0, 3.0, 1.5])
+    want = SERVO_INIT_D[:5] + (HISTORY_D,) * 8 + SERVO_INIT_D[5:]
+    np.testing.assert_array_equal(np.diag(servo.init_D), want)
+    odd = dataclasses.replace(
+        LearningSettings(), final_lambda=0.999, update_D=True, w_gen=0.3, add_threshold=0.7
+    )
+    for m in make_composite(1, settings=odd).residual.models:
+        assert (m.w_gen, m.init_lambda, m.final_lambda, m.add_threshold) == (0.3, 0.99, 0.999, 0.7)
+        assert m.update_D is True
+
+
+def test_recipe_layout_is_checked_when_the_settings_are_made():
+    """Mistakes the compiled kernels would not bounds-check are refused by LearningSettings."""
+    cases = [
+        ({"coupled_rows": (0, 1)}, r"coupled_rows must pair with rows \(2, 3, 6, 7\)"),
+        ({"servo_rows": (9,)}, r"servo_rows must be distinct ints in \[0, 7\]"),
+        ({"command_history": 9}, r"command_history must be an int in \[0, 8\]"),
+        ({"command_history": -1}, r"command_history must be an int in \[0, 8\]"),
+    ]
+    for kw, match in cases:
+        with pytest.raises(ValueError, match=match):
+            LearningSettings(**kw)
+    assert LearningSettings(command_history=8).command_history == 8  # the bound itself is valid
+
+
+def test_quick_settings_are_the_documented_reduced_budget():
+    """quick_settings' docstring: 1 artificial target × 2 noisy runs, 3 pre-training passes, at
+    most 2 iLQG-LD episodes of 2 passes, no minimum number of episodes per kind."""
+    from agents.brachiation.recipe import quick_settings
+
+    q = quick_settings()
+    assert (q.loop.n_pretrain, q.loop.n_noisy, q.loop.max_episodes) == (1, 2, 2)
+    assert (q.pretrain_passes, q.episode_passes, q.min_episodes_by_kind) == (3, 2, ())
+    assert LearningSettings().min_episodes_by_kind != ()  # the default has minima to drop
+
+
+def test_recipe_metric_per_input_follows_each_input_not_its_position():
+    """A non-default servo metric: each of the 7 servo inputs keeps its own init_D with the 8
+    kept commands' HISTORY_D between the state inputs and u (the order of the model's
+    inputs); a scalar joint metric is the isotropic one."""
+    from agents.brachiation.recipe import HISTORY_D
+
+    s = LearningSettings(servo_init_D=(20.0, 21.0, 22.0, 2.0, 3.0, 5.0, 6.0), init_D=7.0)
+    joint, servo = make_composite(1, settings=s).residual.models
+    np.testing.assert_array_equal(joint.init_D, 7.0 * np.eye(6))
+    want = (20.0, 21.0, 22.0, 2.0, 3.0) + (HISTORY_D,) * 8 + (5.0, 6.0)
+    np.testing.assert_array_equal(np.diag(servo.init_D), want)

@@ -180,3 +180,184 @@ def test_learn_multi_runs_the_movement_and_the_agent_replays_it(tmp_path):
         if term or trunc or info.get("grasp") == "missed":  # the executor stops at a miss too
             break
     np.testing.assert_allclose(dists, m["grasp_distances_m"], atol=1e-9)
+
+
+# --- phase_transitions: a phase change or a non-finite state is no transition
+
+
+def test_phase_transitions_skip_a_phase_change_with_a_command_and_non_finite_states():
+    """The docstring's rule, case by case: consecutive samples of one phase with a finite
+    command and finite states. Here sample 3's command is finite but sample 4 is another
+    phase (no transition), and sample 6 is not finite (5→6 and 6→7 are no transitions)."""
+    x = np.arange(8 * 8, dtype=float).reshape(8, 8)
+    x[6, 2] = np.nan
+    u = np.arange(16, dtype=float).reshape(8, 2)
+    phase = np.array([0, 0, 0, 0, 1, 1, 1, 1])
+    ex = Execution(np.arange(8) * 0.01, x, u, phase, [], np.zeros(7))
+    (x0, u0, n0), (x1, u1, n1) = phase_transitions(ex, 2)
+    np.testing.assert_array_equal(x0, x[[0, 1, 2]])
+    np.testing.assert_array_equal(n0, x[[1, 2, 3]])
+    np.testing.assert_array_equal(u0, u[[0, 1, 2]])
+    np.testing.assert_array_equal(x1, x[[4]])
+    np.testing.assert_array_equal(n1, x[[5]])
+    np.testing.assert_array_equal(u1, u[[4]])
+
+
+# --- learn_movement: the loop on scripted executions (planner and executor replaced)
+
+
+def _scripted_execution(grasps):
+    """Phases ``0..len(grasps)-1`` reached, 3 steps each then a pre-grasp sample (no command);
+    ``grasps``: ``(distance, success)`` of each grasp."""
+    n = 4 * len(grasps)
+    u = np.ones((n, 2))
+    u[3::4] = np.nan
+    ph = np.repeat(np.arange(len(grasps)), 4)
+    ev = [GraspEvent(j, 0.03 * (j + 1), d, ok, 4 * j + 3) for j, (d, ok) in enumerate(grasps)]
+    return Execution(np.arange(n) * 0.01, np.zeros((n, 16)), u, ph, ev, -np.ones(n - 1))
+
+
+class _Learner:
+    def __init__(self, comp, j, log):
+        self.comp, self.j, self.log = comp, j, log
+
+    def model(self):
+        return self.comp
+
+    def prediction_nmse(self, x, u, xn, dt):
+        self.log.append(("nmse", self.j, len(x), dt))
+        return 0.1 * (self.j + 1)
+
+    def add(self, x, u, xn, dt, passes):
+        self.log.append(("add", self.j, len(x), dt, passes))
+
+    def n_rfs(self):
+        return [self.j, 1]
+
+
+def _scripted_loop(monkeypatch, script, settings, seed=4, initial=None):
+    """``learn_movement`` with the planner, solver and executor replaced by recorders: plan k
+    is the k-th made, episode e runs ``script[e]``."""
+    import types
+
+    import agents.brachiation.movement as mv
+
+    comps = [make_composite(j) for j in range(3)]
+    problem = movement_problem(comps)
+    rec: dict = {"log": [], "exec": [], "inits": None}
+
+    def result(k):
+        return types.SimpleNamespace(
+            k=k, problem=types.SimpleNamespace(n_steps=[400, 70, 70]), dt=[0.01, 0.01, 0.02],
+            cost=float(k), cost_terms={"k": float(k)},
+        )  # fmt: skip
+
+    made = []
+
+    def fake_optimise(prob, init, s):
+        rec["inits"] = init
+        made.append(mv.Plan(prob, result(len(made))))
+        return made[-1]
+
+    def fake_solve(prob, res, s):
+        return result(len(made) + len(rec["exec"]) * 100)
+
+    def fake_execute(env, law, seed, options):
+        rec["exec"].append((law, seed, options))
+        return _scripted_execution(script[len(rec["exec"]) - 1])
+
+    monkeypatch.setattr(mv, "optimise_plan", fake_optimise)
+    monkeypatch.setattr(mv, "solve", fake_solve)
+    monkeypatch.setattr(mv, "execute_plan", fake_execute)
+    monkeypatch.setattr(mv, "final_distances", lambda prob, res: [0.0, 0.0, 0.0])
+    monkeypatch.setattr(mv, "FeedbackPlan", types.SimpleNamespace(from_result=lambda r: r.k))
+    env = types.SimpleNamespace(unwrapped=types.SimpleNamespace(dt=0.01))
+    learners = [_Learner(c, j, rec["log"]) for j, c in enumerate(comps)]
+    if initial is None:
+        initial = [np.zeros((ph.n_steps, 2)) for ph in problem.phases]
+    out = mv.learn_movement(env, learners, initial, [1.0, 2.0, 3.0], settings=settings, seed=seed)
+    return out, rec, problem
+
+
+def test_learn_movement_stops_at_the_goal_after_a_non_holding_and_an_unfinished_episode(
+    monkeypatch,
+):
+    """Hand-traced: episode 0 grasps everything but 50 mm > ε_T (not converged: no stop by
+    patience 1 although episode 1 is no better); episode 1 misses phase 2's grasp (its
+    distance nan → inf); episode 2 meets the 2-mm goal. Records, plans, seeds, data and passes."""
+    script = [
+        [(0.01, True), (0.01, True), (0.05, True)],
+        [(0.03, True), (0.02, True), (np.nan, False)],
+        [(0.001, True), (0.0015, True), (0.001, True)],
+    ]
+    s = MovementSettings(max_episodes=5, patience=1, episode_passes=7)
+    out, rec, problem = _scripted_loop(monkeypatch, script, s)
+    assert [len(out.episodes), out.reason, out.converged] == [3, "goal", True]
+    assert out.first.result.k == 0 and out.best.result.k == 201
+    assert [law for law, _, _ in rec["exec"]] == [0, 101, 201]  # the re-plans warm-start
+    assert all(sd == 4 and opt == {"phase": 0} for _, sd, opt in rec["exec"])
+    e0, e1, e2 = out.episodes
+    assert e0.final_distance_m == [0.01, 0.01, 0.05] and e0.holds and e0.worst == 0.05
+    assert e1.final_distance_m == [0.03, 0.02, math.inf] and e1.grasped == [True, True, False]
+    assert out.best_error == 0.0015 and out.env_steps == 3 * 11
+    np.testing.assert_allclose(e2.durations_s, [4.0, 0.7, 1.4], rtol=1e-15)
+    np.testing.assert_allclose(e2.switching_times_s, [4.0, 4.7, 6.1], rtol=1e-14)
+    assert e0.model_nmse == pytest.approx([0.1, 0.2, 0.3]) and e0.receptive_fields[2] == [2, 1]
+    # each episode: every phase's nMSE on its 3 transitions, then training on them (7 passes)
+    per_episode = [("nmse", j, 3, 0.01) for j in range(3)] + [
+        ("add", j, 3, 0.01, 7) for j in range(3)
+    ]
+    assert rec["log"] == per_episode * 3
+    assert out.single_costs == [1.0, 2.0, 3.0]
+
+
+def test_learn_movement_runs_one_episode_and_keeps_it_even_if_no_grasp_was_reached(monkeypatch):
+    """``max_episodes`` 0 still runs the first plan; an episode that reached no grasp
+    (worst inf, never a new best) is the best there is."""
+    out, rec, _ = _scripted_loop(
+        monkeypatch, [[(0.2, False)]], MovementSettings(max_episodes=0, patience=0)
+    )
+    assert len(out.episodes) == 1 and out.best is out.first and not out.converged
+    assert out.episodes[0].worst == math.inf and out.best_error == 0.2
+    # phases 1, 2 never ran: no nMSE (nan) and nothing to train on
+    np.testing.assert_array_equal(out.episodes[0].model_nmse, [0.1, np.nan, np.nan])
+    assert rec["log"] == [("nmse", 0, 3, 0.01), ("add", 0, 3, 0.01, 5)]
+
+
+def test_learn_movement_clips_and_checks_the_initial_controls(monkeypatch):
+    """Initial commands outside the box are clipped to it (reference: np.clip on the problem's
+    bounds); a wrong horizon is refused."""
+    comps = [make_composite(j) for j in range(3)]
+    problem = movement_problem(comps)
+    rng = np.random.default_rng(0)
+    init = [rng.uniform(-5, 5, (ph.n_steps, 2)) for ph in problem.phases]
+    s = MovementSettings(max_episodes=1)
+    _, rec, problem = _scripted_loop(monkeypatch, [[(0.001, True)] * 3], s, initial=init)
+    for got, u in zip(rec["inits"], init, strict=True):
+        np.testing.assert_array_equal(got, np.clip(u, problem.u_min, problem.u_max))
+    assert not np.array_equal(rec["inits"][0], init[0])  # the check is not vacuous
+    with pytest.raises(ValueError, match=r"initial_controls\[1\] must have shape \(70, 2\)"):
+        _scripted_loop(monkeypatch, [], s, initial=[init[0], init[1][:5], init[2]])
+
+
+def test_movement_settings_refuse_bools_for_counts():
+    for name in ("max_episodes", "patience", "episode_passes"):
+        with pytest.raises(ValueError, match=f"{name} must be an int >= 0, got True"):
+            MovementSettings(**{name: True})
+
+
+# --- movement_problem: the kept commands through a grasp
+
+
+def test_movement_grasp_maps_each_kept_command_as_the_env_does():
+    """A grasp changes frame: the robot's state by the nominal transition Δ, and each kept
+    command (u1, u2) to (−u1, u2) (COMMAND_AT_GRASP, SPEC §5.2; by hand below)."""
+    nominal = multi_phase_problem(nominal_params())
+    comps = [make_composite(j) for j in range(nominal.n_phases)]
+    prob = movement_problem(comps)
+    rng = np.random.default_rng(3)
+    x = np.concatenate([rng.normal(size=8) * 0.3, [0.5, 0.25, -0.4, 0.1, 0.2, 0.3, -0.6, 0.7]])
+    for sw, nom_sw in zip(prob.switches, nominal.switches, strict=True):
+        out = sw.transition.Delta(x)
+        np.testing.assert_array_equal(out[:8], nom_sw.transition.Delta(x[:8]))
+        np.testing.assert_array_equal(out[8:], [-0.5, 0.25, 0.4, 0.1, -0.2, 0.3, 0.6, 0.7])

@@ -494,3 +494,141 @@ def test_figures_label_a_saved_agent_by_its_run_folder_not_the_machines_path():
     )
     assert R._label("sb3:runs/x") == "sb3:runs/x"
     assert R._label("ilqgld") == "ilqgld"
+
+
+# --- controllers: tasks, the rigid plant, the law policy, the oracle's flag, iLQG-LD's prepare
+
+
+def test_task_starts_in_its_first_phase_and_passes_the_drift_episode():
+    assert C.TASKS["brachiation-2"].start_phase == 2
+    assert C.TASKS["multi"].start_phase == 0
+    assert C.TASKS["multi"].reset_options(23) == {"phase": 0, "episode": 23}
+    assert C.TASKS["brachiation-1"].reset_options() == {"phase": 1, "episode": 0}
+
+
+def test_rigid_plant_is_the_episode_zero_plant_without_its_drift():
+    """What a model can hold of a drifting plant: its episode-0 parameters, no drift left
+    (reference: ``Plant.at_episode(0)``, and episode 0 against a later one that differs)."""
+    from agents.brachiation.robustness import DRIFT_SPEC
+
+    plant = Plant.from_spec(DRIFT_SPEC)
+    rigid = C._rigid(plant)
+    assert plant.drift and rigid.drift == ()
+    assert rigid.params == plant.at_episode(0).params != plant.at_episode(30).params
+    assert rigid.at_episode(30).params == rigid.params
+
+
+def test_law_policy_runs_the_executor_with_the_seed_and_scores_its_execution(monkeypatch):
+    """The episode's seed and options reach the executor; the outcome is the execution's
+    grasps, success, J = −Σ rewards (an infinite J made the largest float) and step count."""
+    import numpy as np
+
+    from agents.brachiation.executor import Execution, GraspEvent
+
+    calls = []
+
+    def fake_execute(env, law, seed, options):
+        calls.append((env, law, seed, options))
+        rewards = np.array([-0.5] * 6 + [-np.inf if seed == 99 else -0.5])
+        g = [GraspEvent(1, 0.07, 0.003, True, 7)]
+        n = len(rewards) + 1
+        return Execution(
+            np.zeros(n), np.zeros((n, 8)), np.zeros((n, 2)), np.ones(n, int), g, rewards,
+            completed=True,
+        )  # fmt: skip
+
+    monkeypatch.setattr(C, "execute_plan", fake_execute)
+    pol = C.LawPolicy("the law")
+    out = pol.run_episode("env", 17, {"phase": 1, "episode": 4})
+    assert calls == [("env", "the law", 17, {"phase": 1, "episode": 4})]
+    assert out == C.EpisodeOutcome([0.003], True, 3.5, 7)
+    assert pol.run_episode("env", 99, {}).J == np.finfo(float).max
+
+
+def test_oracle_warm_flag_chooses_the_one_solve_on_the_rigid_plant(monkeypatch):
+    from agents.brachiation.robustness import DRIFT_SPEC
+
+    seen = []
+    monkeypatch.setattr(C, "_warm_optimum", lambda task, plant: seen.append(("warm", plant)))
+    monkeypatch.setattr(C, "_model_optimum", lambda task, plant: seen.append(("multi", plant)))
+    monkeypatch.setattr(C, "_prepared", lambda res: res)
+    plant = Plant.from_spec(DRIFT_SPEC)
+    C.OracleController(warm=True).prepare(C.TASKS["brachiation-1"], plant, 0)
+    C.OracleController().prepare(C.TASKS["brachiation-1"], plant, 0)
+    assert [k for k, _ in seen] == ["warm", "multi"]
+    assert all(p == C._rigid(plant) for _, p in seen)
+
+
+def test_warm_optimum_of_a_delayed_plant_goes_through_its_delay_line(monkeypatch):
+    """One solve from the nominal optimum, then (a plant with a delay) the delay line's
+    re-plan at the plant's ``delay_steps``; no delay: the solve's result itself."""
+    import agents.brachiation.planning as planning
+    import agents.control.ilqr as ilqr
+
+    monkeypatch.setattr(C, "_nominal_optimum", lambda task: "nominal optimum")
+    monkeypatch.setattr(ilqr, "solve", lambda prob, init, s: ("solved", init))
+    delays = []
+
+    def fake_with_delay(plan, d, s):
+        delays.append((plan.result, d))
+        return type("P", (), {"result": "delayed"})()
+
+    monkeypatch.setattr(planning, "with_delay", fake_with_delay)
+    task = C.TASKS["brachiation-1"]
+    assert C._warm_optimum(task, Plant.from_spec({"delay_steps": 2})) == "delayed"
+    assert delays == [(("solved", "nominal optimum"), 2)]
+    assert C._warm_optimum(task, Plant.from_spec({"base": "nominal"})) == (
+        "solved", "nominal optimum",
+    )  # fmt: skip
+
+
+def test_ilqgld_prepare_seeds_the_env_and_reports_json_safe_numbers(monkeypatch):
+    """``prepare``: the env is reset with the job's seed before learning (reference: a fresh env
+    reset with that seed draws the same numbers), the agent gets the seed, an infinite best
+    error is reported as the largest float; on a drifting plant the last plan is scored."""
+    import numpy as np
+
+    import agents.brachiation.learning as learning
+    from agents.brachiation.robustness import DRIFT_SPEC
+
+    task, seen = C.TASKS["brachiation-1"], {}
+
+    class FakeAgent:
+        def __init__(self, env, phases, settings, seed, movement):
+            seen.update(draw=env.unwrapped.np_random.random(), seed=seed, phases=phases)
+            self.laws = {1: "law 1"}
+            r = type("R", (), {"n_ilqgld": 3, "best_error": np.inf, "fell_back": True})()
+            self.results = {1: type("PL", (), {"result": r})()}
+            self.num_timesteps = 123
+
+        def learn(self):
+            seen["learned"] = True
+
+    monkeypatch.setattr(learning, "ILQGLDAgent", FakeAgent)
+    plant = Plant.from_spec({"base": "nominal"})
+    prepared = C.ILQGLDController().prepare(task, plant, 5)
+    ref = task.make_env(plant)
+    ref.reset(seed=5)
+    assert seen == {"draw": ref.unwrapped.np_random.random(), "seed": 5, "phases": (1,),
+                    "learned": True}  # fmt: skip
+    assert prepared.policy == C.LawPolicy("law 1") and prepared.train_env_steps == 123
+    assert prepared.info == {
+        "ilqgld_episodes": 3,
+        "best_error_m": np.finfo(float).max,
+        "fell_back": True,
+    }
+
+    def fake_drifting(env, phase, bars, s, seed, episodes):
+        seen.update(draw=env.unwrapped.np_random.random(), episodes=episodes)
+        ep = type("E", (), {"law": "last law"})()
+        best = type("E", (), {"law": "best law"})()
+        res = type("LR", (), {"last": ep, "best": best, "env_steps": 40, "n_ilqgld": 2})()
+        return type("PL", (), {"result": res})()
+
+    monkeypatch.setattr(learning, "learn_drifting", fake_drifting)
+    drifting = Plant.from_spec(DRIFT_SPEC)
+    prepared = C.ILQGLDController(drift_episodes=7).prepare(task, drifting, 6)
+    ref = task.make_env(drifting)
+    ref.reset(seed=6)
+    assert seen["draw"] == ref.unwrapped.np_random.random() and seen["episodes"] == 7
+    assert prepared == C.Prepared(C.LawPolicy("last law"), 40, {"ilqgld_episodes": 2})
