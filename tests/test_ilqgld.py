@@ -899,3 +899,320 @@ def test_the_planned_cost_without_the_trust_term_survives_its_cancellation():
     normal = {"effort": 0.0014, "tension": 20.94, "position": 0.028}
     J = 2.8587 + sum(normal.values())
     assert cost_without(J, 2.8587, normal) == J - 2.8587  # bit for bit as before
+
+
+# --- the loop's bookkeeping on stubs: a hand-computed trace of episodes, data and records ------
+
+
+class _SumEnv(gym.Env):
+    """``x_{k+1} = x_k + a_k`` (1-D, no clipping); terminates after ``stop_after`` steps, and
+    observes NaN from step ``nan_from`` on (``None``: never)."""
+
+    def __init__(self, stop_after=None, nan_from=None):
+        self.action_space = spaces.Box(-np.inf, np.inf, (1,), np.float64)
+        self.observation_space = spaces.Box(-np.inf, np.inf, (1,), np.float64)
+        self.stop_after, self.nan_from = stop_after, nan_from
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x, self.k = np.zeros(1), 0
+        return self.x.copy(), {}
+
+    def step(self, action):
+        self.k += 1
+        self.x = self.x + np.asarray(action, dtype=float)
+        obs = (
+            self.x.copy() if self.nan_from is None or self.k < self.nan_from else np.full(1, np.nan)
+        )
+        done = self.stop_after is not None and self.k >= self.stop_after
+        return obs, 0.0, done, False, {}
+
+
+class _SumInterface(Interface):
+    def error(self, obs, info):
+        return abs(float(obs[0]) - 1.0)  # the target x_N = 1
+
+
+def _stub_law(u, lo=-2.0, hi=2.0):
+    """An open-loop law ``u`` (N, 1) with Δt 0.5, zero gains, and nominal states 0 (unlike any
+    executed rollout, so the loop's data shows which states it used)."""
+    u = np.asarray(u, dtype=float).reshape(-1, 1)
+    n = u.shape[0]
+    return FeedbackPlan([np.zeros((n + 1, 1))], [u], [np.zeros((n, 1, 1))], [0.5], [lo], [hi])
+
+
+class _ScriptedPlanner:
+    """Composite-model plan i commands ``(c_i − 1/8, c_i + 1/8)`` (so x_N = 2 c_i), predicts
+    the miss ``10 + i`` and hands out the warm start ``("w", i)``; nominal-model plans
+    (pre-training) command ``nominal``; every call is recorded."""
+
+    def __init__(self, c, nominal=(0.9, 0.9)):
+        self.c, self.nominal, self.calls, self.plans = list(c), nominal, [], []
+
+    def plan(self, model, target, warm, trust=None):
+        self.calls.append((model, target, warm))
+        if model is None:
+            return PlannedLaw(_stub_law(self.nominal, -1.0, 1.0), 0.0, {}, 0.0, warm="nominal")
+        i = len(self.plans)
+        law = _stub_law([self.c[i] - 0.125, self.c[i] + 0.125])
+        self.plans.append(PlannedLaw(law, float(i), {"a": float(i)}, 10.0 + i, warm=("w", i)))
+        return self.plans[-1]
+
+    def sample_target(self, rng):
+        return float(rng.uniform(-1.0, 1.0))
+
+
+class _ScriptedLearner:
+    """Records every ``add``/``train_all``; its one-step nMSE is ``nmse_by_adds[len(adds)]``."""
+
+    def __init__(self, nmse_by_adds=(1.0,) * 20):
+        self.nmse_by_adds, self.adds, self.train_passes = list(nmse_by_adds), [], []
+
+    def model(self):
+        return "composite"
+
+    def add(self, x, u, x_next, dt, passes):
+        self.adds.append((x.copy(), u.copy(), x_next.copy(), dt, passes))
+
+    def train_all(self, passes):
+        self.train_passes.append(passes)
+
+    def prediction_nmse(self, x, u, x_next, dt):
+        return self.nmse_by_adds[len(self.adds)]
+
+    def n_rfs(self):
+        return [len(self.adds)]
+
+
+def test_loop_trace_on_stubs_stop_rule_best_warm_and_the_learned_data():
+    """A hand-computed run of Algorithm 2 (no pre-training; ε_T 0.5, ε_M 1, patience 2): the
+    plans reach x_N = 2c for c = 0.625, 0.75, 1, 0.875, so the errors are 0.25, 0.5, 1, 0.75
+    (exact in binary); the model's nMSE before training is 2, then 0.5. Episode 1 is the best
+    but fails ε_M; episode 2 meets both criteria with its error exactly ε_T (≤), without a new
+    best, and the patience counts from there: episodes 3 and 4 bring no new best, so the loop
+    stops after episode 4 (not 3) with episode 1's law. Each re-plan starts from the best
+    plan's warm start (``warm_from_best``); the learner is given the executed states and
+    applied commands at the law's Δt, and the records hold the executed and planned misses."""
+    c = [0.625, 0.75, 1.0, 0.875, 0.875, 0.875]
+    planner, learner = _ScriptedPlanner(c), _ScriptedLearner([2.0] + [0.5] * 10)
+    s = ILQGLDSettings(
+        n_pretrain=0, eps_T=0.5, eps_M=1.0, patience=2, goal=0.0, max_episodes=6,
+        warm_from_best=True, seed=0,
+    )  # fmt: skip
+    res = run_ilqgld(_SumEnv(), planner, learner, _SumInterface(), s, episode_passes=3, warm="w0")
+    assert (res.reason, res.n_ilqgld, res.converged) == ("no further improvement", 4, True)
+    assert res.best is planner.plans[0] and res.best_error == 0.25 and res.last is planner.plans[3]
+    assert res.best_data is not None and res.best_data.error == 0.25
+    assert [w for _, _, w in planner.calls] == ["w0", ("w", 0), ("w", 0), ("w", 0)]
+    assert all(m == "composite" and t is None for m, t, _ in planner.calls)
+    eps = res.episodes
+    assert [e.index for e in eps] == [0, 1, 2, 3] and {e.kind for e in eps} == {"ilqg-ld"}
+    assert [e.final_distance_m for e in eps] == [0.25, 0.5, 1.0, 0.75]
+    assert [e.planned_distance_m for e in eps] == [10.0, 11.0, 12.0, 13.0]
+    assert [e.model_nmse for e in eps] == [2.0, 0.5, 0.5, 0.5]
+    assert [e.receptive_fields for e in eps] == [[1], [2], [3], [4]]
+    assert [e.J for e in eps] == [0.0, 1.0, 2.0, 3.0] and not any(e.noisy for e in eps)
+    for i, (e, (x, u, xn, dt, passes)) in enumerate(zip(eps, learner.adds, strict=True)):
+        executed = np.array([[0.0], [c[i] - 0.125], [2 * c[i]]])
+        np.testing.assert_array_equal(e.trajectory, executed)
+        np.testing.assert_array_equal(e.plan_trajectory, np.zeros((3, 1)))
+        np.testing.assert_array_equal(x, executed[:-1])
+        np.testing.assert_array_equal(xn, executed[1:])
+        np.testing.assert_array_equal(u, [[c[i] - 0.125], [c[i] + 0.125]])
+        assert (dt, passes) == (0.5, 3)
+
+
+def test_loop_noise_draws_pretraining_exploration_and_fallback_on_stubs():
+    """The random draws of a run, replayed from ``default_rng(seed)`` in the loop's order:
+    the artificial target, then ``command_noise`` per step of each noisy pre-training run
+    (clipped to the law's box ±1; the clean run first applies ū exactly), the iLQG-LD episode
+    clean (``explore_noise`` None), its exploration run with ``command_noise``, and the
+    fallback run of the reference clean (it misses by 0.125 < 0.25: kept). Pre-training data is stored untrained and trained
+    once with ``pretrain_passes``; the evaluator's number lands on the last pre-training
+    record."""
+    s = ILQGLDSettings(
+        n_pretrain=1, n_noisy=2, command_noise=(0.5,), eps_T=0.0, max_episodes=1, n_explore=1,
+        fallback=True, goal=0.0, seed=11,
+    )  # fmt: skip
+    planner, learner = _ScriptedPlanner([0.625]), _ScriptedLearner()
+    reference = PlannedLaw(_stub_law([0.25, 0.625]), 0.0, {}, 0.0)
+    res = run_ilqgld(
+        _SumEnv(), planner, learner, _SumInterface(), s, pretrain_passes=7, episode_passes=3,
+        evaluator=lambda: 0.125, reference=reference,
+    )  # fmt: skip
+    rng = np.random.default_rng(11)
+    target = rng.uniform(-1.0, 1.0)
+    nominal = np.array([[0.9], [0.9]])
+    noisy = [np.clip(nominal + 0.5 * rng.standard_normal((2, 1)), -1.0, 1.0) for _ in range(2)]
+    assert np.max(noisy) == 1.0  # the box clipped at least one noisy command (seed 11)
+    law_u = np.array([[0.5], [0.75]])
+    explore = np.clip(law_u + 0.5 * rng.standard_normal((2, 1)), -2.0, 2.0)
+    assert planner.calls[0] == (None, target, None)
+    kinds = [e.kind for e in res.episodes]
+    assert kinds == ["pre-training"] * 3 + ["ilqg-ld"] * 2 + ["fallback"]
+    assert [e.noisy for e in res.episodes] == [False, True, True, False, True, False]
+    assert [e.target for e in res.episodes[:3]] == [target] * 3
+    assert [e.eval_nmse for e in res.episodes[:3]][2] == 0.125
+    assert all(math.isnan(e.eval_nmse) for e in res.episodes[:2])
+    want_u = [nominal, *noisy, law_u, explore]
+    assert len(learner.adds) == 5
+    for (x, u, xn, dt, passes), w, p in zip(learner.adds, want_u, [0, 0, 0, 3, 3], strict=True):
+        np.testing.assert_array_equal(u, w)
+        np.testing.assert_array_equal(x[:, 0], [0.0, w[0, 0]])
+        np.testing.assert_array_equal(xn[:, 0], np.cumsum(w[:, 0]))
+        assert (dt, passes) == (0.5, p)
+    assert learner.train_passes == [7]
+    fb = res.episodes[-1]
+    np.testing.assert_array_equal(fb.trajectory[:, 0], [0.0, 0.25, 0.875])
+    assert res.episodes[3].final_distance_m == 0.25  # the learned law's miss
+    assert (
+        fb.final_distance_m == 0.125
+        and res.best_error == 0.125
+        and res.fell_back
+        and res.best is reference
+    )
+
+
+def test_run_episode_truncates_at_termination_and_the_loop_drops_non_finite_transitions():
+    """``run_episode`` on an env that terminates after 2 of 3 steps keeps x_0..x_2 and u_0, u_1;
+    the loop learns only the transitions finite at both ends (an env observing NaN from its
+    2nd step on leaves 1 of 3); :class:`ResidualLearner` drops a NaN target too."""
+    law = PlannedLaw(_stub_law([0.25, 0.5, 0.75]), 0.0, {}, 0.0)
+    data = run_episode(_SumEnv(stop_after=2), law, _SumInterface())
+    np.testing.assert_array_equal(data.x[:, 0], [0.0, 0.25, 0.75])
+    np.testing.assert_array_equal(data.u[:, 0], [0.25, 0.5])
+    assert (data.env_steps, data.error) == (2, 0.25)
+
+    class Once(_ScriptedPlanner):
+        def plan(self, model, target, warm, trust=None):
+            return law
+
+    learner = _ScriptedLearner()
+    s = ILQGLDSettings(n_pretrain=0, max_episodes=1, seed=0)
+    run_ilqgld(_SumEnv(nan_from=2), Once([0.0]), learner, _SumInterface(), s)
+    ((x, u, xn, _, _),) = learner.adds
+    np.testing.assert_array_equal(np.hstack([x, u, xn]), [[0.0, 0.25, 0.25]])
+    real = make_learner()
+    xs = np.array([[0.1, 0.0], [0.2, 0.5], [0.3, -0.5]])
+    us = np.array([[1.0], [0.0], [-1.0]])
+    xns = rk4(HeavyPendulum().f, DT, substeps=2)(xs, us)
+    xns[1, 1] = np.nan
+    real.add(xs, us, xns, DT, passes=0)
+    z, y = real.data()
+    np.testing.assert_array_equal(y, true_step_targets(xs[[0, 2]], us[[0, 2]]))
+    np.testing.assert_array_equal(z, real.composite.z(xs[[0, 2]], us[[0, 2]]))
+
+
+# --- ILQGLDAgent: acting, save/load with the gains, learn's bookkeeping, learn_drifting's recipe -
+
+
+def test_agent_acts_its_law_and_acts_bit_for_bit_the_same_after_save_and_load(tmp_path):
+    """A phase-1 agent with random gains and nominal states: ``predict`` over 6 steps of the env
+    equals the law by hand (reference: ``u = law.command(0, kΔt, (obs[:8], past))``, the grasp
+    commanded exactly at the last knot, ``past`` the last 4 commands given, starting from the
+    hold command), and the agent saved and loaded acts bit for bit the same, with its step
+    count and seed."""
+    from helpers import phase1_agent
+
+    from agents.brachiation.learning import ILQGLDAgent
+    from agents.brachiation.problem import hold_command
+
+    agent = phase1_agent(6)
+    gen = np.random.default_rng(4)
+    law0 = agent.laws[1]
+    xbar = law0.x[0] + gen.normal(0.0, 0.05, law0.x[0].shape)
+    gains = gen.normal(0.0, 0.5, law0.L[0].shape)
+    law = FeedbackPlan([xbar], law0.u, [gains], law0.dt, law0.u_min, law0.u_max)
+    agent.laws[1], agent.num_timesteps, agent.seed = law, 123, 5
+    agent.save(tmp_path / "agent")
+    again = ILQGLDAgent.load(tmp_path / "agent", env=agent.env)
+    assert (again.phases, again.num_timesteps, again.seed) == ((1,), 123, 5)
+    env, base = agent.env, agent.env.unwrapped
+    obs, _ = env.reset(seed=0, options={"phase": 1})
+    box = base.params.box
+    past = np.tile(hold_command(np.asarray(obs[:8], dtype=float), box.low, box.high), (4, 1))
+    s1 = s2 = None
+    grasps = []
+    for k in range(6):
+        x = np.concatenate([np.asarray(obs[:8], dtype=float), past.ravel()])
+        want = base.command_to_action(law.command(0, k * 0.01, x), k == 5)
+        a1, s1 = agent.predict(obs, s1)
+        a2, s2 = again.predict(obs, s2)
+        np.testing.assert_array_equal(a1, want)
+        np.testing.assert_array_equal(a2, want)
+        past = np.vstack([past[1:], base.action_to_command(want)[None]])
+        np.testing.assert_array_equal(s1[2], past)
+        grasps.append(float(want[2]))
+        obs, *_ = env.step(want)
+    assert grasps == [-1.0] * 5 + [1.0]
+    assert np.ptp(gains) > 0 and not np.array_equal(  # the gains act: not the open-loop law
+        want, base.command_to_action(law.command(0, 0.05, x, feedback=False), True)
+    )
+
+
+def test_agent_learn_keeps_each_phases_best_law_model_seed_and_steps(monkeypatch):
+    """``ILQGLDAgent.learn`` on a stubbed :func:`learn_phase`: phase j is learned with seed
+    ``seed + j`` at the agent's horizon, and the agent keeps its best (not its last) law, its
+    residual model and the env steps of all phases."""
+    import types
+
+    import gymnasium as gym
+
+    import brachiation_env  # noqa: F401
+    from agents.brachiation import learning
+    from agents.learning.ilqgld import ILQGLDResult
+    from brachiation_env.constants import ENV_ID
+
+    calls = []
+
+    def fake_learn_phase(env, j, bars, task, settings, evaluate=None, callback=None, seed=0,
+                         n_steps=None):  # fmt: skip
+        calls.append((j, seed, n_steps))
+        best, last = (PlannedLaw(_stub_law([0.1 * j + d]), 0.0, {}, 0.0) for d in (0.0, 0.5))
+        steps = [types.SimpleNamespace(env_steps=10 * j + 1)]
+        res = ILQGLDResult(steps, best, 0.0, None, last, True, 2, "goal")  # type: ignore[arg-type]
+        comp = types.SimpleNamespace(residual=f"lwpr{j}")
+        return learning.PhaseLearning(j, comp, res, 0.0)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(learning, "learn_phase", fake_learn_phase)
+    agent = learning.ILQGLDAgent(gym.make(ENV_ID), (0, 2), seed=7).learn()
+    assert calls == [(0, 7, agent.horizon(0)), (2, 9, agent.horizon(2))]
+    assert [agent.laws[j].u[0][0, 0] for j in (0, 2)] == [0.0, 0.2]
+    assert agent.models == {0: "lwpr0", 2: "lwpr2"} and agent.num_timesteps == 1 + 21
+
+
+def test_learn_drifting_runs_every_episode_and_advances_the_drift_per_ilqgld_episode(
+    monkeypatch,
+):
+    """:func:`learn_drifting`'s recipe on a stubbed :func:`learn_phase`: seed ``seed + phase``;
+    the loop runs exactly ``episodes`` iLQG-LD episodes (goal 0, patience and the minimum of
+    both kinds = ``episodes``, no fallback); the interface's reset asks for drift episode 0
+    until the first iLQG-LD record, then one more per iLQG-LD record (not per pre-training
+    or fallback record)."""
+    import types
+
+    import gymnasium as gym
+
+    import brachiation_env  # noqa: F401
+    from agents.brachiation import learning
+    from brachiation_env.constants import ENV_ID
+
+    seen = {}
+
+    def fake_learn_phase(env, phase, bars, settings=None, seed=0, callback=None, interface=None):
+        seen.update(phase=phase, seed=seed, loop=settings.loop, kinds=settings.min_episodes_by_kind)
+        opts = [interface.reset_options()]
+        for kind in ("pre-training", "pre-training", "ilqg-ld", "ilqg-ld", "fallback"):
+            callback(types.SimpleNamespace(kind=kind))
+            opts.append(interface.reset_options()["episode"])
+        seen["opts"] = opts
+        return "done"
+
+    monkeypatch.setattr(learning, "learn_phase", fake_learn_phase)
+    out = learning.learn_drifting(gym.make(ENV_ID), 1, seed=3, episodes=5)
+    assert out == "done" and (seen["phase"], seen["seed"]) == (1, 4)
+    lp = seen["loop"]
+    assert (lp.max_episodes, lp.goal, lp.patience, lp.fallback) == (5, 0.0, 5, False)
+    assert seen["kinds"] == (("brachiation", 5), ("swing-up", 5))
+    assert seen["opts"][0]["phase"] == 1 and seen["opts"][0]["episode"] == 0
+    assert seen["opts"][1:] == [0, 0, 1, 2, 2]
