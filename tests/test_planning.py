@@ -160,3 +160,155 @@ def test_plan_multi_is_identical_across_worker_counts():
         np.testing.assert_array_equal(ua, ub)
     assert [r.cost for r in a.single_results] == [r.cost for r in b.single_results]
     np.testing.assert_array_equal(a.search.costs, b.search.costs)
+
+
+# --- multi-start starts: the family's guesses, mid-box, then random starts keyed on (seed, phase)
+def _short_swing_up():
+    from agents.brachiation.problem import phase_problem
+
+    return phase_problem(true_params(), 0, settings=TaskSettings(swing_up_steps=40))
+
+
+def test_phase_starts_order_budget_and_seed():
+    """n_starts = 2: the first two SPEC §9 pumping guesses only (0.60 Hz and 0.65 Hz at
+    u2 = π/4); n_starts = 6: those 4, the mid-box (0, π/4), then 1 random start; the random
+    start depends on the seed (and the family's guesses do not)."""
+    from dataclasses import replace
+
+    from agents.brachiation.planning import PlannerSettings, phase_starts
+    from agents.brachiation.problem import swing_up_controls
+
+    pr = _short_swing_up()
+    two = phase_starts(pr, "swing-up", PlannerSettings(n_starts=2))
+    assert len(two) == 2
+    np.testing.assert_array_equal(two[0][0], swing_up_controls(pr.phases[0], 0.60, math.pi / 4))
+    np.testing.assert_array_equal(two[1][0], swing_up_controls(pr.phases[0], 0.65, math.pi / 4))
+    six = phase_starts(pr, "swing-up", PlannerSettings(n_starts=6))
+    np.testing.assert_array_equal(six[4][0], np.tile([0.0, math.pi / 4], (40, 1)))
+    other = phase_starts(pr, "swing-up", replace(PlannerSettings(n_starts=6), seed=1))
+    for a, b in zip(six[:5], other[:5], strict=True):
+        np.testing.assert_array_equal(a[0], b[0])
+    assert not np.array_equal(six[5][0], other[5][0])
+    with pytest.raises(ValueError, match="n_starts"):
+        PlannerSettings(n_starts=0)
+
+
+def test_plan_phase_keys_its_random_starts_on_the_phase(monkeypatch):
+    """Brachiations 1 and 2 (same horizon, same box) get different random starts: the seed
+    sequence is keyed on the phase (a shared key would give both the same draws)."""
+    import agents.brachiation.planning as planning
+    from agents.brachiation.planning import PlannerSettings, plan_phase
+
+    seen = {}
+
+    class StopPlanningError(Exception):
+        pass
+
+    def capture(problem, starts, *args, **kwargs):
+        seen[len(seen) + 1] = starts
+        raise StopPlanningError
+
+    monkeypatch.setattr(planning, "solve_multistart", capture)
+    settings = PlannerSettings(n_starts=3)  # push, mid-box, one random start
+    for phase in (1, 2):
+        with pytest.raises(StopPlanningError):
+            plan_phase(true_params(), phase, settings=settings)
+    np.testing.assert_array_equal(seen[1][0][0], seen[2][0][0])  # the same push
+    assert not np.array_equal(seen[1][2][0], seen[2][2][0])
+
+
+# --- optimise_plan re-solves a start unless it converged on the same grid
+def test_converged_on_needs_success_and_the_same_grid():
+    from agents.brachiation.planning import _converged_on
+
+    pr = _short_swing_up()
+    u = initial_controls(pr, ["swing-up"])
+    capped = solve(pr, u, ILQRSettings(max_iter=1, warn=False))
+    assert not capped.success and not _converged_on(capped, pr)
+    import dataclasses
+
+    done = dataclasses.replace(capped, success=True)  # as a converged solve reports it
+    assert _converged_on(done, pr)
+    assert not _converged_on(done, phase_problem_steps(41))  # a start on another grid
+    assert not _converged_on(capped.u, pr)  # plain commands are always solved
+
+
+def phase_problem_steps(n):
+    from agents.brachiation.problem import phase_problem
+
+    return phase_problem(true_params(), 0, settings=TaskSettings(swing_up_steps=n))
+
+
+# --- optimise_plan: the polish after regridding is a full solve (settings.ilqr)
+def test_polish_after_regrid_uses_the_full_solver_budget():
+    """Inner solves capped at 1 iteration, full solves at 25 (tolerances 0: no early
+    convergence): the polish on the regridded problem runs more than the inner budget
+    (measured: 10 iterations, then no step improves J)."""
+    from agents.brachiation.planning import PlannerSettings, optimise_plan
+    from agents.control.temporal import TemporalSettings
+
+    pr = _short_swing_up()
+    full = ILQRSettings(max_iter=25, tol_grad=0.0, tol_expected=0.0, warn=False)
+    s = PlannerSettings(
+        ilqr=full,
+        inner=ILQRSettings(max_iter=1, warn=False),
+        temporal=TemporalSettings(max_outer=0, warn=False),
+        regrid_dt=0.01,
+    )
+    plan = optimise_plan(pr, initial_controls(pr, ["swing-up"]), s)
+    assert plan.temporal is not None and plan.temporal.result.nit <= 1
+    assert plan.result.nit > 1
+
+
+# --- regrid: the feedback law's nominal state is interpolated linearly at the new knots
+def test_regrid_interpolates_the_nominal_state_at_the_new_knots(monkeypatch):
+    """Old grid 10 × 0.02 s with x̄_k = 0.01 k (every coordinate), new grid 20 × 0.01 s:
+    x̄(t_k) = 0.01 · t_k / 0.02 = 0.005 k, the midpoints at odd k (hand values)."""
+    import agents.brachiation.planning as planning
+    from agents.brachiation.problem import phase_problem
+
+    pr = phase_problem(true_params(), 0, settings=TaskSettings(swing_up_steps=10)).with_dts([0.02])
+    r = SimpleNamespace(
+        u=[np.zeros((10, 2))],
+        x=[np.arange(11, dtype=float)[:, None].repeat(8, axis=1) * 0.01],
+        L=[np.zeros((10, 2, 8))],
+    )
+    seen = []
+    real = planning.rollout
+
+    def spy(problem, u, **kwargs):
+        if "x_nom" in kwargs:
+            seen.append(kwargs["x_nom"])
+        return real(problem, u, **kwargs)
+
+    monkeypatch.setattr(planning, "rollout", spy)
+    grid, _ = regrid(pr, r, 0.01)
+    assert grid.n_steps == (20,)
+    want = (np.arange(21) * 0.005)[:, None].repeat(8, axis=1)
+    np.testing.assert_allclose(seen[0][0], want, rtol=0, atol=1e-15)
+
+
+# --- regrid: the warm start is the law's when the law is the better one
+def test_regrid_picks_the_feedback_law_when_it_beats_the_hold():
+    """The scaled movement of test_regrid_keeps_the_better_warm_start (30 iterations): on the
+    0.01-s grid the law's rollout has J = 178059.89 and the zero-order hold 178062.66
+    (measured, deterministic RK4): the returned warm start is the law's, strictly below the
+    hold."""
+    problem = multi_phase_problem(
+        true_params(), settings=TaskSettings(swing_up_steps=30, brachiation_steps=20)
+    )
+    scaled = problem.with_dts([0.0113, 0.0097, 0.01])
+    res = solve(
+        scaled,
+        initial_controls(scaled, phase_kinds("multi")),
+        ILQRSettings(max_iter=30, warn=False),
+    )
+    grid, ug = regrid(scaled, res, 0.01)
+    hold = [
+        res.u[j][np.minimum(((np.arange(n) + 0.5) * 0.01 / dt).astype(int), len(res.u[j]) - 1)]
+        for j, (n, dt) in enumerate(zip(grid.n_steps, scaled.dts, strict=True))
+    ]
+    j_start, j_hold = rollout(grid, ug).cost[0], rollout(grid, hold).cost[0]
+    assert j_hold == pytest.approx(178062.66, abs=0.01)
+    assert j_start == pytest.approx(178059.89, abs=0.01)
+    assert j_start < j_hold - 1.0

@@ -203,3 +203,110 @@ def test_compiled_costs_equal_the_reference_cost_functions(gauss_newton, rng):
     ):  # fmt: skip
         with pytest.raises(ValueError, match="must have shape"):
             call()
+
+
+# --- hold_command: the servo positions (qm1, qm2) = x[4:6], clipped to the box
+def test_hold_command_holds_the_servo_positions_clipped_to_the_box():
+    """Hand values: x = (q1, q2, dq1, dq2, qm1, qm2, dqm1, dqm2) with distinct entries, so a
+    wrong slice shows; the box [−π/2, π/2] × [0, π/2] clips qm1 = 2.0 and qm2 = −0.3."""
+    from agents.brachiation.problem import hold_command
+
+    box = true_params().box
+    x = np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8])
+    np.testing.assert_array_equal(hold_command(x, box.low, box.high), [0.5, 0.6])
+    x[4:6] = [2.0, -0.3]
+    np.testing.assert_array_equal(hold_command(x, box.low, box.high), [np.pi / 2, 0.0])
+    np.testing.assert_array_equal(hold_command(x, None, None), [2.0, -0.3])
+
+
+# --- COMMAND_AT_GRASP: the servo block of the grasp map
+def test_command_at_grasp_is_the_servo_block_of_the_grasp_map():
+    """A command lives in servo coordinates, so at a grasp it maps like (qm1, qm2): SPEC
+    §5.2's qm1⁺ = −qm1, qm2⁺ = qm2, i.e. the servo block of the closed-form Γ above."""
+    from agents.brachiation.problem import COMMAND_AT_GRASP
+
+    np.testing.assert_array_equal(COMMAND_AT_GRASP, _gamma_closed_form(False)[4:6, 4:6])
+    np.testing.assert_array_equal(COMMAND_AT_GRASP @ [0.3, 0.7], [-0.3, 0.7])
+
+
+# --- GraspTransition.Gamma returns a fresh array
+def test_grasp_jacobian_is_a_fresh_array_each_call(rng):
+    """A caller that scales Γ in place (e.g. a Riccati sweep) must not corrupt later Γ."""
+    t = GraspTransition(target_posture(0.40, true_params().robot))
+    t.Gamma(np.zeros(8))[:] = 7.0
+    t.Gamma(random_states(rng, 2))[:] = 7.0
+    np.testing.assert_array_equal(t.Gamma(np.zeros(8)), _gamma_closed_form(True))
+
+
+# --- phase index: one past the last phase is rejected with the documented error
+def test_phase_one_past_the_last_is_rejected():
+    with pytest.raises(ValueError, match="phase must be"):
+        phase_problem(true_params(), 3, bars=(0.40, 0.42, 0.46))
+
+
+# --- target_offset (Algorithm 2's artificial targets) moves the target *position*
+def test_target_offset_moves_the_target_position():
+    """y* = (d + dx, dy, 0, 0); at rest with the gripper on the real bar (the SPEC §6 posture)
+    φ = Q_x dx² + Q_y dy² = 1e5 (0.01² + 0.02²) = 50 (hand value; posture exact to 1e-12 m)."""
+    params = true_params()
+    pr = phase_problem(params, 1, target_offset=(0.01, -0.02))
+    np.testing.assert_allclose(pr.terminal_cost.y_target, [0.43, -0.02, 0.0, 0.0], atol=1e-15)
+    x = np.zeros(8)
+    x[:2] = target_posture(0.42, pr.phases[0].dynamics.params.robot)
+    assert pr.terminal_cost.phi(x) == pytest.approx(50.0, rel=1e-9)
+
+
+# --- via and terminal weights: ψ_j uses CostWeights.via, φ uses CostWeights.terminal
+def test_via_and_terminal_weights_go_to_their_costs():
+    """With via ≠ terminal (SPEC §7): every ψ_j of the movement has diag(Q_j) = via, φ and
+    a lone phase's target cost diag(Q_T) = terminal. At x = 0 (gripper 0.92 m below the
+    pivot, at rest) ψ = Q_x d² + Q_y (2 l)² by hand."""
+    w = CostWeights(via=(1.0, 2.0, 3.0, 4.0))
+    s = TaskSettings(
+        weights=w, swing_up_steps=10, brachiation_steps=10, single_brachiation_steps=10
+    )
+    params = true_params()
+    multi = multi_phase_problem(params, settings=s)
+    assert [sw.via_cost.q_diag for sw in multi.switches] == [(1.0, 2.0, 3.0, 4.0)] * 2
+    assert multi.terminal_cost.q_diag == w.terminal
+    for phase in range(3):
+        assert phase_problem(params, phase, settings=s).terminal_cost.q_diag == w.terminal
+    assert multi.switches[0].via_cost.phi(np.zeros(8)) == pytest.approx(
+        1.0 * 0.40**2 + 2.0 * 0.92**2, rel=1e-12
+    )
+
+
+# --- initial_controls are clipped to the problem's box
+def test_initial_controls_are_clipped_to_a_narrower_box():
+    """A problem with a narrower box (e.g. a learned model's) gets guesses inside it:
+    swing-up u1 = ±1 over 1.2 s (the 0.6-Hz ±π/2 square wave clipped), u2 = 0.5 (π/4 clipped); brachiation
+    (π/2, 0) → (1, 0.1)."""
+    import dataclasses
+
+    pr = phase_problem(true_params(), 0, settings=TaskSettings(swing_up_steps=120))
+    pr = dataclasses.replace(pr, u_min=np.array([-1.0, 0.1]), u_max=np.array([1.0, 0.5]))
+    u = initial_controls(pr, ["swing-up"])[0]
+    assert set(np.unique(u[:, 0])) == {-1.0, 1.0}
+    np.testing.assert_array_equal(u[:, 1], 0.5)
+    b = initial_controls(pr, ["brachiation"])[0]
+    np.testing.assert_array_equal(b, np.tile([1.0, 0.1], (120, 1)))
+
+
+# --- the re-seating posture of each grasp is solved in the pre-grasp subsystem's kinematics
+def test_reseat_posture_puts_the_gripper_on_the_bar_with_unequal_links():
+    """Links 0.46 / 0.40 m (the shipped robot has equal links, where both subsystems give the
+    same posture): at every grasp of the movement, the posture of Δ put into the forward
+    kinematics of the phase's own subsystem (links swapped in subsystem 2) puts the gripper
+    on the bar being grasped, (d_j, 0) to 1e-12 m."""
+    from dataclasses import replace
+
+    from brachiation_env.hybrid import DEFAULT_BARS
+
+    base = true_params()
+    params = replace(base, robot=replace(base.robot, link2=replace(base.robot.link2, length=0.40)))
+    s = TaskSettings(swing_up_steps=10, brachiation_steps=10)
+    pr = multi_phase_problem(params, settings=s)
+    for j, sw in enumerate(pr.switches):
+        robot = pr.phases[j].dynamics.params.robot
+        r = dyn.gripper_position(sw.transition.posture, robot)
+        np.testing.assert_allclose(r, [DEFAULT_BARS[j], 0.0], rtol=0, atol=1e-12)

@@ -147,3 +147,103 @@ def test_duration_gradient_bad_beta():
     problem = hybrid_pendulum()
     with pytest.raises(ValueError, match="beta"):
         duration_gradient(problem, np.zeros((100, 1)), beta=[1.0, -1.0])
+
+
+# --- the outer loop's bookkeeping: projection, first step, growth, backtracking, counters
+def _temporal_problem():
+    return hybrid_pendulum(n_steps=(50, 40), dt=(0.03, 0.03), u_max=8.0, q=(1.0, 0.1))
+
+
+def test_projection_zeroes_the_gradient_pinned_by_a_degenerate_box():
+    """β box [1, 1]: every component of ∂J/∂β pushes out of it, so the projected gradient is
+    zero and the loop stops at once (status 1) without a trial, whatever the signs of g (this
+    problem has one component of each sign, checked against the unprojected gradient)."""
+    problem = _temporal_problem()
+    s = ILQRSettings(max_iter=300, warn=False)
+    g = beta_gradient(problem, np.ones(2), solve(problem, None, s).u).dJ_dbeta
+    assert np.any(g > 0) and np.all(g != 0)
+    ts = TemporalSettings(beta_min=1.0, beta_max=1.0, warn=False)
+    out = optimise_durations(problem, None, s, ts)
+    assert out.status == 1 and out.success
+    np.testing.assert_array_equal(out.gradient_history[0], [0.0, 0.0])
+    assert out.n_inner_solves == 1 and out.records[0].n_trials == 0
+    np.testing.assert_array_equal(out.beta, [1.0, 1.0])
+
+
+def test_first_step_moves_the_largest_beta_by_initial_step_and_the_next_grows():
+    """TemporalSettings: ``initial_step`` is the largest |Δβ_j| of the first trial
+    (η = step / max|∇J|) and η grows by ``step_grow`` after an accepted step; the record's
+    ``step`` is the η of the accepted trial: |Δβ| = η |∇J| (no clipping in the box)."""
+    problem = _temporal_problem()
+    ts = TemporalSettings(max_outer=2, initial_step=0.02, step_grow=3.0, tol_rel=0.0, warn=False)
+    out = optimise_durations(problem, None, ILQRSettings(max_iter=300, warn=False), ts)
+    r0, r1 = out.records[:2]
+    assert r0.accepted and r0.n_trials == 1 and r1.accepted and r1.n_trials == 1
+    db0 = out.beta_history[1] - out.beta_history[0]
+    db1 = out.beta_history[2] - out.beta_history[1]
+    assert np.max(np.abs(db0)) == pytest.approx(0.02, rel=1e-12)
+    np.testing.assert_allclose(db0, -r0.step * r0.gradient, rtol=1e-12)
+    np.testing.assert_allclose(db1, -r1.step * r1.gradient, rtol=1e-12)
+    assert r1.step == pytest.approx(3.0 * r0.step, rel=1e-12)
+
+
+def test_max_backtrack_zero_still_tries_one_step():
+    """``max_backtrack`` counts the *rejected* trials before giving up: 0 still tries the
+    gradient step once (here accepted: the first step of the test above)."""
+    problem = _temporal_problem()
+    ts = TemporalSettings(max_outer=1, max_backtrack=0, initial_step=0.02, warn=False)
+    out = optimise_durations(problem, None, ILQRSettings(max_iter=300, warn=False), ts)
+    assert out.records[0].n_trials == 1 and out.n_inner_solves == 2
+    assert out.records[0].accepted and out.cost < out.initial_result.cost
+
+
+def test_failed_inner_solves_are_counted():
+    """Inner solves capped at one iteration never converge: every one of them is failed."""
+    problem = _temporal_problem()
+    ts = TemporalSettings(max_outer=3, initial_step=0.02, warn=False)
+    out = optimise_durations(problem, None, ILQRSettings(max_iter=1, warn=False), ts)
+    assert out.n_inner_solves > 1
+    assert out.n_inner_failed == out.n_inner_solves
+
+
+def test_callback_returning_true_stops_the_outer_loop():
+    problem = _temporal_problem()
+    ts = TemporalSettings(max_outer=5, initial_step=0.02, tol_rel=0.0, warn=False)
+    out = optimise_durations(
+        problem, None, ILQRSettings(max_iter=300, warn=False), ts, callback=lambda r: True
+    )
+    assert out.status == 5 and not out.success and out.n_outer == 1
+
+
+def test_bad_step_grow_and_zero_beta_raise():
+    with pytest.raises(ValueError, match="step_grow"):
+        TemporalSettings(step_grow=0.5)
+    with pytest.raises(ValueError, match="beta"):
+        duration_gradient(hybrid_pendulum(), np.zeros((100, 1)), beta=[1.0, 0.0])
+
+
+def test_inner_solves_do_not_warn_only_the_outer_loop_does():
+    """With warning settings, the inner (capped, never converging) solves stay silent: one
+    ILQRConvergenceWarning in all, the outer loop's."""
+    import warnings
+
+    problem = _temporal_problem()
+    ts = TemporalSettings(max_outer=2, initial_step=0.02)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        optimise_durations(problem, None, ILQRSettings(max_iter=1, warn=True), ts)
+    msgs = [str(w.message) for w in caught]
+    assert len(msgs) == 1 and msgs[0].startswith("temporal optimisation"), msgs
+
+
+def test_temporal_settings_warn_false_silences_the_outer_warning():
+    """``TemporalSettings.warn`` (documented "warn when not converged") is read: False
+    silences the outer loop's warning, which the case above shows is raised otherwise."""
+    import warnings
+
+    problem = _temporal_problem()
+    ts = TemporalSettings(max_outer=2, initial_step=0.02, warn=False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = optimise_durations(problem, None, ILQRSettings(max_iter=1, warn=True), ts)
+    assert not res.success and [str(w.message) for w in caught] == []

@@ -72,7 +72,7 @@ class TemporalSettings:
         step_grow: Factor on η after an accepted step.
         step_shrink: Backtracking factor on η after a rejected trial.
         max_backtrack: Rejected trials per outer iteration before giving up.
-        warn: Warn when not converged.
+        warn: Warn when not converged (the solver's ``ILQRSettings.warn`` must allow it too).
     """
 
     max_outer: int = 20
@@ -331,26 +331,26 @@ def optimise_durations(
                 accepted = True
                 break
             eta *= ts.step_shrink
+        step = math.nan  # the record's accepted η, before it grows for the next step
         if accepted:
             rel = (res.cost - cand.cost) / max(abs(res.cost), 1e-300)
             beta, res = trial, cand
             beta_hist.append(beta.copy())
             cost_hist.append(res.cost)
+            step = eta
             eta *= ts.step_grow
             if rel < ts.tol_rel:
                 status = 0
         else:
             status = 3
-        rec = TemporalRecord(
-            outer, beta.copy(), res.cost, gp, eta if accepted else math.nan, n_trials, accepted
-        )
+        rec = TemporalRecord(outer, beta.copy(), res.cost, gp, step, n_trials, accepted)
         records.append(rec)
         if callback is not None and callback(rec) and status is None:
             status = 5
     if status is None:
         status = 2
     success = status in _SUCCESS
-    if s.warn and (not success or not res.success):
+    if s.warn and ts.warn and (not success or not res.success):
         why = TEMPORAL_MESSAGES[status] if not success else f"final inner solve: {res.message}"
         warnings.warn(f"temporal optimisation: {why}", ILQRConvergenceWarning, stacklevel=2)
     final_problem = res.problem
