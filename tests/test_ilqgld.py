@@ -1216,3 +1216,28 @@ def test_learn_drifting_runs_every_episode_and_advances_the_drift_per_ilqgld_epi
     assert seen["kinds"] == (("brachiation", 5), ("swing-up", 5))
     assert seen["opts"][0]["phase"] == 1 and seen["opts"][0]["episode"] == 0
     assert seen["opts"][1:] == [0, 0, 1, 2, 2]
+
+
+def test_agent_with_the_recipes_two_part_model_loads_every_part(tmp_path):
+    """The shipped recipe's residual is a stack of two LWPR models, saved as
+    ``lwpr_phase1.npz`` and ``lwpr_phase1.part1.npz``; the loaded agent's model predicts bit
+    for bit what the saved one did (reference: the saved model itself), with every part's
+    fields. A loader that missed the second part would give a one-model residual."""
+    from helpers import phase1_agent
+
+    from agents.brachiation.learning import ILQGLDAgent, make_composite
+
+    agent = phase1_agent(5)
+    model = make_composite(1, agent.bars, agent.task, agent.settings).residual
+    gen = np.random.default_rng(8)
+    Z = gen.normal(0.0, 0.5, (300, model.n_z))
+    Y = np.column_stack([np.sin(Z[:, 0]), Z[:, 1] ** 2, np.cos(Z[:, -1]), Z[:, 2] * Z[:, 3]])
+    model.update(Z, Y)
+    agent.models[1] = model
+    agent.save(tmp_path / "agent")
+    assert (tmp_path / "agent" / "lwpr_phase1.part1.npz").exists()
+    again = ILQGLDAgent.load(tmp_path / "agent", env=agent.env).models[1]
+    assert [m.num_rfs.tolist() for m in again.models] == [m.num_rfs.tolist() for m in model.models]
+    assert len(again.models) == 2 and min(model.num_rfs) > 1
+    Zt = gen.normal(0.0, 0.5, (50, model.n_z))
+    np.testing.assert_array_equal(again.predict(Zt), model.predict(Zt))
