@@ -50,10 +50,10 @@ def test_regrid_rounds_durations_and_resamples():
     np.testing.assert_array_equal(ug[2], u[2])
 
 
-def test_regrid_keeps_the_better_warm_start():
-    """With feedback gains, the regridded warm start is the lower-J of the zero-order hold and
-    the optimum's feedback law run on the new grid; on an unchanged grid both are the plan
-    itself (x̄ interpolated at the old knots is x̄, so the law adds nothing)."""
+def _scaled_regrid():
+    """A movement on steps of 0.0113 / 0.0097 / 0.01 s (30 iterations), regridded onto 0.01 s:
+    ``(problem, scaled, res, grid, ug, hold)``: the problem on 0.01 s, its scaled copy, the
+    solve there, the regridded problem and warm start, and the zero-order hold of ``res.u``."""
     problem = multi_phase_problem(
         true_params(), settings=TaskSettings(swing_up_steps=30, brachiation_steps=20)
     )
@@ -68,6 +68,14 @@ def test_regrid_keeps_the_better_warm_start():
         res.u[j][np.minimum(((np.arange(n) + 0.5) * 0.01 / dt).astype(int), len(res.u[j]) - 1)]
         for j, (n, dt) in enumerate(zip(grid.n_steps, scaled.dts, strict=True))
     ]
+    return problem, scaled, res, grid, ug, hold
+
+
+def test_regrid_keeps_the_better_warm_start():
+    """With feedback gains, the regridded warm start is the lower-J of the zero-order hold and
+    the optimum's feedback law run on the new grid; on an unchanged grid both are the plan
+    itself (x̄ interpolated at the old knots is x̄, so the law adds nothing)."""
+    problem, _, _, grid, ug, hold = _scaled_regrid()
     assert rollout(grid, ug).cost[0] <= rollout(grid, hold).cost[0] + 1e-12
     same = solve(
         problem,
@@ -294,20 +302,7 @@ def test_regrid_picks_the_feedback_law_when_it_beats_the_hold():
     0.01-s grid the law's rollout has J = 178059.89 and the zero-order hold 178062.66
     (measured, deterministic RK4): the returned warm start is the law's, strictly below the
     hold."""
-    problem = multi_phase_problem(
-        true_params(), settings=TaskSettings(swing_up_steps=30, brachiation_steps=20)
-    )
-    scaled = problem.with_dts([0.0113, 0.0097, 0.01])
-    res = solve(
-        scaled,
-        initial_controls(scaled, phase_kinds("multi")),
-        ILQRSettings(max_iter=30, warn=False),
-    )
-    grid, ug = regrid(scaled, res, 0.01)
-    hold = [
-        res.u[j][np.minimum(((np.arange(n) + 0.5) * 0.01 / dt).astype(int), len(res.u[j]) - 1)]
-        for j, (n, dt) in enumerate(zip(grid.n_steps, scaled.dts, strict=True))
-    ]
+    *_, grid, ug, hold = _scaled_regrid()
     j_start, j_hold = rollout(grid, ug).cost[0], rollout(grid, hold).cost[0]
     assert j_hold == pytest.approx(178062.66, abs=0.01)
     assert j_start == pytest.approx(178059.89, abs=0.01)

@@ -607,24 +607,6 @@ def test_an_empty_reset_mask_and_an_out_of_range_phase_are_refused():
 # --- vector env: SameStep infos as SyncVectorEnv merges them ------------------------------
 
 
-def _info_equal(a, b) -> bool:
-    """Vector infos equal entry by entry (nested dicts, object arrays, masks), bit for bit."""
-    if isinstance(a, dict) or isinstance(b, dict):
-        return (
-            isinstance(a, dict)
-            and isinstance(b, dict)
-            and set(a) == set(b)
-            and all(_info_equal(a[k], b[k]) for k in a)
-        )
-    a, b = np.asarray(a), np.asarray(b)
-    if a.dtype == object or b.dtype == object:
-        return a.shape == b.shape and all(
-            _info_equal(x, y) if isinstance(x, (dict, np.ndarray)) else x == y
-            for x, y in zip(a.ravel(), b.ravel(), strict=True)
-        )
-    return a.shape == b.shape and np.array_equal(a, b)
-
-
 def test_same_step_infos_of_ended_rows_are_their_reset_infos_as_in_sync_vector_env():
     """Mutant: in ``SameStep`` the ending step's entries (``termination``, ``truncation``,
     cost terms, ``grasp_distance``) are not cleared before the row's reset info is added.
@@ -642,7 +624,7 @@ def test_same_step_infos_of_ended_rows_are_their_reset_infos_as_in_sync_vector_e
     opts = {"phase": 2, "state": near_target_state(2)}
     o1, i1 = vec.reset(seed=0, options=opts)
     o2, i2 = sync.reset(seed=0, options=opts)
-    assert np.array_equal(o1, o2) and _info_equal(i1, i2)
+    assert np.array_equal(o1, o2) and info_equal(i1, i2)
     rng = np.random.default_rng(7)
     ends = 0
     for k in range(7):
@@ -655,6 +637,6 @@ def test_same_step_infos_of_ended_rows_are_their_reset_infos_as_in_sync_vector_e
             assert np.array_equal(x, y)
         if k == 0:
             assert r1[2][0] and r1[4]["final_info"]["is_success"][0]
-        assert _info_equal(r1[4], r2[4]), k
+        assert info_equal(r1[4], r2[4]), k
         ends += int((r1[2] | r1[3]).sum())
     assert ends >= 3  # the last grasp, then truncations after 5 steps
