@@ -1241,3 +1241,114 @@ def test_agent_with_the_recipes_two_part_model_loads_every_part(tmp_path):
     assert len(again.models) == 2 and min(model.num_rfs) > 1
     Zt = gen.normal(0.0, 0.5, (50, model.n_z))
     np.testing.assert_array_equal(again.predict(Zt), model.predict(Zt))
+
+
+def test_agent_maps_its_kept_commands_into_the_new_subsystem_at_a_phase_change():
+    """``predict`` across a grasp: a phase-1 agent that has given 3 commands, shown phase 2's
+    observation, restarts its clock and reads its kept commands in the new subsystem's
+    coordinates (reference: ``past @ COMMAND_AT_GRASP.T``, as the executor and the env map
+    them; the first servo's command changes sign) before acting phase 2's law at knot 0. Phase
+    2's law has random gains on the kept commands, so an unmapped past acts differently."""
+    import brachiation_env  # noqa: F401  (registers the ids)
+    from agents.brachiation.learning import ILQGLDAgent
+    from agents.brachiation.problem import COMMAND_AT_GRASP
+    from brachiation_env.constants import ENV_ID
+
+    env = gym.make(ENV_ID)
+    base = env.unwrapped
+    agent = ILQGLDAgent(env, (1, 2))
+    box = base.params.box
+    gen = np.random.default_rng(11)
+    for j in (1, 2):
+        n = 6
+        agent.laws[j] = FeedbackPlan(
+            [gen.normal(0.0, 0.05, (n + 1, 16))], [np.zeros((n, 2)) + (box.low + box.high) / 2],
+            [gen.normal(0.0, 0.5, (n, 2, 16))], [0.01], box.low, box.high,
+        )  # fmt: skip
+    obs1, _ = env.reset(seed=0, options={"phase": 1})
+    state = None
+    for _ in range(3):
+        _, state = agent.predict(obs1, state)
+    assert state[0] == 1 and state[1] == 3
+    past = np.asarray(state[2], dtype=float)
+    assert past.shape == (4, 2) and np.count_nonzero(past[:, 0]) == 3  # hold (0), 3 given
+    obs2, _ = env.reset(seed=0, options={"phase": 2})
+    action, state2 = agent.predict(obs2, state)
+    mapped = past @ COMMAND_AT_GRASP.T
+    np.testing.assert_array_equal(mapped[:, 0], -past[:, 0])
+    law = agent.laws[2]
+    want = base.command_to_action(
+        law.command(0, 0.0, np.concatenate([np.asarray(obs2[:8], float), mapped.ravel()])), False
+    )
+    np.testing.assert_array_equal(action, want)
+    assert (state2[0], state2[1]) == (2, 1)
+    np.testing.assert_array_equal(
+        state2[2], np.vstack([mapped[1:], base.action_to_command(want)[None]])
+    )
+    unmapped = base.command_to_action(
+        law.command(0, 0.0, np.concatenate([np.asarray(obs2[:8], float), past.ravel()])), False
+    )
+    assert not np.array_equal(unmapped, want)
+
+
+def test_interface_keeps_the_command_the_env_applies_after_float32_rounding():
+    """``BrachiationInterface.action``: the kept commands are what the env applies, the action's
+    float32 rounding included (reference: ``action_to_command(command_to_action(u))``), not the
+    planner's float64 command; the planner's model is fitted on the env's transitions, which
+    saw the rounded command. The rounding is real: it moves the command by 2.9e-9 and 9.0e-9
+    here."""
+    import brachiation_env  # noqa: F401  (registers the ids)
+    from agents.brachiation.learning import BrachiationInterface
+    from brachiation_env.constants import ENV_ID
+
+    env = gym.make(ENV_ID)
+    base = env.unwrapped
+    iface = BrachiationInterface(env, 1, 2)
+    iface.reset_options()
+    obs, info = env.reset(seed=0, options={"phase": 1})
+    hold = iface.state(obs, info)[8:].reshape(2, 2)[1].copy()
+    u = np.array([0.123456789012345, 0.987654321098765])
+    a = iface.action(u, False)
+    applied = base.action_to_command(a)
+    assert a.dtype == np.float32 and 0.0 < np.max(np.abs(applied - u)) < 1e-6
+    kept = iface.state(obs, info)[8:].reshape(2, 2)
+    np.testing.assert_array_equal(kept[0], hold)
+    np.testing.assert_array_equal(kept[1], applied)
+
+
+class _Diverging:
+    """A model whose every rollout is NaN: a learned model far from its data."""
+
+    n_x, n_u = 16, 2
+
+    def f(self, x, u):
+        return np.full(np.shape(x), np.nan)
+
+    def f_x(self, x, u):
+        return np.full((*np.shape(x), 16), np.nan)
+
+    def f_u(self, x, u):
+        return np.full((*np.shape(x), 2), np.nan)
+
+    def linearize(self, x, u):
+        return self.f(x, u), self.f_x(x, u), self.f_u(x, u)
+
+
+def test_planner_runs_the_previous_plan_again_where_the_model_diverges_from_every_start():
+    """``BrachiationPlanner.plan`` on a model whose rollout is NaN from the warm start and the
+    cold guesses: no plan has a finite J, so the loop is given the previous plan again
+    (reference: ``FeedbackPlan.from_result(warm)``, its J), whose episode teaches the model
+    where it is wrong; the plan's info says a cold restart was tried."""
+    import dataclasses
+
+    from agents.brachiation.learning import BrachiationPlanner, LearningSettings
+
+    s = dataclasses.replace(LearningSettings(), ilqr=ILQRSettings(max_iter=3, warn=False))
+    bp = BrachiationPlanner(1, settings=s)
+    first = bp.plan(None, None, None)
+    assert math.isfinite(first.cost)
+    again = bp.plan(_Diverging(), None, first.warm)
+    assert again.warm is first.warm
+    assert again.cost == first.cost and again.info["cold_restart"] is True
+    np.testing.assert_array_equal(again.law.u[0], first.law.u[0])
+    np.testing.assert_array_equal(again.law.L[0], first.law.L[0])

@@ -170,6 +170,46 @@ def test_plan_multi_is_identical_across_worker_counts():
     np.testing.assert_array_equal(a.search.costs, b.search.costs)
 
 
+@pytest.mark.parametrize("search_wins", [True, False])
+def test_plan_multi_keeps_the_cheaper_of_its_plan_and_the_duration_searchs(
+    monkeypatch, search_wins
+):
+    """Where the duration search's best grid point is not the starting durations, the movement
+    is also planned from that point and the plan with the lower J is returned, whichever it
+    is. The reduced problem of the test above (1 worker, capped solves), whose search finds a
+    grid point cheaper than the start (row 4 of 5: J 110,751 against 112,786), with the
+    second plan's J set 1.0 below or above the first's: the selection is what is tested."""
+    import dataclasses
+
+    from agents.brachiation import planning
+    from agents.brachiation.planning import PlannerSettings
+    from agents.control.multistart import MultiStartSettings
+
+    task = TaskSettings(swing_up_steps=60, brachiation_steps=20, single_brachiation_steps=40)
+    settings = PlannerSettings(
+        ilqr=ILQRSettings(max_iter=20, lambda_init=1e-3, lambda_factor=1.2, warn=False),
+        inner=ILQRSettings(max_iter=10, lambda_init=1e-3, lambda_factor=1.2, warn=False),
+        n_starts=2, brachiation_durations=(0.15, 0.3), search_iter=10, search_screen_iter=5,
+        multistart=MultiStartSettings(screen_iter=10, workers=1),
+    )  # fmt: skip
+    real_optimise = planning.optimise_plan
+    plans = []
+
+    def optimise(problem, start, s, callback=None):
+        plan = real_optimise(problem, start, s, callback)
+        if plans:  # the plan from the search's point: J moved against the first plan's
+            shift = -1.0 if search_wins else 1.0
+            plan.result = dataclasses.replace(plan.result, cost=plans[0].result.cost + shift)
+        plans.append(plan)
+        return plan
+
+    monkeypatch.setattr(planning, "optimise_plan", optimise)
+    out = plan_multi(true_params(), task=task, settings=settings, compare_singles=False)
+    assert out.search.best == 4 and len(plans) == 2
+    assert out is plans[1 if search_wins else 0]
+    assert out.result.cost == min(p.result.cost for p in plans)
+
+
 # --- multi-start starts: the family's guesses, mid-box, then random starts keyed on (seed, phase)
 def _short_swing_up():
     from agents.brachiation.problem import phase_problem

@@ -187,6 +187,27 @@ def test_first_step_moves_the_largest_beta_by_initial_step_and_the_next_grows():
     assert r1.step == pytest.approx(3.0 * r0.step, rel=1e-12)
 
 
+def test_each_trial_is_warm_started_from_the_accepted_result_with_its_feed_forward():
+    """A trial at β' is ``solve(problem.scaled(β'), res)`` with ``res`` the accepted
+    :class:`ILQRResult` itself: its ū and its feed-forward l as the box QPs' warm start (the
+    doc of :func:`solve`). Reference: that call made here, bit for bit (commands, J,
+    iterations), with the box active (|u| reaches u_max = 1.5). Not distinguished: a trial
+    started from ``res.u`` alone. A converged result's l is ~0, and that start gave the same
+    numbers bit for bit here, at 9 other box and weight settings of this problem and on the
+    brachiator's swing-up and first brachiation (β = 1.02)."""
+    problem = hybrid_pendulum(n_steps=(50, 40), dt=(0.03, 0.03), u_max=1.5, q=(1.0, 0.1))
+    s = ILQRSettings(max_iter=300, warn=False)
+    ts = TemporalSettings(max_outer=1, initial_step=0.02, warn=False)
+    out = optimise_durations(problem, None, s, ts)
+    assert out.records[0].accepted and out.records[0].n_trials == 1
+    first = out.initial_result
+    assert np.max(np.abs(np.concatenate(first.u))) == pytest.approx(1.5, abs=1e-12)
+    want = solve(problem.scaled(out.beta), first, s)
+    assert out.result.cost == want.cost and out.result.nit == want.nit
+    for a, b in zip(out.result.u, want.u, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_max_backtrack_zero_still_tries_one_step():
     """``max_backtrack`` counts the *rejected* trials before giving up: 0 still tries the
     gradient step once (here accepted: the first step of the test above)."""
