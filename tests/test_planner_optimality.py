@@ -260,6 +260,24 @@ def test_duration_search_screening_continues_only_the_best_points():
         search_durations(start, {0: grid}, 0.02, s, screen_iter=0)
 
 
+def test_duration_search_refuses_a_start_off_its_grid_step():
+    """Points are told apart by their knots and keep the unsearched phases' commands, so every
+    phase of the start must be on the grid's step: a start at Δt = 0.02 s searched on a
+    0.025-s grid (its 145 knots would read as the 3.625-s point) is a ValueError naming the
+    phase and both steps; so is a dt that is not a positive number. A step equal to the
+    grid's up to rounding (1e-14 relative) is accepted."""
+    s = ILQRSettings(max_iter=5, warn=False)
+    start = solve(_oscillator(145), settings=s)
+    with pytest.raises(
+        ValueError, match=r"phases \[0\] have steps \[0.02\] s, not the grid's dt = 0.025"
+    ):
+        search_durations(start, {0: (1.0,)}, 0.025, s, workers=1)
+    for bad in (0.0, -0.02, math.nan, True, "0.02"):
+        with pytest.raises(ValueError, match="dt must be a positive number"):
+            search_durations(start, {0: (1.0,)}, bad, s, workers=1)
+    assert search_durations(start, {0: (1.0,)}, 0.02 * (1 + 1e-14), s, workers=1).best in (0, 1)
+
+
 def test_planner_settings_reject_bad_search_budgets():
     from agents.brachiation.planning import PlannerSettings
 

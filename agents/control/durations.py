@@ -87,7 +87,10 @@ def search_durations(
     keeps its screened J, an upper bound of what its solve would reach.
 
     Args:
-        start: A solution of the problem at its current durations (``start.problem``).
+        start: A solution of the problem at its current durations (``start.problem``), every
+            phase on the grid's step ``dt`` (``ValueError`` otherwise): a point regrids only
+            the phase searched and keeps the others' commands, and points are told apart by
+            their knots, so a start on another step would be misread.
         grids: Phase index → candidate durations [s], searched in index order.
         dt: Step of every phase at the grid points [s].
         settings: iLQR settings of each point's solve (a moderate ``max_iter`` is enough:
@@ -103,6 +106,14 @@ def search_durations(
     """
     positive_int("screen_iter", screen_iter, optional=True)
     positive_int("keep", keep)
+    if isinstance(dt, bool) or not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a positive number, got {dt!r}")
+    off = [j for j, d in enumerate(start.problem.dts) if not math.isclose(d, dt, rel_tol=1e-12)]
+    if off:
+        raise ValueError(
+            f"the start's phases {off} have steps {[float(start.problem.dts[j]) for j in off]} s, "
+            f"not the grid's dt = {dt} s: regrid the start first (e.g. with_durations)"
+        )
     alternatives = alternatives or {}
     best = start
     tried: dict[tuple[int, ...], float] = {tuple(start.problem.n_steps): float(start.cost)}
