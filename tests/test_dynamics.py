@@ -117,6 +117,26 @@ def test_gripper_jacobians(any_params, rng):
         )
 
 
+def test_gripper_kinematics_with_unequal_links():
+    """Table 1 has l1 = l2 = 0.46 m, which hides a swapped length. With l1 = 0.30, l2 = 0.55 m
+    the elbow, the gripper and J(q) equal the hand formulas of SPEC §1 (elbow
+    ``l1 (sin q1, −cos q1)``, gripper = elbow + ``l2 (sin(q1+q2), −cos(q1+q2))``,
+    ``J = [[l1 c1 + l2 c12, l2 c12], [l1 s1 + l2 s12, l2 s12]]``), to 1e-14."""
+    r = RobotParams(
+        link1=LinkParams(mass=1.0, inertia=0.02, length=0.30, com=0.15, damping=0.0),
+        link2=LinkParams(mass=0.5, inertia=0.01, length=0.55, com=0.20, damping=0.0),
+    )
+    q1, q2 = 0.7, -1.1
+    s1, c1, s12, c12 = math.sin(q1), math.cos(q1), math.sin(q1 + q2), math.cos(q1 + q2)
+    elbow = np.array([0.30 * s1, -0.30 * c1])
+    np.testing.assert_allclose(dyn.elbow_position([q1, q2], r), elbow, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(
+        dyn.gripper_position([q1, q2], r), elbow + [0.55 * s12, -0.55 * c12], rtol=0, atol=1e-14
+    )
+    jac = [[0.30 * c1 + 0.55 * c12, 0.55 * c12], [0.30 * s1 + 0.55 * s12, 0.55 * s12]]
+    np.testing.assert_allclose(dyn.gripper_jacobian([q1, q2], r), jac, rtol=0, atol=1e-14)
+
+
 # --- mass matrix, energy ---------------------------------------------------------------------
 
 
@@ -164,6 +184,29 @@ def test_energy_decreases_with_damping(any_params):
     assert es[-1] < es[0] - 0.05  # and it does dissipate
 
 
+def test_gravity_vector_by_hand_at_a_horizontal_posture():
+    """SPEC §2: g = 9.80665 m/s² ([CODE-MT]) and g(q) with q1 = π/2, q2 = 0 (both links
+    horizontal): g1 = g (m1 lc1 + m2 (l1 + lc2)) = 9.80665·(1.39·0.362 + 0.527·0.693) and
+    g2 = g m2 lc2 = 9.80665·0.527·0.233, from Table 1 (rel. 1e-12)."""
+    r = nominal_params().robot
+    assert r.gravity == 9.80665
+    g = dyn.gravity_vector([math.pi / 2, 0.0], r)
+    assert g[0] == pytest.approx(9.80665 * (1.39 * 0.362 + 0.527 * (0.46 + 0.233)), rel=1e-12)
+    assert g[1] == pytest.approx(9.80665 * 0.527 * 0.233, rel=1e-12)
+
+
+def test_servo_bandwidths_are_table_values_per_motor():
+    """SPEC §4 / paper §3: α = diag(20, 25) rad/s, motor 1 (equilibrium) the slower one. A unit
+    command step from rest gives the initial servo accelerations α1² = 400 and α2² = 625 rad/s²;
+    a motor velocity of 1 rad/s at u = qm gives −2α_i = (−40, −50)."""
+    p = nominal_params()
+    assert p.servo.bandwidth == (20.0, 25.0)
+    np.testing.assert_allclose(dyn.f(np.zeros(8), [1.0, 1.0], p)[6:8], [400.0, 625.0], rtol=1e-14)
+    x = np.zeros(8)
+    x[6:8] = 1.0
+    np.testing.assert_allclose(dyn.f(x, [0.0, 0.0], p)[6:8], [-40.0, -50.0], rtol=1e-14)
+
+
 # --- parameters (Table 1) --------------------------------------------------------------------
 
 
@@ -191,6 +234,21 @@ def test_point_mass_rule(dm, mass, com, inertia):
     assert link.inertia == pytest.approx(inertia, abs=5e-5)
 
 
+def test_point_mass_rule_on_another_link_at_the_table_mass_change():
+    """Table 1's right column stands in for the rule only on Table 1's link 1: for another link
+    (m 2.0 kg, I 0.04 kg m², l 0.5 m, lc 0.3 m) Δm = −0.15 kg gives the hand values of the
+    rule (SPEC §2.1): m' = 1.85, lc' = (2.0·0.3 − 0.15·0.5)/1.85 and
+    I' = I + m (lc − lc')² + Δm (l − lc')² (rel. 1e-12)."""
+    base = LinkParams(mass=2.0, inertia=0.04, length=0.5, com=0.3, damping=0.03)
+    link = link1_with_mass_change(-0.15, base)
+    lc = (2.0 * 0.3 - 0.15 * 0.5) / 1.85
+    assert link.mass == pytest.approx(1.85, rel=1e-12)
+    assert link.com == pytest.approx(lc, rel=1e-12)
+    inertia = 0.04 + 2.0 * (0.3 - lc) ** 2 - 0.15 * (0.5 - lc) ** 2
+    assert link.inertia == pytest.approx(inertia, rel=1e-12)
+    assert (link.length, link.damping) == (0.5, 0.03)
+
+
 def test_point_mass_rule_near_table_value():
     """The rule itself gives lc 0.3501 and I 0.0281 at −0.15 kg (SPEC §2.1): 1e-9 away from −0.15."""
     link = link1_with_mass_change(-0.15 + 1e-9)
@@ -210,6 +268,22 @@ def test_flipped_model_values():
     t = true_params().subsystem(2).robot
     assert t.link2.com == pytest.approx(0.110) and t.link2.mass == 1.240
     assert nominal_params().robot.flipped().flipped() == nominal_params().robot
+
+
+@pytest.mark.parametrize("com", [0.0, 0.46])
+def test_link_com_may_sit_on_either_joint(com):
+    """LinkParams.com is admitted on the closed interval [0, length] (its error message's range):
+    a COM exactly on the proximal joint (0) or at the far end (l = 0.46 m) is a valid rigid
+    link; 1e-12 m beyond either end is refused. With com = 0 the link's own gravity moment
+    vanishes: g(q) at q = (π/2, 0) is g m2 (l1 + lc2) on joint 1 (hand value)."""
+    link = LinkParams(mass=1.39, inertia=0.0297, length=0.46, com=com, damping=0.03)
+    assert link.com == com
+    for bad in (-1e-12, 0.46 + 1e-12):
+        with pytest.raises(ValueError, match="com must lie in"):
+            LinkParams(mass=1.39, inertia=0.0297, length=0.46, com=bad, damping=0.03)
+    r = RobotParams(link1=link)
+    g = dyn.gravity_vector([math.pi / 2, 0.0], r)
+    assert g[0] == pytest.approx(9.80665 * (1.39 * com + 0.527 * (0.46 + 0.233)), rel=1e-12)
 
 
 # --- bad inputs --------------------------------------------------------------------------------
@@ -241,6 +315,11 @@ def test_flipped_model_values():
             lambda: integrators.step(np.zeros(8), np.zeros(2), nominal_params(), -0.1),
             ValueError,
             r"dt must be a finite positive number, got -0\.1",
+        ),
+        (
+            lambda: integrators.step(np.zeros(8), np.zeros(2), nominal_params(), 0.0),
+            ValueError,
+            r"dt must be a finite positive number, got 0\.0",
         ),
         (
             lambda: integrators.step(np.zeros(8), np.zeros(2), nominal_params(), 0.1, "rk4", 0),

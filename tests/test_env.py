@@ -924,6 +924,44 @@ def test_fast_target_cost_equals_costs_module(env_id, phase, rng):
                 assert fast[k] == pytest.approx(float(ref[k]), rel=1e-12, abs=1e-15)
 
 
+def test_target_vector_puts_the_bar_at_its_height():
+    """``costs.target_vector(d, h) = [d, h, 0, 0]`` (SPEC §6: y* = the bar's position, zero
+    gripper velocity). A gripper at rest on a bar at (0.40, 0.10) m (the posture from
+    ``hybrid.target_posture``, checked here by the forward kinematics) costs 0 against it,
+    and Q_y·h² = 1e5·0.01 = 1e3 against the bar at the same distance and height 0."""
+    robot = true_params().robot
+    q = hybrid.target_posture(0.40, robot, height=0.10)
+    np.testing.assert_allclose(gripper_position(q, robot), [0.40, 0.10], rtol=0, atol=1e-12)
+    x = np.zeros(8)
+    x[:2] = q
+    target = costs.target_vector(0.40, 0.10)
+    np.testing.assert_array_equal(target, [0.40, 0.10, 0.0, 0.0])
+    on_bar = costs.target_cost_terms(x, target, CostWeights().terminal, robot)
+    assert on_bar["position"] == pytest.approx(0.0, abs=1e-18)
+    assert on_bar["velocity"] == 0.0
+    level = costs.target_cost_terms(x, costs.target_vector(0.40), CostWeights().terminal, robot)
+    assert level["position"] == pytest.approx(1e5 * 0.10**2, rel=1e-9)
+
+
+def test_running_cost_terms_by_hand():
+    """``h = uᵀR1u + R2F²`` (SPEC §7) with distinct effort weights R1 = diag(1, 3), R2 = 0.02:
+    u = (0.5, −0.2) gives effort 1·0.25 + 3·0.04 = 0.37 and h_u = 2 R1 u = (1.0, −1.2); the
+    tension term uses F = κ (A − (C − B) + r_d qm2), A = sqrt(B² + C² − 2BC cos φ), written out
+    from SPEC §3 (κ = 771 N/m, B = 0.03, C = 0.125, r_d = 0.01 m) at φ = 0.9 − 0.3, qm2 = 1.2."""
+    w = CostWeights(effort=(1.0, 3.0), tension=0.02)
+    x = np.zeros(8)
+    x[1], x[4], x[5] = 0.3, 0.9, 1.2
+    u = np.array([0.5, -0.2])
+    a = math.sqrt(0.03**2 + 0.125**2 - 2 * 0.03 * 0.125 * math.cos(0.6))
+    tension = 771.0 * (a - 0.095 + 0.01 * 1.2)
+    mac = true_params().maccepa
+    terms = costs.running_cost_terms(x, u, w, mac)
+    assert terms["effort"] == pytest.approx(0.37, rel=1e-12)
+    assert terms["tension"] == pytest.approx(0.02 * tension**2, rel=1e-12)
+    h_u = costs.running_cost_derivatives(x, u, w, mac)[1]
+    np.testing.assert_allclose(h_u, [[1.0, -1.2]], rtol=1e-12)
+
+
 # --- episode end ---------------------------------------------------------------------------------
 
 

@@ -20,7 +20,7 @@ from agents.control.history import CommandHistory, HistoryTransition, with_comma
 from agents.control.ocp import HybridProblem, Phase
 from agents.learning.lwpr import LWPR
 from agents.learning.stack import ResidualStack
-from brachiation_env import _kernels
+from brachiation_env import _kernels, dynamics
 from brachiation_env.env import BrachiationEnv
 from brachiation_env.params import nominal_params
 
@@ -56,6 +56,39 @@ def test_history_step_and_jacobians(n_hist, delay):
         x[0], u[0], p, 0.01, 1, True, out, np.empty((5, m.n_x)), np.empty((0, 0))
     )
     np.testing.assert_array_equal(out, nxt[0])
+
+
+@pytest.mark.parametrize(("n_hist", "delay"), [(3, 0), (1, 1), (3, 2), (4, 4)])
+def test_compiled_history_rate_and_jacobians_match_finite_differences(n_hist, delay):
+    """``_kernels.eval_state_hist`` (the planner's compiled history model): the rate is
+    f(state, applied command) with zero history rows; its f_x and f_u equal central differences
+    of that rate (h = 1e-6, atol 1e-6·max(1, |FD|)); with a delay d the servo rows depend on the
+    kept command u_{k−d} by α² = diag(400, 625) (paper §3: α = (20, 25) rad/s) and not on u."""
+    params = nominal_params()
+    p = np.append(params.packed, float(delay))
+    n = 8 + 2 * n_hist
+    rng = np.random.default_rng(10 * n_hist + delay)
+    x, u = rng.normal(size=n) * 0.4, rng.normal(size=2) * 0.5
+
+    def rate(z, v):
+        out = np.empty(n)
+        _kernels.eval_state_hist(z, v, p, out, np.zeros((n, n)), np.zeros((n, 2)), False)
+        return out
+
+    fout, fx, fu = np.empty(n), np.zeros((n, n)), np.zeros((n, 2))
+    _kernels.eval_state_hist(x, u, p, fout, fx, fu, True)
+    applied = u if delay == 0 else x[n - 2 * delay : n - 2 * delay + 2]
+    np.testing.assert_allclose(fout[:8], dynamics.f(x[:8], applied, params), rtol=1e-14)
+    assert not fout[8:].any()
+    num_x = central_diff(lambda z: rate(z, u), x)
+    num_u = central_diff(lambda v: rate(x, v), u)
+    scale = max(1.0, np.abs(num_x).max())
+    np.testing.assert_allclose(fx, num_x, rtol=0, atol=1e-6 * scale)
+    np.testing.assert_allclose(fu, num_u, rtol=0, atol=1e-6 * scale)
+    if delay:
+        j = n - 2 * delay
+        np.testing.assert_allclose(fx[6:8, j : j + 2], np.diag([400.0, 625.0]), rtol=1e-14)
+        assert not fu.any()
 
 
 @pytest.mark.parametrize("delay", [1, 2])
