@@ -379,3 +379,142 @@ def test_feature_validation():
         StepResidualDynamics(_nominal(), LWPR(6, 2), inputs=(0, 1, 2, 3, 10, 12), features=(2, 3))
     with pytest.raises(ValueError, match=r"\(0..9\)"):
         StepResidualDynamics(_nominal(), LWPR(6, 2), inputs=FEATURE_INPUTS)
+
+
+def test_step_is_the_nominal_step_plus_the_residual_map(trained):
+    """The composite step against its closed form computed here: ``F̃(x, u) + ŷ(z) Pᵀ`` with
+    P built by hand (Δt on the velocity rows 2, 3; Δt²/2 on their angle rows 0, 1) and ŷ the
+    LWPR's own prediction at z = (x; u), to 1e-12. A batch with a non-finite state keeps the
+    other members' steps and has NaN on that member's residual rows (the solver rejects it;
+    nothing raises); a single command pairs with every state of a batch (z built by hand)."""
+    comp, x, u = trained
+    xs, us = x[:6].copy(), u[:6]
+    xs[2, 3] = np.nan
+    ok = [0, 1, 3, 4, 5]
+    P = np.zeros((8, 2))
+    P[2, 0] = P[3, 1] = DT
+    P[0, 0] = P[1, 1] = DT**2 / 2
+    y = comp.residual.predict(np.column_stack([xs[ok], us[ok]]), comp.cutoff)
+    assert np.abs(y).max() > 1.0  # the residual moves the step
+    want = comp.nominal.step(xs[ok], us[ok], DT, "rk4") + y @ P.T
+    got = comp.step(xs, us, DT, "rk4")
+    np.testing.assert_allclose(got[ok], want, rtol=0, atol=1e-12)
+    assert np.isnan(got[2, 2:4]).all()
+    z = comp.z(x[:6], u[0])
+    np.testing.assert_array_equal(z, np.column_stack([x[:6], np.repeat(u[:1], 6, axis=0)]))
+    np.testing.assert_allclose(
+        comp.step(x[:6], u[0], DT, "rk4"),
+        comp.nominal.step(x[:6], np.repeat(u[:1], 6, 0), DT, "rk4")
+        + comp.residual.predict(z, comp.cutoff) @ P.T,
+        rtol=0, atol=1e-12,
+    )  # fmt: skip
+
+
+def test_nmse_leaves_out_outputs_without_signal():
+    """nmse by hand: an all-zero output is left out of the mean (output 0 alone: mse 2/3 over
+    variance 2/3 = 1); a constant nonzero output uses its mean square (mse 1 over 4 = 0.25);
+    all-zero targets use σ² = 1 (mse 1)."""
+    y = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
+    assert nmse(y, np.array([[1.0, 0.0], [1.0, 0.0], [1.0, 0.0]])) == pytest.approx(1.0)
+    assert nmse(np.full((2, 1), 2.0), np.ones((2, 1))) == pytest.approx(0.25)
+    assert nmse(np.zeros((3, 2)), np.ones((3, 2))) == pytest.approx(1.0)
+
+
+def test_validation_rejects_the_first_index_past_the_state():
+    """rows and coupled_rows index the 8 states: 8 is rejected (ValueError), 7 and -1 (no
+    coupling) are accepted; a residual with the wrong number of inputs is rejected as one with
+    the wrong number of outputs is."""
+    nom = _nominal()
+    with pytest.raises(ValueError, match="rows must index the state"):
+        StepResidualDynamics(nom, LWPR(10, 1), rows=(8,), coupled_rows=(-1,))
+    with pytest.raises(ValueError, match="coupled_rows"):
+        StepResidualDynamics(nom, LWPR(10, 2), coupled_rows=(8, 1))
+    with pytest.raises(ValueError, match="n_in"):
+        StepResidualDynamics(nom, LWPR(9, 2))
+    ok = StepResidualDynamics(nom, LWPR(10, 2), rows=(7, 3), coupled_rows=(-1, 7))
+    assert ok.rows == (7, 3) and ok.coupled_rows == (-1, 7)
+
+
+def test_a_lone_input_at_the_first_feature_column_takes_the_feature():
+    """inputs whose only feature column is the first one (index n_x + n_u = 10) still take f̃:
+    z's last column is the nominal ã1 = f̃(x, u)[2] (reference: the nominal model's f)."""
+    x, u = _samples(np.random.default_rng(10), 5)
+    nom = _nominal()
+    comp = StepResidualDynamics(nom, LWPR(5, 2), inputs=(0, 1, 2, 3, 10), features=(2, 3))
+    z = comp.z(x, u)
+    np.testing.assert_array_equal(z[:, :4], x[:, :4])
+    np.testing.assert_array_equal(z[:, 4], nom.f(x, u)[:, 2])
+
+
+def test_fused_jacobians_chain_a_feature_through_the_command():
+    """The fused Jacobian kernel's chain rule through a feature that depends on the command
+    (the brachiator's ã does not: its f̃_u rows 2, 3 are zero). Nominal: the linear oscillator
+    ẋ0 = x1, ẋ1 = −2 x0 − 0.5 x1 + 3 u (compiled f̃ written here); the LWPR (inputs x0 and the
+    feature f̃_1) learns y = x0 · f̃_1. A and B of the compiled path against central
+    differences of :meth:`step` (Euler, Δt 0.05, cutoff 0): 1e-6; the feature's command term
+    Δt · ∂ŷ/∂f̃_1 · 3 is > 1e-2 of B (checked against the nominal B)."""
+    from numba import njit
+
+    from agents.control.models import LinearDynamics
+    from agents.learning import _composite_kernels as ck
+
+    @njit(ck.F_FN.signature)
+    def f_fn(x, u, p, fout, fx, fu, jac):  # pragma: no cover - compiled
+        fout[0] = x[1]
+        fout[1] = -2.0 * x[0] - 0.5 * x[1] + 3.0 * u[0]
+        if jac:
+            fx[0, 1] = 1.0
+            fx[1, 0] = -2.0
+            fx[1, 1] = -0.5
+            fu[1, 0] = 3.0
+
+    nom = LinearDynamics([[0.0, 1.0], [-2.0, -0.5]], [[0.0], [3.0]])
+    gen = np.random.default_rng(11)
+    xs, us = gen.uniform(-1, 1, (400, 2)), gen.uniform(-1, 1, (400, 1))
+    lw = LWPR(2, 1, init_D=1.0, norm_in=np.array([1.0, 4.0]))
+    comp = StepResidualDynamics(
+        nom, lw, rows=(1,), coupled_rows=(0,), inputs=(0, 3), features=(1,), cutoff=0.0,
+        compiled_step=CompiledStep(None, np.zeros(0), f_fn=f_fn),
+    )  # fmt: skip
+    z = comp.z(xs, us)
+    lw.update(z, z[:, :1] * z[:, 1:])
+    dt = 0.05
+    _, A, B = comp.discrete_jacobians(xs[:4], us[:4], dt, "euler")
+    _, _, B0 = discrete_jacobians(nom, xs[:4], us[:4], dt, "euler")
+    assert np.abs(B - B0).max() > 1e-2
+    for i in range(4):
+        fd_a = central_diff(lambda x, i=i: comp.step(x, us[i], dt, "euler"), xs[i])
+        fd_b = central_diff(lambda v, i=i: comp.step(xs[i], v, dt, "euler"), us[i])
+        np.testing.assert_allclose(A[i], fd_a, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(B[i], fd_b, rtol=0, atol=1e-6)
+
+
+def test_fused_paths_prune_each_stacked_model_at_its_own_kernel():
+    """A ResidualStack of a BiSquare LWPR (first) and a Gaussian one (second), each trained on
+    the exact residual of one joint acceleration: the fused Jacobians and rollout equal the
+    NumPy path / knot loop (1e-12). Each model's fields must be pruned at its own kernel's
+    q limit: with the first model's BiSquare limit (q ≤ 4(1 − √0.001) ≈ 3.9 instead of
+    −2 ln 0.001 ≈ 13.8) the Gaussian model lost active fields and ∂x⁺/∂Δt was off by 2.7
+    (measured, before the fix)."""
+    from agents.learning.stack import ResidualStack
+
+    x, u = _samples(np.random.default_rng(4), 1500)
+    nom = _nominal()
+    first = LWPR(10, 1, init_D=3.0, w_gen=0.2, norm_in=NORM_IN)
+    first.kernel = "BiSquare"
+    second = LWPR(10, 1, init_D=3.0, w_gen=0.2, norm_in=NORM_IN)
+    stack = ResidualStack([first, second], [range(10), range(10)])
+    comp = StepResidualDynamics(
+        nom, stack, compiled_step=CompiledStep(_kernels.step_into, nom._packed)
+    )
+    y = comp.targets(x, u, _true_step(x, u), DT, "rk4")
+    first.norm_out, second.norm_out = y[:, :1].std(axis=0), y[:, 1:].std(axis=0)
+    stack.update(comp.z(x, u), y)
+    slow = StepResidualDynamics(nom, NoKernels(stack))
+    for got, want in zip(
+        comp.discrete_jacobians(x[:200], u[:200], DT, "rk4"),
+        slow.discrete_jacobians(x[:200], u[:200], DT, "rk4"),
+        strict=True,
+    ):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    _assert_same_rollout(comp, slow, _rollout_args(x, np.random.default_rng(12)))

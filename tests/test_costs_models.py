@@ -165,8 +165,36 @@ def test_transitions(rng):
         (lambda: SumRunningCost({"a": QuadraticRunningCost(np.eye(1), np.eye(1))}), "pair"),
         (lambda: SumPointCost({"a": (object(), 1.0)}), "phi"),
         (lambda: LinearTransition(np.zeros((2, 3))), "square"),
+        (lambda: FiniteDiffDynamics(pendulum_f, 2, 0), "n_u"),
+        (
+            lambda: SumRunningCost({"a": (QuadraticRunningCost(np.eye(1), np.eye(1)), np.nan)}),
+            "finite",
+        ),
     ],
 )
 def test_bad_inputs_raise(make, match):
     with pytest.raises(ValueError, match=match):
         make()
+
+
+def test_asymmetric_weights_weigh_as_their_symmetric_part(rng):
+    """A non-symmetric weight M weighs as its symmetric part (zᵀ M z = zᵀ ½(M + Mᵀ) z): the
+    stored Q, R equal ½(M + Mᵀ) computed here, and the gradients and Hessians of the running
+    and point costs match central differences of the costs (1e-6)."""
+    Q, R = rng.normal(size=(3, 3)), rng.normal(size=(2, 2))
+    c = QuadraticRunningCost(Q, R, rng.normal(size=3), rng.normal(size=2))
+    p = QuadraticPointCost(Q, rng.normal(size=3))
+    np.testing.assert_allclose(c.Q, 0.5 * (Q + Q.T), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(c.R, 0.5 * (R + R.T), rtol=0, atol=1e-15)
+    x, u = rng.normal(size=(1, 3)), rng.normal(size=(1, 2))
+    d = c.h_derivatives(x, u)
+    np.testing.assert_allclose(
+        d.h_x[0], central_diff(lambda z: c.h(z[None], u)[0], x[0]), atol=1e-6
+    )
+    np.testing.assert_allclose(
+        d.h_u[0], central_diff(lambda v: c.h(x, v[None])[0], u[0]), atol=1e-6
+    )
+    hxx = central_diff(lambda z: c.h_derivatives(z[None], u).h_x[0], x[0])
+    np.testing.assert_allclose(d.h_xx[0], hxx, atol=1e-6)
+    np.testing.assert_allclose(p.phi_x(x[0]), central_diff(p.phi, x[0]), atol=1e-6)
+    np.testing.assert_allclose(p.phi_xx(x[0]), central_diff(p.phi_x, x[0]), atol=1e-6)

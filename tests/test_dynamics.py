@@ -329,6 +329,7 @@ def test_link_com_may_sit_on_either_joint(com):
         (lambda: integrators.max_stable_substep(nominal_params(), "rk5"), ValueError, "rk5"),
         (lambda: discretisation.rk4(lambda x, u: x, -0.1), ValueError, "dt"),
         (lambda: discretisation.euler(lambda x, u: x, 0.1, 0), ValueError, "substeps"),
+        (lambda: discretisation.euler(lambda x, u: x, 0.0), ValueError, "dt"),  # dt > 0
     ],
 )
 def test_bad_inputs(call, exc, match):

@@ -407,6 +407,11 @@ BAD_PROBLEMS = [
     (lambda: Phase(_phase().dynamics, _phase().running_cost, 0, 0.1), "n_steps"),
     (lambda: Phase(_phase().dynamics, _phase().running_cost, 2.5, 0.1), "n_steps"),
     (lambda: Phase(_phase().dynamics, _phase().running_cost, 10, -0.1), "dt"),
+    (lambda: Phase(_phase().dynamics, _phase().running_cost, 10, 0.0), "Phase.dt"),
+    (lambda: Switch(IdentityTransition(2), object()), "via_cost"),
+    (lambda: HybridProblem([_phase()], [], None, [0.0, 0.0], u_min=[np.inf]), r"\+inf"),
+    (lambda: HybridProblem([_phase()], [], None, [0.0, 0.0], u_max=[-np.inf]), r"-inf"),
+    (lambda: HybridProblem([_phase()], [], None, [0.0, 0.0], u_max=[np.nan]), "NaN"),
     (lambda: Phase(_phase().dynamics, _phase().running_cost, 10, float("nan")), "dt"),
     (lambda: Phase(object(), _phase().running_cost, 10, 0.1), "n_x"),
     (lambda: Phase(_phase().dynamics, object(), 10, 0.1), "running_cost"),
@@ -458,3 +463,11 @@ def test_problem_scaling_and_splitting():
         warnings.simplefilter("error")
         res = solve(problem, parts)
     assert res.success
+
+
+def test_equal_bounds_are_a_box_of_one_command():
+    """u_min == u_max is a valid (degenerate) box: the problem builds, has bounds, and clip maps
+    every command to that value (by hand: 0.5)."""
+    problem = HybridProblem([_phase()], [], None, [0.0, 0.0], u_min=[0.5], u_max=[0.5])
+    assert problem.has_bounds
+    np.testing.assert_array_equal(problem.clip(np.array([[-3.0], [0.5], [7.0]])), [[0.5]] * 3)

@@ -179,12 +179,14 @@ def _buffers(inputs, rows, jacobian):  # pragma: no cover - compiled
 
 @njit(inline="always")
 def _workspace(model_a, model_b, cutoff):  # pragma: no cover - compiled
-    """The activation buffers of :func:`_predict`, large enough for both models, and q_max."""
+    """The activation buffers of :func:`_predict`, large enough for both models, and q_max.
+
+    One q_max per model, of its own kernel (the models of a stack may use different kernels).
+    """
     kmax = max(_lp._kmax(model_a[2]), _lp._kmax(model_b[2]), 1)
-    qmax = _lc.q_limit(cutoff, model_a[12])
     return (
-        qmax, np.empty(kmax), np.empty(kmax, np.int64), np.empty(kmax), np.empty(kmax),
-        np.empty(kmax),
+        _lc.q_limit(cutoff, model_a[12]), _lc.q_limit(cutoff, model_b[12]), np.empty(kmax),
+        np.empty(kmax, np.int64), np.empty(kmax), np.empty(kmax), np.empty(kmax),
     )  # fmt: skip
 
 
@@ -223,7 +225,7 @@ def rollout_feedback(
     dummy = np.empty((0, 0))
     zfull = np.empty(n + m + features.shape[0])
     fbuf = np.empty(_n_f(n, features))
-    qmax, qs, act_t, act_w, act_dw, act_y = _workspace(model_a, model_b, cutoff)
+    qmax_a, qmax_b, qs, act_t, act_w, act_dw, act_y = _workspace(model_a, model_b, cutoff)
     # the models unpacked once (module doc of _predict: no tuple or view per knot)
     (
         a_ni, a_no, a_tn, a_tc, a_td, a_tl, a_tD, a_tf, a_to,
@@ -253,14 +255,14 @@ def rollout_feedback(
             if ra:
                 _predict(
                     zfull, a_ni, a_no, a_tn, a_tc, a_td, a_tl, a_tD, a_tf, a_to, a_tk,
-                    a_ts, a_tt, a_k, a_in, cutoff, qmax, False, ya, Ja, zqa, qs, act_t, act_w,
+                    a_ts, a_tt, a_k, a_in, cutoff, qmax_a, False, ya, Ja, zqa, qs, act_t, act_w,
                     act_dw, act_y, xta, ga,
                 )  # fmt: skip
                 _correct(xn, ya, a_rows, a_cp, dt, cdt)
             if rb:
                 _predict(
                     zfull, b_ni, b_no, b_tn, b_tc, b_td, b_tl, b_tD, b_tf, b_to, b_tk,
-                    b_ts, b_tt, b_k, b_in, cutoff, qmax, False, yb, Jb, zqb, qs, act_t, act_w,
+                    b_ts, b_tt, b_k, b_in, cutoff, qmax_b, False, yb, Jb, zqb, qs, act_t, act_w,
                     act_dw, act_y, xtb, gb,
                 )  # fmt: skip
                 _correct(xn, yb, b_rows, b_cp, dt, cdt)
@@ -320,7 +322,7 @@ def residual_jacobians(
     N, n = x.shape
     m = u.shape[1]
     n_out = Pm.shape[1]
-    qmax, qs, act_t, act_w, act_dw, act_y = _workspace(model_a, model_b, cutoff)
+    qmax_a, qmax_b, qs, act_t, act_w, act_dw, act_y = _workspace(model_a, model_b, cutoff)
     zfull = np.empty(n + m + features.shape[0])
     nf = _n_f(n, features)
     fbuf = np.empty(nf)
@@ -355,13 +357,13 @@ def residual_jacobians(
         if ra:
             _predict(
                 zfull, a_ni, a_no, a_tn, a_tc, a_td, a_tl, a_tD, a_tf, a_to, a_tk, a_ts, a_tt, a_k, a_in,
-                cutoff, qmax, True, ya, Ja, zqa, qs, act_t, act_w, act_dw, act_y, xta, ga,
+                cutoff, qmax_a, True, ya, Ja, zqa, qs, act_t, act_w, act_dw, act_y, xta, ga,
             )  # fmt: skip
             _scatter(0, ya, Ja, a_in, features, fx, fu, n, m, y, jz)
         if rb:
             _predict(
                 zfull, b_ni, b_no, b_tn, b_tc, b_td, b_tl, b_tD, b_tf, b_to, b_tk, b_ts, b_tt, b_k, b_in,
-                cutoff, qmax, True, yb, Jb, zqb, qs, act_t, act_w, act_dw, act_y, xtb, gb,
+                cutoff, qmax_b, True, yb, Jb, zqb, qs, act_t, act_w, act_dw, act_y, xtb, gb,
             )  # fmt: skip
             _scatter(ra, yb, Jb, b_in, features, fx, fu, n, m, y, jz)
         for r in range(n):
