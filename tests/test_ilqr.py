@@ -6,7 +6,9 @@ References used:
 * two-phase LQ with a non-trivial linear transition and via-point cost: the exact optimum of
   the stacked least-squares problem (unconstrained: ``numpy.linalg.lstsq``; box-limited:
   ``scipy.optimize.lsq_linear``), computed by an independent simulation in this file;
-* box QP: enumeration of all active sets (exact for small n).
+* box QP: enumeration of all active sets (exact for small n);
+* mutation-pass tests (end of file): hand-solved box QPs with H = I, the closed form of one
+  regularised LQ knot, Tassa's λ schedule by hand, the stopping rule's documented bounds.
 """
 
 from __future__ import annotations
@@ -19,14 +21,19 @@ import pytest
 from helpers import Pendulum, central_diff
 from scipy.optimize import lsq_linear
 
-from agents.control.boxqp import box_qp
+import agents.control.ilqr as ilqr_mod
+from agents.control.boxqp import BoxQPSettings, box_qp
 from agents.control.costs import QuadraticPointCost, QuadraticRunningCost
 from agents.control.feedback import FeedbackPlan
 from agents.control.ilqr import (
     ILQRConvergenceWarning,
     ILQRResult,
     ILQRSettings,
+    Linearization,
+    _stages,
     backward_pass,
+    converged,
+    line_search,
     linearize,
     rollout,
     solve,
@@ -471,3 +478,286 @@ def test_equal_bounds_are_a_box_of_one_command():
     problem = HybridProblem([_phase()], [], None, [0.0, 0.0], u_min=[0.5], u_max=[0.5])
     assert problem.has_bounds
     np.testing.assert_array_equal(problem.clip(np.array([[-3.0], [0.5], [7.0]])), [[0.5]] * 3)
+
+
+# --------------------------------------------------------------------------------------
+# mutation pass: the box QP's stopping rules, statuses and knobs
+# --------------------------------------------------------------------------------------
+def test_box_qp_settings_defaults_are_tassas_and_bad_input_is_refused():
+    """The defaults are those of Tassa's ``boxQP.m`` (``options = [100 1e-8 1e-8 0.6 1e-22 0.1
+    0]``: maxIter, minGrad, minRelImprove, stepDec, minStep, Armijo); a step_dec of 1 would
+    never shorten the Armijo step and an inverted box has no feasible point, so both raise."""
+    s = BoxQPSettings()
+    assert s.kernel_args == (100, 1e-8, 1e-8, 0.6, 1e-22, 0.1)
+    with pytest.raises(ValueError, match="step_dec"):
+        BoxQPSettings(step_dec=1.0)
+    with pytest.raises(ValueError, match="lower must be <= upper"):
+        box_qp(np.eye(2), np.zeros(2), [0.0, 1.0], [1.0, 0.5])
+
+
+def test_box_qp_statuses_by_hand():
+    """Hand-solved 2-d QPs with H = I (minimiser clip(−g)), exact in binary:
+
+    * interior optimum x* = (0.5, −0.25): one full Newton step lands on it, the second
+      iteration sees a zero free gradient (status 5, n_iter 2); a start 1e-6 off x* (as the
+      iLQR warm start l gives) still takes that step, so x* comes back to round-off, not 1e-6;
+    * g = (2, −2) in [−1, 1]²: the first step is cut to (−1, 1), where both gradients point
+      out of the box (status 6, both dimensions clamped);
+    * x* = (−1, 0.3) with the first coordinate on its lower bound with zero gradient: that
+      coordinate stays free (Tassa's rule clamps only where the gradient points outwards,
+      ``grad > 0`` at the lower bound), so feedback is kept on it;
+    * max_iter = 1: one step, then status 1 (a success code, ``>= 1``), x already optimal.
+    """
+    H, lo, hi = np.eye(2), [-1.0, -1.0], [1.0, 1.0]
+    g = np.array([-0.5, 0.25])
+    res = box_qp(H, g, lo, hi)
+    assert (res.status, res.n_iter) == (5, 2)
+    np.testing.assert_array_equal(res.x, [0.5, -0.25])
+    near = box_qp(H, g, lo, hi, x0=[0.5 + 1e-6, -0.25 - 1e-6])
+    np.testing.assert_allclose(near.x, [0.5, -0.25], atol=1e-14)
+    allc = box_qp(H, np.array([2.0, -2.0]), lo, hi)
+    assert allc.status == 6 and allc.message == "all dimensions are clamped"
+    np.testing.assert_array_equal(allc.x, [-1.0, 1.0])
+    np.testing.assert_array_equal(allc.free, [False, False])
+    edge = box_qp(H, np.array([1.0, -0.3]), lo, hi, x0=[-1.0, 0.0])
+    np.testing.assert_allclose(edge.x, [-1.0, 0.3], atol=1e-15)
+    np.testing.assert_array_equal(edge.free, [True, True])
+    one = box_qp(H, g, lo, hi, settings=BoxQPSettings(max_iter=1))
+    assert one.status == 1 and one.n_iter == 1
+    np.testing.assert_array_equal(one.x, [0.5, -0.25])
+
+
+# --------------------------------------------------------------------------------------
+# mutation pass: the backward pass against the closed form of one LQ knot
+# --------------------------------------------------------------------------------------
+def _knot_model(rng, M=1, n_x=3, n_u=2):
+    """A hand-made :class:`Linearization` of ``M`` knots (random A, B, cost derivatives; one phase)."""
+    A = np.eye(n_x) + 0.1 * rng.normal(size=(M, n_x, n_x))
+    B = 0.3 * rng.normal(size=(M, n_x, n_u))
+    hxx = np.stack([spd(rng, n_x, 0.1) for _ in range(M)])
+    huu = np.stack([spd(rng, n_u, 0.1) for _ in range(M)])
+    return Linearization(
+        A=A,
+        B=B,
+        f=np.zeros((M, n_x)),
+        hx=0.1 * rng.normal(size=(M, n_x)),
+        hu=rng.normal(size=(M, n_u)),
+        hxx=hxx,
+        hux=0.05 * rng.normal(size=(M, n_u, n_x)),
+        huu=huu,
+        starts=np.array([0, M], dtype=np.int64),
+        G=np.zeros((0, n_x, n_x)),
+        psix=np.zeros((0, n_x)),
+        psixx=np.zeros((0, n_x, n_x)),
+        phix=rng.normal(size=n_x),
+        phixx=spd(rng, n_x, 2.0),
+        dt_knot=np.full(M, 0.1),
+    )
+
+
+@pytest.mark.parametrize("reg_type", [1, 2])
+def test_backward_pass_one_knot_matches_the_regularised_closed_form(rng, reg_type):
+    """One knot, no active bound, λ = 0.7: Q_u = h_u + Bᵀφ_x, Q_uu = h_uu + Bᵀφ_xxB,
+    Q_ux = h_ux + Bᵀφ_xxA by hand (numpy), then Tassa's regularised step
+    ``l = −Q̃_uu⁻¹Q_u``, ``L = −Q̃_uu⁻¹Q̃_ux`` with Q̃_uu = Q_uu + λI, Q̃_ux = Q_ux (reg_type 1)
+    or Q̃_uu = Q_uu + λBᵀB, Q̃_ux = Q_ux + λBᵀA (reg_type 2), and the expected-improvement
+    terms dV = (lᵀQ_u, ½ lᵀQ_uu l) with the *unregularised* Q_uu (iLQG.m). Round-off tolerances."""
+    lin = _knot_model(rng)
+    lam = 0.7
+    A, B = lin.A[0], lin.B[0]
+    Qu = lin.hu[0] + B.T @ lin.phix
+    Quu = lin.huu[0] + B.T @ lin.phixx @ B
+    Qux = lin.hux[0] + B.T @ lin.phixx @ A
+    if reg_type == 1:
+        QuuF, QuxF = Quu + lam * np.eye(2), Qux
+    else:
+        QuuF, QuxF = Quu + lam * B.T @ B, Qux + lam * B.T @ A
+    l_ref = -np.linalg.solve(QuuF, Qu)
+    L_ref = -np.linalg.solve(QuuF, QuxF)
+    s = ILQRSettings(reg_type=reg_type)
+    for bound in (np.inf, 50.0):  # plain Newton path and projected-Newton path
+        bp = backward_pass(lin, np.zeros((1, 2)), [-bound] * 2, [bound] * 2, lam, s)
+        assert not bp.diverged
+        np.testing.assert_allclose(bp.l[0], l_ref, rtol=1e-10, atol=1e-13)
+        np.testing.assert_allclose(bp.L[0], L_ref, rtol=1e-10, atol=1e-13)
+        np.testing.assert_allclose(
+            bp.dV, [l_ref @ Qu, 0.5 * l_ref @ Quu @ l_ref], rtol=1e-10, atol=1e-13
+        )
+
+
+def test_backward_pass_box_qp_limits_and_divergence_at_the_first_knot(rng):
+    """A box QP that stops at its iteration cap (status 1) has a valid step: the backward pass
+    goes on, and with bounds far away the one Newton step is the unconstrained one
+    ``−Q_uu⁻¹Q_u`` (λ = 0, by hand). An indefinite h_uu at the *first* knot (knot 0, the last
+    one the recursion reaches) is reported as divergence there."""
+    lin = _knot_model(rng, M=2)
+    B = lin.B[1]
+    Qu = lin.hu[1] + B.T @ lin.phix
+    Quu = lin.huu[1] + B.T @ lin.phixx @ B
+    capped = ILQRSettings(boxqp=BoxQPSettings(max_iter=1))
+    bp = backward_pass(lin, np.zeros((2, 2)), [-50.0] * 2, [50.0] * 2, 0.0, capped)
+    assert not bp.diverged and bp.diverged_at == -1
+    np.testing.assert_allclose(bp.l[1], -np.linalg.solve(Quu, Qu), rtol=1e-10)
+    lin.huu[0] = -100.0 * np.eye(2)
+    bad = backward_pass(lin, np.zeros((2, 2)), [-1.0] * 2, [1.0] * 2, 0.0)
+    assert bad.diverged and bad.diverged_at == 0
+
+
+# --------------------------------------------------------------------------------------
+# mutation pass: solve's schedule, statuses, polish and final gains
+# --------------------------------------------------------------------------------------
+def _single_lq(rng, N=50, dt=0.02):
+    n_x, n_u = 4, 2
+    Ac, Bc = random_lq(rng, n_x, n_u)
+    Q, R, Qf = spd(rng, n_x), spd(rng, n_u, 0.1), spd(rng, n_x, 10.0)
+    ph = Phase(LinearDynamics(Ac, Bc), QuadraticRunningCost(Q, R), N, dt)
+    problem = HybridProblem([ph], [], QuadraticPointCost(Qf), rng.normal(size=n_x))
+    A, B = np.eye(n_x) + dt * Ac, dt * Bc
+    P, gains = 2 * Qf, []
+    for _ in range(N):  # discrete Riccati, as in test_lq_single_phase_matches_riccati
+        K = np.linalg.solve(2 * dt * R + B.T @ P @ B, B.T @ P @ A)
+        gains.append(K)
+        P = 2 * dt * Q + A.T @ P @ (A - B @ K)
+    return problem, -np.array(gains[::-1]), 0.5 * problem.x0 @ P @ problem.x0
+
+
+def test_default_settings_lq_ends_on_the_exact_optimum_with_its_own_gains(rng):
+    """With the default λ0 = 1 the loop stops at its tolerances, short of the optimum; the
+    polish (the full Newton step at the regulariser floor) then lands on the exact LQ optimum
+    (Riccati cost to 1e-12), and the final gains are recomputed at that nominal with λ = 0:
+    the Riccati gains to round-off, and a feed-forward l ≈ 0 (nothing left to gain). Without
+    the polish the cost is off by ~1e-9 relative; gains with λ = 1e-6, off by ~1e-7."""
+    problem, gains, J_ref = _single_lq(rng)
+    res = solve(problem)
+    assert res.success and res.status == 0
+    assert res.cost == pytest.approx(J_ref, rel=1e-12)
+    np.testing.assert_allclose(res.L[0], gains, atol=1e-10)
+    np.testing.assert_allclose(res.l[0], 0.0, atol=1e-10)
+
+
+def _pinned_problem():
+    """Cost (u − 10)² per knot on u ∈ [−1, 1], no state cost: the optimum is u = 1 everywhere,
+    every knot clamped at the upper bound (so l = 0 and L = 0 there)."""
+    ph = Phase(
+        LinearDynamics(np.zeros((1, 1)), np.ones((1, 1))),
+        QuadraticRunningCost(np.zeros((1, 1)), [1.0], u_ref=[10.0]),
+        5,
+        0.1,
+    )
+    return HybridProblem([ph], [], None, [0.0], u_min=[-1.0], u_max=[1.0])
+
+
+def test_pinned_optimum_ends_with_status_1_by_tassas_lambda_schedule():
+    """From u = 0 the first step (α = 1) reaches the bound; after that the step is l = 0, which
+    predicts and yields no change (z = sign(0) = 0, not > z_min = 0): every later step is
+    rejected and λ grows by Tassa's schedule, Δ ← max(Δ·1.6, 1.6), λ ← max(λΔ, λ_min) (after
+    the accepted step Δ = 1/1.6, λ = 0.625), values by hand: 0.625, 1, 2.56 = 1.6², 1.6⁵. When it
+    exceeds λ_max with a zero projected gradient the solver reports status 1 (converged, no
+    descent left), not status 3."""
+    problem = _pinned_problem()
+    res = solve(problem)
+    assert res.status == 1 and res.success
+    np.testing.assert_array_equal(res.u[0], 1.0)
+    assert res.history[0].accepted and res.history[0].alpha == 1.0
+    assert not any(r.accepted for r in res.history[1:])
+    lams = [r.lam for r in res.history[:5]]
+    np.testing.assert_allclose(lams, [1.0, 0.625, 1.0, 1.6**2, 1.6**5], rtol=1e-12)
+
+
+def test_stopping_rule_boundaries():
+    """:func:`converged` by its documented rule: λ ≤ lambda_converged (the floor itself counts),
+    expected ≤ tol_expected·(1 + |J|) and grad ≤ tol_grad·(1 + |J|) (the 1 + keeps the test
+    meaningful at J = 0)."""
+    s = ILQRSettings()
+    ok = {"cost": 0.0, "expected": 0.5e-9, "grad_norm": 0.5e-4, "lam": s.lambda_converged}
+    assert converged(s, **ok)
+    assert not converged(s, **{**ok, "lam": 2 * s.lambda_converged})
+    assert not converged(s, **{**ok, "expected": 2e-9})
+    assert not converged(s, **{**ok, "grad_norm": 2e-4})
+    assert converged(s, **{**ok, "cost": 3.0, "expected": 3.9e-9, "grad_norm": 3.9e-4})
+
+
+def test_line_search_stages_cover_every_step_once_in_the_documented_order():
+    """:func:`_stages` (docstring): the last accepted α and the next larger one, then the next
+    three smaller, then all smaller, then all larger; together every index exactly once."""
+    assert _stages(11, 0) == [slice(0, 1), slice(1, 4), slice(4, 11)]
+    assert _stages(11, 2) == [slice(1, 3), slice(3, 6), slice(6, 11), slice(0, 1)]
+    assert _stages(11, 10) == [slice(9, 11), slice(0, 9)]
+    for n in (1, 2, 5, 11):
+        for c in range(n):
+            idx = [i for st in _stages(n, c) for i in range(n)[st]]
+            assert sorted(idx) == list(range(n)), (n, c)
+
+
+def test_line_search_expected_improvement_of_a_partial_step(rng):
+    """Tassa's expected decrease of step α is −(α dV₁ + α² dV₂); on an LQ problem the model is
+    exact, so for α = ½ alone it equals the actual decrease J(ū) − J(ū + ½ l) (round-off);
+    ascending alphas are sorted largest first."""
+    problem, _, _ = _single_lq(rng)
+    u0 = rng.normal(size=(50, 2))
+    start = rollout(problem, u0).trajectory(0)
+    bp = backward_pass(linearize(problem, start), u0, problem.u_min, problem.u_max, 0.0)
+    ls = line_search(problem, start, bp, ILQRSettings(alphas=(0.5,)))
+    assert ls.accepted and ls.alpha == 0.5
+    assert ls.expected == pytest.approx(-(0.5 * bp.dV[0] + 0.25 * bp.dV[1]), rel=1e-12)
+    assert ls.expected == pytest.approx(ls.improvement, rel=1e-9)
+    assert ILQRSettings(alphas=(0.1, 1.0, 0.5)).alphas == (1.0, 0.5, 0.1)
+
+
+def test_solve_passes_the_last_l_and_accepted_index_to_the_next_iteration(monkeypatch):
+    """Warm starts inside the loop: each backward pass gets the previous pass's l as the box-QP
+    start, and each line search starts at the index of the α accepted last (recorded by
+    wrapping the module's functions; the pendulum accepts a range of α); a solve warm-started
+    from a result gives its first backward pass that result's l."""
+    calls = {"warm": [], "l": [], "centre": [], "index": []}
+    orig_bp, orig_ls = ilqr_mod.backward_pass, ilqr_mod.line_search
+
+    def bp_spy(lin, u, umin, umax, lam, s, l_warm):
+        out = orig_bp(lin, u, umin, umax, lam, s, l_warm)
+        calls["warm"].append(None if l_warm is None else l_warm.copy())
+        calls["l"].append(out.l.copy())
+        return out
+
+    def ls_spy(problem, traj, bp, s, centre):
+        out = orig_ls(problem, traj, bp, s, centre=centre)
+        calls["centre"].append(centre)
+        calls["index"].append(out.index if out.accepted else None)
+        return out
+
+    monkeypatch.setattr(ilqr_mod, "backward_pass", bp_spy)
+    monkeypatch.setattr(ilqr_mod, "line_search", ls_spy)
+    first = solve(pendulum_problem(), settings=ILQRSettings(max_iter=30, warn=False))
+    assert calls["warm"][0] is None
+    for i in range(1, len(calls["warm"])):
+        np.testing.assert_array_equal(calls["warm"][i], calls["l"][i - 1])
+    last = 0
+    for c, idx in zip(calls["centre"], calls["index"], strict=True):
+        assert c == last
+        last = idx if idx is not None else last
+    assert len(set(calls["centre"])) > 1  # not all from the same index
+    # a warm start from a result starts the first box QPs from that result's l
+    calls["warm"].clear()
+    solve(pendulum_problem(), first, ILQRSettings(max_iter=2, warn=False))
+    np.testing.assert_array_equal(calls["warm"][0], np.concatenate(first.l))
+
+
+def test_rollout_clips_cost_attribution_and_a_non_finite_start(rng):
+    """The open-loop rollout applies clip(u) (docstring), so commands outside the box cost what
+    their clipped values cost; phase_costs puts each via cost on the phase that ends at it
+    (hand sums of cost_terms); an initial rollout that is not finite stops at once (status 4)."""
+    problem = two_phase_lq(rng, u_min=[-0.5, -0.5], u_max=[0.5, 0.5])
+    u = 2.0 * rng.normal(size=(50, 2))
+    out = rollout(problem, u)
+    assert out.cost[0] == rollout(problem, np.clip(u, -0.5, 0.5)).cost[0]
+    assert np.all(np.abs(out.u[0]) <= 0.5)
+    res = solve(problem, settings=ILQRSettings(max_iter=5, warn=False))
+    t = res.cost_terms
+    sums = [
+        t["phase0.quadratic_x"] + t["phase0.quadratic_u"] + t["switch1.quadratic"],
+        t["phase1.quadratic_x"] + t["phase1.quadratic_u"] + t["terminal.quadratic"],
+    ]
+    np.testing.assert_allclose(res.phase_costs, sums, rtol=1e-12)
+    bad = _with_x0(problem, np.array([1e200, 0.0, 0.0, 0.0]))
+    with pytest.warns(ILQRConvergenceWarning, match="not finite"):
+        r4 = solve(bad)
+    assert r4.status == 4 and not r4.success and r4.nit == 0
