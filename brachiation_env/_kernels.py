@@ -8,6 +8,13 @@ and derivatives from SPEC §2-§4. Parameters arrive as the packed vector of
 
 numba is used because the env takes one small step at a time (per-call overhead dominates
 numpy there) and the planner needs f + f_x + f_u for ~500 states in well under 1 ms.
+
+numba's on-disk cache does not notice changes to the kernels called from other modules: the
+planner's kernels in ``agents/brachiation/_kernels.py`` compile these into their own code.
+After editing this module, delete the ``*.nbi`` and ``*.nbc`` files in
+``agents/brachiation/__pycache__/`` (or run with a fresh ``NUMBA_CACHE_DIR``), or the planner
+keeps the old formulas (a mutation of ``maccepa_of`` here went unseen by the planner's costs
+until then).
 """
 
 from __future__ import annotations
