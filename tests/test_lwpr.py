@@ -597,6 +597,8 @@ BAD_INPUTS = [
     (lambda: _m().predict(np.zeros((4, 3))), ValueError, r"x must have shape"),
     (lambda: _m().predict([0.0, np.inf]), ValueError, "x must be finite"),
     (lambda: _m().predict([0.0, 0.0], cutoff=-0.1), ValueError, "cutoff must be in"),
+    (lambda: _m().predict([0.0, 0.0], cutoff=1.0), ValueError, r"cutoff must be in \[0, 1\)"),
+    (lambda: LWPR(2, 1, w_gen=0.0), ValueError, r"w_gen must be in \(0, 1\)"),
     (lambda: _m().predict_J([0.0, 0.0], cutoff=None), TypeError, "cutoff must be a real"),
     (lambda: _m().rf_center(0, 0), ValueError, r"n must be in \[0, 0\)"),
 ]
@@ -625,3 +627,325 @@ def test_failed_update_leaves_model_unchanged(cross_model, x, y):
     after = state(cross_model)
     for key in before:
         np.testing.assert_array_equal(before[key], after[key], err_msg=key)
+
+
+# ----------------------------------------------------------------------------- one update step
+def _np_rf_step(F: dict, x, y, w, dwdq, hp: dict) -> tuple[dict, float]:
+    """One update of a receptive field, in plain numpy, from the notes' §3.2-§3.5
+    (docs/lwpr.md; the paper's incremental PLS and leave-one-out metric gradient, without meta
+    learning). ``F`` holds the field's arrays (copies, changed in place); returns (F, ŷ_k)."""
+    n = len(x)
+    R = int(F["nreg"])
+    lam, nd, sw = F["lambda"], F["n_data"], F["sum_w"]
+    a = sw[0] * lam[0]
+    F["mean_x"] = (a * F["mean_x"] + w * x) / (a + w)
+    F["var_x"] = (a * F["var_x"] + w * (x - F["mean_x"]) ** 2) / (a + w)
+    F["beta0"] = (a * F["beta0"] + w * y) / (a + w)
+    t = y - F["beta0"]
+    U, P, beta = F["U"], F["P"], F["beta"]
+    z = [x - F["mean_x"]]
+    s = np.zeros(n)
+    ecv = np.zeros(n)
+    res = t
+    for r in range(R):  # projections with the current directions: cumulative residuals e_cv
+        s[r] = U[r] @ z[r]
+        z.append(z[r] - s[r] * P[r])
+        res -= beta[r] * s[r]
+        ecv[r] = res
+    ratio = 0.0
+    for r in range(R):
+        sw[r] = lam[r] * sw[r] + w
+        target = t if r == 0 else ecv[r - 1]
+        F["SXY"][r] = (0.9 + 0.1 * lam[r]) * F["SXY"][r] + w * target * z[r]
+        if F["SXY"][r] @ F["SXY"][r] > 1e-24:
+            U[r] = F["SXY"][r] / np.linalg.norm(F["SXY"][r])
+        F["SSs2"][r] = lam[r] * F["SSs2"][r] + w * s[r] ** 2
+        F["SSYres"][r] = lam[r] * F["SSYres"][r] + w * target * s[r]
+        F["SXX"][r] = lam[r] * F["SXX"][r] + w * s[r] * z[r]
+        beta[r] = F["SSYres"][r] / F["SSs2"][r]
+        P[r] = F["SXX"][r] / F["SSs2"][r]
+        ratio += s[r] ** 2 / F["SSs2"][r]
+    F["SSp"] = lam[R - 1] * F["SSp"] + w * w * ratio
+    zz = x - F["mean_x"]
+    for r in range(R):  # re-projected with the new directions
+        s[r] = U[r] @ zz
+        zz = zz - s[r] * P[r]
+    R_used = R if nd[R - 1] > 2 * n else R - 1
+    yk = F["beta0"] + beta[:R_used] @ s[:R_used]
+    e = y - yk
+    mature = nd[0] * (1 - lam[0]) > 0.1
+    if mature:
+        F["sum_e2"] = lam[R - 1] * F["sum_e2"] + w * e * e
+        F["sum_e_cv2"][:R] = lam[:R] * F["sum_e_cv2"][:R] + w * ecv[:R] ** 2
+    if nd[0] > 2 * n:
+        F["trust"] = 1
+    if hp["update_D"] and mature:
+        Rd = int(np.sum(nd[:R] * (1 - lam[0]) > 0.1))
+        W, E, e_cv = sw[0], F["sum_e_cv2"][Rd - 1], ecv[Rd - 1]
+        Pr = s[:Rd] / F["SSs2"][:Rd]
+        h = w * np.sum(s[:Rd] * Pr)
+        tau = min(1.0, (F["sum_e2"] / (E + 1e-10)) ** 4)  # transient multiplier
+        dJ1dw = (-E / W + e_cv**2 - np.sum(2 * e * Pr * F["H"][:Rd] + 2 * Pr**2 * F["r"][:Rd])) / W
+        M, xt = F["M"], x - F["c"]
+        free = np.eye(n, dtype=bool) if hp["diag_only"] else np.triu(np.ones((n, n), bool))
+        dqdM = 2.0 * np.outer(M @ xt, xt)  # dq/dM_ij = 2 (M xt)_i xt_j
+        dJ = w / W * 4.0 * hp["penalty"] / n * (M @ F["D"]) + dwdq * dqdM * dJ1dw
+        dM = F["alpha"] * tau * dJ
+        skip = free & (dM > 0.1 * np.abs(M[free]).max())  # would widen too fast
+        F["alpha"][skip] *= 0.5
+        M[free & ~skip] -= dM[free & ~skip]
+        F["D"] = M.T @ M
+        F["H"][:Rd] = lam[:Rd] * F["H"][:Rd] + w / (1 - h) * s[:Rd] * e_cv * tau
+        F["r"][:Rd] = lam[:Rd] * F["r"][:Rd] + w * w * e_cv**2 / (1 - h) * s[:Rd] ** 2 * tau
+    if R < n:  # §3.4: a new projection u = p = e_R
+        mse = F["sum_e_cv2"][R - 2 : R] / sw[R - 2 : R] + 1e-10
+        if mse[1] < hp["add_threshold"] * mse[0] and nd[R - 1] > 0.99 * nd[0]:
+            if nd[R - 1] * (1 - lam[R - 1]) > 0.5:
+                for key in ("U", "P", "SXY", "SXX"):
+                    F[key][R] = 0.0
+                U[R, R] = P[R, R] = 1.0
+                for key, v in (("beta", 0.0), ("SSs2", hp["init_S2"]), ("SSYres", 0.0),
+                               ("sum_w", 1e-10), ("sum_e_cv2", 0.0), ("n_data", 0.0),
+                               ("lambda", hp["init_lambda"]), ("H", 0.0), ("r", 0.0)):  # fmt: skip
+                    F[key][R] = v
+                F["SSp"] = 0.0
+                F["nreg"] = R + 1
+    nd[:R] = lam[:R] * nd[:R] + 1.0  # an unweighted forgotten count of the updates
+    lam[:R] = hp["tau_lambda"] * lam[:R] + hp["final_lambda"] * (1 - hp["tau_lambda"])
+    return F, yk
+
+
+def _np_fields() -> dict:
+    """The layout (agents/learning/_lwpr_common.py) by the names of _np_rf_step."""
+    from agents.learning import _lwpr_common as _c
+
+    return dict(
+        mat=dict(U=_c.U, P=_c.P, SXY=_c.SXY, SXX=_c.SXX, M=_c.M, D=_c.D, alpha=_c.ALPHA),
+        vec={
+            "c": _c.C,
+            "mean_x": _c.MEAN_X,
+            "var_x": _c.VAR_X,
+            "beta": _c.BETA,
+            "SSs2": _c.SS_S2,
+            "SSYres": _c.SS_YRES,
+            "sum_w": _c.SUM_W,
+            "sum_e_cv2": _c.SUM_ECV2,
+            "n_data": _c.N_DATA,
+            "lambda": _c.LAMBDA,
+            "H": _c.H_MEM,
+            "r": _c.R_MEM,
+        },  # fmt: skip
+        scal=dict(beta0=_c.BETA0, sum_e2=_c.SUM_E2, SSp=_c.SSP),
+        int=dict(nreg=_c.NREG, trust=_c.TRUST),
+    )
+
+
+def _np_field(m: LWPR, d: int, k: int) -> dict:
+    """Copies of RF k of output d's arrays, by the names of _np_rf_step."""
+    tabs = dict(mat=m._rf_mat, vec=m._rf_vec, scal=m._rf_scal, int=m._rf_int)
+    return {
+        name: np.array(tabs[t][d, k, i], dtype=float if t != "int" else np.int64)
+        for t, fields in _np_fields().items()
+        for name, i in fields.items()
+    }
+
+
+@pytest.mark.parametrize("diag_only", [True, False])
+def test_each_update_step_follows_the_published_algorithm(diag_only):
+    """Every update of a stream (300 samples, 3 inputs, normalised units, fast forgetting so the
+    metric and projection rules take part early), replayed in plain numpy from the state the
+    model held just before it (_np_rf_step: means, incremental PLS, confidence statistic,
+    metric gradient step with its rejection rule and memory terms, projection addition,
+    forgetting schedule; docs/lwpr.md §3.2-§3.5), and the field creation rule (§3.3: an RF at
+    x when no activation exceeds w_gen, copying a trustworthy template's metric, alpha, beta0
+    and nReg): every statistic of every field to 1e-9, and the returned prediction (the blend
+    of the updated trustworthy local models)."""
+    hp = dict(
+        init_D=2.0, init_alpha=20.0, w_gen=0.3, penalty=1e-3, diag_only=diag_only,
+        init_lambda=0.95, final_lambda=0.999, tau_lambda=0.99, norm_in=[2.0, 1.0, 0.5],
+        norm_out=3.0,
+    )  # fmt: skip
+    m = LWPR(3, 1, **hp)
+    rng = np.random.default_rng(11)
+    X = rng.uniform(-1.0, 1.0, (300, 3))
+    Y = np.sin(2 * X[:, 0]) + X[:, 1] * X[:, 2] + 0.5 * X[:, 2] + 0.05 * rng.standard_normal(300)
+    X, Y = X * m.norm_in, 3.0 * Y
+    full = {**m.hyperparameters}
+    seen = dict(steps=0, rejected=0, added=0, template=0, trusted=0)
+    for xr, yr in zip(X, Y, strict=True):
+        x, y = xr / m.norm_in, yr / 3.0
+        K = m.num_rfs[0]
+        before = [_np_field(m, 0, k) for k in range(K)]
+        yp = m.update(xr, [yr])[0]
+        ws, ref, S, wsum = [], [], 0.0, 0.0
+        for F in before:
+            xt = x - F["c"]
+            w = np.exp(-0.5 * xt @ F["D"] @ xt)
+            ws.append(w)
+            if w > 0.001:
+                alpha0, nreg0, trust0 = F["alpha"].copy(), F["nreg"], F["trust"]
+                F, yk = _np_rf_step(F, x, y, w, -0.5 * w, full)
+                seen["steps"] += 1
+                seen["rejected"] += int(np.any(F["alpha"] < alpha0))
+                seen["added"] += int(F["nreg"] > nreg0)
+                seen["trusted"] += int(F["trust"] > trust0)
+                if F["trust"]:
+                    S, wsum = S + w * yk, wsum + w
+            ref.append(F)
+        np.testing.assert_allclose(yp, 3.0 * S / wsum if wsum > 0 else 0.0, rtol=1e-9, atol=1e-12)
+        got = [_np_field(m, 0, k) for k in range(K)]
+        flat = [np.concatenate([np.ravel(F[key]) for key in F]) for F in (*got, *ref)]
+        if K and not np.allclose(np.concatenate(flat[:K]), np.concatenate(flat[K:]), 1e-9, 1e-12):
+            for g, F in zip(got, ref, strict=True):  # name the field
+                for key in F:
+                    np.testing.assert_allclose(g[key], F[key], 1e-9, 1e-12, err_msg=key)
+        if K == 0 or max(ws) <= m.w_gen:  # a new field at x
+            assert m.num_rfs[0] == K + 1
+            i = int(np.argmax(ws)) if K else -1
+            tmpl = got[i] if K and ws[i] > 0.1 * m.w_gen and ref[i]["trust"] else None
+            seen["template"] += tmpl is not None
+            new = _np_field(m, 0, K)
+            np.testing.assert_array_equal(new["c"], x)
+            np.testing.assert_array_equal(new["mean_x"], x)
+            for key, init in (("D", m.init_D), ("M", m.init_M), ("alpha", m.init_alpha)):
+                np.testing.assert_array_equal(new[key], tmpl[key] if tmpl else init, err_msg=key)
+            assert new["beta0"] == (tmpl["beta0"] if tmpl else y)
+            assert new["nreg"] == (tmpl["nreg"] if tmpl else 2)
+            np.testing.assert_array_equal(new["U"][: new["nreg"]], np.eye(3)[: new["nreg"]])
+            np.testing.assert_array_equal(new["sum_w"][: new["nreg"]], 1e-10)
+        else:
+            assert m.num_rfs[0] == K
+    # the stream exercised every rule checked above
+    assert seen["steps"] > 1000 and seen["added"] >= 1 and seen["trusted"] >= 5, seen
+    assert seen["rejected"] >= 1 and seen["template"] >= 1, seen
+    assert m.num_rfs[0] >= 5
+
+
+# ----------------------------------------------------------------------------- prediction
+def _np_predict(m: LWPR, x: np.ndarray, cutoff: float) -> tuple[np.ndarray, ...]:
+    """Prediction, confidence and Jacobian at raw x in plain numpy from the fields' arrays, by
+    the notes' §3.6-§3.7 (docs/lwpr.md): over the trustworthy fields with w > cutoff, the
+    weighted mean of the local PLS models ŷ_k = β0 + Σ_r β_r s_r (the last projection left out
+    while its n_data <= 2 n_in), σ_k² = sum_e_cv2 / (sum_w - SSp) (1 + w Σ_r s_r² / SSs2_r),
+    and ∇ŷ = Σ_k (w_k b_k + (ŷ_k - ŷ) ∇w_k) / W with the PLS chain's slope b_k (G_1 = I,
+    g_r = G_rᵀ u_r, G_{r+1} = G_r - p_r g_rᵀ) and ∇w_k = 2 w'(q) D_k (x - c_k)."""
+    from agents.learning import _lwpr_common as _c
+
+    n = m.n_in
+    xn = x / m.norm_in
+    y, conf, J = np.zeros(m.n_out), np.full(m.n_out, 1e20), np.zeros((m.n_out, n))
+    for d in range(m.n_out):
+        ws, ys, s2s, gs = [], [], [], []
+        for k in range(m.num_rfs[d]):
+            mat, vec, scal = m._rf_mat[d, k], m._rf_vec[d, k], m._rf_scal[d, k]
+            if not m._rf_int[d, k, _c.TRUST]:
+                continue
+            xt = xn - vec[_c.C]
+            q = xt @ mat[_c.D] @ xt
+            if m.kernel == "Gaussian":
+                w, dw = np.exp(-0.5 * q), -0.5 * np.exp(-0.5 * q)
+            else:
+                w, dw = (max(1.0 - q / 4.0, 0.0) ** 2, -0.5 * max(1.0 - q / 4.0, 0.0))
+            if not w > cutoff:
+                continue
+            R = m._rf_int[d, k, _c.NREG]
+            R_used = R if vec[_c.N_DATA, R - 1] > 2 * n else R - 1
+            z, G = xn - vec[_c.MEAN_X], np.eye(n)
+            yk, ratio, b = scal[_c.BETA0], 0.0, np.zeros(n)
+            for r in range(R_used):
+                u, p, beta = mat[_c.U, r], mat[_c.P, r], vec[_c.BETA, r]
+                s = u @ z
+                g = G.T @ u
+                yk, b = yk + beta * s, b + beta * g
+                z, G = z - s * p, G - np.outer(p, g)
+                ratio += s * s / vec[_c.SS_S2, r]
+            rl = max(R_used - 1, 0)
+            s2 = vec[_c.SUM_ECV2, rl] / (vec[_c.SUM_W, rl] - scal[_c.SSP]) * (1.0 + w * ratio)
+            ws.append(w)
+            ys.append(yk)
+            s2s.append(s2)
+            gs.append((w * b, 2.0 * dw * mat[_c.D] @ xt))
+        if not ws:
+            continue
+        w, yk, W = np.array(ws), np.array(ys), sum(ws)
+        yhat = w @ yk / W
+        y[d] = yhat * m.norm_out[d]
+        var = w @ np.array(s2s) + w @ yk**2 - (w @ yk) ** 2 / W
+        conf[d] = np.sqrt(abs(var)) / W * m.norm_out[d]
+        grad = sum(wb + (yk[i] - yhat) * gw for i, (wb, gw) in enumerate(gs)) / W
+        J[d] = grad * m.norm_out[d] / m.norm_in
+    return y, conf, J
+
+
+@pytest.mark.parametrize("case", ["cross", "full-metric", "bisquare", "dyn"])
+def test_prediction_confidence_and_jacobian_follow_the_local_pls_models(case, cross_model,
+                                                                        dyn_model):  # fmt: skip
+    """predict, predict_conf and predict_J equal a plain-numpy evaluation of the fields' own
+    PLS chains (_np_predict, docs/lwpr.md §3.6-§3.7; no cached slope, no tables) to 1e-9, at
+    cutoff 0 and 0.001, on diagonal and full metrics, both kernels and 10 inputs with immature
+    projections; at cutoff 0 a point far from every field (q of a few hundred, w ~ e^-150)
+    still gets the blend of its nearest fields, as the reference's w > 0."""
+    rng = np.random.default_rng(5)
+    if case in ("cross", "dyn"):
+        m = cross_model if case == "cross" else dyn_model[0]
+    else:
+        X, y = cross_stream(1500, seed=8)
+        opt = dict(diag_only=False) if case == "full-metric" else dict(kernel="BiSquare")
+        m = LWPR(2, 1, **{**CROSS_SETTINGS, **opt}, norm_in=[1.0, 2.0], norm_out=0.5)
+        m.update(X * [1.0, 2.0], 0.5 * y)
+    pts = dyn_model[1][:8] if case == "dyn" else rng.uniform(-1.0, 1.0, (8, 2)) * m.norm_in
+    if case in ("cross", "full-metric"):
+        pts = np.vstack([pts, [[1.8, -1.9]] * m.norm_in])  # far outside the data
+    for cutoff in (0.0, CUTOFF):
+        for i, x in enumerate(pts):
+            ref_y, ref_conf, ref_J = _np_predict(m, x, cutoff)
+            y, conf = m.predict_conf(x, cutoff)
+            np.testing.assert_allclose(m.predict(x, cutoff), ref_y, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(y, ref_y, rtol=1e-9, atol=1e-12)
+            # the variance is a difference of sums (nearly equal far away, with one field): 1e-8
+            np.testing.assert_allclose(conf, ref_conf, rtol=1e-5 if i == 8 else 1e-9, atol=1e-8)
+            np.testing.assert_allclose(m.predict_J(x, cutoff)[1], ref_J, rtol=1e-8, atol=1e-10)
+        if case in ("cross", "full-metric"):
+            assert abs(ref_y[0]) > 1e-3 if cutoff == 0.0 else ref_y[0] == 0.0  # the far point
+
+
+# ----------------------------------------------------------------------------- add and prune
+def test_fields_are_added_at_w_gen_and_the_narrower_of_two_is_pruned(tmp_path):
+    """§3.3 (docs/lwpr.md; paper and MATLAB code): a field is created when the largest
+    activation is <= w_gen (equality included), and when the two largest exceed w_prune the
+    one with the larger trace(D) (the narrower) is deleted; one active field is never pruned.
+    BiSquare activations here are exact binary fractions: at x = 0.5 from a field at 0 with
+    D = 4, q = 1 and w = (1 - 1/4)² = 0.5625 = w_gen. The file keeps the pruned count."""
+    m = LWPR(1, 1, kernel="BiSquare", init_D=4.0, w_gen=0.5625, w_prune=0.3, update_D=False)
+    m.update([0.0], [1.0])
+    m.update([0.0], [1.0])  # w = 1 > w_gen and the only active field: neither added nor pruned
+    assert m.num_rfs.tolist() == [1] and m.n_pruned.tolist() == [0]
+    m.init_D = 100.0  # the next field is narrower
+    m.update([0.5], [2.0])  # w = 0.5625 exactly
+    assert m.num_rfs.tolist() == [2]
+    assert m.rf_center(0, 1).tolist() == [0.5] and m.rf_D(0, 1).tolist() == [[100.0]]
+    m.update([0.45], [2.0])  # w = 0.636 (D = 4) and 0.879 (D = 100), both > w_prune
+    assert m.num_rfs.tolist() == [1] and m.n_pruned.tolist() == [1]
+    assert m.rf_center(0, 0).tolist() == [0.0] and m.rf_D(0, 0).tolist() == [[4.0]]
+    m.save(tmp_path / "m.npz")
+    assert LWPR.load(tmp_path / "m.npz").n_pruned.tolist() == [1]
+
+
+# ----------------------------------------------------------------------------- units
+def test_statistics_centres_and_init_M_are_in_raw_units():
+    """mean_x is the plain mean of the raw inputs (numpy) and var_x the reference's running
+    variance of them (v_k = (k v_(k-1) + (x_k - mean_k)²) / (k + 1), unrolled here), rf_center gives a centre in raw units whatever norm_in (the first field sits at the first
+    input), and init_M = M sets init_D = MᵀM (closed form, also for a full M)."""
+    rng = np.random.default_rng(2)
+    X = rng.normal([1.0, -2.0], [0.5, 3.0], (200, 2))
+    m = LWPR(2, 1, norm_in=[4.0, 0.25])
+    m.update(X, X[:, 0])
+    np.testing.assert_allclose(m.mean_x, X.mean(axis=0), rtol=1e-12)
+    v = np.zeros(2)
+    for k, x in enumerate(X):
+        v = (k * v + (x - X[: k + 1].mean(axis=0)) ** 2) / (k + 1)
+    np.testing.assert_allclose(m.var_x, v, rtol=1e-10)
+    np.testing.assert_allclose(m.rf_center(0, 0), X[0], rtol=1e-15)
+    M = np.array([[2.0, 1.0], [0.0, -3.0]])
+    m.init_M = M
+    np.testing.assert_array_equal(m.init_D, [[4.0, 2.0], [2.0, 10.0]])

@@ -209,7 +209,7 @@ def _update_metric(mat, vec, scal, ints, w, dwdq, d2wdq2, xt, e, ecv, s, hp, dJ,
                 for ll in range(n):
                     MD += Mk[i, ll] * Dk[ll, j]
             else:
-                MD = Mk[i, i] * Dk[i, i]
+                MD = Mk[i, i] * Dk[i, j]  # D diagonal: (M D)_ij = M_ii D_ij (0 off the diagonal)
             dJ[i, j] = wW * 4.0 * gamma * MD + dwdM * dJ1dw
             if meta:
                 sq = 0.0
