@@ -436,20 +436,29 @@ def test_prediction_tables_equal_the_rf_arrays(options, cutoff):
         assert m._rf_int[0, : m.num_rfs[0], _c.FULL].all()
 
 
-def test_activation_window_predicts_as_the_full_scan():
+@pytest.mark.parametrize("full", [False, True])
+def test_activation_window_predicts_as_the_full_scan(full):
     """With >= WINDOW_MIN_RFS trustworthy fields the tables predict through the activation
     window (a binary search on the key input's sorted centres, active fields summed in field
     order); reference: the kernel over the RF arrays (_lwpr_predict.predict_batch), bit for
-    bit, at the cutoff (window) and at cutoff 0 (no window: every field is active)."""
+    bit, at the cutoff (window) and at cutoff 0 (no window: every field is active). Full
+    metrics (here an init_D with D_01 = 600, which every field keeps) never take the window,
+    whose per-input bound and q read only the diagonal of D: the tables scan every field."""
+    from agents.learning import _lwpr_common as _c
     from agents.learning import _lwpr_predict as _p
 
     X, y = cross_stream(4000, seed=4)
-    m = LWPR(2, 1, **{**CROSS_SETTINGS, "init_D": np.diag([4000.0, 400.0])})
+    init_D = np.array([[4000.0, 600.0], [600.0, 400.0]]) if full else np.diag([4000.0, 400.0])
+    m = LWPR(2, 1, **{**CROSS_SETTINGS, "init_D": init_D})
     m.update(X, y)
     m.update(X, y)
     tabs = m._prediction_tables()
     assert tabs[0][0] >= _p.WINDOW_MIN_RFS, tabs[0]
-    assert tabs[6][0, 0] == 0  # the key input: the narrow one, where the centres spread most
+    # the key input: the narrow one, where the centres spread most; none for full metrics
+    assert tabs[6][0, 0] == (-1 if full else 0)
+    K = m.num_rfs[0]
+    assert np.all(m._rf_int[0, :K, _c.FULL] == full)
+    assert np.all(m._rf_mat[0, :K, _c.D, 0, 1] != 0) == full
     G = np.concatenate([cross_grid()[0][::3], X[:300]])
     for cutoff in (CUTOFF, 0.0):
         ref_y, ref_J = np.empty((len(G), 1)), np.empty((len(G), 1, 2))
@@ -883,8 +892,9 @@ def test_prediction_confidence_and_jacobian_follow_the_local_pls_models(case, cr
     """predict, predict_conf and predict_J equal a plain-numpy evaluation of the fields' own
     PLS chains (_np_predict, docs/lwpr.md §3.6-§3.7; no cached slope, no tables) to 1e-9, at
     cutoff 0 and 0.001, on diagonal and full metrics, both kernels and 10 inputs with immature
-    projections; at cutoff 0 a point far from every field (q of a few hundred, w ~ e^-150)
-    still gets the blend of its nearest fields, as the reference's w > 0."""
+    projections; at cutoff 0 points far from every field still get the blend of their nearest
+    fields, as the reference's w > 0: (1.8, -1.9) (nearest q ~ 80-95) and (3, 3) (nearest q ~ 410,
+    w ~ e^-205: beyond q = 150, inside the q_limit of 1500 where exp(-q/2) underflows)."""
     rng = np.random.default_rng(5)
     if case in ("cross", "dyn"):
         m = cross_model if case == "cross" else dyn_model[0]
@@ -895,18 +905,23 @@ def test_prediction_confidence_and_jacobian_follow_the_local_pls_models(case, cr
         m.update(X * [1.0, 2.0], 0.5 * y)
     pts = dyn_model[1][:8] if case == "dyn" else rng.uniform(-1.0, 1.0, (8, 2)) * m.norm_in
     if case in ("cross", "full-metric"):
-        pts = np.vstack([pts, [[1.8, -1.9]] * m.norm_in])  # far outside the data
+        pts = np.vstack([pts, [[1.8, -1.9], [3.0, 3.0]] * m.norm_in])  # far outside the data
     for cutoff in (0.0, CUTOFF):
         for i, x in enumerate(pts):
             ref_y, ref_conf, ref_J = _np_predict(m, x, cutoff)
             y, conf = m.predict_conf(x, cutoff)
             np.testing.assert_allclose(m.predict(x, cutoff), ref_y, rtol=1e-9, atol=1e-12)
             np.testing.assert_allclose(y, ref_y, rtol=1e-9, atol=1e-12)
-            # the variance is a difference of sums (nearly equal far away, with one field): 1e-8
-            np.testing.assert_allclose(conf, ref_conf, rtol=1e-5 if i == 8 else 1e-9, atol=1e-8)
+            # the variance is a difference of sums (nearly equal far away, with one field): 1e-5
+            # at (1.8, -1.9); at (3, 3) (W ~ e^-205) it is all rounding, so not compared
+            if i < 9:
+                rtol = 1e-5 if i == 8 else 1e-9
+                np.testing.assert_allclose(conf, ref_conf, rtol=rtol, atol=1e-8)
             np.testing.assert_allclose(m.predict_J(x, cutoff)[1], ref_J, rtol=1e-8, atol=1e-10)
-        if case in ("cross", "full-metric"):
-            assert abs(ref_y[0]) > 1e-3 if cutoff == 0.0 else ref_y[0] == 0.0  # the far point
+        if case in ("cross", "full-metric"):  # the far points
+            for x in pts[8:]:
+                ref_y = _np_predict(m, x, cutoff)[0]
+                assert abs(ref_y[0]) > 1e-3 if cutoff == 0.0 else ref_y[0] == 0.0
 
 
 # ----------------------------------------------------------------------------- add and prune
