@@ -125,7 +125,8 @@ def _fmt_eff(e: dict[str, Any], k: str, budget: int) -> str:
     if ratio is None:
         return head
     # three significant digits, as integers with separators from 1,000 on (2,270×, not 2.27e+03×)
-    text = f"{float(f'{ratio:.3g}'):,.0f}" if ratio >= 1000 else f"{ratio:.3g}"
+    rounded = float(f"{ratio:.3g}")  # decided on the rounded value: 999.9 is 1,000, not 1e+03
+    text = f"{rounded:,.0f}" if rounded >= 1000 else f"{ratio:.3g}"
     return f"{head} ({'> ' if e.get(f'bound_{k}') == 'lower' else ''}{text}×)"
 
 

@@ -305,3 +305,102 @@ def test_compare_budget_check_per_seed():
     assert "| brachiation1 | SAC | 1 | 90 | 300.0 | 100.0 | 110.0 | flat |" in table
     assert "| brachiation1 | SAC | 2 | 90 | 300.0 | 200.0 | — | — (diverged at 47) |" in table
     assert compare_report.budget_table([]) == ""
+
+
+def test_learn_first_success_counts_a_miss_of_exactly_eps_t():
+    """A grasp succeeds *within* ε_T, i.e. at a miss ``<= 0.04`` m, as the env's own test
+    (``dist <= grasp_tolerance``, brachiation_env/env.py): an iLQG-LD episode ending exactly
+    40 mm from the bar is the first success. Two 300-step episodes at 50 and 40 mm, by hand:
+    first success after episode 2, at 600 true-plant steps."""
+    eps = [
+        {"kind": "ilqg-ld", "phase": 1, "env_steps": 300, "final_distance_m": {"1": d}}
+        for d in (0.05, compare_rows.EPS_T)
+    ]
+    rec = {"config": {"task": "brachiation-1", "seed": 0}, "phases": [{"phase": 1}],
+           "episodes": eps, "final_distance_m": compare_rows.EPS_T}  # fmt: skip
+    row = compare_rows.learn_row(rec)
+    assert row["steps_to_first_success"] == 600.0 and row["first_success_episodes"] == [2]
+    assert row["success"] == [True]
+    assert row["thresholds"]["eps_T"]["first"] == [600.0]
+
+
+def test_learn_threshold_includes_its_edge():
+    """Within the 2-mm goal means a miss ``<= 0.002`` m, for the episodes and for the final
+    rollout: episodes of 100 steps at 3 mm then exactly 2 mm, final rollout exactly 2 mm, so by
+    hand first and stable success are both at the end of episode 2, 200 steps."""
+    eps = [
+        {"kind": "ilqg-ld", "env_steps": 100, "final_distance_m": d, "phase": 1}
+        for d in (0.003, compare_rows.GOAL_M)
+    ]
+    assert compare_rows._learn_threshold(eps, [1], compare_rows.GOAL_M, compare_rows.GOAL_M) == (
+        200.0,
+        200.0,
+    )
+
+
+def test_efficiency_table_writes_a_ratio_of_exactly_1000_with_separators():
+    """Ratios from 1,000 on are written as integers with separators (the comment in
+    ``_fmt_eff``): PPO's first success within ε_T at 1,000,000 steps over iLQG-LD's 1,000 is,
+    by hand, exactly 1,000×, written "1,000×" (three significant digits would give "1e+03")."""
+    learn = {"method": "iLQG-LD", "task": "b1", "kind": "learn", "seeds": [0],
+             "true_plant_steps": [2000],
+             "thresholds": {n: {"first": [1000], "stable": [1000]} for n in ("eps_T", "goal")}}  # fmt: skip
+    ppo = {"method": "PPO", "task": "b1", "kind": "rl", "seeds": [0], "true_plant_steps": [10**7],
+           "thresholds": {n: {"first_median": 1e6, "stable_median": 2e6} for n in ("eps_T", "goal")}}  # fmt: skip
+    text = compare_report.efficiency_table(compare_rows.sample_efficiency([learn, ppo]))
+    assert "| b1 | PPO | 1 | 10,000,000 | 1,000,000 (1,000×) | 2,000,000 (2,000×) |" in text
+
+
+def test_markdown_table_line_by_hand():
+    """One RL row of three seeds and a method that was not run, as the table writes them:
+    final distance 12.3 ± 1.0 mm from (0.0123, 0.001) m; first training success at 1,000, never
+    and 3,000 steps, censored median 3,000 (sorted 1,000, 3,000, +∞), episodes 2, never, 6 ->
+    6; one successful evaluation of three (500, never, never) -> median +∞ -> "> budget"."""
+    ppo = {
+        "method": "PPO", "task": "b1", "kind": "rl", "seeds": [0, 1, 2],
+        "success": [True, False, True], "true_plant_steps": [50_000] * 3, "nominal_steps": [0] * 3,
+        "final_distance_m": (0.0123, 0.001), "J": (5.0, 0.0), "wall_time_s": (10.0, 0.0),
+        "first_success_steps": [1000, None, 3000], "first_success_episodes": [2, None, 6],
+        "first_eval_success_steps": [500, None, None], "diverged_at": [None] * 3,
+    }  # fmt: skip
+    missing = compare_rows.missing_row("SAC", "b1", "not run")
+    lines = compare_report.markdown_table([missing, ppo], {}).splitlines()
+    assert lines[2:] == [
+        "| PPO | b1 | 50,000 | 2/3 seeds | 12.3 ± 1.0 | 5.0 "
+        "| 3,000 (median of 3 seeds: 1,000, —, 3,000) | 6 | > 50,000 (500, —, —) | 10 |",
+        "| SAC | b1 |" + " missing |" * 8,
+    ]
+
+
+def test_efficiency_takes_the_fewest_rl_steps_and_the_largest_budget():
+    """``efficiency``: the best RL row is the one with the *fewest* median steps to its first
+    success (A: 100, 200 -> 150; B: 400, 600 -> 500), so 150 / iLQG-LD's 50 = 3. With no RL row
+    succeeding (budgets 20,000 and 1,000,000), the lower bound uses the *largest* budget:
+    1,000,000 / 50 = 20,000."""
+
+    def rl(method, firsts, budget):
+        return {"method": method, "task": "b1", "kind": "rl", "first_success_steps": firsts,
+                "steps_to_first_success": compare_rows.censored_median(firsts),
+                "true_plant_steps": [budget] * len(firsts)}  # fmt: skip
+
+    learn = {"method": "iLQG-LD", "task": "b1", "kind": "learn", "steps_to_first_success": 50.0}
+    rows = [rl("B", [400, 600], 10_000), rl("A", [100, 200], 10_000), learn]
+    e = compare_rows.efficiency(rows)["b1"]
+    assert e["rl_best"] == {"method": "A", "steps": 150.0, "seeds": "2/2"} and e["ratio"] == 3.0
+    never = [rl("C", [None, None], 20_000), rl("D", [None], 1_000_000), learn]
+    e = compare_rows.efficiency(never)["b1"]
+    assert e["ratio"] == 20_000.0 and e["bound"] == "lower"
+    assert e["rl_best"]["no_success_within"] == 1_000_000
+
+
+def test_efficiency_table_rounds_a_ratio_just_below_1000_to_1000():
+    """A ratio that rounds to 1,000 at three significant digits is written like 1,000 itself:
+    999,900 / 1,000 = 999.9 by hand, "1,000×" (it was "1e+03×": the choice of format was made
+    on the unrounded 999.9 < 1,000, the rounding then gave 1e+03)."""
+    learn = {"method": "iLQG-LD", "task": "b1", "kind": "learn", "seeds": [0],
+             "true_plant_steps": [2000],
+             "thresholds": {n: {"first": [1000], "stable": [1000]} for n in ("eps_T", "goal")}}  # fmt: skip
+    ppo = {"method": "PPO", "task": "b1", "kind": "rl", "seeds": [0], "true_plant_steps": [10**7],
+           "thresholds": {n: {"first_median": 999_900, "stable_median": 999_400} for n in ("eps_T", "goal")}}  # fmt: skip
+    text = compare_report.efficiency_table(compare_rows.sample_efficiency([learn, ppo]))
+    assert "| 999,900 (1,000×) | 999,400 (999×) |" in text

@@ -63,3 +63,19 @@ def test_mistakes_exit_2_before_work(tmp_path, monkeypatch, capsys, argv, messag
         discrepancies.main([*argv, "--out", str(tmp_path / "d")])
     assert e.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "d").exists()
+
+
+def test_episodes_to_a_threshold_count_from_one_and_include_the_edge():
+    """``episodes_to_eps_T`` / ``episodes_to_goal``: the 1-based index of the first iLQG-LD
+    episode whose miss is *within* the bound, ``<=`` as the env's grasp test
+    (``dist <= grasp_tolerance``, brachiation_env/env.py). Misses 50, 40, 3, 2 mm by hand:
+    within ε_T = 0.04 m first at episode 2 (40 mm, the edge), within 2 mm at episode 4 (the
+    edge again); never within 1 mm. The table shows them as "ε_T / 2 mm", in that order."""
+    errs = [0.05, 0.04, 0.003, 0.002]
+    assert discrepancies._first(errs, 0.04) == 2
+    assert discrepancies._first(errs, 0.002) == 4
+    assert discrepancies._first(errs, 0.001) is None and discrepancies._first([], 0.04) is None
+    row = {"kind": "mass", "magnitude": "paper", "spec": {}, **_fake_row({}, 1, 0)}
+    row["episodes_to_eps_T"], row["episodes_to_goal"] = 2, None
+    line = discrepancies.table([row]).splitlines()[-1]
+    assert "| 2 / — | 12980 |" in line
