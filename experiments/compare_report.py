@@ -105,7 +105,7 @@ def markdown_table(rows: list[dict[str, Any]], eff: dict[str, Any]) -> str:
             )
         elif e["bound"] == "lower":
             notes.append(
-                f"- {task}: sample-efficiency ratio > {e['ratio']:.0f} (no RL method's median seed succeeded within "
+                f"- {task}: sample-efficiency ratio > {math.floor(e['ratio']):,} (no RL method's median seed succeeded within "
                 f"{e['rl_best']['no_success_within']:,} true-plant steps; {e['ilqgld_method']}: {e['ilqgld_steps']:,.0f})"
             )
         elif e["ratio"] is not None:
@@ -124,10 +124,24 @@ def _fmt_eff(e: dict[str, Any], k: str, budget: int) -> str:
     ratio = e.get(f"ratio_{k}")
     if ratio is None:
         return head
+    lower = e.get(f"bound_{k}") == "lower"
     # three significant digits, as integers with separators from 1,000 on (2,270×, not 2.27e+03×)
-    rounded = float(f"{ratio:.3g}")  # decided on the rounded value: 999.9 is 1,000, not 1e+03
-    text = f"{rounded:,.0f}" if rounded >= 1000 else f"{ratio:.3g}"
-    return f"{head} ({'> ' if e.get(f'bound_{k}') == 'lower' else ''}{text}×)"
+    rounded = _three_digits(
+        ratio, down=lower
+    )  # the format follows the rounded value (999.9: 1,000)
+    text = f"{rounded:,.0f}" if rounded >= 1000 else f"{rounded:.3g}"
+    return f"{head} ({'> ' if lower else ''}{text}×)"
+
+
+def _three_digits(x: float, down: bool = False) -> float:
+    """``x`` to three significant digits; with ``down``, never above ``x``.
+
+    A lower bound must stay true when rounded: 303,104 / 440 = 688.87 is "> 688", not "> 689".
+    """
+    r = float(f"{x:.3g}")
+    if down and r > x > 0:
+        r = float(f"{r - 10.0 ** (math.floor(math.log10(x)) - 2):.3g}")
+    return r
 
 
 def efficiency_table(eff: dict[str, Any]) -> str:

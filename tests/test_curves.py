@@ -404,3 +404,27 @@ def test_efficiency_table_rounds_a_ratio_just_below_1000_to_1000():
            "thresholds": {n: {"first_median": 999_900, "stable_median": 999_400} for n in ("eps_T", "goal")}}  # fmt: skip
     text = compare_report.efficiency_table(compare_rows.sample_efficiency([learn, ppo]))
     assert "| 999,900 (1,000×) | 999,400 (999×) |" in text
+
+
+def test_a_lower_bound_ratio_is_rounded_down_so_it_stays_true():
+    """A method that never reached a threshold gets budget ÷ iLQG-LD's steps as a lower bound,
+    written "> …" at three significant digits rounded *down*: 303,104 / 440 = 688.87 by hand is
+    "> 688×" (rounding to nearest gave "> 689×", a bound the data do not support), while a
+    measured ratio keeps ordinary rounding (303,104 / 440 as a median: "689×"). 10,002,432 /
+    1,200 = 8,335.4 is "> 8,330×"; an exact 3-digit bound (10,000 / 10 = 1,000) stays as it is."""
+    learn = {"method": "iLQG-LD", "task": "b1", "kind": "learn", "seeds": [0],
+             "true_plant_steps": [2000],
+             "thresholds": {"eps_T": {"first": [440], "stable": [1200]},
+                            "goal": {"first": [10], "stable": [10]}}}  # fmt: skip
+    never = {"first_median": None, "stable_median": None}
+    ppo = {"method": "PPO", "task": "b1", "kind": "rl", "seeds": [0],
+           "true_plant_steps": [303_104], "thresholds": {"eps_T": never, "goal": never}}  # fmt: skip
+    big = {"method": "SAC", "task": "b1", "kind": "rl", "seeds": [0],
+           "true_plant_steps": [10_002_432], "thresholds": {"eps_T": never, "goal": never}}  # fmt: skip
+    hit = {"method": "TD3", "task": "b1", "kind": "rl", "seeds": [0], "true_plant_steps": [10_000],
+           "thresholds": {"eps_T": {"first_median": 303_104, "stable_median": None},
+                          "goal": {"first_median": None, "stable_median": None}}}  # fmt: skip
+    text = compare_report.efficiency_table(compare_rows.sample_efficiency([learn, ppo, big, hit]))
+    assert "| > 303,104 (> 688×) | > 303,104 (> 252×) |" in text  # 303,104 / 1,200 = 252.59
+    assert "| > 10,002,432 (> 22,700×) | > 10,002,432 (> 8,330×) |" in text
+    assert "| 303,104 (689×) | > 10,000 (> 8.33×) | > 10,000 (> 1,000×) |" in text
