@@ -279,6 +279,88 @@ def test_potential_at_an_intermediate_grasp_is_the_next_phases_not_zero():
     assert abs(phi1 - phi0) < 10.0
 
 
+def test_a_time_observation_horizon_shorter_than_the_episode_stays_at_one():
+    """``max_steps`` given shorter than the env's episode (2 of its 5 steps): the time entry
+    is min(1, k / 2), i.e. 0.5 then 1.0 for the rest of the episode, never above the
+    observation space's upper bound 1 (the wrapper's docstring: "at most 1")."""
+    from agents.baselines.wrappers import TimeObservation
+
+    env = TimeObservation(gym.make(brachiation_env.ENV_ID, time_limit=0.05), max_steps=2)
+    env.reset(seed=0)
+    seen = []
+    for _ in range(5):
+        obs, _, term, trunc, _ = env.step(_NO_GRASP)
+        seen.append(float(obs[-1]))
+        assert obs[-1] <= env.observation_space.high[-1]
+    assert seen == [0.5, 1.0, 1.0, 1.0, 1.0] and trunc and not term
+
+
+@pytest.mark.parametrize("gamma", [None, 0.0, -0.5, 1.01, 1.5])
+def test_potential_shaping_refuses_a_discount_outside_zero_one(gamma):
+    """γ is a discount factor in (0, 1] (the class's ``ValueError``); γ > 1 would make the
+    shaped return differ from the env's by a policy-dependent amount, not −Φ(s₀)."""
+    task = task_spec("brachiation", 1)
+    with pytest.raises(ValueError, match="gamma"):
+        PotentialShaping(make_task_env(task), task, gamma=gamma)
+
+
+@pytest.mark.parametrize("max_steps", [0, -1, 2.5, True])
+def test_time_observation_refuses_a_horizon_that_is_not_a_positive_int(max_steps):
+    """``max_steps`` is a step count >= 1 (the class's ``ValueError``): 0 would divide by zero
+    at the first observation, a float or bool is no count."""
+    from agents.baselines.wrappers import TimeObservation
+
+    with pytest.raises(ValueError, match="max_steps"):
+        TimeObservation(gym.make(brachiation_env.ENV_ID, time_limit=0.05), max_steps=max_steps)
+
+
+def test_summary_of_a_non_finite_mean_is_the_largest_float():
+    """``summarise_episodes``: means by hand over two records (J 1 and 3 → 2; successes 1 of
+    2 → 0.5); a non-finite mean (an episode with J = inf, a diverged run) becomes the largest
+    finite float, so the summary stays finite (JSON) and ranks that run last."""
+    from agents.baselines.evaluate import summarise_episodes
+
+    def rec(J, ok, d):
+        return {"J": J, "length": 5, "is_success": ok, "final_distance_m": d,
+                "min_distance_m": d, "phases_grasped": int(ok), "grasp_distances_m": []}  # fmt: skip
+
+    s = summarise_episodes([rec(1.0, True, 0.01), rec(3.0, False, 0.03)], 10)
+    assert (s.episodes, s.J, s.success_rate, s.env_steps) == (2, 2.0, 0.5, 10)
+    assert s.final_distance_m == pytest.approx(0.02, abs=1e-15)
+    s = summarise_episodes([rec(1.0, False, 0.5), rec(math.inf, False, math.nan)], 10)
+    assert s.J == s.final_distance_m == s.min_distance_m == np.finfo(float).max
+    assert s.success_rate == 0.0
+    with pytest.raises(ValueError, match="no finished episode"):
+        summarise_episodes([], 0)
+
+
+def test_the_curve_callback_counts_training_episodes_and_keeps_the_closest_distance(tmp_path):
+    """``curve_callback``'s training statistics from the infos of SB3's steps (no evaluation:
+    ``eval_freq`` 0), by hand: three ended episodes (final distances 0.5, 0.2, 0.3 m, the last
+    a success of return −7) and a step without an episode → 3 episodes, 1 success, the closest
+    final distance 0.2 m (``best_train_distance_m``), the first success at episode 3 with J = 7."""
+    from agents.baselines.callbacks import curve_callback
+    from agents.baselines.evaluate import AgentSpec, make_vec_env
+
+    eval_env = make_vec_env(AgentSpec("ppo", task_spec("brachiation", 1)))
+    cb = curve_callback(eval_env, 0, 1, tmp_path / "curve.csv", 0.0)
+
+    def ended(d, ok, r):
+        return {"episode": {"r": r, "l": 250}, "final_distance_m": d, "is_success": ok}
+
+    for infos in (
+        [ended(0.5, False, -9.0), {}],
+        [ended(0.2, False, -8.0)],
+        [ended(0.3, True, -7.0)],
+    ):
+        cb.locals = {"infos": infos}
+        assert cb._on_step() is True
+    assert (cb.episodes, cb.successes, cb.best_distance) == (3, 1, 0.2)
+    assert cb.first_success == {"env_steps": 0, "episodes": 3, "final_distance_m": 0.3, "J": 7.0}
+    assert cb.curve == [] and not (tmp_path / "curve.csv").exists()
+    eval_env.close()
+
+
 def test_shipped_configs_are_zoo_files_keyed_by_task_id():
     """One file per algorithm, one entry per registered task id, wrappers as importable paths
     (what rl-baselines3-zoo's ``-conf`` reads); both brachiations share one entry (<<)."""

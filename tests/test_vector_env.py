@@ -411,6 +411,99 @@ def test_sb3_adapter_meets_the_vec_env_contract_and_trains():
     assert obs.shape == (4, 12) and np.isfinite(obs).all()
 
 
+def test_sb3_adapter_horizon_termination_converts_only_the_envs_own_time_limit():
+    """As the single-env ``HorizonTermination`` (tests/test_baselines.py): the env's own time
+    limit (5 steps here) ends as terminated (``TimeLimit.truncated`` False), a Gymnasium
+    ``max_episode_steps`` cut (3 steps, before the env's 5) stays a truncation (True)."""
+    from agents.baselines.tasks import task_spec
+    from agents.baselines.vec_env import BatchedTaskVecEnv
+
+    task = task_spec("brachiation", 1, time_limit=0.05)
+    a = np.array([[0.0, -1.0, -1.0]], dtype=np.float32)  # never grasp
+    for kwargs, steps, cut in (({}, 5, False), ({"max_episode_steps": 3}, 3, True)):
+        venv = BatchedTaskVecEnv(task, 1, kwargs, ["horizon_termination"])
+        venv.reset()
+        for k in range(1, steps + 1):
+            *_, done, infos = venv.step(a)
+            assert bool(done[0]) == (k == steps)
+        assert infos[0]["TimeLimit.truncated"] is cut and infos[0]["episode"]["l"] == steps
+        venv.close()
+
+
+def test_sb3_adapter_a_grasp_exactly_at_the_tolerance_is_a_success():
+    """A grasp 1 mm short of the bar ends brachiation 1 as a success whose final and closest
+    distances are the grasp's (TaskEpisode's rule, tests/test_baselines.py). The env's rule (``BrachiationEnv``: a grasp succeeds iff distance <= grasp_tolerance):
+    with ``grasp_tolerance`` set to the very distance of a grasp (measured on a first run), the
+    same grasp is a success in the adapter's episode statistics too, as in the env."""
+    from agents.baselines.tasks import task_spec
+    from agents.baselines.vec_env import BatchedTaskVecEnv
+
+    task = task_spec("brachiation", 1, time_limit=0.3)
+    a = np.array([[0.0, 0.0, 1.0]], dtype=np.float32)
+
+    def grasp(kwargs):
+        venv = BatchedTaskVecEnv(task, 1, kwargs)
+        venv.set_options({"state": near_target_state(1)})
+        venv.reset()
+        *_, done, infos = venv.step(a)
+        venv.close()
+        assert done[0]
+        return infos[0]
+
+    first = grasp({})
+    g = first["grasp_distances_m"][0]
+    assert 0 < g < 0.04
+    # TaskEpisode: a success's final and closest distances are its last grasp's
+    assert first["final_distance_m"] == first["min_distance_m"] == g
+    info = grasp({"grasp_tolerance": g})
+    assert info["is_success"] and info["phases_grasped"] == 1
+    assert info["grasp_distances_m"] == [g] and info["final_distance_m"] == g
+
+
+def test_sb3_adapter_a_termination_cut_on_the_same_step_is_no_truncation():
+    """SB3's ``DummyVecEnv`` sets ``TimeLimit.truncated = truncated and not terminated``: a
+    success on the step a ``max_episode_steps`` cut (1 step) also truncates is a termination
+    (no bootstrap), ``TimeLimit.truncated`` False."""
+    from agents.baselines.tasks import task_spec
+    from agents.baselines.vec_env import BatchedTaskVecEnv
+
+    venv = BatchedTaskVecEnv(
+        task_spec("brachiation", 1, time_limit=0.3), 1, {"max_episode_steps": 1}
+    )
+    venv.set_options({"state": near_target_state(1)})
+    venv.reset()
+    *_, done, infos = venv.step(np.array([[0.0, 0.0, 1.0]], dtype=np.float32))
+    venv.close()
+    assert done[0] and infos[0]["is_success"] and infos[0]["TimeLimit.truncated"] is False
+
+
+def test_sb3_adapter_one_grasp_of_three_is_no_success_as_in_dummy_vec_env():
+    """``multi`` (3 phases): row 0 grasps its first bar at step 1 and then never again, row 1
+    never grasps (0.1 s = 10 steps). Reference: DummyVecEnv over make_task_env (TaskEpisode:
+    success only when every phase's bar is grasped; tests/test_baselines.py checks it by hand):
+    no success, 1 and 0 phases grasped, the same distances."""
+    from agents.baselines.tasks import task_spec
+
+    task = task_spec("multi", time_limit=0.1)
+    dummy, batched = sb3_pair(task, 2, [])
+    for v in (dummy, batched):
+        v.seed(0)
+        v.set_options({"state": near_target_state(0)})
+        v.reset()
+    grasp = np.array([[0, 0, 1.0], [0, -1.0, -1.0]], dtype=np.float32)
+    never = np.tile(np.array([0, -1.0, -1.0], dtype=np.float32), (2, 1))
+    for k in range(10):
+        _, _, d1, i1 = dummy.step(grasp if k == 0 else never)
+        _, _, d2, i2 = batched.step(grasp if k == 0 else never)
+        assert np.array_equal(d1, d2) and d2.all() == (k == 9)
+    assert [i["phases_grasped"] for i in i2] == [1, 0]
+    assert [i["is_success"] for i in i2] == [False, False]
+    for x, y in zip(i1, i2, strict=True):
+        for k in ("is_success", "final_distance_m", "min_distance_m", "grasp_distances_m"):
+            assert x[k] == y[k], k
+    dummy.close(), batched.close()
+
+
 # --- vector env: returned arrays are the caller's --------------------------------------
 
 
