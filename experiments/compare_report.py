@@ -125,10 +125,9 @@ def _fmt_eff(e: dict[str, Any], k: str, budget: int) -> str:
     if ratio is None:
         return head
     lower = e.get(f"bound_{k}") == "lower"
-    # three significant digits, as integers with separators from 1,000 on (2,270×, not 2.27e+03×)
-    rounded = _three_digits(
-        ratio, down=lower
-    )  # the format follows the rounded value (999.9: 1,000)
+    # three significant digits, as integers with separators from 1,000 on (2,270×, not 2.27e+03×);
+    # the format follows the rounded value (999.9 is 1,000×)
+    rounded = _three_digits(ratio, down=lower)
     text = f"{rounded:,.0f}" if rounded >= 1000 else f"{rounded:.3g}"
     return f"{head} ({'> ' if lower else ''}{text}×)"
 
