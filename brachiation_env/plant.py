@@ -437,20 +437,26 @@ def _drifts(raw: Any) -> tuple[Drift, ...]:
     return tuple(out)
 
 
+def _decode_json(text: str, where: str) -> Any:
+    """``json.loads(text)``; malformed or too deeply nested JSON is a ``ValueError`` naming ``where``."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{where} is not valid JSON: {err}") from None
+    except RecursionError:  # deeper than the decoder recurses: no spec is nested like that
+        raise ValueError(
+            f"{where} is nested too deeply to be read; a spec is a JSON object of dotted keys"
+        ) from None
+
+
 def load_plant_spec(path: str | Path) -> dict[str, Any]:
     """A spec dict from a JSON file: the file itself, or a run record's ``config.plant_spec``."""
     path = Path(path)
     try:
-        data = json.loads(path.read_text())
+        text = path.read_text()
     except (OSError, UnicodeDecodeError) as err:
         raise ValueError(f"cannot read plant spec file {str(path)!r}: {err}") from None
-    except json.JSONDecodeError as err:
-        raise ValueError(f"plant spec file {str(path)!r} is not valid JSON: {err}") from None
-    except RecursionError:  # deeper than the decoder recurses: no spec is nested like that
-        raise ValueError(
-            f"plant spec file {str(path)!r} is nested too deeply to be read; a spec is a JSON "
-            "object of dotted keys"
-        ) from None
+    data = _decode_json(text, f"plant spec file {str(path)!r}")
     if isinstance(data, dict) and isinstance(data.get("config"), dict):
         if "plant_spec" not in data["config"]:
             raise ValueError(f"run record {str(path)!r} has no config.plant_spec")
@@ -485,16 +491,8 @@ def resolve_plant(value: Any) -> Plant:
         if text in PLANT_BASES:
             return Plant.from_spec({"base": text})
         if text.startswith("{"):
-            try:
-                spec = json.loads(text)
-            except json.JSONDecodeError as err:
-                raise ValueError(f"inline plant spec is not valid JSON: {err}") from None
-            except RecursionError:
-                raise ValueError(
-                    f"inline plant spec {text[:120]!r}... ({len(text)} characters) is nested "
-                    "too deeply to be read; a spec is a JSON object of dotted keys"
-                ) from None
-            return Plant.from_spec(spec)
+            where = f"inline plant spec {text[:120]!r}... ({len(text)} characters)"
+            return Plant.from_spec(_decode_json(text, where))
         try:
             is_file = Path(text).is_file()
         except (OSError, ValueError) as e:  # a name too long, no permission, a NUL

@@ -338,16 +338,26 @@ def test_learn_threshold_includes_its_edge():
     )
 
 
+def _efficiency_text(il_steps, rl_rows):
+    """The efficiency table of one iLQG-LD seed (steps to first / stable success per threshold,
+    ``{name: (first, stable)}``) beside RL rows ``(method, budget, {name: (first, stable)})``."""
+    learn = {"method": "iLQG-LD", "task": "b1", "kind": "learn", "seeds": [0],
+             "true_plant_steps": [2000],
+             "thresholds": {n: {"first": [f], "stable": [st]} for n, (f, st) in il_steps.items()}}  # fmt: skip
+    rows = [learn] + [
+        {"method": m, "task": "b1", "kind": "rl", "seeds": [0], "true_plant_steps": [budget],
+         "thresholds": {n: {"first_median": f, "stable_median": st} for n, (f, st) in t.items()}}
+        for m, budget, t in rl_rows
+    ]  # fmt: skip
+    return compare_report.efficiency_table(compare_rows.sample_efficiency(rows))
+
+
 def test_efficiency_table_writes_a_ratio_of_exactly_1000_with_separators():
     """Ratios from 1,000 on are written as integers with separators (the comment in
     ``_fmt_eff``): PPO's first success within ε_T at 1,000,000 steps over iLQG-LD's 1,000 is,
     by hand, exactly 1,000×, written "1,000×" (three significant digits would give "1e+03")."""
-    learn = {"method": "iLQG-LD", "task": "b1", "kind": "learn", "seeds": [0],
-             "true_plant_steps": [2000],
-             "thresholds": {n: {"first": [1000], "stable": [1000]} for n in ("eps_T", "goal")}}  # fmt: skip
-    ppo = {"method": "PPO", "task": "b1", "kind": "rl", "seeds": [0], "true_plant_steps": [10**7],
-           "thresholds": {n: {"first_median": 1e6, "stable_median": 2e6} for n in ("eps_T", "goal")}}  # fmt: skip
-    text = compare_report.efficiency_table(compare_rows.sample_efficiency([learn, ppo]))
+    both = {"eps_T": (1000, 1000), "goal": (1000, 1000)}
+    text = _efficiency_text(both, [("PPO", 10**7, {"eps_T": (1e6, 2e6), "goal": (1e6, 2e6)})])
     assert "| b1 | PPO | 1 | 10,000,000 | 1,000,000 (1,000×) | 2,000,000 (2,000×) |" in text
 
 
@@ -397,12 +407,9 @@ def test_efficiency_table_rounds_a_ratio_just_below_1000_to_1000():
     """A ratio that rounds to 1,000 at three significant digits is written like 1,000 itself:
     999,900 / 1,000 = 999.9 by hand, "1,000×" (it was "1e+03×": the choice of format was made
     on the unrounded 999.9 < 1,000, the rounding then gave 1e+03)."""
-    learn = {"method": "iLQG-LD", "task": "b1", "kind": "learn", "seeds": [0],
-             "true_plant_steps": [2000],
-             "thresholds": {n: {"first": [1000], "stable": [1000]} for n in ("eps_T", "goal")}}  # fmt: skip
-    ppo = {"method": "PPO", "task": "b1", "kind": "rl", "seeds": [0], "true_plant_steps": [10**7],
-           "thresholds": {n: {"first_median": 999_900, "stable_median": 999_400} for n in ("eps_T", "goal")}}  # fmt: skip
-    text = compare_report.efficiency_table(compare_rows.sample_efficiency([learn, ppo]))
+    both = {"eps_T": (1000, 1000), "goal": (1000, 1000)}
+    near = {"eps_T": (999_900, 999_400), "goal": (999_900, 999_400)}
+    text = _efficiency_text(both, [("PPO", 10**7, near)])
     assert "| 999,900 (1,000×) | 999,400 (999×) |" in text
 
 
@@ -412,19 +419,12 @@ def test_a_lower_bound_ratio_is_rounded_down_so_it_stays_true():
     "> 688×" (rounding to nearest gave "> 689×", a bound the data do not support), while a
     measured ratio keeps ordinary rounding (303,104 / 440 as a median: "689×"). 10,002,432 /
     1,200 = 8,335.4 is "> 8,330×"; an exact 3-digit bound (10,000 / 10 = 1,000) stays as it is."""
-    learn = {"method": "iLQG-LD", "task": "b1", "kind": "learn", "seeds": [0],
-             "true_plant_steps": [2000],
-             "thresholds": {"eps_T": {"first": [440], "stable": [1200]},
-                            "goal": {"first": [10], "stable": [10]}}}  # fmt: skip
-    never = {"first_median": None, "stable_median": None}
-    ppo = {"method": "PPO", "task": "b1", "kind": "rl", "seeds": [0],
-           "true_plant_steps": [303_104], "thresholds": {"eps_T": never, "goal": never}}  # fmt: skip
-    big = {"method": "SAC", "task": "b1", "kind": "rl", "seeds": [0],
-           "true_plant_steps": [10_002_432], "thresholds": {"eps_T": never, "goal": never}}  # fmt: skip
-    hit = {"method": "TD3", "task": "b1", "kind": "rl", "seeds": [0], "true_plant_steps": [10_000],
-           "thresholds": {"eps_T": {"first_median": 303_104, "stable_median": None},
-                          "goal": {"first_median": None, "stable_median": None}}}  # fmt: skip
-    text = compare_report.efficiency_table(compare_rows.sample_efficiency([learn, ppo, big, hit]))
+    never = {"eps_T": (None, None), "goal": (None, None)}
+    text = _efficiency_text(
+        {"eps_T": (440, 1200), "goal": (10, 10)},
+        [("PPO", 303_104, never), ("SAC", 10_002_432, never),
+         ("TD3", 10_000, {"eps_T": (303_104, None), "goal": (None, None)})],
+    )  # fmt: skip
     assert "| > 303,104 (> 688×) | > 303,104 (> 252×) |" in text  # 303,104 / 1,200 = 252.59
     assert "| > 10,002,432 (> 22,700×) | > 10,002,432 (> 8,330×) |" in text
     assert "| 303,104 (689×) | > 10,000 (> 8.33×) | > 10,000 (> 1,000×) |" in text
