@@ -1,4 +1,4 @@
-"""Speed of the brachiation environment and of the batched dynamics (issue 2's benchmark).
+"""Speed of the brachiation environment and of the batched dynamics.
 
 Measures, in one run:
 

@@ -1,4 +1,4 @@
-"""Benchmark of agents.learning.lwpr against the reference LWPR C library's numbers (issue #4).
+"""Benchmark of agents.learning.lwpr against the reference LWPR C library's numbers (docs/lwpr.md).
 
 Prints nMSE, receptive fields, µs per update / predict / predict_J and the batched
 predict_J time for 500 points, for
@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-# Reference C library (issue #4)
+# Reference C library: its cross-2D nMSE and RF counts and its update time (docs/lwpr.md)
 REF_CROSS = {1000: (0.070, 42), 5000: (0.036, 54), 20000: (0.024, 57), 100000: (0.018, 57)}
 C_CROSS_UPDATE_US = 3.5  # ~3-4 µs
 C_CROSS_PREDICT_US = 1.6

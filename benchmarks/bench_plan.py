@@ -1,12 +1,12 @@
-"""Time the hybrid iLQR on the real brachiation problem (issue 3's benchmark).
+"""Time the hybrid iLQR on the real brachiation problem.
 
 1. One iLQR iteration of the 3-phase multi-phase problem, with a breakdown (linearisation,
-   backward pass, line search), for the issue's ~460-knot configuration (300 + 80 + 80
+   backward pass, line search), for a ~460-knot configuration (300 + 80 + 80
    knots) with the paper's Euler step (eq. 12) and with RK4, and for the shipped 400 + 70 +
    70 RK4 problem. Timed on the iterations of a real solve (mean over iterations 5-60).
-   Then the same iteration on the composite model (nominal + LWPR residual per phase, issue
-   9; goal <= 3x the nominal one).
-2. The planner (issue 8): the fixed-horizon swing-up and lone brachiation by multi-start
+   Then the same iteration on the composite model (nominal + LWPR residual per phase;
+   goal <= 3x the nominal one).
+2. The planner: the fixed-horizon swing-up and lone brachiation by multi-start
    (J, starts, wall time), and the default multi-phase plan end to end (multi-start,
    duration search, temporal optimisation, the single-phase comparison).
 
@@ -267,7 +267,7 @@ def main() -> None:
 
     workers = args.workers
     print()
-    print(f"planner (issue 8), multi-start on {workers} worker processes:")
+    print(f"planner, multi-start on {workers} worker processes:")
     fixed = PlannerSettings(optimise_time=False, multistart=MultiStartSettings(workers=workers))
     for phase, name, goal in (
         (0, "swing-up, fixed 4.0 s", 16.02),

@@ -1,6 +1,6 @@
 """Import layering of the packages, checked on the source with ``ast``.
 
-Rules (README "Layout"; issue 7):
+Rules (README "Layout"):
 
 * ``agents.control`` (generic optimal control) imports neither ``agents.learning`` nor
   ``agents.brachiation``; ``agents.learning`` may import ``agents.control`` but not

@@ -609,7 +609,7 @@ def test_pretraining_plans_start_from_the_warm_plan_when_asked(pretrain_warm):
 def test_true_optimum_is_the_multi_start_optimum():
     """The nMSE is evaluated on the true-model optimum found by the planner's multi-start, not
     on a capped cold solve: first brachiation (2.2 s, Δm −0.15) J ≤ 20.80, grasp ≤ 0.5 mm
-    (reference: the independent solver's J = 20.79, grasp 0.23 mm, issue 8); the recipe's old
+    (reference: Crocoddyl's BoxFDDP, J = 20.79, grasp 0.23 mm; docs/crosscheck.md); the recipe's old
     cold solve stopped at the 24.5 optimum."""
     from agents.brachiation.learning import LearningSettings, true_optimum
 

@@ -148,7 +148,7 @@ def test_init_D_forms():
 
 # ----------------------------------------------------------------------------- accuracy
 def test_cross_5k_matches_reference(cross_model):
-    """Reference: nMSE 0.036 with 54 RFs after 5k updates (issue #4); goal within 10 %, <= 1.3x.
+    """Reference: nMSE 0.036 with 54 RFs after 5k updates (the reference C library, docs/lwpr.md); goal within 10 %, <= 1.3x.
 
     Regression value 0.0341 (55 RFs): this implementation, seed 0, 2025-06 (tolerance 5 %).
     """

@@ -1,4 +1,4 @@
-"""The planner finds the best optimum (issue 8): gradient, stopping rule, multi-start, durations.
+"""The planner finds the best optimum (docs/crosscheck.md): gradient, stopping rule, multi-start, durations.
 
 References: the adjoint gradient against central differences of the rollout cost; the stopping
 rule against the old "small accepted step" rule on the lone first brachiation (where the old

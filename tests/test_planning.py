@@ -115,7 +115,7 @@ def test_final_distances_match_gripper_positions():
 @pytest.mark.slow
 def test_multi_phase_exact_model_reaches_every_bar():
     """Plan on the true model, execute on the true env: every bar within 0.002 m (the paper's
-    number); the fair comparison (issue 8, measured with the shipped recipe, seed 0): the
+    number); the fair comparison (measured with the shipped recipe, seed 0): the
     movement J = 25.84 is *above* the sum of the phases optimised alone with temporal
     optimisation and the same starts (15.87 + 3.08 + 3.24 = 22.19; lone brachiations stretch
     to ~2.45 s) and below the fixed-horizon singles (16.01 + 20.79 + 18.37 = 55.17); temporal
