@@ -876,3 +876,142 @@ def test_inputs_apart_whichever_order_they_come_in(tmp_path):
     check_inputs_apart(
         str(tmp_path / "out"), {"--runs": [str(child)], "--learn": [str(parent / "b")]}
     )
+
+
+# --- mutation pass over experiments/{cli,learn,plan}.py: behaviours no test pinned yet
+
+
+def test_seed_zero_is_kept_not_redrawn(tmp_path, capsys, monkeypatch):
+    """``--seed 0`` is a seed like any other: the CLI draws one only when ``--seed`` is
+    omitted (experiments.cli's docstring), so 0 is printed and passed on as given."""
+    calls: list = []
+    monkeypatch.setitem(COMMANDS, "stub", _stub(calls))
+    code, stdout, _ = run_cli(capsys, "stub", "--seed", "0", "--out", str(tmp_path / "r"))
+    assert code == 0 and stdout.startswith("seed: 0\n")
+    assert calls[0][0] == StubConfig(1, 0)
+
+
+def test_out_filled_during_the_run_is_one_line_exit_2_and_keeps_both(tmp_path, capsys, monkeypatch):
+    """Someone fills ``--out`` while the run works: one line and exit 2 naming where the
+    finished run was kept, not a traceback; neither folder is lost (run_folder's docstring)."""
+    out = tmp_path / "r"
+    stub = _stub([])
+    plain_run = stub.run
+
+    def run(config, tmp):
+        plain_run(config, tmp)
+        out.mkdir()
+        (out / "theirs.txt").write_text("theirs")
+
+    stub.run = run
+    monkeypatch.setitem(COMMANDS, "stub", stub)
+    code, _, err = run_cli(capsys, "stub", "--seed", "1", "--out", str(out))
+    assert code == 2 and err.count("\n") == 1, err
+    assert err.startswith("brachiation stub: error: --out ")
+    assert "was filled by someone else during the run" in err
+    (tmp,) = tmp_path.glob("r.tmp-*")
+    assert f"the finished run is in {str(tmp)!r}" in err
+    assert (tmp / "n.txt").read_text() == "1" and (out / "theirs.txt").read_text() == "theirs"
+    assert not (tmp_path / "r.lock").exists()
+
+
+def test_a_config_error_spanning_lines_is_printed_on_one_line(tmp_path, capsys, monkeypatch):
+    """Every user mistake is one stderr line (the CLI docstring), even a config message with
+    line breaks and runs of spaces (e.g. one quoting a multi-line plant spec)."""
+    stub = _stub([])
+
+    def from_args(args):
+        raise ValueError("bad spec:\n  {\n    'a': 1\n  }")
+
+    stub.from_args = from_args
+    monkeypatch.setitem(COMMANDS, "stub", stub)
+    code, out, err = run_cli(capsys, "stub", "--out", str(tmp_path / "r"))
+    assert (code, out) == (2, "")
+    assert err == "brachiation stub: error: bad spec: { 'a': 1 }\n"
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_learn_option_bounds_and_flags():
+    """``--max-episodes`` takes [1, MAX_EPISODES] = [1, 1000] (its message); ``--mass-change``
+    the open interval (-0.5, 1.0) kg (LearnConfig); ``--no-evaluate`` turns the nMSE on the
+    true optimum off; ``--mass-change`` with ``--plant`` is refused naming both options."""
+    from experiments import learn
+
+    def config(*argv):
+        return learn.from_args(dict_args(build_parser().parse_args(["learn", *argv]), seed=0))
+
+    assert learn.MAX_EPISODES == 1000
+    assert config("--max-episodes", "1000").settings.loop.max_episodes == 1000
+    with pytest.raises(ValueError, match=r"--max-episodes must be in \[1, 1000\], got 1001"):
+        config("--max-episodes", "1001")
+    assert config("--mass-change", "-0.49").plant == Plant.true(-0.49)
+    assert config("--mass-change", "0.99").mass_change == 0.99
+    for dm in ("-0.5", "1.0"):
+        with pytest.raises(ValueError, match=r"mass_change must be in \(-0.5, 1.0\) kg"):
+            config("--mass-change", dm)
+    assert config().evaluate is True and config("--no-evaluate").evaluate is False
+    with pytest.raises(ValueError, match="give either --mass-change or --plant, not both"):
+        config("--mass-change", "0.1", "--plant", "true")
+
+
+def test_learn_run_records_its_seed_steps_episodes_and_phase(tmp_path, capsys):
+    """One lean first-brachiation run (1 iLQG-LD episode, no evaluation; ~6 s): the seed is
+    printed and recorded, ``env_steps`` is the sum over ``episodes`` (the figures' nominal
+    reference counted apart, learn's docstring), the episodes are indexed 0, 1, ... in order,
+    and trajectory.npz labels its samples with the task phase learned (1), not 0."""
+    out = tmp_path / "l"
+    argv = ["learn", "--recipe", "lean", "--max-episodes", "1", "--no-evaluate", "--seed", "3"]
+    code, stdout, _ = run_cli(capsys, *argv, "--out", str(out))
+    assert code == 0 and stdout.startswith("seed: 3\n")
+    res = read_json(out / "results.json")
+    assert res["config"]["seed"] == 3 and res["config"]["evaluate"] is False
+    assert res["final_nmse"] == {}  # --no-evaluate
+    eps = res["episodes"]
+    assert [e["index"] for e in eps] == list(range(len(eps))) and eps[0]["kind"] == "ilqg-ld"
+    assert res["env_steps"] == sum(e["env_steps"] for e in eps)
+    assert res["reference_env_steps"] == res["phases"][0]["n_steps"] == 220  # one 2.2-s episode
+    phase = read_npz(out / "trajectory.npz")["phase"]
+    assert set(np.unique(phase)) == {1}
+
+
+def test_plan_options_reach_the_config_and_the_planner(monkeypatch):
+    """``--no-temporal``, ``--no-reseat`` (the plan's and the env's), ``--starts``,
+    ``--workers`` and the seed reach the planner's settings; ``--starts`` takes [1, 1000]
+    (MAX_STARTS) and ``--phase`` [1, len(bars) - 1] = [1, 2] for the three default bars."""
+    from dataclasses import replace
+
+    argv = ["plan", "--task", "brachiation-2", "--no-temporal", "--no-reseat", "--starts", "3"]
+    args = build_parser().parse_args([*argv, "--workers", "1"])
+    cfg = plan.from_args(dict_args(args, seed=9))
+    assert (cfg.temporal, cfg.settings.reseat, cfg.env_kwargs) == (False, False, {"reseat": False})
+    seen: dict = {}
+
+    def fake_plan_phase(params, phase, bars, settings, planner, callback, on_solve):
+        seen.update(phase=phase, planner=planner, reseat=settings.reseat)
+        return "the plan"
+
+    monkeypatch.setattr(plan, "plan_phase", fake_plan_phase)
+    assert plan.plan_task(replace(cfg, progress=False)) == "the plan"
+    p = seen["planner"]
+    assert (seen["phase"], seen["reseat"], p.n_starts, p.seed) == (2, False, 3, 9)
+    assert (p.optimise_time, p.multistart.workers) == (False, 1)
+    assert PlanConfig(starts=1000).starts == plan.MAX_STARTS == 1000
+    with pytest.raises(ValueError, match="starts must be at most 1000, got 1001"):
+        PlanConfig(starts=1001)
+    assert len(DEFAULT_BARS) == 3
+    with pytest.raises(ValueError, match=r"phase must be in \[1, 2\] for a brachiation, got 3"):
+        PlanConfig(task="brachiation", phase=3)
+
+
+def test_plan_run_records_its_own_starts_workers_and_plant(tmp_path, capsys):
+    """results.json records the run's ``--starts``/``--workers`` (not the defaults) and its
+    plant (``config.plant_spec`` re-makes it): 1 start on 1 worker, ~10 s."""
+    out = tmp_path / "p"
+    argv = ["plan", "--task", "brachiation-1", "--no-temporal", "--starts", "1", "--workers", "1"]
+    code, stdout, _ = run_cli(capsys, *argv, "--seed", "4", "--out", str(out))
+    assert code == 0 and stdout.startswith("seed: 4\n")
+    res = read_json(out / "results.json")
+    assert res["config"]["starts"] == res["solver"]["starts_per_phase"] == 1
+    assert res["solver"]["starts_tried"] == 1 and res["solver"]["workers"] == 1
+    assert res["config"]["seed"] == 4 and res["config"]["temporal"] is False
+    assert Plant.from_spec(res["config"]["plant_spec"]) == Plant.true()

@@ -190,3 +190,74 @@ def test_the_lean_recipe_reaches_the_goal_without_pretraining(tmp_path):
     assert not [e for e in res["episodes"] if e["kind"] == "pre-training"]
     assert sum(e["env_steps"] for e in res["episodes"]) <= 1100  # 880 in the ablation
     assert res["final_distance_m"] <= 0.002
+
+
+# --- mutation pass: bounds and records no test pinned yet ------------------------------------------
+
+
+def test_quick_budget_caps_pre_training_at_one_target_and_two_noisy_runs():
+    """make_settings(quick=True): at most 1 target x (the clean run + 2 noisy runs), the
+    setting's zero counts and clean run kept (its docstring); without quick, SETTINGS' counts."""
+    quick = pt.make_settings("paper", quick=True).loop
+    assert (quick.n_pretrain, quick.n_noisy, quick.include_clean) == (1, 2, True)
+    none = pt.make_settings("none", quick=True).loop
+    assert (none.n_pretrain, none.n_noisy) == (0, 0)
+    full = pt.make_settings("paper").loop
+    assert (full.n_pretrain, full.n_noisy, full.include_clean) == (5, 10, True)
+
+
+def test_a_miss_exactly_at_the_threshold_counts_as_reached():
+    """Reached at a miss "≤ the threshold" (summarise_episodes): 0.04 m and 2 mm count."""
+    eps = [_ep("ilqg-ld", 220, 0.05), _ep("ilqg-ld", 220, 0.04), _ep("ilqg-ld", 220, 0.002)]
+    s = pt.summarise_episodes(eps, eps_T=0.04, goal=0.002)
+    assert (s["steps_to_eps_T"], s["episodes_to_eps_T"]) == (440, 2)
+    assert (s["steps_to_goal"], s["episodes_to_goal"]) == (660, 3)
+
+
+def test_seeds_below_2_32_minus_the_phases_and_a_finite_time_budget(tmp_path):
+    """--seeds: the loop seeds (seed + phase, up to + 2) stay below 2**32, so seeds lie in
+    [0, 2**32 - 3); --time-budget: a finite number of minutes > 0."""
+    out = str(tmp_path / "out")
+    assert pt.parse(["--out", out, "--seeds", "0", str(2**32 - 4)]).seeds == [0, 2**32 - 4]
+    with pytest.raises(pt.UsageError, match=r"--seeds must be ints in \[0, 2\*\*32 - 3\)"):
+        pt.parse(["--out", out, "--seeds", str(2**32 - 3)])
+    assert pt.parse(["--out", out, "--time-budget", "0.5"]).time_budget == 0.5
+    for bad in ("inf", "nan"):
+        with pytest.raises(pt.UsageError, match="--time-budget must be a number of minutes > 0"):
+            pt.parse(["--out", out, "--time-budget", bad])
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_failed_job_is_recorded_and_the_exit_code_is_1(tmp_path, monkeypatch):
+    """Jobs that raise: each record says ``failed`` with its error, results.json records the
+    config as given (settings, phases, seeds) and main returns 1 (its docstring)."""
+
+    def boom(job):
+        raise RuntimeError(f"boom {job.setting} {job.phase} {job.seed}")
+
+    monkeypatch.setattr(pt, "run_job", boom)
+    out = tmp_path / "pt"
+    argv = ["--out", str(out), "--settings", "none", "--phases", "2", "--seeds", "5", "7"]
+    assert pt.main([*argv, "--no-progress"]) == 1
+    res = json.loads((out / "results.json").read_text())
+    cfg = res["config"]
+    assert (cfg["settings"], cfg["phases"], cfg["seeds"]) == (["none"], [2], [5, 7])
+    assert (res["jobs"], res["jobs_ok"]) == (2, 0)
+    assert [(r["seed"], r["status"]) for r in res["runs"]] == [(5, "failed"), (7, "failed")]
+    assert "boom none 2 5" in res["runs"][0]["error"]
+    assert "## Not run or failed" in (out / "report.md").read_text()
+
+
+def test_a_job_after_the_time_budget_is_skipped_without_work(monkeypatch):
+    """run_job past its deadline returns the skipped record and starts nothing."""
+    import time
+
+    def no_work(*a, **k):
+        raise AssertionError("work started")
+
+    monkeypatch.setattr(pt, "make_settings", no_work)
+    rec = pt.run_job(pt.Job("none", 1, 0, quick=True, deadline=time.time() - 1.0))
+    assert rec == {
+        "setting": "none", "phase": 1, "seed": 0, "quick": True,
+        "status": "skipped", "reason": "time budget used up before the job",
+    }  # fmt: skip

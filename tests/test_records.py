@@ -375,3 +375,34 @@ def test_npz_schema_refuses_an_undocumented_extra_array(tmp_path):
     with pytest.raises(ValueError, match=r"missing \[\], undocumented \['extra'\]"):
         write_npz(tmp_path / "bad.npz", TRAJECTORY_SCHEMA, **full, extra=np.zeros(1))
     assert not (tmp_path / "bad.npz").exists()
+
+
+# --- mutation pass: the free-space floor and the schema's missing arrays ----------------------------------
+
+
+def test_a_run_needs_16_mib_free_before_it_starts(tmp_path, monkeypatch):
+    """MIN_FREE_BYTES (16 MiB, its comment): 15 MiB free is refused before the block runs and
+    leaves nothing; exactly 16 MiB is enough."""
+    import shutil
+    from collections import namedtuple
+
+    usage = namedtuple("usage", "total used free")
+    free = {"bytes": 15 * 2**20}
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(2**40, 0, free["bytes"]))
+    out = tmp_path / "run"
+    with pytest.raises(OutputFolderError, match="only 15.0 MiB free .* at least 16 MiB"):
+        with run_folder(out):
+            raise AssertionError("the run started")
+    assert _siblings(tmp_path) == []
+    free["bytes"] = 16 * 2**20
+    with run_folder(out) as tmp:
+        (tmp / "a.txt").write_text("a")
+    assert _siblings(tmp_path) == ["run"]
+
+
+def test_npz_schema_refuses_a_missing_array(tmp_path):
+    """Exactly the documented arrays: one left out (no extra) is refused as well."""
+    full = {k: np.zeros(1) for k in TRAJECTORY_SCHEMA if k != "plan_dt"}
+    with pytest.raises(ValueError, match=r"missing \['plan_dt'\], undocumented \[\]"):
+        write_npz(tmp_path / "bad.npz", TRAJECTORY_SCHEMA, **full)
+    assert not (tmp_path / "bad.npz").exists()
