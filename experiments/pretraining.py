@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from . import curves
+from .options import check_workers
 
 __all__ = [
     "SETTINGS",
@@ -473,8 +474,10 @@ def parse(argv: Sequence[str] | None) -> argparse.Namespace:
         raise UsageError(f"--phases must be in 0..{N_PHASES - 1}, got {args.phases}")
     if any(not 0 <= s < 2**32 - N_PHASES for s in args.seeds):
         raise UsageError(f"--seeds must be ints in [0, 2**32 - {N_PHASES}), got {args.seeds}")
-    if args.workers < 1:
-        raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    try:
+        check_workers(args.workers, name="--workers", ray_hint=False)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
     if args.time_budget is not None and not (
         math.isfinite(args.time_budget) and args.time_budget > 0
     ):

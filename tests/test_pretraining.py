@@ -27,6 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
         ["--seeds", "-1"],
         ["--workers", "0"],
         ["--workers", "two"],
+        ["--workers", "1000"],  # above the local bound, max(CPUs, 8), as every command
         ["--time-budget", "0"],
         ["--unknown-flag"],
     ],
