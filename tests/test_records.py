@@ -406,3 +406,33 @@ def test_npz_schema_refuses_a_missing_array(tmp_path):
     with pytest.raises(ValueError, match=r"missing \['plan_dt'\], undocumented \[\]"):
         write_npz(tmp_path / "bad.npz", TRAJECTORY_SCHEMA, **full)
     assert not (tmp_path / "bad.npz").exists()
+
+
+def test_an_existing_run_that_cannot_be_renamed_is_refused_before_the_block_runs(
+    tmp_path, monkeypatch
+):
+    """--overwrite renames the finished run aside at the end; if that rename fails (a
+    read-only or immutable folder), the run is refused on entry, without root (the chattr test
+    of test_cli needs it), and the old run is left as it was."""
+    import errno
+
+    from experiments import records
+
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "results.json").write_text("{}")
+    real = records.os.rename
+
+    def rename(src, dst):
+        if Path(src) == out:
+            raise PermissionError(errno.EPERM, "Operation not permitted")
+        return real(src, dst)
+
+    monkeypatch.setattr(records.os, "rename", rename)
+    ran = False
+    with pytest.raises(records.OutputFolderError, match="cannot be replaced"):
+        with records.run_folder(out, overwrite=True):
+            ran = True
+    assert not ran
+    assert (out / "results.json").read_text() == "{}"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
