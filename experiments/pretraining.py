@@ -422,7 +422,10 @@ def plot(records: Sequence[dict[str, Any]], path: Path) -> None:
         ax.set_xlabel("cumulative true-plant env steps (pre-training included)")
         ax.set_ylabel("grasp miss of the iLQG-LD episode [m]")
         ax.grid(True, which="both", alpha=0.2)
-        ax.legend(fontsize=7, title="setting (dotted: end of pre-training)", title_fontsize=7)
+        if seen:  # no finished job on this panel: nothing to name (and no matplotlib warning)
+            ax.legend(fontsize=7, title="setting (dotted: end of pre-training)", title_fontsize=7)
+        else:
+            ax.text(0.5, 0.5, "no finished job", ha="center", transform=ax.transAxes)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

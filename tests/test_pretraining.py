@@ -262,3 +262,14 @@ def test_a_job_after_the_time_budget_is_skipped_without_work(monkeypatch):
         "setting": "none", "phase": 1, "seed": 0, "quick": True,
         "status": "skipped", "reason": "time budget used up before the job",
     }  # fmt: skip
+
+
+def test_the_figure_of_a_study_without_a_finished_job_draws_without_warnings(tmp_path):
+    """Every job failed or was skipped: the panel says so instead of an empty legend
+    (matplotlib warned "No artists with labels found to put in legend")."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        pt.plot([{"status": "failed", "phase": 1, "setting": "paper"}], tmp_path / "f.png")
+    assert (tmp_path / "f.png").stat().st_size > 0
