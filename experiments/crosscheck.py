@@ -130,11 +130,15 @@ def _per_phase(problem: Any, us: Sequence[Any]) -> list[Array]:
     return out
 
 
-def crocoddyl_solve(problem: Any, u0: Sequence[Any], max_iter: int = 3000) -> dict[str, Any]:
+def crocoddyl_solve(
+    problem: Any, u0: Sequence[Any], max_iter: int = 3000, again: bool = True
+) -> dict[str, Any]:
     """BoxFDDP on ``problem`` from the commands ``u0`` (per phase, ``[N_j, n_u]`` each).
 
-    The start is rolled out first (``is_feasible``), as our iLQR starts. Returns its commands
-    per phase, iterations, wall time and whether it reported convergence.
+    The start is rolled out first (``is_feasible``), as our iLQR starts. A solve that stops at
+    ``max_iter`` without converging is run once more from where it stopped (``again``), as
+    our planner re-solves a capped movement (``plan_multi``). Returns its commands per phase,
+    iterations (both solves), wall time and whether it reported convergence.
     """
     croc = _import_crocoddyl()
     from agents.control.ilqr import rollout
@@ -155,9 +159,14 @@ def crocoddyl_solve(problem: Any, u0: Sequence[Any], max_iter: int = 3000) -> di
     # Σ (N_j + 1) states: each switch model maps a phase's last state to the next one's first
     t0 = time.perf_counter()
     ok = solver.solve(xs, us, int(max_iter), True, 1e-9)
+    iterations, solves = int(solver.iter), 1
+    if not ok and again:  # as our planner does after a cap: once more, warm
+        ok = solver.solve(list(solver.xs), list(solver.us), int(max_iter), True, 1e-9)
+        iterations, solves = iterations + int(solver.iter), 2
     return {
         "u": _per_phase(problem, solver.us),
-        "iterations": int(solver.iter),
+        "iterations": iterations,
+        "solves": solves,
         "converged": bool(ok),
         "wall_time_s": time.perf_counter() - t0,
     }
@@ -203,15 +212,24 @@ def _planner_start(problem: Any, seed: int) -> list[Array]:
     return out
 
 
-def _row(name: str, ours: Any, t_ours: float, croc: dict[str, Any], problem: Any) -> dict[str, Any]:
+def _row(
+    name: str,
+    ours: Any,
+    solves: int,
+    nit: int,
+    t_ours: float,
+    croc: dict[str, Any],
+    problem: Any,
+) -> dict[str, Any]:
     j_ours, d_ours = _score(problem, ours.u)
     j_croc, d_croc = _score(problem, croc["u"])
     return {
         "start": name,
-        "ilqr": {"J": j_ours, "distance_m": d_ours, "iterations": int(ours.nit),
-                 "converged": bool(ours.success), "wall_time_s": t_ours},
+        "ilqr": {"J": j_ours, "distance_m": d_ours, "iterations": int(nit),
+                 "solves": solves, "converged": bool(ours.success), "wall_time_s": t_ours},
         "boxfddp": {"J": j_croc, "distance_m": d_croc, "iterations": croc["iterations"],
-                    "converged": croc["converged"], "wall_time_s": croc["wall_time_s"]},
+                    "solves": croc["solves"], "converged": croc["converged"],
+                    "wall_time_s": croc["wall_time_s"]},
     }  # fmt: skip
 
 
@@ -250,8 +268,14 @@ def study(task: str, n_starts: int, seed: int, max_iter: int = 3000) -> dict[str
     for name, u0 in tqdm(starts, desc=f"{task}: starts", unit="start"):
         t0 = time.perf_counter()
         ours = solve(problem, u0, settings)
+        solves, nit = 1, ours.nit
+        if not ours.success:  # as the planner: once more, warm (plan_multi)
+            ours = solve(problem, ours, settings)
+            solves, nit = 2, nit + ours.nit
         t_ours = time.perf_counter() - t0
-        rows.append(_row(name, ours, t_ours, crocoddyl_solve(problem, u0, max_iter), problem))
+        rows.append(
+            _row(name, ours, solves, nit, t_ours, crocoddyl_solve(problem, u0, max_iter), problem)
+        )
         solutions.append(ours.u)
     best = {
         k: min((r[k]["J"] for r in rows if math.isfinite(r[k]["J"])), default=math.inf)
@@ -274,6 +298,7 @@ def study(task: str, n_starts: int, seed: int, max_iter: int = 3000) -> dict[str
             "J": j_polish,
             "distance_m": d_polish,
             "iterations": polish["iterations"],
+            "solves": polish["solves"],
             "converged": polish["converged"],
         },
     }
@@ -297,7 +322,10 @@ def table(result: dict[str, Any]) -> str:
         return " / ".join(f"{1e3 * d:.2f}" for d in r["distance_m"])
 
     def its(r: dict[str, Any]) -> str:
-        return f"{r['iterations']}{' (cap)' if r['iterations'] >= result['max_iter'] else ''}"
+        notes = (["2 solves"] if r.get("solves", 1) == 2 else []) + (
+            [] if r["converged"] else ["cap"]
+        )
+        return f"{r['iterations']}" + (f" ({', '.join(notes)})" if notes else "")
 
     for r in result["rows"]:
         a, b = r["ilqr"], r["boxfddp"]
@@ -311,7 +339,7 @@ def table(result: dict[str, Any]) -> str:
         f"best J: iLQR {best['ilqr']:.6f}, BoxFDDP {best['boxfddp']:.6f}",
         "",
         f"BoxFDDP from iLQR's best ({pol['start']}): J {pol['J_before']:.6f} -> {pol['J']:.6f} "
-        f"({rel(pol['J_before'], pol['J'])}) in {its(pol)} iterations, {mm(pol)} mm",
+        f"({rel(pol['J_before'], pol['J'])}), iterations {its(pol)}, {mm(pol)} mm",
     ]
     return "\n".join(lines) + "\n"
 
