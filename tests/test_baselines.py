@@ -838,3 +838,200 @@ def test_batched_and_dummy_vec_envs_train_the_same_agent(algo, tiny_runs, tmp_pa
         a.model.policy.state_dict().values(), b.model.policy.state_dict().values(), strict=True
     ):
         assert np.array_equal(x.numpy(), y.numpy())
+
+
+# --- the run's configuration and hyperparameters: bounds and errors (mutation pass) ----------
+
+
+def test_baseline_config_bounds_are_inclusive_and_name_the_refused_value():
+    """Every bound of ``BaselineConfig`` is inclusive (``MAX_TIMESTEPS`` = 1e9 env steps and
+    ``MAX_EVAL_EPISODES`` = 1000, agents/baselines/hyperparams.py and config.py); a bool is
+    not an int (``seed=True`` would be seed 1)."""
+    from agents.baselines.config import MAX_EVAL_EPISODES, BaselineConfig
+    from agents.baselines.hyperparams import MAX_TIMESTEPS
+
+    assert (MAX_TIMESTEPS, MAX_EVAL_EPISODES) == (10**9, 1000)
+    cfg = BaselineConfig(
+        timesteps=10**9, eval_freq=10**9, checkpoint_freq=10**9, n_eval_episodes=1000, seed=0
+    )
+    assert (cfg.timesteps, cfg.n_eval_episodes) == (10**9, 1000)
+    for name in ("timesteps", "eval_freq", "checkpoint_freq"):
+        with pytest.raises(ValueError, match=f"{name} must be at most 1e\\+09 .*got 1000000001"):
+            BaselineConfig(**{name: 10**9 + 1})
+    msg = r"n_eval_episodes must be an int in \[1, 1000\], got 1001"
+    with pytest.raises(ValueError, match=msg):
+        BaselineConfig(n_eval_episodes=1001)
+    for seed in (True, -1, 1.0):
+        with pytest.raises(ValueError, match=f"seed must be an int >= 0, got {seed!r}"):
+            BaselineConfig(seed=seed)
+
+
+def test_phase_two_is_refused_for_every_task_but_brachiation():
+    from agents.baselines.config import BaselineConfig
+
+    assert BaselineConfig(task="brachiation", phase=2).label == "brachiation2-sac-s0"
+    for task in ("swing-up", "multi"):
+        msg = f"phase 2 applies to a brachiation task, not to '{task}'"
+        with pytest.raises(ValueError, match=msg):
+            BaselineConfig(task=task, phase=2)
+
+
+def test_fine_tuning_from_nominal_is_refused_on_the_nominal_model():
+    from agents.baselines.config import BaselineConfig
+
+    with pytest.raises(ValueError, match="from_nominal fine-tunes on the true plant"):
+        BaselineConfig(from_nominal="nominal-run", model="nominal")
+
+
+def test_a_run_identity_leaves_out_exactly_the_volatile_fields():
+    """``progress``, ``torch_threads``, ``vec_env``, ``checkpoint_dir`` and ``checkpoint_freq``
+    do not change a run's numbers (config.py ``_VOLATILE``): a run resumed with other ones is
+    the same run; the seed, budget or a hyperparameter make another run."""
+    from dataclasses import replace
+
+    from agents.baselines.config import BaselineConfig, run_identity
+
+    cfg = BaselineConfig(timesteps=640, checkpoint_dir="a", checkpoint_freq=256)
+    hp = {"n_timesteps": 640, "gamma": 0.99}
+    ident = run_identity(cfg, hp)
+    assert set(ident["config"]) == {
+        "algo", "task", "phase", "seed", "timesteps", "model", "mass_change", "plant",
+        "helpers", "from_nominal", "eval_freq", "n_eval_episodes", "config_file", "overrides",
+    }  # fmt: skip
+    same = replace(cfg, progress=True, torch_threads=2, vec_env="dummy", checkpoint_dir="b",
+                   checkpoint_freq=128)  # fmt: skip
+    assert run_identity(same, hp) == ident
+    assert run_identity(replace(cfg, seed=1), hp) != ident
+    assert run_identity(replace(cfg, timesteps=641), hp) != ident
+    assert run_identity(cfg, {**hp, "gamma": 0.98}) != ident
+
+
+def test_hyperparameter_ranges_keep_their_open_and_closed_ends():
+    """``_RANGES`` (agents/baselines/hyperparams.py): gamma, gae_lambda and tau may be 1,
+    learning_rate, clip_range and tau not 0, gradient_steps -1 but not 0; ints are whole
+    numbers and not bools; the zoo's numeric text (n_timesteps "2e5") and schedules pass."""
+    from agents.baselines.hyperparams import check_hyperparams
+
+    check_hyperparams("ppo", {"gamma": 1.0, "gae_lambda": 1.0, "n_timesteps": 10**9,
+                              "n_envs": "2", "batch_size": 64.0, "clip_range": "lin_0.2"})  # fmt: skip
+    check_hyperparams("sac", {"tau": 1.0, "gradient_steps": -1, "n_timesteps": "2e5",
+                              "ent_coef": "auto_0.1", "learning_rate": "lin_3e-4"})  # fmt: skip
+    import re
+
+    for algo, key, value, message in [
+        ("sac", "learning_rate", 0, "must be a number > 0 (or lin_<number>), got 0"),
+        ("sac", "learning_rate", "lin_0", "must be a number > 0 (or lin_<number>), got 'lin_0'"),
+        ("ppo", "clip_range", 0.0, "must be a number > 0 (or lin_<number>), got 0.0"),
+        ("sac", "tau", 0.0, "must be a number in (0, 1], got 0.0"),
+        ("sac", "gamma", 1.01, "must be a number in [0, 1], got 1.01"),
+        ("sac", "gradient_steps", 0, "must be an int >= 1, or -1, got 0"),
+        ("ppo", "batch_size", 32.5, "must be an int >= 1, got 32.5"),
+        ("ppo", "n_envs", True, "must be an int in [1, 1e+09], got True"),
+        ("ppo", "n_epochs", True, "must be an int >= 1, got True"),
+        ("sac", "ent_coef", "autox", "must be a number >= 0 (or 'auto'), got 'autox'"),
+    ]:
+        with pytest.raises(ValueError, match=re.escape(f"hyperparameter {key} {message}") + "$"):
+            check_hyperparams(algo, {key: value})
+
+
+def test_a_config_entry_that_is_not_a_mapping_is_refused_naming_it(tmp_path):
+    from agents.baselines.tasks import task_env_id
+
+    key = task_env_id(task_spec("brachiation", 1))
+    path = tmp_path / "sac.yml"
+    path.write_text(f"{key}: [1, 2]\n")
+    with pytest.raises(ValueError, match=f"the entry '{key}' must be a mapping, got \\[1, 2\\]"):
+        load_hyperparams("sac", "brachiation", path)
+
+
+def test_zoo_schedules_and_td3_noise_become_sb3_arguments():
+    """``lin_<x>`` falls linearly from x at the start (progress_remaining 1) to 0; TD3's
+    ``noise_type`` gives SB3's noise class with sigma ``noise_std`` (0.1 if absent, the zoo's);
+    ``activation_fn`` names torch's class."""
+    import torch.nn as nn
+    from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
+
+    from agents.baselines.hyperparams import LinearSchedule, algo_kwargs
+
+    kw = algo_kwargs("ppo", {"n_envs": 2, "learning_rate": "lin_0.001", "clip_range": 0.2,
+                             "policy_kwargs": {"activation_fn": "relu"}}, 2)  # fmt: skip
+    assert "n_envs" not in kw and kw["clip_range"] == 0.2
+    lr = kw["learning_rate"]
+    assert isinstance(lr, LinearSchedule) and repr(lr) == "lin_0.001"
+    assert (lr(1.0), lr(0.25), lr(0.0)) == (0.001, 0.00025, 0.0)
+    assert kw["policy_kwargs"]["activation_fn"] is nn.ReLU
+    normal = algo_kwargs("td3", {"noise_type": "normal"}, 2)["action_noise"]
+    assert type(normal) is NormalActionNoise and normal._sigma.tolist() == [0.1, 0.1]
+    ou = algo_kwargs("td3", {"noise_type": "ornstein-uhlenbeck", "noise_std": 0.3}, 1)
+    assert type(ou["action_noise"]) is OrnsteinUhlenbeckActionNoise
+    assert ou["action_noise"]._sigma.tolist() == [0.3]
+
+
+def test_zoo_normalize_true_is_vecnormalize_of_observations_and_rewards():
+    """The zoo's ``normalize: true`` is SB3's ``VecNormalize()`` defaults (both on)."""
+    from agents.baselines.hyperparams import _normalize_kwargs
+
+    assert _normalize_kwargs(True) == {"norm_obs": True, "norm_reward": True}
+    assert _normalize_kwargs(False) is None and _normalize_kwargs(None) is None
+    assert _normalize_kwargs({"norm_obs": False}) == {"norm_obs": False}
+    with pytest.raises(ValueError, match="normalize must be a bool or a mapping, got 'yes'"):
+        _normalize_kwargs("yes")
+
+
+def test_a_run_gives_the_learners_gamma_to_its_helpers_and_seeds_its_evaluation_env_apart(
+    tmp_path, monkeypatch
+):
+    """A 64-step PPO run with ``gamma`` 0.9 (the shipped configs all use 0.99, SB3's default):
+    the normalisation and the potential shaping take 0.9 (policy invariance), the rewards are
+    normalised too (``normalize: true``), and the evaluation env is seeded with the run's seed
+    + ``EVAL_SEED_OFFSET`` (1e6). The same run without helpers has neither wrapper."""
+    from dataclasses import replace
+
+    from agents.baselines import train as train_mod
+    from agents.baselines.train import EVAL_SEED_OFFSET, BaselineConfig, train
+
+    seeds = []
+    make = train_mod.make_vec_env
+
+    def recording(*args, **kwargs):
+        venv = make(*args, **kwargs)
+        seed = venv.seed
+
+        def recorded(value=None):
+            seeds.append(value)
+            return seed(value)
+
+        venv.seed = recorded
+        return venv
+
+    monkeypatch.setattr(train_mod, "make_vec_env", recording)
+    hp = {"n_steps": 64, "batch_size": 64, "n_epochs": 1, "policy_kwargs": {"net_arch": [8]},
+          "gamma": 0.9}  # fmt: skip
+    cfg = BaselineConfig(algo="ppo", seed=3, timesteps=64, eval_freq=64, overrides=hp)
+    res = train(cfg, tmp_path / "a")
+    assert EVAL_SEED_OFFSET == 1_000_000 and 1_000_003 in seeds
+    norm = np.load(tmp_path / "a" / "agent" / "vecnormalize.npz")
+    assert float(norm["gamma"]) == 0.9 and bool(norm["norm_obs"]) and bool(norm["norm_reward"])
+    meta = json.loads((tmp_path / "a" / "agent" / "agent.json").read_text())
+    assert {"potential_shaping": {"gamma": 0.9}} in meta["env_wrapper"] == res.agent.env_wrapper
+    plain = train(replace(cfg, helpers=False), tmp_path / "b")
+    assert plain.to_dict()["label"] == "brachiation1-ppo-plain-s3"
+    assert plain.agent.env_wrapper == [] and plain.agent.normalize is None
+    assert not (tmp_path / "b" / "agent" / "vecnormalize.npz").exists()
+
+
+def test_n_envs_and_eval_freq_given_as_numeric_text_train(tmp_path):
+    """YAML reads ``1e0`` and ``6.4e1`` (no dot) as text, which ``check_hyperparams`` takes
+    as numbers (hyperparams.py ``_RANGES``: ``text="number"``); the run reads them as the
+    numbers 1 and 64 (it failed with ``int('1e0')`` before)."""
+    import yaml
+
+    from agents.baselines.hyperparams import check_hyperparams
+    from agents.baselines.train import BaselineConfig, train
+
+    hp = {"n_steps": 64, "batch_size": 64, "n_epochs": 1, "policy_kwargs": {"net_arch": [8]},
+          **yaml.safe_load("{n_envs: 1e0, eval_freq: 6.4e1}")}  # fmt: skip
+    assert (hp["n_envs"], hp["eval_freq"]) == ("1e0", "6.4e1")
+    check_hyperparams("ppo", hp)
+    res = train(BaselineConfig(algo="ppo", timesteps=128, overrides=hp), tmp_path / "run")
+    assert [p.env_steps for p in res.curve] == [0, 64, 128] and res.timesteps == 128

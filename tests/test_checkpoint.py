@@ -183,3 +183,66 @@ def test_a_continued_run_is_reproducible(tmp_path, monkeypatch):
     assert a.resumed_at == b.resumed_at and len(a.curve) == 6
     assert a.resumed_exactly == b.resumed_exactly == [False]
     assert [(p.env_steps, p.J) for p in a.curve] == [(p.env_steps, p.J) for p in b.curve]
+
+
+def test_a_checkpoint_keeps_a_wrapped_replay_buffer_the_counters_and_the_normalisation(tmp_path):
+    """``save_checkpoint`` then ``load_checkpoint`` into a fresh SAC: 20 transitions in a
+    16-transition buffer (wrapped: ``pos`` 4, ``full``), two of them time-outs, the counters
+    and the entropy coefficient come back as written; the VecNormalize statistics are saved."""
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from agents.baselines.tasks import make_task_env, task_spec
+
+    def model():
+        venv = VecNormalize(DummyVecEnv([lambda: make_task_env(task_spec("brachiation", 1))]))
+        return SAC("MlpPolicy", venv, seed=0, device="cpu", buffer_size=16,
+                   policy_kwargs={"net_arch": [8]}), venv  # fmt: skip
+
+    a, venv = model()
+    rb, rng = a.replay_buffer, np.random.default_rng(0)
+    n_obs, n_act = rb.observations.shape[-1], rb.actions.shape[-1]
+    for i in range(20):
+        rb.add(rng.normal(size=(1, n_obs)), rng.normal(size=(1, n_obs)),
+               rng.uniform(-1, 1, (1, n_act)), np.array([float(i)]), np.array([i % 5 == 4]),
+               [{"TimeLimit.truncated": i % 10 == 9}])  # fmt: skip
+    a.num_timesteps, a._n_updates, a._episode_num = 20, 7, 3
+    a.log_ent_coef.data[...] = 0.25
+    assert (rb.pos, rb.full, int(rb.timeouts.sum())) == (4, True, 2)
+    (tmp_path / "run").mkdir()
+    ckpt_mod.save_checkpoint(tmp_path / "ckpt", a, venv, {"config": {}}, {}, tmp_path / "run")
+    assert (tmp_path / "ckpt" / "vecnormalize.npz").is_file()
+    b, _ = model()
+    ckpt_mod.load_checkpoint(tmp_path / "ckpt", b)
+    assert (b.replay_buffer.pos, b.replay_buffer.full) == (4, True)
+    assert (b.num_timesteps, b._n_updates, b._episode_num) == (20, 7, 3)
+    assert b.log_ent_coef.item() == 0.25
+    for key in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
+        assert np.array_equal(getattr(b.replay_buffer, key), getattr(rb, key)), key
+
+
+def test_read_state_refuses_another_format_and_finds_none_in_an_empty_folder(tmp_path):
+    import json
+
+    from agents.artifacts import ArtifactError
+
+    assert ckpt_mod.read_state(tmp_path) is None
+    (tmp_path / "state.json").write_text(json.dumps({"format": "other", "identity": {}}))
+    with pytest.raises(ArtifactError, match="is not a training checkpoint's state"):
+        ckpt_mod.read_state(tmp_path)
+    good = {"format": ckpt_mod.CHECKPOINT_FORMAT, "identity": {"config": {}}}
+    (tmp_path / "state.json").write_text(json.dumps(good))
+    assert ckpt_mod.read_state(tmp_path) == good
+
+
+def test_checkpoints_default_to_a_tenth_of_the_budget_and_keep_the_resolved_hyperparameters(
+    tmp_path, monkeypatch
+):
+    """No ``checkpoint_freq``: every 640 // 10 = 64 env steps (SAC collects 8 at a time, so the
+    first is at step 64); the identity holds the hyperparameters with the overrides applied
+    (``learning_starts`` 50, ``batch_size`` 32; the shipped sac.yml has 1000 and 256)."""
+    cfg = BaselineConfig(algo="sac", timesteps=640, eval_freq=640, overrides=TINY["sac"],
+                         checkpoint_dir=str(tmp_path / "ckpt"))  # fmt: skip
+    assert _first_sitting(cfg, tmp_path / "s1", monkeypatch) == 64
+    hp = ckpt_mod.read_state(tmp_path / "ckpt")["identity"]["hyperparams"]
+    assert (hp["learning_starts"], hp["batch_size"], hp["train_freq"]) == (50, 32, 8)

@@ -708,3 +708,121 @@ def test_a_snapshot_past_the_time_limit_restores():
         )
     with pytest.raises(ValueError, match="steps"):
         b.restore({**a.snapshot(), "steps": -1})
+
+
+def test_apply_replaces_the_episode_buffers_with_the_captured_ones():
+    """SB3's ``ep_info_buffer`` and ``ep_success_buffer`` (its logged episode means) are the
+    checkpoint's after ``apply``, not the checkpoint's appended to what the run held."""
+    from collections import deque
+
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from agents.baselines.tasks import make_task_env, task_spec
+
+    venv = DummyVecEnv([lambda: make_task_env(task_spec("brachiation", 1))])
+    model = SAC("MlpPolicy", venv, seed=0, device="cpu", learning_starts=10)
+    model._last_obs = venv.reset()
+    model.ep_info_buffer = deque([{"r": -9.0, "l": 250, "t": 1.0}], maxlen=100)
+    model.ep_success_buffer = deque([False], maxlen=100)
+    state = resume.capture(model, venv)
+    model.ep_info_buffer.append({"r": -8.0, "l": 250, "t": 2.0})
+    model.ep_success_buffer.append(True)
+    resume.apply(model, venv, state)
+    assert list(model.ep_info_buffer) == [{"r": -9.0, "l": 250, "t": 1.0}]
+    assert list(model.ep_success_buffer) == [False]
+
+
+def _sac_on(venv):
+    from stable_baselines3 import SAC
+
+    model = SAC("MlpPolicy", venv, seed=0, device="cpu", learning_starts=10)
+    model._last_obs = venv.reset()
+    return model
+
+
+def test_apply_restores_the_vecnormalize_returns_and_the_dummy_vec_envs_next_seeds():
+    """``VecNormalize``'s discounted returns (its reward scaling goes on from them) and the
+    seeds and options ``DummyVecEnv`` uses at its next reset come back as captured."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from agents.baselines.tasks import make_task_env, task_spec
+
+    inner = DummyVecEnv([lambda: make_task_env(task_spec("brachiation", 1))])
+    venv = VecNormalize(inner)
+    model = _sac_on(venv)
+    venv.returns = np.array([1.5])
+    inner._seeds, inner._options = [7], [{"phase": 1}]
+    state = resume.capture(model, venv)
+    venv.returns = np.array([0.0])
+    inner._seeds, inner._options = [None], [{}]
+    resume.apply(model, venv, state)
+    assert venv.returns.tolist() == [1.5]
+    assert (inner._seeds, inner._options) == ([7], [{"phase": 1}])
+
+
+def test_a_resume_state_whose_evaluation_env_must_be_reset_is_refused():
+    """An evaluation env restored to a state before its first reset (``OrderEnforcing``'s
+    ``_has_reset`` false) would fail at its first step: refused, naming the evaluation env."""
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from agents.baselines.tasks import make_task_env, task_spec
+
+    def venv():
+        return DummyVecEnv([lambda: make_task_env(task_spec("brachiation", 1))])
+
+    eval_env = venv()
+    eval_env.reset()
+    model = _sac_on(venv())
+    state = resume.capture(model, eval_env)
+    (layer,) = [
+        lay for lay in state["eval_env"]["envs"][0]
+        if lay["class"] == "gymnasium.wrappers.common.OrderEnforcing"
+    ]  # fmt: skip
+    layer["state"]["_has_reset"] = False
+    with pytest.raises(ArtifactError, match="the evaluation env: an env that must be reset"):
+        resume.apply(model, eval_env, state)
+
+
+def test_apply_restores_the_ornstein_uhlenbeck_noise_state():
+    """TD3's Ornstein-Uhlenbeck noise carries its last value into the next step's draw."""
+    from stable_baselines3 import TD3
+    from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from agents.baselines.tasks import make_task_env, task_spec
+
+    venv = DummyVecEnv([lambda: make_task_env(task_spec("brachiation", 1))])
+    noise = OrnsteinUhlenbeckActionNoise(np.zeros(2), 0.1 * np.ones(2))
+    model = TD3("MlpPolicy", venv, seed=0, device="cpu", action_noise=noise)
+    model._last_obs = venv.reset()
+    noise.noise_prev = np.array([0.25, -0.5])
+    state = resume.capture(model, venv)
+    noise.reset()
+    resume.apply(model, venv, state)
+    assert model.action_noise is noise and noise.noise_prev.tolist() == [0.25, -0.5]
+
+
+def test_checkpoint_record_refuses_a_count_that_is_negative_or_a_bool_naming_it():
+    from agents.baselines.config import run_identity
+    from agents.baselines.records import checkpoint_record
+
+    def state(point=None, first=None):
+        p = {"env_steps": 0, "episodes": 0, "train_successes": 0, "success_rate": 0.0,
+             "final_distance_m": 0.3, "min_distance_m": 0.1, "J": 100.0, "wall_time_s": 1.0}  # fmt: skip
+        ident = run_identity(BaselineConfig(algo="sac", timesteps=640), {"n_timesteps": 640})
+        return {"identity": ident,
+                "callback": {"curve": [{**p, **(point or {})}], "episodes": 3, "first_success": first,
+                             "best_distance": 0.2, "elapsed_s": 1.0, "num_timesteps": 256}}  # fmt: skip
+
+    first = {"env_steps": 200, "episodes": 1, "final_distance_m": 0.01, "J": 7.0}
+    rec = checkpoint_record(state(first=first), "ckpt")
+    assert (rec["train_episodes"], rec["first_success"], rec["timesteps"]) == (3, first, 256)
+    for st, what, value in [
+        (state(point={"train_successes": -1}), "a curve point's train_successes", -1),
+        (state(point={"episodes": True}), "a curve point's episodes", True),
+        (state(first={**first, "env_steps": -5}), "first_success's env_steps", -5),
+        (state(first={**first, "episodes": True}), "first_success's episodes", True),
+    ]:
+        with pytest.raises(ValueError, match=f"ckpt.*{what} must be an int >= 0, got {value!r}"):
+            checkpoint_record(st, "ckpt")

@@ -165,9 +165,9 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
             config.plant,
         )
     timesteps = int(config.timesteps or float(hp["n_timesteps"]))
-    n_envs = int(hp.get("n_envs", 1))
+    n_envs = int(float(hp.get("n_envs", 1)))  # numeric text too, as check_hyperparams takes
     # eval_freq is not a zoo key: --eval-freq, an override, or 20 evaluations per run
-    eval_freq = int(config.eval_freq or hp.get("eval_freq", max(1, timesteps // 20)))
+    eval_freq = int(config.eval_freq or float(hp.get("eval_freq", max(1, timesteps // 20))))
 
     # every env and the log are closed on the way out, also when the setup refuses (a
     # checkpoint that does not fit) or training is interrupted: the Monitor CSVs, SB3's log
