@@ -214,7 +214,8 @@ def export(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     env = gym.make(env_id)
     n_actions = int(np.prod(env.action_space.shape or (1,)))
     env.close()
-    hp = zoo_hyperparams(args.algo, best.params, n_actions, int(base.get("n_envs", 1)))
+    # numeric text such as "8e0" passes check_hyperparams (YAML reads 1e4 as a string)
+    hp = zoo_hyperparams(args.algo, best.params, n_actions, int(float(base.get("n_envs", 1))))
     entry = yaml_entry(base, hp)
     rows = _trials(study)
     states: dict[str, int] = {}

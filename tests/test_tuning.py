@@ -156,3 +156,20 @@ def test_usage_errors_exit_2_and_write_nothing(tmp_path):
     (tmp_path / "o").mkdir()
     res = _export("--storage", storage, *base, "--out", str(tmp_path / "o"), cwd=tmp_path)
     assert res.returncode == 2 and "exists" in res.stderr
+
+
+def test_a_searched_config_with_n_envs_as_numeric_text_exports(tmp_path):
+    """YAML reads ``n_envs: 8e0`` as the string "8e0", which the config checks accept as a
+    number; the export read it with int() and failed ("invalid literal for int()")."""
+    shipped = (ROOT / "agents" / "baselines" / "configs" / "ppo.yml").read_text()
+    assert "  n_envs: 8\n" in shipped
+    config = tmp_path / "ppo.yml"
+    config.write_text(shipped.replace("  n_envs: 8\n", "  n_envs: 8e0\n"))
+    storage = _study(tmp_path, "n", [(PPO_TRIAL, -1.0)])
+    out = tmp_path / "export"
+    res = _export(
+        "--storage", storage, "--study", "n", "--algo", "ppo", "--task", "brachiation-1",
+        "--trial-timesteps", "1000", "--config", str(config), "--out", str(out), cwd=tmp_path,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.count("best trial 0") == 1
