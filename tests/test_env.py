@@ -1611,3 +1611,85 @@ def test_the_episode_option_sets_the_drift_and_refuses_negative_episodes():
     vec = BrachiationVectorEnv(2, plant=drift)
     with pytest.raises(ValueError, match="episode"):
         vec.reset(options={"episode": -1})
+
+
+# --- rendering: geometry, colours, the target bar (mutation pass) ------------------------------
+
+
+def test_robot_points_are_the_hand_computed_geometry():
+    """l1 = l2 = 0.46 m, lever B = 0.03 m, pin C = 0.125 m (true_params), the MACCEPA drawn
+    at 2x; q1 = 0.3, q2 = 0.5, qm1 = 0.2 (x[4]), qm2 = -0.4 (x[5], not drawn), held bar at
+    0.4 m. Reference: elbow = pivot + l1 (sin q1, -cos q1), gripper = elbow + l2 (sin(q1+q2),
+    -cos(q1+q2)), lever tip = elbow + 2B (sin(q1+qm1), ...), pin = elbow + 2C (sin(q1+q2), ...)."""
+    from brachiation_env.render import robot_points
+
+    p = true_params()
+    r, m = p.robot, p.maccepa
+    assert (r.link1.length, r.link2.length, m.lever_length, m.pin_displacement) == (
+        0.46, 0.46, 0.03, 0.125,
+    )  # fmt: skip
+    x = np.array([0.3, 0.5, 0.0, 0.0, 0.2, -0.4, 0.0, 0.0])
+    pts = robot_points(x, p, 0.4)
+
+    def d(a):
+        return np.array([math.sin(a), -math.cos(a)])
+
+    elbow = np.array([0.4, 0.0]) + 0.46 * d(0.3)
+    np.testing.assert_allclose(pts["pivot"], [0.4, 0.0], atol=1e-15)
+    np.testing.assert_allclose(pts["elbow"], elbow, atol=1e-15)
+    np.testing.assert_allclose(pts["gripper"], elbow + 0.46 * d(0.8), atol=1e-15)
+    np.testing.assert_allclose(pts["lever"], elbow + 0.06 * d(0.5), atol=1e-15)
+    np.testing.assert_allclose(pts["pin"], elbow + 0.25 * d(0.8), atol=1e-15)
+
+
+def test_heavy_link_is_drawn_dark_in_both_subsystems():
+    """draw_robot: physical link 1 (heavy) is dark; in subsystem 2 it is the swinging link, so
+    the held link (drawn first) is the light one."""
+    pytest.importorskip("matplotlib")
+    from matplotlib.figure import Figure
+
+    from brachiation_env.render import draw_robot
+
+    x = np.array([0.3, 0.5, 0.0, 0.0, 0.2, -0.4, 0.0, 0.0])
+    for sub, (held, swing) in ((1, ("#1f3b73", "#6a9fd8")), (2, ("#6a9fd8", "#1f3b73"))):
+        ax = Figure().add_subplot()
+        arts = draw_robot(ax, x, true_params(), 0.0, subsystem=sub)
+        assert (arts[0].get_color(), arts[1].get_color()) == (held, swing), sub
+
+
+def test_render_marks_the_next_bar_red_and_the_frame_is_rgb():
+    """Phase k swings to bar k + 1 (bar_positions: start bar 0.0, then 0.40, 0.82, 1.28): the
+    red (tab:red, RGB (214, 39, 40)) square is there, and the frame keeps the red pixels."""
+    pytest.importorskip("matplotlib")
+    from brachiation_env.render import Renderer
+
+    env = BrachiationEnv(render_mode="rgb_array")
+    env.reset(seed=0)
+    for phase, bar_x in ((0, 0.40), (1, 0.82)):
+        ren = Renderer(env.bars)
+        frame = ren.draw(env.state, env.subsystem_params, 0.0, phase, 1, 0.0)
+        red = [ln for ln in ren.ax.lines if ln.get_color() == "tab:red"]
+        assert len(red) == 1 and red[0].get_xdata() == pytest.approx(bar_x), phase
+        assert np.all(frame == (214, 39, 40), axis=-1).sum() > 20  # the square's inside
+        ren.close()
+    env.close()
+
+
+def test_spring_colour_follows_its_tension_and_saturates():
+    """Spring drawn (0.9, 0.5 (1 - F / 38 N), 0.1), F capped at 38 N (full pretension).
+    F = 0.604 N at qm1 - q2 = 0.2, qm2 = 0 and 54.0 N at qm2 = 3, q2 = 2
+    (dynamics.spring_tension, true_params): the second is the saturated (0.9, 0, 0.1)."""
+    pytest.importorskip("matplotlib")
+    from matplotlib.figure import Figure
+
+    from brachiation_env.render import draw_robot
+
+    p = true_params()
+    for x, g in (([0.3, 0.0, 0, 0, 0.2, 0.0, 0, 0], None), ([0.3, 2.0, 0, 0, 0.2, 3.0, 0, 0], 0.0)):
+        x = np.array(x, dtype=float)
+        f = float(dynamics.spring_tension(x, p.maccepa))
+        ax = Figure().add_subplot()
+        spring = draw_robot(ax, x, p, 0.0)[3]
+        want = 0.5 * (1 - f / 38.0) if g is None else g
+        assert f < 38.0 if g is None else f > 38.0
+        assert spring.get_color() == pytest.approx((0.9, want, 0.1)), f

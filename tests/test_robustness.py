@@ -632,3 +632,250 @@ def test_ilqgld_prepare_seeds_the_env_and_reports_json_safe_numbers(monkeypatch)
     ref.reset(seed=6)
     assert seen["draw"] == ref.unwrapped.np_random.random() and seen["episodes"] == 7
     assert prepared == C.Prepared(C.LawPolicy("last law"), 40, {"ilqgld_episodes": 2})
+
+
+# ---- mutation pass (benchmark, jobs, grid, CLI side): behaviours the tests above left open ----
+
+
+def test_list_levels_of_json_records_are_one_level():
+    """A level read back from JSON is a list; equal lists are one level (hand count: 2
+    episodes, 1 level; 1 of 2 is not more than half) and a failing level comes back as a tuple."""
+    pairs = [([0.1, 0.2], True), ([0.1, 0.2], False)]
+    assert criterion_score(pairs, repeated=True) == CriterionScore(0.0, 2, 1)
+    assert criterion_score(pairs, repeated=False) == CriterionScore(0.5, 2, 1)
+    recs = [{"controller": "a", "criterion": "c", "level": lv, "success": ok} for lv, ok in pairs]
+    assert failing_levels(recs, "a", "c", repeated=True) == [(None, (0.1, 0.2))]
+
+
+def test_local_outcomes_are_in_job_order_when_a_later_job_finishes_first():
+    """Two spawned workers: job 0 sleeps 1.5 s, jobs 1 and 2 return at once, so they finish
+    first; the outcomes are still in job order and on_done gets each job's own index."""
+    import time
+
+    jobs = [1.5, 0.0, 0.0]
+    seen = {}
+    out = run_jobs(time.sleep, jobs, workers=2, on_done=seen.__setitem__)
+    assert [o.job for o in out] == jobs and all(o.ok for o in out)
+    assert {i: o.job for i, o in seen.items()} == {0: 1.5, 1: 0.0, 2: 0.0}
+
+
+def test_default_workers_is_the_smaller_of_jobs_and_cores(monkeypatch):
+    """run_jobs' docstring: default ``min(len(jobs), os.cpu_count())``; one worker runs in
+    this process (8 cores, 2 jobs: 2 workers; 1 core, 3 jobs: no pool at all)."""
+    import agents.jobs as J
+
+    used = []
+    monkeypatch.setattr(J, "_run_local", lambda fn, jobs, n, on_done: used.append(n) or [])
+    monkeypatch.setattr(J.os, "cpu_count", lambda: 8)
+    run_jobs(abs, [-1, -2])
+    assert used == [2]
+    monkeypatch.setattr(J.os, "cpu_count", lambda: 1)
+    assert [o.result for o in run_jobs(abs, [-1, -2, -3])] == [1, 2, 3] and used == [2]
+
+
+def test_run_jobs_checks_workers_and_backend_even_without_jobs_or_before_any():
+    """``workers=0`` is refused with an empty job list too; an unknown backend is refused by
+    the runner itself (not only by the CLI's check_backend), nothing run."""
+    with pytest.raises(ValueError, match="workers must be an int >= 1"):
+        run_jobs(abs, [], workers=0)
+    with pytest.raises(ValueError, match="backend must be one of"):
+        run_jobs(abs, [-1], backend="slurm", workers=1)
+
+
+@pytest.mark.skipif(not ray_available(), reason="ray is not installed (the `ray` extra)")
+def test_ray_address_ports_1_to_65535_and_a_host_are_required():
+    """_check_address: port range [1, 65535] inclusive (TCP's), an empty host refused."""
+    from agents.jobs import check_backend
+
+    for ok in ("h:65535", "h:1", "ray://h:65535", "auto"):
+        check_backend("ray", ok)
+    for bad in ("h:65536", "h:0", ":6379", "ray://:10001"):
+        with pytest.raises(ValueError, match="--ray-address must be"):
+            check_backend("ray", bad)
+
+
+def test_probe_of_a_ray_url_connects_to_its_host_and_port():
+    """``ray://HOST:PORT`` is probed at HOST:PORT (the scheme stripped whole)."""
+    from agents.jobs import probe_cluster
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(1)
+        port = s.getsockname()[1]
+        probe_cluster(f"ray://127.0.0.1:{port}", timeout_s=2.0)
+        probe_cluster(f"127.0.0.1:{port}", timeout_s=2.0)
+
+
+def _os_error_without_errno(_job):
+    raise OSError("no errno here")
+
+
+def test_an_os_error_without_errno_is_an_ordinary_failure():
+    """Only an OSError with an errno (a full disk, a permission) is re-raised by the caller;
+    ``OSError("text")`` is a job failure like any other (its traceback kept)."""
+    from agents.jobs import raise_os_error
+
+    (o,) = run_jobs(_os_error_without_errno, [1], workers=1)
+    assert not o.ok and o.os_error is None and "no errno here" in o.error
+    raise_os_error([o])  # nothing raised
+
+
+def test_init_worker_gives_blas_and_torch_one_thread(monkeypatch):
+    import types
+
+    import agents.jobs as J
+
+    calls = []
+    monkeypatch.setattr(J, "_die_with_parent", lambda: None)
+    monkeypatch.setitem(sys.modules, "torch", types.SimpleNamespace(set_num_threads=calls.append))
+    monkeypatch.setenv("OMP_NUM_THREADS", "7")
+    monkeypatch.setenv("MKL_NUM_THREADS", "7")
+    J._init_worker()
+    assert os.environ["OMP_NUM_THREADS"] == "1" and os.environ["MKL_NUM_THREADS"] == "1"
+    assert calls == [1]
+
+
+def test_grid_levels_and_specs_are_the_documented_ones():
+    """docs/robustness.md (and the module docstring): every level and spec, full and quick."""
+
+    def levels(grid, criterion, parameter=None):
+        return [p.level for p in grid if p.criterion == criterion
+                and (parameter is None or p.parameter == parameter)]  # fmt: skip
+
+    full, quick = criteria(quick=False), criteria(quick=True)
+    for key in ("link1.coulomb", "link2.coulomb"):
+        assert levels(full, "model", key) == [0.0, 0.0125, 0.025, 0.0375, 0.05]
+        assert levels(quick, "model", key) == [0.0, 0.025, 0.05]
+    assert levels(full, "sensor noise") == [1e-3, 3e-3, 1e-2, 3e-2, 1e-1]
+    assert levels(quick, "sensor noise") == [3e-3, 1e-1]
+    assert levels(full, "command noise") == [0.02, 0.04, 0.08, 0.16, 0.32]
+    assert levels(quick, "command noise") == [0.04, 0.32]
+    for p in full:
+        if p.criterion == "sensor noise":
+            assert p.spec == {"sensor_noise": [p.level] * 8}  # every state entry
+        if p.criterion == "command noise":
+            assert p.spec == {"command_noise": [p.level, p.level]}  # both commands
+    (pert,) = [p for p in full if p.criterion == "perturbations"]
+    assert pert.spec == {"perturbation.count": 2, "perturbation.width": 0.05,
+                         "perturbation.amplitude": [0.2, 1.0]}  # fmt: skip
+    (pq,) = [p for p in quick if p.criterion == "perturbations"]
+    assert len(pq.episodes) == 5
+
+
+def test_servo1_parameter_scales_the_first_entry():
+    """Nominal bandwidths (20, 25) rad/s (test_servo_parameter_scales_one_entry): servo1 at
+    0.75 is (15, 25)."""
+    p = next(q for q in criteria() if q.parameter == "servo1.bandwidth" and q.level == 0.75)
+    assert Plant.from_spec(p.spec).params.servo.bandwidth == pytest.approx((15.0, 25.0))
+
+
+class _RecordingPolicy:
+    def __init__(self, calls):
+        self.calls = calls
+
+    def run_episode(self, env, seed, options):
+        self.calls.append((seed, options))
+        return C.EpisodeOutcome([0.01], True, 1.5, 3)
+
+
+class _RecordingController:
+    name = "rec"
+    learns = False
+
+    def __init__(self):
+        self.calls = []
+
+    def prepare(self, task, plant, seed):
+        self.seed = seed
+        return C.Prepared(_RecordingPolicy(self.calls), 7, {"k": 1})
+
+
+def test_run_job_runs_each_episode_with_its_seed_and_drift_index():
+    """Each scored episode is reset with its own reset seed and its drift episode index (the
+    task's start phase); the controller is prepared with the job's seed."""
+    ctrl = _RecordingController()
+    spec = json.dumps(Plant.from_spec({"base": "nominal"}).spec(), sort_keys=True)
+    job = R.RobustnessJob(ctrl, "brachiation-1", spec, ((11, 21), (12, 22)), 5)
+    out = run_job(job)
+    assert ctrl.seed == 5
+    assert ctrl.calls == [(11, {"phase": 1, "episode": 21}), (12, {"phase": 1, "episode": 22})]
+    assert [(e["seed"], e["episode"]) for e in out["episodes"]] == [(11, 21), (12, 22)]
+    assert out["train_env_steps"] == 7 and out["info"] == {"k": 1}
+
+
+def test_a_multi_phase_run_needs_every_phase_grasped_and_has_no_drift():
+    """multi (3 phases): an episode with one grasp distance is no success even if it says
+    grasped; drift is for learners on a lone phase (RobustnessConfig.grid), so multi plans none."""
+    cfg = R.RobustnessConfig(task="multi", controllers=("nominal",), progress=False)
+    sp = criteria(quick=True)[0]
+    ep = {"seed": 1, "episode": 0, "grasped": True, "J": 0.0, "env_steps": 1}
+    res = {"episodes": [{**ep, "grasp_distances_m": [0.001]},
+                        {**ep, "grasp_distances_m": [0.001, 0.002, 0.003]}],
+           "train_env_steps": 0, "plant_spec": {}}  # fmt: skip
+    runs = R._records(cfg, [("nominal", sp, "k")], {"k": res})
+    assert [r["success"] for r in runs] == [False, True]
+    learner = R.RobustnessConfig(task="multi", controllers=("ilqgld",), progress=False)
+    assert "drift" not in {p.criterion for _, p, _ in R.plan_jobs(learner)[1]}
+
+
+def _failing_run_job(_job):
+    raise ValueError("boom in the job")
+
+
+def test_a_failed_job_ends_the_run_naming_it(tmp_path, monkeypatch):
+    """A job that raises is not dropped: the run ends with RuntimeError naming the controller
+    and the job's traceback, before any output is written."""
+    monkeypatch.setattr(R, "run_job", _failing_run_job)
+    monkeypatch.setattr(R.RobustnessConfig, "grid", lambda self, c: criteria(quick=True)[:1])
+    cfg = R.RobustnessConfig(controllers=("nominal",), quick=True, progress=False, workers=1)
+    out = tmp_path / "r"
+    out.mkdir()
+    with pytest.raises(RuntimeError, match="1 robustness jobs failed") as err:
+        R.run(cfg, out)
+    assert "nominal on" in str(err.value) and "ValueError: boom in the job" in str(err.value)
+    assert list(out.iterdir()) == []
+
+
+def test_report_cells_show_episodes_and_failures_follow_the_scoring_rules():
+    """Hand-made runs: sensor noise 6 of 10 at one level (score 1, passes: not a failure),
+    model link1.mass fails at 1.25 (score 0.5 of 2 episodes). The cell shows the episodes
+    behind a score, "(10)", not its levels."""
+    runs = [{"controller": "a", "criterion": "sensor noise", "parameter": "sensor_noise",
+             "level": 1e-3, "success": i < 6} for i in range(10)]  # fmt: skip
+    runs += [{"controller": "a", "criterion": "model", "parameter": "link1.mass",
+              "level": lv, "success": lv < 1.2} for lv in (1.0, 1.25)]  # fmt: skip
+    scores = R._scores_json(score_records(runs, REPEATED))
+    result = {"config": {"task": "brachiation-1", "controllers": ["a"], "quick": True, "seed": 0},
+              "jobs": 2, "runs": runs, "wall_time_s": 0.0, "job_wall_time_s": 0.0,
+              "eps_T_m": 0.04, "strict_m": 0.005, "scores": scores, "scores_5mm": scores}  # fmt: skip
+    text = R.report(result)
+    assert "--controllers a --quick --seed 0` — 2 jobs, 12 scored episodes" in text
+    assert "| a | 0.50 (2) | 1.00 (10) | **0.750** |" in text
+    assert "- **a**: model: link1.mass 1.25\n" in text
+
+
+def test_check_backend_refuses_an_address_without_the_ray_backend():
+    """check_backend's docstring: an address without Ray is refused (Ray need not be installed:
+    the local backend never looks at it)."""
+    from agents.jobs import check_backend
+
+    with pytest.raises(ValueError, match="needs --backend ray"):
+        check_backend("local", "auto")
+    check_backend("local")  # no address: fine
+
+
+def test_a_partial_job_record_without_episodes_is_redone(tmp_path, monkeypatch, registered, capsys):
+    """A readable job file of the right run that is not a job's result (no ``episodes``) is
+    said once and redone; the run's records equal a fresh run's."""
+    _tiny(monkeypatch, n=1)
+    cfg = R.RobustnessConfig(controllers=("grasp_at",), quick=True, progress=False,
+                             partial=tmp_path / "a.partial", workers=1)  # fmt: skip
+    jobs, _ = R.plan_jobs(cfg)
+    key = next(iter(jobs))
+    (cfg.partial / "jobs").mkdir(parents=True)
+    (cfg.partial / "config.json").write_text(json.dumps(cfg.to_dict()))
+    (cfg.partial / "jobs" / f"{key}.json").write_text(json.dumps({"result": 1}))
+    (tmp_path / "a").mkdir()
+    res = R.run(cfg, tmp_path / "a")
+    assert f"{key}.json is unreadable; that job is redone" in capsys.readouterr().out
+    assert res["runs"] == _run(tmp_path, "b", workers=1)["runs"]
