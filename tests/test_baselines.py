@@ -1014,7 +1014,13 @@ def test_a_run_gives_the_learners_gamma_to_its_helpers_and_seeds_its_evaluation_
     assert float(norm["gamma"]) == 0.9 and bool(norm["norm_obs"]) and bool(norm["norm_reward"])
     meta = json.loads((tmp_path / "a" / "agent" / "agent.json").read_text())
     assert {"potential_shaping": {"gamma": 0.9}} in meta["env_wrapper"] == res.agent.env_wrapper
-    plain = train(replace(cfg, helpers=False), tmp_path / "b")
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        plain = train(replace(cfg, helpers=False), tmp_path / "b")
+    # batched training env, DummyVecEnv evaluation: by design, so no SB3 warning about it
+    assert not [w for w in caught if "not of the same type" in str(w.message)]
     assert plain.to_dict()["label"] == "brachiation1-ppo-plain-s3"
     assert plain.agent.env_wrapper == [] and plain.agent.normalize is None
     assert not (tmp_path / "b" / "agent" / "vecnormalize.npz").exists()

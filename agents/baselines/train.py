@@ -18,7 +18,8 @@ import json
 import math
 import time
 import warnings
-from contextlib import ExitStack
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -67,6 +68,19 @@ __all__ = [
 EVAL_SEED_OFFSET = 1_000_000
 
 
+@contextmanager
+def _same_task_envs() -> Iterator[None]:
+    """Silence SB3's "Training and eval env are not of the same type" for our runs.
+
+    A run without helpers trains on the batched env (``BatchedTaskVecEnv``) and evaluates on
+    a ``DummyVecEnv`` of the same task, deterministically, on purpose; ``EvalCallback``
+    compares the two classes only, and warned on every such run.
+    """
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "Training and eval env are not of the same type")
+        yield
+
+
 def _learn(model: Any, steps: int, callbacks: list[Any], fresh: bool) -> dict[str, Any] | None:
     """``model.learn`` with ``callbacks``; ``None``, or the divergence that ended it.
 
@@ -78,9 +92,10 @@ def _learn(model: Any, steps: int, callbacks: list[Any], fresh: bool) -> dict[st
     from stable_baselines3.common.callbacks import CallbackList
 
     try:
-        model.learn(
-            total_timesteps=steps, callback=CallbackList(callbacks), reset_num_timesteps=fresh
-        )
+        with _same_task_envs():
+            model.learn(
+                total_timesteps=steps, callback=CallbackList(callbacks), reset_num_timesteps=fresh
+            )
     except (ValueError, RuntimeError) as e:
         if _weights_finite(model):
             raise
@@ -208,7 +223,8 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
         cb = curve_callback(
             eval_env, max(1, eval_freq // n_envs), config.n_eval_episodes, out / "curve.csv", t0
         )
-        cb.init_callback(model)
+        with _same_task_envs():
+            cb.init_callback(model)
         if resume is None:
             cb.add_point(_evaluate_now(model, venv, eval_env, config.n_eval_episodes))  # step 0
         else:
