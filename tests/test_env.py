@@ -1013,8 +1013,11 @@ def test_default_truncation_at_1000_steps_with_phi():
 def test_make_episode_ends_at_time_limit_with_phi(kwargs, n_expected):
     """The env's own step count (1000 by default, whatever dt) agrees with the registered
     ``max_episode_steps``, so the episode ends by the env's truncation with φ added (return = −J);
-    a longer ``time_limit`` needs the matching ``max_episode_steps`` (see the warning test)."""
-    env = make(**kwargs)
+    a longer ``time_limit`` needs the matching ``max_episode_steps`` (see the warning test;
+    the env cannot see make's TimeLimit when it is built, so it warns here too)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*pass max_episode_steps")
+        env = make(**kwargs)
     env.reset()
     a = action()
     terminated = truncated = False
