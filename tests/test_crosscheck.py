@@ -59,7 +59,7 @@ def test_action_models_are_our_step_cost_and_jacobians():
 def test_boxfddp_stops_where_our_ilqr_stops_from_the_same_start():
     """A 1.0-s brachiation (100 knots; short of the bar, so the box binds) from the SPEC push:
     both solvers stop at J = 15051.43961034 (measured: ours converged in 1118 iterations,
-    BoxFDDP in 1614; equal to 1e-15 relative), BoxFDDP's commands inside the box. ~35 s, most
+    BoxFDDP in 1614; equal to 1e-15 relative), BoxFDDP's commands inside the box. 9-35 s, most
     of it Crocoddyl calling the Python action models."""
     pytest.importorskip("crocoddyl")
     pr = _problem(100)
