@@ -188,7 +188,7 @@ def export(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     import yaml
 
     import brachiation_env  # noqa: F401  (registers the ids)
-    from agents.baselines.hyperparams import load_hyperparams
+    from agents.baselines.hyperparams import count, load_hyperparams
     from agents.baselines.records import package_versions
     from agents.baselines.tasks import task_env_id, task_spec
 
@@ -214,8 +214,7 @@ def export(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     env = gym.make(env_id)
     n_actions = int(np.prod(env.action_space.shape or (1,)))
     env.close()
-    # numeric text such as "8e0" passes check_hyperparams (YAML reads 1e4 as a string)
-    hp = zoo_hyperparams(args.algo, best.params, n_actions, int(float(base.get("n_envs", 1))))
+    hp = zoo_hyperparams(args.algo, best.params, n_actions, count(base, "n_envs", 1))
     entry = yaml_entry(base, hp)
     rows = _trials(study)
     states: dict[str, int] = {}

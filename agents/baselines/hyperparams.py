@@ -196,6 +196,15 @@ def check_hyperparams(algo: str, hp: dict[str, Any]) -> None:
         )
 
 
+def count(hp: dict[str, Any], key: str, default: int) -> int:
+    """A whole-number zoo key (``n_timesteps``, ``n_envs``, ``eval_freq``) as an int.
+
+    Also from the numeric text :func:`check_hyperparams` accepts for these keys: YAML reads
+    ``1e4`` (no dot) as the string "1e4", which ``int()`` refuses.
+    """
+    return int(float(hp.get(key, default)))
+
+
 class LinearSchedule:
     """Zoo's ``lin_<x>``: the value falls linearly from ``x`` to 0 over training."""
 

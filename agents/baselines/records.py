@@ -112,7 +112,9 @@ def _checkpoint_record(state: dict[str, Any]) -> dict[str, Any]:
     if first is not None:
         _checked_count(first["env_steps"], "first_success's env_steps")
         _checked_count(first["episodes"], "first_success's episodes")
-    budget = config.timesteps or int(float(ident["hyperparams"]["n_timesteps"]))
+    from .hyperparams import count
+
+    budget = config.timesteps or count(ident["hyperparams"], "n_timesteps", 0)
     last = curve[-1]
     return {
         "kind": "baseline",

@@ -45,6 +45,7 @@ from .hyperparams import (
     algo_kwargs,
     check_hyperparams,
     config_path,
+    count,
     load_hyperparams,
 )
 from .records import BaselineResult, CurvePoint, checkpoint_record, package_versions
@@ -179,10 +180,10 @@ def train(config: BaselineConfig, out: str | Path) -> BaselineResult:
             _normalize_kwargs(hp.get("normalize")),
             config.plant,
         )
-    timesteps = int(config.timesteps or float(hp["n_timesteps"]))
-    n_envs = int(float(hp.get("n_envs", 1)))  # numeric text too, as check_hyperparams takes
+    timesteps = config.timesteps or count(hp, "n_timesteps", 0)
+    n_envs = count(hp, "n_envs", 1)
     # eval_freq is not a zoo key: --eval-freq, an override, or 20 evaluations per run
-    eval_freq = int(config.eval_freq or float(hp.get("eval_freq", max(1, timesteps // 20))))
+    eval_freq = config.eval_freq or count(hp, "eval_freq", max(1, timesteps // 20))
 
     # every env and the log are closed on the way out, also when the setup refuses (a
     # checkpoint that does not fit) or training is interrupted: the Monitor CSVs, SB3's log
