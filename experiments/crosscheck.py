@@ -147,7 +147,7 @@ def crocoddyl_solve(
     shooting = croc.ShootingProblem(np.asarray(problem.x0, float), models, terminal)
     solver = croc.SolverBoxFDDP(shooting)
     solver.th_stop = 1e-12  # run to a stationary point; the iteration cap bounds the time
-    u0 = [np.clip(np.asarray(u, float), problem.u_min, problem.u_max) for u in u0]
+    u0 = [problem.clip(np.asarray(u, float)) for u in u0]
     r = rollout(problem, u0)
     xs: list[Array] = []
     us: list[Array] = []
