@@ -217,9 +217,9 @@ class BrachiationEnv(gym.Env):
     Truncated after 1000 steps (the registered ``max_episode_steps``; 10 s at the default
     ``dt``), which the env counts itself so that it can add ``−φ``
     (``info["truncation"] = "time limit"``). ``time_limit`` [s] changes the env's count; for
-    more than 1000 steps pass the matching ``max_episode_steps`` to ``gymnasium.make`` too
-    (the env warns), since a ``TimeLimit`` wrapper that cuts earlier ends episodes without
-    ``−φ``. After ``"last bar grasped"`` or a truncation, further steps (Gymnasium leaves
+    more steps than the id registers pass the matching ``max_episode_steps`` to
+    ``gymnasium.make`` too, since a ``TimeLimit`` wrapper that cuts earlier ends episodes
+    without ``−φ`` (the env warns at the reset after such a cut). After ``"last bar grasped"`` or a truncation, further steps (Gymnasium leaves
     this undefined) keep integrating and keep returning finite values: a grasp of the last
     bar or a step past the time limit adds ``−φ`` again.
 
@@ -403,12 +403,6 @@ class BrachiationEnv(gym.Env):
                     f"{MAX_TIME_LIMIT:g}] s, got {cfg['time_limit']!r}"
                 )
             self.max_steps = int(round(limit / self.dt))
-            if self.max_steps > DEFAULT_MAX_STEPS:
-                gym.logger.warn(
-                    f"time_limit={limit} s is {self.max_steps} steps; pass max_episode_steps={self.max_steps} "
-                    f"to gymnasium.make as well (the registered TimeLimit of {DEFAULT_MAX_STEPS} steps would "
-                    "otherwise end episodes without the terminal cost)"
-                )
         self.time_limit = self.max_steps * self.dt
         render_mode = cfg["render_mode"]
         if render_mode is not None:
@@ -434,6 +428,8 @@ class BrachiationEnv(gym.Env):
         self.time = 0.0
         self.steps = 0
         self._diverged = False  # set by a "state bound" termination, cleared by reset
+        self._ended = False  # the last step terminated or truncated the episode (the env's own end)
+        self._cut_warned = False  # _warn_if_cut has warned once
         self._renderer: Renderer | None = None
         # effects outside the rigid-body model (docs/plant.md), drawn at each reset
         self.episode = -1  # index of the current episode (drift), -1 before the first reset
@@ -598,6 +594,7 @@ class BrachiationEnv(gym.Env):
                     f"options['state'] has norm {norm:.6g} beyond the state bound "
                     f"STATE_BOUND = {STATE_BOUND:g} (rad, rad/s), got {options['state']!r}"
                 )
+        self._warn_if_cut()
         super().reset(seed=seed)
         self._start_episode(int(episode))
         self.phase = int(phase)
@@ -605,6 +602,7 @@ class BrachiationEnv(gym.Env):
         self.time = 0.0
         self.steps = 0
         self._diverged = False
+        self._ended = False
         self._start_effects(state)
         rx, ry = self._gripper(self.state)
         info = self._info(rx, ry, _distance(rx - self.phase_spec.interval, ry))
@@ -778,7 +776,29 @@ class BrachiationEnv(gym.Env):
         reward = -sum(cost.values())
         if self.render_mode == "human":
             self.render()
+        self._ended = terminated or truncated
         return self._obs(), float(reward), terminated, truncated, info
+
+    def _warn_if_cut(self) -> None:
+        """Warn (once) if the episode being left was cut by the registered ``TimeLimit``.
+
+        ``gymnasium.make`` wraps the env in a ``TimeLimit`` of the id's registered
+        ``max_episode_steps`` after building it, so the env cannot see it at construction.
+        An episode reset at exactly that many steps, before the env's own (longer)
+        ``time_limit`` ended it, was cut there, without the terminal cost.
+        """
+        if self._cut_warned or self._ended or self._diverged or self.spec is None:
+            return
+        registered = gym.envs.registry.get(self.spec.id)
+        limit = None if registered is None else registered.max_episode_steps
+        if limit is not None and self.steps == limit < self.max_steps:
+            self._cut_warned = True
+            gym.logger.warn(
+                f"the episode ended at step {limit}, the registered max_episode_steps of "
+                f"{self.spec.id}, before its time_limit of {self.max_steps} steps "
+                f"({self.time_limit:g} s) and without the terminal cost; pass "
+                f"max_episode_steps={self.max_steps} to gymnasium.make as well"
+            )
 
     def _diverge(self, new: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """End the episode on a step that left the state bound (see ## Episode End).
@@ -899,6 +919,7 @@ class BrachiationEnv(gym.Env):
         self.state, self.phase, self.steps = state, phase, steps
         self.time = time
         self._diverged = snap["diverged"]
+        self._ended = False
         self._walk = walk
         self.episode = episode
         self.episode_plant, self._sub_params = episode_plant, sub

@@ -1013,12 +1013,11 @@ def test_default_truncation_at_1000_steps_with_phi():
 def test_make_episode_ends_at_time_limit_with_phi(kwargs, n_expected):
     """The env's own step count (1000 by default, whatever dt) agrees with the registered
     ``max_episode_steps``, so the episode ends by the env's truncation with φ added (return = −J);
-    a longer ``time_limit`` needs the matching ``max_episode_steps`` (see the warning test;
-    the env cannot see make's TimeLimit when it is built, so it warns here too)."""
+    a longer ``time_limit`` needs the matching ``max_episode_steps`` (and then nothing warns)."""
     with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*pass max_episode_steps")
+        warnings.simplefilter("error")
         env = make(**kwargs)
-    env.reset()
+        env.reset()
     a = action()
     terminated = truncated = False
     while not (terminated or truncated) and env.unwrapped.steps < n_expected + 5:
@@ -1027,11 +1026,39 @@ def test_make_episode_ends_at_time_limit_with_phi(kwargs, n_expected):
     assert env.unwrapped.time == pytest.approx(env.unwrapped.time_limit)
     assert "terminal_position" in info["cost_terms"]
     assert info["truncation"] == "time limit"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        env.reset()  # the env's own end: no warning
 
 
-def test_time_limit_off_the_registered_steps_warns():
-    with pytest.warns(UserWarning, match="max_episode_steps=1200"):
-        make(time_limit=12.0, max_episode_steps=1200)
+def test_an_episode_cut_by_the_registered_time_limit_warns_at_the_next_reset():
+    """``time_limit`` 12 s (1200 steps) without ``max_episode_steps``: make's registered
+    ``TimeLimit`` of 1000 steps cuts the episode (truncated, no φ); the next reset says so,
+    once, naming the value to pass. Building the env and the first reset do not warn."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        env = make(time_limit=12.0)
+        env.reset()
+    a = action()
+    for _ in range(1000):
+        _, _, terminated, truncated, info = env.step(a)
+    assert (terminated, truncated, env.unwrapped.steps) == (False, True, 1000)
+    assert "truncation" not in info and "terminal_position" not in info["cost_terms"]
+    with pytest.warns(UserWarning, match=r"step 1000.*max_episode_steps=1200"):
+        env.reset()
+    for _ in range(1000):
+        env.step(a)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        env.reset()  # once per env
+    # an episode stopped early by the user is not a cut
+    env2 = make(time_limit=12.0)
+    env2.reset()
+    for _ in range(10):
+        env2.step(a)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        env2.reset()
 
 
 def test_longer_time_limit_with_matching_max_episode_steps():
