@@ -205,6 +205,45 @@ def trained_composite_iteration(models: str, n_iter: int) -> None:
         f"  ratio composite / nominal: {float(np.median(ratios)):.2f} (median; per round "
         f"{', '.join(f'{r:.2f}' for r in ratios)}; goal <= 3)"
     )
+    prediction_times(problem)
+
+
+def prediction_times(problem, repeats: int = 50) -> None:
+    """Each LWPR model's time per point along the initial guess's open-loop rollout.
+
+    Its prediction (a trial rollout's) and its prediction with Jacobian (the linearisation's).
+
+    The residual's share of the composite iteration: per knot, one prediction of each model
+    per trial rollout and one with its Jacobian per linearisation. Timed through the public
+    batch calls, one per phase and model, so a short phase's time per point includes its
+    call's overhead, which the fused rollout kernel does not pay.
+    """
+    from agents.control.ilqr import rollout
+
+    traj = rollout(problem, initial_controls(problem, phase_kinds("multi"))).trajectory(0)
+    print(
+        "  LWPR per point along the initial guess's rollout [us] (predict / predict_J, batch calls):"
+    )
+    for j, ph in enumerate(problem.phases):
+        dyn = ph.dynamics
+        Z = dyn.z(traj.x[j][:-1], traj.u[j])
+        res = dyn.residual
+        models, inputs = (res.models, res.inputs) if hasattr(res, "models") else ([res], [None])
+        for m, ix in zip(models, inputs, strict=True):
+            Zm = np.ascontiguousarray(Z if ix is None else Z[:, ix])
+            per = []
+            for fn in (m.predict, m.predict_J):
+                fn(Zm, dyn.cutoff)
+                ts = []
+                for _ in range(repeats):
+                    t0 = time.perf_counter()
+                    fn(Zm, dyn.cutoff)
+                    ts.append(time.perf_counter() - t0)
+                per.append(1e6 * float(np.median(ts)) / Zm.shape[0])
+            print(
+                f"    phase {j}: {Zm.shape[1]:>2} inputs, receptive fields "
+                f"{m.num_rfs.tolist()}, {Zm.shape[0]} knots: {per[0]:.2f} / {per[1]:.2f}"
+            )
 
 
 def _true_step(x, u, phase):
