@@ -207,6 +207,87 @@ def test_a_new_episode_forgets_the_last_episodes_grasps():
     assert info["phases_grasped"] == 0 and info["grasp_distances_m"] == []
 
 
+def test_task_specs_of_the_module_table_and_their_checks():
+    """``task_spec`` against the module docstring's table (phases, bars, horizon), the labels
+    (``"brachiation1"``, ``"brachiation2"``) and the refusals: a brachiation's phase outside
+    [1, 2], a first phase beyond the bars."""
+    from agents.baselines.tasks import TaskSpec
+
+    for name, phase, first, bars, horizon, label in (
+        ("swing-up", 1, 0, (0.40,), 4.5, "swing-up"),
+        ("brachiation", 1, 1, (0.40, 0.42), 2.5, "brachiation1"),
+        ("brachiation", 2, 2, (0.40, 0.42, 0.46), 2.5, "brachiation2"),
+        ("multi", 1, 0, (0.40, 0.42, 0.46), 6.0, "multi"),
+    ):
+        t = task_spec(name, phase)
+        assert (t.first_phase, t.bars, t.time_limit, t.label) == (first, bars, horizon, label)
+        assert t.n_phases == len(bars) - first
+    for phase in (0, 3, True):
+        with pytest.raises(ValueError, match=r"phase must be an int in \[1, 2\]"):
+            task_spec("brachiation", phase)
+    with pytest.raises(ValueError, match=r"first_phase must be in \[0, 2\]"):
+        TaskSpec("multi", 3, PAPER_BARS, 6.0)
+
+
+def test_a_task_of_another_dt_makes_its_env_with_that_dt():
+    """``TaskSpec.env_kwargs`` passes ``dt``: a task at dt = 0.02 s and 1 s horizon is an env
+    of dt 0.02 s and 50 steps (reference: the spec's own ``max_steps``)."""
+    from agents.baselines.tasks import TaskSpec
+
+    task = TaskSpec("swing-up", 0, (0.40,), 1.0, dt=0.02)
+    env = make_task_env(task)
+    assert (env.unwrapped.dt, env.unwrapped.max_steps, task.max_steps) == (0.02, 50, 50)
+
+
+def test_min_distance_counts_the_start_of_the_episode():
+    """``TaskEpisode``: the closest approach includes the reset's distance. Started at rest
+    with the free gripper on the 0.42-m bar and never grasping, the robot falls away from it,
+    so over 5 steps the closest approach is the start's own distance (reference: the reset's
+    info)."""
+    from brachiation_env.hybrid import target_posture
+    from brachiation_env.params import true_params
+
+    x = np.zeros(8)
+    x[:2] = target_posture(PAPER_BARS[1], true_params().subsystem(2).robot)
+    env = make_task_env(task_spec("brachiation", 1, time_limit=0.05))
+    _, info0 = env.reset(seed=0, options={"state": x})
+    dists = []
+    for _ in range(5):
+        *_, trunc, info = env.step(_NO_GRASP)
+        dists.append(info["distance_to_bar"])
+    assert trunc and min(dists) > info0["distance_to_bar"]
+    assert info["min_distance_m"] == info0["distance_to_bar"] < 1e-12
+
+
+def test_task_episode_snapshot_round_trip_keeps_each_statistic():
+    """``TaskEpisode.restore`` of a ``snapshot``: the closest and the last distance and the
+    grasp distances come back in their own places (reference: the values restored)."""
+    from agents.baselines.tasks import TaskEpisode
+
+    task = task_spec("brachiation", 1)
+    te = TaskEpisode(gym.make(brachiation_env.ENV_ID, **task.env_kwargs()), task)
+    te.reset(seed=0)
+    te.restore({"min": 0.25, "last": 0.75, "grasps": [0.01]})
+    assert te.snapshot() == {"min": 0.25, "last": 0.75, "grasps": [0.01]}
+
+
+def test_the_monitor_records_the_episode_statistics(tmp_path):
+    """``make_task_env``: SB3's Monitor logs :data:`EPISODE_KEYS` with each episode (its
+    ``info["episode"]`` and its CSV columns), what the training curves read."""
+    from agents.baselines.tasks import EPISODE_KEYS
+
+    env = make_task_env(
+        task_spec("brachiation", 1, time_limit=0.02), monitor_file=str(tmp_path / "m")
+    )
+    env.reset(seed=0)
+    env.step(_NO_GRASP)
+    *_, trunc, info = env.step(_NO_GRASP)
+    assert trunc and all(info["episode"][k] == info[k] for k in EPISODE_KEYS)
+    env.close()
+    header = (tmp_path / "m.monitor.csv").read_text().splitlines()[1].split(",")
+    assert header == ["r", "l", "t", *EPISODE_KEYS]
+
+
 def test_a_horizon_that_is_not_a_whole_float_quotient_rounds_to_its_steps():
     """0.29 s / 0.01 s is 28.999999999999996 in floating point: 29 steps, the env's own count
     (``int(round(time_limit / dt))``), so the time entry is k / 29 and reaches 1 at the end."""
@@ -332,6 +413,149 @@ def test_summary_of_a_non_finite_mean_is_the_largest_float():
     assert s.success_rate == 0.0
     with pytest.raises(ValueError, match="no finished episode"):
         summarise_episodes([], 0)
+
+
+def test_algo_class_maps_each_name_to_its_library_class():
+    """``algo_class``'s docstring: ``"ppo"``, ``"sac"``, ``"td3"`` are stable-baselines3's PPO,
+    SAC, TD3 and ``"tqc"`` is sb3-contrib's TQC (reference: the libraries' own classes; the
+    training and the loader both go through it, so a swapped class trains and reloads
+    consistently and only this check sees it); other names are refused."""
+    from sb3_contrib import TQC
+    from stable_baselines3 import PPO, SAC, TD3
+
+    from agents.baselines.evaluate import ALGO_NAMES, algo_class
+
+    want = {"ppo": PPO, "sac": SAC, "td3": TD3, "tqc": TQC}
+    assert set(want) == set(ALGO_NAMES)
+    for name, cls in want.items():
+        assert algo_class(name) is cls
+    with pytest.raises(ValueError, match="algo must be one of"):
+        algo_class("a2c")
+
+
+def test_agent_spec_survives_its_json_round_trip_field_by_field():
+    """``AgentSpec.from_dict`` is the inverse of ``to_dict`` (its docstring), through JSON as
+    ``agent.json`` stores it: every field set away from its default (a Δm, helpers, the
+    normalisation, a plant spec) comes back equal; reference, the spec itself."""
+    from agents.baselines.evaluate import AgentSpec
+
+    spec = AgentSpec(
+        algo="td3",
+        task=task_spec("brachiation", 2, time_limit=1.5),
+        model="nominal",
+        mass_change=-0.3,
+        env_wrapper=["time_observation", {"potential_shaping": {"gamma": 0.99}}],
+        normalize={"norm_obs": True, "norm_reward": False},
+        plant={"base": "true", "delay_steps": 1},
+    )
+    back = AgentSpec.from_dict(json.loads(json.dumps(spec.to_dict())))
+    assert back == spec and back.task.bars == (0.40, 0.42, 0.46)
+    assert AgentSpec.from_dict(AgentSpec("sac", task_spec("multi")).to_dict()).mass_change is None
+
+
+@pytest.mark.parametrize("vec_env", ["dummy", "batched"])
+def test_make_vec_env_gives_the_true_plant_its_mass_change_and_the_nominal_none(vec_env):
+    """``make_vec_env``: the spec's Δm is the true plant's (``AgentSpec``: "Δm [kg] of the true
+    plant"); the ``model="nominal"`` override (fine-tuning from the nominal model) builds the
+    nominal env without it. Reference: the envs' own ``mass_change`` (Δm given, or 0.0 for
+    the nominal base, ``BrachiationEnv.__init__``)."""
+    from agents.baselines.evaluate import AgentSpec, make_vec_env
+
+    def inner(venv):
+        return venv.venv.envs[0] if vec_env == "batched" else venv.envs[0].unwrapped
+
+    spec = AgentSpec("sac", task_spec("brachiation", 1), mass_change=-0.3)
+    for model, dm in ((None, -0.3), ("true", -0.3), ("nominal", 0.0)):
+        venv = make_vec_env(spec, 2, model=model, vec_env=vec_env)
+        assert [inner(venv).mass_change, venv.num_envs] == [dm, 2]
+        venv.close()
+
+
+def test_make_vec_env_writes_one_monitor_file_per_env(tmp_path):
+    """``monitor_dir``: each of the ``n_envs`` copies logs to its own SB3 Monitor CSV
+    (``env{i}.monitor.csv``), so no env overwrites another's episodes; reference, SB3's
+    Monitor file naming (``<prefix>.monitor.csv``)."""
+    from agents.baselines.evaluate import AgentSpec, make_vec_env
+
+    venv = make_vec_env(AgentSpec("sac", task_spec("brachiation", 1)), 3, monitor_dir=tmp_path)
+    venv.close()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"env{i}.monitor.csv" for i in range(3)]
+
+
+@pytest.mark.parametrize("n", [0, -1, True, 1.0])
+def test_evaluate_agent_refuses_a_count_that_is_not_an_int_of_at_least_one(n):
+    """``evaluate_agent``: ``n_episodes`` must be an int >= 1 (its docstring and check), refused
+    before any model or env is touched (here: none is given)."""
+    from agents.baselines.evaluate import evaluate_agent
+
+    with pytest.raises(ValueError, match=rf"n_episodes must be an int >= 1, got {n!r}$"):
+        evaluate_agent(None, None, n)
+
+
+def test_summary_means_each_distance_of_its_own_key():
+    """``summarise_episodes``: ``final_distance_m`` and ``min_distance_m`` are the means of
+    their own keys (``Evaluation``'s docstring), by hand: finals 0.3 and 0.5 → 0.4, closest
+    approaches 0.1 and 0.2 → 0.15; lengths are not summed here (``env_steps`` is given)."""
+    from agents.baselines.evaluate import summarise_episodes
+
+    recs = [
+        {"J": 2.0, "length": 7, "is_success": False, "final_distance_m": f,
+         "min_distance_m": m, "phases_grasped": 0, "grasp_distances_m": []}
+        for f, m in ((0.3, 0.1), (0.5, 0.2))
+    ]  # fmt: skip
+    s = summarise_episodes(recs, 14)
+    assert s.final_distance_m == pytest.approx(0.4, abs=1e-15)
+    assert s.min_distance_m == pytest.approx(0.15, abs=1e-15)
+    assert (s.J, s.env_steps, s.per_episode) == (2.0, 14, recs)
+
+
+def test_normalization_statistics_round_trip_and_are_checked(tmp_path):
+    """``save_normalization`` → ``load_normalization``: every statistic and setting comes back
+    as set (reference: the values set here by hand, including ``gamma`` = 1, the closed end of
+    (0, 1]); an evaluation env (``training=False``) returns raw rewards (``norm_reward`` off),
+    a fine-tuning one keeps the saved flag; a negative variance is refused."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from agents.artifacts import ArtifactError
+    from agents.baselines.evaluate import (
+        AgentSpec,
+        load_normalization,
+        make_vec_env,
+        save_normalization,
+    )
+
+    spec = AgentSpec("sac", task_spec("brachiation", 1))
+    vn = VecNormalize(make_vec_env(spec), gamma=1.0, epsilon=1e-6, clip_obs=7.0, clip_reward=3.0)
+    vn.obs_rms.mean, vn.obs_rms.var, vn.obs_rms.count = np.arange(11.0), np.arange(1.0, 12.0), 5.0
+    vn.ret_rms.mean, vn.ret_rms.var, vn.ret_rms.count = np.array(-2.0), np.array(4.0), 9.0
+    path = tmp_path / "vecnormalize.npz"
+    save_normalization(vn, path)
+    for training in (False, True):
+        got = load_normalization(path, make_vec_env(spec), training)
+        np.testing.assert_array_equal(got.obs_rms.mean, np.arange(11.0))
+        np.testing.assert_array_equal(got.obs_rms.var, np.arange(1.0, 12.0))
+        assert (got.obs_rms.count, got.ret_rms.count) == (5.0, 9.0)
+        assert (float(got.ret_rms.mean), float(got.ret_rms.var)) == (-2.0, 4.0)
+        assert (got.gamma, got.epsilon, got.clip_obs, got.clip_reward) == (1.0, 1e-6, 7.0, 3.0)
+        assert (got.training, got.norm_obs, got.norm_reward) == (training, True, training)
+    data = dict(np.load(path))
+    data["obs_var"] = np.r_[-1.0, np.ones(10)]
+    np.savez(path, **data)
+    with pytest.raises(ArtifactError, match="variances must be >= 0"):
+        load_normalization(path, make_vec_env(spec))
+
+
+def test_agent_folder_prefers_the_given_folder_when_it_holds_the_agent(tmp_path):
+    """``agent_folder``: ``path`` itself if it holds ``agent.json``, else its ``agent/`` if that
+    does, else ``path`` (its docstring); reference, the three layouts built here."""
+    from agents.baselines.evaluate import agent_folder
+
+    (tmp_path / "agent").mkdir()
+    assert agent_folder(tmp_path) == tmp_path  # neither holds one
+    (tmp_path / "agent" / "agent.json").write_text("{}")
+    assert agent_folder(tmp_path) == tmp_path / "agent"  # a run folder
+    (tmp_path / "agent.json").write_text("{}")
+    assert agent_folder(tmp_path) == tmp_path  # an agent folder (with a subfolder "agent")
 
 
 def test_the_curve_callback_counts_training_episodes_and_keeps_the_closest_distance(tmp_path):
@@ -793,6 +1017,16 @@ def test_load_agent_never_unpickles(tiny_runs, tmp_path, algo):
     with contextlib.suppress(Exception):  # the control: SB3's own loader runs the payload
         algo_class(algo).load(str(run / "agent" / "model.zip"), device="cpu")
     assert marker.read_text() == "pwned"
+
+
+def test_a_loaded_agent_keeps_its_replay_buffer_only_for_fine_tuning(tiny_runs):
+    """``rebuild_model``: an evaluation load (``training=False``) needs no replay memory
+    (``buffer_size`` 1); a fine-tuning load keeps the saved hyperparameter (TINY's SAC:
+    ``buffer_size=2000``, the reference). PPO has no replay buffer at all."""
+    assert load_agent(tiny_runs["sac"]).model.buffer_size == 1
+    tuned = load_agent(tiny_runs["sac"], training=True)
+    assert tuned.hyperparams["buffer_size"] == tuned.model.buffer_size == 2000
+    assert not hasattr(load_agent(tiny_runs["ppo"], training=True).model, "buffer_size")
 
 
 def test_load_agent_refuses_foreign_members_and_old_format(tiny_runs, tmp_path):

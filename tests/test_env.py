@@ -284,6 +284,8 @@ BAD_KWARGS = [
     ({"bars": ()}, ValueError, re.escape("got ()")),
     ({"bars": (0.4, 1.0)}, ValueError, re.escape("(0.4, 1.0)")),
     ({"bars": (0.4, -0.1)}, ValueError, "bars must be"),
+    # a bar at 0 m is outside the open interval (0, l1 + l2) of the Arguments table
+    ({"bars": (0.4, 0.0)}, ValueError, re.escape("(0, ") + r".*got \(0\.4, 0\.0\)"),
     ({"bars": 0.4}, TypeError, r"bars must be a list, tuple or 1-D array .*got 0\.4 \(float\)"),
     ({"bars": "0.4"}, TypeError, r"got '0\.4' \(str\)"),
     ({"bars": (0.4, "0.42")}, TypeError, r"bars\[1\] must be a real number, got '0\.42'"),
@@ -853,6 +855,24 @@ def test_single_bar_swing_up_terminates_on_grasp():
     assert "terminal_position" in info["cost_terms"]
 
 
+def test_a_last_bar_grasp_on_the_time_limits_step_terminates_without_truncation():
+    """A grasp of the last bar on the very step the time limit is reached (``time_limit = dt``,
+    one step): the termination wins (class docstring, Episode End: the truncation is the env's
+    count *without* an end): terminated, not truncated, no ``"truncation"`` key, and the same
+    reward and cost terms as the same step in an env whose time limit is far away."""
+    robot = sub_params(brachiation_env.ENV_ID, 1).robot
+    out = []
+    for limit in (0.01, None):
+        env = BrachiationEnv(bars=(0.40,), time_limit=limit)
+        env.reset(options={"state": on_bar_state(0.40, robot)})
+        out.append(env.step(action(0.1, 0.2, grasp=1.0)))
+        assert env.steps == 1 and env.max_steps == (1 if limit else 1000)
+    (_, reward, terminated, truncated, info), (_, ref_reward, *_, ref_info) = out
+    assert (terminated, truncated) == (True, False)
+    assert info["termination"] == "last bar grasped" and "truncation" not in info
+    assert info["cost_terms"] == ref_info["cost_terms"] and reward == ref_reward
+
+
 # --- reward = −J -------------------------------------------------------------------------------
 
 
@@ -1061,6 +1081,38 @@ def test_an_episode_cut_by_the_registered_time_limit_warns_at_the_next_reset():
         env2.reset()
 
 
+def test_an_episode_the_env_ends_itself_at_the_registered_step_is_not_a_cut():
+    """``time_limit`` 12 s (1200 steps): an episode that the env terminates itself ("last bar
+    grasped") at step 1000, the registered ``max_episode_steps``, was not cut by the
+    ``TimeLimit`` (``_warn_if_cut``: only an episode the env did not end), so the next reset
+    does not warn. Step 999 is reached through ``restore`` (a snapshot at the bar)."""
+    robot = sub_params(brachiation_env.ENV_ID, 1).robot
+    env = make(time_limit=12.0, bars=(0.40,))
+    env.reset(seed=0)
+    snap = env.unwrapped.snapshot()
+    env.unwrapped.restore({**snap, "steps": 999, "state": on_bar_state(0.40, robot).tolist()})
+    *_, terminated, _, info = env.step(action(grasp=1.0))
+    assert terminated and info["termination"] == "last bar grasped"
+    assert env.unwrapped.steps == 1000 < env.unwrapped.max_steps == 1200
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        env.reset()
+
+
+def test_a_reset_at_the_envs_own_time_limit_is_not_a_cut():
+    """The default env counts 1000 steps, the registered ``max_episode_steps``: a ``TimeLimit``
+    of that length never cuts before the env's own end (``_warn_if_cut``: only a limit shorter
+    than ``max_steps``). A reset right after a restore at step 1000 (no step since, so the
+    env's own end is not recorded) does not warn."""
+    env = make()
+    env.reset(seed=0)
+    env.unwrapped.restore({**env.unwrapped.snapshot(), "steps": 1000})
+    assert env.unwrapped.steps == env.unwrapped.max_steps == 1000
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        env.reset()
+
+
 def test_longer_time_limit_with_matching_max_episode_steps():
     env = make(time_limit=0.2, dt=0.02, max_episode_steps=10)
     env.reset()
@@ -1127,6 +1179,15 @@ def test_reset_refuses_states_beyond_the_bound(state, match):
     with pytest.raises(ValueError, match=match):
         env.reset(options={"state": state})
     env.reset(options={"state": [999.0, 0, 0, 0, 0, 0, 0, 0]})  # just inside: accepted
+
+
+def test_reset_accepts_a_start_state_exactly_on_the_bound():
+    """The bound is inclusive (class docstring, Starting State: ``‖x‖₂ ≤ 1e3``): states of
+    norm exactly 1000 (600² + 800² = 1000², exact in floating point) are accepted as given."""
+    env = make()
+    for state in ([1e3, 0, 0, 0, 0, 0, 0, 0], [0, 0, 600.0, 0, 0, 0, 800.0, 0]):
+        env.reset(options={"state": state})
+        np.testing.assert_array_equal(env.unwrapped.state, state)
 
 
 def test_unstable_integration_is_caught_by_the_bound():

@@ -409,9 +409,13 @@ def test_pulse_starts_lie_in_zero_to_the_limit_minus_the_width():
 
 
 def test_torque_pulses_act_as_their_impulse():
-    """Each step equals the kernel step with the pulse torque averaged over the step."""
+    """Each step equals the kernel step with the pulse torque averaged over the step.
+
+    ``time_limit`` 3 s: the pulses start in [0, 3 − 0.035] s, so all three act within the 300
+    steps (with the default 10-s limit this seed's pulses all start after 5 s and the check
+    was vacuous; found by a mutation pass)."""
     env = BrachiationEnv(plant={"perturbation.count": 3, "perturbation.width": 0.035,
-                                "perturbation.amplitude": [0.2, 0.4]})  # fmt: skip
+                                "perturbation.amplitude": [0.2, 0.4]}, time_limit=3.0)  # fmt: skip
     env.reset(seed=5)
     pulses = env._pulses.copy()
     assert pulses.shape == (3, 4)
@@ -432,8 +436,8 @@ def test_torque_pulses_act_as_their_impulse():
         _kernels.rk4_step(x, env.action_to_command(a), p, 0.01, 2, want)
         env.step(a)
         np.testing.assert_array_equal(env.state, want)
-    inside = (pulses[:, 0] + 0.035) <= 3.0
-    np.testing.assert_allclose(impulse, (0.035 * pulses[inside, 2:]).sum(axis=0), rtol=1e-12)
+    assert np.all(pulses[:, 0] + 0.035 <= 3.0)  # every pulse acted within the 300 steps
+    np.testing.assert_allclose(impulse, (0.035 * pulses[:, 2:]).sum(axis=0), rtol=1e-12)
 
 
 def test_drift_is_computed_from_the_base_value_never_compounded():

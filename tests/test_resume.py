@@ -710,6 +710,34 @@ def test_a_snapshot_past_the_time_limit_restores():
         b.restore({**a.snapshot(), "steps": -1})
 
 
+def test_a_snapshot_before_the_first_reset_restores():
+    """Mutant: ``restore`` bounds ``episode`` below by 0. Before the first reset the env's
+    episode index is −1 (``__init__``; the first reset makes it 0), and that snapshot must
+    restore: reference, a fresh env, which the restored one then equals step for step."""
+    a, b = BrachiationEnv(time_limit=0.5), BrachiationEnv(time_limit=0.5)
+    snap = a.snapshot()
+    assert snap["episode"] == -1 and snap["rng"] is None
+    b.restore(snap)
+    assert b.episode == -1
+    assert np.array_equal(a.reset(seed=4)[0], b.reset(seed=4)[0]) and a.episode == b.episode == 0
+    act = np.array([0.3, -0.2, -1.0])
+    ra, rb = a.step(act), b.step(act)
+    assert np.array_equal(ra[0], rb[0]) and ra[1:4] == rb[1:4]
+
+
+def test_a_snapshot_with_a_negative_time_is_refused_and_changes_nothing():
+    """Mutant: ``restore`` drops its ``time >= 0`` check. The time since reset is never
+    negative (``reset`` sets 0, each step adds dt > 0); reference: the env's own snapshot."""
+    env = BrachiationEnv(time_limit=0.5)
+    env.reset(seed=2)
+    env.step(np.array([0.3, -0.2, -1.0]))
+    good = env.snapshot()
+    for time in (-0.5, -1e-9):
+        with pytest.raises(ValueError, match=r"snapshot\['time'\] must be a finite number >= 0"):
+            env.restore({**good, "time": time})
+    assert env.snapshot() == good
+
+
 def test_apply_replaces_the_episode_buffers_with_the_captured_ones():
     """SB3's ``ep_info_buffer`` and ``ep_success_buffer`` (its logged episode means) are the
     checkpoint's after ``apply``, not the checkpoint's appended to what the run held."""
