@@ -585,6 +585,91 @@ def test_the_curve_callback_counts_training_episodes_and_keeps_the_closest_dista
     eval_env.close()
 
 
+def _eval_info(length, final, closest, ok):
+    """The last info of one evaluation episode (Monitor's ``episode`` and TaskEpisode's keys)."""
+    return {"episode": {"r": -10.0 * length, "l": length, "t": 0.0}, "is_success": ok,
+            "final_distance_m": final, "min_distance_m": closest, "phases_grasped": int(ok),
+            "grasp_distances_m": [final] if ok else []}  # fmt: skip
+
+
+def test_the_curve_callback_records_each_evaluation_of_its_own_episodes(tmp_path, monkeypatch):
+    """Mutants: the statistics of an evaluation not cleared before the next; its env steps
+    taken of the first evaluation's lengths, or not summed over evaluations; the final and
+    closest distances swapped in the curve point; an evaluation also at the last step (the
+    final one is ``train``'s, after the last update); SB3's success record bypassed; the
+    stochastic policy evaluated (``deterministic`` False). SB3's
+    evaluation is replaced by two given ones (episodes of 5 + 5, then 3 + 4 steps), every
+    2nd of 6 calls: reference by hand, points at steps 2 and 4 with the means of their own
+    episodes (final 0.4 and 0.8 m, closest 0.15 and 0.5 m, J 50 and 35, success 0.5 and 0),
+    17 evaluation env steps, SB3's ``_is_success_buffer`` holding every episode's flag."""
+    from types import SimpleNamespace
+
+    from stable_baselines3.common.callbacks import EvalCallback
+
+    from agents.baselines.callbacks import curve_callback
+    from agents.baselines.evaluate import AgentSpec, make_vec_env
+
+    given = iter([[(5, 0.5, 0.2, True), (5, 0.3, 0.1, False)],
+                  [(3, 0.9, 0.4, False), (4, 0.7, 0.6, False)]])  # fmt: skip
+
+    def evaluation(self):
+        episodes = next(given)
+        for ep in episodes:
+            self._log_success_callback({"done": True, "info": _eval_info(*ep)}, {})
+        self.evaluations_length.append([ep[0] for ep in episodes])
+        return True
+
+    monkeypatch.setattr(EvalCallback, "_on_step", evaluation)
+    eval_env = make_vec_env(AgentSpec("ppo", task_spec("brachiation", 1)))
+    cb = curve_callback(eval_env, 2, 2, tmp_path / "curve.csv", 0.0)
+    assert cb.deterministic  # as the first and final points (train._evaluate_now)
+    cb.model = SimpleNamespace(_total_timesteps=6)
+    for n in range(1, 7):
+        cb.n_calls = cb.num_timesteps = n
+        cb.locals = {"infos": [{}]}
+        assert cb._on_step() is True
+    got = [(p.env_steps, p.final_distance_m, p.min_distance_m, p.J, p.success_rate)
+           for p in cb.curve]  # fmt: skip
+    assert np.allclose(
+        got, [(2, 0.4, 0.15, 50.0, 0.5), (4, 0.8, 0.5, 35.0, 0.0)], rtol=0, atol=1e-12
+    )
+    assert cb.eval_steps == 17 and cb._is_success_buffer == [True, False, False, False]
+    eval_env.close()
+
+
+def test_the_curve_callback_restores_an_earlier_releases_state(tmp_path):
+    """Mutants: ``best_distance`` kept as inf in the state before any training episode
+    (``checkpoint_record``, which ``compare`` reads, refuses a non-finite one); the
+    resumptions of a state without ``resumed_exactly`` (an earlier release's) counted one
+    too many; a state's missing best and last mean rewards restored as +inf
+    (no later evaluation could be a new best); the elapsed time not carried over.
+    Reference: a fresh SB3 ``EvalCallback`` (best and last mean rewards −inf) and the
+    earlier release, which had no resume state (no sitting of it resumed exactly)."""
+    import math
+    import time
+    from types import SimpleNamespace
+
+    from agents.baselines.callbacks import curve_callback
+    from agents.baselines.evaluate import AgentSpec, make_vec_env
+
+    eval_env = make_vec_env(AgentSpec("ppo", task_spec("brachiation", 1)))
+    cb = curve_callback(eval_env, 0, 1, tmp_path / "curve.csv", time.perf_counter())
+    cb.model = SimpleNamespace(num_timesteps=512)
+    fresh = cb.state()  # before any training episode: JSON without inf (checkpoint_record)
+    assert fresh["best_distance"] is None and json.loads(json.dumps(fresh, allow_nan=False))
+    none = {"timesteps": [], "results": [], "ep_lengths": [], "successes": [],
+            "best_mean_reward": None, "last_mean_reward": None}  # fmt: skip
+    st = {"curve": [], "episodes": 3, "successes": 1, "first_success": None,
+          "best_distance": 0.2, "eval_steps": 10, "elapsed_s": 100.0, "n_calls": 256,
+          "num_timesteps": 256, "resumed_at": [256], "evaluations": none}  # fmt: skip
+    cb.restore(st, exact=True)
+    assert cb.resumed_at == [256, 512] and cb.resumed_exactly == [False, True]
+    assert cb.best_mean_reward == cb.last_mean_reward == -math.inf
+    assert 100.0 <= cb.state()["elapsed_s"] < 200.0
+    assert (cb.episodes, cb.successes, cb.best_distance, cb.eval_steps) == (3, 1, 0.2, 10)
+    eval_env.close()
+
+
 def test_shipped_configs_are_zoo_files_keyed_by_task_id():
     """One file per algorithm, one entry per registered task id, wrappers as importable paths
     (what rl-baselines3-zoo's ``-conf`` reads); both brachiations share one entry (<<)."""
@@ -1275,3 +1360,23 @@ def test_n_envs_and_eval_freq_given_as_numeric_text_train(tmp_path):
     check_hyperparams("ppo", hp)
     res = train(BaselineConfig(algo="ppo", timesteps=128, overrides=hp), tmp_path / "run")
     assert [p.env_steps for p in res.curve] == [0, 64, 128] and res.timesteps == 128
+
+
+def test_the_progress_bar_counts_every_envs_steps_from_the_resumed_step():
+    """Mutant: one step per call counted with several envs. Reference by hand: a run
+    resumed at step 2 of 10 with 4 envs, two calls of SB3's ``on_step`` → 2 + 2 x 4 = 10."""
+    from types import SimpleNamespace
+
+    from agents.baselines.callbacks import progress_callback
+
+    cb = progress_callback(10, initial=2)
+    model = SimpleNamespace(
+        get_env=lambda: SimpleNamespace(num_envs=4), logger=None, num_timesteps=2
+    )
+    cb.init_callback(model)
+    cb.on_training_start({}, {})
+    assert cb.bar.n == 2
+    for _ in range(2):
+        assert cb.on_step() is True
+    assert cb.bar.n == 10 and cb.bar.total == 10
+    cb.on_training_end()

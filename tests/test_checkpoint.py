@@ -246,3 +246,42 @@ def test_checkpoints_default_to_a_tenth_of_the_budget_and_keep_the_resolved_hype
     assert _first_sitting(cfg, tmp_path / "s1", monkeypatch) == 64
     hp = ckpt_mod.read_state(tmp_path / "ckpt")["identity"]["hyperparams"]
     assert (hp["learning_starts"], hp["batch_size"], hp["train_freq"]) == (50, 32, 8)
+
+
+def test_checkpoints_at_the_first_rollout_start_after_each_multiple_of_the_frequency(
+    monkeypatch,
+):
+    """Mutants: the first due step taken as the current one (a checkpoint at the start of a
+    run); the due step itself not due (``>`` for ``>=``); the next due step counted on from
+    the last due step instead of from the checkpoint's step; the training env checkpointed
+    instead of the ``VecNormalize`` under it (``get_vec_normalize_env``). Rollouts of varying length
+    (TD3's per-episode rollouts) start at steps 0, 200, 210, 300, 320 with ``freq`` 64.
+    Reference by hand (``checkpoint_callback``'s rule: the first rollout start at or after
+    each multiple of ``freq`` passed since the last checkpoint): checkpoints at 200 (next
+    due 256), 300 (next 320) and 320, each of the ``VecNormalize`` found under the training
+    env. A run resumed at step 130 is next due at 192."""
+    from types import SimpleNamespace
+
+    from agents.baselines import resume
+    from agents.baselines.callbacks import checkpoint_callback
+
+    saved = []
+    monkeypatch.setattr(resume, "capture", lambda model, eval_env: None)
+    monkeypatch.setattr(
+        ckpt_mod, "save_checkpoint", lambda _f, model, venv, *a: saved.append((model.t, venv))
+    )
+
+    def run(start, rollouts):
+        saved.clear()
+        model = SimpleNamespace(t=start, num_timesteps=start, logger=None,
+                                get_env=lambda: "outer", get_vec_normalize_env=lambda: "norm")  # fmt: skip
+        cb = checkpoint_callback(None, 64, {}, SimpleNamespace(state=dict), None, None)
+        cb.init_callback(model)
+        cb.on_training_start({}, {})
+        for t in rollouts:
+            model.t = model.num_timesteps = cb.num_timesteps = t
+            cb.on_rollout_start()
+        return [t for t, _ in saved], {v for _, v in saved}
+
+    assert run(0, [0, 200, 210, 300, 320]) == ([200, 300, 320], {"norm"})
+    assert run(130, [130, 180, 192]) == ([192], {"norm"})

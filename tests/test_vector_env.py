@@ -504,6 +504,108 @@ def test_sb3_adapter_one_grasp_of_three_is_no_success_as_in_dummy_vec_env():
     dummy.close(), batched.close()
 
 
+#: Sensor noise: a reset's observation depends on the row's seed (and its RNG's state).
+NOISY_SENSORS = {"base": "true", "sensor_noise": [0.01] * 8}
+
+
+def test_sb3_adapter_takes_each_rows_options_and_uses_the_seeds_once_as_dummy_vec_env():
+    """Mutants: every row reset with row 0's options; rows whose options differ only in
+    ``phase`` reset as one group (the task's first phase in the group's key); the seeds of
+    ``seed()`` used again at the next ``reset()``. Reference: SB3's DummyVecEnv over
+    make_task_env (each row its own options, ``TaskEpisode`` lets a ``phase`` option
+    override the first phase, seeds and options used by one reset only): ``multi``'s row 0
+    starts in phase 2 at the last bar and grasps it, row 1 in phase 1 from the same state."""
+    from agents.baselines.tasks import task_spec
+
+    task = task_spec("multi", time_limit=0.3)
+    dummy, batched = sb3_pair(task, 2, [], plant=NOISY_SENSORS)
+    x, firsts = near_target_state(2), []
+    for v in (dummy, batched):
+        v.seed(3)
+        v.set_options([{"phase": 2, "state": x}, {"phase": 1, "state": x}])
+        firsts.append(v.reset())
+    assert np.array_equal(firsts[0], firsts[1])
+    a = np.array([[0, 0, 1.0], [0, -1.0, -1.0]], dtype=np.float32)
+    (o1, r1, d1, i1), (o2, r2, d2, i2) = dummy.step(a), batched.step(a)
+    assert np.array_equal(d1, [True, False]) and np.array_equal(d2, d1)
+    assert np.array_equal(o1, o2) and np.array_equal(r1, r2)
+    assert i1[0]["grasp_distances_m"] == i2[0]["grasp_distances_m"] and i2[0]["phases_grasped"]
+    seconds = [v.reset() for v in (dummy, batched)]  # no seeds now: the rows' RNGs go on
+    assert np.array_equal(seconds[0], seconds[1])
+    assert not np.array_equal(seconds[1][1], firsts[1][1])  # row 1: not seed 4 again
+    dummy.close(), batched.close()
+
+
+def test_sb3_adapter_attributes_of_the_indices_given_as_dummy_vec_env():
+    """Mutant: ``get_attr`` ignores ``indices`` (every row's attribute). Reference: SB3's
+    DummyVecEnv, one entry per index given (an int or a list), the set one's value."""
+    from agents.baselines.tasks import task_spec
+
+    dummy, batched = sb3_pair(task_spec("brachiation", 1, time_limit=0.3), 3, [])
+    for v in (dummy, batched):
+        assert v.get_attr("dt") == [0.01] * 3
+        assert v.get_attr("dt", indices=[2]) == v.get_attr("dt", indices=1) == [0.01]
+        v.set_attr("marker", 7, indices=[1])
+        assert v.get_attr("marker", indices=1) == [7]
+        assert v.env_method("get_wrapper_attr", "marker", indices=[1]) == [7]
+    dummy.close(), batched.close()
+
+
+@pytest.mark.parametrize(
+    "helper, error",
+    [
+        ({"potential_shaping": {"gamma": 0.0}}, ValueError),
+        ({"potential_shaping": {"gamma": 0.99, "scale": 0.0}}, ValueError),
+        ({"potential_shaping": {"gamma": 0.99, "discount": 0.9}}, TypeError),
+        ({"time_observation": {"max_steps": 0}}, ValueError),
+        ({"time_observation": {"max_steps": 2.5}}, ValueError),
+        ({"time_observation": {"max_steps": True}}, ValueError),
+    ],
+)
+def test_sb3_adapter_refuses_the_helper_arguments_the_wrappers_refuse(helper, error):
+    """Mutants: the adapter's checks of ``gamma`` (in (0, 1]), ``scale`` (> 0) and of unknown
+    keywords removed or loosened. Reference: the helper wrappers over one env
+    (``make_task_env``): ``PotentialShaping``'s and ``TimeObservation``'s ``ValueError``,
+    Python's ``TypeError`` for a keyword the wrapper does not take.
+
+    Defect (fixed): the adapter took ``max_steps`` through ``int()``: 0 gave a NaN time entry
+    (0 / 0) at every reset, 2.5 and ``True`` became 2 and 1 steps."""
+    from agents.baselines.tasks import make_task_env, task_spec
+    from agents.baselines.vec_env import BatchedTaskVecEnv
+
+    task = task_spec("brachiation", 1)
+    with pytest.raises(error):
+        make_task_env(task, wrappers=[helper])
+    with pytest.raises(error):
+        BatchedTaskVecEnv(task, 1, {}, [helper])
+
+
+def test_sb3_adapter_snapshot_keeps_the_pending_seeds_and_refuses_bad_steps_and_seeds():
+    """Mutants: ``restore`` drops the snapshot's pending seeds (those of ``seed()`` not yet
+    used by a reset); ``restore`` accepts negative step counts or a bool seed. Reference:
+    the adapter itself without the snapshot round trip (the next reset's observations, which
+    depend on the seeds through the sensor noise) and ``restore``'s documented ValueError,
+    which changes nothing."""
+    from agents.baselines.tasks import task_spec
+    from agents.baselines.vec_env import BatchedTaskVecEnv
+
+    task = task_spec("brachiation", 1, time_limit=0.3)
+    a, b = (BatchedTaskVecEnv(task, 2, {"plant": NOISY_SENSORS}) for _ in range(2))
+    a.reset(), b.reset()
+    for v in (a, b):
+        v.step(np.zeros((2, 3), dtype=np.float32))
+    a.seed(5)
+    snap = a.snapshot()
+    b.restore(snap)
+    assert np.array_equal(a.reset(), b.reset())
+    before = b.snapshot()
+    for key, value in (("steps", [-1, 0]), ("seeds", [True, None])):
+        with pytest.raises(ValueError, match=key):
+            b.restore({**snap, key: value})
+        assert b.snapshot() == before
+    a.close(), b.close()
+
+
 # --- vector env: returned arrays are the caller's --------------------------------------
 
 

@@ -64,7 +64,12 @@ class BatchedTaskVecEnv(VecEnv):
         for name, kwargs in self.helpers:
             kwargs = dict(kwargs)
             if name == "time_observation":
-                self._time_obs = int(kwargs.pop("max_steps", task.max_steps))
+                steps = kwargs.pop("max_steps", None)
+                steps = task.max_steps if steps is None else steps
+                # TimeObservation's check: 0 would give 0 / 0, a float or bool is no count
+                if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+                    raise ValueError(f"max_steps must be an int >= 1, got {steps!r}")
+                self._time_obs = steps
                 assert isinstance(obs_space, spaces.Box)
                 obs_space = spaces.Box(
                     np.append(obs_space.low, 0.0),
