@@ -555,6 +555,7 @@ def test_sb3_adapter_attributes_of_the_indices_given_as_dummy_vec_env():
     "helper, error",
     [
         ({"potential_shaping": {"gamma": 0.0}}, ValueError),
+        ({"potential_shaping": {}}, ValueError),  # no gamma (the adapter raised KeyError)
         ({"potential_shaping": {"gamma": 0.99, "scale": 0.0}}, ValueError),
         ({"potential_shaping": {"gamma": 0.99, "discount": 0.9}}, TypeError),
         ({"time_observation": {"max_steps": 0}}, ValueError),

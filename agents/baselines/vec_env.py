@@ -77,6 +77,8 @@ class BatchedTaskVecEnv(VecEnv):
                     dtype=obs_space.dtype,
                 )
             elif name == "potential_shaping":
+                if kwargs.get("gamma") is None:  # PotentialShaping's check
+                    raise ValueError("PotentialShaping needs gamma, the learner's discount factor")
                 gamma, scale = float(kwargs.pop("gamma")), float(kwargs.pop("scale", 1000.0))
                 if not (0.0 < gamma <= 1.0) or not (np.isfinite(scale) and scale > 0.0):
                     raise ValueError(
