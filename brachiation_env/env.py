@@ -219,9 +219,10 @@ class BrachiationEnv(gym.Env):
     (``info["truncation"] = "time limit"``). ``time_limit`` [s] changes the env's count; for
     more steps than the id registers pass the matching ``max_episode_steps`` to
     ``gymnasium.make`` too, since a ``TimeLimit`` wrapper that cuts earlier ends episodes
-    without ``−φ`` (the env warns at the reset after such a cut). After ``"last bar grasped"`` or a truncation, further steps (Gymnasium leaves
-    this undefined) keep integrating and keep returning finite values: a grasp of the last
-    bar or a step past the time limit adds ``−φ`` again.
+    without ``−φ`` (the env warns at the reset after such a cut). After ``"last bar
+    grasped"`` or a truncation, further steps (Gymnasium leaves this undefined) keep
+    integrating and keep returning finite values: a grasp of the last bar or a step past the
+    time limit adds ``−φ`` again.
 
     Every step's ``info["is_success"]`` says whether it ended the episode with the last bar
     grasped (within ``grasp_tolerance``): at the episode's end it is the task's success, which
