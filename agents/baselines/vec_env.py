@@ -26,7 +26,7 @@ from brachiation_env.snapshots import check_keys, finite_float, snapshot_array
 from brachiation_env.vector import BrachiationVectorEnv
 
 from .tasks import EPISODE_KEYS, TaskSpec
-from .wrappers import _entries
+from .wrappers import _entries, check_max_steps, check_shaping
 
 __all__ = ["BatchedTaskVecEnv"]
 
@@ -65,11 +65,7 @@ class BatchedTaskVecEnv(VecEnv):
             kwargs = dict(kwargs)
             if name == "time_observation":
                 steps = kwargs.pop("max_steps", None)
-                steps = task.max_steps if steps is None else steps
-                # TimeObservation's check: 0 would give 0 / 0, a float or bool is no count
-                if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-                    raise ValueError(f"max_steps must be an int >= 1, got {steps!r}")
-                self._time_obs = steps
+                self._time_obs = check_max_steps(task.max_steps if steps is None else steps)
                 assert isinstance(obs_space, spaces.Box)
                 obs_space = spaces.Box(
                     np.append(obs_space.low, 0.0),
@@ -77,14 +73,9 @@ class BatchedTaskVecEnv(VecEnv):
                     dtype=obs_space.dtype,
                 )
             elif name == "potential_shaping":
-                if kwargs.get("gamma") is None:  # PotentialShaping's check
-                    raise ValueError("PotentialShaping needs gamma, the learner's discount factor")
-                gamma, scale = float(kwargs.pop("gamma")), float(kwargs.pop("scale", 1000.0))
-                if not (0.0 < gamma <= 1.0) or not (np.isfinite(scale) and scale > 0.0):
-                    raise ValueError(
-                        f"potential_shaping needs gamma in (0, 1], scale > 0, got {gamma}, {scale}"
-                    )
-                self._shaping = (gamma, scale)
+                self._shaping = check_shaping(
+                    kwargs.pop("gamma", None), kwargs.pop("scale", 1000.0)
+                )
             else:
                 self._horizon = True
             if kwargs:

@@ -32,8 +32,35 @@ __all__ = [
     "WRAPPERS",
     "WRAPPER_PATHS",
     "apply_wrappers",
+    "check_max_steps",
+    "check_shaping",
     "wrapper_names",
 ]
+
+
+def check_max_steps(max_steps: Any) -> int:
+    """``TimeObservation``'s ``max_steps``: an int >= 1 (0 would give 0 / 0; no float, no bool).
+
+    Shared with the batched SB3 adapter (:mod:`agents.baselines.vec_env`), which applies the
+    same helper without the wrapper.
+    """
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+        raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}")
+    return max_steps
+
+
+def check_shaping(gamma: Any, scale: Any) -> tuple[float, float]:
+    """``PotentialShaping``'s ``(gamma, scale)``: γ in (0, 1] (required), scale > 0.
+
+    Shared with the batched SB3 adapter, as :func:`check_max_steps`.
+    """
+    if gamma is None:
+        raise ValueError("PotentialShaping needs gamma, the learner's discount factor")
+    if not (0.0 < gamma <= 1.0):
+        raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
+    if not (np.isfinite(scale) and scale > 0.0):
+        raise ValueError(f"scale must be > 0, got {scale!r}")
+    return float(gamma), float(scale)
 
 
 class TimeObservation(gym.Wrapper):
@@ -49,9 +76,7 @@ class TimeObservation(gym.Wrapper):
         super().__init__(env)
         if max_steps is None:
             max_steps = int(env.unwrapped.max_steps)  # type: ignore[attr-defined]
-        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
-            raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}")
-        self.max_steps = max_steps
+        self.max_steps = check_max_steps(max_steps)
         box = env.observation_space
         assert isinstance(box, spaces.Box)
         self.observation_space = spaces.Box(
@@ -111,14 +136,7 @@ class PotentialShaping(gym.Wrapper):
         scale: float = 1000.0,
     ) -> None:
         super().__init__(env)
-        if gamma is None:
-            raise ValueError("PotentialShaping needs gamma, the learner's discount factor")
-        if not (0.0 < gamma <= 1.0):
-            raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
-        if not (np.isfinite(scale) and scale > 0.0):
-            raise ValueError(f"scale must be > 0, got {scale!r}")
-        self.gamma = float(gamma)
-        self.scale = float(scale)
+        self.gamma, self.scale = check_shaping(gamma, scale)
         b = tuple(env.unwrapped.bars) if task is None else task.bars  # type: ignore[attr-defined]
         # distance still to cover after phase j's bar, [m]
         self._rest = [sum(b[k - 1] + b[k] for k in range(j + 1, len(b))) for j in range(len(b))]
